@@ -11,7 +11,7 @@ from tests.conftest import SHORT_BENDING
 
 from demcal import runner
 from demcal.engine import find_engine
-from demcal.scheduler import LocalScheduler
+from demcal.scheduler import LocalBackend
 from demcal.study import load_study
 
 pytestmark = pytest.mark.engine
@@ -32,7 +32,7 @@ def short_results(tmp_path_factory: pytest.TempPathFactory) -> pd.DataFrame:
     path = tmp / "short.toml"
     path.write_text(SHORT_STUDY)
     study = load_study(path)
-    table = runner.run_study(study, find_engine(), tmp / "runs", scheduler=LocalScheduler(2))
+    table = runner.run_study(study, find_engine(), tmp / "runs", scheduler=LocalBackend(2))
     table.attrs["runs"] = str(tmp / "runs" / study.name)
     return table
 

@@ -50,10 +50,8 @@ def test_time_cap_and_lost_particles_are_failures(tmp_path: Path) -> None:
     run, case = _run_dir(tmp_path, log, 0.3e-3)
     with pytest.raises(RunFailed, match="time cap"):
         Bending().read_responses(run, case)
-    (run / "log.liggghts").write_text("demcal: atoms at start 2750\n"
-                                      "demcal: deflection 0.00065 m force 0.3 N atoms 2600 time 0.07 s\n")
-    with pytest.raises(RunFailed, match="left the domain"):
-        Bending().read_responses(run, case)
+    lost = {"lost_fraction": 150 / 2750}
+    assert "5.5% of the particles left the domain" in Bending().limit_failure(lost, 1.0, case.numerics)
     (run / "log.liggghts").write_text("")
     with pytest.raises(RunFailed, match="did not start"):
         Bending().read_responses(run, case)

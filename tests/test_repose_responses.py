@@ -24,7 +24,6 @@ def _log(tmp_path, lines):
 
 @pytest.mark.parametrize(("change", "reason"), [
     ({"demcal: inserted atoms 900": "demcal: inserted atoms 450"}, "only 50 of 100 segments were poured"),
-    ({"demcal: final atoms 900": "demcal: final atoms 800"}, "11.1% of the particles left the domain"),
     ({"demcal: final step 1000": "demcal: phase lift reached its time cap"}, "without clearing the bulk"),
     ({"demcal: final atoms 900": "ERROR: something"}, "no 'demcal: final atoms' line"),
 ])
@@ -32,6 +31,19 @@ def test_unusable_runs_are_failures_with_a_reason(case, tmp_path, change, reason
     lines = [change.get(line, line) for line in DONE]
     with pytest.raises(RunFailed, match=reason):
         Repose().read_responses(_log(tmp_path, lines), case)
+
+
+def test_lost_particles_are_judged_against_the_limit_in_force(case):
+    # The figure is recorded with the run; the limit is applied when the run finishes and again
+    # whenever results are read (limits are not in the run's hash).
+    numerics = case.numerics
+    assert numerics["max_lost_fraction"] == 0.02
+    assert Repose().limit_failure({"lost_fraction": 0.111}, 10.0, numerics).startswith(
+        "11.1% of the particles left the domain")
+    assert Repose().limit_failure({"lost_fraction": 0.01}, 10.0, numerics) is None
+    assert Repose().limit_failure({"lost_fraction": 0.111}, 10.0, {**numerics, "max_lost_fraction": 0.2}) is None
+    assert "over the limit of 5 s" in Repose().limit_failure({"lost_fraction": 0.0}, 6.0,
+                                                             {**numerics, "timeout": 5.0})
 
 
 def test_no_dump_means_no_heap(case, tmp_path):

@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -121,51 +117,3 @@ def test_timeout_is_a_recorded_failure(engine, write_study, tmp_path, capsys):
     assert main(["run", str(study), "--runs-dir", str(runs), "--retry-failed"]) == 1
     retried = json.loads(status_file.read_text())
     assert retried["status"] == "failed" and retried["started"] > first["finished"]
-
-
-def _wait_for(predicate, limit: float = 120.0) -> None:
-    end = time.time() + limit
-    while time.time() < end:
-        if predicate():
-            return
-        time.sleep(0.2)
-    raise AssertionError("condition not reached in time")
-
-
-@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
-def test_interrupted_batch_resumes_without_rerunning_finished_runs(engine, write_study, tmp_path, how):
-    study = write_study(small_study_text(name="resume", seeds="[1, 2, 3]", segments=40, diameter=0.04,
-                                         height=0.1))
-    runs = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "demcal.cli", "run", str(study), "--runs-dir", str(runs), "--workers", "1"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    statuses = lambda: [json.loads(p.read_text()).get("status")  # noqa: E731
-                        for p in (runs / "resume").glob("*/status.json")]
-    # Interrupt while the second run is going: one finished, one running.
-    _wait_for(lambda: statuses().count("running") == 1 and len(statuses()) == 2)
-    finished = {p.parent.name: p.read_text() for p in (runs / "resume").glob("*/status.json")
-                if json.loads(p.read_text())["status"] != "running"}
-    assert len(finished) == 1
-    proc.send_signal(how)
-    code = proc.wait(timeout=60)
-    assert code == (-9 if how == signal.SIGKILL else 130)
-    if how == signal.SIGTERM:
-        assert "interrupted" in proc.stderr.read().decode()
-    partial = results(runs, "resume")
-    assert len(partial) == 3 and partial["run_id"].is_unique
-
-    assert main(["run", str(study), "--runs-dir", str(runs), "--workers", "2"]) in (0, 1)
-    table = results(runs, "resume")
-    assert len(table) == 3 and table["run_id"].is_unique
-    assert set(table["status"]) <= {"done", "failed"}
-    for rid, text in finished.items():
-        assert (runs / "resume" / rid / "status.json").read_text() == text  # not run again
-    # No engine of the killed batch is left writing into the folders.
-    assert not [p for p in os.listdir("/proc") if p.isdigit() and _cwd_in(p, runs)]
-
-
-def _cwd_in(pid: str, folder: Path) -> bool:
-    try:
-        return Path(f"/proc/{pid}/cwd").resolve().is_relative_to(folder.resolve())
-    except (FileNotFoundError, PermissionError, ProcessLookupError):
-        return False

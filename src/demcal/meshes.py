@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import tempfile
+from functools import cache
 from pathlib import Path
 
 import meshio
@@ -77,6 +78,19 @@ def stl_text(mesh: meshio.Mesh) -> str:
         path = Path(tmp) / "mesh.stl"
         meshio.write(path, rounded, file_format="stl", binary=False)
         return path.read_text()
+
+
+@cache
+def tube_stl(radius: float, height: float) -> str:
+    """ASCII STL of `tube(radius, height)`, computed once per size: a study of thousands of runs
+    shares a few rigs, and writing the text through meshio costs about 20 ms."""
+    return stl_text(tube(radius, height))
+
+
+@cache
+def plate_stl(size: float) -> str:
+    """ASCII STL of `plate(size)`, computed once per size (see tube_stl)."""
+    return stl_text(plate(size))
 
 
 def triangle_count(text: str) -> int:

@@ -7,19 +7,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
 from demcal.experiments.base import RunFailed
 from demcal.rundir import atomic_write
+from demcal.runner import read_results
 from demcal.study import Study
 
 
 def write_report(study: Study, base: Path) -> Path:
     """Write base/report/ (PNG per condition, report.md) and return the Markdown path."""
-    try:
-        results = pd.read_csv(base / "results.csv")
-    except FileNotFoundError:
-        raise DemcalError(f"{base / 'results.csv'} not found: run the study first") from None
+    results = read_results(base)
     out = base / "report"
     out.mkdir(parents=True, exist_ok=True)
     experiment = EXPERIMENTS[study.experiment]

@@ -1,13 +1,14 @@
 """The batch runner: expand a study into runs, skip what is already done, execute the rest with a
 scheduler, and keep `runs/<study>/results.csv` in step with the run directories.
 
-The run directories are the source of truth; results.csv is rebuilt from them (atomically) after
-every finished run, so an interrupted batch leaves no duplicated or half-written rows and simply
-resumes on the next call.
+The run directories are the source of truth; results.csv is rebuilt from them (atomically) as runs
+finish, so an interrupted batch leaves no duplicated or half-written rows and simply resumes on the
+next call. Each row's status is judged against the study's limits in force now (`driver.classify`).
 """
 
 from __future__ import annotations
 
+import io
 import sys
 import time
 from collections.abc import Sequence
@@ -21,11 +22,14 @@ from demcal import driver
 from demcal.engine import Engine
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
-from demcal.rundir import RunDir, atomic_write, run_id
-from demcal.scheduler import LocalScheduler, Scheduler
+from demcal.rundir import STATES, Held, RunDir, atomic_write, run_id
+from demcal.scheduler import Backend, LocalBackend
 from demcal.study import Case, Study
 
 RESULT_META = ["run_id", "status", "point_index", "replicate", "seed"]
+# Shortest interval (s) between two rewrites of results.csv while a batch runs: rebuilding it reads
+# every run folder, which for thousands of short runs would cost more than the runs.
+RESULTS_INTERVAL = 2.0
 
 
 @dataclass
@@ -36,9 +40,56 @@ class Job:
     inputs: dict[str, str]
     run: RunDir
 
+    def prepare(self, engine: Engine) -> None:
+        self.run.prepare(self.inputs, self.case, engine)
+
+    def status(self) -> dict[str, Any]:
+        """The run's status judged against the limits the study sets now."""
+        return driver.classify(self.run.status(), self.case.numerics, EXPERIMENTS[self.case.experiment])
+
 
 def study_dir(study: Study, root: Path) -> Path:
     return root / study.name
+
+
+def default_runs_dir(study_path: Path) -> Path:
+    """Where a study's runs go when no --runs-dir is given: `runs/` of the study's project, the
+    nearest folder above the study file holding `runs/`, `pyproject.toml` or `.git` (else the study
+    file's own folder). The same study thus finds the same runs from any working directory."""
+    folder = study_path.resolve().parent
+    for candidate in (folder, *folder.parents):
+        if any((candidate / marker).exists() for marker in ("runs", "pyproject.toml", ".git")):
+            return candidate / "runs"
+    return folder / "runs"
+
+
+def read_results(base: Path) -> pd.DataFrame:
+    """`base/results.csv` as the runner wrote it; DemcalError naming the file when it is missing,
+    truncated or not a results table (rebuild it with `demcal status`)."""
+    path = base / "results.csv"
+    hint = "run `demcal status STUDY` to rebuild it from the run folders"
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DemcalError(f"{path} not found: run `demcal run STUDY` first") from None
+    except OSError as err:
+        raise DemcalError(f"{path}: unreadable ({err.strerror})") from None
+    if not raw.endswith(b"\n"):
+        raise DemcalError(f"{path}: truncated (no final line end); {hint}")
+    try:
+        table = pd.read_csv(io.BytesIO(raw))
+    except (ValueError, UnicodeDecodeError) as err:
+        raise DemcalError(f"{path}: not a results table ({str(err).splitlines()[0]}); {hint}") from None
+    missing = [c for c in RESULT_META if c not in table.columns]
+    if missing:
+        raise DemcalError(f"{path}: no column {missing[0]!r}; {hint}")
+    if table.empty:
+        raise DemcalError(f"{path}: lists no runs; {hint}")
+    bad = ~table["status"].isin(STATES)
+    if bad.any():
+        raise DemcalError(f"{path} line {int(bad.to_numpy().argmax()) + 2}: status "
+                          f"{table['status'][bad].iloc[0]!r} is not one of {', '.join(STATES)}; {hint}")
+    return table
 
 
 def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
@@ -61,7 +112,7 @@ def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
     experiment = EXPERIMENTS[study.experiment]
     rows = []
     for job in jobs:
-        st = job.run.status()
+        st = job.status()
         done = st.get("status") == "done"
         row: dict[str, Any] = {"run_id": job.run.id, "status": st.get("status", "pending"),
                                "point_index": job.case.point_index, "replicate": job.case.replicate,
@@ -116,42 +167,53 @@ class Progress:
             self.stream.write("\n")
 
 
-def run_study(study: Study, engine: Engine, root: Path, scheduler: Scheduler | None = None,
+def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | None = None,
               dry_run: bool = False, stream: TextIO | None = None,
               retry_failed: bool = False) -> pd.DataFrame:
     """Run every pending run of the study (and the failed ones with `retry_failed`); return the results
-    table (also written to disk)."""
+    table (also written to disk). `scheduler` is the backend (default: one local worker)."""
     stream = stream or sys.stderr
     jobs = plan(study, engine, root)
     base = study_dir(study, root)
-    base.mkdir(parents=True, exist_ok=True)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DemcalError(f"cannot create the runs folder {base}: {err.strerror}") from None
     atomic_write(base / "study.toml", study.path.read_text())
-    todo = []
+    todo = [j for j in jobs if driver.wanted(j.status(), retry_failed)]
+    if dry_run:
+        prepared = 0
+        for job in todo:
+            try:
+                with job.run.claim(driver.owner_record()):
+                    job.prepare(engine)
+                    prepared += 1
+            except Held as held:
+                stream.write(f"{held}: left as it is\n")
+        write_results(study, jobs, root)
+        stream.write(f"{study.name}: {len(jobs)} runs, {prepared} decks rendered in {base} (dry run)\n")
+        return results_table(study, jobs)
+    write_results(study, jobs, root)
     finished = {"done": 0, "failed": 0}
     for job in jobs:
-        st = job.run.status()["status"]
-        if st == "done" or (st == "failed" and not retry_failed):
-            finished[st] += 1
-            continue
-        driver.stop_stale(job.run)
-        job.run.prepare(job.inputs, job.case, engine)
-        todo.append(job)
-    write_results(study, jobs, root)
-    if dry_run:
-        stream.write(f"{study.name}: {len(jobs)} runs, {len(todo)} decks rendered in {base} (dry run)\n")
-        return results_table(study, jobs)
+        if job not in todo:
+            finished[job.status()["status"]] += 1
     progress = Progress(len(jobs), finished["done"], finished["failed"], stream)
     progress.update()
+    last_write = time.time()
 
     def on_done(run: RunDir, status: dict[str, Any]) -> None:
-        write_results(study, jobs, root)
+        nonlocal last_write
+        if time.time() - last_write > RESULTS_INTERVAL:
+            write_results(study, jobs, root)
+            last_write = time.time()
         label = f"{run.id} {status['status']}"
         if status["status"] == "failed":
             label += f": {status['reason']}"
         progress.update(status["status"], label)
 
     try:
-        (scheduler or LocalScheduler(1)).run([j.run for j in todo], engine, on_done)
+        (scheduler or LocalBackend(1)).run(todo, engine, on_done, retry_failed=retry_failed, stream=stream)
     finally:
         progress.close()
         write_results(study, jobs, root)
@@ -159,7 +221,11 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Scheduler | N
 
 
 def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
-    """Status of every planned run (done/failed/pending) with reasons, without running anything."""
-    return results_table(study, plan(study, engine, root))[
-        ["run_id", "status", "point_index", "replicate", "seed", *study.varied_conditions,
-         "wall_time_s", "reason"]]
+    """Status of every planned run (done/failed/pending/running) with reasons, without running
+    anything; results.csv is rebuilt from the run folders when the study has any."""
+    jobs = plan(study, engine, root)
+    table = results_table(study, jobs)
+    if study_dir(study, root).is_dir():
+        atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
+    return table[["run_id", "status", "point_index", "replicate", "seed", *study.varied_conditions,
+                  "wall_time_s", "reason"]]

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-
-import pandas as pd
 
 from demcal import runner
 from demcal.compare import comparison_table, load_measurements
@@ -17,16 +17,30 @@ from demcal.engine import find_engine
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
 from demcal.report import write_report
-from demcal.rundir import RunDir, atomic_write
-from demcal.scheduler import LocalScheduler
-from demcal.study import load_study
+from demcal.rundir import Held, RunDir, atomic_write
+from demcal.scheduler import LocalBackend
+from demcal.study import Study, load_study
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
     p.add_argument("--mpi", type=int, default=1, help="MPI ranks per run (default 1; multisphere decks "
                    "get slower with MPI on LIGGGHTS 3.8)")
-    p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run folders go (runs/)")
+    _runs_dir_arg(p)
+
+
+def _runs_dir_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs-dir", type=Path, default=None,
+                   help="folder of the studies' run folders (default: runs/ of the study's project, the "
+                        "nearest folder above the study file with runs/, pyproject.toml or .git)")
+
+
+def runs_dir(args: argparse.Namespace, study: Study) -> Path:
+    """The runs folder of a command: --runs-dir, else the study's project's runs/ (same from any cwd)."""
+    root = args.runs_dir if args.runs_dir is not None else runner.default_runs_dir(study.path)
+    if root.exists() and not root.is_dir():
+        raise DemcalError(f"--runs-dir {root}: exists and is not a folder")
+    return root
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,12 +61,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("compare", help="compare a study's results with its measurements")
     p.add_argument("study", type=Path)
     p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's)")
-    p.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    _runs_dir_arg(p)
     p.set_defaults(func=cmd_compare)
 
     p = subparsers.add_parser("report", help="heap/force plots and a Markdown summary of a study")
     p.add_argument("study", type=Path)
-    p.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    _runs_dir_arg(p)
     p.set_defaults(func=cmd_report)
 
     p = subparsers.add_parser("meshes", help="write the STL meshes of studies' rigs into meshes/")
@@ -66,29 +80,45 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_execute)
 
 
-def _sigterm_as_interrupt() -> None:
+@contextlib.contextmanager
+def _signals_as_interrupt() -> Iterator[None]:
+    """SIGTERM and SIGHUP stop a batch like Ctrl-C: its engines are stopped and their runs stay
+    pending (the engines run in sessions of their own, so only demcal sees the signal)."""
     def handler(signum, frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, handler)
+    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for sig, old in before.items():
+            signal.signal(sig, old)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
+    backend = LocalBackend(args.workers)
     engine = find_engine(args.engine, args.mpi)
-    _sigterm_as_interrupt()
-    table = runner.run_study(study, engine, args.runs_dir, LocalScheduler(args.workers),
-                             dry_run=args.dry_run, retry_failed=args.retry_failed)
+    root = runs_dir(args, study)
+    with _signals_as_interrupt():
+        table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
+                                 retry_failed=args.retry_failed)
     counts = table["status"].value_counts().to_dict()
+    others = counts.get("running", 0)
     print(f"{study.name}: {counts.get('done', 0)} done, {counts.get('failed', 0)} failed, "
-          f"{counts.get('pending', 0)} pending; results in "
-          f"{runner.study_dir(study, args.runs_dir) / 'results.csv'}")
+          f"{counts.get('pending', 0) + others} pending; results in "
+          f"{runner.study_dir(study, root) / 'results.csv'}")
     return 0 if counts.get("failed", 0) == 0 else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    table = runner.study_status(study, find_engine(args.engine, args.mpi), args.runs_dir)
+    root = runs_dir(args, study)
+    table = runner.study_status(study, find_engine(args.engine, args.mpi), root)
+    if not runner.study_dir(study, root).is_dir():
+        print(f"{study.name}: no runs folder at {runner.study_dir(study, root)}: nothing has run yet "
+              f"({len(table)} runs planned)")
+        return 0
     with_reason = table.assign(reason=table["reason"].fillna("").str.slice(0, 80))
     print(with_reason.to_string(index=False))
     counts = table["status"].value_counts().to_dict()
@@ -98,9 +128,22 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_execute(args: argparse.Namespace) -> int:
     run = RunDir(args.run_dir)
-    engine_rec = run.engine()
-    engine = find_engine(args.engine, engine_rec["mpi"])
-    status = execute(run, engine)
+    if not run.path.is_dir():
+        raise DemcalError(f"{run.path}: not a run folder")
+    recorded = run.engine()
+    case = run.case()
+    if case.experiment not in EXPERIMENTS:
+        raise DemcalError(f"{run.path / 'params.json'}: unknown experiment {case.experiment!r}")
+    engine = find_engine(args.engine, recorded["mpi"])
+    if engine.version != recorded["version"]:
+        # The run id promises this build: another build's results would be filed under it.
+        raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "
+                          f"{engine.version!r}; load that build or re-plan the study on this one")
+    try:
+        with _signals_as_interrupt():
+            status = execute(run, engine)
+    except Held as held:
+        raise DemcalError(str(held)) from None
     print(f"{run.id}: {status['status']}{' - ' + status['reason'] if status['reason'] else ''}",
           file=sys.stderr)
     return 0 if status["status"] == "done" else 1
@@ -113,11 +156,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     experiment = EXPERIMENTS[study.experiment]
     meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
-    base = runner.study_dir(study, args.runs_dir)
-    try:
-        results = pd.read_csv(base / "results.csv")
-    except FileNotFoundError:
-        raise DemcalError(f"{base / 'results.csv'} not found: run `demcal run {args.study}` first") from None
+    base = runner.study_dir(study, runs_dir(args, study))
+    results = runner.read_results(base)
     table = comparison_table(results, meas)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))
     print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
@@ -127,7 +167,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    path = write_report(study, runner.study_dir(study, args.runs_dir))
+    path = write_report(study, runner.study_dir(study, runs_dir(args, study)))
     print(f"report written to {path}")
     return 0
 

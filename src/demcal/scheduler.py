@@ -1,38 +1,101 @@
-"""Schedulers decide where prepared runs execute; they know nothing about experiments or results.
+"""Backends decide where runs execute; they know nothing about experiments or results.
 
-Every scheduler takes prepared run directories and calls `on_done(run, status)` as each finishes.
-`LocalScheduler` runs them in parallel on this machine, one engine process per worker.
+A backend takes planned runs (each with its `run` folder and a `prepare(engine)` that writes its
+inputs), executes the ones still wanted and calls `on_done(run, status)` as each finishes. Its
+lifecycle is the same for every backend: `run` (submit and wait), `cancel` (stop what it started,
+leaving those runs pending). `LocalBackend` runs them on this machine, one engine process per worker.
+
+Every run folder is claimed by exactly one executor (`RunDir.claim`), so two batches of one study can
+run at once: each works on the runs nobody holds, then waits for the ones the other holds and reports
+them as they finish, without running anything twice.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from typing import Any, Protocol
+from typing import Any, Protocol, TextIO
 
 from demcal import driver
 from demcal.engine import Engine
-from demcal.rundir import RunDir
+from demcal.errors import DemcalError
+from demcal.rundir import Held, RunDir, describe_owner
 
 OnDone = Callable[[RunDir, dict[str, Any]], None]
+# Seconds between looks at a run folder another batch holds.
+HELD_POLL = 1.0
 
 
-class Scheduler(Protocol):
-    def run(self, runs: Sequence[RunDir], engine: Engine, on_done: OnDone) -> None:
-        """Execute every run; call on_done as each finishes. Returns when all have finished."""
+class PlannedRun(Protocol):
+    run: RunDir
+
+    def prepare(self, engine: Engine) -> None:
+        """Write the run's input files into its folder (called holding the folder's claim)."""
 
 
-class LocalScheduler:
+class Backend(Protocol):
+    def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
+            stream: TextIO | None = None) -> None:
+        """Execute every wanted run; call on_done as each finishes. Returns when all have finished."""
+
+    def cancel(self) -> None:
+        """Stop every engine this backend started; their runs stay pending."""
+
+
+class LocalBackend:
     """Runs on this machine with `workers` engine processes at a time."""
 
-    def __init__(self, workers: int):
-        self.workers = max(1, workers)
+    name = "local"
 
-    def run(self, runs: Sequence[RunDir], engine: Engine, on_done: OnDone) -> None:
+    def __init__(self, workers: int):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise DemcalError(f"--workers must be a whole number >= 1 (got {workers!r})")
+        self.workers = workers
+        self.stopper = driver.Stopper()
+
+    def cancel(self) -> None:
+        self.stopper.stop()
+
+    def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
+            stream: TextIO | None = None) -> None:
+        held = self._pool(jobs, engine, on_done, retry_failed)
+        if held:
+            owners = sorted({describe_owner(h) for h in (j.run.holder() for j in held) if h})
+            if stream is not None and owners:
+                stream.write(f"waiting for {len(held)} run(s) held by another batch: {'; '.join(owners)}\n")
+                stream.flush()
+        # Runs another executor held when this batch reached them: wait until each is released,
+        # report it if that batch finished it, run it here if that batch left it pending.
+        while held and not self.stopper.stopped:
+            free = [j for j in held if j.run.holder() is None]
+            held = [j for j in held if j not in free]
+            for job in free:
+                if not driver.wanted(job.run.status(), retry_failed):
+                    on_done(job.run, job.run.status())
+            held += self._pool([j for j in free if driver.wanted(j.run.status(), retry_failed)], engine,
+                               on_done, retry_failed)
+            if held:
+                self.stopper.wait(HELD_POLL)
+
+    def _pool(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone,
+              retry_failed: bool) -> list[PlannedRun]:
+        """Execute `jobs` on the workers; return the ones another executor holds."""
+        held: list[PlannedRun] = []
+
+        def work(job: PlannedRun) -> dict[str, Any] | None:
+            try:
+                return driver.execute(job.run, engine, prepare=lambda: job.prepare(engine),
+                                      retry_failed=retry_failed, stopper=self.stopper)
+            except Held:
+                held.append(job)
+                return None
+
+        if not jobs:
+            return held
         pool = ThreadPoolExecutor(max_workers=self.workers)
-        futures: dict[Future, RunDir] = {}
+        futures: dict[Future, PlannedRun] = {}
         try:
-            futures = {pool.submit(driver.execute, r, engine): r for r in runs}
+            futures = {pool.submit(work, job): job for job in jobs}
             pending = set(futures)
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -41,11 +104,11 @@ class LocalScheduler:
                         status = fut.result()
                     except driver.Interrupted:
                         continue
-                    on_done(futures[fut], status)
+                    if status is not None:
+                        on_done(futures[fut].run, status)
         except BaseException:
-            for fut in futures:
-                fut.cancel()
-            driver.stop_all()
+            self.cancel()
             raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+        return held

@@ -22,6 +22,9 @@ from typing import Any
 from demcal.errors import DemcalError
 
 STUDY_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+# More engine runs than any calibration needs (the paper's largest stage is a few hundred); a study
+# above it is almost surely a typo, and expanding it would exhaust memory before anything runs.
+MAX_RUNS = 100_000
 
 
 @dataclass(frozen=True)
@@ -197,8 +200,15 @@ class Study:
 
     def cases(self) -> list[Case]:
         """Design points x condition series x replicate seeds, in that nesting order."""
+        points = self.design_points()
+        series = math.prod(len(v) for v in self.conditions.values() if isinstance(v, list))
+        total = len(points) * series * len(self.seeds)
+        if total > MAX_RUNS:
+            raise DemcalError(f"{self.path}: {total} runs ({len(points)} design points x {series} "
+                              f"conditions x {len(self.seeds)} seeds) is more than {MAX_RUNS}; "
+                              "shorten the series or the seeds")
         out = []
-        for index, point in enumerate(self.design_points()):
+        for index, point in enumerate(points):
             for conditions in self.condition_series:
                 for replicate, seed in enumerate(self.seeds, start=1):
                     out.append(self.case(point, conditions, seed, replicate, index))

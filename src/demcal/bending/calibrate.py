@@ -46,7 +46,7 @@ from demcal import doe, runner
 from demcal.engine import Engine, find_engine
 from demcal.errors import DemcalError
 from demcal.rundir import atomic_write
-from demcal.scheduler import LocalScheduler
+from demcal.scheduler import LocalBackend
 from demcal.study import Field, Study, check_section, load_study, read_toml
 
 KN = "conditions.bond_normal_stiffness"
@@ -154,7 +154,7 @@ class Stage:
             atomic_write(csv, table.to_csv(index=False))
             sub = dataclasses.replace(self.study, factors={KN: (lo, hi), KT: (lo, hi)},
                                       design={"kind": "table", "file": str(csv.resolve())})
-            out = runner.run_study(sub, self.engine, self.root, scheduler=LocalScheduler(self.workers),
+            out = runner.run_study(sub, self.engine, self.root, scheduler=LocalBackend(self.workers),
                                    stream=self.stream)
             self.jobs.extend(runner.plan(sub, self.engine, self.root))
             for _, row in out.iterrows():

@@ -7,6 +7,7 @@ directory, runs the engine there and then calls `read_responses`.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import ClassVar
 
@@ -44,6 +45,19 @@ class Experiment:
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
         """Responses of a finished run; raise RunFailed when the output is unusable."""
         raise NotImplementedError
+
+    def limit_failure(self, responses: Mapping[str, float], wall_time_s: float | None,
+                      numerics: Mapping[str, float]) -> str | None:
+        """Why a run breaks the limits of `numerics` (max_lost_fraction, timeout), from its recorded
+        figures, or None. Applied when a run finishes and again whenever results are read, since
+        limits are not part of the run's hash."""
+        lost = responses.get("lost_fraction")
+        if lost is not None and lost > numerics["max_lost_fraction"]:
+            return (f"{100 * lost:.1f}% of the particles left the domain (limit "
+                    f"{100 * numerics['max_lost_fraction']:.1f}%): enlarge the rig or check the contacts")
+        if wall_time_s is not None and wall_time_s > numerics["timeout"]:
+            return f"timeout: the run took {wall_time_s:.0f} s, over the limit of {numerics['timeout']:g} s"
+        return None
 
     def plot(self, run_dir: Path, path: Path, title: str) -> None:
         """Write a PNG showing the run's result (heap profile, force curve); RunFailed if impossible."""

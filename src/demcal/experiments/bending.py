@@ -141,8 +141,6 @@ class Bending(Experiment):
         n1 = int(float(words[words.index("atoms") + 1]))
         sim_time = float(words[words.index("time") + 1])
         lost = (n0 - n1) / max(n0, 1)
-        if lost > case.numerics["max_lost_fraction"]:
-            raise RunFailed(f"{100 * lost:.1f}% of the stalk's particles left the domain")
         try:
             _t, defl, force = force_curve.read_curve(run_dir / CURVE_FILE)
             c = case.conditions

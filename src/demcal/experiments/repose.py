@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import re
-from functools import cached_property
+from functools import cache, cached_property
 from pathlib import Path
 from typing import ClassVar
 
@@ -33,6 +33,7 @@ MAX_INSERT_FRACTION = 0.3
 POUR_FRACTION = 0.06
 
 
+@cache
 def segment_volume(length: float, radius: float, spheres: int, samples: int = 4001) -> float:
     """Volume (m3) of the union of `spheres` equal spheres on a line spanning `length` end to end.
 
@@ -119,8 +120,8 @@ class Repose(Experiment):
         geo = _Geometry(case)
         return {
             "in.deck": deck.render("repose.lmp.j2", geo.context()),
-            geo.plate_mesh: meshes.stl_text(meshes.plate(geo.plate_size)),
-            geo.cylinder_mesh: meshes.stl_text(meshes.tube(geo.cyl_radius, geo.cyl_height)),
+            geo.plate_mesh: meshes.plate_stl(geo.plate_size),
+            geo.cylinder_mesh: meshes.tube_stl(geo.cyl_radius, geo.cyl_height),
         }
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
@@ -135,9 +136,6 @@ class Repose(Experiment):
         if "phase lift reached its time cap" in messages:
             raise RunFailed("the tube was lifted by its full height without clearing the bulk")
         lost = (inserted - final) / inserted
-        if lost > case.numerics["max_lost_fraction"]:
-            raise RunFailed(f"{100 * lost:.1f}% of the particles left the domain (limit "
-                            f"{100 * case.numerics['max_lost_fraction']:.1f}%): enlarge plate_size")
         heap = measure_final_heap(run_dir, geo.segments)
         steps = _count(messages, "final step")
         return {
@@ -254,7 +252,6 @@ class _Geometry:
         cohesion = case.physics["cohesion_energy_density"]
         seeds = prime_seeds(case.seed, 3)
         return {
-            "study": case.study,
             "hard_particles": max(e_stalk, e_steel) > 1e9,
             "soft_particles": min(e_stalk, e_steel) < 5e6,
             "box": {"xlo": -half, "xhi": half, "ylo": -half, "yhi": half, "zlo": -margin,
