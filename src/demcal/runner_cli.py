@@ -151,12 +151,12 @@ def cmd_execute(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     study = load_study(args.study)
+    base = runner.study_dir(study, runs_dir(args, study))
     path = args.measurements or study.measurements
     if path is None:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     experiment = EXPERIMENTS[study.experiment]
     meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
-    base = runner.study_dir(study, runs_dir(args, study))
     results = runner.read_results(base)
     table = comparison_table(results, meas)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))

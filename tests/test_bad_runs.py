@@ -1,0 +1,143 @@
+"""Malformed run folders, results tables and run-command arguments: one clear line, exit 2, no traceback,
+nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from demcal import runner
+from demcal.cli import main
+from demcal.engine import Engine
+from demcal.study import load_study
+
+FAKE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 0.0 fake)")
+
+
+def snapshot(folder: Path) -> dict[str, int]:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")} if folder.exists() else {}
+
+
+def one_error(capsys, argv: list[str], *names: str) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, err
+    assert len(err) == 1 and err[0].startswith("demcal: error: "), err
+    assert "Traceback" not in err[0]
+    for name in names:
+        assert name in err[0], err[0]
+    return err[0]
+
+
+@pytest.fixture
+def prepared(write_study, tmp_path) -> Path:
+    """One prepared (pending) run folder, made for another engine build."""
+    study = load_study(write_study())
+    runner.run_study(study, FAKE, tmp_path / "runs", dry_run=True, stream=open(os.devnull, "w"))
+    return next((tmp_path / "runs" / study.name).glob("*/in.deck")).parent
+
+
+EXECUTE_CASES = {
+    "params-missing": ("params.json", None, "params.json: not found"),
+    "params-not-json": ("params.json", "{oops", "params.json: unreadable"),
+    "params-binary": ("params.json", b"\x00\xff\xfe", "params.json: unreadable"),
+    "params-a-list": ("params.json", "[1, 2]", "must hold a JSON object"),
+    "params-missing-keys": ("params.json", '{"study": "x"}', "not a run description"),
+    "params-unknown-experiment": ("params.json", "UNKNOWN", "unknown experiment 'sintering'"),
+    "engine-missing": ("engine.txt", None, "engine.txt: not found"),
+    "engine-mpi-zero": ("engine.txt", '{"version": "v", "mpi": 0}', "mpi >= 1"),
+    "engine-version-a-number": ("engine.txt", '{"version": 3, "mpi": 1}', "version string"),
+    "engine-other-build": ("engine.txt", "", "prepared for"),
+}
+
+
+@pytest.mark.parametrize("case", list(EXECUTE_CASES), ids=list(EXECUTE_CASES))
+def test_execute_refuses_a_malformed_run_folder(engine, prepared, capsys, case):
+    name, content, message = EXECUTE_CASES[case]
+    path = prepared / name
+    if content is None:
+        path.unlink()
+    elif content == "UNKNOWN":
+        path.write_text(json.dumps({**json.loads(path.read_text()), "experiment": "sintering"}))
+    elif content:
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    before = snapshot(prepared)
+    one_error(capsys, ["execute", str(prepared)], message)
+    assert snapshot(prepared) == before
+
+
+def test_execute_refuses_what_is_not_a_folder(engine, tmp_path, capsys):
+    one_error(capsys, ["execute", str(tmp_path / "nowhere")], "not a run folder")
+    (tmp_path / "file").write_text("x")
+    one_error(capsys, ["execute", str(tmp_path / "file")], "not a run folder")
+
+
+def test_execute_refuses_a_folder_another_executor_holds(engine, prepared, capsys):
+    engine_txt = prepared / "engine.txt"
+    engine_txt.write_text(json.dumps({"version": engine.version, "mpi": 1}))
+    from demcal.rundir import RunDir
+
+    with RunDir(prepared).claim({"host": "node7", "pid": 4242, "job_id": "77_3"}):
+        one_error(capsys, ["execute", str(prepared)], "held by pid 4242 on host node7 (job 77_3)")
+    assert RunDir(prepared).status() == {"status": "pending"}
+
+
+RESULTS_CASES = {
+    "no-status-column": ("run_id,point_index,replicate,seed\nabc,0,1,1\n", "no column 'status'"),
+    "truncated": ("run_id,status,point_index,replicate,seed\nabc,done,0,", "truncated"),
+    "header-only": ("run_id,status,point_index,replicate,seed\n", "lists no runs"),
+    "binary": (b"\x89PNG\r\n\x1a\n\x00\x00", "results.csv"),
+    "empty": ("", "truncated"),
+    "bad-status": ("run_id,status,point_index,replicate,seed\nabc,finished,0,1,1\n", "status 'finished'"),
+}
+
+
+@pytest.mark.parametrize("command", ["compare", "report"])
+@pytest.mark.parametrize("case", list(RESULTS_CASES), ids=list(RESULTS_CASES))
+def test_a_broken_results_table_is_named(write_study, tmp_path, capsys, command, case):
+    measured = tmp_path / "measured.csv"
+    measured.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39.08\n")
+    study = write_study()
+    base = tmp_path / "runs" / "small"
+    base.mkdir(parents=True)
+    text, message = RESULTS_CASES[case]
+    (base / "results.csv").write_bytes(text if isinstance(text, bytes) else text.encode())
+    extra = ["--measurements", str(measured)] if command == "compare" else []
+    before = snapshot(base)
+    one_error(capsys, [command, str(study), "--runs-dir", str(tmp_path / "runs"), *extra], message)
+    assert snapshot(base) == before
+
+
+def test_a_status_file_holding_a_list_is_a_pending_run(engine, write_study, tmp_path, capsys):
+    study = write_study()
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    status = next((runs / "small").glob("*/in.deck")).parent / "status.json"
+    status.write_text('["done", 1]')
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    out = capsys.readouterr().out
+    assert "pending" in out and "unreadable status.json" in out
+
+
+@pytest.mark.parametrize("command", ["run", "status", "compare", "report"])
+def test_runs_dir_that_is_a_file(engine, write_study, tmp_path, capsys, command):
+    study = write_study()
+    target = tmp_path / "runs"
+    target.write_text("not a folder")
+    one_error(capsys, [command, str(study), "--runs-dir", str(target)], str(target), "not a folder")
+    assert target.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("--workers", "0", "--workers must be a whole number >= 1"),
+    ("--workers", "-3", "--workers must be a whole number >= 1"),
+    ("--mpi", "0", "--mpi must be >= 1"),
+])
+def test_bad_run_options(engine, write_study, tmp_path, capsys, option, value, message):
+    study = write_study()
+    one_error(capsys, ["run", str(study), "--runs-dir", str(tmp_path / "runs"), option, value], message)
+    assert not (tmp_path / "runs").exists()

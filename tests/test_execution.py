@@ -1,0 +1,157 @@
+"""The execution layer without the engine: claims, statuses, limits judged at read time, run ids,
+planning at scale."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+
+import pytest
+
+from demcal import driver, runner
+from demcal.engine import Engine
+from demcal.errors import DemcalError
+from demcal.experiments import EXPERIMENTS
+from demcal.rundir import Held, RunDir
+from demcal.study import load_study
+
+ENGINE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
+
+
+def _hold(path: str, ready, release) -> None:
+    with RunDir(path).claim({"host": "elsewhere", "pid": os.getpid(), "since": 0.0}):
+        ready.set()
+        release.wait(30)
+
+
+def test_a_claimed_folder_is_held_for_every_other_executor(tmp_path):
+    run = RunDir(tmp_path / "r1")
+    ctx = multiprocessing.get_context("fork")
+    ready, release = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold, args=(str(run.path), ready, release))
+    holder.start()
+    try:
+        assert ready.wait(30)
+        assert run.holder()["host"] == "elsewhere"
+        with pytest.raises(Held, match=r"held by pid \d+ on host elsewhere"), run.claim({"pid": 1}):
+            pass
+    finally:
+        release.set()
+        holder.join(30)
+    assert run.holder() is None
+    with run.claim({"pid": 2}):  # released when its holder ended
+        assert run.holder() == {"pid": 2}
+    # A killed holder never leaves a stale claim: the kernel drops the lock with the process.
+    ready, release = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold, args=(str(run.path), ready, release))
+    holder.start()
+    assert ready.wait(30)
+    holder.kill()
+    holder.join(30)
+    assert run.holder() is None
+
+
+@pytest.mark.parametrize("text", ['["done"]', '{"status": "exploded"}', "{not json", "", '"done"', "\x00\xff"])
+def test_a_status_file_that_is_not_a_status_counts_as_pending(tmp_path, text):
+    run = RunDir(tmp_path / "r")
+    run.path.mkdir()
+    (run.path / "status.json").write_text(text)
+    assert run.status() == {"status": "pending", "reason": "unreadable status.json"}
+    assert driver.wanted(run.status())
+
+
+def test_which_runs_a_batch_wants():
+    assert driver.wanted({"status": "pending"}) and driver.wanted({"status": "running"})
+    assert not driver.wanted({"status": "done"})
+    assert not driver.wanted({"status": "failed", "reason": "ERROR"})
+    assert driver.wanted({"status": "failed"}, retry_failed=True)
+    # Killed from outside (the OOM killer): once more, then it is a failure like any other.
+    assert driver.wanted({"status": "failed", "transient": True, "attempt": 1})
+    assert not driver.wanted({"status": "failed", "transient": True, "attempt": 2})
+
+
+def test_limits_are_judged_against_the_study_in_force(write_study):
+    case = load_study(write_study()).cases()[0]
+    repose = EXPERIMENTS["repose"]
+    done = {"status": "done", "reason": "", "wall_time_s": 30.0,
+            "responses": {"repose_angle_deg": 25.0, "lost_fraction": 0.01}}
+    assert driver.classify(done, case.numerics, repose) == done
+    tighter = driver.classify(done, {**case.numerics, "max_lost_fraction": 0.005}, repose)
+    assert tighter["status"] == "failed" and "1.0% of the particles left" in tighter["reason"]
+    slower = driver.classify(done, {**case.numerics, "timeout": 10.0}, repose)
+    assert slower["status"] == "failed" and "took 30 s" in slower["reason"]
+    # A run that failed only on a limit comes back when the limit is loosened; other failures do not.
+    assert driver.classify(tighter, case.numerics, repose)["status"] == "done"
+    broken = {"status": "failed", "reason": "ERROR: x", "responses": {}, "limit": False}
+    assert driver.classify(broken, case.numerics, repose) == broken
+
+
+def test_results_table_applies_the_limits_of_the_study(write_study, tmp_path):
+    study = load_study(write_study(numerics="max_lost_fraction = 0.001"))
+    job = runner.plan(study, ENGINE, tmp_path)[0]
+    job.prepare(ENGINE)
+    job.run.write_status({"status": "done", "reason": "", "wall_time_s": 5.0, "limit": False,
+                          "responses": {"repose_angle_deg": 25.0, "lost_fraction": 0.01}})
+    row = runner.results_table(study, [job]).iloc[0]
+    assert row["status"] == "failed" and "left the domain" in row["reason"]
+    assert row["repose_angle_deg"] is None or row["repose_angle_deg"] != row["repose_angle_deg"]
+
+
+def test_renaming_a_study_keeps_its_run_ids(write_study, tmp_path):
+    a = runner.plan(load_study(write_study(name="first", seeds="[1, 2]")), ENGINE, tmp_path)
+    b = runner.plan(load_study(write_study(name="second", seeds="[1, 2]", filename="other.toml")), ENGINE,
+                    tmp_path)
+    assert [j.run.id for j in a] == [j.run.id for j in b]
+    assert "first" not in a[0].inputs["in.deck"]
+
+
+def test_an_absurd_study_is_refused_before_anything_is_built(write_study):
+    text = write_study(seeds="[1]").read_text().replace("seeds = [1]", "replicates = 1000").replace(
+        "lift_speed = 0.1", "lift_speed = [" + ", ".join(f"{0.01 * (i + 1):.2f}" for i in range(150)) + "]")
+    with pytest.raises(DemcalError, match=r"150000 runs .* more than 100000"):
+        load_study(write_study(text))
+
+
+def test_dry_run_prepares_folders_under_a_claim(write_study, tmp_path):
+    study = load_study(write_study(seeds="[1, 2]"))
+    runner.run_study(study, ENGINE, tmp_path / "runs", dry_run=True, stream=open(os.devnull, "w"))
+    folders = sorted((tmp_path / "runs" / study.name).glob("*/in.deck"))
+    assert len(folders) == 2
+    assert all(RunDir(f.parent).holder() is None for f in folders)
+    table = runner.read_results(tmp_path / "runs" / study.name)
+    assert table["status"].tolist() == ["pending", "pending"]
+
+
+def test_default_runs_folder_belongs_to_the_study_project(tmp_path):
+    project = tmp_path / "project"
+    (project / "studies" / "sub").mkdir(parents=True)
+    (project / "pyproject.toml").write_text("")
+    assert runner.default_runs_dir(project / "studies" / "sub" / "s.toml") == project / "runs"
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    assert runner.default_runs_dir(lone / "s.toml").parent in (lone, tmp_path, *tmp_path.parents)
+
+
+def test_results_file_problems_are_named(tmp_path):
+    base = tmp_path / "study"
+    base.mkdir()
+    with pytest.raises(DemcalError, match="not found"):
+        runner.read_results(base)
+    for text, message in [
+        ("run_id,status,point_index,replicate,seed\nabc,done,0,1,", "truncated"),
+        ("run_id,status,point_index,replicate,seed\n", "lists no runs"),
+        ("run_id,point_index,replicate,seed\nabc,0,1,1\n", "no column 'status'"),
+        ("run_id,status,point_index,replicate,seed\nabc,weird,0,1,1\n", "line 2: status 'weird'"),
+    ]:
+        (base / "results.csv").write_text(text)
+        with pytest.raises(DemcalError, match=message):
+            runner.read_results(base)
+
+
+def test_status_json_is_written_whole(tmp_path):
+    run = RunDir(tmp_path / "r")
+    run.path.mkdir()
+    run.write_status({"status": "done", "responses": {"a": 1.0}})
+    assert json.loads((run.path / "status.json").read_text())["responses"] == {"a": 1.0}
+    assert [p.name for p in run.path.iterdir()] == ["status.json"]
