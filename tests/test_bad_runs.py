@@ -3,8 +3,8 @@ nothing written."""
 
 from __future__ import annotations
 
+import io
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -36,7 +36,7 @@ def one_error(capsys, argv: list[str], *names: str) -> str:
 def prepared(write_study, tmp_path) -> Path:
     """One prepared (pending) run folder, made for another engine build."""
     study = load_study(write_study())
-    runner.run_study(study, FAKE, tmp_path / "runs", dry_run=True, stream=open(os.devnull, "w"))
+    runner.run_study(study, FAKE, tmp_path / "runs", dry_run=True, stream=io.StringIO())
     return next((tmp_path / "runs" / study.name).glob("*/in.deck")).parent
 
 

@@ -3,6 +3,7 @@ planning at scale."""
 
 from __future__ import annotations
 
+import io
 import json
 import multiprocessing
 import os
@@ -115,7 +116,7 @@ def test_an_absurd_study_is_refused_before_anything_is_built(write_study):
 
 def test_dry_run_prepares_folders_under_a_claim(write_study, tmp_path):
     study = load_study(write_study(seeds="[1, 2]"))
-    runner.run_study(study, ENGINE, tmp_path / "runs", dry_run=True, stream=open(os.devnull, "w"))
+    runner.run_study(study, ENGINE, tmp_path / "runs", dry_run=True, stream=io.StringIO())
     folders = sorted((tmp_path / "runs" / study.name).glob("*/in.deck"))
     assert len(folders) == 2
     assert all(RunDir(f.parent).holder() is None for f in folders)
