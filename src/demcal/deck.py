@@ -22,10 +22,13 @@ from demcal.errors import DemcalError
 SAFE_STRING = re.compile(r"^[A-Za-z0-9_./+-]*$")
 
 
+_DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
+
+
 def template_dir() -> Path:
     """The templates folder: $DEMCAL_TEMPLATES, else `templates/` at the top of the source tree."""
     env = os.environ.get("DEMCAL_TEMPLATES")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "templates"
+    return Path(env) if env else _DEFAULT_TEMPLATES
 
 
 @cache
@@ -37,19 +40,20 @@ def _environment(folder: str) -> jinja2.Environment:
 
 def check_context(value: Any, where: str = "context") -> None:
     """Raise DemcalError unless every leaf is a finite number, a bool or a safe string."""
-    if isinstance(value, Mapping):
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int | float):
+        if not math.isfinite(value):
+            raise DemcalError(f"deck value {where} is not finite ({value!r})")
+    elif isinstance(value, Mapping):
         for k, v in value.items():
             check_context(v, f"{where}.{k}")
     elif isinstance(value, list | tuple):
         for i, v in enumerate(value):
-            check_context(v, f"{where}[{i}]")
-    elif isinstance(value, bool):
-        return
-    elif isinstance(value, int | float):
-        if not math.isfinite(value):
-            raise DemcalError(f"deck value {where} is not finite ({value!r})")
+            if type(v) is not float or not math.isfinite(v):  # a finite float needs no call (most leaves)
+                check_context(v, f"{where}[{i}]")
     elif isinstance(value, str):
-        if not SAFE_STRING.match(value):
+        if not SAFE_STRING.fullmatch(value):
             raise DemcalError(f"deck value {where} = {value!r} is not a plain identifier or file name")
     else:
         raise DemcalError(f"deck value {where} has unsupported type {type(value).__name__}")

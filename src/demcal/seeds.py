@@ -3,6 +3,8 @@ distribution and insertion (a clash aborts the run)."""
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 
 def _is_prime(n: int) -> bool:
     if n < 2 or n % 2 == 0:
@@ -15,8 +17,8 @@ def _is_prime(n: int) -> bool:
     return True
 
 
-def prime_seeds(seed: int, count: int) -> list[int]:
-    """`count` distinct primes derived from a study seed; different seeds give disjoint sets."""
+@lru_cache(maxsize=4096)
+def _prime_seeds(seed: int, count: int) -> tuple[int, ...]:
     start = 10007 + 1009 * count * seed
     out: list[int] = []
     n = start
@@ -24,4 +26,10 @@ def prime_seeds(seed: int, count: int) -> list[int]:
         if _is_prime(n):
             out.append(n)
         n += 1
-    return out
+    return tuple(out)
+
+
+def prime_seeds(seed: int, count: int) -> list[int]:
+    """`count` distinct primes derived from a study seed; different seeds give disjoint sets."""
+    # Cached: every condition of a study reuses its replicates' seeds.
+    return list(_prime_seeds(seed, count))

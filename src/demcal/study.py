@@ -9,7 +9,6 @@ All values are SI: m, s, kg, Pa, J/m3, N/m3.
 
 from __future__ import annotations
 
-import copy
 import itertools
 import math
 import re
@@ -217,7 +216,9 @@ class Study:
     def case(self, point: Mapping[str, float], conditions: Mapping[str, Any], seed: int,
              replicate: int = 1, point_index: int = 0) -> Case:
         """Resolve one run: apply a design point's factor values and check the result."""
-        values = {"materials": copy.deepcopy(self.materials), "contacts": copy.deepcopy(self.contacts),
+        # Two levels of plain values: copying them by hand is ten times faster than deepcopy.
+        values = {"materials": {k: dict(v) for k, v in self.materials.items()},
+                  "contacts": {k: dict(v) for k, v in self.contacts.items()},
                   "physics": dict(self.physics), "numerics": dict(self.numerics),
                   "conditions": dict(conditions)}
         for name, value in point.items():
