@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from demcal.experiments.base import RunFailed
-from demcal.experiments.repose import Repose, heap_sectors
+from demcal.experiments.repose import Repose, _Geometry, heap_sectors
 from demcal.study import load_study
 
 DONE = ["demcal: inserted atoms 900", "demcal: final atoms 900", "demcal: final step 1000",
@@ -53,3 +53,17 @@ def test_no_dump_means_no_heap(case, tmp_path):
 
 def test_sectors_follow_heap_size():
     assert [heap_sectors(n) for n in (40, 100, 200, 350, 360, 5000)] == [6, 6, 6, 11, 12, 12]
+
+
+def test_progress_within_a_run_reads_the_phase_and_simulated_time(case, tmp_path):
+    repose = Repose()
+    assert repose.progress(tmp_path, case) == "starting"
+    thermo = "Step Atoms KinEng v_zmax\n    1000   900   0.5   0.1\n    2000   900   0.4   0.1\n"
+    (tmp_path / "log.liggghts").write_text(thermo)
+    dt = _Geometry(case).timestep
+    assert repose.progress(tmp_path, case).startswith(f"fill {2000 * dt:.2f} of at most ")
+    (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended ke 0.1 J\n    3000 900 0.3 0.1\n")
+    assert repose.progress(tmp_path, case).startswith(f"lift {3000 * dt:.2f} s")
+    (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended\ndemcal: phase lift done\n"
+                                           "    4000 900 0.3 0.1\n")
+    assert repose.progress(tmp_path, case).startswith("settle ")

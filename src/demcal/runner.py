@@ -30,6 +30,8 @@ RESULT_META = ["run_id", "status", "point_index", "replicate", "seed"]
 # Shortest interval (s) between two rewrites of results.csv while a batch runs: rebuilding it reads
 # every run folder, which for thousands of short runs would cost more than the runs.
 RESULTS_INTERVAL = 2.0
+# Seconds between progress lines within runs when the output is a log, not a terminal.
+LOG_TICK = 60.0
 
 
 @dataclass
@@ -141,6 +143,13 @@ class Progress:
         self.start, self.finished_here = time.time(), 0
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
+        self.last_tick = time.time()
+
+    def tick(self, running: str) -> None:
+        """Show how far the running runs have got, on the same line (a line a minute in a log)."""
+        if self.tty or time.time() - self.last_tick > LOG_TICK:
+            self.last_tick = time.time()
+            self.update(label=running)
 
     def update(self, status: str | None = None, label: str = "") -> None:
         if status == "done":
@@ -157,7 +166,7 @@ class Progress:
         text = (f"[{'#' * filled}{'.' * (width - filled)}] {self.done} done, {self.failed} failed, "
                 f"{left} left, ETA {eta}{'  ' + label if label else ''}")
         if self.tty:
-            self.stream.write("\r" + text.ljust(100))
+            self.stream.write("\r" + text[:160].ljust(100))
         else:
             self.stream.write(text + "\n")
         self.stream.flush()
@@ -212,8 +221,16 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | Non
             label += f": {status['reason']}"
         progress.update(status["status"], label)
 
+    cases = {j.run.id: j.case for j in todo}
+
+    def on_tick(running: Sequence[RunDir]) -> None:
+        experiment = EXPERIMENTS[study.experiment]
+        progress.tick("; ".join(f"{r.id[:8]}: {experiment.progress(r.path, cases[r.id])}"
+                                for r in running if r.id in cases))
+
     try:
-        (scheduler or LocalBackend(1)).run(todo, engine, on_done, retry_failed=retry_failed, stream=stream)
+        (scheduler or LocalBackend(1)).run(todo, engine, on_done, retry_failed=retry_failed, stream=stream,
+                                           on_tick=on_tick)
     finally:
         progress.close()
         write_results(study, jobs, root)

@@ -22,8 +22,11 @@ from demcal.errors import DemcalError
 from demcal.rundir import Held, RunDir, describe_owner
 
 OnDone = Callable[[RunDir, dict[str, Any]], None]
+# Called every TICK seconds with the runs executing now (for progress within runs).
+OnTick = Callable[[Sequence[RunDir]], None]
 # Seconds between looks at a run folder another batch holds.
 HELD_POLL = 1.0
+TICK = 2.0
 
 
 class PlannedRun(Protocol):
@@ -35,8 +38,9 @@ class PlannedRun(Protocol):
 
 class Backend(Protocol):
     def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
-            stream: TextIO | None = None) -> None:
-        """Execute every wanted run; call on_done as each finishes. Returns when all have finished."""
+            stream: TextIO | None = None, on_tick: OnTick | None = None) -> None:
+        """Execute every wanted run; call on_done as each finishes (and on_tick now and then with
+        the runs executing). Returns when all have finished."""
 
     def cancel(self) -> None:
         """Stop every engine this backend started; their runs stay pending."""
@@ -52,12 +56,15 @@ class LocalBackend:
             raise DemcalError(f"--workers must be a whole number >= 1 (got {workers!r})")
         self.workers = workers
         self.stopper = driver.Stopper()
+        self.active: dict[str, RunDir] = {}
+        self.on_tick: OnTick | None = None
 
     def cancel(self) -> None:
         self.stopper.stop()
 
     def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
-            stream: TextIO | None = None) -> None:
+            stream: TextIO | None = None, on_tick: OnTick | None = None) -> None:
+        self.on_tick = on_tick
         held = self._pool(jobs, engine, on_done, retry_failed)
         if held:
             owners = sorted({describe_owner(h) for h in (j.run.holder() for j in held) if h})
@@ -83,12 +90,15 @@ class LocalBackend:
         held: list[PlannedRun] = []
 
         def work(job: PlannedRun) -> dict[str, Any] | None:
+            self.active[job.run.id] = job.run
             try:
                 return driver.execute(job.run, engine, prepare=lambda: job.prepare(engine),
                                       retry_failed=retry_failed, stopper=self.stopper)
             except Held:
                 held.append(job)
                 return None
+            finally:
+                self.active.pop(job.run.id, None)
 
         if not jobs:
             return held
@@ -98,7 +108,9 @@ class LocalBackend:
             futures = {pool.submit(work, job): job for job in jobs}
             pending = set(futures)
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done, pending = wait(pending, timeout=TICK, return_when=FIRST_COMPLETED)
+                if not done and self.on_tick is not None:
+                    self.on_tick(list(self.active.values()))
                 for fut in done:
                     try:
                         status = fut.result()

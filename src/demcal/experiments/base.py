@@ -7,11 +7,27 @@ directory, runs the engine there and then calls `read_responses`.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import ClassVar
 
 from demcal.study import Case, Field
+
+# A thermo line of LIGGGHTS: the step count first, then numbers (decks print `thermo_style custom step ...`).
+THERMO_LINE = re.compile(rb"^\s*(\d+)(?:\s+[-+0-9.eEnaif]+){2,}\s*$", re.MULTILINE)
+
+
+def last_thermo_step(log: Path, tail_bytes: int = 16384) -> int | None:
+    """The step of the last thermo line in the tail of a LIGGGHTS log, or None."""
+    try:
+        with open(log, "rb") as fh:
+            fh.seek(0, 2)
+            fh.seek(max(0, fh.tell() - tail_bytes))
+            steps = THERMO_LINE.findall(fh.read())
+    except OSError:
+        return None
+    return int(steps[-1]) if steps else None
 
 
 class RunFailed(Exception):
@@ -58,6 +74,12 @@ class Experiment:
         if wall_time_s is not None and wall_time_s > numerics["timeout"]:
             return f"timeout: the run took {wall_time_s:.0f} s, over the limit of {numerics['timeout']:g} s"
         return None
+
+    def progress(self, run_dir: Path, case: Case) -> str:
+        """A few words on how far a running run has got, from its log (for the progress line):
+        by default the engine's last thermo step."""
+        step = last_thermo_step(run_dir / "log.liggghts")
+        return f"step {step}" if step is not None else "starting"
 
     def plot(self, run_dir: Path, path: Path, title: str) -> None:
         """Write a PNG showing the run's result (heap profile, force curve); RunFailed if impossible."""

@@ -18,7 +18,7 @@ import numpy as np
 from demcal import deck, meshes
 from demcal.dump import read_dump
 from demcal.errors import DemcalError
-from demcal.experiments.base import Experiment, RunFailed
+from demcal.experiments.base import Experiment, RunFailed, last_thermo_step
 from demcal.heap import ReposeResult, measure_repose
 from demcal.plots import plot_heap_profile
 from demcal.rundir import RunDir
@@ -153,6 +153,26 @@ class Repose(Experiment):
             "timestep_rayleigh_fraction": _value(messages, "timestep fraction of rayleigh time"),
             "timestep_hertz_fraction": _value(messages, "timestep fraction of hertz time"),
         }
+
+    def progress(self, run_dir: Path, case: Case) -> str:
+        """The phase a running heap is in and its simulated time against the phase's end."""
+        geo = _Geometry(case)
+        step = last_thermo_step(run_dir / "log.liggghts")
+        if step is None:
+            return "starting"
+        try:
+            text = (run_dir / "log.liggghts").read_text(errors="replace")
+        except OSError:
+            return "starting"
+        t = step * geo.timestep
+        fill_end = case.numerics["max_fill_time"] + geo.pour_time
+        if "demcal: phase settle" in text:
+            return f"writing the heap, {t:.2f} s simulated"
+        if "demcal: phase lift" in text:
+            return f"settle {t:.2f} s (at most {case.numerics['max_settle_time']:g} s more)"
+        if "demcal: phase fill" in text:
+            return f"lift {t:.2f} s (at most {geo.cyl_height / case.conditions['lift_speed']:.2g} s of lift)"
+        return f"fill {t:.2f} of at most {fill_end:.2f} s"
 
     def plot(self, run_dir: Path, path: Path, title: str) -> None:
         plot_heap_profile(measure_final_heap(run_dir), path, title=title)
