@@ -15,7 +15,7 @@ from typing import ClassVar
 from demcal.study import Case, Field
 
 # A thermo line of LIGGGHTS: the step count first, then numbers (decks print `thermo_style custom step ...`).
-THERMO_LINE = re.compile(rb"^\s*(\d+)(?:\s+[-+0-9.eEnaif]+){2,}\s*$", re.MULTILINE)
+THERMO_LINE = re.compile(rb"^[ \t]*(\d+)(?:[ \t]+[-+0-9.eEnaif]+){2,}[ \t\r]*$", re.MULTILINE)
 
 
 def last_thermo_step(log: Path, tail_bytes: int = 16384) -> int | None:
