@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
+
+import pandas as pd
 
 from demcal import runner
 from demcal.compare import comparison_table, load_measurements
@@ -43,41 +47,86 @@ def runs_dir(args: argparse.Namespace, study: Study) -> Path:
     return root
 
 
+STUDY_HELP = "study file (TOML; see docs/study-file.md), e.g. studies/demo.toml"
+
+
+def _command(subparsers: argparse._SubParsersAction, name: str, summary: str, details: str,
+             example: str) -> argparse.ArgumentParser:
+    """A sub-command whose help says what it reads, what it writes and where, with an example."""
+    return subparsers.add_parser(name, help=summary, description=f"{summary}.\n\n{details}",
+                                 epilog=f"example:\n  {example}",
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def _json_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("run", help="run every pending run of a study")
-    p.add_argument("study", type=Path)
+    p = _command(subparsers, "run", "run every pending run of a study",
+                 "Reads the study file, renders one LIGGGHTS deck per run (design points x conditions x\n"
+                 "seeds) and runs the engine for each run not already done. Writes one folder per run\n"
+                 "(runs/<study>/<run-id>/) and runs/<study>/results.csv. Finished runs are recognised by\n"
+                 "their hash and not run again; an interrupted batch resumes on the next call.",
+                 "demcal run studies/demo.toml --workers 2")
+    p.add_argument("study", type=Path, help=STUDY_HELP)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="engine processes at a time (default: number of cores)")
-    p.add_argument("--dry-run", action="store_true", help="render the decks only")
+                   help="engine processes at a time, >= 1 (default: number of cores)")
+    p.add_argument("--dry-run", action="store_true", help="prepare the run folders (decks, meshes) only")
     p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     _engine_args(p)
     p.set_defaults(func=cmd_run)
 
-    p = subparsers.add_parser("status", help="list done, failed and pending runs of a study")
-    p.add_argument("study", type=Path)
+    p = _command(subparsers, "status", "list done, failed, running and pending runs of a study",
+                 "Reads the study file and its run folders; prints one line per run with its status and\n"
+                 "reason, and rebuilds runs/<study>/results.csv from the folders. Runs nothing.",
+                 "demcal status studies/demo.toml --json")
+    p.add_argument("study", type=Path, help=STUDY_HELP)
     _engine_args(p)
+    _json_arg(p)
     p.set_defaults(func=cmd_status)
 
-    p = subparsers.add_parser("compare", help="compare a study's results with its measurements")
-    p.add_argument("study", type=Path)
-    p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's)")
+    p = _command(subparsers, "compare", "compare a study's results with its measurements",
+                 "Reads runs/<study>/results.csv and the measurements CSV; prints, per measured\n"
+                 "condition and response, the simulated and measured means with standard errors, the\n"
+                 "difference and its z-score, and writes them to runs/<study>/comparison.csv.",
+                 "demcal compare studies/demo.toml")
+    p.add_argument("study", type=Path, help=STUDY_HELP)
+    p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] "
+                   "measurements)")
     _runs_dir_arg(p)
+    _json_arg(p)
     p.set_defaults(func=cmd_compare)
 
-    p = subparsers.add_parser("report", help="heap/force plots and a Markdown summary of a study")
-    p.add_argument("study", type=Path)
+    p = _command(subparsers, "report", "heap/force plots and a Markdown summary of a study",
+                 "Reads runs/<study>/results.csv, the run folders and comparison.csv; writes\n"
+                 "runs/<study>/report/report.md and one PNG per condition.",
+                 "demcal report studies/demo.toml")
+    p.add_argument("study", type=Path, help=STUDY_HELP)
     _runs_dir_arg(p)
     p.set_defaults(func=cmd_report)
 
-    p = subparsers.add_parser("meshes", help="write the STL meshes of studies' rigs into meshes/")
-    p.add_argument("studies", type=Path, nargs="+")
-    p.add_argument("--out", type=Path, default=Path("meshes"))
+    p = _command(subparsers, "meshes", "write the STL meshes of studies' rigs into meshes/",
+                 "Reads the study files and writes every STL mesh their runs use (the same text the\n"
+                 "runs hash) into the --out folder, for looking at in a viewer.",
+                 "demcal meshes studies/demo.toml --out meshes")
+    p.add_argument("studies", type=Path, nargs="+", help="study files")
+    p.add_argument("--out", type=Path, default=Path("meshes"), help="folder for the STL files (meshes/)")
     p.set_defaults(func=cmd_meshes)
 
-    p = subparsers.add_parser("execute", help="run one prepared run folder (what a cluster job calls)")
-    p.add_argument("run_dir", type=Path)
-    p.add_argument("--engine")
+    p = _command(subparsers, "execute", "run one prepared run folder (what a cluster job calls)",
+                 "Reads RUN_DIR (params.json, engine.txt, the deck) prepared by `demcal run` or a\n"
+                 "backend, claims it, runs LIGGGHTS there and writes status.json. Refuses a folder held\n"
+                 "by another executor or prepared for another engine build.",
+                 "demcal execute runs/demo/0123456789abcdef")
+    p.add_argument("run_dir", type=Path, help="a prepared run folder, runs/<study>/<run-id>")
+    p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
     p.set_defaults(func=cmd_execute)
+
+
+def records(table: pd.DataFrame) -> list[dict[str, Any]]:
+    """Rows of a table as JSON-ready dicts (NaN and missing values become null)."""
+    return json.loads(table.to_json(orient="records"))
 
 
 @contextlib.contextmanager
@@ -115,13 +164,17 @@ def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
     table = runner.study_status(study, find_engine(args.engine, args.mpi), root)
-    if not runner.study_dir(study, root).is_dir():
-        print(f"{study.name}: no runs folder at {runner.study_dir(study, root)}: nothing has run yet "
-              f"({len(table)} runs planned)")
+    counts = {k: int(v) for k, v in table["status"].value_counts().items()}
+    folder = runner.study_dir(study, root)
+    if args.json:
+        print(json.dumps({"study": study.name, "runs_dir": str(folder), "exists": folder.is_dir(),
+                          "counts": counts, "runs": records(table)}))
+        return 0
+    if not folder.is_dir():
+        print(f"{study.name}: no runs folder at {folder}: nothing has run yet ({len(table)} runs planned)")
         return 0
     with_reason = table.assign(reason=table["reason"].fillna("").str.slice(0, 80))
     print(with_reason.to_string(index=False))
-    counts = table["status"].value_counts().to_dict()
     print(f"\n{len(table)} runs: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     return 0
 
@@ -160,6 +213,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     results = runner.read_results(base)
     table = comparison_table(results, meas)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))
+    if args.json:
+        print(json.dumps({"study": study.name, "written": str(base / "comparison.csv"),
+                          "comparison": records(table)}))
+        return 0
     print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print(f"\nwritten to {base / 'comparison.csv'}")
     return 0

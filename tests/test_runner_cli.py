@@ -1,0 +1,64 @@
+"""The run commands as a researcher meets them: help texts, JSON output, the runs folder found from
+any working directory."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from demcal.cli import build_parser, main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("command", ["run", "status", "compare", "report", "meshes", "execute"])
+def test_every_run_command_says_what_it_reads_writes_and_shows_an_example(command):
+    parser = build_parser(command)
+    sub = parser._subparsers._group_actions[0].choices[command]
+    text = sub.format_help()
+    assert "Reads" in text and "example:" in text and f"demcal {command} " in text
+    for action in sub._actions:
+        if action.dest != "help":
+            assert action.help, f"{command} {action.dest} has no help text"
+
+
+def test_status_json_is_one_object_and_the_same_from_any_directory(engine, tmp_path):
+    project = tmp_path / "project"
+    (project / "studies").mkdir(parents=True)
+    (project / "pyproject.toml").write_text("")
+    from tests.conftest import small_study_text
+
+    study = project / "studies" / "s.toml"
+    study.write_text(small_study_text(name="anywhere", seeds="[1, 2]"))
+    cmd = [sys.executable, "-m", "demcal.cli", "status", str(study), "--json"]
+    outputs = []
+    for cwd in (project, tmp_path, project / "studies"):
+        out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=True).stdout
+        outputs.append(json.loads(out))
+    assert outputs[0] == outputs[1] == outputs[2]
+    assert outputs[0]["runs_dir"] == str(project / "runs" / "anywhere")
+    assert outputs[0]["exists"] is False and outputs[0]["counts"] == {"pending": 2}
+    text = subprocess.run(cmd[:-1], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
+    assert "no runs folder at" in text and "nothing has run yet" in text
+
+
+def test_compare_json(write_study, tmp_path, capsys):
+    study = write_study()
+    base = tmp_path / "runs" / "small"
+    base.mkdir(parents=True)
+    (base / "results.csv").write_text("run_id,status,point_index,replicate,seed,repose_angle_deg\n"
+                                      "a,done,0,1,1,20.0\nb,done,0,2,2,22.0\n")
+    measured = tmp_path / "m.csv"
+    measured.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39.08\n")
+    capsys.readouterr()
+    assert main(["compare", str(study), "--runs-dir", str(tmp_path / "runs"), "--measurements", str(measured),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    row = out["comparison"][0]
+    assert row["sim_mean"] == pytest.approx(21.0) and row["meas_mean"] == pytest.approx(39.08)
+    assert row["meas_se"] is None  # one measured value has no standard error
+    assert out["written"].endswith("comparison.csv")
