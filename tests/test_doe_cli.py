@@ -8,6 +8,7 @@ import pytest
 
 from demcal.cli import main
 from demcal.doe import DesirabilityGoal, desirability_optimize, fit, parse_factors, read_table
+from published import assert_rounds_to
 
 DATA = Path(__file__).parent / "data" / "doe"
 STALK = "x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125"
@@ -80,7 +81,7 @@ def test_analyze_writes_tables_summary_and_plots(tmp_path):
     )
     co = pd.read_csv(out / "coefficients.csv")
     assert co.columns.tolist()[:3] == ["term", "coded", "actual"]
-    assert co.set_index("term").loc["x2:x3", "actual"] == pytest.approx(1131)
+    assert_rounds_to(co.set_index("term").loc["x2:x3", "actual"], "1131")
     s = json.loads((out / "summary.json").read_text())
     for key in (
         "r2",
@@ -94,7 +95,7 @@ def test_analyze_writes_tables_summary_and_plots(tmp_path):
         "adeq_precision",
     ):
         assert key in s
-    assert s["lack_of_fit_F"] == pytest.approx(1.79, abs=0.005)
+    assert_rounds_to(s["lack_of_fit_F"], "1.79")
     assert s["optimum"]["reachable"] is True
     assert s["optimum"]["predicted"] == pytest.approx(39.08, abs=1e-5)
     assert set(s["optimum"]["factors"]) == {"x1", "x2", "x3"}
@@ -182,7 +183,7 @@ def test_effects_command(tmp_path):
     e = pd.read_csv(out / "effects.csv")
     assert e.columns.tolist()[:4] == ["term", "effect", "sum_sq", "contribution_pct"]
     s = json.loads((out / "summary.json").read_text())
-    assert s["lenth_pse"] == pytest.approx(2.625)
+    assert_rounds_to(s["lenth_pse"], "2.625")
     assert (out / "half_normal.png").exists()
 
 
