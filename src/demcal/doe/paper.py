@@ -45,7 +45,11 @@ class Row:
         try:
             value = float(pub.lstrip("<"))
             exp = Decimal(pub.lstrip("<")).as_tuple().exponent
-            tol = 0.5 * 10.0 ** int(exp) + 1e-12  # type: ignore[arg-type]
+            half = 0.5 * 10.0 ** int(exp)  # type: ignore[arg-type]
+            # A value exactly on a rounding boundary (-0.75375 printed -0.7538) comes out slightly to either
+            # side of it (up to 2e-13 relative here); the slack for that grows with the value (1e-9 of it)
+            # but stays at most 1 % of the half unit, so that it never turns a misprint into a match.
+            tol = half + min(1e-9 * abs(value), 0.01 * half)
         except (ValueError, ArithmeticError):
             value, tol = float("nan"), 0.0
         if pub.startswith("<"):
