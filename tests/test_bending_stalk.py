@@ -46,8 +46,10 @@ def test_bonds_unique_ordered_and_at_rest_lengths() -> None:
         c = 2 * radius * math.sin(math.pi / n)
         assert np.allclose(r0[(s.bond_class == "ring") & in_lay], c)
         assert np.allclose(r0[(s.bond_class == "diagonal") & in_lay], math.hypot(a, c))
+        # chords skip one and two neighbours: every chord has one of the two lengths, and both occur
         chords = r0[(s.bond_class == "chord") & in_lay]
-        assert set(np.round(chords, 9)) == {round(2 * radius * math.sin(m * math.pi / n), 9) for m in (2, 3)}
+        is_skip = [np.isclose(chords, 2 * radius * math.sin(m * math.pi / n), rtol=1e-12, atol=0) for m in (2, 3)]
+        assert np.all(is_skip[0] | is_skip[1]) and is_skip[0].any() and is_skip[1].any()
     # Two layers: every inner particle has two radial bonds to the outer layer, about one diameter long.
     assert len(s.layers) == 2
     radial = r0[s.bond_class == "radial"]
