@@ -5,14 +5,59 @@ PY     := $(VENV)/bin/python
 DEMCAL := $(VENV)/bin/demcal
 STAMP  := $(VENV)/.demcal-installed
 PYTEST_ARGS ?=
+# what `make test` and `make test-latest` run: the fast and the engine tests, not the slow ones
+TEST_SELECTION := -m "not slow"
+# The lock: every package of the venv that `make test` was verified with, pinned with ==.
+# pyproject.toml keeps the ranges (for `pip install demcal`); `make lock` refreshes this file.
+LOCK   := constraints.txt
+# A second venv with the newest versions that pyproject.toml allows, no lock.
+LATEST ?= .venv-latest
+LATEST_PY := $(LATEST)/bin/python
 
-.PHONY: demo test test-all test-engine lint engine meshes bending paper-doe bench clean-runs
+.PHONY: demo test test-all test-engine test-latest latest-venv lock lint engine meshes bending paper-doe \
+	bench clean-runs
 
-$(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+# The venv is rebuilt from nothing whenever pyproject.toml or the lock changes, and gets exactly the
+# locked versions (the build backend too); a package the lock does not pin stops the build.
+$(STAMP): pyproject.toml $(LOCK)
+	$(PYTHON) -m venv --clear $(VENV)
+	$(PY) -m pip install -q -c $(LOCK) --upgrade pip setuptools
+	$(PY) -m pip install -q -c $(LOCK) --build-constraint $(LOCK) -e '.[dev]'
+	@$(PY) -m pip freeze --all --exclude-editable | LC_ALL=C sort > $(VENV)/installed.txt
+	@grep -v '^#' $(LOCK) | LC_ALL=C sort | LC_ALL=C comm -13 - $(VENV)/installed.txt > $(VENV)/unlocked.txt
+	@if [ -s $(VENV)/unlocked.txt ]; then \
+	  echo "$(VENV) got versions that $(LOCK) does not pin (a new dependency? run make lock):" >&2; \
+	  cat $(VENV)/unlocked.txt >&2; exit 1; fi
 	touch $@
+
+# Always brought up to the newest allowed versions (needs the package index).
+latest-venv:
+	test -x $(LATEST_PY) || $(PYTHON) -m venv $(LATEST)
+	$(LATEST_PY) -m pip install -q --upgrade pip setuptools
+	$(LATEST_PY) -m pip install -q --upgrade --upgrade-strategy eager -e '.[dev]'
+	@$(LATEST_PY) -m pip freeze --all --exclude-editable | LC_ALL=C sort > $(LATEST)/installed.txt
+	@if [ -f $(LOCK) ]; then echo "$(LATEST): versions that differ from $(LOCK):"; \
+	  grep -v '^#' $(LOCK) | LC_ALL=C sort | LC_ALL=C comm -13 - $(LATEST)/installed.txt | sed 's/^/  /' \
+	  | grep . || echo "  (none)"; fi
+
+# The test suite against the newest versions that pyproject.toml allows.
+test-latest: latest-venv engine
+	$(LATEST_PY) -m pytest $(TEST_SELECTION) $(PYTEST_ARGS)
+
+# Refresh the lock: a fresh $(LATEST) with the newest versions; only if `make test-latest` passes there
+# is its freeze written to $(LOCK).
+lock:
+	$(PYTHON) -m venv --clear $(LATEST)
+	$(MAKE) --no-print-directory test-latest PYTEST_ARGS=
+	{ echo "# Lock file: the versions 'make test' was verified with. The Makefile builds $(VENV) with"; \
+	  echo "# 'pip install -c $(LOCK)'. Written by 'make lock' on $$(date -u +%Y-%m-%d) with Python" \
+	    "$$($(LATEST_PY) -c 'import platform; print(platform.python_version())'):"; \
+	  echo "# a fresh $(LATEST) got the newest versions that pyproject.toml allows, 'make test-latest'"; \
+	  echo "# passed there, and this is its 'pip freeze --all' without demcal itself."; \
+	  echo "# Do not edit by hand: run 'make lock'."; \
+	  $(LATEST_PY) -m pip freeze --all --exclude-editable; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK)
+	@echo "wrote $(LOCK); the next make test rebuilds $(VENV) with it"
 
 engine:
 	@scripts/ensure-liggghts.sh
@@ -23,7 +68,7 @@ demo: $(STAMP) engine
 	$(DEMCAL) report studies/demo.toml
 
 test: $(STAMP) engine
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest $(TEST_SELECTION) $(PYTEST_ARGS)
 
 test-all: $(STAMP) engine
 	$(PY) -m pytest $(PYTEST_ARGS)
