@@ -353,3 +353,69 @@ def test_effects_and_steepest_bad_input_write_nothing(tmp_path, capsys):
     assert rc == 2
     assert "--distances entry 'x' is not a number" in capsys.readouterr().err
     assert not path.exists()
+
+
+# ---- what analyze and effects tell the user
+
+
+ANALYZE = ["doe", "analyze", str(DATA / "paper_table11_bbd.csv"), "--factors", STALK, "--response", "angle"]
+
+
+def test_analyze_prints_the_optimum_it_reports(tmp_path, capsys):
+    assert main([*ANALYZE, "--target", "39.08", "--out", str(tmp_path / "fit")]) == 0
+    out = capsys.readouterr().out
+    s = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    assert "the solution closest to the design centre is reported" in out
+    for name, value in s["optimum"]["factors"].items():
+        assert f"  {name} = {value:.6g}  (coded " in out
+    assert "predicted angle = 39.08\n" in out
+
+
+def test_analyze_without_target_prints_the_stationary_point(tmp_path, capsys):
+    assert main([*ANALYZE, "--out", str(tmp_path / "fit")]) == 0
+    out = capsys.readouterr().out
+    assert "stationary point (saddle point, outside the factor box):" in out
+    assert "  x1 = " in out and "predicted angle = " in out
+
+
+def test_analyze_json_is_one_object_on_stdout(tmp_path, capsys):
+    assert main([*ANALYZE, "--target", "39.08", "--json", "--out", str(tmp_path / "fit")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    data = json.loads(out)
+    assert set(data) == {"fit", "coefficients", "anova", "optimum", "out", "files"}
+    assert data["fit"]["r2"] == pytest.approx(0.9956, abs=1e-4)
+    assert data["fit"]["lack_of_fit_F"] == pytest.approx(1.79, abs=0.005)
+    coef = {c["term"]: c for c in data["coefficients"]}
+    assert coef["x2:x3"]["actual"] == pytest.approx(1131)
+    assert coef["Intercept"]["vif"] is None  # NaN in the CSV, null in JSON
+    sources = [row["source"] for row in data["anova"]]
+    assert sources[0] == "Model" and sources[-1] == "Total" and "Lack of fit" in sources
+    assert data["optimum"]["predicted"] == pytest.approx(39.08, abs=1e-5)
+    assert set(data["optimum"]["factors"]) == {"x1", "x2", "x3"}
+    assert "summary.json" in data["files"] and (tmp_path / "fit" / "summary.json").exists()
+
+
+def test_analyze_json_without_target_has_no_optimum(tmp_path, capsys):
+    assert main([*ANALYZE, "--json", "--out", str(tmp_path / "fit")]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["optimum"] is None and data["fit"]["stationary_nature"] == "saddle point"
+
+
+def test_effects_names_a_centre_level_outside_a_centre_point(tmp_path, capsys):
+    # Box-Behnken row 1 is x1 = 0.4, x2 = 0.6, x3 = 0.1: x3 sits at its centre, the others do not.
+    rc = main(["doe", "effects", str(DATA / "paper_table11_bbd.csv"), "--factors", STALK, "--response",
+               "angle", "--out", str(tmp_path / "eff")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert ("data row 1 has factor x3 at its centre level 0.1 but is not a centre point "
+            "(x1 = 0.4, x2 = 0.6)") in err
+    assert "not its low, high or centre level" not in err
+
+
+def test_effects_names_a_value_off_every_level(tmp_path, capsys):
+    src = _bad_table(tmp_path, "A,B,y\n-1,-1,1\n1,-1,2\n-1,1,3\n1,0.5,4\n0,0,2.5\n")
+    rc = main(["doe", "effects", src, "--factors", "A,B", "--response", "y", "--out", str(tmp_path / "eff")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "factor B has value 0.5 in data row 4, which is not its low (-1), high (1) or centre (0) level" in err

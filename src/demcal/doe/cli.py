@@ -144,10 +144,49 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     files["diagnostics.png"] = plots.diagnostics_plot(result)
     files.update(plots.contour_plots(result, target))
     write_outputs(out, files)
+    if args.json:
+        print(json.dumps(_analysis_json(summary, anova, result.coefficients(), out, files), allow_nan=False))
+        return 0
     print(f"wrote {len(files)} files to {out}: R2={summary['r2']:.4f} adj R2={summary['adj_r2']:.4f}")
-    if target is not None:
-        print(summary["optimum"]["message"])
+    print("\n".join(_optimum_lines(summary)))
     return 0
+
+
+def _records(df: pd.DataFrame) -> list[dict]:
+    return _clean([{k: (v.item() if hasattr(v, "item") else v) for k, v in row.items()}
+                   for row in df.to_dict(orient="records")])
+
+
+def _analysis_json(summary: dict, anova: pd.DataFrame, coefficients: pd.DataFrame, out: Path,
+                   files: dict[str, bytes]) -> dict:
+    """What `doe analyze --json` prints: fit statistics, coefficients, ANOVA, optimum, files written."""
+    stats = {k: v for k, v in summary.items() if k != "optimum"}
+    return _clean({"fit": stats, "coefficients": _records(coefficients), "anova": _records(anova),
+                   "optimum": summary.get("optimum"), "out": str(out), "files": sorted(files)})
+
+
+def _optimum_lines(summary: dict) -> list[str]:
+    """The optimum (or, without a target, the stationary point) as text: factor values and prediction."""
+    response = summary["response"]
+    opt = summary.get("optimum")
+    if opt is not None:
+        where = ("closest to the design centre on the target contour" if opt["reachable"]
+                 else "nearest to the target inside the factor box")
+        lines = [opt["message"], f"optimum ({where}):"]
+        lines += [f"  {name} = {value:.6g}  (coded {opt['coded'][name]:+.4f})"
+                  for name, value in opt["factors"].items()]
+        lines.append(f"  predicted {response} = {opt['predicted']:.6g}")
+        return lines
+    point = summary.get("stationary_point")
+    if point is None:
+        return ["no stationary point (no second-order model); give --target to search factor settings"]
+    inside = "inside" if all(abs(c) <= 1 + 1e-9 for c in summary["stationary_point_coded"].values()) \
+        else "outside"
+    lines = [f"stationary point ({summary['stationary_nature']}, {inside} the factor box):"]
+    lines += [f"  {name} = {value:.6g}  (coded {summary['stationary_point_coded'][name]:+.4f})"
+              for name, value in point.items()]
+    lines.append(f"  predicted {response} = {summary['stationary_response']:.6g}")
+    return lines
 
 
 def _clean(obj):
@@ -225,6 +264,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--target", help="find factor settings that give this response")
     p.add_argument("--seed", help="seed of the target-contour search")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (fit statistics, coefficients, ANOVA, optimum) instead of text")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("effects", help="effects of a two-level design, Lenth's PSE")

@@ -80,9 +80,20 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     bad = ~np.isclose(np.abs(X), 1.0, atol=1e-6)
     if bad.any():
         i, j = np.argwhere(bad)[0]
+        row = int(np.flatnonzero(~center)[i])
+        f = factors[j]
+        value = clean[f.name].to_numpy()[row]
+        if abs(X[i, j]) < 1e-9:
+            others = ", ".join(f"{g.name} = {clean[g.name].to_numpy()[row]:g}" for g in factors
+                               if abs(coded[row, factors.index(g)]) > 1e-9)
+            raise DemcalError(
+                f"effects need a two-level design: data row {row + 1} has factor {f.name} at its centre "
+                f"level {value:g} but is not a centre point ({others}); centre levels are allowed only in "
+                "rows with every factor at its centre (fit a three-level design with `doe analyze`)")
         raise DemcalError(
-            f"effects need a two-level design: factor {factors[j].name} has value "
-            f"{clean[factors[j].name].to_numpy()[~center][i]:g}, which is not its low, high or centre level"
+            f"effects need a two-level design: factor {f.name} has value {value:g} in data row {row + 1}, "
+            f"which is not its low ({float(f.to_actual(-1.0)):g}), high ({float(f.to_actual(1.0)):g}) or "
+            f"centre ({f.center:g}) level"
         )
     X = np.sign(X)
     n = len(yf)
