@@ -41,6 +41,7 @@ __all__ = [
     "HeapProfile",
     "ReposeResult",
     "SectorFit",
+    "default_settings",
     "measure_dump",
     "measure_repose",
     "measure_snapshot",
@@ -65,6 +66,8 @@ DEFAULT_MAX_ANGLE_DEG = 70.0
 FLOOR_LAYER_DIAMETERS = 1.5
 #: Detrended re-selections of the surface points after the first fit (see step 3 of the method).
 DEFAULT_REFINE = 1
+#: Offset sector x ring grids averaged (see measure_repose).
+DEFAULT_GRIDS = 1
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,7 @@ class ReposeResult:
     floor_z_m: float
     fit_range: tuple[float, float]  # fractions of the heap height bounding the fitted flank
     bin_width_m: float
+    grids: int  # offset sector x ring grids averaged (1: one grid, its first sector starting at +x)
     sectors: tuple[SectorFit, ...] = field(repr=False)
     profile: HeapProfile = field(repr=False)
     timestep: int | None = None
@@ -151,6 +155,7 @@ class ReposeResult:
             "floor_z_m": float(self.floor_z_m),
             "fit_range": [float(self.fit_range[0]), float(self.fit_range[1])],
             "bin_width_m": float(self.bin_width_m),
+            "grids": self.grids,
             "timestep": self.timestep,
             "source": self.source,
         }
@@ -173,6 +178,7 @@ def measure_repose(
     min_height_diameters: float = DEFAULT_MIN_HEIGHT_DIAMETERS,
     max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG,
     refine: int = DEFAULT_REFINE,
+    grids: int = DEFAULT_GRIDS,
 ) -> ReposeResult:
     """Measure the angle of repose of a heap of spheres resting on the plane z = floor_z.
 
@@ -187,6 +193,8 @@ def measure_repose(
         min_particles, min_fit_points, max_aspect, min_height_diameters, max_angle_deg: refusal rules,
             see the module constants and docs/repose-measurement.md.
         refine: detrended re-selections of the surface after the first fit (0 = plain maximum per bin).
+        grids: sector x ring grids measured, each shifted by 1/grids of a sector and of a ring; the angle
+            is the mean over the sectors of all of them (1 = one grid whose first sector starts at +x).
 
     Raises:
         DemcalError: invalid input, or no heap to measure (too few particles, a flat layer, a column
@@ -196,7 +204,7 @@ def measure_repose(
     if not (len(x) == len(y) == len(z) == len(radius)):
         raise DemcalError(f"x, y, z and radius must have the same length, got {len(x)}, {len(y)}, {len(z)}, "
                           f"{len(radius)}")
-    _check_options(n_sectors, fit_range, bin_width, min_particles, min_fit_points, refine)
+    _check_options(n_sectors, fit_range, bin_width, min_particles, min_fit_points, refine, grids)
     if len(radius) and radius.min() <= 0:
         raise DemcalError("sphere radii must be positive")
 
@@ -224,27 +232,29 @@ def measure_repose(
         cx, cy = float(centre[0]), float(centre[1])
 
     rho = np.hypot(x - cx, y - cy)
-    sector = np.minimum((np.mod(np.arctan2(y - cy, x - cx), 2 * np.pi) / (2 * np.pi) * n_sectors)
-                        .astype(np.int64), n_sectors - 1)
+    # Sector position of each particle in units of sectors, from +x counter-clockwise.
+    phase = np.mod(np.arctan2(y - cy, x - cx), 2 * np.pi) / (2 * np.pi) * n_sectors
     # Extent of the heap: spheres lying one deep on the floor (top about one diameter; strays that rolled
     # away) are left out, or a few far-off strays would coarsen the bins and hide a standing column.
     stacked = top > FLOOR_LAYER_DIAMETERS * diameter
     r_ext = float(np.quantile(rho[stacked] if stacked.sum() >= 10 else rho, 0.95))
     r_ref = max(0.5 * r_ext, width)
-    ring = np.floor(rho**2 / (2.0 * r_ref * width)).astype(np.int64)
-    key = sector * (int(ring.max()) + 1) + ring
+    ring_pos = rho**2 / (2.0 * r_ref * width)
 
-    # Pass 0: plain highest top per bin. It defines the heap height.
-    pts = _surface_points(key, top)
-    p_sector, p_rho, p_top = sector[pts], rho[pts], top[pts]
-    peaks = np.full(n_sectors, np.nan)
-    np.fmax.at(peaks, p_sector, p_top)
-    height = float(np.nanmedian(peaks))
-    # Radius of each sector's highest point: the flank is what lies outside it (a crater or a tilted
-    # top must not add inward-rising points to the fit).
-    peak_rho = np.zeros(n_sectors)
-    at_peak = p_top == peaks[p_sector]
-    np.maximum.at(peak_rho, p_sector[at_peak], p_rho[at_peak])
+    # One grid of sectors x equal-area rings per offset; grid g is shifted by g / grids of a sector and of a
+    # ring, so that averaging over the grids removes the arbitrary placement of the bin edges.
+    layouts = []
+    for g in range(grids):
+        shift = g / grids
+        sector = np.mod(np.floor(phase + shift).astype(np.int64), n_sectors)
+        ring = np.floor(ring_pos + shift).astype(np.int64)
+        key = sector * (int(ring.max()) + 1) + ring
+        # Pass 0: plain highest top per bin. It defines the heap height.
+        pts = _surface_points(key, top)
+        peaks = np.full(n_sectors, np.nan)
+        np.fmax.at(peaks, sector[pts], top[pts])
+        layouts.append((sector, key, pts, peaks))
+    height = float(np.nanmedian(np.concatenate([lay[3] for lay in layouts])))
 
     if height < min_height_diameters * diameter:
         raise DemcalError(f"no heap to measure: the surface is only {height:.4g} m above the floor, "
@@ -259,22 +269,32 @@ def measure_repose(
     # floor around a low heap as flank points.
     lo = max(fit_range[0] * height, FLOOR_LAYER_DIAMETERS * diameter)
     hi = fit_range[1] * height
-    slopes = np.zeros(n_sectors)
-    fits: list[SectorFit] = []
-    in_fit = np.zeros(len(pts), dtype=bool)
-    for step in range(refine + 1):
-        if step:
-            # Detrend by the sector's current slope so that the least-buried particle of a bin wins.
-            pts = _surface_points(key, top - slopes[sector] * rho)
-            p_sector, p_rho, p_top = sector[pts], rho[pts], top[pts]
-        fits, in_fit = _fit_sectors(p_sector, p_rho, p_top, peak_rho, n_sectors, lo, hi, diameter,
-                                    min_fit_points)
-        slopes = np.array([f.slope if f.ok else 0.0 for f in fits])
+    grid_fits: list[list[SectorFit]] = []
+    grid_points: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    for sector, key, pts, peaks in layouts:
+        p_sector, p_rho, p_top = sector[pts], rho[pts], top[pts]
+        # Radius of each sector's highest point: the flank is what lies outside it (a crater or a tilted
+        # top must not add inward-rising points to the fit).
+        peak_rho = np.zeros(n_sectors)
+        at_peak = p_top == peaks[p_sector]
+        np.maximum.at(peak_rho, p_sector[at_peak], p_rho[at_peak])
+        slopes = np.zeros(n_sectors)
+        for step in range(refine + 1):
+            if step:
+                # Detrend by the sector's current slope so that the least-buried particle of a bin wins.
+                pts = _surface_points(key, top - slopes[sector] * rho)
+                p_sector, p_rho, p_top = sector[pts], rho[pts], top[pts]
+            fits, in_fit = _fit_sectors(p_sector, p_rho, p_top, peak_rho, n_sectors, lo, hi, diameter,
+                                        min_fit_points)
+            slopes = np.array([f.slope if f.ok else 0.0 for f in fits])
+        grid_fits.append(fits)
+        grid_points.append((p_sector, p_rho, p_top, in_fit))
 
-    used = [f for f in fits if f.ok]
+    used = [f for fits in grid_fits for f in fits if f.ok]
     needed = max(3, math.ceil(n_sectors / 2))
-    if len(used) < needed:
-        raise DemcalError(f"no heap to measure: only {len(used)} of {n_sectors} sectors have "
+    if len(used) < needed * grids:
+        n_used = f"{len(used) / grids:.3g}" if grids > 1 else str(len(used))
+        raise DemcalError(f"no heap to measure: only {n_used} of {n_sectors} sectors have "
                           f"{min_fit_points} or more surface points between {fit_range[0]:g} and "
                           f"{fit_range[1]:g} of the heap height {height:.4g} m (at least {needed} sectors "
                           "needed): the flank is a steep wall (a column that did not collapse), too short, "
@@ -285,13 +305,17 @@ def measure_repose(
         raise DemcalError(f"no heap to measure: the flank stands at {angle:.1f} deg (> {max_angle_deg:g}); "
                           "the column did not collapse")
     sd = float(angles.std(ddof=1))
-    pooled = _line_fit(p_rho[in_fit], p_top[in_fit])[0]
+    fitted = [(r[m], t[m]) for _, r, t, m in grid_points]
+    pooled = _line_fit(np.concatenate([f[0] for f in fitted]), np.concatenate([f[1] for f in fitted]))[0]
     bases = np.array([f.base_radius_m for f in used])
+    p_sector, p_rho, p_top, in_fit = grid_points[0]
+    fits = grid_fits[0]
 
     return ReposeResult(
         angle_deg=angle,
         angle_sd_deg=sd,
-        angle_sem_deg=sd / math.sqrt(len(used)),
+        # Overlapping grids do not add independent sectors.
+        angle_sem_deg=sd / math.sqrt(len(used) / grids),
         angle_pooled_deg=math.degrees(math.atan(-pooled)),
         height_m=height,
         base_radius_m=float(np.nanmean(bases)) if np.isfinite(bases).any() else math.nan,
@@ -300,14 +324,22 @@ def measure_repose(
         n_below_floor=n_below,
         r2_mean=float(np.mean([f.r2 for f in used])),
         n_sectors=n_sectors,
-        n_sectors_used=len(used),
+        n_sectors_used=round(len(used) / grids),
         centre_m=(cx, cy),
         floor_z_m=float(floor_z),
         fit_range=(float(fit_range[0]), float(fit_range[1])),
         bin_width_m=width,
+        grids=grids,
         sectors=tuple(fits),
         profile=HeapProfile(sector=p_sector, radius_m=p_rho, height_m=p_top, in_fit=in_fit),
     )
+
+
+def default_settings() -> dict[str, Any]:
+    """The analysis settings of `measure_repose` as keyword arguments, with their defaults
+    (`bin_width` None: one median sphere diameter)."""
+    return {"floor_z": 0.0, "n_sectors": DEFAULT_SECTORS, "fit_range": DEFAULT_FIT_RANGE, "bin_width": None,
+            "refine": DEFAULT_REFINE, "grids": DEFAULT_GRIDS}
 
 
 def measure_snapshot(snapshot: Any, **options: Any) -> ReposeResult:
@@ -402,7 +434,7 @@ def _as_1d(name: str, values: Any) -> np.ndarray:
 
 
 def _check_options(n_sectors: int, fit_range: tuple[float, float], bin_width: float | None,
-                   min_particles: int, min_fit_points: int, refine: int) -> None:
+                   min_particles: int, min_fit_points: int, refine: int, grids: int) -> None:
     if int(n_sectors) != n_sectors or not 3 <= n_sectors <= 360:
         raise DemcalError(f"number of sectors must be an integer from 3 to 360, got {n_sectors}")
     if len(fit_range) != 2 or not 0.0 <= fit_range[0] < fit_range[1] <= 1.0:
@@ -410,6 +442,8 @@ def _check_options(n_sectors: int, fit_range: tuple[float, float], bin_width: fl
                           f"got {fit_range}")
     if bin_width is not None and not (math.isfinite(bin_width) and bin_width > 0):
         raise DemcalError(f"bin width must be a positive length in m, got {bin_width}")
+    if int(grids) != grids or not 1 <= grids <= 64:
+        raise DemcalError(f"number of grids must be an integer from 1 to 64, got {grids}")
     if min_particles < 1 or min_fit_points < 3 or refine < 0:
         raise DemcalError("min_particles >= 1, min_fit_points >= 3 and refine >= 0 are required")
 
