@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from demcal import measure_cli
+from demcal.cli import main
 from demcal.dump import write_dump
 from demcal.errors import DemcalError
-from demcal.heap import synthetic_cone
+from demcal.experiments.repose import heap_sectors, heap_settings, measure_final_heap
+from demcal.heap import DEFAULT_SECTORS, synthetic_cone
+from demcal.study import load_study
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -86,6 +89,7 @@ def test_bad_fit_range_is_a_usage_error(bad: str, capsys: pytest.CaptureFixture[
 
 def test_plot_is_written(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     dump = _heap_dump(tmp_path / "heap.liggghts")
+    (tmp_path / "plots").mkdir()
     png = tmp_path / "plots" / "profile.png"
     assert _run(["measure", "repose", str(dump), "--json", "--plot", str(png)]) == 0
     assert json.loads(capsys.readouterr().out)["plot"] == str(png)
@@ -107,3 +111,105 @@ def test_errors_are_demcal_errors(tmp_path: Path) -> None:
     write_dump(no_radius, {"id": np.arange(3), "x": np.zeros(3), "y": np.zeros(3), "z": np.zeros(3)})
     with pytest.raises(DemcalError, match="radius"):
         _run(["measure", "repose", str(no_radius)])
+
+
+def test_plot_into_a_missing_directory_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    dump = _heap_dump(tmp_path / "heap.liggghts")
+    png = tmp_path / "nowhere" / "profile.png"
+    assert main(["measure", "repose", str(dump), "--plot", str(png)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.count("\n") == 1 and str(png) in captured.err and "does not exist" in captured.err
+    assert not png.parent.exists()
+
+
+# ---- a dump inside a run folder is measured with the run's own settings
+
+
+@pytest.fixture
+def run_folder(tmp_path: Path, write_study) -> Path:
+    """A repose run folder as the runner leaves it: params.json of a 200-segment case, final.dump."""
+    case = load_study(write_study(segments=200)).cases()[0]
+    run = tmp_path / "runs" / "small" / "0123456789abcdef"
+    run.mkdir(parents=True)
+    (run / "params.json").write_text(json.dumps(case.record()))
+    x, y, z, r = synthetic_cone(34.0, n=4000, seed=21)
+    write_dump(run / "final.dump", {"id": np.arange(1, 4001), "type": np.ones(4000, dtype=int), "x": x,
+                                    "y": y, "z": z, "radius": r}, timestep=5000)
+    return run
+
+
+def test_run_dump_uses_the_runs_settings(run_folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert heap_sectors(200) != DEFAULT_SECTORS  # otherwise this test could not tell them apart
+    assert _run(["measure", "repose", str(run_folder / "final.dump"), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    settings = heap_settings(200)
+    assert data["n_sectors"] == settings["n_sectors"] == heap_sectors(200)
+    assert data["fit_range"] == list(settings["fit_range"])
+    # Exactly what the runner put into results.csv for this run.
+    assert data["angle_deg"] == measure_final_heap(run_folder).angle_deg
+    assert data["settings_from"] == {"n_sectors": "run", "fit_range": "run", "bin_width_m": "run",
+                                     "floor_z_m": "run"}
+    assert data["run_params"] == str(run_folder / "params.json")
+
+
+def test_options_override_the_runs_settings_and_say_so(run_folder: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    dump = str(run_folder / "final.dump")
+    assert _run(["measure", "repose", dump, "--json", "--sectors", "9", "--bin-width", "0.005"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["n_sectors"] == 9 and data["bin_width_m"] == 0.005
+    assert data["settings_from"]["n_sectors"] == "--sectors"
+    assert data["settings_from"]["bin_width_m"] == "--bin-width"
+    assert data["settings_from"]["fit_range"] == "run"
+    assert _run(["measure", "repose", dump, "--fit-range", "0.3:0.7"]) == 0
+    out = capsys.readouterr().out
+    assert f"settings from    run (200 segments, {run_folder / 'params.json'})" in out
+    assert f"  sectors        {heap_sectors(200)}  (run: by heap size)" in out
+    assert "  fit range      0.3:0.7 of the heap height  (--fit-range)" in out
+    assert "  bin width      4.30 mm  (run: one median sphere diameter)" in out
+    assert "  floor z        0 m  (run)" in out
+
+
+def test_dump_outside_a_run_says_it_uses_the_defaults(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    dump = _heap_dump(tmp_path / "heap.liggghts")
+    assert _run(["measure", "repose", str(dump)]) == 0
+    out = capsys.readouterr().out
+    assert "settings from    defaults (no repose run's params.json beside the dump)" in out
+    assert f"  sectors        {DEFAULT_SECTORS}  (default)" in out
+    assert _run(["measure", "repose", str(dump), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["run_params"] is None and set(data["settings_from"].values()) == {"default"}
+
+
+def test_unreadable_params_json_is_an_error(run_folder: Path) -> None:
+    (run_folder / "params.json").write_text("{not json")
+    with pytest.raises(DemcalError, match=r"params\.json: cannot read the run.s settings"):
+        _run(["measure", "repose", str(run_folder / "final.dump")])
+
+
+# ---- help texts
+
+
+def test_top_level_help_describes_demcal(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "Command-line entry point" not in out
+    assert "calibrates DEM" in out and "LIGGGHTS" in out
+    assert "typical sequence" in out
+    for example in ("demcal run studies/demo.toml", "demcal compare studies/demo.toml",
+                    "demcal measure repose runs/demo/", "demcal doe analyze"):
+        assert example in out
+
+
+def test_measure_repose_help_says_what_it_reads_and_writes(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["measure", "repose", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "last snapshot of a LIGGGHTS 'dump custom' file" in out
+    assert "params.json" in out and "the run's own settings" in out
+    assert "Nothing is written unless --plot PNG is given" in out
+    assert "example: demcal measure repose runs/demo/RUN_ID/final.dump" in out

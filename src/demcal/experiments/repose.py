@@ -11,7 +11,7 @@ import math
 import re
 from functools import cached_property
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from demcal import deck, meshes
 from demcal.dump import read_dump
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed
-from demcal.heap import ReposeResult, measure_repose
+from demcal.heap import ReposeResult, default_settings, measure_repose
 from demcal.plots import plot_heap_profile
 from demcal.rundir import RunDir
 from demcal.seeds import prime_seeds
@@ -166,14 +166,24 @@ def heap_sectors(segments: int) -> int:
     return int(min(12, max(6, segments // 30)))
 
 
+def heap_settings(segments: int) -> dict[str, Any]:
+    """The `measure_repose` settings for the final heap of a run of `segments` clumps: what the run's
+    responses are measured with, and what `demcal measure repose` uses on a run's dump."""
+    return {**default_settings(), "n_sectors": heap_sectors(segments)}
+
+
+def run_heap_settings(run_dir: Path) -> tuple[dict[str, Any], int]:
+    """`heap_settings` of the run in `run_dir` (from its params.json), and its segment count."""
+    segments = _Geometry(RunDir(run_dir).case()).segments
+    return heap_settings(segments), segments
+
+
 def measure_final_heap(run_dir: Path, segments: int | None = None) -> ReposeResult:
     """The repose measurement of a run's final heap; RunFailed when there is no heap to measure."""
-    if segments is None:
-        segments = _Geometry(RunDir(run_dir).case()).segments
+    settings = run_heap_settings(run_dir)[0] if segments is None else heap_settings(segments)
     try:
         snap = read_dump(run_dir / "final.dump")
-        return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], floor_z=0.0,
-                              n_sectors=heap_sectors(segments))
+        return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **settings)
     except DemcalError as err:
         raise RunFailed(f"no measurable heap: {err}") from None
 
