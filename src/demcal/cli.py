@@ -13,6 +13,31 @@ import sys
 from demcal import __version__
 from demcal.errors import DemcalError
 
+DESCRIPTION = """\
+demcal calibrates DEM (discrete element method) parameters of wheat stalks by running the DEM engine
+LIGGGHTS on simulated lab tests (cylinder-lifting angle of repose of stalk segments, three-point
+bending of a bonded stalk) and comparing the simulated responses with measured ones.
+
+A study file (TOML) names the experiment, the materials, the contact parameters and the conditions.
+The typical sequence is: `demcal run STUDY` (one engine run per condition and seed, resumable;
+results.csv), `demcal status STUDY` (what is done, failed, pending), `demcal compare STUDY`
+(simulated against measured; comparison.csv), `demcal report STUDY` (plots and a Markdown summary).
+`demcal measure repose DUMP` measures a single heap; `demcal doe ...` builds designs and fits
+response surfaces to the results; `demcal bending-stage STAGE` runs the bond-stiffness stage."""
+
+EPILOG = """\
+examples:
+  demcal run studies/demo.toml --workers 2    run the default study into runs/demo/
+  demcal status studies/demo.toml             done / failed / pending runs, with reasons
+  demcal compare studies/demo.toml            write runs/demo/comparison.csv
+  demcal report studies/demo.toml             write runs/demo/report/report.md and plots
+  demcal measure repose runs/demo/RUN_ID/final.dump --plot heap.png
+  demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv
+  demcal doe analyze data.csv --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 \\
+      --response angle --target 39.08 --out fit/
+
+`demcal COMMAND --help` describes each command. Documentation: README.md and docs/."""
+
 # Modules that contribute sub-commands, in the order they appear in `demcal --help`, with the
 # commands each registers: a command imports only its own module, which keeps start-up short.
 COMMAND_MODULES = {
@@ -25,7 +50,8 @@ COMMAND_MODULES = {
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The argument parser; with `command`, only the module that owns it is imported."""
-    parser = argparse.ArgumentParser(prog="demcal", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="demcal", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"demcal {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True)
     owners = [m for m, cmds in COMMAND_MODULES.items() if command in cmds] or list(COMMAND_MODULES)
