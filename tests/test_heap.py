@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from demcal.errors import DemcalError
-from demcal.heap import measure_repose, synthetic_cone
+from demcal.heap import DEFAULT_SECTORS, measure_repose, synthetic_cone
 
 R_SPHERE = 0.00215  # sphere radius of the stalk clumps (m)
 
@@ -44,10 +44,10 @@ def test_angle_of_synthetic_cone_within_half_a_degree(angle, base, n, centre, se
     assert res.base_radius_m == pytest.approx(base, rel=0.03)
     apex = base * math.tan(math.radians(angle))
     assert 0.8 * apex < res.height_m <= apex + R_SPHERE
-    assert res.n_particles == n and res.n_sectors_used == res.n_sectors == 12
+    assert res.n_particles == n and res.n_sectors_used == res.n_sectors == DEFAULT_SECTORS
     assert res.r2_mean > 0.98
     assert 0.0 < res.angle_sd_deg < 1.5
-    assert len(res.sector_angles_deg) == 12
+    assert len(res.sector_angles_deg) == DEFAULT_SECTORS
 
 
 def test_spread_over_sectors_sees_an_asymmetric_heap() -> None:
@@ -113,7 +113,7 @@ def test_result_as_json() -> None:
     for key in ("angle_deg", "angle_sd_deg", "height_m", "base_radius_m", "n_particles", "r2_mean"):
         assert key in data
     assert data["angle_deg"] == pytest.approx(res.angle_deg)
-    assert len(data["sector_angles_deg"]) == 12
+    assert len(data["sector_angles_deg"]) == DEFAULT_SECTORS and data["grids"] == res.grids == 4
 
 
 def test_refuses_a_standing_column() -> None:
@@ -157,6 +157,7 @@ def test_refuses_a_fit_band_without_points() -> None:
     ({"n_sectors": 2}, "sectors"),
     ({"fit_range": (0.8, 0.2)}, "fit range"),
     ({"bin_width": -1.0}, "bin width"),
+    ({"grids": 0}, "grids"),
 ])
 def test_rejects_bad_options(kwargs, message: str) -> None:
     with pytest.raises(DemcalError, match=message):
@@ -189,3 +190,32 @@ def test_low_heap_in_a_field_of_strays_on_the_floor(seed: int) -> None:
     res = measure_repose(x, y, z, np.full(len(x), R_SPHERE), n_sectors=8)
     assert abs(res.angle_deg - 35.0) < 3.0
     assert res.profile.height_m[res.profile.in_fit].min() >= 1.5 * 2 * R_SPHERE
+
+
+def _rotated(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    c, s = math.cos(angle), math.sin(angle)
+    return c * x - s * y, s * x + c * y
+
+
+def test_offset_grids_make_the_angle_independent_of_where_the_sectors_start() -> None:
+    # Low, rough heaps: turning the heap by a fraction of a sector moves the angle of one grid by up to a
+    # degree; the mean over 4 offset grids moves less.
+    spread = {1: [], 4: []}
+    for seed in range(6):
+        x, y, z, r = synthetic_cone(35.0, base_radius=0.06, n=1200, seed=seed, shell_depth_diameters=2.0)
+        for grids in spread:
+            angles = [measure_repose(*_rotated(x, y, 2 * math.pi / 8 * k / 8), z, r, n_sectors=8,
+                                     grids=grids).angle_deg for k in range(8)]
+            spread[grids].append(np.ptp(angles))
+    assert np.mean(spread[4]) < 0.75 * np.mean(spread[1])
+
+
+def test_one_grid_reports_its_own_sectors() -> None:
+    x, y, z, r = synthetic_cone(33.0, n=4000, seed=14)
+    one = measure_repose(x, y, z, r, grids=1)
+    assert one.grids == 1
+    assert one.angle_deg == pytest.approx(np.mean(one.sector_angles_deg))
+    four = measure_repose(x, y, z, r, grids=4)
+    # The first grid is the same in both; the reported angle averages all four.
+    assert four.sector_angles_deg == one.sector_angles_deg
+    assert abs(four.angle_deg - 33.0) <= 0.5 and four.n_sectors_used == DEFAULT_SECTORS

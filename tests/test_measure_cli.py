@@ -13,8 +13,9 @@ from demcal import measure_cli
 from demcal.cli import main
 from demcal.dump import write_dump
 from demcal.errors import DemcalError
-from demcal.experiments.repose import heap_sectors, heap_settings, measure_final_heap
-from demcal.heap import DEFAULT_SECTORS, synthetic_cone
+from demcal.experiments import repose
+from demcal.experiments.repose import heap_settings, measure_final_heap
+from demcal.heap import DEFAULT_FIT_RANGE, DEFAULT_SECTORS, synthetic_cone
 from demcal.study import load_study
 
 
@@ -51,7 +52,7 @@ def test_json_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert abs(data["angle_deg"] - 37.0) <= 0.5
     assert data["n_particles"] == 4000 and data["timestep"] == 90000
     assert data["base_radius_m"] == pytest.approx(0.12, rel=0.03)
-    assert data["n_sectors"] == 12 and data["fit_range"] == [0.2, 0.8]
+    assert data["n_sectors"] == DEFAULT_SECTORS and data["fit_range"] == list(DEFAULT_FIT_RANGE)
 
 
 def test_summary_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -139,12 +140,20 @@ def run_folder(tmp_path: Path, write_study) -> Path:
     return run
 
 
-def test_run_dump_uses_the_runs_settings(run_folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert heap_sectors(200) != DEFAULT_SECTORS  # otherwise this test could not tell them apart
+@pytest.fixture
+def run_rule(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sector rule of runs that differs from the measurement's default, so that the test can tell the
+    run's settings from the defaults."""
+    monkeypatch.setattr("demcal.experiments.repose.heap_sectors", lambda segments: segments // 20)
+    assert repose.heap_sectors(200) == 10 != DEFAULT_SECTORS
+
+
+def test_run_dump_uses_the_runs_settings(run_folder: Path, run_rule: None,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
     assert _run(["measure", "repose", str(run_folder / "final.dump"), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     settings = heap_settings(200)
-    assert data["n_sectors"] == settings["n_sectors"] == heap_sectors(200)
+    assert data["n_sectors"] == settings["n_sectors"] == 10
     assert data["fit_range"] == list(settings["fit_range"])
     # Exactly what the runner put into results.csv for this run.
     assert data["angle_deg"] == measure_final_heap(run_folder).angle_deg
@@ -153,7 +162,7 @@ def test_run_dump_uses_the_runs_settings(run_folder: Path, capsys: pytest.Captur
     assert data["run_params"] == str(run_folder / "params.json")
 
 
-def test_options_override_the_runs_settings_and_say_so(run_folder: Path,
+def test_options_override_the_runs_settings_and_say_so(run_folder: Path, run_rule: None,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     dump = str(run_folder / "final.dump")
     assert _run(["measure", "repose", dump, "--json", "--sectors", "9", "--bin-width", "0.005"]) == 0
@@ -165,7 +174,7 @@ def test_options_override_the_runs_settings_and_say_so(run_folder: Path,
     assert _run(["measure", "repose", dump, "--fit-range", "0.3:0.7"]) == 0
     out = capsys.readouterr().out
     assert f"settings from    run (200 segments, {run_folder / 'params.json'})" in out
-    assert f"  sectors        {heap_sectors(200)}  (run: by heap size)" in out
+    assert "  sectors        10  (run)" in out
     assert "  fit range      0.3:0.7 of the heap height  (--fit-range)" in out
     assert "  bin width      4.30 mm  (run: one median sphere diameter)" in out
     assert "  floor z        0 m  (run)" in out

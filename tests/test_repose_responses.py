@@ -6,6 +6,7 @@ import pytest
 
 from demcal.experiments.base import RunFailed
 from demcal.experiments.repose import Repose, heap_sectors
+from demcal.heap import DEFAULT_SECTORS
 from demcal.study import load_study
 
 DONE = ["demcal: inserted atoms 900", "demcal: final atoms 900", "demcal: final step 1000",
@@ -39,5 +40,6 @@ def test_no_dump_means_no_heap(case, tmp_path):
         Repose().read_responses(_log(tmp_path, DONE), case)
 
 
-def test_sectors_follow_heap_size():
-    assert [heap_sectors(n) for n in (40, 100, 200, 350, 360, 5000)] == [6, 6, 6, 11, 12, 12]
+def test_sectors_are_the_measurements_default_for_every_heap_size():
+    # The angle of real heaps has a plateau over the sector count with the default (offset grids).
+    assert {heap_sectors(n) for n in (40, 100, 200, 350, 360, 5000)} == {DEFAULT_SECTORS}

@@ -49,9 +49,9 @@ def test_small_heap_runs_and_is_not_run_twice(engine, write_study, tmp_path, cap
         assert (run / name).is_file(), name
     first = json.loads((run / "status.json").read_text())
     assert first["status"] == "done" and first["responses"]["repose_angle_deg"] == row["repose_angle_deg"]
-    # The measurement command agrees with the runner (which uses 6 sectors for 100 segments).
+    # The measurement command agrees with the runner: a run's dump is measured with the run's settings.
     capsys.readouterr()
-    assert main(["measure", "repose", str(run / "final.dump"), "--json", "--sectors", "6"]) == 0
+    assert main(["measure", "repose", str(run / "final.dump"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["angle_deg"] == pytest.approx(row["repose_angle_deg"])
 
     # Comparison with a measurement, and the report with its heap plot.

@@ -48,8 +48,10 @@ __all__ = [
     "synthetic_cone",
 ]
 
-DEFAULT_SECTORS = 12
-DEFAULT_FIT_RANGE = (0.2, 0.8)
+#: Sectors, fit band and offset grids: where the angle of real heaps of 160 to 350 clumps changes least
+#: with the settings (docs/repose-measurement.md, "Sensitivity to the settings").
+DEFAULT_SECTORS = 8
+DEFAULT_FIT_RANGE = (0.2, 0.9)
 #: Fewer particles than this cannot form a measurable heap.
 DEFAULT_MIN_PARTICLES = 30
 #: Surface points a sector needs on its flank for a line fit.
@@ -67,7 +69,7 @@ FLOOR_LAYER_DIAMETERS = 1.5
 #: Detrended re-selections of the surface points after the first fit (see step 3 of the method).
 DEFAULT_REFINE = 1
 #: Offset sector x ring grids averaged (see measure_repose).
-DEFAULT_GRIDS = 1
+DEFAULT_GRIDS = 4
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,7 @@ class ReposeResult:
     floor_z_m: float
     fit_range: tuple[float, float]  # fractions of the heap height bounding the fitted flank
     bin_width_m: float
-    grids: int  # offset sector x ring grids averaged (1: one grid, its first sector starting at +x)
+    grids: int  # offset sector x ring grids averaged (sectors and profile: the grid starting at +x)
     sectors: tuple[SectorFit, ...] = field(repr=False)
     profile: HeapProfile = field(repr=False)
     timestep: int | None = None

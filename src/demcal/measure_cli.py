@@ -40,9 +40,8 @@ x y z radius needed, lengths in m), e.g. the final.dump of a repose run. The met
 sectors, a line fitted to each sector's flank) is described in docs/repose-measurement.md.
 
 Settings: for a dump in a repose run's folder (a params.json beside it) the run's own settings are
-used, the ones its responses in results.csv were measured with (the sector count follows the heap
-size); elsewhere the defaults. Each option given overrides one setting. The settings used and where
-each came from are printed with the result.
+used, the ones its responses in results.csv were measured with; elsewhere the defaults. Each option
+given overrides one setting. The settings used and where each came from are printed with the result.
 
 Output: a summary on stdout (angle, spread over sectors, heap height, base radius, particles, the
 settings), or with --json one JSON object on one line. Nothing is written unless --plot PNG is given;
@@ -71,8 +70,7 @@ def register(subparsers: Any) -> None:
     rep.add_argument("--plot", metavar="PNG",
                      help="also write the heap profile with the fitted flank to PNG (directory must exist)")
     rep.add_argument("--sectors", type=int, metavar="N",
-                     help="azimuthal sectors fitted separately (run: by heap size; "
-                          f"default {DEFAULT_SECTORS})")
+                     help=f"azimuthal sectors fitted separately (default {DEFAULT_SECTORS})")
     rep.add_argument("--fit-range", type=parse_fit_range, metavar="LOW:HIGH",
                      help="fractions of the heap height between which the flank is fitted "
                           f"(default {DEFAULT_FIT_RANGE[0]:g}:{DEFAULT_FIT_RANGE[1]:g})")
@@ -135,8 +133,6 @@ def run_repose(args: argparse.Namespace) -> int:
         o = origins[key]
         if key == "bin_width" and settings["bin_width"] is None:
             return f"{o}: one median sphere diameter"
-        if key == "n_sectors" and o == "run":
-            return "run: by heap size"
         return o
 
     sd = result.angle_sd_deg if math.isfinite(result.angle_sd_deg) else float("nan")

@@ -19,7 +19,7 @@ from demcal import deck, meshes
 from demcal.dump import read_dump
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed
-from demcal.heap import ReposeResult, default_settings, measure_repose
+from demcal.heap import DEFAULT_SECTORS, ReposeResult, default_settings, measure_repose
 from demcal.plots import plot_heap_profile
 from demcal.rundir import RunDir
 from demcal.seeds import prime_seeds
@@ -83,7 +83,7 @@ class Repose(Experiment):
         "heap_height_m": "heap height above the plate (m)",
         "base_radius_m": "heap base radius (m)",
         "fit_r2": "mean R2 of the flank fits",
-        "sectors_used": "azimuthal sectors with a flank fit (of 6-12, by heap size)",
+        "sectors_used": "azimuthal sectors with a flank fit (of 8)",
         "n_particles": "spheres in the final heap",
         "lost_fraction": "fraction of spheres lost from the domain",
         "settled": "1 if the heap met the settle criterion, 0 if the time cap ended it",
@@ -161,9 +161,10 @@ class Repose(Experiment):
 
 
 def heap_sectors(segments: int) -> int:
-    """Azimuthal sectors for a heap of `segments` clumps: 12 for large heaps, fewer for small ones,
-    whose rough flanks give too few surface points per sector (at least 6, for 180 or fewer)."""
-    return int(min(12, max(6, segments // 30)))
+    """Azimuthal sectors for a heap of `segments` clumps: the measurement's default (8) for every size.
+    Averaged over offset grids, the angle of real heaps of 160 to 350 clumps has a plateau from about 4
+    to 10 sectors (more sectors flatten small heaps); see docs/repose-measurement.md."""
+    return DEFAULT_SECTORS
 
 
 def heap_settings(segments: int) -> dict[str, Any]:
