@@ -181,7 +181,22 @@ def report(results: list[dict[str, Any]], markdown: bool, summary_only: bool = F
             step = np.nanmean([x[1] for x in st]) if any(math.isfinite(x[1]) for x in st) else math.nan
             row.append(f"{_fmt(rng)} / {_fmt(step)}")
         rows.append(row)
-    row = ["mean vs pooled: mean |difference|"]
+    row = ["12 sectors vs the run's: mean / max difference"]
+    for s in sizes:
+        d = [abs(r["sweeps"]["n_sectors"][SWEEPS["n_sectors"].index(12)]
+                 - r["sweeps"]["n_sectors"][SWEEPS["n_sectors"].index(r["base"]["n_sectors"])])
+             for r in by_size[s] if r["base"]["n_sectors"] in SWEEPS["n_sectors"]]
+        d = [v for v in d if math.isfinite(v)]
+        row.append(f"{_fmt(float(np.mean(d)))} / {_fmt(float(np.max(d)))}" if d else "-")
+    rows.append(row)
+    row = ["sd of the angle over 6..12 sectors (mean)"]
+    for s in sizes:
+        lo, hi = SWEEPS["n_sectors"].index(6), SWEEPS["n_sectors"].index(12)
+        d = [np.nanstd(r["sweeps"]["n_sectors"][lo:hi + 1], ddof=1) for r in by_size[s]
+             if np.isfinite(r["sweeps"]["n_sectors"][lo:hi + 1]).sum() >= 2]
+        row.append(_fmt(float(np.mean(d))) if d else "-")
+    rows.append(row)
+    row = ["mean of sectors vs pooled line: mean difference"]
     for s in sizes:
         d = [abs(r["pooled"] - r["angle"]) for r in by_size[s] if math.isfinite(r["angle"])]
         row.append(_fmt(float(np.mean(d))) if d else "-")
