@@ -20,6 +20,9 @@ Method (docs/repose-measurement.md gives the reasoning and the measured accuracy
    further than max(3 robust SD, d/4) from the line are dropped and the line refitted. The sector angle
    is atan(-b); the reported angle is the mean over the sectors, the spread their standard deviation,
    the base radius the mean of the lines' floor crossings.
+5. Steps 2 to 4 are made on `grids` sector x ring grids, each shifted by a fraction of a sector and of a
+   ring, and the sector fits of all of them are pooled: where the bin edges fall is arbitrary, and on the
+   rough surface of a real heap it moved the angle of one grid by about a degree.
 
 Units: lengths in m, angles in degrees.
 """
