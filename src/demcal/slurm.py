@@ -1,0 +1,675 @@
+"""The Slurm client: a study's pending runs as one job array, one run folder per array task.
+
+Everything here is pure except the four functions at the edge that call Slurm's commands
+(`submit` -> sbatch, `poll` -> squeue and sacct, `cancel` -> scancel, and `wait_array`, which polls).
+
+- `CLUSTER_FIELDS` is the schema of a study's `[cluster]` section; `ClusterResources` holds the
+  validated values (from the study file, overridden from the command line).
+- `array_script` writes the batch script: task i reads line i + 1 of a list of run folders and runs
+  `demcal execute FOLDER`, with `DEMCAL_JOB_ID=<array job>_<task>` in its environment.
+- `poll` returns one `TaskState` per array task from ONE `squeue --json` call, whatever the size of
+  the array; `failure_reason` puts a task that Slurm ended (time limit, node failure, preemption,
+  out of memory, cancellation) into one plain sentence for the run's status.
+
+Every string of the `[cluster]` section ends up in a shell script, so each is checked against a
+strict pattern (no newlines in single-line values; the preamble may not hold `#SBATCH` lines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from demcal.errors import DemcalError
+from demcal.study import Field, check_section
+
+# --- the [cluster] section ---------------------------------------------------------------------
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_PREAMBLE_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # tab and newline are allowed
+_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
+# sbatch options that demcal sets itself, or that a key of [cluster] sets.
+_MANAGED_OPTIONS = {
+    "array": "demcal submits the runs as one array", "output": "demcal puts the task logs in slurm/",
+    "error": "demcal puts the task logs in slurm/", "input": "a task reads no standard input",
+    "chdir": "demcal sets the working folder", "wrap": "demcal writes the batch script",
+    "parsable": "demcal reads the job id itself", "job-name": "demcal names the job after the study",
+    "open-mode": "demcal appends to the task logs", "nodes": "a run uses one node",
+    "partition": "use the key partition", "account": "use the key account", "time": "use the key time_limit",
+    "ntasks": "use the key mpi_ranks", "cpus-per-task": "use the key cpus_per_run",
+    "mem": "use the key memory",
+}
+_TIME_RE = re.compile(r"(?:(?P<days>\d+)-)?(?P<h>\d+):(?P<m>\d{1,2}):(?P<s>\d{1,2})")
+
+
+@dataclass(frozen=True)
+class ClusterField(Field):
+    """A `Field` for values that reach the batch script: strings checked against `pattern` (a full
+    match; `why` says what is allowed), lists of such strings (`kind=list`), multi-line shell text
+    (`multiline`), and time limits (`kind=str`, `time=True`)."""
+
+    pattern: str = ""
+    why: str = ""
+    multiline: bool = False
+    time: bool = False
+
+    def check(self, value: Any, where: str) -> Any:
+        if self.time:
+            return parse_time_limit(value, where)
+        if self.kind is list:
+            if not isinstance(value, list):
+                raise DemcalError(f"{where}: must be a list of strings (got {value!r})")
+            return tuple(self._check_str(v, f"{where} item {i + 1}") for i, v in enumerate(value))
+        if self.kind is str and not self.choices:
+            return self._check_str(value, where)
+        return super().check(value, where)
+
+    def _check_str(self, value: Any, where: str) -> str:
+        if not isinstance(value, str):
+            raise DemcalError(f"{where}: must be a string (got {value!r})")
+        if self.multiline:
+            if _PREAMBLE_CONTROL.search(value):
+                raise DemcalError(f"{where}: control characters are not allowed in shell text (got {value!r})")
+            for line in value.splitlines():
+                if line.lstrip().upper().startswith("#SBATCH"):
+                    raise DemcalError(f"{where}: put sbatch options in extra_sbatch, not in the preamble "
+                                      f"(got {line.strip()!r})")
+            return value.strip("\n")
+        if _CONTROL.search(value):
+            raise DemcalError(f"{where}: must be a single line without control characters: it is written "
+                              f"into the batch script (got {value!r})")
+        if value and self.pattern and not re.fullmatch(self.pattern, value):
+            raise DemcalError(f"{where}: {self.why} (got {value!r})")
+        return value
+
+
+def parse_time_limit(value: Any, where: str) -> int:
+    """A time limit in seconds (0 = the partition's default) from minutes (a whole number, or a
+    string of digits, as Slurm reads it) or 'HH:MM:SS' / 'D-HH:MM:SS'."""
+    if isinstance(value, bool):
+        raise DemcalError(f"{where}: give minutes or 'HH:MM:SS' (got {value!r})")
+    if isinstance(value, int):
+        minutes = value
+    elif isinstance(value, str) and re.fullmatch(r"\d+", value.strip()):
+        minutes = int(value.strip())
+    elif isinstance(value, str):
+        if value.strip() == "":
+            return 0
+        m = _TIME_RE.fullmatch(value.strip())
+        if not m:
+            hint = (" (Slurm would read 'A:B' as minutes:seconds; write HH:MM:SS)"
+                    if re.fullmatch(r"\d+:\d+", value.strip()) else "")
+            raise DemcalError(f"{where}: give minutes or 'HH:MM:SS' or 'D-HH:MM:SS'{hint} (got {value!r})")
+        h, mi, s = int(m["h"]), int(m["m"]), int(m["s"])
+        if mi > 59 or s > 59:
+            raise DemcalError(f"{where}: minutes and seconds must be below 60 (got {value!r})")
+        seconds = ((int(m["days"] or 0) * 24 + h) * 60 + mi) * 60 + s
+        if seconds <= 0:
+            raise DemcalError(f"{where}: must be longer than zero (got {value!r}); leave it out for the "
+                              "partition's default")
+        return seconds
+    else:
+        raise DemcalError(f"{where}: give minutes or 'HH:MM:SS' (got {value!r})")
+    if minutes <= 0:
+        raise DemcalError(f"{where}: must be at least 1 minute (got {value!r}); leave it out for the "
+                          "partition's default")
+    return minutes * 60
+
+
+def format_time_limit(seconds: int) -> str:
+    """'HH:MM:SS', or 'D-HH:MM:SS' from one day on (the form sbatch --time and squeue use)."""
+    days, rest = divmod(int(seconds), 86400)
+    h, rest = divmod(rest, 3600)
+    m, s = divmod(rest, 60)
+    return f"{days}-{h:02d}:{m:02d}:{s:02d}" if days else f"{h:02d}:{m:02d}:{s:02d}"
+
+
+CLUSTER_FIELDS: dict[str, Field] = {
+    "partition": ClusterField(str, "", pattern=rf"{_NAME}(,{_NAME})*",
+                              why="a partition name, or several separated by commas (letters, digits, _ . -)",
+                              doc="Slurm partition (sbatch --partition); empty: the cluster's default"),
+    "account": ClusterField(str, "", pattern=_NAME, why="an account name (letters, digits, _ . -)",
+                            doc="account charged for the runs (sbatch --account); empty: your default"),
+    "time_limit": ClusterField(str, "", time=True, unit="minutes or HH:MM:SS",
+                               doc="wall-clock limit per run (sbatch --time); Slurm kills a run that "
+                                   "exceeds it; empty: the partition's default"),
+    "cpus_per_run": ClusterField(int, 0, low=0, high=4096, unit="CPUs",
+                                 doc="CPUs reserved per run; a multiple of mpi_ranks; 0: one per MPI rank"),
+    "mpi_ranks": ClusterField(int, 1, low=1, high=4096, unit="ranks",
+                              doc="MPI ranks per run (sbatch --ntasks); must match the runs' --mpi"),
+    "memory": ClusterField(str, "", pattern=r"\d+[KMGT]?", unit="MB, or with suffix K/M/G/T",
+                           why="a size such as 4000 (MB), 500M or 4G (suffix K, M, G or T)",
+                           doc="memory per run (sbatch --mem); a run above it ends OUT_OF_MEMORY where "
+                               "the cluster enforces it; empty: the partition's default"),
+    "throttle": ClusterField(int, 0, low=0, high=100000, unit="runs",
+                             doc="at most this many runs of the array at once (sbatch --array=...%N); 0: no limit"),
+    "extra_sbatch": ClusterField(list, (), pattern=r"--[A-Za-z][A-Za-z0-9-]*(=\S.*)?",
+                                 why="a long sbatch option such as '--qos=short' or '--exclusive' "
+                                     "(it becomes one '#SBATCH' line)",
+                                 doc="further sbatch options, one '#SBATCH' line each"),
+    "preamble": ClusterField(str, "", multiline=True, unit="shell",
+                             doc="shell lines each task runs before demcal (module load, source a venv); "
+                                 "a failing line fails the task"),
+    "launcher": ClusterField(str, "mpirun", choices=("mpirun", "srun"),
+                             doc="how a run with mpi_ranks > 1 starts its MPI ranks (exported as "
+                                 "DEMCAL_MPI_LAUNCHER)"),
+}
+
+
+@dataclass(frozen=True)
+class ClusterResources:
+    """Validated resources of one run (one array task) and of the array as a whole."""
+
+    partition: str = ""
+    account: str = ""
+    time_limit_s: int = 0
+    cpus_per_run: int = 0
+    mpi_ranks: int = 1
+    memory: str = ""
+    throttle: int = 0
+    extra_sbatch: tuple[str, ...] = ()
+    preamble: str = ""
+    launcher: str = "mpirun"
+
+    @classmethod
+    def from_section(cls, raw: Any, where: str) -> ClusterResources:
+        """From the TOML table of a study's [cluster] section; `where` names it in errors (e.g.
+        'studies/x.toml [cluster]')."""
+        values = check_section({} if raw is None else raw, CLUSTER_FIELDS, where)
+        return cls._build(values, where)
+
+    def with_overrides(self, values: Mapping[str, Any], where: str = "command line") -> ClusterResources:
+        """A copy with the given [cluster] keys replaced (None: keep; extra_sbatch lines are added to
+        the study's); values are checked like the section's (whole numbers may come as strings)."""
+        given = {k: v for k, v in values.items() if v is not None}
+        unknown = [k for k in given if k not in CLUSTER_FIELDS]
+        if unknown:
+            raise DemcalError(f"{where}: unknown cluster setting {unknown[0]!r} (known: {', '.join(CLUSTER_FIELDS)})")
+        current = {k: getattr(self, "time_limit_s" if k == "time_limit" else k) for k in CLUSTER_FIELDS}
+        for key, value in given.items():
+            spec = CLUSTER_FIELDS[key]
+            label = f"{where} --{key.replace('_', '-')}"
+            if key == "extra_sbatch":  # added after the study's lines
+                value = [*self.extra_sbatch, *([value] if isinstance(value, str) else value)]
+            if spec.kind is int and isinstance(value, str):
+                if not re.fullmatch(r"\d+", value.strip()):
+                    raise DemcalError(f"{label}: must be a whole number (got {value!r})")
+                value = int(value)
+            current[key] = spec.check(value, label)
+        return self._build(current, where)
+
+    @classmethod
+    def _build(cls, values: Mapping[str, Any], where: str) -> ClusterResources:
+        ranks, cpus = values["mpi_ranks"], values["cpus_per_run"]
+        if cpus and cpus % ranks:
+            raise DemcalError(f"{where} cpus_per_run: must be a multiple of mpi_ranks = {ranks} (got {cpus})")
+        for option in values["extra_sbatch"]:
+            name = option[2:].split("=", 1)[0]
+            if name in _MANAGED_OPTIONS:
+                raise DemcalError(f"{where} extra_sbatch: {option!r} is not allowed: {_MANAGED_OPTIONS[name]}")
+        return cls(partition=values["partition"], account=values["account"],
+                   time_limit_s=values["time_limit"] if isinstance(values["time_limit"], int) else 0,
+                   cpus_per_run=cpus, mpi_ranks=ranks, memory=values["memory"], throttle=values["throttle"],
+                   extra_sbatch=tuple(values["extra_sbatch"]), preamble=values["preamble"],
+                   launcher=values["launcher"])
+
+    @property
+    def cpus_per_rank(self) -> int:
+        return max(1, self.cpus_per_run // self.mpi_ranks) if self.cpus_per_run else 1
+
+    def sbatch_options(self) -> list[str]:
+        """The sbatch options these resources stand for, one '#SBATCH' line each."""
+        opts = ["--nodes=1", f"--ntasks={self.mpi_ranks}", f"--cpus-per-task={self.cpus_per_rank}"]
+        if self.partition:
+            opts.append(f"--partition={self.partition}")
+        if self.account:
+            opts.append(f"--account={self.account}")
+        if self.time_limit_s:
+            opts.append(f"--time={format_time_limit(self.time_limit_s)}")
+        if self.memory:
+            opts.append(f"--mem={self.memory}")
+        return [*opts, *self.extra_sbatch]
+
+
+def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
+    """Command-line options overriding a study's [cluster] keys (see `cluster_overrides`)."""
+    g = parser.add_argument_group("Slurm resources (override the study's [cluster] section)")
+    g.add_argument("--partition")
+    g.add_argument("--account")
+    g.add_argument("--time-limit", help="per run: minutes or HH:MM:SS")
+    g.add_argument("--cpus-per-run", type=int)
+    g.add_argument("--mpi-ranks", type=int)
+    g.add_argument("--memory", help="per run: MB, or 500M, 4G, ...")
+    g.add_argument("--throttle", type=int, help="at most N runs of the array at once")
+    g.add_argument("--sbatch", action="append", dest="extra_sbatch", metavar="OPTION",
+                   help="a further sbatch option, e.g. --sbatch=--qos=short (repeatable)")
+    g.add_argument("--preamble", help="shell lines each task runs before demcal")
+    g.add_argument("--launcher", choices=("mpirun", "srun"))
+
+
+def cluster_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The [cluster] keys given on the command line (for `ClusterResources.with_overrides`)."""
+    return {k: getattr(args, k, None) for k in CLUSTER_FIELDS}
+
+
+# --- the batch script --------------------------------------------------------------------------
+
+def _check_path(path: Path, what: str) -> str:
+    text = str(path)
+    if not Path(text).is_absolute():
+        raise DemcalError(f"{what} must be an absolute path (got {text!r})")
+    if _CONTROL.search(text):
+        raise DemcalError(f"{what} must not contain control characters (got {text!r})")
+    return text
+
+
+def default_demcal_command() -> list[str]:
+    """How a task calls demcal: this Python with the demcal package (the compute nodes must see the
+    same installation, as on a shared file system)."""
+    return [sys.executable, "-m", "demcal.cli"]
+
+
+def task_log(log_dir: Path, job_id: str, task: int) -> Path:
+    """Where the batch script sends task `task`'s stdout and stderr."""
+    return Path(log_dir) / f"{job_id}_{task}.out"
+
+
+def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
+                 demcal_command: Sequence[str], *, job_name: str = "demcal",
+                 log_dir: Path | None = None) -> str:
+    """The sbatch script of an array of `n_tasks` runs. Task i (0-based, as `submit` numbers them)
+    runs `demcal execute` on the folder on line i + 1 of `list_file` (absolute paths, one a line).
+    Its stdout and stderr go to `log_dir/<job>_<task>.out` (default: the list file's folder)."""
+    if n_tasks < 1:
+        raise DemcalError(f"an array needs at least one run (got {n_tasks})")
+    if not re.fullmatch(_NAME, job_name):
+        raise DemcalError(f"job name: letters, digits, '_', '-', '.' (got {job_name!r})")
+    list_text = _check_path(Path(list_file), "the list of run folders")
+    logs = _check_path(Path(log_dir) if log_dir is not None else Path(list_file).parent, "the log folder")
+    if re.search(r"[\s%\"'\\]", logs):
+        # sbatch reads '#SBATCH --output=PATH' itself: no quoting, and '%' starts a file-name pattern.
+        raise DemcalError(f"the log folder must not contain spaces, quotes, backslashes or '%' (got {logs!r})")
+    if not demcal_command:
+        raise DemcalError("the demcal command is empty")
+    for part in demcal_command:
+        if not part or _CONTROL.search(part):
+            raise DemcalError(f"the demcal command: empty or control characters in {part!r}")
+    directives = [f"--job-name={job_name}", f"--output={logs}/%A_%a.out", "--open-mode=append",
+                  f"--chdir={logs}", *resources.sbatch_options()]
+    lines = ["#!/bin/bash",
+             *(f"#SBATCH {d}" for d in directives),
+             f"# demcal: {n_tasks} run(s); array task i runs the run folder on line i + 1 of the list.",
+             "set -eo pipefail"]
+    if resources.preamble:
+        lines += ["# --- preamble ([cluster] preamble) ---", resources.preamble, "# --- end of preamble ---"]
+    lines += [
+        'export DEMCAL_JOB_ID="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        f"export DEMCAL_MPI_LAUNCHER={resources.launcher}",
+        f"list={shlex.quote(list_text)}",
+        'run_dir=$(sed -n "$((SLURM_ARRAY_TASK_ID + 1))p" "$list")',
+        'if [ -z "$run_dir" ] || [ ! -d "$run_dir" ]; then',
+        '  echo "demcal: task $DEMCAL_JOB_ID: no run folder on line $((SLURM_ARRAY_TASK_ID + 1)) of $list" >&2',
+        "  exit 2",
+        "fi",
+        'echo "demcal: task $DEMCAL_JOB_ID on $(hostname) at $(date -Is): $run_dir"',
+        f'exec {shlex.join(demcal_command)} execute "$run_dir"',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_task_list(path: Path, run_dirs: Iterable[Path]) -> list[Path]:
+    """Write the run folders (made absolute), one a line: line i + 1 is array task i."""
+    dirs = [Path(d).resolve() for d in run_dirs]
+    for d in dirs:
+        _check_path(d, "a run folder")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{d}\n" for d in dirs))
+    tmp.replace(path)
+    return dirs
+
+
+def read_task_list(path: Path) -> list[Path]:
+    """The run folders of an array, by task number."""
+    return [Path(line) for line in Path(path).read_text().splitlines() if line]
+
+
+def write_array(folder: Path, resources: ClusterResources, run_dirs: Sequence[Path],
+                demcal_command: Sequence[str] | None = None, job_name: str = "demcal",
+                stamp: str | None = None) -> tuple[Path, Path]:
+    """Write `<folder>/<stamp>.runs` (the task list) and `<folder>/<stamp>.sbatch` (the script); the
+    task logs go to `folder` too. Returns (script, list)."""
+    folder = Path(folder).resolve()
+    stamp = stamp or time.strftime("array-%Y%m%d-%H%M%S")
+    list_file = folder / f"{stamp}.runs"
+    write_task_list(list_file, run_dirs)
+    script = folder / f"{stamp}.sbatch"
+    script.write_text(array_script(resources, list_file, len(run_dirs),
+                                   demcal_command or default_demcal_command(), job_name=job_name,
+                                   log_dir=folder))
+    return script, list_file
+
+
+# --- task states -------------------------------------------------------------------------------
+
+# Slurm job states in which a task may still run (or is running, or is being cleaned up).
+ALIVE_STATES = frozenset({"PENDING", "RUNNING", "SUSPENDED", "COMPLETING", "CONFIGURING", "REQUEUED",
+                          "REQUEUE_FED", "REQUEUE_HOLD", "RESIZING", "SIGNALING", "STAGE_OUT",
+                          "RESV_DEL_HOLD", "STOPPED", "POWER_UP_NODE", "UPDATE_DB"})
+# Final states: the task will not run (again).
+FINISHED_STATES = frozenset({"COMPLETED", "FAILED", "TIMEOUT", "CANCELLED", "NODE_FAIL", "PREEMPTED",
+                             "OUT_OF_MEMORY", "BOOT_FAIL", "DEADLINE", "SPECIAL_EXIT", "REVOKED"})
+
+
+@dataclass(frozen=True)
+class TaskState:
+    """One array task as Slurm reports it."""
+
+    task: int
+    state: str                      # Slurm's job state, e.g. PENDING, RUNNING, TIMEOUT
+    exit_code: int | None = None    # the batch script's exit status, when it exited
+    signal: int | None = None       # the signal that ended it, when one did
+    reason: str = ""                # Slurm's state reason, e.g. Resources, JobArrayTaskLimit, TimeLimit
+    time_limit_s: int | None = None  # None: no limit
+    host: str = ""
+    start_time: float | None = None
+    end_time: float | None = None
+    job_id: str = ""                # '<array job>_<task>'
+    source: str = field(default="squeue", compare=False)
+
+    @property
+    def finished(self) -> bool:
+        """The task will not run again: it completed, failed or was ended by Slurm."""
+        return self.state in FINISHED_STATES
+
+    @property
+    def alive(self) -> bool:
+        """The task is queued, running or being cleaned up: it may still write its run folder."""
+        return not self.finished
+
+    @property
+    def ok(self) -> bool:
+        return self.state == "COMPLETED" and not self.exit_code and not self.signal
+
+
+def decode_wait_status(raw: int) -> tuple[int | None, int | None]:
+    """(exit code, signal) from a raw wait status as squeue --json reports it (exit code << 8)."""
+    sig = raw & 0x7F
+    if sig:
+        return None, sig
+    return (raw >> 8) & 0xFF, None
+
+
+def _number(value: Any) -> int | None:
+    """An integer from Slurm's JSON: a plain number, or {"set", "infinite", "number"} (newer APIs)."""
+    if isinstance(value, dict):
+        if value.get("infinite") or not value.get("set", True):
+            return None
+        value = value.get("number")
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return int(value)
+
+
+def _reason(value: Any) -> str:
+    text = str(value or "").strip()
+    return "" if text == "None" else text
+
+
+def _state_name(value: Any) -> str:
+    if isinstance(value, list):  # newer APIs: a list of the base state and flags
+        value = value[0] if value else "UNKNOWN"
+    return str(value or "UNKNOWN").split()[0].upper()
+
+
+def _exit(value: Any) -> tuple[int | None, int | None]:
+    if isinstance(value, dict):  # newer APIs: {"status": [...], "return_code": .., "signal": {"id": ..}}
+        code = _number(value.get("return_code"))
+        sig = value.get("signal", {})
+        sig_id = _number(sig.get("id") if isinstance(sig, dict) else sig)
+        return (None, sig_id) if sig_id else (code, None)
+    raw = _number(value)
+    return (None, None) if raw is None else decode_wait_status(raw)
+
+
+def expand_array_range(text: str) -> list[int]:
+    """Task numbers of Slurm's array string, e.g. '1-5%2' -> [1, 2, 3, 4, 5], '0,3,7-9:2' -> [0, 3, 7, 9]."""
+    text = text.strip().strip("[]").split("%", 1)[0]
+    out: list[int] = []
+    for part in filter(None, text.split(",")):
+        m = re.fullmatch(r"(\d+)(?:-(\d+)(?::(\d+))?)?", part)
+        if not m:
+            raise DemcalError(f"Slurm reported an array range demcal cannot read: {text!r}")
+        first = int(m[1])
+        last = int(m[2]) if m[2] else first
+        out.extend(range(first, last + 1, int(m[3] or 1)))
+    return out
+
+
+def parse_squeue_json(text: str, job_id: str) -> dict[int, TaskState]:
+    """Task states of array `job_id` from the output of `squeue --json` (Slurm 22.05 returns every
+    job of the cluster whatever the filter options, so this picks the array's records itself).
+    A plain job (no array) appears as task 0."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise DemcalError(f"squeue --json printed something that is not JSON: {err}") from None
+    jid = int(job_id)
+    out: dict[int, TaskState] = {}
+    for rec in data.get("jobs", []):
+        array_id = _number(rec.get("array_job_id")) or 0
+        if array_id != jid and not (array_id == 0 and _number(rec.get("job_id")) == jid):
+            continue
+        code, sig = _exit(rec.get("exit_code"))
+        start, end = _number(rec.get("start_time")), _number(rec.get("end_time"))
+        state = _state_name(rec.get("job_state"))
+        limit = _number(rec.get("time_limit"))
+        common = dict(state=state, exit_code=code, signal=sig,
+                      reason=_reason(rec.get("state_reason")),
+                      time_limit_s=None if limit is None else limit * 60,
+                      host=str(rec.get("batch_host") or ""),
+                      start_time=float(start) if start and state != "PENDING" else None,
+                      end_time=float(end) if end and state in FINISHED_STATES else None)
+        task = _number(rec.get("array_task_id"))
+        if task is not None:
+            tasks = [task]
+        elif rec.get("array_task_string"):  # the not-yet-started tasks of an array, in one record
+            tasks = expand_array_range(str(rec["array_task_string"]))
+        elif array_id == 0:
+            tasks = [0]
+        else:
+            continue
+        for t in tasks:
+            out[t] = TaskState(task=t, job_id=f"{jid}_{t}", **common)
+    return out
+
+
+def parse_sacct(text: str, job_id: str) -> dict[int, TaskState]:
+    """Task states from `sacct -n -P -X -o JobID,State,ExitCode,Timelimit,NodeList` (accounting)."""
+    out: dict[int, TaskState] = {}
+    for line in text.splitlines():
+        parts = line.split("|")
+        if len(parts) < 5:
+            continue
+        ident, state_text, exit_text, limit_text, host = parts[:5]
+        m = re.fullmatch(rf"{re.escape(str(job_id))}(?:_(\[?[\d,\-:%]+\]?))?", ident.strip())
+        if not m:
+            continue
+        tasks = expand_array_range(m[1]) if m[1] else [0]
+        code = sig = None
+        em = re.fullmatch(r"(\d+):(\d+)", exit_text.strip())
+        if em:
+            code, sig = int(em[1]), int(em[2])
+            code, sig = (None, sig) if sig else (code, None)
+        try:
+            limit = parse_time_limit(limit_text.strip(), "sacct Timelimit") if limit_text.strip() else None
+        except DemcalError:
+            limit = None  # UNLIMITED, Partition_Limit
+        state = _state_name(state_text)
+        for t in tasks:
+            out[t] = TaskState(task=t, state=state, exit_code=code, signal=sig, time_limit_s=limit,
+                               host=host.strip() if host.strip() != "None assigned" else "",
+                               job_id=f"{job_id}_{t}", source="sacct")
+    return out
+
+
+def failure_reason(state: TaskState) -> str:
+    """Why Slurm ended the task, in one sentence for a run's status ('' for a task that is alive or
+    completed). A task that exited non-zero by itself is only a failure of the task; the run's own
+    status.json, if demcal wrote one, says more."""
+    limit = f" ({format_time_limit(state.time_limit_s)})" if state.time_limit_s is not None else ""
+    host = f" ({state.host})" if state.host else ""
+    sig = _signal_name(state.signal) if state.signal else ""
+    detail = f"; Slurm's reason: {state.reason}" if state.reason and state.reason not in (
+        "NonZeroExitCode", "TimeLimit", "None") else ""
+    match state.state:
+        case "COMPLETED" if state.ok:
+            return ""
+        case _ if state.alive:
+            return ""
+        case "TIMEOUT":
+            return f"Slurm: the task hit its time limit{limit}"
+        case "NODE_FAIL":
+            return f"Slurm: the node failed while the task ran{host}"
+        case "BOOT_FAIL":
+            return f"Slurm: the node{host} failed to boot for the task"
+        case "PREEMPTED":
+            return "Slurm: the task was preempted (stopped to make room for a higher-priority job)"
+        case "OUT_OF_MEMORY":
+            return "Slurm: the task ran out of memory (it exceeded its memory limit)"
+        case "DEADLINE":
+            return "Slurm: the task reached its deadline before it could finish"
+        case "CANCELLED":
+            return f"Slurm: the task was cancelled (scancel or an administrator){detail}"
+        case "FAILED" | "COMPLETED" if state.signal:
+            return f"Slurm: the task was killed by signal {state.signal} ({sig}){detail}"
+        case "FAILED" | "COMPLETED":
+            return f"Slurm: the task exited with code {state.exit_code}{detail}"
+        case _:
+            return f"Slurm: the task ended in state {state.state}{detail}"
+
+
+def _signal_name(number: int | None) -> str:
+    try:
+        return signal.Signals(number).name if number else ""
+    except ValueError:
+        return f"signal {number}"
+
+
+def summary(states: Mapping[int, TaskState], n_tasks: int | None = None) -> str:
+    """Counts by state for a progress line, e.g. '2 RUNNING, 5 PENDING, 1 COMPLETED'."""
+    counts: dict[str, int] = {}
+    for st in states.values():
+        counts[st.state] = counts.get(st.state, 0) + 1
+    missing = (n_tasks - len(states)) if n_tasks is not None else 0
+    parts = [f"{v} {k}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])]
+    if missing > 0:
+        parts.append(f"{missing} not in the queue")
+    return ", ".join(parts) or "nothing in the queue"
+
+
+# --- the edge: Slurm's commands ----------------------------------------------------------------
+
+COMMAND_TIMEOUT_S = 60.0
+
+
+def _run(cmd: Sequence[str], timeout: float = COMMAND_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+    try:
+        return subprocess.run(list(cmd), capture_output=True, text=True, timeout=timeout,
+                              stdin=subprocess.DEVNULL)
+    except FileNotFoundError:
+        raise DemcalError(f"{cmd[0]} not found: the Slurm backend needs Slurm's commands on the PATH "
+                          "(load the cluster's slurm module, or run where sbatch works)") from None
+    except subprocess.TimeoutExpired:
+        raise DemcalError(f"{shlex.join(cmd)} did not answer within {timeout:g} s "
+                          "(is the Slurm controller reachable?)") from None
+
+
+def _checked(cmd: Sequence[str]) -> str:
+    proc = _run(cmd)
+    if proc.returncode != 0:
+        message = proc.stderr.strip() or proc.stdout.strip() or "no message"
+        raise DemcalError(f"{shlex.join(cmd)} failed (exit code {proc.returncode}): {message}")
+    return proc.stdout
+
+
+def submit(script_path: Path, n_tasks: int, throttle: int = 0) -> str:
+    """Submit the script as an array of tasks 0..n_tasks-1 (at most `throttle` at once when > 0);
+    return the array's job id."""
+    if n_tasks < 1:
+        raise DemcalError(f"an array needs at least one run (got {n_tasks})")
+    if throttle < 0:
+        raise DemcalError(f"throttle must be >= 0 (got {throttle})")
+    array = f"0-{n_tasks - 1}" + (f"%{throttle}" if throttle else "")
+    script_path = Path(script_path).resolve()
+    out = _checked(["sbatch", "--parsable", f"--array={array}", str(script_path)]).strip()
+    job_id = out.split(";", 1)[0].strip()  # '<id>' or '<id>;<cluster>'
+    if not job_id.isdigit():
+        raise DemcalError(f"sbatch printed no job id (got {out!r})")
+    return job_id
+
+
+def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
+    """The state of every task of array `job_id` Slurm still knows, from ONE `squeue --json` call.
+    When the array (or, with `n_tasks`, some of its tasks) has left the queue, ask `sacct` once;
+    without accounting those tasks are simply missing from the result."""
+    if not str(job_id).isdigit():
+        raise DemcalError(f"not a Slurm job id: {job_id!r}")
+    states = parse_squeue_json(_checked(["squeue", "--json", "-t", "all", "-j", str(job_id)]), job_id)
+    complete = bool(states) and (n_tasks is None or all(t in states for t in range(n_tasks)))
+    if complete:
+        return states
+    proc = _run(["sacct", "-n", "-P", "-X", "-j", str(job_id), "-o", "JobID,State,ExitCode,Timelimit,NodeList"])
+    if proc.returncode != 0:
+        if "accounting storage is disabled" in proc.stderr.lower() or "not running a supported" in proc.stderr:
+            return states
+        raise DemcalError(f"sacct -j {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
+    return {**parse_sacct(proc.stdout, str(job_id)), **states}
+
+
+def cancel(job_id: str) -> None:
+    """Cancel every task of the array (queued or running). An array that has already finished or
+    left the queue is not an error."""
+    if not str(job_id).isdigit():
+        raise DemcalError(f"not a Slurm job id: {job_id!r}")
+    proc = _run(["scancel", str(job_id)])
+    text = (proc.stderr + proc.stdout).lower()
+    if proc.returncode != 0 and "invalid job id" not in text and "already completing or completed" not in text:
+        raise DemcalError(f"scancel {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
+
+
+def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float | None = None,
+               on_poll: Callable[[dict[int, TaskState]], None] | None = None,
+               sleep: Callable[[float], None] = time.sleep) -> dict[int, TaskState]:
+    """Poll every `interval` seconds (one squeue call each) until every task has finished or left
+    the queue; call `on_poll` with each poll's states. DemcalError after `timeout` seconds."""
+    started = time.monotonic()
+    while True:
+        states = poll(job_id, n_tasks)
+        if on_poll:
+            on_poll(states)
+        # A task missing from the answer has left the queue (and there is no accounting to ask).
+        if all(st.finished for st in states.values()):
+            return states
+        if timeout is not None and time.monotonic() - started > timeout:
+            raise DemcalError(f"Slurm array {job_id} not finished after {timeout:g} s: {summary(states, n_tasks)}")
+        sleep(interval)
+
+
+__all__ = [
+    "CLUSTER_FIELDS", "ClusterField", "ClusterResources", "TaskState", "add_cluster_arguments", "array_script",
+    "cancel", "cluster_overrides", "decode_wait_status", "default_demcal_command", "expand_array_range",
+    "failure_reason", "format_time_limit", "parse_sacct", "parse_squeue_json", "parse_time_limit", "poll",
+    "read_task_list", "submit", "summary", "task_log", "wait_array", "write_array", "write_task_list",
+]
