@@ -1,0 +1,481 @@
+"""The Slurm client: resources and batch script (pure), squeue/sacct parsing (recorded output), and
+real job arrays on a single-node test cluster (marked `slurm`; `make test-slurm`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from tests.conftest import small_study_text
+
+from demcal import slurm
+from demcal.cli import main
+from demcal.errors import DemcalError
+from demcal.slurm import ClusterResources, TaskState
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
+SCRIPT = ROOT / "scripts" / "slurm-cluster.sh"
+WHERE = "x.toml [cluster]"
+
+
+# --- resources ---------------------------------------------------------------------------------
+
+def test_defaults_leave_everything_to_the_cluster():
+    r = ClusterResources.from_section({}, WHERE)
+    assert r == ClusterResources()
+    assert r.sbatch_options() == ["--nodes=1", "--ntasks=1", "--cpus-per-task=1"]
+
+
+def test_a_full_section():
+    r = ClusterResources.from_section({
+        "partition": "short,long", "account": "agri-dem", "time_limit": "01:30:00", "cpus_per_run": 4,
+        "mpi_ranks": 2, "memory": "4G", "throttle": 10, "extra_sbatch": ["--qos=short", "--exclusive"],
+        "preamble": "module load openmpi\nsource ~/venv/bin/activate\n", "launcher": "srun"}, WHERE)
+    assert r.time_limit_s == 5400 and r.cpus_per_rank == 2 and r.throttle == 10
+    assert r.preamble == "module load openmpi\nsource ~/venv/bin/activate"
+    assert r.sbatch_options() == ["--nodes=1", "--ntasks=2", "--cpus-per-task=2", "--partition=short,long",
+                                  "--account=agri-dem", "--time=01:30:00", "--mem=4G", "--qos=short",
+                                  "--exclusive"]
+
+
+@pytest.mark.parametrize(("value", "seconds"), [
+    (90, 5400), ("90", 5400), ("01:00:00", 3600), ("0:05:30", 330), ("2-00:00:00", 172800), ("", 0),
+    ("36:00:00", 129600)])
+def test_time_limits(value, seconds):
+    assert ClusterResources.from_section({"time_limit": value}, WHERE).time_limit_s == seconds
+
+
+def test_time_limit_format():
+    assert slurm.format_time_limit(3600) == "01:00:00"
+    assert slurm.format_time_limit(129600) == "1-12:00:00"
+
+
+@pytest.mark.parametrize(("raw", "message"), [
+    ({"partition": "debug\necho owned"}, "partition: must be a single line"),
+    ({"partition": "debug; rm -rf /"}, "partition: a partition name"),
+    ({"partition": 3}, "partition: must be a string"),
+    ({"account": "a b"}, "account: an account name"),
+    ({"time_limit": "1:30"}, "minutes:seconds"),
+    ({"time_limit": "00:61:00"}, "below 60"),
+    ({"time_limit": 0}, "at least 1 minute"),
+    ({"time_limit": "00:00:00"}, "longer than zero"),
+    ({"time_limit": True}, "time_limit: give minutes"),
+    ({"time_limit": "one hour"}, "HH:MM:SS"),
+    ({"memory": "4GB"}, "memory: a size such as"),
+    ({"memory": "-1"}, "memory: a size such as"),
+    ({"cpus_per_run": 3, "mpi_ranks": 2}, "cpus_per_run: must be a multiple of mpi_ranks = 2"),
+    ({"mpi_ranks": 0}, "mpi_ranks: must be >= 1"),
+    ({"throttle": -1}, "throttle: must be >= 0"),
+    ({"throttle": 1.5}, "throttle: must be a whole number"),
+    ({"extra_sbatch": "--qos=short"}, "extra_sbatch: must be a list of strings"),
+    ({"extra_sbatch": ["-q short"]}, "extra_sbatch item 1: a long sbatch option"),
+    ({"extra_sbatch": ["--qos=short\nrm -rf ~"]}, "extra_sbatch item 1: must be a single line"),
+    ({"extra_sbatch": ["--array=0-99"]}, "'--array=0-99' is not allowed: demcal submits the runs as one array"),
+    ({"extra_sbatch": ["--time=10"]}, "not allowed: use the key time_limit"),
+    ({"preamble": "module load x\n#SBATCH --mem=1G"}, "put sbatch options in extra_sbatch"),
+    ({"preamble": "echo \x1b[2J"}, "control characters are not allowed"),
+    ({"launcher": "mpiexec"}, "launcher: must be one of mpirun, srun"),
+    ({"partitions": "debug"}, "unknown key 'partitions'"),
+])
+def test_bad_values_name_file_section_and_key(raw, message):
+    with pytest.raises(DemcalError, match=r"x\.toml \[cluster\]") as err:
+        ClusterResources.from_section(raw, WHERE)
+    assert message in str(err.value)
+
+
+def test_command_line_overrides():
+    parser = argparse.ArgumentParser()
+    slurm.add_cluster_arguments(parser)
+    args = parser.parse_args(["--time-limit", "30", "--partition", "long", "--sbatch=--exclusive",
+                              "--throttle", "4"])
+    base = ClusterResources.from_section({"partition": "short", "memory": "2G", "extra_sbatch": ["--qos=a"]},
+                                         WHERE)
+    r = base.with_overrides(slurm.cluster_overrides(args))
+    assert (r.partition, r.time_limit_s, r.memory, r.throttle) == ("long", 1800, "2G", 4)
+    assert r.extra_sbatch == ("--qos=a", "--exclusive")
+    with pytest.raises(DemcalError, match="command line --time-limit: give minutes"):
+        base.with_overrides({"time_limit": "soon"})
+    with pytest.raises(DemcalError, match="command line --throttle: must be a whole number"):
+        base.with_overrides({"throttle": "x"})
+    with pytest.raises(DemcalError, match="unknown cluster setting 'queue'"):
+        base.with_overrides({"queue": "x"})
+
+
+# --- the batch script --------------------------------------------------------------------------
+
+def _script(tmp_path: Path, runs: list[Path], resources: ClusterResources | None = None,
+            command: list[str] | None = None) -> tuple[Path, Path]:
+    return slurm.write_array(tmp_path / "slurm", resources or ClusterResources(), runs,
+                             command or [sys.executable, "-m", "demcal.cli"], job_name="demcal-t", stamp="a")
+
+
+def test_script_text(tmp_path):
+    r = ClusterResources.from_section({"time_limit": 60, "memory": "1000", "extra_sbatch": ["--qos=x"],
+                                       "preamble": "module load liggghts"}, WHERE)
+    script, listing = _script(tmp_path, [tmp_path / "r1", tmp_path / "r2"], r)
+    text = script.read_text()
+    logs = tmp_path / "slurm"
+    assert text.startswith("#!/bin/bash\n#SBATCH --job-name=demcal-t\n")
+    for line in (f"#SBATCH --output={logs}/%A_%a.out", f"#SBATCH --chdir={logs}", "#SBATCH --time=01:00:00",
+                 "#SBATCH --mem=1000", "#SBATCH --qos=x", "#SBATCH --ntasks=1", "module load liggghts",
+                 'export DEMCAL_JOB_ID="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+                 f'exec {sys.executable} -m demcal.cli execute "$run_dir"'):
+        assert line in text.splitlines(), line
+    # Every directive comes before the first command (sbatch stops reading them there).
+    lines = text.splitlines()
+    first_command = next(i for i, line in enumerate(lines) if line and not line.startswith("#"))
+    assert all(i < first_command for i, line in enumerate(lines) if line.startswith("#SBATCH"))
+    assert listing.read_text() == f"{tmp_path / 'r1'}\n{tmp_path / 'r2'}\n"
+    assert slurm.read_task_list(listing) == [tmp_path / "r1", tmp_path / "r2"]
+    assert slurm.task_log(logs, "12", 1) == logs / "12_1.out"
+
+
+def test_script_runs_the_folder_of_its_task(tmp_path):
+    """Run the generated script with bash as Slurm would for task 1: it must pick line 2 and export
+    the job id; a task without a line fails with a clear message."""
+    runs = [tmp_path / "run a", tmp_path / "run b"]
+    for r in runs:
+        r.mkdir()
+    probe = [sys.executable, "-c", "import os, sys; print('PROBE', os.environ['DEMCAL_JOB_ID'], sys.argv[1:])"]
+    script, _ = _script(tmp_path, runs, command=probe)
+    env = {**os.environ, "SLURM_ARRAY_JOB_ID": "41", "SLURM_ARRAY_TASK_ID": "1"}
+    out = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True, check=True).stdout
+    assert f"PROBE 41_1 ['execute', '{runs[1]}']" in out
+    env["SLURM_ARRAY_TASK_ID"] = "2"
+    proc = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True)
+    assert proc.returncode == 2 and "no run folder on line 3" in proc.stderr
+
+
+def test_script_refuses_unsafe_paths(tmp_path):
+    with pytest.raises(DemcalError, match="absolute path"):
+        slurm.array_script(ClusterResources(), Path("rel/list"), 1, ["demcal"])
+    with pytest.raises(DemcalError, match="must not contain spaces"):
+        slurm.array_script(ClusterResources(), tmp_path / "my logs" / "list", 1, ["demcal"])
+    with pytest.raises(DemcalError, match="control characters"):
+        slurm.write_task_list(tmp_path / "l", [tmp_path / "a\nb"])
+    with pytest.raises(DemcalError, match="at least one run"):
+        slurm.array_script(ClusterResources(), tmp_path / "list", 0, ["demcal"])
+
+
+# --- squeue / sacct output ---------------------------------------------------------------------
+
+def test_squeue_json_of_slurm_22_05():
+    """Recorded `squeue --json -t all -j 3` of an array 0-5%2 (Slurm 22.05 lists every job anyway)."""
+    states = slurm.parse_squeue_json((DATA / "squeue-22.05-array.json").read_text(), "3")
+    assert sorted(states) == [0, 1, 2, 3, 4, 5]
+    assert states[0].ok and states[0].finished and states[0].host == "localhost"
+    assert (states[1].state, states[1].exit_code, states[1].signal) == ("FAILED", 3, None)
+    assert (states[2].state, states[2].signal, states[2].reason) == ("FAILED", 9, "JobLaunchFailure")
+    assert states[3].state == "RUNNING" and states[3].alive and states[3].end_time is None
+    assert [states[t].state for t in (4, 5)] == ["PENDING", "PENDING"]
+    assert states[4].reason == "Resources" and states[4].start_time is None
+    assert states[5].job_id == "3_5"
+    # The plain job 2 (no array) is task 0 of job 2, with its 1-minute limit.
+    plain = slurm.parse_squeue_json((DATA / "squeue-22.05-array.json").read_text(), "2")
+    assert list(plain) == [0] and plain[0].time_limit_s == 60
+    assert slurm.parse_squeue_json((DATA / "squeue-22.05-array.json").read_text(), "99") == {}
+
+
+def test_squeue_json_of_newer_apis():
+    """Slurm 23.02+ reports states as lists and numbers as {set, infinite, number} objects."""
+    text = json.dumps({"jobs": [
+        {"job_id": 8, "array_job_id": {"set": True, "number": 7}, "array_task_id": {"set": True, "number": 1},
+         "job_state": ["TIMEOUT"], "state_reason": "TimeLimit",
+         "exit_code": {"status": ["SIGNALED"], "return_code": {"set": True, "number": 0},
+                       "signal": {"id": {"set": True, "number": 15}, "name": "TERM"}},
+         "time_limit": {"set": True, "infinite": False, "number": 30}, "batch_host": "n1",
+         "start_time": {"set": True, "number": 100}, "end_time": {"set": True, "number": 1900}},
+        {"job_id": 7, "array_job_id": {"set": True, "number": 7}, "array_task_id": {"set": False, "number": 0},
+         "array_task_string": "2-3", "job_state": ["PENDING"], "state_reason": "Priority",
+         "exit_code": {"status": ["PENDING"], "return_code": {"set": False, "number": 0}},
+         "time_limit": {"set": True, "infinite": True, "number": 0}}]})
+    states = slurm.parse_squeue_json(text, "7")
+    assert sorted(states) == [1, 2, 3]
+    assert (states[1].state, states[1].signal, states[1].time_limit_s) == ("TIMEOUT", 15, 1800)
+    assert slurm.failure_reason(states[1]) == "Slurm: the task hit its time limit (00:30:00)"
+    assert states[2].state == "PENDING" and states[2].time_limit_s is None
+
+
+def test_sacct_lines():
+    text = ("5_0|COMPLETED|0:0|01:00:00|n1\n5_1|TIMEOUT|0:15|01:00:00|n2\n5_2|CANCELLED by 1000|0:15|01:00:00|n1\n"
+            "5_3|OUT_OF_MEMORY|0:125|01:00:00|n1\n5_[4-6%2]|PENDING|0:0|UNLIMITED|None assigned\n6_0|FAILED|1:0||n\n")
+    states = slurm.parse_sacct(text, "5")
+    assert sorted(states) == [0, 1, 2, 3, 4, 5, 6]
+    assert states[1].state == "TIMEOUT" and states[1].time_limit_s == 3600 and states[1].host == "n2"
+    assert states[2].state == "CANCELLED" and states[3].state == "OUT_OF_MEMORY"
+    assert states[5].state == "PENDING" and states[5].host == "" and states[5].time_limit_s is None
+
+
+@pytest.mark.parametrize(("text", "tasks"), [
+    ("4-5%2", [4, 5]), ("0", [0]), ("[1-3]", [1, 2, 3]), ("0,3,7-11:2", [0, 3, 7, 9, 11])])
+def test_array_ranges(text, tasks):
+    assert slurm.expand_array_range(text) == tasks
+
+
+def test_wait_status():
+    assert slurm.decode_wait_status(768) == (3, None)
+    assert slurm.decode_wait_status(9) == (None, 9)
+    assert slurm.decode_wait_status(0) == (0, None)
+
+
+@pytest.mark.parametrize(("state", "reason"), [
+    (TaskState(0, "TIMEOUT", signal=15, time_limit_s=3600), "Slurm: the task hit its time limit (01:00:00)"),
+    (TaskState(0, "NODE_FAIL", host="n7"), "Slurm: the node failed while the task ran (n7)"),
+    (TaskState(0, "PREEMPTED"), "Slurm: the task was preempted (stopped to make room for a higher-priority job)"),
+    (TaskState(0, "OUT_OF_MEMORY"), "Slurm: the task ran out of memory (it exceeded its memory limit)"),
+    (TaskState(0, "CANCELLED", signal=15), "Slurm: the task was cancelled (scancel or an administrator)"),
+    (TaskState(0, "FAILED", exit_code=3, reason="NonZeroExitCode"), "Slurm: the task exited with code 3"),
+    (TaskState(0, "FAILED", signal=9, reason="JobLaunchFailure"),
+     "Slurm: the task was killed by signal 9 (SIGKILL); Slurm's reason: JobLaunchFailure"),
+    (TaskState(0, "BOOT_FAIL"), "Slurm: the node failed to boot for the task"),
+    (TaskState(0, "REVOKED"), "Slurm: the task ended in state REVOKED"),
+    (TaskState(0, "COMPLETED", exit_code=0), ""),
+    (TaskState(0, "RUNNING"), ""),
+    (TaskState(0, "PENDING", reason="Resources"), ""),
+])
+def test_failure_reasons(state, reason):
+    assert slurm.failure_reason(state) == reason
+
+
+def test_summary():
+    states = {0: TaskState(0, "RUNNING"), 1: TaskState(1, "PENDING"), 2: TaskState(2, "PENDING")}
+    assert slurm.summary(states, 4) == "2 PENDING, 1 RUNNING, 1 not in the queue"
+
+
+# --- the edge, with Slurm's commands replaced ---------------------------------------------------
+
+class FakeSlurm:
+    """Stands in for slurm._run: records every command and answers from a script of replies."""
+
+    def __init__(self, replies):
+        self.replies, self.calls = replies, []
+
+    def __call__(self, cmd, timeout=slurm.COMMAND_TIMEOUT_S):
+        self.calls.append(list(cmd))
+        code, out, err = self.replies(cmd) if callable(self.replies) else self.replies.pop(0)
+        return subprocess.CompletedProcess(cmd, code, out, err)
+
+
+def test_submit_and_its_errors(monkeypatch, tmp_path):
+    fake = FakeSlurm([(0, "123;cluster1\n", ""), (1, "", "sbatch: error: invalid partition specified: nope\n"),
+                      (0, "Submitted batch job 5\n", "")])
+    monkeypatch.setattr(slurm, "_run", fake)
+    script = tmp_path / "a.sbatch"
+    assert slurm.submit(script, 3, throttle=2) == "123"
+    assert fake.calls[0] == ["sbatch", "--parsable", "--array=0-2%2", str(script.resolve())]
+    with pytest.raises(DemcalError, match="invalid partition specified: nope"):
+        slurm.submit(script, 1)
+    with pytest.raises(DemcalError, match="printed no job id"):
+        slurm.submit(script, 1)
+
+
+def test_one_squeue_call_per_poll_and_sacct_only_for_gone_jobs(monkeypatch):
+    recorded = (DATA / "squeue-22.05-array.json").read_text()
+    finished = json.dumps({"jobs": [{"job_id": 4, "array_job_id": 3, "array_task_id": t, "job_state": "COMPLETED",
+                                     "exit_code": 0, "state_reason": "None"} for t in range(6)]})
+    answers = iter([recorded, recorded, finished])
+    fake = FakeSlurm(lambda cmd: (0, next(answers), "") if cmd[0] == "squeue" else (1, "", "?"))
+    monkeypatch.setattr(slurm, "_run", fake)
+    sleeps = []
+    polled = []
+    states = slurm.wait_array("3", 6, interval=7, on_poll=polled.append, sleep=sleeps.append)
+    assert all(s.ok for s in states.values()) and len(polled) == 3 and sleeps == [7, 7]
+    assert [c[0] for c in fake.calls] == ["squeue"] * 3
+    assert fake.calls[0] == ["squeue", "--json", "-t", "all", "-j", "3"]
+
+    # Gone from the queue: one sacct call; without accounting the tasks are just missing.
+    fake = FakeSlurm(lambda cmd: (0, '{"jobs": []}', "") if cmd[0] == "squeue"
+                     else (1, "", "Slurm accounting storage is disabled\n"))
+    monkeypatch.setattr(slurm, "_run", fake)
+    assert slurm.poll("77", 2) == {}
+    assert [c[0] for c in fake.calls] == ["squeue", "sacct"]
+    fake = FakeSlurm(lambda cmd: (0, '{"jobs": []}', "") if cmd[0] == "squeue"
+                     else (0, "77_0|TIMEOUT|0:15|00:10:00|n1\n77_1|COMPLETED|0:0|00:10:00|n1\n", ""))
+    monkeypatch.setattr(slurm, "_run", fake)
+    states = slurm.poll("77", 2)
+    assert states[0].state == "TIMEOUT" and states[0].source == "sacct" and states[1].ok
+
+
+def test_slurm_errors_carry_stderr(monkeypatch):
+    monkeypatch.setattr(slurm, "_run", FakeSlurm([(1, "", "squeue: error: Unable to contact slurm controller\n"),
+                                                  (1, "", "scancel: error: Kill job error on job id 9: "
+                                                          "Access/permission denied\n"),
+                                                  (1, "", "scancel: error: Invalid job id specified\n")]))
+    with pytest.raises(DemcalError, match="Unable to contact slurm controller"):
+        slurm.poll("9")
+    with pytest.raises(DemcalError, match="Access/permission denied"):
+        slurm.cancel("9")
+    slurm.cancel("9")  # an array that has left the queue needs no cancelling
+    with pytest.raises(DemcalError, match="not a Slurm job id"):
+        slurm.poll("9; rm")
+
+
+def test_missing_commands_are_named(monkeypatch):
+    monkeypatch.setenv("PATH", "/nonexistent")
+    with pytest.raises(DemcalError, match="squeue not found"):
+        slurm.poll("1")
+
+
+# --- a real cluster ----------------------------------------------------------------------------
+
+def _cluster_up(conf: str) -> bool:
+    try:
+        out = subprocess.run(["sinfo", "-h", "-o", "%t"], env={**os.environ, "SLURM_CONF": conf},
+                             capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return out.returncode == 0 and any(s in out.stdout for s in ("idle", "mix", "alloc"))
+
+
+@pytest.fixture(scope="session")
+def cluster():
+    """A running single-node cluster: the one SLURM_CONF points at (`make test-slurm` starts it), or
+    one started here with scripts/slurm-cluster.sh and stopped at the end. Skips when not root or
+    when Slurm cannot be installed."""
+    conf = os.environ.get("SLURM_CONF")
+    if conf and _cluster_up(conf):
+        yield Path(conf).parent
+        return
+    folder = Path(tempfile.mkdtemp(prefix="demcal-slurm-"))
+    folder.chmod(0o755)  # munged, running as user munge, must reach its socket in there
+    started = time.perf_counter()
+    proc = subprocess.run(["bash", str(SCRIPT), "start", str(folder)], capture_output=True, text=True,
+                          timeout=300)
+    if proc.returncode in (4, 5):  # not root / Slurm not installable: not a failure of demcal
+        shutil.rmtree(folder, ignore_errors=True)
+        pytest.skip(f"no test cluster: {proc.stderr.strip().splitlines()[-1]}")
+    assert proc.returncode == 0, proc.stderr
+    print(f"\ntest cluster started in {time.perf_counter() - started:.2f} s ({proc.stderr.strip()})")
+    old = os.environ.get("SLURM_CONF")
+    os.environ["SLURM_CONF"] = str(folder / "slurm.conf")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["bash", str(SCRIPT), "stop", str(folder)], capture_output=True, timeout=120)
+        if old is None:
+            os.environ.pop("SLURM_CONF", None)
+        else:
+            os.environ["SLURM_CONF"] = old
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _probe_array(tmp_path: Path, bodies: list[str], resources: ClusterResources | None = None) -> Path:
+    """A batch script whose task i runs bodies[i] (shell), with the resources' directives."""
+    folder = tmp_path / "slurm"
+    folder.mkdir(exist_ok=True)
+    cases = "\n".join(f"  {i}) {body} ;;" for i, body in enumerate(bodies))
+    directives = "\n".join(f"#SBATCH {o}" for o in [f"--output={folder}/%A_%a.out",
+                                                     *(resources or ClusterResources()).sbatch_options()])
+    script = folder / "probe.sbatch"
+    script.write_text(f"#!/bin/bash\n{directives}\ncase $SLURM_ARRAY_TASK_ID in\n{cases}\nesac\n")
+    return script
+
+
+def _wait_until(job: str, n: int, predicate, timeout: float = 60.0) -> dict[int, TaskState]:
+    end = time.monotonic() + timeout
+    while True:
+        states = slurm.poll(job, n)
+        if predicate(states):
+            return states
+        assert time.monotonic() < end, slurm.summary(states, n)
+        time.sleep(0.2)
+
+
+@pytest.mark.slurm
+def test_real_array_states_exit_codes_and_first_task_latency(cluster, tmp_path):
+    script = _probe_array(tmp_path, ["true", "exit 3", "kill -9 $$", "sleep 1"])
+    submitted = time.monotonic()
+    job = slurm.submit(script, 4)
+    first = _wait_until(job, 4, lambda s: any(st.state != "PENDING" for st in s.values()))
+    latency = time.monotonic() - submitted
+    assert sorted(first) == [0, 1, 2, 3]
+    states = slurm.wait_array(job, 4, interval=0.5, timeout=90)
+    print(f"\nfirst task of an array left PENDING {latency:.2f} s after sbatch; "
+          f"all 4 finished {time.monotonic() - submitted:.2f} s after it")
+    assert states[0].ok and states[3].ok
+    assert (states[1].state, states[1].exit_code) == ("FAILED", 3)
+    assert slurm.failure_reason(states[1]) == "Slurm: the task exited with code 3"
+    assert (states[2].state, states[2].signal) == ("FAILED", 9)
+    assert slurm.failure_reason(states[2]).startswith("Slurm: the task was killed by signal 9 (SIGKILL)")
+    assert all(s.job_id == f"{job}_{t}" and s.host == "localhost" for t, s in states.items())
+
+
+@pytest.mark.slurm
+def test_real_throttle_and_cancel(cluster, tmp_path):
+    script = _probe_array(tmp_path, ["sleep 300"] * 3)
+    job = slurm.submit(script, 3, throttle=1)
+    states = _wait_until(job, 3, lambda s: sum(st.state == "RUNNING" for st in s.values()) == 1)
+    pending = [t for t, st in states.items() if st.state == "PENDING"]
+    assert len(pending) == 2 and all(states[t].reason == "JobArrayTaskLimit" for t in pending)
+    slurm.cancel(job)
+    states = _wait_until(job, 3, lambda s: len(s) == 3 and all(st.finished for st in s.values()), timeout=30)
+    assert {st.state for st in states.values()} == {"CANCELLED"}
+    assert all(slurm.failure_reason(st).startswith("Slurm: the task was cancelled") for st in states.values())
+    slurm.cancel(job)  # again: nothing left to cancel, no error
+
+
+@pytest.mark.slurm
+def test_real_time_limit_kill(cluster, tmp_path):
+    """Slurm's own time-limit enforcement, without waiting a minute: the running task's limit is
+    lowered below its elapsed time (Slurm counts limits in whole minutes, 1 at least at submission)."""
+    r = ClusterResources.from_section({"time_limit": 5}, WHERE)
+    job = slurm.submit(_probe_array(tmp_path, ["sleep 300"], r), 1)
+    states = _wait_until(job, 1, lambda s: s[0].state == "RUNNING")
+    assert states[0].time_limit_s == 300
+    lowered = time.monotonic()
+    subprocess.run(["scontrol", "update", f"JobId={job}_0", "TimeLimit=0"], check=True, capture_output=True)
+    states = _wait_until(job, 1, lambda s: s[0].finished, timeout=90)
+    print(f"\nTIMEOUT {time.monotonic() - lowered:.2f} s after the limit was lowered")
+    st = states[0]
+    assert (st.state, st.reason, st.signal) == ("TIMEOUT", "TimeLimit", 15)
+    assert slurm.failure_reason(st) == "Slurm: the task hit its time limit (00:00:00)"
+    log = (tmp_path / "slurm" / f"{job}_0.out").read_text()
+    assert "DUE TO TIME LIMIT" in log
+
+
+@pytest.mark.slurm
+def test_real_submit_error_names_the_problem(cluster, tmp_path):
+    r = ClusterResources.from_section({"partition": "nosuchpartition"}, WHERE)
+    with pytest.raises(DemcalError, match=r"(?i)invalid partition"):
+        slurm.submit(_probe_array(tmp_path, ["true"], r), 1)
+
+
+@pytest.mark.slurm
+@pytest.mark.engine
+def test_real_engine_run_through_the_array_matches_a_local_run(cluster, engine, tmp_path, write_study):
+    """One prepared run folder executed by the array script on the cluster, and an identical copy
+    executed by `demcal execute` here: same status, same responses, byte-identical final dump."""
+    study = write_study(small_study_text(name="slurm-heap", segments=40, diameter=0.04, height=0.1))
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--dry-run", "--runs-dir", str(runs)]) == 0
+    (run,) = [p for p in (runs / "slurm-heap").iterdir() if (p / "params.json").is_file()]
+    local = tmp_path / "local" / run.name
+    shutil.copytree(run, local)
+    script, _ = slurm.write_array(runs / "slurm-heap" / "slurm", ClusterResources(), [run], job_name="demcal-heap")
+    job = slurm.submit(script, 1)
+    local_proc = subprocess.Popen([sys.executable, "-m", "demcal.cli", "execute", str(local)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    states = slurm.wait_array(job, 1, interval=0.5, timeout=240)
+    assert local_proc.wait(timeout=240) == 0, local_proc.stdout.read()
+    assert states[0].ok, slurm.failure_reason(states[0])
+    on_cluster = json.loads((run / "status.json").read_text())
+    here = json.loads((local / "status.json").read_text())
+    assert on_cluster["status"] == "done", on_cluster.get("reason")
+    assert here["status"] == "done" and on_cluster["responses"] == here["responses"]
+    assert (run / "final.dump").read_bytes() == (local / "final.dump").read_bytes()
+    log = slurm.task_log(script.parent, job, 0).read_text()
+    assert f"task {job}_0 on " in log and f"{run.name}: done" in log
+
+
+def test_cluster_script_is_executable():
+    assert SCRIPT.stat().st_mode & stat.S_IXUSR
