@@ -6,7 +6,7 @@ DEMCAL := $(VENV)/bin/demcal
 STAMP  := $(VENV)/.demcal-installed
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-all test-engine lint engine meshes bending paper-doe bench clean-runs
+.PHONY: demo test test-all test-engine test-slurm lint engine meshes bending paper-doe bench clean-runs
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,13 +23,22 @@ demo: $(STAMP) engine
 	$(DEMCAL) report studies/demo.toml
 
 test: $(STAMP) engine
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -m "not slow and not slurm" $(PYTEST_ARGS)
 
 test-all: $(STAMP) engine
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test-engine: $(STAMP) engine
-	$(PY) -m pytest -m engine $(PYTEST_ARGS)
+	$(PY) -m pytest -m "engine and not slurm" $(PYTEST_ARGS)
+
+# The Slurm backend on a throw-away single-node cluster (root; installs Slurm if missing). The cluster
+# is stopped, and its folder removed, however the tests end.
+test-slurm: $(STAMP) engine
+	@dir=$$(mktemp -d /tmp/demcal-slurm.XXXXXX) && chmod 755 "$$dir" || exit 1; \
+	cleanup() { scripts/slurm-cluster.sh stop "$$dir"; rm -rf "$$dir"; }; \
+	trap cleanup EXIT; trap 'exit 130' INT TERM; \
+	if scripts/slurm-cluster.sh start "$$dir" >/dev/null; then export SLURM_CONF="$$dir/slurm.conf"; fi; \
+	$(PY) -m pytest -m slurm $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
