@@ -79,8 +79,11 @@ def _run_local(dirs: list[Path], lanes: int) -> float:
     queue, running = list(dirs), []
     while queue or running:
         while queue and len(running) < lanes:
+            # A session of its own, as slurmstepd gives each task: with the kernel's autogroup
+            # scheduling, a session's share of a busy machine does not depend on its process count.
             running.append(subprocess.Popen([sys.executable, "-m", "demcal.cli", "execute", str(queue.pop(0))],
-                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                            start_new_session=True))
         time.sleep(0.05)
         running = [p for p in running if p.poll() is None]
     return time.perf_counter() - started

@@ -427,14 +427,15 @@ def test_real_throttle_and_cancel(cluster, tmp_path):
 @pytest.mark.slurm
 def test_real_time_limit_kill(cluster, tmp_path):
     """Slurm's own time-limit enforcement, without waiting a minute: the running task's limit is
-    lowered below its elapsed time (Slurm counts limits in whole minutes, 1 at least at submission)."""
+    lowered below its elapsed time (Slurm counts limits in whole minutes). slurmctld checks limits
+    every 30 s, so the TIMEOUT comes 0-30 s later (60-90 s after the start for a 1-minute limit)."""
     r = ClusterResources.from_section({"time_limit": 5}, WHERE)
     job = slurm.submit(_probe_array(tmp_path, ["sleep 300"], r), 1)
     states = _wait_until(job, 1, lambda s: s[0].state == "RUNNING")
     assert states[0].time_limit_s == 300
     lowered = time.monotonic()
     subprocess.run(["scontrol", "update", f"JobId={job}_0", "TimeLimit=0"], check=True, capture_output=True)
-    states = _wait_until(job, 1, lambda s: s[0].finished, timeout=90)
+    states = _wait_until(job, 1, lambda s: s[0].finished, timeout=45)
     print(f"\nTIMEOUT {time.monotonic() - lowered:.2f} s after the limit was lowered")
     st = states[0]
     assert (st.state, st.reason, st.signal) == ("TIMEOUT", "TimeLimit", 15)
@@ -479,3 +480,47 @@ def test_real_engine_run_through_the_array_matches_a_local_run(cluster, engine, 
 
 def test_cluster_script_is_executable():
     assert SCRIPT.stat().st_mode & stat.S_IXUSR
+
+
+def _runs_in(pid: int, folder: Path) -> bool:
+    try:
+        return Path(f"/proc/{pid}/cwd").resolve(strict=True) == folder.resolve()
+    except OSError:
+        return False
+
+
+@pytest.mark.slurm
+@pytest.mark.engine
+def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_running(cluster, engine, tmp_path, write_study):
+    """What the integration has to handle: when Slurm ends a task (here by scancel; a time limit
+    sends the same SIGTERM, but only on Slurm's 30 s check) `demcal execute` and its LIGGGHTS
+    process end together, before demcal can record anything, so status.json still says 'running'
+    and only Slurm's state tells why."""
+    study = write_study(small_study_text(name="slurm-kill", segments=40, diameter=0.04, height=0.1))
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--dry-run", "--runs-dir", str(runs)]) == 0
+    (run,) = [p for p in (runs / "slurm-kill").iterdir() if (p / "params.json").is_file()]
+    script, _ = slurm.write_array(runs / "slurm-kill" / "slurm", ClusterResources(), [run], job_name="demcal-kill")
+    job = slurm.submit(script, 1)
+    end = time.monotonic() + 60
+    while slurm_status(run) != "running":
+        assert time.monotonic() < end, "the engine never started"
+        time.sleep(0.1)
+    engine_pid = json.loads((run / "status.json").read_text())["pid"]
+    assert _runs_in(engine_pid, run)
+    slurm.cancel(job)
+    states = _wait_until(job, 1, lambda s: s[0].finished, timeout=60)
+    assert states[0].state == "CANCELLED" and states[0].signal == 15
+    end = time.monotonic() + 30
+    while _runs_in(engine_pid, run):
+        assert time.monotonic() < end, "LIGGGHTS survived the kill"
+        time.sleep(0.2)
+    assert slurm_status(run) == "running"
+    assert slurm.failure_reason(states[0]).startswith("Slurm: the task was cancelled")
+
+
+def slurm_status(run: Path) -> str:
+    try:
+        return json.loads((run / "status.json").read_text()).get("status", "")
+    except (FileNotFoundError, json.JSONDecodeError):
+        return ""
