@@ -478,8 +478,27 @@ def test_real_engine_run_through_the_array_matches_a_local_run(cluster, engine, 
     assert f"task {job}_0 on " in log and f"{run.name}: done" in log
 
 
-def test_cluster_script_is_executable():
+def test_cluster_script_usage_and_missing_cluster(tmp_path):
     assert SCRIPT.stat().st_mode & stat.S_IXUSR
+    proc = subprocess.run(["bash", str(SCRIPT), "restart", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 2 and "usage" in proc.stderr
+    proc = subprocess.run(["bash", str(SCRIPT), "status", str(tmp_path / "none")], capture_output=True, text=True)
+    assert proc.returncode == 3 and "no cluster" in proc.stderr
+    proc = subprocess.run(["bash", str(SCRIPT), "stop", str(tmp_path / "none")], capture_output=True, text=True)
+    assert proc.returncode == 0
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("runuser"), reason="needs root to become another user")
+def test_cluster_script_refuses_a_user_who_is_not_root(tmp_path):
+    folder = Path(tempfile.mkdtemp(prefix="demcal-slurm-nobody-"))
+    try:
+        folder.chmod(0o777)
+        proc = subprocess.run(["runuser", "-u", "nobody", "--", "bash", str(SCRIPT), "start", str(folder)],
+                              capture_output=True, text=True)
+    finally:
+        shutil.rmtree(folder)
+    assert proc.returncode == 4, proc.stderr  # what the cluster fixture turns into a skip
+    assert "must run as root" in proc.stderr
 
 
 def _runs_in(pid: int, folder: Path) -> bool:
