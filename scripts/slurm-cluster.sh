@@ -17,7 +17,9 @@ PACKAGES=(slurmctld slurmd slurm-client munge)
 START_TIMEOUT=${SLURM_CLUSTER_TIMEOUT:-30}   # seconds to wait for an idle node
 PORT=${SLURM_CLUSTER_PORT:-6817}
 
-die() { echo "slurm-cluster: $*" >&2; exit 1; }
+# Exit codes: 1 the cluster did not start or stop, 2 usage, 3 (status) not running,
+# 4 not root, 5 Slurm is missing and cannot be installed.
+die() { echo "slurm-cluster: $*" >&2; exit "${EXIT:-1}"; }
 
 usage() { echo "usage: $0 start|stop|status DIR" >&2; exit 2; }
 
@@ -67,7 +69,7 @@ wait_gone() {
 }
 
 need_root() {
-  [ "$(id -u)" = 0 ] || die "must run as root to $1 a cluster (the daemons run as root and munged as user munge)"
+  [ "$(id -u)" = 0 ] || EXIT=4 die "must run as root to $1 a cluster (the daemons run as root and munged as user munge)"
 }
 
 install_packages() {
@@ -77,7 +79,7 @@ install_packages() {
   command -v sbatch >/dev/null || missing+=(slurm-client)
   command -v munged >/dev/null || missing+=(munge)
   [ ${#missing[@]} -eq 0 ] && return 0
-  command -v apt-get >/dev/null || die "Slurm is not installed (${missing[*]}) and there is no apt-get to install it"
+  command -v apt-get >/dev/null || EXIT=5 die "Slurm is not installed (${missing[*]}) and there is no apt-get to install it"
   echo "slurm-cluster: installing ${PACKAGES[*]} (missing: ${missing[*]})" >&2
   local log
   log=$(mktemp)
@@ -85,12 +87,12 @@ install_packages() {
            apt-get install -y -qq --no-install-recommends "${PACKAGES[@]}"; } >"$log" 2>&1; then
     tail -n 20 "$log" >&2
     rm -f "$log"
-    die "installing ${PACKAGES[*]} failed (output above)"
+    EXIT=5 die "installing ${PACKAGES[*]} failed (output above)"
   fi
   rm -f "$log"
   # Post-install scripts try to start the services; without an init system they are refused, which
   # is harmless: this script starts the daemons itself.
-  command -v slurmctld >/dev/null && command -v munged >/dev/null || die "packages installed but the daemons are missing"
+  command -v slurmctld >/dev/null && command -v munged >/dev/null || EXIT=5 die "packages installed but the daemons are missing"
 }
 
 port_in_use() { (exec 3<>"/dev/tcp/127.0.0.1/$1") 2>/dev/null; }
