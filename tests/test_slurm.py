@@ -138,6 +138,13 @@ def test_script_text(tmp_path):
     assert listing.read_text() == f"{tmp_path / 'r1'}\n{tmp_path / 'r2'}\n"
     assert slurm.read_task_list(listing) == [tmp_path / "r1", tmp_path / "r2"]
     assert slurm.task_log(logs, "12", 1) == logs / "12_1.out"
+    # A second array never overwrites the list of the first (which may still be queued).
+    again, _ = slurm.write_array(logs, ClusterResources(), [tmp_path / "r3"], ["demcal"])
+    third, listing3 = slurm.write_array(logs, ClusterResources(), [tmp_path / "r4"], ["demcal"])
+    assert len({script, again, third}) == 3 and listing.read_text().startswith(str(tmp_path / "r1"))
+    assert listing3.read_text() == f"{tmp_path / 'r4'}\n"
+    with pytest.raises(DemcalError, match="another array's list"):
+        _script(tmp_path, [tmp_path / "r5"])
 
 
 def test_script_runs_the_folder_of_its_task(tmp_path):
@@ -297,8 +304,11 @@ def test_one_squeue_call_per_poll_and_sacct_only_for_gone_jobs(monkeypatch):
     fake = FakeSlurm(lambda cmd: (0, '{"jobs": []}', "") if cmd[0] == "squeue"
                      else (1, "", "Slurm accounting storage is disabled\n"))
     monkeypatch.setattr(slurm, "_run", fake)
+    monkeypatch.setattr(slurm, "_NO_ACCOUNTING", set())
     assert slurm.poll("77", 2) == {}
-    assert [c[0] for c in fake.calls] == ["squeue", "sacct"]
+    assert slurm.poll("77", 2) == {}
+    assert [c[0] for c in fake.calls] == ["squeue", "sacct", "squeue"]  # sacct asked once
+    monkeypatch.setattr(slurm, "_NO_ACCOUNTING", set())
     fake = FakeSlurm(lambda cmd: (0, '{"jobs": []}', "") if cmd[0] == "squeue"
                      else (0, "77_0|TIMEOUT|0:15|00:10:00|n1\n77_1|COMPLETED|0:0|00:10:00|n1\n", ""))
     monkeypatch.setattr(slurm, "_run", fake)

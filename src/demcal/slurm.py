@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shlex
 import signal
@@ -348,13 +349,26 @@ def read_task_list(path: Path) -> list[Path]:
 def write_array(folder: Path, resources: ClusterResources, run_dirs: Sequence[Path],
                 demcal_command: Sequence[str] | None = None, job_name: str = "demcal",
                 stamp: str | None = None) -> tuple[Path, Path]:
-    """Write `<folder>/<stamp>.runs` (the task list) and `<folder>/<stamp>.sbatch` (the script); the
-    task logs go to `folder` too. Returns (script, list)."""
+    """Write `<folder>/<stamp>.runs` (the task list; keep it until the array has finished) and
+    `<folder>/<stamp>.sbatch` (the script); the task logs go to `folder` too. The default stamp is the
+    time, made unique in the folder. Returns (script, list)."""
     folder = Path(folder).resolve()
-    stamp = stamp or time.strftime("array-%Y%m%d-%H%M%S")
-    list_file = folder / f"{stamp}.runs"
+    folder.mkdir(parents=True, exist_ok=True)
+    base = stamp or time.strftime("array-%Y%m%d-%H%M%S")
+    # A queued array reads its list until its last task starts: never overwrite another array's.
+    name, n = base, 1
+    while True:
+        try:
+            (folder / f"{name}.runs").open("x").close()
+            break
+        except FileExistsError:
+            if stamp:
+                raise DemcalError(f"{folder / (name + '.runs')} exists: another array's list of runs") from None
+            n += 1
+            name = f"{base}-{n}"
+    list_file = folder / f"{name}.runs"
     write_task_list(list_file, run_dirs)
-    script = folder / f"{stamp}.sbatch"
+    script = folder / f"{name}.sbatch"
     script.write_text(array_script(resources, list_file, len(run_dirs),
                                    demcal_command or default_demcal_command(), job_name=job_name,
                                    log_dir=folder))
@@ -582,6 +596,7 @@ def summary(states: Mapping[int, TaskState], n_tasks: int | None = None) -> str:
 # --- the edge: Slurm's commands ----------------------------------------------------------------
 
 COMMAND_TIMEOUT_S = 60.0
+_NO_ACCOUNTING: set[str] = set()  # SLURM_CONF values of clusters whose sacct said accounting is off
 
 
 def _run(cmd: Sequence[str], timeout: float = COMMAND_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
@@ -630,9 +645,13 @@ def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
     complete = bool(states) and (n_tasks is None or all(t in states for t in range(n_tasks)))
     if complete:
         return states
+    conf = os.environ.get("SLURM_CONF", "")
+    if conf in _NO_ACCOUNTING:
+        return states
     proc = _run(["sacct", "-n", "-P", "-X", "-j", str(job_id), "-o", "JobID,State,ExitCode,Timelimit,NodeList"])
     if proc.returncode != 0:
         if "accounting storage is disabled" in proc.stderr.lower() or "not running a supported" in proc.stderr:
+            _NO_ACCOUNTING.add(conf)  # asked once per cluster configuration
             return states
         raise DemcalError(f"sacct -j {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
     return {**parse_sacct(proc.stdout, str(job_id)), **states}
