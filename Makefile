@@ -6,7 +6,7 @@ DEMCAL := $(VENV)/bin/demcal
 STAMP  := $(VENV)/.demcal-installed
 PYTEST_ARGS ?=
 # what `make test` and `make test-latest` run: the fast and the engine tests, not the slow ones
-TEST_SELECTION := -m "not slow"
+TEST_SELECTION := -m "not slow and not slurm"
 # The lock: every package of the venv that `make test` was verified with, pinned with ==.
 # pyproject.toml keeps the ranges (for `pip install demcal`); `make lock` refreshes this file.
 LOCK   := constraints.txt
@@ -14,8 +14,8 @@ LOCK   := constraints.txt
 LATEST ?= .venv-latest
 LATEST_PY := $(LATEST)/bin/python
 
-.PHONY: demo test test-all test-engine test-latest latest-venv lock lint engine meshes bending paper-doe \
-	bench clean-runs
+.PHONY: demo test test-all test-engine test-latest test-slurm latest-venv lock lint engine meshes bending \
+	paper-doe bench clean-runs
 
 # The venv is rebuilt from nothing whenever pyproject.toml or the lock changes, and gets exactly the
 # locked versions (the build backend too); a package the lock does not pin stops the build.
@@ -74,7 +74,16 @@ test-all: $(STAMP) engine
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test-engine: $(STAMP) engine
-	$(PY) -m pytest -m engine $(PYTEST_ARGS)
+	$(PY) -m pytest -m "engine and not slurm" $(PYTEST_ARGS)
+
+# The Slurm backend on a throw-away single-node cluster (root; installs Slurm if missing). The cluster
+# is stopped, and its folder removed, however the tests end.
+test-slurm: $(STAMP) engine
+	@dir=$$(mktemp -d /tmp/demcal-slurm.XXXXXX) && chmod 755 "$$dir" || exit 1; \
+	cleanup() { scripts/slurm-cluster.sh stop "$$dir"; rm -rf "$$dir"; }; \
+	trap cleanup EXIT; trap 'exit 130' INT TERM; \
+	if scripts/slurm-cluster.sh start "$$dir" >/dev/null; then export SLURM_CONF="$$dir/slurm.conf"; fi; \
+	$(PY) -m pytest -m slurm $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
