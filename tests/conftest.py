@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -101,3 +105,47 @@ def engine() -> Engine:
         if os.environ.get("CI"):
             raise
         pytest.skip(str(err))
+
+
+SLURM_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "slurm-cluster.sh"
+
+
+def _cluster_up(conf: str) -> bool:
+    try:
+        out = subprocess.run(["sinfo", "-h", "-o", "%t"], env={**os.environ, "SLURM_CONF": conf},
+                             capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return out.returncode == 0 and any(s in out.stdout for s in ("idle", "mix", "alloc"))
+
+
+@pytest.fixture(scope="session")
+def cluster():
+    """A running single-node cluster: the one SLURM_CONF points at (`make test-slurm` starts it), or
+    one started here with scripts/slurm-cluster.sh and stopped at the end. Skips when not root or
+    when Slurm cannot be installed."""
+    conf = os.environ.get("SLURM_CONF")
+    if conf and _cluster_up(conf):
+        yield Path(conf).parent
+        return
+    folder = Path(tempfile.mkdtemp(prefix="demcal-slurm-"))
+    folder.chmod(0o755)  # munged, running as user munge, must reach its socket in there
+    started = time.perf_counter()
+    proc = subprocess.run(["bash", str(SLURM_SCRIPT), "start", str(folder)], capture_output=True, text=True,
+                          timeout=300)
+    if proc.returncode in (4, 5):  # not root / Slurm not installable: not a failure of demcal
+        shutil.rmtree(folder, ignore_errors=True)
+        pytest.skip(f"no test cluster: {proc.stderr.strip().splitlines()[-1]}")
+    assert proc.returncode == 0, proc.stderr
+    print(f"\ntest cluster started in {time.perf_counter() - started:.2f} s ({proc.stderr.strip()})")
+    old = os.environ.get("SLURM_CONF")
+    os.environ["SLURM_CONF"] = str(folder / "slurm.conf")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["bash", str(SLURM_SCRIPT), "stop", str(folder)], capture_output=True, timeout=120)
+        if old is None:
+            os.environ.pop("SLURM_CONF", None)
+        else:
+            os.environ["SLURM_CONF"] = old
+        shutil.rmtree(folder, ignore_errors=True)

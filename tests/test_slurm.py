@@ -129,7 +129,7 @@ def test_script_text(tmp_path):
     for line in (f"#SBATCH --output={logs}/%A_%a.out", f"#SBATCH --chdir={logs}", "#SBATCH --time=01:00:00",
                  "#SBATCH --mem=1000", "#SBATCH --qos=x", "#SBATCH --ntasks=1", "module load liggghts",
                  'export DEMCAL_JOB_ID="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
-                 f'exec {sys.executable} -m demcal.cli execute "$run_dir"'):
+                 f'exec {sys.executable} -m demcal.cli execute --wait-claim 300 "$run_dir"'):
         assert line in text.splitlines(), line
     # Every directive comes before the first command (sbatch stops reading them there).
     lines = text.splitlines()
@@ -157,7 +157,7 @@ def test_script_runs_the_folder_of_its_task(tmp_path):
     script, _ = _script(tmp_path, runs, command=probe)
     env = {**os.environ, "SLURM_ARRAY_JOB_ID": "41", "SLURM_ARRAY_TASK_ID": "1"}
     out = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True, check=True).stdout
-    assert f"PROBE 41_1 ['execute', '{runs[1]}']" in out
+    assert f"PROBE 41_1 ['execute', '--wait-claim', '300', '{runs[1]}']" in out
     env["SLURM_ARRAY_TASK_ID"] = "2"
     proc = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True)
     assert proc.returncode == 2 and "no run folder on line 3" in proc.stderr
@@ -337,47 +337,6 @@ def test_missing_commands_are_named(monkeypatch):
 
 
 # --- a real cluster ----------------------------------------------------------------------------
-
-def _cluster_up(conf: str) -> bool:
-    try:
-        out = subprocess.run(["sinfo", "-h", "-o", "%t"], env={**os.environ, "SLURM_CONF": conf},
-                             capture_output=True, text=True, timeout=20)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return out.returncode == 0 and any(s in out.stdout for s in ("idle", "mix", "alloc"))
-
-
-@pytest.fixture(scope="session")
-def cluster():
-    """A running single-node cluster: the one SLURM_CONF points at (`make test-slurm` starts it), or
-    one started here with scripts/slurm-cluster.sh and stopped at the end. Skips when not root or
-    when Slurm cannot be installed."""
-    conf = os.environ.get("SLURM_CONF")
-    if conf and _cluster_up(conf):
-        yield Path(conf).parent
-        return
-    folder = Path(tempfile.mkdtemp(prefix="demcal-slurm-"))
-    folder.chmod(0o755)  # munged, running as user munge, must reach its socket in there
-    started = time.perf_counter()
-    proc = subprocess.run(["bash", str(SCRIPT), "start", str(folder)], capture_output=True, text=True,
-                          timeout=300)
-    if proc.returncode in (4, 5):  # not root / Slurm not installable: not a failure of demcal
-        shutil.rmtree(folder, ignore_errors=True)
-        pytest.skip(f"no test cluster: {proc.stderr.strip().splitlines()[-1]}")
-    assert proc.returncode == 0, proc.stderr
-    print(f"\ntest cluster started in {time.perf_counter() - started:.2f} s ({proc.stderr.strip()})")
-    old = os.environ.get("SLURM_CONF")
-    os.environ["SLURM_CONF"] = str(folder / "slurm.conf")
-    try:
-        yield folder
-    finally:
-        subprocess.run(["bash", str(SCRIPT), "stop", str(folder)], capture_output=True, timeout=120)
-        if old is None:
-            os.environ.pop("SLURM_CONF", None)
-        else:
-            os.environ["SLURM_CONF"] = old
-        shutil.rmtree(folder, ignore_errors=True)
-
 
 def _probe_array(tmp_path: Path, bodies: list[str], resources: ClusterResources | None = None) -> Path:
     """A batch script whose task i runs bodies[i] (shell), with the resources' directives."""

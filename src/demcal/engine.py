@@ -23,6 +23,10 @@ INSTALL_HINT = ("install LIGGGHTS-PUBLIC 3.8 (Debian/Ubuntu: apt-get install -y 
                 "DEMCAL_LIGGGHTS / --engine at a liggghts binary, e.g. an HPC module's")
 
 
+# How each MPI launcher is told the number of ranks.
+LAUNCHERS = {"mpirun": ["--allow-run-as-root", "-np"], "srun": ["-n"]}
+
+
 @dataclass(frozen=True)
 class Engine:
     """A LIGGGHTS binary and how to launch it (optionally under mpirun)."""
@@ -35,10 +39,14 @@ class Engine:
         """The command line that runs `deck` in the current directory."""
         cmd = [self.binary, "-in", deck, "-log", log]
         if self.mpi > 1:
-            mpirun = shutil.which("mpirun")
-            if mpirun is None:
-                raise DemcalError("--mpi needs mpirun on the PATH")
-            cmd = [mpirun, "--allow-run-as-root", "-np", str(self.mpi), *cmd]
+            # A cluster task starts its ranks with the cluster's launcher (srun), from [cluster] launcher.
+            launcher = os.environ.get("DEMCAL_MPI_LAUNCHER", "mpirun")
+            if launcher not in LAUNCHERS:
+                raise DemcalError(f"DEMCAL_MPI_LAUNCHER must be one of {', '.join(LAUNCHERS)} (got {launcher!r})")
+            path = shutil.which(launcher)
+            if path is None:
+                raise DemcalError(f"--mpi needs {launcher} on the PATH")
+            cmd = [path, *LAUNCHERS[launcher], str(self.mpi), *cmd]
         return cmd
 
 

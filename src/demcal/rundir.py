@@ -89,7 +89,8 @@ def describe_owner(owner: Mapping[str, Any]) -> str:
     return f"pid {owner.get('pid', '?')} on host {owner.get('host', '?')}{job}{when}"
 
 
-STATES = ("pending", "running", "done", "failed")
+# queued: submitted to a cluster backend, whose job id the status names.
+STATES = ("pending", "queued", "running", "done", "failed")
 
 
 class RunDir:

@@ -125,6 +125,7 @@ def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
             row[name] = st.get("responses", {}).get(name) if done else None
         row["wall_time_s"] = st.get("wall_time_s")
         row["reason"] = st.get("reason", "")
+        row["job_id"] = st.get("job_id") or ""
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -245,4 +246,4 @@ def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
     if study_dir(study, root).is_dir():
         atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
     return table[["run_id", "status", "point_index", "replicate", "seed", *study.varied_conditions,
-                  "wall_time_s", "reason"]]
+                  "wall_time_s", "reason", "job_id"]]

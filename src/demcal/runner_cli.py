@@ -8,13 +8,14 @@ import json
 import os
 import signal
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from demcal import runner
+from demcal import runner, slurm
 from demcal.compare import comparison_table, load_measurements
 from demcal.driver import execute
 from demcal.engine import find_engine
@@ -22,15 +23,40 @@ from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
 from demcal.report import write_report
 from demcal.rundir import Held, RunDir, atomic_write
-from demcal.scheduler import LocalBackend
+from demcal.scheduler import Backend, LocalBackend
 from demcal.study import Study, load_study
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
-    p.add_argument("--mpi", type=int, default=1, help="MPI ranks per run (default 1; multisphere decks "
-                   "get slower with MPI on LIGGGHTS 3.8)")
+    p.add_argument("--mpi", type=int, default=None, help="MPI ranks per run (default 1, or [cluster] "
+                   "mpi_ranks with --backend slurm; multisphere decks get slower with MPI on LIGGGHTS 3.8)")
     _runs_dir_arg(p)
+
+
+def _backend_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("local", "slurm"), default="local",
+                   help="where runs execute: this machine (default), or Slurm job arrays (docs/slurm.md)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="slurm: submit and return; a later `demcal run` or `demcal status` collects")
+    p.add_argument("--poll-interval", type=float, default=10.0, metavar="SECONDS",
+                   help="slurm: seconds between looks at the queue (one squeue call each; default 10)")
+    slurm.add_cluster_arguments(p)
+
+
+def _mpi(args: argparse.Namespace, study: Study) -> int:
+    """MPI ranks per run: --mpi, else the study's [cluster] mpi_ranks (1 by default), whatever the
+    backend, so a study's run ids are the same on this machine and on the cluster."""
+    return args.mpi if args.mpi is not None else study.cluster.mpi_ranks
+
+
+def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
+    """The backend a command asked for, with the study's [cluster] settings under the command line's."""
+    if args.backend == "local":
+        return LocalBackend(args.workers)
+    resources = study.cluster.with_overrides(slurm.cluster_overrides(args))
+    return slurm.SlurmBackend(resources, runner.study_dir(study, root) / "slurm", wait=not args.no_wait,
+                              interval=args.poll_interval)
 
 
 def _runs_dir_arg(p: argparse.ArgumentParser) -> None:
@@ -75,6 +101,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true", help="prepare the run folders (decks, meshes) only")
     p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     _engine_args(p)
+    _backend_args(p)
     p.set_defaults(func=cmd_run)
 
     p = _command(subparsers, "status", "list done, failed, running and pending runs of a study",
@@ -121,6 +148,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "demcal execute runs/demo/0123456789abcdef")
     p.add_argument("run_dir", type=Path, help="a prepared run folder, runs/<study>/<run-id>")
     p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
+    p.add_argument("--wait-claim", type=float, default=0.0, metavar="SECONDS",
+                   help="wait up to SECONDS for a folder another executor holds (a cluster task waits for "
+                        "its submitter); default 0: refuse at once")
     p.set_defaults(func=cmd_execute)
 
 
@@ -146,9 +176,9 @@ def _signals_as_interrupt() -> Iterator[None]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    backend = LocalBackend(args.workers)
-    engine = find_engine(args.engine, args.mpi)
     root = runs_dir(args, study)
+    backend = make_backend(args, study, root)
+    engine = find_engine(args.engine, _mpi(args, study))
     with _signals_as_interrupt():
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)
@@ -163,7 +193,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
-    table = runner.study_status(study, find_engine(args.engine, args.mpi), root)
+    table = runner.study_status(study, find_engine(args.engine, _mpi(args, study)), root)
+    queue = slurm.queue_states({r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()})
+    if queue:
+        # Queued and running runs as the cluster sees them (one squeue call per array).
+        table["queue"] = [(queue[r].state if queue.get(r) else "gone") if r in queue else ""
+                          for r in table["run_id"]]
     counts = {k: int(v) for k, v in table["status"].value_counts().items()}
     folder = runner.study_dir(study, root)
     if args.json:
@@ -192,11 +227,16 @@ def cmd_execute(args: argparse.Namespace) -> int:
         # The run id promises this build: another build's results would be filed under it.
         raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "
                           f"{engine.version!r}; load that build or re-plan the study on this one")
-    try:
-        with _signals_as_interrupt():
-            status = execute(run, engine)
-    except Held as held:
-        raise DemcalError(str(held)) from None
+    deadline = time.time() + max(0.0, args.wait_claim)
+    with _signals_as_interrupt():
+        while True:
+            try:
+                status = execute(run, engine)
+                break
+            except Held as held:
+                if time.time() >= deadline:
+                    raise DemcalError(str(held)) from None
+                time.sleep(0.5)
     print(f"{run.id}: {status['status']}{' - ' + status['reason'] if status['reason'] else ''}",
           file=sys.stderr)
     return 0 if status["status"] == "done" else 1

@@ -18,11 +18,15 @@ strict pattern (no newlines in single-line values; the preamble may not hold `#S
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
+import resource
 import shlex
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -245,17 +249,17 @@ class ClusterResources:
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
     """Command-line options overriding a study's [cluster] keys (see `cluster_overrides`)."""
     g = parser.add_argument_group("Slurm resources (override the study's [cluster] section)")
-    g.add_argument("--partition")
-    g.add_argument("--account")
+    g.add_argument("--partition", help="Slurm partition (sbatch --partition)")
+    g.add_argument("--account", help="account charged (sbatch --account)")
     g.add_argument("--time-limit", help="per run: minutes or HH:MM:SS")
-    g.add_argument("--cpus-per-run", type=int)
-    g.add_argument("--mpi-ranks", type=int)
+    g.add_argument("--cpus-per-run", type=int, help="CPUs reserved per run (default: one per MPI rank)")
+    g.add_argument("--mpi-ranks", type=int, help="MPI ranks per run (sbatch --ntasks); the runs' --mpi")
     g.add_argument("--memory", help="per run: MB, or 500M, 4G, ...")
     g.add_argument("--throttle", type=int, help="at most N runs of the array at once")
     g.add_argument("--sbatch", action="append", dest="extra_sbatch", metavar="OPTION",
                    help="a further sbatch option, e.g. --sbatch=--qos=short (repeatable)")
     g.add_argument("--preamble", help="shell lines each task runs before demcal")
-    g.add_argument("--launcher", choices=("mpirun", "srun"))
+    g.add_argument("--launcher", choices=("mpirun", "srun"), help="how a run with several MPI ranks starts them")
 
 
 def cluster_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -323,7 +327,8 @@ def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
         "  exit 2",
         "fi",
         'echo "demcal: task $DEMCAL_JOB_ID on $(hostname) at $(date -Is): $run_dir"',
-        f'exec {shlex.join(demcal_command)} execute "$run_dir"',
+        # The submitter holds the folder until every task's job id is recorded: wait for it.
+        f'exec {shlex.join(demcal_command)} execute --wait-claim {CLAIM_WAIT_S} "$run_dir"',
     ]
     return "\n".join(lines) + "\n"
 
@@ -686,9 +691,201 @@ def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float
         sleep(interval)
 
 
+# --- the backend: a study's runs as arrays ------------------------------------------------------
+
+# Slurm's default MaxArraySize is 1001: larger batches go as several arrays.
+MAX_ARRAY = 1000
+# Final states after which a run is worth one more try (the node or the queue failed, not the run).
+TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
+# Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
+CLAIM_WAIT_S = 300
+
+
+class SlurmBackend:
+    """Runs a batch as Slurm job arrays: prepare the folders, submit, poll, collect.
+
+    Shares everything with the local backend except submission and polling: the folders are prepared
+    and claimed the same way, each task runs `demcal execute` (which claims the folder on the node),
+    and results are read from the folders. A folder's status records its task (`queued`, `job_id`);
+    a rerun polls those tasks instead of submitting them again, and writes a failed status with
+    Slurm's reason for a task Slurm ended before demcal could (time limit, out of memory, node failure).
+    """
+
+    name = "slurm"
+
+    def __init__(self, resources: ClusterResources, folder: Path, wait: bool = True, interval: float = 10.0,
+                 demcal_command: Sequence[str] | None = None):
+        if not interval > 0:
+            raise DemcalError(f"--poll-interval must be > 0 s (got {interval!r})")
+        self.resources, self.folder, self.wait, self.interval = resources, Path(folder), wait, interval
+        self.demcal_command = list(demcal_command or default_demcal_command())
+        self.arrays: dict[str, int] = {}  # job id -> tasks
+        self.submitted = 0
+
+    def cancel(self) -> None:
+        for job_id in self.arrays:
+            cancel(job_id)
+
+    def run(self, jobs: Sequence[Any], engine: Any, on_done: Callable[[Any, dict[str, Any]], None],
+            retry_failed: bool = False, stream: Any = None,
+            on_tick: Callable[[Sequence[Any]], None] | None = None) -> None:
+        if engine.mpi != self.resources.mpi_ranks:
+            raise DemcalError(f"[cluster] mpi_ranks = {self.resources.mpi_ranks} but the runs use --mpi "
+                              f"{engine.mpi}: give the same number (the run id includes it)")
+        tasks: dict[str, Any] = {}  # '<array>_<task>' -> planned run
+        fresh = []
+        for job in jobs:
+            status = job.run.status()
+            jid = str(status.get("job_id"))
+            if status.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", jid):
+                tasks[jid] = job
+            else:
+                fresh.append(job)
+        # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
+        for array in sorted({k.split("_")[0] for k in tasks}):
+            self.arrays[array] = 1 + max(int(k.split("_")[1]) for k in tasks if k.startswith(f"{array}_"))
+        try:
+            for start in range(0, len(fresh), MAX_ARRAY):
+                tasks.update(self._submit(fresh[start:start + MAX_ARRAY], engine, stream))
+            if not self.wait:
+                return
+            self._collect(tasks, on_done, stream, on_tick)
+        except BaseException:
+            # Ctrl-C (or a failed submission): cancel the arrays, leave their unfinished runs pending.
+            self.cancel()
+            for job in tasks.values():
+                if job.run.status().get("status") in ("queued", "running"):
+                    (job.run.path / "status.json").unlink(missing_ok=True)
+            raise
+
+    def _submit(self, jobs: Sequence[Any], engine: Any, stream: Any) -> dict[str, Any]:
+        """Prepare and submit one array; returns its tasks. The folders stay claimed until every task's
+        job id is recorded, so nothing else runs them in between (a task waits for the claim)."""
+        from demcal import driver
+        from demcal.rundir import Held
+
+        if not jobs:
+            return {}
+        _raise_fd_limit(len(jobs) + 64)
+        with contextlib.ExitStack() as claims:
+            mine = []
+            for job in jobs:
+                try:
+                    claims.enter_context(job.run.claim(driver.owner_record()))
+                except Held as held:
+                    if stream is not None:
+                        stream.write(f"{held}: left to it\n")
+                    continue
+                job.prepare(engine)
+                mine.append(job)
+            if not mine:
+                return {}
+            script, _ = write_array(self.folder, self.resources, [j.run.path for j in mine], self.demcal_command)
+            job_id = submit(script, len(mine), self.resources.throttle)
+            self.arrays[job_id] = len(mine)
+            now = time.time()
+            for task, job in enumerate(mine):
+                job.run.write_status({"status": "queued", "job_id": f"{job_id}_{task}", "backend": self.name,
+                                      "submitted": now, "host": socket.gethostname()})
+        self.submitted += len(mine)
+        if stream is not None:
+            stream.write(f"submitted {len(mine)} run(s) as Slurm array {job_id} (script {script})\n")
+        return {f"{job_id}_{t}": j for t, j in enumerate(mine)}
+
+    def _collect(self, tasks: dict[str, Any], on_done: Callable[[Any, dict[str, Any]], None], stream: Any,
+                 on_tick: Callable[[Sequence[Any]], None] | None) -> None:
+        """Poll every array once per interval until each task has finished; report each run once."""
+        left = dict(tasks)
+        while left:
+            running = []
+            for array in sorted({k.split("_")[0] for k in left}):
+                states = poll(array, self.arrays.get(array))
+                for key in [k for k in left if k.split("_")[0] == array]:
+                    st = states.get(int(key.split("_")[1]))
+                    if st is not None and st.alive:
+                        if st.state == "RUNNING":
+                            running.append(left[key].run)
+                        continue
+                    job = left.pop(key)
+                    on_done(job.run, settle(job.run, st, key, self.folder))
+            if left:
+                if on_tick is not None:
+                    on_tick(running)
+                time.sleep(self.interval)
+
+
+def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
+    """The final status of a run whose task has left the queue: what demcal wrote, or, when the task
+    ended before demcal could record anything, a failure with Slurm's reason (written to the folder)."""
+    status = run.status()
+    if status.get("status") in ("done", "failed"):
+        return status
+    if state is None:
+        reason = ("Slurm: the task left the queue without a result and Slurm keeps no record of it "
+                  "(no accounting); see its log")
+    else:
+        reason = failure_reason(state) or f"Slurm: the task ended ({state.state}) but the run has no result"
+    array, task = job_id.split("_")
+    log = task_log(log_dir, array, int(task))
+    try:
+        tail = "\n".join(log.read_text(errors="replace").splitlines()[-20:])
+    except OSError:
+        tail = ""
+    data = {"status": "failed", "reason": reason, "job_id": job_id, "finished": time.time(), "responses": {},
+            "log_tail": tail, "transient": state is not None and state.state in TRANSIENT_STATES,
+            "attempt": int(status.get("attempt", 0)) + 1, "limit": False, "backend": "slurm"}
+    run.write_status(data)
+    return data
+
+
+def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskState | None]:
+    """The queue's view of runs whose status names a Slurm task (run id -> its task state, None when
+    Slurm no longer knows it), with one squeue call per array; {} when Slurm is not installed here."""
+    keyed = {rid: str(st["job_id"]) for rid, st in statuses.items()
+             if st.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", str(st.get("job_id")))}
+    if not keyed or shutil.which("squeue") is None:
+        return {}
+    out: dict[str, TaskState | None] = {}
+    for array in sorted({v.split("_")[0] for v in keyed.values()}):
+        states = poll(array)
+        for rid, key in keyed.items():
+            if key.split("_")[0] == array:
+                out[rid] = states.get(int(key.split("_")[1]))
+    return out
+
+
+def _raise_fd_limit(needed: int) -> None:
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(max(needed, soft), hard), hard))
+
+
 __all__ = [
-    "CLUSTER_FIELDS", "ClusterField", "ClusterResources", "TaskState", "add_cluster_arguments", "array_script",
-    "cancel", "cluster_overrides", "decode_wait_status", "default_demcal_command", "expand_array_range",
-    "failure_reason", "format_time_limit", "parse_sacct", "parse_squeue_json", "parse_time_limit", "poll",
-    "read_task_list", "submit", "summary", "task_log", "wait_array", "write_array", "write_task_list",
+    "CLUSTER_FIELDS",
+    "ClusterField",
+    "ClusterResources",
+    "SlurmBackend",
+    "TaskState",
+    "add_cluster_arguments",
+    "array_script",
+    "cancel",
+    "cluster_overrides",
+    "decode_wait_status",
+    "default_demcal_command",
+    "expand_array_range",
+    "failure_reason",
+    "format_time_limit",
+    "parse_sacct",
+    "parse_squeue_json",
+    "parse_time_limit",
+    "poll",
+    "queue_states",
+    "read_task_list",
+    "settle",
+    "submit",
+    "summary",
+    "task_log",
+    "wait_array",
+    "write_array",
+    "write_task_list",
 ]

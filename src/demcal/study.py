@@ -178,6 +178,7 @@ class Study:
     design: dict[str, Any]
     measurements: Path | None
     targets: dict[str, float]
+    cluster: Any = None  # demcal.slurm.ClusterResources of the [cluster] section (used by --backend slurm)
 
     @property
     def condition_series(self) -> list[dict[str, Any]]:
@@ -292,7 +293,7 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
     """Validate the parsed TOML of a study (see load_study)."""
     experiments = _experiments()
     f = str(path)
-    known = {"study", "materials", "contacts", "physics", "numerics", "factors", "design", "targets",
+    known = {"study", "materials", "contacts", "physics", "numerics", "factors", "design", "targets", "cluster",
              *experiments}
     unknown = [k for k in raw if k not in known]
     if unknown:
@@ -367,11 +368,19 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
     study = Study(path=path, name=head["name"], experiment=experiment.name,
                   description=head["description"], materials=materials, contacts=contacts,
                   physics=physics, numerics=numerics, conditions=conditions, seeds=seeds,
-                  factors=factors, design=design, measurements=measurements, targets=targets)
+                  factors=factors, design=design, measurements=measurements, targets=targets,
+                  cluster=_cluster(raw.get("cluster"), f"{f} [cluster]"))
     # Resolve every run now, so a bad combination (e.g. one cylinder of a series narrower than a
     # segment) is reported before anything runs.
     study.cases()
     return study
+
+
+def _cluster(raw: Any, where: str) -> Any:
+    # Imported late: the Slurm module builds its schema from this module's Field.
+    from demcal.slurm import ClusterResources
+
+    return ClusterResources.from_section(raw, where)
 
 
 def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
