@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from demcal import __version__
@@ -73,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
               file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of the output went away (`demcal status S | head`): not an error. Point stdout
+        # at /dev/null so the interpreter's final flush does not complain again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
