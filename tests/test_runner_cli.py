@@ -62,3 +62,60 @@ def test_compare_json(write_study, tmp_path, capsys):
     assert row["sim_mean"] == pytest.approx(21.0) and row["meas_mean"] == pytest.approx(39.08)
     assert row["meas_se"] is None  # one measured value has no standard error
     assert out["written"].endswith("comparison.csv")
+
+
+def test_readme_command_table_matches_the_help_texts():
+    """Every command is in the README's table, with its own one-line help, and every option the
+    table shows exists."""
+    import re
+
+    table = {}
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Commands"):text.index("## Documentation")]
+    for usage, summary in re.findall(r"^\| `(demcal [^`]+)` \| (.+?) \|$", section, re.MULTILINE):
+        table[usage.split()[1]] = (usage, summary)
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+    assert sorted(table) == sorted(commands)
+    for name, sub in commands.items():
+        usage, summary = table[name]
+        help_line = next(a.help for a in parser._subparsers._group_actions[0]._choices_actions if a.dest == name)
+        assert summary == help_line, name
+        options = {o for a in sub._actions for o in a.option_strings}
+        nested = sub._subparsers._group_actions[0].choices if sub._subparsers else {}
+        for nested_name, nested_parser in nested.items():
+            options |= {o for a in nested_parser._actions for o in a.option_strings}
+            if name == "doe":
+                assert nested_name in usage
+        shown = set(re.findall(r"--[a-z][a-z-]*", usage))
+        assert shown <= options, f"{name}: {shown - options} not an option"
+
+
+def test_commands_and_options_named_in_the_docs_exist():
+    import re
+
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+
+    def options_of(sub) -> set[str]:
+        out = {o for a in sub._actions for o in a.option_strings}
+        if sub._subparsers:
+            for nested in sub._subparsers._group_actions[0].choices.values():
+                out |= options_of(nested)
+        return out
+
+    wrong = []
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        text = page.read_text()
+        # Command lines in code: fenced blocks and `inline code`.
+        code = re.findall(r"```.*?```", text, re.DOTALL) + re.findall(r"`([^`\n]+)`", text)
+        for snippet in code:
+            for match in re.finditer(r"(?:^|[\s(])demcal ([a-z][a-z-]*)([^\n|;#]*)", snippet, re.MULTILINE):
+                name, rest = match.group(1), match.group(2)
+                if name not in commands:
+                    wrong.append(f"{page.name}: demcal {name}")
+                    continue
+                for option in re.findall(r"(?<![\w-])--[a-z][a-z-]+", rest):
+                    if option not in options_of(commands[name]):
+                        wrong.append(f"{page.name}: demcal {name} {option}")
+    assert not wrong, wrong
