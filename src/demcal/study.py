@@ -13,6 +13,7 @@ import copy
 import itertools
 import math
 import re
+import reprlib
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -20,8 +21,22 @@ from pathlib import Path
 from typing import Any
 
 from demcal.errors import DemcalError
+from demcal.inputfiles import read_text_file
 
-STUDY_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+# A study name becomes a folder name (runs/<name>/) and reaches the decks: match it whole (fullmatch; `$`
+# alone would let a final newline through) and keep it well below the file-system limit of 255 bytes.
+STUDY_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+MAX_NAME_LENGTH = 100
+MAX_SEEDS = 1000
+# Runs of one study at most: design points x condition series x seeds, checked before they are expanded.
+MAX_RUNS = 100_000
+
+
+def _quote(value: Any) -> str:
+    """repr() cut short, for values quoted in error messages: a message stays one readable line."""
+    short = reprlib.Repr()
+    short.maxstring = short.maxother = 60
+    return short.repr(value)
 
 
 @dataclass(frozen=True)
@@ -53,22 +68,29 @@ class Field:
         if self.series and isinstance(value, list):
             if not value:
                 raise DemcalError(f"{where}: an empty list is not a condition series")
-            return [self.check(v, where) for v in value]
+            return [self.check_scalar(v, where) for v in value]
+        return self.check_scalar(value, where)
+
+    def check_scalar(self, value: Any, where: str) -> Any:
+        """`check` of one value: a list is never accepted here."""
         if self.kind is str:
             if not isinstance(value, str) or (self.choices and value not in self.choices):
-                raise DemcalError(f"{where}: must be one of {', '.join(self.choices)} (got {value!r})")
+                raise DemcalError(f"{where}: must be one of {', '.join(self.choices)} (got {_quote(value)})")
             return value
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise DemcalError(f"{where}: must be a number{' in ' + self.unit if self.unit else ''} "
-                              f"(got {value!r})")
+                              f"(got {_quote(value)})")
+        if isinstance(value, int) and abs(value) > 2**63:
+            # TOML integers are 64-bit; a longer literal would overflow the float conversions below.
+            raise DemcalError(f"{where}: {value} is out of range")
+        if not math.isfinite(value):
+            raise DemcalError(f"{where}: must be finite (got {_quote(value)})")
         if self.kind is int:
             if float(value) != int(value):
-                raise DemcalError(f"{where}: must be a whole number (got {value!r})")
+                raise DemcalError(f"{where}: must be a whole number (got {_quote(value)})")
             value = int(value)
         else:
             value = float(value)
-        if not math.isfinite(value):
-            raise DemcalError(f"{where}: must be finite (got {value!r})")
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
             raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g} "
                               f"(got {value:g})")
@@ -262,11 +284,9 @@ def check_section(raw: Any, schema: Mapping[str, Field], where: str,
 
 
 def read_toml(path: Path, what: str = "study file") -> dict[str, Any]:
-    """Parse a TOML file; DemcalError naming the file when it is missing or malformed."""
+    """Parse a TOML file; DemcalError naming the file when it is missing, unreadable or malformed."""
     try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise DemcalError(f"{path}: {what} not found") from None
+        return tomllib.loads(read_text_file(path, what))
     except tomllib.TOMLDecodeError as err:
         raise DemcalError(f"{path}: not valid TOML: {err}") from None
 
@@ -289,15 +309,22 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
     if "study" not in raw:
         raise DemcalError(f"{f}: missing section [study]")
     head = check_section(raw["study"], STUDY, f"{f} [study]", extra=lambda k: k == "seeds")
-    if not STUDY_NAME_RE.match(head["name"]):
-        raise DemcalError(f"{f} [study] name: use letters, digits, '_', '-', '.' (got {head['name']!r})")
+    if not STUDY_NAME_RE.fullmatch(head["name"]):
+        raise DemcalError(f"{f} [study] name: use letters, digits, '_', '-', '.', starting with a letter or "
+                          f"digit (got {_quote(head['name'])})")
+    if len(head["name"]) > MAX_NAME_LENGTH:
+        raise DemcalError(f"{f} [study] name: at most {MAX_NAME_LENGTH} characters (got "
+                          f"{len(head['name'])})")
     if head["experiment"] not in experiments:
         raise DemcalError(f"{f} [study] experiment: must be one of {', '.join(experiments)} "
-                          f"(got {head['experiment']!r})")
+                          f"(got {_quote(head['experiment'])})")
     experiment = experiments[head["experiment"]]
+    if "seeds" in raw["study"] and "replicates" in raw["study"]:
+        raise DemcalError(f"{f} [study] seeds: give seeds or replicates, not both (replicates = N means "
+                          "seeds 1..N)")
     seeds = _check_seeds(raw["study"].get("seeds"), head["replicates"], f"{f} [study] seeds")
 
-    mats_raw = raw.get("materials", {})
+    mats_raw = _tables(raw, "materials", f)
     materials = {}
     for name in experiment.materials:
         if name not in mats_raw:
@@ -309,7 +336,7 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
         raise DemcalError(f"{f}: unknown material [materials.{extra_mats[0]}] "
                           f"(experiment {experiment.name} uses {', '.join(experiment.materials)})")
 
-    cont_raw = raw.get("contacts", {})
+    cont_raw = _tables(raw, "contacts", f)
     contacts = {}
     for pair in experiment.contact_pairs:
         if pair not in cont_raw:
@@ -330,7 +357,7 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
 
     params = parameter_fields(experiment)
     factors = {}
-    for name, rng in raw.get("factors", {}).items():
+    for name, rng in _table(raw, "factors", f).items():
         where = f"{f} [factors] {name}"
         if name not in params:
             raise DemcalError(f"{where}: not a parameter of this study (e.g. {', '.join(list(params)[:4])})")
@@ -346,21 +373,54 @@ def parse_study(raw: dict[str, Any], path: Path) -> Study:
     from demcal.design import DESIGN_FIELDS
 
     design = check_section(raw.get("design", {}), DESIGN_FIELDS, f"{f} [design]")
-    targets_raw = raw.get("targets", {})
-    targets = {k: Field(doc="measured target").check(v, f"{f} [targets] {k}")
-               for k, v in targets_raw.items()} if isinstance(targets_raw, dict) else {}
+    targets = {}
+    for key, value in _table(raw, "targets", f).items():
+        if key not in experiment.responses:
+            raise DemcalError(f"{f} [targets]: {key!r} is not a response of experiment {experiment.name} "
+                              f"(responses: {', '.join(experiment.responses)})")
+        targets[key] = Field(doc="measured target").check(value, f"{f} [targets] {key}")
     measurements = (path.parent / head["measurements"]) if head["measurements"] else None
     if measurements is not None and not measurements.is_file():
-        raise DemcalError(f"{f} [study] measurements: file {measurements} not found")
+        problem = "is not a file" if measurements.is_dir() else "not found"
+        raise DemcalError(f"{f} [study] measurements: {measurements} {problem}")
 
     study = Study(path=path, name=head["name"], experiment=experiment.name,
                   description=head["description"], materials=materials, contacts=contacts,
                   physics=physics, numerics=numerics, conditions=conditions, seeds=seeds,
                   factors=factors, design=design, measurements=measurements, targets=targets)
-    # Resolve every run now, so a bad combination (e.g. one cylinder of a series narrower than a
-    # segment) is reported before anything runs.
+    # Count the runs before expanding them (crossed lists grow fast), then resolve every run, so a bad
+    # combination (e.g. one cylinder of a series narrower than a segment) is reported before anything runs.
+    series = math.prod(len(v) for v in conditions.values() if isinstance(v, list))
+    _check_run_count(series * len(seeds), f"{f}: the condition series x {len(seeds)} seed(s)")
+    points = len(study.design_points())
+    _check_run_count(points * series * len(seeds),
+                     f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
     study.cases()
     return study
+
+
+def _check_run_count(runs: int, what: str) -> None:
+    if runs > MAX_RUNS:
+        raise DemcalError(f"{what} make {runs} runs, more than the {MAX_RUNS} a study may have; split it")
+
+
+def _table(raw: dict[str, Any], key: str, f: str) -> dict[str, Any]:
+    """The top-level table `key` of a study ({} when absent); DemcalError when it is a plain value."""
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise DemcalError(f"{f} [{key}]: must be a table of key = value (got {_quote(value)})")
+    return value
+
+
+def _tables(raw: dict[str, Any], key: str, f: str) -> dict[str, Any]:
+    """A table of named sections, such as [materials.stalk]; each must itself be a table."""
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise DemcalError(f"{f} [{key}]: must be sections [{key}.NAME], not a value (got {_quote(value)})")
+    for name, section in value.items():
+        if not isinstance(section, dict):
+            raise DemcalError(f"{f} [{key}.{name}]: must be a table of key = value (got {_quote(section)})")
+    return value
 
 
 def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
@@ -368,6 +428,8 @@ def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
         return list(range(1, replicates + 1))
     if not isinstance(raw, list) or not raw:
         raise DemcalError(f"{where}: give a non-empty list of whole numbers")
+    if len(raw) > MAX_SEEDS:
+        raise DemcalError(f"{where}: at most {MAX_SEEDS} seeds (got {len(raw)})")
     seeds = [Field(int, low=0, high=10**6).check(s, where) for s in raw]
     if len(set(seeds)) != len(seeds):
         raise DemcalError(f"{where}: seeds must be distinct (got {seeds})")
