@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import re
-from functools import cached_property
+from functools import cache, cached_property
 from pathlib import Path
 from typing import ClassVar
 
@@ -31,8 +31,16 @@ LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
 MAX_INSERT_FRACTION = 0.3
 # Solid fraction of the pouring slab per wave: low enough for random insertion to succeed.
 POUR_FRACTION = 0.06
+# LIGGGHTS counts steps (run N, loop variables, insert_every) in 32-bit integers.
+MAX_COUNT = 2**31 - 1
+MAX_SEGMENTS = 200000
+# Sizes of the rig and its segments (m): the bounds keep every derived quantity (volumes, areas, the
+# timestep) a normal floating-point number.
+MAX_SIZE = 10.0
+MIN_SPHERE_RADIUS = 1e-5
 
 
+@cache
 def segment_volume(length: float, radius: float, spheres: int, samples: int = 4001) -> float:
     """Volume (m3) of the union of `spheres` equal spheres on a line spanning `length` end to end.
 
@@ -58,23 +66,23 @@ class Repose(Experiment):
     materials = ("stalk", "steel")
     contact_pairs = ("stalk-stalk", "stalk-steel")
     conditions: ClassVar[dict[str, Field]] = {
-        "cylinder_inner_diameter": Field(default=0.06, low=0, low_open=True, unit="m", series=True,
-                                         doc="inner diameter of the lifted tube"),
-        "cylinder_height": Field(default=0.25, low=0, low_open=True, unit="m", series=True,
+        "cylinder_inner_diameter": Field(default=0.06, low=0, high=MAX_SIZE, low_open=True, unit="m",
+                                         series=True, doc="inner diameter of the lifted tube"),
+        "cylinder_height": Field(default=0.25, low=0, high=MAX_SIZE, low_open=True, unit="m", series=True,
                                  doc="height of the tube (the fill region)"),
-        "segments": Field(int, default=0, low=0, high=200000, series=True,
+        "segments": Field(int, default=0, low=0, high=MAX_SEGMENTS, series=True,
                           doc="number of stalk segments (0: use fill_mass)"),
         "fill_mass": Field(default=0.0, low=0, unit="kg", series=True,
                            doc="mass of stalk segments to fill (0: use segments)"),
         "lift_speed": Field(default=0.05, low=0, low_open=True, unit="m/s", series=True,
                             doc="lifting speed of the tube"),
-        "segment_length": Field(default=0.02, low=0, low_open=True, unit="m", series=True,
+        "segment_length": Field(default=0.02, low=0, high=MAX_SIZE, low_open=True, unit="m", series=True,
                                 doc="length of a stalk segment, end to end"),
         "spheres_per_segment": Field(int, default=9, low=1, high=50, series=True,
                                      doc="spheres per segment clump"),
-        "sphere_radius": Field(default=0.00215, low=0, low_open=True, unit="m", series=True,
+        "sphere_radius": Field(default=0.00215, low=MIN_SPHERE_RADIUS, high=MAX_SIZE, unit="m", series=True,
                                doc="radius of the clump spheres"),
-        "plate_size": Field(default=0.4, low=0, low_open=True, unit="m", series=True,
+        "plate_size": Field(default=0.4, low=0, high=10 * MAX_SIZE, low_open=True, unit="m", series=True,
                             doc="side of the square base plate"),
     }
     responses: ClassVar[dict[str, str]] = {
@@ -108,12 +116,61 @@ class Repose(Experiment):
         if c["plate_size"] < 2 * c["cylinder_inner_diameter"]:
             raise DemcalError(f"{sec} plate_size: {c['plate_size']:g} m must be at least twice the "
                               "cylinder diameter or the heap runs off the plate")
+        for name, material in case.materials.items():
+            if not youngs_modulus(material) < math.inf:
+                raise DemcalError(f"{where} [materials.{name}] shear_modulus: {material['shear_modulus']:g} Pa "
+                                  "gives a Young's modulus 2 G (1 + nu) that is not finite")
         geo = _Geometry(case)
+        if not 0 < geo.segment_mass < math.inf:
+            raise DemcalError(f"{where} [materials.stalk] density: a segment of density "
+                              f"{case.materials['stalk']['density']:g} kg/m3 has a mass of {geo.segment_mass:g} "
+                              "kg, not a usable number")
+        if c["fill_mass"] > 0 and not geo.fill_segments <= MAX_SEGMENTS:
+            raise DemcalError(f"{sec} fill_mass: {c['fill_mass']:g} kg is {geo.fill_segments:.3g} segments, "
+                              f"more than {MAX_SEGMENTS}")
+        if geo.fill_region[1] <= 0:
+            raise DemcalError(f"{sec} cylinder_height: {c['cylinder_height']:g} m leaves no room below the "
+                              f"pouring slab ({geo.fill_region[2] - geo.fill_region[1]:g} m deep): raise it")
         if geo.insert_fraction > MAX_INSERT_FRACTION:
             raise DemcalError(
                 f"{sec}: {geo.segments} segments would fill {100 * geo.insert_fraction:.0f}% of the "
                 f"tube below its pouring slab (at most {100 * MAX_INSERT_FRACTION:.0f}%): raise "
                 "cylinder_height or cylinder_inner_diameter, or fill fewer segments")
+        self._check_counts(case, geo, where)
+
+    def _check_counts(self, case: Case, geo: _Geometry, where: str) -> None:
+        """The timestep and every step count the deck derives must be numbers LIGGGHTS can hold."""
+        n, sec, num = case.numerics, f"{where} [repose]", f"{where} [numerics]"
+        dt = geo.timestep
+        if not 0 < dt < math.inf:
+            raise DemcalError(f"{where} [materials.stalk]: the timestep ({dt:g} s, timestep_fraction of the "
+                              "Rayleigh time of density, shear_modulus and sphere_radius) is not a usable number")
+
+        def bound(count: float, what: str) -> None:
+            if not count <= MAX_COUNT:
+                raise DemcalError(f"{what} ({count:.3g}); LIGGGHTS counts steps in 32-bit integers "
+                                  f"(at most {MAX_COUNT})")
+
+        bound(n["check_interval"] / dt, f"{num} check_interval: {n['check_interval']:g} s is too many "
+              f"timesteps of {dt:.3g} s (from sphere_radius, density and shear_modulus) between settle checks")
+        chunk = max(1, round(n["check_interval"] / dt)) * dt
+        bound(n["min_phase_time"] / chunk, f"{num} min_phase_time: {n['min_phase_time']:g} s is too many "
+              "settle checks")
+        bound((n["max_fill_time"] + geo.pour_time) / chunk, f"{num} max_fill_time: {n['max_fill_time']:g} s "
+              "is too many settle checks")
+        bound(n["max_settle_time"] / chunk, f"{num} max_settle_time: {n['max_settle_time']:g} s is too many "
+              "settle checks")
+        bound(geo.pour[1] / dt, f"{sec}: the interval between pouring waves is too many timesteps")
+        speed = case.conditions["lift_speed"]
+        bound(geo.cyl_height / speed / chunk, f"{sec} lift_speed: {speed:g} m/s needs too many settle checks "
+              "to lift the tube")
+        if not speed * chunk < math.inf:
+            raise DemcalError(f"{sec} lift_speed: {speed:g} m/s lifts the tube by more than a usable number of "
+                              "metres per settle check")
+        v = n["settle_velocity"]
+        if not 0.5 * geo.segments * geo.segment_mass * v * v < math.inf:
+            raise DemcalError(f"{num} settle_velocity: {v:g} m/s gives a kinetic energy threshold that is "
+                              "not a usable number")
 
     def inputs(self, case: Case) -> dict[str, str]:
         geo = _Geometry(case)
@@ -205,7 +262,10 @@ class _Geometry:
         stalk = case.materials["stalk"]
         self.volume = segment_volume(self.length, self.radius, self.spheres)
         self.segment_mass = stalk["density"] * self.volume
-        self.segments = c["segments"] or max(1, round(c["fill_mass"] / self.segment_mass))
+        # Segments a fill mass stands for (check() bounds it before it is rounded).
+        self.fill_segments = c["fill_mass"] / self.segment_mass if self.segment_mass > 0 else math.inf
+        self.segments = c["segments"] or (max(1, round(self.fill_segments))
+                                          if self.fill_segments <= MAX_SEGMENTS else 0)
         self.timestep = case.numerics["timestep_fraction"] * rayleigh_time(
             self.radius, stalk["density"], stalk["shear_modulus"], stalk["poisson_ratio"])
 
