@@ -201,6 +201,9 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, workers: int, stream
               dry_run: bool = False) -> dict[str, Any]:
     """Run the whole stage; return the summary (also written to runs/<study>/stage/summary.json)."""
     study = load_study(cfg.study_path)
+    if study.experiment != "bending":
+        raise DemcalError(f"{study.path} [study] experiment: the bending stage needs a bending study "
+                          f"(got {study.experiment!r}; see {cfg.path} [stage] study)")
     target = stage_target(study, cfg.response)
     stage = Stage(study, engine, root, workers, cfg.response, stream)
     out_dir = runner.study_dir(stage.study, root) / "stage"

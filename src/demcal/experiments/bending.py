@@ -8,9 +8,12 @@ force-deflection curve. See docs/bending.md.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import ClassVar
+
+import numpy as np
 
 from demcal import deck
 from demcal.bending import force_curve
@@ -24,6 +27,10 @@ from demcal.study import Case, Field
 
 LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
 RECORD_FILE = "bending.json"
+# A stalk of more particles is not built (the default stalk has a few thousand).
+MAX_PARTICLES = 1_000_000
+# LIGGGHTS counts steps (run N, loop variables) in 32-bit integers.
+MAX_COUNT = 2**31 - 1
 
 
 class Bending(Experiment):
@@ -86,7 +93,39 @@ class Bending(Experiment):
     }
 
     def check(self, case: Case, where: str) -> None:
-        self.model(case, where).build()
+        sec = f"{where} [bending]"
+        c = case.conditions
+        # Particles the stalk would have, at most: rings along it times the particles of a solid disc.
+        rings = c["length"] / (2 * c["particle_radius"])
+        across = c["outer_diameter"] / (2 * c["particle_radius"])
+        per_ring = max(3.0, across * across)
+        if not rings * per_ring <= MAX_PARTICLES:
+            raise DemcalError(f"{sec}: a stalk of length {c['length']:g} m and outer_diameter "
+                              f"{c['outer_diameter']:g} m in particles of particle_radius "
+                              f"{c['particle_radius']:g} m has up to {rings * per_ring:.3g} particles, "
+                              f"more than {MAX_PARTICLES}")
+        model = self.model(case, where)
+        try:
+            with np.errstate(all="ignore"):
+                run = model.build()
+        except DemcalError as err:
+            raise DemcalError(f"{sec}: {err}") from None
+        except (OverflowError, ZeroDivisionError, ValueError):
+            # Extreme but individually valid values (a speed of 1e-300 m/s, a stiffness of 1e300 N/m3)
+            # make the derived mass scaling, timestep or step counts overflow.
+            raise DemcalError(f"{sec}: the timestep and step counts cannot be derived from speed "
+                              f"{c['speed']:g} m/s, target_deflection {c['target_deflection']:g} m, "
+                              f"mass_scaling {c['mass_scaling']:g}, quasi_static_periods "
+                              f"{c['quasi_static_periods']:g} and the stalk's stiffness; bring them into a "
+                              "usable range") from None
+        for name, value in run.record().items():
+            if not math.isfinite(value):
+                raise DemcalError(f"{sec}: the derived {name} is not finite ({value}); check speed, "
+                                  "target_deflection, mass_scaling and the bond stiffness")
+        for name in ("output_every", "check_every", "max_chunks"):
+            if getattr(run, name) > MAX_COUNT:
+                raise DemcalError(f"{sec}: the derived {name} ({getattr(run, name):.3g} steps) is more than "
+                                  f"LIGGGHTS counts ({MAX_COUNT}); raise speed or lower target_deflection")
 
     def model(self, case: Case, where: str = "") -> BendingModel:
         """The bending model of a case; DemcalError naming the study file on an impossible set-up."""
