@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-import pandas as pd
-
 from demcal.errors import DemcalError
-from demcal.study import Field
+from demcal.inputfiles import read_csv_table
+from demcal.study import Field, parameter_fields
 
 if TYPE_CHECKING:
     from demcal.study import Study
@@ -40,27 +39,33 @@ def design_points(study: Study) -> list[dict[str, float]]:
 
 
 def _table_points(study: Study, where: str) -> list[dict[str, Any]]:
+    from demcal.experiments import EXPERIMENTS
+
     if not study.design["file"]:
         raise DemcalError(f"{where}: kind = 'table' needs file = 'design.csv'")
     path = study.path.parent / study.design["file"]
-    try:
-        table = pd.read_csv(path)
-    except FileNotFoundError:
-        raise DemcalError(f"{where} file: {path} not found") from None
+    if not path.exists():
+        raise DemcalError(f"{where} file: {path} not found")
+    table = read_csv_table(path, "design table")
     missing = [f for f in study.factors if f not in table.columns]
     if missing:
         raise DemcalError(f"{path}: no column for factor {missing[0]!r}")
+    fields = parameter_fields(EXPERIMENTS[study.experiment])
     points = []
-    for i, row in table.iterrows():
+    for line, row in table.iterrows():
         point = {}
         for name, (low, high) in study.factors.items():
-            value = pd.to_numeric(row[name], errors="coerce")
-            if pd.isna(value):
-                raise DemcalError(f"{path} row {i + 2} {name}: not a number ({row[name]!r})")
+            at = f"{path} line {line} {name}"
+            cell = row[name]
+            try:
+                number = float(cell)
+            except ValueError:
+                raise DemcalError(f"{at}: not a number ({cell!r})") from None
+            # The factor's own schema: finite, a whole number for a count such as segments.
+            value = fields[name].check(number, at)
             if not low <= value <= high:
-                raise DemcalError(f"{path} row {i + 2} {name}: {value:g} is outside the factor range "
-                                  f"[{low:g}, {high:g}]")
-            point[name] = float(value)
+                raise DemcalError(f"{at}: {value:g} is outside the factor range [{low:g}, {high:g}]")
+            point[name] = value
         points.append(point)
     if not points:
         raise DemcalError(f"{path}: the design table has no rows")
