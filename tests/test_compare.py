@@ -38,7 +38,7 @@ def test_comparison_per_condition_uses_done_runs_only(tmp_path):
     ("experiment,replicate,value\nrepose,1,3\n", "missing column 'response'"),
     ("experiment,speed,replicate,response,value\nrepose,1,1,repose_angle_deg,3\n", "'speed' is not a condition"),
     ("experiment,replicate,response,value\nrepose,1,angle,3\n", "unknown response 'angle'"),
-    ("experiment,replicate,response,value\nrepose,1,repose_angle_deg,abc\n", "row 2 value: not a number"),
+    ("experiment,replicate,response,value\nrepose,1,repose_angle_deg,abc\n", "line 2 value: not a finite number"),
     ("experiment,replicate,response,value\nbending,1,repose_angle_deg,3\n", "no rows for experiment"),
 ])
 def test_bad_measurement_files(tmp_path, text, message):
