@@ -386,10 +386,11 @@ def _read_snapshot(
         at_eof = end < 0
         if at_eof:
             end = len(buf)
+        block = bytes(buf[header.data_start : end])
         try:
-            frame = _parse_block(bytes(buf[header.data_start : end]), names)
+            frame = _parse_block(block, names)
         except (ValueError, pd.errors.ParserError) as err:
-            raise DemcalError(f"{where}: malformed atom lines ({_short(err)})") from None
+            raise DemcalError(f"{where}: malformed atom lines ({_bad_cell(block, names) or _short(err)})") from None
 
     if len(frame) != header.n_atoms:
         if len(frame) < header.n_atoms and at_eof:
@@ -444,6 +445,19 @@ def _parse_block(block: bytes, names: list[str]) -> pd.DataFrame:
     with ThreadPoolExecutor(len(cuts) - 1) as pool:
         parts = list(pool.map(parse, pairwise(cuts)))
     return pd.concat(parts, ignore_index=True)
+
+
+def _bad_cell(block: bytes, names: list[str]) -> str:
+    """Where the first cell that is not a number is: 'atom line N column NAME: 'TEXT'' ('' if none)."""
+    for i, line in enumerate(block.decode("ascii", errors="replace").splitlines(), start=1):
+        for name, cell in zip(names, line.split(" "), strict=False):
+            if name == _TRAILING:
+                continue
+            try:
+                float(cell)
+            except ValueError:
+                return f"atom line {i} column {name!r}: {cell[:20]!r} is not a number"
+    return ""
 
 
 def _dtype(column: str) -> type:
