@@ -19,7 +19,7 @@ import jinja2
 
 from demcal.errors import DemcalError
 
-SAFE_STRING = re.compile(r"^[A-Za-z0-9_./+-]*$")
+SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no final newline
 
 
 def template_dir() -> Path:
@@ -49,7 +49,7 @@ def check_context(value: Any, where: str = "context") -> None:
         if not math.isfinite(value):
             raise DemcalError(f"deck value {where} is not finite ({value!r})")
     elif isinstance(value, str):
-        if not SAFE_STRING.match(value):
+        if not SAFE_STRING.fullmatch(value):
             raise DemcalError(f"deck value {where} = {value!r} is not a plain identifier or file name")
     else:
         raise DemcalError(f"deck value {where} has unsupported type {type(value).__name__}")

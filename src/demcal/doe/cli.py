@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -60,22 +61,38 @@ def _check_out_file(path: Path) -> None:
         raise DemcalError(f"--out {path} is a directory; give a file name such as design.csv")
 
 
-def _int(text: str | None, what: str, default: int | None = None) -> int | None:
+# Count options: centre points and levels are design rows (designs.MAX_RUNS bounds them), path steps
+# rows of the path table.
+MAX_STEPS = 10_000
+
+
+def _int(text: str | None, what: str, default: int | None = None, low: int | None = None,
+         high: int | None = None) -> int | None:
+    """An integer option within [low, high]; DemcalError naming the option otherwise."""
     if text is None:
         return default
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise DemcalError(f"{what} {text!r} is not an integer") from None
+    if low is not None and value < low:
+        raise DemcalError(f"{what} must be >= {low} (got {value})")
+    if high is not None and value > high:
+        raise DemcalError(f"{what} must be <= {high} (got {value})")
+    return value
 
 
 def _float(text: str | None, what: str) -> float | None:
+    """A finite number option; DemcalError naming the option for text, nan or inf."""
     if text is None:
         return None
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise DemcalError(f"{what} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise DemcalError(f"{what} must be a finite number (got {text!r})")
+    return value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -83,8 +100,9 @@ def _float(text: str | None, what: str) -> float | None:
 def cmd_design(args: argparse.Namespace) -> int:
     """Build a design and write it as CSV."""
     factors = parse_factors(args.factors)
-    seed = _int(args.seed, "--seed")
-    center = _int(args.center, "--center")
+    seed = _int(args.seed, "--seed", low=0)
+    center = _int(args.center, "--center", low=0, high=designs.MAX_RUNS)
+    levels = _int(args.levels, "--levels", 5, low=2, high=designs.MAX_RUNS)
     out = Path(args.out)
     _check_out_file(out)
     if args.generators and args.kind != "fractional":
@@ -110,7 +128,6 @@ def cmd_design(args: argparse.Namespace) -> int:
     elif args.kind == "bbd":
         df = designs.box_behnken(factors, center=5 if center is None else center, seed=seed)
     else:
-        levels = _int(args.levels, "--levels", 5)
         df = designs.levels_series(factors, levels, seed=seed)  # type: ignore[arg-type]
     write_atomic(out, _csv(df))
     print(f"wrote {out} ({len(df)} runs)")
@@ -123,7 +140,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     """Fit a model and write ANOVA, coefficients, summary and plots."""
     factors = parse_factors(args.factors)
     reduce = _float(args.reduce, "--reduce")
+    if reduce is not None and not 0 < reduce < 1:
+        raise DemcalError(f"--reduce p-value must be between 0 and 1 (got {args.reduce})")
     target = _float(args.target, "--target")
+    seed = _int(args.seed, "--seed", 0, low=0)
     out = Path(args.out)
     data = read_table(args.data)
     result = fit(data, factors, args.response, model=args.model, blocks=args.blocks, reduce=reduce)
@@ -132,7 +152,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     summary["anova"] = args.anova
     files: dict[str, bytes] = {"anova.csv": _csv(anova), "coefficients.csv": _csv(result.coefficients())}
     if target is not None:
-        opt = optimize_to_target(result, target, seed=_int(args.seed, "--seed", 0) or 0)
+        opt = optimize_to_target(result, target, seed=seed or 0)
         summary["optimum"] = opt.to_dict()
         files["target_solutions.csv"] = _csv(opt.solutions)
     resid = result.data.copy()
@@ -165,7 +185,7 @@ def _clean(obj):
 def cmd_effects(args: argparse.Namespace) -> int:
     """Effects, contributions and Lenth statistics of a two-level design."""
     factors = parse_factors(args.factors)
-    max_order = _int(args.max_order, "--max-order")
+    max_order = _int(args.max_order, "--max-order", low=1)
     out = Path(args.out)
     res = effects(read_table(args.data), factors, args.response, max_order=max_order)
     files = {"effects.csv": _csv(res.table), "summary.json": _json(_clean(res.summary())),
@@ -181,10 +201,12 @@ def cmd_steepest(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _check_out_file(out)
     distances = None
-    if args.distances:
+    if args.distances is not None:
         distances = [_float(s.strip(), "--distances entry") for s in args.distances.split(",")]
+        if len(distances) > MAX_STEPS + 1:
+            raise DemcalError(f"--distances gives {len(distances)} points; at most {MAX_STEPS + 1}")
     step = _float(args.step, "--step")
-    steps = _int(args.steps, "--steps", 5)
+    steps = _int(args.steps, "--steps", 5, low=1, high=MAX_STEPS)
     if args.base is None and step is not None:
         raise DemcalError("--step needs --base FACTOR")
     result = fit(read_table(args.data), factors, args.response, model="linear")

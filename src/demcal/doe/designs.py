@@ -17,6 +17,7 @@ pyDOE3 conventions (checked in tests/test_doe_designs.py):
 from __future__ import annotations
 
 import itertools
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -28,6 +29,16 @@ from demcal.doe.factors import Factor, check_unique
 from demcal.errors import DemcalError
 
 CODED_SUFFIX = "_coded"
+# Largest design built: its size is checked before any array is allocated (2^40 rows would not fit).
+MAX_RUNS = 100_000
+MAX_CELLS = 10_000_000
+
+
+def check_size(kind: str, runs: int, k: int) -> None:
+    """DemcalError when a design of ``runs`` rows and ``k`` factors is larger than demcal builds."""
+    if runs > MAX_RUNS or runs * k > MAX_CELLS:
+        raise DemcalError(f"a {kind} design of {k} factors has {runs} runs; demcal builds at most {MAX_RUNS} "
+                          f"runs and {MAX_CELLS} cells: use fewer factors, levels or centre points")
 
 
 def coded_name(name: str) -> str:
@@ -73,6 +84,7 @@ def full_factorial(factors: list[Factor], center: int = 0, replicates: int = 1,
     check_unique(factors)
     if replicates < 1:
         raise DemcalError(f"replicates must be >= 1, got {replicates}")
+    check_size("full factorial", 2 ** len(factors) * replicates + max(center, 0), len(factors))
     base = _yates_sort(pyDOE3.ff2n(len(factors)))
     coded = np.vstack([base] * replicates + [_center_rows(len(factors), center)])
     kinds = ["factorial"] * (len(base) * replicates) + ["center"] * center
@@ -106,7 +118,7 @@ def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Gener
     names = {f.name for f in factors}
     gens: list[Generator] = []
     for item in items:
-        m = _GEN.match(item)
+        m = _GEN.fullmatch(item)
         if not m:
             raise DemcalError(f"generator {item.strip()!r} must look like x5=x1*x2*x3")
         target, sign, rhs = m.group(1), m.group(2), m.group(3)
@@ -194,6 +206,7 @@ def fractional_factorial(factors: list[Factor], generators: str | list[str] | li
         raise DemcalError("a fractional factorial needs at least two base (non-generated) factors")
     if len(base) > 26:
         raise DemcalError("at most 26 base factors are supported")
+    check_size("fractional factorial", 2 ** len(base) + max(center, 0), len(factors))
     letter = {f.name: chr(ord("a") + i) for i, f in enumerate(base)}
     tokens = []
     for f in factors:
@@ -216,6 +229,7 @@ def fractional_factorial(factors: list[Factor], generators: str | list[str] | li
 def plackett_burman(factors: list[Factor], center: int = 0, seed: int | None = None) -> pd.DataFrame:
     """Plackett-Burman screening design (pyDOE3 ``pbdesign``; runs a multiple of 4)."""
     check_unique(factors)
+    check_size("Plackett-Burman", 4 * (len(factors) // 4 + 1) + max(center, 0), len(factors))
     coded = pyDOE3.pbdesign(len(factors))
     n = coded.shape[0]
     coded = np.vstack([coded, _center_rows(len(factors), center)])
@@ -226,8 +240,8 @@ def ccd_alpha(k: int, alpha: str | float, n_factorial: int | None = None) -> flo
     """Axial distance: ``rotatable`` (nF^(1/4)), ``face`` (1), ``spherical`` (sqrt k) or a number."""
     nf = 2**k if n_factorial is None else n_factorial
     if isinstance(alpha, int | float):
-        if alpha <= 0:
-            raise DemcalError(f"alpha must be positive, got {alpha}")
+        if not (math.isfinite(alpha) and alpha > 0):
+            raise DemcalError(f"alpha must be a positive finite number, got {alpha}")
         return float(alpha)
     key = str(alpha).strip().lower()
     table = {"rotatable": nf**0.25, "r": nf**0.25, "face": 1.0, "faced": 1.0, "face-centered": 1.0,
@@ -256,10 +270,12 @@ def central_composite(factors: list[Factor], alpha: str | float = "rotatable",
     k = len(factors)
     if k < 2:
         raise DemcalError("a central composite design needs at least two factors")
+    check_size("central composite", 2**k + 2 * k, k)
     a = ccd_alpha(k, alpha)
     cf, ca = (0, center) if isinstance(center, int) else center
     if cf < 0 or ca < 0:
         raise DemcalError("number of centre points must be >= 0")
+    check_size("central composite", 2**k + 2 * k + cf + ca, k)
     if blocks and isinstance(center, int):
         cf, ca = center // 2, center - center // 2
     raw = pyDOE3.ccdesign(k, center=(cf, ca), alpha="rotatable", face="ccc")
@@ -284,6 +300,7 @@ def box_behnken(factors: list[Factor], center: int = 5, seed: int | None = None)
         raise DemcalError("a Box-Behnken design needs at least three factors")
     if center < 0:
         raise DemcalError("number of centre points must be >= 0")
+    check_size("Box-Behnken", 2 * k * (k - 1) + center, k)
     raw = pyDOE3.bbdesign(k, center=1)
     edge = raw[np.any(raw != 0, axis=1)]
     blocks: list[np.ndarray] = []
@@ -310,6 +327,7 @@ def levels_series(factors: list[Factor], levels: int | list[float], decreasing: 
     if isinstance(levels, int):
         if levels < 2:
             raise DemcalError(f"a levels series needs at least 2 levels, got {levels}")
+        check_size("levels", levels, len(factors))
         steps = np.linspace(-1.0, 1.0, levels)
     else:
         steps = np.asarray(levels, dtype=float)

@@ -14,7 +14,7 @@ import numpy as np
 
 from demcal.errors import DemcalError
 
-_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")  # matched whole (fullmatch)
 
 
 @dataclass(frozen=True)
@@ -30,7 +30,7 @@ class Factor:
     high: float | None = None
 
     def __post_init__(self) -> None:
-        if not _NAME.match(self.name):
+        if not _NAME.fullmatch(self.name):
             raise DemcalError(
                 f"factor name {self.name!r} is not valid (use letters, digits, '_' or '.', "
                 "starting with a letter)"

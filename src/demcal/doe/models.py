@@ -65,7 +65,7 @@ def model_terms(model: str, factors: list[Factor]) -> list[Term]:
     return parse_terms(model, factors)
 
 
-_PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*)(?:\^(\d+))?$")
+_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_.]*)(?:\^(\d+))?")
 
 
 def parse_terms(spec: str | list[str], factors: list[Factor]) -> list[Term]:
@@ -79,7 +79,7 @@ def parse_terms(spec: str | list[str], factors: list[Factor]) -> list[Term]:
     for item in items:
         exps = [0] * len(names)
         for part in re.split(r"[:*]", item):
-            m = _PART.match(part.strip())
+            m = _PART.fullmatch(part.strip())
             if not m:
                 raise DemcalError(f"model term {item!r}: {part!r} is not a factor name or name^power")
             name, power = m.group(1), int(m.group(2) or 1)
@@ -428,7 +428,7 @@ class FitResult:
             "response": self.response, "model": self.model_spec, "terms": self.term_names,
             "removed_terms": list(self.removed), "n_runs": self.n, "df_model": len(self.terms),
             "df_residual": self.df_resid,
-            "r2": r2, "adj_r2": adj, "pred_r2": 1 - press / denom if np.isfinite(press) else float("nan"),
+            "r2": r2, "adj_r2": adj, "pred_r2": 1 - press / denom if np.isfinite(press) and denom > 0 else float("nan"),
             "press": press, "adeq_precision": self.adequate_precision(),
             "std_dev": math.sqrt(self.mse) if np.isfinite(self.mse) else float("nan"),
             "mean": float(self.y.mean()),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -9,18 +10,23 @@ import pandas as pd
 
 from demcal.doe.factors import Factor
 from demcal.errors import DemcalError
+from demcal.inputfiles import one_line, read_text_file
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
     """Read a CSV data table; lines starting with ``#`` are comments. Cells stay as text until
     :func:`validate_table` checks them, so that the error can name the bad cell."""
     p = Path(path)
+    if p.is_dir():
+        raise DemcalError(f"data file {p} is a directory, not a file")
     if not p.is_file():
         raise DemcalError(f"data file {p} does not exist")
+    text = read_text_file(p, "data file")
     try:
-        df = pd.read_csv(p, comment="#", dtype=str, skipinitialspace=True, keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise DemcalError(f"data file {p}: cannot read it as CSV ({err})") from None
+        df = pd.read_csv(io.StringIO(text), comment="#", dtype=str, skipinitialspace=True,
+                         keep_default_na=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
+        raise DemcalError(f"data file {p}: cannot read it as CSV ({one_line(err)})") from None
     if df.empty:
         raise DemcalError(f"data file {p} has no data rows")
     df.columns = [str(c).strip() for c in df.columns]
@@ -76,6 +82,9 @@ def validate_table(df: pd.DataFrame, factors: list[Factor], responses: list[str]
         out[f.name] = _numeric_column(df, f.name, where).to_numpy()
     for r in resp:
         out[r] = _numeric_column(df, r, where).to_numpy()
+        if len(out) > 1 and (out[r] == out[r].iloc[0]).all():
+            raise DemcalError(f"{where}: response {r!r} has the same value ({out[r].iloc[0]:g}) in every "
+                              "row: there is nothing to fit")
     if blocks:
         out[blocks] = df[blocks].astype(str).str.strip().to_numpy()
         if (out[blocks] == "").any():
