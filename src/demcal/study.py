@@ -74,8 +74,10 @@ class Field:
     def check_scalar(self, value: Any, where: str) -> Any:
         """`check` of one value: a list is never accepted here."""
         if self.kind is str:
-            if not isinstance(value, str) or (self.choices and value not in self.choices):
+            if self.choices and value not in self.choices:
                 raise DemcalError(f"{where}: must be one of {', '.join(self.choices)} (got {_quote(value)})")
+            if not isinstance(value, str):
+                raise DemcalError(f"{where}: must be a string (got {_quote(value)})")
             return value
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise DemcalError(f"{where}: must be a number{' in ' + self.unit if self.unit else ''} "
