@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except DemcalError as err:
-        print(f"demcal: error: {err}", file=sys.stderr)
+        # One line, even when the message quotes a file name with a line break in it.
+        message = str(err).replace("\r", "\\r").replace("\n", "\\n")
+        print(f"demcal: error: {message}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
         print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
