@@ -110,7 +110,7 @@ def test_renaming_a_study_keeps_its_run_ids(write_study, tmp_path):
 def test_an_absurd_study_is_refused_before_anything_is_built(write_study):
     text = write_study(seeds="[1]").read_text().replace("seeds = [1]", "replicates = 1000").replace(
         "lift_speed = 0.1", "lift_speed = [" + ", ".join(f"{0.01 * (i + 1):.2f}" for i in range(150)) + "]")
-    with pytest.raises(DemcalError, match=r"150000 runs .* more than 100000"):
+    with pytest.raises(DemcalError, match=r"make 150000 runs, more than the 100000"):
         load_study(write_study(text))
 
 

@@ -19,7 +19,7 @@ import jinja2
 
 from demcal.errors import DemcalError
 
-SAFE_STRING = re.compile(r"^[A-Za-z0-9_./+-]*$")
+SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no final newline
 
 
 _DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
