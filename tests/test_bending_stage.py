@@ -13,6 +13,7 @@ from tests.conftest import SHORT_BENDING
 
 from demcal.bending import calibrate
 from demcal.errors import DemcalError
+from demcal.scheduler import LocalBackend
 
 STUDY = SHORT_BENDING + """
 bond_normal_stiffness = 5e8
@@ -68,7 +69,7 @@ def test_stage_logic_extends_refines_and_meets_target(tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(calibrate, "Stage", FakeStage)
     cfg = calibrate.load_stage(_files(tmp_path, 0.683, ""))
-    summary = calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", workers=1)  # type: ignore[arg-type]
+    summary = calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", backend=LocalBackend(1))  # type: ignore[arg-type]
     # Table 3 levels give at most 0.0099 N: the path is extended, then refined.
     assert summary["extensions"] >= 1 and summary["refinements"] >= 1
     lo, hi = summary["bracket"]
@@ -92,7 +93,7 @@ def test_stage_gives_up_with_a_clear_message(tmp_path: Path, monkeypatch: pytest
     monkeypatch.setattr(calibrate, "Stage", FakeStage)
     cfg = calibrate.load_stage(_files(tmp_path, 1e6, "max_extensions = 1\n"))
     with pytest.raises(DemcalError, match="never reached the target"):
-        calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", workers=1)  # type: ignore[arg-type]
+        calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", backend=LocalBackend(1))  # type: ignore[arg-type]
 
 
 @pytest.mark.engine
@@ -102,7 +103,7 @@ def test_short_stage_on_the_engine(tmp_path: Path) -> None:
     from demcal.engine import find_engine
 
     cfg = calibrate.load_stage(_files(tmp_path, 0.02, "levels = [5e8, 1e9]\n"))
-    summary = calibrate.run_stage(cfg, find_engine(), tmp_path / "runs", workers=2)
+    summary = calibrate.run_stage(cfg, find_engine(), tmp_path / "runs", backend=LocalBackend(2))
     assert summary["extensions"] == 1
     # The verification run at the calibrated point meets the target within 1%.
     assert summary["verified"] == pytest.approx(0.02, rel=0.01)

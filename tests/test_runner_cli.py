@@ -15,15 +15,26 @@ from demcal.cli import build_parser, main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("command", ["run", "status", "compare", "report", "meshes", "execute"])
-def test_every_run_command_says_what_it_reads_writes_and_shows_an_example(command):
-    parser = build_parser(command)
-    sub = parser._subparsers._group_actions[0].choices[command]
+def _leaves(parser, path=()):
+    """Every runnable command as (path, parser): `run`, `doe design`, `measure repose`, ..."""
+    if parser._subparsers is None:
+        yield path, parser
+        return
+    for name, sub in parser._subparsers._group_actions[0].choices.items():
+        yield from _leaves(sub, (*path, name))
+
+
+LEAVES = dict(_leaves(build_parser()))
+
+
+@pytest.mark.parametrize("path", list(LEAVES), ids=[" ".join(p) for p in LEAVES])
+def test_every_command_says_what_it_reads_writes_and_shows_an_example(path):
+    sub = LEAVES[path]
     text = sub.format_help()
-    assert "Reads" in text and "example:" in text and f"demcal {command} " in text
+    assert "Reads" in text and "example:" in text and f"demcal {' '.join(path)} " in text, text
     for action in sub._actions:
         if action.dest != "help":
-            assert action.help, f"{command} {action.dest} has no help text"
+            assert action.help, f"{' '.join(path)} {action.dest} has no help text"
 
 
 def test_status_json_is_one_object_and_the_same_from_any_directory(engine, tmp_path):

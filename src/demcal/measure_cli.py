@@ -35,9 +35,10 @@ def parse_fit_range(text: str) -> tuple[float, float]:
 
 
 REPOSE_DESCRIPTION = """\
-Measure the angle of repose of the heap in the last snapshot of a LIGGGHTS 'dump custom' file (columns
-x y z radius needed, lengths in m), e.g. the final.dump of a repose run. The method (azimuthal
-sectors, a line fitted to each sector's flank) is described in docs/repose-measurement.md.
+Reads the last snapshot of a LIGGGHTS 'dump custom' file (columns x y z radius needed, lengths in m),
+e.g. the final.dump of a repose run, and prints the angle of repose of its heap; writes nothing but the
+--plot PNG. The method (azimuthal sectors, a line fitted to each sector's flank) is described in
+docs/repose-measurement.md.
 
 Settings: for a dump in a repose run's folder (a params.json beside it) the run's own settings are
 used, the ones its responses in results.csv were measured with; elsewhere the defaults. Each option

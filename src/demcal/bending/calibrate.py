@@ -46,7 +46,7 @@ from demcal import doe, runner
 from demcal.engine import Engine, find_engine
 from demcal.errors import DemcalError
 from demcal.rundir import atomic_write
-from demcal.scheduler import LocalBackend
+from demcal.scheduler import Backend
 from demcal.study import Field, Study, check_section, load_study, read_toml
 
 KN = "conditions.bond_normal_stiffness"
@@ -123,7 +123,7 @@ def stage_target(study: Study, response: str) -> float:
 class Stage:
     """Runs the points the stage asks for and keeps every result, keyed by (kn, kt)."""
 
-    def __init__(self, study: Study, engine: Engine, root: Path, workers: int, response: str,
+    def __init__(self, study: Study, engine: Engine, root: Path, backend: Backend, response: str,
                  stream: Any = sys.stderr):
         if study.factors or study.design["kind"] != "baseline":
             raise DemcalError(f"{study.path}: the bending stage sets the stiffness itself; remove "
@@ -135,7 +135,7 @@ class Stage:
             # The bending deck has no random element: replicate seeds would be identical runs.
             study = dataclasses.replace(study, seeds=study.seeds[:1])
         self.study, self.engine, self.root = study, engine, root
-        self.workers, self.response, self.stream = workers, response, stream
+        self.backend, self.response, self.stream = backend, response, stream
         self.results: dict[tuple[float, float], dict[str, Any]] = {}
         self.jobs: list[runner.Job] = []
         self.batches = 0
@@ -154,7 +154,7 @@ class Stage:
             atomic_write(csv, table.to_csv(index=False))
             sub = dataclasses.replace(self.study, factors={KN: (lo, hi), KT: (lo, hi)},
                                       design={"kind": "table", "file": str(csv.resolve())})
-            out = runner.run_study(sub, self.engine, self.root, scheduler=LocalBackend(self.workers),
+            out = runner.run_study(sub, self.engine, self.root, scheduler=self.backend,
                                    stream=self.stream)
             self.jobs.extend(runner.plan(sub, self.engine, self.root))
             for _, row in out.iterrows():
@@ -197,7 +197,7 @@ def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int,
     return None
 
 
-def run_stage(cfg: StageConfig, engine: Engine, root: Path, workers: int, stream: Any = sys.stderr,
+def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, stream: Any = sys.stderr,
               dry_run: bool = False) -> dict[str, Any]:
     """Run the whole stage; return the summary (also written to runs/<study>/stage/summary.json)."""
     study = load_study(cfg.study_path)
@@ -205,7 +205,7 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, workers: int, stream
         raise DemcalError(f"{study.path} [study] experiment: the bending stage needs a bending study "
                           f"(got {study.experiment!r}; see {cfg.path} [stage] study)")
     target = stage_target(study, cfg.response)
-    stage = Stage(study, engine, root, workers, cfg.response, stream)
+    stage = Stage(study, engine, root, backend, cfg.response, stream)
     out_dir = runner.study_dir(stage.study, root) / "stage"
     out_dir.mkdir(parents=True, exist_ok=True)
     if dry_run:
@@ -302,25 +302,40 @@ def _write_table(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    from demcal.runner_cli import _backend_args, _engine_args
+
     parser.add_argument("stage", type=Path, help="stage file (e.g. studies/bending/stage.toml)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="engine processes at a time (default: number of cores)")
-    parser.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run folders go (runs/)")
-    parser.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts)")
+                        help="engine processes at a time, >= 1 (default: number of cores)")
     parser.add_argument("--dry-run", action="store_true", help="render the study's deck only")
+    _engine_args(parser)
+    _backend_args(parser)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """`demcal bending-stage STAGE`: the same as `python -m demcal.bending.calibrate STAGE`."""
-    p = subparsers.add_parser("bending-stage", help="calibrate the stalk bond stiffness (three-point bending)")
+    p = subparsers.add_parser(
+        "bending-stage", help="calibrate the stalk bond stiffness (three-point bending)",
+        description="calibrate the stalk bond stiffness (three-point bending).\n\n"
+                    "Reads the stage file and the bending study it names; runs the ascent, its extensions\n"
+                    "and refinements, a CCD and a verification run on the engine (cached by hash, resumable);\n"
+                    "writes runs/<study>/stage/ (ascent.csv, ccd.csv, ccd_coefficients.csv, ccd_anova.csv,\n"
+                    "solution.csv, summary.json) and runs/<study>/results.csv.",
+        epilog="example:\n  demcal bending-stage studies/bending/stage.toml --workers 2",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(p)
     p.set_defaults(func=_command)
 
 
 def _command(args: argparse.Namespace) -> int:
     """Run the stage for parsed arguments; DemcalError propagates to the caller."""
+    from demcal.runner_cli import _mpi, make_backend, runs_dir
+
     cfg = load_stage(args.stage)
-    summary = run_stage(cfg, find_engine(args.engine), args.runs_dir, args.workers, dry_run=args.dry_run)
+    study = load_study(cfg.study_path)
+    root = runs_dir(args, study)
+    summary = run_stage(cfg, find_engine(args.engine, _mpi(args, study)), root, make_backend(args, study, root),
+                        dry_run=args.dry_run)
     if summary.get("dry_run"):
         return 0
     print(f"bending stage of {summary['study']}: target {summary['response']} = {summary['target']:g} N")
@@ -332,7 +347,7 @@ def _command(args: argparse.Namespace) -> int:
         print(f"  verification run: {summary['verified']:.4g} N "
               f"({100 * summary['verified_relative_error']:+.2f}% from the target)")
     print(f"  {summary['engine_runs']} engine runs; tables in "
-          f"{runner.study_dir(load_study(cfg.study_path), args.runs_dir) / 'stage'}")
+          f"{runner.study_dir(study, root) / 'stage'}")
     return 0
 
 

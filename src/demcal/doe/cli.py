@@ -256,6 +256,13 @@ def cmd_steepest(args: argparse.Namespace) -> int:
     return 0
 
 
+def _leaf(sub: argparse._SubParsersAction, name: str, summary: str, details: str,
+          example: str) -> argparse.ArgumentParser:
+    """A ``doe`` sub-command whose help says what it reads and writes, with an example."""
+    return sub.add_parser(name, help=summary, description=f"{summary}.\n\n{details}", epilog=f"example:\n  {example}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``demcal doe ...`` to the top-level parser."""
     doe = subparsers.add_parser("doe", help="design of experiments: designs, effects, response surfaces",
@@ -263,8 +270,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = doe.add_subparsers(dest="doe_command", required=True)
     fhelp = "factors as name=low:high,... (a name without a range is already coded)"
 
-    p = sub.add_parser("design", help="write a design table as CSV")
-    p.add_argument("kind", choices=KINDS)
+    p = _leaf(sub, "design", "write a design table as CSV",
+              "Reads only its options; writes the design in standard order (factor columns in actual units,\n"
+              "their coded twins, point type, run order) to the --out CSV file.",
+              "demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv")
+    p.add_argument("kind", choices=KINDS, help="the design")
     p.add_argument("--factors", required=True, help=fhelp)
     p.add_argument("--generators", help="fractional generators, e.g. x5=x1*x2*x3,x6=x2*x3*x4")
     p.add_argument("--center", help="number of centre points")
@@ -275,14 +285,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_design)
 
-    p = sub.add_parser("analyze", help="fit a response-surface model, write ANOVA and coefficients")
+    p = _leaf(sub, "analyze", "fit a response-surface model, write ANOVA and coefficients",
+              "Reads a CSV data table (factor columns in actual units, a response column); fits the model,\n"
+              "prints R2, the ANOVA and the optimum, and writes anova.csv, coefficients.csv, residuals.csv,\n"
+              "summary.json, diagnostics.png (and target_solutions.csv with --target) into --out.",
+              "demcal doe analyze runs/s/results.csv --factors x1=0.4:0.6,x2=0.6:0.8 --response "
+              "repose_angle_deg --target 39.08 --out fit/")
     p.add_argument("data", help="CSV data table")
     p.add_argument("--factors", required=True, help=fhelp)
-    p.add_argument("--response", required=True)
+    p.add_argument("--response", required=True, help="column of the response")
     p.add_argument("--model", default="quadratic", help="linear, interaction, quadratic or a term list")
     p.add_argument("--reduce", help="backward elimination at this p-value, keeping hierarchy")
     p.add_argument("--blocks", help="column with block labels")
-    p.add_argument("--anova", choices=("type3", "sequential"), default="type3")
+    p.add_argument("--anova", choices=("type3", "sequential"), default="type3", help="ANOVA sums of squares")
     p.add_argument("--target", help="find factor settings that give this response")
     p.add_argument("--seed", help="seed of the target-contour search")
     p.add_argument("--out", required=True, help="output directory")
@@ -290,18 +305,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="print one JSON object (fit statistics, coefficients, ANOVA, optimum) instead of text")
     p.set_defaults(func=cmd_analyze)
 
-    p = sub.add_parser("effects", help="effects of a two-level design, Lenth's PSE")
-    p.add_argument("data")
+    p = _leaf(sub, "effects", "effects of a two-level design, Lenth's PSE",
+              "Reads a CSV data table of a two-level (fractional) factorial; writes effects.csv (effects,\n"
+              "Lenth's PSE, ME and SME), summary.json and half_normal.png into --out.",
+              "demcal doe effects screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle --out effects/")
+    p.add_argument("data", help="CSV data table")
     p.add_argument("--factors", required=True, help=fhelp)
-    p.add_argument("--response", required=True)
+    p.add_argument("--response", required=True, help="column of the response")
     p.add_argument("--max-order", help="highest interaction order to list (default all)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_effects)
 
-    p = sub.add_parser("steepest", help="path of steepest ascent/descent from a first-order fit")
-    p.add_argument("data")
+    p = _leaf(sub, "steepest", "path of steepest ascent/descent from a first-order fit",
+              "Reads a CSV data table of a first-order design; fits it and writes the path (coded and actual\n"
+              "factor values of each step) to the --out CSV file.",
+              "demcal doe steepest screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle "
+              "--distances 0,0.5,1,1.5 --out path.csv")
+    p.add_argument("data", help="CSV data table")
     p.add_argument("--factors", required=True, help=fhelp)
-    p.add_argument("--response", required=True)
+    p.add_argument("--response", required=True, help="column of the response")
     p.add_argument("--distances", help="coded distances from the centre, e.g. 0,0.5,1,1.5")
     p.add_argument("--base", help="base factor for fixed steps")
     p.add_argument("--step", help="step of the base factor in actual units")
