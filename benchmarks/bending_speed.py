@@ -20,9 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from demcal.engine import find_engine
-from demcal.experiments.bending import Bending
-from demcal.study import load_study
+from demcal.engine.binary import find_engine
+from demcal.experiments import load_study
+from demcal.experiments.bending.experiment import Bending
 
 ROOT = Path(__file__).resolve().parents[1]
 

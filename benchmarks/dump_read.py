@@ -1,4 +1,4 @@
-"""Dump reading throughput: demcal.dump.read_dump against pandas.read_csv on the same file.
+"""Dump reading throughput: demcal.engine.dump.read_dump against pandas.read_csv on the same file.
 
 Writes a realistic single-snapshot `dump custom` file (200k atoms: id type x y z vx vy vz radius, in the
 engine's layout) and a 5-snapshot file to a temporary directory, then times the best of several reads:
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demcal.dump import read_dump, read_last_snapshot, write_dump
+from demcal.engine.dump import read_dump, read_last_snapshot, write_dump
 
 
 def _atoms(n: int, seed: int) -> dict[str, np.ndarray]:

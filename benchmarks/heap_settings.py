@@ -1,9 +1,9 @@
 """How much the measured repose angle moves with the analysis settings, on real heaps.
 
 Measures every given heap (a `dump custom` file with x y z radius, e.g. a repose run's `final.dump`)
-again and again, changing one setting of `demcal.heap.measure_repose` at a time while the others keep
+again and again, changing one setting of `demcal.experiments.repose.heap.measure_repose` at a time while the others keep
 the values a run uses (`demcal.experiments.repose.heap_settings`; outside a run folder the
-`demcal.heap` defaults):
+`demcal.experiments.repose.heap` defaults):
 
 * `n_sectors`: azimuthal sectors, 4 to 16;
 * `fit_range` low end (flank band bottom, fraction of the heap height) and high end (band top);
@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from demcal.dump import read_last_snapshot
-from demcal.errors import DemcalError
-from demcal.heap import measure_repose
+from demcal.core.errors import DemcalError
+from demcal.engine.dump import read_last_snapshot
+from demcal.experiments.repose.heap import measure_repose
 
 SWEEPS: dict[str, list[Any]] = {
     "n_sectors": list(range(4, 17)),
@@ -52,12 +52,12 @@ def base_settings(dump: Path) -> tuple[dict[str, Any], str, int | None]:
     """The settings a run would use for this dump, a label, and the run's segment count."""
     params = dump.parent / "params.json"
     if params.is_file():
-        from demcal.experiments.repose import run_heap_settings
+        from demcal.experiments.repose.experiment import run_heap_settings
 
         settings, segments = run_heap_settings(dump.parent)
         seed = json.loads(params.read_text()).get("seed")
         return settings, f"{segments} seg, seed {seed}", segments
-    from demcal.heap import default_settings
+    from demcal.experiments.repose.heap import default_settings
 
     return default_settings(), dump.name, None
 

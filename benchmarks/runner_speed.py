@@ -19,9 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from demcal.engine import find_engine
-from demcal.experiments.repose import Repose, measure_final_heap
-from demcal.study import load_study
+from demcal.engine.binary import find_engine
+from demcal.experiments import load_study
+from demcal.experiments.repose.experiment import Repose, measure_final_heap
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))

@@ -25,8 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from demcal import slurm
 from demcal.cli import main as demcal_main
+from demcal.execution import slurm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))

@@ -541,7 +541,7 @@ def test_a_measured_condition_without_a_simulated_run_is_named_in_a_warning(tmp_
 
 
 def test_a_design_table_gives_whole_numbers_to_counts_and_skips_blank_lines(tmp_path):
-    from demcal.study import load_study
+    from demcal.experiments import load_study
 
     (tmp_path / "study.toml").write_text(REPOSE + SEGMENT_DESIGN)
     (tmp_path / "design.csv").write_text("conditions.segments,note\n50,a\n\n100.0,b\n")

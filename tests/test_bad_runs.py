@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from demcal import runner
 from demcal.cli import main
-from demcal.engine import Engine
-from demcal.study import load_study
+from demcal.engine.binary import Engine
+from demcal.execution import runner
+from demcal.experiments import load_study
 
 FAKE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 0.0 fake)")
 
@@ -78,7 +78,7 @@ def test_execute_refuses_what_is_not_a_folder(engine, tmp_path, capsys):
 def test_execute_refuses_a_folder_another_executor_holds(engine, prepared, capsys):
     engine_txt = prepared / "engine.txt"
     engine_txt.write_text(json.dumps({"version": engine.version, "mpi": 1}))
-    from demcal.rundir import RunDir
+    from demcal.execution.rundir import RunDir
 
     with RunDir(prepared).claim({"host": "node7", "pid": 4242, "job_id": "77_3"}):
         one_error(capsys, ["execute", str(prepared)], "held by pid 4242 on host node7 (job 77_3)")

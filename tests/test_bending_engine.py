@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 from tests.conftest import SHORT_BENDING
 
-from demcal import runner
-from demcal.engine import find_engine
-from demcal.scheduler import LocalBackend
-from demcal.study import load_study
+from demcal.engine.binary import find_engine
+from demcal.execution import runner
+from demcal.execution.backends import LocalBackend
+from demcal.experiments import load_study
 
 pytestmark = pytest.mark.engine
 
@@ -70,7 +70,7 @@ def test_agrees_with_beam_theory(short_results: pd.DataFrame) -> None:
 
 
 def test_run_record_and_plot(short_results: pd.DataFrame, tmp_path: Path) -> None:
-    from demcal.experiments.bending import Bending
+    from demcal.experiments.bending.experiment import Bending
 
     row = _row(short_results, 5e8, 5e8)
     # Automatic mass scaling makes the stalk's first mode complete 3 periods before the target.

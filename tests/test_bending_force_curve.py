@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demcal.bending.force_curve import (
+from demcal.experiments.bending.force_curve import (
     CurveError,
     force_at,
     linear_fit,

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from demcal.bending.bond_stiffness import BondStiffness
-from demcal.bending.datafile import count_lines
-from demcal.bending.model import BendingModel, Material, Numerics
-from demcal.bending.rig import RigGeometry
-from demcal.bending.stalk import StalkGeometry
-from demcal.errors import DemcalError
+from demcal.core.errors import DemcalError
+from demcal.experiments.bending.bond_stiffness import BondStiffness
+from demcal.experiments.bending.datafile import count_lines
+from demcal.experiments.bending.model import BendingModel, Material, Numerics
+from demcal.experiments.bending.rig import RigGeometry
+from demcal.experiments.bending.stalk import StalkGeometry
 
 
 def _model(kn: float = 5e8, span: float = 0.04, length: float = 0.05, **numerics: float) -> BendingModel:

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demcal.experiments import load_study
 from demcal.experiments.base import RunFailed
-from demcal.experiments.bending import Bending
-from demcal.study import load_study
+from demcal.experiments.bending.experiment import Bending
 
 ROOT = Path(__file__).resolve().parents[1]
 

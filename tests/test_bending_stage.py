@@ -11,9 +11,10 @@ import pandas as pd
 import pytest
 from tests.conftest import SHORT_BENDING
 
-from demcal.bending import calibrate
-from demcal.errors import DemcalError
-from demcal.scheduler import LocalBackend
+from demcal.calibration import bending_stage as calibrate
+from demcal.cli import main
+from demcal.core.errors import DemcalError
+from demcal.execution.backends import LocalBackend
 
 STUDY = SHORT_BENDING + """
 bond_normal_stiffness = 5e8
@@ -100,7 +101,7 @@ def test_stage_gives_up_with_a_clear_message(tmp_path: Path, monkeypatch: pytest
 def test_short_stage_on_the_engine(tmp_path: Path) -> None:
     if shutil.which("liggghts") is None:
         pytest.skip("LIGGGHTS not installed")
-    from demcal.engine import find_engine
+    from demcal.engine.binary import find_engine
 
     cfg = calibrate.load_stage(_files(tmp_path, 0.02, "levels = [5e8, 1e9]\n"))
     summary = calibrate.run_stage(cfg, find_engine(), tmp_path / "runs", backend=LocalBackend(2))
@@ -112,8 +113,8 @@ def test_short_stage_on_the_engine(tmp_path: Path) -> None:
 
 
 def test_shipped_study_and_stage_files_load() -> None:
-    from demcal.experiments.bending import Bending
-    from demcal.study import load_study
+    from demcal.experiments import load_study
+    from demcal.experiments.bending.experiment import Bending
 
     root = Path(__file__).resolve().parents[1] / "studies" / "bending"
     cfg = calibrate.load_stage(root / "stage.toml")
@@ -130,6 +131,6 @@ def test_shipped_study_and_stage_files_load() -> None:
 def test_command_line_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "stage.toml"
     bad.write_text("[stage]\n")
-    assert calibrate.main([str(bad)]) == 2
+    assert main(["bending-stage", str(bad)]) == 2
     assert "missing value 'study'" in capsys.readouterr().err
-    assert calibrate.main([str(tmp_path / "none.toml")]) == 2
+    assert main(["bending-stage", str(tmp_path / "none.toml")]) == 2

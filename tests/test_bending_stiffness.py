@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from demcal.bending.beam import (
+from demcal.core.errors import DemcalError
+from demcal.experiments.bending.beam import (
     equivalent_beam,
     lattice_cell,
     modulus_from_stiffness,
@@ -15,9 +16,8 @@ from demcal.bending.beam import (
     tube_second_moment,
     tube_shear_coefficient,
 )
-from demcal.bending.bond_stiffness import BondStiffness, bond_types, diagonal_spring, spring_constants
-from demcal.bending.stalk import StalkGeometry, build_stalk
-from demcal.errors import DemcalError
+from demcal.experiments.bending.bond_stiffness import BondStiffness, bond_types, diagonal_spring, spring_constants
+from demcal.experiments.bending.stalk import StalkGeometry, build_stalk
 
 
 def test_normal_bonds_get_kn_times_area_and_K_is_half() -> None:

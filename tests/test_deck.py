@@ -3,10 +3,10 @@ from __future__ import annotations
 import pytest
 from tests.conftest import small_study_text
 
-from demcal import deck
-from demcal.errors import DemcalError
-from demcal.experiments.repose import Repose
-from demcal.study import load_study
+from demcal.core.errors import DemcalError
+from demcal.engine import deck
+from demcal.experiments import load_study
+from demcal.experiments.repose.experiment import Repose
 
 
 def _deck(write_study, text: str) -> str:
@@ -39,7 +39,7 @@ def test_seeds_are_distinct_primes_and_differ_between_replicates(write_study):
     cases = load_study(write_study(seeds="[1, 2]")).cases()
     decks = [Repose().inputs(c)["in.deck"] for c in cases]
     assert decks[0] != decks[1]
-    from demcal.seeds import _is_prime, prime_seeds
+    from demcal.core.seeds import _is_prime, prime_seeds
 
     seeds = prime_seeds(1, 3) + prime_seeds(2, 3)
     assert len(set(seeds)) == 6 and all(_is_prime(s) and s > 10000 for s in seeds)

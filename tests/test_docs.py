@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from demcal.design import DESIGN_FIELDS
+from demcal.core.design import DESIGN_FIELDS
+from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS, STUDY
 from demcal.experiments import EXPERIMENTS
-from demcal.study import CONTACT, MATERIAL, NUMERICS, PHYSICS, STUDY
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "study-file.md"
 

@@ -4,9 +4,9 @@ import os
 
 import pytest
 
-from demcal import engine as engine_module
-from demcal.engine import find_engine
-from demcal.errors import DemcalError
+from demcal.core.errors import DemcalError
+from demcal.engine import binary as engine_module
+from demcal.engine.binary import find_engine
 
 
 def test_missing_engine_says_how_to_get_one(monkeypatch):

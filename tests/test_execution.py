@@ -10,12 +10,11 @@ import os
 
 import pytest
 
-from demcal import driver, runner
-from demcal.engine import Engine
-from demcal.errors import DemcalError
-from demcal.experiments import EXPERIMENTS
-from demcal.rundir import Held, RunDir
-from demcal.study import load_study
+from demcal.core.errors import DemcalError
+from demcal.engine.binary import Engine
+from demcal.execution import driver, runner
+from demcal.execution.rundir import Held, RunDir
+from demcal.experiments import EXPERIMENTS, load_study
 
 ENGINE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
 

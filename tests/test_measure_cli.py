@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demcal import measure_cli
 from demcal.cli import main
-from demcal.dump import write_dump
-from demcal.errors import DemcalError
-from demcal.experiments import repose
-from demcal.experiments.repose import heap_settings, measure_final_heap
-from demcal.heap import DEFAULT_FIT_RANGE, DEFAULT_SECTORS, synthetic_cone
-from demcal.study import load_study
+from demcal.cli import measure as measure_cli
+from demcal.core.errors import DemcalError
+from demcal.engine.dump import write_dump
+from demcal.experiments import load_study
+from demcal.experiments.repose import experiment as repose
+from demcal.experiments.repose.experiment import heap_settings, measure_final_heap
+from demcal.experiments.repose.heap import DEFAULT_FIT_RANGE, DEFAULT_SECTORS, synthetic_cone
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -144,7 +144,7 @@ def run_folder(tmp_path: Path, write_study) -> Path:
 def run_rule(monkeypatch: pytest.MonkeyPatch) -> None:
     """A sector rule of runs that differs from the measurement's default, so that the test can tell the
     run's settings from the defaults."""
-    monkeypatch.setattr("demcal.experiments.repose.heap_sectors", lambda segments: segments // 20)
+    monkeypatch.setattr("demcal.experiments.repose.experiment.heap_sectors", lambda segments: segments // 20)
     assert repose.heap_sectors(200) == 10 != DEFAULT_SECTORS
 
 

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demcal import meshes
-from demcal.errors import DemcalError
-from demcal.runner_cli import study_meshes
+from demcal.cli.run import study_meshes
+from demcal.core.errors import DemcalError
+from demcal.engine import meshes
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
+from demcal.experiments import load_study
 from demcal.experiments.base import RunFailed
-from demcal.experiments.repose import Repose, _Geometry, heap_sectors
-from demcal.heap import DEFAULT_SECTORS
-from demcal.study import load_study
+from demcal.experiments.repose.experiment import Repose, _Geometry, heap_sectors
+from demcal.experiments.repose.heap import DEFAULT_SECTORS
 
 DONE = ["demcal: inserted atoms 900", "demcal: final atoms 900", "demcal: final step 1000",
         "demcal: timestep fraction of rayleigh time 0.2", "demcal: timestep fraction of hertz time 0.05"]

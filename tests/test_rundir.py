@@ -2,10 +2,11 @@ from __future__ import annotations
 
 import json
 
-from demcal.engine import Engine
-from demcal.experiments.repose import Repose
-from demcal.rundir import RunDir, atomic_write, run_id
-from demcal.study import load_study
+from demcal.core.files import atomic_write
+from demcal.engine.binary import Engine
+from demcal.execution.rundir import RunDir, run_id
+from demcal.experiments import load_study
+from demcal.experiments.repose.experiment import Repose
 
 ENGINE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
 

@@ -80,7 +80,7 @@ def test_broken_deck_fails_with_reason_and_the_batch_goes_on(engine, write_study
         "fix integr all multisphere",
         "{% if segments == 41 %}fix broken all no_such_style\n{% endif %}fix integr all multisphere"))
     monkeypatch.setenv("DEMCAL_TEMPLATES", str(templates))
-    from demcal import deck as deck_module
+    from demcal.engine import deck as deck_module
 
     deck_module._environment.cache_clear()
     try:

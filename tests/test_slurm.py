@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 from tests.conftest import small_study_text
 
-from demcal import slurm
 from demcal.cli import main
-from demcal.errors import DemcalError
-from demcal.slurm import ClusterResources, TaskState
+from demcal.core.errors import DemcalError
+from demcal.execution import slurm
+from demcal.execution.slurm import ClusterResources, TaskState
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"

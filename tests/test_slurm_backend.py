@@ -16,8 +16,8 @@ import pandas as pd
 import pytest
 from tests.conftest import small_study_text
 
-from demcal import slurm
 from demcal.cli import main
+from demcal.execution import slurm
 
 pytestmark = [pytest.mark.slurm, pytest.mark.engine]
 

@@ -6,8 +6,9 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main
-from demcal.errors import DemcalError
-from demcal.study import load_study, rayleigh_time, youngs_modulus
+from demcal.core.errors import DemcalError
+from demcal.core.physics import rayleigh_time, youngs_modulus
+from demcal.experiments import load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,7 +62,7 @@ def test_both_segments_and_fill_mass_is_an_error(write_study):
 
 
 def test_fill_mass_gives_segment_count(write_study):
-    from demcal.experiments.repose import _Geometry
+    from demcal.experiments.repose.experiment import _Geometry
 
     study = load_study(write_study(segments=0, extra="fill_mass = 0.05"))
     geo = _Geometry(study.cases()[0])
@@ -134,7 +135,7 @@ def test_rayleigh_time_of_a_stalk_sphere():
 def test_segment_volume_limits():
     import math
 
-    from demcal.experiments.repose import segment_volume
+    from demcal.experiments.repose.experiment import segment_volume
 
     r = 0.002
     assert segment_volume(2 * r, r, 1) == pytest.approx(4 / 3 * math.pi * r**3, rel=1e-5)

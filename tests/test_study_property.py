@@ -23,10 +23,10 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from tests.conftest import SHORT_BENDING, small_study_text
 
-from demcal import runner
 from demcal.cli import main
-from demcal.errors import DemcalError
-from demcal.study import load_study
+from demcal.core.errors import DemcalError
+from demcal.execution import runner
+from demcal.experiments import load_study
 
 TABLE = small_study_text() + '\n[factors]\n"contacts.stalk-stalk.restitution" = [0.4, 0.6]\n' \
                              '[design]\nkind = "table"\nfile = "design.csv"\n'

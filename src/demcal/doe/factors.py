@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from demcal.errors import DemcalError
+from demcal.core.errors import DemcalError
 
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")  # matched whole (fullmatch)
 

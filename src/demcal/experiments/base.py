@@ -12,7 +12,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import ClassVar
 
-from demcal.study import Case, Field
+from demcal.core.schema import Field
+from demcal.core.study import Case
 
 # A thermo line of LIGGGHTS: the step count first, then numbers (decks print `thermo_style custom step ...`).
 THERMO_LINE = re.compile(rb"^[ \t]*(\d+)(?:[ \t]+[-+0-9.eEnaif]+){2,}[ \t\r]*$", re.MULTILINE)

@@ -1,0 +1,83 @@
+"""Command-line entry point: `demcal <command> ...`.
+
+Each stage module owns its sub-commands and registers them here through a `register(subparsers)`
+function, so this file only dispatches and turns DemcalError into a one-line message with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from demcal import __version__
+from demcal.core.errors import DemcalError
+
+DESCRIPTION = """\
+demcal calibrates DEM (discrete element method) parameters of wheat stalks by running the DEM engine
+LIGGGHTS on simulated lab tests (cylinder-lifting angle of repose of stalk segments, three-point
+bending of a bonded stalk) and comparing the simulated responses with measured ones.
+
+A study file (TOML) names the experiment, the materials, the contact parameters and the conditions.
+The typical sequence is: `demcal run STUDY` (one engine run per condition and seed, resumable;
+results.csv), `demcal status STUDY` (what is done, failed, pending), `demcal compare STUDY`
+(simulated against measured; comparison.csv), `demcal report STUDY` (plots and a Markdown summary).
+`demcal measure repose DUMP` measures a single heap; `demcal doe ...` builds designs and fits
+response surfaces to the results; `demcal bending-stage STAGE` runs the bond-stiffness stage."""
+
+EPILOG = """\
+examples:
+  demcal run studies/demo.toml --workers 2    run the default study into runs/demo/
+  demcal status studies/demo.toml             done / failed / pending runs, with reasons
+  demcal compare studies/demo.toml            write runs/demo/comparison.csv
+  demcal report studies/demo.toml             write runs/demo/report/report.md and plots
+  demcal measure repose runs/demo/RUN_ID/final.dump --plot heap.png
+  demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv
+  demcal doe analyze data.csv --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 \\
+      --response angle --target 39.08 --out fit/
+
+`demcal COMMAND --help` describes each command. Documentation: README.md and docs/."""
+
+# Modules that contribute sub-commands, in the order they appear in `demcal --help`, with the
+# commands each registers: a command imports only its own module, which keeps start-up short.
+COMMAND_MODULES = {
+    "demcal.cli.run": ("run", "status", "compare", "report", "meshes", "execute"),
+    "demcal.cli.measure": ("measure",),
+    "demcal.cli.bending_stage": ("bending-stage",),
+    "demcal.cli.doe": ("doe",),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with `command`, only the module that owns it is imported."""
+    parser = argparse.ArgumentParser(prog="demcal", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"demcal {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    owners = [m for m, cmds in COMMAND_MODULES.items() if command in cmds] or list(COMMAND_MODULES)
+    for name in owners:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv[0] if argv else None)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DemcalError as err:
+        # One line, even when the message quotes a file name with a line break in it.
+        message = str(err).replace("\r", "\\r").replace("\n", "\\n")
+        print(f"demcal: error: {message}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
+              file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # The reader of the output went away (`demcal status S | head`): not an error. Point stdout
+        # at /dev/null so the interpreter's final flush does not complain again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141

@@ -1,0 +1,310 @@
+"""``demcal doe`` sub-commands: design, analyze, effects, steepest.
+
+Every command validates all input and builds every output in memory first; only then are the files
+written, each through a temporary file and ``os.replace``, so an error leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import pandas as pd
+
+from demcal.core.errors import DemcalError
+from demcal.core.files import atomic_write, write_outputs
+from demcal.doe import designs, plots
+from demcal.doe.effects import effects
+from demcal.doe.factors import parse_factors
+from demcal.doe.models import fit
+from demcal.doe.optimize import optimize_to_target, steepest_path
+from demcal.doe.table import read_table
+
+KINDS = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
+
+
+def _csv(df: pd.DataFrame) -> bytes:
+    return df.to_csv(index=False, float_format="%.10g").encode()
+
+
+def _json(obj: dict) -> bytes:
+    return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
+
+
+def _check_out_file(path: Path) -> None:
+    if path.exists() and path.is_dir():
+        raise DemcalError(f"--out {path} is a directory; give a file name such as design.csv")
+
+
+# Count options: centre points and levels are design rows (designs.MAX_RUNS bounds them), path steps
+# rows of the path table.
+MAX_STEPS = 10_000
+
+
+def _int(text: str | None, what: str, default: int | None = None, low: int | None = None,
+         high: int | None = None) -> int | None:
+    """An integer option within [low, high]; DemcalError naming the option otherwise."""
+    if text is None:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        raise DemcalError(f"{what} {text!r} is not an integer") from None
+    if low is not None and value < low:
+        raise DemcalError(f"{what} must be >= {low} (got {value})")
+    if high is not None and value > high:
+        raise DemcalError(f"{what} must be <= {high} (got {value})")
+    return value
+
+
+def _float(text: str | None, what: str) -> float | None:
+    """A finite number option; DemcalError naming the option for text, nan or inf."""
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise DemcalError(f"{what} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise DemcalError(f"{what} must be a finite number (got {text!r})")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+
+def cmd_design(args: argparse.Namespace) -> int:
+    """Build a design and write it as CSV."""
+    factors = parse_factors(args.factors)
+    seed = _int(args.seed, "--seed", low=0)
+    center = _int(args.center, "--center", low=0, high=designs.MAX_RUNS)
+    levels = _int(args.levels, "--levels", 5, low=2, high=designs.MAX_RUNS)
+    out = Path(args.out)
+    _check_out_file(out)
+    if args.generators and args.kind != "fractional":
+        raise DemcalError("--generators only applies to the fractional design")
+    note = ""
+    if args.kind == "factorial":
+        df = designs.full_factorial(factors, center=center or 0, seed=seed)
+    elif args.kind == "fractional":
+        if not args.generators:
+            raise DemcalError("a fractional design needs --generators, e.g. x5=x1*x2*x3")
+        df = designs.fractional_factorial(factors, args.generators, center=center or 0, seed=seed)
+        al = df.attrs["alias"]
+        note = (f"resolution {al.resolution}; defining relation I = {' = '.join(al.defining_relation)}\n"
+                + "\n".join(f"  {t} = {' = '.join(a)}" for t, a in al.aliases.items() if a and ":" not in t
+                            and "*" not in t))
+    elif args.kind == "pb":
+        df = designs.plackett_burman(factors, center=center or 0, seed=seed)
+    elif args.kind == "ccd":
+        alpha: str | float = args.alpha or "rotatable"
+        df = designs.central_composite(factors, alpha=alpha, center=5 if center is None else center,
+                                       blocks=args.blocks, seed=seed)
+        note = f"alpha = {df.attrs['alpha']:.6g}"
+    elif args.kind == "bbd":
+        df = designs.box_behnken(factors, center=5 if center is None else center, seed=seed)
+    else:
+        df = designs.levels_series(factors, levels, seed=seed)  # type: ignore[arg-type]
+    atomic_write(out, _csv(df))
+    print(f"wrote {out} ({len(df)} runs)")
+    if note:
+        print(note)
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    """Fit a model and write ANOVA, coefficients, summary and plots."""
+    factors = parse_factors(args.factors)
+    reduce = _float(args.reduce, "--reduce")
+    if reduce is not None and not 0 < reduce < 1:
+        raise DemcalError(f"--reduce p-value must be between 0 and 1 (got {args.reduce})")
+    target = _float(args.target, "--target")
+    seed = _int(args.seed, "--seed", 0, low=0)
+    out = Path(args.out)
+    data = read_table(args.data)
+    result = fit(data, factors, args.response, model=args.model, blocks=args.blocks, reduce=reduce)
+    anova = result.anova(args.anova)
+    summary = result.summary()
+    summary["anova"] = args.anova
+    files: dict[str, bytes] = {"anova.csv": _csv(anova), "coefficients.csv": _csv(result.coefficients())}
+    if target is not None:
+        opt = optimize_to_target(result, target, seed=seed or 0)
+        summary["optimum"] = opt.to_dict()
+        files["target_solutions.csv"] = _csv(opt.solutions)
+    resid = result.data.copy()
+    resid["predicted"] = result.ols.fittedvalues
+    resid["residual"] = result.ols.resid
+    resid["leverage"] = result.ols.get_influence().hat_matrix_diag
+    files["residuals.csv"] = _csv(resid)
+    files["summary.json"] = _json(_clean(summary))
+    files["diagnostics.png"] = plots.diagnostics_plot(result)
+    files.update(plots.contour_plots(result, target))
+    write_outputs(out, files)
+    if args.json:
+        print(json.dumps(_analysis_json(summary, anova, result.coefficients(), out, files), allow_nan=False))
+        return 0
+    print(f"wrote {len(files)} files to {out}: R2={summary['r2']:.4f} adj R2={summary['adj_r2']:.4f}")
+    print("\n".join(_optimum_lines(summary)))
+    return 0
+
+
+def _records(df: pd.DataFrame) -> list[dict]:
+    return _clean([{k: (v.item() if hasattr(v, "item") else v) for k, v in row.items()}
+                   for row in df.to_dict(orient="records")])
+
+
+def _analysis_json(summary: dict, anova: pd.DataFrame, coefficients: pd.DataFrame, out: Path,
+                   files: dict[str, bytes]) -> dict:
+    """What `doe analyze --json` prints: fit statistics, coefficients, ANOVA, optimum, files written."""
+    stats = {k: v for k, v in summary.items() if k != "optimum"}
+    return _clean({"fit": stats, "coefficients": _records(coefficients), "anova": _records(anova),
+                   "optimum": summary.get("optimum"), "out": str(out), "files": sorted(files)})
+
+
+def _optimum_lines(summary: dict) -> list[str]:
+    """The optimum (or, without a target, the stationary point) as text: factor values and prediction."""
+    response = summary["response"]
+    opt = summary.get("optimum")
+    if opt is not None:
+        where = ("closest to the design centre on the target contour" if opt["reachable"]
+                 else "nearest to the target inside the factor box")
+        lines = [opt["message"], f"optimum ({where}):"]
+        lines += [f"  {name} = {value:.6g}  (coded {opt['coded'][name]:+.4f})"
+                  for name, value in opt["factors"].items()]
+        lines.append(f"  predicted {response} = {opt['predicted']:.6g}")
+        return lines
+    point = summary.get("stationary_point")
+    if point is None:
+        return ["no stationary point (no second-order model); give --target to search factor settings"]
+    inside = "inside" if all(abs(c) <= 1 + 1e-9 for c in summary["stationary_point_coded"].values()) \
+        else "outside"
+    lines = [f"stationary point ({summary['stationary_nature']}, {inside} the factor box):"]
+    lines += [f"  {name} = {value:.6g}  (coded {summary['stationary_point_coded'][name]:+.4f})"
+              for name, value in point.items()]
+    lines.append(f"  predicted {response} = {summary['stationary_response']:.6g}")
+    return lines
+
+
+def _clean(obj):
+    import math
+
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def cmd_effects(args: argparse.Namespace) -> int:
+    """Effects, contributions and Lenth statistics of a two-level design."""
+    factors = parse_factors(args.factors)
+    max_order = _int(args.max_order, "--max-order", low=1)
+    out = Path(args.out)
+    res = effects(read_table(args.data), factors, args.response, max_order=max_order)
+    files = {"effects.csv": _csv(res.table), "summary.json": _json(_clean(res.summary())),
+             "half_normal.png": plots.half_normal_plot(res)}
+    write_outputs(out, files)
+    print(f"wrote {len(files)} files to {out}: Lenth PSE={res.lenth_pse:.4g} ME={res.lenth_me:.4g}")
+    return 0
+
+
+def cmd_steepest(args: argparse.Namespace) -> int:
+    """Path of steepest ascent/descent from a first-order fit."""
+    factors = parse_factors(args.factors)
+    out = Path(args.out)
+    _check_out_file(out)
+    distances = None
+    if args.distances is not None:
+        distances = [_float(s.strip(), "--distances entry") for s in args.distances.split(",")]
+        if len(distances) > MAX_STEPS + 1:
+            raise DemcalError(f"--distances gives {len(distances)} points; at most {MAX_STEPS + 1}")
+    step = _float(args.step, "--step")
+    steps = _int(args.steps, "--steps", 5, low=1, high=MAX_STEPS)
+    if args.base is None and step is not None:
+        raise DemcalError("--step needs --base FACTOR")
+    result = fit(read_table(args.data), factors, args.response, model="linear")
+    path = steepest_path(result, distances=distances, base=args.base, base_step=step,  # type: ignore[arg-type]
+                         steps=steps or 5, ascent=not args.descent)
+    atomic_write(out, _csv(path))
+    print(f"wrote {out} ({len(path)} points; first-order model {result.equation('coded', 4)})")
+    return 0
+
+
+def _leaf(sub: argparse._SubParsersAction, name: str, summary: str, details: str,
+          example: str) -> argparse.ArgumentParser:
+    """A ``doe`` sub-command whose help says what it reads and writes, with an example."""
+    return sub.add_parser(name, help=summary, description=f"{summary}.\n\n{details}", epilog=f"example:\n  {example}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``demcal doe ...`` to the top-level parser."""
+    doe = subparsers.add_parser("doe", help="design of experiments: designs, effects, response surfaces",
+                                description="Design of experiments: designs, effects, response surfaces")
+    sub = doe.add_subparsers(dest="doe_command", required=True)
+    fhelp = "factors as name=low:high,... (a name without a range is already coded)"
+
+    p = _leaf(sub, "design", "write a design table as CSV",
+              "Reads only its options; writes the design in standard order (factor columns in actual units,\n"
+              "their coded twins, point type, run order) to the --out CSV file.",
+              "demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv")
+    p.add_argument("kind", choices=KINDS, help="the design")
+    p.add_argument("--factors", required=True, help=fhelp)
+    p.add_argument("--generators", help="fractional generators, e.g. x5=x1*x2*x3,x6=x2*x3*x4")
+    p.add_argument("--center", help="number of centre points")
+    p.add_argument("--alpha", help="CCD axial distance: rotatable, face, spherical or a number")
+    p.add_argument("--blocks", action="store_true", help="CCD in two blocks (factorial, axial)")
+    p.add_argument("--levels", help="number of levels of a levels series (default 5)")
+    p.add_argument("--seed", help="seed of the randomised run order")
+    p.add_argument("--out", required=True, help="output CSV file")
+    p.set_defaults(func=cmd_design)
+
+    p = _leaf(sub, "analyze", "fit a response-surface model, write ANOVA and coefficients",
+              "Reads a CSV data table (factor columns in actual units, a response column); fits the model,\n"
+              "prints R2, the ANOVA and the optimum, and writes anova.csv, coefficients.csv, residuals.csv,\n"
+              "summary.json, diagnostics.png (and target_solutions.csv with --target) into --out.",
+              "demcal doe analyze runs/s/results.csv --factors x1=0.4:0.6,x2=0.6:0.8 --response "
+              "repose_angle_deg --target 39.08 --out fit/")
+    p.add_argument("data", help="CSV data table")
+    p.add_argument("--factors", required=True, help=fhelp)
+    p.add_argument("--response", required=True, help="column of the response")
+    p.add_argument("--model", default="quadratic", help="linear, interaction, quadratic or a term list")
+    p.add_argument("--reduce", help="backward elimination at this p-value, keeping hierarchy")
+    p.add_argument("--blocks", help="column with block labels")
+    p.add_argument("--anova", choices=("type3", "sequential"), default="type3", help="ANOVA sums of squares")
+    p.add_argument("--target", help="find factor settings that give this response")
+    p.add_argument("--seed", help="seed of the target-contour search")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (fit statistics, coefficients, ANOVA, optimum) instead of text")
+    p.set_defaults(func=cmd_analyze)
+
+    p = _leaf(sub, "effects", "effects of a two-level design, Lenth's PSE",
+              "Reads a CSV data table of a two-level (fractional) factorial; writes effects.csv (effects,\n"
+              "Lenth's PSE, ME and SME), summary.json and half_normal.png into --out.",
+              "demcal doe effects screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle --out effects/")
+    p.add_argument("data", help="CSV data table")
+    p.add_argument("--factors", required=True, help=fhelp)
+    p.add_argument("--response", required=True, help="column of the response")
+    p.add_argument("--max-order", help="highest interaction order to list (default all)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_effects)
+
+    p = _leaf(sub, "steepest", "path of steepest ascent/descent from a first-order fit",
+              "Reads a CSV data table of a first-order design; fits it and writes the path (coded and actual\n"
+              "factor values of each step) to the --out CSV file.",
+              "demcal doe steepest screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle "
+              "--distances 0,0.5,1,1.5 --out path.csv")
+    p.add_argument("data", help="CSV data table")
+    p.add_argument("--factors", required=True, help=fhelp)
+    p.add_argument("--response", required=True, help="column of the response")
+    p.add_argument("--distances", help="coded distances from the centre, e.g. 0,0.5,1,1.5")
+    p.add_argument("--base", help="base factor for fixed steps")
+    p.add_argument("--step", help="step of the base factor in actual units")
+    p.add_argument("--steps", help="number of steps (default 5)")
+    p.add_argument("--descent", action="store_true", help="steepest descent instead of ascent")
+    p.add_argument("--out", required=True, help="output CSV file")
+    p.set_defaults(func=cmd_steepest)

@@ -1,0 +1,109 @@
+"""Reading the files users write (study and stage files, design tables, measurements) and writing
+demcal's own files whole.
+
+Every problem in a file read becomes one DemcalError naming the file: missing, a directory,
+unreadable, not UTF-8, binary, empty, or not a table. CSV rows keep the line number they have in the
+file, so that an error can point at the line an editor shows. Every file written goes through a
+temporary file and a rename, so a reader sees the old file or the new one, never half of it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from demcal.core.errors import DemcalError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+def read_text_file(path: Path, what: str) -> str:
+    """The text of a UTF-8 file; DemcalError naming the file when it is missing, a directory,
+    unreadable, not UTF-8 or binary (NUL bytes)."""
+    if path.is_dir():
+        raise DemcalError(f"{path}: {what} is a directory, not a file")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DemcalError(f"{path}: {what} not found") from None
+    except (OSError, ValueError) as err:  # ValueError: a NUL character in the path
+        raise DemcalError(f"{path}: cannot read the {what}: {getattr(err, 'strerror', None) or err}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise DemcalError(f"{path}: {what} is not UTF-8 text (byte 0x{data[err.start]:02x} at offset "
+                          f"{err.start})") from None
+    if "\x00" in text:
+        line = text.count("\n", 0, text.index("\x00")) + 1
+        raise DemcalError(f"{path}: {what} is binary, not text (a NUL byte on line {line})")
+    return text.removeprefix("\ufeff")  # a byte-order mark, as some spreadsheets write
+
+
+def one_line(err: BaseException) -> str:
+    """An exception's message with its line breaks folded, for a one-line error."""
+    return " ".join(str(err).split())
+
+
+def read_csv_table(path: Path, what: str) -> pd.DataFrame:
+    """A CSV file with a header line, every cell as stripped text; the index is each row's line number.
+
+    Blank lines are left out but counted. Raises DemcalError (naming the file) as `read_text_file`
+    does, and when the file is empty, a row has more cells than the header, or a column name is
+    empty or repeated.
+    """
+    import pandas as pd
+
+    text = read_text_file(path, what)
+    if not text.strip():
+        raise DemcalError(f"{path}: {what} is empty")
+    try:
+        raw = pd.read_csv(io.StringIO(text), header=None, dtype=str, keep_default_na=False,
+                          skip_blank_lines=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
+        raise DemcalError(f"{path}: {what} is not a CSV table: {one_line(err)}") from None
+    raw = raw.fillna("").apply(lambda col: col.str.strip())
+    raw.index = raw.index + 1  # line numbers, counted from 1
+    raw = raw[(raw != "").any(axis=1)]
+    header = list(raw.iloc[0])
+    for i, name in enumerate(header):
+        if not name:
+            raise DemcalError(f"{path} line {raw.index[0]}: column {i + 1} of the header has no name")
+        if name in header[:i]:
+            raise DemcalError(f"{path} line {raw.index[0]}: column {name!r} appears twice")
+    table = raw.iloc[1:].copy()
+    table.columns = header
+    return table
+
+
+# mkstemp creates files readable by the owner only; written files get the usual umask instead.
+UMASK = os.umask(0)
+os.umask(UMASK)
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write text or bytes so that readers see the old file or the new one, never half of it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~UMASK)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
+    """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DemcalError(f"--out {out_dir} exists and is not a directory")
+    for name, data in files.items():
+        atomic_write(out_dir / name, data)

@@ -1,0 +1,196 @@
+"""The schema of study and stage files: field types, the checks of a TOML table, the shared sections.
+
+A `Field` describes one value (kind, default, bounds, unit, choices, whether a list is a condition
+series); `check_section` validates a table against a dict of fields. A new kind of file (an
+experiment's section, a stage file, a cluster section) needs only these. All values are SI.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import reprlib
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from demcal.core.errors import DemcalError
+from demcal.core.files import read_text_file
+
+# A study name becomes a folder name (runs/<name>/) and reaches the decks: match it whole (fullmatch; `$`
+# alone would let a final newline through) and keep it well below the file-system limit of 255 bytes.
+STUDY_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+MAX_NAME_LENGTH = 100
+MAX_SEEDS = 1000
+# Runs of one study at most: design points x condition series x seeds, checked before they are expanded.
+MAX_RUNS = 100_000
+
+
+def quote(value: Any) -> str:
+    """repr() cut short, for values quoted in error messages: a message stays one readable line."""
+    short = reprlib.Repr()
+    short.maxstring = short.maxother = 60
+    return short.repr(value)
+
+
+@dataclass(frozen=True)
+class Field:
+    """Schema of one numeric or symbolic value.
+
+    `low`/`high` bound the value; `low_open`/`high_open` make the bound strict. `choices` restricts a
+    string to known identifiers (they reach deck templates, so nothing else may). `series` allows a
+    list of values: a condition series the runner expands.
+    """
+
+    kind: type = float
+    default: Any = None
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    unit: str = ""
+    doc: str = ""
+    series: bool = False
+
+    @property
+    def required(self) -> bool:
+        return self.default is None
+
+    def check(self, value: Any, where: str) -> Any:
+        """Return the value converted to its kind, or raise a DemcalError naming `where`."""
+        if self.series and isinstance(value, list):
+            if not value:
+                raise DemcalError(f"{where}: an empty list is not a condition series")
+            return [self.check_scalar(v, where) for v in value]
+        return self.check_scalar(value, where)
+
+    def check_scalar(self, value: Any, where: str) -> Any:
+        """`check` of one value: a list is never accepted here."""
+        if self.kind is str:
+            if self.choices and value not in self.choices:
+                raise DemcalError(f"{where}: must be one of {', '.join(self.choices)} (got {quote(value)})")
+            if not isinstance(value, str):
+                raise DemcalError(f"{where}: must be a string (got {quote(value)})")
+            return value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise DemcalError(f"{where}: must be a number{' in ' + self.unit if self.unit else ''} "
+                              f"(got {quote(value)})")
+        if isinstance(value, int) and abs(value) > 2**63:
+            # TOML integers are 64-bit; a longer literal would overflow the float conversions below.
+            raise DemcalError(f"{where}: {value} is out of range")
+        if not math.isfinite(value):
+            raise DemcalError(f"{where}: must be finite (got {quote(value)})")
+        if self.kind is int:
+            if float(value) != int(value):
+                raise DemcalError(f"{where}: must be a whole number (got {quote(value)})")
+            value = int(value)
+        else:
+            value = float(value)
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g} "
+                              f"(got {value:g})")
+        if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
+            raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:g} "
+                              f"(got {value:g})")
+        return value
+
+
+MATERIAL = {
+    "density": Field(low=0, low_open=True, unit="kg/m3", doc="particle or wall density"),
+    "poisson_ratio": Field(low=0, high=0.5, high_open=True, doc="Poisson's ratio"),
+    "shear_modulus": Field(low=0, low_open=True, unit="Pa", doc="shear modulus G; E = 2 G (1 + nu)"),
+}
+CONTACT = {
+    "restitution": Field(low=0, high=1, low_open=True, doc="coefficient of restitution, in (0, 1]"),
+    "static_friction": Field(low=0, doc="coefficient of static (sliding) friction"),
+    "rolling_friction": Field(low=0, default=0.0, doc="coefficient of rolling friction"),
+}
+PHYSICS = {
+    "rolling_friction_model": Field(str, "epsd2", choices=("off", "cdt", "epsd2"),
+                                    doc="LIGGGHTS rolling-friction model"),
+    "cohesion": Field(str, "off", choices=("off", "sjkr"), doc="cohesion model"),
+    "cohesion_energy_density": Field(default=0.0, low=0, unit="J/m3",
+                                     doc="SJKR cohesion energy density between like particles"),
+}
+NUMERICS = {
+    "timestep_fraction": Field(default=0.2, low=0, high=0.5, low_open=True,
+                               doc="timestep as a fraction of the Rayleigh time"),
+    "settle_velocity": Field(default=0.01, low=0, low_open=True, unit="m/s",
+                             doc="RMS clump speed below which the bulk counts as at rest"),
+    "check_interval": Field(default=0.01, low=0, low_open=True, unit="s",
+                            doc="simulated time between settle checks"),
+    "min_phase_time": Field(default=0.1, low=0, unit="s", doc="shortest fill or settle phase"),
+    "max_fill_time": Field(default=2.0, low=0, low_open=True, unit="s", doc="cap on the fill phase"),
+    "max_settle_time": Field(default=3.0, low=0, low_open=True, unit="s", doc="cap on the settle phase"),
+    "timeout": Field(default=3600.0, low=0, low_open=True, unit="s", doc="wall-clock limit per run"),
+    "max_lost_fraction": Field(default=0.02, low=0, high=1,
+                               doc="fraction of particles lost from the domain above which a run fails"),
+}
+STUDY = {
+    "name": Field(str, doc="study name: runs go to runs/<name>/"),
+    "experiment": Field(str, doc="experiment to run"),
+    "description": Field(str, default=""),
+    "replicates": Field(int, default=1, low=1, high=1000, doc="replicate seeds 1..N if seeds is not given"),
+    "measurements": Field(str, default="", doc="measurements CSV, relative to the study file"),
+}
+
+
+def check_section(raw: Any, schema: Mapping[str, Field], where: str,
+                  extra: Callable[[str], bool] | None = None) -> dict[str, Any]:
+    """Validate one TOML table against a schema: unknown keys, missing values, ranges; defaults filled."""
+    if not isinstance(raw, dict):
+        raise DemcalError(f"{where}: must be a table of key = value")
+    unknown = [k for k in raw if k not in schema and not (extra and extra(k))]
+    if unknown:
+        raise DemcalError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(schema)})")
+    out = {}
+    for key, spec in schema.items():
+        if key in raw:
+            out[key] = spec.check(raw[key], f"{where} {key}")
+        elif spec.required:
+            raise DemcalError(f"{where}: missing value {key!r}{' (' + spec.doc + ')' if spec.doc else ''}")
+        else:
+            out[key] = spec.default
+    return out
+
+
+def read_toml(path: Path, what: str = "study file") -> dict[str, Any]:
+    """Parse a TOML file; DemcalError naming the file when it is missing, unreadable or malformed."""
+    try:
+        return tomllib.loads(read_text_file(path, what))
+    except tomllib.TOMLDecodeError as err:
+        raise DemcalError(f"{path}: not valid TOML: {err}") from None
+
+
+def table(raw: dict[str, Any], key: str, f: str) -> dict[str, Any]:
+    """The top-level table `key` of a study ({} when absent); DemcalError when it is a plain value."""
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise DemcalError(f"{f} [{key}]: must be a table of key = value (got {quote(value)})")
+    return value
+
+
+def tables(raw: dict[str, Any], key: str, f: str) -> dict[str, Any]:
+    """A table of named sections, such as [materials.stalk]; each must itself be a table."""
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise DemcalError(f"{f} [{key}]: must be sections [{key}.NAME], not a value (got {quote(value)})")
+    for name, section in value.items():
+        if not isinstance(section, dict):
+            raise DemcalError(f"{f} [{key}.{name}]: must be a table of key = value (got {quote(section)})")
+    return value
+
+
+def parameter_fields(experiment: Any) -> dict[str, Field]:
+    """Schema of every value a factor may vary, by dotted path (e.g. contacts.stalk-stalk.restitution)."""
+    out: dict[str, Field] = {}
+    for mat in experiment.materials:
+        out.update({f"materials.{mat}.{k}": f for k, f in MATERIAL.items()})
+    for pair in experiment.contact_pairs:
+        out.update({f"contacts.{pair}.{k}": f for k, f in CONTACT.items()})
+    out["physics.cohesion_energy_density"] = PHYSICS["cohesion_energy_density"]
+    out.update({f"conditions.{k}": f for k, f in experiment.conditions.items() if f.kind is not str})
+    return out

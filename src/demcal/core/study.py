@@ -1,0 +1,296 @@
+"""The study file: loading, validation and expansion into fully resolved cases.
+
+A study is a TOML file (see docs/study-file.md). Loading checks every key against a schema and raises
+one DemcalError naming the file, the section and the key, so nothing runs on a bad study. A loaded
+`Study` holds plain validated values; `Study.cases()` crosses design points, condition series and
+replicate seeds into `Case` objects, each of which determines one engine run completely.
+All values are SI: m, s, kg, Pa, J/m3, N/m3.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from demcal.core.cluster import ClusterResources
+from demcal.core.design import DESIGN_FIELDS, design_points
+from demcal.core.errors import DemcalError
+from demcal.core.schema import (
+    CONTACT,
+    MATERIAL,
+    MAX_NAME_LENGTH,
+    MAX_RUNS,
+    MAX_SEEDS,
+    NUMERICS,
+    PHYSICS,
+    STUDY,
+    STUDY_NAME_RE,
+    Field,
+    check_section,
+    parameter_fields,
+    quote,
+    read_toml,
+    table,
+    tables,
+)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One fully resolved engine run: every value that determines its result, all scalars."""
+
+    study: str
+    experiment: str
+    materials: dict[str, dict[str, float]]
+    contacts: dict[str, dict[str, float]]
+    physics: dict[str, Any]
+    numerics: dict[str, float]
+    conditions: dict[str, Any]
+    seed: int
+    replicate: int
+    point: dict[str, float] = field(default_factory=dict)
+    point_index: int = 0
+
+    def contact(self, a: str, b: str) -> dict[str, float]:
+        """Contact parameters of the material pair (a, b), in either order."""
+        for key in (f"{a}-{b}", f"{b}-{a}"):
+            if key in self.contacts:
+                return self.contacts[key]
+        raise DemcalError(f"study {self.study}: no [contacts.{a}-{b}] section")
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready description: what goes into params.json of the run directory."""
+        return {
+            "study": self.study, "experiment": self.experiment, "materials": self.materials,
+            "contacts": self.contacts, "physics": self.physics, "numerics": self.numerics,
+            "conditions": self.conditions, "seed": self.seed, "replicate": self.replicate,
+            "point": self.point, "point_index": self.point_index,
+        }
+
+
+@dataclass
+class Study:
+    """A validated study file."""
+
+    path: Path
+    name: str
+    experiment: str
+    description: str
+    materials: dict[str, dict[str, float]]
+    contacts: dict[str, dict[str, float]]
+    physics: dict[str, Any]
+    numerics: dict[str, float]
+    conditions: dict[str, Any]
+    seeds: list[int]
+    factors: dict[str, tuple[float, float]]
+    design: dict[str, Any]
+    measurements: Path | None
+    targets: dict[str, float]
+    cluster: Any = None  # ClusterResources of the [cluster] section (used by --backend slurm)
+    spec: Any = field(default=None, repr=False, compare=False)  # the experiment, from the registry
+
+    @property
+    def condition_series(self) -> list[dict[str, Any]]:
+        """Every combination of the conditions given as lists (one dict of scalars each)."""
+        keys = [k for k, v in self.conditions.items() if isinstance(v, list)]
+        base = {k: v for k, v in self.conditions.items() if not isinstance(v, list)}
+        combos = itertools.product(*(self.conditions[k] for k in keys))
+        return [{**base, **dict(zip(keys, combo, strict=True))} for combo in combos]
+
+    @property
+    def varied_conditions(self) -> list[str]:
+        return [k for k, v in self.conditions.items() if isinstance(v, list)]
+
+    def design_points(self) -> list[dict[str, float]]:
+        """Factor values of each design point, in actual units ([{}] when the study has no factors)."""
+        return design_points(self.design, self.factors, self.spec, self.path)
+
+    def cases(self) -> list[Case]:
+        """Design points x condition series x replicate seeds, in that nesting order."""
+        out = []
+        for index, point in enumerate(self.design_points()):
+            for conditions in self.condition_series:
+                for replicate, seed in enumerate(self.seeds, start=1):
+                    out.append(self.case(point, conditions, seed, replicate, index))
+        return out
+
+    def case(self, point: Mapping[str, float], conditions: Mapping[str, Any], seed: int,
+             replicate: int = 1, point_index: int = 0) -> Case:
+        """Resolve one run: apply a design point's factor values and check the result."""
+        # Two levels of plain values: copying them by hand is ten times faster than deepcopy.
+        values = {"materials": {k: dict(v) for k, v in self.materials.items()},
+                  "contacts": {k: dict(v) for k, v in self.contacts.items()},
+                  "physics": dict(self.physics), "numerics": dict(self.numerics),
+                  "conditions": dict(conditions)}
+        for name, value in point.items():
+            _set_path(values, name, value, self.path)
+        case = Case(study=self.name, experiment=self.experiment, seed=seed, replicate=replicate,
+                    point=dict(point), point_index=point_index, **values)
+        self.spec.check(case, str(self.path))
+        return case
+
+
+def _set_path(values: dict[str, Any], dotted: str, value: float, path: Path) -> None:
+    section, _, rest = dotted.partition(".")
+    if section == "conditions":
+        values["conditions"][rest] = value
+        return
+    if section in ("materials", "contacts"):
+        name, _, key = rest.partition(".")
+        values[section][name][key] = value
+        return
+    values[section][rest] = value
+
+
+def load_study(path: str | Path, experiments: Mapping[str, Any]) -> Study:
+    """Read and validate a study TOML file against the experiments of a registry (by name); raise
+    DemcalError (exit code 2) on the first problem. `demcal.experiments.load_study` passes the
+    registry of the built-in experiments."""
+    path = Path(path)
+    return parse_study(read_toml(path), path, experiments)
+
+
+def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any]) -> Study:
+    """Validate the parsed TOML of a study (see load_study)."""
+    f = str(path)
+    known = {"study", "materials", "contacts", "physics", "numerics", "factors", "design", "targets", "cluster",
+             *experiments}
+    unknown = [k for k in raw if k not in known]
+    if unknown:
+        raise DemcalError(f"{f}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
+    if "study" not in raw:
+        raise DemcalError(f"{f}: missing section [study]")
+    head = check_section(raw["study"], STUDY, f"{f} [study]", extra=lambda k: k == "seeds")
+    if not STUDY_NAME_RE.fullmatch(head["name"]):
+        raise DemcalError(f"{f} [study] name: use letters, digits, '_', '-', '.', starting with a letter or "
+                          f"digit (got {quote(head['name'])})")
+    if len(head["name"]) > MAX_NAME_LENGTH:
+        raise DemcalError(f"{f} [study] name: at most {MAX_NAME_LENGTH} characters (got "
+                          f"{len(head['name'])})")
+    if head["experiment"] not in experiments:
+        raise DemcalError(f"{f} [study] experiment: must be one of {', '.join(experiments)} "
+                          f"(got {quote(head['experiment'])})")
+    experiment = experiments[head["experiment"]]
+    if "seeds" in raw["study"] and "replicates" in raw["study"]:
+        raise DemcalError(f"{f} [study] seeds: give seeds or replicates, not both (replicates = N means "
+                          "seeds 1..N)")
+    seeds = _check_seeds(raw["study"].get("seeds"), head["replicates"], f"{f} [study] seeds")
+
+    mats_raw = tables(raw, "materials", f)
+    materials = {}
+    for name in experiment.materials:
+        if name not in mats_raw:
+            raise DemcalError(f"{f}: missing section [materials.{name}] "
+                              f"(experiment {experiment.name} uses {', '.join(experiment.materials)})")
+        materials[name] = check_section(mats_raw[name], MATERIAL, f"{f} [materials.{name}]")
+    extra_mats = [m for m in mats_raw if m not in experiment.materials]
+    if extra_mats:
+        raise DemcalError(f"{f}: unknown material [materials.{extra_mats[0]}] "
+                          f"(experiment {experiment.name} uses {', '.join(experiment.materials)})")
+
+    cont_raw = tables(raw, "contacts", f)
+    contacts = {}
+    for pair in experiment.contact_pairs:
+        if pair not in cont_raw:
+            raise DemcalError(f"{f}: missing section [contacts.{pair}]")
+        contacts[pair] = check_section(cont_raw[pair], CONTACT, f"{f} [contacts.{pair}]")
+    extra_pairs = [p for p in cont_raw if p not in experiment.contact_pairs]
+    if extra_pairs:
+        raise DemcalError(f"{f}: unknown contact pair [contacts.{extra_pairs[0]}] "
+                          f"(known: {', '.join(experiment.contact_pairs)})")
+
+    physics = check_section(raw.get("physics", {}), PHYSICS, f"{f} [physics]")
+    numerics = check_section(raw.get("numerics", {}), NUMERICS, f"{f} [numerics]")
+    conditions = check_section(raw.get(experiment.name, {}), experiment.conditions,
+                                f"{f} [{experiment.name}]")
+    for other in experiments:
+        if other != experiment.name and other in raw:
+            raise DemcalError(f"{f}: section [{other}] does not belong to experiment {experiment.name}")
+
+    params = parameter_fields(experiment)
+    factors = {}
+    for name, rng in table(raw, "factors", f).items():
+        where = f"{f} [factors] {name}"
+        if name not in params:
+            raise DemcalError(f"{where}: not a parameter of this study (e.g. {', '.join(list(params)[:4])})")
+        if not (isinstance(rng, list) and len(rng) == 2):
+            raise DemcalError(f"{where}: give the range as [low, high]")
+        low, high = (params[name].check(v, where) for v in rng)
+        if not low < high:
+            raise DemcalError(f"{where}: low must be below high (got [{low:g}, {high:g}])")
+        if name.startswith("conditions.") and isinstance(conditions.get(name[11:]), list):
+            raise DemcalError(f"{where}: already a condition series in [{experiment.name}]")
+        factors[name] = (low, high)
+
+    design = check_section(raw.get("design", {}), DESIGN_FIELDS, f"{f} [design]")
+    targets = {}
+    for key, value in table(raw, "targets", f).items():
+        if key not in experiment.responses:
+            raise DemcalError(f"{f} [targets]: {key!r} is not a response of experiment {experiment.name} "
+                              f"(responses: {', '.join(experiment.responses)})")
+        targets[key] = Field(doc="measured target").check(value, f"{f} [targets] {key}")
+    measurements = (path.parent / head["measurements"]) if head["measurements"] else None
+    if measurements is not None and not measurements.is_file():
+        problem = "is not a file" if measurements.is_dir() else "not found"
+        raise DemcalError(f"{f} [study] measurements: {measurements} {problem}")
+
+    study = Study(path=path, name=head["name"], experiment=experiment.name,
+                  description=head["description"], materials=materials, contacts=contacts,
+                  physics=physics, numerics=numerics, conditions=conditions, seeds=seeds,
+                  factors=factors, design=design, measurements=measurements, targets=targets,
+                  cluster=ClusterResources.from_section(table(raw, "cluster", f), f"{f} [cluster]"),
+                  spec=experiment)
+    # Count the runs before expanding them (crossed lists grow fast), then resolve every run, so a bad
+    # combination (e.g. one cylinder of a series narrower than a segment) is reported before anything runs.
+    series = math.prod(len(v) for v in conditions.values() if isinstance(v, list))
+    _check_run_count(series * len(seeds), f"{f}: the condition series x {len(seeds)} seed(s)")
+    points = len(study.design_points())
+    _check_run_count(points * series * len(seeds),
+                     f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
+    study.cases()
+    return study
+
+
+def _check_run_count(runs: int, what: str) -> None:
+    if runs > MAX_RUNS:
+        raise DemcalError(f"{what} make {runs} runs, more than the {MAX_RUNS} a study may have; split it")
+
+
+def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
+    if raw is None:
+        return list(range(1, replicates + 1))
+    if not isinstance(raw, list) or not raw:
+        raise DemcalError(f"{where}: give a non-empty list of whole numbers")
+    if len(raw) > MAX_SEEDS:
+        raise DemcalError(f"{where}: at most {MAX_SEEDS} seeds (got {len(raw)})")
+    seeds = [Field(int, low=0, high=10**6).check(s, where) for s in raw]
+    if len(set(seeds)) != len(seeds):
+        raise DemcalError(f"{where}: seeds must be distinct (got {seeds})")
+    return seeds
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """A JSON object a run folder holds (params.json, engine.txt); DemcalError naming the file."""
+    try:
+        data = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise DemcalError(f"{path}: not found; is {path.parent} a prepared run folder?") from None
+    except (OSError, ValueError) as err:
+        raise DemcalError(f"{path}: unreadable ({err})") from None
+    if not isinstance(data, dict):
+        raise DemcalError(f"{path}: must hold a JSON object")
+    return data
+
+
+def read_case(path: Path) -> Case:
+    """The resolved case a run recorded (its params.json); DemcalError naming the file if unusable."""
+    data = read_record(path)
+    try:
+        return Case(**data)
+    except TypeError as err:
+        raise DemcalError(f"{path}: not a run description ({err})") from None

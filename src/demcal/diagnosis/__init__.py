@@ -1,0 +1,1 @@
+"""Where the model fails: simulated against measured responses."""

@@ -1,0 +1,1 @@
+"""Talking to LIGGGHTS: finding the binary, rendering decks, writing meshes, reading dumps."""

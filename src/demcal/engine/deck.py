@@ -1,0 +1,70 @@
+"""Rendering LIGGGHTS decks from the Jinja templates in `templates/`.
+
+Templates are rendered with StrictUndefined, so a missing value is an error, never an empty string.
+Every value that reaches a template is checked first: numbers must be finite, strings must be plain
+identifiers or file names. A study value therefore cannot smuggle a deck command into the input.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections.abc import Mapping
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jinja2
+
+from demcal.core.errors import DemcalError
+
+SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no final newline
+
+
+_DEFAULT_TEMPLATES = Path(__file__).resolve().parents[3] / "templates"
+
+
+def template_dir() -> Path:
+    """The templates folder: $DEMCAL_TEMPLATES, else `templates/` at the top of the source tree."""
+    env = os.environ.get("DEMCAL_TEMPLATES")
+    return Path(env) if env else _DEFAULT_TEMPLATES
+
+
+@cache
+def _environment(folder: str) -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(folder), undefined=jinja2.StrictUndefined,
+                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
+                              autoescape=False)
+
+
+def check_context(value: Any, where: str = "context") -> None:
+    """Raise DemcalError unless every leaf is a finite number, a bool or a safe string."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int | float):
+        if not math.isfinite(value):
+            raise DemcalError(f"deck value {where} is not finite ({value!r})")
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            check_context(v, f"{where}.{k}")
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            if type(v) is not float or not math.isfinite(v):  # a finite float needs no call (most leaves)
+                check_context(v, f"{where}[{i}]")
+    elif isinstance(value, str):
+        if not SAFE_STRING.fullmatch(value):
+            raise DemcalError(f"deck value {where} = {value!r} is not a plain identifier or file name")
+    else:
+        raise DemcalError(f"deck value {where} has unsupported type {type(value).__name__}")
+
+
+def render(template: str, context: Mapping[str, Any]) -> str:
+    """Render `template` (a file name in the templates folder) with a checked context."""
+    check_context(context)
+    try:
+        return _environment(str(template_dir())).get_template(template).render(**context)
+    except jinja2.UndefinedError as err:
+        raise DemcalError(f"template {template}: {err.message}") from None
+    except jinja2.TemplateNotFound:
+        raise DemcalError(f"template {template} not found in {template_dir()}") from None

@@ -1,0 +1,250 @@
+"""The batch runner: expand a study into runs, skip what is already done, execute the rest with a
+scheduler, and keep `runs/<study>/results.csv` in step with the run directories.
+
+The run directories are the source of truth; results.csv is rebuilt from them (atomically) as runs
+finish, so an interrupted batch leaves no duplicated or half-written rows and simply resumes on the
+next call. Each row's status is judged against the study's limits in force now (`driver.classify`).
+"""
+
+from __future__ import annotations
+
+import io
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import pandas as pd
+
+from demcal.core.errors import DemcalError
+from demcal.core.files import atomic_write
+from demcal.core.study import Case, Study
+from demcal.engine.binary import Engine
+from demcal.execution import driver
+from demcal.execution.backends import Backend, LocalBackend
+from demcal.execution.rundir import STATES, Held, RunDir, run_id
+from demcal.experiments import EXPERIMENTS
+
+RESULT_META = ["run_id", "status", "point_index", "replicate", "seed"]
+# Shortest interval (s) between two rewrites of results.csv while a batch runs: rebuilding it reads
+# every run folder, which for thousands of short runs would cost more than the runs.
+RESULTS_INTERVAL = 2.0
+# Seconds between progress lines within runs when the output is a log, not a terminal.
+LOG_TICK = 60.0
+
+
+@dataclass
+class Job:
+    """A planned run: its case, its input files and where it lives."""
+
+    case: Case
+    inputs: dict[str, str]
+    run: RunDir
+
+    def prepare(self, engine: Engine) -> None:
+        self.run.prepare(self.inputs, self.case, engine)
+
+    def status(self) -> dict[str, Any]:
+        """The run's status judged against the limits the study sets now."""
+        return driver.classify(self.run.status(), self.case.numerics, EXPERIMENTS[self.case.experiment])
+
+
+def study_dir(study: Study, root: Path) -> Path:
+    return root / study.name
+
+
+def default_runs_dir(study_path: Path) -> Path:
+    """Where a study's runs go when no --runs-dir is given: `runs/` of the study's project, the
+    nearest folder above the study file holding `runs/`, `pyproject.toml` or `.git` (else the study
+    file's own folder). The same study thus finds the same runs from any working directory."""
+    folder = study_path.resolve().parent
+    for candidate in (folder, *folder.parents):
+        if any((candidate / marker).exists() for marker in ("runs", "pyproject.toml", ".git")):
+            return candidate / "runs"
+    return folder / "runs"
+
+
+def read_results(base: Path) -> pd.DataFrame:
+    """`base/results.csv` as the runner wrote it; DemcalError naming the file when it is missing,
+    truncated or not a results table (rebuild it with `demcal status`)."""
+    path = base / "results.csv"
+    hint = "run `demcal status STUDY` to rebuild it from the run folders"
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DemcalError(f"{path} not found: run `demcal run STUDY` first") from None
+    except OSError as err:
+        raise DemcalError(f"{path}: unreadable ({err.strerror})") from None
+    if not raw.endswith(b"\n"):
+        raise DemcalError(f"{path}: truncated (no final line end); {hint}")
+    try:
+        table = pd.read_csv(io.BytesIO(raw))
+    except (ValueError, UnicodeDecodeError) as err:
+        raise DemcalError(f"{path}: not a results table ({str(err).splitlines()[0]}); {hint}") from None
+    missing = [c for c in RESULT_META if c not in table.columns]
+    if missing:
+        raise DemcalError(f"{path}: no column {missing[0]!r}; {hint}")
+    if table.empty:
+        raise DemcalError(f"{path}: lists no runs; {hint}")
+    bad = ~table["status"].isin(STATES)
+    if bad.any():
+        raise DemcalError(f"{path} line {int(bad.to_numpy().argmax()) + 2}: status "
+                          f"{table['status'][bad].iloc[0]!r} is not one of {', '.join(STATES)}; {hint}")
+    return table
+
+
+def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
+    """Render every run of the study (pure apart from reading templates); nothing is written."""
+    experiment = EXPERIMENTS[study.experiment]
+    jobs = []
+    for case in study.cases():
+        inputs = experiment.inputs(case)
+        rid = run_id(inputs, engine.version, engine.mpi)
+        jobs.append(Job(case, inputs, RunDir(study_dir(study, root) / rid)))
+    ids = [j.run.id for j in jobs]
+    if len(set(ids)) != len(ids):
+        raise DemcalError(f"{study.path}: two runs of the study have identical inputs; give distinct "
+                          "seeds, design points or conditions")
+    return jobs
+
+
+def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
+    """One row per planned run: id, status, design point, conditions, factors, responses, wall time."""
+    experiment = EXPERIMENTS[study.experiment]
+    rows = []
+    for job in jobs:
+        st = job.status()
+        done = st.get("status") == "done"
+        row: dict[str, Any] = {"run_id": job.run.id, "status": st.get("status", "pending"),
+                               "point_index": job.case.point_index, "replicate": job.case.replicate,
+                               "seed": job.case.seed}
+        row.update(job.case.conditions)
+        row.update(job.case.point)
+        for name in experiment.responses:
+            row[name] = st.get("responses", {}).get(name) if done else None
+        row["wall_time_s"] = st.get("wall_time_s")
+        row["reason"] = st.get("reason", "")
+        row["job_id"] = st.get("job_id") or ""
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_results(study: Study, jobs: Sequence[Job], root: Path) -> Path:
+    path = study_dir(study, root) / "results.csv"
+    atomic_write(path, results_table(study, jobs).to_csv(index=False))
+    return path
+
+
+class Progress:
+    """A one-line progress bar with done/failed/remaining and an ETA from this batch's pace."""
+
+    def __init__(self, total: int, done: int, failed: int, stream: TextIO | None = None):
+        self.total, self.done, self.failed = total, done, failed
+        self.start, self.finished_here = time.time(), 0
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.last_tick = time.time()
+
+    def tick(self, running: str) -> None:
+        """Show how far the running runs have got, on the same line (a line a minute in a log)."""
+        if self.tty or time.time() - self.last_tick > LOG_TICK:
+            self.last_tick = time.time()
+            self.update(label=running)
+
+    def update(self, status: str | None = None, label: str = "") -> None:
+        if status == "done":
+            self.done += 1
+        elif status == "failed":
+            self.failed += 1
+        if status:
+            self.finished_here += 1
+        left = self.total - self.done - self.failed
+        elapsed = time.time() - self.start
+        eta = f"{elapsed / self.finished_here * left:.0f} s" if self.finished_here else "?"
+        width = 30
+        filled = round(width * (self.done + self.failed) / max(1, self.total))
+        text = (f"[{'#' * filled}{'.' * (width - filled)}] {self.done} done, {self.failed} failed, "
+                f"{left} left, ETA {eta}{'  ' + label if label else ''}")
+        if self.tty:
+            self.stream.write("\r" + text[:160].ljust(100))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+
+
+def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | None = None,
+              dry_run: bool = False, stream: TextIO | None = None,
+              retry_failed: bool = False) -> pd.DataFrame:
+    """Run every pending run of the study (and the failed ones with `retry_failed`); return the results
+    table (also written to disk). `scheduler` is the backend (default: one local worker)."""
+    stream = stream or sys.stderr
+    jobs = plan(study, engine, root)
+    base = study_dir(study, root)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DemcalError(f"cannot create the runs folder {base}: {err.strerror}") from None
+    atomic_write(base / "study.toml", study.path.read_text())
+    todo = [j for j in jobs if driver.wanted(j.status(), retry_failed)]
+    if dry_run:
+        prepared = 0
+        for job in todo:
+            try:
+                with job.run.claim(driver.owner_record()):
+                    job.prepare(engine)
+                    prepared += 1
+            except Held as held:
+                stream.write(f"{held}: left as it is\n")
+        write_results(study, jobs, root)
+        stream.write(f"{study.name}: {len(jobs)} runs, {prepared} decks rendered in {base} (dry run)\n")
+        return results_table(study, jobs)
+    write_results(study, jobs, root)
+    finished = {"done": 0, "failed": 0}
+    for job in jobs:
+        if job not in todo:
+            finished[job.status()["status"]] += 1
+    progress = Progress(len(jobs), finished["done"], finished["failed"], stream)
+    progress.update()
+    last_write = time.time()
+
+    def on_done(run: RunDir, status: dict[str, Any]) -> None:
+        nonlocal last_write
+        if time.time() - last_write > RESULTS_INTERVAL:
+            write_results(study, jobs, root)
+            last_write = time.time()
+        label = f"{run.id} {status['status']}"
+        if status["status"] == "failed":
+            label += f": {status['reason']}"
+        progress.update(status["status"], label)
+
+    cases = {j.run.id: j.case for j in todo}
+
+    def on_tick(running: Sequence[RunDir]) -> None:
+        experiment = EXPERIMENTS[study.experiment]
+        progress.tick("; ".join(f"{r.id[:8]}: {experiment.progress(r.path, cases[r.id])}"
+                                for r in running if r.id in cases))
+
+    try:
+        (scheduler or LocalBackend(1)).run(todo, engine, on_done, retry_failed=retry_failed, stream=stream,
+                                           on_tick=on_tick)
+    finally:
+        progress.close()
+        write_results(study, jobs, root)
+    return results_table(study, jobs)
+
+
+def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
+    """Status of every planned run (done/failed/pending/running) with reasons, without running
+    anything; results.csv is rebuilt from the run folders when the study has any."""
+    jobs = plan(study, engine, root)
+    table = results_table(study, jobs)
+    if study_dir(study, root).is_dir():
+        atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
+    return table[["run_id", "status", "point_index", "replicate", "seed", *study.varied_conditions,
+                  "wall_time_s", "reason", "job_id"]]

@@ -1,0 +1,690 @@
+"""The Slurm client: a study's pending runs as one job array, one run folder per array task.
+
+Everything here is pure except the four functions at the edge that call Slurm's commands
+(`submit` -> sbatch, `poll` -> squeue and sacct, `cancel` -> scancel, and `wait_array`, which polls).
+
+- `CLUSTER_FIELDS` is the schema of a study's `[cluster]` section; `ClusterResources` holds the
+  validated values (from the study file, overridden from the command line).
+- `array_script` writes the batch script: task i reads line i + 1 of a list of run folders and runs
+  `demcal execute FOLDER`, with `DEMCAL_JOB_ID=<array job>_<task>` in its environment.
+- `poll` returns one `TaskState` per array task from ONE `squeue --json` call, whatever the size of
+  the array; `failure_reason` puts a task that Slurm ended (time limit, node failure, preemption,
+  out of memory, cancellation) into one plain sentence for the run's status.
+
+Every string of the `[cluster]` section ends up in a shell script, so each is checked against a
+strict pattern (no newlines in single-line values; the preamble may not hold `#SBATCH` lines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import resource
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from demcal.core.cluster import (
+    _CONTROL,
+    _NAME,
+    CLUSTER_FIELDS,
+    ClusterResources,
+    format_time_limit,
+    parse_time_limit,
+)
+from demcal.core.errors import DemcalError
+
+
+def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
+    """Command-line options overriding a study's [cluster] keys (see `cluster_overrides`)."""
+    g = parser.add_argument_group("Slurm resources (override the study's [cluster] section)")
+    g.add_argument("--partition", help="Slurm partition (sbatch --partition)")
+    g.add_argument("--account", help="account charged (sbatch --account)")
+    g.add_argument("--time-limit", help="per run: minutes or HH:MM:SS")
+    g.add_argument("--cpus-per-run", type=int, help="CPUs reserved per run (default: one per MPI rank)")
+    g.add_argument("--mpi-ranks", type=int, help="MPI ranks per run (sbatch --ntasks); the runs' --mpi")
+    g.add_argument("--memory", help="per run: MB, or 500M, 4G, ...")
+    g.add_argument("--throttle", type=int, help="at most N runs of the array at once")
+    g.add_argument("--sbatch", action="append", dest="extra_sbatch", metavar="OPTION",
+                   help="a further sbatch option, e.g. --sbatch=--qos=short (repeatable)")
+    g.add_argument("--preamble", help="shell lines each task runs before demcal")
+    g.add_argument("--launcher", choices=("mpirun", "srun"), help="how a run with several MPI ranks starts them")
+
+
+def cluster_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The [cluster] keys given on the command line (for `ClusterResources.with_overrides`)."""
+    return {k: getattr(args, k, None) for k in CLUSTER_FIELDS}
+
+
+# --- the batch script --------------------------------------------------------------------------
+
+def _check_path(path: Path, what: str) -> str:
+    text = str(path)
+    if not Path(text).is_absolute():
+        raise DemcalError(f"{what} must be an absolute path (got {text!r})")
+    if _CONTROL.search(text):
+        raise DemcalError(f"{what} must not contain control characters (got {text!r})")
+    return text
+
+
+def default_demcal_command() -> list[str]:
+    """How a task calls demcal: this Python with the demcal package (the compute nodes must see the
+    same installation, as on a shared file system)."""
+    return [sys.executable, "-m", "demcal.cli"]
+
+
+def task_log(log_dir: Path, job_id: str, task: int) -> Path:
+    """Where the batch script sends task `task`'s stdout and stderr."""
+    return Path(log_dir) / f"{job_id}_{task}.out"
+
+
+def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
+                 demcal_command: Sequence[str], *, job_name: str = "demcal",
+                 log_dir: Path | None = None) -> str:
+    """The sbatch script of an array of `n_tasks` runs. Task i (0-based, as `submit` numbers them)
+    runs `demcal execute` on the folder on line i + 1 of `list_file` (absolute paths, one a line).
+    Its stdout and stderr go to `log_dir/<job>_<task>.out` (default: the list file's folder)."""
+    if n_tasks < 1:
+        raise DemcalError(f"an array needs at least one run (got {n_tasks})")
+    if not re.fullmatch(_NAME, job_name):
+        raise DemcalError(f"job name: letters, digits, '_', '-', '.' (got {job_name!r})")
+    list_text = _check_path(Path(list_file), "the list of run folders")
+    logs = _check_path(Path(log_dir) if log_dir is not None else Path(list_file).parent, "the log folder")
+    if re.search(r"[\s%\"'\\]", logs):
+        # sbatch reads '#SBATCH --output=PATH' itself: no quoting, and '%' starts a file-name pattern.
+        raise DemcalError(f"the log folder must not contain spaces, quotes, backslashes or '%' (got {logs!r})")
+    if not demcal_command:
+        raise DemcalError("the demcal command is empty")
+    for part in demcal_command:
+        if not part or _CONTROL.search(part):
+            raise DemcalError(f"the demcal command: empty or control characters in {part!r}")
+    directives = [f"--job-name={job_name}", f"--output={logs}/%A_%a.out", "--open-mode=append",
+                  f"--chdir={logs}", *resources.sbatch_options()]
+    lines = ["#!/bin/bash",
+             *(f"#SBATCH {d}" for d in directives),
+             f"# demcal: {n_tasks} run(s); array task i runs the run folder on line i + 1 of the list.",
+             "set -eo pipefail"]
+    if resources.preamble:
+        lines += ["# --- preamble ([cluster] preamble) ---", resources.preamble, "# --- end of preamble ---"]
+    lines += [
+        'export DEMCAL_JOB_ID="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        f"export DEMCAL_MPI_LAUNCHER={resources.launcher}",
+        f"list={shlex.quote(list_text)}",
+        'run_dir=$(sed -n "$((SLURM_ARRAY_TASK_ID + 1))p" "$list")',
+        'if [ -z "$run_dir" ] || [ ! -d "$run_dir" ]; then',
+        '  echo "demcal: task $DEMCAL_JOB_ID: no run folder on line $((SLURM_ARRAY_TASK_ID + 1)) of $list" >&2',
+        "  exit 2",
+        "fi",
+        'echo "demcal: task $DEMCAL_JOB_ID on $(hostname) at $(date -Is): $run_dir"',
+        # The submitter holds the folder until every task's job id is recorded: wait for it.
+        f'exec {shlex.join(demcal_command)} execute --wait-claim {CLAIM_WAIT_S} "$run_dir"',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_task_list(path: Path, run_dirs: Iterable[Path]) -> list[Path]:
+    """Write the run folders (made absolute), one a line: line i + 1 is array task i."""
+    dirs = [Path(d).resolve() for d in run_dirs]
+    for d in dirs:
+        _check_path(d, "a run folder")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{d}\n" for d in dirs))
+    tmp.replace(path)
+    return dirs
+
+
+def read_task_list(path: Path) -> list[Path]:
+    """The run folders of an array, by task number."""
+    return [Path(line) for line in Path(path).read_text().splitlines() if line]
+
+
+def write_array(folder: Path, resources: ClusterResources, run_dirs: Sequence[Path],
+                demcal_command: Sequence[str] | None = None, job_name: str = "demcal",
+                stamp: str | None = None) -> tuple[Path, Path]:
+    """Write `<folder>/<stamp>.runs` (the task list; keep it until the array has finished) and
+    `<folder>/<stamp>.sbatch` (the script); the task logs go to `folder` too. The default stamp is the
+    time, made unique in the folder. Returns (script, list)."""
+    folder = Path(folder).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    base = stamp or time.strftime("array-%Y%m%d-%H%M%S")
+    # A queued array reads its list until its last task starts: never overwrite another array's.
+    name, n = base, 1
+    while True:
+        try:
+            (folder / f"{name}.runs").open("x").close()
+            break
+        except FileExistsError:
+            if stamp:
+                raise DemcalError(f"{folder / (name + '.runs')} exists: another array's list of runs") from None
+            n += 1
+            name = f"{base}-{n}"
+    list_file = folder / f"{name}.runs"
+    write_task_list(list_file, run_dirs)
+    script = folder / f"{name}.sbatch"
+    script.write_text(array_script(resources, list_file, len(run_dirs),
+                                   demcal_command or default_demcal_command(), job_name=job_name,
+                                   log_dir=folder))
+    return script, list_file
+
+
+# --- task states -------------------------------------------------------------------------------
+
+# Slurm job states in which a task may still run (or is running, or is being cleaned up).
+ALIVE_STATES = frozenset({"PENDING", "RUNNING", "SUSPENDED", "COMPLETING", "CONFIGURING", "REQUEUED",
+                          "REQUEUE_FED", "REQUEUE_HOLD", "RESIZING", "SIGNALING", "STAGE_OUT",
+                          "RESV_DEL_HOLD", "STOPPED", "POWER_UP_NODE", "UPDATE_DB"})
+# Final states: the task will not run (again).
+FINISHED_STATES = frozenset({"COMPLETED", "FAILED", "TIMEOUT", "CANCELLED", "NODE_FAIL", "PREEMPTED",
+                             "OUT_OF_MEMORY", "BOOT_FAIL", "DEADLINE", "SPECIAL_EXIT", "REVOKED"})
+
+
+@dataclass(frozen=True)
+class TaskState:
+    """One array task as Slurm reports it."""
+
+    task: int
+    state: str                      # Slurm's job state, e.g. PENDING, RUNNING, TIMEOUT
+    exit_code: int | None = None    # the batch script's exit status, when it exited
+    signal: int | None = None       # the signal that ended it, when one did
+    reason: str = ""                # Slurm's state reason, e.g. Resources, JobArrayTaskLimit, TimeLimit
+    time_limit_s: int | None = None  # None: no limit
+    host: str = ""
+    start_time: float | None = None
+    end_time: float | None = None
+    job_id: str = ""                # '<array job>_<task>'
+    source: str = field(default="squeue", compare=False)
+
+    @property
+    def finished(self) -> bool:
+        """The task will not run again: it completed, failed or was ended by Slurm."""
+        return self.state in FINISHED_STATES
+
+    @property
+    def alive(self) -> bool:
+        """The task is queued, running or being cleaned up: it may still write its run folder."""
+        return not self.finished
+
+    @property
+    def ok(self) -> bool:
+        return self.state == "COMPLETED" and not self.exit_code and not self.signal
+
+
+def decode_wait_status(raw: int) -> tuple[int | None, int | None]:
+    """(exit code, signal) from a raw wait status as squeue --json reports it (exit code << 8)."""
+    sig = raw & 0x7F
+    if sig:
+        return None, sig
+    return (raw >> 8) & 0xFF, None
+
+
+def _number(value: Any) -> int | None:
+    """An integer from Slurm's JSON: a plain number, or {"set", "infinite", "number"} (newer APIs)."""
+    if isinstance(value, dict):
+        if value.get("infinite") or not value.get("set", True):
+            return None
+        value = value.get("number")
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return int(value)
+
+
+def _reason(value: Any) -> str:
+    text = str(value or "").strip()
+    return "" if text == "None" else text
+
+
+def _state_name(value: Any) -> str:
+    if isinstance(value, list):  # newer APIs: a list of the base state and flags
+        value = value[0] if value else "UNKNOWN"
+    return str(value or "UNKNOWN").split()[0].upper()
+
+
+def _exit(value: Any) -> tuple[int | None, int | None]:
+    if isinstance(value, dict):  # newer APIs: {"status": [...], "return_code": .., "signal": {"id": ..}}
+        code = _number(value.get("return_code"))
+        sig = value.get("signal", {})
+        sig_id = _number(sig.get("id") if isinstance(sig, dict) else sig)
+        return (None, sig_id) if sig_id else (code, None)
+    raw = _number(value)
+    return (None, None) if raw is None else decode_wait_status(raw)
+
+
+def expand_array_range(text: str) -> list[int]:
+    """Task numbers of Slurm's array string, e.g. '1-5%2' -> [1, 2, 3, 4, 5], '0,3,7-9:2' -> [0, 3, 7, 9]."""
+    text = text.strip().strip("[]").split("%", 1)[0]
+    out: list[int] = []
+    for part in filter(None, text.split(",")):
+        m = re.fullmatch(r"(\d+)(?:-(\d+)(?::(\d+))?)?", part)
+        if not m:
+            raise DemcalError(f"Slurm reported an array range demcal cannot read: {text!r}")
+        first = int(m[1])
+        last = int(m[2]) if m[2] else first
+        out.extend(range(first, last + 1, int(m[3] or 1)))
+    return out
+
+
+def parse_squeue_json(text: str, job_id: str) -> dict[int, TaskState]:
+    """Task states of array `job_id` from the output of `squeue --json` (Slurm 22.05 returns every
+    job of the cluster whatever the filter options, so this picks the array's records itself).
+    A plain job (no array) appears as task 0."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise DemcalError(f"squeue --json printed something that is not JSON: {err}") from None
+    jid = int(job_id)
+    out: dict[int, TaskState] = {}
+    for rec in data.get("jobs", []):
+        array_id = _number(rec.get("array_job_id")) or 0
+        if array_id != jid and not (array_id == 0 and _number(rec.get("job_id")) == jid):
+            continue
+        code, sig = _exit(rec.get("exit_code"))
+        start, end = _number(rec.get("start_time")), _number(rec.get("end_time"))
+        state = _state_name(rec.get("job_state"))
+        limit = _number(rec.get("time_limit"))
+        common = dict(state=state, exit_code=code, signal=sig,
+                      reason=_reason(rec.get("state_reason")),
+                      time_limit_s=None if limit is None else limit * 60,
+                      host=str(rec.get("batch_host") or ""),
+                      start_time=float(start) if start and state != "PENDING" else None,
+                      end_time=float(end) if end and state in FINISHED_STATES else None)
+        task = _number(rec.get("array_task_id"))
+        if task is not None:
+            tasks = [task]
+        elif rec.get("array_task_string"):  # the not-yet-started tasks of an array, in one record
+            tasks = expand_array_range(str(rec["array_task_string"]))
+        elif array_id == 0:
+            tasks = [0]
+        else:
+            continue
+        for t in tasks:
+            out[t] = TaskState(task=t, job_id=f"{jid}_{t}", **common)
+    return out
+
+
+def parse_sacct(text: str, job_id: str) -> dict[int, TaskState]:
+    """Task states from `sacct -n -P -X -o JobID,State,ExitCode,Timelimit,NodeList` (accounting)."""
+    out: dict[int, TaskState] = {}
+    for line in text.splitlines():
+        parts = line.split("|")
+        if len(parts) < 5:
+            continue
+        ident, state_text, exit_text, limit_text, host = parts[:5]
+        m = re.fullmatch(rf"{re.escape(str(job_id))}(?:_(\[?[\d,\-:%]+\]?))?", ident.strip())
+        if not m:
+            continue
+        tasks = expand_array_range(m[1]) if m[1] else [0]
+        code = sig = None
+        em = re.fullmatch(r"(\d+):(\d+)", exit_text.strip())
+        if em:
+            code, sig = int(em[1]), int(em[2])
+            code, sig = (None, sig) if sig else (code, None)
+        try:
+            limit = parse_time_limit(limit_text.strip(), "sacct Timelimit") if limit_text.strip() else None
+        except DemcalError:
+            limit = None  # UNLIMITED, Partition_Limit
+        state = _state_name(state_text)
+        for t in tasks:
+            out[t] = TaskState(task=t, state=state, exit_code=code, signal=sig, time_limit_s=limit,
+                               host=host.strip() if host.strip() != "None assigned" else "",
+                               job_id=f"{job_id}_{t}", source="sacct")
+    return out
+
+
+def failure_reason(state: TaskState) -> str:
+    """Why Slurm ended the task, in one sentence for a run's status ('' for a task that is alive or
+    completed). A task that exited non-zero by itself is only a failure of the task; the run's own
+    status.json, if demcal wrote one, says more."""
+    limit = f" ({format_time_limit(state.time_limit_s)})" if state.time_limit_s is not None else ""
+    host = f" ({state.host})" if state.host else ""
+    sig = _signal_name(state.signal) if state.signal else ""
+    detail = f"; Slurm's reason: {state.reason}" if state.reason and state.reason not in (
+        "NonZeroExitCode", "TimeLimit", "None") else ""
+    match state.state:
+        case "COMPLETED" if state.ok:
+            return ""
+        case _ if state.alive:
+            return ""
+        case "TIMEOUT":
+            return f"Slurm: the task hit its time limit{limit}"
+        case "NODE_FAIL":
+            return f"Slurm: the node failed while the task ran{host}"
+        case "BOOT_FAIL":
+            return f"Slurm: the node{host} failed to boot for the task"
+        case "PREEMPTED":
+            return "Slurm: the task was preempted (stopped to make room for a higher-priority job)"
+        case "OUT_OF_MEMORY":
+            return "Slurm: the task ran out of memory (it exceeded its memory limit)"
+        case "DEADLINE":
+            return "Slurm: the task reached its deadline before it could finish"
+        case "CANCELLED":
+            return f"Slurm: the task was cancelled (scancel or an administrator){detail}"
+        case "FAILED" | "COMPLETED" if state.signal:
+            return f"Slurm: the task was killed by signal {state.signal} ({sig}){detail}"
+        case "FAILED" | "COMPLETED":
+            return f"Slurm: the task exited with code {state.exit_code}{detail}"
+        case _:
+            return f"Slurm: the task ended in state {state.state}{detail}"
+
+
+def _signal_name(number: int | None) -> str:
+    try:
+        return signal.Signals(number).name if number else ""
+    except ValueError:
+        return f"signal {number}"
+
+
+def summary(states: Mapping[int, TaskState], n_tasks: int | None = None) -> str:
+    """Counts by state for a progress line, e.g. '2 RUNNING, 5 PENDING, 1 COMPLETED'."""
+    counts: dict[str, int] = {}
+    for st in states.values():
+        counts[st.state] = counts.get(st.state, 0) + 1
+    missing = (n_tasks - len(states)) if n_tasks is not None else 0
+    parts = [f"{v} {k}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])]
+    if missing > 0:
+        parts.append(f"{missing} not in the queue")
+    return ", ".join(parts) or "nothing in the queue"
+
+
+# --- the edge: Slurm's commands ----------------------------------------------------------------
+
+COMMAND_TIMEOUT_S = 60.0
+_NO_ACCOUNTING: set[str] = set()  # SLURM_CONF values of clusters whose sacct said accounting is off
+
+
+def _run(cmd: Sequence[str], timeout: float = COMMAND_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+    try:
+        return subprocess.run(list(cmd), capture_output=True, text=True, timeout=timeout,
+                              stdin=subprocess.DEVNULL)
+    except FileNotFoundError:
+        raise DemcalError(f"{cmd[0]} not found: the Slurm backend needs Slurm's commands on the PATH "
+                          "(load the cluster's slurm module, or run where sbatch works)") from None
+    except subprocess.TimeoutExpired:
+        raise DemcalError(f"{shlex.join(cmd)} did not answer within {timeout:g} s "
+                          "(is the Slurm controller reachable?)") from None
+
+
+def _checked(cmd: Sequence[str]) -> str:
+    proc = _run(cmd)
+    if proc.returncode != 0:
+        message = proc.stderr.strip() or proc.stdout.strip() or "no message"
+        raise DemcalError(f"{shlex.join(cmd)} failed (exit code {proc.returncode}): {message}")
+    return proc.stdout
+
+
+def submit(script_path: Path, n_tasks: int, throttle: int = 0) -> str:
+    """Submit the script as an array of tasks 0..n_tasks-1 (at most `throttle` at once when > 0);
+    return the array's job id."""
+    if n_tasks < 1:
+        raise DemcalError(f"an array needs at least one run (got {n_tasks})")
+    if throttle < 0:
+        raise DemcalError(f"throttle must be >= 0 (got {throttle})")
+    array = f"0-{n_tasks - 1}" + (f"%{throttle}" if throttle else "")
+    script_path = Path(script_path).resolve()
+    out = _checked(["sbatch", "--parsable", f"--array={array}", str(script_path)]).strip()
+    job_id = out.split(";", 1)[0].strip()  # '<id>' or '<id>;<cluster>'
+    if not job_id.isdigit():
+        raise DemcalError(f"sbatch printed no job id (got {out!r})")
+    return job_id
+
+
+def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
+    """The state of every task of array `job_id` Slurm still knows, from ONE `squeue --json` call.
+    When the array (or, with `n_tasks`, some of its tasks) has left the queue, ask `sacct` once;
+    without accounting those tasks are simply missing from the result."""
+    if not str(job_id).isdigit():
+        raise DemcalError(f"not a Slurm job id: {job_id!r}")
+    states = parse_squeue_json(_checked(["squeue", "--json", "-t", "all", "-j", str(job_id)]), job_id)
+    complete = bool(states) and (n_tasks is None or all(t in states for t in range(n_tasks)))
+    if complete:
+        return states
+    conf = os.environ.get("SLURM_CONF", "")
+    if conf in _NO_ACCOUNTING:
+        return states
+    proc = _run(["sacct", "-n", "-P", "-X", "-j", str(job_id), "-o", "JobID,State,ExitCode,Timelimit,NodeList"])
+    if proc.returncode != 0:
+        if "accounting storage is disabled" in proc.stderr.lower() or "not running a supported" in proc.stderr:
+            _NO_ACCOUNTING.add(conf)  # asked once per cluster configuration
+            return states
+        raise DemcalError(f"sacct -j {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
+    return {**parse_sacct(proc.stdout, str(job_id)), **states}
+
+
+def cancel(job_id: str) -> None:
+    """Cancel every task of the array (queued or running). An array that has already finished or
+    left the queue is not an error."""
+    if not str(job_id).isdigit():
+        raise DemcalError(f"not a Slurm job id: {job_id!r}")
+    proc = _run(["scancel", str(job_id)])
+    text = (proc.stderr + proc.stdout).lower()
+    if proc.returncode != 0 and "invalid job id" not in text and "already completing or completed" not in text:
+        raise DemcalError(f"scancel {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
+
+
+def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float | None = None,
+               on_poll: Callable[[dict[int, TaskState]], None] | None = None,
+               sleep: Callable[[float], None] = time.sleep) -> dict[int, TaskState]:
+    """Poll every `interval` seconds (one squeue call each) until every task has finished or left
+    the queue; call `on_poll` with each poll's states. DemcalError after `timeout` seconds."""
+    started = time.monotonic()
+    while True:
+        states = poll(job_id, n_tasks)
+        if on_poll:
+            on_poll(states)
+        # A task missing from the answer has left the queue (and there is no accounting to ask).
+        if all(st.finished for st in states.values()):
+            return states
+        if timeout is not None and time.monotonic() - started > timeout:
+            raise DemcalError(f"Slurm array {job_id} not finished after {timeout:g} s: {summary(states, n_tasks)}")
+        sleep(interval)
+
+
+# --- the backend: a study's runs as arrays ------------------------------------------------------
+
+# Slurm's default MaxArraySize is 1001: larger batches go as several arrays.
+MAX_ARRAY = 1000
+# Final states after which a run is worth one more try (the node or the queue failed, not the run).
+TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
+# Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
+CLAIM_WAIT_S = 300
+
+
+class SlurmBackend:
+    """Runs a batch as Slurm job arrays: prepare the folders, submit, poll, collect.
+
+    Shares everything with the local backend except submission and polling: the folders are prepared
+    and claimed the same way, each task runs `demcal execute` (which claims the folder on the node),
+    and results are read from the folders. A folder's status records its task (`queued`, `job_id`);
+    a rerun polls those tasks instead of submitting them again, and writes a failed status with
+    Slurm's reason for a task Slurm ended before demcal could (time limit, out of memory, node failure).
+    """
+
+    name = "slurm"
+
+    def __init__(self, resources: ClusterResources, folder: Path, wait: bool = True, interval: float = 10.0,
+                 demcal_command: Sequence[str] | None = None):
+        if not interval > 0:
+            raise DemcalError(f"--poll-interval must be > 0 s (got {interval!r})")
+        self.resources, self.folder, self.wait, self.interval = resources, Path(folder), wait, interval
+        self.demcal_command = list(demcal_command or default_demcal_command())
+        self.arrays: dict[str, int] = {}  # job id -> tasks
+        self.submitted = 0
+
+    def cancel(self) -> None:
+        for job_id in self.arrays:
+            cancel(job_id)
+
+    def run(self, jobs: Sequence[Any], engine: Any, on_done: Callable[[Any, dict[str, Any]], None],
+            retry_failed: bool = False, stream: Any = None,
+            on_tick: Callable[[Sequence[Any]], None] | None = None) -> None:
+        if engine.mpi != self.resources.mpi_ranks:
+            raise DemcalError(f"[cluster] mpi_ranks = {self.resources.mpi_ranks} but the runs use --mpi "
+                              f"{engine.mpi}: give the same number (the run id includes it)")
+        tasks: dict[str, Any] = {}  # '<array>_<task>' -> planned run
+        fresh = []
+        for job in jobs:
+            status = job.run.status()
+            jid = str(status.get("job_id"))
+            if status.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", jid):
+                tasks[jid] = job
+            else:
+                fresh.append(job)
+        # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
+        for array in sorted({k.split("_")[0] for k in tasks}):
+            self.arrays[array] = 1 + max(int(k.split("_")[1]) for k in tasks if k.startswith(f"{array}_"))
+        try:
+            for start in range(0, len(fresh), MAX_ARRAY):
+                tasks.update(self._submit(fresh[start:start + MAX_ARRAY], engine, stream))
+            if not self.wait:
+                return
+            self._collect(tasks, on_done, stream, on_tick)
+        except BaseException:
+            # Ctrl-C (or a failed submission): cancel the arrays, leave their unfinished runs pending.
+            self.cancel()
+            for job in tasks.values():
+                if job.run.status().get("status") in ("queued", "running"):
+                    (job.run.path / "status.json").unlink(missing_ok=True)
+            raise
+
+    def _submit(self, jobs: Sequence[Any], engine: Any, stream: Any) -> dict[str, Any]:
+        """Prepare and submit one array; returns its tasks. The folders stay claimed until every task's
+        job id is recorded, so nothing else runs them in between (a task waits for the claim)."""
+        from demcal.execution import driver
+        from demcal.execution.rundir import Held
+
+        if not jobs:
+            return {}
+        _raise_fd_limit(len(jobs) + 64)
+        with contextlib.ExitStack() as claims:
+            mine = []
+            for job in jobs:
+                try:
+                    claims.enter_context(job.run.claim(driver.owner_record()))
+                except Held as held:
+                    if stream is not None:
+                        stream.write(f"{held}: left to it\n")
+                    continue
+                job.prepare(engine)
+                mine.append(job)
+            if not mine:
+                return {}
+            script, _ = write_array(self.folder, self.resources, [j.run.path for j in mine], self.demcal_command)
+            job_id = submit(script, len(mine), self.resources.throttle)
+            self.arrays[job_id] = len(mine)
+            now = time.time()
+            for task, job in enumerate(mine):
+                job.run.write_status({"status": "queued", "job_id": f"{job_id}_{task}", "backend": self.name,
+                                      "submitted": now, "host": socket.gethostname()})
+        self.submitted += len(mine)
+        if stream is not None:
+            stream.write(f"submitted {len(mine)} run(s) as Slurm array {job_id} (script {script})\n")
+        return {f"{job_id}_{t}": j for t, j in enumerate(mine)}
+
+    def _collect(self, tasks: dict[str, Any], on_done: Callable[[Any, dict[str, Any]], None], stream: Any,
+                 on_tick: Callable[[Sequence[Any]], None] | None) -> None:
+        """Poll every array once per interval until each task has finished; report each run once."""
+        left = dict(tasks)
+        while left:
+            running = []
+            for array in sorted({k.split("_")[0] for k in left}):
+                states = poll(array, self.arrays.get(array))
+                for key in [k for k in left if k.split("_")[0] == array]:
+                    st = states.get(int(key.split("_")[1]))
+                    if st is not None and st.alive:
+                        if st.state == "RUNNING":
+                            running.append(left[key].run)
+                        continue
+                    job = left.pop(key)
+                    on_done(job.run, settle(job.run, st, key, self.folder))
+            if left:
+                if on_tick is not None:
+                    on_tick(running)
+                time.sleep(self.interval)
+
+
+def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
+    """The final status of a run whose task has left the queue: what demcal wrote, or, when the task
+    ended before demcal could record anything, a failure with Slurm's reason (written to the folder)."""
+    status = run.status()
+    if status.get("status") in ("done", "failed"):
+        return status
+    if state is None:
+        reason = ("Slurm: the task left the queue without a result and Slurm keeps no record of it "
+                  "(no accounting); see its log")
+    else:
+        reason = failure_reason(state) or f"Slurm: the task ended ({state.state}) but the run has no result"
+    array, task = job_id.split("_")
+    log = task_log(log_dir, array, int(task))
+    try:
+        tail = "\n".join(log.read_text(errors="replace").splitlines()[-20:])
+    except OSError:
+        tail = ""
+    data = {"status": "failed", "reason": reason, "job_id": job_id, "finished": time.time(), "responses": {},
+            "log_tail": tail, "transient": state is not None and state.state in TRANSIENT_STATES,
+            "attempt": int(status.get("attempt", 0)) + 1, "limit": False, "backend": "slurm"}
+    run.write_status(data)
+    return data
+
+
+def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskState | None]:
+    """The queue's view of runs whose status names a Slurm task (run id -> its task state, None when
+    Slurm no longer knows it), with one squeue call per array; {} when Slurm is not installed here."""
+    keyed = {rid: str(st["job_id"]) for rid, st in statuses.items()
+             if st.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", str(st.get("job_id")))}
+    if not keyed or shutil.which("squeue") is None:
+        return {}
+    out: dict[str, TaskState | None] = {}
+    for array in sorted({v.split("_")[0] for v in keyed.values()}):
+        states = poll(array)
+        for rid, key in keyed.items():
+            if key.split("_")[0] == array:
+                out[rid] = states.get(int(key.split("_")[1]))
+    return out
+
+
+def _raise_fd_limit(needed: int) -> None:
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(max(needed, soft), hard), hard))
+
+
+__all__ = [
+    "CLUSTER_FIELDS",
+    "ClusterResources",
+    "SlurmBackend",
+    "TaskState",
+    "add_cluster_arguments",
+    "array_script",
+    "cancel",
+    "cluster_overrides",
+    "decode_wait_status",
+    "default_demcal_command",
+    "expand_array_range",
+    "failure_reason",
+    "format_time_limit",
+    "parse_sacct",
+    "parse_squeue_json",
+    "parse_time_limit",
+    "poll",
+    "queue_states",
+    "read_task_list",
+    "settle",
+    "submit",
+    "summary",
+    "task_log",
+    "wait_array",
+    "write_array",
+    "write_task_list",
+]

@@ -1,0 +1,1 @@
+"""Reports of a study: plots and a Markdown summary of its results."""
