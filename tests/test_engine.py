@@ -6,7 +6,7 @@ import pytest
 
 from demcal.core.errors import DemcalError
 from demcal.engine import binary as engine_module
-from demcal.engine.binary import find_engine
+from demcal.engine.binary import Engine, find_engine
 
 
 def test_missing_engine_says_how_to_get_one(monkeypatch):
@@ -48,3 +48,18 @@ def test_mpi_command_line(engine):
     with pytest.raises(DemcalError, match="--mpi must be >= 1"):
         find_engine(engine.binary, mpi=0)
     assert os.path.isabs(engine.binary)
+
+
+def test_the_cluster_launcher_starts_the_ranks(tmp_path, monkeypatch):
+    # A cluster task exports DEMCAL_MPI_LAUNCHER from [cluster] launcher; srun takes -n.
+    srun = tmp_path / "srun"
+    srun.write_text("#!/bin/sh\n")
+    srun.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("DEMCAL_MPI_LAUNCHER", "srun")
+    engine = Engine(binary="/usr/bin/liggghts", version="v", mpi=4)
+    assert engine.command()[:3] == [str(srun), "-n", "4"]
+    monkeypatch.setenv("DEMCAL_MPI_LAUNCHER", "aprun")
+    with pytest.raises(DemcalError, match="DEMCAL_MPI_LAUNCHER must be one of mpirun, srun"):
+        engine.command()
+    assert Engine(binary="/usr/bin/liggghts", version="v", mpi=1).command()[0] == "/usr/bin/liggghts"

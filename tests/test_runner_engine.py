@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import time
@@ -117,3 +118,24 @@ def test_timeout_is_a_recorded_failure(engine, write_study, tmp_path, capsys):
     assert main(["run", str(study), "--runs-dir", str(runs), "--retry-failed"]) == 1
     retried = json.loads(status_file.read_text())
     assert retried["status"] == "failed" and retried["started"] > first["finished"]
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_shows_each_running_run_phase_on_the_same_line(engine, write_study, tmp_path):
+    from demcal.execution.backends import LocalBackend
+    from demcal.execution.runner import run_study
+    from demcal.experiments import load_study
+
+    stream = _Terminal()
+    study = load_study(write_study(heap_study(name="progress")))
+    table = run_study(study, engine, tmp_path / "runs", LocalBackend(1), stream=stream)
+    assert table["status"].tolist() == ["done"]
+    frames = stream.getvalue().split("\r")
+    phases = {f.split(": ")[1].split()[0] for f in frames if ": " in f and " done" not in f.split(": ")[-1]}
+    # Refreshed every 2 s while the engine runs, with the phase and simulated time read from its log.
+    assert {"fill", "lift", "settle"} & phases, frames[:5]
+    assert any("s (at most" in f or "of at most" in f for f in frames)
