@@ -425,7 +425,10 @@ def test_real_submit_error_names_the_problem(cluster, tmp_path):
 def test_real_engine_run_through_the_array_matches_a_local_run(cluster, engine, tmp_path, write_study):
     """One prepared run folder executed by the array script on the cluster, and an identical copy
     executed by `demcal execute` here: same status, same responses, byte-identical final dump."""
-    study = write_study(small_study_text(name="slurm-heap", segments=40, diameter=0.04, height=0.1))
+    # 80 segments with a stiff rolling friction: a heap whose flank the measurement can fit.
+    text = small_study_text(name="slurm-heap", segments=80, diameter=0.045, height=0.12)
+    study = write_study(text.replace("rolling_friction = 0.079", "rolling_friction = 0.3").replace(
+        "lift_speed = 0.1", "lift_speed = 0.05"))
     runs = tmp_path / "runs"
     assert main(["run", str(study), "--dry-run", "--runs-dir", str(runs)]) == 0
     (run,) = [p for p in (runs / "slurm-heap").iterdir() if (p / "params.json").is_file()]
@@ -479,11 +482,11 @@ def _runs_in(pid: int, folder: Path) -> bool:
 
 @pytest.mark.slurm
 @pytest.mark.engine
-def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_running(cluster, engine, tmp_path, write_study):
-    """What the integration has to handle: when Slurm ends a task (here by scancel; a time limit
-    sends the same SIGTERM, but only on Slurm's 30 s check) `demcal execute` and its LIGGGHTS
-    process end together, before demcal can record anything, so status.json still says 'running'
-    and only Slurm's state tells why."""
+def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_pending(cluster, engine, tmp_path, write_study):
+    """When Slurm ends a task (here by scancel; a time limit sends the same SIGTERM, but only on
+    Slurm's 30 s check), `demcal execute` catches the signal, stops its LIGGGHTS and leaves the run
+    pending (exit code 130), so only Slurm's state tells why; the backend's collector then records
+    the failure with Slurm's reason (tests/test_slurm_backend.py)."""
     study = write_study(small_study_text(name="slurm-kill", segments=40, diameter=0.04, height=0.1))
     runs = tmp_path / "runs"
     assert main(["run", str(study), "--dry-run", "--runs-dir", str(runs)]) == 0
@@ -498,12 +501,12 @@ def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_running(cluster,
     assert _runs_in(engine_pid, run)
     slurm.cancel(job)
     states = _wait_until(job, 1, lambda s: s[0].finished, timeout=60)
-    assert states[0].state == "CANCELLED" and states[0].signal == 15
+    assert states[0].state == "CANCELLED" and (states[0].exit_code == 130 or states[0].signal == 15)
     end = time.monotonic() + 30
     while _runs_in(engine_pid, run):
         assert time.monotonic() < end, "LIGGGHTS survived the kill"
         time.sleep(0.2)
-    assert slurm_status(run) == "running"
+    assert slurm_status(run) == ""  # pending: nothing recorded for a run stopped from outside
     assert slurm.failure_reason(states[0]).startswith("Slurm: the task was cancelled")
 
 

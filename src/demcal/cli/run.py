@@ -22,7 +22,7 @@ from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.engine.binary import find_engine
 from demcal.execution import runner, slurm
 from demcal.execution.backends import Backend, LocalBackend
-from demcal.execution.driver import execute
+from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.report.markdown import write_report
@@ -161,10 +161,13 @@ def records(table: pd.DataFrame) -> list[dict[str, Any]]:
 
 
 @contextlib.contextmanager
-def _signals_as_interrupt() -> Iterator[None]:
+def _signals_as_interrupt(stopper: Stopper | None = None) -> Iterator[None]:
     """SIGTERM and SIGHUP stop a batch like Ctrl-C: its engines are stopped and their runs stay
-    pending (the engines run in sessions of their own, so only demcal sees the signal)."""
+    pending (the engines run in sessions of their own, so only demcal sees the signal). With a
+    stopper, it is marked stopping first, so an engine that ends at that moment is not judged."""
     def handler(signum, frame):
+        if stopper is not None:
+            stopper.stop()
         raise KeyboardInterrupt
 
     before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
@@ -229,10 +232,11 @@ def cmd_execute(args: argparse.Namespace) -> int:
         raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "
                           f"{engine.version!r}; load that build or re-plan the study on this one")
     deadline = time.time() + max(0.0, args.wait_claim)
-    with _signals_as_interrupt():
+    stopper = Stopper()
+    with _signals_as_interrupt(stopper):
         while True:
             try:
-                status = execute(run, engine)
+                status = execute(run, engine, stopper=stopper)
                 break
             except Held as held:
                 if time.time() >= deadline:

@@ -40,8 +40,9 @@ CAUGHT_SIGNAL = "SIGINT/SIGTERM caught"
 __all__ = ["Held", "Interrupted", "Stopper", "execute", "wanted"]
 
 
-class Interrupted(Exception):
-    """This batch stopped the engine (Ctrl-C, SIGTERM, cancel): the run stays pending."""
+class Interrupted(KeyboardInterrupt):
+    """This batch stopped the engine (Ctrl-C, SIGTERM, cancel): the run stays pending. A kind of
+    KeyboardInterrupt, so a command that meets it ends as interrupted (exit code 130)."""
 
 
 class Stopper:
