@@ -26,7 +26,7 @@ import pandas as pd
 import pyDOE3
 
 from demcal.core.errors import DemcalError
-from demcal.doe.factors import Factor, check_unique
+from demcal.doe.factors import NAME_PATTERN, Factor, check_unique
 
 CODED_SUFFIX = "_coded"
 # Largest design built: its size is checked before any array is allocated (2^40 rows would not fit).
@@ -106,7 +106,7 @@ class Generator:
         return f"{self.factor}={'-' if self.sign < 0 else ''}{'*'.join(self.word)}"
 
 
-_GEN = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*=\s*([+-]?)\s*(.+?)\s*$")
+_GEN = re.compile(rf"^\s*({NAME_PATTERN})\s*=\s*([+-]?)\s*(.+?)\s*$")
 
 
 def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Generator]:

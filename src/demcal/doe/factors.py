@@ -14,7 +14,11 @@ import numpy as np
 
 from demcal.core.errors import DemcalError
 
-_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*")  # matched whole (fullmatch)
+# Matched whole (fullmatch). '-' is allowed after the first character so that a study's parameter paths
+# (contacts.stalk-stalk.restitution) are factor names as they stand; it never starts a name, so the sign
+# of a generator word (x5=-x1*x2) stays unambiguous, and terms are joined by ':', '*' and '^', not '-'.
+NAME_PATTERN = r"[A-Za-z_][A-Za-z0-9_.-]*"
+_NAME = re.compile(NAME_PATTERN)
 
 
 @dataclass(frozen=True)
@@ -32,8 +36,8 @@ class Factor:
     def __post_init__(self) -> None:
         if not _NAME.fullmatch(self.name):
             raise DemcalError(
-                f"factor name {self.name!r} is not valid (use letters, digits, '_' or '.', "
-                "starting with a letter)"
+                f"factor name {self.name!r} is not valid (use letters, digits, '_', '.' or '-', "
+                "starting with a letter or '_')"
             )
         if (self.low is None) != (self.high is None):
             raise DemcalError(f"factor {self.name}: give both low and high, or neither")

@@ -25,7 +25,7 @@ import statsmodels.api as sm
 from scipy import stats
 
 from demcal.core.errors import DemcalError
-from demcal.doe.factors import Factor, check_unique
+from demcal.doe.factors import NAME_PATTERN, Factor, check_unique
 from demcal.doe.table import validate_table
 
 Term = tuple[int, ...]  # exponent of each factor, in factor order
@@ -65,7 +65,7 @@ def model_terms(model: str, factors: list[Factor]) -> list[Term]:
     return parse_terms(model, factors)
 
 
-_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_.]*)(?:\^(\d+))?")
+_PART = re.compile(rf"({NAME_PATTERN})(?:\^(\d+))?")
 
 
 def parse_terms(spec: str | list[str], factors: list[Factor]) -> list[Term]:
