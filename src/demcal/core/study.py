@@ -9,10 +9,11 @@ All values are SI: m, s, kg, Pa, J/m3, N/m3.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -93,6 +94,8 @@ class Study:
     targets: dict[str, float]
     cluster: Any = None  # ClusterResources of the [cluster] section (used by --backend slurm)
     spec: Any = field(default=None, repr=False, compare=False)  # the experiment, from the registry
+    # Design points held in memory (`with_points`) instead of the [design] section's; None: the section's.
+    points: tuple[dict[str, float], ...] | None = field(default=None, repr=False)
 
     @property
     def condition_series(self) -> list[dict[str, Any]]:
@@ -108,16 +111,74 @@ class Study:
 
     def design_points(self) -> list[dict[str, float]]:
         """Factor values of each design point, in actual units ([{}] when the study has no factors)."""
+        if self.points is not None:
+            return [dict(p) for p in self.points]
         return design_points(self.design, self.factors, self.spec, self.path)
 
+    def point_seeds(self, repeat: int) -> list[int]:
+        """Seeds of the `repeat`-th repetition of a design point (0: its first occurrence, the study's
+        seeds). A design that repeats a point (the centre points of a CCD) gets new seeds for every
+        repetition, the next unused numbers above the study's seeds, so each repetition is a replicate
+        run of its own rather than a copy of the first."""
+        if repeat == 0:
+            return list(self.seeds)
+        first = max(self.seeds) + 1 + (repeat - 1) * len(self.seeds)
+        return list(range(first, first + len(self.seeds)))
+
     def cases(self) -> list[Case]:
-        """Design points x condition series x replicate seeds, in that nesting order."""
+        """Design points x condition series x replicate seeds, in that nesting order; a repeated design
+        point runs with seeds of its own (`point_seeds`)."""
         out = []
+        seen: dict[tuple[tuple[str, float], ...], int] = {}
         for index, point in enumerate(self.design_points()):
+            key = tuple(sorted(point.items()))
+            repeat = seen.get(key, -1) + 1
+            seen[key] = repeat
+            seeds = self.point_seeds(repeat)
             for conditions in self.condition_series:
-                for replicate, seed in enumerate(self.seeds, start=1):
+                for replicate, seed in enumerate(seeds, start=1):
                     out.append(self.case(point, conditions, seed, replicate, index))
         return out
+
+    def with_points(self, points: Sequence[Mapping[str, float]], conditions: Mapping[str, Any] | None = None,
+                    seeds: Sequence[int] | None = None) -> Study:
+        """This study with the given design points in place of its [design] (each a dict of parameter
+        path -> value in SI units), optionally one set of conditions (scalars, overriding the study's,
+        so no condition series) and other seeds. Every value is checked by its field's schema and every
+        run is resolved, so a bad point raises DemcalError before anything is rendered."""
+        where = f"{self.path} (design point"
+        fields = parameter_fields(self.spec)
+        if not points:
+            raise DemcalError(f"{self.path}: no design points given")
+        checked: list[dict[str, float]] = []
+        for n, point in enumerate(points, start=1):
+            row = {}
+            for name, value in point.items():
+                if name not in fields:
+                    raise DemcalError(f"{where} {n}) {name}: not a parameter of this study "
+                                      f"(e.g. {', '.join(list(fields)[:4])})")
+                if name.startswith("conditions.") and isinstance(self.conditions.get(name[11:]), list):
+                    raise DemcalError(f"{where} {n}) {name}: already a condition series in "
+                                      f"[{self.experiment}]")
+                row[name] = fields[name].check(value, f"{where} {n}) {name}")
+            checked.append(row)
+        names = sorted({name for row in checked for name in row})
+        if any(sorted(row) != names for row in checked):
+            raise DemcalError(f"{self.path}: every design point must set the same factors ({', '.join(names)})")
+        new_conditions = dict(self.conditions)
+        if conditions is not None:
+            for key, value in conditions.items():
+                if key not in self.spec.conditions:
+                    raise DemcalError(f"{self.path} [{self.experiment}] {key}: not a condition of this study")
+                new_conditions[key] = self.spec.conditions[key].check_scalar(
+                    value, f"{self.path} [{self.experiment}] {key}")
+        new_seeds = list(self.seeds) if seeds is None else _check_seeds(list(seeds), 1, f"{self.path} seeds")
+        factors = {name: (min(r[name] for r in checked), max(r[name] for r in checked)) for name in names}
+        study = dataclasses.replace(self, factors=factors, design={"kind": "points", "file": ""},
+                                    conditions=new_conditions, seeds=new_seeds,
+                                    points=tuple(checked))
+        study.cases()
+        return study
 
     def case(self, point: Mapping[str, float], conditions: Mapping[str, Any], seed: int,
              replicate: int = 1, point_index: int = 0) -> Case:

@@ -96,18 +96,34 @@ def read_results(base: Path) -> pd.DataFrame:
 
 
 def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
-    """Render every run of the study (pure apart from reading templates); nothing is written."""
+    """Render every run of the study (pure apart from reading templates); nothing is written.
+
+    A repeated design point runs with seeds of its own (`Study.point_seeds`); when the experiment's
+    deck has no random element the repetition renders the same inputs as the first, and the two
+    cases share that one run (it is listed once per case in the results). Any other pair of cases
+    with identical inputs is an error."""
     experiment = EXPERIMENTS[study.experiment]
     jobs = []
+    first: dict[str, Case] = {}
     for case in study.cases():
         inputs = experiment.inputs(case)
         rid = run_id(inputs, engine.version, engine.mpi)
+        other = first.get(rid)
+        if other is not None and not (other.point_index != case.point_index and other.point == case.point
+                                      and other.conditions == case.conditions):
+            raise DemcalError(f"{study.path}: two runs of the study have identical inputs; give distinct "
+                              "seeds, design points or conditions")
+        first.setdefault(rid, case)
         jobs.append(Job(case, inputs, RunDir(study_dir(study, root) / rid)))
-    ids = [j.run.id for j in jobs]
-    if len(set(ids)) != len(ids):
-        raise DemcalError(f"{study.path}: two runs of the study have identical inputs; give distinct "
-                          "seeds, design points or conditions")
     return jobs
+
+
+def unique(jobs: Sequence[Job]) -> list[Job]:
+    """The jobs with distinct runs, first occurrence kept (cases of a repeated point may share one)."""
+    out: dict[str, Job] = {}
+    for job in jobs:
+        out.setdefault(job.run.id, job)
+    return list(out.values())
 
 
 def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
@@ -183,15 +199,24 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | Non
               retry_failed: bool = False) -> pd.DataFrame:
     """Run every pending run of the study (and the failed ones with `retry_failed`); return the results
     table (also written to disk). `scheduler` is the backend (default: one local worker)."""
+    return run_jobs(study, plan(study, engine, root), engine, root, scheduler, dry_run, stream, retry_failed)
+
+
+def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, scheduler: Backend | None = None,
+             dry_run: bool = False, stream: TextIO | None = None, retry_failed: bool = False,
+             listed: Sequence[Job] | None = None) -> pd.DataFrame:
+    """`run_study` of planned jobs (`plan`), so a caller that plans its own runs renders each once.
+    results.csv lists `listed` (default: the jobs), e.g. every run a calibration stage has seen so far;
+    the table returned is that of the jobs."""
     stream = stream or sys.stderr
-    jobs = plan(study, engine, root)
+    listed = jobs if listed is None else listed
     base = study_dir(study, root)
     try:
         base.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise DemcalError(f"cannot create the runs folder {base}: {err.strerror}") from None
     atomic_write(base / "study.toml", study.path.read_text())
-    todo = [j for j in jobs if driver.wanted(j.status(), retry_failed)]
+    todo = [j for j in unique(jobs) if driver.wanted(j.status(), retry_failed)]
     if dry_run:
         prepared = 0
         for job in todo:
@@ -201,22 +226,23 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | Non
                     prepared += 1
             except Held as held:
                 stream.write(f"{held}: left as it is\n")
-        write_results(study, jobs, root)
+        write_results(study, listed, root)
         stream.write(f"{study.name}: {len(jobs)} runs, {prepared} decks rendered in {base} (dry run)\n")
         return results_table(study, jobs)
-    write_results(study, jobs, root)
+    write_results(study, listed, root)
     finished = {"done": 0, "failed": 0}
-    for job in jobs:
+    distinct = unique(jobs)
+    for job in distinct:
         if job not in todo:
             finished[job.status()["status"]] += 1
-    progress = Progress(len(jobs), finished["done"], finished["failed"], stream)
+    progress = Progress(len(distinct), finished["done"], finished["failed"], stream)
     progress.update()
     last_write = time.time()
 
     def on_done(run: RunDir, status: dict[str, Any]) -> None:
         nonlocal last_write
         if time.time() - last_write > RESULTS_INTERVAL:
-            write_results(study, jobs, root)
+            write_results(study, listed, root)
             last_write = time.time()
         label = f"{run.id} {status['status']}"
         if status["status"] == "failed":
@@ -235,7 +261,7 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | Non
                                            on_tick=on_tick)
     finally:
         progress.close()
-        write_results(study, jobs, root)
+        write_results(study, listed, root)
     return results_table(study, jobs)
 
 
