@@ -1,0 +1,170 @@
+"""The evaluator of a calibration stage: design points in, responses out, through the runner.
+
+`Evaluator.evaluate(points)` maps design points (dicts of parameter path -> value, SI units) x the
+study's condition series x its seeds to runs, runs the ones not yet done through the runner and its
+backend (each deck rendered once; cached by input hash, so an interrupted stage resumes), and returns
+per point x condition the mean, standard error and number of seeds of every response with the run ids.
+Every run the evaluator has seen stays listed in the study's results.csv.
+
+A failed run is retried once with a new seed (counting up from 10001 above the study's largest seed, clear
+of the seeds of repeated points); when the deck has no random element the new seed renders the same run, which is
+then run once more. A point still lacking a run after that raises DemcalError naming the runs and
+their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+import pandas as pd
+
+from demcal.core.errors import DemcalError
+from demcal.core.study import Study
+from demcal.engine.binary import Engine
+from demcal.execution import runner
+from demcal.execution.backends import Backend
+
+Point = Mapping[str, float]
+RETRY_SEED_GAP = 10_001
+
+
+class Evaluator:
+    """Runs design points of one study and keeps every run it has seen (see the module text)."""
+
+    def __init__(self, study: Study, engine: Engine, root: Path, backend: Backend | None = None,
+                 stream: TextIO | None = None):
+        self.study, self.engine, self.root = study, engine, root
+        self.backend, self.stream = backend, stream or sys.stderr
+        self.jobs: dict[str, runner.Job] = {}  # every run seen, by id, in the order first seen
+        self.retries: list[dict[str, Any]] = []
+        # Retry seeds: well above the seeds that repeated design points use (Study.point_seeds).
+        self._next_seed = max(study.seeds) + RETRY_SEED_GAP
+        self._retried: dict[tuple[str, int], str] = {}  # (original run id, seed) -> retry run id
+
+    @property
+    def responses(self) -> list[str]:
+        return list(self.study.spec.responses)
+
+    def conditions(self) -> list[dict[str, Any]]:
+        """The study's condition series (one dict of scalars each)."""
+        return self.study.condition_series
+
+    def evaluate(self, points: Sequence[Point], conditions: Sequence[Mapping[str, Any]] | None = None
+                 ) -> pd.DataFrame:
+        """One row per point x condition (points outermost, in the order given): the factor values, the
+        varied conditions, every response's mean over seeds, `<response>_se` (standard error; NaN for
+        one seed) and `n`, and `run_ids` (';'-joined)."""
+        return summarise(self.evaluate_runs(points, conditions), self.responses)
+
+    def evaluate_runs(self, points: Sequence[Point], conditions: Sequence[Mapping[str, Any]] | None = None
+                      ) -> pd.DataFrame:
+        """One row per point x condition x seed: `point` and `condition` (indices), the factor values,
+        the varied conditions, `replicate`, `seed`, `run_id`, `retry` (1 if the row is a retry of a
+        failed run) and every response. Raises DemcalError when a run is missing after its retry."""
+        series = [dict(c) for c in (self.study.condition_series if conditions is None else conditions)]
+        subs = [self.study.with_points(points, conditions=c) for c in series]
+        planned = [runner.plan(sub, self.engine, self.root) for sub in subs]
+        self._run([j for jobs in planned for j in jobs], subs[0])
+        failed = [j for jobs in planned for j in jobs if j.status().get("status") != "done"]
+        retry = self._retry(failed, subs)
+        rows, missing = [], []
+        varied = self.study.varied_conditions
+        for ci, jobs in enumerate(planned):
+            for job in jobs:
+                use, again = job, retry.get((job.run.id, job.case.seed))
+                if again is not None:
+                    use = again
+                st = use.status()
+                if st.get("status") != "done":
+                    missing.append(f"{use.run.id} ({st.get('status', 'pending')}: {st.get('reason', '')})")
+                    continue
+                row: dict[str, Any] = {"point": job.case.point_index, "condition": ci, **job.case.point}
+                row.update({k: use.case.conditions[k] for k in varied})
+                row.update(replicate=job.case.replicate, seed=use.case.seed, run_id=use.run.id,
+                           retry=int(again is not None))
+                row.update({name: st.get("responses", {}).get(name) for name in self.responses})
+                rows.append(row)
+        if missing:
+            raise DemcalError(f"study {self.study.name}: {len(missing)} run(s) failed again after a retry with a "
+                              f"new seed: {'; '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}; "
+                              f"see {runner.study_dir(self.study, self.root)}")
+        return pd.DataFrame(rows).sort_values(["point", "condition"], kind="stable").reset_index(drop=True)
+
+    def dry_run(self, points: Sequence[Point] | None = None) -> None:
+        """Render the decks of the study's own runs (or of `points`) without running them."""
+        sub = self.study.with_points(points) if points else self.study
+        jobs = runner.plan(sub, self.engine, self.root)
+        runner.run_jobs(sub, jobs, self.engine, self.root, dry_run=True, stream=self.stream)
+
+    def write_results(self) -> Path:
+        """results.csv of the study folder: every run the evaluator has seen."""
+        return runner.write_results(self.study, list(self.jobs.values()), self.root)
+
+    @property
+    def run_ids(self) -> list[str]:
+        return list(self.jobs)
+
+    def _run(self, jobs: Sequence[runner.Job], sub: Study, retry_failed: bool = False) -> None:
+        for job in jobs:
+            self.jobs.setdefault(job.run.id, job)
+        pending = [j for j in runner.unique(jobs)
+                   if j.status().get("status") != "done" and (retry_failed or j.status().get("status") != "failed")]
+        if pending or not (runner.study_dir(self.study, self.root) / "results.csv").exists():
+            runner.run_jobs(sub, pending, self.engine, self.root, scheduler=self.backend, stream=self.stream,
+                            retry_failed=retry_failed, listed=list(self.jobs.values()))
+        else:
+            self.write_results()
+
+    def _retry(self, failed: Sequence[runner.Job], subs: Sequence[Study]) -> dict[tuple[str, int], runner.Job]:
+        """Rerun each failed run once with a new seed; the retry job of each (run id, seed)."""
+        out: dict[tuple[str, int], runner.Job] = {}
+        if not failed:
+            return out
+        same, fresh = [], []
+        for job in failed:
+            key = (job.run.id, job.case.seed)
+            if key in out:
+                continue
+            sub = next(s for s in subs if all(s.conditions.get(k) == v for k, v in job.case.conditions.items()))
+            seed = self._seed_for(key)
+            again = runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
+            out[key] = again
+            self._retried[key] = again.run.id
+            (same if again.run.id == job.run.id else fresh).append(again)
+            self.retries.append({"run_id": job.run.id, "seed": job.case.seed, "reason": job.status().get("reason", ""),
+                                 "retry_run_id": again.run.id, "retry_seed": seed})
+        if fresh:
+            self._run(fresh, subs[0])
+        if same:  # a deck without randomness: the same run once more
+            self._run(same, subs[0], retry_failed=True)
+        return out
+
+    def _seed_for(self, key: tuple[str, int]) -> int:
+        for record in self.retries:
+            if (record["run_id"], record["seed"]) == key:
+                return int(record["retry_seed"])
+        seed = self._next_seed
+        self._next_seed += 1
+        return seed
+
+
+def summarise(runs: pd.DataFrame, responses: Sequence[str]) -> pd.DataFrame:
+    """The table of `Evaluator.evaluate` from that of `evaluate_runs`: one row per point x condition."""
+    keys = ["point", "condition"]
+    per_run = {*responses, "seed", "run_id", "replicate", "retry"}
+    rows = []
+    for _, group in runs.groupby(keys, sort=False):
+        row = {k: group.iloc[0][k] for k in group.columns if k not in per_run}
+        row["n"] = len(group)
+        for name in responses:
+            values = pd.to_numeric(group[name], errors="coerce")
+            row[name] = float(values.mean())
+            row[f"{name}_se"] = (float(values.std(ddof=1)) / math.sqrt(len(values))
+                                 if len(values) > 1 else math.nan)
+        row["run_ids"] = ";".join(group["run_id"])
+        rows.append(row)
+    return pd.DataFrame(rows).drop(columns=keys)

@@ -1,0 +1,232 @@
+"""The steps a calibration stage strings together, each pure given an evaluator.
+
+Every step takes an evaluator (`calibration.evaluator.Evaluator`, or any object with its
+`evaluate` / `evaluate_runs`), the factors as `demcal.doe.Factor` (actual ranges) and the response,
+and returns a small dataclass of pandas tables a stage writes as CSV. A factor's name is the study's
+parameter path (`contacts.stalk-stalk.restitution`) unless `paths` maps a short name to it
+(`{"kn": "conditions.bond_normal_stiffness"}`); `base` holds parameters the stage fixes at every
+point. The statistics are those of `demcal.doe`.
+
+- `measure`   the rows of any design table, with the response (mean, standard error, n over seeds)
+- `ladder`    a levels series along a path (`doe.levels_series`)
+- `screen`    a two-level fractional factorial or Plackett-Burman design and its effects (Lenth's ME)
+- `steepest`  the path of steepest ascent (descent) of a first-order fit, other factors at midpoints
+- `response_surface`  a CCD or BBD, its quadratic fit, ANOVA with lack of fit against pure error
+- `optimise`  the point on the target contour nearest the design centre, or plainly the closest one
+- `validate`  live runs at a point (the optimum)
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from demcal import doe
+from demcal.core.errors import DemcalError
+from demcal.doe.designs import coded_name
+
+
+class PointEvaluator(Protocol):
+    def evaluate(self, points: Sequence[Mapping[str, float]], conditions: Any = None) -> pd.DataFrame: ...
+
+    def evaluate_runs(self, points: Sequence[Mapping[str, float]], conditions: Any = None) -> pd.DataFrame: ...
+
+
+def _points(design: pd.DataFrame, names: Sequence[str], paths: Mapping[str, str] | None,
+            base: Mapping[str, float] | None) -> list[dict[str, float]]:
+    paths = paths or {}
+    return [{**(base or {}), **{paths.get(n, n): float(row[n]) for n in names}} for _, row in design.iterrows()]
+
+
+def _with_target(table: pd.DataFrame, response: str, target: float | None) -> pd.DataFrame:
+    if target is not None:
+        table["relative_error"] = (table[response] - target) / target
+        table["abs_relative_error_pct"] = 100 * table["relative_error"].abs()
+    return table
+
+
+def measure(ev: PointEvaluator, design: pd.DataFrame, factors: Sequence[doe.Factor], response: str,
+            target: float | None = None, paths: Mapping[str, str] | None = None,
+            base: Mapping[str, float] | None = None, conditions: Any = None) -> pd.DataFrame:
+    """The design table (one row per point, factor columns by name) with `response`, `<response>_se`,
+    `n`, `run_ids` and, given a target, `relative_error` and `abs_relative_error_pct`."""
+    names = [f.name for f in factors]
+    values = ev.evaluate(_points(design, names, paths, base), conditions)
+    out = design.reset_index(drop=True).copy()
+    for col in (response, f"{response}_se", "n", "run_ids"):
+        out[col] = values[col].to_numpy()
+    return _with_target(out, response, target)
+
+
+@dataclass
+class Ladder:
+    table: pd.DataFrame  # phase, factor values (actual, coded), response, its se, n, run_ids, errors
+
+
+def ladder(ev: PointEvaluator, factors: Sequence[doe.Factor], levels: int | Sequence[float], response: str,
+           target: float | None = None, paths: Mapping[str, str] | None = None,
+           base: Mapping[str, float] | None = None, decreasing: Sequence[str] | None = None,
+           phase: str = "ladder") -> Ladder:
+    """Run a levels series (`doe.levels_series`: all factors step together from low to high, coded
+    levels or a count) and measure the response at each level."""
+    series = doe.levels_series(list(factors), levels if isinstance(levels, int) else list(levels),
+                               decreasing=list(decreasing) if decreasing else None)
+    table = measure(ev, series, factors, response, target, paths, base)
+    table.insert(0, "phase", phase)
+    return Ladder(table)
+
+
+def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int, int] | None:
+    """Indices (i, i+1) of the first neighbouring levels (sorted) whose signed errors straddle zero."""
+    for i in range(len(levels) - 1):
+        if errors[i] == 0:
+            return i, i + 1
+        if errors[i] < 0 <= errors[i + 1] or errors[i] > 0 >= errors[i + 1]:
+            return i, i + 1
+    return None
+
+
+@dataclass
+class Screen:
+    design: pd.DataFrame   # the design with the response
+    effects: pd.DataFrame  # term, effect, sum_sq, contribution_pct, aliases, active (|effect| > ME)
+    lenth: dict[str, float] = field(default_factory=dict)  # pse, me, sme
+
+
+def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kind: str = "fractional",
+           generators: str | Sequence[str] | None = None, center: int = 0,
+           paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
+           alpha: float = 0.05) -> Screen:
+    """A two-level screening design (`fractional` with generators, `factorial`, or `pb`), its effects
+    and Lenth's margin of error; `active` marks effects beyond the ME."""
+    if kind == "fractional":
+        if not generators:
+            raise DemcalError("a fractional screening design needs generators, e.g. x4=x1*x2*x3")
+        design = doe.fractional_factorial(list(factors), generators, center=center)
+    elif kind == "factorial":
+        design = doe.full_factorial(list(factors), center=center)
+    elif kind == "pb":
+        design = doe.plackett_burman(list(factors), center=center)
+    else:
+        raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
+    data = measure(ev, design, factors, response, paths=paths, base=base)
+    res = doe.effects(data, list(factors), response, max_order=1 if kind == "pb" else None, alpha=alpha)
+    table = res.table.copy()
+    table["active"] = table["effect"].abs() > res.lenth_me if np.isfinite(res.lenth_me) else False
+    return Screen(data, table, {"pse": res.lenth_pse, "me": res.lenth_me, "sme": res.lenth_sme})
+
+
+@dataclass
+class Steepest:
+    path: pd.DataFrame          # step, distance, factor values, predicted, measured response
+    coefficients: pd.DataFrame  # of the first-order fit
+
+
+def steepest(ev: PointEvaluator, data: pd.DataFrame, factors: Sequence[doe.Factor], response: str,
+             steps: int = 5, step: float = 1.0, ascent: bool = True, others: Sequence[doe.Factor] = (),
+             paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None) -> Steepest:
+    """Fit a first-order model to `data` (e.g. a screen's design), follow its steepest path from the
+    centre (`steps` steps of `step` coded units) and measure the response along it; the `others`
+    (factors not on the path) sit at their midpoints."""
+    fit = doe.fit(data, list(factors), response, model="linear")
+    path = doe.steepest_path(fit, distances=[i * step for i in range(steps + 1)], ascent=ascent)
+    fixed = {**(base or {}), **{(paths or {}).get(f.name, f.name): f.center for f in others}}
+    measured = measure(ev, path, factors, response, paths=paths, base=fixed)
+    return Steepest(measured, fit.coefficients())
+
+
+@dataclass
+class Surface:
+    design: pd.DataFrame         # the design with the response (mean over seeds per row)
+    fit: doe.FitResult
+    coefficients: pd.DataFrame
+    anova: pd.DataFrame | None   # None when it cannot be formed (no residual degrees of freedom)
+    runs: pd.DataFrame           # one row per design row x seed: the data of the fit
+
+
+def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kind: str = "ccd",
+                     alpha: float | str = "rotatable", center: int = 5, target: float | None = None,
+                     paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
+                     check: Any = None) -> Surface:
+    """A central composite (`ccd`, axial distance `alpha`) or Box-Behnken (`bbd`) design, the quadratic
+    fit of the response on every seed's run (so the seeds' replicates give the pure error that lack of
+    fit is tested against) and its ANOVA. `check(design)` may reject a design before anything runs."""
+    if kind == "ccd":
+        design = doe.central_composite(list(factors), alpha=alpha, center=center)
+    elif kind == "bbd":
+        design = doe.box_behnken(list(factors), center=center)
+    else:
+        raise DemcalError(f"response surface design {kind!r}: use ccd or bbd")
+    if check is not None:
+        check(design)
+    names = [f.name for f in factors]
+    runs = ev.evaluate_runs(_points(design, names, paths, base))
+    design = design.reset_index(drop=True)
+    data = design.iloc[runs["point"].to_numpy()].reset_index(drop=True)
+    data[response] = runs[response].to_numpy(dtype=float)
+    data["seed"] = runs["seed"].to_numpy()
+    data["run_id"] = runs["run_id"].to_numpy()
+    # The design table from the same runs (no second evaluation): mean, se and n over seeds per row.
+    groups = data.groupby(runs["point"].to_numpy(), sort=True)
+    table = design.copy()
+    table[response] = groups[response].mean().to_numpy()
+    table[f"{response}_se"] = (groups[response].std(ddof=1) / np.sqrt(groups[response].count())).to_numpy()
+    table["n"] = groups[response].count().to_numpy()
+    table["run_ids"] = groups["run_id"].agg(";".join).to_numpy()
+    table = _with_target(table, response, target)
+    fit = doe.fit(data, list(factors), response, model="quadratic")
+    anova = None
+    # The ANOVA is a report; a fit without residual degrees of freedom has none.
+    with contextlib.suppress(DemcalError, ValueError, ZeroDivisionError):
+        anova = fit.anova()
+    return Surface(table, fit, fit.coefficients(), anova, data)
+
+
+@dataclass
+class Optimum:
+    solutions: pd.DataFrame     # best first, then more points of the target contour
+    point: dict[str, float]     # factor name -> actual value of the best solution
+    predicted: float
+    reachable: bool
+    message: str
+
+
+def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, float]] | None = None) -> Optimum:
+    """`doe.optimize_to_target`: the point on the target contour nearest the design centre, inside the
+    coded `bounds` (default -1..+1). When the model cannot reach the target inside them, the message
+    says so and names the closest point and the response the model predicts there."""
+    sol = doe.optimize_to_target(fit, target, bounds=list(bounds) if bounds is not None else None)
+    point = {k: float(v) for k, v in sol.best["factors"].items()}
+    predicted = float(sol.best["predicted"])
+    message = sol.message
+    if not sol.reachable:
+        where = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
+        message = (f"the target {target:g} cannot be reached inside the factor ranges (the model spans "
+                   f"[{sol.model_min:.6g}, {sol.model_max:.6g}]); the closest point is {where}, where the "
+                   f"model predicts {predicted:.6g}")
+    return Optimum(sol.solutions, point, predicted, sol.reachable, message)
+
+
+@dataclass
+class Validation:
+    table: pd.DataFrame  # the point, the measured response (mean, se, n), run_ids, errors to the target
+
+
+def validate(ev: PointEvaluator, point: Mapping[str, float], response: str, target: float | None = None,
+             paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
+             digits: int = 6) -> Validation:
+    """Live runs at a point (every seed of the study); the point is rounded to `digits` significant
+    digits, so a resumed stage finds the same runs."""
+    rounded = {k: float(f"{v:.{digits}g}") for k, v in point.items()}
+    design = pd.DataFrame([rounded])
+    factors = [doe.Factor(k) for k in rounded]
+    return Validation(measure(ev, design, factors, response, target, paths, base))
+
+
+__all__ = ["Ladder", "Optimum", "Screen", "Steepest", "Surface", "Validation", "coded_name", "find_bracket",
+           "ladder", "measure", "optimise", "response_surface", "screen", "steepest", "validate"]

@@ -1,0 +1,145 @@
+"""The stage engine without the engine: steps on designs with known answers (a polynomial evaluator with
+seeded noise), and the evaluator on the real runner with a backend that writes run statuses."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from tests.conftest import small_study_text
+from tests.stage_doubles import PolynomialEvaluator, StatusBackend
+
+from demcal import doe
+from demcal.calibration import steps
+from demcal.calibration.evaluator import Evaluator
+from demcal.core.errors import DemcalError
+from demcal.engine.binary import Engine
+from demcal.experiments import load_study
+
+A, B, C, D = "contacts.stalk-stalk.restitution", "contacts.stalk-stalk.static_friction", \
+    "contacts.stalk-steel.restitution", "contacts.stalk-steel.static_friction"
+FA, FB, FC, FD = doe.Factor(A, 0.4, 0.6), doe.Factor(B, 0.6, 0.8), doe.Factor(C, 0.4, 0.6), doe.Factor(D, 0.5, 0.7)
+
+
+def coded(factor: doe.Factor, point: dict[str, float]) -> float:
+    return float(factor.to_coded(point[factor.name]))
+
+
+def quadratic(p: dict[str, float]) -> float:
+    a, b = coded(FA, p), coded(FB, p)
+    return 30 + 4 * a - 2 * b + 1.0 * a * b - 3 * a**2 + 0.5 * b**2
+
+
+def test_ladder_walks_the_levels_and_measures_the_error_to_the_target() -> None:
+    ev = PolynomialEvaluator({"y": lambda p: 10 * p[A]})
+    table = steps.ladder(ev, [FA, FB], [-1, 0, 1], "y", target=5.5).table
+    assert list(table[A]) == pytest.approx([0.4, 0.5, 0.6]) and list(table[B]) == pytest.approx([0.6, 0.7, 0.8])
+    assert list(table["relative_error"]) == pytest.approx([-1.5 / 5.5, -0.5 / 5.5, 0.5 / 5.5])
+    assert steps.find_bracket(list(table[A]), list(table["relative_error"])) == (1, 2)
+
+
+def test_screen_finds_the_active_effects_with_lenths_me() -> None:
+    ev = PolynomialEvaluator({"y": lambda p: 10 + 3 * coded(FA, p) - 2 * coded(FB, p)},
+                             noise=0.02)
+    res = steps.screen(ev, [FA, FB, FC, FD], "y", kind="fractional", generators=f"{D}={A}*{B}*{C}")
+    effects = res.effects.set_index("term")
+    assert effects.loc[A, "effect"] == pytest.approx(6, abs=0.1)
+    assert effects.loc[B, "effect"] == pytest.approx(-4, abs=0.1)
+    assert bool(effects.loc[A, "active"]) and bool(effects.loc[B, "active"]) and not effects.loc[C, "active"]
+    assert res.lenth["me"] > 0 and len(res.design) == 8
+    pb = steps.screen(ev, [FA, FB, FC], "y", kind="pb")
+    assert pb.effects.set_index("term").loc[A, "effect"] == pytest.approx(6, abs=0.1)
+
+
+def test_steepest_ascent_follows_the_gradient_with_the_others_at_midpoints() -> None:
+    law = lambda p: 10 + 3 * coded(FA, p) - 2 * coded(FB, p) + 0 * p.get(C, 0)  # noqa: E731
+    ev = PolynomialEvaluator({"y": law})
+    data = steps.screen(ev, [FA, FB], "y", kind="factorial", center=1).design
+    res = steps.steepest(ev, data, [FA, FB], "y", steps=3, step=0.5, others=[FC])
+    path = res.path
+    assert list(path["step"]) == [0, 1, 2, 3]
+    # Coded direction (3, -2)/|.|: A rises, B falls, in the ratio of the slopes.
+    da, db = path[f"{A}_coded"].iloc[1], path[f"{B}_coded"].iloc[1]
+    assert da / db == pytest.approx(-1.5) and da > 0
+    assert path["y"].is_monotonic_increasing
+    assert path["y"].to_numpy() == pytest.approx(path["predicted"].to_numpy())
+    assert all(ev.seen[r][C] == pytest.approx(0.5) for r in path["run_ids"])
+
+
+@pytest.mark.parametrize("kind", ["ccd", "bbd"])
+def test_response_surface_recovers_a_quadratic_and_tests_lack_of_fit(kind: str) -> None:
+    factors = [FA, FB] if kind == "ccd" else [FA, FB, FC]
+    ev = PolynomialEvaluator({"y": quadratic}, seeds=(1, 2, 3), noise=0.05)
+    surf = steps.response_surface(ev, factors, "y", kind=kind, alpha="rotatable", center=3)
+    coefs = surf.coefficients.set_index("term")["coded"]
+    for term, value in {A: 4, B: -2, f"{A}:{B}": 1.0, f"{A}^2": -3, f"{B}^2": 0.5}.items():
+        assert coefs[term] == pytest.approx(value, abs=0.1)
+    assert len(surf.runs) == 3 * len(surf.design) and (surf.design["n"] == 3).all()
+    anova = surf.anova.set_index(surf.anova.columns[0])
+    assert "Lack of fit" in anova.index and "Pure error" in anova.index
+    # The model is right: lack of fit is not significant against the seeds' pure error.
+    assert anova.loc["Lack of fit", "p"] > 0.01
+
+
+def test_optimise_meets_a_reachable_target_and_says_plainly_when_not() -> None:
+    ev = PolynomialEvaluator({"y": quadratic})
+    surf = steps.response_surface(ev, [FA, FB], "y", kind="ccd", alpha="rotatable", center=3)
+    opt = steps.optimise(surf.fit, 29.0)
+    assert opt.reachable and opt.predicted == pytest.approx(29.0, abs=1e-4)
+    assert quadratic(opt.point) == pytest.approx(29.0, abs=1e-4)
+    # The reported solution is the one nearest the centre among those found.
+    dist = opt.solutions[[f"{A}_coded", f"{B}_coded"]].pow(2).sum(axis=1)
+    assert dist.iloc[0] == pytest.approx(dist.min())
+    live = steps.validate(ev, opt.point, "y", target=29.0).table
+    assert live["y"].iloc[0] == pytest.approx(29.0, abs=1e-3)
+    far = steps.optimise(surf.fit, 100.0)
+    assert not far.reachable
+    assert "cannot be reached inside the factor ranges" in far.message and "closest point is" in far.message
+    assert f"predicts {far.predicted:.6g}" in far.message
+
+
+def _evaluator(tmp_path: Path, outcome, seeds: str = "[1]") -> tuple[Evaluator, StatusBackend]:
+    tmp_path.mkdir(exist_ok=True)
+    path = tmp_path / "study.toml"
+    path.write_text(small_study_text(name="ev", seeds=seeds))
+    backend = StatusBackend(outcome)
+    return Evaluator(load_study(path), Engine(binary="liggghts", version="test"), tmp_path / "runs", backend,
+                     stream=io.StringIO()), backend
+
+
+def _angle(job) -> dict[str, float]:
+    return {"repose_angle_deg": 100 * job.case.contacts["stalk-stalk"]["restitution"] + job.case.seed,
+            "lost_fraction": 0.0}
+
+
+def test_evaluator_means_over_seeds_and_lists_every_run_cumulatively(tmp_path: Path) -> None:
+    ev, backend = _evaluator(tmp_path, _angle, seeds="[1, 2]")
+    first = ev.evaluate([{A: 0.4}, {A: 0.5}])
+    assert list(first["repose_angle_deg"]) == pytest.approx([41.5, 51.5])
+    assert list(first["n"]) == [2, 2] and list(first["repose_angle_deg_se"]) == pytest.approx([0.5, 0.5])
+    again = ev.evaluate([{A: 0.5}, {A: 0.6}])
+    assert len(backend.ran) == 6  # the point run before is not run again
+    assert again["run_ids"].iloc[0] == first["run_ids"].iloc[1]
+    results = pd.read_csv(tmp_path / "runs" / "ev" / "results.csv")
+    assert len(results) == 6 and set(results.run_id) == set(ev.run_ids) and (results.status == "done").all()
+    with pytest.raises(DemcalError, match="restitution: must be <= 1"):
+        ev.evaluate([{A: 1.5}])
+
+
+def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> None:
+    def flaky(job):
+        return "engine crashed" if job.case.seed == 1 and job.case.contacts["stalk-stalk"]["restitution"] == 0.4 \
+            else _angle(job)
+
+    ev, _ = _evaluator(tmp_path, flaky)
+    runs = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
+    assert list(runs["retry"]) == [1, 0] and runs["seed"].iloc[0] == 1 + 10_001
+    assert ev.retries[0]["reason"] == "engine crashed"
+    results = pd.read_csv(tmp_path / "runs" / "ev" / "results.csv")
+    assert sorted(results.status) == ["done", "done", "failed"] and 10_002 in set(results.seed)
+
+    ev, _ = _evaluator(tmp_path / "always", lambda job: "out of memory")
+    with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
+        ev.evaluate([{A: 0.4}])
