@@ -10,6 +10,7 @@ from typing import Any
 import pandas as pd
 import pytest
 from tests.conftest import SHORT_BENDING
+from tests.stage_doubles import PolynomialEvaluator
 
 from demcal.calibration import bending_stage as calibrate
 from demcal.cli import main
@@ -47,28 +48,14 @@ def test_stage_file_validation(tmp_path: Path, text: str, match: str) -> None:
         calibrate.load_stage(_files(tmp_path, 0.02, text))
 
 
-class FakeStage(calibrate.Stage):
-    """Stage whose 'runs' follow F = c (kn + 0.5 kt), to test the stage's logic without the engine."""
-
-    calls: list[list[tuple[float, float]]]
-
-    def run(self, points: Any) -> list[dict[str, Any]]:
-        self.calls = [*getattr(self, "calls", []), list(points)]
-        out = []
-        for kn, kt in points:
-            f = 6e-6 * (kn + 0.5 * kt) / 1e6
-            row = {"status": "done", "run_id": f"{kn:g}-{kt:g}", self.response: f}
-            self.results[(kn, kt)] = row
-            out.append(row)
-        return out
-
-    def write_results(self) -> None:
-        pass
+def fake_evaluator(study: Any, engine: Any, root: Any, backend: Any, stream: Any = None) -> PolynomialEvaluator:
+    """Evaluator whose 'runs' follow F = c (kn + 0.5 kt), to test the stage's logic without the engine."""
+    return PolynomialEvaluator({"slope_force_N": lambda p: 6e-6 * (p[calibrate.KN] + 0.5 * p[calibrate.KT]) / 1e6})
 
 
 def test_stage_logic_extends_refines_and_meets_target(tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(calibrate, "Stage", FakeStage)
+    monkeypatch.setattr(calibrate, "Evaluator", fake_evaluator)
     cfg = calibrate.load_stage(_files(tmp_path, 0.683, ""))
     summary = calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", backend=LocalBackend(1))  # type: ignore[arg-type]
     # Table 3 levels give at most 0.0099 N: the path is extended, then refined.
@@ -84,14 +71,18 @@ def test_stage_logic_extends_refines_and_meets_target(tmp_path: Path,
     ascent = pd.read_csv(stage_dir / "ascent.csv")
     assert list(ascent.kn[:6]) == [1e8, 3e8, 5e8, 7e8, 9e8, 1.1e9]
     assert (ascent.kn == ascent.kt).all()
+    assert list(ascent.columns) == ["phase", "kn", "kt", "response", "relative_error", "abs_relative_error_pct",
+                                    "run_id"]
     ccd = pd.read_csv(stage_dir / "ccd.csv")
     assert len(ccd) == 13 and (ccd.point_type == "center").sum() == 5
     assert ccd.kn_coded.abs().max() == pytest.approx(2**0.5)
+    assert {"slope_force_N", "relative_error", "run_id"} <= set(ccd.columns)
+    assert (stage_dir / "ccd_coefficients.csv").is_file() and (stage_dir / "solution.csv").is_file()
     assert json.loads((stage_dir / "summary.json").read_text())["reachable"] is True
 
 
 def test_stage_gives_up_with_a_clear_message(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(calibrate, "Stage", FakeStage)
+    monkeypatch.setattr(calibrate, "Evaluator", fake_evaluator)
     cfg = calibrate.load_stage(_files(tmp_path, 1e6, "max_extensions = 1\n"))
     with pytest.raises(DemcalError, match="never reached the target"):
         calibrate.run_stage(cfg, engine=None, root=tmp_path / "runs", backend=LocalBackend(1))  # type: ignore[arg-type]

@@ -15,9 +15,11 @@
    target contour nearest the design centre (`demcal.doe.optimize_to_target`); optionally one
    verification run there.
 
-The runs go through the runner, so every run is cached by its input hash and an interrupted stage
-resumes. The simulation is deterministic (no random insertion), so the CCD's centre points are one
-run whose result fills all centre rows, and the fit's pure error is zero.
+The stage is a configuration of the stage engine's steps (`calibration.steps`: ladder, measure,
+response_surface, optimise, validate) on one evaluator (`calibration.evaluator`): every run goes
+through the runner, cached by its input hash, so an interrupted stage resumes, and results.csv lists
+every run of the stage. The simulation is deterministic (no random insertion), so the CCD's centre
+points are one run whose result fills all centre rows, and the fit's pure error is zero.
 
 Tables (CSV) are written to runs/<study>/stage/: ascent.csv, ccd.csv, ccd_coefficients.csv,
 ccd_anova.csv, solution.csv, and summary.json.
@@ -27,7 +29,6 @@ Usage: demcal bending-stage STAGE.toml [--workers N] [--runs-dir runs] [--dry-ru
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import itertools
 import json
@@ -41,6 +42,9 @@ import numpy as np
 import pandas as pd
 
 from demcal import doe
+from demcal.calibration import steps
+from demcal.calibration.evaluator import Evaluator
+from demcal.calibration.steps import find_bracket
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write
 from demcal.core.schema import Field, check_section, read_toml
@@ -52,6 +56,8 @@ from demcal.experiments import load_study
 
 KN = "conditions.bond_normal_stiffness"
 KT = "conditions.bond_tangential_stiffness"
+PATHS = {"kn": KN, "kt": KT}  # the stage's short factor names
+ASCENT_COLUMNS = ["phase", "kn", "kt", "response", "relative_error", "abs_relative_error_pct", "run_id"]
 
 STAGE_FIELDS = {
     "study": Field(str, doc="study file of the bending experiment, relative to the stage file"),
@@ -121,81 +127,30 @@ def stage_target(study: Study, response: str) -> float:
     return target
 
 
-class Stage:
-    """Runs the points the stage asks for and keeps every result, keyed by (kn, kt)."""
-
-    def __init__(self, study: Study, engine: Engine, root: Path, backend: Backend, response: str,
-                 stream: Any = sys.stderr):
-        if study.factors or study.design["kind"] != "baseline":
-            raise DemcalError(f"{study.path}: the bending stage sets the stiffness itself; remove "
-                              "[factors] and [design] from the study")
-        if len(study.condition_series) != 1:
-            raise DemcalError(f"{study.path} [bending]: the stage calibrates one condition set; "
-                              f"remove the lists from {', '.join(study.varied_conditions)}")
-        if len(study.seeds) != 1:
-            # The bending deck has no random element: replicate seeds would be identical runs.
-            study = dataclasses.replace(study, seeds=study.seeds[:1])
-        self.study, self.engine, self.root = study, engine, root
-        self.backend, self.response, self.stream = backend, response, stream
-        self.results: dict[tuple[float, float], dict[str, Any]] = {}
-        self.jobs: list[runner.Job] = []
-        self.batches = 0
-
-    def run(self, points: Sequence[tuple[float, float]]) -> list[dict[str, Any]]:
-        """Run (kn, kt) points not run before; return the result row of each requested point."""
-        new = sorted({p for p in points if p not in self.results})
-        if new:
-            self.batches += 1
-            lo = min(min(p) for p in new)
-            hi = max(max(p) for p in new)
-            table = pd.DataFrame({KN: [p[0] for p in new], KT: [p[1] for p in new]})
-            folder = runner.study_dir(self.study, self.root) / "stage"
-            folder.mkdir(parents=True, exist_ok=True)
-            csv = folder / f"batch{self.batches:02d}.csv"
-            atomic_write(csv, table.to_csv(index=False))
-            sub = dataclasses.replace(self.study, factors={KN: (lo, hi), KT: (lo, hi)},
-                                      design={"kind": "table", "file": str(csv.resolve())})
-            out = runner.run_study(sub, self.engine, self.root, scheduler=self.backend,
-                                   stream=self.stream)
-            self.jobs.extend(runner.plan(sub, self.engine, self.root))
-            for _, row in out.iterrows():
-                self.results[(float(row[KN]), float(row[KT]))] = row.to_dict()
-        rows = []
-        for p in points:
-            r = self.results[p]
-            if r["status"] != "done":
-                raise DemcalError(f"bending run {r['run_id']} (kn {p[0]:g}, kt {p[1]:g}) "
-                                  f"{r['status']}: {r.get('reason', '')}; see runs/.../{r['run_id']}")
-            rows.append(r)
-        return rows
-
-    def force(self, point: tuple[float, float]) -> float:
-        return float(self.run([point])[0][self.response])
-
-    def write_results(self) -> None:
-        """results.csv of the study folder: every run of the stage, once."""
-        unique = {j.run.id: j for j in self.jobs}
-        runner.write_results(self.study, list(unique.values()), self.root)
+def stage_study(study: Study) -> Study:
+    """The study the stage runs: a bending study of one condition set, its stiffness left to the stage;
+    one seed (the bending deck has no random element: replicate seeds would be identical runs)."""
+    if study.factors or study.design["kind"] != "baseline":
+        raise DemcalError(f"{study.path}: the bending stage sets the stiffness itself; remove "
+                          "[factors] and [design] from the study")
+    if len(study.condition_series) != 1:
+        raise DemcalError(f"{study.path} [bending]: the stage calibrates one condition set; "
+                          f"remove the lists from {', '.join(study.varied_conditions)}")
+    return study if len(study.seeds) == 1 else study.with_points([{}], seeds=study.seeds[:1])
 
 
-def _ascent_rows(stage: Stage, levels: Sequence[float], phase: str, target: float) -> list[dict[str, Any]]:
-    rows = stage.run([(k, k) for k in levels])
-    out = []
-    for k, r in zip(levels, rows, strict=True):
-        f = float(r[stage.response])
-        out.append({"phase": phase, "kn": k, "kt": k, "response": f, "relative_error": (f - target) / target,
-                    "abs_relative_error_pct": 100 * abs(f - target) / target, "run_id": r["run_id"]})
-    return out
+def _ascent(ev: Any, ks: Sequence[float], phase: str, response: str, target: float,
+            factors: Sequence[doe.Factor]) -> pd.DataFrame:
+    """Levels with kn = kt = k, as rows of ascent.csv."""
+    table = steps.measure(ev, pd.DataFrame({"kn": list(ks), "kt": list(ks)}), factors, response, target,
+                          PATHS)
+    return _ascent_table(table, phase, response)
 
 
-def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int, int] | None:
-    """Indices (i, i+1) of the first neighbouring levels (sorted) whose signed errors straddle zero."""
-    for i in range(len(levels) - 1):
-        if errors[i] == 0:
-            return i, i + 1
-        if errors[i] < 0 <= errors[i + 1] or errors[i] > 0 >= errors[i + 1]:
-            return i, i + 1
-    return None
+def _ascent_table(table: pd.DataFrame, phase: str, response: str) -> pd.DataFrame:
+    out = table.rename(columns={response: "response", "run_ids": "run_id"})
+    out["phase"] = phase
+    return out[ASCENT_COLUMNS]
 
 
 def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, stream: Any = sys.stderr,
@@ -206,44 +161,47 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, st
         raise DemcalError(f"{study.path} [study] experiment: the bending stage needs a bending study "
                           f"(got {study.experiment!r}; see {cfg.path} [stage] study)")
     target = stage_target(study, cfg.response)
-    stage = Stage(study, engine, root, backend, cfg.response, stream)
-    out_dir = runner.study_dir(stage.study, root) / "stage"
+    study = stage_study(study)
+    ev = Evaluator(study, engine, root, backend, stream)
+    out_dir = runner.study_dir(study, root) / "stage"
     out_dir.mkdir(parents=True, exist_ok=True)
     if dry_run:
-        base = dataclasses.replace(stage.study, factors={}, design={"kind": "baseline", "file": ""})
-        runner.run_study(base, engine, root, dry_run=True, stream=stream)
+        ev.dry_run()
         return {"dry_run": True}
 
-    # 1. Steepest ascent over the stage's levels (kn = kt), with the DOE engine's levels series.
-    series = doe.levels_series([doe.Factor("kn", cfg.levels[0], cfg.levels[-1]),
-                                doe.Factor("kt", cfg.levels[0], cfg.levels[-1])],
-                               [float(doe.Factor("k", cfg.levels[0], cfg.levels[-1]).to_coded(v))
-                                for v in cfg.levels])
-    ladder = [float(v) for v in series["kn"]]
-    ascent = _ascent_rows(stage, ladder, "ascent", target)
+    # 1. Steepest ascent over the stage's levels (kn = kt): the levels series of the DOE engine.
+    lo, hi = cfg.levels[0], cfg.levels[-1]
+    path = [doe.Factor("kn", lo, hi), doe.Factor("kt", lo, hi)]
+    coded = [float(doe.Factor("k", lo, hi).to_coded(v)) for v in cfg.levels]
+    first = steps.ladder(ev, path, coded, cfg.response, target, PATHS, phase="ascent").table
+    ladder = [float(v) for v in first["kn"]]
+    ascent = _ascent_table(first, "ascent", cfg.response)
 
-    def bracket_of(rows: list[dict[str, Any]]) -> tuple[float, float] | None:
-        rows = sorted(rows, key=lambda r: r["kn"])
-        b = find_bracket([r["kn"] for r in rows], [r["relative_error"] for r in rows])
-        return None if b is None else (rows[b[0]]["kn"], rows[b[1]]["kn"])
+    def bracket_of(rows: pd.DataFrame) -> tuple[float, float] | None:
+        rows = rows.sort_values("kn", kind="stable")
+        b = find_bracket(list(rows["kn"]), list(rows["relative_error"]))
+        return None if b is None else (float(rows["kn"].iloc[b[0]]), float(rows["kn"].iloc[b[1]]))
+
+    def more(ks: Sequence[float], phase: str) -> pd.DataFrame:
+        return pd.concat([ascent, _ascent(ev, ks, phase, cfg.response, target, path)], ignore_index=True)
 
     # 2. Continue the path while nothing brackets the target.
     bracket = bracket_of(ascent)
     extensions = 0
     while bracket is None and extensions < cfg.max_extensions:
-        rows = sorted(ascent, key=lambda r: r["kn"])
-        below = rows[-1]["relative_error"] < 0  # the target lies above every level run so far
-        edge = rows[-1] if below else rows[0]
+        rows = ascent.sort_values("kn", kind="stable")
+        below = rows["relative_error"].iloc[-1] < 0  # the target lies above every level run so far
+        edge = rows.iloc[-1] if below else rows.iloc[0]
         ratio = target / edge["response"] if edge["response"] > 0 else 10.0
         step = ratio * cfg.extension_overshoot if below else ratio / cfg.extension_overshoot
         step = float(np.clip(step, 1.5, 1e5)) if below else float(np.clip(step, 1e-5, 1 / 1.5))
-        ascent += _ascent_rows(stage, [float(f"{edge['kn'] * step:.4g}")], "extension", target)
+        ascent = more([float(f"{edge['kn'] * step:.4g}")], "extension")
         extensions += 1
         bracket = bracket_of(ascent)
     if bracket is None:
         _write_table(out_dir / "ascent.csv", ascent)
         raise DemcalError(f"the bending force never reached the target {target:g} N between "
-                          f"{min(r['kn'] for r in ascent):g} and {max(r['kn'] for r in ascent):g} N/m3 "
+                          f"{ascent['kn'].min():g} and {ascent['kn'].max():g} N/m3 "
                           f"after {extensions} extensions; raise max_extensions or check the target "
                           f"(see {out_dir / 'ascent.csv'})")
 
@@ -251,7 +209,7 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, st
     refinements = 0
     while bracket[1] / bracket[0] > cfg.refine_ratio and refinements < cfg.max_refinements:
         inner = [float(f"{v:.4g}") for v in np.linspace(bracket[0], bracket[1], cfg.refine_levels)[1:-1]]
-        ascent += _ascent_rows(stage, inner, f"refine{refinements + 1}", target)
+        ascent = more(inner, f"refine{refinements + 1}")
         refinements += 1
         bracket = bracket_of(ascent)
         assert bracket is not None  # the outer bracket still straddles the target
@@ -260,43 +218,41 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, st
     # 4. CCD over the bracket, quadratic fit of the response, the point meeting the target.
     lo, hi = bracket
     factors = [doe.Factor("kn", lo, hi), doe.Factor("kt", lo, hi)]
-    design = doe.central_composite(factors, alpha=cfg.ccd_alpha, center=cfg.ccd_center)
-    if (design[["kn", "kt"]] <= 0).any(axis=None):
-        raise DemcalError(f"the CCD over [{lo:g}, {hi:g}] N/m3 reaches a stiffness <= 0 at its axial "
-                          "points; lower refine_ratio so the bracket is refined first")
-    pts = [(float(a), float(b)) for a, b in zip(design["kn"], design["kt"], strict=True)]
-    rows = stage.run(pts)
-    design[cfg.response] = [float(r[cfg.response]) for r in rows]
-    design["relative_error"] = (design[cfg.response] - target) / target
-    design["run_id"] = [r["run_id"] for r in rows]
-    atomic_write(out_dir / "ccd.csv", design.to_csv(index=False))
-    fit = doe.fit(design, factors, cfg.response, model="quadratic")
-    atomic_write(out_dir / "ccd_coefficients.csv", fit.coefficients().to_csv(index=False))
-    # The ANOVA is a report, not needed for the solution.
-    with contextlib.suppress(DemcalError, ValueError, ZeroDivisionError):
-        atomic_write(out_dir / "ccd_anova.csv", fit.anova().to_csv(index=False))
-    sol = doe.optimize_to_target(fit, target, bounds=[(-cfg.ccd_alpha, cfg.ccd_alpha)] * 2)
-    atomic_write(out_dir / "solution.csv", sol.solutions.to_csv(index=False))
-    best = sol.best["factors"]
+
+    def positive(design: pd.DataFrame) -> None:
+        if (design[["kn", "kt"]] <= 0).any(axis=None):
+            raise DemcalError(f"the CCD over [{lo:g}, {hi:g}] N/m3 reaches a stiffness <= 0 at its axial "
+                              "points; lower refine_ratio so the bracket is refined first")
+
+    surface = steps.response_surface(ev, factors, cfg.response, "ccd", alpha=cfg.ccd_alpha,
+                                     center=cfg.ccd_center, target=target, paths=PATHS, check=positive)
+    design = surface.design.rename(columns={"run_ids": "run_id"})
+    design = design.drop(columns=[f"{cfg.response}_se", "n", "abs_relative_error_pct"])
+    _write_table(out_dir / "ccd.csv", design)
+    _write_table(out_dir / "ccd_coefficients.csv", surface.coefficients)
+    if surface.anova is not None:
+        _write_table(out_dir / "ccd_anova.csv", surface.anova)
+    optimum = steps.optimise(surface.fit, target, bounds=[(-cfg.ccd_alpha, cfg.ccd_alpha)] * 2)
+    _write_table(out_dir / "solution.csv", optimum.solutions)
+    best = optimum.point
     summary: dict[str, Any] = {
-        "study": stage.study.name, "response": cfg.response, "target": target,
+        "study": study.name, "response": cfg.response, "target": target,
         "ladder_levels": ladder, "extensions": extensions, "refinements": refinements,
-        "bracket": [lo, hi], "reachable": sol.reachable, "message": sol.message,
-        "kn": best["kn"], "kt": best["kt"], "predicted": sol.best["predicted"],
-        "fit": fit.summary(), "engine_runs": len({r["run_id"] for r in stage.results.values()}),
+        "bracket": [lo, hi], "reachable": optimum.reachable, "message": optimum.message,
+        "kn": best["kn"], "kt": best["kt"], "predicted": optimum.predicted,
+        "fit": surface.fit.summary(), "engine_runs": len(ev.run_ids),
     }
     # 5. One run at the calibrated point tells how well the quadratic model predicts the simulation.
     if cfg.verify:
-        point = (float(f"{best['kn']:.6g}"), float(f"{best['kt']:.6g}"))
-        f = stage.force(point)
+        check = steps.validate(ev, {"kn": best["kn"], "kt": best["kt"]}, cfg.response, target, PATHS).table
+        f = float(check[cfg.response].iloc[0])
         summary.update(verified=f, verified_relative_error=(f - target) / target,
-                       verify_run_id=stage.results[point]["run_id"])
-        summary["engine_runs"] = len({r["run_id"] for r in stage.results.values()})
-    stage.write_results()
+                       verify_run_id=check["run_ids"].iloc[0], engine_runs=len(ev.run_ids))
+    ev.write_results()
     text = json.dumps(summary, indent=2, sort_keys=True, default=float)
     atomic_write(out_dir / "summary.json", text + "\n")
     return summary
 
 
-def _write_table(path: Path, rows: list[dict[str, Any]]) -> None:
-    atomic_write(path, pd.DataFrame(rows).to_csv(index=False))
+def _write_table(path: Path, table: pd.DataFrame) -> None:
+    atomic_write(path, table.to_csv(index=False))
