@@ -143,3 +143,29 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
     ev, _ = _evaluator(tmp_path / "always", lambda job: "out of memory")
     with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
         ev.evaluate([{A: 0.4}])
+
+
+def test_a_deck_without_randomness_retries_the_same_run_and_shares_repeated_points(tmp_path: Path) -> None:
+    from tests.conftest import SHORT_BENDING
+
+    kn = "conditions.bond_normal_stiffness"
+    attempts: dict[str, int] = {}
+
+    def first_fails(job):
+        attempts[job.run.id] = attempts.get(job.run.id, 0) + 1
+        if job.case.conditions["bond_normal_stiffness"] == 5e8 and attempts[job.run.id] == 1:
+            return "bond broke"
+        return {"slope_force_N": job.case.conditions["bond_normal_stiffness"] * 1e-11}
+
+    path = tmp_path / "bend.toml"
+    path.write_text(SHORT_BENDING + "\n")
+    backend = StatusBackend(first_fails)
+    ev = Evaluator(load_study(path), Engine(binary="liggghts", version="test"), tmp_path / "runs", backend,
+                   stream=io.StringIO())
+    table = ev.evaluate([{kn: 5e8}, {kn: 5e8}, {kn: 6e8}])
+    assert list(table["slope_force_N"]) == pytest.approx([5e-3, 5e-3, 6e-3])
+    assert table["run_ids"].iloc[0] == table["run_ids"].iloc[1]  # the repetition shares the run
+    assert len(ev.retries) == 1 and ev.retries[0]["retry_run_id"] == ev.retries[0]["run_id"]
+    assert len(backend.ran) == 3 and len(ev.run_ids) == 2
+    ev.evaluate([{kn: 5e8}])  # done now: nothing runs again
+    assert len(backend.ran) == 3

@@ -43,7 +43,6 @@ class Evaluator:
         self.retries: list[dict[str, Any]] = []
         # Retry seeds: well above the seeds that repeated design points use (Study.point_seeds).
         self._next_seed = max(study.seeds) + RETRY_SEED_GAP
-        self._retried: dict[tuple[str, int], str] = {}  # (original run id, seed) -> retry run id
 
     @property
     def responses(self) -> list[str]:
@@ -75,7 +74,7 @@ class Evaluator:
         varied = self.study.varied_conditions
         for ci, jobs in enumerate(planned):
             for job in jobs:
-                use, again = job, retry.get((job.run.id, job.case.seed))
+                use, again = job, retry.get(job.run.id)
                 if again is not None:
                     use = again
                 st = use.status()
@@ -119,21 +118,24 @@ class Evaluator:
         else:
             self.write_results()
 
-    def _retry(self, failed: Sequence[runner.Job], subs: Sequence[Study]) -> dict[tuple[str, int], runner.Job]:
-        """Rerun each failed run once with a new seed; the retry job of each (run id, seed)."""
-        out: dict[tuple[str, int], runner.Job] = {}
+    def _retry(self, failed: Sequence[runner.Job], subs: Sequence[Study]) -> dict[str, runner.Job]:
+        """Rerun each failed run once with a new seed; the retry job of each failed run id."""
+        out: dict[str, runner.Job] = {}
         if not failed:
             return out
         same, fresh = [], []
         for job in failed:
-            key = (job.run.id, job.case.seed)
+            key = job.run.id
             if key in out:
                 continue
             sub = next(s for s in subs if all(s.conditions.get(k) == v for k, v in job.case.conditions.items()))
-            seed = self._seed_for(key)
+            earlier = next((r for r in self.retries if r["run_id"] == key), None)
+            seed = int(earlier["retry_seed"]) if earlier else self._new_seed()
             again = runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
             out[key] = again
-            self._retried[key] = again.run.id
+            if earlier:  # retried once already (an earlier step asked for the same point)
+                self._run([again], subs[0])
+                continue
             (same if again.run.id == job.run.id else fresh).append(again)
             self.retries.append({"run_id": job.run.id, "seed": job.case.seed, "reason": job.status().get("reason", ""),
                                  "retry_run_id": again.run.id, "retry_seed": seed})
@@ -143,10 +145,7 @@ class Evaluator:
             self._run(same, subs[0], retry_failed=True)
         return out
 
-    def _seed_for(self, key: tuple[str, int]) -> int:
-        for record in self.retries:
-            if (record["run_id"], record["seed"]) == key:
-                return int(record["retry_seed"])
+    def _new_seed(self) -> int:
         seed = self._next_seed
         self._next_seed += 1
         return seed
