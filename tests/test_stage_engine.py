@@ -169,3 +169,22 @@ def test_a_deck_without_randomness_retries_the_same_run_and_shares_repeated_poin
     assert len(backend.ran) == 3 and len(ev.run_ids) == 2
     ev.evaluate([{kn: 5e8}])  # done now: nothing runs again
     assert len(backend.ran) == 3
+
+
+def test_evaluator_crosses_points_with_the_condition_series(tmp_path: Path) -> None:
+    path = tmp_path / "series.toml"
+    path.write_text(small_study_text(name="series").replace("lift_speed = 0.1", "lift_speed = [0.05, 0.1]"))
+
+    def law(job):
+        return {"repose_angle_deg": 100 * job.case.contacts["stalk-stalk"]["restitution"]
+                + 10 * job.case.conditions["lift_speed"], "lost_fraction": 0.0}
+
+    ev = Evaluator(load_study(path), Engine(binary="liggghts", version="test"), tmp_path / "runs",
+                   StatusBackend(law), stream=io.StringIO())
+    table = ev.evaluate([{A: 0.4}, {A: 0.6}])
+    assert list(table[A]) == [0.4, 0.4, 0.6, 0.6] and list(table["lift_speed"]) == [0.05, 0.1, 0.05, 0.1]
+    assert list(table["repose_angle_deg"]) == pytest.approx([40.5, 41.0, 60.5, 61.0])
+    one = ev.evaluate([{A: 0.4}], conditions=[{"lift_speed": 0.1}])
+    assert one["run_ids"].iloc[0] == table["run_ids"].iloc[1]
+    with pytest.raises(DemcalError, match="already a condition series"):
+        ev.evaluate([{"conditions.lift_speed": 0.2}])
