@@ -48,10 +48,6 @@ class Evaluator:
     def responses(self) -> list[str]:
         return list(self.study.spec.responses)
 
-    def conditions(self) -> list[dict[str, Any]]:
-        """The study's condition series (one dict of scalars each)."""
-        return self.study.condition_series
-
     def evaluate(self, points: Sequence[Point], conditions: Sequence[Mapping[str, Any]] | None = None
                  ) -> pd.DataFrame:
         """One row per point x condition (points outermost, in the order given): the factor values, the
