@@ -46,3 +46,89 @@ def test_bad_measurement_files(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(DemcalError, match=message):
         load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
+
+
+DESIGN = pd.DataFrame({
+    "run_id": list("abcd"), "status": ["done"] * 4, "point_index": [0, 0, 1, 1], "replicate": [1, 2, 1, 2],
+    "seed": [1, 2, 1, 2], "lift_speed": [0.05] * 4, "contacts.stalk-stalk.rolling_friction": [0.05, 0.05, 0.1, 0.1],
+    "repose_angle_deg": [30.0, 31.0, 40.0, 41.0],
+})
+
+
+def _meas(tmp_path, text):
+    path = tmp_path / "m.csv"
+    path.write_text(text)
+    return load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
+
+
+def test_design_points_are_compared_one_by_one_never_pooled(tmp_path):
+    meas = _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.05,1,repose_angle_deg,39\n")
+    table = comparison_table(DESIGN, meas)
+    assert list(table["point_index"]) == [0, 1]  # not one row of mean 35.5 over n = 4
+    assert list(table["sim_mean"]) == [30.5, 40.5] and list(table["sim_n"]) == [2, 2]
+    assert list(table["contacts.stalk-stalk.rolling_friction"]) == [0.05, 0.1]
+    assert table["sim_sd"].iloc[0] == pytest.approx(math.sqrt(0.5))
+    assert list(table["difference"]) == [-8.5, 1.5]
+
+
+def test_model_versions_are_compared_apart(tmp_path):
+    results = pd.concat([DESIGN.assign(model_version=""),
+                         DESIGN.assign(model_version="cohesion", repose_angle_deg=DESIGN["repose_angle_deg"] + 5)])
+    meas = _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.05,1,repose_angle_deg,39\n")
+    table = comparison_table(results, meas)
+    assert list(zip(table["model_version"], table["point_index"], table["sim_mean"], strict=True)) == [
+        ("", 0, 30.5), ("", 1, 40.5), ("cohesion", 0, 35.5), ("cohesion", 1, 45.5)]
+    assert set(table["sim_n"]) == {2}
+
+
+def test_a_condition_missing_at_some_design_points_is_named_with_them(tmp_path):
+    results = DESIGN.assign(status=["done", "done", "failed", "failed"])
+    meas = _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.05,1,repose_angle_deg,39\n"
+                           "repose,0.2,1,repose_angle_deg,35\n")
+    warnings = []
+    table = comparison_table(results, meas, warn=warnings.append)
+    assert len(table) == 4
+    assert [w.split(": ", 1)[1] for w in warnings] == [
+        "no simulated repose_angle_deg at lift_speed=0.05 of design point 1 (none of its 2 run(s) there is done); "
+        "its comparison row has no simulated values",
+        "no simulated repose_angle_deg at lift_speed=0.2 of design point 0, design point 1 (no run there has this "
+        "condition); its comparison row has no simulated values"]
+
+
+def test_summary_form_as_papers_report_it(tmp_path):
+    meas = _meas(tmp_path, "experiment,lift_speed,response,mean,sd,n\nrepose,0.05,repose_angle_deg,39.08,1.2,10\n"
+                           "repose,0.1,repose_angle_deg,30,,4\n")
+    assert meas.attrs["form"] == "summary"
+    table = comparison_table(RESULTS, meas)
+    slow, fast = table.iloc[0], table.iloc[1]
+    assert slow["meas_mean"] == 39.08 and slow["meas_n"] == 10 and slow["meas_sd"] == 1.2
+    assert slow["meas_se"] == pytest.approx(1.2 / math.sqrt(10))
+    assert slow["z_score"] == pytest.approx((32 - 39.08) / math.sqrt(4 / 3 + 1.44 / 10))
+    assert fast["meas_n"] == 4 and math.isnan(fast["meas_sd"]) and math.isnan(fast["meas_se"])  # sd unknown
+    assert fast["z_score"] == pytest.approx(-4.0 / (1 / math.sqrt(3)))  # simulation noise alone
+
+
+SUMMARY_HEAD = "experiment,lift_speed,response,mean,sd,n\n"
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,39,1,0\n", "line 2 n: not a whole number >= 1"),
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,39,1,2.5\n", "line 2 n: not a whole number >= 1"),
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,39,-1,3\n", "line 2 sd: not a finite number >= 0"),
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,39,nan,3\n", "line 2 sd: not a finite number >= 0"),
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,inf,1,3\n", "line 2 mean: not a finite number"),
+    (SUMMARY_HEAD + "repose,0.1,repose_angle_deg,,1,3\n", "line 2 mean: not a finite number"),
+    (SUMMARY_HEAD + "\nrepose,0.1,repose_angle_deg,39,1,3\nrepose,0.1,repose_angle_deg,38,1,3\n",
+     r"lines 3 and 4: the same measurement twice \(repose_angle_deg at lift_speed=0.1\)"),
+    ("experiment,response,mean,n\nrepose,repose_angle_deg,39,3\n", "missing column 'sd'"),
+    ("experiment,replicate,response,value,mean,sd,n\nrepose,1,repose_angle_deg,3,3,1,1\n", "not columns of both"),
+])
+def test_bad_summary_files(tmp_path, text, message):
+    with pytest.raises(DemcalError, match=message):
+        _meas(tmp_path, text)
+
+
+def test_a_replicate_given_twice_names_both_lines(tmp_path):
+    with pytest.raises(DemcalError, match="lines 2 and 3: the same measurement twice"):
+        _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,3\n"
+                        "repose,0.1,1,repose_angle_deg,4\n")

@@ -1,11 +1,26 @@
 """Comparing simulated responses with measurements, condition by condition.
 
-A measurements CSV has the columns `experiment, <condition columns>, replicate, response, value`
-(values in the units of the response name, e.g. repose_angle_deg in degrees). For every measured
-condition and response, the comparison gives the simulated mean and standard error over seeds (done
-runs only), the measured mean and standard error over replicates, their difference and its z-score
-z = (sim - meas) / sqrt(se_sim^2 + se_meas^2). A standard error needs two or more values; where one
-is missing the z-score uses the other alone.
+A measurements CSV comes in one of two forms (values in the units of the response name, e.g.
+repose_angle_deg in degrees):
+
+* replicates: `experiment, <condition columns>, replicate, response, value`, one row per measured
+  replicate;
+* summary, as papers report it: `experiment, <condition columns>, response, mean, sd, n`, one row per
+  condition and response: the mean of n tests and their standard deviation (`sd` empty when the
+  source gives none, meaning unknown).
+
+The comparison is made separately for every model version and design point of the simulations, and
+for every measured condition and response within them: simulated runs are never pooled across
+design points or model versions. `results.csv` gives the design point of a run (`point_index` and
+the factor values, in columns named by the factor path) and, when present, its model version (the
+column `model_version`, a label; a step that changes the model, e.g. adds an effect, labels its runs
+with it; a missing or empty label is the unlabelled base model).
+
+Each row gives the simulated mean, standard deviation and standard error over seeds (done runs only,
+the simulation noise), the measured mean, standard deviation and standard error over replicates (the
+measurement noise), their difference and its z-score z = (sim - meas) / sqrt(se_sim^2 + se_meas^2).
+A standard error needs two or more values (or a given sd); where one is missing the z-score uses the
+other alone.
 """
 
 from __future__ import annotations
@@ -21,24 +36,35 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import read_csv_table
 
 FIXED = ("experiment", "replicate", "response", "value")
-COLUMNS = ["response", "sim_mean", "sim_se", "sim_n", "meas_mean", "meas_se", "meas_n", "difference",
-           "z_score"]
+SUMMARY = ("experiment", "response", "mean", "sd", "n")
+MODEL_VERSION = "model_version"
+FACTOR_PREFIXES = ("materials.", "contacts.", "physics.", "conditions.")
+COLUMNS = ["response", "sim_mean", "sim_sd", "sim_se", "sim_n", "meas_mean", "meas_sd", "meas_se", "meas_n",
+           "difference", "z_score"]
 
 
 def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
                       responses: Sequence[str]) -> pd.DataFrame:
-    """Read and validate a measurements CSV; keep the rows of `experiment`.
+    """Read and validate a measurements CSV (either form); keep the rows of `experiment`.
 
-    The index of the returned table is each row's line number in the file. Errors name the file and
-    the line: a cell that is not a finite number (value and conditions), a replicate that is not a
-    whole number, an unknown response, and a measurement given twice (same conditions, replicate and
+    The index of the returned table is each row's line number in the file; `attrs["form"]` is
+    "replicates" or "summary". Errors name the file and the line: a cell that is not a finite number
+    (value, mean, sd and conditions; sd may be empty, and must not be negative), a replicate that is
+    not a whole number, an n that is not a whole number >= 1, an unknown response, and a measurement
+    given twice (same conditions, replicate and response; in the summary form, same conditions and
     response), which would otherwise be counted twice.
     """
     table = read_csv_table(Path(path), "measurements file")
-    missing = [c for c in FIXED if c not in table.columns]
+    summary = "mean" in table.columns or "sd" in table.columns or "n" in table.columns
+    if summary and ("value" in table.columns or "replicate" in table.columns):
+        raise DemcalError(f"{path}: give either one row per replicate ({', '.join(FIXED)}) or the "
+                          f"summary form ({', '.join(SUMMARY)}), not columns of both")
+    need = SUMMARY if summary else FIXED
+    missing = [c for c in need if c not in table.columns]
     if missing:
-        raise DemcalError(f"{path}: missing column {missing[0]!r} (need {', '.join(FIXED)})")
-    extra = [c for c in table.columns if c not in FIXED and c not in conditions]
+        raise DemcalError(f"{path}: missing column {missing[0]!r} (need {', '.join(need)}, or the "
+                          f"{'replicate' if summary else 'summary'} form {', '.join(FIXED if summary else SUMMARY)})")
+    extra = [c for c in table.columns if c not in need and c not in conditions]
     if extra:
         raise DemcalError(f"{path}: column {extra[0]!r} is not a condition of experiment {experiment} "
                           f"(conditions: {', '.join(conditions)})")
@@ -49,73 +75,149 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         if response not in responses:
             raise DemcalError(f"{path} line {line} response: unknown response {response!r} "
                               f"(known: {', '.join(responses)})")
-    for col in ["value", "replicate", *[c for c in table.columns if c in conditions]]:
-        values = pd.to_numeric(table[col], errors="coerce")
-        bad = ~np.isfinite(values.to_numpy(dtype=float))
-        if col == "replicate":
-            bad |= values.to_numpy(dtype=float) % 1 != 0
+    numeric = ["mean", "sd", "n"] if summary else ["value", "replicate"]
+    for col in [*numeric, *[c for c in table.columns if c in conditions]]:
+        values = pd.to_numeric(table[col], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(values)
+        kind = "a finite number"
+        if col == "sd":
+            bad &= (table[col] != "").to_numpy()
+            bad |= values < 0
+            kind = "a finite number >= 0 (or empty: unknown)"
+        elif col == "replicate":
+            bad |= values % 1 != 0
+            kind = "a whole number"
+        elif col == "n":
+            bad |= (values % 1 != 0) | (values < 1)
+            kind = "a whole number >= 1"
         if bad.any():
             line = table.index[int(np.flatnonzero(bad)[0])]
-            kind = "a whole number" if col == "replicate" else "a finite number"
             raise DemcalError(f"{path} line {line} {col}: not {kind} ({table.at[line, col]!r})")
-        table[col] = values.astype(float)
-    key = [c for c in table.columns if c not in ("experiment", "value")]
+        table[col] = values
+    key = [c for c in table.columns if c not in ("experiment", "value", "mean", "sd", "n")]
     repeated = table[table.duplicated(key, keep=False)]
     if not repeated.empty:
         first = repeated.iloc[0]
         lines = repeated.index[(repeated[key] == first[key]).all(axis=1)]
         where = ", ".join(f"{c}={first[c]:g}" for c in key if c not in ("replicate", "response"))
+        what = f"replicate {first['replicate']:g} of " if not summary else ""
+        hint = "give each replicate once" if not summary else "give each condition and response once"
         raise DemcalError(f"{path} lines {' and '.join(map(str, lines))}: the same measurement twice "
-                          f"(replicate {first['replicate']:g} of {first['response']}"
-                          f"{' at ' + where if where else ''}); give each replicate once")
+                          f"({what}{first['response']}{' at ' + where if where else ''}); {hint}")
     table.attrs["source"] = str(path)
+    table.attrs["form"] = "summary" if summary else "replicates"
     return table
 
 
-def _mean_se(values: pd.Series) -> tuple[float, float, int]:
+def measurement_conditions(measurements: pd.DataFrame) -> list[str]:
+    """The condition columns of a loaded measurements table."""
+    return [c for c in measurements.columns if c not in {*FIXED, *SUMMARY}]
+
+
+def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
+    """One row per measured condition and response: meas_mean, meas_sd, meas_se, meas_n (measurement
+    noise only) and `lines`, the line numbers in the file. A replicate table is summarised (sd with
+    ddof = 1, NaN for a single replicate); a summary table is taken as given (se = sd / sqrt(n))."""
+    conds = measurement_conditions(measurements)
+    rows = []
+    for key, meas in measurements.groupby([*conds, "response"], sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        row = dict(zip([*conds, "response"], key, strict=True))
+        if measurements.attrs.get("form") == "summary":
+            mean, sd, n = (float(meas[c].iloc[0]) for c in ("mean", "sd", "n"))
+            se = sd / np.sqrt(n)
+        else:
+            mean, sd, se, n = _stats(meas["value"])
+        rows.append({**row, "meas_mean": mean, "meas_sd": sd, "meas_se": se, "meas_n": int(n),
+                     "lines": list(meas.index)})
+    return pd.DataFrame(rows, columns=[*conds, "response", "meas_mean", "meas_sd", "meas_se", "meas_n", "lines"])
+
+
+def _stats(values: pd.Series) -> tuple[float, float, float, int]:
     v = values.dropna().astype(float)
     n = len(v)
-    se = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    return (float(v.mean()) if n else float("nan")), se, n
+    sd = float(v.std(ddof=1)) if n > 1 else float("nan")
+    return (float(v.mean()) if n else float("nan")), sd, sd / np.sqrt(n) if n > 1 else float("nan"), n
 
 
 def _warn(message: str) -> None:
     print(f"demcal: warning: {message}", file=sys.stderr)
 
 
+def model_groups(results: pd.DataFrame) -> list[tuple[dict[str, object], pd.DataFrame]]:
+    """The runs of each model version and design point: (labels, runs) pairs, sorted. The labels are
+    `model_version` (only when results has that column; empty for unlabelled runs), `point_index` and
+    the factor values of the point."""
+    results = results.copy()
+    keys = ["point_index"]
+    if MODEL_VERSION in results.columns:
+        results[MODEL_VERSION] = results[MODEL_VERSION].fillna("").astype(str)
+        keys.insert(0, MODEL_VERSION)
+    if "point_index" not in results.columns:
+        results["point_index"] = 0
+    factors = [c for c in results.columns if c.startswith(FACTOR_PREFIXES)]
+    out = []
+    for key, runs in results.groupby(keys, sort=True):
+        labels = dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True))
+        labels["point_index"] = int(labels["point_index"])
+        labels.update({c: runs[c].iloc[0] for c in factors})
+        out.append((labels, runs))
+    return out
+
+
 def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
                      warn: Callable[[str], None] = _warn) -> pd.DataFrame:
-    """Simulated vs measured per condition and response (see the module docstring).
+    """Simulated vs measured per model version, design point, condition and response (see the module
+    docstring).
 
     A measured condition without a finished run keeps its row (simulated values NaN, sim_n 0) and is
-    reported through `warn`, one line each, naming the measurements' line(s) and the condition: either
-    no run of the study has that condition, or none of its runs there is done.
+    reported through `warn`, one line per measured condition and reason, naming the measurements'
+    line(s), the condition and (when the study has several) the design points: either no run there has
+    that condition, or none of its runs there is done.
     """
-    conds = [c for c in measurements.columns if c not in FIXED]
+    conds = measurement_conditions(measurements)
     source = measurements.attrs.get("source", "measurements")
-    done = results["status"] == "done"
+    measured = measurement_summary(measurements)
+    groups = model_groups(results)
+    label_cols = list(groups[0][0]) if groups else ["point_index"]
     rows = []
-    keys = [*conds, "response"]
-    for key, meas in measurements.groupby(keys, sort=True):
-        key = key if isinstance(key, tuple) else (key,)
-        cond_values = dict(zip(conds, key[:-1], strict=True))
-        response = key[-1]
-        mask = np.ones(len(results), dtype=bool)
-        for c, v in cond_values.items():
-            mask &= np.isclose(results[c].astype(float), float(v), rtol=1e-9, atol=0.0)
-        sim_mean, sim_se, sim_n = _mean_se(results.loc[mask & done, response])
-        if sim_n == 0:
-            lines = ", ".join(map(str, meas.index))
-            at = ", ".join(f"{c}={v:g}" for c, v in cond_values.items()) or "the study's conditions"
-            why = ("no run of the study has this condition" if not mask.any()
-                   else f"none of its {int(mask.sum())} run(s) there is done")
-            warn(f"{source} line{'s' if len(meas) > 1 else ''} {lines}: no simulated {response} at {at} "
-                 f"({why}); its comparison row has no simulated values")
-        meas_mean, meas_se, meas_n = _mean_se(meas["value"])
-        diff = sim_mean - meas_mean
-        se = np.sqrt(np.nansum([sim_se**2, meas_se**2])) if not (np.isnan(sim_se) and np.isnan(meas_se)) \
-            else float("nan")
-        rows.append({**cond_values, "response": response, "sim_mean": sim_mean, "sim_se": sim_se,
-                     "sim_n": sim_n, "meas_mean": meas_mean, "meas_se": meas_se, "meas_n": meas_n,
-                     "difference": diff, "z_score": diff / se if se and np.isfinite(se) else float("nan")})
-    return pd.DataFrame(rows, columns=[*conds, *COLUMNS])
+    for _, meas in measured.iterrows():
+        cond_values = {c: meas[c] for c in conds}
+        response = meas["response"]
+        missing: dict[str, list[str]] = {}
+        for labels, runs in groups:
+            mask = np.ones(len(runs), dtype=bool)
+            for c, v in cond_values.items():
+                mask &= np.isclose(runs[c].astype(float), float(v), rtol=1e-9, atol=0.0)
+            done = (runs["status"] == "done").to_numpy()
+            sim_mean, sim_sd, sim_se, sim_n = _stats(runs.loc[mask & done, response]) \
+                if response in runs.columns else (np.nan, np.nan, np.nan, 0)
+            if sim_n == 0:
+                why = ("no run of the study has this condition" if not mask.any()
+                       else f"none of its {int(mask.sum())} run(s) there is done")
+                if len(groups) > 1:
+                    why = why.replace("no run of the study has", "no run there has")
+                missing.setdefault(why, []).append(_group_name(labels))
+            se = np.sqrt(np.nansum([sim_se**2, meas["meas_se"]**2])) \
+                if not (np.isnan(sim_se) and np.isnan(meas["meas_se"])) else float("nan")
+            diff = sim_mean - meas["meas_mean"]
+            rows.append({**{c: labels[c] for c in label_cols}, **cond_values, "response": response,
+                         "sim_mean": sim_mean, "sim_sd": sim_sd, "sim_se": sim_se, "sim_n": sim_n,
+                         "meas_mean": meas["meas_mean"], "meas_sd": meas["meas_sd"], "meas_se": meas["meas_se"],
+                         "meas_n": meas["meas_n"], "difference": diff,
+                         "z_score": diff / se if se and np.isfinite(se) else float("nan")})
+        lines = meas["lines"]
+        at = ", ".join(f"{c}={v:g}" for c, v in cond_values.items()) or "the study's conditions"
+        for why, names in missing.items():
+            where = f" of {', '.join(names)}" if len(groups) > 1 else ""
+            warn(f"{source} line{'s' if len(lines) > 1 else ''} {', '.join(map(str, lines))}: no simulated "
+                 f"{response} at {at}{where} ({why}); its comparison row has no simulated values")
+    table = pd.DataFrame(rows, columns=[*label_cols, *conds, *COLUMNS])
+    order = [c for c in (MODEL_VERSION, "point_index") if c in label_cols]
+    return table.sort_values([*order, *conds, "response"], kind="stable", ignore_index=True)
+
+
+def _group_name(labels: dict[str, object]) -> str:
+    version = labels.get(MODEL_VERSION)
+    point = f"design point {labels['point_index']}"
+    return f"model version {version!r} {point}" if version is not None else point
