@@ -205,6 +205,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
                           f"(known: {', '.join(experiment.contact_pairs)})")
 
     physics = check_section(raw.get("physics", {}), PHYSICS, f"{f} [physics]")
+    _check_physics_honoured(physics, experiment, f)
     numerics = check_section(raw.get("numerics", {}), NUMERICS, f"{f} [numerics]")
     conditions = check_section(raw.get(experiment.name, {}), experiment.conditions,
                                 f"{f} [{experiment.name}]")
@@ -223,6 +224,9 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         low, high = (params[name].check(v, where) for v in rng)
         if not low < high:
             raise DemcalError(f"{where}: low must be below high (got [{low:g}, {high:g}])")
+        if name.startswith("physics.") and name[8:] not in getattr(experiment, "physics", ()):
+            raise DemcalError(f"{where}: experiment {experiment.name} does not use [physics] {name[8:]}, so "
+                              "varying it would change nothing; drop the factor")
         if name.startswith("conditions.") and isinstance(conditions.get(name[11:]), list):
             raise DemcalError(f"{where}: already a condition series in [{experiment.name}]")
         factors[name] = (low, high)
@@ -254,6 +258,17 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
                      f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
     study.cases()
     return study
+
+
+def _check_physics_honoured(physics: Mapping[str, Any], experiment: Any, f: str) -> None:
+    """Refuse a [physics] switch the experiment does not use, set to other than its default: it would
+    silently change nothing."""
+    honoured = getattr(experiment, "physics", ())
+    for key, value in physics.items():
+        if key not in honoured and value != PHYSICS[key].default:
+            uses = f"uses only {', '.join(honoured)}" if honoured else "uses no [physics] key"
+            raise DemcalError(f"{f} [physics] {key}: experiment {experiment.name} does not use this switch "
+                              f"({uses}), so {quote(value)} would change nothing; remove the key")
 
 
 def _check_run_count(runs: int, what: str) -> None:

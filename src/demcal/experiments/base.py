@@ -51,6 +51,9 @@ class Experiment:
     contact_pairs: ClassVar[tuple[str, ...]]
     conditions: ClassVar[dict[str, Field]]
     responses: ClassVar[dict[str, str]]  # response name -> unit and meaning, for CSV docs
+    # The [physics] keys the experiment's inputs use; a study may set no other key to a value other
+    # than its default, since the switch would change nothing.
+    physics: ClassVar[tuple[str, ...]] = ()
 
     def check(self, case: Case, where: str) -> None:
         """Validate a resolved case beyond the per-key schema."""
