@@ -1,0 +1,375 @@
+"""Where the model fails: statistics on the comparison table (docs/diagnosis.md).
+
+Every function is pure and returns a small frozen dataclass with its number(s) and p-value. The
+input is the table `comparison_table` builds (one row per model version, design point, condition and
+response), so simulation noise (`sim_se`, over seeds) and measurement noise (`meas_se`, `meas_sd`,
+over replicates or as a paper reports them) stay apart: each test says which it uses.
+
+* `chi_square`: is the misfit larger than the two noises explain?
+* `lack_of_fit`: is it larger than the measurement's pure error (replicates) explains?
+* `residual_trends`: does the residual drift with a condition variable (Holm-corrected)?
+* `reachability`: which measurements lie outside what any parameter set of a design reaches?
+* `parameter_drift`: do the best parameters differ between groups of conditions?
+
+The first three judge one model version at one design point (select it first); a table with several
+is refused rather than pooled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy import optimize, stats
+
+from demcal.core.errors import DemcalError
+from demcal.diagnosis.compare import MODEL_VERSION
+
+
+@dataclass(frozen=True)
+class ChiSquare:
+    """Sum of squared residual z-scores against a chi-square of `dof` degrees of freedom."""
+
+    statistic: float
+    dof: int
+    n_residuals: int
+    p_value: float
+
+
+@dataclass(frozen=True)
+class LackOfFit:
+    """F = lack-of-fit mean square / pure-error mean square of one response."""
+
+    f_statistic: float
+    df_lack: int
+    df_pure: int
+    pure_error_sd: float
+    p_value: float
+
+
+@dataclass(frozen=True)
+class Trend:
+    """Weighted least-squares slope of the residual (sim - meas) against one condition variable."""
+
+    variable: str
+    slope: float
+    se: float
+    p_value: float
+    p_holm: float
+    significant: bool
+
+
+@dataclass(frozen=True)
+class Trends:
+    """The trends of every variable; `p_value` is the smallest Holm-corrected p-value."""
+
+    trends: tuple[Trend, ...]
+    alpha: float
+    p_value: float
+
+    @property
+    def significant(self) -> list[str]:
+        return [t.variable for t in self.trends if t.significant]
+
+
+@dataclass(frozen=True)
+class Reachability:
+    """Per measurement: the reachable range [low, high], the z-distance beyond it (negative inside),
+    its one-sided p-value, Holm-corrected across measurements, and whether it is unreachable."""
+
+    table: pd.DataFrame = field(repr=False)
+    alpha: float
+    n_unreachable: int
+    p_value: float
+
+
+@dataclass(frozen=True)
+class Drift:
+    """Likelihood-ratio test of one parameter set for all condition groups against one per group."""
+
+    statistic: float
+    dof: int
+    p_value: float
+    theta_common: np.ndarray
+    theta_groups: dict[object, np.ndarray]
+    chi2_common: float
+    chi2_groups: float
+
+
+def _one_model(comparison: pd.DataFrame, what: str, points: bool = True) -> None:
+    for col in (MODEL_VERSION, "point_index") if points else (MODEL_VERSION,):
+        if col in comparison.columns and comparison[col].nunique(dropna=False) > 1:
+            raise DemcalError(f"{what}: the table holds {comparison[col].nunique(dropna=False)} values of {col}; "
+                              f"select one model version and design point (rows are never pooled across them)")
+
+
+def _one_response(comparison: pd.DataFrame, response: str | None, what: str) -> pd.DataFrame:
+    if response is None:
+        names = comparison["response"].unique()
+        if len(names) != 1:
+            raise DemcalError(f"{what}: the table holds the responses {', '.join(map(str, names))}; name one")
+        return comparison
+    return comparison[comparison["response"] == response]
+
+
+def _welch_dof(comparison: pd.DataFrame) -> np.ndarray:
+    """Welch-Satterthwaite degrees of freedom of each row's combined standard error (inf when no
+    standard error is estimated from a sample). The ratio of the two noises is taken from their sd
+    pooled over the rows (as in `_residual_variance`), since the Welch formula on one row's own sd
+    understates the degrees of freedom and so overcorrects."""
+    num = np.zeros(len(comparison))
+    den = np.zeros(len(comparison))
+    for kind in ("sim", "meas"):
+        v = _noise_variance(comparison, kind, pooled=True)
+        n = comparison[f"{kind}_n"].to_numpy(dtype=float)
+        num += np.where(np.isfinite(v), v, 0.0)
+        sd = comparison[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in comparison else np.full(len(n), np.nan)
+        sampled = np.isfinite(v) & np.isfinite(sd) & (n > 1)
+        den += np.where(sampled, v**2 / np.where(n > 1, n - 1, 1.0), 0.0)  # else the se is taken as known
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num**2 / den, np.inf)
+
+
+def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bool = True) -> ChiSquare:
+    """Global test of the residuals z = (sim - meas) / sqrt(se_sim^2 + se_meas^2): sum z^2 against a
+    chi-square with (rows with a finite z) - n_parameters degrees of freedom, where n_parameters is
+    the number of parameters fitted to these measurements (0 when none was).
+
+    The standard errors are estimated from a few seeds and replicates, so each z is closer to a
+    Student t than to a normal variate and sum z^2 overshoots the chi-square (docs/diagnosis.md
+    measures by how much). With `small_sample` each z is first mapped to the normal score of the same
+    tail probability under a t with its Welch-Satterthwaite degrees of freedom.
+    """
+    _one_model(comparison, "chi-square")
+    z = comparison["z_score"].to_numpy(dtype=float)
+    ok = np.isfinite(z)
+    z = z[ok]
+    if small_sample:
+        nu = _welch_dof(comparison)[ok]
+        finite = np.isfinite(nu)
+        z = z.copy()
+        z[finite] = np.sign(z[finite]) * stats.norm.isf(stats.t.sf(np.abs(z[finite]), nu[finite]))
+    dof = int(ok.sum()) - n_parameters
+    if dof < 1:
+        raise DemcalError(f"chi-square: {int(ok.sum())} residual(s) with a z-score and {n_parameters} fitted "
+                          "parameter(s) leave no degree of freedom")
+    statistic = float(np.sum(z**2))
+    return ChiSquare(statistic, dof, int(ok.sum()), float(stats.chi2.sf(statistic, dof)))
+
+
+def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_parameters: int = 0) -> LackOfFit:
+    """Lack of fit of one response against the measurements' pure error.
+
+    Pure error: s_p^2 = sum (n_i - 1) sd_i^2 / sum (n_i - 1) over the conditions measured with two or
+    more replicates (or a given sd and n >= 2). Lack of fit: sum w_i n_i d_i^2 / (m - n_parameters)
+    over the m conditions with a difference d_i, where w_i = 1 / (1 + n_i se_sim,i^2 / s_p^2)
+    discounts the simulation noise of the simulated mean (w_i = 1 without it: the textbook F test;
+    with it the F distribution is an approximation). F = lack / pure against F(m - p, sum (n_i - 1)).
+    """
+    _one_model(comparison, "lack of fit")
+    rows = _one_response(comparison, response, "lack of fit")
+    n = rows["meas_n"].to_numpy(dtype=float)
+    sd = rows["meas_sd"].to_numpy(dtype=float)
+    pure = np.isfinite(sd) & (n > 1)
+    df_pure = int(np.sum(n[pure] - 1))
+    if df_pure < 1:
+        raise DemcalError("lack of fit: no condition has replicated measurements (pure error needs n >= 2 "
+                          "and a standard deviation)")
+    s2 = float(np.sum((n[pure] - 1) * sd[pure] ** 2) / df_pure)
+    d = rows["difference"].to_numpy(dtype=float)
+    sim_se = np.nan_to_num(rows["sim_se"].to_numpy(dtype=float), nan=0.0)
+    used = np.isfinite(d)
+    df_lack = int(used.sum()) - n_parameters
+    if df_lack < 1:
+        raise DemcalError(f"lack of fit: {int(used.sum())} condition(s) and {n_parameters} fitted parameter(s) "
+                          "leave no degree of freedom")
+    w = 1.0 / (1.0 + n[used] * sim_se[used] ** 2 / s2)
+    f_stat = float(np.sum(w * n[used] * d[used] ** 2) / df_lack / s2)
+    return LackOfFit(f_stat, df_lack, df_pure, float(np.sqrt(s2)), float(stats.f.sf(f_stat, df_lack, df_pure)))
+
+
+def holm(p_values: Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p-values (family-wise error control without assumptions)."""
+    p = np.asarray(p_values, dtype=float)
+    order = np.argsort(p)
+    m = len(p)
+    adjusted = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out
+
+
+def _noise_variance(rows: pd.DataFrame, kind: str, pooled: bool) -> np.ndarray:
+    """Squared standard error of one noise ("sim" or "meas") per row: the row's own, or with `pooled`
+    the noise's variance pooled over the rows (weighted by n - 1) divided by the row's n. A row
+    without a sampled sd keeps its own standard error (e.g. a documented sd of n = 1)."""
+    se2 = rows[f"{kind}_se"].to_numpy(dtype=float) ** 2
+    sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
+    n = rows[f"{kind}_n"].to_numpy(dtype=float)
+    sampled = np.isfinite(sd) & (n > 1)
+    if pooled and sampled.any():
+        pooled_var = np.sum((n[sampled] - 1) * sd[sampled] ** 2) / np.sum(n[sampled] - 1)
+        se2 = np.where(sampled, pooled_var / np.where(n > 0, n, 1.0), se2)
+    return se2
+
+
+def _residual_variance(rows: pd.DataFrame, pooled: bool) -> np.ndarray:
+    """Variance of each residual: se_sim^2 + se_meas^2, each noise pooled over the rows with
+    `pooled` (so that weights do not inherit the scatter of sd estimated from a few values)."""
+    return sum(np.nan_to_num(_noise_variance(rows, kind, pooled), nan=0.0) for kind in ("sim", "meas"))
+
+
+def residual_trends(comparison: pd.DataFrame, variables: Sequence[str], response: str | None = None,
+                    alpha: float = 0.05, pooled: bool = True) -> Trends:
+    """Slope of the residual d = sim - meas of one response against each condition variable, by
+    weighted least squares (d ~ 1 + x, weights 1 / variance of d, see `_residual_variance`; the scale
+    is estimated, so a common under- or overstatement of the noise does not make a trend). Two-sided
+    t p-values, Holm-corrected across the variables. Each variable is tested on its own (one
+    regressor at a time)."""
+    from statsmodels.regression.linear_model import WLS
+
+    _one_model(comparison, "residual trends")
+    rows = _one_response(comparison, response, "residual trends")
+    if not variables:
+        raise DemcalError("residual trends: name at least one condition variable")
+    var = _residual_variance(rows, pooled)
+    d = rows["difference"].to_numpy(dtype=float)
+    ok = np.isfinite(d) & (var > 0)
+    found = []
+    for name in variables:
+        if name not in rows.columns:
+            raise DemcalError(f"residual trends: no condition column {name!r}")
+        x = rows[name].to_numpy(dtype=float)[ok]
+        if len(np.unique(x)) < 2 or ok.sum() < 3:
+            raise DemcalError(f"residual trends: {name} needs at least two values and three residuals")
+        fit = WLS(d[ok], np.column_stack([np.ones(len(x)), x]), weights=1.0 / var[ok]).fit()
+        found.append((name, float(fit.params[1]), float(fit.bse[1]), float(fit.pvalues[1])))
+    p_holm = holm([f[3] for f in found])
+    trends = tuple(Trend(name, slope, se, p, float(ph), bool(ph < alpha))
+                   for (name, slope, se, p), ph in zip(found, p_holm, strict=True))
+    return Trends(trends, alpha, float(min(p_holm)))
+
+
+def design_ranges(comparison: pd.DataFrame) -> pd.DataFrame:
+    """Per condition and response, the range of the simulated means over the design points of one
+    model version: low, high and the standard errors of the points that give them (low_se, high_se)."""
+    _one_model(comparison, "design ranges", points=False)
+    keys = [*_condition_columns(comparison), "response"]
+    rows = []
+    for key, group in comparison.dropna(subset=["sim_mean"]).groupby(keys, sort=True):
+        lo, hi = group["sim_mean"].idxmin(), group["sim_mean"].idxmax()
+        rows.append({**dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True)),
+                     "low": group.at[lo, "sim_mean"], "high": group.at[hi, "sim_mean"],
+                     "low_se": group.at[lo, "sim_se"], "high_se": group.at[hi, "sim_se"]})
+    return pd.DataFrame(rows, columns=[*keys, "low", "high", "low_se", "high_se"])
+
+
+def _condition_columns(comparison: pd.DataFrame) -> list[str]:
+    from demcal.diagnosis.compare import COLUMNS, FACTOR_PREFIXES
+
+    return [c for c in comparison.columns
+            if c not in (*COLUMNS, MODEL_VERSION, "point_index") and not c.startswith(FACTOR_PREFIXES)]
+
+
+def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, alpha: float = 0.05) -> Reachability:
+    """Measurements that no parameter set inside the ranges reaches within their noise.
+
+    `ranges` gives per condition and response the reachable `low` and `high` (and optionally the
+    standard errors `low_se`, `high_se` of those edges): the min/max of the simulated means over a
+    calibration design (`design_ranges`, the default) or a surrogate's predicted range. For each
+    measurement, z = (distance beyond the nearer edge, negative inside) / sqrt(se_meas^2 + se_edge^2)
+    and p = P(N(0, 1) > z), the largest probability of so large a distance when the truth is inside;
+    Holm-corrected across measurements. An unreachable measurement is a structural failure of the
+    model over that range, not a matter of tuning inside it. A measurement whose noise is wholly
+    unknown gets no p-value and is not flagged.
+    """
+    if ranges is None:
+        ranges = design_ranges(comparison)
+    keys = [*_condition_columns(comparison), "response"]
+    meas = comparison[[*keys, "meas_mean", "meas_se"]].drop_duplicates(subset=keys)
+    table = meas.merge(ranges, on=keys, how="inner", validate="one_to_one")
+    if table.empty:
+        raise DemcalError("reachability: no measured condition and response has a range")
+    m = table["meas_mean"].to_numpy(dtype=float)
+    low, high = table["low"].to_numpy(dtype=float), table["high"].to_numpy(dtype=float)
+    below = (low - m) >= (m - high)
+    gap = np.where(below, low - m, m - high)
+    edge_se = np.where(below, table.get("low_se", pd.Series(np.nan, index=table.index)),
+                       table.get("high_se", pd.Series(np.nan, index=table.index))).astype(float)
+    se = np.sqrt(np.nansum([table["meas_se"].to_numpy(dtype=float) ** 2, edge_se**2], axis=0))
+    se[~(np.isfinite(table["meas_se"].to_numpy(dtype=float)) | np.isfinite(edge_se))] = np.nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = gap / se
+    p = stats.norm.sf(z)
+    known = np.isfinite(p)
+    p_holm = np.full(len(p), np.nan)
+    flagged = np.zeros(len(p), dtype=bool)
+    if known.any():
+        p_holm[known] = holm(p[known])
+        flagged[known] = p_holm[known] < alpha
+    table = table.assign(gap=gap, z=z, p_value=p, p_holm=p_holm, unreachable=flagged)
+    return Reachability(table, alpha, int(flagged.sum()),
+                        float(np.nanmin(p_holm)) if known.any() else float("nan"))
+
+
+def parameter_drift(predict: Callable[[np.ndarray], np.ndarray], measured: Sequence[float], se: Sequence[float],
+                    groups: Sequence[object], theta0: Sequence[float],
+                    bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> Drift:
+    """Do the best parameters drift between condition groups?
+
+    `predict(theta)` gives the response model's prediction (e.g. a linear or quadratic surrogate of
+    the design, in the calibrated parameters theta) at every measured row; `measured` and `se` are
+    the measured means and their standard errors (the measurement noise: the model is taken as
+    exact), `groups` the condition group of each row. The parameters are fitted once to all rows and
+    once per group (weighted least squares, i.e. maximum likelihood with known variances); the
+    likelihood-ratio statistic chi2_common - sum chi2_group is compared with a chi-square of
+    p (G - 1) degrees of freedom (exact for a model linear in theta, asymptotic otherwise). Each group
+    needs at least p rows.
+    """
+    y = np.asarray(measured, dtype=float)
+    s = np.asarray(se, dtype=float)
+    g = np.asarray(groups, dtype=object)
+    theta0 = np.asarray(theta0, dtype=float)
+    if not (len(y) == len(s) == len(g)) or not np.all(np.isfinite(s) & (s > 0)) or not np.all(np.isfinite(y)):
+        raise DemcalError("parameter drift: measured and se must be finite, se > 0, one per row of groups")
+    labels = list(dict.fromkeys(g.tolist()))
+    p = len(theta0)
+    if len(labels) < 2:
+        raise DemcalError("parameter drift: needs two or more condition groups")
+    for label in labels:
+        if np.sum(g == label) < p:
+            raise DemcalError(f"parameter drift: group {label!r} has {int(np.sum(g == label))} row(s), fewer "
+                              f"than the {p} parameters")
+    bnd = (-np.inf, np.inf) if bounds is None else bounds
+
+    def fit(mask: np.ndarray) -> tuple[np.ndarray, float]:
+        res = optimize.least_squares(lambda th: (np.asarray(predict(th), dtype=float)[mask] - y[mask]) / s[mask],
+                                     theta0, bounds=bnd, method="trf" if bounds is not None else "lm")
+        return res.x, float(np.sum(res.fun**2))
+
+    theta_all, chi2_all = fit(np.ones(len(y), dtype=bool))
+    per = {label: fit(g == label) for label in labels}
+    chi2_sep = float(sum(c for _, c in per.values()))
+    statistic = max(chi2_all - chi2_sep, 0.0)
+    dof = p * (len(labels) - 1)
+    return Drift(statistic, dof, float(stats.chi2.sf(statistic, dof)), theta_all,
+                 {label: th for label, (th, _) in per.items()}, chi2_all, chi2_sep)
+
+
+def select(comparison: pd.DataFrame, point_index: int | None = None, model_version: str | None = None,
+           **conditions: float) -> pd.DataFrame:
+    """The rows of one design point and/or model version (and condition values) of a comparison."""
+    mask = np.ones(len(comparison), dtype=bool)
+    if point_index is not None:
+        mask &= comparison["point_index"].to_numpy() == point_index
+    if model_version is not None:
+        mask &= comparison[MODEL_VERSION].fillna("").astype(str).to_numpy() == model_version
+    for name, value in conditions.items():
+        mask &= np.isclose(comparison[name].astype(float), value)
+    return comparison[mask]
+
+
+__all__ = ["ChiSquare", "Drift", "LackOfFit", "Reachability", "Trend", "Trends", "chi_square", "design_ranges",
+           "holm", "lack_of_fit", "parameter_drift", "reachability", "residual_trends", "select"]

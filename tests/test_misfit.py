@@ -1,0 +1,221 @@
+"""The misfit statistics on synthetic comparisons with known answers, and their error rates over
+seeded noise realisations (the rates quoted in docs/diagnosis.md come from `python -m tests.test_misfit`)."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from demcal.core.errors import DemcalError
+from demcal.diagnosis.compare import comparison_table
+from demcal.diagnosis.misfit import (
+    chi_square,
+    design_ranges,
+    holm,
+    lack_of_fit,
+    parameter_drift,
+    reachability,
+    residual_trends,
+    select,
+)
+
+RESPONSE = "repose_angle_deg"
+SPEEDS = (0.02, 0.05, 0.08, 0.11)
+DIAMETERS = (0.04, 0.05, 0.06, 0.07)
+
+
+def synthetic(rng: np.random.Generator, seeds: int = 5, replicates: int = 5, sigma_sim: float = 1.0,
+              sigma_meas: float = 1.0, bias=lambda speed, diameter: 0.0, via_compare: bool = False) -> pd.DataFrame:
+    """A comparison on a 4 x 4 grid of two conditions: the true angle 35 + 40 speed + 50 diameter,
+    simulated with `seeds` seeds (sd sigma_sim) plus `bias`, measured `replicates` times (sd sigma_meas).
+    The table is built directly (fast) or, with `via_compare`, by comparison_table from runs and
+    measurements (the same numbers; a test checks it)."""
+    speed, diameter = (a.ravel() for a in np.meshgrid(SPEEDS, DIAMETERS, indexing="ij"))
+    truth = 35.0 + 40.0 * speed + 50.0 * diameter
+    sim = (truth + np.vectorize(bias)(speed, diameter))[:, None] + sigma_sim * rng.standard_normal((16, seeds))
+    meas = truth[:, None] + sigma_meas * rng.standard_normal((16, replicates))
+    if via_compare:
+        runs = [{"run_id": f"{i}-{k}", "status": "done", "point_index": 0, "replicate": k + 1, "seed": k + 1,
+                 "lift_speed": speed[i], "cylinder_inner_diameter": diameter[i], RESPONSE: sim[i, k]}
+                for i in range(16) for k in range(seeds)]
+        rows = [{"experiment": "repose", "lift_speed": speed[i], "cylinder_inner_diameter": diameter[i],
+                 "replicate": k + 1, "response": RESPONSE, "value": meas[i, k]}
+                for i in range(16) for k in range(replicates)]
+        return comparison_table(pd.DataFrame(runs), pd.DataFrame(rows))
+    sim_sd, meas_sd = sim.std(axis=1, ddof=1), meas.std(axis=1, ddof=1)
+    sim_se, meas_se = sim_sd / math.sqrt(seeds), meas_sd / math.sqrt(replicates)
+    diff = sim.mean(axis=1) - meas.mean(axis=1)
+    return pd.DataFrame({
+        "point_index": 0, "lift_speed": speed, "cylinder_inner_diameter": diameter, "response": RESPONSE,
+        "sim_mean": sim.mean(axis=1), "sim_sd": sim_sd, "sim_se": sim_se, "sim_n": seeds,
+        "meas_mean": meas.mean(axis=1), "meas_sd": meas_sd, "meas_se": meas_se, "meas_n": replicates,
+        "difference": diff, "z_score": diff / np.sqrt(sim_se**2 + meas_se**2)})
+
+
+def test_the_fast_synthetic_table_is_what_comparison_table_gives():
+    direct = synthetic(np.random.default_rng(7))
+    compared = synthetic(np.random.default_rng(7), via_compare=True)
+    pd.testing.assert_frame_equal(direct[compared.columns], compared, check_dtype=False)
+
+
+def rates(realisations: int, seed: int = 2026, alpha: float = 0.05) -> dict[str, int]:
+    """Counts of rejections at `alpha` over seeded noise realisations: the chi-square test (with and
+    without the small-sample correction) and the Holm-corrected trend test when the model is right,
+    and the trend test when the residual grows linearly with lift_speed by 3 noise sd across its range."""
+    rng = np.random.default_rng(seed)
+    noise = math.sqrt(1.0 / 5 + 1.0 / 5)  # sd of one residual: 5 seeds and 5 replicates of sd 1
+    span = SPEEDS[-1] - SPEEDS[0]
+    counts = {"realisations": realisations, "chi2": 0, "chi2_uncorrected": 0, "trend_any": 0, "trend_any_rows": 0,
+              "trend_detect": 0, "trend_detect_rows": 0}
+    both = ["lift_speed", "cylinder_inner_diameter"]
+    for _ in range(realisations):
+        right = synthetic(rng)
+        counts["chi2"] += chi_square(right).p_value < alpha
+        counts["chi2_uncorrected"] += chi_square(right, small_sample=False).p_value < alpha
+        counts["trend_any"] += bool(residual_trends(right, both, alpha=alpha).significant)
+        counts["trend_any_rows"] += bool(residual_trends(right, both, alpha=alpha, pooled=False).significant)
+        wrong = synthetic(rng, bias=lambda speed, diameter: 3 * noise * (speed - SPEEDS[0]) / span)
+        counts["trend_detect"] += "lift_speed" in residual_trends(wrong, both, alpha=alpha).significant
+        counts["trend_detect_rows"] += "lift_speed" in residual_trends(wrong, both, alpha=alpha,
+                                                                       pooled=False).significant
+    return {k: int(v) for k, v in counts.items()}
+
+
+def table(z, **extra) -> pd.DataFrame:
+    n = len(z)
+    base = {"point_index": [0] * n, "lift_speed": np.arange(n, dtype=float), "response": [RESPONSE] * n,
+            "sim_mean": np.zeros(n), "sim_sd": np.nan, "sim_se": np.nan, "sim_n": 0, "meas_mean": np.zeros(n),
+            "meas_sd": np.nan, "meas_se": np.nan, "meas_n": 1, "difference": np.zeros(n), "z_score": z}
+    base.update(extra)
+    return pd.DataFrame(base)
+
+
+def test_chi_square_known_answer():
+    result = chi_square(table([1.0, 2.0, 2.0]))
+    assert (result.statistic, result.dof, result.n_residuals) == (9.0, 3, 3)
+    assert result.p_value == pytest.approx(stats.chi2.sf(9.0, 3))
+    assert chi_square(table([1.0, 2.0, 2.0, np.nan]), n_parameters=1).dof == 2  # the row without z is left out
+    with pytest.raises(DemcalError, match="no degree of freedom"):
+        chi_square(table([1.0]), n_parameters=1)
+
+
+def test_chi_square_small_sample_maps_t_to_normal_scores():
+    # One residual whose only standard error comes from 5 seeds: z ~ t(4), so z = 2 counts less.
+    row = table([2.0], sim_sd=[math.sqrt(5.0)], sim_se=[1.0], sim_n=[5])
+    expected = stats.norm.isf(stats.t.sf(2.0, 4)) ** 2
+    assert chi_square(row).statistic == pytest.approx(expected)
+    assert chi_square(row, small_sample=False).statistic == 4.0
+    # A standard error given with n = 1 (a documented sd) counts as known: no correction.
+    assert chi_square(table([2.0], meas_se=[1.0], meas_n=[1])).statistic == pytest.approx(4.0)
+
+
+def test_design_points_and_model_versions_are_not_pooled():
+    two = table([1.0, 1.0], point_index=[0, 1])
+    with pytest.raises(DemcalError, match="2 values of point_index"):
+        chi_square(two)
+    assert chi_square(select(two, point_index=1)).n_residuals == 1
+    with pytest.raises(DemcalError, match="model_version"):
+        residual_trends(table([1.0, 1.0, 1.0], model_version=["", "", "cohesion"]), ["lift_speed"])
+
+
+def test_lack_of_fit_is_the_textbook_f_test_without_simulation_noise():
+    rng = np.random.default_rng(1)
+    groups = [rng.normal(mu, 1.0, size=k) for mu, k in ((0.0, 3), (1.0, 4), (3.0, 2), (0.5, 5))]
+    model = [0.2, 0.8, 2.0, 1.0]  # exact simulated means (one seed each: no simulation se)
+    results = pd.DataFrame({"run_id": list("abcd"), "status": "done", "point_index": 0, "lift_speed": [1, 2, 3, 4.0],
+                            RESPONSE: model})
+    meas = pd.DataFrame([{"experiment": "repose", "lift_speed": float(i + 1), "replicate": k + 1, "response": RESPONSE,
+                          "value": v} for i, g in enumerate(groups) for k, v in enumerate(g)])
+    result = lack_of_fit(comparison_table(results, meas), n_parameters=1)
+    ss_pure = sum(((g - g.mean()) ** 2).sum() for g in groups)
+    ss_lack = sum(len(g) * (g.mean() - m) ** 2 for g, m in zip(groups, model, strict=True))
+    f = (ss_lack / 3) / (ss_pure / 10)
+    assert (result.df_lack, result.df_pure) == (3, 10)
+    assert result.f_statistic == pytest.approx(f)
+    assert result.p_value == pytest.approx(stats.f.sf(f, 3, 10))
+
+
+def test_lack_of_fit_needs_replicates():
+    with pytest.raises(DemcalError, match="no condition has replicated"):
+        lack_of_fit(table([1.0, 2.0]))
+
+
+def test_trend_recovers_an_exact_slope_and_holm_corrects():
+    x = np.linspace(0.0, 1.0, 8)
+    noise = np.random.default_rng(3).normal(0, 1e-3, 8)
+    t = table(np.zeros(8), lift_speed=x, segments=np.tile([1.0, 2.0], 4), difference=1.0 + 2.0 * x + noise,
+              sim_se=np.full(8, 0.5), meas_se=np.full(8, 0.5))
+    result = residual_trends(t, ["lift_speed", "segments"])
+    speed, segments = result.trends
+    assert speed.slope == pytest.approx(2.0, abs=0.01) and speed.p_value < 1e-6 and speed.significant
+    assert segments.p_holm == pytest.approx(min(1.0, 2 * min(segments.p_value, speed.p_value))
+                                            if segments.p_value < speed.p_value
+                                            else max(segments.p_value, 2 * speed.p_value))
+    assert result.significant[0] == "lift_speed"
+
+
+def test_holm_matches_the_textbook_step_down():
+    from statsmodels.stats.multitest import multipletests
+
+    p = [0.01, 0.04, 0.03, 0.2, 0.005]
+    assert holm(p) == pytest.approx(multipletests(p, method="holm")[1])
+
+
+def test_reachability_flags_a_measurement_outside_every_design_point():
+    rows = []
+    for point, (a, b) in enumerate([(30.0, 20.0), (35.0, 24.0)]):
+        rows += [{"point_index": point, "lift_speed": 0.05, "response": RESPONSE, "sim_mean": a, "sim_se": 0.3,
+                  "meas_mean": 40.0, "meas_se": 1.0},
+                 {"point_index": point, "lift_speed": 0.1, "response": RESPONSE, "sim_mean": b, "sim_se": 0.3,
+                  "meas_mean": 24.5, "meas_se": 1.0}]
+    comparison = pd.DataFrame(rows)
+    ranges = design_ranges(comparison)
+    assert list(ranges["low"]) == [30.0, 20.0] and list(ranges["high"]) == [35.0, 24.0]
+    result = reachability(comparison)
+    far, near = result.table.iloc[0], result.table.iloc[1]
+    assert far["gap"] == 5.0 and far["z"] == pytest.approx(5.0 / math.sqrt(1.09)) and far["unreachable"]
+    assert near["z"] == pytest.approx(0.5 / math.sqrt(1.09)) and not near["unreachable"]  # within its noise
+    assert result.n_unreachable == 1
+    # A surrogate's range without edge errors: the measurement's noise alone.
+    surrogate = pd.DataFrame({"lift_speed": [0.05], "response": [RESPONSE], "low": [38.0], "high": [42.0]})
+    inside = reachability(comparison, surrogate).table.iloc[0]
+    assert inside["gap"] == -2.0 and inside["p_value"] == pytest.approx(stats.norm.sf(-2.0))
+
+
+def test_parameter_drift_linear_model_known_answer():
+    rng = np.random.default_rng(5)
+    x = np.tile(np.linspace(0, 1, 6), 2)
+    design = np.column_stack([np.ones(12), x])
+    groups = ["slow"] * 6 + ["fast"] * 6
+    se = np.full(12, 0.1)
+    y = design @ [1.0, 2.0] + np.where(np.array(groups) == "fast", 0.5, 0.0) + rng.normal(0, 0.1, 12)
+    result = parameter_drift(lambda th: design @ th, y, se, groups, [0.0, 0.0])
+    rss = lambda a, b: float(np.sum(((b - a @ np.linalg.lstsq(a, b, rcond=None)[0]) / 0.1) ** 2))  # noqa: E731
+    expected = rss(design, y) - rss(design[:6], y[:6]) - rss(design[6:], y[6:])
+    assert result.dof == 2 and result.statistic == pytest.approx(expected, rel=1e-6)
+    assert result.p_value < 1e-6 and result.theta_groups["fast"][0] == pytest.approx(1.5, abs=0.2)
+    same = parameter_drift(lambda th: design @ th, design @ [1.0, 2.0] + rng.normal(0, 0.1, 12), se, groups, [0, 0])
+    assert same.p_value > 0.001
+    with pytest.raises(DemcalError, match="fewer than the 2 parameters"):
+        parameter_drift(lambda th: design @ th, y, se, ["a"] + ["b"] * 11, [0, 0])
+
+
+def test_error_rates_over_seeded_realisations():
+    """Over 400 seeded realisations at alpha = 0.05: about 20 false alarms expected when the model is
+    right (9 to 31 is 20 +- 2.5 binomial sd); the uncorrected chi-square is far above; a linear trend
+    of 3 noise sd across lift_speed is found nearly always."""
+    counts = rates(400)
+    assert 9 <= counts["chi2"] <= 31, counts
+    assert counts["chi2_uncorrected"] > 60, counts
+    assert 9 <= counts["trend_any"] <= 31, counts
+    assert counts["trend_detect"] >= 0.9 * 400, counts
+
+
+if __name__ == "__main__":
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
+    print(rates(n))
