@@ -132,3 +132,27 @@ def test_a_replicate_given_twice_names_both_lines(tmp_path):
     with pytest.raises(DemcalError, match="lines 2 and 3: the same measurement twice"):
         _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,3\n"
                         "repose,0.1,1,repose_angle_deg,4\n")
+
+
+def test_compare_json_gives_one_row_per_design_point_with_both_noises(write_study, tmp_path, capsys):
+    import json
+
+    from demcal.cli import main
+
+    study = write_study()
+    base = tmp_path / "runs" / "small"
+    base.mkdir(parents=True)
+    (base / "results.csv").write_text("run_id,status,point_index,replicate,seed,contacts.stalk-stalk.rolling_friction,"
+                                      "repose_angle_deg\na,done,0,1,1,0.05,30\nb,done,0,2,2,0.05,31\n"
+                                      "c,done,1,1,1,0.1,40\nd,done,1,2,2,0.1,41\n")
+    measured = tmp_path / "m.csv"
+    measured.write_text("experiment,response,mean,sd,n\nrepose,repose_angle_deg,39.08,,10\n")
+    capsys.readouterr()
+    assert main(["compare", str(study), "--runs-dir", str(tmp_path / "runs"), "--measurements", str(measured),
+                 "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["comparison"]
+    assert [(r["point_index"], r["contacts.stalk-stalk.rolling_friction"], r["sim_mean"], r["sim_n"]) for r in rows] \
+        == [(0, 0.05, 30.5, 2), (1, 0.1, 40.5, 2)]
+    assert rows[0]["sim_sd"] == pytest.approx(math.sqrt(0.5)) and rows[0]["meas_sd"] is None
+    assert rows[0]["meas_n"] == 10 and rows[0]["meas_se"] is None
+    assert rows[0]["z_score"] == pytest.approx((30.5 - 39.08) / 0.5)

@@ -63,23 +63,24 @@ def test_the_fast_synthetic_table_is_what_comparison_table_gives():
     pd.testing.assert_frame_equal(direct[compared.columns], compared, check_dtype=False)
 
 
-def rates(realisations: int, seed: int = 2026, alpha: float = 0.05) -> dict[str, int]:
+def rates(realisations: int, seed: int = 2026, alpha: float = 0.05, seeds: int = 5,
+          replicates: int = 5) -> dict[str, int]:
     """Counts of rejections at `alpha` over seeded noise realisations: the chi-square test (with and
     without the small-sample correction) and the Holm-corrected trend test when the model is right,
     and the trend test when the residual grows linearly with lift_speed by 3 noise sd across its range."""
     rng = np.random.default_rng(seed)
-    noise = math.sqrt(1.0 / 5 + 1.0 / 5)  # sd of one residual: 5 seeds and 5 replicates of sd 1
+    noise = math.sqrt(1.0 / seeds + 1.0 / replicates)  # sd of one residual: seeds and replicates of sd 1
     span = SPEEDS[-1] - SPEEDS[0]
     counts = {"realisations": realisations, "chi2": 0, "chi2_uncorrected": 0, "trend_any": 0, "trend_any_rows": 0,
               "trend_detect": 0, "trend_detect_rows": 0}
     both = ["lift_speed", "cylinder_inner_diameter"]
     for _ in range(realisations):
-        right = synthetic(rng)
+        right = synthetic(rng, seeds, replicates)
         counts["chi2"] += chi_square(right).p_value < alpha
         counts["chi2_uncorrected"] += chi_square(right, small_sample=False).p_value < alpha
         counts["trend_any"] += bool(residual_trends(right, both, alpha=alpha).significant)
         counts["trend_any_rows"] += bool(residual_trends(right, both, alpha=alpha, pooled=False).significant)
-        wrong = synthetic(rng, bias=lambda speed, diameter: 3 * noise * (speed - SPEEDS[0]) / span)
+        wrong = synthetic(rng, seeds, replicates, bias=lambda speed, diameter: 3 * noise * (speed - SPEEDS[0]) / span)
         counts["trend_detect"] += "lift_speed" in residual_trends(wrong, both, alpha=alpha).significant
         counts["trend_detect_rows"] += "lift_speed" in residual_trends(wrong, both, alpha=alpha,
                                                                        pooled=False).significant
@@ -218,4 +219,5 @@ def test_error_rates_over_seeded_realisations():
 
 if __name__ == "__main__":
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
-    print(rates(n))
+    k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
+    print(rates(n, seeds=k, replicates=k))
