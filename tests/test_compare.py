@@ -156,3 +156,16 @@ def test_compare_json_gives_one_row_per_design_point_with_both_noises(write_stud
     assert rows[0]["sim_sd"] == pytest.approx(math.sqrt(0.5)) and rows[0]["meas_sd"] is None
     assert rows[0]["meas_n"] == 10 and rows[0]["meas_se"] is None
     assert rows[0]["z_score"] == pytest.approx((30.5 - 39.08) / 0.5)
+
+
+def test_a_series_the_measurements_do_not_give_is_warned_about(tmp_path):
+    meas = _meas(tmp_path, "experiment,replicate,response,value\nrepose,1,repose_angle_deg,39\n")
+    warnings = []
+    table = comparison_table(RESULTS, meas, warn=warnings.append, varied=["lift_speed"])
+    assert len(table) == 1 and table["sim_n"].iloc[0] == 6
+    assert warnings == [f"{tmp_path / 'm.csv'}: no column lift_speed, so each comparison row pools the simulated "
+                        "runs at its 2 values; add a lift_speed column to compare them apart"]
+    assert comparison_table(RESULTS, _meas(tmp_path, "experiment,lift_speed,replicate,response,value\n"
+                                                     "repose,0.1,1,repose_angle_deg,39\n"),
+                            warn=warnings.append, varied=["lift_speed"]).shape[0] == 1
+    assert len(warnings) == 1

@@ -252,7 +252,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     experiment = EXPERIMENTS[study.experiment]
     meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
     results = runner.read_results(base)
-    table = comparison_table(results, meas)
+    table = comparison_table(results, meas, varied=study.varied_conditions)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))
     if args.json:
         print(json.dumps({"study": study.name, "written": str(base / "comparison.csv"),

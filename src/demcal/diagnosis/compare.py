@@ -166,20 +166,26 @@ def model_groups(results: pd.DataFrame) -> list[tuple[dict[str, object], pd.Data
 
 
 def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
-                     warn: Callable[[str], None] = _warn) -> pd.DataFrame:
+                     warn: Callable[[str], None] = _warn, varied: Sequence[str] = ()) -> pd.DataFrame:
     """Simulated vs measured per model version, design point, condition and response (see the module
     docstring).
 
     A measured condition without a finished run keeps its row (simulated values NaN, sim_n 0) and is
     reported through `warn`, one line per measured condition and reason, naming the measurements'
     line(s), the condition and (when the study has several) the design points: either no run there has
-    that condition, or none of its runs there is done.
+    that condition, or none of its runs there is done. `varied` names the conditions the study
+    varies as a series; one the measurements do not give is warned about, since each row then pools
+    the runs at all its values.
     """
     conds = measurement_conditions(measurements)
     source = measurements.attrs.get("source", "measurements")
     measured = measurement_summary(measurements)
     groups = model_groups(results)
     label_cols = list(groups[0][0]) if groups else ["point_index"]
+    for name in varied:
+        if name not in conds and name in results.columns and results[name].nunique() > 1:
+            warn(f"{source}: no column {name}, so each comparison row pools the simulated runs at its "
+                 f"{results[name].nunique()} values; add a {name} column to compare them apart")
     rows = []
     for _, meas in measured.iterrows():
         cond_values = {c: meas[c] for c in conds}
