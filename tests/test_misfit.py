@@ -87,6 +87,38 @@ def rates(realisations: int, seed: int = 2026, alpha: float = 0.05, seeds: int =
     return {k: int(v) for k, v in counts.items()}
 
 
+def drift_and_reach_rates(realisations: int, seed: int = 2026, alpha: float = 0.05) -> dict[str, int]:
+    """False alarms of parameter_drift (a quadratic surrogate in two parameters, the same parameters in
+    both condition groups of 6 conditions) and of reachability (every true value exactly on the upper
+    edge of the range of 5 design points, the worst case), and detections of a drift of the first
+    parameter by 0.03 between the groups."""
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0.0, 1.0, 6)
+    a, b, c = np.tile(30 + 5 * x, 2), np.tile(8 + 4 * x, 2), np.tile(-3 + 6 * x, 2)
+    groups = ["slow"] * 6 + ["fast"] * 6
+    se = np.full(12, 0.3)
+
+    def predict(th):
+        return a + b * th[0] + c * th[0] ** 2 + 2.0 * np.tile(x, 2) * th[1]
+
+    counts = {"realisations": realisations, "drift": 0, "drift_detect": 0, "reach": 0}
+    truth = np.array([0.5, 1.0])
+    shifted = np.where(np.array(groups) == "fast", 0.03, 0.0)
+    for _ in range(realisations):
+        y = predict(truth) + se * rng.standard_normal(12)
+        counts["drift"] += parameter_drift(predict, y, se, groups, [0.4, 0.8]).p_value < alpha
+        y = predict([truth[0] + shifted, truth[1]]) + se * rng.standard_normal(12)
+        counts["drift_detect"] += parameter_drift(predict, y, se, groups, [0.4, 0.8]).p_value < alpha
+        levels = np.array([30.0, 32.0, 34.0, 36.0, 38.0])  # true means of 5 design points, 8 conditions
+        sims = levels[:, None] + 0.5 * rng.standard_normal((5, 8))
+        comparison = pd.DataFrame({"point_index": np.repeat(np.arange(5), 8), "lift_speed": np.tile(SPEEDS * 2, 5),
+                                   "cylinder_inner_diameter": np.tile(np.repeat(DIAMETERS[:2], 4), 5),
+                                   "response": RESPONSE, "sim_mean": sims.ravel(), "sim_se": 0.5,
+                                   "meas_mean": np.tile(38.0 + 0.5 * rng.standard_normal(8), 5), "meas_se": 0.5})
+        counts["reach"] += reachability(comparison, alpha=alpha).n_unreachable > 0
+    return {k: int(v) for k, v in counts.items()}
+
+
 def table(z, **extra) -> pd.DataFrame:
     n = len(z)
     base = {"point_index": [0] * n, "lift_speed": np.arange(n, dtype=float), "response": [RESPONSE] * n,
@@ -217,7 +249,17 @@ def test_error_rates_over_seeded_realisations():
     assert counts["trend_detect"] >= 0.9 * 400, counts
 
 
+def test_drift_and_reachability_false_alarms_over_seeded_realisations():
+    """Over 200 realisations at alpha = 0.05 about 10 false alarms are expected (2 to 18 is 10 +- 2.5
+    binomial sd); the reachability case is the worst one, so it may well stay below."""
+    counts = drift_and_reach_rates(200)
+    assert 2 <= counts["drift"] <= 18, counts
+    assert counts["reach"] <= 18, counts
+    assert counts["drift_detect"] > counts["drift"], counts
+
+
 if __name__ == "__main__":
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
     k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
     print(rates(n, seeds=k, replicates=k))
+    print(drift_and_reach_rates(n))
