@@ -25,7 +25,7 @@ import pandas as pd
 from scipy import optimize, stats
 
 from demcal.core.errors import DemcalError
-from demcal.diagnosis.compare import MODEL_VERSION
+from demcal.diagnosis.compare import COLUMNS, FACTOR_PREFIXES, MODEL_VERSION
 
 
 @dataclass(frozen=True)
@@ -267,8 +267,6 @@ def design_ranges(comparison: pd.DataFrame) -> pd.DataFrame:
 
 
 def _condition_columns(comparison: pd.DataFrame) -> list[str]:
-    from demcal.diagnosis.compare import COLUMNS, FACTOR_PREFIXES
-
     return [c for c in comparison.columns
             if c not in (*COLUMNS, MODEL_VERSION, "point_index") and not c.startswith(FACTOR_PREFIXES)]
 
