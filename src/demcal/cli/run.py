@@ -25,7 +25,7 @@ from demcal.execution.backends import Backend, LocalBackend
 from demcal.execution.driver import execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
-from demcal.report.markdown import write_report
+from demcal.report.build import write_report
 
 
 def _engine_args(p: argparse.ArgumentParser) -> None:
@@ -265,8 +265,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    path = write_report(study, runner.study_dir(study, runs_dir(args, study)))
-    print(f"report written to {path}")
+    paths = write_report(study, runner.study_dir(study, runs_dir(args, study)))
+    print(f"report written to {paths['html']} (and {paths['markdown'].name} beside it)")
     return 0
 
 

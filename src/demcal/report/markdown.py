@@ -1,61 +1,54 @@
-"""The report of a study: heap-profile plots of its runs and a Markdown summary of results and,
-where measurements exist, the comparison. Reads only what the runner and `compare` wrote."""
+"""The Markdown report of a study: the tables of `data` and the PNG figures beside it."""
 
 from __future__ import annotations
 
-from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
+from demcal.report.data import Table, fmt
 
-from demcal.core.files import atomic_write
-from demcal.core.study import Study
-from demcal.execution.runner import read_results
-from demcal.experiments import EXPERIMENTS
-from demcal.experiments.base import RunFailed
+if TYPE_CHECKING:
+    from demcal.report.build import Report
 
 
-def write_report(study: Study, base: Path) -> Path:
-    """Write base/report/ (PNG per condition, report.md) and return the Markdown path."""
-    results = read_results(base)
-    out = base / "report"
-    out.mkdir(parents=True, exist_ok=True)
-    experiment = EXPERIMENTS[study.experiment]
-    done = results[results["status"] == "done"]
-    keys = ["point_index", *study.varied_conditions]
-    lines = [f"# Study {study.name}", "", study.description, "",
-             f"{len(done)} of {len(results)} runs done; "
-             f"{int((results['status'] == 'failed').sum())} failed.", ""]
-    responses = [r for r in experiment.responses if r in done.columns]
-    for key, group in done.groupby(keys):
-        label = ", ".join(f"{k} = {v:g}" for k, v in zip(keys, _tuple(key), strict=True))
-        stats = group[responses].agg(["mean", "std", "count"]).T
-        lines += [f"## {label}", "", "| response | mean | sd over seeds | runs |", "|---|---|---|---|"]
-        lines += [f"| {r} | {row['mean']:.4g} | {row['std']:.3g} | {int(row['count'])} |"
-                  for r, row in stats.iterrows()]
-        lines.append("")
-        rid = group["run_id"].iloc[0]
-        png = out / f"{experiment.name}-{label.replace(' = ', '').replace(', ', '-')}.png"
-        try:
-            experiment.plot(base / rid, png, title=f"{study.name}: run {rid}")
-        except RunFailed:
-            continue
-        lines += [f"![{experiment.name} run {rid}]({png.name})", ""]
-    comparison = base / "comparison.csv"
-    if comparison.exists():
-        table = pd.read_csv(comparison)
-        lines += ["## Simulation vs measurement", "", "| " + " | ".join(table.columns) + " |",
-                  "|" + "---|" * len(table.columns)]
-        lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
-        lines.append("")
-    path = out / "report.md"
-    atomic_write(path, "\n".join(lines) + "\n")
-    return path
+def table(t: Table) -> list[str]:
+    """A Markdown table and its notes (a footnote line each)."""
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(cell(h) for h in t.headers) + " |", "|" + "---|" * len(t.headers)]
+    lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in t.rows]
+    lines.append("")
+    lines += [f"*{note}*  " for note in t.notes]
+    return [*lines, ""] if t.notes else lines
 
 
-def _cell(value: object) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
-
-
-def _tuple(key: object) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
-
+def render(report: Report) -> str:
+    data, study, cost = report.data, report.data.study, report.data.cost
+    lines = [f"# Study {study.name}: {study.experiment}", ""]
+    if study.description:
+        lines += [study.description, ""]
+    lines += [f"{cost['done']} of {cost['planned']} runs done, {cost['failed']} failed, {cost['pending']} "
+              f"pending; {cost['ran']} engine runs cost {fmt(cost['cpu_hours'], 3)} CPU hours "
+              f"(sum of their wall times times MPI ranks).", ""]
+    if data.comparison is not None:
+        lines += ["## Simulation vs measurement", "",
+                  "Recomputed from results.csv and the measurements when this report was written.", ""]
+        lines += table(data.comparison_cells())
+        if report.comparison_figure:
+            lines += [f"![{report.comparison_figure.caption}]({report.comparison_figure.path.name})", ""]
+    for section in report.sections:
+        g = section.group
+        lines += [f"## {g.title}", "", f"{len(g.done)} of {len(g.runs)} runs done.", ""]
+        lines += table(data.summary_table(g))
+        lines += ["### Seeds", ""]
+        lines += table(data.seeds_table(g))
+        for fig in section.figures:
+            lines += [f"![{fig.caption}]({fig.path.name})", ""]
+        lines += [f"Not drawn: {p}" for p in section.problems]
+        if section.problems:
+            lines.append("")
+    lines += ["## Run quality", ""]
+    lines += table(data.quality_table())
+    lines += ["## Parameters used", ""]
+    lines += table(data.parameters_table())
+    return "\n".join(lines).rstrip("\n") + "\n"

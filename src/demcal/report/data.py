@@ -1,0 +1,336 @@
+"""The tables of a study's report, gathered once for every format (the HTML page and the Markdown).
+
+Everything comes from `results.csv`, the run folders (`params.json`, `engine.txt`) and the
+measurements file; the comparison with the measurements is recomputed here, so a stale
+`comparison.csv` never reaches a report. Formats only lay these tables out.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
+from demcal.core.study import Study
+from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.execution.runner import read_results
+from demcal.experiments import EXPERIMENTS
+
+#: The responses a reader of each experiment's report asks for, in that order; every other response
+#: of the experiment is bookkeeping of the run and goes to the run-quality table.
+PHYSICAL = {
+    "repose": ("repose_angle_deg", "heap_height_m", "base_radius_m"),
+    "bending": ("force_at_deflection_N", "slope_force_N", "slope_N_per_m", "peak_force_N",
+                "peak_deflection_m", "beam_force_N"),
+}
+#: A response that is the spread of another over one run (not an uncertainty of the mean over seeds).
+SPREAD = {"repose": ("repose_angle_sd_deg", "repose_angle_deg")}
+#: Missing values print as this, with a footnote (MISSING_NOTE) below the table.
+MISSING = "\u2014"
+MISSING_NOTE = (f"{MISSING}: no value (not measured; or fewer than two values for a standard deviation or "
+                "standard error; or no finished run)")
+
+UNITS = {"deg": "deg", "m": "m", "N": "N", "N_per_m": "N/m", "s": "s"}
+
+
+def unit_of(name: str) -> str:
+    """The unit a column name carries (`heap_height_m` -> m, `slope_N_per_m` -> N/m), or ''."""
+    for suffix in sorted(UNITS, key=len, reverse=True):
+        if name.endswith("_" + suffix):
+            return UNITS[suffix]
+    return ""
+
+
+def header(name: str) -> str:
+    """A column name with its unit in the docs' style: `heap_height_m (m)`."""
+    unit = unit_of(name)
+    return f"{name} ({unit})" if unit else name
+
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """A cell: numbers to `digits` significant digits, missing values as MISSING."""
+    if value is None:
+        return MISSING
+    if isinstance(value, bool | np.bool_):
+        return str(value)
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    if isinstance(value, float | np.floating):
+        if not math.isfinite(value):
+            return MISSING
+        if float(value).is_integer() and abs(value) < 1e6:
+            return str(int(value))
+        return f"{value:.{digits}g}"
+    if isinstance(value, str) and value.strip() in ("", "nan"):
+        return MISSING
+    return str(value)
+
+
+@dataclass
+class Group:
+    """The runs of one condition (design point x condition series) of a study."""
+
+    key: dict[str, Any]  # point_index and the varied conditions
+    title: str  # what varies, with units ("lift_speed = 0.05 m/s"), or "the study's values"
+    slug: str  # for file names
+    runs: pd.DataFrame  # every run of the condition
+    done: pd.DataFrame  # its finished runs, by seed
+    target: dict[str, float] = field(default_factory=dict)  # response -> measured (or target) value
+
+
+@dataclass
+class Table:
+    """A table ready to lay out: headers and rows of formatted cells, and notes below it."""
+
+    headers: list[str]
+    rows: list[list[str]]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def has_missing(self) -> bool:
+        return any(MISSING in cell for row in self.rows for cell in row)
+
+
+@dataclass
+class ReportData:
+    study: Study
+    base: Path
+    results: pd.DataFrame
+    groups: list[Group]
+    physical: list[str]
+    quality: list[str]
+    spread: tuple[str, str] | None
+    comparison: pd.DataFrame | None
+    comparison_notes: list[str]
+    measurements: pd.DataFrame | None
+    parameters: pd.DataFrame
+    cost: dict[str, Any]
+
+    @property
+    def experiment(self):
+        return EXPERIMENTS[self.study.experiment]
+
+    @property
+    def condition_columns(self) -> list[str]:
+        """The columns that tell the groups apart (none when the study has one condition)."""
+        cols = list(self.study.varied_conditions)
+        if self.results["point_index"].nunique() > 1:
+            cols = ["point_index", *self.study.factors, *cols]
+        return cols
+
+    # --- the tables, as DataFrames of numbers (what a test compares with the CSV files) ---
+
+    def summary(self) -> pd.DataFrame:
+        """Per condition and physical response: mean, sd over seeds, standard error of the mean, n."""
+        rows = []
+        for g in self.groups:
+            for r in self.physical:
+                v = g.done[r].dropna().astype(float) if r in g.done else pd.Series(dtype=float)
+                n = len(v)
+                sd = float(v.std(ddof=1)) if n > 1 else math.nan
+                rows.append({"condition": g.title, "response": r, "mean": float(v.mean()) if n else math.nan,
+                             "sd_over_seeds": sd, "se_of_mean": sd / math.sqrt(n) if n > 1 else math.nan,
+                             "seeds": n, "target": g.target.get(r, math.nan)})
+        return pd.DataFrame(rows, columns=["condition", "response", "mean", "sd_over_seeds", "se_of_mean",
+                                           "seeds", "target"])
+
+    def seeds(self, group: Group) -> pd.DataFrame:
+        """One row per finished run of a condition: seed, run id, physical responses (+ the spread)."""
+        cols = ["seed", "run_id", *self.physical]
+        if self.spread:
+            cols.append(self.spread[0])
+        return group.done[[c for c in cols if c in group.done]].reset_index(drop=True)
+
+    def quality_runs(self) -> pd.DataFrame:
+        """One row per run: condition, seed, status, the bookkeeping responses, wall time, reason."""
+        cols = [*self.condition_columns, "seed", "run_id", "status", *self.quality, "wall_time_s", "reason"]
+        return self.results[[c for c in cols if c in self.results]].reset_index(drop=True)
+
+    # --- the same, laid out as cells ---
+
+    def summary_table(self, group: Group) -> Table:
+        s = self.summary()
+        s = s[s["condition"] == group.title]
+        has_target = s["target"].notna().any()
+        headers = ["response", "meaning", "mean over seeds", "sd over seeds", "standard error of the mean",
+                   "seeds", *(["measured"] if has_target else [])]
+        rows = [[header(r.response), self.response_doc(r.response), fmt(r.mean), fmt(r.sd_over_seeds),
+                 fmt(r.se_of_mean), fmt(r.seeds), *([fmt(r.target)] if has_target else [])]
+                for r in s.itertuples()]
+        return _with_note(Table(headers, rows))
+
+    def seeds_table(self, group: Group) -> Table:
+        t = self.seeds(group)
+        headers = [header(c) for c in t.columns]
+        notes = []
+        if self.spread and self.spread[0] in t:
+            headers[list(t.columns).index(self.spread[0])] = f"{header(self.spread[0])}: spread over sectors"
+            notes.append(f"{self.spread[0]} is the standard deviation of {self.spread[1]} over the azimuthal "
+                         "sectors of one heap: how uneven that heap is, not an uncertainty of the angle. The "
+                         "uncertainty of the mean over seeds is the standard error above.")
+        rows = [[fmt(v) for v in row] for row in t.itertuples(index=False)]
+        return _with_note(Table(headers, rows, notes))
+
+    def quality_table(self) -> Table:
+        t = self.quality_runs()
+        docs = self.experiment.responses
+        headers = [header(c) for c in t.columns]
+        notes = [f"{c}: {docs[c]}" for c in self.quality if c in t]
+        rows = [[fmt(v) for v in row] for row in t.itertuples(index=False)]
+        return _with_note(Table(headers, rows, notes))
+
+    def comparison_cells(self) -> Table | None:
+        if self.comparison is None:
+            return None
+        t = self.comparison
+        names = {"sim_mean": "simulated mean", "sim_se": "simulated standard error (seeds)",
+                 "sim_n": "seeds", "meas_mean": "measured mean", "meas_se": "measured standard error",
+                 "meas_n": "replicates", "difference": "difference", "z_score": "z-score"}
+        headers = [header(c) if c not in names else names[c] for c in t.columns]
+        rows = [[fmt(v) for v in row] for row in t.itertuples(index=False)]
+        notes = ["z-score = difference / sqrt(simulated SE^2 + measured SE^2); the units are the response's."]
+        return _with_note(Table(headers, rows, [*notes, *self.comparison_notes]))
+
+    def parameters_table(self) -> Table:
+        t = self.parameters
+        rows = [[r.section, r.name, r.value, r.unit] for r in t.itertuples()]
+        return Table(["section", "key", "value", "unit"], rows)
+
+    def response_doc(self, name: str) -> str:
+        return self.experiment.responses.get(name, "")
+
+
+def _with_note(table: Table) -> Table:
+    if table.has_missing and MISSING_NOTE not in table.notes:
+        table.notes.append(MISSING_NOTE)
+    return table
+
+
+def gather(study: Study, base: Path, measurements: Path | None = None) -> ReportData:
+    """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
+    results = read_results(base)
+    experiment = EXPERIMENTS[study.experiment]
+    physical = [r for r in PHYSICAL.get(study.experiment, tuple(experiment.responses)) if r in results]
+    spread = SPREAD.get(study.experiment)
+    if spread and spread[0] not in results:
+        spread = None
+    quality = [r for r in experiment.responses
+               if r in results and r not in physical and (not spread or r != spread[0])]
+    notes: list[str] = []
+    comparison = meas = None
+    path = measurements or study.measurements
+    if path is not None:
+        meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
+        comparison = comparison_table(results, meas, warn=notes.append)
+        notes = [n.replace(str(path), Path(path).name) for n in notes]
+    groups = _groups(study, results, comparison)
+    return ReportData(study=study, base=base, results=results, groups=groups, physical=physical,
+                      quality=quality, spread=spread, comparison=comparison, comparison_notes=notes,
+                      measurements=meas, parameters=_parameters(study, base, results),
+                      cost=_cost(base, results))
+
+
+def condition_title(study: Study, values: dict[str, Any], factors: dict[str, Any] | None = None) -> str:
+    """What sets a condition apart, with units: `lift_speed = 0.05 m/s`, or "the study's values"."""
+    fields = EXPERIMENTS[study.experiment].conditions
+    parts = [f"{k} = {v:g}" for k, v in (factors or {}).items()]
+    for k in study.varied_conditions:
+        unit = fields[k].unit if k in fields else ""
+        parts.append(f"{k} = {values[k]:g}{' ' + unit if unit else ''}")
+    return ", ".join(parts) or "the study's values"
+
+
+def _groups(study: Study, results: pd.DataFrame, comparison: pd.DataFrame | None) -> list[Group]:
+    keys = ["point_index", *study.varied_conditions]
+    many_points = results["point_index"].nunique() > 1
+    groups = []
+    for key, runs in results.groupby(keys, sort=True):
+        key = dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True))
+        factors = {f: runs[f].iloc[0] for f in study.factors if f in runs} if many_points else None
+        title = condition_title(study, key, factors)
+        if many_points:
+            title = f"design point {key['point_index']}: {title}"
+        slug = "-".join(f"{k}{v:g}" for k, v in key.items() if k != "point_index" or many_points) or "study"
+        done = runs[runs["status"] == "done"].sort_values("seed")
+        target = {r: float(v) for r, v in study.targets.items()}
+        if comparison is not None:
+            mask = np.ones(len(comparison), dtype=bool)
+            for c in comparison.columns:
+                if c in key:
+                    mask &= np.isclose(comparison[c].astype(float), float(key[c]))
+            for row in comparison[mask].itertuples():
+                target[row.response] = float(row.meas_mean)
+        groups.append(Group(key=key, title=title, slug=slug, runs=runs, done=done, target=target))
+    return groups
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame:
+    """The material, contact, physics and numerics values the runs used (their params.json), else the
+    study's. A value that differs between runs (a design factor) shows its range."""
+    records = [r for r in (_read_json(base / rid / "params.json") for rid in results["run_id"]) if r]
+    if not records:
+        records = [{"materials": study.materials, "contacts": study.contacts, "physics": study.physics,
+                    "numerics": study.numerics}]
+    rows = []
+    sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS)]
+    for section, schema in sections:
+        first = records[0].get(section, {})
+        nested = section in ("materials", "contacts")
+        for name in first:
+            subs = first[name] if nested else {name: first[name]}
+            for key in subs:
+                values = [(r.get(section, {}).get(name, {}) if nested else r.get(section, {})).get(key)
+                          for r in records]
+                unit = schema[key].unit if key in schema else ""
+                rows.append({"section": f"{section}.{name}" if nested else section, "name": key,
+                             "value": _value_text(values), "unit": unit or "-"})
+    return pd.DataFrame(rows, columns=["section", "name", "value", "unit"])
+
+
+def _value_text(values: list[Any]) -> str:
+    distinct = sorted({v for v in values if v is not None}, key=str)
+    if not distinct:
+        return MISSING
+    if len(distinct) == 1:
+        return fmt(distinct[0])
+    try:
+        return f"{fmt(min(distinct))} to {fmt(max(distinct))} (varies by run)"
+    except TypeError:
+        return ", ".join(map(str, distinct))
+
+
+def _cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
+    """Engine runs and the CPU hours they cost: wall time times MPI ranks, summed over finished and
+    failed runs (their wall_time_s)."""
+    wall = pd.to_numeric(results["wall_time_s"], errors="coerce")
+    ranks = []
+    for rid in results["run_id"]:
+        engine = _read_json(base / rid / "engine.txt") or {}
+        mpi = engine.get("mpi", 1)
+        ranks.append(mpi if isinstance(mpi, int) and mpi > 0 else 1)
+    ran = wall.notna()
+    counts = results["status"].value_counts().to_dict()
+    return {"planned": len(results), "ran": int(ran.sum()), "done": int(counts.get("done", 0)),
+            "failed": int(counts.get("failed", 0)),
+            "pending": len(results) - int(counts.get("done", 0)) - int(counts.get("failed", 0)),
+            "wall_hours": float(wall[ran].sum()) / 3600.0,
+            "cpu_hours": float((wall[ran] * pd.Series(ranks, index=results.index)[ran]).sum()) / 3600.0,
+            "mean_wall_s": float(wall[ran].mean()) if ran.any() else math.nan}
+
+
+__all__ = ["MISSING", "MISSING_NOTE", "PHYSICAL", "Group", "ReportData", "Table", "condition_title", "fmt",
+           "gather", "header", "unit_of"]

@@ -1,0 +1,128 @@
+"""The figures of a report, as PNG files in the report folder: per condition the experiment's own
+figures (for repose: the profiles of every seed, a side and a top view of one heap), and the
+measured-vs-simulated chart. Both formats show the same files (the HTML page inlines them)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from demcal.core.errors import DemcalError
+from demcal.experiments.base import RunFailed
+from demcal.report.data import Group, ReportData, header
+
+
+@dataclass(frozen=True)
+class Figure:
+    path: Path
+    caption: str
+
+
+def condition_figures(data: ReportData, group: Group, out: Path) -> tuple[list[Figure], list[str]]:
+    """The figures of one condition and a line for each that could not be drawn."""
+    if data.study.experiment == "repose":
+        return _repose_figures(data, group, out)
+    figures, problems = [], []
+    for row in group.done.itertuples():
+        png = out / f"{data.study.experiment}-{group.slug}-seed{row.seed}.png"
+        try:
+            data.experiment.plot(data.base / row.run_id, png, title=f"{group.title}, seed {row.seed}")
+        except (RunFailed, DemcalError) as err:
+            problems.append(f"seed {row.seed} (run {row.run_id}): {getattr(err, 'reason', err)}")
+            continue
+        figures.append(Figure(png, f"{group.title}, seed {row.seed} (run {row.run_id})"))
+    return figures, problems
+
+
+def _repose_figures(data: ReportData, group: Group, out: Path) -> tuple[list[Figure], list[str]]:
+    from demcal.engine.dump import read_dump
+    from demcal.experiments.repose.experiment import measure_final_heap
+    from demcal.experiments.repose.plots import plot_heap_profiles, plot_heap_views
+
+    heaps, problems = [], []
+    for row in group.done.itertuples():
+        try:
+            heaps.append((row, measure_final_heap(data.base / row.run_id)))
+        except (RunFailed, DemcalError) as err:
+            problems.append(f"seed {row.seed} (run {row.run_id}): {getattr(err, 'reason', err)}")
+    if not heaps:
+        return [], problems
+    target = group.target.get("repose_angle_deg")
+    profiles = plot_heap_profiles([(f"seed {r.seed}", h) for r, h in heaps], out / f"profiles-{group.slug}.png",
+                                  title=f"heap profiles, {group.title}", target_deg=target)
+    figures = [Figure(profiles, "Surface profile of every seed's heap against the radius from its axis "
+                                "(equal scales), points of the flank fit coloured by sector, the mean fitted "
+                                "flank (red) and " + (f"the measured angle {target:.2f} deg (dashed black)"
+                                                      if target is not None else "no measured angle"))]
+    row, heap = heaps[0]
+    try:
+        snap = read_dump(data.base / row.run_id / "final.dump")
+        views = plot_heap_views(snap["x"], snap["y"], snap["z"], snap["radius"], out / f"views-{group.slug}.png",
+                                title=f"{group.title}, seed {row.seed} (run {row.run_id})",
+                                floor_z=heap.floor_z_m)
+        figures.append(Figure(views, f"Side and top view of the spheres of the seed-{row.seed} heap "
+                                     "(equal scales)"))
+    except DemcalError as err:
+        problems.append(f"views of seed {row.seed}: {err}")
+    return figures, problems
+
+
+def comparison_figure(data: ReportData, out: Path) -> Figure | None:
+    """Measured vs simulated per condition and measured response: the means with their standard
+    errors (seeds for the simulation, replicates for the measurement) and every seed and replicate."""
+    if data.comparison is None or data.comparison.empty or data.measurements is None:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    comp, meas, results = data.comparison, data.measurements, data.results
+    conds = [c for c in comp.columns if c not in ("response", "sim_mean", "sim_se", "sim_n", "meas_mean",
+                                                   "meas_se", "meas_n", "difference", "z_score")]
+    responses = list(dict.fromkeys(comp["response"]))
+    fig, axes = plt.subplots(1, len(responses), figsize=(max(5.0, 3.2 + 1.4 * len(comp)), 3.8), dpi=110,
+                             squeeze=False)
+    try:
+        for ax, response in zip(axes[0], responses, strict=True):
+            rows = comp[comp["response"] == response].reset_index(drop=True)
+            labels = []
+            for i, row in rows.iterrows():
+                at = {c: row[c] for c in conds}
+                labels.append(", ".join(f"{c} = {v:g}" for c, v in at.items()) or "study")
+                sim = _select(results[results["status"] == "done"], at)[response].dropna()
+                obs = _select(meas[meas["response"] == response], at)["value"]
+                ax.scatter(np.full(len(obs), i - 0.15), obs, s=12, c="C0", alpha=0.5, lw=0)
+                ax.scatter(np.full(len(sim), i + 0.15), sim, s=12, c="C3", alpha=0.5, lw=0)
+                ax.errorbar(i - 0.15, row["meas_mean"], yerr=_err(row["meas_se"]), fmt="s", c="C0", capsize=4,
+                            label="measured: mean ± SE over replicates" if i == 0 else None)
+                ax.errorbar(i + 0.15, row["sim_mean"], yerr=_err(row["sim_se"]), fmt="o", c="C3", capsize=4,
+                            label="simulated: mean ± SE over seeds" if i == 0 else None)
+            ax.set_xticks(range(len(rows)), labels, fontsize=8)
+            ax.set_xlim(-0.6, len(rows) - 0.4)
+            ax.set_ylabel(header(response))
+            ax.legend(fontsize=7, loc="best")
+        fig.suptitle("measured vs simulated (small dots: single replicates and seeds)", fontsize=10)
+        fig.tight_layout()
+        path = out / "measured-vs-simulated.png"
+        out.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, format="png")
+    finally:
+        plt.close(fig)
+    return Figure(path, "Measured and simulated means with their standard errors (replicates of the "
+                        "measurement; seeds of the simulation); small dots are the single values.")
+
+
+def _select(table: pd.DataFrame, at: dict) -> pd.DataFrame:
+    mask = np.ones(len(table), dtype=bool)
+    for c, v in at.items():
+        mask &= np.isclose(table[c].astype(float), float(v))
+    return table[mask]
+
+
+def _err(se: float) -> float | None:
+    return se if isinstance(se, float) and math.isfinite(se) else None
