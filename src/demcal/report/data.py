@@ -81,7 +81,8 @@ class Group:
     slug: str  # for file names
     runs: pd.DataFrame  # every run of the condition
     done: pd.DataFrame  # its finished runs, by seed
-    target: dict[str, float] = field(default_factory=dict)  # response -> measured (or target) value
+    target: dict[str, float] = field(default_factory=dict)  # response -> measured mean (or [targets])
+    measured: dict[str, dict[str, Any]] = field(default_factory=dict)  # response -> its comparison row
 
 
 @dataclass
@@ -136,9 +137,10 @@ class ReportData:
                 sd = float(v.std(ddof=1)) if n > 1 else math.nan
                 rows.append({"condition": g.title, "response": r, "mean": float(v.mean()) if n else math.nan,
                              "sd_over_seeds": sd, "se_of_mean": sd / math.sqrt(n) if n > 1 else math.nan,
-                             "seeds": n, "target": g.target.get(r, math.nan)})
+                             "seeds": n, "target": g.target.get(r, math.nan),
+                             "target_se": g.measured.get(r, {}).get("meas_se", math.nan)})
         return pd.DataFrame(rows, columns=["condition", "response", "mean", "sd_over_seeds", "se_of_mean",
-                                           "seeds", "target"])
+                                           "seeds", "target", "target_se"])
 
     def seeds(self, group: Group) -> pd.DataFrame:
         """One row per finished run of a condition: seed, run id, physical responses (+ the spread)."""
@@ -158,19 +160,22 @@ class ReportData:
         s = self.summary()
         s = s[s["condition"] == group.title]
         has_target = s["target"].notna().any()
+        measured = bool(group.measured)
         headers = ["response", "meaning", "mean over seeds", "sd over seeds", "standard error of the mean",
-                   "seeds", *(["measured"] if has_target else [])]
-        rows = [[header(r.response), self.response_doc(r.response), fmt(r.mean), fmt(r.sd_over_seeds),
-                 fmt(r.se_of_mean), fmt(r.seeds), *([fmt(r.target)] if has_target else [])]
+                   "seeds", *([("measured mean" if measured else "target [targets]")] if has_target else []),
+                   *(["measured standard error"] if has_target and measured else [])]
+        rows = [[self.header(r.response), self.response_doc(r.response), fmt(r.mean), fmt(r.sd_over_seeds),
+                 fmt(r.se_of_mean), fmt(r.seeds), *([fmt(r.target)] if has_target else []),
+                 *([fmt(r.target_se)] if has_target and measured else [])]
                 for r in s.itertuples()]
         return _with_note(Table(headers, rows))
 
     def seeds_table(self, group: Group) -> Table:
         t = self.seeds(group)
-        headers = [header(c) for c in t.columns]
+        headers = [self.header(c) for c in t.columns]
         notes = []
         if self.spread and self.spread[0] in t:
-            headers[list(t.columns).index(self.spread[0])] = f"{header(self.spread[0])}: spread over sectors"
+            headers[list(t.columns).index(self.spread[0])] = f"{self.header(self.spread[0])}: spread over sectors"
             notes.append(f"{self.spread[0]} is the standard deviation of {self.spread[1]} over the azimuthal "
                          "sectors of one heap: how uneven that heap is, not an uncertainty of the angle. The "
                          "uncertainty of the mean over seeds is the standard error above.")
@@ -180,9 +185,11 @@ class ReportData:
     def quality_table(self) -> Table:
         t = self.quality_runs()
         docs = self.experiment.responses
-        headers = [header(c) for c in t.columns]
+        headers = [self.header(c) for c in t.columns]
         notes = [f"{c}: {docs[c]}" for c in self.quality if c in t]
-        rows = [[fmt(v) for v in row] for row in t.itertuples(index=False)]
+        text = {"reason", "status", "run_id"}  # words: an empty reason is no failure, not a missing value
+        rows = [[(str(v) if isinstance(v, str) else "") if c in text else fmt(v)
+                 for c, v in zip(t.columns, row, strict=True)] for row in t.itertuples(index=False)]
         return _with_note(Table(headers, rows, notes))
 
     def comparison_cells(self) -> Table | None:
@@ -192,15 +199,30 @@ class ReportData:
         names = {"sim_mean": "simulated mean", "sim_se": "simulated standard error (seeds)",
                  "sim_n": "seeds", "meas_mean": "measured mean", "meas_se": "measured standard error",
                  "meas_n": "replicates", "difference": "difference", "z_score": "z-score"}
-        headers = [header(c) if c not in names else names[c] for c in t.columns]
-        rows = [[fmt(v) for v in row] for row in t.itertuples(index=False)]
-        notes = ["z-score = difference / sqrt(simulated SE^2 + measured SE^2); the units are the response's."]
+        headers = [self.header(c) if c not in names else names[c] for c in t.columns]
+        rows = [[self.header(v) if c == "response" else fmt(v) for c, v in zip(t.columns, row, strict=True)]
+                for row in t.itertuples(index=False)]
+        notes = ["z-score = difference / sqrt(simulated SE^2 + measured SE^2); the other columns are in the "
+                 "response's unit."]
+        pooled = [c for c in self.study.varied_conditions if c not in t.columns]
+        if pooled:
+            notes.append(f"The measurements give no {', '.join(pooled)}: each row compares them with the runs of "
+                         f"every {', '.join(pooled)} together; the sections below compare them with each "
+                         "condition alone.")
         return _with_note(Table(headers, rows, [*notes, *self.comparison_notes]))
 
     def parameters_table(self) -> Table:
         t = self.parameters
         rows = [[r.section, r.name, r.value, r.unit] for r in t.itertuples()]
         return Table(["section", "key", "value", "unit"], rows)
+
+    def header(self, name: str) -> str:
+        """A column's header with its unit: conditions and parameters from the schema, responses and
+        other columns from the unit their name carries."""
+        fields = self.experiment.conditions
+        if name in fields and fields[name].unit:
+            return f"{name} ({fields[name].unit})"
+        return header(name)
 
     def response_doc(self, name: str) -> str:
         return self.experiment.responses.get(name, "")
@@ -264,9 +286,12 @@ def _groups(study: Study, results: pd.DataFrame, comparison: pd.DataFrame | None
             for c in comparison.columns:
                 if c in key:
                     mask &= np.isclose(comparison[c].astype(float), float(key[c]))
-            for row in comparison[mask].itertuples():
-                target[row.response] = float(row.meas_mean)
-        groups.append(Group(key=key, title=title, slug=slug, runs=runs, done=done, target=target))
+            measured = {row["response"]: row for row in comparison[mask].to_dict("records")}
+            target.update({r: float(row["meas_mean"]) for r, row in measured.items()})
+        else:
+            measured = {}
+        groups.append(Group(key=key, title=title, slug=slug, runs=runs, done=done, target=target,
+                            measured=measured))
     return groups
 
 

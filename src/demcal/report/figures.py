@@ -13,7 +13,7 @@ import pandas as pd
 
 from demcal.core.errors import DemcalError
 from demcal.experiments.base import RunFailed
-from demcal.report.data import Group, ReportData, header
+from demcal.report.data import Group, ReportData
 
 
 @dataclass(frozen=True)
@@ -72,49 +72,51 @@ def _repose_figures(data: ReportData, group: Group, out: Path) -> tuple[list[Fig
 
 
 def comparison_figure(data: ReportData, out: Path) -> Figure | None:
-    """Measured vs simulated per condition and measured response: the means with their standard
-    errors (seeds for the simulation, replicates for the measurement) and every seed and replicate."""
-    if data.comparison is None or data.comparison.empty or data.measurements is None:
+    """Measured vs simulated, per condition and measured response: the simulated mean with its
+    standard error over seeds, the measured mean with its standard error over replicates (the two
+    sources of noise), and every single seed and replicate as a small dot."""
+    if data.comparison is None or data.measurements is None or not any(g.measured for g in data.groups):
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    comp, meas, results = data.comparison, data.measurements, data.results
-    conds = [c for c in comp.columns if c not in ("response", "sim_mean", "sim_se", "sim_n", "meas_mean",
-                                                   "meas_se", "meas_n", "difference", "z_score")]
-    responses = list(dict.fromkeys(comp["response"]))
-    fig, axes = plt.subplots(1, len(responses), figsize=(max(5.0, 3.2 + 1.4 * len(comp)), 3.8), dpi=110,
-                             squeeze=False)
+    meas = data.measurements
+    conds = [c for c in meas.columns if c in data.experiment.conditions]
+    responses = list(dict.fromkeys(r for g in data.groups for r in g.measured))
+    groups = [g for g in data.groups if g.measured]
+    fig, axes = plt.subplots(1, len(responses), figsize=(max(5.5, 2.6 + 1.6 * len(groups)) * len(responses), 4.0),
+                             dpi=110, squeeze=False)
     try:
         for ax, response in zip(axes[0], responses, strict=True):
-            rows = comp[comp["response"] == response].reset_index(drop=True)
-            labels = []
-            for i, row in rows.iterrows():
-                at = {c: row[c] for c in conds}
-                labels.append(", ".join(f"{c} = {v:g}" for c, v in at.items()) or "study")
-                sim = _select(results[results["status"] == "done"], at)[response].dropna()
-                obs = _select(meas[meas["response"] == response], at)["value"]
-                ax.scatter(np.full(len(obs), i - 0.15), obs, s=12, c="C0", alpha=0.5, lw=0)
-                ax.scatter(np.full(len(sim), i + 0.15), sim, s=12, c="C3", alpha=0.5, lw=0)
+            shown = [g for g in groups if response in g.measured]
+            for i, g in enumerate(shown):
+                row = g.measured[response]
+                sim = g.done[response].dropna().astype(float)
+                obs = _select(meas[meas["response"] == response], {c: row[c] for c in conds})["value"]
+                se_sim = float(sim.std(ddof=1) / np.sqrt(len(sim))) if len(sim) > 1 else math.nan
+                ax.scatter(np.full(len(obs), i - 0.15), obs, s=14, c="C0", alpha=0.45, lw=0)
+                ax.scatter(np.full(len(sim), i + 0.15), sim, s=14, c="C3", alpha=0.45, lw=0)
                 ax.errorbar(i - 0.15, row["meas_mean"], yerr=_err(row["meas_se"]), fmt="s", c="C0", capsize=4,
                             label="measured: mean ± SE over replicates" if i == 0 else None)
-                ax.errorbar(i + 0.15, row["sim_mean"], yerr=_err(row["sim_se"]), fmt="o", c="C3", capsize=4,
-                            label="simulated: mean ± SE over seeds" if i == 0 else None)
-            ax.set_xticks(range(len(rows)), labels, fontsize=8)
-            ax.set_xlim(-0.6, len(rows) - 0.4)
-            ax.set_ylabel(header(response))
-            ax.legend(fontsize=7, loc="best")
-        fig.suptitle("measured vs simulated (small dots: single replicates and seeds)", fontsize=10)
+                if len(sim):
+                    ax.errorbar(i + 0.15, float(sim.mean()), yerr=_err(se_sim), fmt="o", c="C3", capsize=4,
+                                label="simulated: mean ± SE over seeds" if i == 0 else None)
+            ax.set_xticks(range(len(shown)), [g.title for g in shown], fontsize=8)
+            ax.set_xlim(-0.6, len(shown) - 0.4)
+            ax.set_ylabel(data.header(response))
+            ax.legend(fontsize=7.5, loc="best")
+        fig.suptitle("measured vs simulated per condition (small dots: single replicates and seeds)", fontsize=10)
         fig.tight_layout()
         path = out / "measured-vs-simulated.png"
         out.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, format="png")
     finally:
         plt.close(fig)
-    return Figure(path, "Measured and simulated means with their standard errors (replicates of the "
-                        "measurement; seeds of the simulation); small dots are the single values.")
+    return Figure(path, "Measured and simulated means per condition with their standard errors (over the "
+                        "measurement's replicates; over the simulation's seeds); small dots are the single "
+                        "values.")
 
 
 def _select(table: pd.DataFrame, at: dict) -> pd.DataFrame:

@@ -9,6 +9,7 @@ from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import jinja2
+from markupsafe import Markup, escape
 
 from demcal import __version__
 from demcal.core.errors import DemcalError
@@ -24,8 +25,15 @@ TEMPLATE = "report.html.j2"
 
 @cache
 def _environment(folder: str) -> jinja2.Environment:
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(folder), undefined=jinja2.StrictUndefined,
-                              autoescape=True, trim_blocks=True, lstrip_blocks=True)
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(folder), undefined=jinja2.StrictUndefined,
+                             autoescape=True, trim_blocks=True, lstrip_blocks=True)
+    env.filters["breakable"] = breakable
+    return env
+
+
+def breakable(text: str) -> Markup:
+    """Escaped text that may wrap after each underscore (long column names in narrow headers)."""
+    return Markup(str(escape(text)).replace("_", "_<wbr>"))
 
 
 def image(fig: Figure) -> dict[str, str]:

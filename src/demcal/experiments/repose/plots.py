@@ -122,7 +122,7 @@ def plot_heap_profiles(heaps: Sequence[tuple[str, ReposeResult]], path: str | Pa
     plt = _pyplot()
     out = Path(path)
     n = len(heaps)
-    fig, axes = plt.subplots(n, 1, figsize=(7.5, 1.5 + 2.5 * n), dpi=110, squeeze=False, sharex=True,
+    fig, axes = plt.subplots(n, 1, figsize=(7.5, 1.2 + 2.5 * n), dpi=110, squeeze=False, sharex=True,
                              sharey=True)
     try:
         right = top = 0.0
@@ -142,7 +142,7 @@ def plot_heap_profiles(heaps: Sequence[tuple[str, ReposeResult]], path: str | Pa
                 handles.setdefault(key, h)
         ordered = sorted(handles, key=lambda k: (not k.startswith(("fitted", "target")), k))
         fig.suptitle(title, fontsize=10)
-        fig.tight_layout(rect=(0, 0.9 / (1.5 + 2.5 * n), 1, 1))
+        fig.tight_layout(rect=(0, 0.75 / (1.2 + 2.5 * n), 1, 1))
         fig.legend([handles[k] for k in ordered], ordered, loc="lower center", ncol=4, fontsize=7.5,
                    frameon=False)
         _save(fig, out)
@@ -166,7 +166,7 @@ def plot_heap_views(x: np.ndarray, y: np.ndarray, z: np.ndarray, radius: np.ndar
     reach = float(np.max(np.hypot(xs, ys))) + float(np.max(radius)) * 1e3
     top = float(np.max(zs)) + float(np.max(radius)) * 1e3
     side_h = max(top, 1e-9) * 1.15
-    fig, (side, above) = plt.subplots(2, 1, figsize=(7.5, 1.2 + 6.0 * (1.0 + side_h / (2.0 * reach))), dpi=110,
+    fig, (side, above) = plt.subplots(2, 1, figsize=(6.0, 1.0 + 4.6 * (1.0 + side_h / (2.0 * reach))), dpi=110,
                                       gridspec_kw={"height_ratios": [side_h / (2.0 * reach), 1.0]},
                                       layout="constrained")
     try:
