@@ -98,14 +98,17 @@ def plot_heap_profile(result: ReposeResult, path: str | Path, *, title: str | No
     """
     plt = _pyplot()
     out = Path(path)
-    fig, ax = plt.subplots(figsize=(7.5, 3.6), dpi=120)
+    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=120)
     try:
         _draw_profile(ax, result, target_deg)
         ax.set_title(title or f"heap profile: {result.angle_deg:.1f} deg, height {result.height_m * 1e3:.1f} mm, "
                               f"base radius {result.base_radius_m * 1e3:.1f} mm", fontsize=10)
         ax.text(0.99, 0.97, _spread_text(result), transform=ax.transAxes, ha="right", va="top", fontsize=8)
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
-        fig.tight_layout()
+        # The figure as tall as the equal-scaled axes need, the legend below them.
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        fig.set_size_inches(7.5, 2.0 + 6.4 * (y1 - y0) / max(x1 - x0, 1e-12))
+        fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=7.5, frameon=False)
+        fig.tight_layout(rect=(0, 0.9 / fig.get_size_inches()[1], 1, 1))
         _save(fig, out)
     finally:
         plt.close(fig)
