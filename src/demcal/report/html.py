@@ -52,7 +52,7 @@ def context(report: Report) -> dict[str, Any]:
                  "done": len(s.group.done), "summary": data.summary_table(s.group),
                  "seeds": data.seeds_table(s.group), "figures": [image(f) for f in s.figures],
                  "problems": s.problems} for s in report.sections]
-    cost = {k: fmt(v, 3) for k, v in data.cost.items()}
+    cost = {k: fmt(v) for k, v in data.cost.items()}
     return {
         "study": {"name": study.name, "experiment": study.experiment, "description": study.description,
                   "file": study.path.name, "seeds": ", ".join(map(str, study.seeds)),

@@ -28,7 +28,7 @@ def render(report: Report) -> str:
     if study.description:
         lines += [study.description, ""]
     lines += [f"{cost['done']} of {cost['planned']} runs done, {cost['failed']} failed, {cost['pending']} "
-              f"pending; {cost['ran']} engine runs cost {fmt(cost['cpu_hours'], 3)} CPU hours "
+              f"pending; {cost['ran']} engine runs cost {fmt(cost['cpu_hours'])} CPU hours "
               f"(sum of their wall times times MPI ranks).", ""]
     if data.comparison is not None:
         lines += ["## Simulation vs measurement", "",
