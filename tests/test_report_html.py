@@ -207,6 +207,10 @@ def test_data_titles_by_condition_and_splits_physical_from_bookkeeping(tmp_path,
     seeds = data.seeds_table(data.groups[0])
     assert any("spread over sectors" in h for h in seeds.headers)
     assert data.groups[0].target["repose_angle_deg"] == pytest.approx((39.08 + 38.2 + 40.1) / 3)
+    # No run folders: the parameters are the study's, the condition series as a range.
+    params = {(r.section, r.name): (r.value, r.unit) for r in data.parameters.itertuples()}
+    assert params[("repose", "lift_speed")] == ("0.1 to 0.2 (varies by run)", "m/s")
+    assert params[("materials.stalk", "density")] == ("1642", "kg/m3")
 
 
 def test_comparison_is_recomputed_not_read(tmp_path, write_study):
@@ -279,3 +283,4 @@ def test_page_of_a_real_study_shows_the_csv_numbers(engine, write_study, tmp_pat
     params = {(r[0], r[1]): r[2] for t in page.tables if t["class"] == "parameters" for r in t["rows"]}
     assert params[("contacts.stalk-stalk", "static_friction")] == "0.797"
     assert params[("physics", "rolling_friction_model")] == "epsd2"
+    assert params[("repose", "segments")] == "90"

@@ -305,14 +305,16 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame:
-    """The material, contact, physics and numerics values the runs used (their params.json), else the
-    study's. A value that differs between runs (a design factor) shows its range."""
+    """The material, contact, physics and numerics values and the experiment's conditions the runs used
+    (their params.json), else the study's. A value that differs between runs (a design factor, a
+    condition series) shows its range."""
     records = [r for r in (_read_json(base / rid / "params.json") for rid in results["run_id"]) if r]
     if not records:
         records = [{"materials": study.materials, "contacts": study.contacts, "physics": study.physics,
-                    "numerics": study.numerics}]
+                    "numerics": study.numerics, "conditions": c} for c in study.condition_series]
     rows = []
-    sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS)]
+    sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS),
+                ("conditions", EXPERIMENTS[study.experiment].conditions)]
     for section, schema in sections:
         first = records[0].get(section, {})
         nested = section in ("materials", "contacts")
@@ -322,7 +324,8 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
                 values = [(r.get(section, {}).get(name, {}) if nested else r.get(section, {})).get(key)
                           for r in records]
                 unit = schema[key].unit if key in schema else ""
-                rows.append({"section": f"{section}.{name}" if nested else section, "name": key,
+                title = study.experiment if section == "conditions" else section  # the study file's [repose]
+                rows.append({"section": f"{section}.{name}" if nested else title, "name": key,
                              "value": _value_text(values), "unit": unit or "-"})
     return pd.DataFrame(rows, columns=["section", "name", "value", "unit"])
 

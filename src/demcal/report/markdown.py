@@ -39,8 +39,9 @@ def render(report: Report) -> str:
     for section in report.sections:
         g = section.group
         lines += [f"## {g.title}", "", f"{len(g.done)} of {len(g.runs)} runs done.", ""]
+        lines += ["### Responses over seeds", ""]
         lines += table(data.summary_table(g))
-        lines += ["### Seeds", ""]
+        lines += ["### Seed scatter", ""]
         lines += table(data.seeds_table(g))
         for fig in section.figures:
             lines += [f"![{fig.caption}]({fig.path.name})", ""]
