@@ -148,12 +148,13 @@ def check_page(html: str, results: pd.DataFrame, comparison: pd.DataFrame | None
 
 # --- without the engine: a synthetic results table ---------------------------------------------------
 
-def synthetic(tmp_path: Path, write_study) -> tuple[Path, Path]:
+def synthetic(tmp_path: Path, write_study, measured: bool = True) -> tuple[Path, Path]:
     """A study with two lift speeds x three seeds and a results.csv of made-up responses: one run
     failed, one condition with a single finished seed (no sd)."""
     (tmp_path / "meas.csv").write_text(MEASURED)
     text = small_study_text(name="syn", seeds="[1, 2, 3]").replace("lift_speed = 0.1", "lift_speed = [0.1, 0.2]")
-    text = text.replace('seeds = [1, 2, 3]', 'seeds = [1, 2, 3]\nmeasurements = "meas.csv"')
+    if measured:
+        text = text.replace('seeds = [1, 2, 3]', 'seeds = [1, 2, 3]\nmeasurements = "meas.csv"')
     study = write_study(text)
     loaded = load_study(study)
     rng = np.random.default_rng(4)
@@ -222,6 +223,22 @@ def test_comparison_is_recomputed_not_read(tmp_path, write_study):
     expect = comparison_table(read_results(base), meas, warn=lambda m: None)
     pd.testing.assert_frame_equal(data.comparison, expect)
     assert data.comparison["sim_mean"].iloc[0] != 99.0
+
+
+def test_without_a_measurements_file_the_last_compare_is_resimulated(tmp_path, write_study):
+    """`demcal compare --measurements X` then `demcal report`: the measured side comes from
+    comparison.csv, the simulated side is recomputed from results.csv (the stale 99 is gone)."""
+    study, base = synthetic(tmp_path, write_study, measured=False)
+    meas = load_measurements(tmp_path / "meas.csv", "repose", list(EXPERIMENTS["repose"].conditions),
+                             list(EXPERIMENTS["repose"].responses))
+    fresh = comparison_table(read_results(base), meas, warn=lambda m: None)
+    stale = fresh.assign(sim_mean=99.0, sim_n=1, difference=1.0, z_score=1.0)
+    stale.to_csv(base / "comparison.csv", index=False)
+    data = gather(load_study(study), base)
+    pd.testing.assert_frame_equal(data.comparison, fresh, check_dtype=False)
+    assert any("comparison.csv" in n for n in data.comparison_notes)
+    html = write_report(load_study(study), base)["html"].read_text()
+    check_page(html, read_results(base), fresh, data.physical)
 
 
 def test_cost_is_the_sum_of_wall_times(tmp_path, write_study):

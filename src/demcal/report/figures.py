@@ -75,7 +75,7 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
     """Measured vs simulated, per condition and measured response: the simulated mean with its
     standard error over seeds, the measured mean with its standard error over replicates (the two
     sources of noise), and every single seed and replicate as a small dot."""
-    if data.comparison is None or data.measurements is None or not any(g.measured for g in data.groups):
+    if data.comparison is None or not any(g.measured for g in data.groups):
         return None
     import matplotlib
 
@@ -83,7 +83,7 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
     import matplotlib.pyplot as plt
 
     meas = data.measurements
-    conds = [c for c in meas.columns if c in data.experiment.conditions]
+    conds = [c for c in data.comparison.columns if c in data.experiment.conditions]
     responses = list(dict.fromkeys(r for g in data.groups for r in g.measured))
     groups = [g for g in data.groups if g.measured]
     fig, axes = plt.subplots(1, len(responses), figsize=(max(5.5, 2.6 + 1.6 * len(groups)) * len(responses), 4.0),
@@ -94,7 +94,8 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
             for i, g in enumerate(shown):
                 row = g.measured[response]
                 sim = g.done[response].dropna().astype(float)
-                obs = _select(meas[meas["response"] == response], {c: row[c] for c in conds})["value"]
+                obs = (_select(meas[meas["response"] == response], {c: row[c] for c in conds})["value"]
+                       if meas is not None else pd.Series(dtype=float))  # replicates unknown: means only
                 se_sim = float(sim.std(ddof=1) / np.sqrt(len(sim))) if len(sim) > 1 else math.nan
                 ax.scatter(np.full(len(obs), i - 0.15), obs, s=14, c="C0", alpha=0.45, lw=0)
                 ax.scatter(np.full(len(sim), i + 0.15), sim, s=14, c="C3", alpha=0.45, lw=0)

@@ -42,9 +42,9 @@ def _sector_colour(index: int):
 
 
 def _draw_profile(ax, result: ReposeResult, target_deg: float | None = None) -> None:
-    """Surface points (grey when not fitted, one discrete colour per sector when fitted), the mean
-    fitted flank across the fitted band, the band's bounds and, if given, a line at the target angle
-    through the middle of the fitted flank. Equal axis scales, mm."""
+    """Surface points (grey when not fitted, one discrete colour per sector when fitted), each
+    sector's fitted line (thin, same colour), the mean fitted flank across the fitted band, the band's
+    bounds and, if given, a line at the target angle through the middle of the fitted flank. Equal axis scales, mm."""
     prof = result.profile
     used = prof.in_fit
     ax.scatter(prof.radius_m[~used] * 1e3, prof.height_m[~used] * 1e3, s=5, c="0.75", lw=0,
@@ -57,6 +57,12 @@ def _draw_profile(ax, result: ReposeResult, target_deg: float | None = None) -> 
     lo, hi = (f * result.height_m for f in result.fit_range)
     top = max(float(np.max(prof.height_m, initial=0.0)), result.height_m)
     right = float(np.max(prof.radius_m, initial=0.0))
+    for fit in result.sectors:  # each sector's own flank line over its fitted points, thin, in its colour
+        mine = used & (prof.sector == fit.index)
+        if fit.ok and mine.any():
+            r = np.array([prof.radius_m[mine].min(), prof.radius_m[mine].max()])
+            ax.plot(r * 1e3, (fit.intercept_m + fit.slope * r) * 1e3, color=_sector_colour(fit.index), lw=0.8,
+                    alpha=0.8)
     if math.isfinite(result.angle_deg) and result.angle_deg > 0:
         slope = -math.tan(math.radians(result.angle_deg))
         r_hi, r_lo, r_floor = ((h - result.intercept_m) / slope for h in (hi, lo, 0.0))
