@@ -350,8 +350,7 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
     condition series) shows its range."""
     records = [r for r in (_read_json(base / rid / "params.json") for rid in results["run_id"]) if r]
     if not records:
-        records = [{"materials": study.materials, "contacts": study.contacts, "physics": study.physics,
-                    "numerics": study.numerics, "conditions": c} for c in study.condition_series]
+        records = [case.record() for case in study.cases()]
     rows = []
     sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS),
                 ("conditions", EXPERIMENTS[study.experiment].conditions)]
