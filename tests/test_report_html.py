@@ -225,19 +225,18 @@ def test_comparison_is_recomputed_not_read(tmp_path, write_study):
     assert data.comparison["sim_mean"].iloc[0] != 99.0
 
 
-def test_without_a_measurements_file_the_last_compare_is_resimulated(tmp_path, write_study):
-    """`demcal compare --measurements X` then `demcal report`: the measured side comes from
-    comparison.csv, the simulated side is recomputed from results.csv (the stale 99 is gone)."""
+def test_measurements_given_on_the_command_line_are_compared_afresh(tmp_path, write_study):
+    """`demcal report --measurements X` on a study that names none: the comparison is recomputed from
+    results.csv and X; a stale comparison.csv (sim_mean 99) is never read."""
     study, base = synthetic(tmp_path, write_study, measured=False)
     meas = load_measurements(tmp_path / "meas.csv", "repose", list(EXPERIMENTS["repose"].conditions),
                              list(EXPERIMENTS["repose"].responses))
     fresh = comparison_table(read_results(base), meas, warn=lambda m: None)
-    stale = fresh.assign(sim_mean=99.0, sim_n=1, difference=1.0, z_score=1.0)
-    stale.to_csv(base / "comparison.csv", index=False)
-    data = gather(load_study(study), base)
+    fresh.assign(sim_mean=99.0, sim_n=1, difference=1.0, z_score=1.0).to_csv(base / "comparison.csv", index=False)
+    data = gather(load_study(study), base, tmp_path / "meas.csv")
     pd.testing.assert_frame_equal(data.comparison, fresh, check_dtype=False)
-    assert any("comparison.csv" in n for n in data.comparison_notes)
-    html = write_report(load_study(study), base)["html"].read_text()
+    assert gather(load_study(study), base).comparison is None
+    html = write_report(load_study(study), base, tmp_path / "meas.csv")["html"].read_text()
     check_page(html, read_results(base), fresh, data.physical)
 
 

@@ -60,7 +60,7 @@ def test_small_heap_runs_and_is_not_run_twice(engine, write_study, tmp_path, cap
     assert comparison["sim_mean"] == pytest.approx(row["repose_angle_deg"])
     assert comparison["meas_mean"] == pytest.approx(39.58) and comparison["meas_n"] == 2
     assert comparison["difference"] == pytest.approx(row["repose_angle_deg"] - 39.58)
-    assert main(["report", str(study), "--runs-dir", str(runs)]) == 0
+    assert main(["report", str(study), "--runs-dir", str(runs), "--measurements", str(measured)]) == 0
     report = (runs / "heap" / "report" / "report.md").read_text()
     assert "repose_angle_deg" in report and "Simulation vs measurement" in report
     png = next((runs / "heap" / "report").glob("*.png"))

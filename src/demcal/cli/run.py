@@ -126,11 +126,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _json_arg(p)
     p.set_defaults(func=cmd_compare)
 
-    p = _command(subparsers, "report", "heap/force plots and a Markdown summary of a study",
-                 "Reads runs/<study>/results.csv, the run folders and comparison.csv; writes\n"
-                 "runs/<study>/report/report.md and one PNG per condition.",
+    p = _command(subparsers, "report", "an HTML page and a Markdown summary of a study",
+                 "Reads runs/<study>/results.csv, the run folders and the measurements (the comparison is\n"
+                 "recomputed, never read from comparison.csv); writes runs/<study>/report/report.html\n"
+                 "(self-contained: open it in a browser), report.md and the figures' PNGs beside them.",
                  "demcal report studies/demo.toml")
     p.add_argument("study", type=Path, help=STUDY_HELP)
+    p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] "
+                   "measurements); the comparison is recomputed from it and results.csv")
     _runs_dir_arg(p)
     p.set_defaults(func=cmd_report)
 
@@ -269,7 +272,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     study = load_study(args.study)
-    paths = write_report(study, runner.study_dir(study, runs_dir(args, study)))
+    paths = write_report(study, runner.study_dir(study, runs_dir(args, study)), args.measurements)
     print(f"report written to {paths['html']} (and {paths['markdown'].name} beside it)")
     return 0
 

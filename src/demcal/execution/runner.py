@@ -80,7 +80,8 @@ def read_results(base: Path) -> pd.DataFrame:
     if not raw.endswith(b"\n"):
         raise DemcalError(f"{path}: truncated (no final line end); {hint}")
     try:
-        table = pd.read_csv(io.BytesIO(raw))
+        # Run ids are folder names, even when all digits (a number would drop leading zeros).
+        table = pd.read_csv(io.BytesIO(raw), dtype={"run_id": str, "job_id": str})
     except (ValueError, UnicodeDecodeError) as err:
         raise DemcalError(f"{path}: not a results table ({str(err).splitlines()[0]}); {hint}") from None
     missing = [c for c in RESULT_META if c not in table.columns]

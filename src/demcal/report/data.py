@@ -18,7 +18,7 @@ import pandas as pd
 
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
 from demcal.core.study import Study
-from demcal.diagnosis.compare import COLUMNS, comparison_table, load_measurements
+from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS
 
@@ -237,7 +237,6 @@ def _with_note(table: Table) -> Table:
 def gather(study: Study, base: Path, measurements: Path | None = None) -> ReportData:
     """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
     results = read_results(base)
-    results["run_id"] = results["run_id"].astype(str)  # folder names, even when all digits
     experiment = EXPERIMENTS[study.experiment]
     physical = [r for r in PHYSICAL.get(study.experiment, tuple(experiment.responses)) if r in results]
     spread = SPREAD.get(study.experiment)
@@ -252,51 +251,11 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
         meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
         comparison = comparison_table(results, meas, warn=notes.append)
         notes = [n.replace(str(path), Path(path).name) for n in notes]
-    elif (base / "comparison.csv").is_file():
-        comparison = _resimulated(results, base / "comparison.csv", list(experiment.conditions))
-        if comparison is not None:
-            notes.append("The study names no measurements file: the measured columns are those `demcal compare "
-                         "--measurements` last wrote to comparison.csv; the simulated columns, the difference "
-                         "and the z-score are recomputed from results.csv.")
     groups = _groups(study, results, comparison)
     return ReportData(study=study, base=base, results=results, groups=groups, physical=physical,
                       quality=quality, spread=spread, comparison=comparison, comparison_notes=notes,
                       measurements=meas, parameters=_parameters(study, base, results),
                       cost=_cost(base, results))
-
-
-def _resimulated(results: pd.DataFrame, path: Path, conditions: list[str]) -> pd.DataFrame | None:
-    """The measured side of an earlier comparison (comparison.csv) with the simulated side, the
-    difference and the z-score recomputed from `results` by the rule of `comparison_table`; None when
-    the file is not a comparison table."""
-    try:
-        old = pd.read_csv(path)
-    except (OSError, ValueError, UnicodeDecodeError):
-        return None
-    need = ["response", "meas_mean", "meas_se", "meas_n"]
-    if any(c not in old.columns for c in need) or old.empty:
-        return None
-    conds = [c for c in old.columns if c in conditions and c in results.columns]
-    done = results["status"] == "done"
-    rows = []
-    for row in old.to_dict("records"):
-        mask = done.to_numpy().copy()
-        for c in conds:
-            mask &= np.isclose(results[c].astype(float), float(row[c]), rtol=1e-9, atol=0.0)
-        if row["response"] not in results:
-            return None
-        sim = results.loc[mask, row["response"]].dropna().astype(float)
-        n = len(sim)
-        se_sim = float(sim.std(ddof=1) / np.sqrt(n)) if n > 1 else math.nan
-        diff = (float(sim.mean()) if n else math.nan) - float(row["meas_mean"])
-        ses = [v for v in (se_sim, float(row["meas_se"])) if math.isfinite(v)]
-        se = math.sqrt(sum(v * v for v in ses)) if ses else math.nan
-        rows.append({**{c: row[c] for c in conds}, "response": row["response"],
-                     "sim_mean": float(sim.mean()) if n else math.nan, "sim_se": se_sim, "sim_n": n,
-                     "meas_mean": float(row["meas_mean"]), "meas_se": float(row["meas_se"]),
-                     "meas_n": int(row["meas_n"]), "difference": diff,
-                     "z_score": diff / se if se and math.isfinite(se) else math.nan})
-    return pd.DataFrame(rows, columns=[*conds, *COLUMNS])
 
 
 def condition_title(study: Study, values: dict[str, Any], factors: dict[str, Any] | None = None) -> str:
