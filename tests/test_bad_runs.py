@@ -141,3 +141,22 @@ def test_bad_run_options(engine, write_study, tmp_path, capsys, option, value, m
     study = write_study()
     one_error(capsys, ["run", str(study), "--runs-dir", str(tmp_path / "runs"), option, value], message)
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "studies/demo.toml", "--workers", "abc"],
+    ["run"],
+    ["status", "studies/demo.toml", "--mpi", "two"],
+    ["no-such-command"],
+    ["measure", "repose"],
+    ["measure", "repose", "x.dump", "--sectors", "many"],
+    ["doe", "design", "ccd"],
+    ["run", "studies/demo.toml", "--backend", "pbs"],
+    ["execute", "runs/x", "--wait-claim", "soon"],
+], ids=lambda a: " ".join(a))
+def test_bad_arguments_are_one_line_too(capsys, argv):
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith("demcal: error: demcal") and "--help" in err[0]
