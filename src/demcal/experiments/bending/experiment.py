@@ -39,6 +39,7 @@ class Bending(Experiment):
     materials = ("stalk", "steel")
     contact_pairs = ("stalk-steel",)
     physics: ClassVar[tuple[str, ...]] = ()  # the bonded stalk on its supports uses no [physics] switch
+    series: ClassVar[dict[str, str]] = {"span": "support span", "speed": "loading speed"}
     conditions: ClassVar[dict[str, Field]] = {
         # The test.
         "span": Field(default=0.150, low=0, low_open=True, unit="m", series=True,

@@ -67,6 +67,9 @@ class Repose(Experiment):
     materials = ("stalk", "steel")
     contact_pairs = ("stalk-stalk", "stalk-steel")
     physics: ClassVar[tuple[str, ...]] = ("rolling_friction_model", "cohesion", "cohesion_energy_density")
+    series: ClassVar[dict[str, str]] = {
+        "segments": "heap size", "cylinder_inner_diameter": "tube diameter", "lift_speed": "lifting speed",
+        "segment_length": "segment length"}
     conditions: ClassVar[dict[str, Field]] = {
         "cylinder_inner_diameter": Field(default=0.06, low=0, high=MAX_SIZE, low_open=True, unit="m",
                                          series=True, doc="inner diameter of the lifted tube"),

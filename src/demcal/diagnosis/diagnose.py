@@ -1,0 +1,211 @@
+"""Where the model fails, in words: the misfit tests of `misfit` run on a study's comparison, per model
+version and design point, with what the measured conditions can and cannot show.
+
+Pure: `diagnose` takes the comparison table (`compare.comparison_table`) and the experiment's
+suggested condition series, and returns the tables, the numbers (JSON-ready) and a plain-language
+summary; `write_diagnosis` puts them with their plots into a folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from demcal.core.errors import DemcalError
+from demcal.core.files import atomic_write
+from demcal.diagnosis import misfit
+from demcal.diagnosis.compare import MODEL_VERSION
+
+ALPHA = 0.05
+# A trend needs a series: fewer levels cannot tell a slope from noise at one point.
+MIN_LEVELS = 3
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """What `diagnose` found: the residuals, the numbers per model version and design point, and the
+    summary (Markdown)."""
+
+    residuals: pd.DataFrame
+    misfit: dict[str, Any]
+    summary: str
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _group_label(model: Any, point: Any) -> str:
+    parts = [] if model in (None, "") or (isinstance(model, float) and math.isnan(model)) else [f"model {model}"]
+    return ", ".join([*parts, f"design point {int(point)}"])
+
+
+def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mapping[str, str],
+             alpha: float = ALPHA) -> Diagnosis:
+    """Misfit tests of every model version and design point of a comparison.
+
+    `conditions` are the measured condition columns; `series` the experiment's condition series worth
+    measuring (name -> what it varies), suggested when the measurements cannot show a trend."""
+    if comparison.empty:
+        raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
+    keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
+    groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((0,), comparison)]
+    varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
+    few = [c for c in conditions if 1 < comparison[c].nunique() < MIN_LEVELS]
+    results = []
+    for key, rows in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        labels = dict(zip(keys, key, strict=True))
+        results.append(_one_group(rows, labels, varied, alpha))
+    out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
+           "levels": {c: int(comparison[c].nunique()) for c in conditions}, "groups": results,
+           "reachability": _reachability(comparison, alpha)}
+    return Diagnosis(comparison, out, _summary(out, conditions, few, series))
+
+
+def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str], alpha: float) -> dict[str, Any]:
+    found: dict[str, Any] = {"model_version": labels.get(MODEL_VERSION), "point_index": labels.get("point_index", 0),
+                             "label": _group_label(labels.get(MODEL_VERSION), labels.get("point_index", 0))}
+    z = rows["z_score"].to_numpy(dtype=float)
+    if not np.isfinite(z).any():
+        found["chi_square"] = None
+        found["note"] = "no residual has a standard error: more seeds (and measured replicates) are needed"
+    else:
+        chi = misfit.chi_square(rows)
+        found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
+                               "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha)}
+    trends = []
+    for response, part in rows.groupby("response", sort=True):
+        usable = [c for c in varied if part[c].nunique() >= MIN_LEVELS]
+        if not usable or np.isfinite(part["difference"].to_numpy(dtype=float)).sum() < MIN_LEVELS:
+            continue
+        try:
+            result = misfit.residual_trends(part, usable, alpha=alpha)
+        except DemcalError as err:
+            trends.append({"response": response, "error": str(err)})
+            continue
+        trends += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
+                    "p_value": t.p_value, "p_holm": t.p_holm, "significant": t.significant} for t in result.trends]
+    found["trends"] = trends
+    found["mean_abs_z"] = _finite(float(np.nanmean(np.abs(z)))) if np.isfinite(z).any() else None
+    return found
+
+
+def _reachability(comparison: pd.DataFrame, alpha: float) -> list[dict[str, Any]] | None:
+    """Measurements outside the range of the design's simulated means (only with several points)."""
+    if "point_index" not in comparison or comparison["point_index"].nunique() < 2:
+        return None
+    out = []
+    versions = comparison.groupby(MODEL_VERSION, dropna=False) if MODEL_VERSION in comparison else [(None, comparison)]
+    for version, part in versions:
+        try:
+            reach = misfit.reachability(part, alpha=alpha)
+        except DemcalError:
+            continue
+        for rec in reach.table.to_dict("records"):
+            out.append({"model_version": None if version is None or pd.isna(version) else version,
+                        **{k: (_finite(v) if isinstance(v, float) else v) for k, v in rec.items()}})
+    return out
+
+
+def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str], series: Mapping[str, str]) -> str:
+    lines = ["# Diagnosis", ""]
+    for group in found["groups"]:
+        chi = group["chi_square"]
+        if chi is None:
+            lines.append(f"- **{group['label']}**: cannot judge the fit: {group['note']}.")
+            continue
+        verdict = (f"misfit: chi2 {chi['statistic']:.3g} on {chi['dof']} dof (p = {chi['p_value']:.2g})"
+                   if chi["misfit"] else
+                   f"fits within noise: chi2 {chi['statistic']:.3g} on {chi['dof']} dof (p = {chi['p_value']:.2g})")
+        trend_words = [f"the {t['response']} residual {'grows' if t['slope'] > 0 else 'falls'} with {t['variable']} "
+                       f"({t['slope']:+.3g} per unit, Holm p = {t['p_holm']:.2g})"
+                       for t in group["trends"] if t.get("significant")]
+        lines.append(f"- **{group['label']}**: {verdict}" + (f"; {'; '.join(trend_words)}." if trend_words else "."))
+    reach = found["reachability"]
+    if reach:
+        out = [r for r in reach if r.get("unreachable")]
+        lines += ["", f"Reachability over the design: {len(out)} of {len(reach)} measurement(s) lie outside what "
+                  "any design point reaches within their noise" + (" (a structural failure, not a tuning one)."
+                                                                    if out else ".")]
+    lines += ["", "## What these measurements can show", ""]
+    if not found["trend_variables"]:
+        measured = ", ".join(f"{c} ({found['levels'][c]} levels)" for c in conditions) or "no condition variable"
+        lines.append(f"The measurements vary {measured}: with fewer than {MIN_LEVELS} levels of a condition, a "
+                     "misfit can be seen but not traced to a cause. A gap at one condition is as consistent with "
+                     "a parameter still to tune as with a missing physical effect, and the two cannot be told "
+                     "apart here.")
+        suggestions = [f"`{name}` ({what})" for name, what in series.items() if name not in conditions or name in few]
+        if suggestions:
+            lines.append(f"Measure a series of at least {MIN_LEVELS} levels in one of: {', '.join(suggestions)}; "
+                         "effects that act differently along it (cohesion with heap size, say) then show as a "
+                         "residual trend.")
+    else:
+        lines.append(f"Trends were tested against {', '.join(found['trend_variables'])} "
+                     f"(Holm-corrected, alpha {found['alpha']:g}).")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(comparison: pd.DataFrame, conditions: Sequence[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    responses = list(dict.fromkeys(comparison["response"]))
+    x_name = next((c for c in conditions if comparison[c].nunique() > 1), None)
+    fig, axes = plt.subplots(2, len(responses), figsize=(5.5 * len(responses), 7), squeeze=False)
+    for i, response in enumerate(responses):
+        part = comparison[comparison["response"] == response]
+        x = part[x_name].to_numpy(dtype=float) if x_name else np.arange(len(part), dtype=float)
+        top, bottom = axes[0][i], axes[1][i]
+        top.errorbar(x, part["meas_mean"], yerr=part["meas_se"].fillna(0), fmt="s", color="k", capsize=4,
+                     label="measured (mean ± se over replicates)")
+        top.errorbar(x, part["sim_mean"], yerr=part["sim_se"].fillna(0), fmt="o", color="tab:blue", capsize=4,
+                     label="simulated (mean ± se over seeds)")
+        top.set_ylabel(response)
+        top.legend(fontsize=8)
+        top.set_title(f"{response}: measured and simulated")
+        bottom.axhline(0.0, color="0.5", lw=1)
+        bottom.plot(x, part["z_score"], "o", color="tab:red")
+        bottom.axhspan(-2, 2, color="0.9", zorder=0, label="|z| < 2")
+        bottom.set_ylabel("z = (sim - meas) / se")
+        bottom.set_xlabel(x_name or "measured condition")
+        bottom.legend(fontsize=8)
+        if not x_name:
+            for ax in (top, bottom):
+                ax.set_xticks(x)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_diagnosis(diagnosis: Diagnosis, conditions: Sequence[str], folder: Path) -> dict[str, Path]:
+    """Write residuals.csv, misfit.json, summary.md and residuals.png into `folder`."""
+    paths = {"residuals": folder / "residuals.csv", "misfit": folder / "misfit.json",
+             "summary": folder / "summary.md", "plot": folder / "residuals.png"}
+    atomic_write(paths["residuals"], diagnosis.residuals.to_csv(index=False))
+    atomic_write(paths["misfit"], json.dumps(clean(diagnosis.misfit), indent=2, allow_nan=False) + "\n")
+    atomic_write(paths["summary"], diagnosis.summary)
+    _plot(diagnosis.residuals, conditions, paths["plot"])
+    return paths
+
+
+def clean(value: Any) -> Any:
+    """JSON-ready: numpy scalars as Python numbers, NaN and infinities as null."""
+    if isinstance(value, dict):
+        return {str(k): clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [clean(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -1,0 +1,95 @@
+"""`demcal diagnose`: the misfit tests on a study's comparison, in numbers and in words."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from tests.conftest import small_study_text
+
+from demcal.cli import main
+from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.diagnosis.diagnose import diagnose
+from demcal.experiments import EXPERIMENTS
+
+SERIES = EXPERIMENTS["repose"].series
+
+
+def results_for(angles: dict[int, list[float]]) -> pd.DataFrame:
+    rows = []
+    for segments, values in angles.items():
+        for seed, angle in enumerate(values, start=1):
+            rows.append({"run_id": f"r{segments}-{seed}", "status": "done", "point_index": 0, "replicate": seed,
+                         "seed": seed, "segments": segments, "repose_angle_deg": angle})
+    return pd.DataFrame(rows)
+
+
+def measured(tmp_path, rows: list[tuple[int, float, float, int]]):
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,segments,response,mean,sd,n\n"
+                    + "".join(f"repose,{s},repose_angle_deg,{m},{sd},{n}\n" for s, m, sd, n in rows))
+    return load_measurements(path, "repose", list(EXPERIMENTS["repose"].conditions),
+                             list(EXPERIMENTS["repose"].responses))
+
+
+def test_one_condition_shows_a_gap_but_not_its_cause(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,response,mean,sd,n\nrepose,repose_angle_deg,39.08,1.5,10\n")
+    meas = load_measurements(path, "repose", list(EXPERIMENTS["repose"].conditions),
+                             list(EXPERIMENTS["repose"].responses))
+    comparison = comparison_table(results_for({350: [20.1, 22.9, 18.5]}).drop(columns="segments"), meas)
+    found = diagnose(comparison, [], SERIES)
+    group = found.misfit["groups"][0]
+    assert group["chi_square"]["misfit"] and group["trends"] == []
+    assert found.misfit["trend_variables"] == []
+    assert "misfit: chi2" in found.summary and "cannot be told apart" in found.summary
+    assert "`segments` (heap size)" in found.summary and "`lift_speed`" in found.summary
+
+
+def test_a_residual_growing_with_heap_size_is_named(tmp_path):
+    rng = np.random.default_rng(7)
+    sizes = [80, 160, 240, 320, 400]
+    # The model misses an effect that grows with the heap: the measurement rises, the simulation not.
+    sim = {s: list(25.0 + rng.normal(0.0, 1.0, 4)) for s in sizes}
+    meas = measured(tmp_path, [(s, 25.0 + 0.02 * (s - 80), 1.0, 10) for s in sizes])
+    found = diagnose(comparison_table(results_for(sim), meas), ["segments"], SERIES)
+    trend = found.misfit["groups"][0]["trends"][0]
+    assert trend["variable"] == "segments" and trend["significant"] and trend["slope"] < 0
+    assert "residual falls with segments" in found.summary
+    assert "Trends were tested against segments" in found.summary
+
+
+def test_a_model_within_noise_fits(tmp_path):
+    rng = np.random.default_rng(3)
+    sizes = [80, 160, 240, 320]
+    sim = {s: list(30.0 + rng.normal(0.0, 1.0, 4)) for s in sizes}
+    meas = measured(tmp_path, [(s, 30.0 + float(rng.normal(0.0, 0.3)), 1.0, 10) for s in sizes])
+    found = diagnose(comparison_table(results_for(sim), meas), ["segments"], SERIES)
+    assert not found.misfit["groups"][0]["chi_square"]["misfit"]
+    assert "fits within noise" in found.summary and "misfit:" not in found.summary
+
+
+def test_diagnose_command_writes_its_folder_and_json(write_study, tmp_path, capsys):
+    study = write_study(small_study_text(seeds="[1, 2, 3]"))
+    base = tmp_path / "runs" / "small"
+    base.mkdir(parents=True)
+    table = results_for({100: [20.0, 22.0, 21.0]}).drop(columns="segments")
+    table.to_csv(base / "results.csv", index=False)
+    meas = tmp_path / "m.csv"
+    meas.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39.08\n"
+                    "repose,2,repose_angle_deg,38.0\n")
+    argv = ["diagnose", str(study), "--runs-dir", str(tmp_path / "runs"), "--measurements", str(meas)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("# Diagnosis") and "What these measurements can show" in out
+    folder = base / "diagnosis"
+    for name in ("residuals.csv", "misfit.json", "summary.md", "residuals.png"):
+        assert (folder / name).is_file(), name
+    assert (folder / "residuals.png").read_bytes()[:4] == b"\x89PNG"
+    assert pd.read_csv(folder / "residuals.csv")["sim_mean"].iloc[0] == pytest.approx(21.0)
+    assert main([*argv, "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["groups"][0]["chi_square"]["misfit"] is True
+    assert data["written"]["summary"].endswith("summary.md")
