@@ -66,6 +66,7 @@ demo: $(STAMP) engine
 	$(DEMCAL) run studies/demo.toml
 	$(DEMCAL) compare studies/demo.toml
 	$(DEMCAL) report studies/demo.toml
+	$(DEMCAL) diagnose studies/demo.toml
 
 test: $(STAMP) engine
 	$(PY) -m pytest $(TEST_SELECTION) $(PYTEST_ARGS)

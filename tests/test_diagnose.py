@@ -44,7 +44,7 @@ def test_one_condition_shows_a_gap_but_not_its_cause(tmp_path):
     group = found.misfit["groups"][0]
     assert group["chi_square"]["misfit"] and group["trends"] == []
     assert found.misfit["trend_variables"] == []
-    assert "misfit: chi2" in found.summary and "cannot be told apart" in found.summary
+    assert "**the study**: misfit: chi2" in found.summary and "cannot be told apart" in found.summary
     assert "`segments` (heap size)" in found.summary and "`lift_speed`" in found.summary
 
 

@@ -64,6 +64,8 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
         key = key if isinstance(key, tuple) else (key,)
         labels = dict(zip(keys, key, strict=True))
         results.append(_one_group(rows, labels, varied, alpha))
+    if len(results) == 1 and not results[0]["label"].startswith("model"):
+        results[0]["label"] = "the study"  # one model at its own values: no point to name
     out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
            "levels": {c: int(comparison[c].nunique()) for c in conditions}, "groups": results,
            "reachability": _reachability(comparison, alpha)}

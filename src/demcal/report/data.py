@@ -196,8 +196,9 @@ class ReportData:
         if self.comparison is None:
             return None
         t = self.comparison
-        names = {"sim_mean": "simulated mean", "sim_se": "simulated standard error (seeds)",
-                 "sim_n": "seeds", "meas_mean": "measured mean", "meas_se": "measured standard error",
+        names = {"point_index": "design point", "model_version": "model version", "sim_mean": "simulated mean",
+                 "sim_sd": "simulated sd (seeds)", "sim_se": "simulated standard error (seeds)", "sim_n": "seeds",
+                 "meas_mean": "measured mean", "meas_sd": "measured sd", "meas_se": "measured standard error",
                  "meas_n": "replicates", "difference": "difference", "z_score": "z-score"}
         headers = [self.header(c) if c not in names else names[c] for c in t.columns]
         rows = [[self.header(v) if c == "response" else fmt(v) for c, v in zip(t.columns, row, strict=True)]
