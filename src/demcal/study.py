@@ -105,6 +105,8 @@ NUMERICS = {
     "check_interval": Field(default=0.01, low=0, low_open=True, unit="s",
                             doc="simulated time between settle checks"),
     "min_phase_time": Field(default=0.1, low=0, unit="s", doc="shortest fill or settle phase"),
+    "pour_fraction": Field(default=0.06, low=0, high=0.3, low_open=True,
+                           doc="solid fraction of the pouring slab filled by each wave (repose)"),
     "max_fill_time": Field(default=2.0, low=0, low_open=True, unit="s", doc="cap on the fill phase"),
     "max_settle_time": Field(default=3.0, low=0, low_open=True, unit="s", doc="cap on the settle phase"),
     "timeout": Field(default=3600.0, low=0, low_open=True, unit="s", doc="wall-clock limit per run"),

@@ -29,8 +29,6 @@ LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
 # Solid fraction of the tube below the pouring slab that the poured bulk may need; a loose heap of
 # segments packs at about 0.35-0.4.
 MAX_INSERT_FRACTION = 0.3
-# Solid fraction of the pouring slab per wave: low enough for random insertion to succeed.
-POUR_FRACTION = 0.06
 
 
 @cache
@@ -256,10 +254,11 @@ class _Geometry:
 
     @cached_property
     def pour(self) -> tuple[int, float]:
-        """Segments per pouring wave and the interval between waves (s): each wave fills
-        POUR_FRACTION of the slab, and waves come as fast as a wave falls out of the slab."""
+        """Segments per pouring wave and the interval between waves (s): each wave fills the
+        `pour_fraction` of the slab (low enough for random insertion to succeed), and waves come as
+        fast as a wave falls out of the slab."""
         r, z0, z1 = self.fill_region
-        per_wave = POUR_FRACTION * math.pi * r**2 * (z1 - z0) / self.volume
+        per_wave = self.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / self.volume
         interval = math.sqrt(2.0 * (z1 - z0) / 9.81)
         return max(1, math.floor(per_wave)), interval
 
