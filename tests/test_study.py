@@ -23,7 +23,7 @@ def test_demo_study_loads_with_paper_values():
 
 def test_defaults_fill_numerics(write_study):
     study = load_study(write_study())
-    assert study.numerics["timestep_fraction"] == 0.2
+    assert study.numerics["timestep_fraction"] == 0.35
     assert study.physics["cohesion"] == "off"
 
 

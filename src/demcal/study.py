@@ -98,7 +98,7 @@ PHYSICS = {
                                      doc="SJKR cohesion energy density between like particles"),
 }
 NUMERICS = {
-    "timestep_fraction": Field(default=0.2, low=0, high=0.5, low_open=True,
+    "timestep_fraction": Field(default=0.35, low=0, high=0.5, low_open=True,
                                doc="timestep as a fraction of the Rayleigh time"),
     "settle_velocity": Field(default=0.01, low=0, low_open=True, unit="m/s",
                              doc="RMS clump speed below which the bulk counts as at rest"),

@@ -288,6 +288,7 @@ class _Geometry:
                     # The lifted tube's mesh must stay inside the box.
                     "zhi": 2.0 * self.cyl_height + margin},
             "skin": self.radius,
+            "bin_size": 3.0 * self.radius,  # the neighbour cutoff: two radii plus the skin
             "youngs_modulus": [e_stalk, e_steel],
             "poisson_ratio": [stalk["poisson_ratio"], steel["poisson_ratio"]],
             "restitution": pair("restitution"),
