@@ -33,9 +33,10 @@ def test_api_doc_cells_run_on_a_tiny_study(engine, tmp_path: Path, monkeypatch: 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "measured.csv").write_text("experiment,replicate,response,value\n"
                                            "repose,1,repose_angle_deg,39.08\n")
-    # The runner tests' small heap (100 segments, about 20 s): 40 segments make a heap too low to
-    # measure. The stiffer rolling friction makes the small heap a clear cone.
-    text = small_study_text(name="api", segments=100, diameter=0.05, height=0.15)
+    # The runner tests' small heap with 120 segments instead of 100 (about 10 s): 40 segments make a
+    # heap too low to measure, and of 100 some seeds leave too few flank points for the 4-sector
+    # measurement of the last cell. The stiffer rolling friction makes the small heap a clear cone.
+    text = small_study_text(name="api", segments=120, diameter=0.05, height=0.15)
     text = text.replace('experiment = "repose"\n', 'experiment = "repose"\nmeasurements = "measured.csv"\n')
     text = text.replace("rolling_friction = 0.079", "rolling_friction = 0.3").replace(
         "lift_speed = 0.1", "lift_speed = 0.05")
