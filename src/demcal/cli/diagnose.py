@@ -6,12 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
-from demcal.cli.run import STUDY_HELP, _command, _json_arg, _runs_dir_arg, runs_dir
-from demcal.core.errors import DemcalError
-from demcal.diagnosis.compare import comparison_table, load_measurements, measurement_conditions
+from demcal.cli.run import STUDY_HELP, _command, _json_arg, _runs_dir_arg, compared
+from demcal.diagnosis.compare import measurement_conditions
 from demcal.diagnosis.diagnose import clean, diagnose, write_diagnosis
-from demcal.execution import runner
-from demcal.experiments import EXPERIMENTS, load_study
+from demcal.experiments import EXPERIMENTS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,16 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    study = load_study(args.study)
-    base = runner.study_dir(study, runs_dir(args, study))
-    path = args.measurements or study.measurements
-    if path is None:
-        raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
-    experiment = EXPERIMENTS[study.experiment]
-    meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
-    comparison = comparison_table(runner.read_results(base), meas, varied=study.varied_conditions)
+    study, base, meas, comparison = compared(args)
     conditions = measurement_conditions(meas)
-    found = diagnose(comparison, conditions, experiment.series)
+    found = diagnose(comparison, conditions, EXPERIMENTS[study.experiment].series)
     paths = write_diagnosis(found, conditions, base / "diagnosis")
     if args.json:
         print(json.dumps({"study": study.name, **clean(found.misfit),

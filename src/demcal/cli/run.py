@@ -250,7 +250,9 @@ def cmd_execute(args: argparse.Namespace) -> int:
     return 0 if status["status"] == "done" else 1
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
+def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.DataFrame]:
+    """A command's study, its runs folder, its measurements (--measurements, else the study's) and
+    their comparison with the study's results, for compare and diagnose."""
     study = load_study(args.study)
     base = runner.study_dir(study, runs_dir(args, study))
     path = args.measurements or study.measurements
@@ -258,8 +260,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     experiment = EXPERIMENTS[study.experiment]
     meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
-    results = runner.read_results(base)
-    table = comparison_table(results, meas, varied=study.varied_conditions)
+    return study, base, meas, comparison_table(runner.read_results(base), meas, varied=study.varied_conditions)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    study, base, _, table = compared(args)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))
     if args.json:
         print(json.dumps({"study": study.name, "written": str(base / "comparison.csv"),
