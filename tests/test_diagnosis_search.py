@@ -38,10 +38,11 @@ def truth(params: dict, segments: float, response: str) -> float:
 
 @pytest.fixture(scope="module")
 def setup():
-    study = load_study("studies/scenarios/heap-size.toml")
+    # Four seeds, whatever the study file says: these known answers are for a design of that size.
+    study = dataclasses.replace(load_study("studies/scenarios/heap-size.toml"), seeds=[1, 2, 3, 4])
     # Candidates with as many seeds as the base: with one, a candidate's surfaces carry seed noise of
     # their own that a calibration can exploit (docs/diagnosis.md, "Limits").
-    settings = dataclasses.replace(read_settings(study, ["repose_angle_deg", "heap_height_m"]),
+    settings = dataclasses.replace(read_settings(study, list(NOISE)), responses=list(NOISE),
                                    candidate_seeds=list(study.seeds))
     rng = np.random.default_rng(1)
     rows, run = [], 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from demcal.core.errors import DemcalError
-from demcal.experiments.repose.heap import DEFAULT_SECTORS, measure_repose, synthetic_cone
+from demcal.experiments.repose.heap import DEFAULT_SECTORS, heap_moments, measure_repose, synthetic_cone
 
 R_SPHERE = 0.00215  # sphere radius of the stalk clumps (m)
 
@@ -219,3 +219,21 @@ def test_one_grid_reports_its_own_sectors() -> None:
     # The first grid is the same in both; the reported angle averages all four.
     assert four.sector_angles_deg == one.sector_angles_deg
     assert abs(four.angle_deg - 33.0) <= 0.5 and four.n_sectors_used == DEFAULT_SECTORS
+
+
+def test_heap_moments_of_a_solid_cone_are_its_centroid_height_and_gyration_radius() -> None:
+    # Points filling a cone of radius R and height H uniformly: the centroid lies at H/4 and the RMS
+    # distance from the axis is sqrt(3/10) R.
+    rng = np.random.default_rng(0)
+    radius, height = 0.1, 0.06
+    x, y, z = rng.uniform(-radius, radius, (3, 400000))
+    z = (z + radius) / (2 * radius) * height
+    inside = np.hypot(x, y) <= radius * (1 - z / height)
+    moments = heap_moments(x[inside] + 0.3, y[inside] - 0.2, z[inside] + 0.01, floor_z=0.01)
+    assert moments["heap_mean_height_m"] == pytest.approx(height / 4, rel=0.01)
+    assert moments["heap_spread_m"] == pytest.approx(math.sqrt(0.3) * radius, rel=0.01)
+
+
+def test_heap_moments_need_particles_above_the_floor() -> None:
+    with pytest.raises(DemcalError, match="no heap to measure"):
+        heap_moments(np.zeros(3), np.zeros(3), np.full(3, -1.0))

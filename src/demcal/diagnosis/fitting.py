@@ -2,10 +2,13 @@
 
 The parameters are shared by all conditions; the conditions vary. The misfit of a parameter set is
 
-    chi2 = sum over measured conditions c and responses r of (f(theta, c, r) - m_cr)^2 / (s_cr^2 + e_cr(theta)^2)
+    chi2 = sum over measured conditions c of z_c' R_c^-1 z_c,
+    z_cr = (f(theta, c, r) - m_cr) / sqrt(s_cr^2 + e_cr(theta)^2)
 
-with m and s the measured mean and its standard error (measurement noise, over replicates) and f, e
-the surrogate's prediction and its standard error (simulation noise, over seeds). `calibrate`
+with m and s the measured mean and its standard error (measurement noise, over replicates), f, e
+the surrogate's prediction and its standard error (simulation noise, over seeds), and R_c the
+correlation of the responses' noise at condition c (the responses of one heap share its randomness;
+both noises are heap-to-heap scatter, so the seeds' correlation stands for both). `calibrate`
 minimises it inside the parameter ranges (multi-start, bounded); `held_out` calibrates without one
 whole level of a condition variable and predicts that level. Pure.
 """
@@ -34,7 +37,7 @@ class Calibration:
     """The best parameters of a model version and its misfit there."""
 
     values: dict[str, float]       # parameter path -> value (SI)
-    chi2: float                    # sum of the residuals' z as normal deviates (`_Terms.normal_z`)
+    chi2: float                    # the residuals' z as normal deviates (`_Terms.normal_z`), decorrelated
     n: int                         # residuals (measured conditions x responses)
     k: int                         # calibrated parameters
     residuals: pd.DataFrame        # conditions, response, sim_mean, sim_se, meas_mean, meas_se, difference, z_score
@@ -83,6 +86,23 @@ class _Terms:
         n = obs["meas_n"].to_numpy(dtype=float) if "meas_n" in obs else np.full(len(obs), np.inf)
         self.meas_df = np.where(np.isfinite(n) & (n > 1), n - 1, np.inf)
         self.sim_df = np.array([f.noise_df if f.noise_df > 0 else np.inf for f in self.fits])
+        # The rows of each measured condition and the inverse correlation of their responses' noise.
+        keys = _keys(obs, surrogate)
+        responses = list(obs["response"])
+        self.blocks = []
+        for key in dict.fromkeys(keys):
+            idx = np.array([i for i, k in enumerate(keys) if k == key])
+            corr = surrogate.noise_correlation(key, [responses[i] for i in idx])
+            self.blocks.append((idx, np.linalg.inv(corr)))
+
+    def quadratic(self, z: np.ndarray) -> np.ndarray | float:
+        """sum over conditions of z_c' R_c^-1 z_c, for z over the rows (or m x rows)."""
+        z = np.asarray(z, dtype=float)
+        out = np.zeros(z.shape[:-1])
+        for idx, inv in self.blocks:
+            zb = z[..., idx]
+            out = out + np.einsum("...i,ij,...j->...", zb, inv, zb)
+        return out if out.ndim else float(out)
 
     def __call__(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted means and their variances (simulation noise) at parameter `values` (SI): one
@@ -120,7 +140,7 @@ class _Terms:
         """chi2 and -2 log likelihood (up to a constant) at `values` (one point or m points)."""
         mean, var = self(values)
         total = self.meas_var + var
-        chi2 = np.sum((mean - self.measured) ** 2 / total, axis=-1)
+        chi2 = self.quadratic((mean - self.measured) / np.sqrt(total))
         nll = chi2 + np.sum(np.log(total), axis=-1)
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
@@ -156,7 +176,8 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame) -> Calibration:
     res["z_normal"] = terms.normal_z(res["z_score"].to_numpy(dtype=float), var)
     _, nll = terms.misfit(values)
     return Calibration(values=dict(zip(names, map(float, values), strict=True)),
-                       chi2=float(np.sum(res["z_normal"] ** 2)), n=len(obs), k=len(names), residuals=res,
+                       chi2=float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))), n=len(obs), k=len(names),
+                       residuals=res,
                        neg2_log_lik=nll)
 
 

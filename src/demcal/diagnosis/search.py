@@ -18,7 +18,7 @@ from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import Calibration, check_covered
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import data_points, label
-from demcal.diagnosis.surrogate import Surrogate, pooled_noise
+from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 
 
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
@@ -69,7 +69,7 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
 
 
 def surrogate(sims: pd.DataFrame, settings: Settings, study: Study, effects: Sequence[Effect],
-              noise: dict) -> Surrogate:
+              noise: SeedNoise | None) -> Surrogate:
     runs = model_runs(sims, settings, study, effects)
     return Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
                            noise=noise)
@@ -106,7 +106,7 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
                  "as the simulation's seed scatter; measure replicates to judge the fit properly")
 
 
-def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Sequence[Effect]) -> dict:
+def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Sequence[Effect]) -> SeedNoise:
     params = list(model_parameters(settings, effects))
     cols = [c for c in ["model", *params] if c in sims.columns]
     return pooled_noise(sims.fillna({c: -1.0 for c in params if c in sims.columns}), cols,

@@ -52,6 +52,8 @@ class Surrogate:
     conditions: list[str] = field(default_factory=list)
     responses: list[str] = field(default_factory=list)
     fits: dict[tuple[tuple[float, ...], str], _Fit] = field(default_factory=dict)
+    # condition -> correlation of the responses' seed noise (order of `responses`)
+    correlation: dict[tuple[float, ...], np.ndarray] = field(default_factory=dict)
 
     def coded(self, values: np.ndarray) -> np.ndarray:
         lo = np.array([r[0] for r in self.parameters.values()])
@@ -60,13 +62,14 @@ class Surrogate:
 
     def fit(self, runs: pd.DataFrame, parameters: Mapping[str, tuple[float, float]], conditions: Sequence[str],
             responses: Sequence[str],
-            noise: Mapping[tuple[tuple[float, ...], str], tuple[float, float]] | None = None) -> Surrogate:
-        """Fit every surface; `noise` (condition, response) -> (seed variance of one run, its degrees
-        of freedom), pooled over more runs than this model's (`pooled_noise`), replaces the model's
-        own estimate."""
+            noise: SeedNoise | None = None) -> Surrogate:
+        """Fit every surface; `noise`, pooled over more runs than this model's (`pooled_noise`),
+        replaces the model's own estimate of the seed noise and of its correlation."""
         self.parameters = dict(parameters)
         self.conditions, self.responses = list(conditions), list(responses)
         names = list(parameters)
+        noise = noise or pooled_noise(runs, names, self.conditions, self.responses)
+        self.correlation = dict(noise.correlation)
         groups = runs.groupby(self.conditions, sort=True) if self.conditions else [((), runs)]
         for key, part in groups:
             key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
@@ -77,7 +80,7 @@ class Surrogate:
                     continue
                 x = part.loc[ok, names].to_numpy(dtype=float)
                 self.fits[(key, response)] = _fit_one(self.coded(x) if names else np.zeros((ok.sum(), 0)),
-                                                      y[ok], x, (noise or {}).get((key, response)))
+                                                      y[ok], x, noise.variance.get((key, response)))
         return self
 
     def condition_keys(self) -> list[tuple[float, ...]]:
@@ -98,6 +101,14 @@ class Surrogate:
         var = float(x @ f.cov_unscaled @ x) * f.noise_var
         return mean, math.sqrt(max(var, 0.0))
 
+    def noise_correlation(self, condition: tuple[float, ...], responses: Sequence[str]) -> np.ndarray:
+        """Correlation matrix of the seed noise of `responses` at a condition (identity if unknown)."""
+        full = self.correlation.get(condition)
+        if full is None:
+            return np.eye(len(responses))
+        idx = [self.responses.index(r) for r in responses]
+        return full[np.ix_(idx, idx)]
+
     def noise_sd(self, condition: tuple[float, ...], response: str) -> float:
         """Seed-to-seed standard deviation of one run (the simulation noise) at a condition."""
         return math.sqrt(self.fits[(condition, response)].noise_var)
@@ -112,24 +123,68 @@ class Surrogate:
         return pd.DataFrame(rows)
 
 
+# Shrinkage of the responses' noise correlation halfway towards none. The measured standard errors come
+# from a few replicates each, so two strongly correlated responses are scaled by different noisy
+# factors and their difference, which the full correlation weighs heavily, is inflated: with a
+# correlation of 0.9 and 4 replicates a right model is flagged at alpha 0.05 in 17 % of 300 draws with
+# the full correlation, 8 % with none and 5 % halfway (tests/test_noise_correlation.py).
+CORRELATION_SHRINKAGE = 0.5
+
+
+@dataclass(frozen=True)
+class SeedNoise:
+    """The seed-to-seed noise of one run, pooled over design points: per (condition, response) its
+    variance and degrees of freedom, and per condition the correlation matrix of the responses'
+    noise (order of `responses`; identity where too few runs carry both)."""
+
+    variance: dict[tuple[tuple[float, ...], str], tuple[float, float]]
+    correlation: dict[tuple[float, ...], np.ndarray]
+
+
 def pooled_noise(runs: pd.DataFrame, point_columns: Sequence[str], conditions: Sequence[str],
-                 responses: Sequence[str]) -> dict[tuple[tuple[float, ...], str], float]:
-    """Seed variance of one run and its degrees of freedom per (condition, response), pooled over every
-    design point with two or more runs in `runs` (runs of one point, e.g. of one model at one parameter
-    set, differ only by seed)."""
-    out = {}
+                 responses: Sequence[str]) -> SeedNoise:
+    """The seed noise per condition, pooled over every design point with two or more runs in `runs`
+    (runs of one point, e.g. of one model at one parameter set, differ only by seed).
+
+    The responses of one heap share its randomness (a heap that came out tall is also narrow), so
+    their noise is correlated; the correlation is the pooled within-point one, shrunk by
+    `CORRELATION_SHRINKAGE` towards zero."""
+    variance, correlation = {}, {}
     groups = runs.groupby(list(conditions), sort=True) if conditions else [((), runs)]
     for key, part in groups:
         key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
-        for response in responses:
-            ss, df = 0.0, 0
-            for _, point in part.groupby(list(point_columns), sort=False, dropna=False):
-                y = pd.to_numeric(point[response], errors="coerce").dropna().to_numpy(dtype=float)
-                if len(y) > 1:
-                    ss += float(((y - y.mean()) ** 2).sum())
-                    df += len(y) - 1
-            if df:
-                out[(key, response)] = (ss / df, float(df))
+        # Each run's deviation from its point's mean, per response (nan where not measured).
+        y = part.reindex(columns=list(responses)).apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
+        dev = np.full_like(y, np.nan)
+        df = np.zeros(len(responses))
+        point_ids = (part.groupby(list(point_columns), sort=False, dropna=False).ngroup().to_numpy()
+                     if len(point_columns) else np.zeros(len(part), dtype=int))
+        for i in np.unique(point_ids):
+            rows = point_ids == i
+            block = y[rows]
+            ok = np.isfinite(block)
+            counts = ok.sum(axis=0)
+            means = np.where(counts > 0, np.nansum(block, axis=0) / np.maximum(counts, 1), np.nan)
+            dev[rows] = np.where(counts > 1, block - means, np.nan)
+            df += np.where(counts > 1, counts - 1, 0)
+        for j, response in enumerate(responses):
+            if df[j]:
+                variance[(key, response)] = (float(np.nansum(dev[:, j] ** 2) / df[j]), float(df[j]))
+        correlation[key] = _correlation(dev)
+    return SeedNoise(variance, correlation)
+
+
+def _correlation(dev: np.ndarray) -> np.ndarray:
+    k = dev.shape[1]
+    out = np.eye(k)
+    for a, b in itertools.combinations(range(k), 2):
+        both = np.isfinite(dev[:, a]) & np.isfinite(dev[:, b])
+        if both.sum() < 5:
+            continue  # too few runs carry both: taken as uncorrelated
+        xa, xb = dev[both, a], dev[both, b]
+        den = math.sqrt(float((xa**2).sum() * (xb**2).sum()))
+        if den > 0:
+            out[a, b] = out[b, a] = (1.0 - CORRELATION_SHRINKAGE) * float((xa * xb).sum()) / den
     return out
 
 

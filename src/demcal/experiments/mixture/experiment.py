@@ -42,7 +42,7 @@ from demcal.experiments.repose.experiment import (
     segment_volume,
     sphere_centres,
 )
-from demcal.experiments.repose.heap import ReposeResult, measure_repose
+from demcal.experiments.repose.heap import ReposeResult, heap_moments, measure_repose
 from demcal.experiments.repose.plots import plot_heap_profile
 
 # Seeds in one run at most (with up to 5 spheres each, a million spheres).
@@ -174,7 +174,8 @@ class Mixture(Experiment):
         record = lift_record(messages, inserted, geo.timestep)
         snap = read_dump(run_dir / "final.dump", columns=("type", "x", "y", "z", "radius"))
         heap = measure_mixture_heap(snap)
-        return {**heap_responses(heap), **heap_kinds(snap, heap, geo), "seeds": geo.seeds, **record}
+        return {**heap_responses(heap), **heap_moments(snap["x"], snap["y"], snap["z"]),
+                **heap_kinds(snap, heap, geo), "seeds": geo.seeds, **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
         step = last_thermo_step(run_dir / "log.liggghts")

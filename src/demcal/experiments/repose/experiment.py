@@ -28,6 +28,7 @@ from demcal.experiments.repose.heap import (
     FlankNotMeasurable,
     ReposeResult,
     default_settings,
+    heap_moments,
     measure_repose,
 )
 from demcal.experiments.repose.plots import plot_heap_profile
@@ -111,6 +112,8 @@ class Repose(Experiment):
         "repose_angle_sd_deg": "spread of the angle over sectors (deg)",
         "heap_height_m": "heap height above the plate (m)",
         "base_radius_m": "heap base radius (m)",
+        "heap_spread_m": "RMS horizontal distance of the sphere centres from their centroid (m)",
+        "heap_mean_height_m": "mean height of the sphere centres above the plate (m)",
         "fit_r2": "mean R2 of the flank fits",
         "sectors_used": "azimuthal sectors with a flank fit (of 8)",
         "angle_measured": "1 if the heap carried a measurable angle, 0 if too small or flat (angle left out)",
@@ -217,8 +220,9 @@ class Repose(Experiment):
             raise RunFailed(f"only {inserted // geo.spheres} of {geo.segments} segments were poured "
                             "within max_fill_time; raise it or cylinder_inner_diameter")
         record = lift_record(messages, inserted, geo.timestep)
+        snap = _final_snapshot(run_dir)
         try:
-            heap = measure_final_heap(run_dir, geo.segments)
+            heap = measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **heap_settings(geo.segments))
             angle = {**heap_responses(heap), "angle_measured": 1.0}
         except FlankNotMeasurable as flat:
             # A heap too small or flat to carry an angle: a measurement failure of the angle, not a run
@@ -226,7 +230,9 @@ class Repose(Experiment):
             angle = {"repose_angle_deg": math.nan, "repose_angle_sd_deg": math.nan, "heap_height_m": flat.height_m,
                      "base_radius_m": math.nan, "fit_r2": math.nan, "sectors_used": 0,
                      "n_particles": flat.n_particles, "angle_measured": 0.0}
-        return {**angle, **record}
+        except DemcalError as err:
+            raise RunFailed(f"no measurable heap: {err}") from None
+        return {**angle, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
         """The phase a running heap is in and its simulated time against the phase's end."""
@@ -275,11 +281,18 @@ def measure_final_heap(run_dir: Path, segments: int | None = None) -> ReposeResu
     """The repose measurement of a run's final heap; FlankNotMeasurable when the heap stands but carries
     no angle, RunFailed when there is no heap to measure."""
     settings = run_heap_settings(run_dir)[0] if segments is None else heap_settings(segments)
+    snap = _final_snapshot(run_dir)
     try:
-        snap = read_dump(run_dir / "final.dump")
         return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **settings)
     except FlankNotMeasurable as flat:
         raise flat from None
+    except DemcalError as err:
+        raise RunFailed(f"no measurable heap: {err}") from None
+
+
+def _final_snapshot(run_dir: Path) -> Any:
+    try:
+        return read_dump(Path(run_dir) / "final.dump")
     except DemcalError as err:
         raise RunFailed(f"no measurable heap: {err}") from None
 

@@ -45,6 +45,7 @@ __all__ = [
     "ReposeResult",
     "SectorFit",
     "default_settings",
+    "heap_moments",
     "measure_dump",
     "measure_repose",
     "measure_snapshot",
@@ -347,6 +348,23 @@ def measure_repose(
         sectors=tuple(fits),
         profile=HeapProfile(sector=p_sector, radius_m=p_rho, height_m=p_top, in_fit=in_fit),
     )
+
+
+def heap_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, floor_z: float = 0.0) -> dict[str, float]:
+    """Integral measures of a heap from every sphere centre above the floor (m): `heap_mean_height_m`,
+    the mean height of the centres above the floor (the heap's centre of mass for equal spheres), and
+    `heap_spread_m`, the root-mean-square horizontal distance of the centres from their centroid.
+
+    They average over every particle instead of reading a flank or a peak, so a heap's seed-to-seed
+    scatter is smaller in them than in the angle or the height (docs/repose-measurement.md), and a heap
+    too flat to carry an angle still has them. For a cone of base radius R the spread is 0.548 R."""
+    x, y, z = (_as_1d(name, v) for name, v in (("x", x), ("y", y), ("z", z)))
+    above = z >= floor_z
+    if above.sum() < 2:
+        raise DemcalError(f"no heap to measure: {int(above.sum())} sphere centres above the floor z = {floor_z:g} m")
+    x, y, z = x[above], y[above], z[above]
+    rho2 = (x - x.mean()) ** 2 + (y - y.mean()) ** 2
+    return {"heap_mean_height_m": float((z - floor_z).mean()), "heap_spread_m": float(math.sqrt(rho2.mean()))}
 
 
 def default_settings() -> dict[str, Any]:
