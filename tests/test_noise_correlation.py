@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+
 from demcal.diagnosis.fitting import calibrate
 from demcal.diagnosis.surrogate import CORRELATION_SHRINKAGE, Surrogate, pooled_noise
 

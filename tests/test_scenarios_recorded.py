@@ -22,10 +22,8 @@ SCENARIOS = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 0/20 (needs 18), cohesion ranked first 6/20 (needs 16)",
-    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 5/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 0/20 (needs 16): no misfit is seen",
-    "cohesion-demo": "misfit detected 0/20 (needs 18)",
+    "cohesion-heap-size": "misfit detected 8/20 (needs 18), cohesion ranked first 14/20 (needs 16)",
+    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 2/20 (needs 16)",
 }
 
 
@@ -51,10 +49,14 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
     assert not failed, f"{name}: {failed}"
 
 
-def test_no_realisation_names_a_wrong_effect(outcomes):
-    """Whatever the power, the diagnosis must not name an effect that was not hidden."""
+def test_no_realisation_of_a_hidden_library_effect_names_another_one(outcomes):
+    """Where a library effect is hidden the diagnosis may miss it, but must not name a different one.
+    (Where none is, or one outside the library, a named effect counts against the scenario's own
+    criterion: the negative control's flags, the out-of-library effect's "unexplained".)"""
     for name, (rows, _) in outcomes.items():
         scenario = SCENARIOS[name]
+        if scenario.expect != "effect":
+            continue
         named = set(rows.loc[rows["status"] == "effect", "named"])
         assert named <= {scenario.effect}, f"{name}: named {named}"
 

@@ -10,7 +10,9 @@ scored by
   with the standard error of that difference;
 - the share of the current model's excess misfit (chi2 - dof) it explains.
 
-A winner is named only when it clears both thresholds (delta AICc <= -min_delta_aicc, held-out
+The current model misfits when the global chi2 rejects it, or when the best candidate's likelihood-
+ratio test does (Bonferroni over the candidates), each at alpha / 2. A winner is named only when it
+clears both thresholds (delta AICc <= -min_delta_aicc, held-out
 error lower by more than one standard error) and is clear of the runner-up (delta AICc of 2 or
 more between them); with the winner the model must then fit within noise, or the verdict is an
 unexplained discrepancy. Pure.
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import misfit
@@ -83,7 +86,8 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         clears = bool(math.isfinite(delta) and delta <= -min_delta_aicc and math.isfinite(gain)
                       and gain > gain_se)
         rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
-                     "delta_aicc": delta, "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
+                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, cal),
+                     "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
                      "clears": clears, **{f"value:{k}": v for k, v in cal.values.items()}})
@@ -95,6 +99,27 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
     table = order.drop(columns="_a").reset_index(drop=True)
     table.insert(0, "rank", range(1, len(table) + 1))
     return table
+
+
+def likelihood_ratio_p(current: Calibration, other: Calibration) -> float:
+    """p-value of the likelihood-ratio test of the current model against one with an effect more: the
+    drop of -2 log likelihood, chi2-distributed on the parameters the effect adds (nan for a switch
+    that adds none: not nested). The candidate's surfaces are fitted apart from the current model's,
+    so the drop can come out slightly negative; it counts as none."""
+    extra = other.k - current.k
+    if extra <= 0 or not (math.isfinite(current.neg2_log_lik) and math.isfinite(other.neg2_log_lik)):
+        return math.nan
+    return float(stats.chi2.sf(max(0.0, current.neg2_log_lik - other.neg2_log_lik), extra))
+
+
+def focused_p(table: pd.DataFrame) -> float:
+    """The smallest likelihood-ratio p-value over the candidates, Bonferroni-corrected for their number:
+    whether any candidate improves the fit beyond chance (nan when none is nested)."""
+    if "lr_p" not in table:
+        return math.nan
+    p = table["lr_p"].to_numpy(dtype=float)
+    p = p[np.isfinite(p)]
+    return float(min(1.0, p.min() * len(p))) if len(p) else math.nan
 
 
 def trends(cal: Calibration, variables: Sequence[str], alpha: float) -> list[dict[str, Any]]:
@@ -160,7 +185,13 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     top = table.iloc[0] if len(table) else None
     second = table.iloc[1] if len(table) > 1 else None
     runner = str(second["effect"]) if second is not None else None
-    fits = math.isfinite(cal.p_value) and cal.p_value >= alpha
+    # Two tests share alpha (Bonferroni): the global chi2, which sees any misfit but with little power
+    # against one missing effect, and the focused test of the candidates, which sees an effect that
+    # the base parameters absorbed in part.
+    focused = focused_p(table)
+    details["focused_p"] = focused
+    global_fits = math.isfinite(cal.p_value) and cal.p_value >= alpha / 2
+    fits = global_fits and not (math.isfinite(focused) and focused < alpha / 2)
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
         # effect is missing cannot be told from a parameter still to tune.
@@ -170,8 +201,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{state} at one level of every condition, where the candidates fit as well: cannot tell "
                        f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}", details)
     if fits:
+        also = (f"; no candidate improves it beyond chance (likelihood ratio p = {focused:.2g}, corrected for "
+                f"{int(np.isfinite(table['lr_p'].to_numpy(dtype=float)).sum())} candidates)"
+                if math.isfinite(focused) else "")
         return Verdict("fits", None, None, suggest if not varied else [],
-                       f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g})", details)
+                       f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}){also}",
+                       details)
     if top is None:
         return Verdict("unexplained", None, None, suggest, "misfit, and no candidate effect to try", details)
     words = _trend_words(details["trends"])

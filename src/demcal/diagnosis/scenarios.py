@@ -165,7 +165,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
         table = found.candidates
         top = str(table.iloc[0]["effect"]) if len(table) else None
         row = {"scenario": scenario.name, "realisation": r, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
-               "misfit": bool(math.isfinite(cal.p_value) and cal.p_value < settings.alpha),
+               "misfit": found.verdict.status != "fits",
                "status": found.verdict.status, "named": found.verdict.effect, "top": top,
                "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series)}
         if scenario.effect and scenario.effect in found.scored:
