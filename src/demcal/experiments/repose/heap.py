@@ -356,7 +356,7 @@ def heap_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, floor_z: float = 0
     `heap_spread_m`, the root-mean-square horizontal distance of the centres from their centroid.
 
     They average over every particle instead of reading a flank or a peak, so a heap's seed-to-seed
-    scatter is smaller in them than in the angle or the height (docs/repose-measurement.md), and a heap
+    scatter is smaller in them than in the angle or the height (docs/repose.md, "Responses"), and a heap
     too flat to carry an angle still has them. For a cone of base radius R the spread is 0.548 R."""
     x, y, z = (_as_1d(name, v) for name, v in (("x", x), ("y", y), ("z", z)))
     above = z >= floor_z
