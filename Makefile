@@ -15,7 +15,7 @@ LATEST ?= .venv-latest
 LATEST_PY := $(LATEST)/bin/python
 
 .PHONY: demo test test-all test-engine test-latest test-slurm latest-venv lock lint engine meshes bending \
-	repose-stalk repose-mixture calibrate paper-doe bench clean-runs scenarios scenarios-check
+	repose-stalk repose-mixture calibrate report paper-doe bench clean-runs scenarios scenarios-check
 
 # The venv is rebuilt from nothing whenever pyproject.toml or the lock changes, and gets exactly the
 # locked versions (the build backend too); a package the lock does not pin stops the build.
@@ -118,11 +118,18 @@ repose-mixture: $(STAMP) engine
 	$(DEMCAL) stage studies/calibrate-demo/repose-mixture.toml
 
 # The calibration in the paper's order, one stage after the other: the bond stiffness (bending), the
-# stalk-stalk contacts (repose-stalk), the stalk-seed contacts (repose-mixture).
+# stalk-stalk contacts (repose-stalk), the stalk-seed contacts (repose-mixture); then the page over all.
+STAGES := studies/bending/stage.toml studies/calibrate-demo/repose-stalk.toml \
+	studies/calibrate-demo/repose-mixture.toml
 calibrate: $(STAMP) engine
 	$(MAKE) --no-print-directory bending
 	$(MAKE) --no-print-directory repose-stalk
 	$(MAKE) --no-print-directory repose-mixture
+	$(MAKE) --no-print-directory report
+
+# One page over the stages that have run (runs/calibration/report.html); names the ones that have not.
+report: $(STAMP)
+	$(DEMCAL) calibration-report $(STAGES)
 
 paper-doe: $(STAMP)
 	$(PY) -m demcal.doe.paper --out runs/paper-doe

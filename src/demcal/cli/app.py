@@ -25,7 +25,8 @@ results.csv), `demcal status STUDY` (what is done, failed, pending), `demcal com
 (simulated against measured; comparison.csv), `demcal report STUDY` (plots and a Markdown summary).
 `demcal measure repose DUMP` measures a single heap; `demcal doe ...` builds designs and fits
 response surfaces to the results; `demcal bending-stage STAGE` runs the bond-stiffness stage and
-`demcal stage STAGE` any stage of the stage engine (screening to validation)."""
+`demcal stage STAGE` any stage of the stage engine (screening to validation); `demcal calibration-report
+STAGE...` writes one page over the stages."""
 
 EPILOG = """\
 examples:
@@ -49,7 +50,7 @@ COMMAND_MODULES = {
     "demcal.cli.scenarios": ("scenarios",),
     "demcal.cli.measure": ("measure",),
     "demcal.cli.bending_stage": ("bending-stage",),
-    "demcal.cli.stage": ("stage",),
+    "demcal.cli.stage": ("stage", "calibration-report"),
     "demcal.cli.doe": ("doe",),
 }
 

@@ -6,8 +6,9 @@ import argparse
 import os
 from pathlib import Path
 
-from demcal.calibration.stage import describe, load_stage, run_stage
-from demcal.cli.run import _backend_args, _engine_args, _mpi, make_backend, runs_dir
+from demcal.calibration.stage import describe, load_stage, run_stage, stage_study
+from demcal.cli.run import _backend_args, _engine_args, _mpi, _runs_dir_arg, make_backend, runs_dir
+from demcal.core.errors import DemcalError
 from demcal.engine.binary import find_engine
 from demcal.execution import runner
 from demcal.experiments import load_study
@@ -31,6 +32,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _engine_args(p)
     _backend_args(p)
     p.set_defaults(func=_command)
+
+    r = subparsers.add_parser(
+        "calibration-report", help="one HTML page over the stages of a calibration",
+        description="write one self-contained HTML page (and a Markdown twin) over calibration stages.\n\n"
+                    "Reads what each stage wrote into runs/<study>/<stage>/ (summary.json, its tables,\n"
+                    "calibration.csv): the final parameters, and per stage its decisions, the path plot, the\n"
+                    "screening effects, the response-surface contours through the optimum, every table and the\n"
+                    "engine runs and CPU hours it cost. A stage not run yet is named with its command.",
+        epilog="example:\n  demcal calibration-report studies/bending/stage.toml \\\n"
+               "      studies/calibrate-demo/repose-stalk.toml studies/calibrate-demo/repose-mixture.toml",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("stages", type=Path, nargs="+", help="stage files, in the order they build on each other")
+    r.add_argument("--out", type=Path, default=None,
+                   help="folder of the page (default: runs/calibration/ beside the stages' runs)")
+    _runs_dir_arg(r)
+    r.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from demcal.report.calibration_page import write_calibration_report
+
+    for f in args.stages:
+        if not f.is_file():
+            raise DemcalError(f"stage file {f} not found")
+    root = runs_dir(args, stage_study(args.stages[0])[0])
+    paths = write_calibration_report(args.stages, root, args.out or root / "calibration")
+    print(f"wrote {paths['html']} and {paths['markdown']}")
+    return 0
 
 
 def _command(args: argparse.Namespace) -> int:

@@ -65,14 +65,21 @@ def diagnostics_plot(fit: FitResult) -> bytes:
     return _png(fig)
 
 
-def contour_plots(fit: FitResult, target: float | None = None) -> dict[str, bytes]:
-    """One contour plot per factor pair (other factors at their centre), actual units on the axes."""
+def contour_plots(fit: FitResult, target: float | None = None, at: np.ndarray | None = None,
+                  mark: np.ndarray | None = None, points: np.ndarray | None = None,
+                  extent: float = 1.0) -> dict[str, bytes]:
+    """One contour plot per factor pair, actual units on the axes, over +-`extent` coded units.
+
+    The other factors are held at `at` (coded; default the centre). `mark` (coded) is drawn as a star
+    (an optimum), `points` (coded, one row per point) as dots (the design); the `target` contour in red.
+    """
     out: dict[str, bytes] = {}
     k = len(fit.factors)
+    held = np.zeros(k) if at is None else np.asarray(at, dtype=float)
     for i, j in itertools.combinations(range(k), 2):
-        g = np.linspace(-1, 1, 41)
+        g = np.linspace(-extent, extent, 41)
         gi, gj = np.meshgrid(g, g)
-        pts = np.zeros((gi.size, k))
+        pts = np.tile(held, (gi.size, 1))
         pts[:, i], pts[:, j] = gi.ravel(), gj.ravel()
         z = fit.predict_coded(pts).reshape(gi.shape)
         fi, fj = fit.factors[i], fit.factors[j]
@@ -82,9 +89,18 @@ def contour_plots(fit: FitResult, target: float | None = None) -> dict[str, byte
         fig.colorbar(cs, ax=ax, label=fit.response)
         if target is not None and z.min() <= target <= z.max():
             ax.contour(fi.to_actual(gi), fj.to_actual(gj), z, levels=[target], colors="red")
+        if points is not None:
+            ax.scatter(fi.to_actual(points[:, i]), fj.to_actual(points[:, j]), s=14, c="white",
+                       edgecolors="black", linewidths=0.6, label="design points")
+        if mark is not None:
+            ax.scatter([fi.to_actual(mark[i])], [fj.to_actual(mark[j])], marker="*", s=160, c="red",
+                       edgecolors="black", linewidths=0.6, label="optimum")
+        if points is not None or mark is not None:
+            ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
         ax.set_xlabel(fi.name)
         ax.set_ylabel(fj.name)
-        ax.set_title(f"{fit.response} ({', '.join(f.name for f in fit.factors if f not in (fi, fj)) or '-'}"
-                     " at centre)")
+        others = [f.name for f in fit.factors if f not in (fi, fj)]
+        ax.set_title(f"{fit.response} ({', '.join(others) or '-'} at "
+                     f"{'the centre' if at is None else 'the optimum'})", fontsize=9)
         out[f"contour_{fi.name}_{fj.name}.png"] = _png(fig)
     return out

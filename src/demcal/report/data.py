@@ -256,7 +256,7 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     return ReportData(study=study, base=base, results=results, groups=groups, physical=physical,
                       quality=quality, spread=spread, comparison=comparison, comparison_notes=notes,
                       measurements=meas, parameters=_parameters(study, base, results),
-                      cost=_cost(base, results))
+                      cost=run_cost(base, results))
 
 
 def condition_title(study: Study, values: dict[str, Any], factors: dict[str, Any] | None = None) -> str:
@@ -341,7 +341,7 @@ def _value_text(values: list[Any]) -> str:
         return ", ".join(map(str, distinct))
 
 
-def _cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
+def run_cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
     """Engine runs and the CPU hours they cost: wall time times MPI ranks, summed over finished and
     failed runs (their wall_time_s)."""
     wall = pd.to_numeric(results["wall_time_s"], errors="coerce")
@@ -361,4 +361,4 @@ def _cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
 
 
 __all__ = ["MISSING", "MISSING_NOTE", "PHYSICAL", "Group", "ReportData", "Table", "condition_title", "fmt",
-           "gather", "header", "unit_of"]
+           "gather", "header", "run_cost", "unit_of"]
