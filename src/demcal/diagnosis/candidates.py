@@ -112,14 +112,14 @@ def likelihood_ratio_p(current: Calibration, other: Calibration) -> float:
     return float(stats.chi2.sf(max(0.0, current.neg2_log_lik - other.neg2_log_lik), extra))
 
 
-def focused_p(table: pd.DataFrame) -> float:
-    """The smallest likelihood-ratio p-value over the candidates, Bonferroni-corrected for their number:
-    whether any candidate improves the fit beyond chance (nan when none is nested)."""
+def focused_p(table: pd.DataFrame) -> tuple[float, int]:
+    """The smallest likelihood-ratio p-value over the candidates, Bonferroni-corrected for their number,
+    and that number: whether any candidate improves the fit beyond chance (nan, 0 when none is nested)."""
     if "lr_p" not in table:
-        return math.nan
+        return math.nan, 0
     p = table["lr_p"].to_numpy(dtype=float)
     p = p[np.isfinite(p)]
-    return float(min(1.0, p.min() * len(p))) if len(p) else math.nan
+    return (float(min(1.0, p.min() * len(p))) if len(p) else math.nan), len(p)
 
 
 def trends(cal: Calibration, variables: Sequence[str], alpha: float) -> list[dict[str, Any]]:
@@ -188,7 +188,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     # Two tests share alpha (Bonferroni): the global chi2, which sees any misfit but with little power
     # against one missing effect, and the focused test of the candidates, which sees an effect that
     # the base parameters absorbed in part.
-    focused = focused_p(table)
+    focused, tested = focused_p(table)
     details["focused_p"] = focused
     global_fits = math.isfinite(cal.p_value) and cal.p_value >= alpha / 2
     fits = global_fits and not (math.isfinite(focused) and focused < alpha / 2)
@@ -202,7 +202,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}", details)
     if fits:
         also = (f"; no candidate improves it beyond chance (likelihood ratio p = {focused:.2g}, corrected for "
-                f"{int(np.isfinite(table['lr_p'].to_numpy(dtype=float)).sum())} candidates)"
+                f"{tested} candidates)"
                 if math.isfinite(focused) else "")
         return Verdict("fits", None, None, suggest if not varied else [],
                        f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}){also}",

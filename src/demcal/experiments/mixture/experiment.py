@@ -38,11 +38,12 @@ from demcal.experiments.repose.experiment import (
     heap_responses,
     heap_settings,
     lift_record,
+    measure_snapshot,
     read_messages,
     segment_volume,
     sphere_centres,
 )
-from demcal.experiments.repose.heap import ReposeResult, heap_moments, measure_repose
+from demcal.experiments.repose.heap import FlankNotMeasurable, ReposeResult, heap_moments
 from demcal.experiments.repose.plots import plot_heap_profile
 
 # Seeds in one run at most (with up to 5 spheres each, a million spheres).
@@ -201,11 +202,12 @@ class Mixture(Experiment):
 
 
 def measure_mixture_heap(snap) -> ReposeResult:
-    """The repose measurement of the final heap, on the spheres of both kinds."""
+    """The repose measurement of the final heap, on the spheres of both kinds; a heap without an angle
+    fails the run (the mixture's angle is its only calibrated response)."""
     try:
-        return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **heap_settings(0))
-    except DemcalError as err:
-        raise RunFailed(f"no measurable heap: {err}") from None
+        return measure_snapshot(snap, heap_settings(0))
+    except FlankNotMeasurable as flat:
+        raise RunFailed(f"no measurable heap: {flat}") from None
 
 
 def heap_kinds(snap, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:

@@ -222,16 +222,13 @@ class Repose(Experiment):
         record = lift_record(messages, inserted, geo.timestep)
         snap = _final_snapshot(run_dir)
         try:
-            heap = measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **heap_settings(geo.segments))
-            angle = {**heap_responses(heap), "angle_measured": 1.0}
+            angle = {**heap_responses(measure_snapshot(snap, heap_settings(geo.segments))), "angle_measured": 1.0}
         except FlankNotMeasurable as flat:
             # A heap too small or flat to carry an angle: a measurement failure of the angle, not a run
             # failure. Its height still counts; the angle is left out, never averaged in.
             angle = {"repose_angle_deg": math.nan, "repose_angle_sd_deg": math.nan, "heap_height_m": flat.height_m,
                      "base_radius_m": math.nan, "fit_r2": math.nan, "sectors_used": 0,
                      "n_particles": flat.n_particles, "angle_measured": 0.0}
-        except DemcalError as err:
-            raise RunFailed(f"no measurable heap: {err}") from None
         return {**angle, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
@@ -281,7 +278,12 @@ def measure_final_heap(run_dir: Path, segments: int | None = None) -> ReposeResu
     """The repose measurement of a run's final heap; FlankNotMeasurable when the heap stands but carries
     no angle, RunFailed when there is no heap to measure."""
     settings = run_heap_settings(run_dir)[0] if segments is None else heap_settings(segments)
-    snap = _final_snapshot(run_dir)
+    return measure_snapshot(_final_snapshot(run_dir), settings)
+
+
+def measure_snapshot(snap: Any, settings: dict[str, Any]) -> ReposeResult:
+    """The repose measurement of a read dump snapshot (x, y, z, radius in m) with the heap settings of
+    its size; FlankNotMeasurable for a heap without an angle, RunFailed when there is no heap."""
     try:
         return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **settings)
     except FlankNotMeasurable as flat:
