@@ -210,10 +210,10 @@ def _fit_one(coded: np.ndarray, y: np.ndarray, actual: np.ndarray,
     resid_ss = float(((y - x @ coef) ** 2).sum())
     terms = x.shape[1]
     lack_ss, lack_df = resid_ss - pure_ss, n_points - terms
+    # The seed noise is the one pooled over the model's points (`pooled_noise`, the same pure error
+    # where only this surface's runs are pooled); without replicates, the residual scatter stands in.
     if noise is not None:
         noise_var, noise_df = noise
-    elif pure_df > 0:
-        noise_var, noise_df = pure_ss / pure_df, float(pure_df)
     elif len(y) > terms:
         noise_var, noise_df = resid_ss / (len(y) - terms), float(len(y) - terms)
     else:
