@@ -233,6 +233,11 @@ def test_shipped_stage_files_load() -> None:
         assert cfg.steps == ["screen", "steepest", "response_surface", "optimise", "validate"]
     cfg = stage.load_stage(ROOT / "studies" / "calibrate-demo" / "repose-stalk.toml")
     assert cfg.seeds == [1, 2] and cfg.options["response_surface"]["kind"] == "bbd"
+    for profile in ("calibrate-demo", "paper"):  # the stalk-seed stage builds on its profile's stalk stage
+        cfg = stage.load_stage(ROOT / "studies" / profile / "repose-mixture.toml")
+        assert cfg.target == pytest.approx(44.63) and cfg.steps == ["response_surface", "optimise", "validate"]
+        assert [u.stage.name for u in cfg.uses] == ["repose-stalk.toml"]
+        assert all(u.stage.parent == cfg.path.parent for u in cfg.uses)
 
 
 @pytest.mark.engine
