@@ -236,6 +236,7 @@ def test_shipped_stage_files_load() -> None:
     for profile in ("calibrate-demo", "paper"):  # the stalk-seed stage builds on its profile's stalk stage
         cfg = stage.load_stage(ROOT / "studies" / profile / "repose-mixture.toml")
         assert cfg.target == pytest.approx(44.63) and cfg.steps == ["response_surface", "optimise", "validate"]
+        assert cfg.options["response_surface"]["half_width"] == 1.0  # the BBD spans the paper's ranges
         assert [u.stage.name for u in cfg.uses] == ["repose-stalk.toml"]
         assert all(u.stage.parent == cfg.path.parent for u in cfg.uses)
 
