@@ -89,18 +89,20 @@ def contour_plots(fit: FitResult, target: float | None = None, at: np.ndarray | 
         fig.colorbar(cs, ax=ax, label=fit.response)
         if target is not None and z.min() <= target <= z.max():
             ax.contour(fi.to_actual(gi), fj.to_actual(gj), z, levels=[target], colors="red")
+        # Markers on the box's edge stay whole (clip_on) and above the filled contours (zorder).
         if points is not None:
             ax.scatter(fi.to_actual(points[:, i]), fj.to_actual(points[:, j]), s=14, c="white",
-                       edgecolors="black", linewidths=0.6, label="design points")
+                       edgecolors="black", linewidths=0.6, label="design points", clip_on=False, zorder=3)
         if mark is not None:
-            ax.scatter([fi.to_actual(mark[i])], [fj.to_actual(mark[j])], marker="*", s=160, c="red",
-                       edgecolors="black", linewidths=0.6, label="optimum")
-        if points is not None or mark is not None:
-            ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+            ax.scatter([fi.to_actual(mark[i])], [fj.to_actual(mark[j])], marker="*", s=180, c="red",
+                       edgecolors="black", linewidths=0.6, label="optimum", clip_on=False, zorder=4)
+        if points is not None or mark is not None:  # below the axes, where it hides no point
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=7, frameon=False)
         ax.set_xlabel(fi.name)
         ax.set_ylabel(fj.name)
         others = [f.name for f in fit.factors if f not in (fi, fj)]
-        ax.set_title(f"{fit.response} ({', '.join(others) or '-'} at "
-                     f"{'the centre' if at is None else 'the optimum'})", fontsize=9)
+        where = "the centre" if at is None else "the optimum"
+        ax.set_title(f"{fit.response} ({', '.join(others)} at {where})" if others else fit.response, fontsize=9)
+        fig.tight_layout()
         out[f"contour_{fi.name}_{fj.name}.png"] = _png(fig)
     return out

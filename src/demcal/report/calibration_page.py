@@ -86,6 +86,16 @@ class StageView:
         return self.folder.name
 
     @property
+    def title(self) -> str:
+        """study / stage: the bending stage's folder is plainly `stage`."""
+        return f"{self.study.name} / {self.name}"
+
+    @property
+    def slug(self) -> str:
+        """For anchors and file names: unique over the stages of one page."""
+        return f"{self.study.name}-{self.name}"
+
+    @property
     def response(self) -> str:
         return str((self.summary or {}).get("response", ""))
 
@@ -135,10 +145,11 @@ def parameter_rows(views: list[StageView]) -> pd.DataFrame:
             path = str(r.name)
             doc = fields[path].doc if path in fields else path
             parts = path.split(".")
-            rows.append({"parameter": doc.split(";")[0].split(", in ")[0].strip().capitalize(),
-                         "between": parts[1] if parts[0] == "contacts" else MISSING,
+            text = doc.split(";")[0].split(", in ")[0].strip()
+            rows.append({"parameter": text[:1].upper() + text[1:],
+                         "between": parts[1] if parts[0] == "contacts" else "-",
                          "value": float(r.value), "unit": "-" if str(r.unit) in ("", "nan") else str(r.unit),
-                         "stage": v.name, "path": path})
+                         "stage": v.title, "path": path})
     return pd.DataFrame(rows, columns=["parameter", "between", "value", "unit", "stage", "path"])
 
 
@@ -181,7 +192,7 @@ def path_figure(view: StageView, out: Path) -> Figure | None:
         caption += f"; the dotted line is the target {view.target:g}"
     ax.set_ylabel(header(y))
     ax.legend(fontsize=8)
-    return Figure(_save(fig, out / f"{view.name}-path.png"), caption + ".")
+    return Figure(_save(fig, out / f"{view.slug}-path.png"), caption + ".")
 
 
 def effects_figure(view: StageView, out: Path) -> Figure | None:
@@ -201,7 +212,7 @@ def effects_figure(view: StageView, out: Path) -> Figure | None:
         ax.axvline(me, color="red", ls="--", label=f"Lenth's ME {me:.3g}")
         ax.legend(fontsize=8)
     ax.set_xlabel(f"|effect| on {header(view.response)}")
-    return Figure(_save(fig, out / f"{view.name}-effects.png"),
+    return Figure(_save(fig, out / f"{view.slug}-effects.png"),
                   "Screening: the size of each main effect (green: goes on to the next step; grey: fixed at "
                   "its midpoint) against Lenth's margin of error (dashed).")
 
@@ -236,7 +247,7 @@ def contour_figures(view: StageView, out: Path) -> list[Figure]:
     figures = []
     for name, png in plots.contour_plots(fit, view.target, at=mark, mark=mark, points=coded,
                                          extent=extent).items():
-        path = out / f"{view.name}-{name}"
+        path = out / f"{view.slug}-{name}"
         path.write_bytes(png)
         figures.append(Figure(path, "The quadratic fit of the response surface (refitted from the stage's runs) "
                                     "over the design box, the other factors at the optimum; dots: design points, "
@@ -271,11 +282,14 @@ def _decisions(view: StageView) -> list[str]:
     if "validation" in s:
         v = s["validation"]
         rel = v.get("relative_error")
-        lines.append(f"Validation: {view.response} = {fmt(v['measured'])} ± {fmt(v['se'])} (se) over {v['n']} runs"
-                     + (f", {100 * rel:+.1f}% from the target" if rel is not None else "") + ".")
+        predicted = (s.get("optimum") or {}).get("predicted")
+        lines.append(f"Validation: {view.response} measured {fmt(v['measured'])} ± {fmt(v['se'])} (se) over "
+                     f"{v['n']} runs"
+                     + (f" where the model predicted {fmt(predicted)}" if predicted is not None else "")
+                     + (f", {100 * rel:+.2f}% from the target" if rel is not None else "") + ".")
     elif "verified" in s:
-        lines.append(f"Validation run: {view.response} = {fmt(s['verified'])}, "
-                     f"{100 * s['verified_relative_error']:+.1f}% from the target.")
+        lines.append(f"Validation run: {view.response} measured {fmt(s['verified'])} where the model predicted "
+                     f"{fmt(s['predicted'])}, {100 * s['verified_relative_error']:+.2f}% from the target.")
     if s.get("reachable") is False:
         lines.append("The target cannot be reached inside the factor ranges: the calibrated point is the closest one.")
     return lines
@@ -285,13 +299,14 @@ def _context(views: list[StageView], out: Path) -> dict[str, Any]:
     stages = []
     for v in views:
         if v.summary is None:
-            stages.append({"name": v.name, "file": v.file.name, "done": False,
+            stages.append({"name": v.title, "slug": v.slug, "file": v.file.name, "done": False,
                            "how": v.command})
             continue
         figures = [f for f in (effects_figure(v, out), path_figure(v, out)) if f is not None]
         figures += contour_figures(v, out)
         cost = {k: fmt(c) for k, c in v.cost.items()}
-        stages.append({"name": v.name, "file": v.file.name, "done": True, "study": v.study.name,
+        stages.append({"name": v.title, "slug": v.slug, "file": v.file.name, "done": True,
+                       "study": v.study.name,
                        "response": header(v.response), "target": fmt(v.target), "decisions": _decisions(v),
                        "figures": [image(f) for f in figures], "cost": cost,
                        "engine_runs": v.summary.get("engine_runs"),
