@@ -90,9 +90,10 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                 atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
                 # One realisation as a lab would report it (the demo diagnoses the cohesion one).
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,
-                                              np.random.default_rng(0))
+                                              np.random.default_rng(0), s.replicates)
                 atomic_write(out / f"{s.name}-measurements.csv", table.to_csv(index=False))
-                snr = sc.signal_to_noise(pool, surrogate(sims, settings, study, [], {}), s.truth, settings.responses)
+                snr = sc.signal_to_noise(pool, surrogate(sims, settings, study, [], {}), s.truth, settings.responses,
+                                         s.replicates)
                 atomic_write(out / f"{s.name}-snr.csv", snr.to_csv(index=False))
                 print(f"{s.name}: {len(pool)} runs; largest signal-to-noise "
                       f"{snr['snr'].max():.2g} ({snr.loc[snr['snr'].idxmax(), 'response']})", file=sys.stderr)
@@ -111,7 +112,7 @@ def _check(args: argparse.Namespace, scen: list) -> int:
         sims = read_recorded(rec / f"{study.name}-simulations.csv")
         pool = _pool(rec / f"{s.pool_name}-pool.csv")
         settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
-        rows = sc.check(s, study, settings, sims, pool, args.realisations)
+        rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates)
         all_rows.append(rows)
         all_rates += sc.rates(rows, s)
         for r in sc.rates(rows, s):

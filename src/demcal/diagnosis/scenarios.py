@@ -31,7 +31,7 @@ from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
 from demcal.execution.backends import Backend
 
-POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (1, 2)
+POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (1-10); `pool_seeds` sets how many
 REPLICATES = 4                       # measured heaps per condition in one realisation
 EXPECT = ("fits", "effect", "unexplained", "tie")
 
@@ -47,6 +47,7 @@ class Scenario:
     pool: str | None = None                     # another scenario's pool, measured at `levels` only
     levels: dict[str, list[float]] = field(default_factory=dict)
     pool_seeds: int = len(POOL_SEEDS)           # runs per condition in the pool
+    replicates: int = REPLICATES                # measured heaps per condition in one realisation
 
     @property
     def pool_name(self) -> str:
@@ -71,15 +72,21 @@ def load_scenarios(path: Path) -> list[Scenario]:
             if base is None:
                 raise DemcalError(f"{where} pool: {spec['pool']!r} is not a scenario defined above")
             out[name] = Scenario(name, base.study, base.hidden, base.truth, expect, spec.get("effect"),
-                                 spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()})
+                                 spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
+                                 replicates=base.replicates)
             continue
-        seeds = spec.get("pool_seeds", len(POOL_SEEDS))
-        if not isinstance(seeds, int) or isinstance(seeds, bool) or not REPLICATES <= seeds <= 100:
-            raise DemcalError(f"{where} pool_seeds: a whole number from {REPLICATES} to 100 (got {seeds!r})")
+        replicates = _whole(spec.get("replicates", REPLICATES), 2, 50, f"{where} replicates")
+        seeds = _whole(spec.get("pool_seeds", len(POOL_SEEDS)), replicates, 200, f"{where} pool_seeds")
         out[name] = Scenario(name, Path(path).parent / spec["study"], dict(spec.get("hidden", {})),
                              {k: float(v) for k, v in spec.get("truth", {}).items()}, expect, spec.get("effect"),
-                             pool_seeds=seeds)
+                             pool_seeds=seeds, replicates=replicates)
     return list(out.values())
+
+
+def _whole(value: Any, low: int, high: int, where: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise DemcalError(f"{where}: a whole number from {low} to {high} (got {value!r})")
+    return value
 
 
 def hidden_study(study: Study, scenario: Scenario) -> tuple[Study, dict[str, float]]:
