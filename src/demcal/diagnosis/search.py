@@ -91,6 +91,22 @@ class Search:
     skipped: dict[str, str] = field(default_factory=dict)  # candidates not judged, and why
 
 
+def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, str]:
+    """Measurements of a response at a simulated condition where too few of the model's runs carried
+    that response (a heap of 40 segments that rarely holds an angle) are left out, and the note says
+    which; a condition the simulations never ran stays an error (`check_covered`)."""
+    keys = [tuple(float(row[c]) for c in sur.conditions) for _, row in obs.iterrows()]
+    simulated = set(sur.condition_keys())
+    drop = np.array([k in simulated and not sur.has(k, r) for k, r in zip(keys, obs["response"], strict=True)],
+                    dtype=bool)
+    if not drop.any():
+        return obs, ""
+    where = sorted({f"{r} at " + (", ".join(f"{c} = {v:g}" for c, v in zip(sur.conditions, k, strict=True))
+                                  or "the study") for k, r, d in zip(keys, obs["response"], drop, strict=True) if d})
+    return obs[~drop].reset_index(drop=True), (f"{int(drop.sum())} measurement(s) left out, the simulations carry "
+                                              f"too few values there to compare with: {'; '.join(where)}")
+
+
 def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> tuple[pd.DataFrame, str]:
     """Measurements without a standard error (one replicate, no sd) take the simulation's seed scatter
     of one run as theirs, divided by sqrt(n); the note says where."""
@@ -121,8 +137,10 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     noise = all_noise(sims, study, settings, every)
     cur_label = label(current)
     base_sur = surrogate(sims, settings, study, current, noise)
+    obs, left_out = drop_unsimulated(obs, base_sur)
     check_covered(obs, base_sur, cur_label)
     obs, note = fill_measurement_noise(obs, base_sur, study)
+    note = "; ".join(n for n in (left_out, note) if n)
     variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
     current_scored = cand.score("", base_sur, obs, variables)
     surrogates = {cur_label: base_sur}
