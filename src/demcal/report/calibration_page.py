@@ -38,7 +38,7 @@ from demcal.doe import plots
 from demcal.engine.deck import template_dir
 from demcal.execution.runner import read_results, study_dir
 from demcal.report import markdown
-from demcal.report.data import MISSING, Table, fmt, header, run_cost
+from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
 from demcal.report.html import _environment, image
 
@@ -154,9 +154,7 @@ def parameter_rows(views: list[StageView]) -> pd.DataFrame:
 
 
 def _table(frame: pd.DataFrame) -> Table:
-    frame = frame[[c for c in frame.columns if c not in HIDDEN]]
-    return Table(headers=[header(c) for c in frame.columns],
-                 rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)])
+    return frame_table(frame, [c for c in frame.columns if c not in HIDDEN])
 
 
 def _save(fig: MplFigure, path: Path) -> Path:

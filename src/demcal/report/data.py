@@ -229,6 +229,13 @@ class ReportData:
         return self.experiment.responses.get(name, "")
 
 
+def frame_table(frame: pd.DataFrame, columns: list[str] | None = None) -> Table:
+    """A DataFrame as a Table: its `columns` that exist (default all), headers with units, cells by `fmt`."""
+    frame = frame[[c for c in (columns or frame.columns) if c in frame.columns]]
+    return Table(headers=[header(c) for c in frame.columns],
+                 rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)])
+
+
 def _with_note(table: Table) -> Table:
     if table.has_missing and MISSING_NOTE not in table.notes:
         table.notes.append(MISSING_NOTE)
@@ -361,4 +368,4 @@ def run_cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
 
 
 __all__ = ["MISSING", "MISSING_NOTE", "PHYSICAL", "Group", "ReportData", "Table", "condition_title", "fmt",
-           "gather", "header", "run_cost", "unit_of"]
+           "frame_table", "gather", "header", "run_cost", "unit_of"]

@@ -17,17 +17,11 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, read_csv_table
 from demcal.core.study import Study
 from demcal.engine.deck import template_dir
-from demcal.report.data import MISSING, Table, fmt, header
+from demcal.report.data import MISSING, frame_table
 from demcal.report.figures import Figure
 from demcal.report.html import _environment, image
 
 TEMPLATE = "diagnosis.html.j2"
-
-
-def table(frame: pd.DataFrame, columns: list[str] | None = None) -> Table:
-    frame = frame[[c for c in (columns or frame.columns) if c in frame.columns]]
-    return Table(headers=[header(c) for c in frame.columns],
-                 rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)])
 
 
 def _csv(path: Path) -> pd.DataFrame:
@@ -64,14 +58,14 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
                   "file": study.path.name},
         "measurements": (measurements or study.measurements or Path("-")).name,
         "model": verdict.get("model"), "runs": misfit.get("engine_runs"), "verdict": verdict,
-        "calibrated": table(calibrated),
-        "residuals": table(residuals, [*study.varied_conditions, "response", "meas_mean", "meas_se", "meas_n",
+        "calibrated": frame_table(calibrated),
+        "residuals": frame_table(residuals, [*study.varied_conditions, "response", "meas_mean", "meas_se", "meas_n",
                                        "sim_mean", "sim_se", "difference", "z_score"]),
-        "candidates": table(candidates),
-        "ladder": table(ladder.drop(columns=["noise_z"], errors="ignore")) if len(ladder) else None,
-        "bias": table(_csv(folder / "bias.csv")),
-        "reach": table(_csv(folder / "reachability.csv")),
-        "surrogates": table(_csv(folder / "surrogates.csv")),
+        "candidates": frame_table(candidates),
+        "ladder": frame_table(ladder.drop(columns=["noise_z"], errors="ignore")) if len(ladder) else None,
+        "bias": frame_table(_csv(folder / "bias.csv")),
+        "reach": frame_table(_csv(folder / "reachability.csv")),
+        "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), **figures}
     try:
