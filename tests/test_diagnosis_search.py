@@ -166,3 +166,19 @@ def test_calibration_stays_inside_the_ranges(setup):
     obs = measurements(study, {RF: 2.0})  # far beyond the range: the closest point is the upper bound
     cal = calibrate(sur, obs)
     assert cal.values[RF] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(("keys", "match"), [
+    ("replicates = 1", "replicates: must be >= 2"),
+    ("replicates = 2.5", "replicates: must be a whole number"),
+    ("pool_seeds = 5\nreplicates = 10", "pool_seeds: must be >= 10"),
+])
+def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys: str, match: str):
+    (tmp_path / "scenarios.toml").write_text(f'[x]\nstudy = "study.toml"\nexpect = "fits"\n{keys}\n')
+    with pytest.raises(DemcalError, match=match):
+        sc.load_scenarios(tmp_path / "scenarios.toml")
+    (tmp_path / "scenarios.toml").write_text('[x]\nstudy = "study.toml"\nexpect = "fits"\npool_seeds = 20\n'
+                                             'replicates = 10\n[y]\npool = "x"\nexpect = "tie"\n')
+    x, y = sc.load_scenarios(tmp_path / "scenarios.toml")
+    assert (x.pool_seeds, x.replicates) == (20, 10)
+    assert y.replicates == 10  # a scenario on another's pool measures as many heaps

@@ -24,6 +24,7 @@ import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.errors import DemcalError
+from demcal.core.schema import Field
 from demcal.core.study import Study
 from demcal.diagnosis.search import search
 from demcal.diagnosis.settings import Settings
@@ -75,18 +76,13 @@ def load_scenarios(path: Path) -> list[Scenario]:
                                  spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
                                  replicates=base.replicates)
             continue
-        replicates = _whole(spec.get("replicates", REPLICATES), 2, 50, f"{where} replicates")
-        seeds = _whole(spec.get("pool_seeds", len(POOL_SEEDS)), replicates, 200, f"{where} pool_seeds")
+        replicates = Field(int, low=2, high=50).check(spec.get("replicates", REPLICATES), f"{where} replicates")
+        seeds = Field(int, low=replicates, high=200).check(spec.get("pool_seeds", len(POOL_SEEDS)),
+                                                          f"{where} pool_seeds")
         out[name] = Scenario(name, Path(path).parent / spec["study"], dict(spec.get("hidden", {})),
                              {k: float(v) for k, v in spec.get("truth", {}).items()}, expect, spec.get("effect"),
                              pool_seeds=seeds, replicates=replicates)
     return list(out.values())
-
-
-def _whole(value: Any, low: int, high: int, where: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-        raise DemcalError(f"{where}: a whole number from {low} to {high} (got {value!r})")
-    return value
 
 
 def hidden_study(study: Study, scenario: Scenario) -> tuple[Study, dict[str, float]]:
