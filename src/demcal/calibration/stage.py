@@ -236,18 +236,19 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
                               f"(at most {goes_on} reach it)")
 
 
-def stage_study(stage_path: Path) -> tuple[Study, str]:
-    """The study of any stage file (this engine's or the bending stage's) and the stage's name."""
+def stage_header(stage_path: Path) -> tuple[Study, str, dict[str, Any]]:
+    """The study of any stage file (this engine's or the bending stage's), the stage's name and its
+    [stage] section as written."""
     raw = read_toml(stage_path, "stage file")
     sec = raw.get("stage")
     if not isinstance(sec, dict) or not isinstance(sec.get("study"), str):
         raise DemcalError(f"{stage_path}: not a stage file (no [stage] study)")
-    return load_study(stage_path.parent / sec["study"]), str(sec.get("name") or stage_path.stem)
+    return load_study(stage_path.parent / sec["study"]), str(sec.get("name") or stage_path.stem), sec
 
 
 def stage_dir(stage_path: Path, root: Path) -> Path:
     """runs/<study>/<stage name>/ of any stage file, where its tables and calibration.csv go."""
-    study, name = stage_study(stage_path)
+    study, name, _ = stage_header(stage_path)
     return runner.study_dir(study, root) / name
 
 
@@ -520,4 +521,4 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["StageConfig", "describe", "inherited", "load_stage", "run_stage", "stage_dir", "stage_study"]
+__all__ = ["StageConfig", "describe", "inherited", "load_stage", "run_stage", "stage_dir", "stage_header"]

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from demcal.calibration.stage import describe, load_stage, run_stage, stage_study
+from demcal.calibration.stage import describe, load_stage, run_stage, stage_header
 from demcal.cli.run import _backend_args, _engine_args, _mpi, _runs_dir_arg, make_backend, runs_dir
 from demcal.core.errors import DemcalError
 from demcal.engine.binary import find_engine
@@ -56,7 +56,7 @@ def _report(args: argparse.Namespace) -> int:
     for f in args.stages:
         if not f.is_file():
             raise DemcalError(f"stage file {f} not found")
-    root = runs_dir(args, stage_study(args.stages[0])[0])
+    root = runs_dir(args, stage_header(args.stages[0])[0])
     paths = write_calibration_report(args.stages, root, args.out or root / "calibration")
     print(f"wrote {paths['html']} and {paths['markdown']}")
     return 0

@@ -30,10 +30,10 @@ import pandas as pd
 from matplotlib.figure import Figure as MplFigure
 
 from demcal import __version__, doe
-from demcal.calibration.stage import stage_study
+from demcal.calibration.stage import stage_header
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, read_csv_table
-from demcal.core.schema import parameter_fields, read_toml
+from demcal.core.schema import parameter_fields
 from demcal.doe import plots
 from demcal.engine.deck import template_dir
 from demcal.execution.runner import read_results, study_dir
@@ -110,9 +110,8 @@ class StageView:
 
 def read_stage(stage_file: Path, root: Path) -> StageView:
     """Read a stage's folder (runs/<study>/<stage>/); a stage that has not run yet has no summary."""
-    study, name = stage_study(stage_file)
+    study, name, sec = stage_header(stage_file)
     folder = study_dir(study, root) / name
-    sec = read_toml(stage_file, "stage file")["stage"]
     kind = "stage" if "steps" in sec else "bending-stage"  # the bending stage has a loop of its own
     view = StageView(stage_file, folder, study, None, None, command=f"demcal {kind} {stage_file}")
     if not (folder / "summary.json").is_file():
