@@ -1,6 +1,7 @@
 """Test doubles of the stage engine: an evaluator whose responses follow known functions plus seeded
 noise, and a backend that 'runs' a job by writing the status a finished run would write. They test the
-logic of the steps, the stages and the evaluator without the engine; nothing in demcal imports them."""
+logic of the steps, the stages and the evaluator without the engine. Beside them, the one way the engine
+tests start a stage again after an outside signal. Nothing in demcal imports this module."""
 
 from __future__ import annotations
 
@@ -85,3 +86,21 @@ class StatusBackend:
             job.run.write_status(status)
             self.ran.append(job.run.id)
             on_done(job.run, status)
+
+
+def run_stage_resuming(cfg: Any, engine: Any, root: Any, attempts: int = 3) -> dict[str, Any]:
+    """`stage.run_stage` on the real engine with two workers, started again (as a user would) when a
+    run was stopped by a signal from outside demcal; such a run runs again on resuming."""
+    import io
+
+    from demcal.calibration import stage
+    from demcal.core.errors import DemcalError
+    from demcal.execution.backends import LocalBackend
+
+    for attempt in range(attempts):
+        try:
+            return stage.run_stage(cfg, engine, root, LocalBackend(2), stream=io.StringIO())
+        except DemcalError as err:
+            if "from outside demcal" not in str(err) or attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from tests.stage_doubles import run_stage_resuming
 
 from demcal.calibration import stage
 from demcal.core.errors import DemcalError
@@ -64,16 +65,7 @@ def test_the_mixture_stage_fits_a_bbd_on_the_engine_with_the_stalk_stage_fixed(t
     pd.DataFrame({"name": list(STALK), "value": list(STALK.values()), "unit": "-"}).to_csv(
         stalk_out / "calibration.csv", index=False)
 
-    def run() -> dict:
-        for attempt in range(3):  # a run stopped by a signal from outside demcal runs again on resuming
-            try:
-                return stage.run_stage(cfg, engine, root, LocalBackend(2), stream=io.StringIO())
-            except DemcalError as err:
-                if "from outside demcal" not in str(err) or attempt == 2:
-                    raise
-        raise AssertionError("unreachable")
-
-    summary = run()
+    summary = run_stage_resuming(cfg, engine, root)
     out = root / "calibrate-demo-mixture" / "mixture-stage"
     for name in ("surface_design.csv", "surface_runs.csv", "surface_coefficients.csv", "optimum.csv",
                  "validation.csv", "calibration.csv", "summary.json"):
@@ -95,6 +87,6 @@ def test_the_mixture_stage_fits_a_bbd_on_the_engine_with_the_stalk_stage_fixed(t
         assert low <= calib.loc[name, "value"] <= high
     assert summary["optimum"]["message"]
     # Everything is on disk: the same stage again runs no engine.
-    again = run()
+    again = run_stage_resuming(cfg, engine, root)
     assert again["engine_runs"] == summary["engine_runs"]
     assert len(pd.read_csv(root / "calibrate-demo-mixture" / "results.csv")) == len(results)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from tests.conftest import small_study_text
-from tests.stage_doubles import PolynomialEvaluator
+from tests.stage_doubles import PolynomialEvaluator, run_stage_resuming
 
 from demcal import doe
 from demcal.calibration import stage
@@ -284,13 +284,7 @@ center = 1
     (tmp_path / "short.toml").write_text(text)
     cfg = stage.load_stage(tmp_path / "short.toml")
     root = tmp_path / "runs"
-    for attempt in range(3):  # a run stopped by a signal from outside demcal runs again on resuming
-        try:
-            summary = stage.run_stage(cfg, engine, root, LocalBackend(2), stream=io.StringIO())
-            break
-        except DemcalError as err:
-            if "from outside demcal" not in str(err) or attempt == 2:
-                raise
+    summary = run_stage_resuming(cfg, engine, root)
     out = root / "short-stage" / "short"
     for name in ("screen_design.csv", "screen_effects.csv", "screen_factors.csv", "steepest_path.csv",
                  "surface_design.csv", "surface_coefficients.csv", "optimum.csv", "validation.csv",
