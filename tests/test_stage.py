@@ -291,8 +291,9 @@ center = 1
                  "calibration.csv", "summary.json"):
         assert (out / name).is_file(), name
     results = pd.read_csv(root / "short-stage" / "results.csv")
-    # At most 4 + 3 + 9 + 1 points (a failed run's retry with a new seed is listed beside it).
-    assert len(results) == summary["engine_runs"] and (results.status == "done").sum() <= 4 + 3 + 9 + 1
+    # At most 4 + 3 + 9 + 1 points carry an angle (a failed run, or one whose heap held no angle, has
+    # its retry with a new seed listed beside it).
+    assert len(results) == summary["engine_runs"] and results.repose_angle_deg.notna().sum() <= 4 + 3 + 9 + 1
     assert set(results.status) <= {"done", "failed"}
     assert summary["optimum"]["message"]
     calib = pd.read_csv(out / "calibration.csv").set_index("name")

@@ -100,13 +100,14 @@ def test_optimise_meets_a_reachable_target_and_says_plainly_when_not() -> None:
     assert f"predicts {far.predicted:.6g}" in far.message
 
 
-def _evaluator(tmp_path: Path, outcome, seeds: str = "[1]") -> tuple[Evaluator, StatusBackend]:
+def _evaluator(tmp_path: Path, outcome, seeds: str = "[1]", require: tuple[str, ...] = ()
+               ) -> tuple[Evaluator, StatusBackend]:
     tmp_path.mkdir(exist_ok=True)
     path = tmp_path / "study.toml"
     path.write_text(small_study_text(name="ev", seeds=seeds))
     backend = StatusBackend(outcome)
     return Evaluator(load_study(path), Engine(binary="liggghts", version="test"), tmp_path / "runs", backend,
-                     stream=io.StringIO()), backend
+                     stream=io.StringIO(), require=require), backend
 
 
 def _angle(job) -> dict[str, float]:
@@ -143,6 +144,20 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
     ev, _ = _evaluator(tmp_path / "always", lambda job: "out of memory")
     with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
         ev.evaluate([{A: 0.4}])
+
+
+def test_a_run_without_the_stage_response_is_retried_when_the_evaluator_requires_it(tmp_path: Path) -> None:
+    def flat(job):  # seed 1 at restitution 0.4 leaves a heap too flat to carry an angle
+        if job.case.seed == 1 and job.case.contacts["stalk-stalk"]["restitution"] == 0.4:
+            return {"repose_angle_deg": None, "lost_fraction": 0.0}
+        return _angle(job)
+
+    ev, _ = _evaluator(tmp_path / "kept", flat)
+    assert ev.evaluate_runs([{A: 0.4}])["repose_angle_deg"].isna().all()  # not required: kept as it is
+    ev, _ = _evaluator(tmp_path / "required", flat, require=("repose_angle_deg",))
+    runs = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
+    assert list(runs["retry"]) == [1, 0] and runs["repose_angle_deg"].notna().all()
+    assert ev.retries[0]["reason"] == "done without repose_angle_deg"
 
 
 def test_a_deck_without_randomness_retries_the_same_run_and_shares_repeated_points(tmp_path: Path) -> None:

@@ -9,7 +9,9 @@ Every run the evaluator has seen stays listed in the study's results.csv.
 A failed run is retried once with a new seed (counting up from 10001 above the study's largest seed, clear
 of the seeds of repeated points); when the deck has no random element the new seed renders the same run, which is
 then run once more. A point still lacking a run after that raises DemcalError naming the runs and
-their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv).
+their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv). A run
+that finished without one of the `require`d responses (a heap too flat to carry an angle) counts as
+failed here: a stage cannot fit a design table with a hole in it.
 """
 
 from __future__ import annotations
@@ -36,8 +38,9 @@ class Evaluator:
     """Runs design points of one study and keeps every run it has seen (see the module text)."""
 
     def __init__(self, study: Study, engine: Engine, root: Path, backend: Backend | None = None,
-                 stream: TextIO | None = None):
+                 stream: TextIO | None = None, require: Sequence[str] = ()):
         self.study, self.engine, self.root = study, engine, root
+        self.require = list(require)
         self.backend, self.stream = backend, stream or sys.stderr
         self.jobs: dict[str, runner.Job] = {}  # every run seen, by id, in the order first seen
         self.retries: list[dict[str, Any]] = []
@@ -66,7 +69,7 @@ class Evaluator:
         subs = [self.study.with_points(points, conditions=c) for c in series]
         planned = [runner.plan(sub, self.engine, self.root) for sub in subs]
         self._run([j for jobs in planned for j in jobs], subs[0])
-        failed = [j for jobs in planned for j in jobs if j.status().get("status") != "done"]
+        failed = [j for jobs in planned for j in jobs if self._unusable(j.status())]
         retry = self._retry(failed, subs)
         rows, missing = [], []
         varied = self.study.varied_conditions
@@ -76,8 +79,9 @@ class Evaluator:
                 if again is not None:
                     use = again
                 st = use.status()
-                if st.get("status") != "done":
-                    missing.append(f"{use.run.id} ({st.get('status', 'pending')}: {st.get('reason', '')})")
+                why = self._unusable(st)
+                if why:
+                    missing.append(f"{use.run.id} ({why})")
                     continue
                 row: dict[str, Any] = {"point": job.case.point_index, "condition": ci, **job.case.point}
                 row.update({k: use.case.conditions[k] for k in varied})
@@ -94,6 +98,15 @@ class Evaluator:
             return pd.DataFrame(columns=["point", "condition", *varied, "replicate", "seed", "run_id", "retry",
                                          *self.responses])
         return pd.DataFrame(rows).sort_values(["point", "condition"], kind="stable").reset_index(drop=True)
+
+    def _unusable(self, status: Mapping[str, Any]) -> str:
+        """Why a run's status cannot go into the table ('' when it can): not done, or done without a
+        required response."""
+        if status.get("status") != "done":
+            return f"{status.get('status', 'pending')}: {status.get('reason', '')}"
+        values = status.get("responses", {})
+        lacking = [r for r in self.require if not _finite(values.get(r))]
+        return f"done without {', '.join(lacking)}" if lacking else ""
 
     def dry_run(self, points: Sequence[Point] | None = None) -> None:
         """Render the decks of the study's own runs (or of `points`) without running them."""
@@ -142,7 +155,9 @@ class Evaluator:
                 self._run([again], subs[0])
                 continue
             (same if again.run.id == job.run.id else fresh).append(again)
-            self.retries.append({"run_id": job.run.id, "seed": job.case.seed, "reason": job.status().get("reason", ""),
+            st = job.status()
+            self.retries.append({"run_id": job.run.id, "seed": job.case.seed,
+                                 "reason": st.get("reason") or self._unusable(st),
                                  "retry_run_id": again.run.id, "retry_seed": seed})
         if fresh:
             self._run(fresh, subs[0])
@@ -154,6 +169,10 @@ class Evaluator:
         seed = self._next_seed
         self._next_seed += 1
         return seed
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
 
 
 def summarise(runs: pd.DataFrame, responses: Sequence[str]) -> pd.DataFrame:

@@ -307,7 +307,8 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     study = load_study(cfg.study_path)
     if cfg.seeds is not None:
         study = study.with_points([{}], seeds=cfg.seeds)
-    ev = evaluator(study) if evaluator else Evaluator(study, engine, root, backend, stream)  # type: ignore[arg-type]
+    ev = (evaluator(study) if evaluator  # type: ignore[arg-type]
+          else Evaluator(study, engine, root, backend, stream, require=[cfg.response]))
     out = runner.study_dir(study, root) / cfg.name
     fixed, skipped = inherited(cfg, study, root)
     if dry_run:
