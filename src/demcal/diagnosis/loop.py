@@ -335,9 +335,8 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
         if (base / "simulations.csv").exists():
             sims = pd.concat([read_simulations(base), sims], ignore_index=True).drop_duplicates("run_id")
         atomic_write(base / "simulations.csv", sims.to_csv(index=False))
-    limited = Settings(**{**settings.__dict__, "candidates": {e.name: e for e in new}})
-    before = search(limited, study, obs, sims, current)
-    after = search(limited, study, obs, sims, new)
+    before = search(settings, study, obs, sims, current, only=[name])
+    after = search(settings, study, obs, sims, new, only=[])
     cal = after.current.calibration
     confirmed = confirm(study, new, cal.values, after.observations, base, engine, backend, stream) if live else None
     lad.write_model(base, [e.name for e in new])

@@ -130,9 +130,11 @@ def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Seq
 
 
 def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFrame,
-           current: Sequence[Effect]) -> Search:
-    """Calibrate the current model version and every candidate (current + one effect) on the
-    measurements, score and rank the candidates, and give the verdict."""
+           current: Sequence[Effect], only: Sequence[str] | None = None) -> Search:
+    """Calibrate the current model version and every candidate (current + one effect; of `only`, if
+    given) on the measurements, score and rank the candidates, and give the verdict. The seed noise is
+    pooled over the runs of every candidate in `settings` whichever are scored, so one model version
+    gets one chi2 however it is asked for."""
     every = [*current, *(e for n, e in settings.candidates.items() if n not in {c.name for c in current})]
     noise = all_noise(sims, study, settings, every)
     cur_label = label(current)
@@ -146,7 +148,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
-        if name in {c.name for c in current}:
+        if name in {c.name for c in current} or (only is not None and name not in only):
             continue
         sur = surrogate(sims, settings, study, [*current, effect], noise)
         try:
