@@ -1,5 +1,6 @@
-"""The model ladder on the shipped heap-size recordings (no engine): the base rung that `diagnose`
-writes and the "was" that `add-effect` prints are one chi2, however many candidates are scored."""
+"""The diagnosis loop on the shipped heap-size recordings (no engine): what each candidate asks for, and
+the base rung that `diagnose` writes and the "was" that `add-effect` prints being one chi2, however
+many candidates are scored."""
 
 from __future__ import annotations
 
@@ -20,6 +21,13 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     base = tmp_path / "heap-size"
     found, _ = run_diagnosis(study, base, None, None, measurements=meas, run=False, recorded=sims)
     chi2 = found.current.calibration.chi2
+    asks = found.asks.set_index("effect")
+    assert asks.loc["segment_thickness", "measurable"] and asks.loc["segment_thickness", "absent_at"] == 0.00215
+    assert not asks.loc["cohesion", "measurable"] and asks.loc["cohesion", "absent_at"] == 0.0
+    thickness = found.scored["segment_thickness"].calibration.values["conditions.sphere_radius"]
+    assert asks.loc["segment_thickness", "calibrated"] == thickness
+    top = str(found.candidates.iloc[0]["effect"])
+    assert f"## What {top} asks for" in (base / "diagnosis" / "summary.md").read_text()
     ladder, text = add_effect(study, base, "cohesion", None, None, measurements=meas, live=False, recorded=sims)
     assert list(ladder["model"]) == ["base", "cohesion"]
     assert ladder["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-9)

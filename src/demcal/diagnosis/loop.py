@@ -102,18 +102,20 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     v = found.verdict
     reach = reachability(found.surrogates[found.current_label], found.observations)
     best = found.candidates.iloc[0]["effect"] if len(found.candidates) else None
-    paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv",
+    paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "asks.csv",
                                              "surrogates.csv", "reachability.csv", "misfit.json", "summary.md",
                                              "residuals.png")}
     atomic_write(paths["residuals.csv"], cur.residuals.to_csv(index=False))
     atomic_write(paths["candidates.csv"], found.candidates.to_csv(index=False))
     atomic_write(paths["bias.csv"], found.bias.to_csv(index=False))
+    atomic_write(paths["asks.csv"], found.asks.to_csv(index=False))
     atomic_write(paths["reachability.csv"], reach.to_csv(index=False))
     surfaces = pd.concat([s.table().assign(model=name) for name, s in found.surrogates.items()], ignore_index=True)
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
-               "min_delta_aicc": min_delta_aicc}
+               "min_delta_aicc": min_delta_aicc,
+               "asks_for": found.asks[found.asks["effect"] == (v.effect or best)].to_dict("records") if best else []}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
@@ -154,6 +156,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()]
         lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
+        lines += _asks_lines(found, study, v.effect or str(found.candidates.iloc[0]["effect"]))
         if v.effect:
             shift = found.bias[found.bias["effect"] == v.effect]
             if len(shift):
@@ -168,6 +171,23 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
         lines += [f"Next: `demcal add-effect {study.path} {v.effect}` records the new model version, recalibrates "
                   "(reusing every run on disk) and confirms it with live engine runs.", ""]
     return "\n".join(lines)
+
+
+def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
+    """What the named (or best) candidate calibrates to, against its absence; a value the study states
+    is one the user can check on the samples."""
+    rows = found.asks[found.asks["effect"] == name] if len(found.asks) else found.asks
+    if not len(rows):
+        return []
+    out = [f"## What {name} asks for", ""]
+    for _, r in rows.iterrows():
+        if r["measurable"]:
+            out.append(f"- {r['parameter']} = {r['calibrated']:.4g} where {study.path.name} states "
+                       f"{r['absent_at']:.4g} ({100 * r['change']:+.0f}%): measure it on the samples; if they "
+                       f"have the study's value, {name} is not the missing effect.")
+        else:
+            out.append(f"- {r['parameter']} = {r['calibrated']:.4g} (absent at {r['absent_at']:.4g}).")
+    return [*out, ""]
 
 
 def _pct(value: float) -> str:

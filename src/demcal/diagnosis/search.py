@@ -89,6 +89,7 @@ class Search:
     bias: pd.DataFrame
     noise_note: str
     skipped: dict[str, str] = field(default_factory=dict)  # candidates not judged, and why
+    asks: pd.DataFrame = field(default_factory=pd.DataFrame)  # what each candidate calibrates to (`asks_for`)
 
 
 def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, str]:
@@ -172,7 +173,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                            top.calibration if top else None)
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
-                  bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped)
+                  bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
+                  asks=asks_for(scored, settings.candidates, study))
 
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
@@ -196,3 +198,20 @@ def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataF
             rows.append({"effect": name, "parameter": path, "without_effect": value, "with_effect": other,
                          "shift": other - value})
     return pd.DataFrame(rows, columns=["effect", "parameter", "without_effect", "with_effect", "shift"])
+
+
+def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: Study) -> pd.DataFrame:
+    """The value each candidate's own parameters calibrate to, against the value at which the effect is
+    absent. Where that is the study's own value (a segment's thickness, a seed's length) the user can
+    measure it: a candidate that explains the misfit only with a shape the samples do not have is not
+    the missing effect. `measurable` marks those rows; `change` is calibrated / absent - 1."""
+    rows = []
+    for name, s in scored.items():
+        effect = effects[name]
+        off = effect.off_values(study)
+        for path in effect.parameters:
+            value, absent = s.calibration.values.get(path, math.nan), off.get(path, math.nan)
+            rows.append({"effect": name, "parameter": path, "calibrated": value, "absent_at": absent,
+                         "measurable": effect.off.get(path) == "study",
+                         "change": value / absent - 1.0 if absent else math.nan})
+    return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change"])

@@ -64,6 +64,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "candidates": frame_table(candidates),
         "ladder": frame_table(ladder.drop(columns=["noise_z"], errors="ignore")) if len(ladder) else None,
         "bias": frame_table(_csv(folder / "bias.csv")),
+        "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
         "reach": frame_table(_csv(folder / "reachability.csv")),
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
