@@ -182,3 +182,34 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
     x, y = sc.load_scenarios(tmp_path / "scenarios.toml")
     assert (x.pool_seeds, x.replicates) == (20, 10)
     assert y.replicates == 10  # a scenario on another's pool measures as many heaps
+
+
+def test_the_simulation_share_weighs_each_residual_alike():
+    from demcal.diagnosis.search import simulation_share
+
+    res = pd.DataFrame({"sim_se": [1.0, 0.0, 3.0, np.nan], "meas_se": [1.0, 2.0, 1.0, 1.0]})
+    assert simulation_share(res) == pytest.approx((0.5 + 0.0 + 0.9) / 3)
+    assert np.isnan(simulation_share(res.iloc[[3]]))
+
+
+def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thresholds():
+    from demcal.diagnosis import candidates as cand
+    from demcal.diagnosis.fitting import Calibration
+
+    res = pd.DataFrame({"segments": [40.0, 80.0, 160.0], "response": "heap_height_m", "z_score": [3.0, -3.0, 3.0],
+                        "difference": [1.0, -1.0, 1.0], "sim_mean": [2.0, 1.0, 2.0], "sim_se": 0.1,
+                        "meas_mean": 1.0, "meas_se": 0.3, "meas_sd": 0.6, "meas_n": 4})
+    base = cand.Scored("", Calibration({RF: 0.3}, chi2=27.0, n=3, k=1, residuals=res, neg2_log_lik=27.0),
+                       pd.DataFrame(columns=["variable", "level", "response", "z"]))
+    best = Calibration({RF: 0.3}, chi2=1.0, n=3, k=2, residuals=res, neg2_log_lik=1.0)
+
+    def table(second_aicc: float) -> pd.DataFrame:
+        return pd.DataFrame({"effect": ["a", "b"], "clears": [True, False], "aicc": [10.0, second_aicc],
+                             "delta_aicc": [-17.0, second_aicc - 27.0], "held_out_rmse_z": [1.0, 1.5],
+                             "excess_explained": [1.0, 0.9], "lr_p": [1e-6, 1e-5]})
+
+    far = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best)
+    assert (far.status, far.effect) == ("effect", "a")
+    near = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best)
+    assert (near.status, near.effect, near.runner_up) == ("tie", "a", "b")
+    assert "cannot tell a from b" in near.reason

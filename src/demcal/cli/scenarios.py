@@ -118,6 +118,7 @@ def _check(args: argparse.Namespace, scen: list) -> int:
         for r in sc.rates(rows, s):
             mark = {True: "pass", False: "FAIL", None: ""}[r["passes"]]
             print(f"{s.name:22s} {r['criterion']:40s} {r['count']:3d}/{r['of']:<3d} {mark}")
+        print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
     folder = Path("runs") / "scenarios-check"
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write(folder / "realisations.csv", pd.concat(all_rows, ignore_index=True).to_csv(index=False))

@@ -210,8 +210,9 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     if top is None:
         return Verdict("unexplained", None, None, suggest, "misfit, and no candidate effect to try", details)
     words = _trend_words(details["trends"])
-    clear_of_runner = second is None or not bool(second["clears"]) or (
-        math.isfinite(second["aicc"]) and second["aicc"] - top["aicc"] >= TIE_AICC)
+    # Clear of the runner-up whether or not that one clears the thresholds itself: a candidate within 2
+    # in AICc explains the data as well, and naming either would be a coin toss.
+    clear_of_runner = second is None or not math.isfinite(second["aicc"]) or second["aicc"] - top["aicc"] >= TIE_AICC
     if bool(top["clears"]) and clear_of_runner:
         if best_fit is not None and math.isfinite(best_fit.p_value) and best_fit.p_value >= alpha:
             return Verdict("effect", str(top["effect"]), runner, [],

@@ -26,7 +26,7 @@ from demcal.calibration.evaluator import Evaluator
 from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Study
-from demcal.diagnosis.search import search
+from demcal.diagnosis.search import search, simulation_share
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
@@ -158,7 +158,12 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
           realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
     dof and p, misfit found, status, the effect named (or the top candidate), whether the expected
-    effect ranks first, and with it added: chi2/dof and held-out RMSE (z units)."""
+    effect ranks first, and with it added: chi2/dof and held-out RMSE (z units). `sim_share` is the
+    share of the simulations' own seed noise in the base model's residual variance
+    (`search.simulation_share`): the larger it is, the less of a hidden effect the design can see.
+    `oracle` says whether the true effect's own likelihood-ratio test, uncorrected, rejects the base
+    model at the settings' alpha: what a diagnosis told which effect to test could detect, so a
+    shortfall of the misfit rate below it is the method's and the rest is the data's."""
     rows = []
     for r in range(realisations):
         rng = np.random.default_rng(first_seed + r)
@@ -168,12 +173,15 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
         table = found.candidates
         top = str(table.iloc[0]["effect"]) if len(table) else None
         row = {"scenario": scenario.name, "realisation": r, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
+               "sim_share": simulation_share(cal.residuals),
                "misfit": found.verdict.status != "fits",
                "status": found.verdict.status, "named": found.verdict.effect, "top": top,
                "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series)}
         if scenario.effect and scenario.effect in found.scored:
             s = found.scored[scenario.effect]
             row["true_first"] = top == scenario.effect
+            lr = table.loc[table["effect"] == scenario.effect, "lr_p"].to_numpy(dtype=float)
+            row["oracle"] = bool(len(lr) and lr[0] < settings.alpha)
             row["after_chi2_per_dof"] = s.calibration.chi2 / s.calibration.dof if s.calibration.dof > 0 else math.nan
             row["after_held_out_rmse_z"] = s.held_out_rmse
         rows.append(row)
@@ -182,7 +190,9 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
 
 # The pass criteria of each expected outcome: (what is counted, the count needed out of 20, scaled).
 CRITERIA = {
-    "effect": [("misfit detected", "misfit", 18), ("true effect ranked first", "true_first", 16),
+    "effect": [("misfit detected", "misfit", 18),
+               ("detectable: its own LR test, uncorrected", "oracle", None),
+               ("true effect ranked first", "true_first", 16),
                ("named as the effect", "named_true", None),
                ("chi2/dof <= 1.5 with it", "after_chi2_ok", None),
                ("held-out RMSE <= 1.3 x noise with it", "after_rmse_ok", None)],
@@ -199,6 +209,7 @@ def rates(rows: pd.DataFrame, scenario: Scenario) -> list[dict[str, Any]]:
     flags = {
         "misfit": rows["misfit"],
         "true_first": rows.get("true_first", pd.Series(False, index=rows.index)).fillna(False).astype(bool),
+        "oracle": rows.get("oracle", pd.Series(False, index=rows.index)).fillna(False).astype(bool),
         "named_true": (rows["status"] == "effect") & (rows["named"] == scenario.effect),
         "after_chi2_ok": rows.get("after_chi2_per_dof", pd.Series(np.nan, index=rows.index)) <= 1.5,
         "after_rmse_ok": rows.get("after_held_out_rmse_z", pd.Series(np.nan, index=rows.index)) <= 1.3,

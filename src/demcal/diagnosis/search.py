@@ -108,6 +108,20 @@ def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, s
                                               f"too few values there to compare with: {'; '.join(where)}")
 
 
+# Above this share of the residuals' variance the simulations' own noise hides effects the measurements
+# would show: the diagnosis says so and points at more seeds.
+SIMULATION_SHARE_NOTE = 1.0 / 3.0
+
+
+def simulation_share(residuals: pd.DataFrame) -> float:
+    """The mean share of the simulations' seed noise (sim_se^2) in each residual's variance (sim_se^2 +
+    meas_se^2): 0 when the surrogates are exact, 1/2 when they are as noisy as the measurements."""
+    sim = residuals["sim_se"].to_numpy(dtype=float) ** 2
+    total = sim + residuals["meas_se"].to_numpy(dtype=float) ** 2
+    ok = np.isfinite(total) & (total > 0)
+    return float(np.mean(sim[ok] / total[ok])) if ok.any() else math.nan
+
+
 def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> tuple[pd.DataFrame, str]:
     """Measurements without a standard error (one replicate, no sd) take the simulation's seed scatter
     of one run as theirs, divided by sqrt(n); the note says where."""
@@ -146,6 +160,11 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     note = "; ".join(n for n in (left_out, note) if n)
     variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
     current_scored = cand.score("", base_sur, obs, variables)
+    share = simulation_share(current_scored.calibration.residuals)
+    if share > SIMULATION_SHARE_NOTE:
+        note = "; ".join(n for n in (note, f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' "
+                                           "variance: more seeds per design point would let the tests see smaller "
+                                           "effects") if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
