@@ -213,3 +213,14 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     near = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (near.status, near.effect, near.runner_up) == ("tie", "a", "b")
     assert "cannot tell a from b" in near.reason
+
+
+def test_a_pool_refuses_seeds_the_design_also_uses(tmp_path):
+    from tests.conftest import small_study_text
+
+    from demcal.experiments import load_study
+
+    (tmp_path / "study.toml").write_text(small_study_text(name="overlap", seeds="[1, 102]"))
+    scenario = sc.Scenario("s", study=tmp_path / "study.toml", hidden={}, truth={}, expect="fits")
+    with pytest.raises(DemcalError, match="seed 102 is both a design seed and a pool seed"):
+        sc.record(load_study(tmp_path / "study.toml"), scenario, tmp_path / "runs", None, None)

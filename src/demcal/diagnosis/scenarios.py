@@ -32,7 +32,7 @@ from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
 from demcal.execution.backends import Backend
 
-POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (1-10); `pool_seeds` sets how many
+POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (below 101); `pool_seeds` sets how many
 REPLICATES = 4                       # measured heaps per condition in one realisation
 EXPECT = ("fits", "effect", "unexplained", "tie")
 
@@ -105,6 +105,11 @@ def record(study: Study, scenario: Scenario, root: Path, engine: Engine, backend
     true parameters with the hidden effect on. One row per run: the varied conditions, seed, run_id
     and the responses."""
     seeds = range(POOL_SEEDS[0], POOL_SEEDS[0] + scenario.pool_seeds)
+    shared = sorted(set(study.seeds) & set(seeds))
+    if shared:
+        raise DemcalError(f"{study.path}: seed {shared[0]} is both a design seed and a pool seed of scenario "
+                          f"{scenario.name} ({seeds[0]}-{seeds[-1]}): the measurements would share the "
+                          "simulations' random numbers; keep the study's seeds below 101")
     sub, point = hidden_study(study, scenario)
     sub = sub.with_points([point], seeds=list(seeds))
     ev = Evaluator(sub, engine, root, backend=backend, stream=stream)
