@@ -22,13 +22,13 @@ SCENARIOS = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 5/20 (needs 18), cohesion ranked first 3/20 (needs 16)",
-    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 2/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 5/20 (needs 16), misfit detected 5/20; segment thickness ranked first 20/20",
+    "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
+    "plate-friction-tube": "misfit detected 4/20 (needs 18); plate friction ranked first 19/20 passes",
+    "wall-adhesion": "ends unexplained 3/20 (needs 16): misfit detected 14/20, segment thickness named in 11",
 }
 # Wrong names where a library effect is hidden (docs/scenarios.md): cohesion behind the heap-size series
-# is named plate friction in 2 and length spread in 1 of 20 realisations, which move these heaps alike.
-WRONG_NAMES = {"cohesion-heap-size": "named plate_friction 2/20 and length_spread 1/20"}
+# is named plate friction in 3 of 20 realisations; the two move these heaps alike.
+WRONG_NAMES = {"cohesion-heap-size": "named plate_friction 3/20"}
 
 
 @pytest.fixture(scope="module")
