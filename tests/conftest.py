@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -149,3 +150,10 @@ def cluster():
         else:
             os.environ["SLURM_CONF"] = old
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def foreground_signals() -> None:
+    """For a batch started as a shell job (`preexec_fn`): Ctrl-C's SIGINT at its default. A suite
+    started in the background by a shell without job control inherits SIGINT ignored, and so would
+    the batch (as a background job should); the tests mean a foreground job's Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

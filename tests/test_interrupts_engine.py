@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from tests.conftest import small_study_text
+from tests.conftest import foreground_signals, small_study_text
 
 from demcal.cli import main
 
@@ -62,7 +62,7 @@ def batch(study: Path, runs: Path, workers: int = 2) -> subprocess.Popen:
     # A session of its own, like a shell job: SIGINT to its process group is a Ctrl-C at the terminal.
     return subprocess.Popen([sys.executable, "-m", "demcal.cli", "run", str(study), "--runs-dir", str(runs),
                              "--workers", str(workers)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=foreground_signals)
 
 
 def statuses(folder: Path) -> list[str]:

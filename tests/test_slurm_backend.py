@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from tests.conftest import small_study_text
+from tests.conftest import foreground_signals, small_study_text
 
 from demcal.cli import main
 from demcal.execution import slurm
@@ -35,7 +35,7 @@ def slurm_run(study: Path, runs: Path, *extra: str) -> list[str]:
 
 def background(argv: list[str]) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "demcal.cli", *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, start_new_session=True)
+                            stderr=subprocess.PIPE, start_new_session=True, preexec_fn=foreground_signals)
 
 
 def statuses(folder: Path) -> dict[str, dict]:
