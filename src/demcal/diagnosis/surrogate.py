@@ -87,7 +87,11 @@ class Surrogate:
         return sorted({k for k, _ in self.fits})
 
     def has(self, condition: tuple[float, ...], response: str) -> bool:
-        return (condition, response) in self.fits
+        """Whether the surface exists and knows its noise: a few runs that carried the response (an
+        angle where most heaps are too flat for one) can give a surface whose seed noise nothing
+        estimates, and its predictions no standard error to weigh a residual by."""
+        f = self.fits.get((condition, response))
+        return f is not None and math.isfinite(f.noise_var)
 
     def predict(self, values: Sequence[float], condition: tuple[float, ...], response: str
                 ) -> tuple[float, float]:
