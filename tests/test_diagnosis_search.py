@@ -224,3 +224,14 @@ def test_a_pool_refuses_seeds_the_design_also_uses(tmp_path):
     scenario = sc.Scenario("s", study=tmp_path / "study.toml", hidden={}, truth={}, expect="fits")
     with pytest.raises(DemcalError, match="seed 102 is both a design seed and a pool seed"):
         sc.record(load_study(tmp_path / "study.toml"), scenario, tmp_path / "runs", None, None)
+
+
+def test_a_surface_without_a_noise_estimate_is_not_one_to_compare_with():
+    # At 40 segments two heaps at different points held an angle: a surface, but no seed noise.
+    rf = [0.1, 0.1, 0.3, 0.3, 0.5, 0.5]
+    runs = pd.DataFrame({RF: rf * 2, "segments": [40.0] * 6 + [80.0] * 6,
+                         "repose_angle_deg": [10.0, np.nan, np.nan, 12.0, np.nan, np.nan,
+                                              18.0, 19.0, 21.0, 22.0, 25.0, 24.0]})
+    sur = Surrogate().fit(runs, {RF: (0.1, 0.5)}, ["segments"], ["repose_angle_deg"])
+    assert not sur.has((40.0,), "repose_angle_deg")
+    assert sur.has((80.0,), "repose_angle_deg")
