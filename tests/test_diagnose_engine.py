@@ -14,11 +14,13 @@ from tests.conftest import small_study_text
 
 pytestmark = pytest.mark.engine
 
+# Five levels of one seed: the quadratic surfaces then have residuals to estimate the seed noise from.
 DIAGNOSIS = """
 [diagnosis]
 parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
 responses = ["heap_height_m"]
 candidates = ["rolling_model"]
+levels = 5
 """
 
 
@@ -45,8 +47,8 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
                  "residuals.png", "report.html"):
         assert (folder / name).is_file(), name
     sims = pd.read_csv(runs / "tiny-diag" / "simulations.csv")
-    # base: 3 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.
-    assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 6), ("rolling_model", 6)]
+    # base: 5 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.
+    assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 10), ("rolling_model", 10)]
     folders = {p.name for p in (runs / "tiny-diag" / "simulations").rglob("status.json")}
     again = demcal("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2")
     assert again.returncode == 0, again.stderr

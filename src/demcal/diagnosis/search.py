@@ -155,6 +155,10 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     cur_label = label(current)
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
+    if obs.empty:
+        raise DemcalError(f"model {cur_label}: no measurement can be compared: the simulations' seed noise is "
+                          "unknown at every measured condition (one seed per design point and no more levels "
+                          "than the surface has terms); give the study two or more seeds, or more levels")
     check_covered(obs, base_sur, cur_label)
     obs, note = fill_measurement_noise(obs, base_sur, study)
     note = "; ".join(n for n in (left_out, note) if n)
