@@ -30,6 +30,8 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     assert f"## What {top} asks for" in (base / "diagnosis" / "summary.md").read_text()
     ladder, text = add_effect(study, base, "cohesion", None, None, measurements=meas, live=False, recorded=sims)
     assert list(ladder["model"]) == ["base", "cohesion"]
+    # Both rungs on the same measurements: the new one has one parameter more, so one dof less.
+    assert list(ladder["dof"]) == [found.current.calibration.dof, found.current.calibration.dof - 1]
     assert ladder["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-9)
     assert f"(was {chi2:.3g} on {found.current.calibration.dof})" in text
     assert pd.read_csv(base / "ladder.csv")["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-6)

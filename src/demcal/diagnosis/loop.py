@@ -356,7 +356,8 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
             sims = pd.concat([read_simulations(base), sims], ignore_index=True).drop_duplicates("run_id")
         atomic_write(base / "simulations.csv", sims.to_csv(index=False))
     before = search(settings, study, obs, sims, current, only=[name])
-    after = search(settings, study, obs, sims, new, only=[])
+    # The new rung on the measurements the old one was judged on: rungs compare like with like.
+    after = search(settings, study, before.observations, sims, new, only=[])
     cal = after.current.calibration
     confirmed = confirm(study, new, cal.values, after.observations, base, engine, backend, stream) if live else None
     lad.write_model(base, [e.name for e in new])
