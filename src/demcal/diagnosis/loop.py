@@ -115,7 +115,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                "min_delta_aicc": min_delta_aicc,
-               "asks_for": found.asks[found.asks["effect"] == (v.effect or best)].to_dict("records") if best else []}
+               "asks_for": _asks_of(found, v.effect or best).to_dict("records")}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
@@ -173,10 +173,15 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
     return "\n".join(lines)
 
 
+def _asks_of(found: Search, name: str | None) -> pd.DataFrame:
+    """The rows of `Search.asks` of one candidate (none for no name)."""
+    return found.asks[found.asks["effect"] == name] if name and len(found.asks) else found.asks.iloc[:0]
+
+
 def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     """What the named (or best) candidate calibrates to, against its absence; a value the study states
     is one the user can check on the samples."""
-    rows = found.asks[found.asks["effect"] == name] if len(found.asks) else found.asks
+    rows = _asks_of(found, name)
     if not len(rows):
         return []
     out = [f"## What {name} asks for", ""]
