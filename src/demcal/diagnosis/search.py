@@ -160,15 +160,13 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                           "unknown at every measured condition (one seed per design point and no more levels "
                           "than the surface has terms); give the study two or more seeds, or more levels")
     check_covered(obs, base_sur, cur_label)
-    obs, note = fill_measurement_noise(obs, base_sur, study)
-    note = "; ".join(n for n in (left_out, note) if n)
+    obs, filled = fill_measurement_noise(obs, base_sur, study)
     variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
     current_scored = cand.score("", base_sur, obs, variables)
     share = simulation_share(current_scored.calibration.residuals)
-    if share > SIMULATION_SHARE_NOTE:
-        note = "; ".join(n for n in (note, f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' "
-                                           "variance: more seeds per design point would let the tests see smaller "
-                                           "effects") if n)
+    noisy = (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
+             "design point would let the tests see smaller effects") if share > SIMULATION_SHARE_NOTE else ""
+    note = "; ".join(n for n in (left_out, filled, noisy) if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
