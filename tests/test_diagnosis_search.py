@@ -235,3 +235,15 @@ def test_a_surface_without_a_noise_estimate_is_not_one_to_compare_with():
     sur = Surrogate().fit(runs, {RF: (0.1, 0.5)}, ["segments"], ["repose_angle_deg"])
     assert not sur.has((40.0,), "repose_angle_deg")
     assert sur.has((80.0,), "repose_angle_deg")
+
+
+def test_a_design_without_any_noise_estimate_says_how_to_get_one(setup):
+    # One seed per design point and as many rolling-friction levels as the quadratic has terms: no
+    # surface leaves a residual to estimate the seeds' scatter from, so nothing can be compared.
+    study, settings, sims = setup
+    one = sims[sims["seed"] == study.seeds[0]]
+    # The fixture writes the base runs once per candidate loop; one copy each, as a design has them.
+    base = one["model"] == "base"
+    one = pd.concat([one[base].drop_duplicates([RF, "segments"]), one[~base]])
+    with pytest.raises(DemcalError, match="two or more seeds, or more levels"):
+        search(settings, study, measurements(study, {}), one, [])

@@ -22,7 +22,7 @@ SCENARIOS = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 11/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
+    "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
     "plate-friction-tube": "misfit detected 4/20 (needs 18); plate friction ranked first 19/20 passes",
     "wall-adhesion": "ends unexplained 2/20 (needs 16): misfit detected 14/20, segment thickness named in 12",
 }

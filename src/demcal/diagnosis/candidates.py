@@ -45,6 +45,7 @@ class Scored:
     name: str                    # the effect it adds ("" for the current model)
     calibration: Calibration
     held_out: pd.DataFrame       # variable, level, response, z
+    one_sided: bool = False      # its one parameter is absent at an end of its range (`Effect.absent_at_bound`)
 
     @property
     def held_out_mse(self) -> float:
@@ -56,8 +57,9 @@ class Scored:
         return math.sqrt(self.held_out_mse) if math.isfinite(self.held_out_mse) else math.nan
 
 
-def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str]) -> Scored:
-    return Scored(name, calibrate(surrogate, obs), held_out(surrogate, obs, variables))
+def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
+          one_sided: bool = False) -> Scored:
+    return Scored(name, calibrate(surrogate, obs), held_out(surrogate, obs, variables), one_sided)
 
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
@@ -86,7 +88,7 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         clears = bool(math.isfinite(delta) and delta <= -min_delta_aicc and math.isfinite(gain)
                       and gain > gain_se)
         rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
-                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, cal),
+                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, cal, s.one_sided),
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
@@ -101,15 +103,22 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
     return table
 
 
-def likelihood_ratio_p(current: Calibration, other: Calibration) -> float:
+def likelihood_ratio_p(current: Calibration, other: Calibration, one_sided: bool = False) -> float:
     """p-value of the likelihood-ratio test of the current model against one with an effect more: the
     drop of -2 log likelihood, chi2-distributed on the parameters the effect adds (nan for a switch
     that adds none: not nested). The candidate's surfaces are fitted apart from the current model's,
-    so the drop can come out slightly negative; it counts as none."""
+    so the drop can come out slightly negative; it counts as none. `one_sided`: the effect adds one
+    parameter that is absent at an end of its range (cohesion 0), so under the current model its
+    estimate sits on that end half the time and the drop is then 0: the drop is distributed as half
+    chi2_0, half chi2_1 (Self & Liang 1987, J. Am. Stat. Assoc. 82:605), and chi2_1 alone would
+    double the p-value."""
     extra = other.k - current.k
     if extra <= 0 or not (math.isfinite(current.neg2_log_lik) and math.isfinite(other.neg2_log_lik)):
         return math.nan
-    return float(stats.chi2.sf(max(0.0, current.neg2_log_lik - other.neg2_log_lik), extra))
+    drop = max(0.0, current.neg2_log_lik - other.neg2_log_lik)
+    if one_sided and extra == 1:
+        return float(0.5 * stats.chi2.sf(drop, 1)) if drop > 0 else 1.0
+    return float(stats.chi2.sf(drop, extra))
 
 
 def focused_p(table: pd.DataFrame) -> tuple[float, int]:

@@ -41,6 +41,16 @@ class Effect:
         return {path: (_study_value(study, path) if value == "study" else float(value))
                 for path, value in self.off.items()}
 
+    def absent_at_bound(self, study: Study) -> bool:
+        """Whether the effect adds one parameter and is absent at an end of its range (cohesion at 0,
+        a length spread of 0): it can then only be added in one direction, which its likelihood-ratio
+        test takes into account (`candidates.likelihood_ratio_p`)."""
+        if len(self.parameters) != 1 or len(self.off) != 1:
+            return False
+        (path, (low, high)), = self.parameters.items()
+        off = self.off_values(study)[path]
+        return math.isclose(off, low) or math.isclose(off, high)
+
 
 def _study_value(study: Study, path: str) -> float:
     section, _, rest = path.partition(".")
