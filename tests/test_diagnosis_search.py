@@ -213,6 +213,15 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     near = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (near.status, near.effect, near.runner_up) == ("tie", "a", "b")
     assert "cannot tell a from b" in near.reason
+    # The same winner, when its parameter is a property of the samples (a thinner segment): not named.
+    asks = pd.DataFrame({"effect": ["a"], "parameter": ["conditions.sphere_radius"], "calibrated": [0.00207],
+                         "absent_at": [0.00215], "measurable": [True], "change": [0.00207 / 0.00215 - 1]})
+    sample = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best, asks)
+    assert (sample.status, sample.effect, sample.runner_up) == ("unexplained", None, "a")
+    assert "conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%)" in sample.reason
+    assert sample.details["explained_if"][0]["parameter"] == "conditions.sphere_radius"
+    assert cand.verdict(base, table(13.0), ["segments"], 0.05, [], None, best,
+                        asks.assign(measurable=False)).status == "effect"
 
 
 def test_a_pool_refuses_seeds_the_design_also_uses(tmp_path):

@@ -24,7 +24,7 @@ REALISATIONS = 20
 SHORTFALLS = {
     "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
     "plate-friction-tube": "misfit detected 4/20 (needs 18); plate friction ranked first 19/20 passes",
-    "wall-adhesion": "ends unexplained 2/20 (needs 16): misfit detected 14/20, segment thickness named in 12",
+    "wall-adhesion": "ends unexplained 14/20 (needs 16): misfit detected 14/20, all of them end unexplained",
 }
 # Wrong names where a library effect is hidden (docs/scenarios.md): cohesion behind the heap-size series
 # is named plate friction in 3 of 20 realisations; the two move these heaps alike.

@@ -182,10 +182,13 @@ class Verdict:
 
 
 def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alpha: float,
-            suggest: Sequence[str], separation: dict[str, Any] | None, best_fit: Calibration | None) -> Verdict:
+            suggest: Sequence[str], separation: dict[str, Any] | None, best_fit: Calibration | None,
+            asks: pd.DataFrame | None = None) -> Verdict:
     """The verdict from the current model's fit and the candidate table (module text). `suggest`: the
     condition variables worth measuring as a series; `separation`: where the two best candidates
-    differ most (`separating_series`); `best_fit`: the top candidate's calibration."""
+    differ most (`separating_series`); `best_fit`: the top candidate's calibration; `asks`: what each
+    candidate calibrates to (`search.asks_for`), whose `measurable` rows keep a winner that is only a
+    different sample (a thinner segment) from being named as the missing effect."""
     cal = current.calibration
     details: dict[str, Any] = {"chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
                                "trends": trends(cal, variables, alpha)}
@@ -224,6 +227,19 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     clear_of_runner = second is None or not math.isfinite(second["aicc"]) or second["aicc"] - top["aicc"] >= TIE_AICC
     if bool(top["clears"]) and clear_of_runner:
         if best_fit is not None and math.isfinite(best_fit.p_value) and best_fit.p_value >= alpha:
+            sample = _measurable(asks, str(top["effect"]))
+            if sample:
+                # It fits only with samples other than the study states: a measurement settles that,
+                # the data cannot; were the samples as stated, what is missing lies outside the library.
+                details["explained_if"] = sample
+                values = "; ".join(f"{r['parameter']} = {r['calibrated']:.4g} where the study states "
+                                   f"{r['absent_at']:.4g}{_change(r['change'])}" for r in sample)
+                return Verdict("unexplained", None, str(top["effect"]), suggest,
+                               f"unexplained discrepancy unless the samples differ from the study: "
+                               f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
+                               f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; measure "
+                               "it on the samples: if they are as the study states, the missing effect is "
+                               "not in the library", details)
             return Verdict("effect", str(top["effect"]), runner, [],
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
                            f"error {top['held_out_rmse_z']:.3g} (z units), chi2 {best_fit.chi2:.3g} on "
@@ -239,6 +255,19 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"threshold (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g})", details)
+
+
+def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
+    """The rows of `asks` of `effect` whose parameter is a measurable property of the samples."""
+    if asks is None or not len(asks):
+        return []
+    rows = asks[(asks["effect"] == effect) & asks["measurable"].astype(bool)]
+    return [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()} for r in rows.to_dict("records")]
+
+
+def _change(change: float) -> str:
+    """ (+3.2%), or nothing where the change has no ratio (from 0)."""
+    return f" ({100 * change:+.1f}%)" if math.isfinite(change) else ""
 
 
 def _trend_words(found: Sequence[Mapping[str, Any]]) -> str:

@@ -35,6 +35,9 @@ class Effect:
     parameters: dict[str, tuple[float, float]] = field(default_factory=dict)  # path -> (low, high), SI
     off: dict[str, float | str] = field(default_factory=dict)  # path -> value where the effect is absent
     source: str = "library"
+    # Its parameters are properties of the samples that can be measured (a segment's thickness), not
+    # physics the model lacks: a misfit it removes is a question for a calliper first.
+    measurable: bool = False
 
     def off_values(self, study: Study) -> dict[str, float]:
         """The value of each added parameter at which the effect is absent, for this study."""
@@ -70,9 +73,12 @@ def _parse(name: str, raw: Any, experiment: str, where: str, source: str) -> Eff
         raise DemcalError(f"{where}: must be a table (doc, set, parameters, off)")
     if not name or set(name) - NAME_CHARS or len(name) > 60:
         raise DemcalError(f"{where}: an effect name is lower-case letters, digits and _ (got {name!r})")
-    unknown = set(raw) - {"doc", "set", "parameters", "off", "experiment"}
+    unknown = set(raw) - {"doc", "set", "parameters", "off", "measurable", "experiment"}
     if unknown:
-        raise DemcalError(f"{where} {sorted(unknown)[0]}: unknown key (doc, set, parameters, off)")
+        raise DemcalError(f"{where} {sorted(unknown)[0]}: unknown key (doc, set, parameters, off, measurable)")
+    measurable = raw.get("measurable", False)
+    if not isinstance(measurable, bool):
+        raise DemcalError(f"{where} measurable: must be true or false (got {measurable!r})")
     sets, params, off = raw.get("set", {}), raw.get("parameters", {}), raw.get("off", {})
     for key, value in (("set", sets), ("parameters", params), ("off", off)):
         if not isinstance(value, dict):
@@ -91,7 +97,7 @@ def _parse(name: str, raw: Any, experiment: str, where: str, source: str) -> Eff
     if not sets and not ranges:
         raise DemcalError(f"{where}: an effect needs a switch (set) or parameters, or both")
     return Effect(name=name, experiment=experiment, doc=str(raw.get("doc", "")), set=dict(sets),
-                  parameters=ranges, off=dict(off), source=source)
+                  parameters=ranges, off=dict(off), source=source, measurable=measurable)
 
 
 def library(experiment: str, extra: Mapping[str, Any] | None = None, where: str = "") -> dict[str, Effect]:

@@ -115,7 +115,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                "min_delta_aicc": min_delta_aicc,
-               "asks_for": _asks_of(found, v.effect or best).to_dict("records")}
+               "asks_for": _asks_of(found, v.effect or best).to_dict("records"),
+               # the sample properties under which the winner explains the misfit (`candidates.verdict`)
+               "explained_if": v.details.get("explained_if", [])}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
@@ -187,8 +189,9 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     out = [f"## What {name} asks for", ""]
     for _, r in rows.iterrows():
         if r["measurable"]:
+            change = f" ({100 * r['change']:+.0f}%)" if math.isfinite(r["change"]) else ""
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} where {study.path.name} states "
-                       f"{r['absent_at']:.4g} ({100 * r['change']:+.0f}%): measure it on the samples; if they "
+                       f"{r['absent_at']:.4g}{change}: measure it on the samples; if they "
                        f"have the study's value, {name} is not the missing effect.")
         else:
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} (absent at {r['absent_at']:.4g}).")

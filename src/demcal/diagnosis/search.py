@@ -190,12 +190,13 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         separation = cand.separating_series((a, surrogates[a], scored[a].calibration),
                                             (b, surrogates[b], scored[b].calibration), obs, study.varied_conditions)
     suggest = _suggest(obs, study, separation)
+    asks = asks_for(scored, settings.candidates, study)
     verdict = cand.verdict(current_scored, table, study.varied_conditions, settings.alpha, suggest, separation,
-                           top.calibration if top else None)
+                           top.calibration if top else None, asks)
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
                   bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
-                  asks=asks_for(scored, settings.candidates, study))
+                  asks=asks)
 
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
@@ -223,9 +224,9 @@ def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataF
 
 def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: Study) -> pd.DataFrame:
     """The value each candidate's own parameters calibrate to, against the value at which the effect is
-    absent. Where that is the study's own value (a segment's thickness, a seed's length) the user can
+    absent. Where the effect is `measurable` (a segment's thickness, a seed's length) the user can
     measure it: a candidate that explains the misfit only with a shape the samples do not have is not
-    the missing effect. `measurable` marks those rows; `change` is calibrated / absent - 1."""
+    the missing effect. `change` is calibrated / absent - 1."""
     rows = []
     for name, s in scored.items():
         effect = effects[name]
@@ -233,6 +234,6 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
         for path in effect.parameters:
             value, absent = s.calibration.values.get(path, math.nan), off.get(path, math.nan)
             rows.append({"effect": name, "parameter": path, "calibrated": value, "absent_at": absent,
-                         "measurable": effect.off.get(path) == "study",
+                         "measurable": effect.measurable,
                          "change": value / absent - 1.0 if absent else math.nan})
     return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change"])
