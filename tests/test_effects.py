@@ -26,8 +26,14 @@ def test_a_bad_effect_is_refused_naming_its_section(name: str, change: dict, mes
     assert f"study.toml [effects.{name}]" in str(err.value)
 
 
-def test_a_study_effect_of_a_library_name_replaces_it_whole():
-    ours = library("repose", {"segment_thickness": {**GOOD}}, "study.toml")["segment_thickness"]
-    assert (ours.source, ours.measurable) == ("study", False)
-    assert library("repose")["segment_thickness"].measurable
+def test_a_study_effect_of_a_library_name_changes_only_the_keys_it_gives():
+    narrow = {"parameters": {"conditions.sphere_radius": [0.0018, 0.0024]}}
+    ours = library("repose", {"segment_thickness": narrow}, "study.toml")["segment_thickness"]
+    lib = library("repose")["segment_thickness"]
+    assert (ours.source, ours.parameters) == ("study", {"conditions.sphere_radius": (0.0018, 0.0024)})
+    assert (ours.off, ours.measurable, ours.doc) == (lib.off, True, lib.doc)
+    assert not library("repose", {"segment_thickness": {"measurable": False}}, "s.toml")["segment_thickness"].measurable
     assert not library("repose")["cohesion"].measurable
+    # A new parameter path needs its own off value: the library's names the old one.
+    with pytest.raises(DemcalError, match="is not one of its parameters"):
+        library("repose", {"segment_thickness": {"parameters": {"conditions.segment_length": [0.01, 0.03]}}}, "s.toml")

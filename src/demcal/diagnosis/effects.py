@@ -102,15 +102,18 @@ def _parse(name: str, raw: Any, experiment: str, where: str, source: str) -> Eff
 
 def library(experiment: str, extra: Mapping[str, Any] | None = None, where: str = "") -> dict[str, Effect]:
     """The library's effects of `experiment`, with a study's own `[effects.NAME]` sections (`extra`)
-    added or replacing library effects of the same name."""
+    added. A section named as a library effect changes the keys it gives and keeps the library's
+    others (a narrower range keeps the effect's switch, its off value and `measurable`)."""
     with LIBRARY.open("rb") as fh:
-        raw = tomllib.load(fh)
+        raw = tomllib.load(fh).get(experiment, {})
     out = {name: _parse(name, spec, experiment, f"{LIBRARY.name} [{experiment}.{name}]", "library")
-           for name, spec in raw.get(experiment, {}).items()}
+           for name, spec in raw.items()}
     for name, spec in (extra or {}).items():
         sec = f"{where} [effects.{name}]"
         if isinstance(spec, dict) and spec.get("experiment", experiment) != experiment:
             continue
+        if isinstance(spec, dict) and name in raw:
+            spec = {**raw[name], **spec}
         out[name] = _parse(name, spec, experiment, sec, "study")
     return out
 
