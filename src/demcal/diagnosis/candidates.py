@@ -233,7 +233,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 # the data cannot; were the samples as stated, what is missing lies outside the library.
                 details["explained_if"] = sample
                 values = "; ".join(f"{r['parameter']} = {r['calibrated']:.4g} where the study states "
-                                   f"{r['absent_at']:.4g}{_change(r['change'])}" for r in sample)
+                                   f"{r['absent_at']:.4g}{percent_change(r['change'])}" for r in sample)
                 return Verdict("unexplained", None, str(top["effect"]), suggest,
                                f"unexplained discrepancy unless the samples differ from the study: "
                                f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
@@ -265,9 +265,9 @@ def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
     return [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()} for r in rows.to_dict("records")]
 
 
-def _change(change: float) -> str:
-    """ (+3.2%), or nothing where the change has no ratio (from 0)."""
-    return f" ({100 * change:+.1f}%)" if math.isfinite(change) else ""
+def percent_change(change: float, digits: int = 1) -> str:
+    """A relative change as " (+3.2%)", or "" where it has no ratio (a change from 0)."""
+    return f" ({100 * change:+.{digits}f}%)" if math.isfinite(change) else ""
 
 
 def _trend_words(found: Sequence[Mapping[str, Any]]) -> str:

@@ -26,6 +26,7 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
+from demcal.diagnosis.candidates import percent_change
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import reachability
@@ -189,9 +190,8 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     out = [f"## What {name} asks for", ""]
     for _, r in rows.iterrows():
         if r["measurable"]:
-            change = f" ({100 * r['change']:+.0f}%)" if math.isfinite(r["change"]) else ""
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} where {study.path.name} states "
-                       f"{r['absent_at']:.4g}{change}: measure it on the samples; if they "
+                       f"{r['absent_at']:.4g}{percent_change(r['change'], 0)}: measure it on the samples; if they "
                        f"have the study's value, {name} is not the missing effect.")
         else:
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} (absent at {r['absent_at']:.4g}).")
