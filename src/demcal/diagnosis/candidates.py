@@ -262,7 +262,7 @@ def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
     if asks is None or not len(asks):
         return []
     rows = asks[(asks["effect"] == effect) & asks["measurable"].astype(bool)]
-    return [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()} for r in rows.to_dict("records")]
+    return rows.to_dict("records")  # numpy scalars stay: `json_ready` converts them where they are written
 
 
 def percent_change(change: float, digits: int = 1) -> str:
