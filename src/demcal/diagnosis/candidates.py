@@ -257,12 +257,17 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                    f"threshold (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g})", details)
 
 
+def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
+    """The rows of `asks` (`search.asks_for`) of one candidate; none for no table or no name."""
+    if asks is None or not effect or not len(asks):
+        return pd.DataFrame(columns=asks.columns if asks is not None else [])
+    return asks[asks["effect"] == effect]
+
+
 def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
     """The rows of `asks` of `effect` whose parameter is a measurable property of the samples."""
-    if asks is None or not len(asks):
-        return []
-    rows = asks[(asks["effect"] == effect) & asks["measurable"].astype(bool)]
-    return rows.to_dict("records")  # numpy scalars stay: `json_ready` converts them where they are written
+    rows = asks_of(asks, effect)
+    return rows[rows["measurable"].astype(bool)].to_dict("records") if len(rows) else []
 
 
 def percent_change(change: float, digits: int = 1) -> str:

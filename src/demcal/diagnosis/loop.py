@@ -26,7 +26,7 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
-from demcal.diagnosis.candidates import percent_change
+from demcal.diagnosis.candidates import asks_of, percent_change
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import reachability
@@ -116,7 +116,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                "min_delta_aicc": min_delta_aicc,
-               "asks_for": _asks_of(found, v.effect or best).to_dict("records"),
+               "asks_for": asks_of(found.asks, v.effect or best).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
                "explained_if": v.details.get("explained_if", [])}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
@@ -176,15 +176,10 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
     return "\n".join(lines)
 
 
-def _asks_of(found: Search, name: str | None) -> pd.DataFrame:
-    """The rows of `Search.asks` of one candidate (none for no name)."""
-    return found.asks[found.asks["effect"] == name] if name and len(found.asks) else found.asks.iloc[:0]
-
-
 def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     """What the named (or best) candidate calibrates to, against its absence; a value the study states
     is one the user can check on the samples."""
-    rows = _asks_of(found, name)
+    rows = asks_of(found.asks, name)
     if not len(rows):
         return []
     out = [f"## What {name} asks for", ""]
