@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Collection
 from pathlib import Path
 
 import pandas as pd
@@ -84,13 +85,17 @@ def wait_for(predicate, limit: float = 180.0) -> None:
     raise AssertionError("condition not reached in time")
 
 
-def check_complete(runs: Path, name: str, log: Path) -> pd.DataFrame:
+def check_complete(runs: Path, name: str, log: Path, orphaned: Collection[str] = ()) -> pd.DataFrame:
+    """Every run done once. `orphaned`: runs whose engine outlived a killed batch; one of them may
+    have finished on its own before the next batch stopped it, with nobody left to record it, and is
+    then run once more (docs/runner.md)."""
     table = pd.read_csv(runs / name / "results.csv")
     assert len(table) == 4 and table["run_id"].is_unique
     assert table["status"].tolist() == ["done"] * 4, table["reason"].tolist()
     counts = executions(log, runs / name)
     assert sorted(counts) == sorted(table["run_id"])
-    assert all(c["ok"] == 1 for c in counts.values()), counts  # no run finished twice
+    for rid, c in counts.items():  # no run finished twice in batches that could record it
+        assert c["ok"] == 1 or (rid in orphaned and c == {"start": 2, "ok": 2}), counts
     return table
 
 
@@ -114,8 +119,11 @@ def test_interrupted_batch_resumes_with_one_plain_rerun(counted_engine, write_st
         assert "failed" not in left and "running" not in left, left
         assert "interrupted" in proc.stderr.read().decode()
 
+    # After SIGKILL the engines of the killed batch run on until the next batch stops them.
+    orphaned = {p.parent.name for p in (runs / "resume").glob("*/status.json")
+                if how == "sigkill" and json.loads(p.read_text())["status"] == "running"}
     assert main(["run", str(study), "--runs-dir", str(runs), "--workers", "2"]) == 0
-    check_complete(runs, "resume", counted_engine)
+    check_complete(runs, "resume", counted_engine, orphaned)
     for rid, text in finished.items():
         assert (runs / "resume" / rid / "status.json").read_text() == text  # not run again
     # No engine of the stopped batch is left writing into the folders.
