@@ -102,7 +102,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     cur = found.current.calibration
     v = found.verdict
     reach = reachability(found.surrogates[found.current_label], found.observations)
-    best = found.candidates.iloc[0]["effect"] if len(found.candidates) else None
+    focus = found.focus
     paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "asks.csv",
                                              "surrogates.csv", "reachability.csv", "misfit.json", "summary.md",
                                              "residuals.png")}
@@ -116,7 +116,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                "min_delta_aicc": min_delta_aicc,
-               "asks_for": asks_of(found.asks, v.effect or best).to_dict("records"),
+               "asks_for": asks_of(found.asks, focus).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
                "explained_if": v.details.get("explained_if", [])}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
@@ -126,8 +126,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique())))
-    after = found.scored[best].calibration.residuals if best else None
-    plot_residuals(cur.residuals, after, found.current_label, best, study.varied_conditions, paths["residuals.png"])
+    after = found.scored[focus].calibration.residuals if focus else None
+    plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
     return paths
 
 
@@ -159,7 +159,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()]
         lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
-        lines += _asks_lines(found, study, v.effect or str(found.candidates.iloc[0]["effect"]))
+        lines += _asks_lines(found, study, str(found.focus))
         if v.effect:
             shift = found.bias[found.bias["effect"] == v.effect]
             if len(shift):

@@ -91,6 +91,14 @@ class Search:
     skipped: dict[str, str] = field(default_factory=dict)  # candidates not judged, and why
     asks: pd.DataFrame = field(default_factory=pd.DataFrame)  # what each candidate calibrates to (`asks_for`)
 
+    @property
+    def focus(self) -> str | None:
+        """The effect the verdict names, else the best-ranked candidate (None without candidates): the one
+        the diagnosis files show beside the current model."""
+        if self.verdict.effect:
+            return self.verdict.effect
+        return str(self.candidates.iloc[0]["effect"]) if len(self.candidates) else None
+
 
 def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, str]:
     """Measurements of a response at a simulated condition where too few of the model's runs carried
