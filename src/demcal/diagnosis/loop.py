@@ -32,7 +32,7 @@ from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import reachability
 from demcal.diagnosis.search import Search, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
-from demcal.diagnosis.simulations import check_design, evaluator_for, label, model_study, simulate
+from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
 from demcal.engine.binary import Engine
 from demcal.execution.backends import Backend
 
@@ -67,9 +67,19 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
     sims_root = root / "simulations"
     evaluate = evaluator_for(engine, sims_root, backend, stream)
     names = {e.name for e in current}
-    models = [list(current)] + [[*current, e] for n, e in settings.candidates.items() if n not in names]
-    for effects in models:  # every design is checked before anything runs
-        check_design(settings, study, effects)
+    problem = design_problem(settings, study, current)  # every design is checked before anything runs
+    if problem:
+        raise DemcalError(problem)
+    models = [list(current)]
+    for name, effect in settings.candidates.items():
+        if name in names:
+            continue
+        problem = design_problem(settings, study, [*current, effect])
+        if problem:
+            # The other candidates can still be judged; the search reports this one as not judged.
+            print(f"diagnose: candidate {name} left out: {problem}", file=stream, flush=True)
+        else:
+            models.append([*current, effect])
     tables = []
     for i, effects in enumerate(models, start=1):
         print(f"diagnose: model {i} of {len(models)}: {label(effects)}", file=stream, flush=True)

@@ -17,8 +17,9 @@ from demcal.diagnosis import candidates as cand
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import Calibration, check_covered
 from demcal.diagnosis.settings import Settings
-from demcal.diagnosis.simulations import data_points, label
+from demcal.diagnosis.simulations import data_points, design_problem, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
+from demcal.experiments import EXPERIMENTS
 
 
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
@@ -72,7 +73,7 @@ def surrogate(sims: pd.DataFrame, settings: Settings, study: Study, effects: Seq
               noise: SeedNoise | None) -> Surrogate:
     runs = model_runs(sims, settings, study, effects)
     return Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
-                           noise=noise)
+                           noise=noise, deterministic=EXPERIMENTS[study.experiment].deterministic)
 
 
 @dataclass
@@ -179,6 +180,12 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
         if name in {c.name for c in current} or (only is not None and name not in only):
+            continue
+        if not (sims["model"] == label([*current, effect])).any():
+            # Left out of the simulations (`loop.simulate_all`), most often an effect the deck does not
+            # resolve over its range: say why, from the design itself.
+            skipped[name] = (design_problem(settings, study, [*current, effect])
+                             or f"no runs of model {label([*current, effect])} in the simulations")
             continue
         sur = surrogate(sims, settings, study, [*current, effect], noise)
         try:

@@ -30,6 +30,7 @@ from demcal.core.study import Study
 from demcal.diagnosis.effects import Effect, apply
 from demcal.diagnosis.settings import Settings
 from demcal.engine.binary import Engine
+from demcal.execution import runner
 from demcal.execution.backends import Backend
 
 BASE = "base"
@@ -143,18 +144,22 @@ def seeds_for(settings: Settings, study: Study, effects: Sequence[Effect]) -> li
     return list(settings.candidate_seeds)
 
 
-def check_design(settings: Settings, study: Study, effects: Sequence[Effect]) -> None:
-    """Resolve every run of the model version's design (DemcalError naming the model when one is not
-    possible, e.g. an effect's level that overfills the tube), without running anything."""
+def design_problem(settings: Settings, study: Study, effects: Sequence[Effect]) -> str:
+    """Why the model version's design cannot run, '' when it can: a run that cannot be resolved (an
+    effect's level that overfills the tube) or two runs that render identical engine inputs (an effect
+    that the experiment's deck does not resolve over its range). Every run is rendered; nothing is
+    written or run."""
     chain = data_points(settings, study, effects)
     for lbl in dict.fromkeys(lbl for lbl, _ in chain):
         depth = 0 if lbl == BASE else len(lbl.split("."))
-        sub = model_study(study, effects[:depth])
+        sub = dataclasses.replace(model_study(study, effects[:depth]),
+                                  seeds=seeds_for(settings, study, effects[:depth]))
         own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects[:depth])} for m, p in chain if m == lbl]
         try:
-            sub.with_points(own)
+            runner.render(sub.with_points(own))
         except DemcalError as err:
-            raise DemcalError(f"model {lbl}: {err}") from None
+            return f"model {lbl}: {err}"
+    return ""
 
 
 def _own_keys(settings: Settings, effects: Sequence[Effect]) -> set[str]:

@@ -62,9 +62,11 @@ class Surrogate:
 
     def fit(self, runs: pd.DataFrame, parameters: Mapping[str, tuple[float, float]], conditions: Sequence[str],
             responses: Sequence[str],
-            noise: SeedNoise | None = None) -> Surrogate:
+            noise: SeedNoise | None = None, deterministic: bool = False) -> Surrogate:
         """Fit every surface; `noise`, pooled over more runs than this model's (`pooled_noise`),
-        replaces the model's own estimate of the seed noise and of its correlation."""
+        replaces the model's own estimate of the seed noise and of its correlation. `deterministic`:
+        the runs hold no random element (`Experiment.deterministic`), so a surface that no replicates
+        or residual degrees of freedom give a noise estimate has none (zero), not an unknown one."""
         self.parameters = dict(parameters)
         self.conditions, self.responses = list(conditions), list(responses)
         names = list(parameters)
@@ -80,7 +82,8 @@ class Surrogate:
                     continue
                 x = part.loc[ok, names].to_numpy(dtype=float)
                 self.fits[(key, response)] = _fit_one(self.coded(x) if names else np.zeros((ok.sum(), 0)),
-                                                      y[ok], x, noise.variance.get((key, response)))
+                                                      y[ok], x, noise.variance.get((key, response)),
+                                                      deterministic)
         return self
 
     def condition_keys(self) -> list[tuple[float, ...]]:
@@ -193,7 +196,7 @@ def _correlation(dev: np.ndarray) -> np.ndarray:
 
 
 def _fit_one(coded: np.ndarray, y: np.ndarray, actual: np.ndarray,
-             noise: tuple[float, float] | None = None) -> _Fit:
+             noise: tuple[float, float] | None = None, deterministic: bool = False) -> _Fit:
     # Design points are the distinct parameter rows; their replicate runs give the pure (seed) error.
     _, point = np.unique(np.round(actual, 12), axis=0, return_inverse=True) if actual.size else (
         None, np.zeros(len(y), dtype=int))
@@ -215,11 +218,14 @@ def _fit_one(coded: np.ndarray, y: np.ndarray, actual: np.ndarray,
     terms = x.shape[1]
     lack_ss, lack_df = resid_ss - pure_ss, n_points - terms
     # The seed noise is the one pooled over the model's points (`pooled_noise`, the same pure error
-    # where only this surface's runs are pooled); without replicates, the residual scatter stands in.
+    # where only this surface's runs are pooled); without replicates, the residual scatter stands in
+    # (for a deterministic deck it is the surface's own error between its points).
     if noise is not None:
         noise_var, noise_df = noise
     elif len(y) > terms:
         noise_var, noise_df = resid_ss / (len(y) - terms), float(len(y) - terms)
+    elif deterministic:
+        noise_var, noise_df = 0.0, math.inf
     else:
         noise_var, noise_df = math.nan, 0.0
     lof_p = math.nan

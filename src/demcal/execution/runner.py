@@ -97,26 +97,46 @@ def read_results(base: Path) -> pd.DataFrame:
 
 
 def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
-    """Render every run of the study (pure apart from reading templates); nothing is written.
+    """Render every run of the study (pure apart from reading templates); nothing is written."""
+    folder = study_dir(study, root)
+    return [Job(case, inputs, RunDir(folder / run_id(inputs, engine.version, engine.mpi)))
+            for case, inputs in render(study)]
+
+
+def render(study: Study) -> list[tuple[Case, dict[str, str]]]:
+    """Every case of the study with its input files (pure apart from reading templates).
 
     A repeated design point runs with seeds of its own (`Study.point_seeds`); when the experiment's
     deck has no random element the repetition renders the same inputs as the first, and the two
     cases share that one run (it is listed once per case in the results). Any other pair of cases
-    with identical inputs is an error."""
+    with identical inputs is an error naming what they differ in: the experiment does not resolve it."""
     experiment = EXPERIMENTS[study.experiment]
-    jobs = []
+    out = []
     first: dict[str, Case] = {}
     for case in study.cases():
         inputs = experiment.inputs(case)
-        rid = run_id(inputs, engine.version, engine.mpi)
-        other = first.get(rid)
+        key = run_id(inputs, "")  # the engine is the same for every run: the inputs alone decide
+        other = first.get(key)
         if other is not None and not (other.point_index != case.point_index and other.point == case.point
                                       and other.conditions == case.conditions):
-            raise DemcalError(f"{study.path}: two runs of the study have identical inputs; give distinct "
-                              "seeds, design points or conditions")
-        first.setdefault(rid, case)
-        jobs.append(Job(case, inputs, RunDir(study_dir(study, root) / rid)))
-    return jobs
+            raise DemcalError(f"{study.path}: two runs of the study have identical inputs "
+                              f"({differences(other, case)}): the {study.experiment} experiment does not resolve "
+                              "that difference; give distinct seeds, design points or conditions")
+        first.setdefault(key, case)
+        out.append((case, inputs))
+    return out
+
+
+def differences(a: Case, b: Case) -> str:
+    """What two cases differ in, as "name a vs b" items (parameters, conditions, seed)."""
+    items = [(k, a.point.get(k), b.point.get(k)) for k in sorted({*a.point, *b.point})]
+    # A point's `conditions.X` is also in the case's conditions: name it once.
+    items += [(f"conditions.{k}", a.conditions.get(k), b.conditions.get(k))
+              for k in sorted({*a.conditions, *b.conditions}) if f"conditions.{k}" not in {*a.point, *b.point}]
+    items.append(("seed", a.seed, b.seed))
+    diff = [f"{k} {x:g} vs {y:g}" if isinstance(x, float) and isinstance(y, float) else f"{k} {x} vs {y}"
+            for k, x, y in items if x != y]
+    return "; ".join(diff) or "no difference in parameters, conditions or seed"
 
 
 def unique(jobs: Sequence[Job]) -> list[Job]:

@@ -58,6 +58,9 @@ class Experiment:
     optional_responses: ClassVar[tuple[str, ...]] = ()
     # Condition series worth measuring to trace a misfit to its cause: name -> what it varies.
     series: ClassVar[dict[str, str]] = {}
+    # Whether the deck has no random element: every seed gives the same run, so the simulation
+    # noise is zero rather than unknown where no replicates estimate it.
+    deterministic: ClassVar[bool] = False
 
     def check(self, case: Case, where: str) -> None:
         """Validate a resolved case beyond the per-key schema."""

@@ -40,6 +40,7 @@ class Bending(Experiment):
     contact_pairs = ("stalk-steel",)
     physics: ClassVar[tuple[str, ...]] = ()  # the bonded stalk on its supports uses no [physics] switch
     series: ClassVar[dict[str, str]] = {"span": "support span", "speed": "loading speed"}
+    deterministic: ClassVar[bool] = True  # the stalk, the supports and the loading hold no random element
     conditions: ClassVar[dict[str, Field]] = {
         # The test.
         "span": Field(default=0.150, low=0, low_open=True, unit="m", series=True,

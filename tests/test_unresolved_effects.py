@@ -1,0 +1,106 @@
+"""Effects a deck does not resolve, and decks without a random element, in the diagnosis.
+
+The bonded stalk is built of whole layers of particles, so its wall thickness changes the deck only in
+steps of a particle diameter: over the library's 0.3-0.8 mm every level renders the same run. Such a
+candidate is left out of the diagnosis with that reason, not a stop of the whole diagnosis. The
+bending deck has no random element, so one run per point is exact: its surfaces have zero simulation
+noise, not an unknown one."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from tests.conftest import SHORT_BENDING
+
+from demcal.core.errors import DemcalError
+from demcal.diagnosis.settings import read_settings
+from demcal.diagnosis.simulations import design_problem
+from demcal.diagnosis.surrogate import Surrogate
+from demcal.execution import runner
+from demcal.experiments import load_study
+
+KN = "conditions.bond_normal_stiffness"
+SPANS = [0.030, 0.040, 0.050]
+STUDY = SHORT_BENDING.replace("span = 0.040\nlength = 0.050", f"span = {SPANS}\nlength = 0.060") + """
+outer_diameter = 0.00445
+wall_thickness = 0.0005
+bond_normal_stiffness = 2.5e9
+bond_tangential_stiffness = 2.5e9
+
+[diagnosis]
+parameters = { "conditions.bond_normal_stiffness" = [1e9, 4e9] }
+responses = ["slope_force_N"]
+candidates = ["bond_damping", "wall_thickness"]
+levels = 3
+"""
+
+
+@pytest.fixture()
+def study(tmp_path):
+    path = tmp_path / "bend.toml"
+    path.write_text(STUDY)
+    return load_study(path)
+
+
+def test_runs_that_render_the_same_deck_are_refused_naming_what_they_differ_in(study):
+    thin_and_thick = study.with_points([{"conditions.wall_thickness": 3e-4}, {"conditions.wall_thickness": 8e-4}])
+    with pytest.raises(DemcalError) as err:
+        runner.render(thin_and_thick)
+    assert "conditions.wall_thickness 0.0003 vs 0.0008)" in str(err.value)  # named once
+    assert "the bending experiment does not resolve that difference" in str(err.value)
+
+
+def test_a_candidate_the_deck_does_not_resolve_has_a_design_problem_and_the_others_none(study):
+    settings = read_settings(study, ["slope_force_N"])
+    assert design_problem(settings, study, []) == ""
+    assert design_problem(settings, study, [settings.candidates["bond_damping"]]) == ""
+    why = design_problem(settings, study, [settings.candidates["wall_thickness"]])
+    assert why.startswith("model wall_thickness: ") and "does not resolve" in why
+
+
+def test_a_deterministic_surface_without_residual_freedom_has_zero_noise_not_unknown():
+    runs = pd.DataFrame({"k": [1.0, 2.0, 3.0], "f": [1.0, 4.1, 9.0]})
+    exact = Surrogate().fit(runs, {"k": (1.0, 3.0)}, [], ["f"], deterministic=True)
+    assert exact.has((), "f") and exact.noise_sd((), "f") == 0.0
+    mean, se = exact.predict([2.0], (), "f")
+    assert mean == pytest.approx(4.1) and se == 0.0
+    # A random deck with three runs of three points leaves its noise unknown: no surface to compare with.
+    assert not Surrogate().fit(runs, {"k": (1.0, 3.0)}, [], ["f"]).has((), "f")
+    # Where the surface has residual freedom, its scatter stands in either way.
+    more = pd.DataFrame({"k": np.linspace(1, 3, 5), "f": [1.0, 2.3, 4.1, 6.1, 9.0]})
+    assert Surrogate().fit(more, {"k": (1.0, 3.0)}, [], ["f"], deterministic=True).noise_sd((), "f") > 0
+
+
+def demcal(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1200)
+
+
+@pytest.mark.engine
+def test_a_bending_diagnosis_on_the_engine_calibrates_and_leaves_the_unresolved_effect_out(study, tmp_path,
+                                                                                            engine):
+    # Measurements: the engine's own forces at kn = kt = 2.5e9 N/m3, off by a little less than their noise.
+    truth = runner.run_study(dataclasses.replace(study, name="bend-truth"), engine, tmp_path / "truth")
+    force = truth.sort_values("span")["slope_force_N"].to_numpy()
+    assert len(force) == 3 and np.isfinite(force).all(), truth.get("reason")
+    offsets = np.array([1.005, 0.99, 1.005])
+    pd.DataFrame({"experiment": "bending", "span": SPANS, "response": "slope_force_N",
+                  "mean": force * offsets, "sd": 0.03 * force, "n": 5}).to_csv(tmp_path / "meas.csv", index=False)
+    out = demcal("diagnose", str(study.path), "--measurements", str(tmp_path / "meas.csv"),
+                 "--runs-dir", str(tmp_path / "runs"), "--workers", "2")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "diagnose: candidate wall_thickness left out" in out.stderr
+    folder = tmp_path / "runs" / study.name / "diagnosis"
+    verdict = json.loads((folder / "verdict.json").read_text())
+    assert verdict["status"] == "fits", verdict["reason"]
+    misfit = json.loads((folder / "misfit.json").read_text())
+    # kn enters the force nearly in proportion: the joint calibration finds the truth within its noise.
+    assert misfit["parameters"][KN] == pytest.approx(2.5e9, rel=0.05)
+    summary = (folder / "summary.md").read_text()
+    assert "not judged: wall_thickness" in summary and "does not resolve" in summary
+    assert pd.read_csv(folder / "candidates.csv")["effect"].tolist() == ["bond_damping"]
