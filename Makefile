@@ -104,8 +104,10 @@ lint: $(STAMP)
 meshes: $(STAMP)
 	$(DEMCAL) meshes studies/*.toml studies/bending/bending.toml
 
+# The bond stiffness on the demo's stalk of 1 mm particles (docs/calibration.md): 19 runs, some 4 min on
+# 2 cores. The paper's 0.5 mm stalk: `demcal bending-stage studies/bending/stage.toml` (some 15 min).
 bending: $(STAMP) engine
-	$(DEMCAL) bending-stage studies/bending/stage.toml
+	$(DEMCAL) bending-stage studies/calibrate-demo/bending-stage.toml
 
 # The stalk-stalk repose stage on the small demo heap (docs/calibration.md): screening, steepest path,
 # Box-Behnken, optimum and validation; writes runs/calibrate-demo/repose-stalk/ (calibration.csv).
@@ -119,7 +121,7 @@ repose-mixture: $(STAMP) engine
 
 # The calibration in the paper's order, one stage after the other: the bond stiffness (bending), the
 # stalk-stalk contacts (repose-stalk), the stalk-seed contacts (repose-mixture); then the page over all.
-STAGES := studies/bending/stage.toml studies/calibrate-demo/repose-stalk.toml \
+STAGES := studies/calibrate-demo/bending-stage.toml studies/calibrate-demo/repose-stalk.toml \
 	studies/calibrate-demo/repose-mixture.toml
 calibrate: $(STAMP) engine
 	$(MAKE) --no-print-directory bending
