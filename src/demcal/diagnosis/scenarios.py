@@ -238,7 +238,9 @@ def rates(rows: pd.DataFrame, scenario: Scenario) -> list[dict[str, Any]]:
 def signal_to_noise(pool: pd.DataFrame, base: Surrogate, truth: Mapping[str, float], responses: Sequence[str],
                     replicates: int = REPLICATES) -> pd.DataFrame:
     """Per condition and response: the shift of the pool's mean from the base model at the true
-    parameters (its surrogate), over the measurement noise of one realisation (pool sd / sqrt(replicates))."""
+    parameters (its surrogate), over the measurement noise of one realisation (pool sd / sqrt(replicates)).
+    `shift_se` is the shift's own standard error, from the surrogate's prediction and the pool's mean: a
+    base design of few seeds can make a shift look larger (or smaller) than the hidden effect's."""
     rows = []
     conditions = base.conditions
     values = [truth[name] for name in base.parameters]
@@ -248,9 +250,11 @@ def signal_to_noise(pool: pd.DataFrame, base: Surrogate, truth: Mapping[str, flo
             a = pd.to_numeric(part[response], errors="coerce").dropna()
             if len(a) < 2 or not base.has(key, response):
                 continue
-            ref, _ = base.predict(values, key, response)
-            noise = float(a.std(ddof=1)) / math.sqrt(replicates)
+            ref, ref_se = base.predict(values, key, response)
+            sd = float(a.std(ddof=1))
+            noise = sd / math.sqrt(replicates)
             rows.append({**dict(zip(conditions, key, strict=True)), "response": response,
-                         "shift": float(a.mean() - ref), "noise": noise,
+                         "shift": float(a.mean() - ref), "shift_se": math.hypot(ref_se, sd / math.sqrt(len(a))),
+                         "noise": noise,
                          "snr": abs(float(a.mean() - ref)) / noise if noise > 0 else math.nan})
     return pd.DataFrame(rows)
