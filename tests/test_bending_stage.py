@@ -128,3 +128,18 @@ def test_command_line_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert main(["bending-stage", str(bad)]) == 2
     assert "missing value 'study'" in capsys.readouterr().err
     assert main(["bending-stage", str(tmp_path / "none.toml")]) == 2
+
+
+def test_a_stage_file_of_any_name_writes_where_the_report_reads(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    # The folder is the stage file's stem, as for every stage: a file not named stage.toml was once
+    # written to stage/ and reported "not run yet".
+    from demcal.report.calibration_page import read_stage
+
+    monkeypatch.setattr(calibrate, "Evaluator", fake_evaluator)
+    path = _files(tmp_path, 0.683, "").rename(tmp_path / "stiffness.toml")
+    calibrate.run_stage(calibrate.load_stage(path), engine=None, root=tmp_path / "runs",  # type: ignore[arg-type]
+                        backend=LocalBackend(1))
+    assert (tmp_path / "runs" / "bend-short" / "stiffness" / "calibration.csv").is_file()
+    view = read_stage(path, tmp_path / "runs")
+    assert view.summary is not None and view.calibration is not None

@@ -21,9 +21,9 @@ through the runner, cached by its input hash, so an interrupted stage resumes, a
 every run of the stage. The simulation is deterministic (no random insertion), so the CCD's centre
 points are one run whose result fills all centre rows, and the fit's pure error is zero.
 
-Tables (CSV) are written to runs/<study>/stage/: ascent.csv, ccd.csv, ccd_coefficients.csv,
-ccd_anova.csv, solution.csv, calibration.csv (name, value, unit of kn and kt, as every stage writes it)
-and summary.json.
+Tables (CSV) are written to runs/<study>/<stage>/ (the stage file's stem, as for every stage):
+ascent.csv, ccd.csv, ccd_coefficients.csv, ccd_anova.csv, solution.csv, calibration.csv (name, value,
+unit of kn and kt, as every stage writes it) and summary.json.
 
 Usage: demcal bending-stage STAGE.toml [--workers N] [--runs-dir runs] [--dry-run] [--backend slurm]
 """
@@ -45,13 +45,13 @@ import pandas as pd
 from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
+from demcal.calibration.stage import stage_dir
 from demcal.calibration.steps import find_bracket
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write
 from demcal.core.schema import Field, check_section, parameter_fields, read_toml
 from demcal.core.study import Study
 from demcal.engine.binary import Engine
-from demcal.execution import runner
 from demcal.execution.backends import Backend
 from demcal.experiments import load_study
 
@@ -156,7 +156,7 @@ def _ascent_table(table: pd.DataFrame, phase: str, response: str) -> pd.DataFram
 
 def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, stream: Any = sys.stderr,
               dry_run: bool = False) -> dict[str, Any]:
-    """Run the whole stage; return the summary (also written to runs/<study>/stage/summary.json)."""
+    """Run the whole stage; return the summary (also written to runs/<study>/<stage>/summary.json)."""
     study = load_study(cfg.study_path)
     if study.experiment != "bending":
         raise DemcalError(f"{study.path} [study] experiment: the bending stage needs a bending study "
@@ -164,7 +164,7 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, st
     target = stage_target(study, cfg.response)
     study = stage_study(study)
     ev = Evaluator(study, engine, root, backend, stream)
-    out_dir = runner.study_dir(study, root) / "stage"
+    out_dir = stage_dir(cfg.path, root)  # where the report and later stages look, as for every stage
     out_dir.mkdir(parents=True, exist_ok=True)
     if dry_run:
         ev.dry_run()
