@@ -7,9 +7,9 @@ import os
 from pathlib import Path
 
 from demcal.calibration.bending_stage import load_stage, run_stage
+from demcal.calibration.stage import stage_dir
 from demcal.cli.run import _backend_args, _engine_args, _mpi, make_backend, runs_dir
 from demcal.engine.binary import find_engine
-from demcal.execution import runner
 from demcal.experiments import load_study
 
 
@@ -54,6 +54,5 @@ def _command(args: argparse.Namespace) -> int:
     if "verified" in summary:
         print(f"  verification run: {summary['verified']:.4g} N "
               f"({100 * summary['verified_relative_error']:+.2f}% from the target)")
-    print(f"  {summary['engine_runs']} engine runs; tables in "
-          f"{runner.study_dir(study, root) / 'stage'}")
+    print(f"  {summary['engine_runs']} engine runs; tables in {stage_dir(cfg.path, root)}")
     return 0
