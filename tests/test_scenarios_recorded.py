@@ -23,7 +23,7 @@ REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
     "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
-    "plate-friction-tube": "misfit detected 4/20 (needs 18); plate friction ranked first 19/20 passes",
+    "plate-friction-tube": "misfit detected 0/20 (needs 18); plate friction ranked first 17/20 passes",
     "wall-adhesion": "ends unexplained 14/20 (needs 16): misfit detected 14/20, all of them end unexplained",
 }
 # Wrong names where a library effect is hidden (docs/scenarios.md): cohesion behind the heap-size series
