@@ -67,9 +67,10 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
     sims_root = root / "simulations"
     evaluate = evaluator_for(engine, sims_root, backend, stream)
     names = {e.name for e in current}
-    problem = design_problem(settings, study, current)  # every design is checked before anything runs
-    if problem:
-        raise DemcalError(problem)
+    for depth in range(len(current) + 1):  # every design is checked before anything runs
+        problem = design_problem(settings, study, current[:depth])
+        if problem:
+            raise DemcalError(problem)
     models = [list(current)]
     for name, effect in settings.candidates.items():
         if name in names:

@@ -181,15 +181,16 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     for name, effect in settings.candidates.items():
         if name in {c.name for c in current} or (only is not None and name not in only):
             continue
-        if not (sims["model"] == label([*current, effect])).any():
+        model = [*current, effect]
+        if not (sims["model"] == label(model)).any():
             # Left out of the simulations (`loop.simulate_all`), most often an effect the deck does not
             # resolve over its range: say why, from the design itself.
-            skipped[name] = (design_problem(settings, study, [*current, effect])
-                             or f"no runs of model {label([*current, effect])} in the simulations")
+            skipped[name] = (design_problem(settings, study, model)
+                             or f"no runs of model {label(model)} in the simulations")
             continue
-        sur = surrogate(sims, settings, study, [*current, effect], noise)
+        sur = surrogate(sims, settings, study, model, noise)
         try:
-            check_covered(obs, sur, label([*current, effect]))
+            check_covered(obs, sur, label(model))
         except DemcalError as err:
             # Its runs never measured a response somewhere (e.g. every heap too flat for an angle): it
             # cannot be judged on the same measurements as the others, so it is left out, with why.

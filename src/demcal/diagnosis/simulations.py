@@ -145,20 +145,21 @@ def seeds_for(settings: Settings, study: Study, effects: Sequence[Effect]) -> li
 
 
 def design_problem(settings: Settings, study: Study, effects: Sequence[Effect]) -> str:
-    """Why the model version's design cannot run, '' when it can: a run that cannot be resolved (an
+    """Why the model version's own runs cannot run, '' when they can: a run that cannot be resolved (an
     effect's level that overfills the tube) or two runs that render identical engine inputs (an effect
-    that the experiment's deck does not resolve over its range). Every run is rendered; nothing is
-    written or run."""
-    chain = data_points(settings, study, effects)
-    for lbl in dict.fromkeys(lbl for lbl, _ in chain):
-        depth = 0 if lbl == BASE else len(lbl.split("."))
-        sub = dataclasses.replace(model_study(study, effects[:depth]),
-                                  seeds=seeds_for(settings, study, effects[:depth]))
-        own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects[:depth])} for m, p in chain if m == lbl]
-        try:
-            runner.render(sub.with_points(own))
-        except DemcalError as err:
-            return f"model {lbl}: {err}"
+    that the experiment's deck does not resolve over its range). Its ancestors' runs (the parent's,
+    reused as the effect's off slice) are theirs to check. Every run is rendered; nothing is written
+    or run."""
+    own_label = label(effects)
+    own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects)}
+           for m, p in data_points(settings, study, effects) if m == own_label]
+    if not own:
+        return ""
+    sub = dataclasses.replace(model_study(study, effects), seeds=seeds_for(settings, study, effects))
+    try:
+        runner.render(sub.with_points(own))
+    except DemcalError as err:
+        return f"model {own_label}: {err}"
     return ""
 
 
