@@ -188,3 +188,29 @@ def test_progress_reads_the_phase_from_the_log(tmp_path):
     assert mixture.progress(tmp_path, case) == f"fill, {1000 * dt:.2f} s simulated"
     (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended ke 0.1 J\n    3000 723 0.3 0.1\n")
     assert mixture.progress(tmp_path, case).startswith("lift, ")
+
+
+def test_a_heap_too_flat_for_an_angle_keeps_its_height_and_leaves_the_angle_out(tmp_path):
+    # A column of spheres that did not collapse: a heap stands (its height is known) but has no flank. As in
+    # the repose experiment this is a measurement failure of the angle, not of the run: a mixture
+    # diagnosis on heap height must still see the run.
+    case = load_study(DEMO).cases()[0]
+    geo = MixtureGeometry(case)
+    log = ["demcal: inserted atoms {n}", "demcal: final atoms {n}", "demcal: final step 1000",
+           "demcal: timestep fraction of rayleigh time 0.3", "demcal: timestep fraction of hertz time 0.1"]
+    (tmp_path / "log.liggghts").write_text("\n".join(log).format(n=geo.total_spheres) + "\n")
+    grid = np.arange(-0.012, 0.0121, 0.004)
+    xyz = [(x, y, z) for x in grid for y in grid for z in np.arange(0.002, 0.019, 0.004) if x * x + y * y <= 0.012**2]
+    rows = [f"{i + 1} {1 if i % 3 else 2} {x:.4f} {y:.4f} {z:.4f} 0.002" for i, (x, y, z) in enumerate(xyz)]
+    (tmp_path / "final.dump").write_text(
+        f"ITEM: TIMESTEP\n1\nITEM: NUMBER OF ATOMS\n{len(rows)}\nITEM: BOX BOUNDS ff ff ff\n-1 1\n-1 1\n0 1\n"
+        "ITEM: ATOMS id type x y z radius\n" + "\n".join(rows) + "\n")
+    out = Mixture().read_responses(tmp_path, case)
+    assert out["angle_measured"] == 0.0
+    assert math.isnan(out["repose_angle_deg"]) and math.isnan(out["base_radius_m"])
+    assert 0.015 < out["heap_height_m"] < 0.025
+    assert out["heap_spread_m"] > 0.003 and out["n_particles"] == len(rows)
+    assert all(math.isnan(out[k]) for k in ("segments_in_heap", "seeds_in_heap", "seed_mass_fraction_in_heap"))
+    assert {"repose_angle_deg", "segments_in_heap"} <= set(Mixture.optional_responses)
+    with pytest.raises(RunFailed, match="too small or flat"):
+        Mixture().plot(tmp_path, tmp_path / "heap.png", "flat")

@@ -35,21 +35,22 @@ from demcal.experiments.repose.experiment import (
     MIN_SPHERE_RADIUS,
     Repose,
     _count,
-    heap_responses,
     heap_settings,
     lift_record,
-    measure_snapshot,
+    measured_heap,
     read_messages,
     segment_volume,
     sphere_centres,
 )
-from demcal.experiments.repose.heap import FlankNotMeasurable, ReposeResult, heap_moments
+from demcal.experiments.repose.heap import ReposeResult, heap_moments
 from demcal.experiments.repose.plots import plot_heap_profile
 
 # Seeds in one run at most (with up to 5 spheres each, a million spheres).
 MAX_SEEDS = 200000
 # Atom types of the deck.
 STALK, SEED, STEEL = 1, 2, 3
+# The responses that count each kind within the heap's base radius (`heap_kinds`).
+KINDS = ("segments_in_heap", "seeds_in_heap", "seed_mass_fraction_in_heap")
 # The rig's conditions are the repose experiment's, with the same defaults and bounds.
 RIG = ("cylinder_inner_diameter", "cylinder_height", "lift_speed", "segment_length", "spheres_per_segment",
        "sphere_radius", "plate_size")
@@ -60,6 +61,7 @@ class Mixture(Experiment):
     materials = ("stalk", "seed", "steel")
     contact_pairs = ("stalk-stalk", "stalk-seed", "seed-seed", "stalk-steel", "seed-steel")
     physics: ClassVar[tuple[str, ...]] = ("rolling_friction_model",)
+    optional_responses: ClassVar[tuple[str, ...]] = (*Repose.optional_responses, *KINDS)
     series: ClassVar[dict[str, str]] = {
         "seed_mass_fraction": "mixture fraction", "seed_mass": "seed mass", "segments": "number of segments",
         "cylinder_inner_diameter": "tube diameter", "lift_speed": "lifting speed"}
@@ -174,9 +176,12 @@ class Mixture(Experiment):
                             "cylinder_inner_diameter")
         record = lift_record(messages, inserted, geo.timestep)
         snap = read_dump(run_dir / "final.dump", columns=("type", "x", "y", "z", "radius"))
-        heap = measure_mixture_heap(snap)
-        return {**heap_responses(heap), **heap_moments(snap["x"], snap["y"], snap["z"]),
-                **heap_kinds(snap, heap, geo), "seeds": geo.seeds, **record}
+        # As in the repose experiment, a heap too flat for an angle still has a height and a spread; the
+        # counts "within the base radius" then have no radius to count in.
+        heap, responses = measured_heap(snap, heap_settings(0))
+        kinds = heap_kinds(snap, heap, geo) if heap else dict.fromkeys(KINDS, math.nan)
+        return {**responses, **heap_moments(snap["x"], snap["y"], snap["z"]), **kinds, "seeds": geo.seeds,
+                **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
         step = last_thermo_step(run_dir / "log.liggghts")
@@ -198,16 +203,10 @@ class Mixture(Experiment):
             snap = read_dump(run_dir / "final.dump")
         except DemcalError as err:
             raise RunFailed(f"no measurable heap: {err}") from None
-        plot_heap_profile(measure_mixture_heap(snap), path, title=title)
-
-
-def measure_mixture_heap(snap) -> ReposeResult:
-    """The repose measurement of the final heap, on the spheres of both kinds; a heap without an angle
-    fails the run (the mixture's angle is its only calibrated response)."""
-    try:
-        return measure_snapshot(snap, heap_settings(0))
-    except FlankNotMeasurable as flat:
-        raise RunFailed(f"no measurable heap: {flat}") from None
+        heap = measured_heap(snap, heap_settings(0))[0]
+        if heap is None:
+            raise RunFailed("no heap profile to plot: the heap is too small or flat to carry an angle")
+        plot_heap_profile(heap, path, title=title)
 
 
 def heap_kinds(snap, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:

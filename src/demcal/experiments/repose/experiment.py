@@ -221,14 +221,7 @@ class Repose(Experiment):
                             "within max_fill_time; raise it or cylinder_inner_diameter")
         record = lift_record(messages, inserted, geo.timestep)
         snap = _final_snapshot(run_dir)
-        try:
-            angle = {**heap_responses(measure_snapshot(snap, heap_settings(geo.segments))), "angle_measured": 1.0}
-        except FlankNotMeasurable as flat:
-            # A heap too small or flat to carry an angle: a measurement failure of the angle, not a run
-            # failure. Its height still counts; the angle is left out, never averaged in.
-            angle = {"repose_angle_deg": math.nan, "repose_angle_sd_deg": math.nan, "heap_height_m": flat.height_m,
-                     "base_radius_m": math.nan, "fit_r2": math.nan, "sectors_used": 0,
-                     "n_particles": flat.n_particles, "angle_measured": 0.0}
+        angle = measured_heap(snap, heap_settings(geo.segments))[1]
         return {**angle, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
@@ -302,6 +295,20 @@ def _final_snapshot(run_dir: Path) -> Any:
 def read_messages(run_dir: Path) -> list[str]:
     """The deck's own `demcal: ...` lines of a run's log."""
     return LOG_LINE.findall((run_dir / "log.liggghts").read_text(errors="replace"))
+
+
+def measured_heap(snap: Any, settings: dict[str, Any]) -> tuple[ReposeResult | None, dict[str, float]]:
+    """The measurement of a final heap and its responses (`heap_responses`, `angle_measured` 1). A heap
+    too small or flat to carry an angle is a measurement failure of the angle, not a run failure: the
+    measurement is None, the angle and base radius NaN (left out, never averaged in), the height counts
+    and `angle_measured` is 0. RunFailed when there is no heap at all."""
+    try:
+        heap = measure_snapshot(snap, settings)
+    except FlankNotMeasurable as flat:
+        return None, {"repose_angle_deg": math.nan, "repose_angle_sd_deg": math.nan, "heap_height_m": flat.height_m,
+                      "base_radius_m": math.nan, "fit_r2": math.nan, "sectors_used": 0,
+                      "n_particles": flat.n_particles, "angle_measured": 0.0}
+    return heap, {**heap_responses(heap), "angle_measured": 1.0}
 
 
 def heap_responses(heap: ReposeResult) -> dict[str, float]:
