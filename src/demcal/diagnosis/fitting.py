@@ -145,6 +145,25 @@ class _Terms:
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
 
+def predict_rows(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The surrogate's means and their variances (simulation noise) at parameter `values` (SI, in the
+    order of `surrogate.parameters`) for every row of `obs` (its conditions and response)."""
+    return _Terms(surrogate, obs)(np.asarray(values, dtype=float))
+
+
+def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float]) -> np.ndarray:
+    """The matrix M with chi2 = d' M d for differences d (simulated - measured) over the rows of `obs`
+    at parameter `values`: the inverse noise correlation of each condition's responses, scaled by each
+    residual's noise (measured and simulated)."""
+    terms = _Terms(surrogate, obs)
+    _, var = terms(np.asarray(values, dtype=float))
+    scale = 1.0 / np.sqrt(terms.meas_var + var)
+    out = np.zeros((len(obs), len(obs)))
+    for idx, inv in terms.blocks:
+        out[np.ix_(idx, idx)] = inv * np.outer(scale[idx], scale[idx])
+    return out
+
+
 def calibrate(surrogate: Surrogate, obs: pd.DataFrame) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
     (rows: the surrogate's condition columns, response, meas_mean, meas_se): chi2 plus the log of each

@@ -5,7 +5,8 @@ effect and confirm it with live engine runs. The maths is in `search`, `candidat
     simulations/<model>/<run id>/   engine runs of every model version's design (cached)
     simulations.csv                 one row per run: model, parameters, conditions, seed, responses
     diagnosis/                      residuals.csv, misfit.json, candidates.csv, verdict.json, bias.csv,
-                                    surrogates.csv, reachability.csv, summary.md, residuals.png, model.json
+                                    surrogates.csv, reachability.csv, power.csv, summary.md, residuals.png,
+                                    model.json
     ladder.csv, ladder.png          the model ladder
 """
 
@@ -26,11 +27,12 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
+from demcal.diagnosis import power
 from demcal.diagnosis.candidates import asks_of, percent_change
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import reachability
-from demcal.diagnosis.search import Search, observations, search
+from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
 from demcal.engine.binary import Engine
@@ -106,22 +108,24 @@ def read_simulations(root: Path) -> pd.DataFrame:
     return pd.read_csv(path, dtype={"run_id": str})
 
 
-def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float
-                 ) -> dict[str, Path]:
-    """The diagnosis folder's files (module text) and its plot."""
+def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
+                 detect: pd.DataFrame) -> dict[str, Path]:
+    """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`."""
     folder.mkdir(parents=True, exist_ok=True)
+    limits = power.thresholds(detect)
     cur = found.current.calibration
     v = found.verdict
     reach = reachability(found.surrogates[found.current_label], found.observations)
     focus = found.focus
     paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "asks.csv",
-                                             "surrogates.csv", "reachability.csv", "misfit.json", "summary.md",
-                                             "residuals.png")}
+                                             "surrogates.csv", "reachability.csv", "power.csv", "misfit.json",
+                                             "summary.md", "residuals.png", "power.png")}
     atomic_write(paths["residuals.csv"], cur.residuals.to_csv(index=False))
     atomic_write(paths["candidates.csv"], found.candidates.to_csv(index=False))
     atomic_write(paths["bias.csv"], found.bias.to_csv(index=False))
     atomic_write(paths["asks.csv"], found.asks.to_csv(index=False))
     atomic_write(paths["reachability.csv"], reach.to_csv(index=False))
+    atomic_write(paths["power.csv"], detect.to_csv(index=False))
     surfaces = pd.concat([s.table().assign(model=name) for name, s in found.surrogates.items()], ignore_index=True)
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
@@ -129,20 +133,23 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                "min_delta_aicc": min_delta_aicc,
                "asks_for": asks_of(found.asks, focus).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
-               "explained_if": v.details.get("explained_if", [])}
+               "explained_if": v.details.get("explained_if", []),
+               # how large each candidate must be to be found (`power.thresholds`)
+               "detectable": limits.to_dict("records")}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
               "trends": v.details["trends"], "reachability": reach.to_dict("records"),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
-    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique())))
+    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), limits))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
+    plot_power(detect, paths["power.png"])
     return paths
 
 
-def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) -> str:
+def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, limits: pd.DataFrame) -> str:
     cur = found.current.calibration
     v = found.verdict
     params = ", ".join(f"{k} = {val:.4g}" for k, val in cur.values.items())
@@ -178,6 +185,11 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int) ->
                 lines += [f"- {r['parameter']}: {r['without_effect']:.4g} without it, {r['with_effect']:.4g} with it "
                           f"({r['shift']:+.3g})" for _, r in shift.iterrows()]
                 lines.append("")
+    if len(limits):
+        lines += ["## What these measurements could detect", "",
+                  f"How large each candidate must be for this diagnosis to find it ({power.LEVEL:.0%} of measurement "
+                  "sets like these; docs/diagnosis.md). An effect below that is not ruled out by a fit within noise.",
+                  "", *power.describe(limits), ""]
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         lines += [f"Measure a series of at least 3 levels in {names} to tell the candidates apart.", ""]
@@ -251,6 +263,45 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
     plt.close(fig)
 
 
+def plot_power(detect: pd.DataFrame, path: Path) -> None:
+    """The probability that the diagnosis finds each candidate against the value of its parameter
+    (`search.detection`), one panel per candidate, the threshold level and the absent value marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(detect.groupby(["effect", "parameter"], sort=False))
+    fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(4.2 * max(1, len(groups)), 3.6), squeeze=False)
+    for ax, ((name, parameter), part) in zip(axes[0], groups, strict=False):
+        if parameter:
+            off = float(part["absent_at"].iloc[0])
+            label = "95% lower bound to estimate"
+            for side in (part[part["value"] < off], part[part["value"] > off]):
+                if len(side):
+                    x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
+                    order = np.argsort(np.abs(x - off))
+                    est, low = (np.concatenate([[0.0], side[c].to_numpy(dtype=float)])[order]
+                                for c in ("power", "power_at_least"))
+                    ax.fill_between(x[order], low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
+                    ax.plot(x[order], est, "o-", color="tab:blue", ms=3)
+                    label = None
+            ax.axvline(off, color="0.5", ls=":", label="absent")
+            ax.set_xlabel(parameter)
+        else:
+            ax.bar([0], part["power"], color="tab:blue", alpha=0.3, label="estimate")
+            ax.bar([0], part["power_at_least"], color="tab:blue", label="95% lower bound")
+            ax.set_xticks([0], ["switched on"])
+        ax.axhline(power.LEVEL, color="tab:red", ls="--", lw=1, label=f"{power.LEVEL:.0%}")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(name)
+        ax.set_ylabel("probability of finding it")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], obs: pd.DataFrame, root: Path,
             engine: Engine, backend: Backend | None, stream: TextIO | None = None) -> dict[str, Any]:
     """Live engine runs of the model version at its calibrated parameters, every condition x the
@@ -297,7 +348,8 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     else:
         sims = read_simulations(base)
     found = search(settings, study, observations(summary, study, settings.responses), sims, current)
-    paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc)
+    paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
+                         detection(found, settings, study))
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     ladder = lad.read_ladder(base)

@@ -5,7 +5,7 @@ model versions -> candidates ranked -> verdict. Pure given the run table (`simul
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +14,7 @@ import pandas as pd
 from demcal.core.errors import DemcalError
 from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
+from demcal.diagnosis import power
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import Calibration, check_covered
 from demcal.diagnosis.settings import Settings
@@ -253,3 +254,14 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
                          "measurable": effect.measurable,
                          "change": value / absent - 1.0 if absent else math.nan})
     return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change"])
+
+
+def detection(found: Search, settings: Settings, study: Study, theta: Mapping[str, float] | None = None
+              ) -> pd.DataFrame:
+    """How likely these measurements were to show each judged candidate, over its range
+    (`power.power_table`), with the truth taken at the current calibration (or at `theta`)."""
+    cands = {name: (found.surrogates[name], settings.candidates[name].off_values(study), s.one_sided)
+             for name, s in found.scored.items()}
+    cal = found.current.calibration
+    return power.power_table(found.surrogates[found.current_label], cands, found.observations,
+                             dict(theta or cal.values), settings.alpha, cal.dof)

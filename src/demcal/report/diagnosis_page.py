@@ -50,6 +50,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         ("residuals_figure", folder / "residuals.png",
          "Measured (mean ± standard error over replicates) and simulated (calibrated model, ± the surrogate's "
          "standard error) against the condition series; below, the z-scores. Green: the best candidate."),
+        ("power_figure", folder / "power.png",
+         "The probability that this diagnosis finds each candidate, against the value of its parameter (the "
+         "dotted line: where the effect is absent; dashed: the level the thresholds are read at)."),
         ("ladder_figure", base / "ladder.png",
          "Left: the error rung by rung in noise units (held-out RMSE and sqrt(chi2/dof)); the shaded band is "
          "the noise level. Right: measured vs simulated per condition at the first and the last rung."))}
@@ -66,6 +69,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "bias": frame_table(_csv(folder / "bias.csv")),
         "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
         "reach": frame_table(_csv(folder / "reachability.csv")),
+        "detectable": frame_table(pd.DataFrame(verdict.get("detectable") or [])) if verdict.get("detectable") else None,
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), **figures}

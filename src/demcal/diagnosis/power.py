@@ -1,0 +1,292 @@
+"""What a fit within noise does not rule out: how likely the diagnosis was to find each candidate
+effect with these measurements, as a function of the effect's size (docs/diagnosis.md, "What these
+measurements could detect").
+
+For a value phi of a candidate's parameter, the effect's shift d over the measured rows is the
+candidate's surrogate at the current calibration theta and phi less the same where the effect is
+absent. Of it the base parameters absorb what they can: linearised at theta, what is left has the
+size lambda = d' Q d, Q = M - M J (J' M J)^-1 J' M, with M the misfit metric of the measurements
+(`fitting.misfit_weights`: their noise and the base surrogate's) and J the base predictions'
+derivatives in its parameters. lambda is the non-centrality of a test with exact surfaces.
+
+The candidate's surfaces are fitted on a few runs, and their seed noise (covariance S of the shift's
+estimate) makes the shift look larger, and less like what the base absorbs, than it is: E[d' Q d] =
+lambda + tr(Q S). So lambda is estimated as d' Q d - tr(Q S), at least 0. The focused test fits the
+candidate's noisy direction to the data, whose true shift lies along it only in part, and sees about
+lambda^2 / (lambda + tr(Q S)) (the squared projection of the true shift on the estimated one, over
+the estimate's length). One design's estimate of lambda is itself uncertain: d' Q d has the variance
+2 tr(QSQS) + 4 d' QSQ d, and `power_at_least` is the power at the one-sided 95% lower bound of lambda,
+from which the "detectable from" thresholds are read: a fit within noise rules an effect out only
+where even that bound finds it. The verdict's two tests then reject with probability
+- focused (the effect's likelihood-ratio test at alpha / 2, Bonferroni over the nested candidates):
+  P(chi2_1(lambda_f) > c), or Phi(sqrt(lambda_f) - sqrt(c)) where the effect is absent at an end of its
+  range and its p-value is one-sided;
+- global (chi2 at alpha / 2 on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
+and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
+test only. Where tr(Q S) outweighs lambda the candidate's own runs are too few to judge it
+(docs/diagnosis.md). Pure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy import optimize, stats
+
+from demcal.diagnosis.fitting import misfit_weights, predict_rows
+from demcal.diagnosis.surrogate import Surrogate, basis
+
+# The detection probability a "detectable from" threshold is read at.
+LEVEL = 0.8
+# Values of an effect's parameter tried on each side of its absent value.
+STEPS = 8
+
+COLUMNS = ["effect", "parameter", "value", "absent_at", "shift_chi2", "surrogate_noise", "spread", "noncentrality",
+           "noncentrality_at_least", "focused_power", "global_power", "power", "power_at_least"]
+
+
+@dataclass(frozen=True)
+class Size:
+    """The size of an effect in chi2 units (module text)."""
+
+    shift_chi2: float  # d' Q d of the estimated shift, after the base parameters absorbed what they can
+    noise: float       # tr(Q S): what the candidate surfaces' seed noise adds to it on average
+    spread: float      # the standard deviation of shift_chi2 from that noise
+
+    @property
+    def noncentrality(self) -> float:
+        """lambda estimated (at least 0)."""
+        return max(0.0, self.shift_chi2 - self.noise)
+
+    @property
+    def noncentrality_at_least(self) -> float:
+        """A one-sided 95% lower bound on lambda: the estimate less 1.645 of its spread."""
+        return max(0.0, self.shift_chi2 - self.noise - 1.645 * self.spread)
+
+
+def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, theta: Mapping[str, float],
+                  effect_values: Mapping[str, float], absent: Mapping[str, float]) -> Size:
+    """The size of the effect at base parameters `theta` and effect parameters `effect_values` (module
+    text); the absorption is found by refitting the base parameters (the surfaces bend: a large shift
+    needs a large change), Q linearised where they land. `absent`: the effect parameters' values where
+    it is absent (empty for a switch, whose shift is then the candidate's surrogate against the base's)."""
+    point = [theta[p] for p in base.parameters]
+    on = [{**theta, **absent, **effect_values}[p] for p in candidate.parameters]
+    off = [{**theta, **absent}[p] for p in candidate.parameters] if absent else None
+    here = predict_rows(base, obs, point)[0]
+    shift = predict_rows(candidate, obs, on)[0] - (predict_rows(candidate, obs, off)[0] if off else here)
+    m = misfit_weights(base, obs, point)
+    size, landed = _absorb(base, obs, here + shift, m)
+    cov = _shift_cov(candidate, obs, on, off) + (0.0 if off else _shift_cov(base, obs, point, None))
+    qs = _absorbed_metric(base, obs, landed, m) @ cov
+    # var(d' Q d) = 2 tr(QSQS) + 4 d' QSQ d for d ~ N(true, S); the second from the estimate, less its bias.
+    qd = _absorbed_metric(base, obs, landed, m) @ shift
+    trace2 = float(np.trace(qs @ qs))
+    spread = math.sqrt(max(0.0, 2 * trace2 + 4 * max(0.0, float(qd @ cov @ qd) - trace2)))
+    return Size(size, float(np.trace(qs)), spread)
+
+
+def _absorb(base: Surrogate, obs: pd.DataFrame, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
+    """min over the base parameters (inside their ranges) of r' M r, r = target - the base's predictions;
+    and where it is reached."""
+    if not base.parameters:
+        r = target - predict_rows(base, obs, [])[0]
+        return float(r @ m @ r), []
+    lo = np.array([v[0] for v in base.parameters.values()])
+    hi = np.array([v[1] for v in base.parameters.values()])
+
+    def misfit(u: np.ndarray) -> np.ndarray:
+        r = target - predict_rows(base, obs, lo + (np.atleast_2d(u) + 1.0) / 2.0 * (hi - lo))[0]
+        r = np.atleast_2d(r)
+        return np.einsum("ij,jk,ik->i", r, m, r)
+
+    axis = np.linspace(-1.0, 1.0, 41 if len(lo) <= 2 else 7)
+    grid = np.array(np.meshgrid(*([axis] * len(lo)))).reshape(len(lo), -1).T
+    start = grid[int(np.argmin(misfit(grid)))]
+    best = optimize.minimize(lambda u: float(misfit(u)[0]), start, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(lo))
+    u = best.x if best.fun <= float(misfit(start)[0]) else start
+    return float(misfit(u)[0]), list(lo + (u + 1.0) / 2.0 * (hi - lo))
+
+
+def _keys(sur: Surrogate, obs: pd.DataFrame) -> list[tuple[float, ...]]:
+    return [tuple(float(row[c]) for c in sur.conditions) for _, row in obs.iterrows()]
+
+
+def _shift_cov(sur: Surrogate, obs: pd.DataFrame, on: list[float], off: list[float] | None) -> np.ndarray:
+    """Covariance over the rows of `obs` of the surrogate's estimate of its prediction at `on` less that
+    at `off` (None: of the prediction itself). Rows of one condition share their runs: their covariance
+    takes the responses' noise correlation."""
+    coded = sur.coded(np.array([on, off if off else on], dtype=float)) if sur.parameters else np.zeros((2, 0))
+    keys, responses = _keys(sur, obs), list(obs["response"])
+    var = np.empty(len(obs))
+    for i, (key, response) in enumerate(zip(keys, responses, strict=True)):
+        f = sur.fits[(key, response)]
+        x = basis(coded, f.degree)[:, : len(f.coef)]
+        dx = x[0] - x[1] if off else x[0]
+        var[i] = max(0.0, float(dx @ f.cov_unscaled @ dx) * f.noise_var)
+    out = np.diag(var)
+    for i in range(len(obs)):
+        for j in range(i + 1, len(obs)):
+            if keys[i] == keys[j]:
+                rho = sur.noise_correlation(keys[i], [responses[i], responses[j]])[0, 1]
+                out[i, j] = out[j, i] = rho * math.sqrt(var[i] * var[j])
+    return out
+
+
+def _absorbed_metric(base: Surrogate, obs: pd.DataFrame, point: list[float], m: np.ndarray) -> np.ndarray:
+    """Q = M - M J (J' M J)^-1 J' M: the misfit metric M (`fitting.misfit_weights`) of what the base
+    parameters cannot absorb, J the base predictions' derivatives in the parameters at `point`."""
+    if not base.parameters:
+        return m
+    cols = []
+    for k, (low, high) in enumerate(base.parameters.values()):
+        h = 1e-3 * (high - low)
+        up, down = list(point), list(point)
+        up[k], down[k] = min(high, point[k] + h), max(low, point[k] - h)
+        cols.append((predict_rows(base, obs, up)[0] - predict_rows(base, obs, down)[0]) / (up[k] - down[k]))
+    jac = np.column_stack(cols)
+    mj = m @ jac
+    return m - mj @ np.linalg.pinv(jac.T @ mj) @ mj.T
+
+
+def detection_power(lam_focused: float, lam: float, alpha: float, tests: int, dof: int, one_sided: bool,
+                    nested: bool) -> tuple[float, float]:
+    """(focused, global) rejection probabilities at non-centralities `lam_focused` and `lam` (module
+    text); `tests` is the number of nested candidates the focused p-value is corrected for, `dof` the
+    current model's."""
+    focused = math.nan
+    if nested and tests > 0:
+        level = alpha / 2 / tests
+        if one_sided:
+            focused = float(stats.norm.sf(math.sqrt(stats.chi2.isf(2 * level, 1)) - math.sqrt(lam_focused)))
+        else:
+            focused = float(_ncx2_sf(stats.chi2.isf(level, 1), 1, lam_focused))
+    glob = float(_ncx2_sf(stats.chi2.isf(alpha / 2, dof), dof, lam)) if dof > 0 else math.nan
+    return focused, glob
+
+
+def _ncx2_sf(x: float, df: int, lam: float) -> float:
+    return float(stats.chi2.sf(x, df)) if lam <= 0 else float(stats.ncx2.sf(x, df, lam))
+
+
+def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mapping[str, float], bool]],
+                obs: pd.DataFrame, theta: Mapping[str, float], alpha: float, dof: int,
+                steps: int = STEPS) -> pd.DataFrame:
+    """Detection power over each candidate's range (`COLUMNS`, one row per value tried). `candidates`:
+    name -> (its surrogate, its parameters' absent values, one-sided); a candidate whose surrogate adds
+    no parameter is a switch, tried once. Each parameter is varied alone, the others absent."""
+    tests = sum(1 for sur, _, _ in candidates.values() if len(sur.parameters) > len(base.parameters))
+    rows = []
+    for name, (sur, absent, one_sided) in candidates.items():
+        added = [p for p in sur.parameters if p not in base.parameters]
+        trials = [(None, math.nan, math.nan)] if not added else [
+            (p, float(v), absent[p]) for p in added for v in _values(sur.parameters[p], absent[p], steps)]
+        for path, value, off in trials:
+            size = noncentrality(base, sur, obs, theta, {path: value} if path else {}, absent)
+            powers = []
+            for lam in (size.noncentrality, size.noncentrality_at_least):
+                lam_f = lam**2 / (lam + size.noise) if lam > 0 else 0.0
+                focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, bool(added))
+                powers.append((focused, glob, float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any()
+                               else math.nan))
+            rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
+                         "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
+                         "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
+                         "focused_power": powers[0][0], "global_power": powers[0][1], "power": powers[0][2],
+                         "power_at_least": powers[1][2]})
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def _values(rng: tuple[float, float], off: float, steps: int) -> list[float]:
+    """`steps` values from the absent value to each end of the range it does not sit on."""
+    low, high = rng
+    out = []
+    for end in (low, high):
+        if not math.isclose(end, off, rel_tol=1e-9, abs_tol=1e-300):
+            out += list(np.linspace(off, end, steps + 1)[1:])
+    return sorted(out)
+
+
+def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
+    """Per effect, parameter and side of its absent value: the smallest change found with probability
+    `level`, by the power's lower bound (`detectable_from`: what a fit within noise rules out) and by
+    its estimate (`detectable_from_estimate`), each NaN when not within the range; and at the range's
+    end the power (estimate and lower bound), lambda and tr(Q S). Columns: effect, parameter, side
+    (below / above / switch), absent_at, detectable_from, detectable_from_estimate, end, power_at_end,
+    power_at_least_at_end, noncentrality_at_end, surrogate_noise_at_end."""
+    rows = []
+    for (name, path), part in table.groupby(["effect", "parameter"], sort=False):
+        if not path:
+            rows.append({"effect": name, "parameter": "", "side": "switch", "absent_at": math.nan,
+                         "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
+                         **_end(part.iloc[0])})
+            continue
+        off = float(part["absent_at"].iloc[0])
+        for side, sel in (("below", part["value"] < off), ("above", part["value"] > off)):
+            s = part[sel]
+            if s.empty:
+                continue
+            s = s.assign(d=(s["value"] - off).abs()).sort_values("d")
+            sign = -1.0 if side == "below" else 1.0
+            rows.append({"effect": name, "parameter": path, "side": side, "absent_at": off,
+                         "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
+                         "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
+                         "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
+    return pd.DataFrame(rows, columns=["effect", "parameter", "side", "absent_at", "detectable_from",
+                                       "detectable_from_estimate", "end", "power_at_end", "power_at_least_at_end",
+                                       "noncentrality_at_end", "surrogate_noise_at_end"])
+
+
+def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
+    """The distance from the absent value at which `power` first reaches `level` (NaN: never), between
+    the values tried linear in the probit of the power (about linear in the change)."""
+    d, p = distance.to_numpy(dtype=float), power.to_numpy(dtype=float)
+    hit = np.flatnonzero(p >= level)
+    if not len(hit):
+        return math.nan
+    i = int(hit[0])
+    if i == 0 or p[i] <= p[i - 1]:
+        return float(d[i])
+    z = stats.norm.ppf(np.clip([p[i - 1], p[i], level], 1e-9, 1 - 1e-9))
+    return float(d[i - 1] + (z[2] - z[0]) / (z[1] - z[0]) * (d[i] - d[i - 1]))
+
+
+def _end(row: pd.Series) -> dict[str, float]:
+    return {"power_at_end": float(row["power"]), "power_at_least_at_end": float(row["power_at_least"]),
+            "noncentrality_at_end": float(row["noncentrality"]),
+            "surrogate_noise_at_end": float(row["surrogate_noise"])}
+
+
+def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
+    """One plain line per effect from `thresholds`: from where it is found with probability `level`
+    (surely, by the lower bound; or by the estimate only), and whether the candidate's own runs are
+    too few to judge it (its surfaces' seed noise outweighs the effect at the range's end)."""
+    out = []
+    for name, part in rows.groupby("effect", sort=False):
+        words = []
+        for _, r in part.iterrows():
+            sign = "<=" if r["side"] == "below" else ">="
+            at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
+            if r["side"] == "switch":
+                words.append(f"switched on, found with probability {at}")
+            elif math.isfinite(r["detectable_from"]):
+                words.append(f"found with probability {level:.0%} or more at {r['parameter']} {sign} "
+                             f"{r['detectable_from']:.3g} (by the estimate from {r['detectable_from_estimate']:.3g})")
+            elif math.isfinite(r["detectable_from_estimate"]):
+                words.append(f"found with probability {level:.0%} or more at {r['parameter']} {sign} "
+                             f"{r['detectable_from_estimate']:.3g} by the estimate, not surely within the range "
+                             f"(probability {at} at {r['end']:.3g})")
+            else:
+                words.append(f"not found reliably {r['side']} {r['absent_at']:.3g} within the range (probability "
+                             f"{at} at {r['end']:.3g})")
+        worst = part.loc[(part["surrogate_noise_at_end"] - part["noncentrality_at_end"]).idxmax()]
+        if worst["surrogate_noise_at_end"] > worst["noncentrality_at_end"]:
+            words.append(f"its own runs are too few to size it: their seed noise "
+                         f"({worst['surrogate_noise_at_end']:.3g}) outweighs what they show of it "
+                         f"({worst['noncentrality_at_end']:.3g}, both in chi2 units); more candidate_seeds would")
+        out.append(f"- {name}: {'; '.join(words)}")
+    return out

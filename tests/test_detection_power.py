@@ -1,0 +1,138 @@
+"""How likely the diagnosis was to find each candidate (`diagnosis.power`): checked against a case
+with a closed form, and against the likelihood-ratio test's own rejection rate over many simulated
+designs and measurement sets of a known truth (synthetic responses over the real design of the
+heap-size study, no engine)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from demcal.diagnosis import candidates as cand
+from demcal.diagnosis import power
+from demcal.diagnosis.fitting import calibrate
+from demcal.diagnosis.search import all_noise, surrogate
+from demcal.diagnosis.settings import read_settings
+from demcal.diagnosis.simulations import data_points, label, seeds_for
+from demcal.diagnosis.surrogate import Surrogate
+from demcal.experiments import load_study
+
+RF = "contacts.stalk-stalk.rolling_friction"
+CED = "physics.cohesion_energy_density"
+NOISE = {"repose_angle_deg": 3.0, "heap_height_m": 0.0015}  # one heap's seed scatter, as the engine's
+
+
+def law(params: dict, segments: float, response: str) -> float:
+    """Rolling friction raises both responses everywhere; cohesion raises them more on small heaps,
+    by about one measurement standard error at the end of its range."""
+    rf, ced = params.get(RF, 0.3), params.get(CED, 0.0) / 6e4
+    s = segments / 100.0
+    if response == "repose_angle_deg":
+        return 20 + 20 * rf + 1.5 * ced / s
+    return 0.02 + 0.01 * rf + 0.0008 * ced / s
+
+
+@pytest.fixture(scope="module")
+def world():
+    study = dataclasses.replace(load_study("studies/scenarios/heap-size.toml"), seeds=list(range(1, 31)))
+    settings = read_settings(study, list(NOISE))
+    settings = dataclasses.replace(settings, responses=list(NOISE), candidate_seeds=[1],
+                                   candidates={"cohesion": settings.candidates["cohesion"]})
+    return study, settings, settings.candidates["cohesion"]
+
+
+def design(world, rng: np.random.Generator, scale: float = 1.0) -> pd.DataFrame:
+    study, settings, effect = world
+    rows, run = [], 0
+    for lbl, point in data_points(settings, study, [effect]):
+        model = "base" if lbl == "base" else label([effect])
+        for segments in study.conditions["segments"]:
+            for seed in seeds_for(settings, study, [] if model == "base" else [effect]):
+                run += 1
+                row = {"model": model, **point, "segments": float(segments), "seed": seed, "run_id": f"r{run}"}
+                row.update({r: law(point, segments, r) + scale * rng.normal(0, sd) for r, sd in NOISE.items()})
+                rows.append(row)
+    return pd.DataFrame(rows).drop_duplicates("run_id")
+
+
+def measure(world, rng: np.random.Generator, ced: float, replicates: int = 10) -> pd.DataFrame:
+    study = world[0]
+    rows = []
+    for segments in study.conditions["segments"]:
+        for response, sd in NOISE.items():
+            v = law({RF: 0.25, CED: ced}, segments, response) + rng.normal(0, sd, replicates)
+            rows.append({"segments": float(segments), "response": response, "meas_mean": v.mean(),
+                         "meas_sd": v.std(ddof=1), "meas_se": v.std(ddof=1) / math.sqrt(replicates),
+                         "meas_n": replicates})
+    return pd.DataFrame(rows)
+
+
+def surrogates(world, sims: pd.DataFrame) -> tuple[Surrogate, Surrogate]:
+    study, settings, effect = world
+    noise = all_noise(sims, study, settings, [effect])
+    return surrogate(sims, settings, study, [], noise), surrogate(sims, settings, study, [effect], noise)
+
+
+def test_the_effects_size_is_what_the_base_cannot_absorb():
+    # One response at three heap sizes with equal noise s; rolling friction moves all three alike, the
+    # effect moves the first by c * phi: what rolling friction cannot absorb is 2/3 of (c phi / s)^2.
+    runs = pd.DataFrame([{RF: rf, CED: ced, "segments": seg, "heap_height_m": 0.02 + 0.01 * rf
+                          + (2e-7 * ced if seg == 40.0 else 0.0) + 1e-9 * k, "run_id": f"{rf}-{ced}-{seg}-{k}"}
+                         for rf in (0.1, 0.3, 0.5) for ced in (0.0, 3e4, 6e4) for seg in (40.0, 80.0, 160.0)
+                         for k in (-1, 1)])
+    base = Surrogate().fit(runs[runs[CED] == 0.0], {RF: (0.1, 0.5)}, ["segments"], ["heap_height_m"])
+    both = Surrogate().fit(runs, {RF: (0.1, 0.5), CED: (0.0, 6e4)}, ["segments"], ["heap_height_m"])
+    s = 0.001
+    obs = pd.DataFrame({"segments": [40.0, 80.0, 160.0], "response": "heap_height_m", "meas_mean": 0.0225,
+                        "meas_se": s, "meas_n": np.inf})
+    size = power.noncentrality(base, both, obs, {RF: 0.25}, {CED: 2e4}, {CED: 0.0})
+    assert size.shift_chi2 == pytest.approx(2 / 3 * (2e-7 * 2e4 / s) ** 2, rel=1e-3)
+    assert size.noise == pytest.approx(0.0, abs=1e-6) and size.spread == pytest.approx(0.0, abs=1e-3)
+    assert size.noncentrality_at_least == pytest.approx(size.shift_chi2, rel=1e-3)
+    table = power.power_table(base, {"cohesion": (both, {CED: 0.0}, True)}, obs, {RF: 0.25}, 0.05, dof=2)
+    assert list(table["value"]) == pytest.approx(np.linspace(0, 6e4, 9)[1:])
+    assert np.all(np.diff(table["power"]) > 0)
+    # One-sided focused test at 0.05 / 2 over one candidate: found in 80% where sqrt(lambda) = z_0.975 +
+    # z_0.8 (the global test on 2 dof is weaker); lambda grows as ced^2, so the threshold is read between
+    # grid values and must lie near the closed form.
+    need = (stats.norm.isf(0.025) + stats.norm.isf(0.2)) ** 2
+    expect = math.sqrt(need * 1.5) * s / 2e-7
+    (row,) = power.thresholds(table).to_dict("records")
+    assert row["side"] == "above" and row["detectable_from"] == pytest.approx(expect, rel=0.03)
+    assert "found with probability 80% or more" in power.describe(power.thresholds(table))[0]
+
+
+@pytest.mark.parametrize("ced", [3e4, 6e4])
+def test_the_predicted_power_is_the_likelihood_ratio_tests_own_rate(world, ced):
+    # 20 designs of the study (30 base seeds, one seed for the candidate) x 10 measurement sets each, of
+    # a truth with cohesion `ced`: over the designs, the predicted probability that the effect's own
+    # likelihood-ratio test (one-sided, alpha 0.05, uncorrected) rejects is compared with the rate it
+    # rejects at. The estimate follows the rate; its lower bound stays below it (one-seed surfaces make
+    # it nearly vacuous, which is the point); taking the candidate's surfaces as exact predicts far more
+    # than the test achieves.
+    rng = np.random.default_rng(11)
+    crit = math.sqrt(stats.chi2.isf(0.1, 1))
+
+    def found(lam: float, noise: float) -> float:
+        return float(stats.norm.sf(crit - math.sqrt(lam**2 / (lam + noise) if lam > 0 else 0.0)))
+
+    predicted, at_least, exact, rejected = [], [], [], []
+    for d in range(20):
+        base, cs = surrogates(world, design(world, rng))
+        size = power.noncentrality(base, cs, measure(world, np.random.default_rng(100 + d), ced), {RF: 0.25},
+                                   {CED: ced}, {CED: 0.0})
+        predicted.append(found(size.noncentrality, size.noise))
+        at_least.append(found(size.noncentrality_at_least, size.noise))
+        exact.append(found(size.shift_chi2, 0.0))
+        for _ in range(10):
+            obs = measure(world, rng, ced)
+            rejected.append(cand.likelihood_ratio_p(calibrate(base, obs), calibrate(cs, obs), True) < 0.05)
+    rate, pred = float(np.mean(rejected)), float(np.mean(predicted))
+    assert abs(pred - rate) <= 0.2, (rate, pred)
+    assert float(np.mean(at_least)) <= rate + 0.05
+    assert float(np.mean(exact)) > rate + 0.3
