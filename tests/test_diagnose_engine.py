@@ -44,8 +44,12 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
     assert out["status"] in ("fits", "effect", "unexplained", "tie")
     folder = runs / "tiny-diag" / "diagnosis"
     for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "misfit.json", "summary.md",
-                 "residuals.png", "report.html"):
+                 "residuals.png", "report.html", "power.csv", "power.png"):
         assert (folder / name).is_file(), name
+    # A switch without a parameter: one power, of the global test (the focused one needs a nested model).
+    detect = pd.read_csv(folder / "power.csv")
+    assert list(detect["effect"]) == ["rolling_model"] and detect["focused_power"].isna().all()
+    assert 0.0 <= detect["power_at_least"].iloc[0] <= detect["power"].iloc[0] <= 1.0
     sims = pd.read_csv(runs / "tiny-diag" / "simulations.csv")
     # base: 5 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.
     assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 10), ("rolling_model", 10)]

@@ -27,7 +27,14 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     thickness = found.scored["segment_thickness"].calibration.values["conditions.sphere_radius"]
     assert asks.loc["segment_thickness", "calibrated"] == thickness
     top = str(found.candidates.iloc[0]["effect"])
-    assert f"## What {top} asks for" in (base / "diagnosis" / "summary.md").read_text()
+    summary = (base / "diagnosis" / "summary.md").read_text()
+    assert f"## What {top} asks for" in summary
+    # What the fit rules out: every candidate judged is sized on both sides of its absent value that its
+    # range reaches, and the lower bound of the power never exceeds its estimate.
+    detect = pd.read_csv(base / "diagnosis" / "power.csv")
+    assert set(detect["effect"]) == set(found.scored)
+    assert (detect["power_at_least"] <= detect["power"] + 1e-12).all()
+    assert "## What these measurements could detect" in summary and "- cohesion: " in summary
     ladder, text = add_effect(study, base, "cohesion", None, None, measurements=meas, live=False, recorded=sims)
     assert list(ladder["model"]) == ["base", "cohesion"]
     # Both rungs on the same measurements: the new one has one parameter more, so one dof less.
