@@ -22,13 +22,10 @@ SCENARIOS = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 5/20 (needs 16)",
-    "plate-friction-tube": "misfit detected 0/20 (needs 18); plate friction ranked first 17/20 passes",
-    "wall-adhesion": "ends unexplained 14/20 (needs 16): misfit detected 14/20, all of them end unexplained",
+    "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
+    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 13/20 (needs 16)",
+    "wall-adhesion": "ends unexplained 15/20 (needs 16): misfit detected 15/20, all of them end unexplained",
 }
-# Wrong names where a library effect is hidden (docs/scenarios.md): cohesion behind the heap-size series
-# is named plate friction in 3 of 20 realisations; the two move these heaps alike.
-WRONG_NAMES = {"cohesion-heap-size": "named plate_friction 3/20"}
 
 
 @pytest.fixture(scope="module")
@@ -54,12 +51,10 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 
 
 @pytest.mark.parametrize("name", sorted(n for n, s in SCENARIOS.items() if s.expect == "effect"))
-def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outcomes, request):
+def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outcomes):
     """Where a library effect is hidden the diagnosis may miss it, but must not name a different one.
     (Where none is, or one outside the library, a named effect counts against the scenario's own
     criterion: the negative control's flags, the out-of-library effect's "unexplained".)"""
-    if name in WRONG_NAMES:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured: {WRONG_NAMES[name]}"))
     rows, _ = outcomes[name]
     named = set(rows.loc[rows["status"] == "effect", "named"])
     assert named <= {SCENARIOS[name].effect}, f"{name}: named {named}"
