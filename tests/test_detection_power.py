@@ -136,3 +136,18 @@ def test_the_predicted_power_is_the_likelihood_ratio_tests_own_rate(world, ced):
     assert abs(pred - rate) <= 0.2, (rate, pred)
     assert float(np.mean(at_least)) <= rate + 0.05
     assert float(np.mean(exact)) > rate + 0.3
+
+
+def test_the_summary_asks_for_candidate_seeds_only_where_their_noise_decides():
+    def row(side, face, estimate):
+        return {"effect": "cohesion", "parameter": CED, "side": side, "absent_at": 0.0, "detectable_from": math.nan,
+                "detectable_from_estimate": math.nan, "end": 6e4, "power_at_end": estimate,
+                "power_at_least_at_end": 0.05, "power_face_value_at_end": face, "shift_chi2_at_end": 20.0,
+                "noncentrality_at_end": 4.0, "surrogate_noise_at_end": 16.0}
+
+    # At face value found, by the estimate not: only more candidate runs can tell.
+    (noisy,) = power.describe(pd.DataFrame([row("above", 0.99, 0.3)]))
+    assert "too few to size it" in noisy and "16 of the 20" in noisy
+    # Neither promises it: nothing more seeds of the candidate would change.
+    (quiet,) = power.describe(pd.DataFrame([row("above", 0.4, 0.1)]))
+    assert "too few" not in quiet and "not found reliably above 0" in quiet

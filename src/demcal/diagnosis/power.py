@@ -46,7 +46,7 @@ LEVEL = 0.8
 STEPS = 8
 
 COLUMNS = ["effect", "parameter", "value", "absent_at", "shift_chi2", "surrogate_noise", "spread", "noncentrality",
-           "noncentrality_at_least", "focused_power", "global_power", "power", "power_at_least"]
+           "noncentrality_at_least", "focused_power", "global_power", "power", "power_at_least", "power_face_value"]
 
 
 @dataclass(frozen=True)
@@ -188,8 +188,10 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
         for path, value, off in trials:
             size = noncentrality(base, sur, obs, theta, {path: value} if path else {}, absent)
             powers = []
-            for lam in (size.noncentrality, size.noncentrality_at_least):
-                lam_f = lam**2 / (lam + size.noise) if lam > 0 else 0.0
+            # The estimate, its lower bound, and the shift at face value (its surfaces taken as exact).
+            for lam, noise in ((size.noncentrality, size.noise), (size.noncentrality_at_least, size.noise),
+                               (size.shift_chi2, 0.0)):
+                lam_f = lam**2 / (lam + noise) if lam > 0 else 0.0
                 focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, bool(added))
                 powers.append((focused, glob, float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any()
                                else math.nan))
@@ -197,7 +199,7 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
                          "focused_power": powers[0][0], "global_power": powers[0][1], "power": powers[0][2],
-                         "power_at_least": powers[1][2]})
+                         "power_at_least": powers[1][2], "power_face_value": powers[2][2]})
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
@@ -215,9 +217,10 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
     """Per effect, parameter and side of its absent value: the smallest change found with probability
     `level`, by the power's lower bound (`detectable_from`: what a fit within noise rules out) and by
     its estimate (`detectable_from_estimate`), each NaN when not within the range; and at the range's
-    end the power (estimate and lower bound), lambda and tr(Q S). Columns: effect, parameter, side
-    (below / above / switch), absent_at, detectable_from, detectable_from_estimate, end, power_at_end,
-    power_at_least_at_end, noncentrality_at_end, surrogate_noise_at_end."""
+    end the power (estimate, lower bound, and at face value: the surfaces taken as exact), lambda and
+    tr(Q S). Columns: effect, parameter, side (below / above / switch), absent_at, detectable_from,
+    detectable_from_estimate, end, power_at_end, power_at_least_at_end, power_face_value_at_end,
+    shift_chi2_at_end, noncentrality_at_end, surrogate_noise_at_end."""
     rows = []
     for (name, path), part in table.groupby(["effect", "parameter"], sort=False):
         if not path:
@@ -238,7 +241,8 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
                          "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
     return pd.DataFrame(rows, columns=["effect", "parameter", "side", "absent_at", "detectable_from",
                                        "detectable_from_estimate", "end", "power_at_end", "power_at_least_at_end",
-                                       "noncentrality_at_end", "surrogate_noise_at_end"])
+                                       "power_face_value_at_end", "shift_chi2_at_end", "noncentrality_at_end",
+                                       "surrogate_noise_at_end"])
 
 
 def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
@@ -257,6 +261,7 @@ def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
 
 def _end(row: pd.Series) -> dict[str, float]:
     return {"power_at_end": float(row["power"]), "power_at_least_at_end": float(row["power_at_least"]),
+            "power_face_value_at_end": float(row["power_face_value"]), "shift_chi2_at_end": float(row["shift_chi2"]),
             "noncentrality_at_end": float(row["noncentrality"]),
             "surrogate_noise_at_end": float(row["surrogate_noise"])}
 
@@ -264,7 +269,7 @@ def _end(row: pd.Series) -> dict[str, float]:
 def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
     """One plain line per effect from `thresholds`: from where it is found with probability `level`
     (surely, by the lower bound; or by the estimate only), and whether the candidate's own runs are
-    too few to judge it (its surfaces' seed noise outweighs the effect at the range's end)."""
+    too few to size it (at face value its surfaces find it at the range's end, the estimate does not)."""
     out = []
     for name, part in rows.groupby("effect", sort=False):
         words = []
@@ -283,10 +288,13 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
             else:
                 words.append(f"not found reliably {r['side']} {r['absent_at']:.3g} within the range (probability "
                              f"{at} at {r['end']:.3g})")
-        worst = part.loc[(part["surrogate_noise_at_end"] - part["noncentrality_at_end"]).idxmax()]
-        if worst["surrogate_noise_at_end"] > worst["noncentrality_at_end"]:
-            words.append(f"its own runs are too few to size it: their seed noise "
-                         f"({worst['surrogate_noise_at_end']:.3g}) outweighs what they show of it "
-                         f"({worst['noncentrality_at_end']:.3g}, both in chi2 units); more candidate_seeds would")
+        # At face value its surfaces promise to find it, and only their seed noise says otherwise.
+        noisy = part[(part["power_face_value_at_end"] >= level) & (part["power_at_end"] < level)]
+        if len(noisy):
+            worst = noisy.loc[(noisy["surrogate_noise_at_end"] - noisy["noncentrality_at_end"]).idxmax()]
+            words.append(f"its own runs are too few to size it: at face value its surfaces show it (probability "
+                         f"{worst['power_face_value_at_end']:.2f} at {worst['end']:.3g}), but their seed noise "
+                         f"({worst['surrogate_noise_at_end']:.3g} of the {worst['shift_chi2_at_end']:.3g} they show, "
+                         "in chi2 units) may be much of it; more candidate_seeds would tell")
         out.append(f"- {name}: {'; '.join(words)}")
     return out
