@@ -151,3 +151,15 @@ def test_the_summary_asks_for_candidate_seeds_only_where_their_noise_decides():
     # Neither promises it: nothing more seeds of the candidate would change.
     (quiet,) = power.describe(pd.DataFrame([row("above", 0.4, 0.1)]))
     assert "too few" not in quiet and "not found reliably above 0" in quiet
+
+
+def test_a_switch_without_degrees_of_freedom_left_cannot_be_sized():
+    # A switch has the global test only, which needs residual degrees of freedom.
+    assert power.detection_power(0.0, 5.0, 0.05, 0, 0, False, False) == (pytest.approx(math.nan, nan_ok=True),
+                                                                         pytest.approx(math.nan, nan_ok=True))
+    row = {"effect": "rolling_model", "parameter": "", "side": "switch", "absent_at": math.nan,
+           "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
+           "power_at_end": math.nan, "power_at_least_at_end": math.nan, "power_face_value_at_end": math.nan,
+           "shift_chi2_at_end": 3.0, "noncentrality_at_end": 3.0, "surrogate_noise_at_end": 0.0}
+    (line,) = power.describe(pd.DataFrame([row]))
+    assert "cannot be sized" in line

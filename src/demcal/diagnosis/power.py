@@ -276,7 +276,9 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
             at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
-            if r["side"] == "switch":
+            if not math.isfinite(r["power_at_end"]):
+                words.append("cannot be sized: no test has degrees of freedom left (measure more conditions)")
+            elif r["side"] == "switch":
                 words.append(f"switched on, found with probability {at}")
             elif math.isfinite(r["detectable_from"]):
                 words.append(f"found with probability {level:.0%} or more at {r['parameter']} {sign} "
