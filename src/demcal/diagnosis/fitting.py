@@ -60,13 +60,14 @@ class Calibration:
         return self.neg2_log_lik + 2 * k + 2 * k * (k + 1) / (n - k - 1) if n - k - 1 > 0 else math.inf
 
 
-def _keys(obs: pd.DataFrame, surrogate: Surrogate) -> list[tuple[float, ...]]:
+def row_keys(obs: pd.DataFrame, surrogate: Surrogate) -> list[tuple[float, ...]]:
+    """The condition of each row of `obs`: its values of the surrogate's condition columns."""
     cols = [obs[c].to_numpy(dtype=float) for c in surrogate.conditions]
     return [tuple(float(col[i]) for col in cols) for i in range(len(obs))]
 
 
 def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
-    for key, response in zip(_keys(obs, surrogate), obs["response"], strict=True):
+    for key, response in zip(row_keys(obs, surrogate), obs["response"], strict=True):
         if not surrogate.has(key, response):
             at = ", ".join(f"{c} = {v:g}" for c, v in zip(surrogate.conditions, key, strict=True)) or "the study"
             raise DemcalError(f"model {model}: no simulations of {response} at {at}; measure at the "
@@ -78,7 +79,7 @@ class _Terms:
 
     def __init__(self, surrogate: Surrogate, obs: pd.DataFrame):
         self.surrogate = surrogate
-        self.fits = [surrogate.fits[(k, r)] for k, r in zip(_keys(obs, surrogate), obs["response"], strict=True)]
+        self.fits = [surrogate.fits[(k, r)] for k, r in zip(row_keys(obs, surrogate), obs["response"], strict=True)]
         self.measured = obs["meas_mean"].to_numpy(dtype=float)
         self.meas_var = obs["meas_se"].to_numpy(dtype=float) ** 2
         # Degrees of freedom of each noise estimate: n - 1 replicates (a measurement whose sd is given
@@ -87,7 +88,7 @@ class _Terms:
         self.meas_df = np.where(np.isfinite(n) & (n > 1), n - 1, np.inf)
         self.sim_df = np.array([f.noise_df if f.noise_df > 0 else np.inf for f in self.fits])
         # The rows of each measured condition and the inverse correlation of their responses' noise.
-        keys = _keys(obs, surrogate)
+        keys = row_keys(obs, surrogate)
         responses = list(obs["response"])
         self.blocks = []
         for key in dict.fromkeys(keys):
@@ -231,7 +232,7 @@ def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, l
     grid = np.array(list(itertools.product(*axes))) if names else np.zeros((1, 0))
     z_crit = float(stats.norm.ppf(1 - alpha / 2))
     rows = []
-    for key, (_, row) in zip(_keys(obs, surrogate), obs.iterrows(), strict=True):
+    for key, (_, row) in zip(row_keys(obs, surrogate), obs.iterrows(), strict=True):
         pred = np.array([surrogate.predict(v, key, row["response"]) for v in grid])
         z = (pred[:, 0] - row["meas_mean"]) / np.sqrt(row["meas_se"] ** 2 + pred[:, 1] ** 2)
         i = int(np.argmin(np.abs(z)))

@@ -4,10 +4,11 @@ measurements could detect").
 
 For a value phi of a candidate's parameter, the effect's shift d over the measured rows is the
 candidate's surrogate at the current calibration theta and phi less the same where the effect is
-absent. Of it the base parameters absorb what they can: linearised at theta, what is left has the
-size lambda = d' Q d, Q = M - M J (J' M J)^-1 J' M, with M the misfit metric of the measurements
-(`fitting.misfit_weights`: their noise and the base surrogate's) and J the base predictions'
-derivatives in its parameters. lambda is the non-centrality of a test with exact surfaces.
+absent. Of it the base parameters absorb what they can: refitted to the shifted predictions, what is
+left has the size r' M r, with M the misfit metric of the measurements (`fitting.misfit_weights`:
+their noise and the base surrogate's); linearised, that is d' Q d, Q = M - M J (J' M J)^-1 J' M, J
+the base predictions' derivatives in its parameters. With exact surfaces it is the non-centrality
+lambda of the tests.
 
 The candidate's surfaces are fitted on a few runs, and their seed noise (covariance S of the shift's
 estimate) makes the shift look larger, and less like what the base absorbs, than it is: E[d' Q d] =
@@ -23,8 +24,8 @@ where even that bound finds it. The verdict's two tests then reject with probabi
   range and its p-value is one-sided;
 - global (chi2 at alpha / 2 on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
 and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
-test only. Where tr(Q S) outweighs lambda the candidate's own runs are too few to judge it
-(docs/diagnosis.md). Pure.
+test only. Where the surfaces at face value (lambda = d' Q d) find the effect and the estimate does
+not, their seed noise decides and the candidate's own runs are too few to size it (`describe`). Pure.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.fitting import misfit_weights, predict_rows
+from demcal.diagnosis.fitting import misfit_weights, predict_rows, row_keys
 from demcal.diagnosis.surrogate import Surrogate, basis
 
 # The detection probability a "detectable from" threshold is read at.
@@ -82,9 +83,9 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     m = misfit_weights(base, obs, point)
     size, landed = _absorb(base, obs, here + shift, m)
     cov = _shift_cov(candidate, obs, on, off) + (0.0 if off else _shift_cov(base, obs, point, None))
-    qs = _absorbed_metric(base, obs, landed, m) @ cov
+    q = _absorbed_metric(base, obs, landed, m)
+    qs, qd = q @ cov, q @ shift
     # var(d' Q d) = 2 tr(QSQS) + 4 d' QSQ d for d ~ N(true, S); the second from the estimate, less its bias.
-    qd = _absorbed_metric(base, obs, landed, m) @ shift
     trace2 = float(np.trace(qs @ qs))
     spread = math.sqrt(max(0.0, 2 * trace2 + 4 * max(0.0, float(qd @ cov @ qd) - trace2)))
     return Size(size, float(np.trace(qs)), spread)
@@ -112,16 +113,12 @@ def _absorb(base: Surrogate, obs: pd.DataFrame, target: np.ndarray, m: np.ndarra
     return float(misfit(u)[0]), list(lo + (u + 1.0) / 2.0 * (hi - lo))
 
 
-def _keys(sur: Surrogate, obs: pd.DataFrame) -> list[tuple[float, ...]]:
-    return [tuple(float(row[c]) for c in sur.conditions) for _, row in obs.iterrows()]
-
-
 def _shift_cov(sur: Surrogate, obs: pd.DataFrame, on: list[float], off: list[float] | None) -> np.ndarray:
     """Covariance over the rows of `obs` of the surrogate's estimate of its prediction at `on` less that
     at `off` (None: of the prediction itself). Rows of one condition share their runs: their covariance
     takes the responses' noise correlation."""
     coded = sur.coded(np.array([on, off if off else on], dtype=float)) if sur.parameters else np.zeros((2, 0))
-    keys, responses = _keys(sur, obs), list(obs["response"])
+    keys, responses = row_keys(obs, sur), list(obs["response"])
     var = np.empty(len(obs))
     for i, (key, response) in enumerate(zip(keys, responses, strict=True)):
         f = sur.fits[(key, response)]
