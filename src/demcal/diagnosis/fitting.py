@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,10 +146,11 @@ class _Terms:
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
 
-def predict_rows(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """The surrogate's means and their variances (simulation noise) at parameter `values` (SI, in the
-    order of `surrogate.parameters`) for every row of `obs` (its conditions and response)."""
-    return _Terms(surrogate, obs)(np.asarray(values, dtype=float))
+def predictor(surrogate: Surrogate, obs: pd.DataFrame) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """A function of parameter values (SI, in the order of `surrogate.parameters`; one point or m x p)
+    giving the surrogate's means and their variances (simulation noise) for every row of `obs` (its
+    conditions and response). Built once, it serves many points."""
+    return _Terms(surrogate, obs)
 
 
 def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float]) -> np.ndarray:

@@ -31,14 +31,14 @@ not, their seed noise decides and the candidate's own runs are too few to size i
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.fitting import misfit_weights, predict_rows, row_keys
+from demcal.diagnosis.fitting import misfit_weights, predictor, row_keys
 from demcal.diagnosis.surrogate import Surrogate, basis
 
 # The detection probability a "detectable from" threshold is read at.
@@ -78,12 +78,13 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     point = [theta[p] for p in base.parameters]
     on = [{**theta, **absent, **effect_values}[p] for p in candidate.parameters]
     off = [{**theta, **absent}[p] for p in candidate.parameters] if absent else None
-    here = predict_rows(base, obs, point)[0]
-    shift = predict_rows(candidate, obs, on)[0] - (predict_rows(candidate, obs, off)[0] if off else here)
+    base_at, candidate_at = predictor(base, obs), predictor(candidate, obs)
+    here = base_at(np.array(point))[0]
+    shift = candidate_at(np.array(on))[0] - (candidate_at(np.array(off))[0] if off else here)
     m = misfit_weights(base, obs, point)
-    size, landed = _absorb(base, obs, here + shift, m)
+    size, landed = _absorb(base, base_at, here + shift, m)
     cov = _shift_cov(candidate, obs, on, off) + (0.0 if off else _shift_cov(base, obs, point, None))
-    q = _absorbed_metric(base, obs, landed, m)
+    q = _absorbed_metric(base, base_at, landed, m)
     qs, qd = q @ cov, q @ shift
     # var(d' Q d) = 2 tr(QSQS) + 4 d' QSQ d for d ~ N(true, S); the second from the estimate, less its bias.
     trace2 = float(np.trace(qs @ qs))
@@ -91,17 +92,17 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     return Size(size, float(np.trace(qs)), spread)
 
 
-def _absorb(base: Surrogate, obs: pd.DataFrame, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
-    """min over the base parameters (inside their ranges) of r' M r, r = target - the base's predictions;
-    and where it is reached."""
+def _absorb(base: Surrogate, base_at: Callable, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
+    """min over the base parameters (inside their ranges) of r' M r, r = target - the base's predictions
+    (`base_at`, its `fitting.predictor`); and where it is reached."""
     if not base.parameters:
-        r = target - predict_rows(base, obs, [])[0]
+        r = target - base_at(np.zeros(0))[0]
         return float(r @ m @ r), []
     lo = np.array([v[0] for v in base.parameters.values()])
     hi = np.array([v[1] for v in base.parameters.values()])
 
     def misfit(u: np.ndarray) -> np.ndarray:
-        r = target - predict_rows(base, obs, lo + (np.atleast_2d(u) + 1.0) / 2.0 * (hi - lo))[0]
+        r = target - base_at(lo + (np.atleast_2d(u) + 1.0) / 2.0 * (hi - lo))[0]
         r = np.atleast_2d(r)
         return np.einsum("ij,jk,ik->i", r, m, r)
 
@@ -134,9 +135,9 @@ def _shift_cov(sur: Surrogate, obs: pd.DataFrame, on: list[float], off: list[flo
     return out
 
 
-def _absorbed_metric(base: Surrogate, obs: pd.DataFrame, point: list[float], m: np.ndarray) -> np.ndarray:
+def _absorbed_metric(base: Surrogate, base_at: Callable, point: list[float], m: np.ndarray) -> np.ndarray:
     """Q = M - M J (J' M J)^-1 J' M: the misfit metric M (`fitting.misfit_weights`) of what the base
-    parameters cannot absorb, J the base predictions' derivatives in the parameters at `point`."""
+    parameters cannot absorb, J the derivatives of the base predictions (`base_at`) at `point`."""
     if not base.parameters:
         return m
     cols = []
@@ -144,7 +145,7 @@ def _absorbed_metric(base: Surrogate, obs: pd.DataFrame, point: list[float], m: 
         h = 1e-3 * (high - low)
         up, down = list(point), list(point)
         up[k], down[k] = min(high, point[k] + h), max(low, point[k] - h)
-        cols.append((predict_rows(base, obs, up)[0] - predict_rows(base, obs, down)[0]) / (up[k] - down[k]))
+        cols.append((base_at(np.array(up))[0] - base_at(np.array(down))[0]) / (up[k] - down[k]))
     jac = np.column_stack(cols)
     mj = m @ jac
     return m - mj @ np.linalg.pinv(jac.T @ mj) @ mj.T
