@@ -159,6 +159,16 @@ def measurements_table(pool: pd.DataFrame, experiment: str, conditions: Sequence
     return pd.DataFrame(rows)
 
 
+def require_candidate(scenario: Scenario, settings: Settings) -> None:
+    """Refuse a scenario whose expected effect the study's diagnosis would never try: its rates would
+    count a miss the diagnosis could not avoid (checked before a recording, not after it)."""
+    if scenario.effect and scenario.effect not in settings.candidates:
+        raise DemcalError(f"scenario {scenario.name}: effect {scenario.effect!r} is not a candidate of "
+                          f"{scenario.study.name} (its candidates: {', '.join(settings.candidates)}); add it to "
+                          "[diagnosis] candidates of the study, or expect 'unexplained' for an effect the "
+                          "diagnosis is not to know")
+
+
 def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFrame, pool: pd.DataFrame,
           realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
@@ -169,6 +179,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     `oracle` says whether the true effect's own likelihood-ratio test, uncorrected, rejects the base
     model at the settings' alpha: what a diagnosis told which effect to test could detect, so a
     shortfall of the misfit rate below it is the method's and the rest is the data's."""
+    require_candidate(scenario, settings)
     rows = []
     for r in range(realisations):
         rng = np.random.default_rng(first_seed + r)
