@@ -13,6 +13,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
+from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
 from demcal.diagnosis.fitting import calibrate
@@ -78,33 +79,58 @@ def surrogates(world, sims: pd.DataFrame) -> tuple[Surrogate, Surrogate]:
     return surrogate(sims, settings, study, [], noise), surrogate(sims, settings, study, [effect], noise)
 
 
-def test_the_effects_size_is_what_the_base_cannot_absorb():
-    # One response at three heap sizes with equal noise s; rolling friction moves all three alike, the
-    # effect moves the first by c * phi: what rolling friction cannot absorb is 2/3 of (c phi / s)^2.
+def closed_form() -> tuple[Surrogate, Surrogate, pd.DataFrame]:
+    """One response at three heap sizes with equal noise s = 1 mm and exact surfaces; rolling friction
+    moves all three alike, the effect moves the first by c * phi (c = 2e-7 m per J/m3): what rolling
+    friction cannot absorb is 2/3 of (c phi / s)^2."""
     runs = pd.DataFrame([{RF: rf, CED: ced, "segments": seg, "heap_height_m": 0.02 + 0.01 * rf
                           + (2e-7 * ced if seg == 40.0 else 0.0) + 1e-9 * k, "run_id": f"{rf}-{ced}-{seg}-{k}"}
                          for rf in (0.1, 0.3, 0.5) for ced in (0.0, 3e4, 6e4) for seg in (40.0, 80.0, 160.0)
                          for k in (-1, 1)])
     base = Surrogate().fit(runs[runs[CED] == 0.0], {RF: (0.1, 0.5)}, ["segments"], ["heap_height_m"])
     both = Surrogate().fit(runs, {RF: (0.1, 0.5), CED: (0.0, 6e4)}, ["segments"], ["heap_height_m"])
-    s = 0.001
     obs = pd.DataFrame({"segments": [40.0, 80.0, 160.0], "response": "heap_height_m", "meas_mean": 0.0225,
-                        "meas_se": s, "meas_n": np.inf})
+                        "meas_se": 0.001, "meas_n": np.inf})
+    return base, both, obs
+
+
+# One-sided focused test at 0.05 / 2 over one candidate: found in 80% where sqrt(lambda) = z_0.975 + z_0.8
+# (the global test on 2 dof is weaker); lambda grows as ced^2, so the threshold is read between grid
+# values and must lie near the closed form.
+NEED = (stats.norm.isf(0.025) + stats.norm.isf(0.2)) ** 2
+THRESHOLD = math.sqrt(NEED * 1.5) * 0.001 / 2e-7
+
+
+def test_the_effects_size_is_what_the_base_cannot_absorb():
+    base, both, obs = closed_form()
     size = power.noncentrality(base, both, obs, {RF: 0.25}, {CED: 2e4}, {CED: 0.0})
-    assert size.shift_chi2 == pytest.approx(2 / 3 * (2e-7 * 2e4 / s) ** 2, rel=1e-3)
+    assert size.shift_chi2 == pytest.approx(2 / 3 * (2e-7 * 2e4 / 0.001) ** 2, rel=1e-3)
     assert size.noise == pytest.approx(0.0, abs=1e-6) and size.spread == pytest.approx(0.0, abs=1e-3)
     assert size.noncentrality_at_least == pytest.approx(size.shift_chi2, rel=1e-3)
     table = power.power_table(base, {"cohesion": (both, {CED: 0.0}, True)}, obs, {RF: 0.25}, 0.05, dof=2)
     assert list(table["value"]) == pytest.approx(np.linspace(0, 6e4, 9)[1:])
     assert np.all(np.diff(table["power"]) > 0)
-    # One-sided focused test at 0.05 / 2 over one candidate: found in 80% where sqrt(lambda) = z_0.975 +
-    # z_0.8 (the global test on 2 dof is weaker); lambda grows as ced^2, so the threshold is read between
-    # grid values and must lie near the closed form.
-    need = (stats.norm.isf(0.025) + stats.norm.isf(0.2)) ** 2
-    expect = math.sqrt(need * 1.5) * s / 2e-7
     (row,) = power.thresholds(table).to_dict("records")
-    assert row["side"] == "above" and row["detectable_from"] == pytest.approx(expect, rel=0.03)
+    assert row["side"] == "above" and row["detectable_from"] == pytest.approx(THRESHOLD, rel=0.03)
     assert "found with probability 80% or more" in power.describe(power.thresholds(table))[0]
+
+
+def test_four_times_the_measurements_halve_the_effect_that_exact_surfaces_can_find():
+    from demcal.diagnosis.search import more_replicates
+
+    base, both, obs = closed_form()
+    more = more_replicates(obs, 4.0)
+    assert list(more["meas_se"]) == pytest.approx([0.0005] * 3) and list(obs["meas_se"]) == [0.001] * 3
+    with pytest.raises(DemcalError, match="must be > 0"):
+        more_replicates(obs, 0.0)
+    table = pd.concat([power.power_table(base, {"cohesion": (both, {CED: 0.0}, True)}, o, {RF: 0.25}, 0.05, dof=2)
+                       .assign(replicates_factor=k) for k, o in ((1.0, obs), (4.0, more))], ignore_index=True)
+    one, four = power.thresholds(table).to_dict("records")
+    assert (one["replicates_factor"], four["replicates_factor"]) == (1.0, 4.0)
+    assert four["detectable_from"] == pytest.approx(THRESHOLD / 2, rel=0.03)
+    (line,) = power.describe(power.thresholds(table))
+    more = f"with 4 x the measurements per condition >= {four['detectable_from_estimate']:.3g} (estimate)"
+    assert line.endswith(more)
 
 
 @pytest.mark.parametrize("ced", [3e4, 6e4])

@@ -181,7 +181,12 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
                                              'replicates = 10\n[y]\npool = "x"\nexpect = "tie"\n')
     x, y = sc.load_scenarios(tmp_path / "scenarios.toml")
     assert (x.pool_seeds, x.replicates) == (20, 10)
-    assert y.replicates == 10  # a scenario on another's pool measures as many heaps
+    assert y.replicates == 10  # a scenario on another's pool measures as many heaps, unless it says
+    (tmp_path / "scenarios.toml").write_text('[x]\nstudy = "study.toml"\nexpect = "fits"\npool_seeds = 20\n'
+                                             '[y]\npool = "x"\nexpect = "fits"\nreplicates = 20\n'
+                                             '[z]\npool = "x"\nexpect = "fits"\nreplicates = 21\n')
+    with pytest.raises(DemcalError, match=r"\[z\] replicates \(of x's pool\): must be <= 20"):
+        sc.load_scenarios(tmp_path / "scenarios.toml")
 
 
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):

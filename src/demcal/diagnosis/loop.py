@@ -265,12 +265,15 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
 
 def plot_power(detect: pd.DataFrame, path: Path) -> None:
     """The probability that the diagnosis finds each candidate against the value of its parameter
-    (`search.detection`), one panel per candidate, the threshold level and the absent value marked."""
+    (`search.detection`), one panel per candidate, the threshold level and the absent value marked; green,
+    the estimate with more measurements per condition."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    factor = detect["replicates_factor"] if "replicates_factor" in detect else pd.Series(1.0, index=detect.index)
+    more, detect = detect[factor > 1], detect[factor == 1]
     groups = list(detect.groupby(["effect", "parameter"], sort=False))
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(4.2 * max(1, len(groups)), 3.6), squeeze=False)
     for ax, ((name, parameter), part) in zip(axes[0], groups, strict=False):
@@ -286,6 +289,16 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
                     ax.fill_between(x[order], low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
                     ax.plot(x[order], est, "o-", color="tab:blue", ms=3)
                     label = None
+            for (k, extra), dash in zip(more[(more["effect"] == name) & (more["parameter"] == parameter)]
+                                        .groupby("replicates_factor"), ("--", "-."), strict=False):
+                lbl = f"{k:g} x the measurements (estimate)"
+                for side in (extra[extra["value"] < off], extra[extra["value"] > off]):
+                    if len(side):
+                        x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
+                        y = np.concatenate([[0.0], side["power"].to_numpy(dtype=float)])
+                        order = np.argsort(np.abs(x - off))
+                        ax.plot(x[order], y[order], dash, color="tab:green", lw=1.2, label=lbl)
+                        lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
             ax.set_xlabel(parameter)
         else:
@@ -349,7 +362,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
         sims = read_simulations(base)
     found = search(settings, study, observations(summary, study, settings.responses), sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
-                         detection(found, settings, study))
+                         detection(found, settings, study, factors=power.REPLICATES_FACTORS))
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     ladder = lad.read_ladder(base)

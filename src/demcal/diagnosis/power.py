@@ -25,7 +25,9 @@ where even that bound finds it. The verdict's two tests then reject with probabi
 - global (chi2 at alpha / 2 on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
 and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
 test only. Where the surfaces at face value (lambda = d' Q d) find the effect and the estimate does
-not, their seed noise decides and the candidate's own runs are too few to size it (`describe`). Pure.
+not, their seed noise decides and the candidate's own runs are too few to size it (`describe`). The
+same is made with the measurements' standard errors over sqrt(k), as if each condition had been
+measured k times as often (`REPLICATES_FACTORS`; `search.detection`): what more heaps would find. Pure.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ from demcal.diagnosis.surrogate import Surrogate, basis
 LEVEL = 0.8
 # Values of an effect's parameter tried on each side of its absent value.
 STEPS = 8
+# How many times as many measurements per condition a diagnosis sizes the candidates for, beside the
+# measured ones: what a lab could do about an effect too small to be found.
+REPLICATES_FACTORS = (1.0, 2.0, 4.0)
 
 COLUMNS = ["effect", "parameter", "value", "absent_at", "shift_chi2", "surrogate_noise", "spread", "noncentrality",
            "noncentrality_at_least", "focused_power", "global_power", "power", "power_at_least", "power_face_value"]
@@ -185,20 +190,27 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
             (p, float(v), absent[p]) for p in added for v in _values(sur.parameters[p], absent[p], steps)]
         for path, value, off in trials:
             size = noncentrality(base, sur, obs, theta, {path: value} if path else {}, absent)
-            powers = []
-            # The estimate, its lower bound, and the shift at face value (its surfaces taken as exact).
-            for lam, noise in ((size.noncentrality, size.noise), (size.noncentrality_at_least, size.noise),
-                               (size.shift_chi2, 0.0)):
-                lam_f = lam**2 / (lam + noise) if lam > 0 else 0.0
-                focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, bool(added))
-                powers.append((focused, glob, float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any()
-                               else math.nan))
             rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
-                         "focused_power": powers[0][0], "global_power": powers[0][1], "power": powers[0][2],
-                         "power_at_least": powers[1][2], "power_face_value": powers[2][2]})
+                         **powers(size, alpha, tests, dof, one_sided, bool(added))})
     return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nested: bool) -> dict[str, float]:
+    """The detection probabilities of an effect of `size` (`detection_power`'s arguments): the focused and
+    global tests' and the larger of the two (`power`) by the estimate, and that larger one at the lower
+    bound of the size (`power_at_least`) and with the surfaces taken as exact (`power_face_value`)."""
+    out = {}
+    for key, lam, noise in (("power", size.noncentrality, size.noise),
+                            ("power_at_least", size.noncentrality_at_least, size.noise),
+                            ("power_face_value", size.shift_chi2, 0.0)):
+        lam_f = lam**2 / (lam + noise) if lam > 0 else 0.0
+        focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested)
+        if key == "power":
+            out.update(focused_power=focused, global_power=glob)
+        out[key] = float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any() else math.nan
+    return out
 
 
 def _values(rng: tuple[float, float], off: float, steps: int) -> list[float]:
@@ -216,13 +228,16 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
     `level`, by the power's lower bound (`detectable_from`: what a fit within noise rules out) and by
     its estimate (`detectable_from_estimate`), each NaN when not within the range; and at the range's
     end the power (estimate, lower bound, and at face value: the surfaces taken as exact), lambda and
-    tr(Q S). Columns: effect, parameter, side (below / above / switch), absent_at, detectable_from,
+    tr(Q S); per `replicates_factor` where the table has one (`search.detection`). Columns: effect,
+    parameter, side (below / above / switch), replicates_factor, absent_at, detectable_from,
     detectable_from_estimate, end, power_at_end, power_at_least_at_end, power_face_value_at_end,
     shift_chi2_at_end, noncentrality_at_end, surrogate_noise_at_end."""
     rows = []
-    for (name, path), part in table.groupby(["effect", "parameter"], sort=False):
+    table = table if "replicates_factor" in table else table.assign(replicates_factor=1.0)
+    for (name, path, factor), part in table.groupby(["effect", "parameter", "replicates_factor"], sort=False):
         if not path:
-            rows.append({"effect": name, "parameter": "", "side": "switch", "absent_at": math.nan,
+            rows.append({"effect": name, "parameter": "", "side": "switch", "replicates_factor": factor,
+                         "absent_at": math.nan,
                          "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
                          **_end(part.iloc[0])})
             continue
@@ -233,14 +248,18 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
                 continue
             s = s.assign(d=(s["value"] - off).abs()).sort_values("d")
             sign = -1.0 if side == "below" else 1.0
-            rows.append({"effect": name, "parameter": path, "side": side, "absent_at": off,
+            rows.append({"effect": name, "parameter": path, "side": side, "replicates_factor": factor, "absent_at": off,
                          "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
                          "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
                          "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
-    return pd.DataFrame(rows, columns=["effect", "parameter", "side", "absent_at", "detectable_from",
-                                       "detectable_from_estimate", "end", "power_at_end", "power_at_least_at_end",
-                                       "power_face_value_at_end", "shift_chi2_at_end", "noncentrality_at_end",
-                                       "surrogate_noise_at_end"])
+    out = pd.DataFrame(rows, columns=["effect", "parameter", "side", "replicates_factor", "absent_at",
+                                      "detectable_from", "detectable_from_estimate", "end", "power_at_end",
+                                      "power_at_least_at_end", "power_face_value_at_end", "shift_chi2_at_end",
+                                      "noncentrality_at_end", "surrogate_noise_at_end"])
+    # Each effect's rows together, the measured replicates first.
+    order = {name: i for i, name in enumerate(dict.fromkeys(out["effect"]))}
+    return out.sort_values(["effect", "replicates_factor"], key=lambda c: c.map(order) if c.name == "effect" else c,
+                           kind="stable").reset_index(drop=True)
 
 
 def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
@@ -267,9 +286,12 @@ def _end(row: pd.Series) -> dict[str, float]:
 def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
     """One plain line per effect from `thresholds`: from where it is found with probability `level`
     (surely, by the lower bound; or by the estimate only), and whether the candidate's own runs are
-    too few to size it (at face value its surfaces find it at the range's end, the estimate does not)."""
+    too few to size it (at face value its surfaces find it at the range's end, the estimate does not);
+    and, where `rows` has replicates factors above 1, from where it would be found with more measurements."""
     out = []
-    for name, part in rows.groupby("effect", sort=False):
+    factor = rows["replicates_factor"] if "replicates_factor" in rows else pd.Series(1.0, index=rows.index)
+    more = rows[factor > 1]
+    for name, part in rows[factor == 1].groupby("effect", sort=False):
         words = []
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
@@ -296,5 +318,26 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
                          f"{worst['power_face_value_at_end']:.2f} at {worst['end']:.3g}), but their seed noise "
                          f"({worst['surrogate_noise_at_end']:.3g} of the {worst['shift_chi2_at_end']:.3g} they show, "
                          "in chi2 units) may be much of it; more candidate_seeds would tell")
+        words += _with_more(more[more["effect"] == name], level)
         out.append(f"- {name}: {'; '.join(words)}")
+    return out
+
+
+def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
+    """What more measurements per condition would find at `level`, by the estimate: a clause per side."""
+    out = []
+    for (_, side), part in rows.groupby(["parameter", "side"], sort=False):
+        times = " / ".join(f"{k:g} x" for k in part["replicates_factor"])
+        if side == "switch":
+            out.append(f"with {times} the measurements per condition, probability "
+                       f"{' / '.join(f'{v:.2f}' for v in part['power_at_end'])}")
+            continue
+        found = part["detectable_from_estimate"].to_numpy(dtype=float)
+        if not np.isfinite(found).any():
+            out.append(f"not within the range {side} {part['absent_at'].iloc[0]:.3g} even with "
+                       f"{part['replicates_factor'].max():g} x the measurements per condition")
+            continue
+        sign = "<=" if side == "below" else ">="
+        values = " / ".join(f"{v:.3g}" if math.isfinite(v) else "not within the range" for v in found)
+        out.append(f"with {times} the measurements per condition {sign} {values} (estimate)")
     return out

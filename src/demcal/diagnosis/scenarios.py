@@ -26,7 +26,7 @@ from demcal.calibration.evaluator import Evaluator
 from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Study
-from demcal.diagnosis.search import search, simulation_share
+from demcal.diagnosis.search import detection_at, search, simulation_share
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
@@ -72,9 +72,11 @@ def load_scenarios(path: Path) -> list[Scenario]:
             base = out.get(spec["pool"])
             if base is None:
                 raise DemcalError(f"{where} pool: {spec['pool']!r} is not a scenario defined above")
+            replicates = Field(int, low=2, high=base.pool_seeds).check(spec.get("replicates", base.replicates),
+                                                                      f"{where} replicates (of {spec['pool']}'s pool)")
             out[name] = Scenario(name, base.study, base.hidden, base.truth, expect, spec.get("effect"),
                                  spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
-                                 replicates=base.replicates)
+                                 pool_seeds=base.pool_seeds, replicates=replicates)
             continue
         replicates = Field(int, low=2, high=50).check(spec.get("replicates", REPLICATES), f"{where} replicates")
         seeds = Field(int, low=replicates, high=200).check(spec.get("pool_seeds", len(POOL_SEEDS)),
@@ -159,6 +161,12 @@ def measurements_table(pool: pd.DataFrame, experiment: str, conditions: Sequence
     return pd.DataFrame(rows)
 
 
+def hidden_values(scenario: Scenario, settings: Settings) -> dict[str, float]:
+    """The hidden values of the expected effect's own parameters (a switch has none)."""
+    effect = settings.candidates[scenario.effect]
+    return {p: float(v) for p, v in scenario.hidden.items() if p in effect.parameters}
+
+
 def require_candidate(scenario: Scenario, settings: Settings) -> None:
     """Refuse a scenario whose expected effect the study's diagnosis would never try: its rates would
     count a miss the diagnosis could not avoid (checked before a recording, not after it)."""
@@ -178,7 +186,10 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     (`search.simulation_share`): the larger it is, the less of a hidden effect the design can see.
     `oracle` says whether the true effect's own likelihood-ratio test, uncorrected, rejects the base
     model at the settings' alpha: what a diagnosis told which effect to test could detect, so a
-    shortfall of the misfit rate below it is the method's and the rest is the data's."""
+    shortfall of the misfit rate below it is the method's and the rest is the data's. `predicted_misfit`
+    and `predicted_oracle` are the probabilities of the two that the power analysis gives for this
+    realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
+    predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
     require_candidate(scenario, settings)
     rows = []
     for r in range(realisations):
@@ -200,6 +211,9 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
             row["oracle"] = bool(len(lr) and lr[0] < settings.alpha)
             row["after_chi2_per_dof"] = s.calibration.chi2 / s.calibration.dof if s.calibration.dof > 0 else math.nan
             row["after_held_out_rmse_z"] = s.held_out_rmse
+            predicted = detection_at(found, settings, study, scenario.effect, hidden_values(scenario, settings),
+                                     {**found.current.calibration.values, **scenario.truth})
+            row["predicted_misfit"], row["predicted_oracle"] = predicted["power"], predicted["own_test"]
         rows.append(row)
     return pd.DataFrame(rows)
 

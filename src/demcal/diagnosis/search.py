@@ -256,12 +256,49 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
     return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change"])
 
 
-def detection(found: Search, settings: Settings, study: Study, theta: Mapping[str, float] | None = None
-              ) -> pd.DataFrame:
+def detection_at(found: Search, settings: Settings, study: Study, effect: str, values: Mapping[str, float],
+                 theta: Mapping[str, float], replicates: float = 1.0) -> dict[str, float]:
+    """How likely these measurements (`replicates` times as many: `more_replicates`) were to show `effect`
+    with its parameters at `values` and the base parameters at `theta` (a scenario's truth): `power`,
+    that the verdict's tests see a misfit (at least: other candidates may see it too), its bounds as in
+    `power.powers`, and `own_test`, that the effect's own likelihood-ratio test rejects the base model at
+    alpha uncorrected (the scenarios' oracle)."""
+    sur, base = found.surrogates[effect], found.surrogates[found.current_label]
+    nested = len(sur.parameters) > len(base.parameters)
+    tests = sum(1 for name in found.scored if len(found.surrogates[name].parameters) > len(base.parameters))
+    size = power.noncentrality(base, sur, more_replicates(found.observations, replicates), theta, values,
+                               settings.candidates[effect].off_values(study))
+    one_sided, dof = found.scored[effect].one_sided, found.current.calibration.dof
+    verdict = power.powers(size, settings.alpha, tests, dof, one_sided, nested)
+    # detection_power splits alpha between two tests and over `tests`: alpha x 2 on one test is alpha.
+    own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested)["focused_power"]
+    return {**verdict, "own_test": own}
+
+
+def detection(found: Search, settings: Settings, study: Study, theta: Mapping[str, float] | None = None,
+              factors: Sequence[float] = (1.0,)) -> pd.DataFrame:
     """How likely these measurements were to show each judged candidate, over its range
-    (`power.power_table`), with the truth taken at the current calibration (or at `theta`)."""
+    (`power.power_table`), with the truth taken at the current calibration (or at `theta`); once per
+    factor of `factors`, as if each condition had been measured that many times as often
+    (`more_replicates`), in the column `replicates_factor`."""
     cands = {name: (found.surrogates[name], settings.candidates[name].off_values(study), s.one_sided)
              for name, s in found.scored.items()}
     cal = found.current.calibration
-    return power.power_table(found.surrogates[found.current_label], cands, found.observations,
-                             dict(theta or cal.values), settings.alpha, cal.dof)
+    return pd.concat([power.power_table(found.surrogates[found.current_label], cands,
+                                        more_replicates(found.observations, k), dict(theta or cal.values),
+                                        settings.alpha, cal.dof).assign(replicates_factor=float(k))
+                      for k in factors], ignore_index=True)
+
+
+def more_replicates(obs: pd.DataFrame, factor: float) -> pd.DataFrame:
+    """The observations as if each condition had been measured `factor` times as often: the same means,
+    standard errors over sqrt(factor), `factor` times the replicates (the simulations unchanged)."""
+    if factor <= 0:
+        raise DemcalError(f"a replicates factor must be > 0 (got {factor:g})")
+    if factor == 1:
+        return obs
+    out = obs.copy()
+    out["meas_se"] = out["meas_se"] / math.sqrt(factor)
+    if "meas_n" in out:
+        out["meas_n"] = out["meas_n"] * factor
+    return out
