@@ -237,6 +237,12 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     assert sample.details["explained_if"][0]["parameter"] == "conditions.sphere_radius"
     assert cand.verdict(base, table(13.0), ["segments"], 0.05, [], None, best,
                         asks.assign(measurable=False)).status == "effect"
+    # Tied with a candidate that changes the samples: measuring them tells the two apart.
+    tied = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best, asks)
+    assert tied.status == "tie" and tied.reason.endswith(
+        "or measure the samples: a needs conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%); "
+        "if they are as stated, that leaves b")
+    assert "measure the samples" not in near.reason
 
 
 def test_a_pool_refuses_seeds_the_design_also_uses(tmp_path):

@@ -211,7 +211,8 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                  f"misfit (chi2 {cal.chi2:.3g} on {cal.dof} dof)")
         return Verdict("tie", str(top["effect"]), runner, suggest,
                        f"{state} at one level of every condition, where the candidates fit as well: cannot tell "
-                       f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}", details)
+                       f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}"
+                       f"{_samples_settle(asks, [str(top['effect']), runner])}", details)
     if fits:
         also = (f"; no candidate improves it beyond chance (likelihood ratio p = {focused:.2g}, corrected for "
                 f"{tested} candidates)"
@@ -251,7 +252,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     if bool(top["clears"]) or not varied or not math.isfinite(top["aicc"]):
         return Verdict("tie", str(top["effect"]), runner, suggest,
                        f"cannot tell {top['effect']} from {runner} with these conditions: "
-                       f"{_where(separation, suggest)}", details)
+                       f"{_where(separation, suggest)}{_samples_settle(asks, [str(top['effect']), runner])}", details)
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"threshold (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g})", details)
@@ -278,6 +279,21 @@ def percent_change(change: float, digits: int = 1) -> str:
 def _trend_words(found: Sequence[Mapping[str, Any]]) -> str:
     return "; ".join(f"the {t['response']} residual {'grows' if t['slope'] > 0 else 'falls'} with {t['variable']}"
                      for t in found)
+
+
+def _samples_settle(asks: pd.DataFrame | None, tied: Sequence[str | None]) -> str:
+    """Where one of two tied candidates changes the samples (a thinner segment), a measurement of them
+    tells the two apart without a new series: the clause that says so, or ""."""
+    for name in (t for t in tied if t):
+        sample = _measurable(asks, name)
+        if sample:
+            values = "; ".join(f"{r['parameter']} = {r['calibrated']:.4g} where the study states {r['absent_at']:.4g}"
+                               f"{percent_change(r['change'])}" for r in sample)
+            other = next((t for t in tied if t and t != name), None)
+            then = f"; if they are as stated, that leaves {other}" if other and not _measurable(asks, other) \
+                else ""
+            return f"; or measure the samples: {name} needs {values}{then}"
+    return ""
 
 
 def _where(separation: dict[str, Any] | None, suggest: Sequence[str]) -> str:
