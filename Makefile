@@ -140,9 +140,12 @@ paper-doe: $(STAMP)
 # where it stopped and writes small CSV tables into studies/scenarios/recorded/ (committed).
 scenarios: $(STAMP) engine
 	$(DEMCAL) scenarios record studies/scenarios/scenarios.toml
+	$(DEMCAL) scenarios record studies/scenarios/general.toml
 
-# The diagnosis on the recorded scenarios over 20 noise realisations each, against the pass criteria.
+# The diagnosis on the recorded scenarios over 20 noise realisations each, against the pass criteria
+# (general.toml: other magnitudes and effects, counts reported only).
 scenarios-check: $(STAMP)
+	$(DEMCAL) scenarios check studies/scenarios/general.toml --realisations 20
 	$(DEMCAL) scenarios check studies/scenarios/scenarios.toml --realisations 20
 
 bench: $(STAMP) engine

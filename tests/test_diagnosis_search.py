@@ -156,6 +156,9 @@ def test_rates_count_against_the_criteria():
                          "suggested": [""] * 20})
     assert sc.rates(rows, scenario) == [{"scenario": "s", "criterion": "misfit flagged (at most 2/20)", "count": 1,
                                          "of": 20, "passes": True}]
+    rows["misfit"] = True
+    assert sc.rates(rows, scenario)[0]["passes"] is False
+    assert sc.rates(rows, dataclasses.replace(scenario, criteria=False))[0]["passes"] is None  # reported only
 
 
 def test_calibration_stays_inside_the_ranges(setup):
@@ -172,6 +175,8 @@ def test_calibration_stays_inside_the_ranges(setup):
     ("replicates = 1", "replicates: must be >= 2"),
     ("replicates = 2.5", "replicates: must be a whole number"),
     ("pool_seeds = 5\nreplicates = 10", "pool_seeds: must be >= 10"),
+    ("critera = false", "critera: unknown key"),
+    ("criteria = 0", "criteria: must be true or false"),
 ])
 def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys: str, match: str):
     (tmp_path / "scenarios.toml").write_text(f'[x]\nstudy = "study.toml"\nexpect = "fits"\n{keys}\n')
@@ -187,6 +192,14 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
                                              '[z]\npool = "x"\nexpect = "fits"\nreplicates = 21\n')
     with pytest.raises(DemcalError, match=r"\[z\] replicates \(of x's pool\): must be <= 20"):
         sc.load_scenarios(tmp_path / "scenarios.toml")
+    # Another file beside it may draw from its pools (with more heaps, say), and only from those.
+    (tmp_path / "scenarios.toml").write_text('[x]\nstudy = "study.toml"\nexpect = "fits"\npool_seeds = 20\n')
+    (tmp_path / "more.toml").write_text('[y]\npool = "x"\nexpect = "fits"\nreplicates = 20\n')
+    (y,) = sc.load_scenarios(tmp_path / "more.toml")
+    assert (y.pool_name, y.replicates, y.study) == ("x", 20, tmp_path / "study.toml")
+    (tmp_path / "more.toml").write_text('[y]\npool = "w"\nexpect = "fits"\n')
+    with pytest.raises(DemcalError, match="'w' is not a scenario defined above"):
+        sc.load_scenarios(tmp_path / "more.toml")
 
 
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):

@@ -19,6 +19,11 @@ from demcal.experiments import load_study
 
 SCEN = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
 SCENARIOS = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}
+# Other magnitudes and another library effect, held to no pass criteria but to the power analysis's
+# prediction (docs/scenarios.md, "Other magnitudes, another effect").
+GENERAL = {s.name: s for s in sc.load_scenarios(SCEN / "general.toml")}
+ALL = {**SCENARIOS, **GENERAL}
+EFFECTS = sorted(n for n, s in ALL.items() if s.expect == "effect")
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
@@ -31,7 +36,7 @@ SHORTFALLS = {
 @pytest.fixture(scope="module")
 def outcomes():
     out = {}
-    for name, scenario in SCENARIOS.items():
+    for name, scenario in ALL.items():
         study = load_study(scenario.study)
         sims = read_recorded(SCEN / "recorded" / f"{study.name}-simulations.csv")
         pool = pd.read_csv(SCEN / "recorded" / f"{scenario.pool_name}-pool.csv")
@@ -50,17 +55,32 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
     assert not failed, f"{name}: {failed}"
 
 
-@pytest.mark.parametrize("name", sorted(n for n, s in SCENARIOS.items() if s.expect == "effect"))
+@pytest.mark.parametrize("name", EFFECTS)
 def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outcomes):
     """Where a library effect is hidden the diagnosis may miss it, but must not name a different one.
     (Where none is, or one outside the library, a named effect counts against the scenario's own
     criterion: the negative control's flags, the out-of-library effect's "unexplained".)"""
     rows, _ = outcomes[name]
     named = set(rows.loc[rows["status"] == "effect", "named"])
-    assert named <= {SCENARIOS[name].effect}, f"{name}: named {named}"
+    assert named <= {ALL[name].effect}, f"{name}: named {named}"
 
 
 def test_the_single_level_design_names_the_heap_size_series(outcomes):
     rows, _ = outcomes["single-level"]
     assert (rows["status"] == "tie").all()
     assert (rows["suggested"] == "segments").all()
+
+
+@pytest.mark.parametrize("name", EFFECTS)
+def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, outcomes):
+    """Summed over the realisations, the power analysis's probabilities at the truth predict how often the
+    effect's own uncorrected test fires and (a lower bound) how often the verdict sees a misfit. A "fits"
+    verdict rules out what that analysis says would have been found, so it must not promise more than the
+    tests deliver: each count is at least its prediction less two binomial standard deviations. (Below,
+    a prediction may be low: at small effects the estimate is often nothing, and the test still fires at
+    its somewhat inflated false-alarm rate; docs/scenarios.md, "Predicted and measured". With one
+    candidate seed per tube it had promised 11.3 of 20 where the test fired twice, which this fails.)"""
+    rows, _ = outcomes[name]
+    for measured, predicted in (("oracle", "predicted_oracle"), ("misfit", "predicted_misfit")):
+        count, p = int(rows[measured].sum()), rows[predicted]
+        assert count >= p.sum() - 2 * float((p * (1 - p)).sum()) ** 0.5, f"{name}: {measured} {count}, {p.sum():.1f}"

@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "engine runs with its hidden effect on, and writes the small CSV tables beside the scenarios\n"
                  "file (recorded/); resumable, nothing finished is run again.\n"
                  "check: diagnoses many noise realisations of every scenario on those tables (no engine) and\n"
-                 "prints the rates against the pass criteria; writes runs/scenarios-check/.",
+                 "prints the rates against the pass criteria; writes runs/scenarios-check/FILE-STEM/.",
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
     p.add_argument("action", choices=("record", "check"), help="record the scenarios, or check the diagnosis on them")
     p.add_argument("file", type=Path, help="scenarios file (TOML)")
@@ -125,7 +125,7 @@ def _check(args: argparse.Namespace, scen: list) -> int:
             print(f"{s.name:22s} {'predicted by the power analysis:':40s} misfit at least "
                   f"{rows['predicted_misfit'].sum():.1f}, its own test {rows['predicted_oracle'].sum():.1f}")
         print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
-    folder = Path("runs") / "scenarios-check"
+    folder = Path("runs") / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write(folder / "realisations.csv", pd.concat(all_rows, ignore_index=True).to_csv(index=False))
     atomic_write(folder / "rates.csv", pd.DataFrame(all_rates).to_csv(index=False))

@@ -35,6 +35,10 @@ from demcal.execution.backends import Backend
 POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (below 101); `pool_seeds` sets how many
 REPLICATES = 4                       # measured heaps per condition in one realisation
 EXPECT = ("fits", "effect", "unexplained", "tie")
+# The pass-criteria scenarios; another file of scenarios beside it may draw from their pools.
+MAIN = "scenarios.toml"
+KEYS = ("study", "hidden", "truth", "expect", "effect", "pool_seeds", "replicates", "criteria")
+KEYS_ON_POOL = ("pool", "levels", "expect", "effect", "replicates", "criteria")
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class Scenario:
     levels: dict[str, list[float]] = field(default_factory=dict)
     pool_seeds: int = len(POOL_SEEDS)           # runs per condition in the pool
     replicates: int = REPLICATES                # measured heaps per condition in one realisation
+    criteria: bool = True                       # held to the pass criteria (False: the counts reported only)
 
     @property
     def pool_name(self) -> str:
@@ -56,6 +61,8 @@ class Scenario:
 
 
 def load_scenarios(path: Path) -> list[Scenario]:
+    """The scenarios of a file (docs/scenarios.md). A scenario with `pool` draws from the pool of one
+    defined above it, or of one in the `MAIN` file beside it, at `levels` and `replicates` of its own."""
     with Path(path).open("rb") as fh:
         raw = tomllib.load(fh)
     out: dict[str, Scenario] = {}
@@ -68,23 +75,37 @@ def load_scenarios(path: Path) -> list[Scenario]:
             raise DemcalError(f"{where} expect: one of {', '.join(EXPECT)} (got {expect!r})")
         if expect == "effect" and not spec.get("effect"):
             raise DemcalError(f"{where}: expect = 'effect' needs effect = NAME")
+        keys = KEYS_ON_POOL if "pool" in spec else KEYS
+        unknown = sorted(set(spec) - set(keys))
+        if unknown:
+            raise DemcalError(f"{where} {unknown[0]}: unknown key (known: {', '.join(keys)})")
+        criteria = spec.get("criteria", True)
+        if not isinstance(criteria, bool):
+            raise DemcalError(f"{where} criteria: must be true or false (got {criteria!r})")
         if "pool" in spec:
-            base = out.get(spec["pool"])
+            base = out.get(spec["pool"]) or _shipped(Path(path)).get(spec["pool"])
             if base is None:
-                raise DemcalError(f"{where} pool: {spec['pool']!r} is not a scenario defined above")
+                raise DemcalError(f"{where} pool: {spec['pool']!r} is not a scenario defined above (or in "
+                                  f"{MAIN} beside this file)")
             replicates = Field(int, low=2, high=base.pool_seeds).check(spec.get("replicates", base.replicates),
                                                                       f"{where} replicates (of {spec['pool']}'s pool)")
             out[name] = Scenario(name, base.study, base.hidden, base.truth, expect, spec.get("effect"),
                                  spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
-                                 pool_seeds=base.pool_seeds, replicates=replicates)
+                                 pool_seeds=base.pool_seeds, replicates=replicates, criteria=criteria)
             continue
         replicates = Field(int, low=2, high=50).check(spec.get("replicates", REPLICATES), f"{where} replicates")
         seeds = Field(int, low=replicates, high=200).check(spec.get("pool_seeds", len(POOL_SEEDS)),
                                                           f"{where} pool_seeds")
         out[name] = Scenario(name, Path(path).parent / spec["study"], dict(spec.get("hidden", {})),
                              {k: float(v) for k, v in spec.get("truth", {}).items()}, expect, spec.get("effect"),
-                             pool_seeds=seeds, replicates=replicates)
+                             pool_seeds=seeds, replicates=replicates, criteria=criteria)
     return list(out.values())
+
+
+def _shipped(path: Path) -> dict[str, Scenario]:
+    """The scenarios of the `MAIN` file beside `path` (whose pools another file's scenarios may draw from)."""
+    main = path.parent / MAIN
+    return {s.name: s for s in load_scenarios(main)} if path.name != MAIN and main.exists() else {}
 
 
 def hidden_study(study: Study, scenario: Scenario) -> tuple[Study, dict[str, float]]:
@@ -234,7 +255,8 @@ CRITERIA = {
 
 def rates(rows: pd.DataFrame, scenario: Scenario) -> list[dict[str, Any]]:
     """Counts of each criterion of the scenario's expected outcome over its realisations, with the
-    needed count scaled to the number of realisations (None: reported, no threshold)."""
+    needed count scaled to the number of realisations (None: reported, no threshold; always None for a
+    scenario held to no criteria)."""
     n = len(rows)
     flags = {
         "misfit": rows["misfit"],
@@ -250,7 +272,7 @@ def rates(rows: pd.DataFrame, scenario: Scenario) -> list[dict[str, Any]]:
     out = []
     for what, key, need in CRITERIA[scenario.expect]:
         count = int(flags[key].sum())
-        if need is None:
+        if need is None or not scenario.criteria:
             ok = None
         elif need < 0:
             ok = count <= math.floor(-need * n / 20)
