@@ -189,3 +189,6 @@ def test_a_switch_without_degrees_of_freedom_left_cannot_be_sized():
            "shift_chi2_at_end": 3.0, "noncentrality_at_end": 3.0, "surrogate_noise_at_end": 0.0}
     (line,) = power.describe(pd.DataFrame([row]))
     assert "cannot be sized" in line
+    # Nor can more measurements of the same conditions size it.
+    (line,) = power.describe(pd.DataFrame([{**row, "replicates_factor": k} for k in (1.0, 2.0, 4.0)]))
+    assert "cannot be sized" in line and "x the measurements" not in line

@@ -326,6 +326,8 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
 def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
     """What more measurements per condition would find at `level`, by the estimate: a clause per side."""
     out = []
+    # More replicates do not give a test the degrees of freedom it lacks: nothing to say there.
+    rows = rows[np.isfinite(rows["power_at_end"].to_numpy(dtype=float))]
     for (_, side), part in rows.groupby(["parameter", "side"], sort=False):
         times = " / ".join(f"{k:g} x" for k in part["replicates_factor"])
         if side == "switch":
