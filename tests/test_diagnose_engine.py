@@ -46,10 +46,13 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
     for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "misfit.json", "summary.md",
                  "residuals.png", "report.html", "power.csv", "power.png"):
         assert (folder / name).is_file(), name
-    # A switch without a parameter: one power, of the global test (the focused one needs a nested model).
+    # A switch without a parameter: one power, of the global test (the focused one needs a nested model),
+    # for the measurements as taken and as if measured 2 and 4 times as often.
     detect = pd.read_csv(folder / "power.csv")
-    assert list(detect["effect"]) == ["rolling_model"] and detect["focused_power"].isna().all()
-    assert 0.0 <= detect["power_at_least"].iloc[0] <= detect["power"].iloc[0] <= 1.0
+    assert set(detect["effect"]) == {"rolling_model"} and detect["focused_power"].isna().all()
+    assert list(detect["replicates_factor"]) == [1.0, 2.0, 4.0]
+    assert ((0.0 <= detect["power_at_least"]) & (detect["power_at_least"] <= detect["power"])
+            & (detect["power"] <= 1.0)).all()
     sims = pd.read_csv(runs / "tiny-diag" / "simulations.csv")
     # base: 5 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.
     assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 10), ("rolling_model", 10)]
