@@ -51,7 +51,7 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
     detect = pd.read_csv(folder / "power.csv")
     assert set(detect["effect"]) == {"rolling_model"} and detect["focused_power"].isna().all()
     assert list(detect["replicates_factor"]) == [1.0, 2.0, 4.0]
-    assert ((0.0 <= detect["power_at_least"]) & (detect["power_at_least"] <= detect["power"])
+    assert ((detect["power_at_least"] >= 0.0) & (detect["power_at_least"] <= detect["power"])
             & (detect["power"] <= 1.0)).all()
     sims = pd.read_csv(runs / "tiny-diag" / "simulations.csv")
     # base: 5 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.

@@ -272,7 +272,7 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    factor = detect["replicates_factor"] if "replicates_factor" in detect else pd.Series(1.0, index=detect.index)
+    factor = power.replicates_factor(detect)
     more, detect = detect[factor > 1], detect[factor == 1]
     groups = list(detect.groupby(["effect", "parameter"], sort=False))
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(4.2 * max(1, len(groups)), 3.6), squeeze=False)

@@ -33,7 +33,7 @@ measured k times as often (`REPLICATES_FACTORS`; `search.detection`): what more 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -182,7 +182,7 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
     """Detection power over each candidate's range (`COLUMNS`, one row per value tried). `candidates`:
     name -> (its surrogate, its parameters' absent values, one-sided); a candidate whose surrogate adds
     no parameter is a switch, tried once. Each parameter is varied alone, the others absent."""
-    tests = sum(1 for sur, _, _ in candidates.values() if len(sur.parameters) > len(base.parameters))
+    tests = nested_count(base, [sur for sur, _, _ in candidates.values()])
     rows = []
     for name, (sur, absent, one_sided) in candidates.items():
         added = [p for p in sur.parameters if p not in base.parameters]
@@ -195,6 +195,16 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
                          **powers(size, alpha, tests, dof, one_sided, bool(added))})
     return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def nested_count(base: Surrogate, candidates: Sequence[Surrogate]) -> int:
+    """How many candidates add a parameter to the base: the focused test's Bonferroni count."""
+    return sum(1 for sur in candidates if len(sur.parameters) > len(base.parameters))
+
+
+def replicates_factor(frame: pd.DataFrame) -> pd.Series:
+    """The `replicates_factor` column of a power or threshold table (1 where it has none)."""
+    return frame["replicates_factor"] if "replicates_factor" in frame else pd.Series(1.0, index=frame.index)
 
 
 def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nested: bool) -> dict[str, float]:
@@ -232,34 +242,37 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
     parameter, side (below / above / switch), replicates_factor, absent_at, detectable_from,
     detectable_from_estimate, end, power_at_end, power_at_least_at_end, power_face_value_at_end,
     shift_chi2_at_end, noncentrality_at_end, surrogate_noise_at_end."""
-    rows = []
-    table = table if "replicates_factor" in table else table.assign(replicates_factor=1.0)
-    for (name, path, factor), part in table.groupby(["effect", "parameter", "replicates_factor"], sort=False):
-        if not path:
-            rows.append({"effect": name, "parameter": "", "side": "switch", "replicates_factor": factor,
-                         "absent_at": math.nan,
-                         "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
-                         **_end(part.iloc[0])})
-            continue
-        off = float(part["absent_at"].iloc[0])
-        for side, sel in (("below", part["value"] < off), ("above", part["value"] > off)):
-            s = part[sel]
-            if s.empty:
-                continue
-            s = s.assign(d=(s["value"] - off).abs()).sort_values("d")
-            sign = -1.0 if side == "below" else 1.0
-            rows.append({"effect": name, "parameter": path, "side": side, "replicates_factor": factor, "absent_at": off,
-                         "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
-                         "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
-                         "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
-    out = pd.DataFrame(rows, columns=["effect", "parameter", "side", "replicates_factor", "absent_at",
-                                      "detectable_from", "detectable_from_estimate", "end", "power_at_end",
-                                      "power_at_least_at_end", "power_face_value_at_end", "shift_chi2_at_end",
-                                      "noncentrality_at_end", "surrogate_noise_at_end"])
+    table = table.assign(replicates_factor=replicates_factor(table))
     # Each effect's rows together, the measured replicates first.
-    order = {name: i for i, name in enumerate(dict.fromkeys(out["effect"]))}
-    return out.sort_values(["effect", "replicates_factor"], key=lambda c: c.map(order) if c.name == "effect" else c,
-                           kind="stable").reset_index(drop=True)
+    rows = [row for (name, path), by_factor in table.groupby(["effect", "parameter"], sort=False)
+            for factor, part in by_factor.groupby("replicates_factor")
+            for row in _sides(name, path, float(factor), part, level)]
+    return pd.DataFrame(rows, columns=["effect", "parameter", "side", "replicates_factor", "absent_at",
+                                       "detectable_from", "detectable_from_estimate", "end", "power_at_end",
+                                       "power_at_least_at_end", "power_face_value_at_end", "shift_chi2_at_end",
+                                       "noncentrality_at_end", "surrogate_noise_at_end"])
+
+
+def _sides(name: str, path: str, factor: float, part: pd.DataFrame, level: float) -> list[dict[str, float]]:
+    """The `thresholds` rows of one effect parameter at one replicates factor: one per side of its absent
+    value (one for a switch)."""
+    if not path:
+        return [{"effect": name, "parameter": "", "side": "switch", "replicates_factor": factor, "absent_at": math.nan,
+                 "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
+                 **_end(part.iloc[0])}]
+    off = float(part["absent_at"].iloc[0])
+    rows = []
+    for side, sel in (("below", part["value"] < off), ("above", part["value"] > off)):
+        s = part[sel]
+        if s.empty:
+            continue
+        s = s.assign(d=(s["value"] - off).abs()).sort_values("d")
+        sign = -1.0 if side == "below" else 1.0
+        rows.append({"effect": name, "parameter": path, "side": side, "replicates_factor": factor, "absent_at": off,
+                     "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
+                     "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
+                     "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
+    return rows
 
 
 def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
@@ -289,7 +302,7 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
     too few to size it (at face value its surfaces find it at the range's end, the estimate does not);
     and, where `rows` has replicates factors above 1, from where it would be found with more measurements."""
     out = []
-    factor = rows["replicates_factor"] if "replicates_factor" in rows else pd.Series(1.0, index=rows.index)
+    factor = replicates_factor(rows)
     more = rows[factor > 1]
     for name, part in rows[factor == 1].groupby("effect", sort=False):
         words = []

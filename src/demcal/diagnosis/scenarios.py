@@ -66,6 +66,7 @@ def load_scenarios(path: Path) -> list[Scenario]:
     with Path(path).open("rb") as fh:
         raw = tomllib.load(fh)
     out: dict[str, Scenario] = {}
+    shipped: dict[str, Scenario] | None = None  # the MAIN file's, read once when a pool names one of them
     for name, spec in raw.items():
         where = f"{path} [{name}]"
         if not isinstance(spec, dict):
@@ -83,7 +84,9 @@ def load_scenarios(path: Path) -> list[Scenario]:
         if not isinstance(criteria, bool):
             raise DemcalError(f"{where} criteria: must be true or false (got {criteria!r})")
         if "pool" in spec:
-            base = out.get(spec["pool"]) or _shipped(Path(path)).get(spec["pool"])
+            if spec["pool"] not in out and shipped is None:
+                shipped = _shipped(Path(path))
+            base = out.get(spec["pool"]) or (shipped or {}).get(spec["pool"])
             if base is None:
                 raise DemcalError(f"{where} pool: {spec['pool']!r} is not a scenario defined above (or in "
                                   f"{MAIN} beside this file)")

@@ -265,7 +265,7 @@ def detection_at(found: Search, settings: Settings, study: Study, effect: str, v
     alpha uncorrected (the scenarios' oracle)."""
     sur, base = found.surrogates[effect], found.surrogates[found.current_label]
     nested = len(sur.parameters) > len(base.parameters)
-    tests = sum(1 for name in found.scored if len(found.surrogates[name].parameters) > len(base.parameters))
+    tests = power.nested_count(base, [found.surrogates[name] for name in found.scored])
     size = power.noncentrality(base, sur, more_replicates(found.observations, replicates), theta, values,
                                settings.candidates[effect].off_values(study))
     one_sided, dof = found.scored[effect].one_sided, found.current.calibration.dof
