@@ -280,25 +280,16 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
         if parameter:
             off = float(part["absent_at"].iloc[0])
             label = "95% lower bound to estimate"
-            for side in (part[part["value"] < off], part[part["value"] > off]):
-                if len(side):
-                    x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
-                    order = np.argsort(np.abs(x - off))
-                    est, low = (np.concatenate([[0.0], side[c].to_numpy(dtype=float)])[order]
-                                for c in ("power", "power_at_least"))
-                    ax.fill_between(x[order], low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
-                    ax.plot(x[order], est, "o-", color="tab:blue", ms=3)
-                    label = None
+            for x, est, low in _sides_from(part, off, ("power", "power_at_least")):
+                ax.fill_between(x, low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
+                ax.plot(x, est, "o-", color="tab:blue", ms=3)
+                label = None
             for (k, extra), dash in zip(more[(more["effect"] == name) & (more["parameter"] == parameter)]
                                         .groupby("replicates_factor"), ("--", "-."), strict=False):
                 lbl = f"{k:g} x the measurements (estimate)"
-                for side in (extra[extra["value"] < off], extra[extra["value"] > off]):
-                    if len(side):
-                        x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
-                        y = np.concatenate([[0.0], side["power"].to_numpy(dtype=float)])
-                        order = np.argsort(np.abs(x - off))
-                        ax.plot(x[order], y[order], dash, color="tab:green", lw=1.2, label=lbl)
-                        lbl = None
+                for x, est in _sides_from(extra, off, ("power",)):
+                    ax.plot(x, est, dash, color="tab:green", lw=1.2, label=lbl)
+                    lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
             ax.set_xlabel(parameter)
         else:
@@ -313,6 +304,18 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str]) -> list[tuple[np.ndarray, ...]]:
+    """Per side of the absent value `off` holding rows of `part`: the values from `off` outwards and each
+    of `columns` along them, each drawn from 0 at `off`."""
+    out = []
+    for side in (part[part["value"] < off], part[part["value"] > off]):
+        if len(side):
+            x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
+            order = np.argsort(np.abs(x - off))
+            out.append((x[order], *(np.concatenate([[0.0], side[c].to_numpy(dtype=float)])[order] for c in columns)))
+    return out
 
 
 def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], obs: pd.DataFrame, root: Path,
