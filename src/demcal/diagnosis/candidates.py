@@ -31,7 +31,7 @@ from scipy import stats
 
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import misfit
-from demcal.diagnosis.fitting import Calibration, calibrate, held_out
+from demcal.diagnosis.fitting import Calibration, Priors, calibrate, held_out
 from demcal.diagnosis.surrogate import Surrogate
 
 # Two models whose AICc differ by less than this are not told apart (Burnham & Anderson's rule of thumb).
@@ -46,6 +46,10 @@ class Scored:
     calibration: Calibration
     held_out: pd.DataFrame       # variable, level, response, z
     one_sided: bool = False      # its one parameter is absent at an end of its range (`Effect.absent_at_bound`)
+    # Calibrated without the measurements of the effect's own parameters (None: none are measured). A
+    # measured parameter makes a candidate less able to explain the data, not the data fit better: whether
+    # the current model misfits is tested along the effect's free direction (`likelihood_ratio_p`).
+    free: Calibration | None = None
 
     @property
     def held_out_mse(self) -> float:
@@ -58,8 +62,14 @@ class Scored:
 
 
 def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
-          one_sided: bool = False) -> Scored:
-    return Scored(name, calibrate(surrogate, obs), held_out(surrogate, obs, variables), one_sided)
+          one_sided: bool = False, priors: Priors | None = None, added: Sequence[str] = ()) -> Scored:
+    """Calibrate a model version on `obs` (with the measured parameters `priors`) and predict each
+    held-out level; `added`: the parameters the effect adds to the current model."""
+    priors = dict(priors or {})
+    free_priors = {p: v for p, v in priors.items() if p not in added}
+    measured_own = any(p in surrogate.parameters for p in priors if p in added)
+    return Scored(name, calibrate(surrogate, obs, priors), held_out(surrogate, obs, variables, priors), one_sided,
+                  calibrate(surrogate, obs, free_priors) if measured_own else None)
 
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
@@ -88,7 +98,7 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         clears = bool(math.isfinite(delta) and delta <= -min_delta_aicc and math.isfinite(gain)
                       and gain > gain_se)
         rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
-                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, cal, s.one_sided),
+                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, s.free or cal, s.one_sided),
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
@@ -233,13 +243,14 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 # It fits only with samples other than the study states: a measurement settles that,
                 # the data cannot; were the samples as stated, what is missing lies outside the library.
                 details["explained_if"] = sample
-                values = "; ".join(f"{r['parameter']} = {r['calibrated']:.4g} where the study states "
-                                   f"{r['absent_at']:.4g}{percent_change(r['change'])}" for r in sample)
+                values = "; ".join(sample_words(r) for r in sample)
+                how = ("measure it more precisely" if all(math.isfinite(r.get("measured_se", math.nan)) for r in sample)
+                       else "measure it")
                 return Verdict("unexplained", None, str(top["effect"]), suggest,
                                f"unexplained discrepancy unless the samples differ from the study: "
                                f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
-                               f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; measure "
-                               "it on the samples: if they are as the study states, the missing effect is "
+                               f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; {how} "
+                               "on the samples: if they are as the study states, the missing effect is "
                                "not in the library", details)
             return Verdict("effect", str(top["effect"]), runner, [],
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
@@ -271,6 +282,19 @@ def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
     return rows[rows["measurable"].astype(bool)].to_dict("records") if len(rows) else []
 
 
+def sample_words(row: Mapping[str, Any], digits: int = 1, study: str = "the study") -> str:
+    """What a measurable candidate asks of the samples (a row of `search.asks_for`): "sphere_radius =
+    0.00211 where the study states 0.00215 (-1.7%)", and where the study gives its measurement, how far
+    the calibrated value lies from it in its standard errors."""
+    words = (f"{row['parameter']} = {row['calibrated']:.4g} where {study} states {row['absent_at']:.4g}"
+             f"{percent_change(row['change'], digits)}")
+    se = float(row.get("measured_se", math.nan))
+    if math.isfinite(se):
+        z = (row["calibrated"] - row["measured_mean"]) / se
+        words += f", {abs(z):.1f} standard errors from its measurement {row['measured_mean']:.4g} +- {se:.2g}"
+    return words
+
+
 def percent_change(change: float, digits: int = 1) -> str:
     """A relative change as " (+3.2%)", or "" where it has no ratio (a change from 0)."""
     return f" ({100 * change:+.{digits}f}%)" if math.isfinite(change) else ""
@@ -287,8 +311,7 @@ def _samples_settle(asks: pd.DataFrame | None, tied: Sequence[str | None]) -> st
     for name in (t for t in tied if t):
         sample = _measurable(asks, name)
         if sample:
-            values = "; ".join(f"{r['parameter']} = {r['calibrated']:.4g} where the study states {r['absent_at']:.4g}"
-                               f"{percent_change(r['change'])}" for r in sample)
+            values = "; ".join(sample_words(r) for r in sample)
             other = next((t for t in tied if t and t != name), None)
             then = f"; if they are as stated, that leaves {other}" if other and not _measurable(asks, other) \
                 else ""

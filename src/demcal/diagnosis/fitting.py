@@ -8,7 +8,8 @@ The parameters are shared by all conditions; the conditions vary. The misfit of 
 with m and s the measured mean and its standard error (measurement noise, over replicates), f, e
 the surrogate's prediction and its standard error (simulation noise, over seeds), and R_c the
 correlation of the responses' noise at condition c (the responses of one heap share its randomness;
-both noises are heap-to-heap scatter, so the seeds' correlation stands for both). `calibrate`
+both noises are heap-to-heap scatter, so the seeds' correlation stands for both). A parameter
+measured apart (mean mu, standard error s; `Priors`) adds ((theta - mu) / s)^2. `calibrate`
 minimises it inside the parameter ranges (multi-start, bounded); `held_out` calibrates without one
 whole level of a condition variable and predicts that level. Pure.
 """
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,9 @@ from demcal.core.errors import DemcalError
 from demcal.diagnosis.surrogate import Surrogate, basis
 
 MEAS = ("meas_mean", "meas_se")
+# Parameters measured apart from the experiment (a segment's thickness on the samples): path -> (mean,
+# standard error), SI.
+Priors = Mapping[str, tuple[float, float]]
 # Points per parameter of the starting grid of a calibration, for 1, 2, 3 or more parameters.
 GRID = (41, 21, 11, 7)
 
@@ -42,10 +46,13 @@ class Calibration:
     k: int                         # calibrated parameters
     residuals: pd.DataFrame        # conditions, response, sim_mean, sim_se, meas_mean, meas_se, difference, z_score
     neg2_log_lik: float = math.nan  # chi2 + sum of log residual variances (Gaussian, up to a constant)
+    # Terms of parameters measured apart (`Priors`) in chi2: each one degree of freedom more, but not a
+    # residual, so AICc's sample size stays that of every model of the same measurements.
+    measured: int = 0
 
     @property
     def dof(self) -> int:
-        return self.n - self.k
+        return self.n + self.measured - self.k
 
     @property
     def p_value(self) -> float:
@@ -75,10 +82,16 @@ def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
 
 
 class _Terms:
-    """The residual terms of a set of observations under one surrogate, vectorised over rows."""
+    """The residual terms of a set of observations under one surrogate, vectorised over rows, and the
+    terms of the parameters measured apart (`priors`)."""
 
-    def __init__(self, surrogate: Surrogate, obs: pd.DataFrame):
+    def __init__(self, surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None):
         self.surrogate = surrogate
+        names = list(surrogate.parameters)
+        known = {p: v for p, v in (priors or {}).items() if p in surrogate.parameters}
+        self.prior_idx = np.array([names.index(p) for p in known], dtype=int)
+        self.prior_mean = np.array([v[0] for v in known.values()], dtype=float)
+        self.prior_se = np.array([v[1] for v in known.values()], dtype=float)
         self.fits = [surrogate.fits[(k, r)] for k, r in zip(row_keys(obs, surrogate), obs["response"], strict=True)]
         self.measured = obs["meas_mean"].to_numpy(dtype=float)
         self.meas_var = obs["meas_se"].to_numpy(dtype=float) ** 2
@@ -137,11 +150,18 @@ class _Terms:
             out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
         return out
 
+    def prior(self, values: np.ndarray) -> np.ndarray | float:
+        """The measured parameters' share of chi2: sum of ((value - measured) / its se)^2."""
+        values = np.asarray(values, dtype=float)
+        out = np.sum(((values[..., self.prior_idx] - self.prior_mean) / self.prior_se) ** 2, axis=-1)
+        return out if np.ndim(out) else float(out)
+
     def misfit(self, values: np.ndarray) -> tuple[np.ndarray | float, np.ndarray | float]:
-        """chi2 and -2 log likelihood (up to a constant) at `values` (one point or m points)."""
+        """chi2 and -2 log likelihood (up to a constant) at `values` (one point or m points), the
+        measured parameters' terms included."""
         mean, var = self(values)
         total = self.meas_var + var
-        chi2 = self.quadratic((mean - self.measured) / np.sqrt(total))
+        chi2 = self.quadratic((mean - self.measured) / np.sqrt(total)) + self.prior(values)
         nll = chi2 + np.sum(np.log(total), axis=-1)
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
@@ -166,14 +186,16 @@ def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[flo
     return out
 
 
-def calibrate(surrogate: Surrogate, obs: pd.DataFrame) -> Calibration:
+def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
     (rows: the surrogate's condition columns, response, meas_mean, meas_se): chi2 plus the log of each
-    residual's variance, which keeps a model from buying a small chi2 with an uncertain surrogate."""
+    residual's variance, which keeps a model from buying a small chi2 with an uncertain surrogate.
+    `priors`: parameters measured apart (path -> mean, standard error; SI), each one observation more
+    of its parameter: a term of chi2 and a degree of freedom."""
     names = list(surrogate.parameters)
     lo = np.array([surrogate.parameters[n][0] for n in names])
     hi = np.array([surrogate.parameters[n][1] for n in names])
-    terms = _Terms(surrogate, obs)
+    terms = _Terms(surrogate, obs, priors)
 
     def objective(u: np.ndarray) -> float:
         return terms.misfit(lo + (u + 1.0) / 2.0 * (hi - lo))[1]
@@ -196,26 +218,30 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame) -> Calibration:
     # The misfit test's z: the same, as a normal deviate given how few replicates estimate the noise.
     res["z_normal"] = terms.normal_z(res["z_score"].to_numpy(dtype=float), var)
     _, nll = terms.misfit(values)
+    chi2 = float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))) + float(terms.prior(values))
     return Calibration(values=dict(zip(names, map(float, values), strict=True)),
-                       chi2=float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))), n=len(obs), k=len(names),
+                       chi2=chi2, n=len(obs), k=len(names), measured=len(terms.prior_idx),
                        residuals=res,
                        neg2_log_lik=nll)
 
 
-def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str]) -> pd.DataFrame:
+def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
+             priors: Priors | None = None) -> pd.DataFrame:
     """Leave-one-level-out predictions: for every level of every variable in `variables`, calibrate on
-    the other levels and predict this one. One row per held-out observation: variable, level,
-    response, z (prediction error over its noise). Empty when no variable has two levels."""
+    the other levels (and the measured parameters, `priors`) and predict this one. One row per
+    held-out observation: variable, level, response, z (prediction error over its noise). Empty when
+    no variable has two levels."""
     rows = []
+    measured = sum(p in surrogate.parameters for p in (priors or {}))
     for var in variables:
         levels = sorted(obs[var].unique())
         if len(levels) < 2:
             continue
         for level in levels:
             train, test = obs[obs[var] != level], obs[obs[var] == level]
-            if len(train) < len(surrogate.parameters) + 1:
+            if len(train) + measured < len(surrogate.parameters) + 1:
                 continue
-            cal = calibrate(surrogate, train)
+            cal = calibrate(surrogate, train, priors)
             terms = _Terms(surrogate, test)
             mean, v = terms(np.array(list(cal.values.values())))
             z = terms.normal_z((mean - terms.measured) / np.sqrt(terms.meas_var + v), v)

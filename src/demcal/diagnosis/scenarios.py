@@ -185,6 +185,14 @@ def measurements_table(pool: pd.DataFrame, experiment: str, conditions: Sequence
     return pd.DataFrame(rows)
 
 
+def measured_draw(measured: Mapping[str, tuple[float, float]], made: Mapping[str, Any],
+                  rng: np.random.Generator) -> dict[str, tuple[float, float]]:
+    """One realisation of the parameters measured apart (`Settings.measured`): they are measurements
+    too, so each mean is drawn around the value the pool was made with (`made`: the scenario's hidden
+    and true values; else the study's mean) with its standard error, which is kept."""
+    return {p: (float(rng.normal(float(made.get(p, mean)), se)), se) for p, (mean, se) in measured.items()}
+
+
 def hidden_values(scenario: Scenario, settings: Settings) -> dict[str, float]:
     """The hidden values of the expected effect's own parameters (a switch has none)."""
     effect = settings.candidates[scenario.effect]
@@ -215,11 +223,13 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
     require_candidate(scenario, settings)
+    made = {**scenario.truth, **scenario.hidden}
     rows = []
     for r in range(realisations):
         rng = np.random.default_rng(first_seed + r)
         obs = realise(pool, study.varied_conditions, settings.responses, rng, replicates, scenario.levels)
-        found = search(settings, study, obs, sims, [])
+        found = search(dataclasses.replace(settings, measured=measured_draw(settings.measured, made, rng)),
+                       study, obs, sims, [])
         cal = found.current.calibration
         table = found.candidates
         top = str(table.iloc[0]["effect"]) if len(table) else None

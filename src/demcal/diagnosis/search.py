@@ -172,7 +172,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     check_covered(obs, base_sur, cur_label)
     obs, filled = fill_measurement_noise(obs, base_sur, study)
     variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
-    current_scored = cand.score("", base_sur, obs, variables)
+    current_scored = cand.score("", base_sur, obs, variables, priors=settings.measured)
     share = simulation_share(current_scored.calibration.residuals)
     noisy = (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
              "design point would let the tests see smaller effects") if share > SIMULATION_SHARE_NOTE else ""
@@ -198,7 +198,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
             skipped[name] = str(err)
             continue
         surrogates[name] = sur
-        scored[name] = cand.score(name, sur, obs, variables, effect.absent_at_bound(study))
+        scored[name] = cand.score(name, sur, obs, variables, effect.absent_at_bound(study), settings.measured,
+                                  list(effect.parameters))
     table = cand.candidate_table(current_scored, list(scored.values()), settings.min_delta_aicc)
     top = scored[table.iloc[0]["effect"]] if len(table) else None
     separation = None
@@ -207,7 +208,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         separation = cand.separating_series((a, surrogates[a], scored[a].calibration),
                                             (b, surrogates[b], scored[b].calibration), obs, study.varied_conditions)
     suggest = _suggest(obs, study, separation)
-    asks = asks_for(scored, settings.candidates, study)
+    asks = asks_for(scored, settings.candidates, study, settings.measured)
     verdict = cand.verdict(current_scored, table, study.varied_conditions, settings.alpha, suggest, separation,
                            top.calibration if top else None, asks)
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
@@ -239,21 +240,27 @@ def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataF
     return pd.DataFrame(rows, columns=["effect", "parameter", "without_effect", "with_effect", "shift"])
 
 
-def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: Study) -> pd.DataFrame:
+def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: Study,
+             measured: Mapping[str, tuple[float, float]] | None = None) -> pd.DataFrame:
     """The value each candidate's own parameters calibrate to, against the value at which the effect is
     absent. Where the effect is `measurable` (a segment's thickness, a seed's length) the user can
     measure it: a candidate that explains the misfit only with a shape the samples do not have is not
-    the missing effect. `change` is calibrated / absent - 1."""
+    the missing effect. `change` is calibrated / absent - 1; `measured_mean` and `measured_se` give the
+    parameter's measurement where the study states one (`Settings.measured`; nan otherwise)."""
+    measured = measured or {}
     rows = []
     for name, s in scored.items():
         effect = effects[name]
         off = effect.off_values(study)
         for path in effect.parameters:
             value, absent = s.calibration.values.get(path, math.nan), off.get(path, math.nan)
+            mean, se = measured.get(path, (math.nan, math.nan))
             rows.append({"effect": name, "parameter": path, "calibrated": value, "absent_at": absent,
                          "measurable": effect.measurable,
-                         "change": value / absent - 1.0 if absent else math.nan})
-    return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change"])
+                         "change": value / absent - 1.0 if absent else math.nan,
+                         "measured_mean": mean, "measured_se": se})
+    return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change",
+                                       "measured_mean", "measured_se"])
 
 
 def detection_at(found: Search, settings: Settings, study: Study, effect: str, values: Mapping[str, float],

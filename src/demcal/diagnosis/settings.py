@@ -7,16 +7,20 @@
     levels = 3          # levels of each parameter in the simulation design (3 or more)
     candidate_seeds = [1]   # seeds of the own runs of candidates that reuse the base runs (default: the study's)
     alpha = 0.05        # significance of the misfit tests
+    measured = { "conditions.sphere_radius" = [0.002225, 3.1e-5] }  # measured apart: mean, its se (SI)
 
 The parameters are shared by every measured condition; the conditions vary as the study's condition
 series. The study's seeds are the seeds of every base design point, `candidate_seeds` those of the
-candidates' own points: the same at every point (common random numbers).
+candidates' own points: the same at every point (common random numbers). `measured` holds
+parameters known from measurements apart from the experiment (a segment's thickness measured on the
+samples, a friction coefficient from an inclined plane): each calibration of a model with such a
+parameter counts it as one observation more, (value - mean)^2 / se^2 in chi2 (docs/diagnosis.md).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from demcal.core.errors import DemcalError
@@ -42,6 +46,7 @@ class Settings:
     candidate_seeds: list[int]
     alpha: float
     min_delta_aicc: float
+    measured: dict[str, tuple[float, float]] = field(default_factory=dict)  # path -> mean, se (SI)
 
 
 def read_settings(study: Study, measured_responses: list[str]) -> Settings:
@@ -52,6 +57,7 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
         raise DemcalError(f"{where}: the study has no [diagnosis] section; give at least parameters = "
                           '{ "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] } (the values to calibrate)')
     params_raw = raw.pop("parameters", None)
+    measured_raw = raw.pop("measured", {})
     seeds_raw = raw.pop("candidate_seeds", None)
     if seeds_raw is None:
         candidate_seeds = list(study.seeds)
@@ -96,7 +102,37 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
             raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment}")
     return Settings(parameters=parameters, responses=list(responses), candidates=candidates,
                     levels=values["levels"], candidate_seeds=candidate_seeds, alpha=values["alpha"],
-                    min_delta_aicc=values["min_delta_aicc"])
+                    min_delta_aicc=values["min_delta_aicc"],
+                    measured=_check_measured(measured_raw, parameters, candidates, where))
+
+
+def _check_measured(raw: Any, parameters: dict[str, tuple[float, float]], candidates: dict[str, Effect],
+                    where: str) -> dict[str, tuple[float, float]]:
+    """`measured`: path -> [mean, standard error] of a calibrated parameter or a candidate's, the mean
+    inside the range the diagnosis varies it over."""
+    at = f"{where} measured"
+    if not isinstance(raw, dict):
+        raise DemcalError(f'{at}: give an inline table "path" = [mean, standard error] (SI)')
+    ranges = dict(parameters)
+    for effect in candidates.values():
+        ranges.update(effect.parameters)
+    out = {}
+    for path, value in raw.items():
+        if path not in ranges:
+            raise DemcalError(f"{at} {path}: neither a calibrated parameter nor a candidate's "
+                              f"(known: {', '.join(ranges) or 'none'})")
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+            raise DemcalError(f"{at} {path}: give [mean, standard error] as two numbers (got {value!r})")
+        mean, se = float(value[0]), float(value[1])
+        low, high = ranges[path]
+        if se <= 0:
+            raise DemcalError(f"{at} {path}: the standard error must be above 0 (got {se:g})")
+        if not low <= mean <= high:
+            raise DemcalError(f"{at} {path}: the measured mean {mean:g} lies outside the range the diagnosis "
+                              f"varies it over [{low:g}, {high:g}]")
+        out[path] = (mean, se)
+    return out
 
 
 def _check_lists(raw: dict[str, Any], where: str) -> dict[str, Any]:

@@ -1,0 +1,132 @@
+"""Parameters measured apart from the experiment ([diagnosis] measured): each is one observation more
+of its parameter in every calibration, checked in closed form on a known linear response; the misfit
+test still looks along the effect's free direction; bad entries are refused; scenario realisations
+draw the measured means."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from demcal.core.errors import DemcalError
+from demcal.diagnosis import candidates as cand
+from demcal.diagnosis import scenarios as sc
+from demcal.diagnosis.fitting import calibrate, held_out
+from demcal.diagnosis.settings import read_settings
+from demcal.diagnosis.surrogate import Surrogate
+from demcal.experiments import load_study
+
+SLOPE = 2.0     # response per unit of p, at both conditions
+MEAS_SE = 0.1
+
+
+def _surrogates() -> tuple[Surrogate, Surrogate]:
+    """The current model (no parameter) and one with p in [0, 1], r = 10 + SLOPE p, fitted on nearly
+    exact runs: the simulations' noise (1e-4) is negligible beside the measurements' (0.1)."""
+    rng = np.random.default_rng(0)
+    rows = [{"p": p, "c": c, "r": 10 + SLOPE * p + rng.normal(0, 1e-4)}
+            for c in (1.0, 2.0) for p in np.repeat(np.linspace(0, 1, 5), 3)]
+    runs = pd.DataFrame(rows)
+    return (Surrogate().fit(runs[runs["p"] == 0], {}, ["c"], ["r"]),
+            Surrogate().fit(runs, {"p": (0.0, 1.0)}, ["c"], ["r"]))
+
+
+def _obs(p_true: float) -> pd.DataFrame:
+    """Exact measurements of r at p_true at both conditions (noise known: no meas_n)."""
+    return pd.DataFrame({"c": [1.0, 2.0], "response": "r", "meas_mean": 10 + SLOPE * p_true, "meas_se": MEAS_SE})
+
+
+def test_a_measured_parameter_is_one_observation_more_in_closed_form():
+    _, sur = _surrogates()
+    obs = _obs(0.5)
+    free = calibrate(sur, obs)
+    assert free.values["p"] == pytest.approx(0.5, abs=1e-3)
+    assert free.chi2 == pytest.approx(0.0, abs=1e-3) and free.n == 2
+    # Each measurement of r gives p with se MEAS_SE / SLOPE = 0.05, both together 0.05 / sqrt(2); the
+    # measurement of p itself says 0.3 +- 0.05. The calibration is their precision-weighted mean.
+    prior_mean, prior_se = 0.3, 0.05
+    data_var, prior_var = (MEAS_SE / SLOPE) ** 2 / 2, prior_se**2
+    expect = (0.5 / data_var + prior_mean / prior_var) / (1 / data_var + 1 / prior_var)
+    cal = calibrate(sur, obs, {"p": (prior_mean, prior_se)})
+    assert cal.values["p"] == pytest.approx(expect, abs=2e-3)
+    chi2 = 2 * (SLOPE * (expect - 0.5) / MEAS_SE) ** 2 + ((expect - prior_mean) / prior_se) ** 2
+    assert cal.chi2 == pytest.approx(chi2, rel=0.02)
+    assert (cal.n, cal.measured, cal.k, cal.dof) == (2, 1, 1, 2)
+    # AICc counts the measured residuals only, as for every model of the same measurements: one
+    # residual more than parameters leaves it undefined with or without the measurement.
+    assert math.isinf(cal.aicc) and math.isinf(free.aicc)
+    # A measurement of a parameter the model does not have changes nothing.
+    other = calibrate(sur, obs, {"q": (0.0, 1.0)})
+    assert other.values["p"] == pytest.approx(free.values["p"]) and other.n == 2
+
+
+def test_the_held_out_fit_keeps_the_measurement():
+    _, sur = _surrogates()
+    obs = _obs(0.5)
+    # One condition left to train on cannot both fit p and leave a residual: no held-out error without
+    # a measurement. With one, p is pulled to 0.3 and misses the other condition by SLOPE * 0.2 /
+    # MEAS_SE = 4 noise units; a loose one leaves the data in charge.
+    assert held_out(sur, obs, ["c"]).empty
+    tight = held_out(sur, obs, ["c"], {"p": (0.3, 1e-4)})
+    assert np.abs(tight["z"].to_numpy(dtype=float)) == pytest.approx([4.0, 4.0], rel=0.02)
+    loose = held_out(sur, obs, ["c"], {"p": (0.3, 10.0)})
+    assert np.abs(loose["z"].to_numpy(dtype=float)).max() < 0.05
+
+
+def test_the_misfit_test_looks_along_the_effects_free_direction():
+    base, sur = _surrogates()
+    obs = _obs(0.5)
+    # Measured at 0 +- 0.02 (the effect absent): the measured fit can barely move, but the data lie
+    # 10 noise units from the current model, and the misfit test must still see it.
+    scored = cand.score("p", sur, obs, ["c"], one_sided=True, priors={"p": (0.0, 0.02)}, added=["p"])
+    assert scored.free is not None
+    assert scored.calibration.values["p"] < 0.2 < scored.free.values["p"]
+    current = cand.score("", base, obs, ["c"], priors={"p": (0.0, 0.02)})
+    assert current.free is None
+    table = cand.candidate_table(current, [scored], min_delta_aicc=4.0)
+    assert table.loc[0, "lr_p"] == pytest.approx(cand.likelihood_ratio_p(current.calibration, scored.free, True))
+    assert table.loc[0, "lr_p"] < 1e-6
+    # The ranking scores the measured fit: its chi2 carries the measurement's term.
+    assert table.loc[0, "chi2"] == pytest.approx(scored.calibration.chi2)
+    # Without a measurement of its own parameter there is no second fit.
+    assert cand.score("p", sur, obs, ["c"], priors={}, added=["p"]).free is None
+
+
+@pytest.mark.parametrize("measured, match", [
+    ('"nope.x" = [1.0, 0.1]', "neither a calibrated parameter nor a candidate's"),
+    ('"conditions.sphere_radius" = [0.00215]', r"give \[mean, standard error\] as two numbers"),
+    ('"conditions.sphere_radius" = ["a", 0.1]', r"give \[mean, standard error\] as two numbers"),
+    ('"conditions.sphere_radius" = [0.00215, 0.0]', "standard error must be above 0"),
+    ('"conditions.sphere_radius" = [0.003, 1e-5]', r"outside the range .* varies it over \[0.0018, 0.0024\]"),
+])
+def test_bad_measured_entries_are_refused(tmp_path, measured, match):
+    text = Path("studies/scenarios/heap-size.toml").read_text()
+    start = text.index("measured = ")
+    end = text.index("\n", start)
+    path = tmp_path / "heap-size.toml"
+    path.write_text(text[:start] + f"measured = {{ {measured} }}" + text[end:])
+    with pytest.raises(DemcalError, match=match):
+        read_settings(load_study(path), ["repose_angle_deg"])
+
+
+def test_the_shipped_study_states_its_segments_measured_thickness():
+    settings = read_settings(load_study("studies/scenarios/heap-size.toml"), ["repose_angle_deg"])
+    mean, se = settings.measured["conditions.sphere_radius"]
+    # The reference paper's 300 stalks: diameter sd 1.07 mm, so the mean radius to 1.07 / 2 / sqrt(300) mm.
+    assert mean == 0.00215 and se == pytest.approx(1.07e-3 / 2 / math.sqrt(300), rel=0.01)
+
+
+def test_a_realisation_draws_the_measured_means_around_the_values_the_pool_was_made_with():
+    rng = np.random.default_rng(3)
+    measured = {"a": (1.0, 0.1), "b": (5.0, 0.5)}
+    draws = [sc.measured_draw(measured, {"b": 6.0, "c": "sjkr"}, rng) for _ in range(2000)]
+    a = np.array([d["a"][0] for d in draws])
+    b = np.array([d["b"][0] for d in draws])
+    # 2000 draws: the mean's sd is 0.0022 (a) and 0.011 (b); the sd's relative sd about 1.6 %.
+    assert a.mean() == pytest.approx(1.0, abs=0.01) and a.std() == pytest.approx(0.1, rel=0.08)
+    assert b.mean() == pytest.approx(6.0, abs=0.05) and b.std() == pytest.approx(0.5, rel=0.08)
+    assert all(d["a"][1] == 0.1 and d["b"][1] == 0.5 for d in draws)
