@@ -84,3 +84,22 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, o
     for measured, predicted in (("oracle", "predicted_oracle"), ("misfit", "predicted_misfit")):
         count, p = int(rows[measured].sum()), rows[predicted]
         assert count >= p.sum() - 2 * float((p * (1 - p)).sum()) ** 0.5, f"{name}: {measured} {count}, {p.sum():.1f}"
+
+
+def test_one_seeds_heaps_at_two_design_points_are_unrelated():
+    # The designs run the same seeds at every point; docs/diagnosis.md reports that this buys nothing:
+    # a seed's responses at two rolling frictions correlate at 0.06 on average over the recorded base
+    # design. A deck whose seeds did carry over would show it here.
+    sims = pd.read_csv(SCEN / "recorded" / "heap-size-simulations.csv")
+    base = sims[sims["model"] == "base"]
+    corr = []
+    for _, runs in base.groupby("segments"):
+        for response in ("repose_angle_deg", "heap_height_m", "heap_spread_m"):
+            table = runs.pivot_table(index="seed", columns="point", values=response)
+            if table.shape[1] == 3:  # the 40-segment angle has too few heaps at one point
+                c = table.corr().to_numpy()
+                corr += [c[0, 1], c[0, 2], c[1, 2]]
+    assert len(corr) == 24
+    mean = sum(corr) / len(corr)
+    # One correlation of 30 pairs scatters by 0.19; the mean of 24 (not independent) by about 0.05.
+    assert abs(mean - 0.055) < 0.01 and abs(mean) < 0.2

@@ -11,7 +11,7 @@
 
 The parameters are shared by every measured condition; the conditions vary as the study's condition
 series. The study's seeds are the seeds of every base design point, `candidate_seeds` those of the
-candidates' own points: the same at every point (common random numbers). `measured` holds
+candidates' own points: the same at every point. `measured` holds
 parameters known from measurements apart from the experiment (a segment's thickness measured on the
 samples, a friction coefficient from an inclined plane): each calibration of a model with such a
 parameter counts it as one observation more, (value - mean)^2 / se^2 in chi2 (docs/diagnosis.md).

@@ -3,7 +3,8 @@
 A model version is the study with a sequence of effects switched on (`effects.apply`), labelled by
 their names joined with '.' ("base" for none). Its design crosses the levels of every parameter it
 calibrates (the [diagnosis] parameters, then each effect's own) with the study's condition series and
-seeds; the same seeds at every point (common random numbers) keep differences between points sharp.
+seeds, the same seeds at every point. Those common random numbers buy nothing measurable in these
+decks (docs/diagnosis.md, "How it works"): a seed's heaps at two points correlate at 0.06 on average.
 
 The designs do not depend on the measurements, so they are run once and reused: a model's design
 is its parent's (the model without its last effect) crossed with the new effect's levels, and where
