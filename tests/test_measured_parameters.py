@@ -16,6 +16,7 @@ from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
 from demcal.diagnosis.fitting import calibrate, held_out
+from demcal.diagnosis.loop import confirmed_misfit
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.experiments import load_study
@@ -130,3 +131,17 @@ def test_a_realisation_draws_the_measured_means_around_the_values_the_pool_was_m
     assert a.mean() == pytest.approx(1.0, abs=0.01) and a.std() == pytest.approx(0.1, rel=0.08)
     assert b.mean() == pytest.approx(6.0, abs=0.05) and b.std() == pytest.approx(0.5, rel=0.08)
     assert all(d["a"][1] == 0.1 and d["b"][1] == 0.5 for d in draws)
+
+
+def test_the_live_confirmation_counts_the_measurement_as_the_calibration_does():
+    # Two conditions run live at p = 0.4 (means 10.8 +- 0.05 over the seeds) against measurements of
+    # 11.0 +- 0.1: each residual is 0.2 / sqrt(0.0125) = 1.79 noise units.
+    table = pd.DataFrame({"c": [1.0, 2.0], "r": [10.8, 10.8], "r_se": [0.05, 0.05]})
+    obs = _obs(0.5)
+    plain = confirmed_misfit(table, obs, ["c"], {"p": 0.4})
+    assert plain["confirmed_chi2"] == pytest.approx(2 * 0.04 / 0.0125)
+    assert plain["confirmed_dof"] == 1
+    # p measured at 0.3 +- 0.05 adds (0.1 / 0.05)^2 = 4 and a degree of freedom.
+    both = confirmed_misfit(table, obs, ["c"], {"p": 0.4}, {"p": (0.3, 0.05), "q": (1.0, 1.0)})
+    assert both["confirmed_chi2"] == pytest.approx(2 * 0.04 / 0.0125 + 4.0)
+    assert both["confirmed_dof"] == 2

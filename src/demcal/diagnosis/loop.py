@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -319,16 +319,27 @@ def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str]) -> list[
 
 
 def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], obs: pd.DataFrame, root: Path,
-            engine: Engine, backend: Backend | None, stream: TextIO | None = None) -> dict[str, Any]:
+            engine: Engine, backend: Backend | None, stream: TextIO | None = None,
+            measured: Mapping[str, tuple[float, float]] | None = None) -> dict[str, Any]:
     """Live engine runs of the model version at its calibrated parameters, every condition x the
-    study's seeds; their chi2 against the measurements (simulation noise from these seeds)."""
+    study's seeds, judged against the measurements by `confirmed_misfit`."""
     sub = model_study(study, effects)
     ev = Evaluator(sub.with_points([values]), engine, root / "simulations", backend=backend, stream=stream)
     table = ev.evaluate([values])
+    return {**confirmed_misfit(table, obs, study.varied_conditions, values, measured),
+            "confirmed_runs": len(ev.run_ids)}
+
+
+def confirmed_misfit(table: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence[str], values: Mapping[str, float],
+                     measured: Mapping[str, tuple[float, float]] | None = None) -> dict[str, float]:
+    """chi2 and its degrees of freedom of live runs (`table`: per condition each response's mean and
+    `<response>_se` over the seeds) against the measurements `obs` (simulation noise from these
+    seeds), with the terms of the parameters measured apart (`Settings.measured`) as in the
+    calibration's chi2; `values` are the calibrated parameters."""
     chi2, n = 0.0, 0
     for _, row in obs.iterrows():
         match = np.ones(len(table), dtype=bool)
-        for c in study.varied_conditions:
+        for c in conditions:
             match &= np.isclose(table[c].to_numpy(dtype=float), float(row[c]))
         if not match.any():
             continue
@@ -339,7 +350,11 @@ def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], o
         var = row["meas_se"] ** 2 + (se**2 if math.isfinite(se) else 0.0)
         chi2 += (mean - row["meas_mean"]) ** 2 / var
         n += 1
-    return {"confirmed_chi2": chi2, "confirmed_dof": n - len(values), "confirmed_runs": len(ev.run_ids)}
+    for path, (mean, se) in (measured or {}).items():
+        if path in values:
+            chi2 += ((values[path] - mean) / se) ** 2
+            n += 1
+    return {"confirmed_chi2": chi2, "confirmed_dof": n - len(values)}
 
 
 def _rung_file(base: Path, model: str) -> Path:
@@ -441,7 +456,8 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
     # The new rung on the measurements the old one was judged on: rungs compare like with like.
     after = search(settings, study, before.observations, sims, new, only=[])
     cal = after.current.calibration
-    confirmed = confirm(study, new, cal.values, after.observations, base, engine, backend, stream) if live else None
+    confirmed = (confirm(study, new, cal.values, after.observations, base, engine, backend, stream, settings.measured)
+                 if live else None)
     lad.write_model(base, [e.name for e in new])
     ladder = lad.read_ladder(base)
     if not len(ladder) or before.current_label not in set(ladder["model"]):
