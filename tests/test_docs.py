@@ -1,12 +1,17 @@
-"""The study-file reference must name every key the loader accepts."""
+"""The study-file reference must name every key the loader accepts, and the documented [diagnosis]
+examples must be ones the loader accepts."""
 
 from __future__ import annotations
 
+import dataclasses
+import re
+import tomllib
 from pathlib import Path
 
 from demcal.core.design import DESIGN_FIELDS
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS, STUDY
-from demcal.experiments import EXPERIMENTS
+from demcal.diagnosis.settings import read_settings
+from demcal.experiments import EXPERIMENTS, load_study
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "study-file.md"
 
@@ -19,3 +24,19 @@ def test_every_study_key_is_documented():
     assert not missing, f"docs/study-file.md does not describe {missing}"
     for name in EXPERIMENTS:
         assert f"[{name}]" in text
+
+
+def test_the_documented_diagnosis_sections_are_valid_ones():
+    # The [diagnosis] examples of the README and docs/diagnosis.md, read as the heap-size study's own.
+    study = load_study(DOC.parents[1] / "studies" / "scenarios" / "heap-size.toml")
+    found = 0
+    for page in (DOC.parents[1] / "README.md", DOC.parent / "diagnosis.md"):
+        for block in re.findall(r"```toml\n(.*?)```", page.read_text(), flags=re.S):
+            if "[diagnosis]" not in block:
+                continue
+            section = tomllib.loads(block)["diagnosis"]
+            example = dataclasses.replace(study, extra={**study.extra, "diagnosis": section})
+            settings = read_settings(example, ["repose_angle_deg"])
+            assert settings.measured or "measured" not in section
+            found += 1
+    assert found == 2
