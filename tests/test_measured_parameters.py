@@ -17,7 +17,7 @@ from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
 from demcal.diagnosis.fitting import calibrate, held_out
 from demcal.diagnosis.loop import confirmed_misfit
-from demcal.diagnosis.settings import read_settings
+from demcal.diagnosis.settings import read_settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.experiments import load_study
 
@@ -145,3 +145,18 @@ def test_the_live_confirmation_counts_the_measurement_as_the_calibration_does():
     both = confirmed_misfit(table, obs, ["c"], {"p": 0.4}, {"p": (0.3, 0.05), "q": (1.0, 1.0)})
     assert both["confirmed_chi2"] == pytest.approx(2 * 0.04 / 0.0125 + 4.0)
     assert both["confirmed_dof"] == 2
+
+
+def test_a_scenario_may_know_more_parameters_apart_checked_as_the_studys_own():
+    known = {s.name: s for s in sc.load_scenarios(Path("studies/scenarios/general.toml"))}
+    scenario = known["plate-friction-tube-rf-known"]
+    settings = read_settings(load_study(scenario.study), ["repose_angle_deg"])
+    rf = "contacts.stalk-stalk.rolling_friction"
+    more = with_measured(settings, scenario.measured, "scenario measured")
+    assert more.measured[rf] == (0.25, 0.036)
+    assert more.measured["conditions.sphere_radius"] == settings.measured["conditions.sphere_radius"]
+    with pytest.raises(DemcalError, match="scenario measured nope: neither a calibrated parameter"):
+        with_measured(settings, {"nope": [1.0, 0.1]}, "scenario measured")
+    with pytest.raises(DemcalError, match=r"scenario measured contacts.stalk-stalk.rolling_friction: the measured "
+                                          r"mean 0.9 lies outside"):
+        with_measured(settings, {rf: [0.9, 0.1]}, "scenario measured")

@@ -103,3 +103,14 @@ def test_one_seeds_heaps_at_two_design_points_are_unrelated():
     mean = sum(corr) / len(corr)
     # One correlation of 30 pairs scatters by 0.19; the mean of 24 (not independent) by about 0.05.
     assert abs(mean - 0.055) < 0.01 and abs(mean) < 0.2
+
+
+def test_the_heap_size_series_calibrates_rolling_friction_to_the_precision_a_scenario_assumes(outcomes):
+    # plate-friction-tube-rf-known (general.toml) knows the rolling friction apart to +-0.036: the
+    # scatter of its calibration on the heap-size series with nothing hidden, 10 heaps per condition.
+    rows, _ = outcomes["negative-control"]
+    rf = rows["calibrated:contacts.stalk-stalk.rolling_friction"]
+    assert len(rf) == REALISATIONS
+    # 20 realisations (of one 40-heap pool): the sd is known to about 16 %, and the doc gives 0.036.
+    assert 0.030 <= rf.std(ddof=1) <= 0.042, rf.std(ddof=1)
+    assert GENERAL["plate-friction-tube-rf-known"].measured["contacts.stalk-stalk.rolling_friction"][1] == 0.036

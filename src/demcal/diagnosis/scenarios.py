@@ -27,7 +27,7 @@ from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Study
 from demcal.diagnosis.search import detection_at, search, simulation_share
-from demcal.diagnosis.settings import Settings
+from demcal.diagnosis.settings import Settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
 from demcal.execution.backends import Backend
@@ -37,8 +37,8 @@ REPLICATES = 4                       # measured heaps per condition in one reali
 EXPECT = ("fits", "effect", "unexplained", "tie")
 # The pass-criteria scenarios; another file of scenarios beside it may draw from their pools.
 MAIN = "scenarios.toml"
-KEYS = ("study", "hidden", "truth", "expect", "effect", "pool_seeds", "replicates", "criteria")
-KEYS_ON_POOL = ("pool", "levels", "expect", "effect", "replicates", "criteria")
+KEYS = ("study", "hidden", "truth", "expect", "effect", "pool_seeds", "replicates", "criteria", "measured")
+KEYS_ON_POOL = ("pool", "levels", "expect", "effect", "replicates", "criteria", "measured")
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,9 @@ class Scenario:
     pool_seeds: int = len(POOL_SEEDS)           # runs per condition in the pool
     replicates: int = REPLICATES                # measured heaps per condition in one realisation
     criteria: bool = True                       # held to the pass criteria (False: the counts reported only)
+    # Parameters the scenario's lab knows apart, beside the study's (`Settings.measured`): path ->
+    # [mean, standard error], SI; checked against the study when the scenario is checked.
+    measured: dict[str, Any] = field(default_factory=dict)
 
     @property
     def pool_name(self) -> str:
@@ -83,6 +86,9 @@ def load_scenarios(path: Path) -> list[Scenario]:
         criteria = spec.get("criteria", True)
         if not isinstance(criteria, bool):
             raise DemcalError(f"{where} criteria: must be true or false (got {criteria!r})")
+        measured = spec.get("measured", {})
+        if not isinstance(measured, dict):
+            raise DemcalError(f'{where} measured: an inline table "path" = [mean, standard error] (SI)')
         if "pool" in spec:
             if spec["pool"] not in out and shipped is None:
                 shipped = _shipped(Path(path))
@@ -94,14 +100,15 @@ def load_scenarios(path: Path) -> list[Scenario]:
                                                                       f"{where} replicates (of {spec['pool']}'s pool)")
             out[name] = Scenario(name, base.study, base.hidden, base.truth, expect, spec.get("effect"),
                                  spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
-                                 pool_seeds=base.pool_seeds, replicates=replicates, criteria=criteria)
+                                 pool_seeds=base.pool_seeds, replicates=replicates, criteria=criteria,
+                                 measured=measured)
             continue
         replicates = Field(int, low=2, high=50).check(spec.get("replicates", REPLICATES), f"{where} replicates")
         seeds = Field(int, low=replicates, high=200).check(spec.get("pool_seeds", len(POOL_SEEDS)),
                                                           f"{where} pool_seeds")
         out[name] = Scenario(name, Path(path).parent / spec["study"], dict(spec.get("hidden", {})),
                              {k: float(v) for k, v in spec.get("truth", {}).items()}, expect, spec.get("effect"),
-                             pool_seeds=seeds, replicates=replicates, criteria=criteria)
+                             pool_seeds=seeds, replicates=replicates, criteria=criteria, measured=measured)
     return list(out.values())
 
 
@@ -212,7 +219,8 @@ def require_candidate(scenario: Scenario, settings: Settings) -> None:
 def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFrame, pool: pd.DataFrame,
           realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
-    dof and p, misfit found, status, the effect named (or the top candidate), whether the expected
+    dof and p, the current model's calibrated parameters (`calibrated:<path>`), misfit found, status,
+    the effect named (or the top candidate), whether the expected
     effect ranks first, and with it added: chi2/dof and held-out RMSE (z units). `sim_share` is the
     share of the simulations' own seed noise in the base model's residual variance
     (`search.simulation_share`): the larger it is, the less of a hidden effect the design can see.
@@ -223,6 +231,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
     require_candidate(scenario, settings)
+    settings = with_measured(settings, scenario.measured, f"scenario {scenario.name} measured")
     made = {**scenario.truth, **scenario.hidden}
     rows = []
     for r in range(realisations):
@@ -237,7 +246,8 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
                "sim_share": simulation_share(cal.residuals),
                "misfit": found.verdict.status != "fits",
                "status": found.verdict.status, "named": found.verdict.effect, "top": top,
-               "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series)}
+               "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
+               **{f"calibrated:{p}": v for p, v in cal.values.items()}}
         if scenario.effect and scenario.effect in found.scored:
             s = found.scored[scenario.effect]
             row["true_first"] = top == scenario.effect

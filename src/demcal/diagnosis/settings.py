@@ -19,7 +19,9 @@ parameter counts it as one observation more, (value - mean)^2 / se^2 in chi2 (do
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,14 +105,20 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     return Settings(parameters=parameters, responses=list(responses), candidates=candidates,
                     levels=values["levels"], candidate_seeds=candidate_seeds, alpha=values["alpha"],
                     min_delta_aicc=values["min_delta_aicc"],
-                    measured=_check_measured(measured_raw, parameters, candidates, where))
+                    measured=_check_measured(measured_raw, parameters, candidates, f"{where} measured"))
+
+
+def with_measured(settings: Settings, measured: Mapping[str, Any], where: str) -> Settings:
+    """The settings with more parameters measured apart (path -> [mean, standard error], SI), checked
+    as the study's own `measured` are; `where` names their source in an error."""
+    more = _check_measured(dict(measured), settings.parameters, settings.candidates, where)
+    return dataclasses.replace(settings, measured={**settings.measured, **more})
 
 
 def _check_measured(raw: Any, parameters: dict[str, tuple[float, float]], candidates: dict[str, Effect],
-                    where: str) -> dict[str, tuple[float, float]]:
+                    at: str) -> dict[str, tuple[float, float]]:
     """`measured`: path -> [mean, standard error] of a calibrated parameter or a candidate's, the mean
     inside the range the diagnosis varies it over."""
-    at = f"{where} measured"
     if not isinstance(raw, dict):
         raise DemcalError(f'{at}: give an inline table "path" = [mean, standard error] (SI)')
     ranges = dict(parameters)
