@@ -205,11 +205,11 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):
     study, settings, _ = setup
     tried = sc.Scenario("c", study=study.path, hidden={}, truth={}, expect="effect", effect="cohesion")
-    sc.require_candidate(tried, settings)
+    sc.scenario_settings(tried, settings)
     untried = dataclasses.replace(tried, name="r", effect="rolling_model")
     with pytest.raises(DemcalError, match="effect 'rolling_model' is not a candidate of heap-size.toml "
                                           r"\(its candidates: cohesion, plate_friction"):
-        sc.require_candidate(untried, settings)
+        sc.scenario_settings(untried, settings)
 
 
 def test_the_simulation_share_weighs_each_residual_alike():

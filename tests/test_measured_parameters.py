@@ -5,6 +5,7 @@ draw the measured means."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -155,8 +156,11 @@ def test_a_scenario_may_know_more_parameters_apart_checked_as_the_studys_own():
     more = with_measured(settings, scenario.measured, "scenario measured")
     assert more.measured[rf] == (0.25, 0.036)
     assert more.measured["conditions.sphere_radius"] == settings.measured["conditions.sphere_radius"]
-    with pytest.raises(DemcalError, match="scenario measured nope: neither a calibrated parameter"):
-        with_measured(settings, {"nope": [1.0, 0.1]}, "scenario measured")
+    # Checked before anything is recorded (`scenario_settings` runs first in `scenarios record`).
+    wrong = dataclasses.replace(scenario, measured={"nope": [1.0, 0.1]})
+    with pytest.raises(DemcalError, match="scenario plate-friction-tube-rf-known measured nope: neither"):
+        sc.scenario_settings(wrong, settings)
+    assert sc.scenario_settings(scenario, settings).measured == more.measured
     with pytest.raises(DemcalError, match=r"scenario measured contacts.stalk-stalk.rolling_friction: the measured "
                                           r"mean 0.9 lies outside"):
         with_measured(settings, {rf: [0.9, 0.1]}, "scenario measured")

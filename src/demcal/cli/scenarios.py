@@ -82,7 +82,7 @@ def _record(args: argparse.Namespace, scen: list) -> int:
             settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
             for s in scen:
                 if s.study == path:
-                    sc.require_candidate(s, settings)
+                    sc.scenario_settings(s, settings)
             sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
             atomic_write(out / f"{study.name}-simulations.csv", sims.to_csv(index=False))
             print(f"{path}: {sims['run_id'].nunique()} design runs", file=sys.stderr)

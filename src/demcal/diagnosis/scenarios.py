@@ -206,14 +206,16 @@ def hidden_values(scenario: Scenario, settings: Settings) -> dict[str, float]:
     return {p: float(v) for p, v in scenario.hidden.items() if p in effect.parameters}
 
 
-def require_candidate(scenario: Scenario, settings: Settings) -> None:
-    """Refuse a scenario whose expected effect the study's diagnosis would never try: its rates would
-    count a miss the diagnosis could not avoid (checked before a recording, not after it)."""
+def scenario_settings(scenario: Scenario, settings: Settings) -> Settings:
+    """The study's diagnosis settings as the scenario diagnoses them (with its `measured`), checked
+    before a recording, not after it. A scenario whose expected effect the diagnosis would never try
+    is refused: its rates would count a miss the diagnosis could not avoid."""
     if scenario.effect and scenario.effect not in settings.candidates:
         raise DemcalError(f"scenario {scenario.name}: effect {scenario.effect!r} is not a candidate of "
                           f"{scenario.study.name} (its candidates: {', '.join(settings.candidates)}); add it to "
                           "[diagnosis] candidates of the study, or expect 'unexplained' for an effect the "
                           "diagnosis is not to know")
+    return with_measured(settings, scenario.measured, f"scenario {scenario.name} measured")
 
 
 def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFrame, pool: pd.DataFrame,
@@ -230,8 +232,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     and `predicted_oracle` are the probabilities of the two that the power analysis gives for this
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
-    require_candidate(scenario, settings)
-    settings = with_measured(settings, scenario.measured, f"scenario {scenario.name} measured")
+    settings = scenario_settings(scenario, settings)
     made = {**scenario.truth, **scenario.hidden}
     rows = []
     for r in range(realisations):
