@@ -218,11 +218,20 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = N
     # The misfit test's z: the same, as a normal deviate given how few replicates estimate the noise.
     res["z_normal"] = terms.normal_z(res["z_score"].to_numpy(dtype=float), var)
     _, nll = terms.misfit(values)
-    chi2 = float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))) + float(terms.prior(values))
-    return Calibration(values=dict(zip(names, map(float, values), strict=True)),
-                       chi2=chi2, n=len(obs), k=len(names), measured=len(terms.prior_idx),
+    fitted = dict(zip(names, map(float, values), strict=True))
+    prior_chi2, measured = measured_chi2(fitted, priors)
+    return Calibration(values=fitted,
+                       chi2=float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))) + prior_chi2,
+                       n=len(obs), k=len(names), measured=measured,
                        residuals=res,
                        neg2_log_lik=nll)
+
+
+def measured_chi2(values: Mapping[str, float], priors: Priors | None) -> tuple[float, int]:
+    """The share of chi2 of the parameters measured apart at parameter `values` (SI), and how many of
+    them `values` has: sum of ((value - mean) / se)^2 over those."""
+    terms = [((values[p] - mean) / se) ** 2 for p, (mean, se) in (priors or {}).items() if p in values]
+    return float(sum(terms)), len(terms)
 
 
 def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],

@@ -31,7 +31,7 @@ from demcal.diagnosis import power
 from demcal.diagnosis.candidates import asks_of, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
-from demcal.diagnosis.fitting import reachability
+from demcal.diagnosis.fitting import measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
@@ -350,11 +350,8 @@ def confirmed_misfit(table: pd.DataFrame, obs: pd.DataFrame, conditions: Sequenc
         var = row["meas_se"] ** 2 + (se**2 if math.isfinite(se) else 0.0)
         chi2 += (mean - row["meas_mean"]) ** 2 / var
         n += 1
-    for path, (mean, se) in (measured or {}).items():
-        if path in values:
-            chi2 += ((values[path] - mean) / se) ** 2
-            n += 1
-    return {"confirmed_chi2": chi2, "confirmed_dof": n - len(values)}
+    prior_chi2, known = measured_chi2(values, measured)
+    return {"confirmed_chi2": chi2 + prior_chi2, "confirmed_dof": n + known - len(values)}
 
 
 def _rung_file(base: Path, model: str) -> Path:
