@@ -161,6 +161,8 @@ def test_a_scenario_may_know_more_parameters_apart_checked_as_the_studys_own():
     with pytest.raises(DemcalError, match="scenario plate-friction-tube-rf-known measured nope: neither"):
         sc.scenario_settings(wrong, settings)
     assert sc.scenario_settings(scenario, settings).measured == more.measured
+    with pytest.raises(DemcalError, match='scenario plate-friction-tube-rf-known measured: give an inline table'):
+        sc.scenario_settings(dataclasses.replace(scenario, measured=[0.25, 0.036]), settings)
     with pytest.raises(DemcalError, match=r"scenario measured contacts.stalk-stalk.rolling_friction: the measured "
                                           r"mean 0.9 lies outside"):
         with_measured(settings, {rf: [0.9, 0.1]}, "scenario measured")

@@ -244,13 +244,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 # the data cannot; were the samples as stated, what is missing lies outside the library.
                 details["explained_if"] = sample
                 values = "; ".join(sample_words(r) for r in sample)
-                how = ("measure it more precisely" if all(math.isfinite(r.get("measured_se", math.nan)) for r in sample)
-                       else "measure it")
                 return Verdict("unexplained", None, str(top["effect"]), suggest,
                                f"unexplained discrepancy unless the samples differ from the study: "
                                f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
-                               f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; {how} "
-                               "on the samples: if they are as the study states, the missing effect is "
+                               f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; "
+                               f"{measure_it(sample)} on the samples: if they are as the study states, the "
+                               "missing effect is "
                                "not in the library", details)
             return Verdict("effect", str(top["effect"]), runner, [],
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
@@ -293,6 +292,13 @@ def sample_words(row: Mapping[str, Any], digits: int = 1, study: str = "the stud
         z = (row["calibrated"] - row["measured_mean"]) / se
         words += f", {abs(z):.1f} standard errors from its measurement {row['measured_mean']:.4g} +- {se:.2g}"
     return words
+
+
+def measure_it(rows: Sequence[Mapping[str, Any]]) -> str:
+    """What to ask of the samples for `rows` of `search.asks_for`: "measure it", or "measure it more
+    precisely" where the study already gives every one's measurement."""
+    measured = all(math.isfinite(float(r.get("measured_se", math.nan))) for r in rows)
+    return "measure it more precisely" if measured else "measure it"
 
 
 def percent_change(change: float, digits: int = 1) -> str:

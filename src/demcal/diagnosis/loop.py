@@ -28,7 +28,7 @@ from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import power
-from demcal.diagnosis.candidates import asks_of, sample_words
+from demcal.diagnosis.candidates import asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import measured_chi2, reachability
@@ -208,8 +208,7 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     out = [f"## What {name} asks for", ""]
     for _, r in rows.iterrows():
         if r["measurable"]:
-            again = " more precisely" if math.isfinite(r.get("measured_se", math.nan)) else ""
-            out.append(f"- {sample_words(r, 0, study.path.name)}: measure it{again} on the samples; if they "
+            out.append(f"- {sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
                        f"have the study's value, {name} is not the missing effect.")
         else:
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} (absent at {r['absent_at']:.4g}).")

@@ -86,9 +86,7 @@ def load_scenarios(path: Path) -> list[Scenario]:
         criteria = spec.get("criteria", True)
         if not isinstance(criteria, bool):
             raise DemcalError(f"{where} criteria: must be true or false (got {criteria!r})")
-        measured = spec.get("measured", {})
-        if not isinstance(measured, dict):
-            raise DemcalError(f'{where} measured: an inline table "path" = [mean, standard error] (SI)')
+        measured = spec.get("measured", {})  # checked against the study by `scenario_settings`
         if "pool" in spec:
             if spec["pool"] not in out and shipped is None:
                 shipped = _shipped(Path(path))

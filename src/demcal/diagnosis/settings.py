@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,10 +107,10 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
                     measured=_check_measured(measured_raw, parameters, candidates, f"{where} measured"))
 
 
-def with_measured(settings: Settings, measured: Mapping[str, Any], where: str) -> Settings:
+def with_measured(settings: Settings, measured: Any, where: str) -> Settings:
     """The settings with more parameters measured apart (path -> [mean, standard error], SI), checked
     as the study's own `measured` are; `where` names their source in an error."""
-    more = _check_measured(dict(measured), settings.parameters, settings.candidates, where)
+    more = _check_measured(measured, settings.parameters, settings.candidates, where)
     return dataclasses.replace(settings, measured={**settings.measured, **more})
 
 
