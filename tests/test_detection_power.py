@@ -192,3 +192,22 @@ def test_a_switch_without_degrees_of_freedom_left_cannot_be_sized():
     # Nor can more measurements of the same conditions size it.
     (line,) = power.describe(pd.DataFrame([{**row, "replicates_factor": k} for k in (1.0, 2.0, 4.0)]))
     assert "cannot be sized" in line and "x the measurements" not in line
+
+
+def test_a_two_sided_effect_found_on_neither_side_reads_as_one_clause():
+    def row(side, end, factor):
+        return {"effect": "seed_shape", "parameter": "conditions.seed_length", "side": side, "absent_at": 0.007,
+                "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": end,
+                "power_at_end": 0.04, "power_at_least_at_end": 0.02, "power_face_value_at_end": 0.05,
+                "shift_chi2_at_end": 1.0, "noncentrality_at_end": 0.5, "surrogate_noise_at_end": 0.1,
+                "replicates_factor": factor}
+
+    rows = pd.DataFrame([row(s, e, k) for k in (1.0, 2.0, 4.0) for s, e in (("below", 0.0055), ("above", 0.0085))])
+    (line,) = power.describe(rows)
+    assert line == ("- seed_shape: not found reliably on either side of 0.007 within the range (probability 0.02 "
+                    "to 0.04 at 0.0055; 0.02 to 0.04 at 0.0085); nor within the range even with 4 x the "
+                    "measurements per condition")
+    # Found on one side: each side keeps its own clause.
+    rows.loc[rows["side"] == "above", "detectable_from_estimate"] = 0.008
+    (line,) = power.describe(rows)
+    assert "either side" not in line and "not found reliably below 0.007" in line and ">= 0.008" in line

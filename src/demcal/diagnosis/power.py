@@ -306,6 +306,11 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
     more = rows[factor > 1]
     for name, part in rows[factor == 1].groupby("effect", sort=False):
         words = []
+        # Not found on either side of a two-sided effect (a shape measured apart): one clause, not two.
+        both = _nowhere(part)
+        if both:
+            words.append(both)
+            part = part.iloc[0:0]
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
             at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
@@ -336,11 +341,32 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
     return out
 
 
+def _nowhere(part: pd.DataFrame) -> str:
+    """The clause for an effect with a side below and one above its absent value, found reliably on
+    neither (by the lower bound or the estimate); empty otherwise."""
+    sides = set(part["side"])
+    lost = (~np.isfinite(part["detectable_from"].to_numpy(dtype=float))
+            & ~np.isfinite(part["detectable_from_estimate"].to_numpy(dtype=float))
+            & np.isfinite(part["power_at_end"].to_numpy(dtype=float)))
+    if sides != {"below", "above"} or len(part) != 2 or not lost.all():
+        return ""
+    ends = "; ".join(f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f} at {r['end']:.3g}"
+                     for _, r in part.sort_values("end").iterrows())
+    return (f"not found reliably on either side of {part['absent_at'].iloc[0]:.3g} within the range "
+            f"(probability {ends})")
+
+
 def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
     """What more measurements per condition would find at `level`, by the estimate: a clause per side."""
     out = []
     # More replicates do not give a test the degrees of freedom it lacks: nothing to say there.
     rows = rows[np.isfinite(rows["power_at_end"].to_numpy(dtype=float))]
+    sided = rows[rows["side"] != "switch"]
+    if set(sided["side"]) == {"below", "above"} and not np.isfinite(
+            sided["detectable_from_estimate"].to_numpy(dtype=float)).any():
+        out.append(f"nor within the range even with {sided['replicates_factor'].max():g} x the measurements "
+                   "per condition")
+        rows = rows[rows["side"] == "switch"]
     for (_, side), part in rows.groupby(["parameter", "side"], sort=False):
         times = " / ".join(f"{k:g} x" for k in part["replicates_factor"])
         if side == "switch":
