@@ -230,12 +230,16 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
 
     responses = sorted(before["response"].unique())
     cond = next((c for c in conditions if before[c].nunique() > 1), conditions[0] if conditions else None)
-    fig, axes = plt.subplots(2, len(responses), figsize=(5.5 * len(responses), 7), squeeze=False)
+    # One condition axis for every response, so that a response measured at fewer levels is drawn
+    # where its levels lie in the series, and the side-by-side offsets are alike in every panel.
+    fig, axes = plt.subplots(2, len(responses), figsize=(5.5 * len(responses), 7), squeeze=False, sharex=True)
+    every = before[cond].to_numpy(dtype=float) if cond else np.zeros(1)
+    span = float(every.max() - every.min()) or (abs(float(every.max())) or 1.0)
+    axes[0][0].set_xlim(every.min() - 0.1 * span, every.max() + 0.1 * span)
     for i, response in enumerate(responses):
         top, bottom = axes[0][i], axes[1][i]
         part = before[before["response"] == response]
         x = part[cond].to_numpy(dtype=float) if cond else np.zeros(len(part))
-        span = (x.max() - x.min()) or 1.0
         top.errorbar(x, part["meas_mean"], yerr=part["meas_se"], fmt="s", color="k", capsize=4,
                      label="measured (mean ± se)")
         top.errorbar(x - 0.015 * span, part["sim_mean"], yerr=part["sim_se"], fmt="o", color="tab:blue", capsize=3,
