@@ -89,7 +89,10 @@ def _record(args: argparse.Namespace, scen: list) -> int:
             for s in scen:
                 if s.pool or s.study != path:
                     continue
-                pool = sc.record(study, s, base / "scenarios", engine, make_backend(args, study, root))
+                pool, failed = sc.record(study, s, base / "scenarios", engine, make_backend(args, study, root))
+                if failed:
+                    print(f"{s.name}: {len(failed)} pool run(s) failed again after a retry and are left out, as a "
+                          f"lab repeats such a test: {'; '.join(failed)}", file=sys.stderr)
                 atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
                 # One realisation as a lab would report it (the demo diagnoses the cohesion one).
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,

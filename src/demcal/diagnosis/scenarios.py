@@ -131,10 +131,12 @@ def hidden_study(study: Study, scenario: Scenario) -> tuple[Study, dict[str, flo
 
 
 def record(study: Study, scenario: Scenario, root: Path, engine: Engine, backend: Backend | None,
-           stream: TextIO | None = None) -> pd.DataFrame:
+           stream: TextIO | None = None) -> tuple[pd.DataFrame, list[str]]:
     """Run the scenario's pool: every condition of the study x `pool_seeds` seeds (101 and up) at the
     true parameters with the hidden effect on. One row per run: the varied conditions, seed, run_id
-    and the responses."""
+    and the responses; and the runs that failed again after their retry (id and why). Those are left
+    out of the pool, as a lab repeats a test whose bulk stayed in the tube, as long as every condition
+    keeps at least `replicates` runs."""
     seeds = range(POOL_SEEDS[0], POOL_SEEDS[0] + scenario.pool_seeds)
     shared = sorted(set(study.seeds) & set(seeds))
     if shared:
@@ -144,9 +146,20 @@ def record(study: Study, scenario: Scenario, root: Path, engine: Engine, backend
     sub, point = hidden_study(study, scenario)
     sub = sub.with_points([point], seeds=list(seeds))
     ev = Evaluator(sub, engine, root, backend=backend, stream=stream)
-    runs = ev.evaluate_runs([point])
-    keep = [*study.varied_conditions, "seed", "run_id", *study.spec.responses]
-    return runs[[c for c in keep if c in runs.columns]]
+    runs = ev.evaluate_runs([point], strict=False)
+    conditions = study.varied_conditions
+    for cond in study.condition_series:
+        here = np.ones(len(runs), dtype=bool)
+        for c in conditions:
+            here &= np.isclose(runs[c].to_numpy(dtype=float), float(cond[c]))
+        have = int(here.sum())
+        if have < scenario.replicates:
+            at = ", ".join(f"{c} = {cond[c]:g}" for c in conditions) or "the study's condition"
+            raise DemcalError(f"scenario {scenario.name}: {have} of {scenario.pool_seeds} pool runs at {at} ran, "
+                              f"fewer than the {scenario.replicates} replicates a realisation draws; failed "
+                              f"after a retry: {'; '.join(ev.missing[:5])}")
+    keep = [*conditions, "seed", "run_id", *study.spec.responses]
+    return runs[[c for c in keep if c in runs.columns]], list(ev.missing)
 
 
 def realise(pool: pd.DataFrame, conditions: Sequence[str], responses: Sequence[str], rng: np.random.Generator,
