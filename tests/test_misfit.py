@@ -263,3 +263,17 @@ if __name__ == "__main__":
     k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
     print(rates(n, seeds=k, replicates=k))
     print(drift_and_reach_rates(n))
+
+
+def test_a_parameter_calibrated_to_an_end_of_its_range_is_said_to_be_there():
+    from demcal.diagnosis.fitting import at_range_ends
+    from demcal.diagnosis.search import range_end_note
+
+    ranges = {"a": (0.1, 0.5), "b": (0.0, 6e4), "c": (1.0, 2.0)}
+    ends = at_range_ends({"a": 0.5, "b": 1000.0, "c": 1.5}, ranges)
+    assert ends == [{"parameter": "a", "value": 0.5, "low": 0.1, "high": 0.5, "end": "upper"}]
+    # Within half a per cent of the span counts as the end; the rest is inside.
+    assert [e["end"] for e in at_range_ends({"a": 0.1015, "b": 400.0}, ranges)] == ["lower"]
+    assert range_end_note({"c": 1.5}, ranges) == ""
+    assert range_end_note({"a": 0.5}, ranges).startswith(
+        "a calibrates to the upper end of its range (0.5 in [0.1, 0.5]): the measurements pull it further")

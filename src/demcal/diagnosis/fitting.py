@@ -20,6 +20,7 @@ import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -232,6 +233,27 @@ def measured_chi2(values: Mapping[str, float], priors: Priors | None) -> tuple[f
     them `values` has: sum of ((value - mean) / se)^2 over those."""
     terms = [((values[p] - mean) / se) ** 2 for p, (mean, se) in (priors or {}).items() if p in values]
     return float(sum(terms)), len(terms)
+
+
+# A calibrated value within this share of its range's span from an end sits at that end.
+EDGE = 0.005
+
+
+def at_range_ends(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]]) -> list[dict[str, Any]]:
+    """The calibrated parameters that sit at an end of the range they were calibrated over: path,
+    value, low, high and which end ("lower" or "upper"). The measurements pull such a parameter
+    further than its range allows."""
+    out = []
+    for path, value in values.items():
+        if path not in ranges:
+            continue
+        low, high = ranges[path]
+        span = high - low
+        end = "lower" if value - low <= EDGE * span else "upper" if high - value <= EDGE * span else None
+        if end:
+            out.append({"parameter": path, "value": float(value), "low": float(low), "high": float(high),
+                        "end": end})
+    return out
 
 
 def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],

@@ -31,7 +31,7 @@ from demcal.diagnosis import power
 from demcal.diagnosis.candidates import asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
-from demcal.diagnosis.fitting import measured_chi2, reachability
+from demcal.diagnosis.fitting import at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
@@ -140,6 +140,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
               "trends": v.details["trends"], "reachability": reach.to_dict("records"),
+              "at_range_ends": at_range_ends(cur.values, found.surrogates[found.current_label].parameters),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), limits))

@@ -16,7 +16,7 @@ from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
 from demcal.diagnosis.effects import Effect
-from demcal.diagnosis.fitting import Calibration, check_covered
+from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import data_points, design_problem, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
@@ -176,7 +176,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     share = simulation_share(current_scored.calibration.residuals)
     noisy = (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
              "design point would let the tests see smaller effects") if share > SIMULATION_SHARE_NOTE else ""
-    note = "; ".join(n for n in (left_out, filled, noisy) if n)
+    note = "; ".join(n for n in (left_out, filled, noisy, range_end_note(current_scored.calibration.values,
+                                                                       base_sur.parameters)) if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
@@ -215,6 +216,15 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                   scored=scored, surrogates=surrogates, verdict=verdict,
                   bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
                   asks=asks)
+
+
+def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]]) -> str:
+    """In words, the calibrated parameters at an end of their range (`fitting.at_range_ends`); empty
+    when none is."""
+    return "; ".join(
+        f"{e['parameter']} calibrates to the {e['end']} end of its range ({e['value']:.4g} in "
+        f"[{e['low']:.4g}, {e['high']:.4g}]): the measurements pull it further, so the range is too narrow or "
+        "the model lacks an effect that this parameter stands in for" for e in at_range_ends(values, ranges))
 
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
