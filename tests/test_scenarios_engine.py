@@ -1,0 +1,80 @@
+"""One hidden-effect scenario live on the engine, end to end and at tiny scale: `demcal scenarios record`
+runs the study's simulation designs and a pool of heaps with cohesion switched on, writes the small
+tables a scenario ships, runs nothing a second time, and `demcal scenarios check` diagnoses noise
+realisations of that pool and writes the rates."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+from tests.conftest import small_study_text
+
+# About a minute on two cores; not marked slow, so that `make test` runs the live recording path.
+pytestmark = pytest.mark.engine
+
+# Two heap sizes in a narrow tube; one calibrated parameter at three levels; cohesion the one candidate.
+DIAGNOSIS = """
+[diagnosis]
+parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
+responses = ["heap_height_m", "heap_spread_m"]
+candidates = ["cohesion"]
+levels = 3
+candidate_seeds = [1]
+"""
+
+SCENARIO = """
+[tiny-cohesion]
+study = "study.toml"
+hidden = { "physics.cohesion" = "sjkr", "physics.cohesion_energy_density" = 50000.0 }
+truth = { "contacts.stalk-stalk.rolling_friction" = 0.25 }
+expect = "effect"
+effect = "cohesion"
+criteria = false
+pool_seeds = 3
+replicates = 2
+"""
+
+
+def demcal(cwd, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1800,
+                          cwd=cwd)
+
+
+def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
+    (tmp_path / "study.toml").write_text(
+        small_study_text(name="tiny-scenario", seeds="[1, 2]", segments="[40, 60]", diameter=0.045, height=0.12)
+        + DIAGNOSIS)
+    (tmp_path / "scen.toml").write_text(SCENARIO)
+    runs = tmp_path / "runs"
+    first = demcal(tmp_path, "scenarios", "record", "scen.toml", "--workers", "2", "--runs-dir", str(runs))
+    assert first.returncode == 0, first.stderr[-3000:]
+    rec = tmp_path / "recorded"
+    sims = pd.read_csv(rec / "tiny-scenario-simulations.csv")
+    # base: 3 levels x 2 heap sizes x 2 seeds; cohesion: its 2 levels above 0 x 3 x 2 heap sizes x 1 seed
+    # (its "off" level is the base runs').
+    assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 12), ("cohesion", 12)]
+    pool = pd.read_csv(rec / "tiny-cohesion-pool.csv")
+    assert sorted(pool["segments"]) == [40, 40, 40, 60, 60, 60] and set(pool["seed"]) == {101, 102, 103}
+    assert pool["heap_height_m"].between(0.005, 0.1).all()
+    snr = pd.read_csv(rec / "tiny-cohesion-snr.csv")
+    assert set(snr["response"]) <= {"heap_height_m", "heap_spread_m"} and len(snr)
+    meas = pd.read_csv(rec / "tiny-cohesion-measurements.csv")
+    assert set(meas["replicate"]) == {1, 2} and set(meas["segments"]) == {40, 60}
+    assert "tiny-cohesion: 6 runs" in first.stderr
+
+    folders = sorted(p.parent.name for p in runs.rglob("status.json"))
+    again = demcal(tmp_path, "scenarios", "record", "scen.toml", "--workers", "2", "--runs-dir", str(runs))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert sorted(p.parent.name for p in runs.rglob("status.json")) == folders
+    assert pd.read_csv(rec / "tiny-cohesion-pool.csv").equals(pool)
+
+    check = demcal(tmp_path, "scenarios", "check", "scen.toml", "--realisations", "3")
+    assert check.returncode == 0, check.stderr[-3000:]
+    assert "tiny-cohesion" in check.stdout and "misfit detected" in check.stdout
+    rows = pd.read_csv(tmp_path / "runs" / "scenarios-check" / "scen" / "realisations.csv")
+    assert list(rows["realisation"]) == [0, 1, 2]
+    assert set(rows["status"]) <= {"fits", "effect", "unexplained", "tie"}
+    assert rows["calibrated:contacts.stalk-stalk.rolling_friction"].between(0.1, 0.5).all()
