@@ -14,9 +14,8 @@ import pytest
 from scipy import stats
 
 from demcal.core.errors import DemcalError
-from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
-from demcal.diagnosis.fitting import calibrate
+from demcal.diagnosis.fitting import likelihood_ratio_test
 from demcal.diagnosis.search import all_noise, surrogate
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
@@ -157,7 +156,7 @@ def test_the_predicted_power_is_the_likelihood_ratio_tests_own_rate(world, ced):
         exact.append(found(size.shift_chi2, 0.0))
         for _ in range(10):
             obs = measure(world, rng, ced)
-            rejected.append(cand.likelihood_ratio_p(calibrate(base, obs), calibrate(cs, obs), True) < 0.05)
+            rejected.append(likelihood_ratio_test(cs, obs, {CED: 0.0})[1] < 0.05)
     rate, pred = float(np.mean(rejected)), float(np.mean(predicted))
     assert abs(pred - rate) <= 0.2, (rate, pred)
     assert float(np.mean(at_least)) <= rate + 0.05

@@ -1,17 +1,16 @@
-"""The likelihood-ratio test of a candidate effect against the current model: its null distribution,
-checked by simulation on a known linear response, and which effects are absent at an end of their range."""
+"""The likelihood-ratio test of a candidate effect switched off against on: its drawn null distribution,
+checked by simulation on a known linear response with exact and with noisy surfaces, and which effects
+are absent at an end of their range."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
-from demcal.diagnosis import candidates as cand
 from demcal.diagnosis.effects import library
-from demcal.diagnosis.fitting import Calibration, calibrate
+from demcal.diagnosis.fitting import LR_DRAWS, likelihood_ratio_test
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.experiments import load_study
 
@@ -19,43 +18,53 @@ SLOPES = {1.0: 1.0, 2.0: 0.5, 3.0: -0.3}  # response change per unit of the effe
 MEAS_SE = 0.1
 
 
-def surrogates() -> tuple[Surrogate, Surrogate]:
-    """The current model (no parameter) and one with an effect p in [0, 1], absent at p = 0, fitted on
-    nearly exact runs, so the test's noise is the measurements'."""
-    rng = np.random.default_rng(0)
-    rows = [{"p": p, "c": c, "r": 10 + slope * p + rng.normal(0, 0.01)}
-            for c, slope in SLOPES.items() for p in np.repeat(np.linspace(0, 1, 5), 4)]
-    runs = pd.DataFrame(rows)
-    return (Surrogate().fit(runs[runs["p"] == 0], {}, ["c"], ["r"]),
-            Surrogate().fit(runs, {"p": (0.0, 1.0)}, ["c"], ["r"]))
+def effect_surrogate(rng: np.random.Generator, run_sd: float, seeds: int) -> Surrogate:
+    """A model with an effect p in [0, 1], absent at p = 0, fitted on runs with seed noise `run_sd`
+    (`seeds` runs at each of 5 levels of p, per condition)."""
+    rows = [{"p": p, "c": c, "r": 10 + slope * p + rng.normal(0, run_sd)}
+            for c, slope in SLOPES.items() for p in np.repeat(np.linspace(0, 1, 5), seeds)]
+    return Surrogate().fit(pd.DataFrame(rows), {"p": (0.0, 1.0)}, ["c"], ["r"])
 
 
-def test_the_one_sided_test_rejects_a_correct_model_at_its_nominal_rate():
-    # Measurements without the effect: the fitted p sits on 0 half the time and the drop of -2 log
-    # likelihood is then 0, so chi2 on 1 dof alone would reject at half the nominal rate.
-    base, effect = surrogates()
-    rng = np.random.default_rng(1)
-    n, alpha = 600, 0.1
-    p = []
-    for _ in range(n):
-        obs = pd.DataFrame({"c": list(SLOPES), "response": "r", "meas_mean": 10 + rng.normal(0, MEAS_SE, 3),
-                            "meas_se": MEAS_SE, "meas_sd": MEAS_SE * math.sqrt(10), "meas_n": 10})
-        p.append(cand.likelihood_ratio_p(calibrate(base, obs), calibrate(effect, obs), one_sided=True))
-    rate = float(np.mean(np.array(p) < alpha))
-    # binomial(600, 0.1): sd 0.012; the two-sided reading would give about 0.05.
-    assert 0.07 <= rate <= 0.13, rate
+def measured(rng: np.random.Generator, p: float = 0.0) -> pd.DataFrame:
+    """Measured means at each condition of a truth with the effect at `p`, their standard error known."""
+    return pd.DataFrame({"c": list(SLOPES), "response": "r",
+                         "meas_mean": [10 + s * p for s in SLOPES.values()] + rng.normal(0, MEAS_SE, 3),
+                         "meas_se": MEAS_SE})
 
 
-def _cal(neg2_log_lik: float, k: int) -> Calibration:
-    return Calibration({}, chi2=neg2_log_lik, n=6, k=k, residuals=pd.DataFrame(), neg2_log_lik=neg2_log_lik)
+@pytest.mark.parametrize("run_sd", [0.01, 0.2])
+def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
+    # Measurements without the effect, surfaces nearly exact (0.01) or as noisy as two measurement
+    # standard errors per run (0.2, three seeds): each trial fits new surfaces and draws new
+    # measurements. Reading the drop from chi2 tables (half chi2_1, the effect absent at an end of its
+    # range) holds for exact surfaces only: with the noisy ones the effect's fit follows its surfaces'
+    # own error, and it rejected 37 % of the trials at 0.1 when this test was written (the drawn null
+    # 9 %). Both take the standard errors as known; estimated from 10 replicates they make heavier
+    # tails, which neither models (docs/diagnosis.md, item 4).
+    rng = np.random.default_rng(5)
+    drawn, tabled = [], []
+    for _ in range(300):
+        drop, p = likelihood_ratio_test(effect_surrogate(rng, run_sd, 3), measured(rng), {"p": 0.0})
+        drawn.append(p)
+        tabled.append(0.5 * stats.chi2.sf(drop, 1) if drop > 0 else 1.0)
+    rate = float(np.mean(np.array(drawn) < 0.1))
+    # binomial(300, 0.1): sd 0.017.
+    assert 0.05 <= rate <= 0.15, rate
+    if run_sd > 0.1:
+        assert float(np.mean(np.array(tabled) < 0.1)) > 0.2
 
 
-def test_the_one_sided_p_value_is_half_the_two_sided_one_and_one_for_no_drop():
-    assert cand.likelihood_ratio_p(_cal(10.0, 1), _cal(6.0, 2), one_sided=True) == pytest.approx(
-        0.5 * cand.likelihood_ratio_p(_cal(10.0, 1), _cal(6.0, 2)))
-    assert cand.likelihood_ratio_p(_cal(10.0, 1), _cal(10.5, 2), one_sided=True) == 1.0
-    # Two parameters more: the mixture depends on the geometry; chi2 on 2 dof is kept (conservative).
-    assert cand.likelihood_ratio_p(_cal(10.0, 1), _cal(6.0, 3), one_sided=True) == pytest.approx(math.exp(-2.0))
+def test_a_clear_effect_gets_the_smallest_p_value_the_draws_resolve_and_the_same_one_each_time():
+    rng = np.random.default_rng(2)
+    sur, obs = effect_surrogate(rng, 0.01, 3), measured(rng, p=0.5)
+    drop, p = likelihood_ratio_test(sur, obs, {"p": 0.0})
+    # 0.5 x slopes of 1, 0.5, -0.3 over 0.1: a drop of about 25 + 6 + 2 units.
+    assert drop > 20
+    assert p == pytest.approx(1 / (1 + LR_DRAWS))
+    assert likelihood_ratio_test(sur, obs, {"p": 0.0}) == (drop, p)
+    # No effect at all in the data: p far from small, and the draws stop early.
+    assert likelihood_ratio_test(sur, measured(rng), {"p": 0.0})[1] > 0.01
 
 
 def test_effects_absent_at_an_end_of_their_range_are_one_sided():

@@ -16,7 +16,7 @@ import pytest
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
-from demcal.diagnosis.fitting import calibrate, held_out
+from demcal.diagnosis.fitting import LR_DRAWS, calibrate, held_out
 from demcal.diagnosis.loop import confirmed_misfit
 from demcal.diagnosis.settings import read_settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
@@ -84,14 +84,16 @@ def test_the_misfit_test_looks_along_the_effects_free_direction():
     obs = _obs(0.5)
     # Measured at 0 +- 0.02 (the effect absent): the measured fit can barely move, but the data lie
     # 10 noise units from the current model, and the misfit test must still see it.
-    scored = cand.score("p", sur, obs, ["c"], one_sided=True, priors={"p": (0.0, 0.02)}, added=["p"])
+    scored = cand.score("p", sur, obs, ["c"], one_sided=True, priors={"p": (0.0, 0.02)}, added=["p"], off={"p": 0.0})
     assert scored.free is not None
     assert scored.calibration.values["p"] < 0.2 < scored.free.values["p"]
     current = cand.score("", base, obs, ["c"], priors={"p": (0.0, 0.02)})
     assert current.free is None
     table = cand.candidate_table(current, [scored], min_delta_aicc=4.0)
-    assert table.loc[0, "lr_p"] == pytest.approx(cand.likelihood_ratio_p(current.calibration, scored.free, True))
-    assert table.loc[0, "lr_p"] < 1e-6
+    # Tested free of the measurement (switched off, then calibrated without it): the smallest p-value
+    # its draws resolve.
+    assert table.loc[0, "lr_p"] == scored.lr_p == pytest.approx(1 / (1 + LR_DRAWS))
+    assert scored.null is not None and scored.null.values["p"] == 0.0
     # The ranking scores the measured fit: its chi2 carries the measurement's term.
     assert table.loc[0, "chi2"] == pytest.approx(scored.calibration.chi2)
     # Without a measurement of its own parameter there is no second fit.

@@ -27,9 +27,9 @@ EFFECTS = sorted(n for n, s in ALL.items() if s.expect == "effect")
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 12/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
+    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 13/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 15/20 (needs 16): misfit detected 15/20, all of them end unexplained",
+    "wall-adhesion": "ends unexplained 13/20 (needs 16): misfit detected 13/20, all of them end unexplained",
 }
 
 
@@ -56,10 +56,9 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 
 
 # Scenarios in which a realisation names a wrong library effect (docs/scenarios.md): scenario -> what.
-MISNAMED = {
-    "cohesion-tube": "plate friction named in 1 of 20: in that draw a slippery plate (0.61) explains the 55 mm "
-                     "tube's tall, narrow heap 5 in AICc better than cohesion, at equal held-out error",
-}
+# None today: the one there was (plate friction named once behind the tubes' cohesion) went with the
+# drawn null distribution of the misfit test (docs/scenarios.md, "The focused test's null distribution").
+MISNAMED: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", EFFECTS)
@@ -72,6 +71,13 @@ def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outco
     rows, _ = outcomes[name]
     named = set(rows.loc[rows["status"] == "effect", "named"])
     assert named <= {ALL[name].effect}, f"{name}: named {named}"
+
+
+@pytest.mark.parametrize("name", sorted(n for n, s in GENERAL.items() if s.expect == "fits"))
+def test_a_negative_control_on_another_series_flags_no_more_than_the_criteria_allow(name, outcomes):
+    # The tube series' negative control: 2 of 20 flagged (5 when the focused test read chi2 tables).
+    rows, _ = outcomes[name]
+    assert int(rows["misfit"].sum()) <= 2 * REALISATIONS // 20
 
 
 def test_the_single_level_design_names_the_heap_size_series(outcomes):

@@ -11,10 +11,12 @@ scored by
 - the share of the current model's excess misfit (chi2 - dof) it explains.
 
 The current model misfits when the global chi2 rejects it, or when the best candidate's likelihood-
-ratio test does (Bonferroni over the candidates), each at alpha / 2. A winner is named only when it
-clears both thresholds (delta AICc <= -min_delta_aicc, held-out
-error lower by more than one standard error) and is clear of the runner-up (delta AICc of 2 or
-more between them); with the winner the model must then fit within noise, or the verdict is an
+ratio test does (Bonferroni over the candidates), each at alpha / 2. That test compares the candidate
+with its effect switched off and on, on its own surfaces, and draws its null distribution
+(`fitting.likelihood_ratio_test`): noisy surfaces make chi2 tables reject a correct model too often.
+A winner is named only when it clears both thresholds (delta AICc <= -min_delta_aicc, held-out error
+lower by more than one standard error) and is clear of the runner-up (delta AICc of 2 or more between
+them); with the winner the model must then fit within noise, or the verdict is an
 unexplained discrepancy. Pure.
 """
 
@@ -27,11 +29,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import misfit
-from demcal.diagnosis.fitting import Calibration, Priors, calibrate, held_out
+from demcal.diagnosis.fitting import Calibration, Priors, calibrate, held_out, likelihood_ratio_test
 from demcal.diagnosis.surrogate import Surrogate
 
 # Two models whose AICc differ by less than this are not told apart (Burnham & Anderson's rule of thumb).
@@ -48,8 +49,17 @@ class Scored:
     one_sided: bool = False      # its one parameter is absent at an end of its range (`Effect.absent_at_bound`)
     # Calibrated without the measurements of the effect's own parameters (None: none are measured). A
     # measured parameter makes a candidate less able to explain the data, not the data fit better: whether
-    # the current model misfits is tested along the effect's free direction (`likelihood_ratio_p`).
+    # the current model misfits is tested along the effect's free direction (`lr_p`).
     free: Calibration | None = None
+    # The same surrogate calibrated with the effect switched off (its parameters at their off values):
+    # the null of its likelihood-ratio test. The current model's own surrogate is fitted apart, on fewer
+    # runs, so against it the drop carries the two fits' difference as well as the effect (None: no
+    # parameter to switch off).
+    null: Calibration | None = None
+    # The likelihood-ratio test of the effect switched off against on (`fitting.likelihood_ratio_test`):
+    # the drop of -2 log likelihood and its p-value (nan: no parameter to switch off, not nested).
+    lr_drop: float = math.nan
+    lr_p: float = math.nan
 
     @property
     def held_out_mse(self) -> float:
@@ -62,14 +72,19 @@ class Scored:
 
 
 def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
-          one_sided: bool = False, priors: Priors | None = None, added: Sequence[str] = ()) -> Scored:
+          one_sided: bool = False, priors: Priors | None = None, added: Sequence[str] = (),
+          off: Mapping[str, float] | None = None) -> Scored:
     """Calibrate a model version on `obs` (with the measured parameters `priors`) and predict each
-    held-out level; `added`: the parameters the effect adds to the current model."""
+    held-out level; `added`: the parameters the effect adds to the current model, `off`: their values
+    where the effect is absent (SI)."""
     priors = dict(priors or {})
     free_priors = {p: v for p, v in priors.items() if p not in added}
     measured_own = any(p in surrogate.parameters for p in priors if p in added)
+    off = {p: v for p, v in (off or {}).items() if p in added and p in surrogate.parameters}
+    drop, p_value = likelihood_ratio_test(surrogate, obs, off, free_priors) if off else (math.nan, math.nan)
     return Scored(name, calibrate(surrogate, obs, priors), held_out(surrogate, obs, variables, priors), one_sided,
-                  calibrate(surrogate, obs, free_priors) if measured_own else None)
+                  calibrate(surrogate, obs, free_priors) if measured_own else None,
+                  calibrate(surrogate, obs, free_priors, fixed=off) if off else None, drop, p_value)
 
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
@@ -98,7 +113,7 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         clears = bool(math.isfinite(delta) and delta <= -min_delta_aicc and math.isfinite(gain)
                       and gain > gain_se)
         rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
-                     "delta_aicc": delta, "lr_p": likelihood_ratio_p(base, s.free or cal, s.one_sided),
+                     "delta_aicc": delta, "lr_p": s.lr_p,
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
@@ -111,24 +126,6 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
     table = order.drop(columns="_a").reset_index(drop=True)
     table.insert(0, "rank", range(1, len(table) + 1))
     return table
-
-
-def likelihood_ratio_p(current: Calibration, other: Calibration, one_sided: bool = False) -> float:
-    """p-value of the likelihood-ratio test of the current model against one with an effect more: the
-    drop of -2 log likelihood, chi2-distributed on the parameters the effect adds (nan for a switch
-    that adds none: not nested). The candidate's surfaces are fitted apart from the current model's,
-    so the drop can come out slightly negative; it counts as none. `one_sided`: the effect adds one
-    parameter that is absent at an end of its range (cohesion 0), so under the current model its
-    estimate sits on that end half the time and the drop is then 0: the drop is distributed as half
-    chi2_0, half chi2_1 (Self & Liang 1987, J. Am. Stat. Assoc. 82:605), and chi2_1 alone would
-    double the p-value."""
-    extra = other.k - current.k
-    if extra <= 0 or not (math.isfinite(current.neg2_log_lik) and math.isfinite(other.neg2_log_lik)):
-        return math.nan
-    drop = max(0.0, current.neg2_log_lik - other.neg2_log_lik)
-    if one_sided and extra == 1:
-        return float(0.5 * stats.chi2.sf(drop, 1)) if drop > 0 else 1.0
-    return float(stats.chi2.sf(drop, extra))
 
 
 def focused_p(table: pd.DataFrame) -> tuple[float, int]:

@@ -46,8 +46,8 @@ class Effect:
 
     def absent_at_bound(self, study: Study) -> bool:
         """Whether the effect adds one parameter and is absent at an end of its range (cohesion at 0,
-        a length spread of 0): it can then only be added in one direction, which its likelihood-ratio
-        test takes into account (`candidates.likelihood_ratio_p`)."""
+        a length spread of 0): it can then only be added in one direction, which the power analysis of
+        its likelihood-ratio test takes into account (`power.detection_power`)."""
         if len(self.parameters) != 1 or len(self.off) != 1:
             return False
         (path, (low, high)), = self.parameters.items()

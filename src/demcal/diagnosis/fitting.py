@@ -187,30 +187,42 @@ def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[flo
     return out
 
 
-def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
+def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None,
+              fixed: Mapping[str, float] | None = None) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
     (rows: the surrogate's condition columns, response, meas_mean, meas_se): chi2 plus the log of each
     residual's variance, which keeps a model from buying a small chi2 with an uncertain surrogate.
     `priors`: parameters measured apart (path -> mean, standard error; SI), each one observation more
-    of its parameter: a term of chi2 and a degree of freedom."""
+    of its parameter: a term of chi2 and a degree of freedom. `fixed`: parameters held at a value (SI)
+    rather than calibrated (an effect switched off on its own surrogate), not counted in k."""
     names = list(surrogate.parameters)
-    lo = np.array([surrogate.parameters[n][0] for n in names])
-    hi = np.array([surrogate.parameters[n][1] for n in names])
+    fixed = {p: float(v) for p, v in (fixed or {}).items() if p in surrogate.parameters}
+    lo = np.array([fixed.get(n, surrogate.parameters[n][0]) for n in names])
+    hi = np.array([fixed.get(n, surrogate.parameters[n][1]) for n in names])
+    free = [i for i, n in enumerate(names) if n not in fixed]
     terms = _Terms(surrogate, obs, priors)
 
-    def objective(u: np.ndarray) -> float:
-        return terms.misfit(lo + (u + 1.0) / 2.0 * (hi - lo))[1]
+    def at(u: np.ndarray) -> np.ndarray:
+        """Parameter values (SI) of the free parameters' coded values `u` (one point or m x free)."""
+        u = np.asarray(u, dtype=float)
+        full = np.zeros((*u.shape[:-1], len(names)))
+        full[..., free] = u
+        return lo + (full + 1.0) / 2.0 * (hi - lo)
 
-    best_u = np.zeros(len(names))
-    if names:
+    best_u = np.zeros(len(free))
+    if free:
         # A coarse grid finds the basin (the surfaces are quadratic, a grid point lies near the best),
         # one bounded quasi-Newton run polishes it.
-        axis = np.linspace(-1.0, 1.0, GRID[min(len(names), len(GRID)) - 1])
-        grid = np.array(list(itertools.product(*([axis] * len(names)))))
-        start = grid[int(np.argmin(terms.misfit(lo + (grid + 1.0) / 2.0 * (hi - lo))[1]))]
-        best = optimize.minimize(objective, start, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(names))
+        axis = np.linspace(-1.0, 1.0, GRID[min(len(free), len(GRID)) - 1])
+        grid = np.array(list(itertools.product(*([axis] * len(free)))))
+        start = grid[int(np.argmin(terms.misfit(at(grid))[1]))]
+
+        def objective(u: np.ndarray) -> float:
+            return terms.misfit(at(u))[1]
+
+        best = optimize.minimize(objective, start, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(free))
         best_u = np.clip(best.x, -1.0, 1.0) if best.fun <= objective(start) else start
-    values = lo + (best_u + 1.0) / 2.0 * (hi - lo)
+    values = at(best_u)
     mean, var = terms(values)
     res = obs[[c for c in obs.columns if c in (*surrogate.conditions, "response", *MEAS, "meas_sd", "meas_n")]].copy()
     res["sim_mean"], res["sim_se"] = mean, np.sqrt(var)
@@ -223,9 +235,99 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = N
     prior_chi2, measured = measured_chi2(fitted, priors)
     return Calibration(values=fitted,
                        chi2=float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))) + prior_chi2,
-                       n=len(obs), k=len(names), measured=measured,
+                       n=len(obs), k=len(free), measured=measured,
                        residuals=res,
                        neg2_log_lik=nll)
+
+
+# Draws of the likelihood-ratio test's null distribution (`likelihood_ratio_test`), and the points of
+# the grid it calibrates on (about, spread over the calibrated parameters).
+LR_DRAWS = 500
+LR_GRID = 2000
+LR_BATCH, LR_EXCEED = 50, 10
+
+
+def _grid(surrogate: Surrogate, fixed: Mapping[str, float]) -> np.ndarray:
+    """Parameter values (SI) on a regular grid over the ranges, `fixed` held: m x parameters."""
+    axes = []
+    free = [n for n in surrogate.parameters if n not in fixed]
+    levels = max(5, min(101, int(LR_GRID ** (1.0 / max(1, len(free))))))
+    for name, (low, high) in surrogate.parameters.items():
+        axes.append([fixed[name]] if name in fixed else np.linspace(low, high, levels))
+    return np.array(list(itertools.product(*axes)), dtype=float).reshape(-1, len(surrogate.parameters))
+
+
+def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mapping[str, float],
+                          priors: Priors | None = None, draws: int = LR_DRAWS, seed: int = 0) -> tuple[float, float]:
+    """The drop of -2 log likelihood from holding the parameters `fixed` (an effect switched off, on
+    the effect's own surrogate) to calibrating them too, on the observations `obs`, and its p-value.
+
+    The drop's distribution without the effect is drawn, not taken from chi2 tables: the surfaces are
+    fitted on noisy runs, and an effect whose surfaces carry their own seed noise fits some of the
+    gap between the current model's surfaces and the truth (the off-value and the slope of one fitted
+    polynomial are estimated together), more so at an end of a range (cohesion at 0) where chi2 on 1
+    dof, or half of it, is no longer the law. Each draw is a measurement set drawn about the
+    effect-free fit (its measurement noise and the responses' correlation) judged by surfaces drawn
+    from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)); the p-value is the share
+    of draws whose drop reaches the observed one, (1 + count) / (1 + draws). Observed and drawn drops
+    are calibrated on one grid (`LR_GRID` points), so they are alike. The measurements' standard
+    errors are taken as known, as the likelihood takes them. Seeded: the same inputs give the same
+    p-value."""
+    fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
+    terms = _Terms(surrogate, obs, priors)
+    # z' R^-1 z over each condition's block is |z W|^2 with W the blocks' Cholesky factors.
+    white = np.zeros((len(obs), len(obs)))
+    for idx, inv in terms.blocks:
+        white[np.ix_(idx, idx)] = np.linalg.cholesky(inv)
+    grids = {"null": _grid(surrogate, fixed), "alt": _grid(surrogate, {})}
+    xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
+    scale, const = {}, {}
+    for k, g in grids.items():
+        var = np.column_stack([np.einsum("ij,jk,ik->i", x, f.cov_unscaled, x) * f.noise_var
+                               for x, f in zip(xs[k], terms.fits, strict=True)])
+        total = terms.meas_var + np.maximum(var, 0.0)
+        scale[k], const[k] = 1.0 / np.sqrt(total), np.sum(np.log(total), axis=-1) + terms.prior(g)
+
+    def means_of(kind: str, coefs: list[np.ndarray]) -> np.ndarray:
+        """(sets, grid, rows) means of the coefficient sets `coefs` (per row: sets x terms)."""
+        return np.stack([c @ x.T for c, x in zip(coefs, xs[kind], strict=True)], axis=-1)
+
+    def nll(kind: str, coefs: list[np.ndarray], measured: np.ndarray) -> np.ndarray:
+        """-2 log likelihood over the grid per measurement set (sets x grid)."""
+        z = (means_of(kind, coefs) - measured[:, None, :]) * scale[kind][None]
+        return np.sum((z @ white) ** 2, axis=-1) + const[kind][None]
+
+    def drop(coefs: list[np.ndarray], measured: np.ndarray) -> np.ndarray:
+        return nll("null", coefs, measured).min(axis=1) - nll("alt", coefs, measured).min(axis=1)
+
+    fitted = [f.coef[None] for f in terms.fits]
+    observed = float(drop(fitted, terms.measured[None])[0])
+    # The effect-free truth of the draws: the fitted surfaces at the null's best grid point.
+    truth = means_of("null", fitted)[0, int(np.argmin(nll("null", fitted, terms.measured[None])[0]))]
+    rng = np.random.default_rng(seed)
+    meas_cov = np.zeros((len(obs), len(obs)))
+    sd = np.sqrt(terms.meas_var)
+    for idx, inv in terms.blocks:
+        meas_cov[np.ix_(idx, idx)] = np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])
+    meas_root = _sqrt_psd(meas_cov)
+    coef_roots = [_sqrt_psd(f.cov_unscaled * f.noise_var) for f in terms.fits]
+    count = done = 0
+    # Draws in batches until LR_EXCEED of them reach the observed drop (its p-value is then clearly
+    # large; Besag & Clifford 1991, Biometrika 78:301) or all are drawn.
+    while done < draws and count < LR_EXCEED:
+        n = min(LR_BATCH, draws - done)
+        measured = truth + rng.standard_normal((n, len(truth))) @ meas_root.T
+        coefs = [f.coef + rng.standard_normal((n, len(f.coef))) @ root.T
+                 for f, root in zip(terms.fits, coef_roots, strict=True)]
+        count += int(np.sum(drop(coefs, measured) >= observed - 1e-9))
+        done += n
+    return observed, (count / done if count >= LR_EXCEED else (1 + count) / (1 + done))
+
+
+def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
+    """A matrix square root L (L L' = cov) of a covariance that may be singular."""
+    w, v = np.linalg.eigh(np.nan_to_num(cov))
+    return v * np.sqrt(np.clip(w, 0.0, None))
 
 
 def measured_chi2(values: Mapping[str, float], priors: Priors | None) -> tuple[float, int]:

@@ -200,7 +200,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
             continue
         surrogates[name] = sur
         scored[name] = cand.score(name, sur, obs, variables, effect.absent_at_bound(study), settings.measured,
-                                  list(effect.parameters))
+                                  list(effect.parameters), effect.off_values(study))
     table = cand.candidate_table(current_scored, list(scored.values()), settings.min_delta_aicc)
     top = scored[table.iloc[0]["effect"]] if len(table) else None
     separation = None
