@@ -93,7 +93,7 @@ def test_the_misfit_test_looks_along_the_effects_free_direction():
     # Tested free of the measurement (switched off, then calibrated without it): the smallest p-value
     # its draws resolve.
     assert table.loc[0, "lr_p"] == scored.lr_p == pytest.approx(1 / (1 + LR_DRAWS))
-    assert scored.null is not None and scored.null.values["p"] == 0.0
+    assert scored.lr_drop > 0
     # The ranking scores the measured fit: its chi2 carries the measurement's term.
     assert table.loc[0, "chi2"] == pytest.approx(scored.calibration.chi2)
     # Without a measurement of its own parameter there is no second fit.

@@ -51,13 +51,10 @@ class Scored:
     # measured parameter makes a candidate less able to explain the data, not the data fit better: whether
     # the current model misfits is tested along the effect's free direction (`lr_p`).
     free: Calibration | None = None
-    # The same surrogate calibrated with the effect switched off (its parameters at their off values):
-    # the null of its likelihood-ratio test. The current model's own surrogate is fitted apart, on fewer
-    # runs, so against it the drop carries the two fits' difference as well as the effect (None: no
-    # parameter to switch off).
-    null: Calibration | None = None
-    # The likelihood-ratio test of the effect switched off against on (`fitting.likelihood_ratio_test`):
-    # the drop of -2 log likelihood and its p-value (nan: no parameter to switch off, not nested).
+    # The likelihood-ratio test of the effect switched off against on, both on this model's surrogate
+    # (`fitting.likelihood_ratio_test`; the current model's own surrogate is fitted apart, on fewer
+    # runs, so against it the drop would carry the two fits' difference as well as the effect): the
+    # drop of -2 log likelihood and its p-value (nan: no parameter to switch off, not nested).
     lr_drop: float = math.nan
     lr_p: float = math.nan
 
@@ -83,8 +80,7 @@ def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequenc
     off = {p: v for p, v in (off or {}).items() if p in added and p in surrogate.parameters}
     drop, p_value = likelihood_ratio_test(surrogate, obs, off, free_priors) if off else (math.nan, math.nan)
     return Scored(name, calibrate(surrogate, obs, priors), held_out(surrogate, obs, variables, priors), one_sided,
-                  calibrate(surrogate, obs, free_priors) if measured_own else None,
-                  calibrate(surrogate, obs, free_priors, fixed=off) if off else None, drop, p_value)
+                  calibrate(surrogate, obs, free_priors) if measured_own else None, drop, p_value)
 
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:

@@ -187,42 +187,30 @@ def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[flo
     return out
 
 
-def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None,
-              fixed: Mapping[str, float] | None = None) -> Calibration:
+def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
     (rows: the surrogate's condition columns, response, meas_mean, meas_se): chi2 plus the log of each
     residual's variance, which keeps a model from buying a small chi2 with an uncertain surrogate.
     `priors`: parameters measured apart (path -> mean, standard error; SI), each one observation more
-    of its parameter: a term of chi2 and a degree of freedom. `fixed`: parameters held at a value (SI)
-    rather than calibrated (an effect switched off on its own surrogate), not counted in k."""
+    of its parameter: a term of chi2 and a degree of freedom."""
     names = list(surrogate.parameters)
-    fixed = {p: float(v) for p, v in (fixed or {}).items() if p in surrogate.parameters}
-    lo = np.array([fixed.get(n, surrogate.parameters[n][0]) for n in names])
-    hi = np.array([fixed.get(n, surrogate.parameters[n][1]) for n in names])
-    free = [i for i, n in enumerate(names) if n not in fixed]
+    lo = np.array([surrogate.parameters[n][0] for n in names])
+    hi = np.array([surrogate.parameters[n][1] for n in names])
     terms = _Terms(surrogate, obs, priors)
 
-    def at(u: np.ndarray) -> np.ndarray:
-        """Parameter values (SI) of the free parameters' coded values `u` (one point or m x free)."""
-        u = np.asarray(u, dtype=float)
-        full = np.zeros((*u.shape[:-1], len(names)))
-        full[..., free] = u
-        return lo + (full + 1.0) / 2.0 * (hi - lo)
+    def objective(u: np.ndarray) -> float:
+        return terms.misfit(lo + (u + 1.0) / 2.0 * (hi - lo))[1]
 
-    best_u = np.zeros(len(free))
-    if free:
+    best_u = np.zeros(len(names))
+    if names:
         # A coarse grid finds the basin (the surfaces are quadratic, a grid point lies near the best),
         # one bounded quasi-Newton run polishes it.
-        axis = np.linspace(-1.0, 1.0, GRID[min(len(free), len(GRID)) - 1])
-        grid = np.array(list(itertools.product(*([axis] * len(free)))))
-        start = grid[int(np.argmin(terms.misfit(at(grid))[1]))]
-
-        def objective(u: np.ndarray) -> float:
-            return terms.misfit(at(u))[1]
-
-        best = optimize.minimize(objective, start, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(free))
+        axis = np.linspace(-1.0, 1.0, GRID[min(len(names), len(GRID)) - 1])
+        grid = np.array(list(itertools.product(*([axis] * len(names)))))
+        start = grid[int(np.argmin(terms.misfit(lo + (grid + 1.0) / 2.0 * (hi - lo))[1]))]
+        best = optimize.minimize(objective, start, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * len(names))
         best_u = np.clip(best.x, -1.0, 1.0) if best.fun <= objective(start) else start
-    values = at(best_u)
+    values = lo + (best_u + 1.0) / 2.0 * (hi - lo)
     mean, var = terms(values)
     res = obs[[c for c in obs.columns if c in (*surrogate.conditions, "response", *MEAS, "meas_sd", "meas_n")]].copy()
     res["sim_mean"], res["sim_se"] = mean, np.sqrt(var)
@@ -235,7 +223,7 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = N
     prior_chi2, measured = measured_chi2(fitted, priors)
     return Calibration(values=fitted,
                        chi2=float(terms.quadratic(res["z_normal"].to_numpy(dtype=float))) + prior_chi2,
-                       n=len(obs), k=len(free), measured=measured,
+                       n=len(obs), k=len(names), measured=measured,
                        residuals=res,
                        neg2_log_lik=nll)
 
