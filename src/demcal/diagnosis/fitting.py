@@ -271,9 +271,7 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
     scale, const = {}, {}
     for k, g in grids.items():
-        var = np.column_stack([np.einsum("ij,jk,ik->i", x, f.cov_unscaled, x) * f.noise_var
-                               for x, f in zip(xs[k], terms.fits, strict=True)])
-        total = terms.meas_var + np.maximum(var, 0.0)
+        total = terms.meas_var + terms(g)[1]
         scale[k], const[k] = 1.0 / np.sqrt(total), np.sum(np.log(total), axis=-1) + terms.prior(g)
 
     def means_of(kind: str, coefs: list[np.ndarray]) -> np.ndarray:
