@@ -43,12 +43,28 @@ def demcal(cwd, *args: str) -> subprocess.CompletedProcess:
                           cwd=cwd)
 
 
+CONTROL = """
+[tiny-control]
+study = "study.toml"
+hidden = {}
+truth = { "contacts.stalk-stalk.rolling_friction" = 0.25 }
+expect = "fits"
+criteria = false
+pool_seeds = 3
+replicates = 2
+"""
+
+
 def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     (tmp_path / "study.toml").write_text(
         small_study_text(name="tiny-scenario", seeds="[1, 2]", segments="[40, 60]", diameter=0.045, height=0.12)
         + DIAGNOSIS)
     (tmp_path / "scen.toml").write_text(SCENARIO)
     runs = tmp_path / "runs"
+    # Pools alone need the designs recorded first, and say so instead of running them.
+    early = demcal(tmp_path, "scenarios", "record", "scen.toml", "--pools-only", "--runs-dir", str(runs))
+    assert early.returncode != 0 and "tiny-scenario-simulations.csv" in early.stderr, early.stderr[-2000:]
+    assert not runs.exists() or not list(runs.rglob("status.json"))
     first = demcal(tmp_path, "scenarios", "record", "scen.toml", "--workers", "2", "--runs-dir", str(runs))
     assert first.returncode == 0, first.stderr[-3000:]
     rec = tmp_path / "recorded"
@@ -78,3 +94,14 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     assert list(rows["realisation"]) == [0, 1, 2]
     assert set(rows["status"]) <= {"fits", "effect", "unexplained", "tie"}
     assert rows["calibrated:contacts.stalk-stalk.rolling_friction"].between(0.1, 0.5).all()
+
+    # A scenario added later records its pool alone, on the recorded designs.
+    (tmp_path / "scen.toml").write_text(SCENARIO + CONTROL)
+    sims_text = (rec / "tiny-scenario-simulations.csv").read_text()
+    added = demcal(tmp_path, "scenarios", "record", "scen.toml", "--pools-only", "--only", "tiny-control",
+                   "--workers", "2", "--runs-dir", str(runs))
+    assert added.returncode == 0, added.stderr[-3000:]
+    assert len(list(runs.rglob("status.json"))) == len(folders) + 6
+    assert (rec / "tiny-scenario-simulations.csv").read_text() == sims_text
+    assert len(pd.read_csv(rec / "tiny-control-pool.csv")) == 6
+

@@ -28,7 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "Reads a scenarios file and its studies.\n"
                  "record: runs the simulation designs of every scenario study and each scenario's pool of\n"
                  "engine runs with its hidden effect on, and writes the small CSV tables beside the scenarios\n"
-                 "file (recorded/); resumable, nothing finished is run again.\n"
+                 "file (recorded/); resumable, nothing finished is run again. With --pools-only the designs\n"
+                 "come from the recorded simulations table instead, and only the pools run (a scenario added\n"
+                 "to a recorded study).\n"
                  "check: diagnoses many noise realisations of every scenario on those tables (no engine) and\n"
                  "prints the rates against the pass criteria; writes runs/scenarios-check/FILE-STEM/.",
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
@@ -37,6 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="engine processes at a time (record)")
     p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check)")
     p.add_argument("--only", default="", help="comma-separated scenario names (default: all)")
+    p.add_argument("--pools-only", action="store_true",
+                   help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
     _engine_args(p)
     _backend_args(p)
     p.set_defaults(func=cmd_scenarios)
@@ -63,7 +67,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 def _record(args: argparse.Namespace, scen: list) -> int:
     from demcal.diagnosis import scenarios as sc
-    from demcal.diagnosis.loop import settings_for, simulate_all
+    from demcal.diagnosis.loop import read_recorded, settings_for, simulate_all
     from demcal.diagnosis.search import surrogate
     from demcal.engine.binary import find_engine
     from demcal.execution import runner
@@ -83,8 +87,11 @@ def _record(args: argparse.Namespace, scen: list) -> int:
             for s in scen:
                 if s.study == path:
                     sc.scenario_settings(s, settings)
-            sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
-            atomic_write(out / f"{study.name}-simulations.csv", sims.to_csv(index=False))
+            if args.pools_only:
+                sims = read_recorded(out / f"{study.name}-simulations.csv")
+            else:
+                sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
+                atomic_write(out / f"{study.name}-simulations.csv", sims.to_csv(index=False))
             print(f"{path}: {sims['run_id'].nunique()} design runs", file=sys.stderr)
             for s in scen:
                 if s.pool or s.study != path:
