@@ -75,7 +75,8 @@ def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outco
 
 @pytest.mark.parametrize("name", sorted(n for n, s in GENERAL.items() if s.expect == "fits"))
 def test_a_negative_control_on_another_series_flags_no_more_than_the_criteria_allow(name, outcomes):
-    # The tube series' negative control: 2 of 20 flagged (5 when the focused test read chi2 tables).
+    # The tube series' negative control: 2 of 20 flagged (5 when the focused test read chi2 tables);
+    # the heap sizes' at a true rolling friction of 0.15: none.
     rows, _ = outcomes[name]
     assert int(rows["misfit"].sum()) <= 2 * REALISATIONS // 20
 
