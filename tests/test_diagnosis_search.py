@@ -12,8 +12,9 @@ import pandas as pd
 import pytest
 
 from demcal.core.errors import DemcalError
+from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
-from demcal.diagnosis.fitting import calibrate
+from demcal.diagnosis.fitting import Calibration, calibrate
 from demcal.diagnosis.search import search
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
@@ -220,15 +221,18 @@ def test_the_simulation_share_weighs_each_residual_alike():
     assert np.isnan(simulation_share(res.iloc[[3]]))
 
 
-def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thresholds():
-    from demcal.diagnosis import candidates as cand
-    from demcal.diagnosis.fitting import Calibration
-
+def _misfit_base() -> tuple[cand.Scored, pd.DataFrame]:
+    """A current model 3 noise units off at each of three heap sizes, and its residuals."""
     res = pd.DataFrame({"segments": [40.0, 80.0, 160.0], "response": "heap_height_m", "z_score": [3.0, -3.0, 3.0],
                         "difference": [1.0, -1.0, 1.0], "sim_mean": [2.0, 1.0, 2.0], "sim_se": 0.1,
                         "meas_mean": 1.0, "meas_se": 0.3, "meas_sd": 0.6, "meas_n": 4})
     base = cand.Scored("", Calibration({RF: 0.3}, chi2=27.0, n=3, k=1, residuals=res, neg2_log_lik=27.0),
                        pd.DataFrame(columns=["variable", "level", "response", "z"]))
+    return base, res
+
+
+def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thresholds():
+    base, res = _misfit_base()
     best = Calibration({RF: 0.3}, chi2=1.0, n=3, k=2, residuals=res, neg2_log_lik=1.0)
 
     def table(second_aicc: float) -> pd.DataFrame:
@@ -256,6 +260,22 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
         "or measure the samples: a needs conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%); "
         "if they are as stated, that leaves b")
     assert "measure the samples" not in near.reason
+
+
+def test_an_unexplained_verdict_says_which_threshold_its_best_candidate_misses():
+    base, _ = _misfit_base()
+    # Low in AICc, but no better out of sample: the held-out gain is within its standard error.
+    short = cand._short_of(-7.2, 0.73, 0.78, 4.0)
+    assert short == "held-out gain 0.73 (mean z^2) not above its standard error 0.78"
+    assert cand._short_of(-2.0, math.nan, math.nan, 4.0) == "delta AICc -2 above -4; no held-out error"
+    assert cand._short_of(-7.2, 0.9, 0.2, 4.0) == ""
+    table = pd.DataFrame({"effect": ["a"], "clears": [False], "short_of": [short], "aicc": [20.0],
+                          "delta_aicc": [-7.2], "held_out_rmse_z": [1.0], "excess_explained": [1.0],
+                          "lr_p": [1e-3]})
+    v = cand.verdict(base, table, ["segments"], 0.05, [], None, None)
+    assert v.status == "unexplained"
+    assert v.reason.endswith("(best: a, delta AICc -7.2; short of them: held-out gain 0.73 (mean z^2) not above "
+                             "its standard error 0.78)")
 
 
 def test_a_pool_refuses_seeds_the_design_also_uses(tmp_path):

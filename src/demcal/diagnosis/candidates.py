@@ -94,6 +94,22 @@ def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
     return float(d.mean()), float(d.std(ddof=1) / math.sqrt(len(d)))
 
 
+def _short_of(delta: float, gain: float, gain_se: float, min_delta_aicc: float) -> str:
+    """Which of the two thresholds a candidate misses, in words ("" when it clears both)."""
+    missed = []
+    if not (math.isfinite(delta) and delta <= -min_delta_aicc):
+        missed.append(f"delta AICc {delta:.3g} above -{min_delta_aicc:g}" if math.isfinite(delta)
+                      else "no AICc")
+    if not (math.isfinite(gain) and gain > gain_se):
+        missed.append(f"held-out gain {gain:.2g} (mean z^2) not above its standard error {gain_se:.2g}"
+                      if math.isfinite(gain) else "no held-out error")
+    return "; ".join(missed)
+
+
+def _short_words(short: Any) -> str:
+    return f"; short of them: {short}" if isinstance(short, str) and short else ""
+
+
 def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: float) -> pd.DataFrame:
     """One row per candidate, best first: chi2, dof, p, AICc and its change, held-out RMSE (z units)
     and its gain with standard error, share of the excess misfit explained, whether it clears the
@@ -106,14 +122,14 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         gain, gain_se = held_out_gain(current, s)
         delta = cal.aicc - base.aicc if math.isfinite(cal.aicc) and math.isfinite(base.aicc) else math.nan
         share = (base.chi2 - cal.chi2) / excess if excess > 0 else math.nan
-        clears = bool(math.isfinite(delta) and delta <= -min_delta_aicc and math.isfinite(gain)
-                      and gain > gain_se)
+        short = _short_of(delta, gain, gain_se, min_delta_aicc)
+        clears = not short
         rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
                      "delta_aicc": delta, "lr_p": s.lr_p,
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
-                     "clears": clears, **{f"value:{k}": v for k, v in cal.values.items()}})
+                     "clears": clears, "short_of": short, **{f"value:{k}": v for k, v in cal.values.items()}})
     table = pd.DataFrame(rows)
     if table.empty:
         return table
@@ -258,7 +274,8 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{_where(separation, suggest)}{_samples_settle(asks, [str(top['effect']), runner])}", details)
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
-                   f"threshold (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g})", details)
+                   f"thresholds (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g}"
+                   f"{_short_words(top.get('short_of'))})", details)
 
 
 def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:

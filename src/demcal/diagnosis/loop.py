@@ -174,7 +174,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
             lines.append(f"| {r['rank']} | {r['effect']} | {r['delta_aicc']:.3g} | {r['held_out_rmse_z']:.3g} | "
                          f"{r['held_out_gain']:.3g} ± {r['held_out_gain_se']:.2g} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
-                         f"{'yes' if r['clears'] else 'no'} |")
+                         f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()]
         lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
