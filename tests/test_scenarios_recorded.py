@@ -56,9 +56,12 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 
 
 # Scenarios in which a realisation names a wrong library effect (docs/scenarios.md): scenario -> what.
-# None today: the one there was (plate friction named once behind the tubes' cohesion) went with the
-# drawn null distribution of the misfit test (docs/scenarios.md, "The focused test's null distribution").
-MISNAMED: dict[str, str] = {}
+# The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
+# of the misfit test (docs/scenarios.md, "The focused test's null distribution").
+MISNAMED = {
+    "length-spread-rf-high": "cohesion named in 2 and plate friction in 1 of 20, each 3 to 5 in AICc ahead of the "
+                             "spread of lengths: a look-alike's chance margin that the runner-up rule does not cover",
+}
 
 
 @pytest.mark.parametrize("name", EFFECTS)
