@@ -242,6 +242,10 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
 
     far = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (far.status, far.effect) == ("effect", "a")
+    # Named, with where the runner-up would part from it: a look-alike can lead by a few by chance.
+    assert far.reason.endswith("; to confirm it against the runner-up, b (3 behind in AICc): add a series in one "
+                               "of lift_speed")
+    assert far.suggested_series == ["lift_speed"]
     near = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (near.status, near.effect, near.runner_up) == ("tie", "a", "b")
     assert "cannot tell a from b" in near.reason

@@ -260,10 +260,14 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                                f"{measure_it(sample)} on the samples: if they are as the study states, the "
                                "missing effect is "
                                "not in the library", details)
-            return Verdict("effect", str(top["effect"]), runner, [],
+            # A look-alike can lead by a few in AICc by chance (docs/scenarios.md): say where the
+            # runner-up would part from the winner, so that one more series can confirm the naming.
+            confirm = (f"; to confirm it against the runner-up, {runner} ({second['aicc'] - top['aicc']:.3g} "
+                       f"behind in AICc): {_where(separation, suggest)}" if runner and (separation or suggest) else "")
+            return Verdict("effect", str(top["effect"]), runner, suggest if confirm else [],
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
                            f"error {top['held_out_rmse_z']:.3g} (z units), chi2 {best_fit.chi2:.3g} on "
-                           f"{best_fit.dof} dof with it", details)
+                           f"{best_fit.dof} dof with it{confirm}", details)
         return Verdict("unexplained", None, str(top["effect"]), suggest,
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidate, "
                        f"{top['effect']}, explains {100 * top['excess_explained']:.0f}% of the excess misfit "
