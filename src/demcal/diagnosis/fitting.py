@@ -110,6 +110,14 @@ class _Terms:
             corr = surrogate.noise_correlation(key, [responses[i] for i in idx])
             self.blocks.append((idx, np.linalg.inv(corr)))
 
+    def block_matrix(self, block: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        """A rows x rows matrix holding `block(idx, inv)` on each condition's rows (`inv`: the inverse
+        noise correlation of its responses), zero between conditions."""
+        out = np.zeros((len(self.measured), len(self.measured)))
+        for idx, inv in self.blocks:
+            out[np.ix_(idx, idx)] = block(idx, inv)
+        return out
+
     def quadratic(self, z: np.ndarray) -> np.ndarray | float:
         """sum over conditions of z_c' R_c^-1 z_c, for z over the rows (or m x rows)."""
         z = np.asarray(z, dtype=float)
@@ -181,10 +189,7 @@ def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[flo
     terms = _Terms(surrogate, obs)
     _, var = terms(np.asarray(values, dtype=float))
     scale = 1.0 / np.sqrt(terms.meas_var + var)
-    out = np.zeros((len(obs), len(obs)))
-    for idx, inv in terms.blocks:
-        out[np.ix_(idx, idx)] = inv * np.outer(scale[idx], scale[idx])
-    return out
+    return terms.block_matrix(lambda idx, inv: inv * np.outer(scale[idx], scale[idx]))
 
 
 def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
@@ -264,9 +269,7 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
     terms = _Terms(surrogate, obs, priors)
     # z' R^-1 z over each condition's block is |z W|^2 with W the blocks' Cholesky factors.
-    white = np.zeros((len(obs), len(obs)))
-    for idx, inv in terms.blocks:
-        white[np.ix_(idx, idx)] = np.linalg.cholesky(inv)
+    white = terms.block_matrix(lambda idx, inv: np.linalg.cholesky(inv))
     grids = {"null": _grid(surrogate, fixed), "alt": _grid(surrogate, {})}
     xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
     scale, const = {}, {}
@@ -291,11 +294,8 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     # The effect-free truth of the draws: the fitted surfaces at the null's best grid point.
     truth = means_of("null", fitted)[0, int(np.argmin(nll("null", fitted, terms.measured[None])[0]))]
     rng = np.random.default_rng(seed)
-    meas_cov = np.zeros((len(obs), len(obs)))
     sd = np.sqrt(terms.meas_var)
-    for idx, inv in terms.blocks:
-        meas_cov[np.ix_(idx, idx)] = np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])
-    meas_root = _sqrt_psd(meas_cov)
+    meas_root = _sqrt_psd(terms.block_matrix(lambda idx, inv: np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])))
     coef_roots = [_sqrt_psd(f.cov_unscaled * f.noise_var) for f in terms.fits]
     count = done = 0
     # Draws in batches until LR_EXCEED of them reach the observed drop (its p-value is then clearly
