@@ -33,6 +33,14 @@ def measured(rng: np.random.Generator, p: float = 0.0) -> pd.DataFrame:
                          "meas_se": MEAS_SE})
 
 
+def measured_on_replicates(rng: np.random.Generator, n: int) -> pd.DataFrame:
+    """Measured means of a truth without the effect from `n` replicates per condition, each standard
+    error estimated from them as a lab's is (its true value MEAS_SE)."""
+    values = 10 + rng.normal(0, MEAS_SE * np.sqrt(n), (3, n))
+    return pd.DataFrame({"c": list(SLOPES), "response": "r", "meas_mean": values.mean(axis=1),
+                         "meas_se": values.std(axis=1, ddof=1) / np.sqrt(n), "meas_n": n})
+
+
 @pytest.mark.parametrize("run_sd", [0.01, 0.2])
 def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
     # Measurements without the effect, surfaces nearly exact (0.01) or as noisy as two measurement
@@ -40,8 +48,7 @@ def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
     # measurements. Reading the drop from chi2 tables (half chi2_1, the effect absent at an end of its
     # range) holds for exact surfaces only: with the noisy ones the effect's fit follows its surfaces'
     # own error, and it rejected 37 % of the trials at 0.1 when this test was written (the drawn null
-    # 9 %). Both take the standard errors as known; estimated from 10 replicates they make heavier
-    # tails, which neither models (docs/diagnosis.md, item 4).
+    # 9 %). The standard errors are known here; estimated ones are the next test's.
     rng = np.random.default_rng(5)
     drawn, tabled = [], []
     for _ in range(300):
@@ -53,6 +60,17 @@ def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
     assert 0.05 <= rate <= 0.15, rate
     if run_sd > 0.1:
         assert float(np.mean(np.array(tabled) < 0.1)) > 0.2
+
+
+def test_the_test_holds_its_rate_when_the_standard_errors_come_from_four_replicates():
+    # Each condition's standard error estimated from 4 replicates (3 degrees of freedom): a condition
+    # whose replicates happen to agree looks far more certain than it is. When the likelihood took the
+    # standard errors as known and the draws kept them, this rejected 17 % at 0.1 (binomial sd 1.7 %);
+    # with the Student-t likelihood and the variances redrawn in each set, 8 % (docs/diagnosis.md, item 4).
+    rng = np.random.default_rng(5)
+    ps = [likelihood_ratio_test(effect_surrogate(rng, 0.01, 3), measured_on_replicates(rng, 4), {"p": 0.0})[1]
+          for _ in range(300)]
+    assert 0.05 <= float(np.mean(np.array(ps) < 0.1)) <= 0.15
 
 
 def test_a_clear_effect_gets_the_smallest_p_value_the_draws_resolve_and_the_same_one_each_time():

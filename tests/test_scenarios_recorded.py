@@ -28,8 +28,8 @@ REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
     "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
-    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 13/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 13/20 (needs 16): misfit detected 13/20, all of them end unexplained",
+    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
+    "wall-adhesion": "ends unexplained 12/20 (needs 16): misfit detected 12/20, all of them end unexplained",
 }
 
 
@@ -59,8 +59,8 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 # The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
 # of the misfit test (docs/scenarios.md, "The focused test's null distribution").
 MISNAMED = {
-    "length-spread-rf-high": "cohesion named in 2 and plate friction in 1 of 20, each 3 to 5 in AICc ahead of the "
-                             "spread of lengths: a look-alike's chance margin that the runner-up rule does not cover",
+    "length-spread-rf-high": "cohesion named in 2 of 20, ahead of the spread of lengths in AICc: a "
+                             "look-alike's chance margin that the runner-up rule does not cover",
 }
 
 
@@ -78,8 +78,9 @@ def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outco
 
 @pytest.mark.parametrize("name", sorted(n for n, s in GENERAL.items() if s.expect == "fits"))
 def test_a_negative_control_on_another_series_flags_no_more_than_the_criteria_allow(name, outcomes):
-    # The tube series' negative control: 2 of 20 flagged (5 when the focused test read chi2 tables);
-    # the heap sizes' at a true rolling friction of 0.15: none.
+    # The tube series' negative control: 1 of 20 flagged (5 when the focused test read chi2 tables, 2
+    # with the Gaussian likelihood); the heap sizes' at a true rolling friction of 0.15: none; with 5
+    # heaps per condition, none on either series (2 and 3 with the Gaussian likelihood).
     rows, _ = outcomes[name]
     assert int(rows["misfit"].sum()) <= 2 * REALISATIONS // 20
 

@@ -10,8 +10,12 @@ the surrogate's prediction and its standard error (simulation noise, over seeds)
 correlation of the responses' noise at condition c (the responses of one heap share its randomness;
 both noises are heap-to-heap scatter, so the seeds' correlation stands for both). A parameter
 measured apart (mean mu, standard error s; `Priors`) adds ((theta - mu) / s)^2. `calibrate`
-minimises it inside the parameter ranges (multi-start, bounded); `held_out` calibrates without one
-whole level of a condition variable and predicts that level. Pure.
+maximises the likelihood inside the parameter ranges (grid, then bounded quasi-Newton). A measured
+standard error comes from a few replicates, so each condition's term of the likelihood is the
+multivariate Student t of its noise estimate's degrees of freedom, (df + size) log(1 + q_c / df) for
+q_c = z_c' R_c^-1 z_c, which is q_c for a known noise: one condition whose replicates happen to agree
+cannot carry a fit or a naming alone. `held_out` calibrates without one whole level of a condition
+variable and predicts that level. Pure.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ MEAS = ("meas_mean", "meas_se")
 Priors = Mapping[str, tuple[float, float]]
 # Points per parameter of the starting grid of a calibration, for 1, 2, 3 or more parameters.
 GRID = (41, 21, 11, 7)
+# Degrees of freedom from which a noise estimate counts as known.
+KNOWN_DF = 1e6
 
 
 @dataclass(frozen=True)
@@ -46,7 +52,7 @@ class Calibration:
     n: int                         # residuals (measured conditions x responses)
     k: int                         # calibrated parameters
     residuals: pd.DataFrame        # conditions, response, sim_mean, sim_se, meas_mean, meas_se, difference, z_score
-    neg2_log_lik: float = math.nan  # chi2 + sum of log residual variances (Gaussian, up to a constant)
+    neg2_log_lik: float = math.nan  # Student-t deviance + sum of log residual variances (up to a constant)
     # Terms of parameters measured apart (`Priors`) in chi2: each one degree of freedom more, but not a
     # residual, so AICc's sample size stays that of every model of the same measurements.
     measured: int = 0
@@ -61,9 +67,9 @@ class Calibration:
 
     @property
     def aicc(self) -> float:
-        """Akaike's criterion with the small-sample correction, from the Gaussian -2 log likelihood
-        (chi2 plus the log residual variances, up to a constant shared by every model of the same
-        measurements). Infinite when n - k - 1 <= 0: too few residuals to judge."""
+        """Akaike's criterion with the small-sample correction, from the -2 log likelihood (module
+        text; up to a constant shared by every model of the same measurements). Infinite when
+        n - k - 1 <= 0: too few residuals to judge."""
         n, k = self.n, self.k
         return self.neg2_log_lik + 2 * k + 2 * k * (k + 1) / (n - k - 1) if n - k - 1 > 0 else math.inf
 
@@ -109,6 +115,11 @@ class _Terms:
             idx = np.array([i for i, k in enumerate(keys) if k == key])
             corr = surrogate.noise_correlation(key, [responses[i] for i in idx])
             self.blocks.append((idx, np.linalg.inv(corr)))
+        # The simulation noise at the centre of the ranges stands for it everywhere in the likelihood's
+        # degrees of freedom: held fixed, they keep the likelihood one function of the parameters.
+        centre = np.array([(lo + hi) / 2.0 for lo, hi in surrogate.parameters.values()], dtype=float)
+        self.centre_var = self(centre)[1]
+        self.block_df = self.likelihood_df(self.meas_var)
 
     def block_matrix(self, block: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
         """A rows x rows matrix holding `block(idx, inv)` on each condition's rows (`inv`: the inverse
@@ -118,14 +129,45 @@ class _Terms:
             out[np.ix_(idx, idx)] = block(idx, inv)
         return out
 
+    def block_quadratic(self, z: np.ndarray) -> np.ndarray:
+        """z_c' R_c^-1 z_c of each condition c, for z over the rows (or ... x rows): ... x conditions."""
+        z = np.asarray(z, dtype=float)
+        return np.stack([np.einsum("...i,ij,...j->...", z[..., idx], inv, z[..., idx]) for idx, inv in self.blocks],
+                        axis=-1)
+
     def quadratic(self, z: np.ndarray) -> np.ndarray | float:
         """sum over conditions of z_c' R_c^-1 z_c, for z over the rows (or m x rows)."""
-        z = np.asarray(z, dtype=float)
-        out = np.zeros(z.shape[:-1])
-        for idx, inv in self.blocks:
-            zb = z[..., idx]
-            out = out + np.einsum("...i,ij,...j->...", zb, inv, zb)
+        out = self.block_quadratic(z).sum(axis=-1)
         return out if out.ndim else float(out)
+
+    def likelihood_df(self, meas_var: np.ndarray) -> np.ndarray:
+        """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known): the
+        Welch-Satterthwaite ones of its rows' measured and simulated noise, the fewest of its rows, for
+        measurement variances `meas_var` (... x rows) and the simulation noise at the ranges' centre."""
+        total = meas_var + self.centre_var
+        den = meas_var**2 / self.meas_df + self.centre_var**2 / self.sim_df
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dof = np.where(den > 0, total**2 / den, np.inf)
+        # As good as known (a noise estimate on a million degrees of freedom, or a vanishing one).
+        dof = np.where(dof < KNOWN_DF, dof, np.inf)
+        return np.stack([dof[..., idx].min(axis=-1) for idx, _ in self.blocks], axis=-1)
+
+    @staticmethod
+    def t_deviance(q: np.ndarray, dof: np.ndarray, size: np.ndarray) -> np.ndarray:
+        """-2 log likelihood (up to the scale's log determinant and a constant) of conditions whose
+        quadratic forms are `q`, their noise estimated on `dof` degrees of freedom over `size` responses:
+        the multivariate Student t, (dof + size) log(1 + q / dof), which is q for a known noise. A few
+        replicates estimate a noise so loosely that one condition whose heaps happen to agree would
+        otherwise carry a fit, or a naming, alone."""
+        finite = np.isfinite(dof)
+        safe = np.where(finite, dof, 1.0)
+        return np.where(finite, (safe + size) * np.log1p(q / safe), q)
+
+    def deviance(self, z: np.ndarray, dof: np.ndarray | None = None) -> np.ndarray:
+        """The Student-t -2 log likelihood of residuals z (... x rows) summed over conditions, less the
+        log determinant of their scale."""
+        sizes = np.array([len(idx) for idx, _ in self.blocks])
+        return self.t_deviance(self.block_quadratic(z), self.block_df if dof is None else dof, sizes).sum(axis=-1)
 
     def __call__(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted means and their variances (simulation noise) at parameter `values` (SI): one
@@ -153,7 +195,7 @@ class _Terms:
         with np.errstate(divide="ignore", invalid="ignore"):
             dof = np.where(den > 0, total**2 / den, np.inf)
         out = np.asarray(z, dtype=float).copy()
-        finite = np.isfinite(dof) & (dof < 1e6)
+        finite = np.isfinite(dof) & (dof < KNOWN_DF)
         if finite.any():
             p = stats.t.sf(np.abs(out[finite]), dof[finite])
             out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
@@ -166,12 +208,13 @@ class _Terms:
         return out if np.ndim(out) else float(out)
 
     def misfit(self, values: np.ndarray) -> tuple[np.ndarray | float, np.ndarray | float]:
-        """chi2 and -2 log likelihood (up to a constant) at `values` (one point or m points), the
-        measured parameters' terms included."""
+        """chi2 and -2 log likelihood (Student t, `deviance`; up to a constant) at `values` (one point
+        or m points), the measured parameters' terms included."""
         mean, var = self(values)
         total = self.meas_var + var
-        chi2 = self.quadratic((mean - self.measured) / np.sqrt(total)) + self.prior(values)
-        nll = chi2 + np.sum(np.log(total), axis=-1)
+        z = (mean - self.measured) / np.sqrt(total)
+        chi2 = self.quadratic(z) + self.prior(values)
+        nll = self.deviance(z) + np.sum(np.log(total), axis=-1) + self.prior(values)
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
 
@@ -182,20 +225,45 @@ def predictor(surrogate: Surrogate, obs: pd.DataFrame) -> Callable[[np.ndarray],
     return _Terms(surrogate, obs)
 
 
-def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float]) -> np.ndarray:
+def misfit_weights(surrogate: Surrogate, obs: pd.DataFrame, values: Sequence[float],
+                   unbiased: bool = False) -> np.ndarray:
     """The matrix M with chi2 = d' M d for differences d (simulated - measured) over the rows of `obs`
     at parameter `values`: the inverse noise correlation of each condition's responses, scaled by each
-    residual's noise (measured and simulated)."""
+    residual's noise (measured and simulated). `unbiased`: each measured variance estimated on df
+    degrees of freedom is taken df / (df - 2) times larger, so that M is about right on average rather
+    than inflated where the replicates happen to agree (E[1 / s^2] = df / (df - 2) / sigma^2; held at
+    df = 3 for fewer)."""
     terms = _Terms(surrogate, obs)
     _, var = terms(np.asarray(values, dtype=float))
-    scale = 1.0 / np.sqrt(terms.meas_var + var)
+    meas_var = terms.meas_var
+    if unbiased:
+        df = np.maximum(terms.meas_df, 3.0)
+        finite = np.isfinite(df)
+        meas_var = meas_var.copy()
+        meas_var[finite] *= df[finite] / (df[finite] - 2.0)
+    scale = 1.0 / np.sqrt(meas_var + var)
     return terms.block_matrix(lambda idx, inv: inv * np.outer(scale[idx], scale[idx]))
+
+
+def pooled_noise_df(surrogate: Surrogate, obs: pd.DataFrame, share: np.ndarray) -> float:
+    """The Satterthwaite degrees of freedom of the noise estimates of the measured conditions, each
+    weighted by its rows' share of a shift's size (`share`, per row of `obs`; negative shares count as
+    none): a shift seen in one condition is judged on that condition's few replicates, one spread over
+    several on all of theirs. inf when every weighted condition's noise is known."""
+    terms = _Terms(surrogate, obs)
+    weight = np.array([max(0.0, float(np.sum(share[idx]))) for idx, _ in terms.blocks])
+    finite = np.isfinite(terms.block_df) & (weight > 0)
+    if not finite.any():
+        return math.inf
+    # A condition whose noise is known adds weight but no uncertainty.
+    return float(weight.sum() ** 2 / np.sum(weight[finite] ** 2 / terms.block_df[finite]))
 
 
 def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
-    (rows: the surrogate's condition columns, response, meas_mean, meas_se): chi2 plus the log of each
-    residual's variance, which keeps a model from buying a small chi2 with an uncertain surrogate.
+    (rows: the surrogate's condition columns, response, meas_mean, meas_se, optionally meas_n): the
+    Student-t deviance of the residuals (module text) plus the log of each residual's variance, which
+    keeps a model from buying a small chi2 with an uncertain surrogate.
     `priors`: parameters measured apart (path -> mean, standard error; SI), each one observation more
     of its parameter: a term of chi2 and a degree of freedom."""
     names = list(surrogate.parameters)
@@ -263,49 +331,55 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     effect-free fit (its measurement noise and the responses' correlation) judged by surfaces drawn
     from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)); the p-value is the share
     of draws whose drop reaches the observed one, (1 + count) / (1 + draws). Observed and drawn drops
-    are calibrated on one grid (`LR_GRID` points), so they are alike. The measurements' standard
-    errors are taken as known, as the likelihood takes them. Seeded: the same inputs give the same
-    p-value."""
+    are calibrated on one grid (`LR_GRID` points), so they are alike. Both likelihoods are the Student t
+    of `calibrate`, and each drawn set also redraws its measured variances from their replicates'
+    degrees of freedom, as the lab's were estimated. Seeded: the same inputs give the same p-value."""
     fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
     terms = _Terms(surrogate, obs, priors)
-    # z' R^-1 z over each condition's block is |z W|^2 with W the blocks' Cholesky factors.
-    white = terms.block_matrix(lambda idx, inv: np.linalg.cholesky(inv))
     grids = {"null": _grid(surrogate, fixed), "alt": _grid(surrogate, {})}
     xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
-    scale, const = {}, {}
-    for k, g in grids.items():
-        total = terms.meas_var + terms(g)[1]
-        scale[k], const[k] = 1.0 / np.sqrt(total), np.sum(np.log(total), axis=-1) + terms.prior(g)
+    sim_var = {k: terms(g)[1] for k, g in grids.items()}
+    prior = {k: terms.prior(g) for k, g in grids.items()}
 
     def means_of(kind: str, coefs: list[np.ndarray]) -> np.ndarray:
         """(sets, grid, rows) means of the coefficient sets `coefs` (per row: sets x terms)."""
         return np.stack([c @ x.T for c, x in zip(coefs, xs[kind], strict=True)], axis=-1)
 
-    def nll(kind: str, coefs: list[np.ndarray], measured: np.ndarray) -> np.ndarray:
-        """-2 log likelihood over the grid per measurement set (sets x grid)."""
-        z = (means_of(kind, coefs) - measured[:, None, :]) * scale[kind][None]
-        return np.sum((z @ white) ** 2, axis=-1) + const[kind][None]
+    def nll(kind: str, coefs: list[np.ndarray], measured: np.ndarray, meas_var: np.ndarray) -> np.ndarray:
+        """-2 log likelihood over the grid per measurement set (sets x grid), each set with its
+        measured means and variances (sets x rows)."""
+        total = meas_var[:, None, :] + sim_var[kind][None]
+        z = (means_of(kind, coefs) - measured[:, None, :]) / np.sqrt(total)
+        dof = terms.likelihood_df(meas_var)[:, None, :]
+        return terms.deviance(z, dof) + np.sum(np.log(total), axis=-1) + prior[kind][None]
 
-    def drop(coefs: list[np.ndarray], measured: np.ndarray) -> np.ndarray:
-        return nll("null", coefs, measured).min(axis=1) - nll("alt", coefs, measured).min(axis=1)
+    def drop(coefs: list[np.ndarray], measured: np.ndarray, meas_var: np.ndarray) -> np.ndarray:
+        return nll("null", coefs, measured, meas_var).min(axis=1) - nll("alt", coefs, measured, meas_var).min(axis=1)
 
     fitted = [f.coef[None] for f in terms.fits]
-    observed = float(drop(fitted, terms.measured[None])[0])
+    observed_var = terms.meas_var[None]
+    observed = float(drop(fitted, terms.measured[None], observed_var)[0])
     # The effect-free truth of the draws: the fitted surfaces at the null's best grid point.
-    truth = means_of("null", fitted)[0, int(np.argmin(nll("null", fitted, terms.measured[None])[0]))]
+    truth = means_of("null", fitted)[0, int(np.argmin(nll("null", fitted, terms.measured[None], observed_var)[0]))]
     rng = np.random.default_rng(seed)
     sd = np.sqrt(terms.meas_var)
     meas_root = _sqrt_psd(terms.block_matrix(lambda idx, inv: np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])))
     coef_roots = [_sqrt_psd(f.cov_unscaled * f.noise_var) for f in terms.fits]
+    finite = np.isfinite(terms.meas_df)
     count = done = 0
     # Draws in batches until LR_EXCEED of them reach the observed drop (its p-value is then clearly
     # large; Besag & Clifford 1991, Biometrika 78:301) or all are drawn.
     while done < draws and count < LR_EXCEED:
         n = min(LR_BATCH, draws - done)
         measured = truth + rng.standard_normal((n, len(truth))) @ meas_root.T
+        # Each set's variances are estimated on its replicates as the lab's were (s^2 ~ sigma^2
+        # chi2_df / df), so the draws carry the noise estimate's looseness that the t likelihood allows for.
+        meas_var = np.broadcast_to(terms.meas_var, (n, len(truth))).copy()
+        df = terms.meas_df[finite]
+        meas_var[:, finite] *= rng.chisquare(np.broadcast_to(df, (n, len(df)))) / df
         coefs = [f.coef + rng.standard_normal((n, len(f.coef))) @ root.T
                  for f, root in zip(terms.fits, coef_roots, strict=True)]
-        count += int(np.sum(drop(coefs, measured) >= observed - 1e-9))
+        count += int(np.sum(drop(coefs, measured, meas_var) >= observed - 1e-9))
         done += n
     return observed, (count / done if count >= LR_EXCEED else (1 + count) / (1 + done))
 

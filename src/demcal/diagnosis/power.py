@@ -24,7 +24,11 @@ where even that bound finds it. The verdict's two tests then reject with probabi
   range and its p-value is one-sided;
 - global (chi2 at alpha / 2 on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
 and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
-test only. Where the surfaces at face value (lambda = d' Q d) find the effect and the estimate does
+test only. Measured standard errors come from a few replicates: M then weighs each measured variance
+df / (df - 2) times larger (an estimate of 1 / sigma^2 without the bias that agreeing replicates give
+it), and the two tests are the noncentral F (t one-sided) on the conditions' pooled degrees of freedom
+(`fitting.pooled_noise_df`), as the tests' Student-t likelihood allows for the estimates' looseness.
+Where the surfaces at face value (lambda = d' Q d) find the effect and the estimate does
 not, their seed noise decides and the candidate's own runs are too few to size it (`describe`). The
 same is made with the measurements' standard errors over sqrt(k), as if each condition had been
 measured k times as often (`REPLICATES_FACTORS`; `search.detection`): what more heaps would find. Pure.
@@ -40,7 +44,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.fitting import misfit_weights, predictor, row_keys
+from demcal.diagnosis.fitting import misfit_weights, pooled_noise_df, predictor, row_keys
 from demcal.diagnosis.surrogate import Surrogate, basis
 
 # The detection probability a "detectable from" threshold is read at.
@@ -62,6 +66,9 @@ class Size:
     shift_chi2: float  # d' Q d of the estimated shift, after the base parameters absorbed what they can
     noise: float       # tr(Q S): what the candidate surfaces' seed noise adds to it on average
     spread: float      # the standard deviation of shift_chi2 from that noise
+    # The degrees of freedom of the noise estimates that judge the shift (inf: the noise is known;
+    # `fitting.pooled_noise_df`).
+    noise_df: float = math.inf
 
     @property
     def noncentrality(self) -> float:
@@ -86,7 +93,7 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     base_at, candidate_at = predictor(base, obs), predictor(candidate, obs)
     here = base_at(np.array(point))[0]
     shift = candidate_at(np.array(on))[0] - (candidate_at(np.array(off))[0] if off else here)
-    m = misfit_weights(base, obs, point)
+    m = misfit_weights(base, obs, point, unbiased=True)
     size, landed = _absorb(base, base_at, here + shift, m)
     cov = _shift_cov(candidate, obs, on, off) + (0.0 if off else _shift_cov(base, obs, point, None))
     q = _absorbed_metric(base, base_at, landed, m)
@@ -94,7 +101,8 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     # var(d' Q d) = 2 tr(QSQS) + 4 d' QSQ d for d ~ N(true, S); the second from the estimate, less its bias.
     trace2 = float(np.trace(qs @ qs))
     spread = math.sqrt(max(0.0, 2 * trace2 + 4 * max(0.0, float(qd @ cov @ qd) - trace2)))
-    return Size(size, float(np.trace(qs)), spread)
+    return Size(size, float(np.trace(qs)), spread, pooled_noise_df(base, obs, shift * qd))
+
 
 
 def _absorb(base: Surrogate, base_at: Callable, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
@@ -157,23 +165,39 @@ def _absorbed_metric(base: Surrogate, base_at: Callable, point: list[float], m: 
 
 
 def detection_power(lam_focused: float, lam: float, alpha: float, tests: int, dof: int, one_sided: bool,
-                    nested: bool) -> tuple[float, float]:
+                    nested: bool, noise_df: float = math.inf) -> tuple[float, float]:
     """(focused, global) rejection probabilities at non-centralities `lam_focused` and `lam` (module
     text); `tests` is the number of nested candidates the focused p-value is corrected for, `dof` the
-    current model's."""
+    current model's. With the noise estimated on `noise_df` degrees of freedom the tests' statistics
+    are F (t one-sided) rather than chi2 (normal) distributed: the same non-centrality is found less
+    often, as the tests, which allow for the estimate's looseness, find it."""
     focused = math.nan
     if nested and tests > 0:
         level = alpha / 2 / tests
         if one_sided:
-            focused = float(stats.norm.sf(math.sqrt(stats.chi2.isf(2 * level, 1)) - math.sqrt(lam_focused)))
+            focused = _one_sided_sf(level, math.sqrt(lam_focused), noise_df)
         else:
-            focused = float(_ncx2_sf(stats.chi2.isf(level, 1), 1, lam_focused))
-    glob = float(_ncx2_sf(stats.chi2.isf(alpha / 2, dof), dof, lam)) if dof > 0 else math.nan
+            focused = _noncentral_sf(level, 1, lam_focused, noise_df)
+    glob = _noncentral_sf(alpha / 2, dof, lam, noise_df) if dof > 0 else math.nan
     return focused, glob
 
 
-def _ncx2_sf(x: float, df: int, lam: float) -> float:
-    return float(stats.chi2.sf(x, df)) if lam <= 0 else float(stats.ncx2.sf(x, df, lam))
+def _noncentral_sf(level: float, df: int, lam: float, noise_df: float) -> float:
+    """P(a test at `level` on `df` degrees of freedom rejects) at non-centrality `lam`: chi2, or F
+    with a noise estimated on `noise_df`."""
+    if not math.isfinite(noise_df):
+        x = stats.chi2.isf(level, df)
+        return float(stats.chi2.sf(x, df)) if lam <= 0 else float(stats.ncx2.sf(x, df, lam))
+    x = stats.f.isf(level, df, noise_df)
+    return float(stats.f.sf(x, df, noise_df)) if lam <= 0 else float(stats.ncf.sf(x, df, noise_df, lam))
+
+
+def _one_sided_sf(level: float, shift: float, noise_df: float) -> float:
+    """P(a one-sided test at `level` rejects) for a shift of `shift` standard errors: normal, or t with
+    a noise estimated on `noise_df`."""
+    if not math.isfinite(noise_df):
+        return float(stats.norm.sf(stats.norm.isf(level) - shift))
+    return float(stats.nct.sf(stats.t.isf(level, noise_df), noise_df, shift))
 
 
 def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mapping[str, float], bool]],
@@ -216,7 +240,7 @@ def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nest
                             ("power_at_least", size.noncentrality_at_least, size.noise),
                             ("power_face_value", size.shift_chi2, 0.0)):
         lam_f = lam**2 / (lam + noise) if lam > 0 else 0.0
-        focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested)
+        focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested, size.noise_df)
         if key == "power":
             out.update(focused_power=focused, global_power=glob)
         out[key] = float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any() else math.nan
