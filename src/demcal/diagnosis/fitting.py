@@ -140,16 +140,21 @@ class _Terms:
         out = self.block_quadratic(z).sum(axis=-1)
         return out if out.ndim else float(out)
 
-    def likelihood_df(self, meas_var: np.ndarray) -> np.ndarray:
-        """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known): the
-        Welch-Satterthwaite ones of its rows' measured and simulated noise, the fewest of its rows, for
-        measurement variances `meas_var` (... x rows) and the simulation noise at the ranges' centre."""
-        total = meas_var + self.centre_var
-        den = meas_var**2 / self.meas_df + self.centre_var**2 / self.sim_df
+    def welch_df(self, meas_var: np.ndarray, sim_var: np.ndarray) -> np.ndarray:
+        """The Welch-Satterthwaite degrees of freedom of each row's residual noise, the measured
+        variance `meas_var` (on meas_df) plus the simulated `sim_var` (on sim_df); inf where the sum is
+        as good as known (a million degrees of freedom, or a vanishing noise)."""
+        total = meas_var + sim_var
+        den = meas_var**2 / self.meas_df + sim_var**2 / self.sim_df
         with np.errstate(divide="ignore", invalid="ignore"):
             dof = np.where(den > 0, total**2 / den, np.inf)
-        # As good as known (a noise estimate on a million degrees of freedom, or a vanishing one).
-        dof = np.where(dof < KNOWN_DF, dof, np.inf)
+        return np.where(dof < KNOWN_DF, dof, np.inf)
+
+    def likelihood_df(self, meas_var: np.ndarray) -> np.ndarray:
+        """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known):
+        the fewest of its rows' `welch_df`, for measurement variances `meas_var` (... x rows) and the
+        simulation noise at the ranges' centre."""
+        dof = self.welch_df(meas_var, self.centre_var)
         return np.stack([dof[..., idx].min(axis=-1) for idx, _ in self.blocks], axis=-1)
 
     @staticmethod
@@ -190,12 +195,9 @@ class _Terms:
         """The residual z-scores as standard normal ones: z over an estimated noise is Student-t
         distributed with the Welch-Satterthwaite degrees of freedom of the two noise estimates (a few
         replicates make heavy tails), and is mapped to the normal quantile of the same probability."""
-        total = self.meas_var + sim_var
-        den = self.meas_var**2 / self.meas_df + sim_var**2 / self.sim_df
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dof = np.where(den > 0, total**2 / den, np.inf)
+        dof = self.welch_df(self.meas_var, sim_var)
         out = np.asarray(z, dtype=float).copy()
-        finite = np.isfinite(dof) & (dof < KNOWN_DF)
+        finite = np.isfinite(dof)
         if finite.any():
             p = stats.t.sf(np.abs(out[finite]), dof[finite])
             out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))

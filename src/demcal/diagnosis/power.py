@@ -104,7 +104,6 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     return Size(size, float(np.trace(qs)), spread, pooled_noise_df(base, obs, shift * qd))
 
 
-
 def _absorb(base: Surrogate, base_at: Callable, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
     """min over the base parameters (inside their ranges) of r' M r, r = target - the base's predictions
     (`base_at`, its `fitting.predictor`); and where it is reached."""
