@@ -215,8 +215,9 @@ class _Terms:
         mean, var = self(values)
         total = self.meas_var + var
         z = (mean - self.measured) / np.sqrt(total)
-        chi2 = self.quadratic(z) + self.prior(values)
-        nll = self.deviance(z) + np.sum(np.log(total), axis=-1) + self.prior(values)
+        prior = self.prior(values)
+        chi2 = self.quadratic(z) + prior
+        nll = self.deviance(z) + np.sum(np.log(total), axis=-1) + prior
         return (float(chi2), float(nll)) if np.ndim(chi2) == 0 else (chi2, nll)
 
 
