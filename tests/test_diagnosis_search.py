@@ -264,6 +264,11 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
         "or measure the samples: a needs conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%); "
         "if they are as stated, that leaves b")
     assert "measure the samples" not in near.reason
+    # A lone candidate that cannot be scored (no AICc) is tied with the base model, not with "None".
+    alone = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan), ["segments"], 0.05,
+                         ["lift_speed"], None, best)
+    assert (alone.status, alone.runner_up) == ("tie", None)
+    assert alone.reason.startswith("cannot tell a from the base model with these conditions")
 
 
 def test_an_unexplained_verdict_says_which_threshold_its_best_candidate_misses():

@@ -19,6 +19,7 @@ import pytest
 from tests.conftest import SHORT_BENDING
 
 from demcal.core.errors import DemcalError
+from demcal.diagnosis.search import fill_measurement_noise
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import design_problem
 from demcal.diagnosis.surrogate import Surrogate
@@ -104,3 +105,27 @@ def test_a_bending_diagnosis_on_the_engine_calibrates_and_leaves_the_unresolved_
     summary = (folder / "summary.md").read_text()
     assert "not judged: wall_thickness" in summary and "does not resolve" in summary
     assert pd.read_csv(folder / "candidates.csv")["effect"].tolist() == ["bond_damping"]
+
+
+def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministic_deck_refuses_them(study):
+    # A random deck lends its seed scatter of one run, over sqrt(n), to a measurement that gives none;
+    # an sd of 0, which no repeated test gives, is taken as none given, and the note says which.
+    rng = np.random.default_rng(3)
+    k = np.repeat([1.0, 2.0, 3.0], 4)
+    runs = pd.DataFrame({"k": k, "f": k**2 + rng.normal(0.0, 0.2, len(k))})
+    noisy = Surrogate().fit(runs, {"k": (1.0, 3.0)}, [], ["f"])
+    obs = pd.DataFrame({"response": ["f", "f"], "meas_mean": [4.0, 4.1], "meas_se": [np.nan, 0.0],
+                        "meas_sd": [np.nan, 0.0], "meas_n": [1, 4]})
+    obs.attrs["source"] = "lab.csv"
+    filled, note = fill_measurement_noise(obs, noisy, study)
+    assert filled["meas_se"].tolist() == pytest.approx([noisy.noise_sd((), "f"), noisy.noise_sd((), "f") / 2])
+    assert "1 measurement(s) give no scatter" in note and "1 measurement(s) give a standard deviation of 0" in note
+    # A deterministic deck (bending) has no seed noise to lend: every residual would be infinite.
+    exact = Surrogate().fit(runs.groupby("k", as_index=False).mean(), {"k": (1.0, 3.0)}, [], ["f"],
+                            deterministic=True)
+    with pytest.raises(DemcalError, match=r"^lab.csv: 2 measurement\(s\) give no scatter .*bending runs have no "
+                                          r"seed noise"):
+        fill_measurement_noise(obs, exact, study)
+    # With their sd given, the measurements are taken as they are.
+    kept, note = fill_measurement_noise(obs.assign(meas_se=[0.1, 0.1]), exact, study)
+    assert note == "" and kept["meas_se"].tolist() == [0.1, 0.1]

@@ -274,7 +274,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        "but leaves a misfit", details)
     if bool(top["clears"]) or not varied or not math.isfinite(top["aicc"]):
         return Verdict("tie", str(top["effect"]), runner, suggest,
-                       f"cannot tell {top['effect']} from {runner} with these conditions: "
+                       f"cannot tell {top['effect']} from {runner or 'the base model'} with these conditions: "
                        f"{_where(separation, suggest)}{_samples_settle(asks, [str(top['effect']), runner])}", details)
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "

@@ -45,7 +45,10 @@ def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
     if path is None:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     spec = study.spec
-    return measurement_summary(load_measurements(path, study.experiment, list(spec.conditions), list(spec.responses)))
+    summary = measurement_summary(load_measurements(path, study.experiment, list(spec.conditions),
+                                                    list(spec.responses)))
+    summary.attrs["source"] = str(path)
+    return summary
 
 
 def settings_for(study: Study, summary: pd.DataFrame) -> Settings:

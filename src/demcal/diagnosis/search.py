@@ -26,20 +26,23 @@ from demcal.experiments import EXPERIMENTS
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
     """The measured conditions and responses the diagnosis compares: the study's varied condition
     columns, response, meas_mean, meas_se, meas_sd, meas_n. A measured condition the study holds
-    fixed must have the study's value."""
+    fixed must have the study's value. Errors name the file (`attrs["source"]`)."""
+    source = summary.attrs.get("source", study.measurements)
     varied = study.varied_conditions
     rows = summary[summary["response"].isin(list(responses))].copy()
     for c in varied:
         if c not in rows.columns:
-            raise DemcalError(f"{study.measurements}: no column {c!r}; the study varies it as a condition series")
+            raise DemcalError(f"{source}: no column {c!r}; the study varies it as a condition series")
     for c in [c for c in rows.columns if c in study.conditions and c not in varied]:
         wrong = ~np.isclose(rows[c].to_numpy(dtype=float), float(study.conditions[c]))
         if wrong.any():
-            raise DemcalError(f"{study.measurements}: {c} = {rows[c][wrong].iloc[0]:g} is not simulated (the study "
+            raise DemcalError(f"{source}: {c} = {rows[c][wrong].iloc[0]:g} is not simulated (the study "
                               f"holds {c} = {study.conditions[c]:g}); make it a condition series")
     if rows.empty:
-        raise DemcalError(f"{study.measurements}: no measurement of {', '.join(responses)}")
-    return rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
+        raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
+    out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
+    out.attrs["source"] = source
+    return out
 
 
 def model_parameters(settings: Settings, effects: Sequence[Effect]) -> dict[str, tuple[float, float]]:
@@ -133,18 +136,36 @@ def simulation_share(residuals: pd.DataFrame) -> float:
 
 
 def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> tuple[pd.DataFrame, str]:
-    """Measurements without a standard error (one replicate, no sd) take the simulation's seed scatter
-    of one run as theirs, divided by sqrt(n); the note says where."""
+    """Measurements without a scatter (one replicate and no sd, or an sd of 0, which no repeated
+    physical test gives) take the simulation's seed scatter of one run as theirs, divided by sqrt(n);
+    the note says where. A deterministic deck has no seed scatter to lend, so there the measured one
+    is required: without it every residual would be infinitely many standard errors."""
     obs = obs.copy()
-    missing = ~np.isfinite(obs["meas_se"].to_numpy(dtype=float))
+    se = obs["meas_se"].to_numpy(dtype=float, copy=True)
+    missing = ~np.isfinite(se) | (se <= 0)
     if not missing.any():
         return obs, ""
+    lent = []
     for i in np.flatnonzero(missing):
         row = obs.iloc[i]
         key = tuple(float(row[c]) for c in sur.conditions)
-        obs.loc[obs.index[i], "meas_se"] = sur.noise_sd(key, row["response"]) / math.sqrt(max(1, row["meas_n"]))
-    return obs, (f"{int(missing.sum())} measurement(s) give no scatter (one value, no sd): their noise is taken "
-                 "as the simulation's seed scatter; measure replicates to judge the fit properly")
+        lent.append(sur.noise_sd(key, row["response"]) / math.sqrt(max(1, row["meas_n"])))
+    none = [i for i, v in zip(np.flatnonzero(missing), lent, strict=True) if not (np.isfinite(v) and v > 0)]
+    if none:
+        row = obs.iloc[none[0]]
+        at = ", ".join(f"{c} = {row[c]:g}" for c in sur.conditions)
+        source = obs.attrs.get("source", study.measurements)
+        raise DemcalError(f"{source}: {len(none)} measurement(s) give no scatter ({row['response']}"
+                          f"{' at ' + at if at else ''}: {'sd 0' if np.isfinite(row['meas_se']) else 'no sd'}), and "
+                          f"the {study.experiment} runs have no seed noise to stand in for it; give the tests' "
+                          "standard deviation and number (mean, sd, n) or one row per replicate")
+    obs.loc[obs.index[missing], "meas_se"] = lent
+    zero = int(np.sum(np.isfinite(se[missing])))
+    blank = int(missing.sum()) - zero
+    said = [f"{blank} measurement(s) give no scatter (one value, no sd)" if blank else "",
+            f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives" if zero else ""]
+    return obs, (" and ".join(w for w in said if w) + ": their noise is taken as the simulation's seed scatter; "
+                 "measure replicates to judge the fit properly")
 
 
 def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Sequence[Effect]) -> SeedNoise:
