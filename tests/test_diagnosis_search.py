@@ -15,7 +15,7 @@ from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
 from demcal.diagnosis.fitting import Calibration, calibrate
-from demcal.diagnosis.search import search
+from demcal.diagnosis.search import observations, search
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
 from demcal.diagnosis.surrogate import Surrogate
@@ -109,6 +109,17 @@ def test_hidden_cohesion_is_found_and_ranked_first(setup):
     # Calibrating without cohesion pushed rolling friction up to make up the heap.
     shift = found.bias[(found.bias["effect"] == "cohesion")]["shift"].iloc[0]
     assert shift < -0.02
+
+
+def test_measured_responses_the_study_does_not_compare_are_named_in_the_note(setup):
+    study, settings, sims = setup
+    summary = measurements(study, {})
+    summary = pd.concat([summary, summary.iloc[:1].assign(response="n_particles", meas_mean=720.0)], ignore_index=True)
+    obs = observations(summary, study, settings.responses)
+    assert sorted(obs["response"].unique()) == sorted(NOISE) and obs.attrs["not_compared"] == ["n_particles"]
+    note = search(settings, study, obs, sims, []).noise_note
+    assert note.startswith("the measurements of n_particles are not compared: the study's [diagnosis] responses "
+                           "are repose_angle_deg, heap_height_m")
 
 
 def test_a_slippery_plate_is_told_from_cohesion(setup):

@@ -42,6 +42,7 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
         raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
+    out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
     return out
 
 
@@ -184,6 +185,9 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     every = [*current, *(e for n, e in settings.candidates.items() if n not in {c.name for c in current})]
     noise = all_noise(sims, study, settings, every)
     cur_label = label(current)
+    skipped_responses = obs.attrs.get("not_compared", [])
+    ignored = (f"the measurements of {', '.join(skipped_responses)} are not compared: the study's [diagnosis] "
+               f"responses are {', '.join(settings.responses)}" if skipped_responses else "")
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
     if obs.empty:
@@ -197,7 +201,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     share = simulation_share(current_scored.calibration.residuals)
     noisy = (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
              "design point would let the tests see smaller effects") if share > SIMULATION_SHARE_NOTE else ""
-    note = "; ".join(n for n in (left_out, filled, noisy, range_end_note(current_scored.calibration.values,
+    note = "; ".join(n for n in (ignored, left_out, filled, noisy, range_end_note(current_scored.calibration.values,
                                                                        base_sur.parameters)) if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
