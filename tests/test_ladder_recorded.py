@@ -4,6 +4,7 @@ many candidates are scored."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pandas as pd
@@ -29,6 +30,12 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     top = str(found.candidates.iloc[0]["effect"])
     summary = (base / "diagnosis" / "summary.md").read_text()
     assert f"## What {top} asks for" in summary
+    # Each calibrated value with its 68 % interval, in misfit.json and the summary.
+    rf = "contacts.stalk-stalk.rolling_friction"
+    low, high = json.loads((base / "diagnosis" / "misfit.json").read_text())["intervals"][rf]
+    value = found.current.calibration.values[rf]
+    assert low < value < high
+    assert f"{rf} = {value:.4g} (68 %: {low:.3g} to {high:.3g})" in summary
     # What the fit rules out: every candidate judged is sized on both sides of its absent value that its
     # range reaches, and the lower bound of the power never exceeds its estimate.
     detect = pd.read_csv(base / "diagnosis" / "power.csv")

@@ -304,6 +304,71 @@ def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = N
                        neg2_log_lik=nll)
 
 
+# The coverage of a profile-likelihood interval: that of +- one standard error of a normal estimate.
+PROFILE_LEVEL = float(stats.norm.cdf(1.0) - stats.norm.cdf(-1.0))
+
+
+def profile_rise(level: float, dof: float) -> float:
+    """The rise of -2 log likelihood that bounds an interval of coverage `level` when the measured
+    standard errors are estimated on `dof` degrees of freedom: the squared t quantile (an F(1, dof)
+    quantile) times (dof + 1) / dof, the Student-t deviance's extra curvature at its minimum
+    (`_Terms.t_deviance`); chi2_1's quantile (1 at 68.3 %) for a known noise. Checked by simulation
+    (`tests/test_likelihood_ratio.py`)."""
+    if not math.isfinite(dof):
+        return float(stats.chi2.ppf(level, 1))
+    return float(stats.f.ppf(level, 1, dof) * (dof + 1.0) / dof)
+
+
+def profile_intervals(surrogate: Surrogate, obs: pd.DataFrame, values: Mapping[str, float],
+                      priors: Priors | None = None, level: float = PROFILE_LEVEL) -> dict[str, tuple[float, float]]:
+    """The profile-likelihood interval of each calibrated parameter (path -> (low, high), SI): the
+    values at which -2 log likelihood (`calibrate`'s, the others re-optimised) has risen over its
+    minimum at `values` by `profile_rise`, on the degrees of freedom of the conditions' noise
+    estimates: a few replicates widen it as a t quantile does. A bound that the likelihood does not
+    reach inside the parameter's range is the range's end: the measurements do not bound it there. Pure."""
+    names = list(surrogate.parameters)
+    lo = np.array([surrogate.parameters[n][0] for n in names])
+    hi = np.array([surrogate.parameters[n][1] for n in names])
+    terms = _Terms(surrogate, obs, priors)
+    best = np.array([values[n] for n in names], dtype=float)
+    floor = float(terms.misfit(best)[1])
+    total = terms.meas_var + terms(best)[1]
+    out = {}
+    for i, name in enumerate(names):
+        others = [j for j in range(len(names)) if j != i]
+        step = np.zeros(len(names))
+        step[i] = 1e-3 * (hi[i] - lo[i])
+        slope = (terms(best + step)[0] - terms(best - step)[0]) / (2.0 * step[i])
+        # The conditions' degrees of freedom, averaged (as 1 / df) by their share of the parameter's
+        # information: each condition's weight in the fit is its own estimated variance, so the
+        # estimate's tails are those of one condition's t, not of the pooled ones.
+        share = slope**2 / total
+        weight = np.array([float(np.sum(share[idx])) for idx, _ in terms.blocks])
+        inverse = float(np.sum(weight / terms.block_df) / weight.sum()) if weight.sum() > 0 else 0.0
+        rise = profile_rise(level, 1.0 / inverse if inverse > 0 else math.inf)
+
+        def profile(v: float, i: int = i, others: list[int] = others, rise: float = rise) -> float:
+            point = best.copy()
+            point[i] = v
+            if others:
+                def inner(u: np.ndarray) -> float:
+                    point[others] = u
+                    return float(terms.misfit(point)[1])
+                fit = optimize.minimize(inner, best[others], method="L-BFGS-B",
+                                        bounds=list(zip(lo[others], hi[others], strict=True)))
+                point[others] = fit.x
+            return float(terms.misfit(point)[1]) - floor - rise
+
+        bounds = []
+        for end in (lo[i], hi[i]):
+            if end == best[i] or profile(end) <= 0:
+                bounds.append(float(end))
+            else:
+                bounds.append(float(optimize.brentq(profile, best[i], end, xtol=1e-6 * (hi[i] - lo[i]))))
+        out[name] = (bounds[0], bounds[1])
+    return out
+
+
 # Draws of the likelihood-ratio test's null distribution (`likelihood_ratio_test`), and the points of
 # the grid it calibrates on (about, spread over the calibrated parameters).
 LR_DRAWS = 500

@@ -31,7 +31,7 @@ from demcal.diagnosis import power
 from demcal.diagnosis.candidates import asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
-from demcal.diagnosis.fitting import at_range_ends, measured_chi2, reachability
+from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
@@ -120,6 +120,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     v = found.verdict
     reach = reachability(found.surrogates[found.current_label], found.observations)
     focus = found.focus
+    intervals = found.intervals()
     paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "asks.csv",
                                              "surrogates.csv", "reachability.csv", "power.csv", "misfit.json",
                                              "summary.md", "residuals.png", "power.png")}
@@ -140,23 +141,30 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # how large each candidate must be to be found (`power.thresholds`)
                "detectable": limits.to_dict("records")}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
-    misfit = {"model": found.current_label, "parameters": cur.values, "chi2": cur.chi2, "dof": cur.dof,
+    misfit = {"model": found.current_label, "parameters": cur.values,
+              # 68 % profile-likelihood intervals (`fitting.profile_intervals`)
+              "intervals": {k: list(b) for k, b in intervals.items()}, "interval_level": PROFILE_LEVEL,
+              "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
               "trends": v.details["trends"], "reachability": reach.to_dict("records"),
               "at_range_ends": at_range_ends(cur.values, found.surrogates[found.current_label].parameters),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
-    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), limits))
+    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), limits,
+                                                   intervals))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
     plot_power(detect, paths["power.png"])
     return paths
 
 
-def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, limits: pd.DataFrame) -> str:
+def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, limits: pd.DataFrame,
+                 intervals: Mapping[str, tuple[float, float]] | None = None) -> str:
+    """`summary.md`; `intervals`: the current model's parameter intervals (`Search.intervals`)."""
     cur = found.current.calibration
     v = found.verdict
-    params = ", ".join(f"{k} = {val:.4g}" for k, val in cur.values.items())
+    params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
+                       for k, val in cur.values.items())
     fit = (f"chi2 {cur.chi2:.3g} on {cur.dof} dof (p = {cur.p_value:.2g})" if cur.dof > 0
            else f"chi2 {cur.chi2:.3g} with no degrees of freedom left")
     lines = [f"# Diagnosis of {study.name}", "",
@@ -203,6 +211,14 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
     return "\n".join(lines)
 
 
+def interval_words(intervals: Mapping[str, tuple[float, float]] | None, path: str) -> str:
+    """"68 %: 0.17 to 0.23", a parameter's profile-likelihood interval; empty without one."""
+    if not intervals or path not in intervals:
+        return ""
+    low, high = intervals[path]
+    return f"{100 * PROFILE_LEVEL:.0f} %: {low:.3g} to {high:.3g}"
+
+
 def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     """What the named (or best) candidate calibrates to, against its absence; a value the study states
     is one the user can check on the samples."""
@@ -210,12 +226,15 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     if not len(rows):
         return []
     out = [f"## What {name} asks for", ""]
+    bounds = found.intervals(name) if name in found.scored else {}
     for _, r in rows.iterrows():
         if r["measurable"]:
             out.append(f"- {sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
                        f"have the study's value, {name} is not the missing effect.")
         else:
-            out.append(f"- {r['parameter']} = {r['calibrated']:.4g} (absent at {r['absent_at']:.4g}).")
+            within = interval_words(bounds, r["parameter"])
+            out.append(f"- {r['parameter']} = {r['calibrated']:.4g} ({within + '; ' if within else ''}absent at "
+                       f"{r['absent_at']:.4g}).")
     return [*out, ""]
 
 

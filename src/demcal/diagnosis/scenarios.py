@@ -233,6 +233,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
           realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
     dof and p, the current model's calibrated parameters (`calibrated:<path>`), misfit found, status,
+    their 68 % intervals (`low:<path>`, `high:<path>`; `Search.intervals`),
     the effect named (or the top candidate), whether the expected
     effect ranks first, and with it added: chi2/dof and held-out RMSE (z units). `sim_share` is the
     share of the simulations' own seed noise in the base model's residual variance
@@ -259,7 +260,8 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
                "misfit": found.verdict.status != "fits",
                "status": found.verdict.status, "named": found.verdict.effect, "top": top,
                "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
-               **{f"calibrated:{p}": v for p, v in cal.values.items()}}
+               **{f"calibrated:{p}": v for p, v in cal.values.items()},
+               **{f"{end}:{p}": b[i] for p, b in found.intervals().items() for i, end in enumerate(("low", "high"))}}
         if scenario.effect and scenario.effect in found.scored:
             s = found.scored[scenario.effect]
             row["true_first"] = top == scenario.effect

@@ -16,7 +16,7 @@ from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
 from demcal.diagnosis.effects import Effect
-from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered
+from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import data_points, design_problem, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
@@ -96,6 +96,14 @@ class Search:
     noise_note: str
     skipped: dict[str, str] = field(default_factory=dict)  # candidates not judged, and why
     asks: pd.DataFrame = field(default_factory=pd.DataFrame)  # what each candidate calibrates to (`asks_for`)
+    priors: dict[str, tuple[float, float]] = field(default_factory=dict)  # parameters measured apart
+
+    def intervals(self, name: str | None = None) -> dict[str, tuple[float, float]]:
+        """The 68 % profile-likelihood intervals (`fitting.profile_intervals`) of the current model's
+        parameters, or (`name`) of a candidate's: path -> (low, high), SI."""
+        cal = self.current.calibration if name is None else self.scored[name].calibration
+        sur = self.surrogates[self.current_label if name is None else name]
+        return profile_intervals(sur, self.observations, cal.values, self.priors)
 
     @property
     def focus(self) -> str | None:
@@ -240,7 +248,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
                   bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
-                  asks=asks)
+                  asks=asks, priors=dict(settings.measured or {}))
 
 
 def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]]) -> str:
