@@ -45,7 +45,12 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         ladder["effects"] = ladder["effects"].fillna("none")
     fit = {"chi2": misfit["chi2"], "dof": misfit["dof"], "p": misfit["p_value"],
            "held-out RMSE (z)": misfit["held_out_rmse_z"]}
-    calibrated = pd.DataFrame([{"parameter": k, "value": v} for k, v in {**misfit["parameters"], **fit}.items()])
+    # Each parameter with its 68 % profile-likelihood interval (a folder written before them has none).
+    bounds = misfit.get("intervals", {})
+    calibrated = pd.DataFrame([{"parameter": k, "value": v,
+                                **({"68 % from": bounds[k][0], "68 % to": bounds[k][1]} if k in bounds else {})}
+                               for k, v in misfit["parameters"].items()])
+    fit_table = pd.DataFrame([{"statistic": k, "value": v} for k, v in fit.items()])
     figures = {name: image(Figure(path, caption)) if path.exists() else None for name, path, caption in (
         ("residuals_figure", folder / "residuals.png",
          "Measured (mean ± standard error over replicates) and simulated (calibrated model, ± the surrogate's "
@@ -63,7 +68,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
                   "file": study.path.name},
         "measurements": (measurements or study.measurements or Path("-")).name,
         "model": verdict.get("model"), "runs": misfit.get("engine_runs"), "verdict": verdict,
-        "calibrated": frame_table(calibrated),
+        "calibrated": frame_table(calibrated), "fit": frame_table(fit_table),
         "residuals": frame_table(residuals, [*study.varied_conditions, "response", "meas_mean", "meas_se", "meas_n",
                                        "sim_mean", "sim_se", "difference", "z_score"]),
         "candidates": frame_table(candidates),
