@@ -155,3 +155,30 @@ def test_status_json_is_written_whole(tmp_path):
     run.write_status({"status": "done", "responses": {"a": 1.0}})
     assert json.loads((run.path / "status.json").read_text())["responses"] == {"a": 1.0}
     assert [p.name for p in run.path.iterdir()] == ["status.json"]
+
+
+def test_an_engine_started_but_not_yet_recorded_is_stopped_by_the_next_claim(tmp_path):
+    # demcal killed between starting an engine and writing its pid into status.json leaves an engine
+    # that no record names; the next executor to claim the folder finds it by its working directory and
+    # the engine's arguments, and stops it before running the deck again (two engines in one folder
+    # would finish the run twice). A process there that is not the engine is left alone.
+    import subprocess
+    import time
+    from types import SimpleNamespace
+
+    command = ["liggghts", "-in", "in.deck", "-log", "log.liggghts"]
+    orphan = subprocess.Popen(["bash", "-c", "sleep 60; true", "bash", *command[1:]], cwd=tmp_path,
+                              start_new_session=True)
+    bystander = subprocess.Popen(["sleep", "60"], cwd=tmp_path)
+    try:
+        deadline = time.time() + 10
+        while not driver._engines_in(tmp_path, command[-4:]) and time.time() < deadline:
+            time.sleep(0.05)
+        assert driver._engines_in(tmp_path, command[-4:]) == [orphan.pid]
+        driver.stop_stale(SimpleNamespace(path=tmp_path), {}, command)
+        assert orphan.wait(timeout=10) == -9
+        assert bystander.poll() is None
+    finally:
+        for p in (orphan, bystander):
+            p.kill()
+            p.wait()

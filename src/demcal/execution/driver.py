@@ -20,7 +20,7 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -125,23 +125,51 @@ def owner_record(job_id: str | None = None) -> dict[str, Any]:
             "job_id": job_id or os.environ.get("DEMCAL_JOB_ID")}
 
 
-def stop_stale(run: RunDir, status: Mapping[str, Any]) -> None:
+def stop_stale(run: RunDir, status: Mapping[str, Any], command: Sequence[str] = ()) -> None:
     """Stop an engine left running by an executor that died (`kill -9` of demcal): the caller holds
-    the folder's claim, so its owner is gone, but its engine may still be writing there."""
+    the folder's claim, so its owner is gone, but its engine may still be writing there. The engine is
+    the one status.json names; or, when the executor died between starting it and recording it, any
+    process working in the folder whose command line ends as `command` (the engine's) does."""
     pid = status.get("pid")
-    if status.get("status") != "running" or not pid or status.get("host") != socket.gethostname():
-        return
-    try:
-        if Path(f"/proc/{pid}/cwd").resolve() != run.path.resolve():
+    if status.get("status") == "running" and pid and status.get("host") == socket.gethostname():
+        try:
+            if Path(f"/proc/{pid}/cwd").resolve() != run.path.resolve():
+                return
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
             return
-    except (FileNotFoundError, ProcessLookupError, PermissionError):
-        return
-    _signal_group(pid, signal.SIGKILL)
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.kill(pid, signal.SIGKILL)
+        pids = [int(pid)]
+    else:
+        pids = _engines_in(run.path, list(command)[-4:]) if command else []
+    for pid in pids:
+        _signal_group(pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
     end = time.time() + 5.0
-    while Path(f"/proc/{pid}").exists() and time.time() < end:
+    while any(Path(f"/proc/{p}").exists() for p in pids) and time.time() < end:
         time.sleep(0.05)
+
+
+def _engines_in(folder: Path, tail: list[str]) -> list[int]:
+    """The processes of this user whose working directory is `folder` and whose command line ends with
+    `tail` (the engine's arguments: a wrapper script or an MPI launcher in front changes only its start)."""
+    proc = Path("/proc")
+    if not tail or not proc.is_dir():
+        return []
+    folder = folder.resolve()
+    want = [a.encode() for a in tail]
+    found = []
+    for entry in proc.iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if (entry / "cwd").resolve() != folder:
+                continue
+            argv = (entry / "cmdline").read_bytes().rstrip(b"\0").split(b"\0")
+        except OSError:
+            continue
+        if argv[-len(want):] == want:
+            found.append(int(entry.name))
+    return found
 
 
 def execute(run: RunDir, engine: Engine, *, prepare: Callable[[], None] | None = None,
@@ -159,7 +187,7 @@ def execute(run: RunDir, engine: Engine, *, prepare: Callable[[], None] | None =
         before = run.status()
         if not wanted(before, retry_failed):
             return before
-        stop_stale(run, before)
+        stop_stale(run, before, engine.command())
         attempt = int(before.get("attempt", 0)) + 1 if before.get("status") == "failed" else 1
         if prepare is not None:
             prepare()
