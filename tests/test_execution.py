@@ -167,6 +167,7 @@ def test_an_engine_started_but_not_yet_recorded_is_stopped_by_the_next_claim(tmp
     from types import SimpleNamespace
 
     command = ["liggghts", "-in", "in.deck", "-log", "log.liggghts"]
+    (tmp_path / "stdout.txt").write_text("")  # opened by the executor just before it started the engine
     orphan = subprocess.Popen(["bash", "-c", "sleep 60; true", "bash", *command[1:]], cwd=tmp_path,
                               start_new_session=True)
     bystander = subprocess.Popen(["sleep", "60"], cwd=tmp_path)

@@ -313,7 +313,7 @@ def profile_rise(level: float, dof: float) -> float:
     standard errors are estimated on `dof` degrees of freedom: the squared t quantile (an F(1, dof)
     quantile) times (dof + 1) / dof, the Student-t deviance's extra curvature at its minimum
     (`_Terms.t_deviance`); chi2_1's quantile (1 at 68.3 %) for a known noise. Checked by simulation
-    (`tests/test_likelihood_ratio.py`)."""
+    (`tests/test_parameter_intervals.py`)."""
     if not math.isfinite(dof):
         return float(stats.chi2.ppf(level, 1))
     return float(stats.f.ppf(level, 1, dof) * (dof + 1.0) / dof)

@@ -138,8 +138,11 @@ def stop_stale(run: RunDir, status: Mapping[str, Any], command: Sequence[str] = 
         except (FileNotFoundError, ProcessLookupError, PermissionError):
             return
         pids = [int(pid)]
+    elif command and (run.path / "stdout.txt").exists():
+        # An executor opens stdout.txt just before it starts the engine: only then can one be orphaned.
+        pids = _engines_in(run.path, list(command)[-4:])
     else:
-        pids = _engines_in(run.path, list(command)[-4:]) if command else []
+        pids = []
     for pid in pids:
         _signal_group(pid, signal.SIGKILL)
         with contextlib.suppress(ProcessLookupError, PermissionError):
