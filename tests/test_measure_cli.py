@@ -14,9 +14,10 @@ from demcal.cli import measure as measure_cli
 from demcal.core.errors import DemcalError
 from demcal.engine.dump import write_dump
 from demcal.experiments import load_study
-from demcal.experiments.repose import experiment as repose
-from demcal.experiments.repose.experiment import heap_settings, measure_final_heap
+from demcal.experiments.repose import rig
+from demcal.experiments.repose.experiment import measure_final_heap
 from demcal.experiments.repose.heap import DEFAULT_FIT_RANGE, DEFAULT_SECTORS, synthetic_cone
+from demcal.experiments.repose.rig import heap_settings
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -144,8 +145,8 @@ def run_folder(tmp_path: Path, write_study) -> Path:
 def run_rule(monkeypatch: pytest.MonkeyPatch) -> None:
     """A sector rule of runs that differs from the measurement's default, so that the test can tell the
     run's settings from the defaults."""
-    monkeypatch.setattr("demcal.experiments.repose.experiment.heap_sectors", lambda segments: segments // 20)
-    assert repose.heap_sectors(200) == 10 != DEFAULT_SECTORS
+    monkeypatch.setattr("demcal.experiments.repose.rig.heap_sectors", lambda segments: segments // 20)
+    assert rig.heap_sectors(200) == 10 != DEFAULT_SECTORS
 
 
 def test_run_dump_uses_the_runs_settings(run_folder: Path, run_rule: None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -185,9 +186,11 @@ def test_progress_reads_the_phase_from_the_log(tmp_path):
     thermo = "Step Atoms c_kems v_zmax\n    1000   723   0.5   0.1\n"
     (tmp_path / "log.liggghts").write_text(thermo)
     dt = MixtureGeometry(case).timestep
-    assert mixture.progress(tmp_path, case) == f"fill, {1000 * dt:.2f} s simulated"
+    # The rig's progress line, as in the repose experiment: the phase, and the time against its end.
+    fill_end = case.numerics["max_fill_time"] + MixtureGeometry(case).pour_time
+    assert mixture.progress(tmp_path, case) == f"fill {1000 * dt:.2f} of at most {fill_end:.2f} s"
     (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended ke 0.1 J\n    3000 723 0.3 0.1\n")
-    assert mixture.progress(tmp_path, case).startswith("lift, ")
+    assert mixture.progress(tmp_path, case).startswith(f"lift {3000 * dt:.2f} s")
 
 
 def test_a_heap_too_flat_for_an_angle_keeps_its_height_and_leaves_the_angle_out(tmp_path):
@@ -199,6 +202,7 @@ def test_a_heap_too_flat_for_an_angle_keeps_its_height_and_leaves_the_angle_out(
     log = ["demcal: inserted atoms {n}", "demcal: final atoms {n}", "demcal: final step 1000",
            "demcal: timestep fraction of rayleigh time 0.3", "demcal: timestep fraction of hertz time 0.1"]
     (tmp_path / "log.liggghts").write_text("\n".join(log).format(n=geo.total_spheres) + "\n")
+    (tmp_path / "params.json").write_text(json.dumps(case.record()))
     grid = np.arange(-0.012, 0.0121, 0.004)
     xyz = [(x, y, z) for x in grid for y in grid for z in np.arange(0.002, 0.019, 0.004) if x * x + y * y <= 0.012**2]
     rows = [f"{i + 1} {1 if i % 3 else 2} {x:.4f} {y:.4f} {z:.4f} 0.002" for i, (x, y, z) in enumerate(xyz)]

@@ -6,8 +6,9 @@ import pytest
 
 from demcal.experiments import load_study
 from demcal.experiments.base import RunFailed
-from demcal.experiments.repose.experiment import Repose, _Geometry, heap_sectors
+from demcal.experiments.repose.experiment import Repose, ReposeGeometry
 from demcal.experiments.repose.heap import DEFAULT_SECTORS
+from demcal.experiments.repose.rig import heap_sectors
 
 DONE = ["demcal: inserted atoms 900", "demcal: final atoms 900", "demcal: final step 1000",
         "demcal: timestep fraction of rayleigh time 0.2", "demcal: timestep fraction of hertz time 0.05"]
@@ -62,7 +63,7 @@ def test_progress_within_a_run_reads_the_phase_and_simulated_time(case, tmp_path
     assert repose.progress(tmp_path, case) == "starting"
     thermo = "Step Atoms KinEng v_zmax\n    1000   900   0.5   0.1\n    2000   900   0.4   0.1\n"
     (tmp_path / "log.liggghts").write_text(thermo)
-    dt = _Geometry(case).timestep
+    dt = ReposeGeometry(case).timestep
     assert repose.progress(tmp_path, case).startswith(f"fill {2000 * dt:.2f} of at most ")
     (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended ke 0.1 J\n    3000 900 0.3 0.1\n")
     assert repose.progress(tmp_path, case).startswith(f"lift {3000 * dt:.2f} s")

@@ -62,10 +62,10 @@ def test_both_segments_and_fill_mass_is_an_error(write_study):
 
 
 def test_fill_mass_gives_segment_count(write_study):
-    from demcal.experiments.repose.experiment import _Geometry
+    from demcal.experiments.repose.experiment import ReposeGeometry
 
     study = load_study(write_study(segments=0, extra="fill_mass = 0.05"))
-    geo = _Geometry(study.cases()[0])
+    geo = ReposeGeometry(study.cases()[0])
     assert geo.segments == round(0.05 / geo.segment_mass)
     # The 9-sphere union is a little less than the 20 mm x 4.3 mm capsule (0.44 g): about 0.42 g.
     assert 110 < geo.segments < 125
@@ -135,7 +135,7 @@ def test_rayleigh_time_of_a_stalk_sphere():
 def test_segment_volume_limits():
     import math
 
-    from demcal.experiments.repose.experiment import segment_volume
+    from demcal.experiments.repose.rig import segment_volume
 
     r = 0.002
     assert segment_volume(2 * r, r, 1) == pytest.approx(4 / 3 * math.pi * r**3, rel=1e-5)

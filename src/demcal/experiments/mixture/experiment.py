@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from functools import cached_property
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -23,27 +23,26 @@ from demcal.core.physics import rayleigh_time, youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case
-from demcal.engine import deck, meshes
-from demcal.engine.dump import read_dump
-from demcal.experiments.base import Experiment, RunFailed, last_thermo_step
+from demcal.experiments.base import RunFailed
 from demcal.experiments.mixture.seed import MAX_SPHERES, MIN_SPHERES, SeedClump, seed_clump
-from demcal.experiments.repose.experiment import (
-    MAX_COUNT,
-    MAX_INSERT_FRACTION,
+from demcal.experiments.repose.experiment import Repose
+from demcal.experiments.repose.heap import ReposeResult, heap_moments
+from demcal.experiments.repose.rig import (
     MAX_SEGMENTS,
     MAX_SIZE,
     MIN_SPHERE_RADIUS,
-    Repose,
-    _count,
+    RIG_CONDITIONS,
+    CylinderLifting,
+    TubeGeometry,
+    final_snapshot,
     heap_settings,
     lift_record,
+    log_count,
     measured_heap,
     read_messages,
     segment_volume,
     sphere_centres,
 )
-from demcal.experiments.repose.heap import ReposeResult, heap_moments
-from demcal.experiments.repose.plots import plot_heap_profile
 
 # Seeds in one run at most (with up to 5 spheres each, a million spheres).
 MAX_SEEDS = 200000
@@ -51,13 +50,122 @@ MAX_SEEDS = 200000
 STALK, SEED, STEEL = 1, 2, 3
 # The responses that count each kind within the heap's base radius (`heap_kinds`).
 KINDS = ("segments_in_heap", "seeds_in_heap", "seed_mass_fraction_in_heap")
-# The rig's conditions are the repose experiment's, with the same defaults and bounds.
-RIG = ("cylinder_inner_diameter", "cylinder_height", "lift_speed", "segment_length", "spheres_per_segment",
-       "sphere_radius", "plate_size")
 
 
-class Mixture(Experiment):
+class MixtureGeometry(TubeGeometry):
+    """Everything the mixture deck needs, derived from a case (pure)."""
+
+    def __init__(self, case: Case):
+        super().__init__(case)
+        c = case.conditions
+        self.segments = c["segments"]
+        stalk, seed = case.materials["stalk"], case.materials["seed"]
+        self.segment_volume = segment_volume(self.length, self.radius, self.spheres)
+        self.segment_mass = stalk["density"] * self.segment_volume
+        self.seed: SeedClump = seed_clump(c["seed_length"], c["seed_width"], c["seed_thickness"],
+                                          c["seed_spheres"])
+        self.seed_volume = self.seed.volume
+        self.seed_mass = seed["density"] * self.seed_volume
+        if c["seed_mass"] > 0:
+            mass = c["seed_mass"]
+        else:
+            f = c["seed_mass_fraction"]
+            mass = f / (1.0 - f) * self.segments * self.segment_mass
+        # Seeds the seed mass stands for (check() bounds it before it is rounded).
+        self.seed_count = mass / self.seed_mass if self.seed_mass > 0 else math.inf
+        self.seeds = max(1, round(self.seed_count)) if self.seed_count <= MAX_SEEDS else 1
+        self.total_spheres = self.segments * self.spheres + self.seeds * len(self.seed.radii)
+        self.max_radius = max(self.radius, max(self.seed.radii))
+        self.longest = max(self.length, self.seed.length)
+        self.timestep = case.numerics["timestep_fraction"] * min(
+            rayleigh_time(self.radius, stalk["density"], stalk["shear_modulus"], stalk["poisson_ratio"]),
+            rayleigh_time(self.seed.min_radius, seed["density"], seed["shear_modulus"], seed["poisson_ratio"]))
+
+    @property
+    def mixture_mass(self) -> tuple[float, float]:
+        """Mass (kg) of all segments and of all seeds."""
+        return self.segments * self.segment_mass, self.seeds * self.seed_mass
+
+    @property
+    def solid_volume(self) -> float:
+        return self.segments * self.segment_volume + self.seeds * self.seed_volume
+
+    @cached_property
+    def pour(self) -> tuple[int, float]:
+        """Particles per pouring wave (each filling `pour_fraction` of the slab with particles of the
+        mixture's mean volume) and the interval between waves (s)."""
+        r, z0, z1 = self.fill_region
+        mean_volume = self.solid_volume / (self.segments + self.seeds)
+        per_wave = self.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / mean_volume
+        return max(1, math.floor(per_wave)), self.wave_interval
+
+    @property
+    def waves(self) -> int:
+        """Pouring waves: each kind is spread evenly over them."""
+        return math.ceil((self.segments + self.seeds) / self.pour[0])
+
+    @property
+    def pour_time(self) -> float:
+        return self.waves * self.pour[1]
+
+    @property
+    def insert_fraction(self) -> float:
+        return self.solid_volume / (math.pi * self.cyl_radius**2 * self.fill_region[1])
+
+    @property
+    def ke_threshold(self) -> float:
+        v = self.numerics["settle_velocity"]  # v * v: a huge v gives inf for check(), where v ** 2 raises
+        return 0.5 * sum(self.mixture_mass) * (v * v)
+
+    def context(self) -> dict[str, Any]:
+        case = self.case
+        names = ("stalk", "seed", "steel")
+        mats = [case.materials[m] for m in names]
+        moduli = [youngs_modulus(m) for m in mats]
+
+        def table(key: str) -> list[float]:
+            # Row-major over the types stalk, seed, steel; steel-steel never touches (stalk-steel's value).
+            out = []
+            for a in names:
+                for b in names:
+                    out.append(case.contact("stalk", "steel")[key] if a == b == "steel"
+                               else case.contact(a, b)[key])
+            return out
+
+        seeds = prime_seeds(case.seed, 6)
+        waves = self.waves
+        rig = self.rig_context(moduli)
+        return {
+            **rig,
+            "youngs_modulus": moduli,
+            "poisson_ratio": [m["poisson_ratio"] for m in mats],
+            "restitution": table("restitution"),
+            "static_friction": table("static_friction"),
+            "rolling_friction": table("rolling_friction"),
+            "rolling_friction_model": case.physics["rolling_friction_model"],
+            "stalk_spheres": [[round(float(v), 12) for v in p] + [self.radius]
+                              for p in sphere_centres(self.length, self.radius, self.spheres)],
+            "seed_spheres": self.seed.spheres(),
+            "segment_length": self.length,
+            "seed_size": [self.seed.length, self.seed.width, self.seed.thickness],
+            "stalk_density": case.materials["stalk"]["density"],
+            "seed_density": case.materials["seed"]["density"],
+            "seeds": {"stalk": seeds[0], "seed": seeds[1], "segment_distribution": seeds[2],
+                      "seed_distribution": seeds[3], "segment_insertion": seeds[4], "seed_insertion": seeds[5]},
+            "waves": waves,
+            "segments": self.segments,
+            "seed_count": self.seeds,
+            "total_spheres": self.total_spheres,
+            # Per wave count / waves of each kind, at the interval the deck really has (whole steps).
+            "segment_rate": self.segments / (waves * rig["pour_every"] * self.timestep),
+            "seed_rate": self.seeds / (waves * rig["pour_every"] * self.timestep),
+        }
+
+
+class Mixture(CylinderLifting):
     name = "mixture"
+    template = "mixture.lmp.j2"
+    geometry = MixtureGeometry
     materials = ("stalk", "seed", "steel")
     contact_pairs = ("stalk-stalk", "stalk-seed", "seed-seed", "stalk-steel", "seed-steel")
     physics: ClassVar[tuple[str, ...]] = ("rolling_friction_model",)
@@ -80,7 +188,7 @@ class Mixture(Experiment):
                                 doc="seed thickness (ellipsoid axis)"),
         "seed_spheres": Field(int, default=5, low=MIN_SPHERES, high=MAX_SPHERES, series=True,
                               doc="spheres per seed clump"),
-        **{k: Repose.conditions[k] for k in RIG},
+        **RIG_CONDITIONS,
     }
     responses: ClassVar[dict[str, str]] = {
         **{k: v for k, v in Repose.responses.items() if k != "n_particles"},
@@ -99,22 +207,8 @@ class Mixture(Experiment):
         if not c["seed_length"] >= c["seed_width"] >= c["seed_thickness"]:
             raise DemcalError(f"{sec} seed_width: seed_length >= seed_width >= seed_thickness is needed (got "
                               f"{c['seed_length']:g}, {c['seed_width']:g}, {c['seed_thickness']:g} m)")
-        if c["segment_length"] < 2 * c["sphere_radius"]:
-            raise DemcalError(f"{sec} segment_length: {c['segment_length']:g} m is shorter than one "
-                              f"sphere diameter ({2 * c['sphere_radius']:g} m)")
-        if c["spheres_per_segment"] == 1 and not math.isclose(c["segment_length"], 2 * c["sphere_radius"]):
-            raise DemcalError(f"{sec}: a one-sphere segment has segment_length = 2 sphere_radius")
-        longest = max(c["segment_length"] + 2 * c["sphere_radius"], c["seed_length"])
-        if c["cylinder_inner_diameter"] <= longest:
-            raise DemcalError(f"{sec} cylinder_inner_diameter: {c['cylinder_inner_diameter']:g} m is "
-                              f"narrower than a segment ({c['segment_length']:g} m long) can turn in")
-        if c["plate_size"] < 2 * c["cylinder_inner_diameter"]:
-            raise DemcalError(f"{sec} plate_size: {c['plate_size']:g} m must be at least twice the "
-                              "cylinder diameter or the heap runs off the plate")
-        for name, material in case.materials.items():
-            if not youngs_modulus(material) < math.inf:
-                raise DemcalError(f"{where} [materials.{name}] shear_modulus: {material['shear_modulus']:g} Pa "
-                                  "gives a Young's modulus 2 G (1 + nu) that is not finite")
+        self.check_rig(case, where, max(c["segment_length"] + 2 * c["sphere_radius"], c["seed_length"]),
+                       "a segment or a seed")
         geo = MixtureGeometry(case)
         for name, mass in (("stalk", geo.segment_mass), ("seed", geo.seed_mass)):
             if not 0 < mass < math.inf:
@@ -124,89 +218,24 @@ class Mixture(Experiment):
             key = "seed_mass" if c["seed_mass"] > 0 else "seed_mass_fraction"
             raise DemcalError(f"{sec} {key}: {c[key]:g} makes {geo.seed_count:.3g} seeds of "
                               f"{geo.seed_mass:.3g} kg (1 to {MAX_SEEDS} allowed)")
-        if geo.fill_region[1] <= 0:
-            raise DemcalError(f"{sec} cylinder_height: {c['cylinder_height']:g} m leaves no room below the "
-                              f"pouring slab ({geo.fill_region[2] - geo.fill_region[1]:g} m deep): raise it")
-        if geo.insert_fraction > MAX_INSERT_FRACTION:
-            raise DemcalError(
-                f"{sec}: {geo.segments} segments and {geo.seeds} seeds would fill "
-                f"{100 * geo.insert_fraction:.0f}% of the tube below its pouring slab (at most "
-                f"{100 * MAX_INSERT_FRACTION:.0f}%): raise cylinder_height or cylinder_inner_diameter")
-        self._check_counts(case, geo, where)
-
-    def _check_counts(self, case: Case, geo: MixtureGeometry, where: str) -> None:
-        """The timestep and every step count the deck derives must be numbers LIGGGHTS can hold."""
-        n, sec, num = case.numerics, f"{where} [mixture]", f"{where} [numerics]"
-        dt = geo.timestep
-        if not 0 < dt < math.inf:
-            raise DemcalError(f"{where} [materials]: the timestep ({dt:g} s, timestep_fraction of the Rayleigh "
-                              "time of the smallest sphere) is not a usable number")
-        chunk = max(1, round(n["check_interval"] / dt)) * dt
-        counts = {
-            f"{num} check_interval": n["check_interval"] / dt,
-            f"{num} min_phase_time": n["min_phase_time"] / chunk,
-            f"{num} max_fill_time": (n["max_fill_time"] + geo.pour_time) / chunk,
-            f"{num} max_settle_time": n["max_settle_time"] / chunk,
-            f"{sec}: the interval between pouring waves": geo.pour[1] / dt,
-            f"{sec} lift_speed": geo.cyl_height / case.conditions["lift_speed"] / chunk,
-        }
-        for what, count in counts.items():
-            if not count <= MAX_COUNT:
-                raise DemcalError(f"{what}: needs {count:.3g} steps or settle checks of {dt:.3g} s; LIGGGHTS "
-                                  f"counts steps in 32-bit integers (at most {MAX_COUNT})")
-        if not geo.ke_threshold < math.inf or not case.conditions["lift_speed"] * chunk < math.inf:
-            raise DemcalError(f"{num} settle_velocity: the kinetic energy threshold or the lift per settle "
-                              "check is not a usable number")
-
-    def inputs(self, case: Case) -> dict[str, str]:
-        geo = MixtureGeometry(case)
-        return {
-            "in.deck": deck.render("mixture.lmp.j2", geo.context()),
-            geo.plate_mesh: meshes.plate_stl(geo.plate_size),
-            geo.cylinder_mesh: meshes.tube_stl(geo.cyl_radius, geo.cyl_height),
-        }
+        self.check_fill(case, geo, where, f"{geo.segments} segments and {geo.seeds} seeds")
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
         geo = MixtureGeometry(case)
         messages = read_messages(run_dir)
-        inserted = _count(messages, "inserted atoms")
+        inserted = log_count(messages, "inserted atoms")
         if inserted < geo.total_spheres:
             raise RunFailed(f"only {inserted} of {geo.total_spheres} spheres ({geo.segments} segments, "
                             f"{geo.seeds} seeds) were poured within max_fill_time; raise it or "
                             "cylinder_inner_diameter")
         record = lift_record(messages, inserted, geo.timestep)
-        snap = read_dump(run_dir / "final.dump", columns=("type", "x", "y", "z", "radius"))
+        snap = final_snapshot(run_dir)
         # As in the repose experiment, a heap too flat for an angle still has a height and a spread; the
         # counts "within the base radius" then have no radius to count in.
         heap, responses = measured_heap(snap, heap_settings(0))
         kinds = heap_kinds(snap, heap, geo) if heap else dict.fromkeys(KINDS, math.nan)
         return {**responses, **heap_moments(snap["x"], snap["y"], snap["z"]), **kinds, "seeds": geo.seeds,
                 **record}
-
-    def progress(self, run_dir: Path, case: Case) -> str:
-        step = last_thermo_step(run_dir / "log.liggghts")
-        if step is None:
-            return "starting"
-        try:
-            text = (run_dir / "log.liggghts").read_text(errors="replace")
-        except OSError:
-            return "starting"
-        t = step * MixtureGeometry(case).timestep
-        for marker, phase in (("demcal: phase settle", "writing the heap"), ("demcal: phase lift", "settle"),
-                              ("demcal: phase fill", "lift")):
-            if marker in text:
-                return f"{phase}, {t:.2f} s simulated"
-        return f"fill, {t:.2f} s simulated"
-
-    def plot(self, run_dir: Path, path: Path, title: str) -> None:
-        try:
-            snap = read_dump(run_dir / "final.dump")
-        except DemcalError as err:
-            raise RunFailed(f"no measurable heap: {err}") from None
-        heap = measured_heap(snap, heap_settings(0))[0]
-        if heap is None:
-            raise RunFailed("no heap profile to plot: the heap is too small or flat to carry an angle")
-        plot_heap_profile(heap, path, title=title)
 
 
 def heap_kinds(snap, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:
@@ -221,160 +250,3 @@ def heap_kinds(snap, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, floa
     mass = segments * geo.segment_mass + seeds * geo.seed_mass
     return {"segments_in_heap": round(segments, 1), "seeds_in_heap": round(seeds, 1),
             "seed_mass_fraction_in_heap": seeds * geo.seed_mass / mass if mass > 0 else math.nan}
-
-
-class MixtureGeometry:
-    """Everything the deck needs, derived from a case (pure)."""
-
-    def __init__(self, case: Case):
-        c = case.conditions
-        self.case = case
-        self.cyl_radius = c["cylinder_inner_diameter"] / 2.0
-        self.cyl_height = c["cylinder_height"]
-        self.plate_size = c["plate_size"]
-        self.length = c["segment_length"]
-        self.radius = c["sphere_radius"]
-        self.spheres = c["spheres_per_segment"]
-        self.segments = c["segments"]
-        stalk, seed = case.materials["stalk"], case.materials["seed"]
-        self.segment_volume = segment_volume(self.length, self.radius, self.spheres)
-        self.segment_mass = stalk["density"] * self.segment_volume
-        self.seed: SeedClump = seed_clump(c["seed_length"], c["seed_width"], c["seed_thickness"],
-                                          c["seed_spheres"])
-        self.seed_volume = self.seed.volume
-        self.seed_mass = seed["density"] * self.seed_volume
-        if c["seed_mass"] > 0:
-            mass = c["seed_mass"]
-        else:
-            f = c["seed_mass_fraction"]
-            mass = f / (1.0 - f) * self.segments * self.segment_mass
-        # Seeds the seed mass stands for (check() bounds it before it is rounded).
-        self.seed_count = mass / self.seed_mass if self.seed_mass > 0 else math.inf
-        self.seeds = max(1, round(self.seed_count)) if self.seed_count <= MAX_SEEDS else 1
-        self.total_spheres = self.segments * self.spheres + self.seeds * len(self.seed.radii)
-        self.max_radius = max(self.radius, max(self.seed.radii))
-        self.timestep = case.numerics["timestep_fraction"] * min(
-            rayleigh_time(self.radius, stalk["density"], stalk["shear_modulus"], stalk["poisson_ratio"]),
-            rayleigh_time(self.seed.min_radius, seed["density"], seed["shear_modulus"], seed["poisson_ratio"]))
-
-    @property
-    def plate_mesh(self) -> str:
-        return f"meshes/repose-plate-{self.plate_size:g}m.stl"
-
-    @property
-    def cylinder_mesh(self) -> str:
-        return f"meshes/repose-cylinder-d{2 * self.cyl_radius:g}m-h{self.cyl_height:g}m.stl"
-
-    @property
-    def mixture_mass(self) -> tuple[float, float]:
-        """Mass (kg) of all segments and of all seeds."""
-        return self.segments * self.segment_mass, self.seeds * self.seed_mass
-
-    @property
-    def solid_volume(self) -> float:
-        return self.segments * self.segment_volume + self.seeds * self.seed_volume
-
-    @cached_property
-    def fill_region(self) -> tuple[float, float, float]:
-        """Radius and z range (m) of the pouring slab at the top of the tube (as in repose)."""
-        top = self.cyl_height - 0.5 * self.max_radius
-        return (self.cyl_radius - 0.1 * self.max_radius,
-                top - max(2.0 * max(self.length, self.seed.length), self.cyl_height / 4.0), top)
-
-    @cached_property
-    def pour(self) -> tuple[int, float]:
-        """Particles per pouring wave (each filling `pour_fraction` of the slab with particles of the
-        mixture's mean volume) and the interval between waves (s)."""
-        r, z0, z1 = self.fill_region
-        mean_volume = self.solid_volume / (self.segments + self.seeds)
-        per_wave = self.case.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / mean_volume
-        return max(1, math.floor(per_wave)), math.sqrt(2.0 * (z1 - z0) / 9.81)
-
-    @property
-    def waves(self) -> int:
-        """Pouring waves: each kind is spread evenly over them."""
-        return math.ceil((self.segments + self.seeds) / self.pour[0])
-
-    @property
-    def pour_time(self) -> float:
-        return self.waves * self.pour[1]
-
-    @property
-    def insert_fraction(self) -> float:
-        """Solid volume of the mixture over the tube volume below the slab."""
-        return self.solid_volume / (math.pi * self.cyl_radius**2 * self.fill_region[1])
-
-    @property
-    def ke_threshold(self) -> float:
-        return 0.5 * sum(self.mixture_mass) * self.case.numerics["settle_velocity"] ** 2
-
-    def context(self) -> dict:
-        case, n = self.case, self.case.numerics
-        names = ("stalk", "seed", "steel")
-        mats = [case.materials[m] for m in names]
-        moduli = [youngs_modulus(m) for m in mats]
-
-        def table(key: str) -> list[float]:
-            # Row-major over the types stalk, seed, steel; steel-steel never touches (stalk-steel's value).
-            out = []
-            for a in names:
-                for b in names:
-                    out.append(case.contact("stalk", "steel")[key] if a == b == "steel"
-                               else case.contact(a, b)[key])
-            return out
-
-        check_every = max(1, round(n["check_interval"] / self.timestep))
-        chunk = check_every * self.timestep
-        lift_speed = case.conditions["lift_speed"]
-        fill_r, fill_z0, fill_z1 = self.fill_region
-        margin = 0.05 * self.plate_size
-        half = self.plate_size / 2.0 + margin
-        seeds = prime_seeds(case.seed, 6)
-        waves = self.waves
-        pour_every = max(1, round(self.pour[1] / self.timestep))
-        return {
-            "hard_particles": max(moduli) > 1e9,
-            "soft_particles": min(moduli) < 5e6,
-            "box": {"xlo": -half, "xhi": half, "ylo": -half, "yhi": half, "zlo": -margin,
-                    "zhi": 2.0 * self.cyl_height + margin},
-            "skin": self.max_radius,
-            "bin_size": 3.0 * self.max_radius,
-            "youngs_modulus": moduli,
-            "poisson_ratio": [m["poisson_ratio"] for m in mats],
-            "restitution": table("restitution"),
-            "static_friction": table("static_friction"),
-            "rolling_friction": table("rolling_friction"),
-            "rolling_friction_model": case.physics["rolling_friction_model"],
-            "timestep": self.timestep,
-            "plate_mesh": self.plate_mesh,
-            "cylinder_mesh": self.cylinder_mesh,
-            "stalk_spheres": [[round(float(v), 12) for v in p] + [self.radius]
-                              for p in sphere_centres(self.length, self.radius, self.spheres)],
-            "seed_spheres": self.seed.spheres(),
-            "segment_length": self.length,
-            "seed_size": [self.seed.length, self.seed.width, self.seed.thickness],
-            "stalk_density": case.materials["stalk"]["density"],
-            "seed_density": case.materials["seed"]["density"],
-            "seeds": {"stalk": seeds[0], "seed": seeds[1], "segment_distribution": seeds[2],
-                      "seed_distribution": seeds[3], "segment_insertion": seeds[4], "seed_insertion": seeds[5]},
-            "fill_radius": fill_r, "fill_zlo": fill_z0, "fill_zhi": fill_z1,
-            "waves": waves,
-            "segments": self.segments,
-            "seed_count": self.seeds,
-            "total_spheres": self.total_spheres,
-            # Per wave count / waves of each kind, at the interval the deck really has (whole steps).
-            "segment_rate": self.segments / (waves * pour_every * self.timestep),
-            "seed_rate": self.seeds / (waves * pour_every * self.timestep),
-            "pour_every": pour_every,
-            "pour_velocity": -0.5,
-            "check_every": check_every,
-            "min_chunks": max(1, math.ceil(n["min_phase_time"] / chunk)),
-            "fill_chunks": max(1, math.ceil((n["max_fill_time"] + self.pour_time) / chunk)),
-            "settle_chunks": max(1, math.ceil(n["max_settle_time"] / chunk)),
-            "ke_threshold": self.ke_threshold,
-            "lift_speed": lift_speed,
-            "lift_per_chunk": lift_speed * chunk,
-            "lift_chunks": math.ceil(self.cyl_height / (lift_speed * chunk)) + 1,
-            "clearance": 2.0 * self.max_radius,
-            "timestep_warn_fraction": min(0.5, n["timestep_fraction"] * 1.1),
-        }

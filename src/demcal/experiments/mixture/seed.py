@@ -25,7 +25,7 @@ from functools import cache
 import numpy as np
 
 from demcal.core.errors import DemcalError
-from demcal.experiments.repose.experiment import axial_union_volume
+from demcal.experiments.repose.rig import axial_union_volume
 
 MIN_SPHERES = 3
 MAX_SPHERES = 5
