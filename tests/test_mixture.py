@@ -146,6 +146,12 @@ def test_registered_with_its_materials_and_pairs():
     ({"shear_modulus = 1.0e7": "shear_modulus = 1e308"}, r"\[materials.seed\] shear_modulus: .* not finite"),
     ({'rolling_friction_model = "epsd2"': 'rolling_friction_model = "epsd2"\ncohesion = "sjkr"'},
      r"\[physics\] cohesion: experiment mixture does not use this switch"),
+    # The rig's checks, which the mixture shares with the repose experiment (repose/rig.py).
+    ({"settle_velocity = 0.02": "settle_velocity = 1e200"}, r"\[numerics\] settle_velocity: .* not a usable number"),
+    ({"max_settle_time = 1.0": "max_settle_time = 1e300"}, r"\[numerics\] max_settle_time: .* 32-bit integers"),
+    ({"plate_size = 0.3": "plate_size = 0.05"}, r"\[mixture\] plate_size: 0.05 m must be at least twice"),
+    ({"[mixture]": "[mixture]\nseed_length = 0.05\nseed_width = 0.004"},
+     r"\[mixture\] cylinder_inner_diameter: 0.045 m is narrower than a segment or a seed \(0.05 m long\)"),
 ])
 def test_bad_inputs_are_one_line_errors_naming_the_field(write_study, changes, message):
     with pytest.raises(DemcalError, match=message) as err:
