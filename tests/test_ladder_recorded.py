@@ -4,14 +4,18 @@ many candidates are scored."""
 
 from __future__ import annotations
 
+import html
 import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from tests.test_report_html import Tables
 
 from demcal.diagnosis.loop import add_effect, run_diagnosis
 from demcal.experiments import load_study
+from demcal.report.data import fmt
+from demcal.report.diagnosis_page import CANDIDATE_SCORES, write_page
 
 REC = Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "recorded"
 
@@ -42,6 +46,7 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     assert set(detect["effect"]) == set(found.scored)
     assert (detect["power_at_least"] <= detect["power"] + 1e-12).all()
     assert "## What these measurements could detect" in summary and "- cohesion: " in summary
+    _check_page(study, base)
     ladder, text = add_effect(study, base, "cohesion", None, None, measurements=meas, live=False, recorded=sims)
     assert list(ladder["model"]) == ["base", "cohesion"]
     # Both rungs on the same measurements: the new one has one parameter more, so one dof less.
@@ -49,3 +54,19 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     assert ladder["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-9)
     assert f"(was {chi2:.3g} on {found.current.calibration.dof})" in text
     assert pd.read_csv(base / "ladder.csv")["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-6)
+
+
+def _check_page(study, base: Path) -> None:
+    """The diagnosis page holds the files' numbers: the candidates' scores cell by cell as candidates.csv has
+    them, why each falls short and what the measurements could detect in the words of verdict.json."""
+    page = write_page(study, base, None).read_text()
+    tables = Tables()
+    tables.feed(page)
+    candidates = pd.read_csv(base / "diagnosis" / "candidates.csv")
+    expected = [[fmt(v) for v in row] for row in candidates[CANDIDATE_SCORES].itertuples(index=False)]
+    assert expected in [t["rows"] for t in tables.tables]
+    verdict = json.loads((base / "diagnosis" / "verdict.json").read_text())
+    words = verdict["detectable_words"]
+    assert len(words) == len(candidates) and all(f"<li>{html.escape(line)}</li>" in page for line in words)
+    for _, row in candidates[candidates["short_of"].notna()].iterrows():
+        assert f"<li><strong>{row['effect']}</strong>: {html.escape(row['short_of'])}</li>" in page

@@ -139,7 +139,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
                "explained_if": v.details.get("explained_if", []),
                # how large each candidate must be to be found (`power.thresholds`)
-               "detectable": limits.to_dict("records")}
+               "detectable": limits.to_dict("records"),
+               # the same in words, as summary.md says it (`power.describe`)
+               "detectable_words": [line.removeprefix("- ") for line in power.describe(limits)] if len(limits) else []}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values,
               # 68 % profile-likelihood intervals (`fitting.profile_intervals`)

@@ -22,6 +22,9 @@ from demcal.report.figures import Figure
 from demcal.report.html import _environment, image
 
 TEMPLATE = "diagnosis.html.j2"
+# The columns of candidates.csv the page's candidate table shows (the rest: below it, or in other sections).
+CANDIDATE_SCORES = ["rank", "effect", "delta_aicc", "held_out_rmse_z", "held_out_gain", "held_out_gain_se",
+                    "excess_explained", "chi2", "dof", "p_value", "clears"]
 
 
 def _csv(path: Path) -> pd.DataFrame:
@@ -71,12 +74,17 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "calibrated": frame_table(calibrated), "fit": frame_table(fit_table),
         "residuals": frame_table(residuals, [*study.varied_conditions, "response", "meas_mean", "meas_se", "meas_n",
                                        "sim_mean", "sim_se", "difference", "z_score"]),
-        "candidates": frame_table(candidates),
+        # The scores side by side; why a candidate is no winner reads as a sentence, not a narrow column. Its
+        # parameters' values are in "What each candidate asks for".
+        "candidates": frame_table(candidates, CANDIDATE_SCORES),
+        "short_of": [(r["effect"], r["short_of"]) for _, r in candidates.iterrows()
+                     if isinstance(r.get("short_of"), str) and r["short_of"]],
         "ladder": frame_table(ladder.drop(columns=["noise_z"], errors="ignore")) if len(ladder) else None,
         "bias": frame_table(_csv(folder / "bias.csv")),
         "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
         "reach": frame_table(_csv(folder / "reachability.csv")),
         "detectable": frame_table(pd.DataFrame(verdict.get("detectable") or [])) if verdict.get("detectable") else None,
+        "detectable_words": verdict.get("detectable_words", []),
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), **figures}
