@@ -152,6 +152,18 @@ def test_measurements_at_an_unsimulated_condition_are_refused(setup):
         search(settings, study, obs, sims, [])
 
 
+def test_a_measured_condition_is_the_studys_level_up_to_rounding(setup):
+    # A CSV written by a spreadsheet may carry 80.00000000001 for 80: it is the level (as `compare` matches
+    # it); 120 is not, and stays to be refused with the levels that are simulated.
+    study, settings, sims = setup
+    summary = pd.DataFrame({"segments": [80.00000000001, 120.0], "response": "heap_height_m", "meas_mean": 0.02,
+                            "meas_se": 0.001, "meas_sd": 0.002, "meas_n": 4})
+    obs = observations(summary, study, ["heap_height_m"])
+    assert list(obs["segments"]) == [80.0, 120.0]
+    with pytest.raises(DemcalError, match=r"at segments = 120 \(simulated at: segments = 40; segments = 80; "):
+        search(settings, study, obs, sims, [])
+
+
 def test_a_realisation_draws_distinct_replicates_and_skips_unmeasured_angles():
     pool = pd.DataFrame({"segments": [40.0] * 6 + [80.0] * 6, "seed": list(range(12)),
                          "repose_angle_deg": [np.nan] * 5 + [20.0] + list(np.arange(6.0)),

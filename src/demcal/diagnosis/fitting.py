@@ -83,9 +83,12 @@ def row_keys(obs: pd.DataFrame, surrogate: Surrogate) -> list[tuple[float, ...]]
 def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
     for key, response in zip(row_keys(obs, surrogate), obs["response"], strict=True):
         if not surrogate.has(key, response):
-            at = ", ".join(f"{c} = {v:g}" for c, v in zip(surrogate.conditions, key, strict=True)) or "the study"
-            raise DemcalError(f"model {model}: no simulations of {response} at {at}; measure at the "
-                              "study's condition series or add the condition to it")
+            at = ", ".join(f"{c} = {v:.12g}" for c, v in zip(surrogate.conditions, key, strict=True)) or "the study"
+            simulated = "; ".join(", ".join(f"{c} = {v:.12g}" for c, v in zip(surrogate.conditions, k, strict=True))
+                                  for k in surrogate.condition_keys() if surrogate.has(k, response))
+            raise DemcalError(f"model {model}: no simulations of {response} at {at} (simulated at: "
+                              f"{simulated or 'none'}); measure at the study's condition series or add the "
+                              "condition to it")
 
 
 class _Terms:

@@ -40,9 +40,20 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
                               f"holds {c} = {study.conditions[c]:g}); make it a condition series")
     if rows.empty:
         raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
+    for c in varied:
+        rows[c] = _snapped(rows[c].to_numpy(dtype=float), [float(v) for v in study.conditions[c]])
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
+    return out
+
+
+def _snapped(values: np.ndarray, levels: Sequence[float]) -> np.ndarray:
+    """Measured condition values as the study's levels where they are one to rounding (0.37000000001 is
+    the level 0.37, as `compare` matches them); any other value stays, to be reported as not simulated."""
+    out = values.copy()
+    for level in levels:
+        out[np.isclose(values, level, rtol=1e-9, atol=0.0)] = level
     return out
 
 
