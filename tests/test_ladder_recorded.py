@@ -59,7 +59,7 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
 def _check_page(study, base: Path) -> None:
     """The diagnosis page holds the files' numbers: the candidates' scores cell by cell as candidates.csv has
     them, why each falls short and what the measurements could detect in the words of verdict.json."""
-    page = write_page(study, base, None).read_text()
+    page = html.unescape(write_page(study, base, None).read_text())
     tables = Tables()
     tables.feed(page)
     candidates = pd.read_csv(base / "diagnosis" / "candidates.csv")
@@ -67,6 +67,21 @@ def _check_page(study, base: Path) -> None:
     assert expected in [t["rows"] for t in tables.tables]
     verdict = json.loads((base / "diagnosis" / "verdict.json").read_text())
     words = verdict["detectable_words"]
-    assert len(words) == len(candidates) and all(f"<li>{html.escape(line)}</li>" in page for line in words)
+    assert len(words) == len(candidates) and all(f"<li>{line}</li>" in page for line in words)
     for _, row in candidates[candidates["short_of"].notna()].iterrows():
-        assert f"<li><strong>{row['effect']}</strong>: {html.escape(row['short_of'])}</li>" in page
+        assert f"<li><strong>{row['effect']}</strong>: {row['short_of']}</li>" in page
+
+
+def test_a_parameter_at_its_range_end_is_said_so_on_a_mixture_series(tmp_path: Path) -> None:
+    # The shipped mixture-fraction measurements with longer seeds (docs/scenarios.md, "A mixture series")
+    # pull the stalk-seed friction to the top of its range [0.5, 1]: the summary and the page say so.
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "mixture-series.toml")
+    meas, sims = REC / "seed-shape-fraction-measurements.csv", REC / "mixture-series-simulations.csv"
+    base = tmp_path / "mixture-series"
+    found, _ = run_diagnosis(study, base, None, None, measurements=meas, run=False, recorded=sims)
+    path = "contacts.stalk-seed.static_friction"
+    assert found.current.calibration.values[path] == pytest.approx(1.0, abs=0.005)
+    note = json.loads((base / "diagnosis" / "verdict.json").read_text())["noise_note"]
+    assert f"{path} calibrates to the upper end of its range (1 in [0.5, 1])" in note
+    assert note in (base / "diagnosis" / "summary.md").read_text()
+    assert note in html.unescape(write_page(study, base, None).read_text())
