@@ -168,7 +168,7 @@ def _signals_as_interrupt(stopper: Stopper | None = None) -> Iterator[None]:
     """SIGTERM and SIGHUP stop a batch like Ctrl-C: its engines are stopped and their runs stay
     pending (the engines run in sessions of their own, so only demcal sees the signal). With a
     stopper, it is marked stopping first, so an engine that ends at that moment is not judged."""
-    def handler(signum, frame):
+    def handler(signum: int, frame: Any) -> None:
         if stopper is not None:
             stopper.stop()
         raise KeyboardInterrupt

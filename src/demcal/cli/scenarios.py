@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,9 @@ from demcal.cli.run import (
 )
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, read_csv_table
+
+if TYPE_CHECKING:  # the study module loads with the command that needs it
+    from demcal.core.study import Study
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -148,6 +152,6 @@ def _pool(path: Path) -> pd.DataFrame:
     return pd.read_csv(path, dtype={"run_id": str})
 
 
-def _responses(study) -> list[str]:
+def _responses(study: Study) -> list[str]:
     """The responses a scenario study diagnoses: its [diagnosis] responses (else the first two)."""
     return list(study.extra["diagnosis"].get("responses") or list(study.spec.responses)[:2])

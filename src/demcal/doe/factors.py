@@ -11,6 +11,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from demcal.core.errors import DemcalError
 
@@ -64,11 +65,11 @@ class Factor:
         """Actual distance that corresponds to one coded unit."""
         return 1.0 if self.low is None else (self.high - self.low) / 2.0  # type: ignore[operator]
 
-    def to_coded(self, actual):
+    def to_coded(self, actual: ArrayLike) -> np.ndarray:
         """Coded value(s) of actual value(s)."""
         return (np.asarray(actual, dtype=float) - self.center) / self.half_range
 
-    def to_actual(self, coded):
+    def to_actual(self, coded: ArrayLike) -> np.ndarray:
         """Actual value(s) of coded value(s)."""
         return self.center + np.asarray(coded, dtype=float) * self.half_range
 

@@ -18,6 +18,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from math import comb
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -235,7 +236,7 @@ class FitResult:
             raise DemcalError(f"prediction points lack factor column(s) {', '.join(missing)}")
         return np.column_stack([f.to_coded(actual[f.name].to_numpy(dtype=float)) for f in self.factors])
 
-    def predict(self, actual: pd.DataFrame, interval: bool = False, alpha: float = 0.05):
+    def predict(self, actual: pd.DataFrame, interval: bool = False, alpha: float = 0.05) -> pd.Series | pd.DataFrame:
         """Predicted response at points given in actual units.
 
         With ``interval=True`` returns a DataFrame with ``predicted, se_mean, ci_low, ci_high,
@@ -451,7 +452,7 @@ class FitResult:
         return _json_clean(out)
 
 
-def _json_clean(obj):
+def _json_clean(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _json_clean(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):

@@ -21,6 +21,7 @@ from demcal.core.study import Study
 from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS
+from demcal.experiments.base import Experiment
 
 #: The responses a reader of each experiment's report asks for, in that order; every other response
 #: of the experiment is bookkeeping of the run and goes to the run-quality table.
@@ -114,7 +115,7 @@ class ReportData:
     cost: dict[str, Any]
 
     @property
-    def experiment(self):
+    def experiment(self) -> Experiment:
         return EXPERIMENTS[self.study.experiment]
 
     @property

@@ -238,7 +238,7 @@ class Mixture(CylinderLifting):
                 **record}
 
 
-def heap_kinds(snap, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:
+def heap_kinds(snap: Any, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:
     """Segments and seeds whose spheres lie on the plate within the heap's base radius (sphere counts
     over spheres per clump), and the seeds' share of the mass there."""
     rho = np.hypot(snap["x"] - heap.centre_m[0], snap["y"] - heap.centre_m[1])

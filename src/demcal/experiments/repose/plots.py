@@ -8,11 +8,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from demcal.core.errors import DemcalError
 from demcal.experiments.repose.heap import ReposeResult
+
+if TYPE_CHECKING:  # matplotlib loads only when a figure is drawn (`_pyplot`)
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["plot_heap_profile", "plot_heap_profiles", "plot_heap_views"]
 
@@ -26,7 +31,7 @@ def _pyplot():
     return plt
 
 
-def _save(fig, out: Path) -> Path:
+def _save(fig: Figure, out: Path) -> Path:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, format="png")
@@ -41,7 +46,7 @@ def _sector_colour(index: int):
     return matplotlib.colormaps["tab10"](index % 10)
 
 
-def _draw_profile(ax, result: ReposeResult, target_deg: float | None = None) -> None:
+def _draw_profile(ax: Axes, result: ReposeResult, target_deg: float | None = None) -> None:
     """Surface points (grey when not fitted, one discrete colour per sector when fitted), each
     sector's fitted line (thin, same colour), the mean fitted flank across the fitted band, the band's
     bounds and, if given, a line at the target angle through the middle of the fitted flank. Equal axis scales, mm."""
