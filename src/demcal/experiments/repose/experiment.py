@@ -113,10 +113,11 @@ class ReposeGeometry(TubeGeometry):
                                                                                            self.spheres)]}
                      for i, (length, v, seed) in enumerate(zip(self.lengths, self.volumes,
                                                                [seeds[0], *seeds[3:]], strict=True))]
+        moduli = [e_stalk] + [e_steel] * (n_types - 1)
         return {
-            **self.rig_context([e_stalk] + [e_steel] * (n_types - 1)),
+            **self.rig_context(moduli),
             "n_types": n_types,
-            "youngs_modulus": [e_stalk] + [e_steel] * (n_types - 1),
+            "youngs_modulus": moduli,
             "poisson_ratio": [stalk["poisson_ratio"]] + [steel["poisson_ratio"]] * (n_types - 1),
             "restitution": pair("restitution"),
             "static_friction": pair("static_friction", plate_ratio * sw["static_friction"]),
