@@ -232,7 +232,7 @@ def test_shipped_stage_files_load() -> None:
         assert [(f.low, f.high) for f in cfg.factors] == RANGES
         assert cfg.steps == ["screen", "steepest", "response_surface", "optimise", "validate"]
     cfg = stage.load_stage(ROOT / "studies" / "calibrate-demo" / "repose-stalk.toml")
-    assert cfg.seeds == [1, 2] and cfg.options["response_surface"]["kind"] == "bbd"
+    assert cfg.seeds == [1, 2, 3, 4] and cfg.options["response_surface"]["kind"] == "bbd"
     for profile in ("calibrate-demo", "paper"):  # the stalk-seed stage builds on its profile's stalk stage
         cfg = stage.load_stage(ROOT / "studies" / profile / "repose-mixture.toml")
         assert cfg.target == pytest.approx(44.63) and cfg.steps == ["response_surface", "optimise", "validate"]
