@@ -6,7 +6,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
+from demcal.core.errors import DemcalError
 from demcal.doe import effects, fit, parse_factors, read_table, steepest_path
 from published import assert_rounds_to
 
@@ -163,3 +165,19 @@ def test_filtration_effects_and_lenth():
     # Lenth: s0 = 1.5 * 2.625, trimmed median 1.75, PSE = 2.625, ME = t(0.975, 5) * PSE = 6.75
     assert_rounds_to(res.lenth_pse, "2.625")
     assert_rounds_to(res.lenth_me, "6.75")
+
+
+def test_effect_standard_errors_from_replicates_give_the_books_f_tests():
+    # Montgomery Example 6.1 (a 2^2 design, 3 replicates): the treatment totals 80, 100, 60, 90, effects
+    # A 8.33, B -5.00, AB 1.67, MS_E 3.92 on 8 dof and F 53.15, 19.13, 2.13. A t test of an effect on the
+    # pure error is that F test: t^2 = F.
+    means = pd.DataFrame({"A": [-1, 1, -1, 1], "B": [-1, -1, 1, 1], "y": [80 / 3, 100 / 3, 60 / 3, 90 / 3]})
+    mse = 3.92  # as printed: the book divides by the rounded MS_E
+    res = effects(means, parse_factors("A,B"), "y", se=np.full(4, (mse / 3) ** 0.5), dof=8)
+    t = res.table.set_index("term")
+    for term, effect, f in (("A", "8.33", "53.15"), ("B", "-5.00", "19.13"), ("A:B", "1.67", "2.13")):
+        assert_rounds_to(t.loc[term, "effect"], effect, term)
+        assert_rounds_to(t.loc[term, "t"] ** 2, f, term)
+    assert t.loc["A", "p"] == pytest.approx(stats.f.sf(t.loc["A", "t"] ** 2, 1, 8))
+    with pytest.raises(DemcalError, match="3 standard errors for 4 data rows"):
+        effects(means, parse_factors("A,B"), "y", se=np.ones(3))

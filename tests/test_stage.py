@@ -115,6 +115,12 @@ def test_stage_screens_climbs_fits_and_meets_a_reachable_target(tmp_path: Path) 
     effects = pd.read_csv(out / "screen_effects.csv").set_index("term")
     assert effects.loc[X[2], "effect"] == pytest.approx(10, abs=0.2)
     assert len(pd.read_csv(out / "screen_design.csv")) == 16
+    # Two seeds a point: the pure error (noise sd 0.05) gives each effect its se and p, and says which
+    # effects stand above the seed noise.
+    noise = summary["screen"]["seed_noise"]
+    assert noise["dof"] == 16 and 0.02 < noise["sd"] < 0.08
+    assert factors["effect_se"].to_numpy() == pytest.approx(noise["sd"] / 8**0.5)  # 2 sd / sqrt(32 runs)
+    assert set(X[:3]) <= set(noise["beyond"]) and (factors.loc[X[:3], "p_pure_error"] < 1e-6).all()
     # Steepest ascent (the centre, 25, is below 30) to the box edge; x1 falls as its effect is negative.
     path = pd.read_csv(out / "steepest_path.csv")
     assert summary["steepest"]["ascent"] and len(path) == 5

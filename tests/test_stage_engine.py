@@ -53,6 +53,26 @@ def test_screen_finds_the_active_effects_with_lenths_me() -> None:
     assert pb.effects.set_index("term").loc[A, "effect"] == pytest.approx(6, abs=0.1)
 
 
+def test_screen_gives_each_effect_its_standard_error_from_the_seed_replicates() -> None:
+    law = lambda p: 10 + 3 * coded(FA, p)  # noqa: E731
+    res = steps.screen(PolynomialEvaluator({"y": law}, seeds=[1, 2, 3, 4], noise=1.0), [FA, FB, FC, FD], "y",
+                       kind="fractional", generators=f"{D}={A}*{B}*{C}")
+    sd, dof = res.noise["sd"], res.noise["dof"]
+    assert dof == 8 * 3 and 0.6 < sd < 1.4  # 24 dof: the pooled sd of unit noise is 1 +- 0.15
+    effects = res.effects.set_index("term")
+    # 8 points of 4 seeds: an effect is the difference of two means of 16 runs, se = sd / sqrt(8)
+    assert effects["se"].to_numpy() == pytest.approx(sd / 8**0.5)
+    assert effects.loc[A, "p"] < 1e-6
+    # Over 200 noise realisations a null effect is beyond the noise at p < 0.05 about 10 times (sd 3).
+    false = sum(steps.screen(PolynomialEvaluator({"y": law}, seeds=range(4 * r + 1, 4 * r + 5), noise=1.0),
+                             [FA, FB, FC, FD], "y", kind="fractional", generators=f"{D}={A}*{B}*{C}"
+                             ).effects.set_index("term").loc[C, "p"] < 0.05 for r in range(200))
+    assert 2 <= false <= 22
+    one_seed = steps.screen(PolynomialEvaluator({"y": law}, noise=1.0), [FA, FB, FC, FD], "y", kind="fractional",
+                            generators=f"{D}={A}*{B}*{C}")
+    assert one_seed.noise["dof"] == 0 and "se" not in one_seed.effects
+
+
 def test_steepest_ascent_follows_the_gradient_with_the_others_at_midpoints() -> None:
     law = lambda p: 10 + 3 * coded(FA, p) - 2 * coded(FB, p) + 0 * p.get(C, 0)  # noqa: E731
     ev = PolynomialEvaluator({"y": law})

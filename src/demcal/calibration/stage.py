@@ -395,16 +395,25 @@ def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write
                "goes on: among the largest effects (too few beyond the ME)" if n in filled else
                "fixed at its midpoint")
         rows.append({"factor": n, "effect": float(mains.loc[n, "effect"]), "rank": rank,
+                     "effect_se": float(mains["se"].get(n, math.nan)) if "se" in mains else math.nan,
+                     "p_pure_error": float(mains["p"].get(n, math.nan)) if "p" in mains else math.nan,
                      "lenth_pse": res.lenth["pse"], "lenth_me": me, "lenth_sme": res.lenth["sme"],
                      "active": n in active, "decision": why, "value": None if n in keep else f.center})
     write("screen_factors.csv", pd.DataFrame(rows))
+    # Beside Lenth's choice (the paper's, for unreplicated designs): which effects the seed replicates
+    # show to stand above the seed noise, so that a reader sees whether the choice is the data's.
+    clear = [r["factor"] for r in rows if r["p_pure_error"] < opts["alpha"]]
     state.screen_data = res.design
     state.fixed.update({f.name: f.center for f in state.factors if f.name not in keep})
     state.factors = [f for f in state.factors if f.name in keep]
     summary["screen"] = {"lenth": res.lenth, "active": active, "goes_on": [f.name for f in state.factors],
-                         "fixed": {k: v for k, v in state.fixed.items() if k in names}}
+                         "fixed": {k: v for k, v in state.fixed.items() if k in names},
+                         "seed_noise": {**res.noise, "beyond": clear}}
     _say(stream, f"screen: Lenth's ME {me:.3g}; active: {', '.join(active) or 'none'}; going on: "
                  f"{', '.join(f.name for f in state.factors)}")
+    if res.noise["dof"]:
+        _say(stream, f"screen: seed-to-seed sd {res.noise['sd']:.3g} ({res.noise['dof']} dof); beyond the seed "
+                     f"noise at p < {opts['alpha']:g}: {', '.join(clear) or 'none'}")
 
 
 def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,

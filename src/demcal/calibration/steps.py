@@ -94,8 +94,9 @@ def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int,
 @dataclass
 class Screen:
     design: pd.DataFrame   # the design with the response
-    effects: pd.DataFrame  # term, effect, sum_sq, contribution_pct, aliases, active (|effect| > ME)
+    effects: pd.DataFrame  # term, effect, sum_sq, contribution_pct, aliases, [se, t, p], active (|effect| > ME)
     lenth: dict[str, float] = field(default_factory=dict)  # pse, me, sme
+    noise: dict[str, float] = field(default_factory=dict)  # sd (pooled seed-to-seed), dof: the pure error
 
 
 def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kind: str = "fractional",
@@ -103,7 +104,8 @@ def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kin
            paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
            alpha: float = 0.05) -> Screen:
     """A two-level screening design (`fractional` with generators, `factorial`, or `pb`), its effects
-    and Lenth's margin of error; `active` marks effects beyond the ME."""
+    and Lenth's margin of error; `active` marks effects beyond the ME. With seed replicates the effects
+    also carry their standard error, t and p from the pure error (`pure_error`)."""
     if kind == "fractional":
         if not generators:
             raise DemcalError("a fractional screening design needs generators, e.g. x4=x1*x2*x3")
@@ -115,10 +117,26 @@ def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kin
     else:
         raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
     data = measure(ev, design, factors, response, paths=paths, base=base)
-    res = doe.effects(data, list(factors), response, max_order=1 if kind == "pb" else None, alpha=alpha)
+    sd, dof = pure_error(data, response)
+    res = doe.effects(data, list(factors), response, max_order=1 if kind == "pb" else None, alpha=alpha,
+                      se=None if dof == 0 else sd / np.sqrt(data["n"].to_numpy(dtype=float)), dof=dof or None)
     table = res.table.copy()
     table["active"] = table["effect"].abs() > res.lenth_me if np.isfinite(res.lenth_me) else False
-    return Screen(data, table, {"pse": res.lenth_pse, "me": res.lenth_me, "sme": res.lenth_sme})
+    return Screen(data, table, {"pse": res.lenth_pse, "me": res.lenth_me, "sme": res.lenth_sme},
+                  {"sd": sd, "dof": dof})
+
+
+def pure_error(table: pd.DataFrame, response: str) -> tuple[float, int]:
+    """The pooled seed-to-seed standard deviation of `response` over the points of a `measure` table
+    (from each point's `<response>_se` and `n`, in the response's unit) and its degrees of freedom,
+    the sum of n - 1; (nan, 0) without replicates."""
+    n = table["n"].to_numpy(dtype=float)
+    se = table[f"{response}_se"].to_numpy(dtype=float)
+    rep = (n > 1) & np.isfinite(se)
+    dof = int((n[rep] - 1).sum())
+    if dof == 0:
+        return float("nan"), 0
+    return float(np.sqrt((n[rep] * se[rep] ** 2 * (n[rep] - 1)).sum() / dof)), dof
 
 
 @dataclass

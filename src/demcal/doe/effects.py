@@ -1,5 +1,6 @@
 """Effects of two-level designs: effect estimates, sums of squares, percent contribution, alias
-classes and Lenth's pseudo standard error for unreplicated designs."""
+classes, Lenth's pseudo standard error for unreplicated designs, and for replicated ones each
+effect's standard error from the pure error."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from demcal.doe.table import validate_table
 @dataclass
 class EffectsResult:
     """Effect table plus Lenth statistics; ``table`` has columns ``term, effect, sum_sq,
-    contribution_pct, aliases``."""
+    contribution_pct, aliases`` and, given the rows' standard errors, ``se, t, p``."""
 
     table: pd.DataFrame
     lenth_pse: float
@@ -62,7 +63,7 @@ def _word(idx: tuple[int, ...], names: list[str]) -> str:
 
 
 def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order: int | None = None,
-            alpha: float = 0.05) -> EffectsResult:
+            alpha: float = 0.05, se: np.ndarray | None = None, dof: float | None = None) -> EffectsResult:
     """Effects of a two-level (full or regular fractional) factorial.
 
     Factor values must code to -1/+1; rows with every factor at 0 are centre points and are left out
@@ -70,6 +71,12 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     ``max_order`` (default: all) is formed; words with identical or sign-reversed columns are
     aliases and share one row, named by the first word in standard order. ``contribution_pct`` is
     each sum of squares as a percentage of the corrected total sum of squares of the factorial runs.
+
+    ``se`` gives each row's standard error (a row that is the mean of replicate runs: the pure error
+    over the square root of its count, in the response's unit): each effect, a difference of two means
+    of rows, then has its standard error ``se``, ``t`` = effect / se and the two-sided ``p`` of a t
+    distribution with ``dof`` degrees of freedom (the pure error's; None: the normal distribution).
+    Lenth's statistics stay beside them; they need no replicates.
     """
     check_unique(factors)
     clean = validate_table(data, factors, response)
@@ -96,6 +103,7 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
             f"centre ({f.center:g}) level"
         )
     X = np.sign(X)
+    row_se = None if se is None else _row_se(se, len(y))[~center]
     n = len(yf)
     if n < 2:
         raise DemcalError("effects need at least two factorial runs")
@@ -127,10 +135,26 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
         contrast = float(col @ yf)
         ss = contrast**2 / n if plus.sum() == minus.sum() else float(
             plus.sum() * minus.sum() / n * eff**2)
-        rows.append({"term": entry["term"], "effect": eff, "sum_sq": ss,
-                     "contribution_pct": 100 * ss / sst if sst > 0 else float("nan"),
-                     "aliases": " = ".join(entry["aliases"])})
-    table = pd.DataFrame(rows, columns=["term", "effect", "sum_sq", "contribution_pct", "aliases"])
+        row = {"term": entry["term"], "effect": eff, "sum_sq": ss,
+               "contribution_pct": 100 * ss / sst if sst > 0 else float("nan"), "aliases": " = ".join(entry["aliases"])}
+        if row_se is not None:
+            var = (row_se[plus] ** 2).sum() / plus.sum() ** 2 + (row_se[minus] ** 2).sum() / minus.sum() ** 2
+            s = float(np.sqrt(var))
+            tval = eff / s if s > 0 else float("nan")
+            tail = stats.norm.sf(abs(tval)) if dof is None else stats.t.sf(abs(tval), dof)
+            row.update(se=s, t=tval, p=float(2 * tail))
+        rows.append(row)
+    columns = ["term", "effect", "sum_sq", "contribution_pct", "aliases"] + ([] if row_se is None else ["se", "t", "p"])
+    table = pd.DataFrame(rows, columns=columns)
     pse, me, sme = lenth(table["effect"].to_numpy(), alpha) if len(table) >= 2 else (float("nan"),) * 3
     return EffectsResult(table=table, lenth_pse=pse, lenth_me=me, lenth_sme=sme, n_runs=len(y),
                          n_center=int(center.sum()), total_ss=sst)
+
+
+def _row_se(se: np.ndarray, n_rows: int) -> np.ndarray:
+    out = np.asarray(se, dtype=float).ravel()
+    if out.size != n_rows:
+        raise DemcalError(f"effects: {out.size} standard errors for {n_rows} data rows")
+    if not (np.isfinite(out) & (out >= 0)).all():
+        raise DemcalError("effects: the rows' standard errors must be finite numbers >= 0")
+    return out

@@ -201,7 +201,10 @@ def effects_figure(view: StageView, out: Path) -> Figure | None:
     fig = MplFigure(figsize=(6.0, 0.45 * len(t) + 1.4))
     ax = fig.add_subplot()
     colours = ["#2a7" if str(d).startswith("goes on") else "#999" for d in t["decision"]]
-    ax.barh(range(len(t)), t["effect"].abs(), color=colours)
+    se = t["effect_se"].to_numpy(dtype=float) if "effect_se" in t else np.full(len(t), np.nan)
+    noise = bool(np.isfinite(se).all())
+    ax.barh(range(len(t)), t["effect"].abs(), color=colours, xerr=2 * se if noise else None,
+            error_kw={"ecolor": "#333", "capsize": 3, "lw": 1})
     ax.set_yticks(range(len(t)), [str(n) for n in t["factor"]], fontsize=8)
     ax.invert_yaxis()
     me = float(t["lenth_me"].iloc[0])
@@ -211,7 +214,9 @@ def effects_figure(view: StageView, out: Path) -> Figure | None:
     ax.set_xlabel(f"|effect| on {header(view.response)}")
     return Figure(_save(fig, out / f"{view.slug}-effects.png"),
                   "Screening: the size of each main effect (green: goes on to the next step; grey: fixed at "
-                  "its midpoint) against Lenth's margin of error (dashed).")
+                  "its midpoint) against Lenth's margin of error (dashed)"
+                  + ("; the error bars are two standard errors of the effect from the seed replicates." if noise
+                     else "."))
 
 
 def _surface_data(view: StageView) -> tuple[pd.DataFrame, list[doe.Factor], dict[str, float]] | None:
