@@ -162,8 +162,24 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
     assert sorted(results.status) == ["done", "done", "failed"] and 10_002 in set(results.seed)
 
     ev, _ = _evaluator(tmp_path / "always", lambda job: "out of memory")
-    with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
+    with pytest.raises(DemcalError, match=r"1 design point\(s\) have no run left after a retry with a new "
+                                          r"seed: .*out of memory"):
         ev.evaluate([{A: 0.4}])
+    with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
+        ev.evaluate_runs([{A: 0.4}])
+
+
+def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_path: Path) -> None:
+    def no_flank(job):  # seed 1 and its retry at restitution 0.4 leave a heap without an angle
+        if job.case.seed != 2 and job.case.contacts["stalk-stalk"]["restitution"] == 0.4:
+            return "no measurable heap"
+        return _angle(job)
+
+    ev, _ = _evaluator(tmp_path, no_flank, seeds="[1, 2]")
+    table = ev.evaluate([{A: 0.4}, {A: 0.5}])
+    assert list(table["n"]) == [1, 2] and list(table["repose_angle_deg"]) == pytest.approx([42, 51.5])
+    assert len(ev.missing) == 1 and "no measurable heap" in ev.missing[0]
+    assert "1 run(s) failed again after a retry with a new seed and are left out" in ev.stream.getvalue()
 
 
 def test_a_run_without_the_stage_response_is_retried_when_the_evaluator_requires_it(tmp_path: Path) -> None:
@@ -250,7 +266,7 @@ def test_a_run_stopped_from_outside_runs_once_more_when_the_stage_resumes(tmp_pa
     import json
 
     ev, _ = _evaluator(tmp_path, lambda job: "LIGGGHTS caught SIGTERM sent from outside demcal")
-    with pytest.raises(DemcalError, match="failed again"):
+    with pytest.raises(DemcalError, match="no run left after a retry"):
         ev.evaluate([{A: 0.4}])
     for status in (tmp_path / "runs" / "ev").glob("*/status.json"):  # as the driver marks such a run
         status.write_text(json.dumps({**json.loads(status.read_text()), "transient": True, "attempt": 1}))

@@ -8,10 +8,11 @@ Every run the evaluator has seen stays listed in the study's results.csv.
 
 A failed run is retried once with a new seed (counting up from 10001 above the study's largest seed, clear
 of the seeds of repeated points); when the deck has no random element the new seed renders the same run, which is
-then run once more. A point still lacking a run after that raises DemcalError naming the runs and
-their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv). A run
-that finished without one of the `require`d responses (a heap too flat to carry an angle) counts as
-failed here: a stage cannot fit a design table with a hole in it.
+then run once more. A run still failed after that is left out of its point's mean while the point
+has other seeds (reported on the stream); a point left with no run raises DemcalError naming the runs
+and their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv). A
+run that finished without one of the `require`d responses (a heap too flat to carry an angle) counts
+as failed here: a stage cannot fit a design table with a hole in it.
 """
 
 from __future__ import annotations
@@ -56,8 +57,23 @@ class Evaluator:
                  ) -> pd.DataFrame:
         """One row per point x condition (points outermost, in the order given): the factor values, the
         varied conditions, every response's mean over seeds, `<response>_se` (standard error; NaN for
-        one seed) and `n`, and `run_ids` (';'-joined)."""
-        return summarise(self.evaluate_runs(points, conditions), self.responses)
+        one seed) and `n`, and `run_ids` (';'-joined).
+
+        A run still failed after its retry is left out of its point's mean when the point has other
+        seeds (its `n` says how many are in; the runs left out are in `missing` and on the stream); a
+        point x condition with no run left raises DemcalError naming the runs and their reasons."""
+        runs = self.evaluate_runs(points, conditions, strict=False)
+        if self.missing:
+            series = len(self.study.condition_series if conditions is None else conditions)
+            have = set(zip(runs["point"], runs["condition"], strict=True))
+            empty = [(p, c) for p in range(len(points)) for c in range(series) if (p, c) not in have]
+            if empty:
+                raise DemcalError(self._missing_message(f"{len(empty)} design point(s) have no run left after "
+                                                        "a retry with a new seed"))
+            self.stream.write(f"{len(self.missing)} run(s) failed again after a retry with a new seed and are "
+                              f"left out of their points' means: {'; '.join(self.missing[:5])}"
+                              f"{' ...' if len(self.missing) > 5 else ''}\n")
+        return summarise(runs, self.responses)
 
     def evaluate_runs(self, points: Sequence[Point], conditions: Sequence[Mapping[str, Any]] | None = None,
                       strict: bool = True) -> pd.DataFrame:
@@ -91,13 +107,16 @@ class Evaluator:
                 rows.append(row)
         self.missing = missing
         if missing and strict:
-            raise DemcalError(f"study {self.study.name}: {len(missing)} run(s) failed again after a retry with a "
-                              f"new seed: {'; '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}; "
-                              f"see {runner.study_dir(self.study, self.root)}")
+            raise DemcalError(self._missing_message(f"{len(missing)} run(s) failed again after a retry with a "
+                                                    "new seed"))
         if not rows:
             return pd.DataFrame(columns=["point", "condition", *varied, "replicate", "seed", "run_id", "retry",
                                          *self.responses])
         return pd.DataFrame(rows).sort_values(["point", "condition"], kind="stable").reset_index(drop=True)
+
+    def _missing_message(self, what: str) -> str:
+        listed = f"{'; '.join(self.missing[:5])}{' ...' if len(self.missing) > 5 else ''}"
+        return f"study {self.study.name}: {what}: {listed}; see {runner.study_dir(self.study, self.root)}"
 
     def _unusable(self, status: Mapping[str, Any]) -> str:
         """Why a run's status cannot go into the table ('' when it can): not done, or done without a
