@@ -165,8 +165,7 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
     with pytest.raises(DemcalError, match=r"1 design point\(s\) have no run left after a retry with a new "
                                           r"seed: .*out of memory"):
         ev.evaluate([{A: 0.4}])
-    with pytest.raises(DemcalError, match=r"failed again after a retry with a new seed: .*out of memory"):
-        ev.evaluate_runs([{A: 0.4}])
+    assert ev.evaluate_runs([{A: 0.4}], strict=False).empty and "out of memory" in ev.missing[0]
 
 
 def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_path: Path) -> None:
@@ -178,6 +177,7 @@ def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_pat
     ev, _ = _evaluator(tmp_path, no_flank, seeds="[1, 2]")
     table = ev.evaluate([{A: 0.4}, {A: 0.5}])
     assert list(table["n"]) == [1, 2] and list(table["repose_angle_deg"]) == pytest.approx([42, 51.5])
+    assert list(ev.evaluate_runs([{A: 0.4}, {A: 0.5}])["seed"]) == [2, 1, 2]  # as the response surface reads it
     assert len(ev.missing) == 1 and "no measurable heap" in ev.missing[0]
     assert "1 run(s) failed again after a retry with a new seed and are left out" in ev.stream.getvalue()
 

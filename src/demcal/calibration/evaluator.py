@@ -57,30 +57,17 @@ class Evaluator:
                  ) -> pd.DataFrame:
         """One row per point x condition (points outermost, in the order given): the factor values, the
         varied conditions, every response's mean over seeds, `<response>_se` (standard error; NaN for
-        one seed) and `n`, and `run_ids` (';'-joined).
-
-        A run still failed after its retry is left out of its point's mean when the point has other
-        seeds (its `n` says how many are in; the runs left out are in `missing` and on the stream); a
-        point x condition with no run left raises DemcalError naming the runs and their reasons."""
-        runs = self.evaluate_runs(points, conditions, strict=False)
-        if self.missing:
-            series = len(self.study.condition_series if conditions is None else conditions)
-            have = set(zip(runs["point"], runs["condition"], strict=True))
-            empty = [(p, c) for p in range(len(points)) for c in range(series) if (p, c) not in have]
-            if empty:
-                raise DemcalError(self._missing_message(f"{len(empty)} design point(s) have no run left after "
-                                                        "a retry with a new seed"))
-            self.stream.write(f"{len(self.missing)} run(s) failed again after a retry with a new seed and are "
-                              f"left out of their points' means: {'; '.join(self.missing[:5])}"
-                              f"{' ...' if len(self.missing) > 5 else ''}\n")
-        return summarise(runs, self.responses)
+        one seed) and `n` (the seeds in the mean), and `run_ids` (';'-joined). Failures as in
+        `evaluate_runs`."""
+        return summarise(self.evaluate_runs(points, conditions), self.responses)
 
     def evaluate_runs(self, points: Sequence[Point], conditions: Sequence[Mapping[str, Any]] | None = None,
                       strict: bool = True) -> pd.DataFrame:
         """One row per point x condition x seed: `point` and `condition` (indices), the factor values,
         the varied conditions, `replicate`, `seed`, `run_id`, `retry` (1 if the row is a retry of a
-        failed run) and every response. Raises DemcalError when a run is missing after its retry;
-        with `strict` False the missing runs are left out and listed in `Evaluator.missing` instead."""
+        failed run) and every response. A run still failed after its retry is left out and listed in
+        `Evaluator.missing` (and, with `strict`, on the stream); with `strict`, a point x condition left
+        with no run raises DemcalError naming the runs and their reasons."""
         series = [dict(c) for c in (self.study.condition_series if conditions is None else conditions)]
         subs = [self.study.with_points(points, conditions=c) for c in series]
         planned = [runner.plan(sub, self.engine, self.root) for sub in subs]
@@ -107,16 +94,23 @@ class Evaluator:
                 rows.append(row)
         self.missing = missing
         if missing and strict:
-            raise DemcalError(self._missing_message(f"{len(missing)} run(s) failed again after a retry with a "
-                                                    "new seed"))
+            have = {(row["point"], row["condition"]) for row in rows}
+            empty = [(p, c) for p in range(len(points)) for c in range(len(series)) if (p, c) not in have]
+            if empty:
+                raise DemcalError(self._missing_message(f"{len(empty)} design point(s) have no run left after "
+                                                        "a retry with a new seed"))
+            self.stream.write(f"{len(missing)} run(s) failed again after a retry with a new seed and are left "
+                              f"out of their points' means: {self._listed()}\n")
         if not rows:
             return pd.DataFrame(columns=["point", "condition", *varied, "replicate", "seed", "run_id", "retry",
                                          *self.responses])
         return pd.DataFrame(rows).sort_values(["point", "condition"], kind="stable").reset_index(drop=True)
 
+    def _listed(self) -> str:
+        return f"{'; '.join(self.missing[:5])}{' ...' if len(self.missing) > 5 else ''}"
+
     def _missing_message(self, what: str) -> str:
-        listed = f"{'; '.join(self.missing[:5])}{' ...' if len(self.missing) > 5 else ''}"
-        return f"study {self.study.name}: {what}: {listed}; see {runner.study_dir(self.study, self.root)}"
+        return f"study {self.study.name}: {what}: {self._listed()}; see {runner.study_dir(self.study, self.root)}"
 
     def _unusable(self, status: Mapping[str, Any]) -> str:
         """Why a run's status cannot go into the table ('' when it can): not done, or done without a
