@@ -5,6 +5,7 @@ an evaluator double whose angle follows a known polynomial (tests/test_stage.py)
 from __future__ import annotations
 
 import html
+import json
 import re
 from pathlib import Path
 
@@ -39,6 +40,9 @@ def test_the_page_shows_the_stage_tables_numbers_and_its_figures(tmp_path: Path)
     # the effects chart, the steepest path and three contour plots (three factors went on), inlined
     assert len(re.findall(r'<img src="data:image/png;base64,', page)) == 5
     assert "Lenth" in page and "Coefficient of restitution" in page
+    noise = json.loads((folder / "summary.json").read_text())["screen"]["seed_noise"]
+    assert f"the seed-to-seed sd of repose_angle_deg is {fmt(noise['sd'])} ({noise['dof']} dof)" in page
+    assert "two standard errors of the effect from the seed replicates" in page  # the effects chart's bars
     text = re.sub(r'src="data:[^"]*"', "", page)
     assert not re.search(r"\bnan\b", text, re.IGNORECASE)
     assert (tmp_path / "page" / "report.md").read_text().startswith("# Calibration")

@@ -408,7 +408,7 @@ def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write
     state.factors = [f for f in state.factors if f.name in keep]
     summary["screen"] = {"lenth": res.lenth, "active": active, "goes_on": [f.name for f in state.factors],
                          "fixed": {k: v for k, v in state.fixed.items() if k in names},
-                         "seed_noise": {**res.noise, "beyond": clear}}
+                         "seed_noise": {**res.noise, "beyond": clear, "alpha": opts["alpha"]}}
     _say(stream, f"screen: Lenth's ME {me:.3g}; active: {', '.join(active) or 'none'}; going on: "
                  f"{', '.join(f.name for f in state.factors)}")
     if res.noise["dof"]:

@@ -266,6 +266,11 @@ def _decisions(view: StageView) -> list[str]:
         sc = s["screen"]
         lines.append(f"Screening: Lenth's ME {fmt(sc['lenth']['me'])}; active: {', '.join(sc['active']) or 'none'}; "
                      f"going on: {', '.join(sc['goes_on'])}.")
+        noise = sc.get("seed_noise") or {}
+        if noise.get("dof"):
+            lines.append(f"Seed noise: the seed-to-seed sd of {view.response} is {fmt(noise['sd'])} "
+                         f"({noise['dof']} dof); beyond it at p < {noise.get('alpha', 0.05):g}: "
+                         f"{', '.join(noise['beyond']) or 'no effect'}.")
     if "steepest" in s:
         st = s["steepest"]
         lines.append(f"Steepest {'ascent' if st['ascent'] else 'descent'}: step {st['best_step']} is nearest the "
