@@ -76,6 +76,8 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE")
     parser.add_argument("--keep", type=Path, help="keep the run folders here (default: a temporary folder)")
     args = parser.parse_args(argv)
+    if args.seeds < 2:
+        parser.error("--seeds: at least 2 (a change is measured against the seed-to-seed scatter)")
     text = args.study.read_text()
     for item in args.set:
         path, _, value = item.partition("=")
@@ -92,16 +94,18 @@ def main(argv: list[str]) -> None:
         results = pd.read_csv(folder / "runs" / "softer-particles" / "results.csv")
 
     moduli = [c for c in results.columns if c.endswith(".shear_modulus")]
+    groups = list(results.groupby("point_index"))
+    labels = [", ".join(f"{c.split('.')[1]} G {rows[c].iloc[0]:.3g} Pa" for c in moduli) for _, rows in groups]
+    width = max(len(s) for s in [*labels, "arm"])
     arms = {}
-    print(f"\n{'arm':28s} {'done':>4s} {'failed':>6s} {'wall s':>7s}  " +
+    print(f"\n{'arm':{width}s} {'done':>4s} {'failed':>6s} {'wall s':>7s}  " +
           "  ".join(f"{label} ({unit})".rjust(20) for label, unit, _ in RESPONSES.values()))
-    for point, rows in results.groupby("point_index"):
-        label = ", ".join(f"{c.split('.')[1]} G {rows[c].iloc[0]:.3g} Pa" for c in moduli)
+    for label, (point, rows) in zip(labels, groups, strict=True):
         done = rows[rows["status"] == "done"]
         arms[point] = done
         cells = "  ".join(f"{s * done[r].mean():9.2f} +- {s * done[r].std():6.2f} sd"
                           for r, (_, _, s) in RESPONSES.items())
-        print(f"{label:28s} {len(done):4d} {len(rows) - len(done):6d} {done['wall_time_s'].mean():7.1f}  {cells}")
+        print(f"{label:{width}s} {len(done):4d} {len(rows) - len(done):6d} {done['wall_time_s'].mean():7.1f}  {cells}")
 
     soft, stiff = arms[0], arms[1]
     ratio = stiff["wall_time_s"].mean() / soft["wall_time_s"].mean()
