@@ -27,6 +27,7 @@ class PolynomialEvaluator:
         self.laws, self.seeds, self.noise = dict(laws), list(seeds), noise
         self.seen: dict[str, dict[str, Any]] = {}
         self.calls: list[int] = []
+        self.left_out: list[str] = []  # a law never fails
 
     @property
     def responses(self) -> list[str]:

@@ -14,6 +14,7 @@ from tests.stage_doubles import PolynomialEvaluator, StatusBackend
 from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
+from demcal.calibration.stage import describe
 from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine
 from demcal.experiments import load_study
@@ -178,6 +179,10 @@ def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_pat
     table = ev.evaluate([{A: 0.4}, {A: 0.5}])
     assert list(table["n"]) == [1, 2] and list(table["repose_angle_deg"]) == pytest.approx([42, 51.5])
     assert list(ev.evaluate_runs([{A: 0.4}, {A: 0.5}])["seed"]) == [2, 1, 2]  # as the response surface reads it
+    assert ev.left_out == ev.missing  # listed once over both evaluations, for the stage's summary
+    lines = describe({"stage": "s", "study": "ev", "response": "repose_angle_deg", "calibration": {A: 0.4},
+                      "engine_runs": 5, "left_out": ev.left_out})
+    assert lines[-1].startswith("  1 run(s) failed after a retry and were left out of their points' means: ")
     assert len(ev.missing) == 1 and "no measurable heap" in ev.missing[0]
     assert "1 run(s) failed again after a retry with a new seed and are left out" in ev.stream.getvalue()
 

@@ -45,7 +45,8 @@ class Evaluator:
         self.backend, self.stream = backend, stream or sys.stderr
         self.jobs: dict[str, runner.Job] = {}  # every run seen, by id, in the order first seen
         self.retries: list[dict[str, Any]] = []
-        self.missing: list[str] = []  # runs still failed after their retry (evaluate_runs, strict False)
+        self.missing: list[str] = []  # runs still failed after their retry, of the last evaluation
+        self.left_out: list[str] = []  # of every evaluation: runs left out of a point that kept other seeds
         # Retry seeds: well above the seeds that repeated design points use (Study.point_seeds).
         self._next_seed = max(study.seeds) + RETRY_SEED_GAP
 
@@ -101,6 +102,7 @@ class Evaluator:
                                                         "a retry with a new seed"))
             self.stream.write(f"{len(missing)} run(s) failed again after a retry with a new seed and are left "
                               f"out of their points' means: {self._listed()}\n")
+            self.left_out += [m for m in missing if m not in self.left_out]
         if not rows:
             return pd.DataFrame(columns=["point", "condition", *varied, "replicate", "seed", "run_id", "retry",
                                          *self.responses])

@@ -356,6 +356,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
                                            "unit": [units.get(k, "-") for k in final]}))
     summary["calibration"] = final
     summary["engine_runs"] = len(ev.run_ids)
+    summary["left_out"] = list(ev.left_out)
     summary["reachable"] = summary.get("optimum", {}).get("reachable")
     ev.write_results()
     atomic_write(out / "summary.json", json.dumps(json_ready(summary), indent=2, sort_keys=True) + "\n")
@@ -528,6 +529,9 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
                      + (f" ({100 * v['relative_error']:+.1f}% from the target)" if "relative_error" in v else ""))
     lines.append("  calibrated: " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["calibration"].items()))
     lines.append(f"  {summary['engine_runs']} engine runs")
+    if summary.get("left_out"):
+        lines.append(f"  {len(summary['left_out'])} run(s) failed after a retry and were left out of their points' "
+                     f"means: {'; '.join(summary['left_out'])}")
     return lines
 
 

@@ -297,6 +297,9 @@ def _decisions(view: StageView) -> list[str]:
     elif "verified" in s:
         lines.append(f"Validation run: {view.response} measured {fmt(s['verified'])} where the model predicted "
                      f"{fmt(s['predicted'])}, {100 * s['verified_relative_error']:+.2f}% from the target.")
+    if s.get("left_out"):
+        lines.append(f"Left out of their points' means (failed again after a retry with a new seed; each point kept "
+                     f"its other seeds): {'; '.join(s['left_out'])}.")
     if s.get("reachable") is False:
         lines.append("The target cannot be reached inside the factor ranges: the calibrated point is the closest one.")
     return lines
