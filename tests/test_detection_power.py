@@ -173,6 +173,12 @@ def test_the_summary_asks_for_candidate_seeds_only_where_their_noise_decides():
     # At face value found, by the estimate not: only more candidate runs can tell.
     (noisy,) = power.describe(pd.DataFrame([row("above", 0.99, 0.3)]))
     assert "too few to size it" in noisy and "16 of the 20" in noisy
+    assert "seed noise" in noisy and noisy.endswith("more candidate_seeds would tell")
+    # A deterministic deck's surfaces have no seed noise: their error between the points stands in for
+    # it, and more levels, not more seeds (which repeat the same runs), would shrink it.
+    (exact,) = power.describe(pd.DataFrame([row("above", 0.99, 0.3)]), deterministic=True)
+    assert "their error between the design points (16 of the 20" in exact
+    assert exact.endswith("more levels (`levels` in [diagnosis]) would tell")
     # Neither promises it: nothing more seeds of the candidate would change.
     (quiet,) = power.describe(pd.DataFrame([row("above", 0.4, 0.1)]))
     assert "too few" not in quiet and "not found reliably above 0" in quiet

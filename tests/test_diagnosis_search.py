@@ -292,6 +292,17 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
                          ["lift_speed"], None, best)
     assert (alone.status, alone.runner_up) == ("tie", None)
     assert alone.reason.startswith("cannot tell a from the base model with these conditions")
+    # Three measured values and a candidate of two parameters (one dof left): AICc has no sample-size
+    # correction to give, so the verdict asks for more values, not for a new series alone.
+    few = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.inf, dof=1), ["segments"], 0.05,
+                       [], None, best)
+    assert few.status == "tie"
+    assert few.reason == ("too few measured values to judge a candidate: 3 measured condition(s) x response(s), "
+                          "and the model with a calibrates 2 parameter(s) (AICc needs at least 4 values): measure "
+                          "more levels of segments or more responses per test")
+    # With two dof left it is scored as usual (the plain tie above).
+    assert cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan, dof=2), ["segments"], 0.05,
+                        [], None, best).reason.startswith("cannot tell a from the base model")
 
 
 def test_an_unexplained_verdict_says_which_threshold_its_best_candidate_misses():

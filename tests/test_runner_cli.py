@@ -130,3 +130,15 @@ def test_commands_and_options_named_in_the_docs_exist():
                     if option not in options_of(commands[name]):
                         wrong.append(f"{page.name}: demcal {name} {option}")
     assert not wrong, wrong
+
+
+def test_run_says_when_a_series_will_give_one_result_at_every_level(engine, tmp_path):
+    from tests.conftest import SHORT_BENDING
+
+    study = tmp_path / "speeds.toml"
+    study.write_text(SHORT_BENDING + "\nspeed = [0.01, 0.02]\n")
+    cmd = [sys.executable, "-m", "demcal.cli", "run", str(study), "--dry-run", "--runs-dir", str(tmp_path / "runs")]
+    err = subprocess.run(cmd, capture_output=True, text=True, check=True).stderr
+    assert "note: the series in speed will give one result at every level: with automatic mass scaling" in err
+    study.write_text(SHORT_BENDING + "\nspeed = [0.01, 0.02]\nmass_scaling = 20.0\n")
+    assert "note:" not in subprocess.run(cmd, capture_output=True, text=True, check=True).stderr

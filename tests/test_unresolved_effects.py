@@ -4,7 +4,8 @@ The bonded stalk is built of whole layers of particles, so its wall thickness ch
 steps of a particle diameter: over the library's 0.3-0.8 mm every level renders the same run. Such a
 candidate is left out of the diagnosis with that reason, not a stop of the whole diagnosis. The
 bending deck has no random element, so one run per point is exact: its surfaces have zero simulation
-noise, not an unknown one."""
+noise, not an unknown one. A condition series can be inert too: with automatic mass scaling every
+loading speed runs the same quasi-static test, so the diagnosis never asks for a speed series."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ import pytest
 from tests.conftest import SHORT_BENDING
 
 from demcal.core.errors import DemcalError
-from demcal.diagnosis.search import fill_measurement_noise
+from demcal.diagnosis.loop import inert_measured
+from demcal.diagnosis.search import _suggest, fill_measurement_noise
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import design_problem
 from demcal.diagnosis.surrogate import Surrogate
@@ -76,6 +78,35 @@ def test_a_deterministic_surface_without_residual_freedom_has_zero_noise_not_unk
     # Where the surface has residual freedom, its scatter stands in either way.
     more = pd.DataFrame({"k": np.linspace(1, 3, 5), "f": [1.0, 2.3, 4.1, 6.1, 9.0]})
     assert Surrogate().fit(more, {"k": (1.0, 3.0)}, [], ["f"], deterministic=True).noise_sd((), "f") > 0
+
+
+def test_a_speed_series_under_automatic_mass_scaling_is_inert_and_never_asked_for(study):
+    # Automatic mass scaling (the default) runs every speed as the same quasi-static test; a fixed
+    # scaling lets the speed change the number of first-mode periods to the target, so it is a series.
+    assert list(study.spec.inert_series(study.conditions)) == ["speed"]
+    assert study.spec.inert_series({**study.conditions, "mass_scaling": 20.0}) == {}
+    obs = pd.DataFrame({"span": SPANS, "response": "slope_force_N"})
+    assert _suggest(obs, study, None) == []
+    fixed = dataclasses.replace(study, conditions={**study.conditions, "mass_scaling": 20.0})
+    assert _suggest(obs, fixed, None) == ["speed"]
+    # Measured at several speeds, the summary says why they cannot show anything in this model.
+    speeds = dataclasses.replace(study, conditions={**study.conditions, "span": 0.04, "speed": [0.01, 0.02]})
+    assert list(inert_measured(speeds)) == ["speed"] and inert_measured(study) == {}
+
+
+@pytest.mark.engine
+def test_two_loading_speeds_give_one_force_under_automatic_mass_scaling_and_two_under_a_fixed_one(study, tmp_path,
+                                                                                                  engine):
+    forces = {}
+    for scaling in (0.0, 20.0):
+        one = dataclasses.replace(study, name=f"bend-speed-{scaling:g}", conditions={
+            **study.conditions, "span": 0.04, "speed": [0.01, 0.04], "mass_scaling": scaling})
+        res = runner.run_study(one, engine, tmp_path / "runs").sort_values("speed")
+        forces[scaling] = res["force_at_deflection_N"].to_numpy()
+        assert len(forces[scaling]) == 2 and np.isfinite(forces[scaling]).all(), res.get("reason")
+    auto, fixed = forces[0.0], forces[20.0]
+    assert auto[1] == pytest.approx(auto[0], rel=1e-6)
+    assert abs(fixed[1] / fixed[0] - 1) > 0.01
 
 
 def demcal(*args: str) -> subprocess.CompletedProcess:

@@ -272,6 +272,17 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidate, "
                        f"{top['effect']}, explains {100 * top['excess_explained']:.0f}% of the excess misfit "
                        "but leaves a misfit", details)
+    top_dof = float(top.get("dof", math.nan))
+    top_k = cal.n + cal.measured - int(top_dof) if math.isfinite(top_dof) else 0
+    if not math.isfinite(top["aicc"]) and math.isfinite(top_dof) and cal.n - top_k - 1 <= 0:
+        # AICc's small-sample term needs n > k + 1: with fewer measured values no candidate can be scored,
+        # whatever the series, so the advice is more values (levels or responses), not a new series alone.
+        more = f"more levels of {', '.join(varied)}" if varied else "more conditions"
+        also = f", or a series in {', '.join(suggest)}" if suggest else ""
+        return Verdict("tie", str(top["effect"]), runner, suggest,
+                       f"too few measured values to judge a candidate: {cal.n} measured condition(s) x response(s), "
+                       f"and the model with {top['effect']} calibrates {top_k} parameter(s) (AICc needs at least "
+                       f"{top_k + 2} values): measure {more} or more responses per test{also}", details)
     if bool(top["clears"]) or not varied or not math.isfinite(top["aicc"]):
         return Verdict("tie", str(top["effect"]), runner, suggest,
                        f"cannot tell {top['effect']} from {runner or 'the base model'} with these conditions: "

@@ -116,6 +116,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`."""
     folder.mkdir(parents=True, exist_ok=True)
     limits = power.thresholds(detect)
+    words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
     cur = found.current.calibration
     v = found.verdict
     reach = reachability(found.surrogates[found.current_label], found.observations)
@@ -134,6 +135,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
+               # measured series the deck does not respond to, with why (`Experiment.inert_series`)
+               "inert_series": inert_measured(study),
                "min_delta_aicc": min_delta_aicc,
                "asks_for": asks_of(found.asks, focus).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
@@ -141,7 +144,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # how large each candidate must be to be found (`power.thresholds`)
                "detectable": limits.to_dict("records"),
                # the same in words, as summary.md says it (`power.describe`)
-               "detectable_words": [line.removeprefix("- ") for line in power.describe(limits)] if len(limits) else []}
+               "detectable_words": [line.removeprefix("- ") for line in words]}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values,
               # 68 % profile-likelihood intervals (`fitting.profile_intervals`)
@@ -160,6 +163,12 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     return paths
 
 
+def inert_measured(study: Study) -> dict[str, str]:
+    """The study's varied condition series that its deck does not respond to, with the reason."""
+    inert = study.spec.inert_series(study.conditions)
+    return {name: inert[name] for name in study.varied_conditions if name in inert}
+
+
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, limits: pd.DataFrame,
                  intervals: Mapping[str, tuple[float, float]] | None = None) -> str:
     """`summary.md`; `intervals`: the current model's parameter intervals (`Search.intervals`)."""
@@ -176,6 +185,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
              f"**Verdict: {v.status}.** {v.reason}.", ""]
     if found.noise_note:
         lines += [f"Note: {found.noise_note}.", ""]
+    for name, why in inert_measured(study).items():
+        lines += [f"Note: the measurements vary `{name}`, which this model does not respond to: {why}.", ""]
     out = reach[reach["unreachable"]]
     if len(out):
         lines += [f"Reachability: {len(out)} of {len(reach)} measurement(s) lie outside what any parameter set inside "
@@ -203,7 +214,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
         lines += ["## What these measurements could detect", "",
                   f"How large each candidate must be for this diagnosis to find it ({power.LEVEL:.0%} of measurement "
                   "sets like these; docs/diagnosis.md). An effect below that is not ruled out by a fit within noise.",
-                  "", *power.describe(limits), ""]
+                  "", *power.describe(limits, deterministic=study.spec.deterministic), ""]
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         lines += [f"Measure a series of at least 3 levels in {names} to tell the candidates apart.", ""]

@@ -319,11 +319,14 @@ def _end(row: pd.Series) -> dict[str, float]:
             "surrogate_noise_at_end": float(row["surrogate_noise"])}
 
 
-def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
+def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = False) -> list[str]:
     """One plain line per effect from `thresholds`: from where it is found with probability `level`
     (surely, by the lower bound; or by the estimate only), and whether the candidate's own runs are
     too few to size it (at face value its surfaces find it at the range's end, the estimate does not);
-    and, where `rows` has replicates factors above 1, from where it would be found with more measurements."""
+    and, where `rows` has replicates factors above 1, from where it would be found with more measurements.
+    `deterministic`: the deck has no random element (`Experiment.deterministic`), so what stands in for
+    the surfaces' seed noise is their error between their points, which more levels shrink and more
+    seeds do not."""
     out = []
     factor = replicates_factor(rows)
     more = rows[factor > 1]
@@ -355,10 +358,13 @@ def describe(rows: pd.DataFrame, level: float = LEVEL) -> list[str]:
         noisy = part[(part["power_face_value_at_end"] >= level) & (part["power_at_end"] < level)]
         if len(noisy):
             worst = noisy.loc[(noisy["surrogate_noise_at_end"] - noisy["noncentrality_at_end"]).idxmax()]
+            noise, remedy = (
+                ("their error between the design points", "more levels (`levels` in [diagnosis]) would tell")
+                if deterministic else ("their seed noise", "more candidate_seeds would tell"))
             words.append(f"its own runs are too few to size it: at face value its surfaces show it (probability "
-                         f"{worst['power_face_value_at_end']:.2f} at {worst['end']:.3g}), but their seed noise "
+                         f"{worst['power_face_value_at_end']:.2f} at {worst['end']:.3g}), but {noise} "
                          f"({worst['surrogate_noise_at_end']:.3g} of the {worst['shift_chi2_at_end']:.3g} they show, "
-                         "in chi2 units) may be much of it; more candidate_seeds would tell")
+                         f"in chi2 units) may be much of it; {remedy}")
         words += _with_more(more[more["effect"] == name], level)
         out.append(f"- {name}: {'; '.join(words)}")
     return out

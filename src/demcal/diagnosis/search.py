@@ -273,13 +273,16 @@ def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
     """Condition variables to measure as a series: those where the best two candidates part most (a
-    value not measured yet), else the experiment's series not yet measured at three or more levels."""
+    value not measured yet), else the experiment's series not yet measured at three or more levels;
+    never one the deck does not respond to (`Experiment.inert_series`)."""
+    inert = study.spec.inert_series(study.conditions)
     if separation:
         new = [k for k, v in separation["conditions"].items()
-               if not np.isclose(obs[k].to_numpy(dtype=float), v).any()]
+               if k not in inert and not np.isclose(obs[k].to_numpy(dtype=float), v).any()]
         if new:
             return new
-    return [name for name in study.spec.series if name not in obs.columns or obs[name].nunique() < 3]
+    return [name for name in study.spec.series
+            if name not in inert and (name not in obs.columns or obs[name].nunique() < 3)]
 
 
 def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataFrame:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from demcal.core.schema import Field
 from demcal.core.study import Case
@@ -64,6 +64,13 @@ class Experiment:
 
     def check(self, case: Case, where: str) -> None:
         """Validate a resolved case beyond the per-key schema."""
+
+    def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
+        """The condition series (of `series`) whose levels cannot change the responses under these
+        conditions (a study's resolved `[<experiment>]` values), each with the reason in words. A series
+        the deck does not respond to tests nothing in the model: the diagnosis never asks for it, and
+        says so where the measurements vary it."""
+        return {}
 
     def inputs(self, case: Case) -> dict[str, str]:
         """Every input file of the run: relative path -> text. Must contain `in.deck`."""

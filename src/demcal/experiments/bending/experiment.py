@@ -10,8 +10,9 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -95,6 +96,17 @@ class Bending(Experiment):
         "simulated_time_s": "simulated time (s)",
         "lost_fraction": "fraction of particles lost from the domain",
     }
+
+    def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
+        # Automatic mass scaling sets the mass so that the target deflection takes `quasi_static_periods`
+        # first-mode periods at any speed: every speed then runs one and the same test (measured: two
+        # speeds, equal forces to 9 digits). With a fixed scaling the speed changes that count.
+        if conditions["mass_scaling"] > 0:
+            return {}
+        return {"speed": "with automatic mass scaling (mass_scaling = 0) the deck scales the stalk's mass so that "
+                         "every loading speed runs the same quasi-static test, so no response depends on the speed: "
+                         "the stalk's bonds are elastic, and a rate dependence measured on real stalks lies outside "
+                         "the model"}
 
     def check(self, case: Case, where: str) -> None:
         sec = f"{where} [bending]"
