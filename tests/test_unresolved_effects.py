@@ -138,6 +138,44 @@ def test_a_bending_diagnosis_on_the_engine_calibrates_and_leaves_the_unresolved_
     assert pd.read_csv(folder / "candidates.csv")["effect"].tolist() == ["bond_damping"]
 
 
+@pytest.mark.engine
+@pytest.mark.slow
+def test_hidden_damping_behind_a_span_series_is_named_and_adding_it_brings_the_error_to_the_noise(study, tmp_path,
+                                                                                                   engine):
+    # Damping drags on the stalk's overhangs, which the span changes: the force at 0.5 mm rises with it
+    # by 15 % at 30 mm and 7 % at 50 mm (0.8 against 0.3), the slope force by 2 % or less, while the
+    # stiffness scales both alike. So the two responses over the spans tell damping from stiffness.
+    hidden = dataclasses.replace(study, name="bend-damped", conditions={**study.conditions, "damping_ratio": 0.8})
+    truth = runner.run_study(hidden, engine, tmp_path / "truth").sort_values("span")
+    rows = []
+    for offset, (_, run) in zip([0.5, -0.5, 0.3], truth.iterrows(), strict=True):
+        for response in ("force_at_deflection_N", "slope_force_N"):
+            sd = 0.05 * run[response]  # a lab's 5 % scatter, 10 tests per span
+            rows.append({"experiment": "bending", "span": run["span"], "response": response,
+                         "mean": run[response] + offset * sd / 10**0.5, "sd": sd, "n": 10})
+    pd.DataFrame(rows).to_csv(tmp_path / "meas.csv", index=False)
+    path = tmp_path / "bend-both.toml"
+    path.write_text(STUDY.replace('responses = ["slope_force_N"]',
+                                  'responses = ["force_at_deflection_N", "slope_force_N"]'))
+    args = ["--measurements", str(tmp_path / "meas.csv"), "--runs-dir", str(tmp_path / "runs"), "--workers", "2"]
+    out = demcal("diagnose", str(path), *args)
+    assert out.returncode == 0, out.stderr[-2000:]
+    folder = tmp_path / "runs" / study.name / "diagnosis"
+    verdict = json.loads((folder / "verdict.json").read_text())
+    assert (verdict["status"], verdict["effect"]) == ("effect", "bond_damping"), verdict["reason"]
+    assert "speed" not in verdict["suggested_series"] and verdict["inert_series"] == {}
+    asks = pd.read_csv(folder / "asks.csv").set_index("effect")
+    assert asks.loc["bond_damping", "calibrated"] == pytest.approx(0.8, abs=0.1)
+    out = demcal("add-effect", str(path), "bond_damping", *args)
+    assert out.returncode == 0, out.stderr[-2000:]
+    ladder = pd.read_csv(tmp_path / "runs" / study.name / "ladder.csv")
+    assert ladder["model"].tolist() == ["base", "bond_damping"]
+    base, damped = ladder.iloc[0], ladder.iloc[1]
+    assert base["chi2_per_dof"] > 3 and damped["chi2_per_dof"] <= 1.5
+    # Confirmed by live engine runs at the calibrated values, not only by the surrogate.
+    assert damped["confirmed_runs"] == 3 and damped["confirmed_chi2"] / damped["confirmed_dof"] <= 1.5
+
+
 def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministic_deck_refuses_them(study):
     # A random deck lends its seed scatter of one run, over sqrt(n), to a measurement that gives none;
     # an sd of 0, which no repeated test gives, is taken as none given, and the note says which.
