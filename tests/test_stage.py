@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import re
 from pathlib import Path
 
@@ -163,8 +164,14 @@ def test_an_unreachable_target_is_said_plainly_with_the_closest_point(tmp_path: 
     calib = pd.read_csv(out / "calibration.csv").set_index("name")["value"]
     assert calib[X[2]] == pytest.approx(opt["point"][X[2]], rel=1e-5)
     assert summary["validation"]["measured"] < 39.08
+    # The surface's standard error there, and how far the live runs fall from its prediction.
+    assert opt["predicted_se"] > 0 and f"+- {opt['predicted_se']:.3g} (the surface's standard error)" in opt["message"]
+    v = summary["validation"]
+    assert v["surface_difference"] == pytest.approx(v["measured"] - opt["predicted"])
+    assert v["surface_difference_se"] == pytest.approx(math.hypot(v["se"], opt["predicted_se"]))
     lines = stage.describe(summary)
     assert any("cannot be reached" in line for line in lines)
+    assert any("differ from the surface's prediction by" in line for line in lines)
 
 
 def test_too_few_active_factors_are_filled_by_the_largest_effects(tmp_path: Path) -> None:

@@ -335,7 +335,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
             write("optimum.csv", opt.solutions)
             state.point = opt.point
             summary["optimum"] = {"reachable": opt.reachable, "message": opt.message, "point": opt.point,
-                                  "predicted": opt.predicted}
+                                  "predicted": opt.predicted, "predicted_se": _num(opt.predicted_se)}
             _say(stream, f"optimise: {opt.message}")
         elif name == "validate":
             assert state.point is not None
@@ -347,8 +347,10 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
                                      "n": int(table["n"].iloc[0]), "run_ids": table["run_ids"].iloc[0]}
             if target is not None:
                 summary["validation"]["relative_error"] = (y - target) / target
+            summary["validation"].update(_against_surface(summary["validation"], summary.get("optimum")))
             _say(stream, f"validate: {response} = {y:.4g} at the calibrated point"
-                         + (f" ({100 * (y - target) / target:+.1f}% from the target {target:g})" if target else ""))
+                         + (f" ({100 * (y - target) / target:+.1f}% from the target {target:g})" if target else "")
+                         + _surface_words(summary["validation"]))
         summary["engine_runs"] = len(ev.run_ids)
     final = _final(cfg, state)
     units = _units(study)
@@ -507,6 +509,24 @@ def _writer(out: Path) -> Callable[[str, pd.DataFrame], None]:
     return write
 
 
+def _against_surface(validation: Mapping[str, Any], optimum: Mapping[str, Any] | None) -> dict[str, float]:
+    """The live runs' mean less the surface's prediction at the same point, with the standard error of
+    the difference (both errors; empty without a prediction or its error)."""
+    if not optimum or optimum.get("predicted_se") is None or validation.get("se") is None:
+        return {}
+    difference = validation["measured"] - optimum["predicted"]
+    return {"surface_difference": difference,
+            "surface_difference_se": math.hypot(validation["se"], optimum["predicted_se"])}
+
+
+def _surface_words(v: Mapping[str, Any]) -> str:
+    if "surface_difference" not in v:
+        return ""
+    d, se = v["surface_difference"], v["surface_difference_se"]
+    return (f"; the live runs differ from the surface's prediction by {d:+.3g} +- {se:.2g}"
+            + (f" ({d / se:+.1f} se)" if se > 0 else ""))
+
+
 def _num(value: Any) -> float | None:
     try:
         v = float(value)
@@ -526,7 +546,8 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
     if "validation" in summary:
         v = summary["validation"]
         lines.append(f"  validation: {summary['response']} = {v['measured']:.4g} over {v['n']} run(s)"
-                     + (f" ({100 * v['relative_error']:+.1f}% from the target)" if "relative_error" in v else ""))
+                     + (f" ({100 * v['relative_error']:+.1f}% from the target)" if "relative_error" in v else "")
+                     + _surface_words(v))
     lines.append("  calibrated: " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["calibration"].items()))
     lines.append(f"  {summary['engine_runs']} engine runs")
     if summary.get("left_out"):

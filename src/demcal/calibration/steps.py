@@ -19,6 +19,7 @@ point. The statistics are those of `demcal.doe`.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -212,6 +213,10 @@ class Optimum:
     predicted: float
     reachable: bool
     message: str
+    # The standard error of the fitted surface's mean there (nan where the fit leaves no residual
+    # freedom). A point chosen on a noisy surface for its extreme value sits where the surface's error
+    # happens to favour it, so live runs there tend to fall short of the prediction by more than this.
+    predicted_se: float = math.nan
 
 
 def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, float]] | None = None) -> Optimum:
@@ -221,13 +226,15 @@ def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, fl
     sol = doe.optimize_to_target(fit, target, bounds=list(bounds) if bounds is not None else None)
     point = {k: float(v) for k, v in sol.best["factors"].items()}
     predicted = float(sol.best["predicted"])
+    predicted_se = float(fit.predict(pd.DataFrame([point]), interval=True)["se_mean"].iloc[0])
     message = sol.message
     if not sol.reachable:
         where = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
+        se = f" +- {predicted_se:.3g} (the surface's standard error)" if predicted_se > 0 else ""
         message = (f"the target {target:g} cannot be reached inside the factor ranges (the model spans "
                    f"[{sol.model_min:.6g}, {sol.model_max:.6g}]); the closest point is {where}, where the "
-                   f"model predicts {predicted:.6g}")
-    return Optimum(sol.solutions, point, predicted, sol.reachable, message)
+                   f"model predicts {predicted:.6g}{se}")
+    return Optimum(sol.solutions, point, predicted, sol.reachable, message, predicted_se)
 
 
 @dataclass

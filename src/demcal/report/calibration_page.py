@@ -289,11 +289,15 @@ def _decisions(view: StageView) -> list[str]:
     if "validation" in s:
         v = s["validation"]
         rel = v.get("relative_error")
-        predicted = (s.get("optimum") or {}).get("predicted")
+        optimum = s.get("optimum") or {}
+        predicted, predicted_se = optimum.get("predicted"), optimum.get("predicted_se")
         lines.append(f"Validation: {view.response} measured {fmt(v['measured'])} ± {fmt(v['se'])} (se) over "
                      f"{v['n']} runs"
                      + (f" where the model predicted {fmt(predicted)}" if predicted is not None else "")
-                     + (f", {100 * rel:+.2f}% from the target" if rel is not None else "") + ".")
+                     + (f" ± {fmt(predicted_se)}" if predicted_se is not None else "")
+                     + (f", {100 * rel:+.2f}% from the target" if rel is not None else "") + "."
+                     + (f" The runs differ from the surface by {fmt(v['surface_difference'])} ± "
+                        f"{fmt(v['surface_difference_se'])}." if "surface_difference" in v else ""))
     elif "verified" in s:
         lines.append(f"Validation run: {view.response} measured {fmt(s['verified'])} where the model predicted "
                      f"{fmt(s['predicted'])}, {100 * s['verified_relative_error']:+.2f}% from the target.")
