@@ -89,3 +89,28 @@ def test_effects_absent_at_an_end_of_their_range_are_one_sided():
     study = load_study("studies/scenarios/heap-size.toml")
     effects = library("repose")
     assert {n for n, e in effects.items() if e.absent_at_bound(study)} == {"cohesion", "length_spread"}
+
+
+def test_the_draws_root_is_the_unique_symmetric_one_whatever_basis_the_eigensolver_returns():
+    # The draws map seeded normals through a square root of each covariance. V sqrt(W) depends on the
+    # signs of the eigenvectors (and, for a repeated eigenvalue, on the basis), which LAPACK builds pick
+    # differently; the symmetric root does not, so a p-value is the same on every machine.
+    from scipy import linalg
+
+    from demcal.diagnosis.fitting import _sqrt_psd
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(4, 4))
+    cov = a @ a.T
+    root = _sqrt_psd(cov)
+    assert np.allclose(root, root.T) and np.allclose(root @ root, cov)
+    assert np.allclose(root, linalg.sqrtm(cov).real)
+    # Repeated eigenvalues (two independent responses of equal noise) and a singular covariance.
+    twice = np.diag([4.0, 4.0, 1.0])
+    assert np.allclose(_sqrt_psd(twice), np.diag([2.0, 2.0, 1.0]))
+    flat = np.outer([1.0, 2.0], [1.0, 2.0])
+    assert np.allclose(_sqrt_psd(flat) @ _sqrt_psd(flat), flat)
+    # Any eigenbasis gives the same root: flip the signs of the solver's vectors and rebuild.
+    w, v = np.linalg.eigh(cov)
+    flipped = v * np.array([1.0, -1.0, -1.0, 1.0])
+    assert np.allclose((flipped * np.sqrt(w)) @ flipped.T, root)

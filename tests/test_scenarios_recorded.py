@@ -93,6 +93,9 @@ def test_the_single_level_design_names_the_heap_size_series(outcomes):
 
 # Scenarios whose power estimate promises more than the tests deliver (docs/scenarios.md): scenario -> what.
 OVERPROMISED = {
+    "cohesion-strong": "misfit 10 of 20 against 14.0 predicted (the bound: 10.01), its own test 18 against 18.5: "
+                       "measured with the draws' symmetric root, which every machine draws alike (12 of 20 had "
+                       "come with eigenvector roots on another machine)",
     "plate-friction-length": "own test 3 of 20 against 14.2 predicted, misfit 1 against 8.9: with 3 seeds per "
                              "candidate point the surfaces' seed noise is half the shift they show, and the "
                              "estimate's lower bound, which the summary rules out by, is 0",

@@ -214,8 +214,8 @@ class Optimum:
     reachable: bool
     message: str
     # The standard error of the fitted surface's mean there (nan where the fit leaves no residual
-    # freedom). A point chosen on a noisy surface for its extreme value sits where the surface's error
-    # happens to favour it, so live runs there tend to fall short of the prediction by more than this.
+    # freedom). The closest point to an unreachable target is the surface's extreme, chosen where its
+    # error happens to favour it: live runs there tend to fall short of the prediction by more than this.
     predicted_se: float = math.nan
 
 

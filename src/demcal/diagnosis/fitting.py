@@ -456,9 +456,13 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
 
 
 def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
-    """A matrix square root L (L L' = cov) of a covariance that may be singular."""
+    """The symmetric square root S (S S' = S^2 = cov) of a covariance that may be singular. It is unique,
+    unlike V sqrt(W) from the eigenvectors, whose signs (and bases of repeated eigenvalues) differ
+    between LAPACK builds and CPUs: the seeded draws, and so the drawn p-values, are then the same on
+    every machine (measured: with V sqrt(W), one of 20 realisations of a scenario changed its verdict
+    between two OpenBLAS kernels of one machine)."""
     w, v = np.linalg.eigh(np.nan_to_num(cov))
-    return v * np.sqrt(np.clip(w, 0.0, None))
+    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
 def measured_chi2(values: Mapping[str, float], priors: Priors | None) -> tuple[float, int]:
