@@ -20,7 +20,6 @@ import pytest
 from tests.conftest import SHORT_BENDING
 
 from demcal.core.errors import DemcalError
-from demcal.diagnosis.loop import inert_measured
 from demcal.diagnosis.search import _suggest, fill_measurement_noise
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import design_problem
@@ -91,7 +90,7 @@ def test_a_speed_series_under_automatic_mass_scaling_is_inert_and_never_asked_fo
     assert _suggest(obs, fixed, None) == ["speed"]
     # Measured at several speeds, the summary says why they cannot show anything in this model.
     speeds = dataclasses.replace(study, conditions={**study.conditions, "span": 0.04, "speed": [0.01, 0.02]})
-    assert list(inert_measured(speeds)) == ["speed"] and inert_measured(study) == {}
+    assert list(speeds.inert_varied) == ["speed"] and study.inert_varied == {}
 
 
 @pytest.mark.engine

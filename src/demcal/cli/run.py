@@ -186,11 +186,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     root = runs_dir(args, study)
     backend = make_backend(args, study, root)
     engine = find_engine(args.engine, _mpi(args, study))
-    inert = study.spec.inert_series(study.conditions)
-    for name in study.varied_conditions:
-        if name in inert:
-            print(f"{study.path}: note: the series in {name} will give one result at every level: {inert[name]}",
-                  file=sys.stderr)
+    for name, why in study.inert_varied.items():
+        print(f"{study.path}: note: the series in {name} will give one result at every level: {why}", file=sys.stderr)
     with _signals_as_interrupt():
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)

@@ -112,6 +112,13 @@ class Study:
     def varied_conditions(self) -> list[str]:
         return [k for k, v in self.conditions.items() if isinstance(v, list)]
 
+    @property
+    def inert_varied(self) -> dict[str, str]:
+        """The varied condition series that the experiment's deck does not respond to, with the reason
+        (`Experiment.inert_series`): their levels repeat one test."""
+        inert = self.spec.inert_series(self.conditions)
+        return {name: inert[name] for name in self.varied_conditions if name in inert}
+
     def design_points(self) -> list[dict[str, float]]:
         """Factor values of each design point, in actual units ([{}] when the study has no factors)."""
         if self.points is not None:

@@ -136,7 +136,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # measured series the deck does not respond to, with why (`Experiment.inert_series`)
-               "inert_series": inert_measured(study),
+               "inert_series": study.inert_varied,
                "min_delta_aicc": min_delta_aicc,
                "asks_for": asks_of(found.asks, focus).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
@@ -155,7 +155,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "at_range_ends": at_range_ends(cur.values, found.surrogates[found.current_label].parameters),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
-    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), limits,
+    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
                                                    intervals))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
@@ -163,15 +163,10 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     return paths
 
 
-def inert_measured(study: Study) -> dict[str, str]:
-    """The study's varied condition series that its deck does not respond to, with the reason."""
-    inert = study.spec.inert_series(study.conditions)
-    return {name: inert[name] for name in study.varied_conditions if name in inert}
-
-
-def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, limits: pd.DataFrame,
+def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
                  intervals: Mapping[str, tuple[float, float]] | None = None) -> str:
-    """`summary.md`; `intervals`: the current model's parameter intervals (`Search.intervals`)."""
+    """`summary.md`; `detectable`: how large each candidate must be to be found, in words (`power.describe`);
+    `intervals`: the current model's parameter intervals (`Search.intervals`)."""
     cur = found.current.calibration
     v = found.verdict
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
@@ -185,7 +180,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
              f"**Verdict: {v.status}.** {v.reason}.", ""]
     if found.noise_note:
         lines += [f"Note: {found.noise_note}.", ""]
-    for name, why in inert_measured(study).items():
+    for name, why in study.inert_varied.items():
         lines += [f"Note: the measurements vary `{name}`, which this model does not respond to: {why}.", ""]
     out = reach[reach["unreachable"]]
     if len(out):
@@ -210,11 +205,11 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, li
                 lines += [f"- {r['parameter']}: {r['without_effect']:.4g} without it, {r['with_effect']:.4g} with it "
                           f"({r['shift']:+.3g})" for _, r in shift.iterrows()]
                 lines.append("")
-    if len(limits):
+    if detectable:
         lines += ["## What these measurements could detect", "",
                   f"How large each candidate must be for this diagnosis to find it ({power.LEVEL:.0%} of measurement "
                   "sets like these; docs/diagnosis.md). An effect below that is not ruled out by a fit within noise.",
-                  "", *power.describe(limits, deterministic=study.spec.deterministic), ""]
+                  "", *detectable, ""]
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         lines += [f"Measure a series of at least 3 levels in {names} to tell the candidates apart.", ""]
