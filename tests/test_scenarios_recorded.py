@@ -27,9 +27,9 @@ EFFECTS = sorted(n for n, s in ALL.items() if s.expect == "effect")
 REALISATIONS = 20
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
+    "cohesion-heap-size": "misfit detected 8/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 12/20 (needs 16): misfit detected 12/20, all of them end unexplained",
+    "wall-adhesion": "ends unexplained 11/20 (needs 16): misfit detected 11/20, all of them end unexplained",
 }
 
 
@@ -59,7 +59,7 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 # The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
 # of the misfit test (docs/scenarios.md, "The focused test's null distribution").
 MISNAMED = {
-    "length-spread-rf-high": "cohesion named in 2 of 20, ahead of the spread of lengths in AICc: a "
+    "length-spread-rf-high": "cohesion named in 1 of 20, ahead of the spread of lengths in AICc: a "
                              "look-alike's chance margin that the runner-up rule does not cover",
 }
 
@@ -96,7 +96,7 @@ OVERPROMISED = {
     "cohesion-strong": "misfit 10 of 20 against 14.0 predicted (the bound: 10.01), its own test 18 against 18.5: "
                        "measured with the draws' symmetric root, which every machine draws alike (12 of 20 had "
                        "come with eigenvector roots on another machine)",
-    "plate-friction-length": "own test 3 of 20 against 14.2 predicted, misfit 1 against 8.9: with 3 seeds per "
+    "plate-friction-length": "own test 4 of 20 against 14.2 predicted, misfit 1 against 8.9: with 3 seeds per "
                              "candidate point the surfaces' seed noise is half the shift they show, and the "
                              "estimate's lower bound, which the summary rules out by, is 0",
 }
