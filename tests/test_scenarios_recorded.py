@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -93,9 +94,6 @@ def test_the_single_level_design_names_the_heap_size_series(outcomes):
 
 # Scenarios whose power estimate promises more than the tests deliver (docs/scenarios.md): scenario -> what.
 OVERPROMISED = {
-    "cohesion-strong": "misfit 10 of 20 against 14.0 predicted (the bound: 10.01), its own test 18 against 18.5: "
-                       "measured with the draws' symmetric root, which every machine draws alike (12 of 20 had "
-                       "come with eigenvector roots on another machine)",
     "plate-friction-length": "own test 4 of 20 against 14.2 predicted, misfit 1 against 8.9: with 3 seeds per "
                              "candidate point the surfaces' seed noise is half the shift they show, and the "
                              "estimate's lower bound, which the summary rules out by, is 0",
@@ -107,16 +105,35 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, o
     """Summed over the realisations, the power analysis's probabilities at the truth predict how often the
     effect's own uncorrected test fires and (a lower bound) how often the verdict sees a misfit. A "fits"
     verdict rules out what that analysis says would have been found, so it must not promise more than the
-    tests deliver: each count is at least its prediction less two binomial standard deviations. (Below,
-    a prediction may be low: at small effects the estimate is often nothing, and the test still fires at
-    its somewhat inflated false-alarm rate; docs/scenarios.md, "Predicted and measured". With one
-    candidate seed per tube it had promised 11.3 of 20 where the test fired twice, which this fails.)"""
+    tests deliver: no count is so far below its prediction that the realisations' probabilities give it
+    less than a 2.5 % chance (the exact law of a sum of unequal Bernoulli draws: two standard deviations
+    of a normal approximation, which is wrong where the probabilities are near 1). (Below, a prediction
+    may be low: at small effects the estimate is often nothing, and the test still fires at its somewhat
+    inflated false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per
+    tube it had promised 11.3 of 20 where the test fired twice, which this fails.)"""
     if name in OVERPROMISED:
         request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured: {OVERPROMISED[name]}"))
     rows, _ = outcomes[name]
     for measured, predicted in (("oracle", "predicted_oracle"), ("misfit", "predicted_misfit")):
-        count, p = int(rows[measured].sum()), rows[predicted]
-        assert count >= p.sum() - 2 * float((p * (1 - p)).sum()) ** 0.5, f"{name}: {measured} {count}, {p.sum():.1f}"
+        count, p = int(rows[measured].sum()), rows[predicted].to_numpy(dtype=float)
+        chance = float(poisson_binomial(p)[: count + 1].sum())
+        assert chance >= 0.025, f"{name}: {measured} {count}, {p.sum():.1f} predicted, P(at most {count}) {chance:.3f}"
+
+
+def poisson_binomial(p: np.ndarray) -> np.ndarray:
+    """P(k of the independent events of probabilities `p` happen), k = 0 .. len(p)."""
+    law = np.array([1.0])
+    for q in p:
+        law = np.append(law * (1 - q), 0.0) + np.append(0.0, law * q)
+    return law
+
+
+def test_the_law_of_a_sum_of_unequal_draws():
+    law = poisson_binomial(np.array([0.5, 0.5, 1.0]))
+    assert law == pytest.approx([0.0, 0.25, 0.5, 0.25])
+    # 19 of 20 where each was predicted at 0.995: 1 - 0.995^20 = 9.5 %, where the normal approximation
+    # (19.9 less 2 x 0.31 = 19.28) had called it a failure.
+    assert poisson_binomial(np.full(20, 0.995))[:20].sum() == pytest.approx(1 - 0.995**20)
 
 
 def test_one_seeds_heaps_at_two_design_points_are_unrelated():
