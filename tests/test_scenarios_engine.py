@@ -94,6 +94,9 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     assert list(rows["realisation"]) == [0, 1, 2]
     assert set(rows["status"]) <= {"fits", "effect", "unexplained", "tie"}
     assert rows["calibrated:contacts.stalk-stalk.rolling_friction"].between(0.1, 0.5).all()
+    # The power analysis's predictions, each with the chance of a count that low under them.
+    line = next(ln for ln in check.stdout.splitlines() if "predicted by the power analysis" in ln)
+    assert line.count(" or fewer: ") == 2, line
 
     # A scenario added later records its pool alone, on the recorded designs.
     (tmp_path / "scen.toml").write_text(SCENARIO + CONTROL)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 
@@ -114,26 +113,25 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, o
     if name in OVERPROMISED:
         request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured: {OVERPROMISED[name]}"))
     rows, _ = outcomes[name]
-    for measured, predicted in (("oracle", "predicted_oracle"), ("misfit", "predicted_misfit")):
-        count, p = int(rows[measured].sum()), rows[predicted].to_numpy(dtype=float)
-        chance = float(poisson_binomial(p)[: count + 1].sum())
-        assert chance >= 0.025, f"{name}: {measured} {count}, {p.sum():.1f} predicted, P(at most {count}) {chance:.3f}"
+    said = sc.predictions(rows)
+    assert [p["count_of"] for p in said] == ["misfit", "oracle"]
+    for p in said:
+        assert p["chance_of_at_most"] >= 0.025, f"{name}: {p}"
 
 
-def poisson_binomial(p: np.ndarray) -> np.ndarray:
-    """P(k of the independent events of probabilities `p` happen), k = 0 .. len(p)."""
-    law = np.array([1.0])
-    for q in p:
-        law = np.append(law * (1 - q), 0.0) + np.append(0.0, law * q)
-    return law
-
-
-def test_the_law_of_a_sum_of_unequal_draws():
-    law = poisson_binomial(np.array([0.5, 0.5, 1.0]))
-    assert law == pytest.approx([0.0, 0.25, 0.5, 0.25])
+def test_the_chance_of_a_count_that_low():
+    # Two fair coins and a certain event: at most 1 happens with 0, at most 2 with 1/4.
+    assert sc.chance_of_at_most([0.5, 0.5, 1.0], 0) == 0.0
+    assert sc.chance_of_at_most([0.5, 0.5, 1.0], 1) == pytest.approx(0.25)
+    assert sc.chance_of_at_most([0.5, 0.5, 1.0], 3) == 1.0
     # 19 of 20 where each was predicted at 0.995: 1 - 0.995^20 = 9.5 %, where the normal approximation
     # (19.9 less 2 x 0.31 = 19.28) had called it a failure.
-    assert poisson_binomial(np.full(20, 0.995))[:20].sum() == pytest.approx(1 - 0.995**20)
+    assert sc.chance_of_at_most([0.995] * 20, 19) == pytest.approx(1 - 0.995**20)
+    rows = pd.DataFrame({"misfit": [True, False], "predicted_misfit": [0.9, 0.8],
+                         "oracle": [True, True], "predicted_oracle": [0.9, 0.9]})
+    assert sc.predictions(rows) == [
+        {"count_of": "misfit", "count": 1, "predicted": pytest.approx(1.7), "chance_of_at_most": pytest.approx(0.28)},
+        {"count_of": "oracle", "count": 2, "predicted": pytest.approx(1.8), "chance_of_at_most": 1.0}]
 
 
 def test_one_seeds_heaps_at_two_design_points_are_unrelated():

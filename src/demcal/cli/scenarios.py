@@ -135,9 +135,12 @@ def _check(args: argparse.Namespace, scen: list) -> int:
         for r in sc.rates(rows, s):
             mark = {True: "pass", False: "FAIL", None: ""}[r["passes"]]
             print(f"{s.name:22s} {r['criterion']:40s} {r['count']:3d}/{r['of']:<3d} {mark}")
-        if "predicted_misfit" in rows:
-            print(f"{s.name:22s} {'predicted by the power analysis:':40s} misfit at least "
-                  f"{rows['predicted_misfit'].sum():.1f}, its own test {rows['predicted_oracle'].sum():.1f}")
+        said = {p["count_of"]: p for p in sc.predictions(rows)}
+        if said:
+            m, o = said["misfit"], said["oracle"]
+            print(f"{s.name:22s} {'predicted by the power analysis:':40s} misfit at least {m['predicted']:.1f} "
+                  f"(a count of {m['count']} or fewer: {100 * m['chance_of_at_most']:.1f} %), its own test "
+                  f"{o['predicted']:.1f} ({o['count']} or fewer: {100 * o['chance_of_at_most']:.1f} %)")
         print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
     folder = Path("runs") / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)

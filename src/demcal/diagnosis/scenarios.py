@@ -319,6 +319,32 @@ def rates(rows: pd.DataFrame, scenario: Scenario) -> list[dict[str, Any]]:
     return out
 
 
+def chance_of_at_most(probabilities: Sequence[float], count: int) -> float:
+    """P(at most `count` of independent events of these `probabilities` happen): how likely a count that
+    low is if the probabilities are right. The exact law of a sum of unequal Bernoulli draws, since a
+    normal approximation fails a single miss wherever every probability is near 1."""
+    law = np.array([1.0])
+    for q in probabilities:
+        law = np.append(law * (1 - q), 0.0) + np.append(0.0, law * q)
+    return float(min(1.0, law[: count + 1].sum()))
+
+
+def predictions(rows: pd.DataFrame) -> list[dict[str, Any]]:
+    """The power analysis's predictions against the counts of `check`'s rows: per count (`misfit`,
+    `oracle`) the count, its prediction (the sum of the realisations' probabilities) and the chance of a
+    count that low under them (`chance_of_at_most`). Empty where the scenario hides no library effect."""
+    out = []
+    for measured in ("misfit", "oracle"):
+        if f"predicted_{measured}" not in rows:
+            continue
+        # A realisation whose search left the effect out predicts nothing of it.
+        p = rows[f"predicted_{measured}"].fillna(0.0).to_numpy(dtype=float)
+        count = int(rows[measured].fillna(False).astype(bool).sum())
+        out.append({"count_of": measured, "count": count, "predicted": float(p.sum()),
+                    "chance_of_at_most": chance_of_at_most(p, count)})
+    return out
+
+
 def signal_to_noise(pool: pd.DataFrame, base: Surrogate, truth: Mapping[str, float], responses: Sequence[str],
                     replicates: int = REPLICATES) -> pd.DataFrame:
     """Per condition and response: the shift of the pool's mean from the base model at the true
