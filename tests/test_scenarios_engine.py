@@ -108,3 +108,17 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     assert (rec / "tiny-scenario-simulations.csv").read_text() == sims_text
     assert len(pd.read_csv(rec / "tiny-control-pool.csv")) == 6
 
+
+    # A design given more seeds runs again alone; the recorded pools stay as they were.
+    study_text = (tmp_path / "study.toml").read_text()
+    (tmp_path / "study.toml").write_text(study_text.replace("candidate_seeds = [1]", "candidate_seeds = [1, 2]"))
+    pools = {p.name: p.read_text() for p in rec.glob("*-pool.csv")}
+    both = demcal(tmp_path, "scenarios", "record", "scen.toml", "--pools-only", "--designs-only")
+    assert both.returncode != 0 and "exclude each other" in both.stderr, both.stderr[-2000:]
+    designs = demcal(tmp_path, "scenarios", "record", "scen.toml", "--designs-only", "--workers", "2",
+                     "--runs-dir", str(runs))
+    assert designs.returncode == 0, designs.stderr[-3000:]
+    assert len(list(runs.rglob("status.json"))) == len(folders) + 6 + 12
+    sims = pd.read_csv(rec / "tiny-scenario-simulations.csv")
+    assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 12), ("cohesion", 24)]
+    assert {p.name: p.read_text() for p in rec.glob("*-pool.csv")} == pools

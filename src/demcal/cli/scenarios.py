@@ -34,7 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "engine runs with its hidden effect on, and writes the small CSV tables beside the scenarios\n"
                  "file (recorded/); resumable, nothing finished is run again. With --pools-only the designs\n"
                  "come from the recorded simulations table instead, and only the pools run (a scenario added\n"
-                 "to a recorded study).\n"
+                 "to a recorded study); with --designs-only the designs run again and the recorded pools stay\n"
+                 "(a design given more seeds or levels).\n"
                  "check: diagnoses many noise realisations of every scenario on those tables (no engine) and\n"
                  "prints the rates against the pass criteria; writes runs/scenarios-check/FILE-STEM/.",
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
@@ -45,6 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--only", default="", help="comma-separated scenario names (default: all)")
     p.add_argument("--pools-only", action="store_true",
                    help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
+    p.add_argument("--designs-only", action="store_true",
+                   help="record: run only the designs and rewrite recorded/STUDY-simulations.csv; the pools stay")
     _engine_args(p)
     _backend_args(p)
     p.set_defaults(func=cmd_scenarios)
@@ -64,6 +67,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         if unknown:
             raise DemcalError(f"--only: unknown scenario {sorted(unknown)[0]!r}")
         scen = [s for s in scen if s.name in wanted]
+    if args.pools_only and args.designs_only:
+        raise DemcalError("--pools-only and --designs-only exclude each other: give one, or neither to record both")
     if args.realisations < 1:
         raise DemcalError("--realisations must be >= 1")
     return _record(args, scen) if args.action == "record" else _check(args, scen)
@@ -97,6 +102,8 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                 sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
                 atomic_write(out / f"{study.name}-simulations.csv", sims.to_csv(index=False))
             print(f"{path}: {sims['run_id'].nunique()} design runs", file=sys.stderr)
+            if args.designs_only:
+                continue
             for s in scen:
                 if s.pool or s.study != path:
                     continue
