@@ -91,16 +91,8 @@ def test_the_single_level_design_names_the_heap_size_series(outcomes):
     assert (rows["suggested"] == "segments").all()
 
 
-# Scenarios whose power estimate promises more than the tests deliver (docs/scenarios.md): scenario -> what.
-OVERPROMISED = {
-    "plate-friction-length": "own test 4 of 20 against 14.2 predicted, misfit 1 against 8.9: with 3 seeds per "
-                             "candidate point the surfaces' seed noise is half the shift they show, and the "
-                             "estimate's lower bound, which the summary rules out by, is 0",
-}
-
-
 @pytest.mark.parametrize("name", EFFECTS)
-def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, outcomes, request):
+def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, outcomes):
     """Summed over the realisations, the power analysis's probabilities at the truth predict how often the
     effect's own uncorrected test fires and (a lower bound) how often the verdict sees a misfit. A "fits"
     verdict rules out what that analysis says would have been found, so it must not promise more than the
@@ -109,9 +101,8 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, o
     of a normal approximation, which is wrong where the probabilities are near 1). (Below, a prediction
     may be low: at small effects the estimate is often nothing, and the test still fires at its somewhat
     inflated false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per
-    tube it had promised 11.3 of 20 where the test fired twice, which this fails.)"""
-    if name in OVERPROMISED:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured: {OVERPROMISED[name]}"))
+    tube it had promised 11.3 of 20 where the test fired twice, and with three per point on the segment
+    lengths 14.2 where it fired 4 times, both of which this fails.)"""
     rows, _ = outcomes[name]
     said = sc.predictions(rows)
     assert [p["count_of"] for p in said] == ["misfit", "oracle"]
