@@ -108,7 +108,6 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     assert (rec / "tiny-scenario-simulations.csv").read_text() == sims_text
     assert len(pd.read_csv(rec / "tiny-control-pool.csv")) == 6
 
-
     # A design given more seeds runs again alone; the recorded pools stay as they were.
     study_text = (tmp_path / "study.toml").read_text()
     (tmp_path / "study.toml").write_text(study_text.replace("candidate_seeds = [1]", "candidate_seeds = [1, 2]"))
