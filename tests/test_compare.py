@@ -16,12 +16,14 @@ RESULTS = pd.DataFrame({
 })
 
 
-def test_comparison_per_condition_uses_done_runs_only(tmp_path):
+def test_comparison_per_condition_uses_done_runs_only(tmp_path, capsys):
     path = tmp_path / "m.csv"
     path.write_text("experiment,lift_speed,replicate,response,value\n"
                     "repose,0.05,1,repose_angle_deg,38\nrepose,0.05,2,repose_angle_deg,40\n"
                     "repose,0.1,1,repose_angle_deg,30\nbending,0.1,1,repose_angle_deg,1\n")
     meas = load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
+    # The bending row is left out, and said so.
+    assert "1 row(s) of experiment 'bending' are left out" in capsys.readouterr().err
     table = comparison_table(RESULTS, meas)
     slow = table[table["lift_speed"] == 0.05].iloc[0]
     assert slow["sim_n"] == 3 and slow["sim_mean"] == 32.0  # the failed run's 99 is not used
@@ -40,6 +42,7 @@ def test_comparison_per_condition_uses_done_runs_only(tmp_path):
     ("experiment,replicate,response,value\nrepose,1,angle,3\n", "unknown response 'angle'"),
     ("experiment,replicate,response,value\nrepose,1,repose_angle_deg,abc\n", "line 2 value: not a finite number"),
     ("experiment,replicate,response,value\nbending,1,repose_angle_deg,3\n", "no rows for experiment"),
+    ("experiment,replicate,response,value\nRepose,1,repose_angle_deg,3\n", "the file's experiments: 'Repose'"),
 ])
 def test_bad_measurement_files(tmp_path, text, message):
     path = tmp_path / "m.csv"
@@ -169,3 +172,22 @@ def test_a_series_the_measurements_do_not_give_is_warned_about(tmp_path):
                                                      "repose,0.1,1,repose_angle_deg,39\n"),
                             warn=warnings.append, varied=["lift_speed"]).shape[0] == 1
     assert len(warnings) == 1
+
+
+def test_a_varied_condition_missing_from_the_file_is_named(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,30\nrepose,2,repose_angle_deg,31\n")
+    with pytest.raises(DemcalError, match="missing column 'lift_speed': the study varies it"):
+        load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"], series=["lift_speed"])
+
+
+def test_replicates_that_all_read_the_same_have_sd_zero_not_rounding(tmp_path):
+    # 0.026 ten times: the float mean is not exactly 0.026, and numpy's sd is a few 1e-18, which would
+    # pass for a measured scatter 1e16 times too small; it is 0, which the diagnosis then fills in.
+    from demcal.diagnosis.compare import measurement_summary
+
+    rows = "".join(f"repose,0.1,{i},heap_height_m,0.026\n" for i in range(1, 11))
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,lift_speed,replicate,response,value\n" + rows)
+    summary = measurement_summary(load_measurements(path, "repose", ["lift_speed"], ["heap_height_m"]))
+    assert summary["meas_sd"].iloc[0] == 0.0 and summary["meas_se"].iloc[0] == 0.0

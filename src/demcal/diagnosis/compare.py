@@ -44,15 +44,17 @@ COLUMNS = ["response", "sim_mean", "sim_sd", "sim_se", "sim_n", "meas_mean", "me
 
 
 def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
-                      responses: Sequence[str]) -> pd.DataFrame:
-    """Read and validate a measurements CSV (either form); keep the rows of `experiment`.
+                      responses: Sequence[str], series: Sequence[str] = ()) -> pd.DataFrame:
+    """Read and validate a measurements CSV (either form); keep the rows of `experiment`, with a
+    warning that names the experiments of the rows left out.
 
     The index of the returned table is each row's line number in the file; `attrs["form"]` is
     "replicates" or "summary". Errors name the file and the line: a cell that is not a finite number
     (value, mean, sd and conditions; sd may be empty, and must not be negative), a replicate that is
     not a whole number, an n that is not a whole number >= 1, an unknown response, and a measurement
     given twice (same conditions, replicate and response; in the summary form, same conditions and
-    response), which would otherwise be counted twice.
+    response), which would otherwise be counted twice, and a missing column of a condition the study
+    varies (`series`), without which its levels could not be told apart.
     """
     table = read_csv_table(Path(path), "measurements file")
     summary = "mean" in table.columns or "sd" in table.columns or "n" in table.columns
@@ -68,9 +70,15 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     if extra:
         raise DemcalError(f"{path}: column {extra[0]!r} is not a condition of experiment {experiment} "
                           f"(conditions: {', '.join(conditions)})")
+    absent = [c for c in series if c not in table.columns]
+    if absent:
+        raise DemcalError(f"{path}: missing column {absent[0]!r}: the study varies it as a condition series, so "
+                          "every row must say at which of its levels it was measured")
+    others = table.loc[table["experiment"] != experiment, "experiment"]
     table = table[table["experiment"] == experiment].copy()
     if table.empty:
-        raise DemcalError(f"{path}: no rows for experiment {experiment!r}")
+        raise DemcalError(f"{path}: no rows for experiment {experiment!r} (the file's experiments: "
+                          f"{', '.join(repr(e) for e in dict.fromkeys(others))})")
     for line, response in table["response"].items():
         if response not in responses:
             raise DemcalError(f"{path} line {line} response: unknown response {response!r} "
@@ -106,6 +114,10 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
                           f"({what}{first['response']}{' at ' + where if where else ''}); {hint}")
     table.attrs["source"] = str(path)
     table.attrs["form"] = "summary" if summary else "replicates"
+    # Said once the file has passed its checks, so that a bad file gives its one error line alone.
+    if len(others):
+        _warn(f"{path}: {len(others)} row(s) of experiment {', '.join(repr(e) for e in dict.fromkeys(others))} "
+              f"are left out: this study is experiment {experiment!r} (first: line {others.index[0]})")
     return table
 
 
@@ -136,7 +148,9 @@ def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
 def _stats(values: pd.Series) -> tuple[float, float, float, int]:
     v = values.dropna().astype(float)
     n = len(v)
-    sd = float(v.std(ddof=1)) if n > 1 else float("nan")
+    # Replicates that all read the same give sd 0 exactly, not the few 1e-18 of rounding, which would
+    # pass for a measured scatter (`search.fill_measurement_noise` lends the seeds' to a 0).
+    sd = (0.0 if v.max() == v.min() else float(v.std(ddof=1))) if n > 1 else float("nan")
     return (float(v.mean()) if n else float("nan")), sd, sd / np.sqrt(n) if n > 1 else float("nan"), n
 
 
