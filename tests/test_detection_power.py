@@ -128,7 +128,7 @@ def test_four_times_the_measurements_halve_the_effect_that_exact_surfaces_can_fi
     assert (one["replicates_factor"], four["replicates_factor"]) == (1.0, 4.0)
     assert four["detectable_from"] == pytest.approx(THRESHOLD / 2, rel=0.03)
     (line,) = power.describe(power.thresholds(table))
-    more = f"with 4 x the measurements per condition >= {four['detectable_from_estimate']:.3g} (estimate)"
+    more = f"with more measurements per condition (estimate), 4 x: >= {four['detectable_from_estimate']:.3g}"
     assert line.endswith(more)
 
 
@@ -216,3 +216,23 @@ def test_a_two_sided_effect_found_on_neither_side_reads_as_one_clause():
     rows.loc[rows["side"] == "above", "detectable_from_estimate"] = 0.008
     (line,) = power.describe(rows)
     assert "either side" not in line and "not found reliably below 0.007" in line and ">= 0.008" in line
+
+
+def test_a_power_that_falls_back_before_the_range_end_reads_as_a_window():
+    # Where the surfaces bend the base parameters absorb more of a large change, so the power can rise
+    # and fall again over the range: the words give the window, not "from here on".
+    values = np.linspace(0.0625, 0.5, 8)
+    power_at = [0.16, 0.48, 0.73, 0.84, 0.85, 0.79, 0.59, 0.20]
+    table = pd.DataFrame({"effect": "length_spread", "parameter": "physics.segment_length_spread", "value": values,
+                          "absent_at": 0.0, "shift_chi2": 10.0, "surrogate_noise": 1.0, "noncentrality": 9.0,
+                          "power": power_at, "power_at_least": 0.02, "power_face_value": 0.9})
+    (row,) = power.thresholds(table).to_dict("records")
+    assert 0.1875 < row["detectable_from_estimate"] < 0.25 < 0.3125 < row["detectable_until_estimate"] < 0.375
+    assert math.isnan(row["detectable_from"]) and math.isnan(row["detectable_until"])
+    (line,) = power.describe(power.thresholds(table))
+    assert (f"from {row['detectable_from_estimate']:.3g} to {row['detectable_until_estimate']:.3g} only by the "
+            "estimate") in line
+    # A power that stays above the level to the end has no window.
+    rising = table.assign(power=np.linspace(0.2, 0.95, 8))
+    (row,) = power.thresholds(rising).to_dict("records")
+    assert math.isnan(row["detectable_until_estimate"]) and ">= " in power.describe(power.thresholds(rising))[0]

@@ -271,7 +271,8 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
             for factor, part in by_factor.groupby("replicates_factor")
             for row in _sides(name, path, float(factor), part, level)]
     return pd.DataFrame(rows, columns=["effect", "parameter", "side", "replicates_factor", "absent_at",
-                                       "detectable_from", "detectable_from_estimate", "end", "power_at_end",
+                                       "detectable_from", "detectable_from_estimate", "detectable_until",
+                                       "detectable_until_estimate", "end", "power_at_end",
                                        "power_at_least_at_end", "power_face_value_at_end", "shift_chi2_at_end",
                                        "noncentrality_at_end", "surrogate_noise_at_end"])
 
@@ -281,7 +282,8 @@ def _sides(name: str, path: str, factor: float, part: pd.DataFrame, level: float
     value (one for a switch)."""
     if not path:
         return [{"effect": name, "parameter": "", "side": "switch", "replicates_factor": factor, "absent_at": math.nan,
-                 "detectable_from": math.nan, "detectable_from_estimate": math.nan, "end": math.nan,
+                 "detectable_from": math.nan, "detectable_from_estimate": math.nan, "detectable_until": math.nan,
+                 "detectable_until_estimate": math.nan, "end": math.nan,
                  **_end(part.iloc[0])}]
     off = float(part["absent_at"].iloc[0])
     rows = []
@@ -294,8 +296,26 @@ def _sides(name: str, path: str, factor: float, part: pd.DataFrame, level: float
         rows.append({"effect": name, "parameter": path, "side": side, "replicates_factor": factor, "absent_at": off,
                      "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
                      "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
+                     "detectable_until": off + sign * _falls_back(s["d"], s["power_at_least"], level),
+                     "detectable_until_estimate": off + sign * _falls_back(s["d"], s["power"], level),
                      "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
     return rows
+
+
+def _falls_back(distance: pd.Series, power: pd.Series, level: float) -> float:
+    """The distance beyond the first crossing of `level` (`_crossing`) at which `power` falls below it
+    again (NaN: it stays above to the range's end). The base parameters absorb more of a large change
+    where the surfaces bend, so the power need not grow with the change."""
+    d, p = distance.to_numpy(dtype=float), power.to_numpy(dtype=float)
+    hit = np.flatnonzero(p >= level)
+    if not len(hit):
+        return math.nan
+    below = np.flatnonzero(p[hit[0]:] < level)
+    if not len(below):
+        return math.nan
+    j = int(hit[0] + below[0])
+    z = stats.norm.ppf(np.clip([p[j - 1], p[j], level], 1e-9, 1 - 1e-9))
+    return float(d[j - 1] + (z[2] - z[0]) / (z[1] - z[0]) * (d[j] - d[j - 1]))
 
 
 def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
@@ -340,17 +360,19 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
             at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
+            until, until_estimate = r.get("detectable_until", math.nan), r.get("detectable_until_estimate", math.nan)
             if not math.isfinite(r["power_at_end"]):
                 words.append("cannot be sized: no test has degrees of freedom left (measure more conditions)")
             elif r["side"] == "switch":
                 words.append(f"switched on, found with probability {at}")
             elif math.isfinite(r["detectable_from"]):
-                words.append(f"found with probability {level:.0%} or more at {r['parameter']} {sign} "
-                             f"{r['detectable_from']:.3g} (by the estimate from {r['detectable_from_estimate']:.3g})")
+                words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
+                             f"{_span(sign, r['detectable_from'], until)} (by the estimate "
+                             f"{_span('from', r['detectable_from_estimate'], until_estimate)})")
             elif math.isfinite(r["detectable_from_estimate"]):
-                words.append(f"found with probability {level:.0%} or more at {r['parameter']} {sign} "
-                             f"{r['detectable_from_estimate']:.3g} by the estimate, not surely within the range "
-                             f"(probability {at} at {r['end']:.3g})")
+                words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
+                             f"{_span(sign, r['detectable_from_estimate'], until_estimate)} by the estimate, not "
+                             f"surely within the range (probability {at} at {r['end']:.3g})")
             else:
                 words.append(f"not found reliably {r['side']} {r['absent_at']:.3g} within the range (probability "
                              f"{at} at {r['end']:.3g})")
@@ -408,6 +430,15 @@ def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
                        f"{part['replicates_factor'].max():g} x the measurements per condition")
             continue
         sign = "<=" if side == "below" else ">="
-        values = " / ".join(f"{v:.3g}" if math.isfinite(v) else "not within the range" for v in found)
-        out.append(f"with {times} the measurements per condition {sign} {values} (estimate)")
+        until = part.get("detectable_until_estimate", pd.Series(math.nan, index=part.index))
+        spans = [f"{k:g} x: {_span(sign, v, u) if math.isfinite(v) else 'not within the range'}"
+                 for k, v, u in zip(part["replicates_factor"], found, until, strict=True)]
+        out.append(f"with more measurements per condition (estimate), {'; '.join(spans)}")
     return out
+
+
+def _span(sign: str, start: float, until: float) -> str:
+    """">= 0.226", or "from 0.226 to 0.36" where the power falls back before the range's end (`_falls_back`)."""
+    if not math.isfinite(until):
+        return f"{sign} {start:.3g}"
+    return f"from {start:.3g} to {until:.3g} only"
