@@ -85,3 +85,16 @@ def test_a_parameter_at_its_range_end_is_said_so_on_a_mixture_series(tmp_path: P
     assert f"{path} calibrates to the upper end of its range (1 in [0.5, 1])" in note
     assert note in (base / "diagnosis" / "summary.md").read_text()
     assert note in html.unescape(write_page(study, base, None).read_text())
+
+
+def test_diagnosing_other_measurements_rewrites_the_rung(tmp_path: Path) -> None:
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")
+    sims, base = REC / "heap-size-simulations.csv", tmp_path / "heap-size"
+    first, _ = run_diagnosis(study, base, None, None, measurements=REC / "cohesion-heap-size-measurements.csv",
+                             run=False, recorded=sims)
+    second, _ = run_diagnosis(study, base, None, None, measurements=REC / "negative-control-measurements.csv",
+                              run=False, recorded=sims)
+    assert first.current.calibration.chi2 != pytest.approx(second.current.calibration.chi2, rel=1e-3)
+    ladder = pd.read_csv(base / "ladder.csv")
+    assert list(ladder["model"]) == ["base"]
+    assert ladder["chi2"].iloc[0] == pytest.approx(second.current.calibration.chi2, rel=1e-6)

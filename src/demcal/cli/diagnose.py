@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 from pathlib import Path
 
 from demcal.cli.run import (
@@ -81,7 +82,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     backend = None if offline else make_backend(args, study, root)
     with _signals_as_interrupt():
         found, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,
-                                     recorded=args.simulations)
+                                     recorded=args.simulations, options=_carried(args))
     paths["report"] = write_page(study, base, args.measurements)
     if args.json:
         v = found.verdict
@@ -93,6 +94,14 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     print((base / "diagnosis" / "summary.md").read_text(), end="")
     print(f"\nwritten to {base / 'diagnosis'} (the page: {paths['report']})")
     return 0
+
+
+def _carried(args: argparse.Namespace) -> list[str]:
+    """The options of this diagnosis that a following `add-effect` needs to see the same data: its
+    measurements, recorded simulations and runs folder (quoted for a shell)."""
+    pairs = [("--measurements", args.measurements), ("--simulations", args.simulations),
+             ("--runs-dir", getattr(args, "runs_dir", None))]
+    return [f"{flag} {shlex.quote(str(value))}" for flag, value in pairs if value is not None]
 
 
 def _compare_only(args: argparse.Namespace) -> int:

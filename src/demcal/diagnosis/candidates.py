@@ -223,6 +223,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     details["focused_p"] = focused
     global_fits = math.isfinite(cal.p_value) and cal.p_value >= alpha / 2
     fits = global_fits and not (math.isfinite(focused) and focused < alpha / 2)
+    details["fits"] = fits
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
         # effect is missing cannot be told from a parameter still to tune.

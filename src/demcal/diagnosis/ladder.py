@@ -75,6 +75,18 @@ def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, he
     return row
 
 
+def same_calibration(ladder: pd.DataFrame, row: Mapping[str, Any]) -> bool:
+    """Whether `ladder` holds the rung of `row`'s model version with the same parameters, chi2 and dof
+    (`rung_row`): a diagnosis repeated on the same measurements and simulations."""
+    if not len(ladder):
+        return False
+    same = ladder[ladder["model"] == row["model"]]
+    return bool(len(same)) and all(
+        same[key].astype(str).iloc[0] == str(row[key]) if key == "parameters"
+        else math.isclose(float(same[key].iloc[0]), float(row[key]), rel_tol=1e-9, abs_tol=1e-12)
+        for key in ("parameters", "chi2", "dof"))
+
+
 def write_rung(base: Path, row: Mapping[str, Any]) -> pd.DataFrame:
     """Put a rung into ladder.csv, replacing an earlier row of the same model version."""
     ladder = read_ladder(base)

@@ -28,7 +28,7 @@ from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import power
-from demcal.diagnosis.candidates import asks_of, measure_it, sample_words
+from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
@@ -46,7 +46,7 @@ def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     spec = study.spec
     summary = measurement_summary(load_measurements(path, study.experiment, list(spec.conditions),
-                                                    list(spec.responses)))
+                                                    list(spec.responses), study.varied_conditions))
     summary.attrs["source"] = str(path)
     return summary
 
@@ -112,8 +112,9 @@ def read_simulations(root: Path) -> pd.DataFrame:
 
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
-                 detect: pd.DataFrame) -> dict[str, Path]:
-    """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`."""
+                 detect: pd.DataFrame, options: Sequence[str] = ()) -> dict[str, Path]:
+    """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`, `options`
+    those of `summary_text`."""
     folder.mkdir(parents=True, exist_ok=True)
     limits = power.thresholds(detect)
     words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
@@ -156,7 +157,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
-                                                   intervals))
+                                                   intervals, options))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
     plot_power(detect, paths["power.png"])
@@ -164,9 +165,11 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
 
 
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
-                 intervals: Mapping[str, tuple[float, float]] | None = None) -> str:
+                 intervals: Mapping[str, tuple[float, float]] | None = None, options: Sequence[str] = ()) -> str:
     """`summary.md`; `detectable`: how large each candidate must be to be found, in words (`power.describe`);
-    `intervals`: the current model's parameter intervals (`Search.intervals`)."""
+    `intervals`: the current model's parameter intervals (`Search.intervals`); `options`: the command-line
+    options of this diagnosis that its suggested next command carries (its measurements, simulations
+    and runs folder)."""
     cur = found.current.calibration
     v = found.verdict
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
@@ -175,9 +178,12 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
            else f"chi2 {cur.chi2:.3g} with no degrees of freedom left")
     lines = [f"# Diagnosis of {study.name}", "",
              f"Model version **{found.current_label}**, calibrated jointly over {cur.n} measured condition(s) x "
-             f"response(s): {params}; {fit}; held-out RMSE {found.current.held_out_rmse:.3g} (z units, 1 = noise). "
+             f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse)}. "
              f"{runs} engine runs behind the surrogates.", "",
              f"**Verdict: {v.status}.** {v.reason}.", ""]
+    units = _unit_suspects(reach, study)
+    if units:
+        lines += [f"Check the units: {units}.", ""]
     if found.noise_note:
         lines += [f"Note: {found.noise_note}.", ""]
     for name, why in study.inert_varied.items():
@@ -185,13 +191,16 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     out = reach[reach["unreachable"]]
     if len(out):
         lines += [f"Reachability: {len(out)} of {len(reach)} measurement(s) lie outside what any parameter set inside "
-                  "the ranges reaches within their noise (a structural failure, not a tuning one).", ""]
+                  f"the ranges reaches within their noise (a structural failure, not a tuning one): "
+                  f"{_unreachable_words(out, study)}.", ""]
     if len(found.candidates):
         lines += ["## Candidate effects", "", "| rank | effect | delta AICc | held-out RMSE (z) | held-out gain | "
                   "excess misfit explained | chi2 / dof | clears |", "|---|---|---|---|---|---|---|---|"]
         for _, r in found.candidates.iterrows():
-            lines.append(f"| {r['rank']} | {r['effect']} | {r['delta_aicc']:.3g} | {r['held_out_rmse_z']:.3g} | "
-                         f"{r['held_out_gain']:.3g} ± {r['held_out_gain_se']:.2g} | "
+            gain = (f"{r['held_out_gain']:.3g} ± {r['held_out_gain_se']:.2g}" if math.isfinite(r["held_out_gain"])
+                    else "none")
+            lines.append(f"| {r['rank']} | {r['effect']} | {_g(r['delta_aicc'])} | {_g(r['held_out_rmse_z'])} | "
+                         f"{gain} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()]
@@ -213,10 +222,65 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         lines += [f"Measure a series of at least 3 levels in {names} to tell the candidates apart.", ""]
-    if v.status in ("effect", "tie") and v.effect:
-        lines += [f"Next: `demcal add-effect {study.path} {v.effect}` records the new model version, recalibrates "
-                  "(reusing every run on disk) and confirms it with live engine runs.", ""]
+    lines += next_step(v, study, options)
     return "\n".join(lines)
+
+
+def next_step(v: Verdict, study: Study, options: Sequence[str] = ()) -> list[str]:
+    """The summary's suggested `add-effect` command, with the `options` that show it the same data: for
+    a named effect, and for a tie that misfits (a tie that fits within noise singles out no effect)."""
+    if not v.effect or not (v.status == "effect" or (v.status == "tie" and not v.details.get("fits", False))):
+        return []
+    command = " ".join(["demcal add-effect", str(study.path), *options, v.effect])
+    caveat = "; the measurements do not single it out" if v.status == "tie" else ""
+    return [f"Next: `{command}` records the new model version, recalibrates (reusing every run on disk) "
+            f"and confirms it with live engine runs{caveat}.", ""]
+
+
+def _g(value: float) -> str:
+    """A table cell: the number, or "none" where there is none (nan)."""
+    return f"{value:.3g}" if math.isfinite(value) else "none"
+
+
+def _held_out_words(rmse: float) -> str:
+    if not math.isfinite(rmse):
+        return "no held-out error (one level of every condition: none to leave out)"
+    return f"held-out RMSE {rmse:.3g} (z units, 1 = noise)"
+
+
+# Only a measurement this many times off what any parameter set gives (or of the other sign) is taken
+# for a unit slip: a model that misses by less is a model question.
+UNIT_FACTOR = 10.0
+
+
+def _unit_suspects(reach: pd.DataFrame, study: Study) -> str:
+    """The responses whose measurements lie an order of magnitude (`UNIT_FACTOR`) or a sign away from every
+    simulated value (`reachability`'s sim_min..sim_max), in words with the response's unit; empty if none."""
+    out = []
+    for response, part in reach.groupby("response", sort=True):
+        meas = part["meas_mean"].to_numpy(dtype=float)
+        low, high = part["sim_min"].to_numpy(dtype=float), part["sim_max"].to_numpy(dtype=float)
+        big = np.maximum(np.abs(low), np.abs(high))
+        off = (np.abs(meas) > UNIT_FACTOR * big) | (np.abs(meas) * UNIT_FACTOR < np.minimum(np.abs(low), np.abs(high)))
+        off |= (meas * low < 0) & (meas * high < 0)
+        if off.all():
+            unit = study.spec.responses.get(response, "")
+            ratio = float(np.median(np.abs(meas) / np.maximum(np.abs(low + high) / 2, 1e-300)))
+            how = ("has the other sign" if (meas * high < 0).all()
+                   else f"is about {ratio:.2g} times the simulated values")
+            out.append(f"every measured {response} {how} (measured {meas.min():.3g} to {meas.max():.3g}, "
+                       f"simulated {low.min():.3g} to {high.max():.3g}; the response is {unit or 'in SI units'})")
+    return "; ".join(out)
+
+
+def _unreachable_words(out: pd.DataFrame, study: Study, most: int = 4) -> str:
+    """The unreachable measurements (`reachability` rows) in words, the first `most` of them."""
+    words = []
+    for _, r in out.head(most).iterrows():
+        at = ", ".join(f"{c} = {r[c]:g}" for c in study.varied_conditions if c in r)
+        words.append(f"{r['response']}{' at ' + at if at else ''} (measured {r['meas_mean']:.3g}, reached "
+                     f"{r['sim_min']:.3g} to {r['sim_max']:.3g})")
+    return "; ".join(words) + (f"; and {len(out) - most} more (reachability.csv)" if len(out) > most else "")
 
 
 def interval_words(intervals: Mapping[str, tuple[float, float]] | None, path: str) -> str:
@@ -394,10 +458,11 @@ def _rung_file(base: Path, model: str) -> Path:
 
 def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Backend | None,
                   measurements: Path | None = None, run: bool = True, stream: TextIO | None = None,
-                  recorded: Path | None = None) -> tuple[Search, dict[str, Path]]:
+                  recorded: Path | None = None, options: Sequence[str] = ()) -> tuple[Search, dict[str, Path]]:
     """Diagnose the study's current model version: run (or, with run False, read) the simulation
     designs, search the candidates, write the diagnosis folder and the current rung of the ladder.
-    `recorded`: a simulations table recorded earlier (e.g. committed with a scenario) to use instead."""
+    `recorded`: a simulations table recorded earlier (e.g. committed with a scenario) to use instead;
+    `options`: the command-line options that the summary's suggested next command carries."""
     summary = measured(study, measurements)
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
@@ -411,13 +476,14 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
         sims = read_simulations(base)
     found = search(settings, study, observations(summary, study, settings.responses), sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
-                         detection(found, settings, study, factors=power.REPLICATES_FACTORS))
+                         detection(found, settings, study, factors=power.REPLICATES_FACTORS), options)
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
-    ladder = lad.read_ladder(base)
-    if not len(ladder) or found.current_label not in set(ladder["model"]):
-        row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,
-                           found.current.held_out_rmse, _chain_runs(sims, found.current_label))
+    row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,
+                       found.current.held_out_rmse, _chain_runs(sims, found.current_label))
+    # A rung already on the ladder with this very calibration keeps its row, and so the live runs that
+    # confirmed it; other measurements (or other simulations) calibrate it anew, and it is replaced.
+    if not lad.same_calibration(lad.read_ladder(base), row):
         lad.write_rung(base, row)
     return found, paths
 

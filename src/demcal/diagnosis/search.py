@@ -182,10 +182,10 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
     obs.loc[obs.index[missing], "meas_se"] = lent
     zero = int(np.sum(np.isfinite(se[missing])))
     blank = int(missing.sum()) - zero
-    said = [f"{blank} measurement(s) give no scatter (one value, no sd)" if blank else "",
+    said = [f"{blank} measurement(s) give no scatter (no sd)" if blank else "",
             f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives" if zero else ""]
     return obs, (" and ".join(w for w in said if w) + ": their noise is taken as the simulation's seed scatter; "
-                 "measure replicates to judge the fit properly")
+                 "give the tests' sd (or one row per replicate, and two or more replicates) to judge the fit properly")
 
 
 def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Sequence[Effect]) -> SeedNoise:

@@ -1,0 +1,57 @@
+"""What the diagnosis summary tells a user beyond the verdict: the command to run next (with the data
+it was given), a unit slip in the measurements, and a ladder rung that follows the measurements."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from demcal.diagnosis import ladder as lad
+from demcal.diagnosis.candidates import Verdict
+from demcal.diagnosis.loop import _unit_suspects, next_step
+from demcal.experiments import load_study
+
+STUDY = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")
+
+
+def test_the_next_command_carries_the_data_it_was_diagnosed_on():
+    options = ["--measurements m.csv", "--simulations recorded.csv", "--runs-dir /data/runs"]
+    (line, _) = next_step(Verdict("effect", "cohesion", None, [], "", {"fits": False}), STUDY, options)
+    assert f"`demcal add-effect {STUDY.path} --measurements m.csv --simulations recorded.csv --runs-dir /data/runs " \
+           "cohesion`" in line
+    # A tie that misfits may still want the best candidate tried, said as such; one that fits (one level of
+    # every condition, within noise) singles out nothing to add.
+    (tie, _) = next_step(Verdict("tie", "plate_friction", "cohesion", [], "", {"fits": False}), STUDY)
+    assert "do not single it out" in tie
+    assert next_step(Verdict("tie", "plate_friction", "cohesion", [], "", {"fits": True}), STUDY) == []
+    assert next_step(Verdict("fits", None, None, [], "", {"fits": True}), STUDY) == []
+
+
+def _reach(response: str, measured: list[float], low: float, high: float) -> pd.DataFrame:
+    return pd.DataFrame({"segments": [40.0, 80.0, 160.0][: len(measured)], "response": response,
+                         "meas_mean": measured, "sim_min": low, "sim_max": high})
+
+
+def test_measurements_an_order_of_magnitude_or_a_sign_off_are_taken_for_a_unit_slip():
+    radians = _unit_suspects(_reach("repose_angle_deg", [0.37, 0.39], 16.9, 29.7), STUDY)
+    assert "repose_angle_deg is about 0.016 times the simulated values" in radians and "(deg)" in radians
+    millimetres = _unit_suspects(_reach("heap_height_m", [19.4, 25.5, 26.7], 0.0165, 0.0295), STUDY)
+    assert "heap_height_m is about 1.1e+03 times" in millimetres and "(m)" in millimetres
+    assert "has the other sign" in _unit_suspects(_reach("heap_height_m", [-0.02, -0.026], 0.0165, 0.0295), STUDY)
+    # A model that misses by a factor of 2, or a unit slip in one row only, is a model question.
+    assert _unit_suspects(_reach("repose_angle_deg", [39.0, 41.0], 16.9, 29.7), STUDY) == ""
+    assert _unit_suspects(_reach("repose_angle_deg", [0.4, 24.0], 16.9, 29.7), STUDY) == ""
+
+
+def test_a_rung_diagnosed_again_on_other_measurements_is_replaced(tmp_path: Path):
+    row = {"rung": 0, "model": "base", "effects": "", "parameters": '{"a": 0.3}', "chi2": 13.69, "dof": 7,
+           "confirmed_chi2": 5.0, "confirmed_dof": 7}
+    lad.write_rung(tmp_path, row)
+    ladder = lad.read_ladder(tmp_path)
+    # The same calibration again keeps the row (and the live runs that confirmed it) ...
+    assert lad.same_calibration(ladder, {**row, "confirmed_chi2": float("nan")})
+    # ... other measurements calibrate it anew.
+    assert not lad.same_calibration(ladder, {**row, "parameters": '{"a": 0.2415}', "chi2": 0.0597})
+    assert not lad.same_calibration(ladder, {**row, "model": "cohesion"})
+    assert not lad.same_calibration(lad.read_ladder(tmp_path / "none"), row)
