@@ -136,6 +136,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
+               # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
+               "check_units": _unit_suspects(reach, study),
                # measured series the deck does not respond to, with why (`Experiment.inert_series`)
                "inert_series": study.inert_varied,
                "min_delta_aicc": min_delta_aicc,
