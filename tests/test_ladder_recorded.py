@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 from tests.test_report_html import Tables
 
+from demcal.core.errors import DemcalError
 from demcal.diagnosis.loop import add_effect, run_diagnosis
 from demcal.experiments import load_study
 from demcal.report.data import fmt
@@ -54,6 +55,20 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     assert ladder["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-9)
     assert f"(was {chi2:.3g} on {found.current.calibration.dof})" in text
     assert pd.read_csv(base / "ladder.csv")["chi2"].iloc[0] == pytest.approx(chi2, rel=1e-6)
+    # Diagnosed again with cohesion in the model: the recorded table holds no design that crosses it with
+    # another effect, so those are not judged, and said so; the rung is judged on the measurements the
+    # base was (the 40-segment angle that a few cohesive heaps hold stays out), so it keeps its row.
+    again, _ = run_diagnosis(study, base, None, None, measurements=meas, run=False, recorded=sims)
+    assert again.candidates.empty and set(again.skipped) == {"plate_friction", "segment_thickness", "length_spread"}
+    assert "- not judged: plate_friction (no runs of model cohesion.plate_friction" in (
+        base / "diagnosis" / "summary.md").read_text()
+    assert list(pd.read_csv(base / "diagnosis" / "candidates.csv").columns)[:2] == ["rank", "effect"]
+    rungs = pd.read_csv(base / "ladder.csv")
+    assert list(rungs["dof"]) == list(ladder["dof"]) and rungs["chi2"].iloc[1] == pytest.approx(ladder["chi2"].iloc[1])
+    write_page(study, base, meas)
+    # Nor can an effect be added on top whose design was never run: its parameter would never vary.
+    with pytest.raises(DemcalError, match="none of its own design runs are in the simulations"):
+        add_effect(study, base, "plate_friction", None, None, measurements=meas, live=False, recorded=sims)
 
 
 def _check_page(study, base: Path) -> None:

@@ -110,6 +110,11 @@ def _short_words(short: Any) -> str:
     return f"; short of them: {short}" if isinstance(short, str) and short else ""
 
 
+# The columns of `candidate_table` before the calibrated values (`value:<path>`) and after `rank`.
+CANDIDATE_COLUMNS = ["effect", "chi2", "dof", "p_value", "aicc", "delta_aicc", "lr_p", "held_out_rmse_z",
+                     "held_out_gain", "held_out_gain_se", "excess_explained", "clears", "short_of"]
+
+
 def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: float) -> pd.DataFrame:
     """One row per candidate, best first: chi2, dof, p, AICc and its change, held-out RMSE (z units)
     and its gain with standard error, share of the excess misfit explained, whether it clears the
@@ -132,7 +137,8 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
                      "clears": clears, "short_of": short, **{f"value:{k}": v for k, v in cal.values.items()}})
     table = pd.DataFrame(rows)
     if table.empty:
-        return table
+        # No candidate judged: the table keeps its columns, so that candidates.csv still reads as one.
+        return pd.DataFrame(columns=["rank", *CANDIDATE_COLUMNS])
     order = table.assign(_a=table["aicc"].replace(math.inf, np.nan)).sort_values(
         ["clears", "_a", "chi2"], ascending=[False, True, True], na_position="last", kind="stable")
     table = order.drop(columns="_a").reset_index(drop=True)

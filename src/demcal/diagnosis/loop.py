@@ -205,9 +205,11 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                          f"{gain} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
-        lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()]
         lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
+    if found.skipped:
+        lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()] + [""]
+    if len(found.candidates):
         lines += _asks_lines(found, study, str(found.focus))
         if v.effect:
             shift = found.bias[found.bias["effect"] == v.effect]

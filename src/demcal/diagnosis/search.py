@@ -82,6 +82,12 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
     out = pd.concat(parts, ignore_index=True).drop_duplicates("run_id")
     if out.empty:
         raise DemcalError(f"model {label(effects)}: no simulations on disk; run `demcal diagnose` to run them")
+    if not (sims["model"] == label(effects)).any():
+        # Only the runs it shares with the models below it (the effect at its off value): its own
+        # parameters would never vary, and calibrate to anything.
+        raise DemcalError(f"model {label(effects)}: none of its own design runs are in the simulations (a recorded "
+                          "table holds the designs it was recorded with); run its design with `demcal diagnose` "
+                          "without --simulations or --no-run")
     return out
 
 
@@ -209,6 +215,12 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                f"responses are {', '.join(settings.responses)}" if skipped_responses else "")
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
+    if current:
+        # Each rung of the ladder is judged on the measurements the rungs below it were: one that only
+        # the added effect's runs carry (a 40-segment angle that cohesion lets a few heaps hold) is left
+        # out here too, so that chi2 and dof compare rung by rung.
+        obs, below = drop_unsimulated(obs, surrogate(sims, settings, study, [], noise))
+        left_out = "; ".join(n for n in (left_out, below) if n)
     if obs.empty:
         raise DemcalError(f"model {cur_label}: no measurement can be compared: the simulations' seed noise is "
                           "unknown at every measured condition (one seed per design point and no more levels "
@@ -232,7 +244,9 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
             # Left out of the simulations (`loop.simulate_all`), most often an effect the deck does not
             # resolve over its range: say why, from the design itself.
             skipped[name] = (design_problem(settings, study, model)
-                             or f"no runs of model {label(model)} in the simulations")
+                             or f"no runs of model {label(model)} in the simulations: a recorded table holds "
+                                "the designs it was recorded with, and `demcal diagnose` without --simulations "
+                                "runs this one")
             continue
         sur = surrogate(sims, settings, study, model, noise)
         try:
