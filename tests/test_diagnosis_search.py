@@ -226,6 +226,39 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
         sc.load_scenarios(tmp_path / "more.toml")
 
 
+@pytest.mark.parametrize(("text", "match"), [
+    ("", "no scenarios"),
+    ('[x]\nstudy = "study.toml"\nexpect = "fits"\n[y]\npool = "x"\nexpect = "tie"\nlevels = { segments = 80 }\n',
+     r"\[y\] levels segments: a list of numbers, e.g. segments = \[80, 160\] \(got 80\)"),
+    ('[x]\nstudy = "study.toml"\nexpect = "fits"\n[y]\npool = "x"\nexpect = "tie"\nlevels = [80]\n',
+     r"\[y\] levels: a table of condition = \[levels\]"),
+])
+def test_a_scenario_file_that_cannot_be_read_as_scenarios_says_why(tmp_path, text: str, match: str):
+    (tmp_path / "scenarios.toml").write_text(text)
+    with pytest.raises(DemcalError, match=match):
+        sc.load_scenarios(tmp_path / "scenarios.toml")
+
+
+def test_a_scenario_is_checked_against_its_study_and_pool(setup):
+    # A misspelt hidden or true value would be ignored by the check, and its power prediction made
+    # without it; a level the study does not vary, or the pool does not hold, would measure nothing.
+    study = setup[0]
+    pool = pd.DataFrame({"segments": [40.0, 80.0, 160.0], "seed": [101, 101, 101]})
+    good = sc.Scenario("c", study=study.path, hidden={"physics.cohesion": "sjkr",
+                                                      "physics.cohesion_energy_density": 5e4},
+                       truth={RF: 0.25}, expect="effect", effect="cohesion", levels={"segments": [80.0, 160.0]})
+    sc._check_against(good, study, pool)
+    for bad, match in [
+        ({"hidden": {"physics.cohesion_energy_densty": 5e4}}, r"scenario c \(hidden / truth\).*cohesion_energy_densty"),
+        ({"truth": {"contacts.stalk-stalk.rolling_frictio": 0.25}}, "rolling_frictio: not a parameter of this study"),
+        ({"levels": {"lift_speed": [0.05]}}, "levels: lift_speed is not a condition series of heap-size.toml"),
+        ({"levels": {"segments": [100.0]}},
+         r"levels segments: 100 is not in the pool of c \(its levels: 40, 80, 160\)"),
+    ]:
+        with pytest.raises(DemcalError, match=match):
+            sc._check_against(dataclasses.replace(good, **bad), study, pool)
+
+
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):
     study, settings, _ = setup
     tried = sc.Scenario("c", study=study.path, hidden={}, truth={}, expect="effect", effect="cohesion")

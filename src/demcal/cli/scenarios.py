@@ -149,10 +149,16 @@ def _check(args: argparse.Namespace, scen: list) -> int:
                   f"(a count of {m['count']} or fewer: {100 * m['chance_of_at_most']:.1f} %), its own test "
                   f"{o['predicted']:.1f} ({o['count']} or fewer: {100 * o['chance_of_at_most']:.1f} %)")
         print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
-    folder = Path("runs") / "scenarios-check" / Path(args.file).stem
+    folder = runs_dir(args, load_study(scen[0].study)) / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write(folder / "realisations.csv", pd.concat(all_rows, ignore_index=True).to_csv(index=False))
-    atomic_write(folder / "rates.csv", pd.DataFrame(all_rates).to_csv(index=False))
+    checked = {s.name for s in scen}
+    for name, table in (("realisations.csv", pd.concat(all_rows, ignore_index=True)),
+                        ("rates.csv", pd.DataFrame(all_rates))):
+        # A check of some scenarios (--only) replaces their rows and keeps the others'.
+        if (folder / name).exists():
+            earlier = pd.read_csv(folder / name)
+            table = pd.concat([earlier[~earlier["scenario"].isin(checked)], table], ignore_index=True)
+        atomic_write(folder / name, table.to_csv(index=False))
     print(f"written to {folder}")
     return 1 if any(r["passes"] is False for r in all_rates) else 0
 

@@ -68,6 +68,8 @@ def load_scenarios(path: Path) -> list[Scenario]:
     defined above it, or of one in the `MAIN` file beside it, at `levels` and `replicates` of its own."""
     with Path(path).open("rb") as fh:
         raw = tomllib.load(fh)
+    if not raw:
+        raise DemcalError(f"{path}: no scenarios (one [NAME] table per scenario; docs/scenarios.md)")
     out: dict[str, Scenario] = {}
     shipped: dict[str, Scenario] | None = None  # the MAIN file's, read once when a pool names one of them
     for name, spec in raw.items():
@@ -97,7 +99,7 @@ def load_scenarios(path: Path) -> list[Scenario]:
             replicates = Field(int, low=2, high=base.pool_seeds).check(spec.get("replicates", base.replicates),
                                                                       f"{where} replicates (of {spec['pool']}'s pool)")
             out[name] = Scenario(name, base.study, base.hidden, base.truth, expect, spec.get("effect"),
-                                 spec["pool"], {k: [float(x) for x in v] for k, v in spec.get("levels", {}).items()},
+                                 spec["pool"], _levels(spec.get("levels", {}), where),
                                  pool_seeds=base.pool_seeds, replicates=replicates, criteria=criteria,
                                  measured=measured)
             continue
@@ -108,6 +110,20 @@ def load_scenarios(path: Path) -> list[Scenario]:
                              {k: float(v) for k, v in spec.get("truth", {}).items()}, expect, spec.get("effect"),
                              pool_seeds=seeds, replicates=replicates, criteria=criteria, measured=measured)
     return list(out.values())
+
+
+def _levels(raw: Any, where: str) -> dict[str, list[float]]:
+    """A scenario's `levels`: condition -> the list of its levels measured (checked against the study and
+    the pool by `check`)."""
+    if not isinstance(raw, dict):
+        raise DemcalError(f"{where} levels: a table of condition = [levels] (got {raw!r})")
+    out = {}
+    for name, values in raw.items():
+        if not isinstance(values, list) or not values or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+            raise DemcalError(f"{where} levels {name}: a list of numbers, e.g. {name} = [80, 160] (got {values!r})")
+        out[name] = [float(v) for v in values]
+    return out
 
 
 def _shipped(path: Path) -> dict[str, Scenario]:
@@ -245,6 +261,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
     settings = scenario_settings(scenario, settings)
+    _check_against(scenario, study, pool)
     made = {**scenario.truth, **scenario.hidden}
     rows = []
     for r in range(realisations):
@@ -257,7 +274,9 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
         top = str(table.iloc[0]["effect"]) if len(table) else None
         row = {"scenario": scenario.name, "realisation": r, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
                "sim_share": simulation_share(cal.residuals),
-               "misfit": found.verdict.status != "fits",
+               # A tie at one level of every condition may fit within noise: it is a misfit only if the
+               # tests say so (`candidates.verdict` details).
+               "misfit": not found.verdict.details.get("fits", found.verdict.status == "fits"),
                "status": found.verdict.status, "named": found.verdict.effect, "top": top,
                "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
                **{f"calibrated:{p}": v for p, v in cal.values.items()},
@@ -274,6 +293,26 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
             row["predicted_misfit"], row["predicted_oracle"] = predicted["power"], predicted["own_test"]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
+    """Refuse a scenario whose hidden and true values are no parameters of its study (a misspelt path
+    would be ignored by the check and make its power prediction wrong), or whose `levels` the study does
+    not vary or its pool does not hold."""
+    sub, point = hidden_study(study, scenario)
+    try:
+        sub.with_points([point])
+    except DemcalError as err:
+        raise DemcalError(f"scenario {scenario.name} (hidden / truth): {err}") from None
+    for name, values in scenario.levels.items():
+        if name not in study.varied_conditions:
+            raise DemcalError(f"scenario {scenario.name} levels: {name} is not a condition series of {study.path.name} "
+                              f"(its series: {', '.join(study.varied_conditions) or 'none'})")
+        have = sorted({float(v) for v in pool[name]})
+        missing = [v for v in values if not any(math.isclose(v, h) for h in have)]
+        if missing:
+            raise DemcalError(f"scenario {scenario.name} levels {name}: {missing[0]:g} is not in the pool of "
+                              f"{scenario.pool_name} (its levels: {', '.join(f'{h:g}' for h in have)})")
 
 
 # The pass criteria of each expected outcome: (what is counted, the count needed out of 20, scaled).
