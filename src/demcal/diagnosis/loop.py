@@ -138,6 +138,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
                "check_units": _unit_suspects(reach, study),
+               # candidates left out, and why (`Search.skipped`)
+               "not_judged": found.skipped,
                # measured series the deck does not respond to, with why (`Experiment.inert_series`)
                "inert_series": study.inert_varied,
                "min_delta_aicc": min_delta_aicc,
@@ -373,6 +375,7 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     factor = power.replicates_factor(detect)
     more, detect = detect[factor > 1], detect[factor == 1]
@@ -394,6 +397,9 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
                     lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
             ax.set_xlabel(parameter)
+            # A few ticks, small values with a common power of ten: 0.0018 to 0.0024 m would run together.
+            ax.xaxis.set_major_locator(MaxNLocator(5))
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useMathText=True)
         else:
             ax.bar([0], part["power"], color="tab:blue", alpha=0.3, label="estimate")
             ax.bar([0], part["power_at_least"], color="tab:blue", label="95% lower bound")

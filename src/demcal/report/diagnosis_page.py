@@ -46,6 +46,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     ladder = _csv(base / "ladder.csv")
     if len(ladder):
         ladder["effects"] = ladder["effects"].fillna("none")
+        # Each rung's parameters to 4 significant figures, as the page's other tables, not its raw JSON.
+        ladder["parameters"] = [", ".join(f"{k} = {v:.4g}" for k, v in json.loads(text).items())
+                                for text in ladder["parameters"]]
     fit = {"chi2": misfit["chi2"], "dof": misfit["dof"], "p": misfit["p_value"],
            "held-out RMSE (z)": misfit["held_out_rmse_z"]}
     # Each parameter with its 68 % profile-likelihood interval (a folder written before them has none).

@@ -86,10 +86,14 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
     conds = [c for c in data.comparison.columns if c in data.experiment.conditions]
     responses = list(dict.fromkeys(r for g in data.groups for r in g.measured))
     groups = [g for g in data.groups if g.measured]
-    fig, axes = plt.subplots(1, len(responses), figsize=(max(5.5, 2.6 + 1.6 * len(groups)) * len(responses), 4.0),
+    # Many conditions or design points: one response per row, the labels slanted, the page's width kept.
+    many = len(groups) > 4
+    width = min(14.0, max(5.5, 2.6 + 1.6 * len(groups)))
+    rows, cols = (len(responses), 1) if many else (1, len(responses))
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 4.0 * rows + (1.2 * rows if many else 0.0)),
                              dpi=110, squeeze=False)
     try:
-        for ax, response in zip(axes[0], responses, strict=True):
+        for ax, response in zip(axes.ravel(), responses, strict=True):
             shown = [g for g in groups if response in g.measured]
             for i, g in enumerate(shown):
                 row = g.measured[response]
@@ -104,7 +108,8 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
                 if len(sim):
                     ax.errorbar(i + 0.15, float(sim.mean()), yerr=_err(se_sim), fmt="o", c="C3", capsize=4,
                                 label="simulated: mean ± SE over seeds" if i == 0 else None)
-            ax.set_xticks(range(len(shown)), [g.title for g in shown], fontsize=8)
+            ax.set_xticks(range(len(shown)), [g.title for g in shown], fontsize=8,
+                          rotation=25 if many else 0, ha="right" if many else "center")
             ax.set_xlim(-0.6, len(shown) - 0.4)
             ax.set_ylabel(data.header(response))
             ax.legend(fontsize=7.5, loc="best")

@@ -156,7 +156,8 @@ def plot_heap_profiles(heaps: Sequence[tuple[str, ReposeResult]], path: str | Pa
                 handles.setdefault(key, h)
         ordered = sorted(handles, key=lambda k: (not k.startswith(("fitted", "target")), k))
         fig.suptitle(title, fontsize=10)
-        fig.tight_layout(rect=(0, 0.75 / (1.2 + 2.5 * n), 1, 1))
+        # The top strip keeps the title off the first panels' titles, the bottom one holds the legend.
+        fig.tight_layout(rect=(0, 0.75 / (1.2 + 2.5 * n), 1, 1 - 0.35 / (1.2 + 2.5 * n)))
         fig.legend([handles[k] for k in ordered], ordered, loc="lower center", ncol=4, fontsize=7.5,
                    frameon=False)
         _save(fig, out)
