@@ -232,6 +232,15 @@ def test_a_power_that_falls_back_before_the_range_end_reads_as_a_window():
     (line,) = power.describe(power.thresholds(table))
     assert (f"from {row['detectable_from_estimate']:.3g} to {row['detectable_until_estimate']:.3g} only by the "
             "estimate") in line
+    # One that comes back above the level before the end says so, and a missing value beside the drop
+    # does not read as "stays above".
+    back = table.assign(power=[0.16, 0.48, 0.85, 0.84, 0.59, 0.70, 0.86, 0.9])
+    (row,) = power.thresholds(back).to_dict("records")
+    assert 0.25 < row["detectable_until_estimate"] < 0.3125 < row["detectable_again_estimate"] < 0.4375
+    assert ", and again from " in power.describe(power.thresholds(back))[0]
+    gap = table.assign(power=[0.16, 0.48, 0.85, float("nan"), 0.59, 0.5, 0.4, 0.3])
+    (row,) = power.thresholds(gap).to_dict("records")
+    assert row["detectable_until_estimate"] == pytest.approx(0.25)
     # A power that stays above the level to the end has no window.
     rising = table.assign(power=np.linspace(0.2, 0.95, 8))
     (row,) = power.thresholds(rising).to_dict("records")

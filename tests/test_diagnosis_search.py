@@ -247,7 +247,7 @@ def test_a_scenario_is_checked_against_its_study_and_pool(setup):
     good = sc.Scenario("c", study=study.path, hidden={"physics.cohesion": "sjkr",
                                                       "physics.cohesion_energy_density": 5e4},
                        truth={RF: 0.25}, expect="effect", effect="cohesion", levels={"segments": [80.0, 160.0]})
-    sc._check_against(good, study, pool)
+    sc.check_against(good, study, pool)
     for bad, match in [
         ({"hidden": {"physics.cohesion_energy_densty": 5e4}}, r"scenario c \(hidden / truth\).*cohesion_energy_densty"),
         ({"truth": {"contacts.stalk-stalk.rolling_frictio": 0.25}}, "rolling_frictio: not a parameter of this study"),
@@ -256,7 +256,7 @@ def test_a_scenario_is_checked_against_its_study_and_pool(setup):
          r"levels segments: 100 is not in the pool of c \(its levels: 40, 80, 160\)"),
     ]:
         with pytest.raises(DemcalError, match=match):
-            sc._check_against(dataclasses.replace(good, **bad), study, pool)
+            sc.check_against(dataclasses.replace(good, **bad), study, pool)
 
 
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):

@@ -35,10 +35,13 @@ def _reach(response: str, measured: list[float], low: float, high: float) -> pd.
 
 def test_measurements_an_order_of_magnitude_or_a_sign_off_are_taken_for_a_unit_slip():
     radians = _unit_suspects(_reach("repose_angle_deg", [0.37, 0.39], 16.9, 29.7), STUDY)
-    assert "repose_angle_deg is about 0.016 times the simulated values" in radians and "(deg)" in radians
+    assert "repose_angle_deg is about 0.013 times the largest simulated value" in radians and "(deg)" in radians
     millimetres = _unit_suspects(_reach("heap_height_m", [19.4, 25.5, 26.7], 0.0165, 0.0295), STUDY)
-    assert "heap_height_m is about 1.1e+03 times" in millimetres and "(m)" in millimetres
+    assert "heap_height_m is about 8.6e+02 times" in millimetres and "(m)" in millimetres
     assert "has the other sign" in _unit_suspects(_reach("heap_height_m", [-0.02, -0.026], 0.0165, 0.0295), STUDY)
+    # Far off a range that holds both signs is a scale, not a sign.
+    both = _unit_suspects(_reach("heap_height_m", [-100.0, -120.0], -1.0, 2.0), STUDY)
+    assert "is about 55 times" in both and "other sign" not in both
     # A model that misses by a factor of 2, or a unit slip in one row only, is a model question.
     assert _unit_suspects(_reach("repose_angle_deg", [39.0, 41.0], 16.9, 29.7), STUDY) == ""
     assert _unit_suspects(_reach("repose_angle_deg", [0.4, 24.0], 16.9, 29.7), STUDY) == ""
@@ -46,12 +49,24 @@ def test_measurements_an_order_of_magnitude_or_a_sign_off_are_taken_for_a_unit_s
 
 def test_a_rung_diagnosed_again_on_other_measurements_is_replaced(tmp_path: Path):
     row = {"rung": 0, "model": "base", "effects": "", "parameters": '{"a": 0.3}', "chi2": 13.69, "dof": 7,
-           "confirmed_chi2": 5.0, "confirmed_dof": 7}
+           "confirmed_chi2": 5.0, "confirmed_dof": 7, "measurements": "1f2e3d4c5b6a"}
     lad.write_rung(tmp_path, row)
     ladder = lad.read_ladder(tmp_path)
-    # The same calibration again keeps the row (and the live runs that confirmed it) ...
-    assert lad.same_calibration(ladder, {**row, "confirmed_chi2": float("nan")})
+    # The same measurements again keep the row (and the live runs that confirmed it), though other runs on
+    # disk moved the pooled seed noise and with it the chi2 a little ...
+    assert lad.same_measurements(ladder, {**row, "chi2": 13.71, "confirmed_chi2": float("nan")})
     # ... other measurements calibrate it anew.
-    assert not lad.same_calibration(ladder, {**row, "parameters": '{"a": 0.2415}', "chi2": 0.0597})
-    assert not lad.same_calibration(ladder, {**row, "model": "cohesion"})
-    assert not lad.same_calibration(lad.read_ladder(tmp_path / "none"), row)
+    assert not lad.same_measurements(ladder, {**row, "measurements": "000000000000", "chi2": 0.0597})
+    assert not lad.same_measurements(ladder, {**row, "model": "cohesion"})
+    assert not lad.same_measurements(lad.read_ladder(tmp_path / "none"), row)
+    # A ladder written before rungs had fingerprints keeps its rows, as it always did.
+    legacy = ladder.drop(columns="measurements")
+    assert lad.same_measurements(legacy, {**row, "measurements": "000000000000"})
+
+
+def test_the_fingerprint_is_of_the_measurements_alone():
+    summary = pd.DataFrame({"segments": [40.0, 80.0], "response": "heap_height_m", "meas_mean": [0.02, 0.03],
+                            "meas_sd": 0.001, "meas_se": 0.0003, "meas_n": 10, "lines": [[2], [3]]})
+    same = summary.assign(lines=[[7], [9]]).iloc[::-1]
+    assert lad.fingerprint(summary) == lad.fingerprint(same)
+    assert lad.fingerprint(summary) != lad.fingerprint(summary.assign(meas_mean=[0.02, 0.031]))

@@ -58,7 +58,16 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     # Diagnosed again with cohesion in the model: the recorded table holds no design that crosses it with
     # another effect, so those are not judged, and said so; the rung is judged on the measurements the
     # base was (the 40-segment angle that a few cohesive heaps hold stays out), so it keeps its row.
-    again, _ = run_diagnosis(study, base, None, None, measurements=meas, run=False, recorded=sims)
+    # Its live confirmation survives, though fewer runs on disk (only the models of the ladder) move the
+    # pooled seed noise and so its chi2 a little.
+    rungs = pd.read_csv(base / "ladder.csv")
+    rungs.loc[1, "confirmed_chi2"] = 9.0
+    rungs.to_csv(base / "ladder.csv", index=False)
+    fewer = tmp_path / "fewer.csv"
+    table = pd.read_csv(sims, dtype={"run_id": str})
+    table[table["model"].isin(["base", "cohesion"])].to_csv(fewer, index=False)
+    again, _ = run_diagnosis(study, base, None, None, measurements=meas, run=False, recorded=fewer)
+    assert pd.read_csv(base / "ladder.csv")["confirmed_chi2"].iloc[1] == 9.0
     assert again.candidates.empty and set(again.skipped) == {"plate_friction", "segment_thickness", "length_spread"}
     assert "- not judged: plate_friction (no runs of model cohesion.plate_friction" in (
         base / "diagnosis" / "summary.md").read_text()

@@ -130,12 +130,19 @@ def _check(args: argparse.Namespace, scen: list) -> int:
     from demcal.experiments import load_study
 
     rec = recorded_dir(args.file)
-    all_rows, all_rates = [], []
+    # Every scenario checked against its study and pool before any is drawn: a bad one late in the file
+    # would otherwise cost the realisations of all before it.
+    inputs = []
     for s in scen:
         study = load_study(s.study)
-        sims = read_recorded(rec / f"{study.name}-simulations.csv")
         pool = _pool(rec / f"{s.pool_name}-pool.csv")
         settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
+        sc.scenario_settings(s, settings)
+        sc.check_against(s, study, pool)
+        inputs.append((s, study, settings, pool))
+    all_rows, all_rates = [], []
+    for s, study, settings, pool in inputs:
+        sims = read_recorded(rec / f"{study.name}-simulations.csv")
         rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates)
         all_rows.append(rows)
         all_rates += sc.rates(rows, s)
@@ -152,12 +159,15 @@ def _check(args: argparse.Namespace, scen: list) -> int:
     folder = runs_dir(args, load_study(scen[0].study)) / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
     checked = {s.name for s in scen}
+    defined = {s.name for s in sc.load_scenarios(args.file)}
     for name, table in (("realisations.csv", pd.concat(all_rows, ignore_index=True)),
                         ("rates.csv", pd.DataFrame(all_rates))):
-        # A check of some scenarios (--only) replaces their rows and keeps the others'.
+        # A check of some scenarios (--only) replaces their rows and keeps the others' that the file
+        # still defines.
         if (folder / name).exists():
             earlier = pd.read_csv(folder / name)
-            table = pd.concat([earlier[~earlier["scenario"].isin(checked)], table], ignore_index=True)
+            keep = earlier["scenario"].isin(defined - checked)
+            table = pd.concat([earlier[keep], table], ignore_index=True)
         atomic_write(folder / name, table.to_csv(index=False))
     print(f"written to {folder}")
     return 1 if any(r["passes"] is False for r in all_rates) else 0

@@ -74,7 +74,7 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     if absent:
         raise DemcalError(f"{path}: missing column {absent[0]!r}: the study varies it as a condition series, so "
                           "every row must say at which of its levels it was measured")
-    others = table.loc[table["experiment"] != experiment, "experiment"]
+    others = table.loc[table["experiment"] != experiment, "experiment"].fillna("(blank)")
     table = table[table["experiment"] == experiment].copy()
     if table.empty:
         raise DemcalError(f"{path}: no rows for experiment {experiment!r} (the file's experiments: "

@@ -9,6 +9,7 @@ the live engine runs that confirm it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -23,7 +24,8 @@ from demcal.core.files import atomic_write, read_text_file
 from demcal.diagnosis.fitting import Calibration
 
 LADDER_COLUMNS = ["rung", "model", "effects", "parameters", "chi2", "dof", "chi2_per_dof", "p_value",
-                  "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_runs"]
+                  "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_runs",
+                  "measurements"]
 
 
 def model_file(base: Path) -> Path:
@@ -60,12 +62,13 @@ def read_ladder(base: Path) -> pd.DataFrame:
 
 
 def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, held_out_rmse: float,
-             engine_runs: int, confirmed: Mapping[str, Any] | None = None) -> dict[str, Any]:
+             engine_runs: int, confirmed: Mapping[str, Any] | None = None, measurements: str = "") -> dict[str, Any]:
     row = {"rung": rung, "model": model, "effects": ";".join(effects),
            "parameters": json.dumps({k: round(v, 10) for k, v in cal.values.items()}, sort_keys=True),
            "chi2": cal.chi2, "dof": cal.dof, "chi2_per_dof": cal.chi2 / cal.dof if cal.dof > 0 else math.nan,
            "p_value": cal.p_value, "held_out_rmse_z": held_out_rmse, "noise_z": 1.0, "engine_runs": engine_runs,
-           "confirmed_chi2": math.nan, "confirmed_dof": math.nan, "confirmed_runs": 0}
+           "confirmed_chi2": math.nan, "confirmed_dof": math.nan, "confirmed_runs": 0,
+           "measurements": measurements}
     res = cal.residuals
     for response, part in res.groupby("response", sort=True):
         row[f"{response}_rmse"] = float(np.sqrt(np.mean(part["difference"] ** 2)))
@@ -75,16 +78,26 @@ def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, he
     return row
 
 
-def same_calibration(ladder: pd.DataFrame, row: Mapping[str, Any]) -> bool:
-    """Whether `ladder` holds the rung of `row`'s model version with the same parameters, chi2 and dof
-    (`rung_row`): a diagnosis repeated on the same measurements and simulations."""
+def fingerprint(summary: pd.DataFrame) -> str:
+    """A short hash of a measurement summary (`compare.measurement_summary`: conditions, response, mean,
+    sd, n): which measurements a rung was calibrated on."""
+    cols = [c for c in summary.columns if c != "lines"]
+    text = summary[cols].sort_values(cols[:-4] or cols, kind="stable").to_csv(index=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def same_measurements(ladder: pd.DataFrame, row: Mapping[str, Any]) -> bool:
+    """Whether `ladder` holds the rung of `row`'s model version calibrated on the same measurements (its
+    `measurements` fingerprint): a diagnosis repeated on them keeps that row, and the live runs that
+    confirmed it, though other runs on disk move its pooled seed noise a little. A row written before
+    rungs had fingerprints counts as the same."""
     if not len(ladder):
         return False
     same = ladder[ladder["model"] == row["model"]]
-    return bool(len(same)) and all(
-        same[key].astype(str).iloc[0] == str(row[key]) if key == "parameters"
-        else math.isclose(float(same[key].iloc[0]), float(row[key]), rel_tol=1e-9, abs_tol=1e-12)
-        for key in ("parameters", "chi2", "dof"))
+    if not len(same):
+        return False
+    had = same["measurements"].iloc[0] if "measurements" in same else None
+    return not isinstance(had, str) or had == row.get("measurements")
 
 
 def write_rung(base: Path, row: Mapping[str, Any]) -> pd.DataFrame:

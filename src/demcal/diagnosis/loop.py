@@ -271,9 +271,9 @@ def _unit_suspects(reach: pd.DataFrame, study: Study) -> str:
         off |= (meas * low < 0) & (meas * high < 0)
         if off.all():
             unit = study.spec.responses.get(response, "")
-            ratio = float(np.median(np.abs(meas) / np.maximum(np.abs(low + high) / 2, 1e-300)))
-            how = ("has the other sign" if (meas * high < 0).all()
-                   else f"is about {ratio:.2g} times the simulated values")
+            ratio = float(np.median(np.abs(meas) / np.maximum(big, 1e-300)))
+            how = ("has the other sign" if ((meas * low < 0) & (meas * high < 0)).all()
+                   else f"is about {ratio:.2g} times the largest simulated value")
             out.append(f"every measured {response} {how} (measured {meas.min():.3g} to {meas.max():.3g}, "
                        f"simulated {low.min():.3g} to {high.max():.3g}; the response is {unit or 'in SI units'})")
     return "; ".join(out)
@@ -490,10 +490,11 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,
-                       found.current.held_out_rmse, _chain_runs(sims, found.current_label))
-    # A rung already on the ladder with this very calibration keeps its row, and so the live runs that
-    # confirmed it; other measurements (or other simulations) calibrate it anew, and it is replaced.
-    if not lad.same_calibration(lad.read_ladder(base), row):
+                       found.current.held_out_rmse, _chain_runs(sims, found.current_label),
+                       measurements=lad.fingerprint(summary))
+    # A rung already on the ladder from these measurements keeps its row, and so the live runs that
+    # confirmed it; other measurements calibrate it anew, and it is replaced.
+    if not lad.same_measurements(lad.read_ladder(base), row):
         lad.write_rung(base, row)
     return found, paths
 
@@ -566,15 +567,17 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
     confirmed = (confirm(study, new, cal.values, after.observations, base, engine, backend, stream, settings.measured)
                  if live else None)
     lad.write_model(base, [e.name for e in new])
-    ladder = lad.read_ladder(base)
-    if not len(ladder) or before.current_label not in set(ladder["model"]):
-        lad.write_rung(base, lad.rung_row(len(current), before.current_label, [e.name for e in current],
-                                          before.current.calibration, before.current.held_out_rmse,
-                                          _chain_runs(sims, before.current_label)))
+    measurements = lad.fingerprint(summary)
+    below = lad.rung_row(len(current), before.current_label, [e.name for e in current], before.current.calibration,
+                         before.current.held_out_rmse, _chain_runs(sims, before.current_label),
+                         measurements=measurements)
+    if not lad.same_measurements(lad.read_ladder(base), below):
+        lad.write_rung(base, below)
     atomic_write(_rung_file(base, before.current_label), before.current.calibration.residuals.to_csv(index=False))
     atomic_write(_rung_file(base, after.current_label), cal.residuals.to_csv(index=False))
     row = lad.rung_row(len(new), after.current_label, [e.name for e in new], cal, after.current.held_out_rmse,
-                       _chain_runs(sims, after.current_label) + (confirmed or {}).get("confirmed_runs", 0), confirmed)
+                       _chain_runs(sims, after.current_label) + (confirmed or {}).get("confirmed_runs", 0), confirmed,
+                       measurements)
     ladder = lad.write_rung(base, row)
     first = ladder.iloc[0]["model"]
     first_res = pd.read_csv(_rung_file(base, first)) if _rung_file(base, first).exists() else None

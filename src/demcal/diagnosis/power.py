@@ -263,7 +263,9 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
     end the power (estimate, lower bound, and at face value: the surfaces taken as exact), lambda and
     tr(Q S); per `replicates_factor` where the table has one (`search.detection`). Columns: effect,
     parameter, side (below / above / switch), replicates_factor, absent_at, detectable_from,
-    detectable_from_estimate, end, power_at_end, power_at_least_at_end, power_face_value_at_end,
+    detectable_from_estimate, detectable_until and detectable_again (each also _estimate: where the power
+    falls below `level` again before the range's end and where it comes back, `_falls_back`; NaN where
+    it does not), end, power_at_end, power_at_least_at_end, power_face_value_at_end,
     shift_chi2_at_end, noncentrality_at_end, surrogate_noise_at_end."""
     table = table.assign(replicates_factor=replicates_factor(table))
     # Each effect's rows together, the measured replicates first.
@@ -272,7 +274,8 @@ def thresholds(table: pd.DataFrame, level: float = LEVEL) -> pd.DataFrame:
             for row in _sides(name, path, float(factor), part, level)]
     return pd.DataFrame(rows, columns=["effect", "parameter", "side", "replicates_factor", "absent_at",
                                        "detectable_from", "detectable_from_estimate", "detectable_until",
-                                       "detectable_until_estimate", "end", "power_at_end",
+                                       "detectable_until_estimate", "detectable_again", "detectable_again_estimate",
+                                       "end", "power_at_end",
                                        "power_at_least_at_end", "power_face_value_at_end", "shift_chi2_at_end",
                                        "noncentrality_at_end", "surrogate_noise_at_end"])
 
@@ -283,7 +286,8 @@ def _sides(name: str, path: str, factor: float, part: pd.DataFrame, level: float
     if not path:
         return [{"effect": name, "parameter": "", "side": "switch", "replicates_factor": factor, "absent_at": math.nan,
                  "detectable_from": math.nan, "detectable_from_estimate": math.nan, "detectable_until": math.nan,
-                 "detectable_until_estimate": math.nan, "end": math.nan,
+                 "detectable_until_estimate": math.nan, "detectable_again": math.nan,
+                 "detectable_again_estimate": math.nan, "end": math.nan,
                  **_end(part.iloc[0])}]
     off = float(part["absent_at"].iloc[0])
     rows = []
@@ -296,24 +300,36 @@ def _sides(name: str, path: str, factor: float, part: pd.DataFrame, level: float
         rows.append({"effect": name, "parameter": path, "side": side, "replicates_factor": factor, "absent_at": off,
                      "detectable_from": off + sign * _crossing(s["d"], s["power_at_least"], level),
                      "detectable_from_estimate": off + sign * _crossing(s["d"], s["power"], level),
-                     "detectable_until": off + sign * _falls_back(s["d"], s["power_at_least"], level),
-                     "detectable_until_estimate": off + sign * _falls_back(s["d"], s["power"], level),
+                     **{f"{key}{suffix}": off + sign * value for suffix, column in (("", "power_at_least"),
+                                                                                 ("_estimate", "power"))
+                        for key, value in zip(("detectable_until", "detectable_again"),
+                                              _falls_back(s["d"], s[column], level), strict=True)},
                      "end": float(s["value"].iloc[-1]), **_end(s.iloc[-1])})
     return rows
 
 
-def _falls_back(distance: pd.Series, power: pd.Series, level: float) -> float:
+def _falls_back(distance: pd.Series, power: pd.Series, level: float) -> tuple[float, float]:
     """The distance beyond the first crossing of `level` (`_crossing`) at which `power` falls below it
-    again (NaN: it stays above to the range's end). The base parameters absorb more of a large change
-    where the surfaces bend, so the power need not grow with the change."""
+    again, and the one beyond that at which it reaches it once more (each NaN: not within the range).
+    The base parameters absorb more of a large change where the surfaces bend, so the power need not
+    grow with the change."""
     d, p = distance.to_numpy(dtype=float), power.to_numpy(dtype=float)
     hit = np.flatnonzero(p >= level)
     if not len(hit):
-        return math.nan
-    below = np.flatnonzero(p[hit[0]:] < level)
+        return math.nan, math.nan
+    below = np.flatnonzero(~(p[hit[0]:] >= level))
     if not len(below):
-        return math.nan
+        return math.nan, math.nan
     j = int(hit[0] + below[0])
+    again = np.flatnonzero(p[j:] >= level)
+    return _between(d, p, j, level), (_between(d, p, int(j + again[0]), level) if len(again) else math.nan)
+
+
+def _between(d: np.ndarray, p: np.ndarray, j: int, level: float) -> float:
+    """Where `p` crosses `level` between points j - 1 and j, linear in its probit (at point j where that
+    cannot be told: a value missing)."""
+    if not (math.isfinite(p[j - 1]) and math.isfinite(p[j])) or p[j] == p[j - 1]:
+        return float(d[j])
     z = stats.norm.ppf(np.clip([p[j - 1], p[j], level], 1e-9, 1 - 1e-9))
     return float(d[j - 1] + (z[2] - z[0]) / (z[1] - z[0]) * (d[j] - d[j - 1]))
 
@@ -360,7 +376,9 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
             at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
-            until, until_estimate = r.get("detectable_until", math.nan), r.get("detectable_until_estimate", math.nan)
+            until = (r.get("detectable_until", math.nan), r.get("detectable_again", math.nan))
+            until_estimate = (r.get("detectable_until_estimate", math.nan),
+                              r.get("detectable_again_estimate", math.nan))
             if not math.isfinite(r["power_at_end"]):
                 words.append("cannot be sized: no test has degrees of freedom left (measure more conditions)")
             elif r["side"] == "switch":
@@ -430,15 +448,19 @@ def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
                        f"{part['replicates_factor'].max():g} x the measurements per condition")
             continue
         sign = "<=" if side == "below" else ">="
-        until = part.get("detectable_until_estimate", pd.Series(math.nan, index=part.index))
+        none = pd.Series(math.nan, index=part.index)
+        until = zip(part.get("detectable_until_estimate", none), part.get("detectable_again_estimate", none),
+                    strict=True)
         spans = [f"{k:g} x: {_span(sign, v, u) if math.isfinite(v) else 'not within the range'}"
                  for k, v, u in zip(part["replicates_factor"], found, until, strict=True)]
         out.append(f"with more measurements per condition (estimate), {'; '.join(spans)}")
     return out
 
 
-def _span(sign: str, start: float, until: float) -> str:
-    """">= 0.226", or "from 0.226 to 0.36" where the power falls back before the range's end (`_falls_back`)."""
-    if not math.isfinite(until):
+def _span(sign: str, start: float, until: tuple[float, float]) -> str:
+    """">= 0.226"; "from 0.226 to 0.36 only" where the power falls back before the range's end
+    (`_falls_back`); "... and again from 0.45" where it comes back."""
+    end, again = until
+    if not math.isfinite(end):
         return f"{sign} {start:.3g}"
-    return f"from {start:.3g} to {until:.3g} only"
+    return f"from {start:.3g} to {end:.3g}" + (f", and again from {again:.3g}" if math.isfinite(again) else " only")

@@ -261,7 +261,7 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
     settings = scenario_settings(scenario, settings)
-    _check_against(scenario, study, pool)
+    check_against(scenario, study, pool)
     made = {**scenario.truth, **scenario.hidden}
     rows = []
     for r in range(realisations):
@@ -295,12 +295,12 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     return pd.DataFrame(rows)
 
 
-def _check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
+def check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
     """Refuse a scenario whose hidden and true values are no parameters of its study (a misspelt path
     would be ignored by the check and make its power prediction wrong), or whose `levels` the study does
     not vary or its pool does not hold."""
-    sub, point = hidden_study(study, scenario)
     try:
+        sub, point = hidden_study(study, scenario)
         sub.with_points([point])
     except DemcalError as err:
         raise DemcalError(f"scenario {scenario.name} (hidden / truth): {err}") from None

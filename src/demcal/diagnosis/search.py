@@ -215,10 +215,11 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                f"responses are {', '.join(settings.responses)}" if skipped_responses else "")
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
-    if current:
+    if current and (sims["model"] == "base").any():
         # Each rung of the ladder is judged on the measurements the rungs below it were: one that only
         # the added effect's runs carry (a 40-segment angle that cohesion lets a few heaps hold) is left
-        # out here too, so that chi2 and dof compare rung by rung.
+        # out here too, so that chi2 and dof compare rung by rung. (A model on a switch reuses none of
+        # the base runs, and its simulations may hold none.)
         obs, below = drop_unsimulated(obs, surrogate(sims, settings, study, [], noise))
         left_out = "; ".join(n for n in (left_out, below) if n)
     if obs.empty:

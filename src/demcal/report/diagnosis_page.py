@@ -82,7 +82,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "candidates": frame_table(candidates, CANDIDATE_SCORES),
         "short_of": [(r["effect"], r["short_of"]) for _, r in candidates.iterrows()
                      if isinstance(r.get("short_of"), str) and r["short_of"]],
-        "ladder": frame_table(ladder.drop(columns=["noise_z"], errors="ignore")) if len(ladder) else None,
+        # The measurements' fingerprint tells rungs apart for the code, not for a reader.
+        "ladder": (frame_table(ladder.drop(columns=["noise_z", "measurements"], errors="ignore"))
+                   if len(ladder) else None),
         "bias": frame_table(_csv(folder / "bias.csv")),
         "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
         "reach": frame_table(_csv(folder / "reachability.csv")),
