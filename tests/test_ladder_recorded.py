@@ -123,3 +123,25 @@ def test_diagnosing_other_measurements_rewrites_the_rung(tmp_path: Path) -> None
     ladder = pd.read_csv(base / "ladder.csv")
     assert list(ladder["model"]) == ["base"]
     assert ladder["chi2"].iloc[0] == pytest.approx(second.current.calibration.chi2, rel=1e-6)
+
+
+def test_a_model_on_a_switch_is_diagnosed_without_base_runs_on_disk() -> None:
+    # rolling_model reuses none of the base runs, and a diagnosis of a model built on it runs (and keeps on
+    # disk) only its own and its candidates' designs: the measurements are then judged without the base's
+    # surfaces, not refused for their lack. Its runs here are the base's relabelled, as a switch that moved
+    # nothing would give, so it must calibrate as the base does.
+    from demcal.diagnosis.effects import library
+    from demcal.diagnosis.loop import measured, settings_for
+    from demcal.diagnosis.search import observations, search
+
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")
+    summary = measured(study, REC / "cohesion-heap-size-measurements.csv")
+    settings = settings_for(study, summary)
+    obs = observations(summary, study, settings.responses)
+    sims = pd.read_csv(REC / "heap-size-simulations.csv", dtype={"run_id": str, "model": str})
+    base = sims[sims["model"] == "base"]
+    own = base.assign(model="rolling_model", run_id="rm-" + base["run_id"])
+    found = search(settings, study, obs, own, [library("repose")["rolling_model"]], only=[])
+    plain = search(settings, study, obs, base, [], only=[])
+    assert found.current_label == "rolling_model"
+    assert found.current.calibration.chi2 == pytest.approx(plain.current.calibration.chi2, rel=1e-9)

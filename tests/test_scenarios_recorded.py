@@ -89,6 +89,9 @@ def test_the_single_level_design_names_the_heap_size_series(outcomes):
     rows, _ = outcomes["single-level"]
     assert (rows["status"] == "tie").all()
     assert (rows["suggested"] == "segments").all()
+    # A tie is a misfit only where the tests reject the model: most of these fit within noise (none of 20
+    # on 2026-12-22, against at least 2.3 predicted).
+    assert rows["misfit"].sum() < len(rows) // 2
 
 
 @pytest.mark.parametrize("name", EFFECTS)
