@@ -134,10 +134,11 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["power.csv"], detect.to_csv(index=False))
     surfaces = pd.concat([s.table().assign(model=name) for name, s in found.surrogates.items()], ignore_index=True)
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
+    units = _unit_suspects(reach, study)
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
-               "check_units": _unit_suspects(reach, study),
+               "check_units": units,
                # candidates left out, and why (`Search.skipped`)
                "not_judged": found.skipped,
                # measured series the deck does not respond to, with why (`Experiment.inert_series`)
@@ -161,7 +162,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
-                                                   intervals, options))
+                                                   intervals, options, units))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
     plot_power(detect, paths["power.png"])
@@ -169,11 +170,12 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
 
 
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
-                 intervals: Mapping[str, tuple[float, float]] | None = None, options: Sequence[str] = ()) -> str:
+                 intervals: Mapping[str, tuple[float, float]] | None = None, options: Sequence[str] = (),
+                 units: str = "") -> str:
     """`summary.md`; `detectable`: how large each candidate must be to be found, in words (`power.describe`);
     `intervals`: the current model's parameter intervals (`Search.intervals`); `options`: the command-line
     options of this diagnosis that its suggested next command carries (its measurements, simulations
-    and runs folder)."""
+    and runs folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`)."""
     cur = found.current.calibration
     v = found.verdict
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
@@ -185,7 +187,6 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
              f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse)}. "
              f"{runs} engine runs behind the surrogates.", "",
              f"**Verdict: {v.status}.** {v.reason}.", ""]
-    units = _unit_suspects(reach, study)
     if units:
         lines += [f"Check the units: {units}.", ""]
     if found.noise_note:

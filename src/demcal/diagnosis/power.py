@@ -342,10 +342,7 @@ def _crossing(distance: pd.Series, power: pd.Series, level: float) -> float:
     if not len(hit):
         return math.nan
     i = int(hit[0])
-    if i == 0 or p[i] <= p[i - 1]:
-        return float(d[i])
-    z = stats.norm.ppf(np.clip([p[i - 1], p[i], level], 1e-9, 1 - 1e-9))
-    return float(d[i - 1] + (z[2] - z[0]) / (z[1] - z[0]) * (d[i] - d[i - 1]))
+    return float(d[i]) if i == 0 else _between(d, p, i, level)
 
 
 def _end(row: pd.Series) -> dict[str, float]:
