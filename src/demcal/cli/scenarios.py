@@ -61,6 +61,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     from demcal.diagnosis import scenarios as sc
 
     scen = sc.load_scenarios(args.file)
+    defined = {s.name for s in scen}
     if args.only:
         wanted = set(args.only.split(","))
         unknown = wanted - {s.name for s in scen}
@@ -71,7 +72,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         raise DemcalError("--pools-only and --designs-only exclude each other: give one, or neither to record both")
     if args.realisations < 1:
         raise DemcalError("--realisations must be >= 1")
-    return _record(args, scen) if args.action == "record" else _check(args, scen)
+    return _record(args, scen) if args.action == "record" else _check(args, scen, defined)
 
 
 def _record(args: argparse.Namespace, scen: list) -> int:
@@ -124,7 +125,8 @@ def _record(args: argparse.Namespace, scen: list) -> int:
     return 0
 
 
-def _check(args: argparse.Namespace, scen: list) -> int:
+def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
+    """Check `scen` (of the file's scenarios, `defined`) and write their rows beside the others'."""
     from demcal.diagnosis import scenarios as sc
     from demcal.diagnosis.loop import read_recorded, settings_for
     from demcal.experiments import load_study
@@ -156,10 +158,9 @@ def _check(args: argparse.Namespace, scen: list) -> int:
                   f"(a count of {m['count']} or fewer: {100 * m['chance_of_at_most']:.1f} %), its own test "
                   f"{o['predicted']:.1f} ({o['count']} or fewer: {100 * o['chance_of_at_most']:.1f} %)")
         print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
-    folder = runs_dir(args, load_study(scen[0].study)) / "scenarios-check" / Path(args.file).stem
+    folder = runs_dir(args, inputs[0][1]) / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
     checked = {s.name for s in scen}
-    defined = {s.name for s in sc.load_scenarios(args.file)}
     for name, table in (("realisations.csv", pd.concat(all_rows, ignore_index=True)),
                         ("rates.csv", pd.DataFrame(all_rates))):
         # A check of some scenarios (--only) replaces their rows and keeps the others' that the file

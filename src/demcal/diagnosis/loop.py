@@ -268,12 +268,13 @@ def _unit_suspects(reach: pd.DataFrame, study: Study) -> str:
         meas = part["meas_mean"].to_numpy(dtype=float)
         low, high = part["sim_min"].to_numpy(dtype=float), part["sim_max"].to_numpy(dtype=float)
         big = np.maximum(np.abs(low), np.abs(high))
-        off = (np.abs(meas) > UNIT_FACTOR * big) | (np.abs(meas) * UNIT_FACTOR < np.minimum(np.abs(low), np.abs(high)))
-        off |= (meas * low < 0) & (meas * high < 0)
+        flipped = (meas * low < 0) & (meas * high < 0)
+        off = flipped | (np.abs(meas) > UNIT_FACTOR * big) | (
+            np.abs(meas) * UNIT_FACTOR < np.minimum(np.abs(low), np.abs(high)))
         if off.all():
             unit = study.spec.responses.get(response, "")
             ratio = float(np.median(np.abs(meas) / np.maximum(big, 1e-300)))
-            how = ("has the other sign" if ((meas * low < 0) & (meas * high < 0)).all()
+            how = ("has the other sign" if flipped.all()
                    else f"is about {ratio:.2g} times the largest simulated value")
             out.append(f"every measured {response} {how} (measured {meas.min():.3g} to {meas.max():.3g}, "
                        f"simulated {low.min():.3g} to {high.max():.3g}; the response is {unit or 'in SI units'})")
