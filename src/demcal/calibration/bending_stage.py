@@ -231,8 +231,7 @@ def run_stage(cfg: StageConfig, engine: Engine, root: Path, backend: Backend, st
     design = design.drop(columns=[f"{cfg.response}_se", "n", "abs_relative_error_pct"])
     _write_table(out_dir / "ccd.csv", design)
     _write_table(out_dir / "ccd_coefficients.csv", surface.coefficients)
-    if surface.anova is not None:
-        _write_table(out_dir / "ccd_anova.csv", surface.anova)
+    _write_table(out_dir / "ccd_anova.csv", surface.anova)
     optimum = steps.optimise(surface.fit, target, bounds=[(-cfg.ccd_alpha, cfg.ccd_alpha)] * 2)
     _write_table(out_dir / "solution.csv", optimum.solutions)
     best = optimum.point

@@ -477,17 +477,13 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
     write("surface_design.csv", surf.design)
     write("surface_runs.csv", surf.runs)
     write("surface_coefficients.csv", surf.coefficients)
-    if surf.anova is not None:
-        write("surface_anova.csv", surf.anova)
+    write("surface_anova.csv", surf.anova)
     state.surface = surf
     a = float(doe.designs.ccd_alpha(len(factors), opts["alpha"])) if kind == "ccd" else 1.0
     state.bounds = [(-a, a)] * len(factors)
     fit = surf.fit.summary()
-    lof = None
-    if surf.anova is not None:
-        table = surf.anova.set_index(surf.anova.columns[0])
-        if "Lack of fit" in table.index:
-            lof = _num(table.loc["Lack of fit", "p"])
+    table = surf.anova.set_index(surf.anova.columns[0])
+    lof = _num(table.loc["Lack of fit", "p"]) if "Lack of fit" in table.index else None
     summary["response_surface"] = {"kind": kind, "box": {f.name: [f.low, f.high] for f in factors},
                                    "r2": _num(fit.get("r2")), "lack_of_fit_p": lof}
     _say(stream, f"response surface: R2 {fit.get('r2', math.nan):.4f}"

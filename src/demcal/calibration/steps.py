@@ -18,7 +18,6 @@ point. The statistics are those of `demcal.doe`.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -164,7 +163,7 @@ class Surface:
     design: pd.DataFrame         # the design with the response (mean over seeds per row)
     fit: doe.FitResult
     coefficients: pd.DataFrame
-    anova: pd.DataFrame | None   # None when it cannot be formed (no residual degrees of freedom)
+    anova: pd.DataFrame          # with lack of fit against pure error where points repeat
     runs: pd.DataFrame           # one row per design row x seed: the data of the fit
 
 
@@ -199,11 +198,9 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     table["run_ids"] = groups["run_id"].agg(";".join).to_numpy()
     table = _with_target(table, response, target)
     fit = doe.fit(data, list(factors), response, model="quadratic")
-    anova = None
-    # The ANOVA is a report; a fit without residual degrees of freedom has none.
-    with contextlib.suppress(DemcalError, ValueError, ZeroDivisionError):
-        anova = fit.anova()
-    return Surface(table, fit, fit.coefficients(), anova, data)
+    # doe.fit leaves residual degrees of freedom, so the ANOVA always forms (its tests are NaN where
+    # a deterministic deck's pure error is zero).
+    return Surface(table, fit, fit.coefficients(), fit.anova(), data)
 
 
 @dataclass

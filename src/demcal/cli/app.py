@@ -15,14 +15,15 @@ from demcal import __version__
 from demcal.core.errors import DemcalError
 
 DESCRIPTION = """\
-demcal calibrates DEM (discrete element method) parameters of wheat stalks by running the DEM engine
-LIGGGHTS on simulated lab tests (cylinder-lifting angle of repose of stalk segments, three-point
-bending of a bonded stalk) and comparing the simulated responses with measured ones.
+demcal calibrates DEM (discrete element method) parameters of wheat stalks and seeds by running the
+DEM engine LIGGGHTS on simulated lab tests (cylinder-lifting angle of repose of stalk segments and of
+stalk + seed mixtures, three-point bending of a bonded stalk) and comparing the simulated responses
+with measured ones.
 
 A study file (TOML) names the experiment, the materials, the contact parameters and the conditions.
 The typical sequence is: `demcal run STUDY` (one engine run per condition and seed, resumable;
 results.csv), `demcal status STUDY` (what is done, failed, pending), `demcal compare STUDY`
-(simulated against measured; comparison.csv), `demcal report STUDY` (plots and a Markdown summary).
+(simulated against measured; comparison.csv), `demcal report STUDY` (an HTML page with plots, and its Markdown).
 `demcal measure repose DUMP` measures a single heap; `demcal doe ...` builds designs and fits
 response surfaces to the results; `demcal bending-stage STAGE` runs the bond-stiffness stage and
 `demcal stage STAGE` any stage of the stage engine (screening to validation); `demcal calibration-report
@@ -33,7 +34,7 @@ examples:
   demcal run studies/demo.toml --workers 2    run the default study into runs/demo/
   demcal status studies/demo.toml             done / failed / pending runs, with reasons
   demcal compare studies/demo.toml            write runs/demo/comparison.csv
-  demcal report studies/demo.toml             write runs/demo/report/report.md and plots
+  demcal report studies/demo.toml             write runs/demo/report/report.html (and .md)
   demcal measure repose runs/demo/RUN_ID/final.dump --plot heap.png
   demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2
   demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv

@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Reads the stage file and the bending study it names; runs the ascent, its extensions\n"
                     "and refinements, a CCD and a verification run on the engine (cached by hash, resumable);\n"
                     "writes runs/<study>/<stage file stem>/ (ascent.csv, ccd.csv, ccd_coefficients.csv,\n"
-                    "ccd_anova.csv, solution.csv, summary.json) and runs/<study>/results.csv.",
+                    "ccd_anova.csv, solution.csv, calibration.csv, summary.json) and runs/<study>/results.csv.",
         epilog="example:\n  demcal bending-stage studies/bending/stage.toml --workers 2",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(p)

@@ -209,7 +209,7 @@ class Study:
                   "physics": dict(self.physics), "numerics": dict(self.numerics),
                   "conditions": dict(conditions)}
         for name, value in point.items():
-            _set_path(values, name, value, self.path)
+            _set_path(values, name, value)
         case = Case(study=self.name, experiment=self.experiment, seed=seed, replicate=replicate,
                     point=dict(point), point_index=point_index, **values)
         self.spec.check(case, str(self.path))
@@ -220,7 +220,7 @@ class Study:
 EXTRA_SECTIONS = ("diagnosis", "effects")
 
 
-def _set_path(values: dict[str, Any], dotted: str, value: float, path: Path) -> None:
+def _set_path(values: dict[str, Any], dotted: str, value: float) -> None:
     section, _, rest = dotted.partition(".")
     if section == "conditions":
         values["conditions"][rest] = value

@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis import misfit
 from demcal.diagnosis.fitting import Calibration, Priors, calibrate, held_out, likelihood_ratio_test
 from demcal.diagnosis.surrogate import Surrogate
@@ -158,19 +157,9 @@ def focused_p(table: pd.DataFrame) -> tuple[float, int]:
 
 def trends(cal: Calibration, variables: Sequence[str], alpha: float) -> list[dict[str, Any]]:
     """Significant residual trends of the calibrated model against each measured condition variable."""
-    out = []
     rows = cal.residuals.assign(sim_sd=math.nan, sim_n=1)
-    for response, part in rows.groupby("response", sort=True):
-        usable = [v for v in variables if part[v].nunique() >= 3]
-        if not usable:
-            continue
-        try:
-            found = misfit.residual_trends(part, usable, alpha=alpha)
-        except DemcalError:
-            continue
-        out += [{"response": response, "variable": t.variable, "slope": t.slope, "p_holm": t.p_holm}
-                for t in found.trends if t.significant]
-    return out
+    return [{k: t[k] for k in ("response", "variable", "slope", "p_holm")}
+            for t in misfit.trends_per_response(rows, variables, alpha) if t.get("significant")]
 
 
 def separating_series(a: tuple[str, Surrogate, Calibration], b: tuple[str, Surrogate, Calibration],

@@ -22,10 +22,9 @@ from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, json_ready
 from demcal.diagnosis import misfit
 from demcal.diagnosis.compare import MODEL_VERSION
+from demcal.diagnosis.misfit import MIN_LEVELS
 
 ALPHA = 0.05
-# A trend needs a series: fewer levels cannot tell a slope from noise at one point.
-MIN_LEVELS = 3
 
 
 @dataclass(frozen=True)
@@ -83,19 +82,7 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
         chi = misfit.chi_square(rows)
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
                                "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha)}
-    trends = []
-    for response, part in rows.groupby("response", sort=True):
-        usable = [c for c in varied if part[c].nunique() >= MIN_LEVELS]
-        if not usable or np.isfinite(part["difference"].to_numpy(dtype=float)).sum() < MIN_LEVELS:
-            continue
-        try:
-            result = misfit.residual_trends(part, usable, alpha=alpha)
-        except DemcalError as err:
-            trends.append({"response": response, "error": str(err)})
-            continue
-        trends += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
-                    "p_value": t.p_value, "p_holm": t.p_holm, "significant": t.significant} for t in result.trends]
-    found["trends"] = trends
+    found["trends"] = misfit.trends_per_response(rows, varied, alpha)
     found["mean_abs_z"] = _finite(float(np.nanmean(np.abs(z)))) if np.isfinite(z).any() else None
     return found
 

@@ -8,6 +8,7 @@ over replicates or as a paper reports them) stay apart: each test says which it 
 * `chi_square`: is the misfit larger than the two noises explain?
 * `lack_of_fit`: is it larger than the measurement's pure error (replicates) explains?
 * `residual_trends`: does the residual drift with a condition variable (Holm-corrected)?
+  `trends_per_response` runs it on every response with enough levels.
 * `reachability`: which measurements lie outside what any parameter set of a design reaches?
 * `parameter_drift`: do the best parameters differ between groups of conditions?
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -252,6 +254,30 @@ def residual_trends(comparison: pd.DataFrame, variables: Sequence[str], response
     return Trends(trends, alpha, float(min(p_holm)))
 
 
+# A trend needs this many levels of its condition (two points always lie on a line).
+MIN_LEVELS = 3
+
+
+def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alpha: float = 0.05
+                        ) -> list[dict[str, Any]]:
+    """`residual_trends` of every response against the variables it has `MIN_LEVELS` levels of, as
+    rows (response, variable, slope, se, p_value, p_holm, significant); a response whose test cannot be
+    formed gives a row with its `error` instead. Responses with fewer finite residuals are left out."""
+    out: list[dict[str, Any]] = []
+    for response, part in comparison.groupby("response", sort=True):
+        usable = [v for v in variables if part[v].nunique() >= MIN_LEVELS]
+        if not usable or np.isfinite(part["difference"].to_numpy(dtype=float)).sum() < MIN_LEVELS:
+            continue
+        try:
+            result = residual_trends(part, usable, alpha=alpha)
+        except DemcalError as err:
+            out.append({"response": response, "error": str(err)})
+            continue
+        out += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
+                 "p_value": t.p_value, "p_holm": t.p_holm, "significant": t.significant} for t in result.trends]
+    return out
+
+
 def design_ranges(comparison: pd.DataFrame) -> pd.DataFrame:
     """Per condition and response, the range of the simulated means over the design points of one
     model version: low, high and the standard errors of the points that give them (low_se, high_se)."""
@@ -369,5 +395,21 @@ def select(comparison: pd.DataFrame, point_index: int | None = None, model_versi
     return comparison[mask]
 
 
-__all__ = ["ChiSquare", "Drift", "LackOfFit", "Reachability", "Trend", "Trends", "chi_square", "design_ranges",
-           "holm", "lack_of_fit", "parameter_drift", "reachability", "residual_trends", "select"]
+__all__ = [
+    "MIN_LEVELS",
+    "ChiSquare",
+    "Drift",
+    "LackOfFit",
+    "Reachability",
+    "Trend",
+    "Trends",
+    "chi_square",
+    "design_ranges",
+    "holm",
+    "lack_of_fit",
+    "parameter_drift",
+    "reachability",
+    "residual_trends",
+    "select",
+    "trends_per_response",
+]

@@ -402,7 +402,7 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
                          f"{worst['power_face_value_at_end']:.2f} at {worst['end']:.3g}), but {noise} "
                          f"({worst['surrogate_noise_at_end']:.3g} of the {worst['shift_chi2_at_end']:.3g} they show, "
                          f"in chi2 units) may be much of it; {remedy}")
-        words += _with_more(more[more["effect"] == name], level)
+        words += _with_more(more[more["effect"] == name])
         out.append(f"- {name}: {'; '.join(words)}")
     return out
 
@@ -422,8 +422,9 @@ def _nowhere(part: pd.DataFrame) -> str:
             f"(probability {ends})")
 
 
-def _with_more(rows: pd.DataFrame, level: float) -> list[str]:
-    """What more measurements per condition would find at `level`, by the estimate: a clause per side."""
+def _with_more(rows: pd.DataFrame) -> list[str]:
+    """What more measurements per condition would find, by the estimate (the rows' detectable_from
+    columns already hold the power level's crossings): a clause per side."""
     out = []
     # More replicates do not give a test the degrees of freedom it lacks: nothing to say there.
     rows = rows[np.isfinite(rows["power_at_end"].to_numpy(dtype=float))]

@@ -35,8 +35,6 @@ from demcal.execution import runner
 from demcal.execution.backends import Backend
 
 BASE = "base"
-# Columns of the run table besides the parameters, the conditions and the responses.
-META = ("model", "point", "replicate", "seed", "run_id")
 
 
 def label(effects: Sequence[Effect]) -> str:

@@ -154,11 +154,6 @@ class AliasStructure:
     resolution: int | None
     aliases: dict[str, list[str]] = field(default_factory=dict)
 
-    def to_frame(self) -> pd.DataFrame:
-        """One row per main effect and two-factor interaction with its aliases (words up to 3 letters)."""
-        return pd.DataFrame({"term": list(self.aliases), "aliases": [" = ".join(v) for v in
-                                                                     self.aliases.values()]})
-
 
 def alias_structure(factors: list[Factor] | list[str], generators: list[Generator],
                     max_alias_order: int = 3) -> AliasStructure:

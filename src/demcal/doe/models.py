@@ -31,7 +31,6 @@ from demcal.doe.table import validate_table
 
 Term = tuple[int, ...]  # exponent of each factor, in factor order
 
-MODELS = ("linear", "interaction", "quadratic")
 _ALIASES = {"linear": "linear", "1": "linear", "interaction": "interaction", "2fi": "interaction",
             "quadratic": "quadratic", "2": "quadratic", "full quadratic": "quadratic"}
 

@@ -182,10 +182,6 @@ def write_array(folder: Path, resources: ClusterResources, run_dirs: Sequence[Pa
 
 # --- task states -------------------------------------------------------------------------------
 
-# Slurm job states in which a task may still run (or is running, or is being cleaned up).
-ALIVE_STATES = frozenset({"PENDING", "RUNNING", "SUSPENDED", "COMPLETING", "CONFIGURING", "REQUEUED",
-                          "REQUEUE_FED", "REQUEUE_HOLD", "RESIZING", "SIGNALING", "STAGE_OUT",
-                          "RESV_DEL_HOLD", "STOPPED", "POWER_UP_NODE", "UPDATE_DB"})
 # Final states: the task will not run (again).
 FINISHED_STATES = frozenset({"COMPLETED", "FAILED", "TIMEOUT", "CANCELLED", "NODE_FAIL", "PREEMPTED",
                              "OUT_OF_MEMORY", "BOOT_FAIL", "DEADLINE", "SPECIAL_EXIT", "REVOKED"})

@@ -1,1 +1,1 @@
-"""Reports of a study: plots and a Markdown summary of its results."""
+"""Reports of a study: a self-contained HTML page with plots, and its Markdown."""

@@ -113,7 +113,7 @@ def bond_types(stalk: Stalk, stiffness: BondStiffness,
         if tid is None:
             tid = len(table) + 1
             keys[key] = tid
-            table.append(BondType(tid, str(cls), 0.5 * float(kk), key[2] * length_resolution))
+            table.append(BondType(tid, str(cls), harmonic_K(float(kk)), key[2] * length_resolution))
         type_of[b] = tid
     return type_of, table
 

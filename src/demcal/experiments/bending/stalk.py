@@ -28,8 +28,6 @@ import numpy as np
 
 from demcal.core.errors import DemcalError
 
-BOND_CLASSES = ("axial", "ring", "chord", "diagonal", "radial")
-
 
 @dataclass(frozen=True)
 class StalkGeometry:

@@ -216,8 +216,7 @@ def run_heap_settings(run_dir: Path) -> tuple[dict[str, Any], int]:
     return heap_settings(segments), segments
 
 
-def measure_final_heap(run_dir: Path, segments: int | None = None) -> ReposeResult:
-    """The repose measurement of a run's final heap; FlankNotMeasurable when the heap stands but carries
-    no angle, RunFailed when there is no heap to measure."""
-    settings = run_heap_settings(run_dir)[0] if segments is None else heap_settings(segments)
-    return measure_snapshot(final_snapshot(run_dir), settings)
+def measure_final_heap(run_dir: Path) -> ReposeResult:
+    """The repose measurement of a run's final heap with the run's own settings; FlankNotMeasurable when
+    the heap stands but carries no angle, RunFailed when there is no heap to measure."""
+    return measure_snapshot(final_snapshot(run_dir), run_heap_settings(run_dir)[0])
