@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from tests.conftest import small_study_text
 
-from demcal.cli import main
+from demcal.cli import main, options
 from demcal.core.errors import DemcalError
 from demcal.execution import slurm
 from demcal.execution.slurm import ClusterResources, TaskState
@@ -95,12 +95,12 @@ def test_bad_values_name_file_section_and_key(raw, message):
 
 def test_command_line_overrides():
     parser = argparse.ArgumentParser()
-    slurm.add_cluster_arguments(parser)
+    options.cluster_arguments(parser)
     args = parser.parse_args(["--time-limit", "30", "--partition", "long", "--sbatch=--exclusive",
                               "--throttle", "4"])
     base = ClusterResources.from_section({"partition": "short", "memory": "2G", "extra_sbatch": ["--qos=a"]},
                                          WHERE)
-    r = base.with_overrides(slurm.cluster_overrides(args))
+    r = base.with_overrides(options.cluster_overrides(args))
     assert (r.partition, r.time_limit_s, r.memory, r.throttle) == ("long", 1800, "2G", 4)
     assert r.extra_sbatch == ("--qos=a", "--exclusive")
     with pytest.raises(DemcalError, match="command line --time-limit: give minutes"):

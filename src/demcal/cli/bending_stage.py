@@ -3,23 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from demcal.calibration.bending_stage import load_stage, run_stage
 from demcal.calibration.stage import stage_dir
-from demcal.cli.run import _backend_args, _engine_args, _mpi, make_backend, runs_dir
+from demcal.cli.options import backend_arguments, engine_arguments, make_backend, mpi_ranks, runs_dir, workers_argument
 from demcal.engine.binary import find_engine
 from demcal.experiments import load_study
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("stage", type=Path, help="stage file (e.g. studies/bending/stage.toml)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="engine processes at a time, >= 1 (default: number of cores)")
+    workers_argument(parser)
     parser.add_argument("--dry-run", action="store_true", help="render the study's deck only")
-    _engine_args(parser)
-    _backend_args(parser)
+    engine_arguments(parser)
+    backend_arguments(parser)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,7 +40,7 @@ def _command(args: argparse.Namespace) -> int:
     cfg = load_stage(args.stage)
     study = load_study(cfg.study_path)
     root = runs_dir(args, study)
-    summary = run_stage(cfg, find_engine(args.engine, _mpi(args, study)), root, make_backend(args, study, root),
+    summary = run_stage(cfg, find_engine(args.engine, mpi_ranks(args, study)), root, make_backend(args, study, root),
                         dry_run=args.dry_run)
     if summary.get("dry_run"):
         return 0

@@ -5,22 +5,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 from pathlib import Path
 
-from demcal.cli.run import (
+from demcal.cli.options import (
     STUDY_HELP,
-    _backend_args,
-    _command,
-    _engine_args,
-    _json_arg,
-    _mpi,
-    _signals_as_interrupt,
-    compared,
+    backend_arguments,
+    engine_arguments,
+    json_argument,
     make_backend,
+    mpi_ranks,
     runs_dir,
+    signals_as_interrupt,
+    subcommand,
+    workers_argument,
 )
+from demcal.cli.run import compared
 from demcal.core.files import json_ready
 from demcal.diagnosis.compare import measurement_conditions
 from demcal.diagnosis.diagnose import diagnose, write_diagnosis
@@ -33,15 +33,15 @@ from demcal.report.diagnosis_page import write_page
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", type=Path, help=STUDY_HELP)
     p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] measurements)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="engine processes at a time (local)")
+    workers_argument(p, "engine processes at a time (local)")
     p.add_argument("--simulations", type=Path, default=None,
                    help="a recorded simulations table (e.g. a scenario's) instead of running the designs")
-    _engine_args(p)
-    _backend_args(p)
+    engine_arguments(p)
+    backend_arguments(p)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = _command(subparsers, "diagnose", "test where a study's model fails and which physical effect is missing",
+    p = subcommand(subparsers, "diagnose", "test where a study's model fails and which physical effect is missing",
                  "Reads the study, its measurements and (with a [diagnosis] section) its simulation designs:\n"
                  "runs them, or finds them on disk, for the current\n"
                  "model version and of each candidate effect over the study's condition series, calibrates\n"
@@ -54,9 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "demcal diagnose studies/scenarios/heap-size.toml --workers 2")
     _common(p)
     p.add_argument("--no-run", action="store_true", help="use only the simulations on disk (simulations.csv)")
-    _json_arg(p)
+    json_argument(p)
     p.set_defaults(func=cmd_diagnose)
-    q = _command(subparsers, "add-effect", "add a candidate effect to a study's model and recalibrate",
+    q = subcommand(subparsers, "add-effect", "add a candidate effect to a study's model and recalibrate",
                  "Reads the study, its measurements and its design runs. Records the new model version\n"
                  "(runs/<study>/diagnosis/model.json), recalibrates it on\n"
                  "its design runs (reusing every run on disk), confirms it with live engine runs at the\n"
@@ -78,9 +78,9 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     root = runs_dir(args, study)
     base = runner.study_dir(study, root)
     offline = args.no_run or args.simulations is not None
-    engine = None if offline else find_engine(args.engine, _mpi(args, study))
+    engine = None if offline else find_engine(args.engine, mpi_ranks(args, study))
     backend = None if offline else make_backend(args, study, root)
-    with _signals_as_interrupt():
+    with signals_as_interrupt():
         found, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,
                                      recorded=args.simulations, options=_carried(args))
     paths["report"] = write_page(study, base, args.measurements)
@@ -126,9 +126,9 @@ def cmd_add_effect(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
     base = runner.study_dir(study, root)
-    engine = find_engine(args.engine, _mpi(args, study))
+    engine = find_engine(args.engine, mpi_ranks(args, study))
     backend = make_backend(args, study, root)
-    with _signals_as_interrupt():
+    with signals_as_interrupt():
         _, text = add_effect(study, base, args.effect, engine, backend, args.measurements, live=not args.no_confirm,
                              recorded=args.simulations)
     print(text)

@@ -3,118 +3,64 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
-import signal
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from demcal.cli.options import (
+    STUDY_HELP,
+    backend_arguments,
+    engine_arguments,
+    json_argument,
+    make_backend,
+    mpi_ranks,
+    runs_dir,
+    runs_dir_argument,
+    signals_as_interrupt,
+    subcommand,
+    workers_argument,
+)
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write
 from demcal.core.study import Study
 from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.engine.binary import find_engine
 from demcal.execution import runner, slurm
-from demcal.execution.backends import Backend, LocalBackend
 from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.report.build import write_report
 
 
-def _engine_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
-    p.add_argument("--mpi", type=int, default=None, help="MPI ranks per run (default 1, or [cluster] "
-                   "mpi_ranks with --backend slurm; multisphere decks get slower with MPI on LIGGGHTS 3.8)")
-    _runs_dir_arg(p)
-
-
-def _backend_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=("local", "slurm"), default="local",
-                   help="where runs execute: this machine (default), or Slurm job arrays (docs/slurm.md)")
-    p.add_argument("--no-wait", action="store_true",
-                   help="slurm: submit and return; a later `demcal run` or `demcal status` collects")
-    p.add_argument("--poll-interval", type=float, default=10.0, metavar="SECONDS",
-                   help="slurm: seconds between looks at the queue (one squeue call each; default 10)")
-    slurm.add_cluster_arguments(p)
-
-
-def _mpi(args: argparse.Namespace, study: Study) -> int:
-    """MPI ranks per run: --mpi, else the study's [cluster] mpi_ranks (1 by default), whatever the
-    backend, so a study's run ids are the same on this machine and on the cluster."""
-    return args.mpi if args.mpi is not None else study.cluster.mpi_ranks
-
-
-def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
-    """The backend a command asked for, with the study's [cluster] settings under the command line's."""
-    if args.backend == "local":
-        return LocalBackend(args.workers)
-    resources = study.cluster.with_overrides(slurm.cluster_overrides(args))
-    return slurm.SlurmBackend(resources, runner.study_dir(study, root) / "slurm", wait=not args.no_wait,
-                              interval=args.poll_interval)
-
-
-def _runs_dir_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs-dir", type=Path, default=None,
-                   help="folder of the studies' run folders (default: runs/ of the study's project, the "
-                        "nearest folder above the study file with runs/, pyproject.toml or .git)")
-
-
-def runs_dir(args: argparse.Namespace, study: Study) -> Path:
-    """The runs folder of a command: --runs-dir, else the study's project's runs/ (same from any cwd)."""
-    root = args.runs_dir if args.runs_dir is not None else runner.default_runs_dir(study.path)
-    if root.exists() and not root.is_dir():
-        raise DemcalError(f"--runs-dir {root}: exists and is not a folder")
-    return root
-
-
-STUDY_HELP = "study file (TOML; see docs/study-file.md), e.g. studies/demo.toml"
-
-
-def _command(subparsers: argparse._SubParsersAction, name: str, summary: str, details: str,
-             example: str) -> argparse.ArgumentParser:
-    """A sub-command whose help says what it reads, what it writes and where, with an example."""
-    return subparsers.add_parser(name, help=summary, description=f"{summary}.\n\n{details}",
-                                 epilog=f"example:\n  {example}",
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-
-
-def _json_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = _command(subparsers, "run", "run every pending run of a study",
+    p = subcommand(subparsers, "run", "run every pending run of a study",
                  "Reads the study file, renders one LIGGGHTS deck per run (design points x conditions x\n"
                  "seeds) and runs the engine for each run not already done. Writes one folder per run\n"
                  "(runs/<study>/<run-id>/) and runs/<study>/results.csv. Finished runs are recognised by\n"
                  "their hash and not run again; an interrupted batch resumes on the next call.",
                  "demcal run studies/demo.toml --workers 2")
     p.add_argument("study", type=Path, help=STUDY_HELP)
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="engine processes at a time, >= 1 (default: number of cores)")
+    workers_argument(p)
     p.add_argument("--dry-run", action="store_true", help="prepare the run folders (decks, meshes) only")
     p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
-    _engine_args(p)
-    _backend_args(p)
+    engine_arguments(p)
+    backend_arguments(p)
     p.set_defaults(func=cmd_run)
 
-    p = _command(subparsers, "status", "list done, failed, running and pending runs of a study",
+    p = subcommand(subparsers, "status", "list done, failed, running and pending runs of a study",
                  "Reads the study file and its run folders; prints one line per run with its status and\n"
                  "reason, and rebuilds runs/<study>/results.csv from the folders. Runs nothing.",
                  "demcal status studies/demo.toml --json")
     p.add_argument("study", type=Path, help=STUDY_HELP)
-    _engine_args(p)
-    _json_arg(p)
+    engine_arguments(p)
+    json_argument(p)
     p.set_defaults(func=cmd_status)
 
-    p = _command(subparsers, "compare", "compare a study's results with its measurements",
+    p = subcommand(subparsers, "compare", "compare a study's results with its measurements",
                  "Reads runs/<study>/results.csv and the measurements CSV; prints, per measured\n"
                  "condition and response, the simulated and measured means with standard errors, the\n"
                  "difference and its z-score, and writes them to runs/<study>/comparison.csv.",
@@ -122,11 +68,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("study", type=Path, help=STUDY_HELP)
     p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] "
                    "measurements)")
-    _runs_dir_arg(p)
-    _json_arg(p)
+    runs_dir_argument(p)
+    json_argument(p)
     p.set_defaults(func=cmd_compare)
 
-    p = _command(subparsers, "report", "an HTML page and a Markdown summary of a study",
+    p = subcommand(subparsers, "report", "an HTML page and a Markdown summary of a study",
                  "Reads runs/<study>/results.csv, the run folders and the measurements (the comparison is\n"
                  "recomputed, never read from comparison.csv); writes runs/<study>/report/report.html\n"
                  "(self-contained: open it in a browser), report.md and the figures' PNGs beside them.",
@@ -134,10 +80,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("study", type=Path, help=STUDY_HELP)
     p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] "
                    "measurements); the comparison is recomputed from it and results.csv")
-    _runs_dir_arg(p)
+    runs_dir_argument(p)
     p.set_defaults(func=cmd_report)
 
-    p = _command(subparsers, "meshes", "write the STL meshes of studies' rigs into meshes/",
+    p = subcommand(subparsers, "meshes", "write the STL meshes of studies' rigs into meshes/",
                  "Reads the study files and writes every STL mesh their runs use (the same text the\n"
                  "runs hash) into the --out folder, for looking at in a viewer.",
                  "demcal meshes studies/demo.toml --out meshes")
@@ -145,7 +91,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("meshes"), help="folder for the STL files (meshes/)")
     p.set_defaults(func=cmd_meshes)
 
-    p = _command(subparsers, "execute", "run one prepared run folder (what a cluster job calls)",
+    p = subcommand(subparsers, "execute", "run one prepared run folder (what a cluster job calls)",
                  "Reads RUN_DIR (params.json, engine.txt, the deck) prepared by `demcal run` or a\n"
                  "backend, claims it, runs LIGGGHTS there and writes status.json. Refuses a folder held\n"
                  "by another executor or prepared for another engine build.",
@@ -163,32 +109,14 @@ def records(table: pd.DataFrame) -> list[dict[str, Any]]:
     return json.loads(table.to_json(orient="records"))
 
 
-@contextlib.contextmanager
-def _signals_as_interrupt(stopper: Stopper | None = None) -> Iterator[None]:
-    """SIGTERM and SIGHUP stop a batch like Ctrl-C: its engines are stopped and their runs stay
-    pending (the engines run in sessions of their own, so only demcal sees the signal). With a
-    stopper, it is marked stopping first, so an engine that ends at that moment is not judged."""
-    def handler(signum: int, frame: Any) -> None:
-        if stopper is not None:
-            stopper.stop()
-        raise KeyboardInterrupt
-
-    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for sig, old in before.items():
-            signal.signal(sig, old)
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
     backend = make_backend(args, study, root)
-    engine = find_engine(args.engine, _mpi(args, study))
+    engine = find_engine(args.engine, mpi_ranks(args, study))
     for name, why in study.inert_varied.items():
         print(f"{study.path}: note: the series in {name} will give one result at every level: {why}", file=sys.stderr)
-    with _signals_as_interrupt():
+    with signals_as_interrupt():
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)
     counts = table["status"].value_counts().to_dict()
@@ -202,7 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
-    table = runner.study_status(study, find_engine(args.engine, _mpi(args, study)), root)
+    table = runner.study_status(study, find_engine(args.engine, mpi_ranks(args, study)), root)
     queue = slurm.queue_states({r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()})
     if queue:
         # Queued and running runs as the cluster sees them (one squeue call per array).
@@ -238,7 +166,7 @@ def cmd_execute(args: argparse.Namespace) -> int:
                           f"{engine.version!r}; load that build or re-plan the study on this one")
     deadline = time.time() + max(0.0, args.wait_claim)
     stopper = Stopper()
-    with _signals_as_interrupt(stopper):
+    with signals_as_interrupt(stopper):
         while True:
             try:
                 status = execute(run, engine, stopper=stopper)

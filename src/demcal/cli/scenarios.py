@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -11,14 +10,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from demcal.cli.run import (
-    _backend_args,
-    _command,
-    _engine_args,
-    _mpi,
-    _signals_as_interrupt,
+from demcal.cli.options import (
+    backend_arguments,
+    engine_arguments,
     make_backend,
+    mpi_ranks,
     runs_dir,
+    signals_as_interrupt,
+    subcommand,
+    workers_argument,
 )
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, read_csv_table
@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # the study module loads with the command that needs it
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = _command(subparsers, "scenarios", "record hidden-effect measurement sets, or check the diagnosis on them",
+    p = subcommand(subparsers, "scenarios", "record hidden-effect measurement sets, or check the diagnosis on them",
                  "Reads a scenarios file and its studies.\n"
                  "record: runs the simulation designs of every scenario study and each scenario's pool of\n"
                  "engine runs with its hidden effect on, and writes the small CSV tables beside the scenarios\n"
@@ -41,15 +41,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
     p.add_argument("action", choices=("record", "check"), help="record the scenarios, or check the diagnosis on them")
     p.add_argument("file", type=Path, help="scenarios file (TOML)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="engine processes at a time (record)")
+    workers_argument(p, "engine processes at a time (record)")
     p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check)")
     p.add_argument("--only", default="", help="comma-separated scenario names (default: all)")
     p.add_argument("--pools-only", action="store_true",
                    help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
     p.add_argument("--designs-only", action="store_true",
                    help="record: run only the designs and rewrite recorded/STUDY-simulations.csv; the pools stay")
-    _engine_args(p)
-    _backend_args(p)
+    engine_arguments(p)
+    backend_arguments(p)
     p.set_defaults(func=cmd_scenarios)
 
 
@@ -88,11 +88,11 @@ def _record(args: argparse.Namespace, scen: list) -> int:
     studies = {}
     for s in scen:
         studies.setdefault(s.study, load_study(s.study))
-    with _signals_as_interrupt():
+    with signals_as_interrupt():
         for path, study in studies.items():
             root = runs_dir(args, study)
             base = runner.study_dir(study, root)
-            engine = find_engine(args.engine, _mpi(args, study))
+            engine = find_engine(args.engine, mpi_ranks(args, study))
             settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
             for s in scen:
                 if s.study == path:

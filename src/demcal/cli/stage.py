@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from demcal.calibration.stage import describe, load_stage, run_stage, stage_header
-from demcal.cli.run import _backend_args, _engine_args, _mpi, _runs_dir_arg, make_backend, runs_dir
+from demcal.cli.options import (
+    backend_arguments,
+    engine_arguments,
+    make_backend,
+    mpi_ranks,
+    runs_dir,
+    runs_dir_argument,
+    workers_argument,
+)
 from demcal.core.errors import DemcalError
 from demcal.engine.binary import find_engine
 from demcal.execution import runner
@@ -26,11 +33,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog="example:\n  demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", type=Path, help="stage file (e.g. studies/calibrate-demo/repose-stalk.toml)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="engine processes at a time, >= 1 (default: number of cores)")
+    workers_argument(p)
     p.add_argument("--dry-run", action="store_true", help="check the stage file and render one deck only")
-    _engine_args(p)
-    _backend_args(p)
+    engine_arguments(p)
+    backend_arguments(p)
     p.set_defaults(func=_command)
 
     r = subparsers.add_parser(
@@ -46,7 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("stages", type=Path, nargs="+", help="stage files, in the order they build on each other")
     r.add_argument("--out", type=Path, default=None,
                    help="folder of the page (default: runs/calibration/ beside the stages' runs)")
-    _runs_dir_arg(r)
+    runs_dir_argument(r)
     r.set_defaults(func=_report)
 
 
@@ -67,7 +73,7 @@ def _command(args: argparse.Namespace) -> int:
     cfg = load_stage(args.stage)
     study = load_study(cfg.study_path)
     root = runs_dir(args, study)
-    summary = run_stage(cfg, find_engine(args.engine, _mpi(args, study)), root, make_backend(args, study, root),
+    summary = run_stage(cfg, find_engine(args.engine, mpi_ranks(args, study)), root, make_backend(args, study, root),
                         dry_run=args.dry_run)
     if summary.get("dry_run"):
         print(f"stage {cfg.name}: the stage file and its study are valid; {len(cfg.steps)} steps")

@@ -12,9 +12,9 @@ from typing import Any
 from demcal.core.errors import DemcalError
 from demcal.core.schema import Field, check_section
 
-_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+CONTROL_CHARS = re.compile(r"[\x00-\x1f\x7f]")
 _PREAMBLE_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # tab and newline are allowed
-_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
 # sbatch options that demcal sets itself, or that a key of [cluster] sets.
 _MANAGED_OPTIONS = {
     "array": "demcal submits the runs as one array", "output": "demcal puts the task logs in slurm/",
@@ -62,7 +62,7 @@ class ClusterField(Field):
                     raise DemcalError(f"{where}: put sbatch options in extra_sbatch, not in the preamble "
                                       f"(got {line.strip()!r})")
             return value.strip("\n")
-        if _CONTROL.search(value):
+        if CONTROL_CHARS.search(value):
             raise DemcalError(f"{where}: must be a single line without control characters: it is written "
                               f"into the batch script (got {value!r})")
         if value and self.pattern and not re.fullmatch(self.pattern, value):
@@ -112,10 +112,10 @@ def format_time_limit(seconds: int) -> str:
 
 
 CLUSTER_FIELDS: dict[str, Field] = {
-    "partition": ClusterField(str, "", pattern=rf"{_NAME}(,{_NAME})*",
+    "partition": ClusterField(str, "", pattern=rf"{NAME_PATTERN}(,{NAME_PATTERN})*",
                               why="a partition name, or several separated by commas (letters, digits, _ . -)",
                               doc="Slurm partition (sbatch --partition); empty: the cluster's default"),
-    "account": ClusterField(str, "", pattern=_NAME, why="an account name (letters, digits, _ . -)",
+    "account": ClusterField(str, "", pattern=NAME_PATTERN, why="an account name (letters, digits, _ . -)",
                             doc="account charged for the runs (sbatch --account); empty: your default"),
     "time_limit": ClusterField(str, "", time=True, unit="minutes or HH:MM:SS",
                                doc="wall-clock limit per run (sbatch --time); Slurm kills a run that "

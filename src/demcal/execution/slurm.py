@@ -1,10 +1,12 @@
 """The Slurm client: a study's pending runs as one job array, one run folder per array task.
 
-Everything here is pure except the four functions at the edge that call Slurm's commands
-(`submit` -> sbatch, `poll` -> squeue and sacct, `cancel` -> scancel, and `wait_array`, which polls).
+The functions at the edge call Slurm's commands (`submit` -> sbatch, `poll` -> squeue and sacct,
+`cancel` -> scancel, and `wait_array`, which polls); `SlurmBackend` drives them and settles each
+finished task's run folder (its status.json). The rest is pure.
 
-- `CLUSTER_FIELDS` is the schema of a study's `[cluster]` section; `ClusterResources` holds the
-  validated values (from the study file, overridden from the command line).
+- `ClusterResources` (demcal.core.cluster, with the `[cluster]` schema `CLUSTER_FIELDS`) holds the
+  validated values of a study's `[cluster]` section, overridden from the command line
+  (`demcal.cli.options`).
 - `array_script` writes the batch script: task i reads line i + 1 of a list of run folders and runs
   `demcal execute FOLDER`, with `DEMCAL_JOB_ID=<array job>_<task>` in its environment.
 - `poll` returns one `TaskState` per array task from ONE `squeue --json` call, whatever the size of
@@ -17,7 +19,6 @@ strict pattern (no newlines in single-line values; the preamble may not hold `#S
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -36,36 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from demcal.core.cluster import (
-    _CONTROL,
-    _NAME,
-    CLUSTER_FIELDS,
+    CONTROL_CHARS,
+    NAME_PATTERN,
     ClusterResources,
     format_time_limit,
     parse_time_limit,
 )
 from demcal.core.errors import DemcalError
-
-
-def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
-    """Command-line options overriding a study's [cluster] keys (see `cluster_overrides`)."""
-    g = parser.add_argument_group("Slurm resources (override the study's [cluster] section)")
-    g.add_argument("--partition", help="Slurm partition (sbatch --partition)")
-    g.add_argument("--account", help="account charged (sbatch --account)")
-    g.add_argument("--time-limit", help="per run: minutes or HH:MM:SS")
-    g.add_argument("--cpus-per-run", type=int, help="CPUs reserved per run (default: one per MPI rank)")
-    g.add_argument("--mpi-ranks", type=int, help="MPI ranks per run (sbatch --ntasks); the runs' --mpi")
-    g.add_argument("--memory", help="per run: MB, or 500M, 4G, ...")
-    g.add_argument("--throttle", type=int, help="at most N runs of the array at once")
-    g.add_argument("--sbatch", action="append", dest="extra_sbatch", metavar="OPTION",
-                   help="a further sbatch option, e.g. --sbatch=--qos=short (repeatable)")
-    g.add_argument("--preamble", help="shell lines each task runs before demcal")
-    g.add_argument("--launcher", choices=("mpirun", "srun"), help="how a run with several MPI ranks starts them")
-
-
-def cluster_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The [cluster] keys given on the command line (for `ClusterResources.with_overrides`)."""
-    return {k: getattr(args, k, None) for k in CLUSTER_FIELDS}
-
 
 # --- the batch script --------------------------------------------------------------------------
 
@@ -73,7 +51,7 @@ def _check_path(path: Path, what: str) -> str:
     text = str(path)
     if not Path(text).is_absolute():
         raise DemcalError(f"{what} must be an absolute path (got {text!r})")
-    if _CONTROL.search(text):
+    if CONTROL_CHARS.search(text):
         raise DemcalError(f"{what} must not contain control characters (got {text!r})")
     return text
 
@@ -97,7 +75,7 @@ def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
     Its stdout and stderr go to `log_dir/<job>_<task>.out` (default: the list file's folder)."""
     if n_tasks < 1:
         raise DemcalError(f"an array needs at least one run (got {n_tasks})")
-    if not re.fullmatch(_NAME, job_name):
+    if not re.fullmatch(NAME_PATTERN, job_name):
         raise DemcalError(f"job name: letters, digits, '_', '-', '.' (got {job_name!r})")
     list_text = _check_path(Path(list_file), "the list of run folders")
     logs = _check_path(Path(log_dir) if log_dir is not None else Path(list_file).parent, "the log folder")
@@ -107,7 +85,7 @@ def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
     if not demcal_command:
         raise DemcalError("the demcal command is empty")
     for part in demcal_command:
-        if not part or _CONTROL.search(part):
+        if not part or CONTROL_CHARS.search(part):
             raise DemcalError(f"the demcal command: empty or control characters in {part!r}")
     directives = [f"--job-name={job_name}", f"--output={logs}/%A_%a.out", "--open-mode=append",
                   f"--chdir={logs}", *resources.sbatch_options()]
@@ -657,14 +635,11 @@ def _raise_fd_limit(needed: int) -> None:
 
 
 __all__ = [
-    "CLUSTER_FIELDS",
     "ClusterResources",
     "SlurmBackend",
     "TaskState",
-    "add_cluster_arguments",
     "array_script",
     "cancel",
-    "cluster_overrides",
     "decode_wait_status",
     "default_demcal_command",
     "expand_array_range",
