@@ -14,6 +14,7 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main
+from demcal.core.errors import DemcalError
 from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS, load_study
@@ -246,6 +247,22 @@ def test_cost_is_the_sum_of_wall_times(tmp_path, write_study):
     results = read_results(base)
     assert data.cost["cpu_hours"] == pytest.approx(results["wall_time_s"].sum() / 3600.0)
     assert data.cost["done"] == 4 and data.cost["failed"] == 2 and data.cost["planned"] == 6
+
+
+def test_cost_counts_each_runs_mpi_ranks_and_an_unreadable_record_is_named(tmp_path, write_study):
+    """CPU hours are wall time x the MPI ranks of the run's engine.txt; a record that cannot be read is
+    an error naming it, not a run counted as one rank."""
+    study, base = synthetic(tmp_path, write_study)
+    results = read_results(base)
+    first = base / results["run_id"].iloc[0]
+    first.mkdir()
+    (first / "engine.txt").write_text('{"version": "v", "mpi": 4}')
+    data = gather(load_study(study), base)
+    wall = results["wall_time_s"]
+    assert data.cost["cpu_hours"] == pytest.approx((wall.sum() + 3 * wall.iloc[0]) / 3600.0)
+    (first / "engine.txt").write_text('{"version": "v", "mpi"')
+    with pytest.raises(DemcalError, match=r"engine\.txt: unreadable"):
+        gather(load_study(study), base)
 
 
 def test_page_renders_from_synthetic_results(tmp_path, write_study):

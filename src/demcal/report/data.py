@@ -7,7 +7,6 @@ measurements file; the comparison with the measurements is recomputed here, so a
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
-from demcal.core.study import Study
+from demcal.core.study import Study, read_record
 from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS
@@ -304,19 +303,18 @@ def _groups(study: Study, results: pd.DataFrame, comparison: pd.DataFrame | None
     return groups
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
+def _run_records(base: Path, results: pd.DataFrame, name: str) -> list[dict[str, Any] | None]:
+    """The JSON record `name` (params.json, engine.txt) of every run in results: None where a run not
+    yet prepared has none; an unreadable record is an error naming its file, never a silent default."""
+    paths = [base / str(rid) / name for rid in results["run_id"]]
+    return [read_record(path) if path.exists() else None for path in paths]
 
 
 def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame:
     """The material, contact, physics and numerics values and the experiment's conditions the runs used
     (their params.json), else the study's. A value that differs between runs (a design factor, a
     condition series) shows its range."""
-    records = [r for r in (_read_json(base / rid / "params.json") for rid in results["run_id"]) if r]
+    records = [r for r in _run_records(base, results, "params.json") if r]
     if not records:
         records = [case.record() for case in study.cases()]
     rows = []
@@ -353,11 +351,7 @@ def run_cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
     """Engine runs and the CPU hours they cost: wall time times MPI ranks, summed over finished and
     failed runs (their wall_time_s)."""
     wall = pd.to_numeric(results["wall_time_s"], errors="coerce")
-    ranks = []
-    for rid in results["run_id"]:
-        engine = _read_json(base / rid / "engine.txt") or {}
-        mpi = engine.get("mpi", 1)
-        ranks.append(mpi if isinstance(mpi, int) and mpi > 0 else 1)
+    ranks = [(engine or {}).get("mpi", 1) for engine in _run_records(base, results, "engine.txt")]
     ran = wall.notna()
     counts = results["status"].value_counts().to_dict()
     return {"planned": len(results), "ran": int(ran.sum()), "done": int(counts.get("done", 0)),
