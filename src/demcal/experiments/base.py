@@ -8,10 +8,11 @@ directory, runs the engine there and then calls `read_responses`.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
+from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Case
 
@@ -102,3 +103,20 @@ class Experiment:
     def plot(self, run_dir: Path, path: Path, title: str) -> None:
         """Write a PNG showing the run's result (heap profile, force curve); RunFailed if impossible."""
         raise RunFailed(f"experiment {self.name} has no plot")
+
+    def condition_figures(self, runs: Sequence[tuple[int, str, Path]], out: Path, slug: str, title: str,
+                          target: Mapping[str, float]) -> tuple[list[tuple[Path, str]], list[str]]:
+        """The PNG figures of one condition's finished runs (seed, run id, run folder) written into
+        `out` (file names start with `slug`), with their captions, and a line for each run that could
+        not be drawn. `target` holds the measured means of the condition's responses. By default one
+        `plot` per run; an experiment with a figure over all its seeds overrides this."""
+        figures, problems = [], []
+        for seed, run_id, run_dir in runs:
+            png = out / f"{self.name}-{slug}-seed{seed}.png"
+            try:
+                self.plot(run_dir, png, title=f"{title}, seed {seed}")
+            except (RunFailed, DemcalError) as err:
+                problems.append(f"seed {seed} (run {run_id}): {getattr(err, 'reason', err)}")
+                continue
+            figures.append((png, f"{title}, seed {seed} (run {run_id})"))
+        return figures, problems

@@ -11,8 +11,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.experiments.base import RunFailed
 from demcal.report.data import Group, ReportData
 
 
@@ -23,52 +21,11 @@ class Figure:
 
 
 def condition_figures(data: ReportData, group: Group, out: Path) -> tuple[list[Figure], list[str]]:
-    """The figures of one condition and a line for each that could not be drawn."""
-    if data.study.experiment == "repose":
-        return _repose_figures(data, group, out)
-    figures, problems = [], []
-    for row in group.done.itertuples():
-        png = out / f"{data.study.experiment}-{group.slug}-seed{row.seed}.png"
-        try:
-            data.experiment.plot(data.base / row.run_id, png, title=f"{group.title}, seed {row.seed}")
-        except (RunFailed, DemcalError) as err:
-            problems.append(f"seed {row.seed} (run {row.run_id}): {getattr(err, 'reason', err)}")
-            continue
-        figures.append(Figure(png, f"{group.title}, seed {row.seed} (run {row.run_id})"))
-    return figures, problems
-
-
-def _repose_figures(data: ReportData, group: Group, out: Path) -> tuple[list[Figure], list[str]]:
-    from demcal.engine.dump import read_dump
-    from demcal.experiments.repose.experiment import measure_final_heap
-    from demcal.experiments.repose.plots import plot_heap_profiles, plot_heap_views
-
-    heaps, problems = [], []
-    for row in group.done.itertuples():
-        try:
-            heaps.append((row, measure_final_heap(data.base / row.run_id)))
-        except (RunFailed, DemcalError) as err:
-            problems.append(f"seed {row.seed} (run {row.run_id}): {getattr(err, 'reason', err)}")
-    if not heaps:
-        return [], problems
-    target = group.target.get("repose_angle_deg")
-    profiles = plot_heap_profiles([(f"seed {r.seed}", h) for r, h in heaps], out / f"profiles-{group.slug}.png",
-                                  title=f"heap profiles, {group.title}", target_deg=target)
-    figures = [Figure(profiles, "Surface profile of every seed's heap against the radius from its axis "
-                                "(equal scales), points of the flank fit coloured by sector, the mean fitted "
-                                "flank (red) and " + (f"the measured angle {target:.2f} deg (dashed black)"
-                                                      if target is not None else "no measured angle"))]
-    row, heap = heaps[0]
-    try:
-        snap = read_dump(data.base / row.run_id / "final.dump")
-        views = plot_heap_views(snap["x"], snap["y"], snap["z"], snap["radius"], out / f"views-{group.slug}.png",
-                                title=f"{group.title}, seed {row.seed} (run {row.run_id})",
-                                floor_z=heap.floor_z_m)
-        figures.append(Figure(views, f"Side and top view of the spheres of the seed-{row.seed} heap "
-                                     "(equal scales)"))
-    except DemcalError as err:
-        problems.append(f"views of seed {row.seed}: {err}")
-    return figures, problems
+    """The experiment's figures of one condition (`Experiment.condition_figures`) and a line for each
+    run that could not be drawn."""
+    runs = [(row.seed, row.run_id, data.base / row.run_id) for row in group.done.itertuples()]
+    figures, problems = data.experiment.condition_figures(runs, out, group.slug, group.title, group.target)
+    return [Figure(path, caption) for path, caption in figures], problems
 
 
 def comparison_figure(data: ReportData, out: Path) -> Figure | None:

@@ -8,6 +8,7 @@ settles, and its final state is dumped. See docs/repose.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from functools import cached_property
 from pathlib import Path
 from typing import Any, ClassVar
@@ -208,6 +209,38 @@ class Repose(CylinderLifting):
         snap = final_snapshot(run_dir)
         angle = measured_heap(snap, heap_settings(geo.segments))[1]
         return {**angle, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
+
+    def condition_figures(self, runs: Sequence[tuple[int, str, Path]], out: Path, slug: str, title: str,
+                          target: Mapping[str, float]) -> tuple[list[tuple[Path, str]], list[str]]:
+        """The surface profiles of every seed's heap in one figure (against the measured angle), and a
+        side and top view of the first heap."""
+        from demcal.engine.dump import read_dump
+        from demcal.experiments.repose.plots import plot_heap_profiles, plot_heap_views
+
+        heaps, problems = [], []
+        for seed, run_id, run_dir in runs:
+            try:
+                heaps.append((seed, run_id, run_dir, measure_final_heap(run_dir)))
+            except (RunFailed, DemcalError) as err:
+                problems.append(f"seed {seed} (run {run_id}): {getattr(err, 'reason', err)}")
+        if not heaps:
+            return [], problems
+        angle = target.get("repose_angle_deg")
+        profiles = plot_heap_profiles([(f"seed {s}", h) for s, _, _, h in heaps], out / f"profiles-{slug}.png",
+                                      title=f"heap profiles, {title}", target_deg=angle)
+        figures = [(profiles, "Surface profile of every seed's heap against the radius from its axis (equal "
+                              "scales), points of the flank fit coloured by sector, the mean fitted flank (red) "
+                              "and " + (f"the measured angle {angle:.2f} deg (dashed black)" if angle is not None
+                                        else "no measured angle"))]
+        seed, run_id, run_dir, heap = heaps[0]
+        try:
+            snap = read_dump(run_dir / "final.dump")
+            views = plot_heap_views(snap["x"], snap["y"], snap["z"], snap["radius"], out / f"views-{slug}.png",
+                                    title=f"{title}, seed {seed} (run {run_id})", floor_z=heap.floor_z_m)
+            figures.append((views, f"Side and top view of the spheres of the seed-{seed} heap (equal scales)"))
+        except DemcalError as err:
+            problems.append(f"views of seed {seed}: {err}")
+        return figures, problems
 
 
 def run_heap_settings(run_dir: Path) -> tuple[dict[str, Any], int]:
