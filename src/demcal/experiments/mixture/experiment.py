@@ -23,10 +23,9 @@ from demcal.core.physics import rayleigh_time, youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case
-from demcal.experiments.base import RunFailed
 from demcal.experiments.mixture.seed import MAX_SPHERES, MIN_SPHERES, SeedClump, seed_clump
 from demcal.experiments.repose.experiment import Repose
-from demcal.experiments.repose.heap import ReposeResult, heap_moments
+from demcal.experiments.repose.heap import ReposeResult
 from demcal.experiments.repose.rig import (
     MAX_SEGMENTS,
     MAX_SIZE,
@@ -34,12 +33,6 @@ from demcal.experiments.repose.rig import (
     RIG_CONDITIONS,
     CylinderLifting,
     TubeGeometry,
-    final_snapshot,
-    heap_settings,
-    lift_record,
-    log_count,
-    measured_heap,
-    read_messages,
     segment_volume,
     sphere_centres,
 )
@@ -222,20 +215,13 @@ class Mixture(CylinderLifting):
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
         geo = MixtureGeometry(case)
-        messages = read_messages(run_dir)
-        inserted = log_count(messages, "inserted atoms")
-        if inserted < geo.total_spheres:
-            raise RunFailed(f"only {inserted} of {geo.total_spheres} spheres ({geo.segments} segments, "
-                            f"{geo.seeds} seeds) were poured within max_fill_time; raise it or "
-                            "cylinder_inner_diameter")
-        record = lift_record(messages, inserted, geo.timestep)
-        snap = final_snapshot(run_dir)
-        # As in the repose experiment, a heap too flat for an angle still has a height and a spread; the
-        # counts "within the base radius" then have no radius to count in.
-        heap, responses = measured_heap(snap, heap_settings(0))
+        snap, heap, responses = self.read_heap(
+            run_dir, geo, geo.total_spheres,
+            lambda n: f"only {n} of {geo.total_spheres} spheres ({geo.segments} segments, {geo.seeds} seeds)")
+        # A heap too flat for an angle still has a height and a spread; the counts "within the base
+        # radius" then have no radius to count in.
         kinds = heap_kinds(snap, heap, geo) if heap else dict.fromkeys(KINDS, math.nan)
-        return {**responses, **heap_moments(snap["x"], snap["y"], snap["z"]), **kinds, "seeds": geo.seeds,
-                **record}
+        return {**responses, **kinds, "seeds": geo.seeds}
 
 
 def heap_kinds(snap: Any, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:

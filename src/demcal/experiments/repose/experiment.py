@@ -19,7 +19,7 @@ from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case, read_case
 from demcal.experiments.base import RunFailed
-from demcal.experiments.repose.heap import ReposeResult, heap_moments
+from demcal.experiments.repose.heap import ReposeResult
 from demcal.experiments.repose.rig import (
     MAX_SEGMENTS,
     RIG_CONDITIONS,
@@ -27,11 +27,7 @@ from demcal.experiments.repose.rig import (
     TubeGeometry,
     final_snapshot,
     heap_settings,
-    lift_record,
-    log_count,
     measure_snapshot,
-    measured_heap,
-    read_messages,
     segment_volume,
     sphere_centres,
 )
@@ -200,15 +196,8 @@ class Repose(CylinderLifting):
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
         geo = ReposeGeometry(case)
-        messages = read_messages(run_dir)
-        inserted = log_count(messages, "inserted atoms")
-        if inserted < geo.segments * geo.spheres:
-            raise RunFailed(f"only {inserted // geo.spheres} of {geo.segments} segments were poured "
-                            "within max_fill_time; raise it or cylinder_inner_diameter")
-        record = lift_record(messages, inserted, geo.timestep)
-        snap = final_snapshot(run_dir)
-        angle = measured_heap(snap, heap_settings(geo.segments))[1]
-        return {**angle, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
+        return self.read_heap(run_dir, geo, geo.segments * geo.spheres,
+                              lambda n: f"only {n // geo.spheres} of {geo.segments} segments")[2]
 
     def condition_figures(self, runs: Sequence[tuple[int, str, Path]], out: Path, slug: str, title: str,
                           target: Mapping[str, float]) -> tuple[list[tuple[Path, str]], list[str]]:

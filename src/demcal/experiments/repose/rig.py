@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import re
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from functools import cache, cached_property
 from pathlib import Path
 from typing import Any, ClassVar
@@ -31,6 +32,7 @@ from demcal.experiments.repose.heap import (
     FlankNotMeasurable,
     ReposeResult,
     default_settings,
+    heap_moments,
     measure_repose,
 )
 from demcal.experiments.repose.plots import plot_heap_profile
@@ -283,6 +285,21 @@ class CylinderLifting(Experiment):
             geo.plate_mesh: meshes.plate_stl(geo.plate_size),
             geo.cylinder_mesh: meshes.tube_stl(geo.cyl_radius, geo.cyl_height),
         }
+
+    def read_heap(self, run_dir: Path, geo: TubeGeometry, spheres: int, poured: Callable[[int], str]
+                  ) -> tuple[Any, ReposeResult | None, dict[str, float]]:
+        """What every run of the rig yields: its final snapshot, the heap's measurement (None when too
+        flat for an angle) and the responses of the heap, its moments and the lift record. RunFailed
+        when fewer than `spheres` were poured (`poured(inserted)` says how many, in words)."""
+        messages = read_messages(run_dir)
+        inserted = log_count(messages, "inserted atoms")
+        if inserted < spheres:
+            raise RunFailed(f"{poured(inserted)} were poured within max_fill_time; raise it or "
+                            "cylinder_inner_diameter")
+        record = lift_record(messages, inserted, geo.timestep)
+        snap = final_snapshot(run_dir)
+        heap, responses = measured_heap(snap, heap_settings(geo.segments))
+        return snap, heap, {**responses, **heap_moments(snap["x"], snap["y"], snap["z"]), **record}
 
     def progress(self, run_dir: Path, case: Case) -> str:
         """The phase a running heap is in and its simulated time against the phase's end."""
