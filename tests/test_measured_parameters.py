@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
@@ -136,18 +137,49 @@ def test_a_realisation_draws_the_measured_means_around_the_values_the_pool_was_m
     assert all(d["a"][1] == 0.1 and d["b"][1] == 0.5 for d in draws)
 
 
+def _live(sd: float, seeds: int = 4) -> pd.DataFrame:
+    """Live runs at two conditions whose mean is 10.8 with sd `sd` over `seeds` seeds (symmetric values)."""
+    half = np.linspace(-1.0, 1.0, seeds)
+    spread = half * sd / half.std(ddof=1)
+    return pd.DataFrame({"c": np.repeat([1.0, 2.0], seeds), "r": np.tile(10.8 + spread, 2)})
+
+
 def test_the_live_confirmation_counts_the_measurement_as_the_calibration_does():
-    # Two conditions run live at p = 0.4 (means 10.8 +- 0.05 over the seeds) against measurements of
-    # 11.0 +- 0.1: each residual is 0.2 / sqrt(0.0125) = 1.79 noise units.
-    table = pd.DataFrame({"c": [1.0, 2.0], "r": [10.8, 10.8], "r_se": [0.05, 0.05]})
-    obs = _obs(0.5)
-    plain = confirmed_misfit(table, obs, ["c"], {"p": 0.4})
-    assert plain["confirmed_chi2"] == pytest.approx(2 * 0.04 / 0.0125)
+    # Two conditions run live at p = 0.4 (four seeds of sd 0.1: means 10.8 +- 0.05) against
+    # measurements of 11.0 +- 0.1 taken as known: each residual is 0.2 / sqrt(0.0125) = 1.79 noise
+    # units, its t tail (3 dof from the seeds, Welch) mapped to a normal score a little smaller.
+    runs, obs = _live(0.1), _obs(0.5)
+    plain = confirmed_misfit(runs, obs, ["c"], {"p": 0.4})
+    z = 0.2 / math.sqrt(0.0125)
+    nu = 0.0125**2 / (0.05**4 / 3)
+    mapped = stats.norm.isf(stats.t.sf(z, nu))
+    assert plain["confirmed_chi2"] == pytest.approx(2 * mapped**2)
+    assert plain["confirmed_chi2"] < 2 * z**2
     assert plain["confirmed_dof"] == 1
+    assert plain["confirmed_p"] == pytest.approx(stats.chi2.sf(2 * mapped**2, 1))
     # p measured at 0.3 +- 0.05 adds (0.1 / 0.05)^2 = 4 and a degree of freedom.
-    both = confirmed_misfit(table, obs, ["c"], {"p": 0.4}, {"p": (0.3, 0.05), "q": (1.0, 1.0)})
-    assert both["confirmed_chi2"] == pytest.approx(2 * 0.04 / 0.0125 + 4.0)
+    both = confirmed_misfit(runs, obs, ["c"], {"p": 0.4}, {"p": (0.3, 0.05), "q": (1.0, 1.0)})
+    assert both["confirmed_chi2"] == pytest.approx(2 * mapped**2 + 4.0)
     assert both["confirmed_dof"] == 2
+
+
+def test_a_true_model_confirmed_against_few_replicates_reads_as_within_noise_on_average():
+    """Measurements of 6 replicates whose sd is estimated from them, a deterministic deck (one run
+    each, no seed noise) exactly at the truth: the plain sum of z^2 overshoots its dof by about (n - 1) / (n - 3) =
+    1.67 x; the confirmation's mapped z keep the chi2 at its dof. 400 noise realisations."""
+    rng = np.random.default_rng(5)
+    conditions, n, sd = np.arange(8.0), 6, 0.04
+    runs = pd.DataFrame({"c": conditions, "r": 1.0})
+    chi2, plain = [], []
+    for _ in range(400):
+        values = 1.0 + sd * rng.standard_normal((len(conditions), n))
+        obs = pd.DataFrame({"c": conditions, "response": "r", "meas_mean": values.mean(axis=1),
+                            "meas_sd": values.std(axis=1, ddof=1), "meas_n": n})
+        obs["meas_se"] = obs["meas_sd"] / math.sqrt(n)
+        chi2.append(confirmed_misfit(runs, obs, ["c"], {})["confirmed_chi2"])
+        plain.append(float((((obs["meas_mean"] - 1.0) / obs["meas_se"]) ** 2).sum()))
+    assert np.mean(plain) / len(conditions) == pytest.approx(5 / 3, rel=0.12)
+    assert np.mean(chi2) / len(conditions) == pytest.approx(1.0, rel=0.12)
 
 
 def test_a_scenario_may_know_more_parameters_apart_checked_as_the_studys_own():

@@ -139,13 +139,14 @@ def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
             mean, sd, n = (float(meas[c].iloc[0]) for c in ("mean", "sd", "n"))
             se = sd / np.sqrt(n)
         else:
-            mean, sd, se, n = _stats(meas["value"])
+            mean, sd, se, n = sample_stats(meas["value"])
         rows.append({**row, "meas_mean": mean, "meas_sd": sd, "meas_se": se, "meas_n": int(n),
                      "lines": list(meas.index)})
     return pd.DataFrame(rows, columns=[*conds, "response", "meas_mean", "meas_sd", "meas_se", "meas_n", "lines"])
 
 
-def _stats(values: pd.Series) -> tuple[float, float, float, int]:
+def sample_stats(values: pd.Series) -> tuple[float, float, float, int]:
+    """Mean, sd (ddof 1), standard error and count of the finite values (sd and se NaN for one)."""
     v = values.dropna().astype(float)
     n = len(v)
     # Replicates that all read the same give sd 0 exactly, not the few 1e-18 of rounding, which would
@@ -210,7 +211,7 @@ def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
             for c, v in cond_values.items():
                 mask &= np.isclose(runs[c].astype(float), float(v), rtol=1e-9, atol=0.0)
             done = (runs["status"] == "done").to_numpy()
-            sim_mean, sim_sd, sim_se, sim_n = _stats(runs.loc[mask & done, response]) \
+            sim_mean, sim_sd, sim_se, sim_n = sample_stats(runs.loc[mask & done, response]) \
                 if response in runs.columns else (np.nan, np.nan, np.nan, 0)
             if sim_n == 0:
                 why = ("no run of the study has this condition" if not mask.any()

@@ -24,7 +24,8 @@ from demcal.core.files import atomic_write, read_text_file
 from demcal.diagnosis.fitting import Calibration
 
 LADDER_COLUMNS = ["rung", "model", "effects", "parameters", "chi2", "dof", "chi2_per_dof", "p_value",
-                  "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_runs",
+                  "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_p",
+                  "confirmed_runs",
                   "measurements"]
 
 
@@ -67,7 +68,7 @@ def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, he
            "parameters": json.dumps({k: round(v, 10) for k, v in cal.values.items()}, sort_keys=True),
            "chi2": cal.chi2, "dof": cal.dof, "chi2_per_dof": cal.chi2 / cal.dof if cal.dof > 0 else math.nan,
            "p_value": cal.p_value, "held_out_rmse_z": held_out_rmse, "noise_z": 1.0, "engine_runs": engine_runs,
-           "confirmed_chi2": math.nan, "confirmed_dof": math.nan, "confirmed_runs": 0,
+           "confirmed_chi2": math.nan, "confirmed_dof": math.nan, "confirmed_p": math.nan, "confirmed_runs": 0,
            "measurements": measurements}
     res = cal.residuals
     for response, part in res.groupby("response", sort=True):

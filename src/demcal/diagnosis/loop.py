@@ -21,15 +21,16 @@ from typing import Any, TextIO
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.errors import DemcalError
 from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
-from demcal.diagnosis import power
+from demcal.diagnosis import misfit, power
 from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
-from demcal.diagnosis.compare import load_measurements, measurement_summary
+from demcal.diagnosis.compare import load_measurements, measurement_summary, sample_stats
 from demcal.diagnosis.effects import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
@@ -435,33 +436,51 @@ def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], o
     study's seeds, judged against the measurements by `confirmed_misfit`."""
     sub = model_study(study, effects)
     ev = Evaluator(sub.with_points([values]), engine, root / "simulations", backend=backend, stream=stream)
-    table = ev.evaluate([values])
-    return {**confirmed_misfit(table, obs, study.varied_conditions, values, measured),
+    runs = ev.evaluate_runs([values])
+    return {**confirmed_misfit(runs, obs, study.varied_conditions, values, measured),
             "confirmed_runs": len(ev.run_ids)}
 
 
-def confirmed_misfit(table: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence[str], values: Mapping[str, float],
+def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence[str], values: Mapping[str, float],
                      measured: Mapping[str, tuple[float, float]] | None = None) -> dict[str, float]:
-    """chi2 and its degrees of freedom of live runs (`table`: per condition each response's mean and
-    `<response>_se` over the seeds) against the measurements `obs` (simulation noise from these
-    seeds), with the terms of the parameters measured apart (`Settings.measured`) as in the
-    calibration's chi2; `values` are the calibrated parameters."""
-    chi2, n = 0.0, 0
+    """chi2, its degrees of freedom and p-value of live runs (`runs`: one row per run, the varied
+    conditions and the responses) against the measurements `obs`, judged as the misfit tests judge
+    residuals: each measured condition and response's z with the measurement's noise and these runs'
+    seed noise, mapped to the normal score of its Student t for the few replicates and seeds behind
+    it (`misfit.chi_square`), plus the terms of the parameters measured apart (`Settings.measured`);
+    `values` are the calibrated parameters."""
+    rows = []
     for _, row in obs.iterrows():
-        match = np.ones(len(table), dtype=bool)
+        match = np.ones(len(runs), dtype=bool)
         for c in conditions:
-            match &= np.isclose(table[c].to_numpy(dtype=float), float(row[c]))
-        if not match.any():
+            match &= np.isclose(runs[c].to_numpy(dtype=float), float(row[c]))
+        sim = pd.to_numeric(runs.loc[match, row["response"]], errors="coerce").dropna()
+        if sim.empty:
             continue
-        sim = table[match].iloc[0]
-        mean, se = sim[row["response"]], sim[f"{row['response']}_se"]
-        if not math.isfinite(mean):
-            continue
-        var = row["meas_se"] ** 2 + (se**2 if math.isfinite(se) else 0.0)
-        chi2 += (mean - row["meas_mean"]) ** 2 / var
-        n += 1
+        mean, sd, se, n = sample_stats(sim)
+        rows.append({"response": row["response"], "sim_mean": mean, "sim_sd": sd, "sim_se": se, "sim_n": n,
+                     **{k: row.get(k, math.nan) for k in ("meas_mean", "meas_sd", "meas_se", "meas_n")}})
     prior_chi2, known = measured_chi2(values, measured)
-    return {"confirmed_chi2": chi2 + prior_chi2, "confirmed_dof": n + known - len(values)}
+    dof = len(rows) + known - len(values)
+    if not rows:
+        return {"confirmed_chi2": math.nan, "confirmed_dof": dof, "confirmed_p": math.nan}
+    table = pd.DataFrame(rows)
+    var = table["meas_se"] ** 2 + table["sim_se"].fillna(0.0) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        table["z_score"] = (table["sim_mean"] - table["meas_mean"]) / np.sqrt(var)
+    chi2 = misfit.chi_square(table).statistic + prior_chi2
+    p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
+    return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
+
+
+def confirmation_words(confirmed: Mapping[str, Any], alpha: float) -> str:
+    """"chi2 4.3 on 6 dof, p = 0.63: within noise (90 runs)", or "... p = 0.004: a misfit the
+    surrogate did not show (...)"."""
+    p = confirmed.get("confirmed_p", math.nan)
+    verdict = ("" if not math.isfinite(p) else
+               f", p = {p:.2g}: " + ("within noise" if p >= alpha else "a misfit the surrogate did not show"))
+    return (f"chi2 {confirmed['confirmed_chi2']:.3g} on {confirmed['confirmed_dof']} dof{verdict} "
+            f"({confirmed['confirmed_runs']} runs)")
 
 
 def _rung_file(base: Path, model: str) -> Path:
@@ -589,6 +608,5 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
             f"{before.current.calibration.dof}), held-out RMSE {after.current.held_out_rmse:.3g} (z units; was "
             f"{before.current.held_out_rmse:.3g})")
     if confirmed:
-        text += (f"; live engine runs at these values: chi2 {confirmed['confirmed_chi2']:.3g} on "
-                 f"{confirmed['confirmed_dof']} dof ({confirmed['confirmed_runs']} runs)")
+        text += f"; live engine runs at these values: {confirmation_words(confirmed, settings.alpha)}"
     return ladder, text
