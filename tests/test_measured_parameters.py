@@ -17,7 +17,7 @@ from scipy import stats
 from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
-from demcal.diagnosis.fitting import LR_DRAWS, calibrate, held_out
+from demcal.diagnosis.fitting import LR_DRAWS, calibrate, held_out, reachability
 from demcal.diagnosis.loop import confirmed_misfit
 from demcal.diagnosis.settings import read_settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
@@ -200,3 +200,18 @@ def test_a_scenario_may_know_more_parameters_apart_checked_as_the_studys_own():
     with pytest.raises(DemcalError, match=r"scenario measured contacts.stalk-stalk.rolling_friction: the measured "
                                           r"mean 0.9 lies outside"):
         with_measured(settings, {rf: [0.9, 0.1]}, "scenario measured")
+
+
+def test_a_measurement_between_the_grid_points_of_a_steep_surface_is_reached():
+    """A deterministic deck's surface has almost no error of its own, so against a small measurement
+    noise the nearest of 21 grid levels can sit several noise units away; the surface passes through
+    every value between its grid predictions, so such a measurement is reached (closest_z 0). One
+    beyond the range is not."""
+    _, sur = _surrogates()
+    obs = pd.DataFrame({"c": [1.0, 2.0], "response": "r", "meas_mean": [10 + SLOPE * 0.525, 10 + SLOPE * 1.5],
+                        "meas_se": 1e-3})
+    reach = reachability(sur, obs, levels=21)
+    z_grid = SLOPE * 0.025 / 1e-3  # the nearest grid level, 0.5 or 0.55, in noise units
+    assert z_grid > 10
+    assert reach["closest_z"].iloc[0] == 0.0 and not reach["unreachable"].iloc[0]
+    assert reach["unreachable"].iloc[1] and reach["closest_z"].iloc[1] < -100

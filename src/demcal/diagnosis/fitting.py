@@ -521,7 +521,10 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
 def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, levels: int = 21) -> pd.DataFrame:
     """Per observation, the closest any parameter set inside the ranges comes to it (a grid scan of
     `levels` per parameter) in units of its noise, and whether that is still outside the two-sided
-    1 - alpha band: a structural failure, since no tuning reaches the measurement."""
+    1 - alpha band: a structural failure, since no tuning reaches the measurement. A measurement
+    between the grid's lowest and highest prediction is reached exactly (closest_z 0): the surrogate
+    is continuous on the connected parameter box, so it passes through every value between, however
+    steep it is between grid points against a small noise."""
     names = list(surrogate.parameters)
     axes = [np.linspace(*surrogate.parameters[n], levels) for n in names]
     grid = np.array(list(itertools.product(*axes))) if names else np.zeros((1, 0))
@@ -530,8 +533,9 @@ def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, l
     for key, (_, row) in zip(row_keys(obs, surrogate), obs.iterrows(), strict=True):
         pred = np.array([surrogate.predict(v, key, row["response"]) for v in grid])
         z = (pred[:, 0] - row["meas_mean"]) / np.sqrt(row["meas_se"] ** 2 + pred[:, 1] ** 2)
-        i = int(np.argmin(np.abs(z)))
+        lo, hi = float(pred[:, 0].min()), float(pred[:, 0].max())
+        closest = 0.0 if lo <= row["meas_mean"] <= hi else float(z[int(np.argmin(np.abs(z)))])
         rows.append({**{c: row[c] for c in surrogate.conditions}, "response": row["response"],
-                     "closest_z": float(z[i]), "sim_min": float(pred[:, 0].min()), "sim_max": float(pred[:, 0].max()),
-                     "meas_mean": float(row["meas_mean"]), "unreachable": bool(abs(z[i]) > z_crit)})
+                     "closest_z": closest, "sim_min": lo, "sim_max": hi,
+                     "meas_mean": float(row["meas_mean"]), "unreachable": bool(abs(closest) > z_crit)})
     return pd.DataFrame(rows)
