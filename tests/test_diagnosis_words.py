@@ -6,10 +6,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
+from demcal.core.errors import DemcalError
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis.candidates import Verdict
 from demcal.diagnosis.loop import _unit_suspects, next_step
+from demcal.diagnosis.search import observations
 from demcal.experiments import load_study
 
 STUDY = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")
@@ -70,3 +73,16 @@ def test_the_fingerprint_is_of_the_measurements_alone():
     same = summary.assign(lines=[[7], [9]]).iloc[::-1]
     assert lad.fingerprint(summary) == lad.fingerprint(same)
     assert lad.fingerprint(summary) != lad.fingerprint(summary.assign(meas_mean=[0.02, 0.031]))
+
+
+def test_a_condition_series_measured_in_millimetres_is_named_as_such():
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "length-series.toml")
+    summary = pd.DataFrame({"segment_length": [15.0, 20.0, 30.0], "response": "repose_angle_deg",
+                            "meas_mean": 25.0, "meas_se": 1.0, "meas_sd": 3.0, "meas_n": 9})
+    summary.attrs["source"] = "lab.csv"
+    with pytest.raises(DemcalError, match=r"^lab\.csv: segment_length = 15 and the rest are each 1000 x a level the "
+                                          r"study simulates \(0\.015, 0\.02, 0\.03 m\): give segment_length in m$"):
+        observations(summary, study, ["repose_angle_deg"])
+    # In metres they are the study's levels; one value off the series alone is left to the coverage check.
+    assert len(observations(summary.assign(segment_length=[0.015, 0.02, 0.03]), study, ["repose_angle_deg"])) == 3
+    assert len(observations(summary.assign(segment_length=[0.015, 0.02, 30.0]), study, ["repose_angle_deg"])) == 3

@@ -113,9 +113,9 @@ def read_simulations(root: Path) -> pd.DataFrame:
 
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
-                 detect: pd.DataFrame, options: Sequence[str] = ()) -> dict[str, Path]:
+                 detect: pd.DataFrame, options: Sequence[str] = (), alpha: float = 0.05) -> dict[str, Path]:
     """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`, `options`
-    those of `summary_text`."""
+    those of `summary_text`, `alpha` the misfit tests' level."""
     folder.mkdir(parents=True, exist_ok=True)
     limits = power.thresholds(detect)
     words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
@@ -166,7 +166,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                                                    intervals, options, units))
     after = found.scored[focus].calibration.residuals if focus else None
     plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
-    plot_power(detect, paths["power.png"])
+    plot_power(detect, paths["power.png"], alpha)
     return paths
 
 
@@ -370,10 +370,11 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
     plt.close(fig)
 
 
-def plot_power(detect: pd.DataFrame, path: Path) -> None:
+def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
     """The probability that the diagnosis finds each candidate against the value of its parameter
-    (`search.detection`), one panel per candidate, the threshold level and the absent value marked; green,
-    the estimate with more measurements per condition."""
+    (`search.detection`), one panel per candidate, the threshold level and the absent value marked (where
+    the probability is the tests' false-alarm rate, at most `alpha`); green, the estimate with more
+    measurements per condition."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -388,14 +389,14 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
         if parameter:
             off = float(part["absent_at"].iloc[0])
             label = "95% lower bound to estimate"
-            for x, est, low in _sides_from(part, off, ("power", "power_at_least")):
+            for x, est, low in _sides_from(part, off, ("power", "power_at_least"), alpha):
                 ax.fill_between(x, low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
                 ax.plot(x, est, "o-", color="tab:blue", ms=3)
                 label = None
             for (k, extra), dash in zip(more[(more["effect"] == name) & (more["parameter"] == parameter)]
                                         .groupby("replicates_factor"), ("--", "-."), strict=False):
                 lbl = f"{k:g} x the measurements (estimate)"
-                for x, est in _sides_from(extra, off, ("power",)):
+                for x, est in _sides_from(extra, off, ("power",), alpha):
                     ax.plot(x, est, dash, color="tab:green", lw=1.2, label=lbl)
                     lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
@@ -417,15 +418,16 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
-def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str]) -> list[tuple[np.ndarray, ...]]:
+def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str], start: float
+                ) -> list[tuple[np.ndarray, ...]]:
     """Per side of the absent value `off` holding rows of `part`: the values from `off` outwards and each
-    of `columns` along them, each drawn from 0 at `off`."""
+    of `columns` along them, each drawn from `start` (the false-alarm rate) at `off`."""
     out = []
     for side in (part[part["value"] < off], part[part["value"] > off]):
         if len(side):
             x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
             order = np.argsort(np.abs(x - off))
-            out.append((x[order], *(np.concatenate([[0.0], side[c].to_numpy(dtype=float)])[order] for c in columns)))
+            out.append((x[order], *(np.concatenate([[start], side[c].to_numpy(dtype=float)])[order] for c in columns)))
     return out
 
 
@@ -507,7 +509,8 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
         sims = read_simulations(base)
     found = search(settings, study, observations(summary, study, settings.responses), sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
-                         detection(found, settings, study, factors=power.REPLICATES_FACTORS), options)
+                         detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,
+                         settings.alpha)
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,

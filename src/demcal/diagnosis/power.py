@@ -383,7 +383,7 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
             elif math.isfinite(r["detectable_from"]):
                 words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
                              f"{_span(sign, r['detectable_from'], until)} (by the estimate "
-                             f"{_span('from', r['detectable_from_estimate'], until_estimate)})")
+                             f"{_span(sign, r['detectable_from_estimate'], until_estimate)})")
             elif math.isfinite(r["detectable_from_estimate"]):
                 words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
                              f"{_span(sign, r['detectable_from_estimate'], until_estimate)} by the estimate, not "
@@ -451,7 +451,9 @@ def _with_more(rows: pd.DataFrame) -> list[str]:
                     strict=True)
         spans = [f"{k:g} x: {_span(sign, v, u) if math.isfinite(v) else 'not within the range'}"
                  for k, v, u in zip(part["replicates_factor"], found, until, strict=True)]
-        out.append(f"with more measurements per condition (estimate), {'; '.join(spans)}")
+        # A two-sided effect gives a clause per side: say which.
+        where = f" {side} {part['absent_at'].iloc[0]:.3g}" if set(sided["side"]) == {"below", "above"} else ""
+        out.append(f"with more measurements per condition (estimate){where}, {'; '.join(spans)}")
     return out
 
 

@@ -41,11 +41,26 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
     if rows.empty:
         raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
     for c in varied:
-        rows[c] = _snapped(rows[c].to_numpy(dtype=float), [float(v) for v in study.conditions[c]])
+        levels = [float(v) for v in study.conditions[c]]
+        rows[c] = _snapped(rows[c].to_numpy(dtype=float), levels)
+        _check_scale(rows[c].to_numpy(dtype=float), levels, c, study.spec.conditions[c].unit, source)
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
     return out
+
+
+def _check_scale(values: np.ndarray, levels: Sequence[float], name: str, unit: str, source: object) -> None:
+    """A condition measured in other units than the study's (mm for m): every value off the levels and
+    each one a power of ten times a level. Named, since it would read as conditions not simulated."""
+    off = values[~np.isin(values, levels)]
+    if not len(off) or len(off) < len(values):
+        return
+    for factor in (1e3, 1e2, 1e-2, 1e-3, 1e6, 1e-6):
+        if all(np.isclose(v / factor, levels, rtol=1e-6).any() for v in off):
+            raise DemcalError(f"{source}: {name} = {off[0]:g} and the rest are each {factor:g} x a level the study "
+                              f"simulates ({', '.join(f'{v:g}' for v in levels)}{' ' + unit if unit else ''}): "
+                              f"give {name} in {unit or 'SI units'}")
 
 
 def _snapped(values: np.ndarray, levels: Sequence[float]) -> np.ndarray:
@@ -148,7 +163,7 @@ def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, s
 
 
 # Above this share of the residuals' variance the simulations' own noise hides effects the measurements
-# would show: the diagnosis says so and points at more seeds.
+# would show: the diagnosis says so and points at more seeds (more levels on a deterministic deck).
 SIMULATION_SHARE_NOTE = 1.0 / 3.0
 
 
@@ -184,7 +199,8 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         raise DemcalError(f"{source}: {len(none)} measurement(s) give no scatter ({row['response']}"
                           f"{' at ' + at if at else ''}: {'sd 0' if np.isfinite(row['meas_se']) else 'no sd'}), and "
                           f"the {study.experiment} runs have no seed noise to stand in for it; give the tests' "
-                          "standard deviation and number (mean, sd, n) or one row per replicate")
+                          "standard deviation and number (mean, sd, n), or two or more replicates per condition "
+                          "(one row each)")
     obs.loc[obs.index[missing], "meas_se"] = lent
     zero = int(np.sum(np.isfinite(se[missing])))
     blank = int(missing.sum()) - zero
@@ -231,8 +247,13 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
     current_scored = cand.score("", base_sur, obs, variables, priors=settings.measured)
     share = simulation_share(current_scored.calibration.residuals)
-    noisy = (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
-             "design point would let the tests see smaller effects") if share > SIMULATION_SHARE_NOTE else ""
+    # A deterministic deck's surfaces carry no seed noise: what stands in for it is their error between
+    # their points, which more levels shrink and more seeds do not.
+    noisy = ((f"the surfaces' error between their design points is {100 * share:.0f}% of the residuals' variance: "
+              "more levels per parameter (`levels` in [diagnosis]) would let the tests see smaller effects")
+             if study.spec.deterministic else
+             (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
+              "design point would let the tests see smaller effects")) if share > SIMULATION_SHARE_NOTE else ""
     note = "; ".join(n for n in (ignored, left_out, filled, noisy, range_end_note(current_scored.calibration.values,
                                                                        base_sur.parameters)) if n)
     surrogates = {cur_label: base_sur}

@@ -33,8 +33,8 @@ PHYSICAL = {
 SPREAD = {"repose": ("repose_angle_sd_deg", "repose_angle_deg")}
 #: Missing values print as this, with a footnote (MISSING_NOTE) below the table.
 MISSING = "\u2014"
-MISSING_NOTE = (f"{MISSING}: no value (not measured; or fewer than two values for a standard deviation or "
-                "standard error; or no finished run)")
+MISSING_NOTE = (f"{MISSING}: no value (not measured or not applicable; or fewer than two values for a standard "
+                "deviation or standard error; or no finished run)")
 
 UNITS = {"deg": "deg", "m": "m", "N": "N", "N_per_m": "N/m", "s": "s"}
 
@@ -232,8 +232,8 @@ class ReportData:
 def frame_table(frame: pd.DataFrame, columns: list[str] | None = None) -> Table:
     """A DataFrame as a Table: its `columns` that exist (default all), headers with units, cells by `fmt`."""
     frame = frame[[c for c in (columns or frame.columns) if c in frame.columns]]
-    return Table(headers=[header(c) for c in frame.columns],
-                 rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)])
+    return _with_note(Table(headers=[header(c) for c in frame.columns],
+                            rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)]))
 
 
 def _with_note(table: Table) -> Table:
