@@ -105,9 +105,9 @@ meshes: $(STAMP)
 	$(DEMCAL) meshes studies/*.toml studies/bending/bending.toml
 
 # The bond stiffness on the demo's stalk of 1 mm particles (docs/calibration.md): 19 runs, some 4 min on
-# 2 cores. The paper's 0.5 mm stalk: `demcal bending-stage studies/bending/stage.toml` (some 15 min).
+# 2 cores. The paper's 0.5 mm stalk: `demcal stage studies/bending/stage.toml` (some 15 min).
 bending: $(STAMP) engine
-	$(DEMCAL) bending-stage studies/calibrate-demo/bending-stage.toml
+	$(DEMCAL) stage studies/calibrate-demo/bending-stage.toml
 
 # The stalk-stalk repose stage on the small demo heap (docs/calibration.md): screening, steepest path,
 # Box-Behnken, optimum and validation; writes runs/calibrate-demo/repose-stalk/ (calibration.csv).

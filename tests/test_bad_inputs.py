@@ -310,7 +310,7 @@ MEASUREMENT_CASES = [
          ["compare", "{t}/study.toml", "--runs-dir", "{t}/runs"], "study.toml", "measurements"),
 ]
 
-STAGE = ["bending-stage", "{t}/stage.toml", "--dry-run", "--runs-dir", "{t}/runs"]
+STAGE = ["stage", "{t}/stage.toml", "--dry-run", "--runs-dir", "{t}/runs"]
 STAGE_STUDY = BENDING + "\n[targets]\nslope_force_N = 0.02\n"
 
 
@@ -320,30 +320,52 @@ def stage(id: str, text: str | bytes | object, *expect: str, study_text: str = S
 
 
 HEAD = '[stage]\nstudy = "short.toml"\n'
+# The bond-stiffness stage as shipped (studies/bending/stage.toml), on the short test stalk.
+GOOD = HEAD + """response = "slope_force_N"
+steps = ["bracket", "response_surface", "optimise", "validate"]
+
+[factors]
+"conditions.bond_normal_stiffness" = [1e8, 1.1e9]
+"conditions.bond_tangential_stiffness" = [1e8, 1.1e9]
+
+[response_surface]
+kind = "ccd"
+
+[optimise]
+
+[validate]
+"""
+
+
+def bracket(id: str, options: str, *expect: str):
+    return stage(id, GOOD + "\n[bracket]\n" + options, "[bracket]", *expect)
+
+
 STAGE_CASES = [
     case("stage-file-missing", {}, STAGE, "stage.toml", "not found"),
     stage("stage-file-directory", DIR, "directory"),
     stage("stage-file-binary", BINARY, "UTF-8"),
     stage("stage-no-section", 'study = "short.toml"\n', "[stage]"),
     stage("stage-as-value", "stage = 5\n", "[stage]"),
-    stage("stage-extra-section", HEAD + "[more]\nx = 1\n", "[stage]"),
-    stage("stage-unknown-key", HEAD + "wobble = 1\n", "unknown key 'wobble'"),
-    stage("stage-study-missing", '[stage]\nstudy = "nope.toml"\n', "nope.toml", name="nope.toml"),
-    stage("stage-study-number", "[stage]\nstudy = 5\n", "study"),
-    stage("stage-max-extensions-nan", HEAD + "max_extensions = nan\n", "max_extensions", "finite"),
-    stage("stage-refine-levels-inf", HEAD + "refine_levels = inf\n", "refine_levels", "finite"),
-    stage("stage-max-refinements-huge", HEAD + "max_refinements = 1e30\n", "max_refinements"),
-    stage("stage-ccd-center-fraction", HEAD + "ccd_center = 2.5\n", "ccd_center", "whole"),
-    stage("stage-ccd-alpha-nan", HEAD + "ccd_alpha = nan\n", "ccd_alpha", "finite"),
-    stage("stage-levels-one", HEAD + "levels = [1e8]\n", "levels", "at least two"),
-    stage("stage-levels-decreasing", HEAD + "levels = [3e8, 1e8]\n", "levels", "increase"),
-    stage("stage-levels-nan", HEAD + "levels = [1e8, nan]\n", "levels", "finite"),
-    stage("stage-levels-string", HEAD + 'levels = "many"\n', "levels"),
-    stage("stage-response-unknown", HEAD + 'response = "peak_force_N"\n', "response"),
-    stage("stage-verify-bool", HEAD + "verify = true\n", "verify"),
-    stage("stage-study-is-repose", HEAD, "experiment", "bending", name="short.toml", study_text=REPOSE),
-    stage("stage-study-without-target", HEAD, "[targets]", "slope_force_N", name="short.toml", study_text=BENDING),
-    stage("stage-study-bad-value", HEAD, "ring_bracing", name="short.toml",
+    stage("stage-extra-section", GOOD + "[more]\nx = 1\n", "[more]"),
+    stage("stage-unknown-key", GOOD.replace(HEAD, HEAD + "wobble = 1\n"), "unknown key 'wobble'"),
+    stage("stage-study-missing", GOOD.replace('"short.toml"', '"nope.toml"'), "nope.toml", name="nope.toml"),
+    stage("stage-study-number", GOOD.replace('"short.toml"', "5"), "study"),
+    bracket("stage-max-extensions-nan", "max_extensions = nan\n", "max_extensions", "finite"),
+    bracket("stage-refine-levels-inf", "refine_levels = inf\n", "refine_levels", "finite"),
+    bracket("stage-max-refinements-huge", "max_refinements = 1e30\n", "max_refinements"),
+    bracket("stage-overshoot-nan", "extension_overshoot = nan\n", "extension_overshoot", "finite"),
+    bracket("stage-levels-one", "levels = 1\n", "levels", ">= 2"),
+    bracket("stage-levels-fraction", "levels = 2.5\n", "levels", "whole"),
+    bracket("stage-levels-string", 'levels = "many"\n', "levels"),
+    bracket("stage-levels-list", "levels = [1e8, 3e8]\n", "levels"),
+    stage("stage-ccd-center-fraction", GOOD.replace('kind = "ccd"', 'kind = "ccd"\ncenter = 2.5'), "center",
+          "whole"),
+    stage("stage-response-unknown", GOOD.replace('"slope_force_N"', '"peak_force"'), "'peak_force' is not a response"),
+    stage("stage-bracket-and-screen", GOOD.replace('["bracket", ', '["screen", "bracket", '), "does not go with"),
+    stage("stage-study-is-repose", GOOD, "slope_force_N", "repose", study_text=REPOSE),
+    stage("stage-study-without-target", GOOD, "[targets] slope_force_N", study_text=BENDING),
+    stage("stage-study-bad-value", GOOD, "ring_bracing", name="short.toml",
           study_text=STAGE_STUDY.replace("length = 0.050", "length = 0.050\nring_bracing = nan")),
 ]
 
@@ -499,7 +521,7 @@ def test_the_corpus_is_large_and_its_ids_unique():
 
 @pytest.mark.parametrize(("files", "argv", "expect"), CASES)
 def test_bad_input_gives_one_error_line_and_exit_2(request, tmp_path, capsys, files, argv, expect):
-    if argv[0] in ("run", "status", "bending-stage"):
+    if argv[0] in ("run", "status", "stage"):
         request.getfixturevalue("engine")  # these commands look the binary up (they never run it)
     _write(tmp_path, files)
     before = _tree(tmp_path)

@@ -41,9 +41,7 @@ def test_every_shipped_study_loads(path):
 @pytest.mark.parametrize("path", STAGES, ids=_id)
 def test_every_shipped_stage_plans_its_runs(path, tmp_path):
     stage = tomllib.loads(path.read_text())
-    bending = tomllib.loads((path.parent / stage["stage"]["study"]).read_text())["study"]["experiment"] == "bending"
-    command = "bending-stage" if bending else "stage"
-    out = subprocess.run([sys.executable, "-m", "demcal.cli", command, str(path), "--dry-run",
+    out = subprocess.run([sys.executable, "-m", "demcal.cli", "stage", str(path), "--dry-run",
                           "--runs-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
     if stage.get("uses"):
         # Its earlier stage has not run in this empty runs folder: the error says what produces it.

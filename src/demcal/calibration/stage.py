@@ -8,12 +8,17 @@ Steps and what each hands on to the next:
                the factors whose effect exceeds Lenth's margin of error go on (at least `min_factors`,
                at most `max_factors`, by the size of their effects), the others are fixed at their
                midpoints for the rest of the stage.
+- `bracket`    a ladder of every factor from its low to its high together towards the target,
+               continued proportionally beyond its end and refined until two neighbouring levels
+               straddle the target closely (the bond-stiffness stage, the paper's Table 3); the
+               response surface then spans that bracket.
 - `steepest`   the steepest path of the first-order fit of the screening data over the factors that
                went on, from the centre towards the target (ascent when the centre lies below it) to the
                edge of the factor box in `steps` equal steps; the measured step nearest the target is the
                centre of the response surface.
 - `response_surface`  a Box-Behnken (`bbd`) or central composite (`ccd`) design of `half_width` coded
-               units (of the stage's factor ranges) around that centre, shifted to lie inside the ranges;
+               units (of the stage's factor ranges) around that centre, shifted to lie inside the ranges
+               (after `bracket`: over the bracket);
                the quadratic fit on every seed's run, its ANOVA with lack of fit against the pure error of
                the seed replicates.
 - `optimise`   the point on the target contour nearest the design centre; when the target cannot be
@@ -21,11 +26,12 @@ Steps and what each hands on to the next:
 - `validate`   live runs (every seed) at that point.
 
 Files in runs/<study>/<stage>/ (the stage's name, by default the stage file's stem): screen_design.csv,
-screen_effects.csv, screen_factors.csv, steepest_path.csv, steepest_coefficients.csv,
+screen_effects.csv, screen_factors.csv, bracket.csv, steepest_path.csv, steepest_coefficients.csv,
 surface_design.csv, surface_runs.csv, surface_coefficients.csv, surface_anova.csv, optimum.csv,
 validation.csv, calibration.csv (name, value, unit of every factor of the stage) and summary.json.
 Every run goes through the runner, cached by its input hash, so an interrupted stage resumes where it
-stopped. A stage may use the calibration.csv of earlier stages ([[uses]]): their values are fixed
+stopped. A deck without a random element (bending) runs one seed: replicate seeds would be one run.
+A stage may use the calibration.csv of earlier stages ([[uses]]): their values are fixed
 parameters here; a missing one is an error naming the make target that produces it.
 
 The stage file format is described in docs/calibration.md.
@@ -57,7 +63,7 @@ from demcal.execution import runner
 from demcal.execution.backends import Backend
 from demcal.experiments import load_study
 
-STEPS = ("screen", "steepest", "response_surface", "optimise", "validate")
+STEPS = ("screen", "bracket", "steepest", "response_surface", "optimise", "validate")
 NEEDS = {"steepest": "screen", "optimise": "response_surface", "validate": "optimise"}
 
 STAGE_FIELDS = {
@@ -78,6 +84,19 @@ SCREEN_FIELDS = {
                          doc="at least this many factors go on (the largest effects when fewer are active)"),
     "max_factors": Field(int, default=50, low=1, high=50, doc="at most this many factors go on"),
 }
+BRACKET_FIELDS = {
+    "levels": Field(int, default=6, low=2, high=50,
+                    doc="levels of the first ladder, every factor from its low to its high together"),
+    "max_extensions": Field(int, default=4, low=0, high=20,
+                            doc="levels added beyond the ladder's end while it brackets nothing"),
+    "extension_overshoot": Field(default=1.5, low=1, low_open=True,
+                                 doc="an extension aims this factor past the proportional estimate"),
+    "refine_ratio": Field(default=2.5, low=1, high=5.8, low_open=True,
+                          doc="a bracket wider than this ratio (high over low) is refined (below 5.8 keeps the "
+                              "axial points of an alpha = sqrt 2 CCD over it positive)"),
+    "refine_levels": Field(int, default=6, low=3, high=20, doc="levels of a refining ladder"),
+    "max_refinements": Field(int, default=3, low=0, high=10, doc="refining ladders at most"),
+}
 STEEPEST_FIELDS = {
     "steps": Field(int, default=4, low=1, high=50, doc="steps from the centre to the edge of the factor box"),
     "direction": Field(str, "target", choices=("target", "ascent", "descent"),
@@ -97,7 +116,8 @@ USES_FIELDS = {
     "stage": Field(str, doc="the earlier stage file, relative to this one"),
     "make": Field(str, default="", doc="the make target that runs it"),
 }
-SECTIONS = {"screen": SCREEN_FIELDS, "steepest": STEEPEST_FIELDS, "response_surface": SURFACE_FIELDS,
+SECTIONS = {"screen": SCREEN_FIELDS, "bracket": BRACKET_FIELDS, "steepest": STEEPEST_FIELDS,
+            "response_surface": SURFACE_FIELDS,
             "validate": VALIDATE_FIELDS, "optimise": {}}
 
 
@@ -134,13 +154,13 @@ def load_stage(path: str | Path) -> StageConfig:
     """Read and validate a stage file and its study; DemcalError naming the file and key on a problem."""
     path = Path(path)
     raw = read_toml(path, "stage file")
+    sec = raw.get("stage")
+    if not isinstance(sec, dict):
+        raise DemcalError(f"{path}: missing section [stage] (study, response, steps)")
     known = {"stage", "factors", "uses", *SECTIONS}
     unknown = [k for k in raw if k not in known]
     if unknown:
         raise DemcalError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
-    sec = raw.get("stage")
-    if not isinstance(sec, dict):
-        raise DemcalError(f"{path}: missing section [stage] (study, response, steps)")
     where = f"{path} [stage]"
     vals = check_section({k: v for k, v in sec.items() if k not in ("steps", "seeds")}, STAGE_FIELDS, where,
                          extra=None)
@@ -170,6 +190,10 @@ def load_stage(path: str | Path) -> StageConfig:
         raise DemcalError(f"{where}: the steps {', '.join(s for s in names if s in ('optimise', 'validate'))} "
                           f"need a target: give target = <value> here or [targets] {vals['response']} in "
                           f"{study_path}")
+    if "bracket" in names and not (target is not None and target > 0):
+        raise DemcalError(f"{where}: the bracket step follows a proportional path to a target > 0; give "
+                          f"target = <value> here or [targets] {vals['response']} in {study_path}"
+                          + (f" (got {target:g})" if target is not None else ""))
     options = {}
     for name, schema in SECTIONS.items():
         if name in raw and name not in names:
@@ -212,6 +236,14 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
         raise DemcalError(f"{study.path}: the stage sets the factors itself; remove [factors] and [design] "
                           f"from the study (see {cfg.path})")
     names = [f.name for f in cfg.factors]
+    if "bracket" in cfg.steps:
+        if "screen" in cfg.steps or "steepest" in cfg.steps:
+            raise DemcalError(f"{cfg.path} [stage] steps: 'bracket' finds the centre itself; it does not go with "
+                              "'screen' or 'steepest'")
+        negative = [f.name for f in cfg.factors if not f.low > 0]
+        if negative:
+            raise DemcalError(f"{cfg.path} [factors] {negative[0]}: the bracket step continues its path "
+                              "proportionally and needs a range above 0")
     if "screen" in cfg.steps:
         sc = cfg.options["screen"]
         if sc["kind"] == "fractional":
@@ -236,19 +268,19 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
                               f"(at most {goes_on} reach it)")
 
 
-def stage_header(stage_path: Path) -> tuple[Study, str, dict[str, Any]]:
-    """The study of any stage file (this engine's or the bending stage's), the stage's name and its
-    [stage] section as written."""
+def stage_header(stage_path: Path) -> tuple[Study, str]:
+    """The study of a stage file and the stage's name, read without checking the rest of the file
+    (a report names stages that have not run)."""
     raw = read_toml(stage_path, "stage file")
     sec = raw.get("stage")
     if not isinstance(sec, dict) or not isinstance(sec.get("study"), str):
         raise DemcalError(f"{stage_path}: not a stage file (no [stage] study)")
-    return load_study(stage_path.parent / sec["study"]), str(sec.get("name") or stage_path.stem), sec
+    return load_study(stage_path.parent / sec["study"]), str(sec.get("name") or stage_path.stem)
 
 
 def stage_dir(stage_path: Path, root: Path) -> Path:
     """runs/<study>/<stage name>/ of any stage file, where its tables and calibration.csv go."""
-    study, name, _ = stage_header(stage_path)
+    study, name = stage_header(stage_path)
     return runner.study_dir(study, root) / name
 
 
@@ -287,11 +319,13 @@ class State:
     factors: list[doe.Factor]
     fixed: dict[str, float]
     centre: dict[str, float] | None = None
+    box: list[doe.Factor] | None = None  # the response surface's box, when a step sets it (bracket)
     screen_data: pd.DataFrame | None = None
     surface: steps.Surface | None = None
     bounds: list[tuple[float, float]] | None = None
     point: dict[str, float] | None = None
     fields: dict[str, Any] = dataclasses.field(default_factory=dict)  # the study's parameter schemas
+    folder: Path = Path()  # where the stage writes its tables
 
 
 def _say(stream: TextIO, text: str) -> None:
@@ -307,6 +341,8 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     study = load_study(cfg.study_path)
     if cfg.seeds is not None:
         study = study.with_points([{}], seeds=cfg.seeds)
+    elif study.spec.deterministic and len(study.seeds) > 1:
+        study = study.with_points([{}], seeds=study.seeds[:1])
     ev = (evaluator(study) if evaluator  # type: ignore[arg-type]
           else Evaluator(study, engine, root, backend, stream, require=[cfg.response]))
     out = runner.study_dir(study, root) / cfg.name
@@ -319,12 +355,14 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     summary: dict[str, Any] = {"stage": cfg.name, "study": study.name, "response": response, "target": target,
                                "steps": cfg.steps, "seeds": list(study.seeds), "inherited": fixed,
                                "inherited_skipped": skipped}
-    state = State(list(cfg.factors), dict(fixed), fields=parameter_fields(study.spec))
+    state = State(list(cfg.factors), dict(fixed), fields=parameter_fields(study.spec), folder=out)
     write = _writer(out)
     for name in cfg.steps:
         opts = cfg.options[name]
         if name == "screen":
             _screen(ev, cfg, state, opts, write, summary, stream)
+        elif name == "bracket":
+            _bracket(ev, cfg, state, opts, write, summary, stream)
         elif name == "steepest":
             _steepest(ev, cfg, state, opts, write, summary, stream)
         elif name == "response_surface":
@@ -419,6 +457,30 @@ def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write
                      f"noise at p < {opts['alpha']:g}: {', '.join(clear) or 'none'}")
 
 
+def _bracket(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
+             stream: TextIO) -> None:
+    assert cfg.target is not None
+    _say(stream, f"bracket: {opts['levels']} levels of {', '.join(f.name for f in state.factors)} together")
+    res = steps.bracket(ev, state.factors, cfg.response, cfg.target, levels=opts["levels"],
+                        max_extensions=opts["max_extensions"], overshoot=opts["extension_overshoot"],
+                        refine_ratio=opts["refine_ratio"], refine_levels=opts["refine_levels"],
+                        max_refinements=opts["max_refinements"], base=state.fixed)
+    write("bracket.csv", res.table)
+    lead = state.factors[0].name
+    if res.box is None:
+        raise DemcalError(f"the {cfg.response} never reached the target {cfg.target:g} between {lead} = "
+                          f"{res.table[lead].min():g} and {res.table[lead].max():g} after {res.extensions} "
+                          f"extensions; raise max_extensions or check the target (see "
+                          f"{state.folder / 'bracket.csv'})")
+    state.box = res.box
+    state.centre = {f.name: f.center for f in res.box}
+    summary["bracket"] = {"box": {f.name: [f.low, f.high] for f in res.box}, "extensions": res.extensions,
+                          "refinements": res.refinements,
+                          "ladder": [float(v) for v in res.table.loc[res.table["phase"] == "ladder", lead]]}
+    _say(stream, f"bracket: {lead} between {res.box[0].low:g} and {res.box[0].high:g} ({res.extensions} "
+                 f"extensions, {res.refinements} refinements)")
+
+
 def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
               stream: TextIO) -> None:
     assert state.screen_data is not None
@@ -457,8 +519,8 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
              stream: TextIO) -> None:
     ranges = {f.name: f for f in cfg.factors}
     centre = state.centre or {f.name: f.center for f in state.factors}
-    factors = []
-    for f in state.factors:
+    factors = list(state.box or [])
+    for f in state.factors if not factors else []:
         r = ranges[f.name]
         half = opts["half_width"] * r.half_range
         low = min(max(centre[f.name] - half, r.low), r.high - 2 * half)  # type: ignore[type-var]
@@ -537,6 +599,10 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
              + (f", target {summary['target']:g}" if summary.get("target") is not None else "")]
     if "screen" in summary:
         lines.append(f"  screening: going on {', '.join(summary['screen']['goes_on'])}")
+    if "bracket" in summary:
+        br = summary["bracket"]
+        lines.append("  bracket: " + "; ".join(f"{k} {lo:.4g} to {hi:.4g}" for k, (lo, hi) in br["box"].items())
+                     + f" ({br['extensions']} extensions, {br['refinements']} refinements)")
     if "optimum" in summary:
         lines.append(f"  {summary['optimum']['message']}")
     if "validation" in summary:

@@ -9,6 +9,8 @@ point. The statistics are those of `demcal.doe`.
 
 - `measure`   the rows of any design table, with the response (mean, standard error, n over seeds)
 - `ladder`    a levels series along a path (`doe.levels_series`)
+- `bracket`   a ladder towards a target, continued and refined until two neighbouring levels
+              straddle it (the bond-stiffness stage's first step)
 - `screen`    a two-level fractional factorial or Plackett-Burman design and its effects (Lenth's ME)
 - `steepest`  the path of steepest ascent (descent) of a first-order fit, other factors at midpoints
 - `response_surface`  a CCD or BBD, its quadratic fit, ANOVA with lack of fit against pure error
@@ -89,6 +91,70 @@ def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int,
         if errors[i] < 0 <= errors[i + 1] or errors[i] > 0 >= errors[i + 1]:
             return i, i + 1
     return None
+
+
+@dataclass
+class Bracket:
+    table: pd.DataFrame               # phase, factor values, response, its se, n, run_ids, errors to the target
+    box: list[doe.Factor] | None      # each factor between the two levels that straddle it; None: no bracket
+    extensions: int
+    refinements: int
+
+
+def bracket(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, target: float, levels: int = 6,
+            max_extensions: int = 4, overshoot: float = 1.5, refine_ratio: float = 2.5, refine_levels: int = 6,
+            max_refinements: int = 3, base: Mapping[str, float] | None = None) -> Bracket:
+    """Step every factor from its low to its high together in `levels` equal steps (the paper's Table
+    3 ladder of kn = kt) and measure the response. While no two neighbouring levels straddle the
+    target, continue the path beyond its end, every factor times one ratio: the one that would reach
+    the target were the response proportional to the factors, times `overshoot` (at most
+    `max_extensions` levels). A bracket wider than `refine_ratio` (its high over its low) is refined by
+    a ladder of `refine_levels` levels across it (at most `max_refinements` times). Factors and target
+    must be positive (a proportional path). Values on the path are rounded to 4 significant digits
+    beyond the first ladder, so that a resumed stage finds its runs."""
+    lead = factors[0].name
+
+    def run(points: pd.DataFrame, phase: str) -> pd.DataFrame:
+        out = measure(ev, points, factors, response, target, base=base)
+        out.insert(0, "phase", phase)
+        return out
+
+    def straddle(rows: pd.DataFrame) -> tuple[pd.Series, pd.Series] | None:
+        rows = rows.sort_values(lead, kind="stable")
+        found = find_bracket(list(rows[lead]), list(rows["relative_error"]))
+        return None if found is None else (rows.iloc[found[0]], rows.iloc[found[1]])
+
+    def four(v: float) -> float:
+        return float(f"{v:.4g}")
+
+    table = run(pd.DataFrame({f.name: [float(f"{v:.12g}") for v in np.linspace(f.low, f.high, levels)]
+                              for f in factors}), "ladder")
+    ends = straddle(table)
+    extensions = 0
+    while ends is None and extensions < max_extensions:
+        rows = table.sort_values(lead, kind="stable")
+        below = rows["relative_error"].iloc[-1] < 0  # the target lies above every level run so far
+        edge = rows.iloc[-1] if below else rows.iloc[0]
+        ratio = target / edge[response] if edge[response] > 0 else 10.0
+        step = (float(np.clip(ratio * overshoot, 1.5, 1e5)) if below
+                else float(np.clip(ratio / overshoot, 1e-5, 1 / 1.5)))
+        table = pd.concat([table, run(pd.DataFrame([{f.name: four(edge[f.name] * step) for f in factors}]),
+                                      "extension")], ignore_index=True)
+        extensions += 1
+        ends = straddle(table)
+    refinements = 0
+    while ends is not None and ends[1][lead] / ends[0][lead] > refine_ratio and refinements < max_refinements:
+        lo, hi = ends
+        inner = pd.DataFrame({f.name: [four(v) for v in np.linspace(lo[f.name], hi[f.name], refine_levels)[1:-1]]
+                              for f in factors})
+        table = pd.concat([table, run(inner, f"refine{refinements + 1}")], ignore_index=True)
+        refinements += 1
+        ends = straddle(table)  # the outer pair still straddles the target: never None here
+    keep = ["phase", *(f.name for f in factors), response, f"{response}_se", "n", "relative_error",
+            "abs_relative_error_pct", "run_ids"]
+    box = None if ends is None else [doe.Factor(f.name, float(ends[0][f.name]), float(ends[1][f.name]))
+                                     for f in factors]
+    return Bracket(table[keep], box, extensions, refinements)
 
 
 @dataclass

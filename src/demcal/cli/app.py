@@ -25,9 +25,9 @@ The typical sequence is: `demcal run STUDY` (one engine run per condition and se
 results.csv), `demcal status STUDY` (what is done, failed, pending), `demcal compare STUDY`
 (simulated against measured; comparison.csv), `demcal report STUDY` (an HTML page with plots, and its Markdown).
 `demcal measure repose DUMP` measures a single heap; `demcal doe ...` builds designs and fits
-response surfaces to the results; `demcal bending-stage STAGE` runs the bond-stiffness stage and
-`demcal stage STAGE` any stage of the stage engine (screening to validation); `demcal calibration-report
-STAGE...` writes one page over the stages."""
+response surfaces to the results; `demcal stage STAGE` runs a calibration stage (the bond stiffness's
+bracket, or screening to validation); `demcal calibration-report STAGE...` writes one page over the
+stages."""
 
 EPILOG = """\
 examples:
@@ -50,7 +50,6 @@ COMMAND_MODULES = {
     "demcal.cli.diagnose": ("diagnose", "add-effect"),
     "demcal.cli.scenarios": ("scenarios",),
     "demcal.cli.measure": ("measure",),
-    "demcal.cli.bending_stage": ("bending-stage",),
     "demcal.cli.stage": ("stage", "calibration-report"),
     "demcal.cli.doe": ("doe",),
 }

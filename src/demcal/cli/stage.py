@@ -24,13 +24,15 @@ from demcal.experiments import load_study
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `demcal stage STAGE` to the parser."""
     p = subparsers.add_parser(
-        "stage", help="run a calibration stage (screen, steepest, response surface, optimum, validation)",
+        "stage", help="run a calibration stage (screen or bracket, steepest, response surface, optimum, "
+                       "validation)",
         description="run a calibration stage of the stage engine.\n\n"
                     "Reads the stage file (its study, response, target, factors and steps; docs/calibration.md)\n"
                     "and runs its steps on the engine (cached by hash, resumable; progress on stderr); writes\n"
                     "every step's table, calibration.csv and summary.json to runs/<study>/<stage>/ and the\n"
                     "runs to runs/<study>/results.csv.",
-        epilog="example:\n  demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2",
+        epilog="examples:\n  demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2\n"
+               "  demcal stage studies/bending/stage.toml      the bond stiffness (bracket, CCD, optimum)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", type=Path, help="stage file (e.g. studies/calibrate-demo/repose-stalk.toml)")
     workers_argument(p)

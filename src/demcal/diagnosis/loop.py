@@ -201,7 +201,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   f"{_unreachable_words(out, study)}.", ""]
     if len(found.candidates):
         lines += ["## Candidate effects", "", "| rank | effect | delta AICc | held-out RMSE (z) | held-out gain | "
-                  "excess misfit explained | chi2 / dof | clears both thresholds |", "|---|---|---|---|---|---|---|---|"]
+                  "excess misfit explained | chi2 / dof | clears both thresholds |",
+                  "|---|---|---|---|---|---|---|---|"]
         for _, r in found.candidates.iterrows():
             gain = (f"{r['held_out_gain']:.3g} ± {r['held_out_gain_se']:.2g}" if math.isfinite(r["held_out_gain"])
                     else "none")

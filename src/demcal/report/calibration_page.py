@@ -4,7 +4,7 @@ wrote into runs/<study>/<stage>/ (summary.json, its CSV tables, calibration.csv)
 results.csv, so it never shows a number the tables do not hold.
 
 The page has the final parameters in the paper's form (one row per calibrated parameter, the stage
-that set it), and per stage: its decisions, a plot of its path (the steepest path or the bending
+that set it), and per stage: its decisions, a plot of its path (the steepest path or the bracket's
 ladder) against the target, a bar chart of the screening effects against Lenth's margin of error,
 the response-surface contours through the optimum with the design points and the target contour
 (the quadratic refitted here from the stage's runs), every table, and the engine runs and CPU hours
@@ -44,24 +44,20 @@ from demcal.report.html import _environment, image
 
 TEMPLATE = "calibration.html.j2"
 
-#: The stage tables a reader looks at, in the order of the stage's steps, with their titles. The
-#: generic engine's files first, then the bending stage's; surface_runs.csv (every run, the fit's data)
-#: and calibration.csv (the final table) are shown otherwise.
+#: The stage tables a reader looks at, in the order of the stage's steps, with their titles;
+#: surface_runs.csv (every run, the fit's data) and calibration.csv (the final table) are shown otherwise.
 TABLES = {
     "screen_factors.csv": "Screening: each factor's effect against Lenth's margin of error, and the decision",
     "screen_design.csv": "Screening design with the response (mean over the seeds)",
     "screen_effects.csv": "Screening: every effect and its alias chain",
     "steepest_coefficients.csv": "First-order fit of the screening data (the steepest path's direction)",
     "steepest_path.csv": "Steepest path: predicted and measured response per step",
-    "ascent.csv": "Stiffness ladder (kn = kt): the response per level",
+    "bracket.csv": "Ladder towards the target (every factor stepping together): the response per level, its "
+                   "extensions and refinements",
     "surface_design.csv": "Response-surface design with the response (mean over the seeds)",
-    "ccd.csv": "Central composite design over the bracket",
     "surface_coefficients.csv": "Quadratic fit: coefficients (coded and actual units)",
-    "ccd_coefficients.csv": "Quadratic fit: coefficients (coded and actual units)",
     "surface_anova.csv": "ANOVA of the quadratic fit, with lack of fit against the pure error of the seeds",
-    "ccd_anova.csv": "ANOVA of the quadratic fit",
     "optimum.csv": "Points on the target contour, best (nearest the design centre) first",
-    "solution.csv": "Points on the target contour, best first",
     "validation.csv": "Validation runs at the calibrated point",
 }
 #: Columns of the stage tables that are bookkeeping for a reader of the page (the CSV keeps them).
@@ -87,7 +83,7 @@ class StageView:
 
     @property
     def title(self) -> str:
-        """study / stage: the bending stage's folder is plainly `stage`."""
+        """study / stage."""
         return f"{self.study.name} / {self.name}"
 
     @property
@@ -110,10 +106,9 @@ class StageView:
 
 def read_stage(stage_file: Path, root: Path) -> StageView:
     """Read a stage's folder (runs/<study>/<stage>/); a stage that has not run yet has no summary."""
-    study, name, sec = stage_header(stage_file)
+    study, name = stage_header(stage_file)
     folder = study_dir(study, root) / name
-    kind = "stage" if "steps" in sec else "bending-stage"  # the bending stage has a loop of its own
-    view = StageView(stage_file, folder, study, None, None, command=f"demcal {kind} {stage_file}")
+    view = StageView(stage_file, folder, study, None, None, command=f"demcal stage {stage_file}")
     if not (folder / "summary.json").is_file():
         return view
     try:
@@ -163,9 +158,9 @@ def _save(fig: MplFigure, path: Path) -> Path:
 
 
 def path_figure(view: StageView, out: Path) -> Figure | None:
-    """The measured response along the stage's path (steepest path or stiffness ladder), the target."""
+    """The measured response along the stage's path (steepest path or the bracket's ladder), the target."""
     y = view.response
-    steep, ladder = view.table("steepest_path.csv"), view.table("ascent.csv")
+    steep, ladder = view.table("steepest_path.csv"), view.table("bracket.csv")
     if steep is None and ladder is None:
         return None
     fig = MplFigure(figsize=(6.0, 3.8))
@@ -179,11 +174,15 @@ def path_figure(view: StageView, out: Path) -> Figure | None:
                    "the prediction that chose the direction")
     else:
         assert ladder is not None
+        lead = next(iter((view.summary or {}).get("bracket", {}).get("box", {})), ladder.columns[1])
         for phase, rows in ladder.groupby("phase", sort=False):
-            ax.plot(rows["kn"], rows["response"], "o", label=str(phase))
-        ax.set_xscale("log")
-        ax.set_xlabel("bond stiffness kn = kt (N/m3)")
-        caption = "Stiffness ladder: the response at each level (kn = kt), its extensions and refinements"
+            ax.plot(rows[lead], rows[y], "o", label=str(phase))
+        if ladder[lead].max() > 10 * ladder[lead].min() > 0:
+            ax.set_xscale("log")
+        others = [c for c in (view.summary or {}).get("bracket", {}).get("box", {}) if c != lead]
+        ax.set_xlabel(header(lead) + (" (the other factors step with it)" if others else ""))
+        caption = ("Ladder towards the target: the response at each level (every factor stepping together), "
+                   "its extensions and refinements")
     if view.target is not None:
         ax.axhline(view.target, color="red", ls=":", label=f"target {view.target:g}")
         caption += f"; the dotted line is the target {view.target:g}"
@@ -220,7 +219,7 @@ def effects_figure(view: StageView, out: Path) -> Figure | None:
 
 
 def _surface_data(view: StageView) -> tuple[pd.DataFrame, list[doe.Factor], dict[str, float]] | None:
-    """The fit's data, its factors (the design box) and the optimum, of either kind of stage."""
+    """The fit's data, its factors (the design box) and the optimum."""
     s = view.summary or {}
     file = view.folder / "surface_runs.csv"
     if file.is_file() and "response_surface" in s:
@@ -228,10 +227,6 @@ def _surface_data(view: StageView) -> tuple[pd.DataFrame, list[doe.Factor], dict
         factors = [doe.Factor(n, float(lo), float(hi)) for n, (lo, hi) in s["response_surface"]["box"].items()]
         point = (s.get("optimum") or {}).get("point") or {}
         return runs, factors, point
-    ccd = view.table("ccd.csv")
-    if ccd is not None and "bracket" in s:
-        lo, hi = s["bracket"]
-        return ccd, [doe.Factor("kn", lo, hi), doe.Factor("kt", lo, hi)], {"kn": s["kn"], "kt": s["kt"]}
     return None
 
 
@@ -280,10 +275,11 @@ def _decisions(view: StageView) -> list[str]:
         lines.append(f"Response surface ({rs['kind']}): R2 {fmt(rs['r2'])}, "
                      f"lack of fit p = {fmt(rs['lack_of_fit_p'])}.")
     if "bracket" in s:
-        lo, hi = s["bracket"]
-        lines.append(f"The ladder bracketed the target between {fmt(lo)} and {fmt(hi)} N/m3 "
-                     f"({s.get('extensions', 0)} extensions, {s.get('refinements', 0)} refinements).")
-    message = (s.get("optimum") or {}).get("message") or s.get("message")
+        br = s["bracket"]
+        box = "; ".join(f"{name} {fmt(lo)} to {fmt(hi)}" for name, (lo, hi) in br["box"].items())
+        lines.append(f"The ladder bracketed the target between {box} ({br['extensions']} extensions, "
+                     f"{br['refinements']} refinements).")
+    message = (s.get("optimum") or {}).get("message")
     if message:
         lines.append(f"Optimum: {message}")
     if "validation" in s:
