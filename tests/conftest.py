@@ -42,6 +42,22 @@ static_friction = 0.7
 [bending]
 span = 0.040
 length = 0.050"""
+# The bond-stiffness stage as shipped (studies/bending/stage.toml), after its [stage] study line.
+BENDING_STAGE = """response = "slope_force_N"
+steps = ["bracket", "response_surface", "optimise", "validate"]
+
+[factors]
+"conditions.bond_normal_stiffness" = [1e8, 1.1e9]
+"conditions.bond_tangential_stiffness" = [1e8, 1.1e9]
+
+[response_surface]
+kind = "ccd"
+center = 5
+
+[optimise]
+
+[validate]
+"""
 
 SMALL_STUDY = """
 [study]

@@ -12,7 +12,7 @@ import warnings
 from pathlib import Path
 
 import pytest
-from tests.conftest import SHORT_BENDING, small_study_text
+from tests.conftest import BENDING_STAGE, SHORT_BENDING, small_study_text
 
 from demcal.cli import main
 
@@ -320,21 +320,7 @@ def stage(id: str, text: str | bytes | object, *expect: str, study_text: str = S
 
 
 HEAD = '[stage]\nstudy = "short.toml"\n'
-# The bond-stiffness stage as shipped (studies/bending/stage.toml), on the short test stalk.
-GOOD = HEAD + """response = "slope_force_N"
-steps = ["bracket", "response_surface", "optimise", "validate"]
-
-[factors]
-"conditions.bond_normal_stiffness" = [1e8, 1.1e9]
-"conditions.bond_tangential_stiffness" = [1e8, 1.1e9]
-
-[response_surface]
-kind = "ccd"
-
-[optimise]
-
-[validate]
-"""
+GOOD = HEAD + BENDING_STAGE  # the shipped bond-stiffness stage, on the short test stalk
 
 
 def bracket(id: str, options: str, *expect: str):
@@ -359,7 +345,7 @@ STAGE_CASES = [
     bracket("stage-levels-fraction", "levels = 2.5\n", "levels", "whole"),
     bracket("stage-levels-string", 'levels = "many"\n', "levels"),
     bracket("stage-levels-list", "levels = [1e8, 3e8]\n", "levels"),
-    stage("stage-ccd-center-fraction", GOOD.replace('kind = "ccd"', 'kind = "ccd"\ncenter = 2.5'), "center",
+    stage("stage-ccd-center-fraction", GOOD.replace("center = 5", "center = 2.5"), "center",
           "whole"),
     stage("stage-response-unknown", GOOD.replace('"slope_force_N"', '"peak_force"'), "'peak_force' is not a response"),
     stage("stage-bracket-and-screen", GOOD.replace('["bracket", ', '["screen", "bracket", '), "does not go with"),

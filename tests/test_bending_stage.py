@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from tests.conftest import SHORT_BENDING
+from tests.conftest import BENDING_STAGE, SHORT_BENDING
 from tests.stage_doubles import PolynomialEvaluator
 
 from demcal.calibration import stage
@@ -25,23 +25,7 @@ STUDY = SHORT_BENDING + """
 bond_normal_stiffness = 5e8
 bond_tangential_stiffness = 5e8
 """
-# The shipped stage's steps on the paper's Table 3 range.
-STAGE = f"""
-response = "slope_force_N"
-steps = ["bracket", "response_surface", "optimise", "validate"]
-
-[factors]
-"{KN}" = [1e8, 1.1e9]
-"{KT}" = [1e8, 1.1e9]
-
-[response_surface]
-kind = "ccd"
-center = 5
-
-[optimise]
-
-[validate]
-"""
+STAGE = BENDING_STAGE  # the shipped stage's steps on the paper's Table 3 range
 
 
 def _files(tmp: Path, target: float, bracket: str = "", stage_text: str = STAGE) -> Path:
