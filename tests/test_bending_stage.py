@@ -131,7 +131,7 @@ def test_short_stage_on_the_engine(tmp_path: Path) -> None:
     assert summary["bracket"]["extensions"] == 1
     # The validation run at the calibrated point meets the target within 1%.
     assert summary["validation"]["measured"] == pytest.approx(0.02, rel=0.01)
-    results = pd.read_csv(tmp_path / "runs" / "bend-short" / "results.csv")
+    results = pd.read_csv(tmp_path / "runs" / "bend-short" / "stage" / "results.csv")
     assert len(results) == summary["engine_runs"] and (results.status == "done").all()
 
 

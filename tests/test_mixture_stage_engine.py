@@ -71,7 +71,7 @@ def test_the_mixture_stage_fits_a_bbd_on_the_engine_with_the_stalk_stage_fixed(t
                  "validation.csv", "calibration.csv", "summary.json"):
         assert (out / name).is_file(), name
     assert summary["inherited"] == STALK
-    results = pd.read_csv(root / "calibrate-demo-mixture" / "results.csv", dtype={"run_id": str})
+    results = pd.read_csv(out / "results.csv", dtype={"run_id": str})
     done = results[results.status == "done"]
     # 13 BBD points and the validation point, each once (a failed run's retry is listed beside it)
     assert len(done) == 14
@@ -89,4 +89,4 @@ def test_the_mixture_stage_fits_a_bbd_on_the_engine_with_the_stalk_stage_fixed(t
     # Everything is on disk: the same stage again runs no engine.
     again = run_stage_resuming(cfg, engine, root)
     assert again["engine_runs"] == summary["engine_runs"]
-    assert len(pd.read_csv(root / "calibrate-demo-mixture" / "results.csv")) == len(results)
+    assert len(pd.read_csv(out / "results.csv")) == len(results)

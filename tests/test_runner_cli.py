@@ -31,7 +31,7 @@ LEAVES = dict(_leaves(build_parser()))
 def test_every_command_says_what_it_reads_writes_and_shows_an_example(path):
     sub = LEAVES[path]
     text = sub.format_help()
-    assert "Reads" in text and "example:" in text and f"demcal {' '.join(path)} " in text, text
+    assert "Reads" in text and ("example:" in text or "examples:" in text) and f"demcal {' '.join(path)} " in text, text
     for action in sub._actions:
         if action.dest != "help":
             assert action.help, f"{' '.join(path)} {action.dest} has no help text"

@@ -153,11 +153,30 @@ def test_stage_screens_climbs_fits_and_meets_a_reachable_target(tmp_path: Path) 
     assert summary["engine_runs"] == 2 * (16 + 5 + 13 + 1)
 
 
+def test_the_optimum_of_a_rotatable_ccd_stays_inside_the_factor_ranges(tmp_path: Path) -> None:
+    """A CCD over the whole ranges (half width 1) reaches +-1.68 coded with its axial points; an
+    unreachable target would put the closest point in a corner of that cube, outside every range.
+    It is sought inside the ranges instead, so calibration.csv holds only values the file allows."""
+    ccd = STAGE.replace('kind = "bbd"\nhalf_width = 0.5', 'kind = "ccd"\nhalf_width = 1.0')
+    ccd = ccd.replace(f'"{X[0]}" = [0.3, 0.7]', f'"{X[0]}" = [0.35, 0.65]')  # axial points stay below 1
+    summary, _, out = run(write(tmp_path, 60.0, ccd), tmp_path, law=lambda p: angle(p) - 15)
+    assert summary["reachable"] is False
+    calib = pd.read_csv(out / "calibration.csv").set_index("name")["value"]
+    ranges = {n: r for n, r in zip(X, RANGES, strict=True)} | {X[0]: (0.35, 0.65)}
+    for name, value in calib.items():
+        low, high = ranges[name]
+        assert low - 1e-9 <= value <= high + 1e-9, (name, value)
+    # The surface's axial points did go beyond the ranges: the bounds are the ranges', not the design's.
+    design = pd.read_csv(out / "surface_design.csv")
+    assert any(design[n].max() > ranges[n][1] + 1e-9 or design[n].min() < ranges[n][0] - 1e-9
+               for n in summary["response_surface"]["box"])
+
+
 def test_an_unreachable_target_is_said_plainly_with_the_closest_point(tmp_path: Path) -> None:
     summary, _, out = run(write(tmp_path, 39.08), tmp_path, law=lambda p: angle(p) - 15)
     opt = summary["optimum"]
     assert not opt["reachable"] and summary["reachable"] is False
-    assert "cannot be reached inside the factor ranges" in opt["message"]
+    assert "cannot be reached inside the design box" in opt["message"]
     assert "closest point is" in opt["message"] and f"predicts {opt['predicted']:.6g}" in opt["message"]
     # The steepest path ran to the box edge; the response surface sits in the corner of the ranges.
     assert summary["steepest"]["best_step"] == 4
@@ -303,7 +322,9 @@ center = 1
                  "surface_design.csv", "surface_coefficients.csv", "optimum.csv", "validation.csv",
                  "calibration.csv", "summary.json"):
         assert (out / name).is_file(), name
-    results = pd.read_csv(root / "short-stage" / "results.csv")
+    results = pd.read_csv(out / "results.csv")
+    # The study's own results table is the study's (here: none); the stage keeps its own.
+    assert not (root / "short-stage" / "results.csv").exists()
     # At most 4 + 3 + 9 + 1 points carry an angle (a failed run, or one whose heap held no angle, has
     # its retry with a new seed listed beside it).
     assert len(results) == summary["engine_runs"] and results.repose_angle_deg.notna().sum() <= 4 + 3 + 9 + 1
@@ -316,3 +337,36 @@ center = 1
     again = stage.run_stage(cfg, engine, root, LocalBackend(2), stream=io.StringIO())
     assert again["calibration"] == summary["calibration"]
     assert {p: p.stat().st_mtime for p in (root / "short-stage").glob("*/status.json")} == stamps
+
+
+@pytest.mark.parametrize(("change", "study_change", "match"), [
+    # A condition series: the steps measure one condition set (a traceback after the screening once).
+    ((), ("lift_speed = 0.1", "lift_speed = [0.04, 0.06]"), r"a stage calibrates one condition set; the study "
+                                                              r"varies lift_speed"),
+    # A whole-number factor: the steepest path puts it between its levels (96.19 segments once).
+    ((("[factors]\n", '[factors]\n"conditions.segments" = [90, 100]\n'),), None, r"conditions.segments: a whole "
+                                                                             r"number"),
+    # A screening design without a residual for the steepest path's first-order fit: 2^(3-1) points of
+    # three factors that go on.
+    ((("".join(f'"{n}" = [{lo}, {hi}]\n' for n, (lo, hi) in zip(X[3:], RANGES[3:], strict=True))
+       + '\n[screen]\nkind = "fractional"\ngenerators = "x5=x1*x2*x3, x6=x2*x3*x4"',
+       '\n[screen]\nkind = "fractional"\ngenerators = "x3=x1*x2"'),), None,
+     r"\[screen\]: the screening design has 4 points, and the steepest path's first-order fit of up to 3 "
+     r"factors needs more than 4; add centre points"),
+    # A rotatable CCD whose axial points would leave a range the parameter allows (restitution <= 1).
+    ((('kind = "bbd"\nhalf_width = 0.5', 'kind = "ccd"\nhalf_width = 1.0'),
+      (f'"{X[0]}" = [0.3, 0.7]', f'"{X[0]}" = [0.3, 0.95]')), None,
+     r"\[response_surface\]: a rotatable CCD's axial points \(alpha 1.68\) can reach "
+     r"contacts.stalk-stalk.restitution = 1.172"),
+])
+def test_what_a_stage_cannot_run_is_refused_before_anything_runs(tmp_path: Path, change, study_change,
+                                                                  match: str) -> None:
+    text = STAGE
+    for old, new in change:
+        text = text.replace(old, new)
+    path = write(tmp_path, 30.0, text)
+    if study_change:
+        study = tmp_path / "study.toml"
+        study.write_text(study.read_text().replace(*study_change))
+    with pytest.raises(DemcalError, match=match):
+        stage.load_stage(path)

@@ -117,7 +117,7 @@ def test_optimise_meets_a_reachable_target_and_says_plainly_when_not() -> None:
     assert live["y"].iloc[0] == pytest.approx(29.0, abs=1e-3)
     far = steps.optimise(surf.fit, 100.0)
     assert not far.reachable
-    assert "cannot be reached inside the factor ranges" in far.message and "closest point is" in far.message
+    assert "cannot be reached inside the design box" in far.message and "closest point is" in far.message
     assert f"predicts {far.predicted:.6g}" in far.message
 
 
@@ -167,6 +167,42 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
                                           r"seed: .*out of memory"):
         ev.evaluate([{A: 0.4}])
     assert ev.evaluate_runs([{A: 0.4}], strict=False).empty and "out of memory" in ev.missing[0]
+
+
+class KilledOnce(StatusBackend):
+    """A backend whose first run at restitution 0.4 with seed 1 is killed from outside (a transient
+    failure, run again by the next batch); every other run gives `_angle`."""
+
+    def __init__(self) -> None:
+        super().__init__(_angle)
+        self.killed = False
+
+    def run(self, jobs, engine, on_done, retry_failed=False, stream=None, on_tick=None) -> None:
+        for job in jobs:
+            if not self.killed and job.case.seed == 1 and job.case.contacts["stalk-stalk"]["restitution"] == 0.4:
+                self.killed = True
+                job.prepare(engine)
+                status = {"status": "failed", "reason": "killed from outside demcal", "transient": True,
+                          "attempt": 1, "responses": {}, "wall_time_s": 0.1}
+                job.run.write_status(status)
+                self.ran.append(job.run.id)
+                on_done(job.run, status)
+            else:
+                super().run([job], engine, on_done, retry_failed, stream, on_tick)
+
+
+def test_a_stage_started_again_keeps_the_retry_of_a_run_killed_from_outside(tmp_path: Path) -> None:
+    """The retry seed is the run's own + 10001, whenever asked; a run killed from outside whose retry is
+    done on disk is not run again on resuming, so the point keeps the value it was decided on."""
+    ev, _ = _evaluator(tmp_path, _angle)
+    ev.backend = KilledOnce()
+    first = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
+    assert list(first["seed"]) == [1 + 10_001, 1] and list(first["retry"]) == [1, 0]
+    again, backend = _evaluator(tmp_path, _angle)  # a new process on the same runs folder
+    second = again.evaluate_runs([{A: 0.4}, {A: 0.5}])
+    assert backend.ran == []
+    pd.testing.assert_frame_equal(first, second)
+    assert again.retries[0]["retry_seed"] == 10_002
 
 
 def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_path: Path) -> None:

@@ -4,15 +4,20 @@
 study's condition series x its seeds to runs, runs the ones not yet done through the runner and its
 backend (each deck rendered once; cached by input hash, so an interrupted stage resumes), and returns
 per point x condition the mean, standard error and number of seeds of every response with the run ids.
-Every run the evaluator has seen stays listed in the study's results.csv.
+Every run the evaluator has seen stays listed in its results table (`results`: a stage's own
+runs/<study>/<stage>/results.csv, so that `demcal status` of the study or another stage on it never
+drops them; by default the study's results.csv).
 
-A failed run is retried once with a new seed (counting up from 10001 above the study's largest seed, clear
-of the seeds of repeated points); when the deck has no random element the new seed renders the same run, which is
-then run once more. A run still failed after that is left out of its point's mean while the point
-has other seeds (reported on the stream); a point left with no run raises DemcalError naming the runs
-and their reasons. The retries are listed in `Evaluator.retries` (and their runs in results.csv). A
-run that finished without one of the `require`d responses (a heap too flat to carry an angle) counts
-as failed here: a stage cannot fit a design table with a hole in it.
+A failed run is retried once with a new seed, its own seed + 10001 (clear of the seeds of repeated
+points), so that the retry is the same run whenever the stage runs; when the deck has no random element
+the new seed renders the same run, which is then run once more. A run whose retry is already done on
+disk keeps it: a stage started again after a run was killed from outside decides on the runs it
+decided on before, rather than running the killed one again and taking that instead. A run still
+failed after its retry is left out of its point's mean while the point has other seeds (reported on
+the stream); a point left with no run raises DemcalError naming the runs and their reasons. The
+retries are listed in `Evaluator.retries` (and their runs in the results table). A run that
+finished without one of the `require`d responses (a heap too flat to carry an angle) counts as failed
+here: a stage cannot fit a design table with a hole in it.
 """
 
 from __future__ import annotations
@@ -39,16 +44,15 @@ class Evaluator:
     """Runs design points of one study and keeps every run it has seen (see the module text)."""
 
     def __init__(self, study: Study, engine: Engine, root: Path, backend: Backend | None = None,
-                 stream: TextIO | None = None, require: Sequence[str] = ()):
+                 stream: TextIO | None = None, require: Sequence[str] = (), results: Path | None = None):
         self.study, self.engine, self.root = study, engine, root
+        self.results = results
         self.require = list(require)
         self.backend, self.stream = backend, stream or sys.stderr
         self.jobs: dict[str, runner.Job] = {}  # every run seen, by id, in the order first seen
         self.retries: list[dict[str, Any]] = []
         self.missing: list[str] = []  # runs still failed after their retry, of the last evaluation
         self.left_out: list[str] = []  # of every evaluation: runs left out of a point that kept other seeds
-        # Retry seeds: well above the seeds that repeated design points use (Study.point_seeds).
-        self._next_seed = max(study.seeds) + RETRY_SEED_GAP
 
     @property
     def responses(self) -> list[str]:
@@ -72,9 +76,11 @@ class Evaluator:
         series = [dict(c) for c in (self.study.condition_series if conditions is None else conditions)]
         subs = [self.study.with_points(points, conditions=c) for c in series]
         planned = [runner.plan(sub, self.engine, self.root) for sub in subs]
-        self._run([j for jobs in planned for j in jobs], subs[0])
-        failed = [j for jobs in planned for j in jobs if self._unusable(j.status())]
-        retry = self._retry(failed, subs)
+        every = [j for jobs in planned for j in jobs]
+        settled = self._settled(every, subs)
+        self._run([j for j in every if j.run.id not in settled], subs[0])
+        failed = [j for j in every if j.run.id not in settled and self._unusable(j.status())]
+        retry = {**settled, **self._retry(failed, subs)}
         rows, missing = [], []
         varied = self.study.varied_conditions
         for ci, jobs in enumerate(planned):
@@ -127,11 +133,11 @@ class Evaluator:
         """Render the decks of the study's own runs (or of `points`) without running them."""
         sub = self.study.with_points(points) if points else self.study
         jobs = runner.plan(sub, self.engine, self.root)
-        runner.run_jobs(sub, jobs, self.engine, self.root, dry_run=True, stream=self.stream)
+        runner.run_jobs(sub, jobs, self.engine, self.root, dry_run=True, stream=self.stream, results=self.results)
 
     def write_results(self) -> Path:
-        """results.csv of the study folder: every run the evaluator has seen."""
-        return runner.write_results(self.study, list(self.jobs.values()), self.root)
+        """The results table (`results`, default the study's results.csv): every run the evaluator has seen."""
+        return runner.write_results(self.study, list(self.jobs.values()), self.root, self.results)
 
     @property
     def run_ids(self) -> list[str]:
@@ -142,9 +148,10 @@ class Evaluator:
             self.jobs.setdefault(job.run.id, job)
         # As `demcal run`: pending runs, and once more a run stopped from outside (transient).
         pending = [j for j in runner.unique(jobs) if driver.wanted(j.status(), retry_failed)]
-        if pending or not (runner.study_dir(self.study, self.root) / "results.csv").exists():
+        table = self.results or runner.study_dir(self.study, self.root) / "results.csv"
+        if pending or not table.exists():
             runner.run_jobs(sub, pending, self.engine, self.root, scheduler=self.backend, stream=self.stream,
-                            retry_failed=retry_failed, listed=list(self.jobs.values()))
+                            retry_failed=retry_failed, listed=list(self.jobs.values()), results=self.results)
         else:
             self.write_results()
 
@@ -158,32 +165,53 @@ class Evaluator:
             key = job.run.id
             if key in out:
                 continue
-            # The sub-study of the job's condition set: only the series' conditions tell them apart (a
-            # point may set a condition itself, e.g. the bond stiffness of the bending stage).
-            varied = self.study.varied_conditions
-            sub = next(s for s in subs if all(s.conditions.get(k) == job.case.conditions.get(k) for k in varied))
             earlier = next((r for r in self.retries if r["run_id"] == key), None)
-            seed = int(earlier["retry_seed"]) if earlier else self._new_seed()
-            again = runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
+            again = self._retry_job(job, self._sub_of(job, subs))
             out[key] = again
             if earlier:  # retried once already (an earlier step asked for the same point)
                 self._run([again], subs[0])
                 continue
             (same if again.run.id == job.run.id else fresh).append(again)
-            st = job.status()
-            self.retries.append({"run_id": job.run.id, "seed": job.case.seed,
-                                 "reason": st.get("reason") or self._unusable(st),
-                                 "retry_run_id": again.run.id, "retry_seed": seed})
+            self._record_retry(job, again)
         if fresh:
             self._run(fresh, subs[0])
         if same:  # a deck without randomness: the same run once more
             self._run(same, subs[0], retry_failed=True)
         return out
 
-    def _new_seed(self) -> int:
-        seed = self._next_seed
-        self._next_seed += 1
-        return seed
+    def _sub_of(self, job: runner.Job, subs: Sequence[Study]) -> Study:
+        """The sub-study of the job's condition set: only the series' conditions tell them apart (a point
+        may set a condition itself, e.g. the bond stiffness of the bending stage)."""
+        varied = self.study.varied_conditions
+        return next(s for s in subs if all(s.conditions.get(k) == job.case.conditions.get(k) for k in varied))
+
+    def _settled(self, jobs: Sequence[runner.Job], subs: Sequence[Study]) -> dict[str, runner.Job]:
+        """The runs that ran and are unusable (failed, killed from outside) whose retry is done on disk:
+        the retry job of each, kept as the earlier call decided."""
+        out: dict[str, runner.Job] = {}
+        for job in jobs:
+            st = job.status()
+            if job.run.id in out or st.get("status", "pending") == "pending" or not self._unusable(st):
+                continue
+            again = self._retry_job(job, self._sub_of(job, subs))
+            if again.run.id != job.run.id and not self._unusable(again.status()):
+                out[job.run.id] = again
+                self.jobs.setdefault(job.run.id, job)
+                self.jobs.setdefault(again.run.id, again)
+                if not any(r["run_id"] == job.run.id for r in self.retries):
+                    self._record_retry(job, again)
+        return out
+
+    def _retry_job(self, job: runner.Job, sub: Study) -> runner.Job:
+        """The one retry of a run: its point with the seed + RETRY_SEED_GAP (the same whenever asked)."""
+        return runner.plan(sub.with_points([job.case.point], seeds=[job.case.seed + RETRY_SEED_GAP]),
+                           self.engine, self.root)[0]
+
+    def _record_retry(self, job: runner.Job, again: runner.Job) -> None:
+        st = job.status()
+        self.retries.append({"run_id": job.run.id, "seed": job.case.seed,
+                             "reason": st.get("reason") or self._unusable(st),
+                             "retry_run_id": again.run.id, "retry_seed": again.case.seed})
 
 
 def _finite(value: Any) -> bool:

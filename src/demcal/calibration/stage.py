@@ -236,6 +236,14 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
         raise DemcalError(f"{study.path}: the stage sets the factors itself; remove [factors] and [design] "
                           f"from the study (see {cfg.path})")
     names = [f.name for f in cfg.factors]
+    if study.varied_conditions:
+        raise DemcalError(f"{study.path}: a stage calibrates one condition set; the study varies "
+                          f"{', '.join(study.varied_conditions)} (give each a single value, or one stage per value)")
+    fields = parameter_fields(study.spec)
+    whole = [f.name for f in cfg.factors if fields[f.name].kind is int]
+    if whole and any(s != "screen" for s in cfg.steps):
+        raise DemcalError(f"{cfg.path} [factors] {whole[0]}: a whole number; the steps after a screening put "
+                          "factors at values between their levels, so only a screening stage may vary it")
     if "bracket" in cfg.steps:
         if "screen" in cfg.steps or "steepest" in cfg.steps:
             raise DemcalError(f"{cfg.path} [stage] steps: 'bracket' finds the centre itself; it does not go with "
@@ -259,13 +267,35 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
         if sc["min_factors"] > sc["max_factors"]:
             raise DemcalError(f"{cfg.path} [screen]: min_factors ({sc['min_factors']}) exceeds max_factors "
                               f"({sc['max_factors']})")
+        if "steepest" in cfg.steps:
+            gens = resolve_generators(sc["generators"], names) if sc["kind"] == "fractional" else None
+            runs = len(steps.screen_design(cfg.factors, sc["kind"], gens, sc["center"]))
+            kept = min(sc["max_factors"], len(names))
+            if runs <= kept + 1:
+                raise DemcalError(f"{cfg.path} [screen]: the screening design has {runs} points, and the steepest "
+                                  f"path's first-order fit of up to {kept} factors needs more than {kept + 1}; "
+                                  "add centre points (center) or lower max_factors")
     if "response_surface" in cfg.steps:
-        kind = cfg.options["response_surface"]["kind"]
+        rs = cfg.options["response_surface"]
+        kind = rs["kind"]
         least = 3 if kind == "bbd" else 2
         goes_on = (min(cfg.options["screen"]["max_factors"], len(names)) if "screen" in cfg.steps else len(names))
         if goes_on < least:
             raise DemcalError(f"{cfg.path} [response_surface]: a {kind} design needs at least {least} factors "
                               f"(at most {goes_on} reach it)")
+        if kind == "ccd" and "bracket" not in cfg.steps:
+            # A box at the edge of a range puts an axial point (alpha - 1) half widths beyond it.
+            a = float(doe.designs.ccd_alpha(goes_on, rs["alpha"]))
+            for f in cfg.factors:
+                out = (a - 1) * rs["half_width"] * f.half_range
+                for value in (f.low - out, f.high + out):
+                    try:
+                        fields[f.name].check(float(value), f.name)
+                    except DemcalError as err:
+                        raise DemcalError(f"{cfg.path} [response_surface]: a {rs['alpha']} CCD's axial points "
+                                          f"(alpha {a:.3g}) can reach {f.name} = {value:.4g}, beyond what the "
+                                          f"parameter allows ({str(err).split(': ', 1)[-1]}); use alpha = \"face\", "
+                                          "a smaller half_width or a narrower range") from None
 
 
 def stage_header(stage_path: Path) -> tuple[Study, str]:
@@ -343,14 +373,15 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
         study = study.with_points([{}], seeds=cfg.seeds)
     elif study.spec.deterministic and len(study.seeds) > 1:
         study = study.with_points([{}], seeds=study.seeds[:1])
-    ev = (evaluator(study) if evaluator  # type: ignore[arg-type]
-          else Evaluator(study, engine, root, backend, stream, require=[cfg.response]))
     out = runner.study_dir(study, root) / cfg.name
+    ev = (evaluator(study) if evaluator  # type: ignore[arg-type]
+          else Evaluator(study, engine, root, backend, stream, require=[cfg.response],
+                         results=out / "results.csv"))
     fixed, skipped = inherited(cfg, study, root)
+    out.mkdir(parents=True, exist_ok=True)
     if dry_run:
         ev.dry_run([{**fixed, **{f.name: f.center for f in cfg.factors}}])
         return {"dry_run": True}
-    out.mkdir(parents=True, exist_ok=True)
     target, response = cfg.target, cfg.response
     summary: dict[str, Any] = {"stage": cfg.name, "study": study.name, "response": response, "target": target,
                                "steps": cfg.steps, "seeds": list(study.seeds), "inherited": fixed,
@@ -532,7 +563,8 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
     def valid(design: pd.DataFrame) -> None:  # axial points of a CCD may leave the ranges
         for f in factors:
             for v in design[f.name]:
-                state.fields[f.name].check(float(v), f"the {kind} design's point {f.name}")
+                state.fields[f.name].check(float(v), f"{cfg.path} [response_surface]: the {kind} design's point "
+                                                     f"{f.name}")
 
     surf = steps.response_surface(ev, factors, cfg.response, kind=kind, alpha=opts["alpha"],
                                   center=opts["center"], target=cfg.target, base=state.fixed, check=valid)
@@ -542,7 +574,12 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
     write("surface_anova.csv", surf.anova)
     state.surface = surf
     a = float(doe.designs.ccd_alpha(len(factors), opts["alpha"])) if kind == "ccd" else 1.0
-    state.bounds = [(-a, a)] * len(factors)
+    # The optimum is sought where the design has points (+-alpha of a CCD) and, unless a bracket set the
+    # box beyond them on purpose, inside the stage's [factors] ranges, so that calibration.csv never
+    # holds a value the stage file ruled out (a rotatable CCD's corner lies outside both).
+    state.bounds = [(-a, a) if state.box else
+                    (max(-a, float(f.to_coded(ranges[f.name].low))), min(a, float(f.to_coded(ranges[f.name].high))))
+                    for f in factors]
     fit = surf.fit.summary()
     table = surf.anova.set_index(surf.anova.columns[0])
     lof = _num(table.loc["Lack of fit", "p"]) if "Lack of fit" in table.index else None

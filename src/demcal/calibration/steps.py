@@ -172,16 +172,7 @@ def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kin
     """A two-level screening design (`fractional` with generators, `factorial`, or `pb`), its effects
     and Lenth's margin of error; `active` marks effects beyond the ME. With seed replicates the effects
     also carry their standard error, t and p from the pure error (`pure_error`)."""
-    if kind == "fractional":
-        if not generators:
-            raise DemcalError("a fractional screening design needs generators, e.g. x4=x1*x2*x3")
-        design = doe.fractional_factorial(list(factors), generators, center=center)
-    elif kind == "factorial":
-        design = doe.full_factorial(list(factors), center=center)
-    elif kind == "pb":
-        design = doe.plackett_burman(list(factors), center=center)
-    else:
-        raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
+    design = screen_design(factors, kind, generators, center)
     data = measure(ev, design, factors, response, paths=paths, base=base)
     sd, dof = pure_error(data, response)
     res = doe.effects(data, list(factors), response, max_order=1 if kind == "pb" else None, alpha=alpha,
@@ -190,6 +181,20 @@ def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kin
     table["active"] = table["effect"].abs() > res.lenth_me if np.isfinite(res.lenth_me) else False
     return Screen(data, table, {"pse": res.lenth_pse, "me": res.lenth_me, "sme": res.lenth_sme},
                   {"sd": sd, "dof": dof})
+
+
+def screen_design(factors: Sequence[doe.Factor], kind: str = "fractional",
+                  generators: str | Sequence[str] | None = None, center: int = 0) -> pd.DataFrame:
+    """The two-level design of `screen` (standard order), before anything runs."""
+    if kind == "fractional":
+        if not generators:
+            raise DemcalError("a fractional screening design needs generators, e.g. x4=x1*x2*x3")
+        return doe.fractional_factorial(list(factors), generators, center=center)
+    if kind == "factorial":
+        return doe.full_factorial(list(factors), center=center)
+    if kind == "pb":
+        return doe.plackett_burman(list(factors), center=center)
+    raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
 
 
 def pure_error(table: pd.DataFrame, response: str) -> tuple[float, int]:
@@ -294,7 +299,7 @@ def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, fl
     if not sol.reachable:
         where = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
         se = f" +- {predicted_se:.3g} (the surface's standard error)" if predicted_se > 0 else ""
-        message = (f"the target {target:g} cannot be reached inside the factor ranges (the model spans "
+        message = (f"the target {target:g} cannot be reached inside the design box (the model spans "
                    f"[{sol.model_min:.6g}, {sol.model_max:.6g}]); the closest point is {where}, where the "
                    f"model predicts {predicted:.6g}{se}")
     return Optimum(sol.solutions, point, predicted, sol.reachable, message, predicted_se)

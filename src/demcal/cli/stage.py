@@ -29,8 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="run a calibration stage of the stage engine.\n\n"
                     "Reads the stage file (its study, response, target, factors and steps; docs/calibration.md)\n"
                     "and runs its steps on the engine (cached by hash, resumable; progress on stderr); writes\n"
-                    "every step's table, calibration.csv and summary.json to runs/<study>/<stage>/ and the\n"
-                    "runs to runs/<study>/results.csv.",
+                    "every step's table, calibration.csv, summary.json and results.csv (the stage's runs) to\n"
+                    "runs/<study>/<stage>/; the run folders are the study's, runs/<study>/<run-id>/.",
         epilog="examples:\n  demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2\n"
                "  demcal stage studies/bending/stage.toml      the bond stiffness (bracket, CCD, optimum)",
         formatter_class=argparse.RawDescriptionHelpFormatter)

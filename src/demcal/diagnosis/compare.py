@@ -215,7 +215,8 @@ def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
                 if response in runs.columns else (np.nan, np.nan, np.nan, 0)
             if sim_n == 0:
                 why = ("no run of the study has this condition" if not mask.any()
-                       else f"none of its {int(mask.sum())} run(s) there is done")
+                       else f"none of its {int(mask.sum())} run(s) there is done" if not (mask & done).any()
+                       else f"its {int((mask & done).sum())} done run(s) there have no {response}")
                 if len(groups) > 1:
                     why = why.replace("no run of the study has", "no run there has")
                 missing.setdefault(why, []).append(_group_name(labels))

@@ -168,8 +168,9 @@ def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def write_results(study: Study, jobs: Sequence[Job], root: Path) -> Path:
-    path = study_dir(study, root) / "results.csv"
+def write_results(study: Study, jobs: Sequence[Job], root: Path, path: Path | None = None) -> Path:
+    """The results table of `jobs` at `path` (default: the study's results.csv)."""
+    path = path or study_dir(study, root) / "results.csv"
     atomic_write(path, results_table(study, jobs).to_csv(index=False))
     return path
 
@@ -225,10 +226,10 @@ def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | Non
 
 def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, scheduler: Backend | None = None,
              dry_run: bool = False, stream: TextIO | None = None, retry_failed: bool = False,
-             listed: Sequence[Job] | None = None) -> pd.DataFrame:
+             listed: Sequence[Job] | None = None, results: Path | None = None) -> pd.DataFrame:
     """`run_study` of planned jobs (`plan`), so a caller that plans its own runs renders each once.
-    results.csv lists `listed` (default: the jobs), e.g. every run a calibration stage has seen so far;
-    the table returned is that of the jobs."""
+    The results table (`results`, default the study's results.csv) lists `listed` (default: the jobs),
+    e.g. every run a calibration stage has seen so far; the table returned is that of the jobs."""
     stream = stream or sys.stderr
     listed = jobs if listed is None else listed
     base = study_dir(study, root)
@@ -247,10 +248,10 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
                     prepared += 1
             except Held as held:
                 stream.write(f"{held}: left as it is\n")
-        write_results(study, listed, root)
+        write_results(study, listed, root, results)
         stream.write(f"{study.name}: {len(jobs)} runs, {prepared} decks rendered in {base} (dry run)\n")
         return results_table(study, jobs)
-    write_results(study, listed, root)
+    write_results(study, listed, root, results)
     finished = {"done": 0, "failed": 0}
     distinct = unique(jobs)
     for job in distinct:
@@ -263,7 +264,7 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
     def on_done(run: RunDir, status: dict[str, Any]) -> None:
         nonlocal last_write
         if time.time() - last_write > RESULTS_INTERVAL:
-            write_results(study, listed, root)
+            write_results(study, listed, root, results)
             last_write = time.time()
         label = f"{run.id} {status['status']}"
         if status["status"] == "failed":
@@ -282,7 +283,7 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
                                            on_tick=on_tick)
     finally:
         progress.close()
-        write_results(study, listed, root)
+        write_results(study, listed, root, results)
     return results_table(study, jobs)
 
 

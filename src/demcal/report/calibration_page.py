@@ -1,7 +1,7 @@
 """The calibration page: one self-contained HTML page (and its Markdown twin) over the stages of a
 calibration (`demcal calibration-report STAGE...`, `make report`), laid out from the files each stage
-wrote into runs/<study>/<stage>/ (summary.json, its CSV tables, calibration.csv) and the study's
-results.csv, so it never shows a number the tables do not hold.
+wrote into runs/<study>/<stage>/ (summary.json, its CSV tables, calibration.csv, and results.csv of
+the stage's runs), so it never shows a number the tables do not hold.
 
 The page has the final parameters in the paper's form (one row per calibrated parameter, the stage
 that set it), and per stage: its decisions, a plot of its path (the steepest path or the bracket's
@@ -57,7 +57,8 @@ TABLES = {
     "surface_design.csv": "Response-surface design with the response (mean over the seeds)",
     "surface_coefficients.csv": "Quadratic fit: coefficients (coded and actual units)",
     "surface_anova.csv": "ANOVA of the quadratic fit, with lack of fit against the pure error of the seeds",
-    "optimum.csv": "Points on the target contour, best (nearest the design centre) first",
+    "optimum.csv": "Points on the target contour, best (nearest the design centre) first; where the target "
+                   "cannot be reached, the closest points",
     "validation.csv": "Validation runs at the calibrated point",
 }
 #: Columns of the stage tables that are bookkeeping for a reader of the page (the CSV keeps them).
@@ -121,9 +122,9 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
         if (folder / name).is_file():
             read_csv_table(folder / name, "stage table")  # a clear error for a damaged file
             view.tables.append((name, title, pd.read_csv(folder / name)))
-    results = study_dir(study, root) / "results.csv"
-    if results.is_file():
-        view.cost = run_cost(results.parent, read_results(results.parent))
+    # The stage's own results table (its runs only); the run folders are the study's.
+    if (folder / "results.csv").is_file():
+        view.cost = run_cost(study_dir(study, root), read_results(folder))
     return view
 
 
@@ -277,8 +278,8 @@ def _decisions(view: StageView) -> list[str]:
     if "bracket" in s:
         br = s["bracket"]
         box = "; ".join(f"{name} {fmt(lo)} to {fmt(hi)}" for name, (lo, hi) in br["box"].items())
-        lines.append(f"The ladder bracketed the target between {box} ({br['extensions']} extensions, "
-                     f"{br['refinements']} refinements).")
+        lines.append(f"The ladder bracketed the target between {box} ({_count(br['extensions'], 'extension')}, "
+                     f"{_count(br['refinements'], 'refinement')}).")
     message = (s.get("optimum") or {}).get("message")
     if message:
         lines.append(f"Optimum: {message}")
@@ -287,22 +288,26 @@ def _decisions(view: StageView) -> list[str]:
         rel = v.get("relative_error")
         optimum = s.get("optimum") or {}
         predicted, predicted_se = optimum.get("predicted"), optimum.get("predicted_se")
-        lines.append(f"Validation: {view.response} measured {fmt(v['measured'])} ± {fmt(v['se'])} (se) over "
-                     f"{v['n']} runs"
+        se = f" ± {fmt(v['se'])} (se)" if v.get("se") is not None else ""
+        lines.append(f"Validation: {view.response} measured {fmt(v['measured'])}{se} over {_count(v['n'], 'run')}"
                      + (f" where the model predicted {fmt(predicted)}" if predicted is not None else "")
                      + (f" ± {fmt(predicted_se)}" if predicted_se is not None else "")
                      + (f", {100 * rel:+.2f}% from the target" if rel is not None else "") + "."
                      + (f" The runs differ from the surface by {fmt(v['surface_difference'])} ± "
-                        f"{fmt(v['surface_difference_se'])}." if "surface_difference" in v else ""))
-    elif "verified" in s:
-        lines.append(f"Validation run: {view.response} measured {fmt(s['verified'])} where the model predicted "
-                     f"{fmt(s['predicted'])}, {100 * s['verified_relative_error']:+.2f}% from the target.")
+                        f"{fmt(v['surface_difference_se'])}." if "surface_difference" in v else
+                        " With one run there is no standard error to weigh the runs against the surface's "
+                        "prediction." if v["n"] == 1 and predicted is not None else ""))
     if s.get("left_out"):
         lines.append(f"Left out of their points' means (failed again after a retry with a new seed; each point kept "
                      f"its other seeds): {'; '.join(s['left_out'])}.")
     if s.get("reachable") is False:
-        lines.append("The target cannot be reached inside the factor ranges: the calibrated point is the closest one.")
+        lines.append("The target cannot be reached inside the design box: the calibrated point is the closest one.")
     return lines
+
+
+def _count(n: int, word: str) -> str:
+    """"1 run", "3 runs"."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
 
 
 def _context(views: list[StageView], out: Path) -> dict[str, Any]:
