@@ -154,3 +154,10 @@ def test_bad_factor_ranges():
         parse_factors("x1=a:0.3")
     with pytest.raises(DemcalError, match="more than once"):
         parse_factors("x1,x1")
+
+
+def test_a_design_without_a_seed_is_the_same_table_every_time():
+    # A stage run again must write the same tables (its run order included).
+    f = [Factor("a", 0, 1), Factor("b", 0, 1), Factor("c", 0, 1)]
+    pd.testing.assert_frame_equal(designs.box_behnken(f), designs.box_behnken(f))
+    assert designs.box_behnken(f).equals(designs.box_behnken(f, seed=0))

@@ -370,3 +370,31 @@ def test_what_a_stage_cannot_run_is_refused_before_anything_runs(tmp_path: Path,
         study.write_text(study.read_text().replace(*study_change))
     with pytest.raises(DemcalError, match=match):
         stage.load_stage(path)
+
+
+def test_two_stages_of_one_name_on_one_study_do_not_overwrite_each_other(tmp_path: Path) -> None:
+    first = write(tmp_path, 30.0)
+    run(first, tmp_path)
+    (tmp_path / "b").mkdir()
+    other = tmp_path / "b" / "other.toml"  # another file, the same study, named as the first
+    other.write_text(STAGE.replace('[stage]\nstudy = "study.toml"', '[stage]\nstudy = "../study.toml"\nname = "stage"'))
+    with pytest.raises(DemcalError, match=r"holds the tables of the stage .*stage.toml, which has the same name "
+                                          r"\('stage'\) on this study as .*other.toml"):
+        run(other, tmp_path)
+
+
+def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path: Path) -> None:
+    path = write(tmp_path, 30.0)
+    with pytest.raises(DemcalError, match=r"a study file \(it has \[study\]\), not a stage: run it with `demcal run"):
+        stage.load_stage(tmp_path / "study.toml")
+    from demcal.experiments import load_study
+
+    with pytest.raises(DemcalError, match=r"a stage file \(it has \[stage\]\), not a study: run it with `demcal stage"):
+        load_study(path)
+    (tmp_path / "self.toml").write_text(STAGE + '\n[[uses]]\nstage = "self.toml"\n')
+    with pytest.raises(DemcalError, match=r"\[\[uses\]\] 1 stage: names this stage itself"):
+        stage.load_stage(tmp_path / "self.toml")
+    (tmp_path / "typo.toml").write_text(STAGE.replace(f'"{X[0]}"', '"contacts.stalk-stalk.restitutoin"'))
+    with pytest.raises(DemcalError, match=r"not a parameter of study st \(did you mean "
+                                          r"contacts.stalk-stalk.restitution"):
+        stage.load_stage(tmp_path / "typo.toml")

@@ -40,6 +40,7 @@ The stage file format is described in docs/calibration.md.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import sys
@@ -156,6 +157,9 @@ def load_stage(path: str | Path) -> StageConfig:
     raw = read_toml(path, "stage file")
     sec = raw.get("stage")
     if not isinstance(sec, dict):
+        if isinstance(raw.get("study"), dict):
+            raise DemcalError(f"{path}: a study file (it has [study]), not a stage: run it with `demcal run {path}`, "
+                              "or name it in a stage file's [stage] study")
         raise DemcalError(f"{path}: missing section [stage] (study, response, steps)")
     known = {"stage", "factors", "uses", *SECTIONS}
     unknown = [k for k in raw if k not in known]
@@ -206,6 +210,8 @@ def load_stage(path: str | Path) -> StageConfig:
         raise DemcalError(f"{path} [uses]: give [[uses]] entries with stage = \"earlier.toml\"")
     for i, entry in enumerate(entries, start=1):
         u = check_section(entry, USES_FIELDS, f"{path} [[uses]] {i}")
+        if (path.parent / u["stage"]).resolve() == path.resolve():
+            raise DemcalError(f"{path} [[uses]] {i} stage: names this stage itself; a stage uses earlier ones")
         uses.append(Uses(path.parent / u["stage"], u["make"]))
     cfg = StageConfig(path=path, name=vals["name"] or path.stem, study_path=study_path, response=vals["response"],
                       target=target, factors=factors, steps=list(names), seeds=seeds, options=options, uses=uses)
@@ -222,7 +228,10 @@ def _factors(raw: Mapping[str, Any], path: Path, study: Study) -> list[doe.Facto
     for name, rng in sec.items():
         where = f"{path} [factors] {name}"
         if name not in fields:
-            raise DemcalError(f"{where}: not a parameter of study {study.name} (e.g. {', '.join(list(fields)[:4])})")
+            near = difflib.get_close_matches(name, list(fields), n=3, cutoff=0.6)
+            raise DemcalError(f"{where}: not a parameter of study {study.name} ("
+                              + (f"did you mean {' or '.join(near)}?" if near else
+                                 f"e.g. {', '.join(list(fields)[:4])}; docs/study-file.md lists them") + ")")
         if name.startswith("conditions.") and isinstance(study.conditions.get(name[11:]), list):
             raise DemcalError(f"{where}: already a condition series in {study.path}")
         low, high = check_range(fields[name], rng, where)
@@ -378,12 +387,14 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
           else Evaluator(study, engine, root, backend, stream, require=[cfg.response],
                          results=out / "results.csv"))
     fixed, skipped = inherited(cfg, study, root)
+    _check_owner(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     if dry_run:
         ev.dry_run([{**fixed, **{f.name: f.center for f in cfg.factors}}])
         return {"dry_run": True}
     target, response = cfg.target, cfg.response
-    summary: dict[str, Any] = {"stage": cfg.name, "study": study.name, "response": response, "target": target,
+    summary: dict[str, Any] = {"stage": cfg.name, "stage_file": str(cfg.path.resolve()), "study": study.name,
+                               "response": response, "target": target,
                                "steps": cfg.steps, "seeds": list(study.seeds), "inherited": fixed,
                                "inherited_skipped": skipped}
     state = State(list(cfg.factors), dict(fixed), fields=parameter_fields(study.spec), folder=out)
@@ -432,6 +443,18 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     ev.write_results()
     atomic_write(out / "summary.json", json.dumps(json_ready(summary), indent=2, sort_keys=True) + "\n")
     return summary
+
+
+def _check_owner(cfg: StageConfig, out: Path) -> None:
+    """Refuse a folder that another stage file, still there, wrote: two stages of one name on one study
+    would overwrite each other's tables."""
+    try:
+        recorded = json.loads((out / "summary.json").read_text()).get("stage_file")
+    except (OSError, ValueError, AttributeError):
+        return
+    if recorded and Path(recorded).is_file() and Path(recorded).resolve() != cfg.path.resolve():
+        raise DemcalError(f"{out} holds the tables of the stage {recorded}, which has the same name "
+                          f"({cfg.name!r}) on this study as {cfg.path}: give one of them another [stage] name")
 
 
 def _final(cfg: StageConfig, state: State) -> dict[str, float]:

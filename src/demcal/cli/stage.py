@@ -78,7 +78,7 @@ def _command(args: argparse.Namespace) -> int:
     summary = run_stage(cfg, find_engine(args.engine, mpi_ranks(args, study)), root, make_backend(args, study, root),
                         dry_run=args.dry_run)
     if summary.get("dry_run"):
-        print(f"stage {cfg.name}: the stage file and its study are valid; {len(cfg.steps)} steps")
+        print(f"stage {cfg.name}: the stage file and its study are valid; steps {', '.join(cfg.steps)}")
         return 0
     print("\n".join(describe(summary)))
     print(f"  tables in {runner.study_dir(study, root) / cfg.name}")

@@ -245,6 +245,8 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     f = str(path)
     known = {"study", "materials", "contacts", "physics", "numerics", "factors", "design", "targets", "cluster",
              *EXTRA_SECTIONS, *experiments}
+    if "stage" in raw and "study" not in raw:
+        raise DemcalError(f"{f}: a stage file (it has [stage]), not a study: run it with `demcal stage {f}`")
     unknown = [k for k in raw if k not in known]
     if unknown:
         raise DemcalError(f"{f}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")

@@ -1,8 +1,9 @@
 """Standard designs built on pyDOE3, returned in Design-Expert standard order.
 
 Every design is a DataFrame with ``std_order`` (1-based standard order), ``run_order`` (a random
-permutation from ``seed``), ``point_type``, the actual value of each factor under its own name and
-the coded value under ``<name>_coded``.
+permutation from ``seed``; None stands for 0, so that the same design is the same table every time),
+``point_type``, the actual value of each factor under its own name and the coded value under
+``<name>_coded``.
 
 pyDOE3 conventions (checked in tests/test_doe_designs.py):
 
@@ -49,7 +50,7 @@ def coded_name(name: str) -> str:
 def _frame(coded: np.ndarray, factors: list[Factor], point_type: list[str], seed: int | None,
            blocks: list[int] | None = None) -> pd.DataFrame:
     n = coded.shape[0]
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(0 if seed is None else seed)  # a stage run again writes the same tables
     out = pd.DataFrame({"std_order": np.arange(1, n + 1), "run_order": rng.permutation(n) + 1})
     if blocks is not None:
         out["block"] = blocks

@@ -36,7 +36,7 @@ from demcal.core.files import atomic_write, read_csv_table
 from demcal.core.schema import parameter_fields
 from demcal.doe import plots
 from demcal.engine.deck import template_dir
-from demcal.execution.runner import read_results, study_dir
+from demcal.execution.runner import default_runs_dir, read_results, study_dir
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
@@ -109,7 +109,10 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
     """Read a stage's folder (runs/<study>/<stage>/); a stage that has not run yet has no summary."""
     study, name = stage_header(stage_file)
     folder = study_dir(study, root) / name
-    view = StageView(stage_file, folder, study, None, None, command=f"demcal stage {stage_file}")
+    # The command that runs it here: with --runs-dir when the runs are not in the study's project's runs/.
+    elsewhere = root.resolve() != default_runs_dir(study.path).resolve()
+    view = StageView(stage_file, folder, study, None, None,
+                     command=f"demcal stage {stage_file}" + (f" --runs-dir {root}" if elsewhere else ""))
     if not (folder / "summary.json").is_file():
         return view
     try:
@@ -356,7 +359,7 @@ def write_calibration_report(stage_files: list[Path], root: Path, out: Path) -> 
     views = [read_stage(Path(f), root) for f in stage_files]
     if not any(v.summary for v in views):
         raise DemcalError("no stage has run yet: none of " + ", ".join(str(v.folder / "summary.json") for v in views)
-                          + " exists (run `make calibrate`, or `demcal stage STAGE` for one stage)")
+                          + " exists (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
     out.mkdir(parents=True, exist_ok=True)
     context = _context(views, out)
     try:
