@@ -420,3 +420,19 @@ def test_effects_names_a_value_off_every_level(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2
     assert "factor B has value 0.5 in data row 4, which is not its low (-1), high (1) or centre (0) level" in err
+
+
+def test_analyze_of_a_results_table_takes_the_runs_that_measured_the_response(tmp_path, capsys):
+    """A demcal results.csv lists runs not done and heaps without an angle: they are left out, and
+    the fit is that of the finished runs (the paper's Table 11 rows, each a done run here)."""
+    paper = read_table(DATA / "paper_table11_bbd.csv")
+    runs = paper.assign(status="done")
+    extra = paper.iloc[:2].assign(status=["failed", "done"], angle=[float("nan"), float("nan")])
+    pd.concat([runs, extra], ignore_index=True).to_csv(tmp_path / "results.csv", index=False)
+    args = ["doe", "analyze", "--factors", STALK, "--response", "angle", "--model", "quadratic"]
+    assert main([*args[:2], str(tmp_path / "results.csv"), *args[2:], "--out", str(tmp_path / "a")]) == 0
+    assert "1 run(s) not done and 1 done without angle" in capsys.readouterr().err
+    assert main([*args[:2], str(DATA / "paper_table11_bbd.csv"), *args[2:], "--out", str(tmp_path / "b")]) == 0
+    ours = pd.read_csv(tmp_path / "a" / "coefficients.csv")
+    theirs = pd.read_csv(tmp_path / "b" / "coefficients.csv")
+    pd.testing.assert_frame_equal(ours, theirs)

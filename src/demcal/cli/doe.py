@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -74,6 +75,23 @@ def _float(text: str | None, what: str) -> float | None:
 
 # ---------------------------------------------------------------------------------------------
 
+def _data(path: str, response: str) -> pd.DataFrame:
+    """The data table; a demcal results.csv (it has a `status` column) keeps its finished runs that
+    measured the response, and says on stderr how many rows it left out and why."""
+    data = read_table(path)
+    if "status" not in data.columns or response not in data.columns:
+        return data
+    done = data["status"].astype(str) == "done"
+    measured = pd.to_numeric(data[response], errors="coerce").notna()
+    keep = done & measured
+    if not keep.all():
+        print(f"{path}: {int((~done).sum())} run(s) not done and {int((done & ~measured).sum())} done without "
+              f"{response} (a heap too flat for an angle) left out; {int(keep.sum())} rows analysed", file=sys.stderr)
+    out = data[keep].reset_index(drop=True)
+    out.attrs.update(data.attrs)
+    return out
+
+
 def cmd_design(args: argparse.Namespace) -> int:
     """Build a design and write it as CSV."""
     factors = parse_factors(args.factors)
@@ -122,7 +140,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     target = _float(args.target, "--target")
     seed = _int(args.seed, "--seed", 0, low=0)
     out = Path(args.out)
-    data = read_table(args.data)
+    data = _data(args.data, args.response)
     result = fit(data, factors, args.response, model=args.model, blocks=args.blocks, reduce=reduce)
     anova = result.anova(args.anova)
     summary = result.summary()
@@ -191,7 +209,7 @@ def cmd_effects(args: argparse.Namespace) -> int:
     factors = parse_factors(args.factors)
     max_order = _int(args.max_order, "--max-order", low=1)
     out = Path(args.out)
-    res = effects(read_table(args.data), factors, args.response, max_order=max_order)
+    res = effects(_data(args.data, args.response), factors, args.response, max_order=max_order)
     files = {"effects.csv": _csv(res.table), "summary.json": _json(json_ready(res.summary())),
              "half_normal.png": plots.half_normal_plot(res)}
     write_outputs(out, files)
@@ -213,7 +231,7 @@ def cmd_steepest(args: argparse.Namespace) -> int:
     steps = _int(args.steps, "--steps", 5, low=1, high=MAX_STEPS)
     if args.base is None and step is not None:
         raise DemcalError("--step needs --base FACTOR")
-    result = fit(read_table(args.data), factors, args.response, model="linear")
+    result = fit(_data(args.data, args.response), factors, args.response, model="linear")
     path = steepest_path(result, distances=distances, base=args.base, base_step=step,  # type: ignore[arg-type]
                          steps=steps or 5, ascent=not args.descent)
     atomic_write(out, _csv(path))
