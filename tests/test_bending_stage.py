@@ -175,3 +175,16 @@ def test_a_stage_file_of_any_name_writes_where_the_report_reads(tmp_path: Path) 
     page = write_calibration_report([path], tmp_path / "runs", tmp_path / "page")
     html = page["html"].read_text()
     assert "The ladder bracketed the target between" in html and "Ladder towards the target" in html
+
+
+def test_a_folder_written_by_the_former_bending_stage_reads_as_not_run(tmp_path: Path) -> None:
+    # Its summary had "bracket": [lo, hi] and no stage_file: the page names the command again (which
+    # finds the runs on disk) instead of failing on the old form.
+    from demcal.report.calibration_page import read_stage
+
+    path = _files(tmp_path, 0.683)
+    _run(path, tmp_path / "runs")
+    folder = tmp_path / "runs" / "bend-short" / "stage"
+    (folder / "summary.json").write_text(json.dumps({"bracket": [1e9, 2e9], "kn": 1.5e9, "kt": 1.5e9}))
+    view = read_stage(path, tmp_path / "runs")
+    assert view.summary is None and view.command.startswith(f"demcal stage {path}")

@@ -33,12 +33,25 @@ def quadratic(p: dict[str, float]) -> float:
     return 30 + 4 * a - 2 * b + 1.0 * a * b - 3 * a**2 + 0.5 * b**2
 
 
-def test_ladder_walks_the_levels_and_measures_the_error_to_the_target() -> None:
+def test_bracket_walks_the_levels_and_measures_the_error_to_the_target() -> None:
     ev = PolynomialEvaluator({"y": lambda p: 10 * p[A]})
-    table = steps.ladder(ev, [FA, FB], [-1, 0, 1], "y", target=5.5).table
+    res = steps.bracket(ev, [FA, FB], "y", target=5.5, levels=3)
+    table = res.table
     assert list(table[A]) == pytest.approx([0.4, 0.5, 0.6]) and list(table[B]) == pytest.approx([0.6, 0.7, 0.8])
     assert list(table["relative_error"]) == pytest.approx([-1.5 / 5.5, -0.5 / 5.5, 0.5 / 5.5])
-    assert steps.find_bracket(list(table[A]), list(table["relative_error"])) == (1, 2)
+    assert [(f.low, f.high) for f in res.box] == [(0.5, 0.6), (0.7, 0.8)] and res.extensions == 0
+
+
+@pytest.mark.parametrize(("law", "target"), [(lambda a: 10 / a, 20.0), (lambda a: 10 / a, 2.0),
+                                             (lambda a: 3 * a, 20.0), (lambda a: 3 * a, 0.5)])
+def test_bracket_extends_towards_the_target_whichever_way_the_response_runs(law, target: float) -> None:
+    """Beyond the ladder's range on either side, for a response rising or falling with the factors:
+    the extension heads for the target (a falling response once ran away from it, to a = 5.6e10)."""
+    fx = doe.Factor("x", 1.0, 2.0)
+    res = steps.bracket(PolynomialEvaluator({"y": lambda p: law(p["x"])}), [fx], "y", target=target, levels=3)
+    assert res.box is not None and res.extensions <= 2
+    lo, hi = law(res.box[0].low), law(res.box[0].high)
+    assert min(lo, hi) <= target <= max(lo, hi)
 
 
 def test_screen_finds_the_active_effects_with_lenths_me() -> None:
@@ -157,10 +170,10 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
 
     ev, _ = _evaluator(tmp_path, flaky)
     runs = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
-    assert list(runs["retry"]) == [1, 0] and runs["seed"].iloc[0] == 1 + 10_001
+    assert list(runs["retry"]) == [1, 0] and runs["seed"].iloc[0] == 1 + 1 + 10_001  # own + largest + gap
     assert ev.retries[0]["reason"] == "engine crashed"
     results = pd.read_csv(tmp_path / "runs" / "ev" / "results.csv")
-    assert sorted(results.status) == ["done", "done", "failed"] and 10_002 in set(results.seed)
+    assert sorted(results.status) == ["done", "done", "failed"] and 10_003 in set(results.seed)
 
     ev, _ = _evaluator(tmp_path / "always", lambda job: "out of memory")
     with pytest.raises(DemcalError, match=r"1 design point\(s\) have no run left after a retry with a new "
@@ -192,17 +205,17 @@ class KilledOnce(StatusBackend):
 
 
 def test_a_stage_started_again_keeps_the_retry_of_a_run_killed_from_outside(tmp_path: Path) -> None:
-    """The retry seed is the run's own + 10001, whenever asked; a run killed from outside whose retry is
+    """The retry seed is the run's own + the study's largest + 10001, whenever asked; a run killed from outside whose retry is
     done on disk is not run again on resuming, so the point keeps the value it was decided on."""
     ev, _ = _evaluator(tmp_path, _angle)
     ev.backend = KilledOnce()
     first = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
-    assert list(first["seed"]) == [1 + 10_001, 1] and list(first["retry"]) == [1, 0]
+    assert list(first["seed"]) == [10_003, 1] and list(first["retry"]) == [1, 0]
     again, backend = _evaluator(tmp_path, _angle)  # a new process on the same runs folder
     second = again.evaluate_runs([{A: 0.4}, {A: 0.5}])
     assert backend.ran == []
     pd.testing.assert_frame_equal(first, second)
-    assert again.retries[0]["retry_seed"] == 10_002
+    assert again.retries[0]["retry_seed"] == 10_003
 
 
 def test_a_point_keeps_the_seeds_that_ran_when_one_fails_after_its_retry(tmp_path: Path) -> None:
@@ -315,3 +328,13 @@ def test_a_run_stopped_from_outside_runs_once_more_when_the_stage_resumes(tmp_pa
     table = again.evaluate([{A: 0.4}])
     assert table["repose_angle_deg"].iloc[0] == pytest.approx(41.0)
     assert table["run_ids"].iloc[0] == ev.retries[0]["run_id"] and len(backend.ran) == 1  # the retry is not needed
+
+
+def test_a_retry_seed_is_never_another_replicates_seed(tmp_path: Path) -> None:
+    # Seeds 1 and 10002: seed + 10001 would make the retry of seed 1 a copy of replicate 2.
+    def flaky(job):
+        return "engine crashed" if job.case.seed == 1 else _angle(job)
+
+    ev, _ = _evaluator(tmp_path, flaky, seeds="[1, 10002]")
+    runs = ev.evaluate_runs([{A: 0.4}])
+    assert sorted(runs["seed"]) == [10_002, 1 + 10_002 + 10_001] and runs["run_id"].is_unique

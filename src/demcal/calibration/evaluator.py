@@ -8,8 +8,9 @@ Every run the evaluator has seen stays listed in its results table (`results`: a
 runs/<study>/<stage>/results.csv, so that `demcal status` of the study or another stage on it never
 drops them; by default the study's results.csv).
 
-A failed run is retried once with a new seed, its own seed + 10001 (clear of the seeds of repeated
-points), so that the retry is the same run whenever the stage runs; when the deck has no random element
+A failed run is retried once with a new seed, its own seed + the study's largest seed + 10001 (clear
+of the study's seeds and of the seeds of repeated points), so that the retry is the same run whenever
+the stage runs; when the deck has no random element
 the new seed renders the same run, which is then run once more. A run whose retry is already done on
 disk keeps it: a stage started again after a run was killed from outside decides on the runs it
 decided on before, rather than running the killed one again and taking that instead. A run still
@@ -203,9 +204,10 @@ class Evaluator:
         return out
 
     def _retry_job(self, job: runner.Job, sub: Study) -> runner.Job:
-        """The one retry of a run: its point with the seed + RETRY_SEED_GAP (the same whenever asked)."""
-        return runner.plan(sub.with_points([job.case.point], seeds=[job.case.seed + RETRY_SEED_GAP]),
-                           self.engine, self.root)[0]
+        """The one retry of a run: its point with the seed + the study's largest + RETRY_SEED_GAP (the same
+        whenever asked, and never another replicate's seed)."""
+        seed = job.case.seed + max(self.study.seeds) + RETRY_SEED_GAP
+        return runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
 
     def _record_retry(self, job: runner.Job, again: runner.Job) -> None:
         st = job.status()

@@ -254,6 +254,9 @@ def _check_plan(cfg: StageConfig, study: Study) -> None:
         raise DemcalError(f"{cfg.path} [factors] {whole[0]}: a whole number; the steps after a screening put "
                           "factors at values between their levels, so only a screening stage may vary it")
     if "bracket" in cfg.steps:
+        if "response_surface" in cfg.steps and cfg.steps.index("response_surface") < cfg.steps.index("bracket"):
+            raise DemcalError(f"{cfg.path} [stage] steps: 'bracket' sets the response surface's box; it comes "
+                              "before 'response_surface'")
         if "screen" in cfg.steps or "steepest" in cfg.steps:
             raise DemcalError(f"{cfg.path} [stage] steps: 'bracket' finds the centre itself; it does not go with "
                               "'screen' or 'steepest'")

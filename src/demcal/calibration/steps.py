@@ -3,12 +3,10 @@
 Every step takes an evaluator (`calibration.evaluator.Evaluator`, or any object with its
 `evaluate` / `evaluate_runs`), the factors as `demcal.doe.Factor` (actual ranges) and the response,
 and returns a small dataclass of pandas tables a stage writes as CSV. A factor's name is the study's
-parameter path (`contacts.stalk-stalk.restitution`) unless `paths` maps a short name to it
-(`{"kn": "conditions.bond_normal_stiffness"}`); `base` holds parameters the stage fixes at every
+parameter path (`contacts.stalk-stalk.restitution`); `base` holds parameters the stage fixes at every
 point. The statistics are those of `demcal.doe`.
 
 - `measure`   the rows of any design table, with the response (mean, standard error, n over seeds)
-- `ladder`    a levels series along a path (`doe.levels_series`)
 - `bracket`   a ladder towards a target, continued and refined until two neighbouring levels
               straddle it (the bond-stiffness stage's first step)
 - `screen`    a two-level fractional factorial or Plackett-Burman design and its effects (Lenth's ME)
@@ -39,10 +37,8 @@ class PointEvaluator(Protocol):
     def evaluate_runs(self, points: Sequence[Mapping[str, float]], conditions: Any = None) -> pd.DataFrame: ...
 
 
-def _points(design: pd.DataFrame, names: Sequence[str], paths: Mapping[str, str] | None,
-            base: Mapping[str, float] | None) -> list[dict[str, float]]:
-    paths = paths or {}
-    return [{**(base or {}), **{paths.get(n, n): float(row[n]) for n in names}} for _, row in design.iterrows()]
+def _points(design: pd.DataFrame, names: Sequence[str], base: Mapping[str, float] | None) -> list[dict[str, float]]:
+    return [{**(base or {}), **{n: float(row[n]) for n in names}} for _, row in design.iterrows()]
 
 
 def _with_target(table: pd.DataFrame, response: str, target: float | None) -> pd.DataFrame:
@@ -53,34 +49,16 @@ def _with_target(table: pd.DataFrame, response: str, target: float | None) -> pd
 
 
 def measure(ev: PointEvaluator, design: pd.DataFrame, factors: Sequence[doe.Factor], response: str,
-            target: float | None = None, paths: Mapping[str, str] | None = None,
-            base: Mapping[str, float] | None = None, conditions: Any = None) -> pd.DataFrame:
+            target: float | None = None, base: Mapping[str, float] | None = None,
+            conditions: Any = None) -> pd.DataFrame:
     """The design table (one row per point, factor columns by name) with `response`, `<response>_se`,
     `n`, `run_ids` and, given a target, `relative_error` and `abs_relative_error_pct`."""
     names = [f.name for f in factors]
-    values = ev.evaluate(_points(design, names, paths, base), conditions)
+    values = ev.evaluate(_points(design, names, base), conditions)
     out = design.reset_index(drop=True).copy()
     for col in (response, f"{response}_se", "n", "run_ids"):
         out[col] = values[col].to_numpy()
     return _with_target(out, response, target)
-
-
-@dataclass
-class Ladder:
-    table: pd.DataFrame  # phase, factor values (actual, coded), response, its se, n, run_ids, errors
-
-
-def ladder(ev: PointEvaluator, factors: Sequence[doe.Factor], levels: int | Sequence[float], response: str,
-           target: float | None = None, paths: Mapping[str, str] | None = None,
-           base: Mapping[str, float] | None = None, decreasing: Sequence[str] | None = None,
-           phase: str = "ladder") -> Ladder:
-    """Run a levels series (`doe.levels_series`: all factors step together from low to high, coded
-    levels or a count) and measure the response at each level."""
-    series = doe.levels_series(list(factors), levels if isinstance(levels, int) else list(levels),
-                               decreasing=list(decreasing) if decreasing else None)
-    table = measure(ev, series, factors, response, target, paths, base)
-    table.insert(0, "phase", phase)
-    return Ladder(table)
 
 
 def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int, int] | None:
@@ -106,11 +84,13 @@ def bracket(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, ta
             max_refinements: int = 3, base: Mapping[str, float] | None = None) -> Bracket:
     """Step every factor from its low to its high together in `levels` equal steps (the paper's Table
     3 ladder of kn = kt) and measure the response. While no two neighbouring levels straddle the
-    target, continue the path beyond its end, every factor times one ratio: the one that would reach
-    the target were the response proportional to the factors, times `overshoot` (at most
-    `max_extensions` levels). A bracket wider than `refine_ratio` (its high over its low) is refined by
-    a ladder of `refine_levels` levels across it (at most `max_refinements` times). Factors and target
-    must be positive (a proportional path). Values on the path are rounded to 4 significant digits
+    target, continue the path beyond the end towards it (upwards where the response rises along the
+    ladder and lies below the target, or falls and lies above it), every factor times one ratio: the
+    one that would reach the target were the response proportional to the factors (or to their
+    inverse, where it falls), times `overshoot` (at most `max_extensions` levels). A bracket wider
+    than `refine_ratio` (its high over its low) is refined by a ladder of `refine_levels` levels
+    across it (at most `max_refinements` times). Factors and target must be positive (a proportional
+    path). Values on the path are rounded to 4 significant digits
     beyond the first ladder, so that a resumed stage finds its runs."""
     lead = factors[0].name
 
@@ -134,9 +114,12 @@ def bracket(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, ta
     while ends is None and extensions < max_extensions:
         rows = table.sort_values(lead, kind="stable")
         below = rows["relative_error"].iloc[-1] < 0  # the target lies above every level run so far
-        edge = rows.iloc[-1] if below else rows.iloc[0]
-        ratio = target / edge[response] if edge[response] > 0 else 10.0
-        step = (float(np.clip(ratio * overshoot, 1.5, 1e5)) if below
+        rising = rows[response].iloc[-1] >= rows[response].iloc[0]
+        up = below == rising
+        edge = rows.iloc[-1] if up else rows.iloc[0]
+        y = float(edge[response])
+        ratio = (target / y if rising else y / target) if y > 0 else (10.0 if up else 0.1)
+        step = (float(np.clip(ratio * overshoot, 1.5, 1e5)) if up
                 else float(np.clip(ratio / overshoot, 1e-5, 1 / 1.5)))
         table = pd.concat([table, run(pd.DataFrame([{f.name: four(edge[f.name] * step) for f in factors}]),
                                       "extension")], ignore_index=True)
@@ -167,13 +150,12 @@ class Screen:
 
 def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kind: str = "fractional",
            generators: str | Sequence[str] | None = None, center: int = 0,
-           paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
-           alpha: float = 0.05) -> Screen:
+           base: Mapping[str, float] | None = None, alpha: float = 0.05) -> Screen:
     """A two-level screening design (`fractional` with generators, `factorial`, or `pb`), its effects
     and Lenth's margin of error; `active` marks effects beyond the ME. With seed replicates the effects
     also carry their standard error, t and p from the pure error (`pure_error`)."""
     design = screen_design(factors, kind, generators, center)
-    data = measure(ev, design, factors, response, paths=paths, base=base)
+    data = measure(ev, design, factors, response, base=base)
     sd, dof = pure_error(data, response)
     res = doe.effects(data, list(factors), response, max_order=1 if kind == "pb" else None, alpha=alpha,
                       se=None if dof == 0 else sd / np.sqrt(data["n"].to_numpy(dtype=float)), dof=dof or None)
@@ -218,14 +200,14 @@ class Steepest:
 
 def steepest(ev: PointEvaluator, data: pd.DataFrame, factors: Sequence[doe.Factor], response: str,
              steps: int = 5, step: float = 1.0, ascent: bool = True, others: Sequence[doe.Factor] = (),
-             paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None) -> Steepest:
+             base: Mapping[str, float] | None = None) -> Steepest:
     """Fit a first-order model to `data` (e.g. a screen's design), follow its steepest path from the
     centre (`steps` steps of `step` coded units) and measure the response along it; the `others`
     (factors not on the path) sit at their midpoints."""
     fit = doe.fit(data, list(factors), response, model="linear")
     path = doe.steepest_path(fit, distances=[i * step for i in range(steps + 1)], ascent=ascent)
-    fixed = {**(base or {}), **{(paths or {}).get(f.name, f.name): f.center for f in others}}
-    measured = measure(ev, path, factors, response, paths=paths, base=fixed)
+    fixed = {**(base or {}), **{f.name: f.center for f in others}}
+    measured = measure(ev, path, factors, response, base=fixed)
     return Steepest(measured, fit.coefficients())
 
 
@@ -240,7 +222,7 @@ class Surface:
 
 def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kind: str = "ccd",
                      alpha: float | str = "rotatable", center: int = 5, target: float | None = None,
-                     paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
+                     base: Mapping[str, float] | None = None,
                      check: Any = None) -> Surface:
     """A central composite (`ccd`, axial distance `alpha`) or Box-Behnken (`bbd`) design, the quadratic
     fit of the response on every seed's run (so the seeds' replicates give the pure error that lack of
@@ -254,7 +236,7 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     if check is not None:
         check(design)
     names = [f.name for f in factors]
-    runs = ev.evaluate_runs(_points(design, names, paths, base))
+    runs = ev.evaluate_runs(_points(design, names, base))
     design = design.reset_index(drop=True)
     data = design.iloc[runs["point"].to_numpy()].reset_index(drop=True)
     data[response] = runs[response].to_numpy(dtype=float)
@@ -311,15 +293,30 @@ class Validation:
 
 
 def validate(ev: PointEvaluator, point: Mapping[str, float], response: str, target: float | None = None,
-             paths: Mapping[str, str] | None = None, base: Mapping[str, float] | None = None,
-             digits: int = 6) -> Validation:
+             base: Mapping[str, float] | None = None, digits: int = 6) -> Validation:
     """Live runs at a point (every seed of the study); the point is rounded to `digits` significant
     digits, so a resumed stage finds the same runs."""
     rounded = {k: float(f"{v:.{digits}g}") for k, v in point.items()}
     design = pd.DataFrame([rounded])
     factors = [doe.Factor(k) for k in rounded]
-    return Validation(measure(ev, design, factors, response, target, paths, base))
+    return Validation(measure(ev, design, factors, response, target, base))
 
 
-__all__ = ["Ladder", "Optimum", "Screen", "Steepest", "Surface", "Validation", "coded_name", "find_bracket",
-           "ladder", "measure", "optimise", "response_surface", "screen", "steepest", "validate"]
+__all__ = [
+    "Bracket",
+    "Optimum",
+    "Screen",
+    "Steepest",
+    "Surface",
+    "Validation",
+    "bracket",
+    "coded_name",
+    "find_bracket",
+    "measure",
+    "optimise",
+    "response_surface",
+    "screen",
+    "screen_design",
+    "steepest",
+    "validate",
+]

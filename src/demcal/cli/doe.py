@@ -86,7 +86,7 @@ def _data(path: str, response: str) -> pd.DataFrame:
     keep = done & measured
     if not keep.all():
         print(f"{path}: {int((~done).sum())} run(s) not done and {int((done & ~measured).sum())} done without "
-              f"{response} (a heap too flat for an angle) left out; {int(keep.sum())} rows analysed", file=sys.stderr)
+              f"{response} left out; {int(keep.sum())} rows analysed", file=sys.stderr)
     out = data[keep].reset_index(drop=True)
     out.attrs.update(data.attrs)
     return out

@@ -162,22 +162,23 @@ def _warn(message: str) -> None:
 def model_groups(results: pd.DataFrame) -> list[tuple[dict[str, object], pd.DataFrame]]:
     """The runs of each model version and design point: (labels, runs) pairs, sorted. The labels are
     `model_version` (only when results has that column; empty for unlabelled runs), `point_index` and
-    the factor values of the point."""
+    the factor values of the point. A point a design repeats (the centre points of a CCD, each with
+    seeds of its own) is one group, its runs pooled as the replicates they are, under the index of its
+    first occurrence."""
     results = results.copy()
-    keys = ["point_index"]
     if MODEL_VERSION in results.columns:
         results[MODEL_VERSION] = results[MODEL_VERSION].fillna("").astype(str)
-        keys.insert(0, MODEL_VERSION)
     if "point_index" not in results.columns:
         results["point_index"] = 0
     factors = [c for c in results.columns if c.startswith(FACTOR_PREFIXES)]
+    keys = [*([MODEL_VERSION] if MODEL_VERSION in results.columns else []), *(factors or ["point_index"])]
     out = []
-    for key, runs in results.groupby(keys, sort=True):
-        labels = dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True))
-        labels["point_index"] = int(labels["point_index"])
+    for _, runs in results.groupby(keys, sort=False, dropna=False):
+        labels = {MODEL_VERSION: runs[MODEL_VERSION].iloc[0]} if MODEL_VERSION in results.columns else {}
+        labels["point_index"] = int(runs["point_index"].min())
         labels.update({c: runs[c].iloc[0] for c in factors})
         out.append((labels, runs))
-    return out
+    return sorted(out, key=lambda group: (str(group[0].get(MODEL_VERSION, "")), group[0]["point_index"]))
 
 
 def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,

@@ -116,9 +116,14 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
     if not (folder / "summary.json").is_file():
         return view
     try:
-        view.summary = json.loads((folder / "summary.json").read_text())
+        summary = json.loads((folder / "summary.json").read_text())
     except json.JSONDecodeError as err:
         raise DemcalError(f"{folder / 'summary.json'}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    if not isinstance(summary, dict) or "stage_file" not in summary:
+        # Written by an older demcal (the bending stage's own loop): its command, run again, reads the
+        # runs on disk and writes the folder anew.
+        return view
+    view.summary = summary
     if (folder / "calibration.csv").is_file():
         view.calibration = read_csv_table(folder / "calibration.csv", "calibration table")
     for name, title in TABLES.items():

@@ -18,6 +18,7 @@ import pandas as pd
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
 from demcal.core.study import Study, read_record
 from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.execution.rundir import RunDir
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS
 from demcal.experiments.base import Experiment
@@ -351,7 +352,8 @@ def run_cost(base: Path, results: pd.DataFrame) -> dict[str, Any]:
     """Engine runs and the CPU hours they cost: wall time times MPI ranks, summed over finished and
     failed runs (their wall_time_s)."""
     wall = pd.to_numeric(results["wall_time_s"], errors="coerce")
-    ranks = [(engine or {}).get("mpi", 1) for engine in _run_records(base, results, "engine.txt")]
+    ranks = [RunDir(base / str(rid)).engine()["mpi"] if (base / str(rid) / "engine.txt").exists() else 1
+             for rid in results["run_id"]]
     ran = wall.notna()
     counts = results["status"].value_counts().to_dict()
     return {"planned": len(results), "ran": int(ran.sum()), "done": int(counts.get("done", 0)),
