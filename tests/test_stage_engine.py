@@ -205,8 +205,9 @@ class KilledOnce(StatusBackend):
 
 
 def test_a_stage_started_again_keeps_the_retry_of_a_run_killed_from_outside(tmp_path: Path) -> None:
-    """The retry seed is the run's own + the study's largest + 10001, whenever asked; a run killed from outside whose retry is
-    done on disk is not run again on resuming, so the point keeps the value it was decided on."""
+    """The retry seed is the run's own + the study's largest + 10001, whenever asked; a run killed from
+    outside whose retry is done on disk is not run again on resuming, so the point keeps the value it
+    was decided on."""
     ev, _ = _evaluator(tmp_path, _angle)
     ev.backend = KilledOnce()
     first = ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
