@@ -191,3 +191,17 @@ def test_replicates_that_all_read_the_same_have_sd_zero_not_rounding(tmp_path):
     path.write_text("experiment,lift_speed,replicate,response,value\n" + rows)
     summary = measurement_summary(load_measurements(path, "repose", ["lift_speed"], ["heap_height_m"]))
     assert summary["meas_sd"].iloc[0] == 0.0 and summary["meas_se"].iloc[0] == 0.0
+
+
+def test_a_repeated_design_point_is_compared_as_one_point_with_all_its_replicates(tmp_path):
+    """The centre points of a design (points 1, 2 and 3 at the same rolling friction, each with a seed
+    of its own) are replicates of one parameter set: one row with n = 3, under the first index."""
+    results = pd.DataFrame({
+        "run_id": list("abcd"), "status": ["done"] * 4, "point_index": [0, 1, 2, 3], "replicate": [1] * 4,
+        "seed": [1, 2, 3, 4], "lift_speed": [0.05] * 4,
+        "contacts.stalk-stalk.rolling_friction": [0.05, 0.1, 0.1, 0.1], "repose_angle_deg": [30.0, 40.0, 41.0, 42.0]})
+    meas = _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.05,1,repose_angle_deg,39\n")
+    table = comparison_table(results, meas)
+    assert list(table["point_index"]) == [0, 1] and list(table["sim_n"]) == [1, 3]
+    assert table["sim_mean"].iloc[1] == pytest.approx(41.0)
+    assert table["sim_se"].iloc[1] == pytest.approx(1 / math.sqrt(3))
