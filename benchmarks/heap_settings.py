@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
 from demcal.engine.dump import read_last_snapshot
+from demcal.errors import DemcalError
 from demcal.experiments.repose.heap import measure_repose
 
 SWEEPS: dict[str, list[Any]] = {

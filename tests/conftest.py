@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine, find_engine
+from demcal.errors import DemcalError
 
 # The paper's stalk and steel (its Table 1), as every test study uses them.
 MATERIALS = """

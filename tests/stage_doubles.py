@@ -95,7 +95,7 @@ def run_stage_resuming(cfg: Any, engine: Any, root: Any, attempts: int = 3) -> d
     import io
 
     from demcal.calibration import stage
-    from demcal.core.errors import DemcalError
+    from demcal.errors import DemcalError
     from demcal.execution.backends import LocalBackend
 
     for attempt in range(attempts):

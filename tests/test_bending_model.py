@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.bond_stiffness import BondStiffness
 from demcal.experiments.bending.datafile import count_lines
 from demcal.experiments.bending.model import BendingModel, Material, Numerics

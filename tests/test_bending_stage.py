@@ -16,7 +16,7 @@ from tests.stage_doubles import PolynomialEvaluator
 from demcal.calibration import stage
 from demcal.calibration.steps import find_bracket
 from demcal.cli import main
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.execution.backends import LocalBackend
 
 KN = "conditions.bond_normal_stiffness"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.bond_stiffness import BondStiffness, bond_types
 from demcal.experiments.bending.datafile import count_lines, data_file_text
 from demcal.experiments.bending.stalk import StalkGeometry, build_stalk, layer_layout

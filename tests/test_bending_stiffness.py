@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.beam import (
     equivalent_beam,
     lattice_cell,

@@ -14,7 +14,7 @@ import pytest
 from tests.test_stage import STAGE, run, write
 
 from demcal.cli import main
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.report.calibration_page import parameter_rows, read_stage, write_calibration_report
 from demcal.report.data import fmt
 

@@ -5,8 +5,8 @@ import math
 import pandas as pd
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.errors import DemcalError
 
 RESULTS = pd.DataFrame({
     "run_id": list("abcdefg"),

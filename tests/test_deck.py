@@ -3,8 +3,8 @@ from __future__ import annotations
 import pytest
 from tests.conftest import small_study_text
 
-from demcal.core.errors import DemcalError
 from demcal.engine import deck
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 from demcal.experiments.repose.experiment import Repose
 

@@ -12,8 +12,8 @@ from tests.conftest import SHORT_BENDING, small_study_text
 
 from demcal import doe
 from demcal.cli import main
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.experiments import load_study
 

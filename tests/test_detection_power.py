@@ -13,13 +13,13 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis import power
 from demcal.diagnosis.fitting import likelihood_ratio_test
 from demcal.diagnosis.search import all_noise, surrogate
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
 from demcal.diagnosis.surrogate import Surrogate
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 RF = "contacts.stalk-stalk.rolling_friction"

@@ -11,7 +11,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
 from demcal.diagnosis.fitting import Calibration, calibrate
@@ -19,6 +18,7 @@ from demcal.diagnosis.search import observations, search
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
 from demcal.diagnosis.surrogate import Surrogate
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 RF = "contacts.stalk-stalk.rolling_friction"

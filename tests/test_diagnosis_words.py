@@ -8,11 +8,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis.candidates import Verdict
 from demcal.diagnosis.loop import _unit_suspects, next_step
 from demcal.diagnosis.search import observations
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 STUDY = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")

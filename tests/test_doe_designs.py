@@ -7,9 +7,9 @@ import pandas as pd
 import pyDOE3
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.doe import designs
 from demcal.doe.factors import Factor, parse_factors
+from demcal.errors import DemcalError
 
 DATA = Path(__file__).parent / "data" / "doe"
 

@@ -8,8 +8,8 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.doe import effects, fit, parse_factors, read_table, steepest_path
+from demcal.errors import DemcalError
 from published import assert_rounds_to
 
 DATA = Path(__file__).parent / "data" / "doe"

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.engine.dump import iter_snapshots, read_dump, read_last_snapshot, write_dump
+from demcal.errors import DemcalError
 
 # Layout copied from a LIGGGHTS-PUBLIC 3.8.0 `dump custom ... id type x y z radius` (note the trailing
 # space after the column names and after every atom line).

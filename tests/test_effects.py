@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.effects import library
+from demcal.errors import DemcalError
 
 GOOD = {"doc": "stalks stick to the walls", "parameters": {"physics.wall_cohesion_energy_density": [0.0, 4e4]},
         "off": {"physics.wall_cohesion_energy_density": 0.0}}

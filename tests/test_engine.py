@@ -4,9 +4,9 @@ import os
 
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.engine import binary as engine_module
 from demcal.engine.binary import Engine, find_engine
+from demcal.errors import DemcalError
 
 
 def test_missing_engine_says_how_to_get_one(monkeypatch):

@@ -10,8 +10,8 @@ import os
 
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import driver, runner
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.repose.heap import DEFAULT_SECTORS, heap_moments, measure_repose, synthetic_cone
 
 R_SPHERE = 0.00215  # sphere radius of the stalk clumps (m)

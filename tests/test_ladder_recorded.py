@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 from tests.test_report_html import Tables
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.loop import add_effect, run_diagnosis
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 from demcal.report.data import fmt
 from demcal.report.diagnosis_page import CANDIDATE_SCORES, write_page

@@ -11,8 +11,8 @@ import pytest
 
 from demcal.cli import main
 from demcal.cli import measure as measure_cli
-from demcal.core.errors import DemcalError
 from demcal.engine.dump import write_dump
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 from demcal.experiments.repose import rig
 from demcal.experiments.repose.experiment import measure_final_heap

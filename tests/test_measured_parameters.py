@@ -14,13 +14,13 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import scenarios as sc
 from demcal.diagnosis.fitting import LR_DRAWS, calibrate, held_out, reachability
 from demcal.diagnosis.loop import confirmed_misfit
 from demcal.diagnosis.settings import read_settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 SLOPE = 2.0     # response per unit of p, at both conditions

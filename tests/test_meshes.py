@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from demcal.cli.run import study_meshes
-from demcal.core.errors import DemcalError
 from demcal.engine import meshes
+from demcal.errors import DemcalError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,7 +11,6 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.compare import comparison_table
 from demcal.diagnosis.misfit import (
     chi_square,
@@ -23,6 +22,7 @@ from demcal.diagnosis.misfit import (
     residual_trends,
     select,
 )
+from demcal.errors import DemcalError
 
 RESPONSE = "repose_angle_deg"
 SPEEDS = (0.02, 0.05, 0.08, 0.11)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from demcal.core.errors import DemcalError
 from demcal.engine import deck
+from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.experiments.base import RunFailed
 from demcal.experiments.mixture.experiment import Mixture, MixtureGeometry

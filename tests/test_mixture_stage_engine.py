@@ -14,7 +14,7 @@ import pytest
 from tests.stage_doubles import run_stage_resuming
 
 from demcal.calibration import stage
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.execution.backends import LocalBackend
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from tests.conftest import SHORT_BENDING, small_study_text
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import PHYSICS
+from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS, load_study
 
 

@@ -14,8 +14,8 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.errors import DemcalError
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.report.build import write_report

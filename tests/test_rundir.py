@@ -2,11 +2,11 @@ from __future__ import annotations
 
 import json
 
-from demcal.core.files import atomic_write
 from demcal.engine.binary import Engine
 from demcal.execution.rundir import RunDir, run_id
 from demcal.experiments import load_study
 from demcal.experiments.repose.experiment import Repose
+from demcal.files import atomic_write
 
 ENGINE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
 

@@ -18,7 +18,7 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main, options
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.execution import slurm
 from demcal.execution.slurm import ClusterResources, TaskState
 

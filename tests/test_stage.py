@@ -18,8 +18,8 @@ from demcal import doe
 from demcal.calibration import stage
 from demcal.cli import main
 from demcal.core.design import resolve_generators
-from demcal.core.errors import DemcalError
 from demcal.doe.table import read_table
+from demcal.errors import DemcalError
 
 ROOT = Path(__file__).resolve().parents[1]
 SS, ST = "contacts.stalk-stalk.", "contacts.stalk-steel."

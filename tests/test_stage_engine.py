@@ -15,8 +15,8 @@ from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.calibration.stage import describe
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 A, B, C, D = "contacts.stalk-stalk.restitution", "contacts.stalk-stalk.static_friction", \

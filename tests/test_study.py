@@ -6,8 +6,8 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main
-from demcal.core.errors import DemcalError
 from demcal.core.physics import rayleigh_time, youngs_modulus
+from demcal.errors import DemcalError
 from demcal.experiments import load_study
 
 ROOT = Path(__file__).resolve().parents[1]

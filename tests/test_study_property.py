@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from tests.conftest import SHORT_BENDING, small_study_text
 
 from demcal.cli import main
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.experiments import load_study
 

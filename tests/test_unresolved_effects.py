@@ -19,11 +19,11 @@ import pandas as pd
 import pytest
 from tests.conftest import SHORT_BENDING
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.search import _suggest, fill_measurement_noise
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import design_problem
 from demcal.diagnosis.surrogate import Surrogate
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.experiments import load_study
 

@@ -31,9 +31,9 @@ from typing import Any, TextIO
 
 import pandas as pd
 
-from demcal.core.errors import DemcalError
 from demcal.core.study import Study
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import driver, runner
 from demcal.execution.backends import Backend
 

@@ -55,14 +55,14 @@ from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.schema import Field, check_range, check_section, parameter_fields, quote, read_toml
 from demcal.core.study import Study
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.execution.backends import Backend
 from demcal.experiments import load_study
+from demcal.files import atomic_write, json_ready, read_csv_table
 
 STEPS = ("screen", "bracket", "steepest", "response_surface", "optimise", "validate")
 NEEDS = {"steepest": "screen", "optimise": "response_surface", "validate": "optimise"}

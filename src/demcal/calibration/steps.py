@@ -27,8 +27,8 @@ import numpy as np
 import pandas as pd
 
 from demcal import doe
-from demcal.core.errors import DemcalError
 from demcal.doe.designs import coded_name
+from demcal.errors import DemcalError
 
 
 class PointEvaluator(Protocol):

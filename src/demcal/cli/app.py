@@ -12,7 +12,7 @@ import os
 import sys
 
 from demcal import __version__
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 DESCRIPTION = """\
 demcal calibrates DEM (discrete element method) parameters of wheat stalks and seeds by running the

@@ -21,12 +21,12 @@ from demcal.cli.options import (
     workers_argument,
 )
 from demcal.cli.run import compared
-from demcal.core.files import json_ready
 from demcal.diagnosis.compare import measurement_conditions
 from demcal.diagnosis.diagnose import diagnose, write_diagnosis
 from demcal.engine.binary import find_engine
 from demcal.execution import runner
 from demcal.experiments import EXPERIMENTS, load_study
+from demcal.files import json_ready
 from demcal.report.diagnosis_page import write_page
 
 

@@ -14,14 +14,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, json_ready, write_outputs
 from demcal.doe import designs, plots
 from demcal.doe.effects import effects
 from demcal.doe.factors import parse_factors
 from demcal.doe.models import fit
 from demcal.doe.optimize import optimize_to_target, steepest_path
 from demcal.doe.table import read_table
+from demcal.errors import DemcalError
+from demcal.files import atomic_write, json_ready, write_outputs
 
 KINDS = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
 

@@ -15,7 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.repose.heap import DEFAULT_FIT_RANGE, DEFAULT_SECTORS, default_settings, measure_dump
 
 __all__ = ["parse_fit_range", "register", "run_repose"]

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from demcal.core.cluster import CLUSTER_FIELDS
-from demcal.core.errors import DemcalError
 from demcal.core.study import Study
+from demcal.errors import DemcalError
 from demcal.execution import runner, slurm
 from demcal.execution.backends import Backend, LocalBackend
 from demcal.execution.driver import Stopper

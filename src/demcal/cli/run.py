@@ -24,15 +24,15 @@ from demcal.cli.options import (
     subcommand,
     workers_argument,
 )
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write
 from demcal.core.study import Study
 from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.engine.binary import find_engine
+from demcal.errors import DemcalError
 from demcal.execution import runner, slurm
 from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
+from demcal.files import atomic_write
 from demcal.report.build import write_report
 
 

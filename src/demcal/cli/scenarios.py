@@ -20,8 +20,8 @@ from demcal.cli.options import (
     subcommand,
     workers_argument,
 )
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, read_csv_table
+from demcal.errors import DemcalError
+from demcal.files import atomic_write, read_csv_table
 
 if TYPE_CHECKING:  # the study module loads with the command that needs it
     from demcal.core.study import Study

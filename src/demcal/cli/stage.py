@@ -15,8 +15,8 @@ from demcal.cli.options import (
     runs_dir_argument,
     workers_argument,
 )
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import find_engine
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.experiments import load_study
 

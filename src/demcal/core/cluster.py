@@ -9,8 +9,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import Field, check_section
+from demcal.errors import DemcalError
 
 CONTROL_CHARS = re.compile(r"[\x00-\x1f\x7f]")
 _PREAMBLE_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # tab and newline are allowed

@@ -20,9 +20,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import read_csv_table
 from demcal.core.schema import Field, parameter_fields, quote
+from demcal.errors import DemcalError
+from demcal.files import read_csv_table
 
 GENERATED = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
 KINDS = ("baseline", "table", *GENERATED)

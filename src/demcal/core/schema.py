@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import read_text_file
+from demcal.errors import DemcalError
+from demcal.files import read_text_file
 
 # A study name becomes a folder name (runs/<name>/) and reaches the decks: match it whole (fullmatch; `$`
 # alone would let a final newline through) and keep it well below the file-system limit of 255 bytes.

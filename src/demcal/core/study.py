@@ -20,7 +20,6 @@ from typing import Any
 
 from demcal.core.cluster import ClusterResources
 from demcal.core.design import DESIGN_FIELDS, design_points
-from demcal.core.errors import DemcalError
 from demcal.core.schema import (
     CONTACT,
     MATERIAL,
@@ -40,6 +39,7 @@ from demcal.core.schema import (
     table,
     tables,
 )
+from demcal.errors import DemcalError
 
 
 @dataclass(frozen=True)

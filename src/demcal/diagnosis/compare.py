@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import read_csv_table
+from demcal.errors import DemcalError
+from demcal.files import read_csv_table
 
 FIXED = ("experiment", "replicate", "response", "value")
 SUMMARY = ("experiment", "response", "mean", "sd", "n")

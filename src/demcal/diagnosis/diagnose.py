@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, json_ready
 from demcal.diagnosis import misfit
 from demcal.diagnosis.compare import MODEL_VERSION
 from demcal.diagnosis.misfit import MIN_LEVELS
+from demcal.errors import DemcalError
+from demcal.files import atomic_write, json_ready
 
 ALPHA = 0.05
 

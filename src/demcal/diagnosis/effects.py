@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import parameter_fields
 from demcal.core.study import Study
+from demcal.errors import DemcalError
 
 LIBRARY = Path(__file__).with_name("library.toml")
 NAME_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789_")

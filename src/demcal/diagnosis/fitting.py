@@ -30,8 +30,8 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.surrogate import Surrogate, basis
+from demcal.errors import DemcalError
 
 MEAS = ("meas_mean", "meas_se")
 # Parameters measured apart from the experiment (a segment's thickness on the samples): path -> (mean,

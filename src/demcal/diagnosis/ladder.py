@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, read_text_file
 from demcal.diagnosis.fitting import Calibration
+from demcal.errors import DemcalError
+from demcal.files import atomic_write, read_text_file
 
 LADDER_COLUMNS = ["rung", "model", "effects", "parameters", "chi2", "dof", "chi2_per_dof", "p_value",
                   "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_p",

@@ -24,8 +24,6 @@ import pandas as pd
 from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, json_ready, read_csv_table
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, power
@@ -37,7 +35,9 @@ from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
+from demcal.files import atomic_write, json_ready, read_csv_table
 
 
 def measured(study: Study, path: Path | None = None) -> pd.DataFrame:

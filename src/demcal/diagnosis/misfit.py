@@ -26,8 +26,8 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.core.errors import DemcalError
 from demcal.diagnosis.compare import COLUMNS, FACTOR_PREFIXES, MODEL_VERSION
+from demcal.errors import DemcalError
 
 
 @dataclass(frozen=True)

@@ -23,13 +23,13 @@ import numpy as np
 import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
-from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Study
 from demcal.diagnosis.search import detection_at, search, simulation_share
 from demcal.diagnosis.settings import Settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
 
 POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (below 101); `pool_seeds` sets how many

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
 from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
@@ -20,6 +19,7 @@ from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered, 
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import data_points, design_problem, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
+from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
 
 

@@ -24,10 +24,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import Field, check_range, check_section, parameter_fields
 from demcal.core.study import Study
 from demcal.diagnosis.effects import Effect, library
+from demcal.errors import DemcalError
 
 FIELDS = {
     "levels": Field(int, default=3, low=3, high=7, doc="levels of each parameter in the design"),

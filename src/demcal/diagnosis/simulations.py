@@ -26,11 +26,11 @@ import numpy as np
 import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
-from demcal.core.errors import DemcalError
 from demcal.core.study import Study
 from demcal.diagnosis.effects import Effect, apply
 from demcal.diagnosis.settings import Settings
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.execution.backends import Backend
 

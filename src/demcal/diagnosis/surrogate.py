@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 
 def basis(coded: np.ndarray, degree: int) -> np.ndarray:

@@ -26,8 +26,8 @@ import numpy as np
 import pandas as pd
 import pyDOE3
 
-from demcal.core.errors import DemcalError
 from demcal.doe.factors import NAME_PATTERN, Factor, check_unique
+from demcal.errors import DemcalError
 
 CODED_SUFFIX = "_coded"
 # Largest design built: its size is checked before any array is allocated (2^40 rows would not fit).

@@ -11,9 +11,9 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.doe.factors import Factor, check_unique
 from demcal.doe.table import validate_table
+from demcal.errors import DemcalError
 
 
 @dataclass

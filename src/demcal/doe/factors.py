@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 # Matched whole (fullmatch). '-' is allowed after the first character so that a study's parameter paths
 # (contacts.stalk-stalk.restitution) are factor names as they stand; it never starts a name, so the sign

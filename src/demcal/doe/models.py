@@ -25,9 +25,9 @@ import pandas as pd
 import statsmodels.api as sm
 from scipy import stats
 
-from demcal.core.errors import DemcalError
 from demcal.doe.factors import NAME_PATTERN, Factor, check_unique
 from demcal.doe.table import validate_table
+from demcal.errors import DemcalError
 
 Term = tuple[int, ...]  # exponent of each factor, in factor order
 

@@ -10,9 +10,9 @@ import numpy as np
 import pandas as pd
 from scipy import optimize as sopt
 
-from demcal.core.errors import DemcalError
 from demcal.doe.designs import coded_name
 from demcal.doe.models import FitResult
+from demcal.errors import DemcalError
 
 
 def _box(fit: FitResult, bounds: list[tuple[float, float]] | None) -> np.ndarray:

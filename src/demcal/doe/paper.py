@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from demcal.core.errors import DemcalError
 from demcal.doe.effects import effects
 from demcal.doe.factors import Factor, parse_factors
 from demcal.doe.models import FitResult, fit
 from demcal.doe.optimize import optimize_to_target
 from demcal.doe.table import read_table
+from demcal.errors import DemcalError
 
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "tests" / "data" / "doe"
 
@@ -274,7 +274,7 @@ def summary_markdown(tables: dict[str, pd.DataFrame]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry: ``python -m demcal.doe.paper --out DIR``."""
-    from demcal.core.files import write_outputs
+    from demcal.files import write_outputs
 
     parser = argparse.ArgumentParser(prog="python -m demcal.doe.paper", description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="output directory")

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import one_line, read_text_file
 from demcal.doe.factors import Factor
+from demcal.errors import DemcalError
+from demcal.files import one_line, read_text_file
 
 
 def read_table(path: str | Path) -> pd.DataFrame:

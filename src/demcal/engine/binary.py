@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 INSTALL_HINT = ("install LIGGGHTS-PUBLIC 3.8 (Debian/Ubuntu: apt-get install -y --no-install-recommends "
                 "liggghts; `make demo` and `make test` do this when run as root), or point "

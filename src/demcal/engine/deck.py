@@ -17,7 +17,7 @@ from typing import Any
 
 import jinja2
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no final newline
 

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 __all__ = [
     "DEFAULT_REQUIRED",

@@ -15,7 +15,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 
 def tube(radius: float, height: float, z0: float = 0.0, facets: int = 64, rings: int = 8) -> meshio.Mesh:

@@ -16,8 +16,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Any, Protocol, TextIO
 
-from demcal.core.errors import DemcalError
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import driver
 from demcal.execution.rundir import Held, RunDir, describe_owner
 

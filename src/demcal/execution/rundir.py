@@ -27,10 +27,10 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import UMASK, atomic_write
 from demcal.core.study import Case, read_case, read_record
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
+from demcal.files import UMASK, atomic_write
 
 ID_LENGTH = 16
 

@@ -18,14 +18,14 @@ from typing import Any, TextIO
 
 import pandas as pd
 
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write
 from demcal.core.study import Case, Study
 from demcal.engine.binary import Engine
+from demcal.errors import DemcalError
 from demcal.execution import driver
 from demcal.execution.backends import Backend, LocalBackend
 from demcal.execution.rundir import STATES, Held, RunDir, run_id
 from demcal.experiments import EXPERIMENTS
+from demcal.files import atomic_write
 
 RESULT_META = ["run_id", "status", "point_index", "replicate", "seed"]
 # Shortest interval (s) between two rewrites of results.csv while a batch runs: rebuilding it reads

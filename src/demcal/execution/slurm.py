@@ -43,7 +43,7 @@ from demcal.core.cluster import (
     format_time_limit,
     parse_time_limit,
 )
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 # --- the batch script --------------------------------------------------------------------------
 

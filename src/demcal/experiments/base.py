@@ -12,9 +12,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Case
+from demcal.errors import DemcalError
 
 # A thermo line of LIGGGHTS: the step count first, then numbers (decks print `thermo_style custom step ...`).
 THERMO_LINE = re.compile(rb"^[ \t]*(\d+)(?:[ \t]+[-+0-9.eEnaif]+){2,}[ \t\r]*$", re.MULTILINE)

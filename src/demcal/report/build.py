@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from demcal.core.files import atomic_write
 from demcal.core.study import Study
+from demcal.files import atomic_write
 from demcal.report import html, markdown
 from demcal.report.page import build
 

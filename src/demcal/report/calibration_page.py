@@ -31,12 +31,12 @@ from matplotlib.figure import Figure as MplFigure
 
 from demcal import __version__, doe
 from demcal.calibration.stage import stage_header
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, read_csv_table
 from demcal.core.schema import parameter_fields
 from demcal.doe import plots
 from demcal.engine.deck import template_dir
+from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
+from demcal.files import atomic_write, read_csv_table
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure

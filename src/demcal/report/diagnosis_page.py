@@ -13,10 +13,10 @@ import jinja2
 import pandas as pd
 
 from demcal import __version__
-from demcal.core.errors import DemcalError
-from demcal.core.files import atomic_write, read_csv_table
 from demcal.core.study import Study
 from demcal.engine.deck import template_dir
+from demcal.errors import DemcalError
+from demcal.files import atomic_write, read_csv_table
 from demcal.report.data import MISSING, frame_table
 from demcal.report.figures import Figure
 from demcal.report.html import _environment, image

@@ -12,8 +12,8 @@ import jinja2
 from markupsafe import Markup, escape
 
 from demcal import __version__
-from demcal.core.errors import DemcalError
 from demcal.engine.deck import template_dir
+from demcal.errors import DemcalError
 from demcal.report.data import MISSING, fmt
 from demcal.report.figures import Figure
 

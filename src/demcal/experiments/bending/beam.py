@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.bond_stiffness import BondStiffness, ring_chord, spring_constants
 from demcal.experiments.bending.stalk import Stalk
 

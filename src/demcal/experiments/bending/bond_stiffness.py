@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.stalk import Stalk
 
 

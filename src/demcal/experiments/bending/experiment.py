@@ -16,10 +16,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
 from demcal.core.schema import Field
 from demcal.core.study import Case
 from demcal.engine import deck
+from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed
 from demcal.experiments.bending import force_curve
 from demcal.experiments.bending.bond_stiffness import BondStiffness

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 
 class CurveError(DemcalError):

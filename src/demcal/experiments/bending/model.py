@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.bending.beam import EquivalentBeam, equivalent_beam
 from demcal.experiments.bending.bond_stiffness import BondStiffness, BondType, bond_types, spring_constants
 from demcal.experiments.bending.datafile import data_file_text

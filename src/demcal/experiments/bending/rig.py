@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
 from demcal.engine.meshes import cylinder_rod, stl_text
+from demcal.errors import DemcalError
 from demcal.experiments.bending.stalk import Stalk
 
 

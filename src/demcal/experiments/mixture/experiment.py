@@ -18,11 +18,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
 from demcal.core.physics import rayleigh_time, youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case
+from demcal.errors import DemcalError
 from demcal.experiments.mixture.seed import MAX_SPHERES, MIN_SPHERES, SeedClump, seed_clump
 from demcal.experiments.repose.experiment import Repose
 from demcal.experiments.repose.heap import ReposeResult

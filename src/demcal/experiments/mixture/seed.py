@@ -24,7 +24,7 @@ from functools import cache
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.repose.rig import axial_union_volume
 
 MIN_SPHERES = 3

@@ -13,11 +13,11 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, ClassVar
 
-from demcal.core.errors import DemcalError
 from demcal.core.physics import rayleigh_time, youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case, read_case
+from demcal.errors import DemcalError
 from demcal.experiments.base import RunFailed
 from demcal.experiments.repose.heap import ReposeResult
 from demcal.experiments.repose.rig import (

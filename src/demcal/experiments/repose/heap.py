@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 __all__ = [
     "DEFAULT_FIT_RANGE",

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 from demcal.experiments.repose.heap import ReposeResult
 
 if TYPE_CHECKING:  # matplotlib loads only when a figure is drawn (`_pyplot`)

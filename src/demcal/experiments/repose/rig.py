@@ -20,12 +20,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from demcal.core.errors import DemcalError
 from demcal.core.physics import youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.study import Case, read_case
 from demcal.engine import deck, meshes
 from demcal.engine.dump import read_dump
+from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed, last_thermo_step
 from demcal.experiments.repose.heap import (
     DEFAULT_SECTORS,

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from demcal.core.errors import DemcalError
+from demcal.errors import DemcalError
 
 if TYPE_CHECKING:
     import pandas as pd
