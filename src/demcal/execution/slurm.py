@@ -1,8 +1,8 @@
 """The Slurm client: a study's pending runs as one job array, one run folder per array task.
 
 The functions at the edge call Slurm's commands (`submit` -> sbatch, `poll` -> squeue and sacct,
-`cancel` -> scancel, and `wait_array`, which polls); `SlurmBackend` drives them and settles each
-finished task's run folder (its status.json). The rest is pure.
+`cancel` -> scancel); `poll_rounds` is the one polling loop, which `wait_array` (one array) and
+`SlurmBackend` (its batch's arrays, settling each finished task's run folder) both consume. The rest is pure.
 
 - `ClusterResources` (demcal.core.cluster, with the `[cluster]` schema `CLUSTER_FIELDS`) holds the
   validated values of a study's `[cluster]` section, overridden from the command line
@@ -31,7 +31,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -447,22 +447,36 @@ def cancel(job_id: str) -> None:
         raise DemcalError(f"scancel {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
 
 
+def poll_rounds(arrays: Callable[[], Iterable[tuple[str, int | None]]], interval: float,
+                timeout: float | None = None,
+                sleep: Callable[[float], None] = time.sleep) -> Iterator[dict[str, dict[int, TaskState]]]:
+    """The one polling loop: each round polls every array `arrays()` names (job id, tasks; one squeue
+    call each) and yields their states, then sleeps `interval` seconds until the caller asks for the
+    next round. The caller stops when it has what it waits for. DemcalError after `timeout` seconds."""
+    started = time.monotonic()
+    while True:
+        sizes = dict(arrays())
+        states = {job_id: poll(job_id, n_tasks) for job_id, n_tasks in sizes.items()}
+        yield states
+        if timeout is not None and time.monotonic() - started > timeout:
+            raise DemcalError(f"Slurm array {', '.join(states)} not finished after {timeout:g} s: "
+                              + "; ".join(summary(st, sizes[j]) for j, st in states.items()))
+        sleep(interval)
+
+
 def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float | None = None,
                on_poll: Callable[[dict[int, TaskState]], None] | None = None,
                sleep: Callable[[float], None] = time.sleep) -> dict[int, TaskState]:
-    """Poll every `interval` seconds (one squeue call each) until every task has finished or left
-    the queue; call `on_poll` with each poll's states. DemcalError after `timeout` seconds."""
-    started = time.monotonic()
-    while True:
-        states = poll(job_id, n_tasks)
+    """Poll one array every `interval` seconds until every task has finished or left the queue; call
+    `on_poll` with each poll's states. DemcalError after `timeout` seconds."""
+    for states in poll_rounds(lambda: [(job_id, n_tasks)], interval, timeout, sleep):
+        tasks = states[job_id]
         if on_poll:
-            on_poll(states)
+            on_poll(tasks)
         # A task missing from the answer has left the queue (and there is no accounting to ask).
-        if all(st.finished for st in states.values()):
-            return states
-        if timeout is not None and time.monotonic() - started > timeout:
-            raise DemcalError(f"Slurm array {job_id} not finished after {timeout:g} s: {summary(states, n_tasks)}")
-        sleep(interval)
+        if all(st.finished for st in tasks.values()):
+            break
+    return tasks
 
 
 # --- the backend: a study's runs as arrays ------------------------------------------------------
@@ -570,22 +584,25 @@ class SlurmBackend:
                  on_tick: Callable[[Sequence[Any]], None] | None) -> None:
         """Poll every array once per interval until each task has finished; report each run once."""
         left = dict(tasks)
-        while left:
+
+        def arrays() -> list[tuple[str, int | None]]:
+            return [(a, self.arrays.get(a)) for a in sorted({k.split("_")[0] for k in left})]
+
+        for states in poll_rounds(arrays, self.interval):
             running = []
-            for array in sorted({k.split("_")[0] for k in left}):
-                states = poll(array, self.arrays.get(array))
-                for key in [k for k in left if k.split("_")[0] == array]:
-                    st = states.get(int(key.split("_")[1]))
-                    if st is not None and st.alive:
-                        if st.state == "RUNNING":
-                            running.append(left[key].run)
-                        continue
-                    job = left.pop(key)
-                    on_done(job.run, settle(job.run, st, key, self.folder))
-            if left:
-                if on_tick is not None:
-                    on_tick(running)
-                time.sleep(self.interval)
+            for key in list(left):
+                array, task = key.split("_")
+                st = states[array].get(int(task))
+                if st is not None and st.alive:
+                    if st.state == "RUNNING":
+                        running.append(left[key].run)
+                    continue
+                job = left.pop(key)
+                on_done(job.run, settle(job.run, st, key, self.folder))
+            if not left:
+                return
+            if on_tick is not None:
+                on_tick(running)
 
 
 def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
@@ -649,6 +666,7 @@ __all__ = [
     "parse_squeue_json",
     "parse_time_limit",
     "poll",
+    "poll_rounds",
     "queue_states",
     "read_task_list",
     "settle",
