@@ -352,7 +352,7 @@ def test_effects_and_steepest_bad_input_write_nothing(tmp_path, capsys):
         ]
     )
     assert rc == 2
-    assert "--distances entry 'x' is not a number" in capsys.readouterr().err
+    assert "--distances entry: 'x' is not a number" in capsys.readouterr().err
     assert not path.exists()
 
 

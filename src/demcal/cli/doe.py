@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import pandas as pd
 
 from demcal.doe import designs, plots
 from demcal.doe.effects import effects
-from demcal.doe.factors import parse_factors
+from demcal.doe.factors import parse_factors, parse_number
 from demcal.doe.models import fit
 from demcal.doe.optimize import optimize_to_target, steepest_path
 from demcal.doe.table import read_table
@@ -61,16 +60,8 @@ def _int(text: str | None, what: str, default: int | None = None, low: int | Non
 
 
 def _float(text: str | None, what: str) -> float | None:
-    """A finite number option; DemcalError naming the option for text, nan or inf."""
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise DemcalError(f"{what} {text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise DemcalError(f"{what} must be a finite number (got {text!r})")
-    return value
+    """An optional number option (None when not given)."""
+    return None if text is None else parse_number(text, what)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -78,7 +78,8 @@ class Factor:
         return self.name if self.low is None else f"{self.name}={self.low:g}:{self.high:g}"
 
 
-def _number(text: str, what: str) -> float:
+def parse_number(text: str, what: str) -> float:
+    """A finite number from a command-line text; DemcalError naming `what` for text, nan or inf."""
     try:
         value = float(text)
     except ValueError:
@@ -102,8 +103,8 @@ def parse_factors(spec: str) -> list[Factor]:
             parts = rng.split(":")
             if len(parts) != 2:
                 raise DemcalError(f"factor {name}: range {rng!r} must be low:high")
-            low = _number(parts[0].strip(), f"factor {name} low")
-            high = _number(parts[1].strip(), f"factor {name} high")
+            low = parse_number(parts[0].strip(), f"factor {name} low")
+            high = parse_number(parts[1].strip(), f"factor {name} high")
             factors.append(Factor(name, low, high))
         else:
             factors.append(Factor(item))
