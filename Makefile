@@ -134,7 +134,7 @@ report: $(STAMP)
 	$(DEMCAL) calibration-report $(STAGES)
 
 paper-doe: $(STAMP)
-	$(PY) -m demcal.doe.paper --out runs/paper-doe
+	$(DEMCAL) doe paper --out runs/paper-doe
 
 # Hidden-effect scenarios (docs/scenarios.md). Recording runs the engine for a long time, once; it resumes
 # where it stopped and writes small CSV tables into studies/scenarios/recorded/ (committed).

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from demcal.cli.app import main as cli_main
 from demcal.doe import Factor, effects, fit, optimize_to_target, parse_factors, read_table, reduce_model
-from demcal.doe import paper as paper_mod
 from published import assert_rounds_to, rounds_to
 
 DATA = Path(__file__).parent / "data" / "doe"
@@ -268,7 +268,7 @@ def test_stalk_seed_optimum_lies_on_the_target_contour(t14):
 
 def test_paper_reproduction_report(tmp_path):
     out = tmp_path / "paper-doe"
-    assert paper_mod.main(["--out", str(out)]) == 0
+    assert cli_main(["doe", "paper", "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} >= {"summary.md", "all.csv", "table12_eq2_eq3.csv"}
     allrows = pd.read_csv(out / "all.csv")
     bad = allrows[allrows.status == "discrepancy"]

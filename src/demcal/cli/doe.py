@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from demcal.doe import designs, plots
+from demcal.doe import designs, paper, plots
 from demcal.doe.effects import effects
 from demcal.doe.factors import parse_factors, parse_number
 from demcal.doe.models import fit
@@ -230,6 +230,18 @@ def cmd_steepest(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_paper(args: argparse.Namespace) -> int:
+    """The reference paper's DOE tables recomputed beside the published values."""
+    tables = paper.reproduce(Path(args.data))
+    out = Path(args.out)
+    write_outputs(out, paper.output_files(tables))
+    counts = pd.concat(tables.values()).status.value_counts()
+    print(f"wrote {len(tables) + 2} files to {out}: {int(counts.sum())} published values, "
+          f"{counts.get('match', 0)} reproduced, {counts.get('discrepancy', 0)} discrepancies, "
+          f"{counts.get('other solution', 0)} where the target has other solutions")
+    return 0
+
+
 def _leaf(sub: argparse._SubParsersAction, name: str, summary: str, details: str,
           example: str) -> argparse.ArgumentParser:
     """A ``doe`` sub-command whose help says what it reads and writes, with an example."""
@@ -305,3 +317,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--descent", action="store_true", help="steepest descent instead of ascent")
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_steepest)
+
+    p = _leaf(sub, "paper", "the reference paper's DOE tables recomputed beside the published values",
+              "Reads the paper's transcribed tables (--data); writes one CSV per published table (item,\n"
+              "quantity, published, recomputed, difference, status, note), all.csv and summary.md into --out.\n"
+              "A value matches when it agrees within half a unit of its last printed digit\n"
+              "(docs/paper-reproduction.md).",
+              "demcal doe paper --out runs/paper-doe")
+    p.add_argument("--data", default=str(paper.DEFAULT_DATA), help="directory of the transcribed tables")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_paper)

@@ -1,6 +1,6 @@
 """Recompute the DOE tables of the reference paper and set them beside the published values.
 
-Usage: ``python -m demcal.doe.paper --out runs/paper-doe [--data tests/data/doe]``. Writes one CSV per
+`demcal doe paper --out runs/paper-doe [--data tests/data/doe]` (`make paper-doe`) writes one CSV per
 published table (``item, quantity, published, recomputed, difference, status, note``), ``all.csv``
 and ``summary.md``. A value "matches" when it agrees within half a unit of the last printed digit.
 See docs/paper-reproduction.md for the discussion of every discrepancy.
@@ -8,8 +8,6 @@ See docs/paper-reproduction.md for the discussion of every discrepancy.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass
 from decimal import Decimal
 from pathlib import Path
@@ -272,31 +270,10 @@ def summary_markdown(tables: dict[str, pd.DataFrame]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry: ``python -m demcal.doe.paper --out DIR``."""
-    from demcal.files import write_outputs
-
-    parser = argparse.ArgumentParser(prog="python -m demcal.doe.paper", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--data", default=str(DEFAULT_DATA), help="directory with the transcribed tables")
-    args = parser.parse_args(argv)
-    try:
-        tables = reproduce(Path(args.data))
-    except DemcalError as err:
-        print(f"demcal: error: {err}", file=sys.stderr)
-        return err.exit_code
+def output_files(tables: dict[str, pd.DataFrame]) -> dict[str, bytes]:
+    """The files `demcal doe paper` writes: one CSV per table, ``all.csv`` and ``summary.md``."""
     files = {f"{k}.csv": v.to_csv(index=False, float_format="%.10g").encode() for k, v in tables.items()}
-    allrows = pd.concat([v.assign(table=k) for k, v in tables.items()], ignore_index=True)
-    files["all.csv"] = allrows.to_csv(index=False, float_format="%.10g").encode()
+    files["all.csv"] = pd.concat([v.assign(table=k) for k, v in tables.items()],
+                                 ignore_index=True).to_csv(index=False, float_format="%.10g").encode()
     files["summary.md"] = summary_markdown(tables).encode()
-    write_outputs(Path(args.out), files)
-    c = allrows.status.value_counts()
-    print(f"wrote {len(files)} files to {args.out}: {len(allrows)} published values, "
-          f"{c.get('match', 0)} reproduced, {c.get('discrepancy', 0)} discrepancies, "
-          f"{c.get('other solution', 0)} where the target has other solutions")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-
+    return files
