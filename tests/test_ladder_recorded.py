@@ -130,7 +130,7 @@ def test_a_model_on_a_switch_is_diagnosed_without_base_runs_on_disk() -> None:
     # disk) only its own and its candidates' designs: the measurements are then judged without the base's
     # surfaces, not refused for their lack. Its runs here are the base's relabelled, as a switch that moved
     # nothing would give, so it must calibrate as the base does.
-    from demcal.diagnosis.effects import library
+    from demcal.diagnosis.effect_library import library
     from demcal.diagnosis.loop import measured, settings_for
     from demcal.diagnosis.search import observations, search
 

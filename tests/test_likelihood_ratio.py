@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from demcal.diagnosis.effects import library
+from demcal.diagnosis.effect_library import library
 from demcal.diagnosis.fitting import LR_DRAWS, likelihood_ratio_test
 from demcal.diagnosis.surrogate import Surrogate
 from demcal.experiments import load_study

@@ -29,7 +29,7 @@ from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, power
 from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import load_measurements, measurement_summary, sample_stats
-from demcal.diagnosis.effects import Effect
+from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings

@@ -14,7 +14,7 @@ import pandas as pd
 from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
-from demcal.diagnosis.effects import Effect
+from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import data_points, design_problem, label

@@ -26,7 +26,7 @@ from typing import Any
 
 from demcal.core.schema import Field, check_range, check_section, parameter_fields
 from demcal.core.study import Study
-from demcal.diagnosis.effects import Effect, library
+from demcal.diagnosis.effect_library import Effect, library
 from demcal.errors import DemcalError
 
 FIELDS = {

@@ -1,6 +1,6 @@
 """The simulation designs of a diagnosis: engine runs over parameters x conditions, per model version.
 
-A model version is the study with a sequence of effects switched on (`effects.apply`), labelled by
+A model version is the study with a sequence of effects switched on (`effect_library.apply`), labelled by
 their names joined with '.' ("base" for none). Its design crosses the levels of every parameter it
 calibrates (the [diagnosis] parameters, then each effect's own) with the study's condition series and
 seeds, the same seeds at every point. Those common random numbers buy nothing measurable in these
@@ -27,7 +27,7 @@ import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.study import Study
-from demcal.diagnosis.effects import Effect, apply
+from demcal.diagnosis.effect_library import Effect, apply
 from demcal.diagnosis.settings import Settings
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError

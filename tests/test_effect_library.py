@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from demcal.diagnosis.effects import library
+from demcal.diagnosis.effect_library import library
 from demcal.errors import DemcalError
 
 GOOD = {"doc": "stalks stick to the walls", "parameters": {"physics.wall_cohesion_energy_density": [0.0, 4e4]},
