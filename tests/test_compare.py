@@ -205,3 +205,26 @@ def test_a_repeated_design_point_is_compared_as_one_point_with_all_its_replicate
     assert list(table["point_index"]) == [0, 1] and list(table["sim_n"]) == [1, 3]
     assert table["sim_mean"].iloc[1] == pytest.approx(41.0)
     assert table["sim_se"].iloc[1] == pytest.approx(1 / math.sqrt(3))
+
+
+@pytest.mark.parametrize(("experiment", "text", "message"), [
+    # A force given with the rig's sign (compression negative) would read as a misfit of twice its size.
+    ("bending", "experiment,span,replicate,response,value\nbending,0.1,1,force_at_deflection_N,0.6\n"
+                "bending,0.1,2,force_at_deflection_N,-0.6\n",
+     r"line 3 value: force_at_deflection_N = -0.6 is outside its physical range \[0, inf\)"),
+    ("repose", "experiment,segments,response,mean,sd,n\nrepose,160,repose_angle_deg,120,3,10\n",
+     r"line 2 mean: repose_angle_deg = 120 is outside its physical range \[0, 90\]"),
+    ("mixture", "experiment,replicate,response,value\nmixture,1,seed_mass_fraction_in_heap,45\n",
+     r"seed_mass_fraction_in_heap = 45 is outside its physical range \[0, 1\]"),
+])
+def test_a_measurement_outside_its_physical_range_is_refused_with_its_line(tmp_path, experiment, text, message):
+    from demcal.experiments import EXPERIMENTS
+
+    spec = EXPERIMENTS[experiment]
+    path = tmp_path / "m.csv"
+    path.write_text(text)
+    with pytest.raises(DemcalError, match=message):
+        load_measurements(path, experiment, list(spec.conditions), list(spec.responses),
+                          limits=spec.response_limits)
+    # Without the limits the file reads: the check is the limits' own.
+    assert len(load_measurements(path, experiment, list(spec.conditions), list(spec.responses)))

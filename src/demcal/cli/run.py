@@ -25,7 +25,7 @@ from demcal.cli.options import (
     workers_argument,
 )
 from demcal.core.study import Study
-from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.diagnosis.compare import comparison_table, load_study_measurements
 from demcal.engine.binary import find_engine
 from demcal.errors import DemcalError
 from demcal.execution import runner, slurm
@@ -185,11 +185,7 @@ def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.Da
     their comparison with the study's results, for compare and diagnose."""
     study = load_study(args.study)
     base = runner.study_dir(study, runs_dir(args, study))
-    path = args.measurements or study.measurements
-    if path is None:
-        raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
-    experiment = EXPERIMENTS[study.experiment]
-    meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
+    meas = load_study_measurements(study, args.measurements)
     return study, base, meas, comparison_table(runner.read_results(base), meas, varied=study.varied_conditions)
 
 

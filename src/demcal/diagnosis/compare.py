@@ -25,6 +25,7 @@ other alone.
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from demcal.core.study import Study
 from demcal.errors import DemcalError
 from demcal.files import read_csv_table
 
@@ -44,7 +46,8 @@ COLUMNS = ["response", "sim_mean", "sim_sd", "sim_se", "sim_n", "meas_mean", "me
 
 
 def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
-                      responses: Sequence[str], series: Sequence[str] = ()) -> pd.DataFrame:
+                      responses: Sequence[str], series: Sequence[str] = (),
+                      limits: Callable[[str], tuple[float, float] | None] | None = None) -> pd.DataFrame:
     """Read and validate a measurements CSV (either form); keep the rows of `experiment`, with a
     warning that names the experiments of the rows left out.
 
@@ -54,7 +57,9 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     not a whole number, an n that is not a whole number >= 1, an unknown response, and a measurement
     given twice (same conditions, replicate and response; in the summary form, same conditions and
     response), which would otherwise be counted twice, and a missing column of a condition the study
-    varies (`series`), without which its levels could not be told apart.
+    varies (`series`), without which its levels could not be told apart. `limits` gives a response's
+    physical range (`Experiment.response_limits`): a value or mean outside it (a negative force, an angle
+    of 120 deg) is refused, since a sign convention or a unit would otherwise read as a misfit.
     """
     table = read_csv_table(Path(path), "measurements file")
     summary = "mean" in table.columns or "sd" in table.columns or "n" in table.columns
@@ -102,6 +107,8 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
             line = table.index[int(np.flatnonzero(bad)[0])]
             raise DemcalError(f"{path} line {line} {col}: not {kind} ({table.at[line, col]!r})")
         table[col] = values
+    if limits is not None:
+        _check_limits(path, table, "mean" if summary else "value", limits)
     key = [c for c in table.columns if c not in ("experiment", "value", "mean", "sd", "n")]
     repeated = table[table.duplicated(key, keep=False)]
     if not repeated.empty:
@@ -119,6 +126,30 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         _warn(f"{path}: {len(others)} row(s) of experiment {', '.join(repr(e) for e in dict.fromkeys(others))} "
               f"are left out: this study is experiment {experiment!r} (first: line {others.index[0]})")
     return table
+
+
+def load_study_measurements(study: Study, path: Path | None = None, every_series: bool = False) -> pd.DataFrame:
+    """The measurements of a study (`path`, else its `[study] measurements`), read by
+    `load_measurements` with its experiment's conditions, responses and physical ranges; with
+    `every_series`, a column for each condition the study varies is required (the diagnosis
+    calibrates across them; a comparison pools the levels of one not given, and warns)."""
+    path = path or study.measurements
+    if path is None:
+        raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
+    spec = study.spec
+    return load_measurements(Path(path), study.experiment, list(spec.conditions), list(spec.responses),
+                             study.varied_conditions if every_series else (), spec.response_limits)
+
+
+def _check_limits(path: Path, table: pd.DataFrame, column: str,
+                  limits: Callable[[str], tuple[float, float] | None]) -> None:
+    for line, response, value in zip(table.index, table["response"], table[column], strict=True):
+        bounds = limits(response)
+        if bounds is not None and not bounds[0] <= value <= bounds[1]:
+            low, high = bounds
+            where = f"[{low:g}, {high:g}]" if math.isfinite(high) else f"[{low:g}, inf)"
+            raise DemcalError(f"{path} line {line} {column}: {response} = {value:g} is outside its physical "
+                              f"range {where}: check the sign convention and the unit its name gives")
 
 
 def measurement_conditions(measurements: pd.DataFrame) -> list[str]:

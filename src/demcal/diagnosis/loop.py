@@ -28,7 +28,7 @@ from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, power
 from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
-from demcal.diagnosis.compare import load_measurements, measurement_summary, sample_stats
+from demcal.diagnosis.compare import load_study_measurements, measurement_summary, sample_stats
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
@@ -42,13 +42,9 @@ from demcal.files import atomic_write, json_ready, read_csv_table
 
 def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
     """The study's measurements (or `path`), summarised per condition and response."""
-    path = path or study.measurements
-    if path is None:
-        raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
-    spec = study.spec
-    summary = measurement_summary(load_measurements(path, study.experiment, list(spec.conditions),
-                                                    list(spec.responses), study.varied_conditions))
-    summary.attrs["source"] = str(path)
+    meas = load_study_measurements(study, path, every_series=True)
+    summary = measurement_summary(meas)
+    summary.attrs["source"] = meas.attrs["source"]
     return summary
 
 

@@ -7,6 +7,7 @@ directory, runs the engine there and then calls `read_responses`.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -65,6 +66,20 @@ class Experiment:
 
     def check(self, case: Case, where: str) -> None:
         """Validate a resolved case beyond the per-key schema."""
+
+    def response_limits(self, response: str) -> tuple[float, float] | None:
+        """The physical range of a response, from the unit its name ends in: an angle (`_deg`) lies in
+        [0, 90] deg; a length (`_m`), a force (`_N`), a stiffness (`_N_per_m`) or a time (`_s`) is a
+        magnitude >= 0; a fraction (a name with `fraction` in it) lies in [0, 1]. None where the name
+        says nothing. A measurement outside its range is an input error (a sign convention, a unit), not
+        a misfit."""
+        if response.endswith("_deg"):
+            return 0.0, 90.0
+        if response.endswith(("_m", "_N", "_N_per_m", "_s")):
+            return 0.0, math.inf
+        if "fraction" in response.split("_"):
+            return 0.0, 1.0
+        return None
 
     def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
         """The condition series (of `series`) whose levels cannot change the responses under these

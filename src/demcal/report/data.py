@@ -17,7 +17,7 @@ import pandas as pd
 
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
 from demcal.core.study import Study, read_record
-from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.diagnosis.compare import comparison_table, load_study_measurements
 from demcal.execution.rundir import RunDir
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS
@@ -257,7 +257,7 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     comparison = meas = None
     path = measurements or study.measurements
     if path is not None:
-        meas = load_measurements(path, study.experiment, list(experiment.conditions), list(experiment.responses))
+        meas = load_study_measurements(study, path)
         comparison = comparison_table(results, meas, warn=notes.append)
         notes = [n.replace(str(path), Path(path).name) for n in notes]
     groups = _groups(study, results, comparison)
