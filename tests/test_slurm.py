@@ -316,6 +316,48 @@ def test_one_squeue_call_per_poll_and_sacct_only_for_gone_jobs(monkeypatch):
     assert states[0].state == "TIMEOUT" and states[0].source == "sacct" and states[1].ok
 
 
+# What squeue 22.05 prints, with exit code 0, when SLURM_CONF names a port nobody listens on.
+UNREACHABLE_JSON = json.dumps({"errors": [{"description": "Failed while looking for jobs", "error_number": -1,
+                                           "error": "Unspecified error", "source": "slurm_load_jobs"}],
+                               "jobs": []})
+
+
+def test_a_queue_slurm_cannot_read_is_unknown_not_empty(monkeypatch):
+    # Read as an empty queue, a running task had been settled as failed ("left the queue without a result").
+    fake = FakeSlurm(lambda cmd: (0, UNREACHABLE_JSON, "") if cmd[0] == "squeue" else (0, "", ""))
+    monkeypatch.setattr(slurm, "_run", fake)
+    with pytest.raises(slurm.Unreachable, match=r"Failed while looking for jobs \(slurm_load_jobs\).*reachable"):
+        slurm.poll("17", 1)
+    assert [c[0] for c in fake.calls] == ["squeue"]  # and no sacct: nothing is concluded
+    with pytest.raises(slurm.Unreachable):
+        slurm.queue_states({"r": {"status": "running", "job_id": "17_0"}})
+    # Never answered (a wrong SLURM_CONF): said at once, not waited out.
+    with pytest.raises(slurm.Unreachable):
+        next(slurm.poll_rounds(lambda: [("17", 1)], 5, patience=600, sleep=lambda s: None))
+
+
+def test_a_watching_client_rides_out_a_controller_that_stops_answering_for_a_while(monkeypatch):
+    running = json.dumps({"jobs": [{"job_id": 18, "array_job_id": 17, "array_task_id": 0, "job_state": "RUNNING",
+                                    "exit_code": 0, "state_reason": "None"}]})
+    done = running.replace("RUNNING", "COMPLETED")
+    answers = iter([running, UNREACHABLE_JSON, UNREACHABLE_JSON, done])
+    monkeypatch.setattr(slurm, "_run", FakeSlurm(lambda cmd: (0, next(answers), "")))
+    notes, seen = [], []
+    for states in slurm.poll_rounds(lambda: [("17", 1)], 5, patience=600, sleep=lambda s: None,
+                                    note=notes.append):
+        seen.append(states["17"][0].state)
+        if states["17"][0].finished:
+            break
+    assert seen == ["RUNNING", "COMPLETED"] and len(notes) == 2 and "trying again in 5 s" in notes[0]
+    # Past its patience it gives up, and says why.
+    answers = iter([running, UNREACHABLE_JSON])
+    monkeypatch.setattr(slurm, "_run", FakeSlurm(lambda cmd: (0, next(answers), "")))
+    gen = slurm.poll_rounds(lambda: [("17", 1)], 5, patience=0, sleep=lambda s: None)
+    next(gen)
+    with pytest.raises(slurm.Unreachable, match="Failed while looking for jobs"):
+        next(gen)
+
+
 def test_slurm_errors_carry_stderr(monkeypatch):
     monkeypatch.setattr(slurm, "_run", FakeSlurm([(1, "", "squeue: error: Unable to contact slurm controller\n"),
                                                   (1, "", "scancel: error: Kill job error on job id 9: "

@@ -131,7 +131,11 @@ def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
     table = runner.study_status(study, find_engine(args.engine, mpi_ranks(args, study)), root)
-    queue = slurm.queue_states({r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()})
+    try:
+        queue = slurm.queue_states({r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()})
+    except slurm.Unreachable as err:
+        queue = {}
+        print(f"demcal: the queue column is left out: {err}", file=sys.stderr)
     if queue:
         # Queued and running runs as the cluster sees them (one squeue call per array).
         table["queue"] = [(queue[r].state if queue.get(r) else "gone") if r in queue else ""

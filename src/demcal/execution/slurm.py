@@ -250,6 +250,10 @@ def expand_array_range(text: str) -> list[int]:
     return out
 
 
+class Unreachable(DemcalError):
+    """Slurm did not answer: the queue's state is unknown, which is not a state of any task."""
+
+
 def parse_squeue_json(text: str, job_id: str) -> dict[int, TaskState]:
     """Task states of array `job_id` from the output of `squeue --json` (Slurm 22.05 returns every
     job of the cluster whatever the filter options, so this picks the array's records itself).
@@ -258,6 +262,14 @@ def parse_squeue_json(text: str, job_id: str) -> dict[int, TaskState]:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise DemcalError(f"squeue --json printed something that is not JSON: {err}") from None
+    # Slurm 22.05 exits 0 with an empty job list when it cannot reach the controller: that says nothing
+    # about the tasks, and reading it as "they left the queue" would fail runs that are still running.
+    errors = [e for e in data.get("errors") or [] if isinstance(e, dict)]
+    if errors:
+        words = "; ".join(f"{e.get('description') or e.get('error') or 'error'} ({e.get('source', 'squeue')})"
+                          for e in errors)
+        raise Unreachable(f"squeue cannot read the queue: {words}: is the Slurm controller reachable "
+                          "(SLURM_CONF)?")
     jid = int(job_id)
     out: dict[int, TaskState] = {}
     for rec in data.get("jobs", []):
@@ -420,7 +432,12 @@ def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
     without accounting those tasks are simply missing from the result."""
     if not str(job_id).isdigit():
         raise DemcalError(f"not a Slurm job id: {job_id!r}")
-    states = parse_squeue_json(_checked(["squeue", "--json", "-t", "all", "-j", str(job_id)]), job_id)
+    try:
+        states = parse_squeue_json(_checked(["squeue", "--json", "-t", "all", "-j", str(job_id)]), job_id)
+    except Unreachable:
+        raise
+    except DemcalError as err:  # squeue failed or timed out: the tasks' state is unknown, not "gone"
+        raise Unreachable(str(err)) from None
     complete = bool(states) and (n_tasks is None or all(t in states for t in range(n_tasks)))
     if complete:
         return states
@@ -448,15 +465,31 @@ def cancel(job_id: str) -> None:
 
 
 def poll_rounds(arrays: Callable[[], Iterable[tuple[str, int | None]]], interval: float,
-                timeout: float | None = None,
-                sleep: Callable[[float], None] = time.sleep) -> Iterator[dict[str, dict[int, TaskState]]]:
+                timeout: float | None = None, sleep: Callable[[float], None] = time.sleep,
+                patience: float = 0.0, note: Callable[[str], None] | None = None
+                ) -> Iterator[dict[str, dict[int, TaskState]]]:
     """The one polling loop: each round polls every array `arrays()` names (job id, tasks; one squeue
     call each) and yields their states, then sleeps `interval` seconds until the caller asks for the
-    next round. The caller stops when it has what it waits for. DemcalError after `timeout` seconds."""
+    next round. The caller stops when it has what it waits for. DemcalError after `timeout` seconds.
+    Once Slurm has answered, a round in which it does not (`Unreachable`: a controller restarting)
+    yields nothing and is tried again, with a `note`, for up to `patience` seconds in a row; then, or
+    when it never answered (a wrong SLURM_CONF), Unreachable is raised."""
     started = time.monotonic()
+    answered, silent_since = False, None
     while True:
         sizes = dict(arrays())
-        states = {job_id: poll(job_id, n_tasks) for job_id, n_tasks in sizes.items()}
+        try:
+            states = {job_id: poll(job_id, n_tasks) for job_id, n_tasks in sizes.items()}
+        except Unreachable as err:
+            now = time.monotonic()
+            silent_since = now if silent_since is None else silent_since
+            if not answered or now - silent_since >= patience:
+                raise
+            if note is not None:
+                note(f"{err}; trying again in {interval:g} s (for up to {patience:g} s)")
+            sleep(interval)
+            continue
+        answered, silent_since = True, None
         yield states
         if timeout is not None and time.monotonic() - started > timeout:
             raise DemcalError(f"Slurm array {', '.join(states)} not finished after {timeout:g} s: "
@@ -485,6 +518,8 @@ def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float
 MAX_ARRAY = 1000
 # Final states after which a run is worth one more try (the node or the queue failed, not the run).
 TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
+# Seconds a watching client rides out a Slurm that stopped answering (a controller restart).
+UNREACHABLE_PATIENCE_S = 600.0
 # Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
 CLAIM_WAIT_S = 300
 
@@ -538,6 +573,10 @@ class SlurmBackend:
             if not self.wait:
                 return
             self._collect(tasks, on_done, stream, on_tick)
+        except Unreachable as err:
+            # The tasks may well be running: their folders keep their task ids for the next call.
+            raise Unreachable(f"{err} The {len(tasks)} submitted run(s) keep their Slurm task ids; "
+                              "`demcal run` or `demcal status` collects them once Slurm answers") from None
         except BaseException:
             # Ctrl-C (or a failed submission): cancel the arrays, leave their unfinished runs pending.
             self.cancel()
@@ -588,7 +627,11 @@ class SlurmBackend:
         def arrays() -> list[tuple[str, int | None]]:
             return [(a, self.arrays.get(a)) for a in sorted({k.split("_")[0] for k in left})]
 
-        for states in poll_rounds(arrays, self.interval):
+        def note(text: str) -> None:
+            if stream is not None:
+                stream.write(f"{text}\n")
+
+        for states in poll_rounds(arrays, self.interval, patience=UNREACHABLE_PATIENCE_S, note=note):
             running = []
             for key in list(left):
                 array, task = key.split("_")
@@ -631,11 +674,15 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
 
 def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskState | None]:
     """The queue's view of runs whose status names a Slurm task (run id -> its task state, None when
-    Slurm no longer knows it), with one squeue call per array; {} when Slurm is not installed here."""
+    Slurm no longer knows it), with one squeue call per array. Unreachable when Slurm cannot be asked
+    (not installed here, or not answering)."""
     keyed = {rid: str(st["job_id"]) for rid, st in statuses.items()
              if st.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", str(st.get("job_id")))}
-    if not keyed or shutil.which("squeue") is None:
+    if not keyed:
         return {}
+    if shutil.which("squeue") is None:
+        raise Unreachable("squeue is not on the PATH, so the queue cannot be asked about the runs that name "
+                          "Slurm tasks")
     out: dict[str, TaskState | None] = {}
     for array in sorted({v.split("_")[0] for v in keyed.values()}):
         states = poll(array)
@@ -655,6 +702,7 @@ __all__ = [
     "ClusterResources",
     "SlurmBackend",
     "TaskState",
+    "Unreachable",
     "array_script",
     "cancel",
     "decode_wait_status",
