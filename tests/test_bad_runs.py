@@ -14,7 +14,8 @@ from demcal.engine.binary import Engine
 from demcal.execution import runner
 from demcal.experiments import load_study
 
-FAKE = Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 0.0 fake)")
+# Prepares folders only (dry runs); its binary is on no machine, so `execute` uses the node's engine.
+FAKE = Engine(binary="/nonexistent/liggghts-0.0", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 0.0 fake)")
 
 
 def snapshot(folder: Path) -> dict[str, int]:
@@ -160,3 +161,27 @@ def test_bad_arguments_are_one_line_too(capsys, argv):
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1, err
     assert err[0].startswith("demcal: error: demcal") and "--help" in err[0]
+
+
+@pytest.mark.engine
+def test_execute_runs_the_binary_the_folder_was_prepared_with(engine, write_study, tmp_path, capsys):
+    """A Slurm task calls `demcal execute FOLDER` without --engine: it must run the binary `demcal run
+    --engine` prepared the folder with (it had run the node's `liggghts` instead), recorded beside the
+    version in engine.txt."""
+    wrapper = tmp_path / "wrapped-liggghts"
+    # The same build (its version query answers), but every run fails: which binary ran is visible.
+    wrapper.write_text(f'#!/bin/sh\n[ "$2" = /dev/null ] && exec {engine.binary} "$@"\n'
+                       'echo "ERROR: the wrapped build ran" > log.liggghts\nexit 1\n')
+    wrapper.chmod(0o755)
+    wrapped = Engine(binary=str(wrapper), version=engine.version)
+    study = load_study(write_study())
+    runner.run_study(study, wrapped, tmp_path / "runs", dry_run=True, stream=io.StringIO())
+    folder = next((tmp_path / "runs" / study.name).glob("*/in.deck")).parent
+    assert json.loads((folder / "engine.txt").read_text())["binary"] == str(wrapper)
+    assert main(["execute", str(folder)]) == 1
+    assert "the wrapped build ran" in json.loads((folder / "status.json").read_text())["reason"]
+    # --engine still names another binary, and a recorded one the node does not have is passed over.
+    record = json.loads((folder / "engine.txt").read_text())
+    (folder / "engine.txt").write_text(json.dumps({**record, "binary": str(tmp_path / "not-on-this-node")}))
+    assert main(["execute", str(folder), "--engine", str(wrapper)]) == 1
+    capsys.readouterr()

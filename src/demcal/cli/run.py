@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -163,7 +164,11 @@ def cmd_execute(args: argparse.Namespace) -> int:
     case = run.case()
     if case.experiment not in EXPERIMENTS:
         raise DemcalError(f"{run.path / 'params.json'}: unknown experiment {case.experiment!r}")
-    engine = find_engine(args.engine, recorded["mpi"])
+    # The binary the folder was prepared with (`demcal run --engine` on the submitting host), unless
+    # --engine names another or it is not there on this node.
+    prepared = recorded.get("binary")
+    usable = isinstance(prepared, str) and os.access(prepared, os.X_OK)
+    engine = find_engine(args.engine or (prepared if usable else None), recorded["mpi"])
     if engine.version != recorded["version"]:
         # The run id promises this build: another build's results would be filed under it.
         raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "

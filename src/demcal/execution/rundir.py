@@ -141,7 +141,8 @@ class RunDir:
         return read_case(self.path / "params.json")
 
     def engine(self) -> dict[str, Any]:
-        """The engine record (version, mpi) of engine.txt; DemcalError naming the file if unusable."""
+        """The engine record (version, mpi, and the binary the folder was prepared with) of engine.txt;
+        DemcalError naming the file if unusable."""
         data = self._record("engine.txt")
         if not isinstance(data.get("version"), str) or not isinstance(data.get("mpi"), int) or data["mpi"] < 1:
             raise DemcalError(f"{self.path / 'engine.txt'}: needs a version string and mpi >= 1")
@@ -156,12 +157,13 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         for name in ("log.liggghts", "stdout.txt", "status.json"):
             (self.path / name).unlink(missing_ok=True)
-        for stale in self.path.glob("*.dump"):
+        # LIGGGHTS writes restart_forced_<pid>.data when a signal stops it: never part of a result.
+        for stale in [*self.path.glob("*.dump"), *self.path.glob("restart_forced_*")]:
             stale.unlink()
         for name, text in inputs.items():
             atomic_write(self.path / name, text)
         write_json(self.path / "params.json", case.record())
-        write_json(self.path / "engine.txt", {"version": engine.version, "mpi": engine.mpi})
+        write_json(self.path / "engine.txt", {"version": engine.version, "mpi": engine.mpi, "binary": engine.binary})
         atomic_write(self.path / "command.txt", " ".join(engine.command()) + "\n")
         atomic_write(self.path / "README.md", _readme(self.id, case, engine))
 
