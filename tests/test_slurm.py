@@ -20,6 +20,7 @@ from tests.conftest import small_study_text
 from demcal.cli import main, options
 from demcal.errors import DemcalError
 from demcal.execution import slurm
+from demcal.execution.rundir import RunDir
 from demcal.execution.slurm import ClusterResources, TaskState
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -524,11 +525,12 @@ def _runs_in(pid: int, folder: Path) -> bool:
 
 @pytest.mark.slurm
 @pytest.mark.engine
-def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_pending(cluster, engine, tmp_path, write_study):
+def test_real_kill_by_slurm_stops_the_engine_and_keeps_the_task_for_the_collector(cluster, engine, tmp_path,
+                                                                                  write_study):
     """When Slurm ends a task (here by scancel; a time limit sends the same SIGTERM, but only on
-    Slurm's 30 s check), `demcal execute` catches the signal, stops its LIGGGHTS and leaves the run
-    pending (exit code 130), so only Slurm's state tells why; the backend's collector then records
-    the failure with Slurm's reason (tests/test_slurm_backend.py)."""
+    Slurm's 30 s check), `demcal execute` catches the signal, stops its LIGGGHTS (exit code 130) and
+    keeps the task's id in the folder, since only Slurm's state tells why; whoever collects it then
+    records the failure with Slurm's reason (tests/test_slurm_backend.py)."""
     study = write_study(small_study_text(name="slurm-kill", segments=40, diameter=0.04, height=0.1))
     runs = tmp_path / "runs"
     assert main(["run", str(study), "--dry-run", "--runs-dir", str(runs)]) == 0
@@ -548,8 +550,11 @@ def test_real_kill_by_slurm_stops_the_engine_and_leaves_the_run_pending(cluster,
     while _runs_in(engine_pid, run):
         assert time.monotonic() < end, "LIGGGHTS survived the kill"
         time.sleep(0.2)
-    assert slurm_status(run) == ""  # pending: nothing recorded for a run stopped from outside
-    assert slurm.failure_reason(states[0]).startswith("Slurm: the task was cancelled")
+    kept = json.loads((run / "status.json").read_text())
+    assert kept["status"] == "running" and kept["job_id"] == f"{job}_0" and kept["pid"] is None and kept["signalled"]
+    settled = slurm.settle(RunDir(run), states[0], f"{job}_0", runs / "slurm-kill" / "slurm")
+    assert settled["status"] == "failed" and settled["reason"].startswith("Slurm: the task was cancelled")
+    assert slurm_status(run) == "failed"
 
 
 def slurm_status(run: Path) -> str:

@@ -147,3 +147,28 @@ def test_ctrl_c_cancels_the_array_and_leaves_its_runs_pending(cluster, engine, w
     assert all(s.get("status") != "failed" for s in statuses(runs / "stop").values())
     assert main(slurm_run(study, runs)) == 0
     assert pd.read_csv(runs / "stop" / "results.csv")["status"].tolist() == ["done", "done"]
+
+
+def test_a_task_slurm_ends_while_no_demcal_watches_is_recorded_by_the_next_status(
+        cluster, engine, write_study, tmp_path, capsys, monkeypatch):
+    """After --no-wait, a scancel of a running task (as a time limit, Slurm's signal) had deleted the
+    run's status: it went back to pending without a trace and the next run submitted it again."""
+    study = heap_study(write_study, "unwatched", "[1]")
+    runs = tmp_path / "runs"
+    wrapper = tmp_path / "liggghts-slow"
+    wrapper.write_text(f'#!/bin/bash\n[ "$2" = /dev/null ] || sleep 300\nexec {engine.binary} "$@"\n')
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("DEMCAL_LIGGGHTS", str(wrapper))
+    assert main(slurm_run(study, runs, "--no-wait")) == 0
+    wait_for(lambda: any(s.get("status") == "running" and s.get("pid") for s in statuses(runs / "unwatched").values()))
+    (rid, st), = statuses(runs / "unwatched").items()
+    subprocess.run(["scancel", st["job_id"]], check=True, capture_output=True)
+    array = st["job_id"].split("_")[0]
+    wait_for(lambda: all(t.finished for t in slurm.poll(array, 1).values()), limit=60)
+    assert statuses(runs / "unwatched")[rid]["job_id"] == st["job_id"]  # the task kept its id
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["runs"]
+    assert row["status"] == "failed" and row["reason"].startswith("Slurm: the task was cancelled"), row
+    assert main(slurm_run(study, runs, "--no-wait")) == 1  # a failure, not submitted again
+    assert len(arrays(runs / "unwatched")) == 1

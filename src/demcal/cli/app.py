@@ -87,8 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"demcal: error: {message}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
-        print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
-              file=sys.stderr)
+        if os.environ.get("DEMCAL_JOB_ID"):
+            print("demcal: task stopped by a signal (Slurm's time limit, a scancel or a preemption); the run "
+                  "folder keeps the task's id, and whoever collects it next records why Slurm ended it",
+                  file=sys.stderr)
+        else:
+            print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
+                  file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader of the output went away (`demcal status S | head`): not an error. Point stdout

@@ -131,18 +131,25 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
-    table = runner.study_status(study, find_engine(args.engine, mpi_ranks(args, study)), root)
+    engine = find_engine(args.engine, mpi_ranks(args, study))
+    table = runner.study_status(study, engine, root)
+    folder = runner.study_dir(study, root)
+    statuses = {r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()}
     try:
-        queue = slurm.queue_states({r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()})
+        queue = slurm.queue_states(statuses)
     except slurm.Unreachable as err:
         queue = {}
         print(f"demcal: the queue column is left out: {err}", file=sys.stderr)
+    # Tasks that left the queue while no demcal watched are collected here, as `--no-wait` promises.
+    gone = slurm.settle_gone(statuses, queue, lambda rid: RunDir(folder / rid), folder / "slurm")
+    if gone:
+        table = runner.study_status(study, engine, root)
+        queue = {rid: st for rid, st in queue.items() if rid not in gone}
     if queue:
         # Queued and running runs as the cluster sees them (one squeue call per array).
         table["queue"] = [(queue[r].state if queue.get(r) else "gone") if r in queue else ""
                           for r in table["run_id"]]
     counts = {k: int(v) for k, v in table["status"].value_counts().items()}
-    folder = runner.study_dir(study, root)
     if args.json:
         print(json.dumps({"study": study.name, "runs_dir": str(folder), "exists": folder.is_dir(),
                           "counts": counts, "runs": records(table)}))

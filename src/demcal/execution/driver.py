@@ -217,7 +217,7 @@ def _run_engine(run: RunDir, engine: Engine, stopper: Stopper, attempt: int,
         except BaseException:
             _signal_group(proc.pid, signal.SIGKILL)
             proc.wait()
-            (run.path / "status.json").unlink(missing_ok=True)
+            _stopped(run, base)
             raise
         finally:
             stopper._discard(proc)
@@ -227,7 +227,7 @@ def _run_engine(run: RunDir, engine: Engine, stopper: Stopper, attempt: int,
                        tail=log_tail(run.path / "stdout.txt"))
     caught = CAUGHT_SIGNAL in stdout_text
     if stopper.stopped and (code != 0 or caught):
-        (run.path / "status.json").unlink(missing_ok=True)
+        _stopped(run, base)
         raise Interrupted(f"engine stopped by this batch (exit code {code})")
     killed = _killed_from_outside(code, caught, engine.mpi)
     if killed:
@@ -254,6 +254,21 @@ def _run_engine(run: RunDir, engine: Engine, stopper: Stopper, attempt: int,
         # The figures are kept: a looser limit later turns the run into data (see classify).
         return _finish(run, base, "failed", limit, responses=responses, limit=True)
     return _finish(run, base, "done", "", responses=responses)
+
+
+def _stopped(run: RunDir, base: Mapping[str, Any]) -> None:
+    """The status of a run this executor stopped (Ctrl-C, SIGTERM): none, so that the run is pending
+    again, except in a Slurm task (`job_id`). There the signal is Slurm's (a time limit, a scancel, a
+    preemption) and only the queue knows which: the folder keeps its task id, still `running`, so that
+    whoever collects it next (a watching `demcal run`, a later one, `demcal status`) asks the queue
+    and records why Slurm ended it, as it would with no demcal left to write anything. Unless the
+    demcal that submitted the array withdrew it (Ctrl-C): its mark (`DEMCAL_WITHDRAWN`, written
+    before its scancel) makes the run pending again."""
+    mark = os.environ.get("DEMCAL_WITHDRAWN")
+    if base.get("job_id") and not (mark and os.path.exists(mark)):
+        run.write_status({**base, "status": "running", "pid": None, "signalled": time.time()})
+    else:
+        (run.path / "status.json").unlink(missing_ok=True)
 
 
 def _wait(proc: subprocess.Popen, timeout: float, stopper: Stopper) -> int | None:

@@ -45,6 +45,9 @@ from demcal.core.cluster import (
 )
 from demcal.errors import DemcalError
 
+# The mark of an array its demcal cancelled (Ctrl-C), in the log folder: <prefix><array job id>.
+WITHDRAWN = "withdrawn-"
+
 # --- the batch script --------------------------------------------------------------------------
 
 def _check_path(path: Path, what: str) -> str:
@@ -97,6 +100,7 @@ def array_script(resources: ClusterResources, list_file: Path, n_tasks: int,
         lines += ["# --- preamble ([cluster] preamble) ---", resources.preamble, "# --- end of preamble ---"]
     lines += [
         'export DEMCAL_JOB_ID="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        f'export DEMCAL_WITHDRAWN="{logs}/{WITHDRAWN}${{SLURM_ARRAY_JOB_ID}}"',
         f"export DEMCAL_MPI_LAUNCHER={resources.launcher}",
         f"list={shlex.quote(list_text)}",
         'run_dir=$(sed -n "$((SLURM_ARRAY_TASK_ID + 1))p" "$list")',
@@ -546,7 +550,10 @@ class SlurmBackend:
         self.submitted = 0
 
     def cancel(self) -> None:
+        """Withdraw this client's arrays (Ctrl-C): marked first, so that a task which records its
+        stop after the mark (`driver._stopped`) is read as withdrawn, pending again, not as failed."""
         for job_id in self.arrays:
+            withdraw(self.folder, job_id)
             cancel(job_id)
 
     def run(self, jobs: Sequence[Any], engine: Any, on_done: Callable[[Any, dict[str, Any]], None],
@@ -561,7 +568,11 @@ class SlurmBackend:
             status = job.run.status()
             jid = str(status.get("job_id"))
             if status.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", jid):
-                tasks[jid] = job
+                if withdrawn(self.folder, jid):
+                    (job.run.path / "status.json").unlink(missing_ok=True)
+                    fresh.append(job)
+                else:
+                    tasks[jid] = job
             else:
                 fresh.append(job)
         # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
@@ -654,6 +665,9 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
     status = run.status()
     if status.get("status") in ("done", "failed"):
         return status
+    if withdrawn(log_dir, job_id):
+        (run.path / "status.json").unlink(missing_ok=True)
+        return run.status()
     if state is None:
         reason = ("Slurm: the task left the queue without a result and Slurm keeps no record of it "
                   "(no accounting); see its log")
@@ -670,6 +684,29 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
             "attempt": int(status.get("attempt", 0)) + 1, "limit": False, "backend": "slurm"}
     run.write_status(data)
     return data
+
+
+def withdraw(log_dir: Path, job_id: str) -> None:
+    """Mark array `job_id` as cancelled by the demcal that submitted it (its runs go back to pending;
+    a task reads the mark through DEMCAL_WITHDRAWN)."""
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    (Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}").touch()
+
+
+def withdrawn(log_dir: Path, job_id: str) -> bool:
+    """Whether the array of task or array `job_id` was withdrawn by its demcal (`withdraw`)."""
+    return (Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}").exists()
+
+
+def settle_gone(statuses: Mapping[str, Mapping[str, Any]], queue: Mapping[str, TaskState | None],
+                run_dirs: Callable[[str], Any], log_dir: Path) -> list[str]:
+    """Settle the runs whose task has left the queue (`queue_states`: finished, or unknown to Slurm)
+    as a collecting `demcal run` would, and return their ids: what `demcal status` does, so that a
+    task Slurm ended while no demcal watched is recorded with Slurm's reason."""
+    gone = [rid for rid, st in queue.items() if st is None or not st.alive]
+    for rid in gone:
+        settle(run_dirs(rid), queue[rid], str(statuses[rid]["job_id"]), log_dir)
+    return gone
 
 
 def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskState | None]:
@@ -718,10 +755,13 @@ __all__ = [
     "queue_states",
     "read_task_list",
     "settle",
+    "settle_gone",
     "submit",
     "summary",
     "task_log",
     "wait_array",
+    "withdraw",
+    "withdrawn",
     "write_array",
     "write_task_list",
 ]
