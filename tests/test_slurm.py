@@ -22,6 +22,7 @@ from demcal.errors import DemcalError
 from demcal.execution import slurm
 from demcal.execution.rundir import RunDir
 from demcal.execution.slurm import ClusterResources, TaskState
+from demcal.experiments import load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
@@ -110,6 +111,23 @@ def test_command_line_overrides():
         base.with_overrides({"throttle": "x"})
     with pytest.raises(DemcalError, match="unknown cluster setting 'queue'"):
         base.with_overrides({"queue": "x"})
+
+
+def test_slurm_options_without_the_slurm_backend_are_refused_and_mpi_ranks_sets_the_runs_mpi(write_study, tmp_path,
+                                                                                              capsys):
+    # Forgetting --backend slurm had run the whole study on this machine, the options unread.
+    study = write_study()
+    code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--no-wait", "--partition", "short"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--no-wait, --partition are Slurm options: add --backend slurm" in err
+    assert not (tmp_path / "runs").exists()
+    parser = argparse.ArgumentParser()
+    options.engine_arguments(parser)
+    options.cluster_arguments(parser)
+    loaded = load_study(study)
+    assert options.mpi_ranks(parser.parse_args(["--mpi-ranks", "2"]), loaded) == 2  # was: refused as 1 != 2
+    assert options.mpi_ranks(parser.parse_args(["--mpi", "3", "--mpi-ranks", "2"]), loaded) == 3
+    assert options.mpi_ranks(parser.parse_args([]), loaded) == loaded.cluster.mpi_ranks
 
 
 # --- the batch script --------------------------------------------------------------------------
@@ -283,6 +301,13 @@ def test_submit_and_its_errors(monkeypatch, tmp_path):
     assert fake.calls[0] == ["sbatch", "--parsable", "--array=0-2%2", str(script.resolve())]
     with pytest.raises(DemcalError, match="invalid partition specified: nope"):
         slurm.submit(script, 1)
+    # sbatch's lines (its retries, then its errors) make one line of the message, not a literal "\n".
+    monkeypatch.setattr(slurm, "_run", FakeSlurm([(1, "", "sbatch: error: retrying in 1sec\n"
+                                                          "sbatch: error: ClusterName needs to be specified\n")]))
+    with pytest.raises(DemcalError, match="retrying in 1sec; sbatch: error: ClusterName needs") as err:
+        slurm.submit(script, 1)
+    assert "\n" not in str(err.value)
+    monkeypatch.setattr(slurm, "_run", FakeSlurm([(0, "Submitted batch job 5\n", "")]))
     with pytest.raises(DemcalError, match="printed no job id"):
         slurm.submit(script, 1)
 

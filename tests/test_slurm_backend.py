@@ -123,7 +123,9 @@ def test_no_wait_then_status_then_collect(cluster, engine, write_study, tmp_path
     study = heap_study(write_study, "later", "[1, 2]")
     runs = tmp_path / "runs"
     assert main(slurm_run(study, runs, "--no-wait")) == 0
-    capsys.readouterr()
+    said = capsys.readouterr().out
+    # It had said "0 done, 0 failed, 0 pending" of two runs it had just submitted.
+    assert "0 pending" in said and ("2 queued" in said or " running" in said), said
     assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
     seen = json.loads(capsys.readouterr().out)
     assert {r["status"] for r in seen["runs"]} <= {"queued", "running", "done"}

@@ -48,14 +48,23 @@ def backend_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def mpi_ranks(args: argparse.Namespace, study: Study) -> int:
-    """MPI ranks per run: --mpi, else the study's [cluster] mpi_ranks (1 by default), whatever the
-    backend, so a study's run ids are the same on this machine and on the cluster."""
-    return args.mpi if args.mpi is not None else study.cluster.mpi_ranks
+    """MPI ranks per run: --mpi, else --mpi-ranks, else the study's [cluster] mpi_ranks (1 by default),
+    whatever the backend, so a study's run ids are the same on this machine and on the cluster."""
+    if args.mpi is not None:
+        return int(args.mpi)
+    given = getattr(args, "mpi_ranks", None)
+    return int(given) if given is not None else study.cluster.mpi_ranks
 
 
 def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
     """The backend a command asked for, with the study's [cluster] settings under the command line's."""
     if args.backend == "local":
+        slurm_only = [k for k in ("no_wait", *CLUSTER_FIELDS) if getattr(args, k, None) not in (None, False, [])]
+        if slurm_only:
+            # Without --backend slurm the whole study would run here, on a login node as likely as not.
+            names = ", ".join("--sbatch" if k == "extra_sbatch" else f"--{k.replace('_', '-')}" for k in slurm_only)
+            raise DemcalError(f"{names} {'is a Slurm option' if len(slurm_only) == 1 else 'are Slurm options'}: "
+                              "add --backend slurm (or leave them out to run on this machine)")
         return LocalBackend(args.workers)
     resources = study.cluster.with_overrides(cluster_overrides(args))
     return slurm.SlurmBackend(resources, runner.study_dir(study, root) / "slurm", wait=not args.no_wait,

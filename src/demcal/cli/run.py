@@ -121,10 +121,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)
     counts = table["status"].value_counts().to_dict()
-    others = counts.get("running", 0)
-    print(f"{study.name}: {counts.get('done', 0)} done, {counts.get('failed', 0)} failed, "
-          f"{counts.get('pending', 0) + others} pending; results in "
-          f"{runner.study_dir(study, root) / 'results.csv'}")
+    # Queued and running: a --no-wait submission, or runs another batch holds.
+    said = [f"{counts.get(k, 0)} {k}" for k in ("done", "failed", "queued", "running", "pending")
+            if counts.get(k, 0) or k in ("done", "failed", "pending")]
+    print(f"{study.name}: {', '.join(said)}; results in {runner.study_dir(study, root) / 'results.csv'}")
     return 0 if counts.get("failed", 0) == 0 else 1
 
 

@@ -409,7 +409,9 @@ def _run(cmd: Sequence[str], timeout: float = COMMAND_TIMEOUT_S) -> subprocess.C
 def _checked(cmd: Sequence[str]) -> str:
     proc = _run(cmd)
     if proc.returncode != 0:
-        message = proc.stderr.strip() or proc.stdout.strip() or "no message"
+        # Slurm's commands print one message a line (sbatch retries, then its errors): one line here.
+        lines = [line.strip() for line in (proc.stderr.strip() or proc.stdout.strip()).splitlines() if line.strip()]
+        message = "; ".join(lines) or "no message"
         raise DemcalError(f"{shlex.join(cmd)} failed (exit code {proc.returncode}): {message}")
     return proc.stdout
 
@@ -618,8 +620,15 @@ class SlurmBackend:
                 mine.append(job)
             if not mine:
                 return {}
-            script, _ = write_array(self.folder, self.resources, [j.run.path for j in mine], self.demcal_command)
-            job_id = submit(script, len(mine), self.resources.throttle)
+            script, listed = write_array(self.folder, self.resources, [j.run.path for j in mine],
+                                         self.demcal_command)
+            try:
+                job_id = submit(script, len(mine), self.resources.throttle)
+            except BaseException:
+                # Nothing was submitted: no script or list may suggest otherwise.
+                script.unlink(missing_ok=True)
+                listed.unlink(missing_ok=True)
+                raise
             self.arrays[job_id] = len(mine)
             now = time.time()
             for task, job in enumerate(mine):
