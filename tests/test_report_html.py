@@ -317,3 +317,14 @@ def test_page_of_a_real_study_shows_the_csv_numbers(engine, write_study, tmp_pat
     assert params[("contacts.stalk-stalk", "static_friction")] == "0.797"
     assert params[("physics", "rolling_friction_model")] == "epsd2"
     assert params[("repose", "segments")] == "90"
+
+
+def test_a_page_of_measurements_in_the_summary_form(tmp_path, write_study):
+    # The form papers report (mean, sd, n) has no single replicates: the figure had asked for them.
+    study, base = synthetic(tmp_path, write_study, measured=False)
+    summary = tmp_path / "summary.csv"
+    summary.write_text("experiment,lift_speed,response,mean,sd,n\nrepose,0.1,repose_angle_deg,39.08,1.2,10\n")
+    data = gather(load_study(study), base, summary)
+    assert data.comparison["meas_n"].tolist() == [10]
+    html = write_report(load_study(study), base, summary)["html"].read_text()
+    check_page(html, read_results(base), data.comparison, data.physical)

@@ -55,8 +55,9 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
             for i, g in enumerate(shown):
                 row = g.measured[response]
                 sim = g.done[response].dropna().astype(float)
+                # Single replicates only where the file gives them; the summary form has means only.
                 obs = (_select(meas[meas["response"] == response], {c: row[c] for c in conds})["value"]
-                       if meas is not None else pd.Series(dtype=float))  # replicates unknown: means only
+                       if meas is not None and "value" in meas.columns else pd.Series(dtype=float))
                 se_sim = float(sim.std(ddof=1) / np.sqrt(len(sim))) if len(sim) > 1 else math.nan
                 ax.scatter(np.full(len(obs), i - 0.15), obs, s=14, c="C0", alpha=0.45, lw=0)
                 ax.scatter(np.full(len(sim), i + 0.15), sim, s=14, c="C3", alpha=0.45, lw=0)
