@@ -154,14 +154,15 @@ def test_measurements_at_an_unsimulated_condition_are_refused(setup):
 
 def test_a_measured_condition_is_the_studys_level_up_to_rounding(setup):
     # A CSV written by a spreadsheet may carry 80.00000000001 for 80: it is the level (as `compare` matches
-    # it); 120 is not, and stays to be refused with the levels that are simulated.
-    study, settings, sims = setup
-    summary = pd.DataFrame({"segments": [80.00000000001, 120.0], "response": "heap_height_m", "meas_mean": 0.02,
+    # it); 120 is not, and is refused with the levels that are simulated, before any design runs.
+    study, _, _ = setup
+    summary = pd.DataFrame({"segments": [80.00000000001, 160.0], "response": "heap_height_m", "meas_mean": 0.02,
                             "meas_se": 0.001, "meas_sd": 0.002, "meas_n": 4})
     obs = observations(summary, study, ["heap_height_m"])
-    assert list(obs["segments"]) == [80.0, 120.0]
-    with pytest.raises(DemcalError, match=r"at segments = 120 \(simulated at: segments = 40; segments = 80; "):
-        search(settings, study, obs, sims, [])
+    assert list(obs["segments"]) == [80.0, 160.0]
+    with pytest.raises(DemcalError, match=r"segments = 120 is not a level of the study's series \(it simulates "
+                                          r"segments = 40, 80, 160\)"):
+        observations(summary.assign(segments=[80.0, 120.0]), study, ["heap_height_m"])
 
 
 def test_a_realisation_draws_distinct_replicates_and_skips_unmeasured_angles():

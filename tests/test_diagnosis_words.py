@@ -83,6 +83,9 @@ def test_a_condition_series_measured_in_millimetres_is_named_as_such():
     with pytest.raises(DemcalError, match=r"^lab\.csv: segment_length = 15 and the rest are each 1000 x a level the "
                                           r"study simulates \(0\.015, 0\.02, 0\.03 m\): give segment_length in m$"):
         observations(summary, study, ["repose_angle_deg"])
-    # In metres they are the study's levels; one value off the series alone is left to the coverage check.
+    # In metres they are the study's levels. A level the series lacks is named before any design runs (it
+    # had been, after the whole design had run).
     assert len(observations(summary.assign(segment_length=[0.015, 0.02, 0.03]), study, ["repose_angle_deg"])) == 3
-    assert len(observations(summary.assign(segment_length=[0.015, 0.02, 30.0]), study, ["repose_angle_deg"])) == 3
+    with pytest.raises(DemcalError, match=r"^lab\.csv: segment_length = 0\.04 is not a level of the study's series "
+                                          r"\(it simulates segment_length = 0\.015, 0\.02, 0\.03\): add the level"):
+        observations(summary.assign(segment_length=[0.015, 0.02, 0.04]), study, ["repose_angle_deg"])

@@ -496,6 +496,8 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     summary = measured(study, measurements)
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
+    # The measurements are checked against the study before any engine time is spent on its designs.
+    obs = observations(summary, study, settings.responses)
     if recorded is not None:
         sims = read_recorded(recorded)
     elif run:
@@ -504,7 +506,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
         sims = simulate_all(settings, study, current, base, engine, backend, stream)
     else:
         sims = read_simulations(base)
-    found = search(settings, study, observations(summary, study, settings.responses), sims, current)
+    found = search(settings, study, obs, sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
                          detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,
                          settings.alpha)

@@ -44,6 +44,12 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
         levels = [float(v) for v in study.conditions[c]]
         rows[c] = _snapped(rows[c].to_numpy(dtype=float), levels)
         _check_scale(rows[c].to_numpy(dtype=float), levels, c, study.spec.conditions[c].unit, source)
+        # Said before any design runs: the designs simulate the study's levels only.
+        outside = sorted({float(v) for v in rows[c] if float(v) not in levels})
+        if outside:
+            raise DemcalError(f"{source}: {c} = {', '.join(f'{v:g}' for v in outside)} is not a level of the "
+                              f"study's series (it simulates {c} = {', '.join(f'{v:g}' for v in levels)}): add "
+                              "the level to the study, or leave those rows out")
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
