@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -93,3 +94,22 @@ def test_diagnose_command_writes_its_folder_and_json(write_study, tmp_path, caps
     data = json.loads(capsys.readouterr().out)
     assert data["groups"][0]["chi_square"]["misfit"] is True
     assert data["written"]["summary"].endswith("summary.md")
+
+
+def test_a_design_whose_every_run_fails_says_so(write_study, tmp_path):
+    """Every run failed (a broken engine): the search had then said 'no simulations on disk; run
+    demcal diagnose', the very command that had just run them."""
+    from demcal.diagnosis.simulations import evaluator_for
+    from demcal.engine.binary import Engine
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    broken = tmp_path / "broken-liggghts"
+    broken.write_text("#!/bin/sh\necho 'ERROR: the engine is broken' > log.liggghts\nexit 1\n")
+    broken.chmod(0o755)
+    evaluate = evaluator_for(Engine(binary=str(broken), version="LIGGGHTS (Version LIGGGHTS-PUBLIC 0.0 broken)"),
+                             tmp_path / "simulations", stream=io.StringIO())
+    study = load_study(write_study(small_study_text(seeds="[1, 2]")))
+    with pytest.raises(DemcalError, match=r"all 2 design run\(s\) failed, even after a retry with a new seed "
+                                          r"\(first: .*the engine is broken"):
+        evaluate(study, [{}])

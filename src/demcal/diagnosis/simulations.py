@@ -179,6 +179,10 @@ def evaluator_for(engine: Engine, root: Path, backend: Backend | None = None, st
         # A design point the rig cannot run (a jammed tube, twice) leaves a hole in the design, not a
         # stop: the surface is fitted on the runs there are, and the holes are reported.
         runs = ev.evaluate_runs(points, strict=False)
+        if runs.empty and ev.missing:
+            # Said as it is: a search on no runs would only report that nothing is on disk.
+            raise DemcalError(f"model {sub.name}: all {len(ev.missing)} design run(s) failed, even after a retry "
+                              f"with a new seed (first: {ev.missing[0]}); see the run folders under {root}")
         for what in ev.missing:
             print(f"diagnose: model {sub.name}: left out of the design: {what}", file=stream or sys.stderr)
         return runs
