@@ -387,3 +387,23 @@ def test_a_design_without_any_noise_estimate_says_how_to_get_one(setup):
     one = pd.concat([one[base].drop_duplicates([RF, "segments"]), one[~base]])
     with pytest.raises(DemcalError, match="two or more seeds, or more levels"):
         search(settings, study, measurements(study, {}), one, [])
+
+
+def test_an_unexplained_verdict_says_which_test_saw_the_misfit():
+    """chi2 within noise, but a candidate's likelihood ratio beyond chance: the verdict had printed
+    "chi2 13.2 on 7 dof (p = 0.068)" beside "unexplained" and never the corrected p that decided it."""
+    _, res = _misfit_base()
+    calm = cand.Scored("", Calibration({RF: 0.3}, chi2=4.0, n=3, k=1, residuals=res.assign(z_score=[1.0, -1.0, 1.0]),
+                                       neg2_log_lik=4.0), pd.DataFrame(columns=["variable", "level", "response", "z"]))
+    table = pd.DataFrame({"effect": ["a", "b"], "clears": [False, False], "aicc": [10.0, 11.0],
+                          "delta_aicc": [-1.0, 0.0], "held_out_rmse_z": [1.0, 1.5], "excess_explained": [0.5, 0.1],
+                          "lr_p": [0.004, 0.5], "short_of": ["", ""]})
+    v = cand.verdict(calm, table, ["segments"], 0.05, [], None, None)
+    assert v.status == "unexplained"
+    assert ("misfit by a candidate improves the fit beyond chance: likelihood ratio p = 0.008 (corrected for 2 "
+            "candidates) < 0.025, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
+    assert v.details["focused_p"] == pytest.approx(0.008)
+    # Where the global test rejects, the reason says so.
+    loud, _ = _misfit_base()
+    assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.025" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
+                                                                              None).reason

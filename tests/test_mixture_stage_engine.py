@@ -58,7 +58,7 @@ def test_the_mixture_stage_fits_a_bbd_on_the_engine_with_the_stalk_stage_fixed(t
     (tmp_path / "mixture-stage.toml").write_text(MIXTURE_STAGE)
     root = tmp_path / "runs"
     cfg = stage.load_stage(tmp_path / "mixture-stage.toml")
-    with pytest.raises(DemcalError, match="run `make repose-stalk` first"):
+    with pytest.raises(DemcalError, match=r"run `make repose-stalk` \(`demcal stage .*stalk.toml`\) first"):
         stage.run_stage(cfg, engine, root, LocalBackend(2), stream=io.StringIO())
     stalk_out = root / "calibrate-demo" / "stalk"
     stalk_out.mkdir(parents=True)

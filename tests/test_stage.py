@@ -214,8 +214,14 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
     later = later.split("[response_surface]")[0].replace("min_factors = 3\nmax_factors = 3\n", "")
     second = tmp_path / "later.toml"
     second.write_text(later)
-    with pytest.raises(DemcalError, match=r"needs .*calibration.csv .*run `make repose-stalk` first"):
+    with pytest.raises(DemcalError, match=r"needs .*calibration.csv .*run `make repose-stalk` \(`demcal stage "
+                                          r".*stage.toml`\) first"):
         run(second, tmp_path)
+    # In a runs folder of its own, not the project's runs/ that `make` writes to, the hint is the command
+    # for that folder.
+    with pytest.raises(DemcalError, match=r"run `demcal stage .*stage.toml --runs-dir .*elsewhere` first"):
+        stage.run_stage(stage.load_stage(second), None, tmp_path / "elsewhere", None, stream=io.StringIO(),
+                        evaluator=lambda study: None)
     one, _, _ = run(first, tmp_path)
     two, ev, out = run(second, tmp_path)
     assert two["inherited"] == {k: v for k, v in one["calibration"].items() if k in X[:4]}
@@ -231,7 +237,7 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
      "bbd design needs at least 3 factors"),
     (lambda s: s.replace("x6=x2*x3*x4", "x6=x2*x9"), "generators"),
     (lambda s: s.replace("x5=x1*x2*x3, x6=x2*x3*x4", ""), "needs generators"),
-    (lambda s: s.replace(f'"{X[0]}"', '"contacts.stalk-stalk.wobble"'), "not a parameter of study st"),
+    (lambda s: s.replace(f'"{X[0]}"', '"contacts.stalk-stalk.wobble"'), "not a parameter of experiment repose"),
     (lambda s: s.replace("[0.3, 0.7]", "[0.7, 0.3]", 1), "low must be below high"),
     (lambda s: s.replace("[0.3, 0.7]", "[0.3, 1.7]", 1), "must be <= 1"),
     (lambda s: s.replace('response = "repose_angle_deg"', 'response = "angle"'), "not a response"),
@@ -279,12 +285,14 @@ def test_a_short_stalk_stage_on_the_engine_resumes_without_rerunning(tmp_path: P
     """Two stalk-stalk factors on the tiny heap: a 2^2 screen, a two-step steepest path, a face-centred
     CCD, the optimum and one validation run, on the real engine; a second call runs nothing. The
     ranges stay near the heap's reliable point (rolling friction 0.3, static friction 0.8): at
-    rolling friction 0.4 a run and its retry left no measurable flank."""
+    rolling friction 0.4 a run and its retry left no measurable flank. Two seeds per point: with one,
+    a point of the steepest path (0.8, 0.24) whose heap and its retry both held no angle left the
+    path with a hole and stopped the stage."""
     from tests.test_interrupts_engine import small_heap
 
     from demcal.execution.backends import LocalBackend
 
-    (tmp_path / "study.toml").write_text(small_heap("short-stage", "[1]"))
+    (tmp_path / "study.toml").write_text(small_heap("short-stage", "[1, 2]"))
     text = """
 [stage]
 study = "study.toml"
@@ -325,9 +333,9 @@ center = 1
     results = pd.read_csv(out / "results.csv")
     # The study's own results table is the study's (here: none); the stage keeps its own.
     assert not (root / "short-stage" / "results.csv").exists()
-    # At most 4 + 3 + 9 + 1 points carry an angle (a failed run, or one whose heap held no angle, has
-    # its retry with a new seed listed beside it).
-    assert len(results) == summary["engine_runs"] and results.repose_angle_deg.notna().sum() <= 4 + 3 + 9 + 1
+    # At most 2 x (4 + 3 + 9 + 1) runs carry an angle (a failed run, or one whose heap held no angle,
+    # has its retry with a new seed listed beside it).
+    assert len(results) == summary["engine_runs"] and results.repose_angle_deg.notna().sum() <= 2 * (4 + 3 + 9 + 1)
     assert set(results.status) <= {"done", "failed"}
     assert summary["optimum"]["message"]
     calib = pd.read_csv(out / "calibration.csv").set_index("name")
@@ -395,6 +403,20 @@ def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path
     with pytest.raises(DemcalError, match=r"\[\[uses\]\] 1 stage: names this stage itself"):
         stage.load_stage(tmp_path / "self.toml")
     (tmp_path / "typo.toml").write_text(STAGE.replace(f'"{X[0]}"', '"contacts.stalk-stalk.restitutoin"'))
-    with pytest.raises(DemcalError, match=r"not a parameter of study st \(did you mean "
+    with pytest.raises(DemcalError, match=r"not a parameter of experiment repose \(did you mean "
                                           r"contacts.stalk-stalk.restitution"):
         stage.load_stage(tmp_path / "typo.toml")
+
+
+def test_a_stage_factor_the_deck_does_not_use_is_refused_as_a_study_factor_is(tmp_path: Path) -> None:
+    # The mixture deck has no cohesion: a stage had accepted the factor and would have spent its whole
+    # design on it, where `demcal run` refused it.
+    mixture = (ROOT / "studies" / "calibrate-demo" / "repose-mixture.toml").read_text()
+    for name in ("mixture.toml", "repose.toml"):
+        (tmp_path / name).write_text((ROOT / "studies" / "calibrate-demo" / name).read_text())
+    (tmp_path / "repose-stalk.toml").write_text('[stage]\nstudy = "repose.toml"\n')
+    first = next(line for line in mixture.splitlines() if line.startswith('"contacts.'))
+    (tmp_path / "s.toml").write_text(mixture.replace(first, '"physics.cohesion_energy_density" = [0.0, 5e4]'))
+    with pytest.raises(DemcalError, match=r"s\.toml \[factors\] physics\.cohesion_energy_density: experiment "
+                                          r"mixture does not use \[physics\] cohesion_energy_density"):
+        stage.load_stage(tmp_path / "s.toml")

@@ -89,7 +89,7 @@ def test_duplicate_seeds_rejected(write_study):
 def test_factor_must_be_a_parameter_with_a_valid_range(write_study):
     base = small_study_text()
     bad_name = base + '\n[factors]\n"contacts.stalk-stalk.stickiness" = [0.1, 0.2]\n[design]\nkind = "table"\n'
-    with pytest.raises(DemcalError, match="not a parameter of this study"):
+    with pytest.raises(DemcalError, match="not a parameter of experiment repose"):
         load_study(write_study(bad_name))
     bad_range = base + '\n[factors]\n"contacts.stalk-stalk.restitution" = [0.6, 0.4]\n'
     with pytest.raises(DemcalError, match="low must be below high"):

@@ -40,7 +40,6 @@ The stage file format is described in docs/calibration.md.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import math
 import sys
@@ -55,8 +54,8 @@ from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
-from demcal.core.schema import Field, check_range, check_section, parameter_fields, quote, read_toml
-from demcal.core.study import Study
+from demcal.core.schema import Field, check_section, parameter_fields, quote, read_toml
+from demcal.core.study import Study, varied_range
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
@@ -223,18 +222,9 @@ def _factors(raw: Mapping[str, Any], path: Path, study: Study) -> list[doe.Facto
     sec = raw.get("factors")
     if not isinstance(sec, dict) or not sec:
         raise DemcalError(f"{path}: give the factors as [factors] \"contacts.stalk-stalk.restitution\" = [low, high]")
-    fields = parameter_fields(study.spec)
     out = []
     for name, rng in sec.items():
-        where = f"{path} [factors] {name}"
-        if name not in fields:
-            near = difflib.get_close_matches(name, list(fields), n=3, cutoff=0.6)
-            raise DemcalError(f"{where}: not a parameter of study {study.name} ("
-                              + (f"did you mean {' or '.join(near)}?" if near else
-                                 f"e.g. {', '.join(list(fields)[:4])}; docs/study-file.md lists them") + ")")
-        if name.startswith("conditions.") and isinstance(study.conditions.get(name[11:]), list):
-            raise DemcalError(f"{where}: already a condition series in {study.path}")
-        low, high = check_range(fields[name], rng, where)
+        low, high = varied_range(name, rng, study.spec, study.conditions, f"{path} [factors] {name}")
         out.append(doe.Factor(name, float(low), float(high)))
     return out
 
@@ -342,7 +332,11 @@ def inherited(cfg: StageConfig, study: Study, root: Path) -> tuple[dict[str, flo
             raise DemcalError(f"{cfg.path} [[uses]] stage: {use.stage} not found")
         file = stage_dir(use.stage, root) / "calibration.csv"
         if not file.is_file():
-            how = f"`make {use.make}`" if use.make else f"the stage {use.stage}"
+            # The command for this runs folder; the make target writes into the project's runs/ only.
+            own = root.resolve() == runner.default_runs_dir(use.stage).resolve()
+            how = f"`demcal stage {use.stage}{'' if own else f' --runs-dir {root}'}`"
+            if use.make and own:
+                how = f"`make {use.make}` ({how})"
             raise DemcalError(f"stage {cfg.name} needs {file} (the result of {use.stage}); run {how} first")
         table = read_csv_table(file, "calibration table")
         for _, row in table.iterrows():

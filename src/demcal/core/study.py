@@ -10,6 +10,7 @@ All values are SI: m, s, kg, Pa, J/m3, N/m3.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import itertools
 import json
 import math
@@ -300,19 +301,8 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         if other != experiment.name and other in raw:
             raise DemcalError(f"{f}: section [{other}] does not belong to experiment {experiment.name}")
 
-    params = parameter_fields(experiment)
-    factors = {}
-    for name, rng in table(raw, "factors", f).items():
-        where = f"{f} [factors] {name}"
-        if name not in params:
-            raise DemcalError(f"{where}: not a parameter of this study (e.g. {', '.join(list(params)[:4])})")
-        low, high = check_range(params[name], rng, where)
-        if name.startswith("physics.") and name[8:] not in getattr(experiment, "physics", ()):
-            raise DemcalError(f"{where}: experiment {experiment.name} does not use [physics] {name[8:]}, so "
-                              "varying it would change nothing; drop the factor")
-        if name.startswith("conditions.") and isinstance(conditions.get(name[11:]), list):
-            raise DemcalError(f"{where}: already a condition series in [{experiment.name}]")
-        factors[name] = (low, high)
+    factors = {name: varied_range(name, rng, experiment, conditions, f"{f} [factors] {name}")
+               for name, rng in table(raw, "factors", f).items()}
 
     design = check_section(raw.get("design", {}), DESIGN_FIELDS, f"{f} [design]")
     targets = {}
@@ -342,6 +332,25 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
                      f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
     study.cases()
     return study
+
+
+def varied_range(name: str, rng: Any, experiment: Any, conditions: Mapping[str, Any], where: str) -> tuple[Any, Any]:
+    """The checked `[low, high]` of a parameter path a design, a stage or a diagnosis varies: a parameter
+    of the experiment (the nearest paths suggested), one its deck uses (a `[physics]` key it does not
+    honour would change nothing), not a condition series of the study (`conditions`), each value within
+    its field's limits and low below high. `where` names the file, section and key."""
+    params = parameter_fields(experiment)
+    if name not in params:
+        near = difflib.get_close_matches(name, list(params), n=3, cutoff=0.6)
+        raise DemcalError(f"{where}: not a parameter of experiment {experiment.name} ("
+                          + (f"did you mean {' or '.join(near)}?" if near else
+                             f"e.g. {', '.join(list(params)[:4])}; docs/study-file.md lists them") + ")")
+    if name.startswith("physics.") and name[8:] not in getattr(experiment, "physics", ()):
+        raise DemcalError(f"{where}: experiment {experiment.name} does not use [physics] {name[8:]}, so "
+                          "varying it would change nothing; drop it")
+    if name.startswith("conditions.") and isinstance(conditions.get(name[11:]), list):
+        raise DemcalError(f"{where}: already a condition series in [{experiment.name}]")
+    return check_range(params[name], rng, where)
 
 
 def _check_physics_honoured(physics: Mapping[str, Any], experiment: Any, f: str) -> None:

@@ -219,6 +219,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     global_fits = math.isfinite(cal.p_value) and cal.p_value >= alpha / 2
     fits = global_fits and not (math.isfinite(focused) and focused < alpha / 2)
     details["fits"] = fits
+    # Which of the two tests saw the misfit, in words, so that a verdict beside a chi2 within noise says why.
+    details["misfit_by"] = "" if fits else (
+        f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {alpha / 2:g}" if not global_fits else
+        f"a candidate improves the fit beyond chance: likelihood ratio p = {focused:.2g} (corrected for {tested} "
+        f"candidates) < {alpha / 2:g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
+        f"(p = {cal.p_value:.2g})")
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
         # effect is missing cannot be told from a parameter still to tune.
@@ -237,7 +243,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        details)
     if top is None:
         return Verdict("unexplained", None, None, suggest, "misfit, and no candidate effect to try", details)
-    words = _trend_words(details["trends"])
+    words = "; ".join(w for w in (_trend_words(details["trends"]), f"misfit by {details['misfit_by']}") if w)
     # Clear of the runner-up whether or not that one clears the thresholds itself: a candidate within 2
     # in AICc explains the data as well, and naming either would be a coin toss.
     clear_of_runner = second is None or not math.isfinite(second["aicc"]) or second["aicc"] - top["aicc"] >= TIE_AICC

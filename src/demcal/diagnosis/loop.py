@@ -141,6 +141,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # measured series the deck does not respond to, with why (`Experiment.inert_series`)
                "inert_series": study.inert_varied,
                "min_delta_aicc": min_delta_aicc,
+               # the two misfit tests, which share alpha: the global chi2 and the candidates' focused test
+               "global_p": cur.p_value, "focused_p": v.details.get("focused_p"),
+               "misfit_by": v.details.get("misfit_by", ""),
                "asks_for": asks_of(found.asks, focus).to_dict("records"),
                # the sample properties under which the winner explains the misfit (`candidates.verdict`)
                "explained_if": v.details.get("explained_if", []),

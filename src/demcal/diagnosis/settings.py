@@ -24,8 +24,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from demcal.core.schema import Field, check_range, check_section, parameter_fields
-from demcal.core.study import Study
+from demcal.core.schema import Field, check_section
+from demcal.core.study import Study, varied_range
 from demcal.diagnosis.effect_library import Effect, library
 from demcal.errors import DemcalError
 
@@ -69,21 +69,15 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     else:
         candidate_seeds = list(seeds_raw)
     values = _check_lists(raw, where)
-    fields = parameter_fields(study.spec)
     if not isinstance(params_raw, dict) or not params_raw:
         raise DemcalError(f"{where} parameters: give the calibrated parameters as an inline table "
                           '"path" = [low, high]')
     parameters = {}
     for path, rng in params_raw.items():
         at = f"{where} parameters {path}"
-        if path not in fields:
-            raise DemcalError(f"{at}: not a parameter of experiment {study.experiment} "
-                              f"(e.g. {', '.join(list(fields)[:3])})")
-        low, high = check_range(fields[path], rng, at)
+        low, high = varied_range(path, rng, study.spec, study.conditions, at)
         if not (math.isfinite(low) and math.isfinite(high)):
             raise DemcalError(f"{at}: low must be below high (got [{low:g}, {high:g}])")
-        if path.startswith("conditions.") and isinstance(study.conditions.get(path[11:]), list):
-            raise DemcalError(f"{at}: a condition series cannot be calibrated")
         parameters[path] = (float(low), float(high))
     known = library(study.experiment, study.extra.get("effects"), str(study.path))
     names = values["candidates"] or list(known)
