@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -113,3 +114,33 @@ def test_a_design_whose_every_run_fails_says_so(write_study, tmp_path):
     with pytest.raises(DemcalError, match=r"all 2 design run\(s\) failed, even after a retry with a new seed "
                                           r"\(first: .*the engine is broken"):
         evaluate(study, [{}])
+
+
+@pytest.mark.engine
+def test_a_recorded_table_of_another_study_is_named(engine, tmp_path):
+    """A recorded design table had been taken for any study: another tube's, or one of another series
+    (which ended in a KeyError)."""
+    from demcal.diagnosis.loop import recorded_for, settings_for
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    def read_settings(study):
+        return settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    text = (scen / "heap-size.toml").read_text()
+    (tmp_path / "same.toml").write_text(text)
+    (tmp_path / "wide.toml").write_text(text.replace("cylinder_inner_diameter = 0.045",
+                                                     "cylinder_inner_diameter = 0.06"))
+    recorded = scen / "recorded" / "heap-size-simulations.csv"
+    for name, foreign in (("same", False), ("wide", True)):
+        study = load_study(tmp_path / f"{name}.toml")
+        stream = io.StringIO()
+        recorded_for(recorded, read_settings(study), study, engine, tmp_path / "runs" / study.name, stream)
+        assert ("none of 9 base design runs this study renders" in stream.getvalue()) == foreign, name
+    assert not (tmp_path / "runs").exists()  # rendered, never written
+    with pytest.raises(DemcalError, match=r"length-series-simulations\.csv: no column 'segments', which .*same\.toml "
+                                          r"varies as a condition series"):
+        same = load_study(tmp_path / "same.toml")
+        recorded_for(scen / "recorded" / "length-series-simulations.csv", read_settings(same), same, None,
+                     tmp_path / "runs" / "x")

@@ -4,6 +4,7 @@ is missing, and the model ladder (docs/diagnosis.md, docs/effects.md)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shlex
 from pathlib import Path
@@ -24,6 +25,7 @@ from demcal.cli.run import compared
 from demcal.diagnosis.compare import measurement_conditions
 from demcal.diagnosis.diagnose import diagnose, write_diagnosis
 from demcal.engine.binary import find_engine
+from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.files import json_ready
@@ -79,6 +81,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     base = runner.study_dir(study, root)
     offline = args.no_run or args.simulations is not None
     engine = None if offline else find_engine(args.engine, mpi_ranks(args, study))
+    if args.simulations is not None:
+        # Only to render a few run ids and check that the recorded table is this study's.
+        with contextlib.suppress(DemcalError):
+            engine = find_engine(args.engine, mpi_ranks(args, study))
     backend = None if offline else make_backend(args, study, root)
     with signals_as_interrupt():
         found, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,

@@ -33,7 +33,14 @@ from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
-from demcal.diagnosis.simulations import design_problem, evaluator_for, label, model_study, simulate
+from demcal.diagnosis.simulations import (
+    design_problem,
+    evaluator_for,
+    foreign_runs,
+    label,
+    model_study,
+    simulate,
+)
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
@@ -92,13 +99,30 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
     return sims
 
 
-def read_recorded(path: Path) -> pd.DataFrame:
-    """A recorded simulations table (the simulations.csv of another runs folder)."""
+def read_recorded(path: Path, study: Study | None = None) -> pd.DataFrame:
+    """A recorded simulations table (the simulations.csv of another runs folder); with `study`, one
+    that varies the study's condition series."""
     columns = read_csv_table(Path(path), "simulations table").columns  # checks the file is a CSV table
     missing = [c for c in ("model", "run_id") if c not in columns]
     if missing:
         raise DemcalError(f"{path}: no column {missing[0]!r}; not a simulations table of `demcal diagnose`")
+    absent = [c for c in (study.varied_conditions if study is not None else []) if c not in columns]
+    if absent:
+        raise DemcalError(f"{path}: no column {absent[0]!r}, which {study.path} varies as a condition series: "
+                          "the table was recorded for a study of another series")
     return pd.read_csv(path, dtype={"run_id": str, "model": str})
+
+
+def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | None, base: Path,
+                 stream: TextIO | None = None) -> pd.DataFrame:
+    """A recorded simulations table for the study, with a warning where none of the study's own base
+    design runs is in it (`simulations.foreign_runs`). Without an engine the run ids cannot be rendered,
+    and the table is taken on trust."""
+    sims = read_recorded(path, study)
+    foreign = foreign_runs(settings, study, sims, engine, base.parent) if engine is not None else ""
+    if foreign:
+        print(f"diagnose: warning: {path}: {foreign}", file=stream or sys.stderr)
+    return sims
 
 
 def read_simulations(root: Path) -> pd.DataFrame:
@@ -502,7 +526,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     # The measurements are checked against the study before any engine time is spent on its designs.
     obs = observations(summary, study, settings.responses)
     if recorded is not None:
-        sims = read_recorded(recorded)
+        sims = recorded_for(recorded, settings, study, engine, base, stream)
     elif run:
         if engine is None:
             raise DemcalError("diagnose: running the simulation designs needs the engine")
@@ -578,7 +602,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)
     if recorded is not None:
-        sims = read_recorded(recorded)
+        sims = recorded_for(recorded, settings, study, engine, base, stream)
     else:
         evaluate = evaluator_for(engine, base / "simulations", backend, stream)
         sims = pd.concat([simulate(settings, study, effects, evaluate) for effects in (current, new)],

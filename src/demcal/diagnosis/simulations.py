@@ -188,3 +188,19 @@ def evaluator_for(engine: Engine, root: Path, backend: Backend | None = None, st
         return runs
 
     return evaluate
+
+
+def foreign_runs(settings: Settings, study: Study, sims: pd.DataFrame, engine: Engine, root: Path,
+                 sample: int = 3) -> str:
+    """Whether a recorded simulations table was made for this study, '' when it was: the run ids (input
+    hashes) of a few of the base model's design runs, rendered here, must be among its `run_id`s. A
+    table of another rig, other fixed parameters or another LIGGGHTS build holds none of them. Renders
+    `sample` points; nothing is written or run."""
+    points = [p for _, p in data_points(settings, study, [])][:sample]
+    sub = dataclasses.replace(model_study(study, []), seeds=list(study.seeds)[:1]).with_points(points)
+    mine = {job.run.id for job in runner.plan(sub, engine, root)}
+    if mine & set(sims["run_id"].astype(str)):
+        return ""
+    return (f"none of {len(mine)} base design runs this study renders ({', '.join(sorted(mine)[:2])}, ...) is in "
+            "the recorded table: it was made for another rig, other fixed values or another LIGGGHTS build, "
+            "and its surrogates describe that study, not this one")
