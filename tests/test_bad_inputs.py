@@ -143,7 +143,9 @@ STUDY_CASES = [
     study("density-list", swap("density = 1642.0", "density = [1642.0, 1700.0]"), "density", "number"),
     study("density-inline-table", swap("density = 1642.0", "density = {value = 1642.0}"), "density", "number"),
     study("density-date", swap("density = 1642.0", "density = 1979-05-27"), "density", "number"),
-    study("density-typo", swap("density = 1642.0", "densty = 1642.0"), "unknown key 'densty'"),
+    study("density-typo", swap("density = 1642.0", "densty = 1642.0"), "unknown key 'densty' (did you mean 'density'?"),
+    # The seeds are checked apart from the schema, and had been missing from the keys it listed.
+    study("seeds-typo", swap("seeds = [1]", "seed = [1]"), "unknown key 'seed' (did you mean 'seeds'? known: name, "),
     study("poisson-ratio-half", swap("poisson_ratio = 0.4", "poisson_ratio = 0.5"), "poisson_ratio", "< 0.5"),
     study("shear-modulus-huge", swap("shear_modulus = 5.52e6", "shear_modulus = 1e308"), "shear_modulus"),
     study("shear-modulus-long-integer", swap("shear_modulus = 5.52e6", "shear_modulus = 99999999999999999999999"),

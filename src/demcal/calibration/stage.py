@@ -165,8 +165,7 @@ def load_stage(path: str | Path) -> StageConfig:
     if unknown:
         raise DemcalError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
     where = f"{path} [stage]"
-    vals = check_section({k: v for k, v in sec.items() if k not in ("steps", "seeds")}, STAGE_FIELDS, where,
-                         extra=None)
+    vals = check_section({k: v for k, v in sec.items() if k not in ("steps", "seeds")}, STAGE_FIELDS, where)
     names = _list(sec, "steps", where)
     if names is None:
         raise DemcalError(f"{where}: missing value 'steps' (e.g. steps = [{', '.join(map(repr, STEPS))}])")

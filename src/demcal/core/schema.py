@@ -7,11 +7,12 @@ experiment's section, a stage file, a cluster section) needs only these. All val
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import reprlib
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -147,14 +148,17 @@ STUDY = {
 }
 
 
-def check_section(raw: Any, schema: Mapping[str, Field], where: str,
-                  extra: Callable[[str], bool] | None = None) -> dict[str, Any]:
-    """Validate one TOML table against a schema: unknown keys, missing values, ranges; defaults filled."""
+def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Sequence[str] = ()) -> dict[str, Any]:
+    """Validate one TOML table against a schema: unknown keys (the nearest known one suggested),
+    missing values, ranges; defaults filled. `also`: keys the caller checks itself, known all the same."""
     if not isinstance(raw, dict):
         raise DemcalError(f"{where}: must be a table of key = value")
-    unknown = [k for k in raw if k not in schema and not (extra and extra(k))]
+    known = [*schema, *also]
+    unknown = [k for k in raw if k not in known]
     if unknown:
-        raise DemcalError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(schema)})")
+        near = difflib.get_close_matches(str(unknown[0]), known, n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        raise DemcalError(f"{where}: unknown key {unknown[0]!r} ({hint}known: {', '.join(known)})")
     out = {}
     for key, spec in schema.items():
         if key in raw:

@@ -253,7 +253,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         raise DemcalError(f"{f}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
     if "study" not in raw:
         raise DemcalError(f"{f}: missing section [study]")
-    head = check_section(raw["study"], STUDY, f"{f} [study]", extra=lambda k: k == "seeds")
+    head = check_section(raw["study"], STUDY, f"{f} [study]", also=["seeds"])
     if not STUDY_NAME_RE.fullmatch(head["name"]):
         raise DemcalError(f"{f} [study] name: use letters, digits, '_', '-', '.', starting with a letter or "
                           f"digit (got {quote(head['name'])})")
