@@ -185,3 +185,19 @@ def test_execute_runs_the_binary_the_folder_was_prepared_with(engine, write_stud
     (folder / "engine.txt").write_text(json.dumps({**record, "binary": str(tmp_path / "not-on-this-node")}))
     assert main(["execute", str(folder), "--engine", str(wrapper)]) == 1
     capsys.readouterr()
+
+
+def test_a_long_failure_reason_is_cut_visibly_in_the_status_table(engine, write_study, tmp_path, capsys):
+    # Cut at 80 characters without a mark, a reason had read as a complete sentence.
+    study = write_study()
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    folder = next((runs / "small").glob("*/in.deck")).parent
+    reason = "the surface is only 0.009772 m above the floor, 2.3 particle diameters (flat layer; at least 3 needed)"
+    (folder / "status.json").write_text(json.dumps({"status": "failed", "reason": reason, "responses": {}}))
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    out = capsys.readouterr().out
+    assert reason[:79] + "…" in out and reason not in out and "reasons cut at 80 characters" in out
+    assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["runs"][0]["reason"] == reason

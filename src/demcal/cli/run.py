@@ -105,6 +105,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_execute)
 
 
+# Characters of a failure reason in the status table.
+REASON_WIDTH = 80
+
+
 def records(table: pd.DataFrame) -> list[dict[str, Any]]:
     """Rows of a table as JSON-ready dicts (NaN and missing values become null)."""
     return json.loads(table.to_json(orient="records"))
@@ -157,8 +161,13 @@ def cmd_status(args: argparse.Namespace) -> int:
     if not folder.is_dir():
         print(f"{study.name}: no runs folder at {folder}: nothing has run yet ({len(table)} runs planned)")
         return 0
-    with_reason = table.assign(reason=table["reason"].fillna("").str.slice(0, 80))
-    print(with_reason.to_string(index=False))
+    reasons = table["reason"].fillna("")
+    cut = reasons.str.len() > REASON_WIDTH
+    # A cut reason must not read as a whole sentence: it ends in an ellipsis, and the footer says where it is whole.
+    shown = reasons.where(~cut, reasons.str.slice(0, REASON_WIDTH - 1) + "…")
+    print(table.assign(reason=shown).to_string(index=False))
+    if cut.any():
+        print(f"\n(reasons cut at {REASON_WIDTH} characters; `demcal status --json` and results.csv give them whole)")
     print(f"\n{len(table)} runs: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     return 0
 
