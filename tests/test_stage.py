@@ -420,3 +420,23 @@ def test_a_stage_factor_the_deck_does_not_use_is_refused_as_a_study_factor_is(tm
     with pytest.raises(DemcalError, match=r"s\.toml \[factors\] physics\.cohesion_energy_density: experiment "
                                           r"mixture does not use \[physics\] cohesion_energy_density"):
         stage.load_stage(tmp_path / "s.toml")
+
+
+def test_a_stage_range_whose_corner_cannot_run_is_named_at_load(tmp_path: Path) -> None:
+    # A seed fraction up to 0.95 overfills the tube at its upper end: the dry run, which renders the
+    # centre point only, had passed it, and the stage failed later naming the study's [mixture].
+    mixture = (ROOT / "studies" / "calibrate-demo" / "repose-mixture.toml").read_text()
+    for name in ("mixture.toml", "repose.toml"):
+        (tmp_path / name).write_text((ROOT / "studies" / "calibrate-demo" / name).read_text())
+    (tmp_path / "repose-stalk.toml").write_text('[stage]\nstudy = "repose.toml"\n')
+    (tmp_path / "mixture.toml").write_text((tmp_path / "mixture.toml").read_text().replace(
+        "seed_mass_fraction = 0.37", "seed_mass_fraction = 0.5"))
+    wide = mixture.replace('"contacts.stalk-seed.rolling_friction" = [0.3, 0.6] # x9',
+                           '"contacts.stalk-seed.rolling_friction" = [0.3, 0.6] # x9\n'
+                           '"conditions.seed_mass_fraction" = [0.3, 0.95]')
+    (tmp_path / "s.toml").write_text(wide)
+    with pytest.raises(DemcalError, match=r"s\.toml \[factors\]: the box's corner .*conditions\.seed_mass_fraction = "
+                                          r"0\.95 cannot run: .*would fill"):
+        stage.load_stage(tmp_path / "s.toml")
+    (tmp_path / "s.toml").write_text(wide.replace("[0.3, 0.95]", "[0.3, 0.5]"))
+    assert len(stage.load_stage(tmp_path / "s.toml").factors) == 4

@@ -40,6 +40,7 @@ The stage file format is described in docs/calibration.md.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import sys
@@ -214,6 +215,7 @@ def load_stage(path: str | Path) -> StageConfig:
     cfg = StageConfig(path=path, name=vals["name"] or path.stem, study_path=study_path, response=vals["response"],
                       target=target, factors=factors, steps=list(names), seeds=seeds, options=options, uses=uses)
     _check_plan(cfg, study)
+    _check_corners(cfg, study)
     return cfg
 
 
@@ -226,6 +228,29 @@ def _factors(raw: Mapping[str, Any], path: Path, study: Study) -> list[doe.Facto
         low, high = varied_range(name, rng, study.spec, study.conditions, f"{path} [factors] {name}")
         out.append(doe.Factor(name, float(low), float(high)))
     return out
+
+
+# Factors up to which every corner of the [factors] box is resolved at load time (2^8 points); above,
+# each factor's two ends with the others at their centres.
+CORNER_FACTORS = 8
+
+
+def _check_corners(cfg: StageConfig, study: Study) -> None:
+    """Every run the study resolves at the corners of the [factors] box (an overfilled tube, a seed too
+    long for the tube), named as the stage's range, before any engine time is spent on its steps. The
+    other values are the study's (an earlier stage's calibration replaces some when the stage runs)."""
+    ends = [(f.low, f.high) for f in cfg.factors]
+    if len(ends) <= CORNER_FACTORS:
+        corners = [dict(zip([f.name for f in cfg.factors], c, strict=True)) for c in itertools.product(*ends)]
+    else:
+        centre = {f.name: f.center for f in cfg.factors}
+        corners = [{**centre, f.name: v} for f in cfg.factors for v in (f.low, f.high)]
+    for corner in corners:
+        try:
+            study.with_points([corner])  # resolves every run
+        except DemcalError as err:
+            at = ", ".join(f"{k} = {v:g}" for k, v in corner.items())
+            raise DemcalError(f"{cfg.path} [factors]: the box's corner {at} cannot run: {err}") from None
 
 
 def _check_plan(cfg: StageConfig, study: Study) -> None:

@@ -36,7 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", type=Path, help="stage file (e.g. studies/calibrate-demo/repose-stalk.toml)")
     workers_argument(p)
-    p.add_argument("--dry-run", action="store_true", help="check the stage file and render one deck only")
+    p.add_argument("--dry-run", action="store_true",
+                   help="check the stage file (every corner of its [factors] box resolved) and render the decks "
+                        "of its centre point, one per seed; nothing runs")
     engine_arguments(p)
     backend_arguments(p)
     p.set_defaults(func=_command)
