@@ -142,3 +142,16 @@ def test_run_says_when_a_series_will_give_one_result_at_every_level(engine, tmp_
     assert "note: the series in speed will give one result at every level: with automatic mass scaling" in err
     study.write_text(SHORT_BENDING + "\nspeed = [0.01, 0.02]\nmass_scaling = 20.0\n")
     assert "note:" not in subprocess.run(cmd, capture_output=True, text=True, check=True).stderr
+
+
+def test_an_unknown_option_is_named_by_the_command_that_was_given(capsys):
+    # It had said "demcal: unrecognized arguments: --retry-faild (see demcal --help)".
+
+    for argv, command in ((["run", "studies/demo.toml", "--retry-faild"], "demcal run"),
+                          (["doe", "design", "bbd", "--factors", "x1=0:1", "--out", "d.csv", "--bogus"],
+                           "demcal doe design")):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert err == f"demcal: error: {command}: unrecognized arguments: {argv[-1]} (see {command} --help)\n"
