@@ -201,3 +201,27 @@ def test_a_long_failure_reason_is_cut_visibly_in_the_status_table(engine, write_
     assert reason[:79] + "…" in out and reason not in out and "reasons cut at 80 characters" in out
     assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["runs"][0]["reason"] == reason
+
+
+def test_a_runs_folder_that_cannot_be_written_gives_a_status_and_one_error_line(engine, write_study, tmp_path,
+                                                                                  capsys, monkeypatch):
+    """A read-only runs folder (another user's, a read-only mount) had ended status, run, compare and
+    report in an OSError traceback."""
+    import errno
+
+    from demcal.execution import runner as runner_mod
+
+    study = write_study()
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+
+    def read_only(path, *args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system", str(path))
+
+    monkeypatch.setattr(runner_mod, "atomic_write", read_only)
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    out, err = capsys.readouterr()
+    assert "pending" in out and "results.csv not rebuilt (Read-only file system" in err
+    one_error(capsys, ["run", str(study), "--runs-dir", str(runs), "--dry-run"], "cannot use ",
+              "Read-only file system")

@@ -113,3 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         # at /dev/null so the interpreter's final flush does not complain again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except OSError as err:
+        # A file demcal must write or read cannot be (a read-only runs folder, a full disk): one line.
+        where = err.filename or "a file"
+        print(f"demcal: error: cannot use {where}: {err.strerror or err}", file=sys.stderr)
+        return 2

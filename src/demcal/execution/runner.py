@@ -293,6 +293,11 @@ def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
     jobs = plan(study, engine, root)
     table = results_table(study, jobs)
     if study_dir(study, root).is_dir():
-        atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
+        try:
+            atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
+        except OSError as err:
+            # A folder one may read but not write (another user's, a read-only mount) still has a status.
+            print(f"demcal: note: results.csv not rebuilt ({err.strerror}: {study_dir(study, root)})",
+                  file=sys.stderr)
     return table[["run_id", "status", "point_index", "replicate", "seed", *study.varied_conditions,
                   "wall_time_s", "reason", "job_id"]]
