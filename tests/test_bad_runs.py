@@ -225,3 +225,21 @@ def test_a_runs_folder_that_cannot_be_written_gives_a_status_and_one_error_line(
     assert "pending" in out and "results.csv not rebuilt (Read-only file system" in err
     one_error(capsys, ["run", str(study), "--runs-dir", str(runs), "--dry-run"], "cannot use ",
               "Read-only file system")
+
+
+def test_a_running_run_whose_demcal_is_gone_says_so(engine, write_study, tmp_path, capsys):
+    # After a kill -9 of its demcal, status had listed the run as running like any other.
+    from demcal.execution.rundir import RunDir
+
+    study = write_study()
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    folder = next((runs / "small").glob("*/in.deck")).parent
+    (folder / "status.json").write_text(json.dumps({"status": "running", "owner_pid": 4242, "host": "node7"}))
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["runs"]
+    assert row["status"] == "running" and row["reason"].startswith("its demcal (pid 4242 on node7) is gone")
+    with RunDir(folder).claim({"pid": 1, "host": "here"}):  # held: a live batch runs it
+        assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["runs"][0]["reason"] == ""

@@ -149,6 +149,13 @@ def cmd_status(args: argparse.Namespace) -> int:
     if gone:
         table = runner.study_status(study, engine, root)
         queue = {rid: st for rid, st in queue.items() if rid not in gone}
+    # A local run whose demcal was killed outright still says "running": nobody holds its folder.
+    for i in table.index[(table["status"] == "running") & (table["job_id"] == "")]:
+        run = RunDir(folder / table.at[i, "run_id"])
+        if run.holder() is None:
+            st = run.status()
+            table.at[i, "reason"] = (f"its demcal (pid {st.get('owner_pid', '?')} on {st.get('host', '?')}) is gone; "
+                                     "the next `demcal run` stops its engine and runs it again")
     if queue:
         # Queued and running runs as the cluster sees them (one squeue call per array).
         table["queue"] = [(queue[r].state if queue.get(r) else "gone") if r in queue else ""
