@@ -183,3 +183,26 @@ def test_an_engine_started_but_not_yet_recorded_is_stopped_by_the_next_claim(tmp
         for p in (orphan, bystander):
             p.kill()
             p.wait()
+
+
+def test_the_eta_counts_down_between_finished_runs(monkeypatch):
+    # Recomputed from the pace at every tick, it had grown by the seconds waited (42, 48, 54 ... s).
+    import io
+
+    from demcal.execution import runner as runner_mod
+
+    clock = [1000.0]
+    monkeypatch.setattr(runner_mod.time, "time", lambda: clock[0])
+    out = io.StringIO()
+    bar = runner_mod.Progress(total=4, done=0, failed=0, stream=out)
+    clock[0] += 20.0
+    bar.update("done")  # 20 s a run, 3 left: 60 s
+    etas = []
+    for _ in range(3):
+        clock[0] += 6.0
+        bar.update(label="running")
+        etas.append(out.getvalue().splitlines()[-1].split("ETA ")[1].split(" s")[0])
+    assert etas == ["54", "48", "42"]
+    clock[0] += 100.0
+    bar.update(label="running")
+    assert "ETA 0 s" in out.getvalue().splitlines()[-1]  # overdue: not negative

@@ -181,6 +181,7 @@ class Progress:
     def __init__(self, total: int, done: int, failed: int, stream: TextIO | None = None):
         self.total, self.done, self.failed = total, done, failed
         self.start, self.finished_here = time.time(), 0
+        self.deadline: float | None = None  # when the batch should end, at the pace of its finished runs
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
         self.last_tick = time.time()
@@ -196,11 +197,14 @@ class Progress:
             self.done += 1
         elif status == "failed":
             self.failed += 1
+        left = self.total - self.done - self.failed
+        now = time.time()
         if status:
             self.finished_here += 1
-        left = self.total - self.done - self.failed
-        elapsed = time.time() - self.start
-        eta = f"{elapsed / self.finished_here * left:.0f} s" if self.finished_here else "?"
+            # Set when a run finishes and counted down between: a pace recomputed at every tick would
+            # make the ETA grow while the running runs go on.
+            self.deadline = now + (now - self.start) / self.finished_here * left
+        eta = f"{max(0.0, self.deadline - now):.0f} s" if self.deadline is not None else "?"
         width = 30
         filled = round(width * (self.done + self.failed) / max(1, self.total))
         text = (f"[{'#' * filled}{'.' * (width - filled)}] {self.done} done, {self.failed} failed, "
