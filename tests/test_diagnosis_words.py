@@ -89,3 +89,18 @@ def test_a_condition_series_measured_in_millimetres_is_named_as_such():
     with pytest.raises(DemcalError, match=r"^lab\.csv: segment_length = 0\.04 is not a level of the study's series "
                                           r"\(it simulates segment_length = 0\.015, 0\.02, 0\.03\): add the level"):
         observations(summary.assign(segment_length=[0.015, 0.02, 0.04]), study, ["repose_angle_deg"])
+
+
+def test_an_added_effect_at_its_absent_value_that_fits_worse_is_noted():
+    """An effect that calibrated to its off value had been recorded with a worse chi2 than the model
+    without it (5.28 against 4.34) and no word on why."""
+    from demcal.diagnosis.effect_library import Effect
+    from demcal.diagnosis.loop import absent_words
+
+    path = "contacts.seed-seed.rolling_friction"
+    effect = Effect("seed_rolling", "mixture", "seed-seed rolling", parameters={path: (0.05, 0.5)}, off={path: "study"})
+    note = absent_words(effect, {path: 0.05}, {path: 0.0502}, 5.28, 4.34)
+    assert note.startswith("seed_rolling calibrates to where it is absent (contacts.seed-seed.rolling_friction = "
+                           "0.0502) and fits worse than the model without it (chi2 5.28 against 4.34)")
+    assert absent_words(effect, {path: 0.05}, {path: 0.3}, 5.28, 4.34) == ""  # found a value of its own
+    assert absent_words(effect, {path: 0.05}, {path: 0.05}, 4.0, 4.34) == ""  # fits no worse

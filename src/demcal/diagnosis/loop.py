@@ -638,4 +638,23 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
             f"{before.current.held_out_rmse:.3g})")
     if confirmed:
         text += f"; live engine runs at these values: {confirmation_words(confirmed, settings.alpha)}"
+    absent = absent_words(settings.candidates[name], settings.candidates[name].off_values(study), cal.values,
+                          cal.chi2, before.current.calibration.chi2)
+    if absent:
+        text += f"\nnote: {absent}"
     return ladder, text
+
+
+def absent_words(effect: Effect, off: Mapping[str, float], values: Mapping[str, float], chi2: float,
+                 chi2_without: float) -> str:
+    """A note where an added effect calibrates to where it is absent (within 1 % of its range) and fits
+    worse than the model without it: at its off value the model is the one below, so the worse fit is
+    its surrogate's (fitted where its own runs measured less), not the physics'; '' otherwise."""
+    at_off = [p for p, (low, high) in effect.parameters.items()
+              if p in off and p in values and abs(values[p] - off[p]) <= 0.01 * (high - low)]
+    if not at_off or not chi2 > chi2_without:
+        return ""
+    return (f"{effect.name} calibrates to where it is absent ({', '.join(f'{p} = {values[p]:.4g}' for p in at_off)}) "
+            f"and fits worse than the model without it (chi2 {chi2:.3g} against {chi2_without:.3g}): the "
+            "difference is its surrogate's, which rests on its own runs where they measured less (see "
+            "surrogates.csv), not the physics'; the effect adds nothing these measurements can see")
