@@ -144,3 +144,14 @@ def test_a_recorded_table_of_another_study_is_named(engine, tmp_path):
         same = load_study(tmp_path / "same.toml")
         recorded_for(scen / "recorded" / "length-series-simulations.csv", read_settings(same), same, None,
                      tmp_path / "runs" / "x")
+
+
+def test_a_fit_on_two_seeds_at_one_measured_level_says_how_little_it_could_see(tmp_path):
+    """A gap on two seeds had read "fits within noise" with no word on the seeds (a 9 deg one beside a
+    compare z of -5.3), and the series advice had left out the one condition the user had measured."""
+    meas = measured(tmp_path, [(160, 30.0, 3.0, 10)])
+    found = diagnose(comparison_table(results_for({160: [21.0, 27.0]}), meas), ["segments"], SERIES)
+    chi = found.misfit["groups"][0]["chi_square"]
+    assert not chi["misfit"] and found.misfit["groups"][0]["fewest_seeds"] == 2
+    assert "rest on as few as 2 seed(s)" in found.summary and "run 5 or more seeds" in found.summary
+    assert "`segments` (heap size)" in found.summary  # measured at one level: a series of it is the advice

@@ -37,6 +37,10 @@ class Diagnosis:
     summary: str
 
 
+# Seeds per condition below which a fit within noise says how little the test could see.
+FEW_SEEDS = 5
+
+
 def _finite(value: float) -> float | None:
     return float(value) if value is not None and math.isfinite(value) else None
 
@@ -57,7 +61,7 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
     groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((0,), comparison)]
     varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
-    few = [c for c in conditions if 1 < comparison[c].nunique() < MIN_LEVELS]
+    few = [c for c in conditions if comparison[c].nunique() < MIN_LEVELS]
     results = []
     for key, rows in groups:
         key = key if isinstance(key, tuple) else (key,)
@@ -83,6 +87,8 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
                                "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha)}
     found["trends"] = misfit.trends_per_response(rows, varied, alpha)
+    seeds = pd.to_numeric(rows.get("sim_n", pd.Series(dtype=float)), errors="coerce")
+    found["fewest_seeds"] = int(seeds.min()) if seeds.notna().any() else None
     found["mean_abs_z"] = _finite(float(np.nanmean(np.abs(z)))) if np.isfinite(z).any() else None
     return found
 
@@ -118,6 +124,13 @@ def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str
                        f"({t['slope']:+.3g} per unit, Holm p = {t['p_holm']:.2g})"
                        for t in group["trends"] if t.get("significant")]
         lines.append(f"- **{group['label']}**: {verdict}" + (f"; {'; '.join(trend_words)}." if trend_words else "."))
+        seeds = group.get("fewest_seeds")
+        if not chi["misfit"] and seeds is not None and seeds < FEW_SEEDS:
+            # The z of `demcal compare` is plain; here each is judged for the few values behind it.
+            lines.append(f"  The simulated means rest on as few as {seeds} seed(s): each residual is judged for so "
+                         "few values (the z-scores of `demcal compare` are not), which leaves this test little "
+                         f"power against a gap of a few standard errors; run {FEW_SEEDS} or more seeds per "
+                         "condition before reading it as a fit.")
     reach = found["reachability"]
     if reach:
         out = [r for r in reach if r.get("unreachable")]
