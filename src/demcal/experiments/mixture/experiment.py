@@ -190,6 +190,9 @@ class Mixture(CylinderLifting):
         "seeds_in_heap": "seeds within the heap's base radius",
         "seed_mass_fraction_in_heap": "seed mass over the mass within the heap's base radius",
         "seeds": "seeds poured",
+        "seed_mass_poured_kg": "mass of the seeds poured: seeds x the clump's mass (kg)",
+        "seed_clump_mass_kg": "mass of one seed clump, its density x the union volume of its spheres (kg)",
+        "seed_clump_volume_error": "the clump's volume over the ellipsoid's (length, width, thickness), minus 1",
     }
 
     def check(self, case: Case, where: str) -> None:
@@ -221,7 +224,8 @@ class Mixture(CylinderLifting):
         # A heap too flat for an angle still has a height and a spread; the counts "within the base
         # radius" then have no radius to count in.
         kinds = heap_kinds(snap, heap, geo) if heap else dict.fromkeys(KINDS, math.nan)
-        return {**responses, **kinds, "seeds": geo.seeds}
+        return {**responses, **kinds, "seeds": geo.seeds, "seed_mass_poured_kg": geo.seeds * geo.seed_mass,
+                "seed_clump_mass_kg": geo.seed_mass, "seed_clump_volume_error": geo.seed.volume_error}
 
 
 def heap_kinds(snap: Any, heap: ReposeResult, geo: MixtureGeometry) -> dict[str, float]:
