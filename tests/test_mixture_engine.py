@@ -33,3 +33,8 @@ def test_demo_mixture_pours_both_kinds_into_a_measurable_heap(engine, tmp_path):
     assert kinds == {1: 270, 2: 3 * int(row["seeds"])}
     assert 0 < row["segments_in_heap"] <= 30 and 0 < row["seeds_in_heap"] <= row["seeds"]
     assert 0.0 < row["seed_mass_fraction_in_heap"] < 1.0
+    # The poured seed mass is stated (the study gives a mass fraction, so seed_mass reads 0): seeds x
+    # the clump mass.
+    assert row["seed_mass"] == 0.0
+    assert row["seed_mass_poured_kg"] == pytest.approx(row["seeds"] * row["seed_clump_mass_kg"])
+    assert abs(row["seed_clump_volume_error"]) < 0.05
