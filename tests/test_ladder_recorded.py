@@ -41,6 +41,8 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     value = found.current.calibration.values[rf]
     assert low < value < high
     assert f"{rf} = {value:.4g} (68 %: {low:.3g} to {high:.3g})" in summary
+    # With the coverage measured on recorded data, which is below the label (docs/scenarios.md).
+    assert "on the recorded negative controls they covered it in 64 of 120 calibrations (53 %)" in summary
     # What the fit rules out: every candidate judged is sized on both sides of its absent value that its
     # range reaches, and the lower bound of the power never exceeds its estimate.
     detect = pd.read_csv(base / "diagnosis" / "power.csv")

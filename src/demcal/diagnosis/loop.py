@@ -211,6 +211,13 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
              f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse)}. "
              f"{runs} engine runs behind the surrogates.", "",
              f"**Verdict: {v.status}.** {v.reason}.", ""]
+    if intervals:
+        # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
+        lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
+                  f"as often as labelled on synthetic data, but on the recorded negative controls they covered "
+                  f"it in {RECORDED_COVERAGE}: the surrogates' errors shared by every calibration of one design "
+                  "are in them only in part (docs/scenarios.md). Read them as a lower bound on the "
+                  "uncertainty.", ""]
     if units:
         lines += [f"Check the units: {units}.", ""]
     if found.noise_note:
@@ -314,6 +321,11 @@ def _unreachable_words(out: pd.DataFrame, study: Study, most: int = 4) -> str:
         words.append(f"{r['response']}{' at ' + at if at else ''} (measured {r['meas_mean']:.3g}, reached "
                      f"{r['sim_min']:.3g} to {r['sim_max']:.3g})")
     return "; ".join(words) + (f"; and {len(out) - most} more (reachability.csv)" if len(out) > most else "")
+
+
+# The coverage of the 68 % intervals measured on the recorded negative controls (docs/scenarios.md,
+# "Parameter intervals on recorded data": the truth of rolling friction inside in 64 of 120 calibrations).
+RECORDED_COVERAGE = "64 of 120 calibrations (53 %)"
 
 
 def interval_words(intervals: Mapping[str, tuple[float, float]] | None, path: str) -> str:
