@@ -228,3 +228,20 @@ def test_a_measurement_outside_its_physical_range_is_refused_with_its_line(tmp_p
                           limits=spec.response_limits)
     # Without the limits the file reads: the check is the limits' own.
     assert len(load_measurements(path, experiment, list(spec.conditions), list(spec.responses)))
+
+
+def test_a_measured_condition_outside_its_limits_is_refused_with_its_line(tmp_path, write_study):
+    # A seed fraction in percent had been left to a warning that no run has that condition.
+    from tests.conftest import small_study_text
+
+    from demcal.diagnosis.compare import load_study_measurements
+    from demcal.experiments import load_study
+
+    study = load_study(write_study(small_study_text()))
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,30\n"
+                    "repose,-5,1,repose_angle_deg,30\n")
+    with pytest.raises(DemcalError, match=r"m\.csv line 3 lift_speed: must be"):
+        load_study_measurements(study, path)
+    path.write_text("experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,30\n")
+    assert len(load_study_measurements(study, path)) == 1

@@ -137,8 +137,15 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
     if path is None:
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     spec = study.spec
-    return load_measurements(Path(path), study.experiment, list(spec.conditions), list(spec.responses),
-                             study.varied_conditions if every_series else (), spec.response_limits)
+    table = load_measurements(Path(path), study.experiment, list(spec.conditions), list(spec.responses),
+                              study.varied_conditions if every_series else (), spec.response_limits)
+    # A condition outside its field's limits (a fraction given in percent) is an input error, not a level.
+    for c in measurement_conditions(table):
+        field = spec.conditions[c]
+        for line, value in table[c].items():
+            field.check_scalar(int(value) if field.kind is int and float(value).is_integer() else float(value),
+                               f"{path} line {line} {c}")
+    return table
 
 
 def _check_limits(path: Path, table: pd.DataFrame, column: str,
