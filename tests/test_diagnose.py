@@ -155,3 +155,19 @@ def test_a_fit_on_two_seeds_at_one_measured_level_says_how_little_it_could_see(t
     assert not chi["misfit"] and found.misfit["groups"][0]["fewest_seeds"] == 2
     assert "rest on as few as 2 seed(s)" in found.summary and "run 5 or more seeds" in found.summary
     assert "`segments` (heap size)" in found.summary  # measured at one level: a series of it is the advice
+
+
+@pytest.mark.engine
+def test_the_designs_cost_is_counted_before_any_run(engine, tmp_path):
+    """The heap-size study's designs, as docs/scenarios.md counts them: 3 rolling frictions x 3 heap sizes
+    x 30 seeds for the base; 2 levels x 3 x 3 x 6 seeds for a candidate that reuses the base runs."""
+    from demcal.diagnosis.loop import settings_for
+    from demcal.diagnosis.simulations import own_jobs
+    from demcal.experiments import load_study
+
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml")
+    settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+    base = own_jobs(settings, study, [], engine, tmp_path)
+    cohesion = own_jobs(settings, study, [settings.candidates["cohesion"]], engine, tmp_path)
+    assert (len(base), len(cohesion)) == (270, 108)
+    assert all(j.run.status()["status"] == "pending" for j in base) and not any(tmp_path.iterdir())

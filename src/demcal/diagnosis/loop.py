@@ -39,6 +39,7 @@ from demcal.diagnosis.simulations import (
     foreign_runs,
     label,
     model_study,
+    own_jobs,
     simulate,
 )
 from demcal.engine.binary import Engine
@@ -90,6 +91,11 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
             print(f"diagnose: candidate {name} left out: {problem}", file=stream, flush=True)
         else:
             models.append([*current, effect])
+    # The cost before any of it is spent: the designs' runs, and how many are on disk already.
+    jobs = {j.run.id: j for effects in models for j in own_jobs(settings, study, effects, engine, sims_root)}
+    done = sum(j.run.status().get("status") == "done" for j in jobs.values())
+    print(f"diagnose: {len(jobs)} engine runs in the designs of {len(models)} model version(s), {done} done on "
+          f"disk: {len(jobs) - done} to run (and a retry of each that fails)", file=stream, flush=True)
     tables = []
     for i, effects in enumerate(models, start=1):
         print(f"diagnose: model {i} of {len(models)}: {label(effects)}", file=stream, flush=True)

@@ -149,17 +149,33 @@ def design_problem(settings: Settings, study: Study, effects: Sequence[Effect]) 
     that the experiment's deck does not resolve over its range). Its ancestors' runs (the parent's,
     reused as the effect's off slice) are theirs to check. Every run is rendered; nothing is written
     or run."""
+    try:
+        own = own_design(settings, study, effects)
+        if own is not None:
+            runner.render(own)
+    except DemcalError as err:
+        return f"model {label(effects)}: {err}"
+    return ""
+
+
+def own_jobs(settings: Settings, study: Study, effects: Sequence[Effect], engine: Engine,
+             root: Path) -> list[runner.Job]:
+    """The model version's own design runs as the evaluator plans them under `root`, with their
+    folders' status; nothing is written or run."""
+    own = own_design(settings, study, effects)
+    return runner.plan(own, engine, root) if own is not None else []
+
+
+def own_design(settings: Settings, study: Study, effects: Sequence[Effect]) -> Study | None:
+    """The model version's study with its own design points (its ancestors' runs are theirs), or None
+    when it has none; DemcalError when a point cannot be resolved."""
     own_label = label(effects)
     own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects)}
            for m, p in data_points(settings, study, effects) if m == own_label]
     if not own:
-        return ""
+        return None
     sub = dataclasses.replace(model_study(study, effects), seeds=seeds_for(settings, study, effects))
-    try:
-        runner.render(sub.with_points(own))
-    except DemcalError as err:
-        return f"model {own_label}: {err}"
-    return ""
+    return sub.with_points(own)
 
 
 def _own_keys(settings: Settings, effects: Sequence[Effect]) -> set[str]:
