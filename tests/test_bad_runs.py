@@ -243,3 +243,18 @@ def test_a_running_run_whose_demcal_is_gone_says_so(engine, write_study, tmp_pat
     with RunDir(folder).claim({"pid": 1, "host": "here"}):  # held: a live batch runs it
         assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["runs"][0]["reason"] == ""
+
+
+def test_status_counts_the_runs_of_stages_and_diagnosis_designs_beside_the_studys(engine, write_study, tmp_path,
+                                                                                   capsys):
+    # It had said "6 runs: 6 pending" after a diagnosis had run 54 design runs in the same folder.
+    study = write_study()
+    runs = tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    for i, state in enumerate(["done", "done", "failed"]):
+        run = runs / "small" / "simulations" / "base" / f"{i:016x}"
+        run.mkdir(parents=True)
+        (run / "status.json").write_text(json.dumps({"status": state}))
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    assert "3 runs of stages or diagnosis designs (2 done, 1 failed)" in capsys.readouterr().out

@@ -176,7 +176,25 @@ def cmd_status(args: argparse.Namespace) -> int:
     if cut.any():
         print(f"\n(reasons cut at {REASON_WIDTH} characters; `demcal status --json` and results.csv give them whole)")
     print(f"\n{len(table)} runs: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    others = other_runs(folder, set(table["run_id"]))
+    if others:
+        # Stages and diagnosis designs keep run folders here too, with tables of their own.
+        print(f"also under {folder}: {sum(others.values())} runs of stages or diagnosis designs ("
+              + ", ".join(f"{v} {k}" for k, v in sorted(others.items()))
+              + "), listed in their own results.csv and simulations.csv")
     return 0
+
+
+def other_runs(folder: Path, listed: set[str]) -> dict[str, int]:
+    """Counts by status of the run folders under `folder` (at any depth: a diagnosis's designs sit in
+    simulations/<model>/) that are not among `listed`."""
+    counts: dict[str, int] = {}
+    for path in folder.rglob("status.json"):
+        if path.parent.name in listed:
+            continue
+        state = RunDir(path.parent).status().get("status", "pending")
+        counts[state] = counts.get(state, 0) + 1
+    return counts
 
 
 def cmd_execute(args: argparse.Namespace) -> int:
