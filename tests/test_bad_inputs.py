@@ -144,6 +144,8 @@ STUDY_CASES = [
     study("density-inline-table", swap("density = 1642.0", "density = {value = 1642.0}"), "density", "number"),
     study("density-date", swap("density = 1642.0", "density = 1979-05-27"), "density", "number"),
     study("density-typo", swap("density = 1642.0", "densty = 1642.0"), "unknown key 'densty' (did you mean 'density'?"),
+    study("pair-turned", swap("[contacts.stalk-steel]", "[contacts.steel-stalk]"),
+          "missing section [contacts.stalk-steel] (the file has [contacts.steel-stalk], the same pair the other way"),
     # The seeds are checked apart from the schema, and had been missing from the keys it listed.
     study("seeds-typo", swap("seeds = [1]", "seed = [1]"), "unknown key 'seed' (did you mean 'seeds'? known: name, "),
     study("poisson-ratio-half", swap("poisson_ratio = 0.4", "poisson_ratio = 0.5"), "poisson_ratio", "< 0.5"),

@@ -285,7 +285,10 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     contacts = {}
     for pair in experiment.contact_pairs:
         if pair not in cont_raw:
-            raise DemcalError(f"{f}: missing section [contacts.{pair}]")
+            turned = "-".join(reversed(pair.split("-")))
+            also = (f" (the file has [contacts.{turned}], the same pair the other way round: name it "
+                    f"[contacts.{pair}])" if turned in cont_raw else "")
+            raise DemcalError(f"{f}: missing section [contacts.{pair}]{also}")
         contacts[pair] = check_section(cont_raw[pair], CONTACT, f"{f} [contacts.{pair}]")
     extra_pairs = [p for p in cont_raw if p not in experiment.contact_pairs]
     if extra_pairs:
