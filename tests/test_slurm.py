@@ -587,3 +587,10 @@ def slurm_status(run: Path) -> str:
         return json.loads((run / "status.json").read_text()).get("status", "")
     except (FileNotFoundError, json.JSONDecodeError):
         return ""
+
+
+def test_a_slurm_conf_that_does_not_exist_is_named_at_once(monkeypatch, tmp_path):
+    # sbatch had retried reading it for 61 s before its error.
+    monkeypatch.setenv("SLURM_CONF", str(tmp_path / "nonexistent.conf"))
+    with pytest.raises(DemcalError, match=r"SLURM_CONF=.*nonexistent\.conf: no such file"):
+        slurm.submit(tmp_path / "a.sbatch", 1)

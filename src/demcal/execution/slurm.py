@@ -395,6 +395,10 @@ _NO_ACCOUNTING: set[str] = set()  # SLURM_CONF values of clusters whose sacct sa
 
 
 def _run(cmd: Sequence[str], timeout: float = COMMAND_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+    conf = os.environ.get("SLURM_CONF")
+    if conf and not os.path.isfile(conf):
+        # sbatch would retry reading it for a minute before saying so.
+        raise DemcalError(f"SLURM_CONF={conf}: no such file; point it at the cluster's slurm.conf, or unset it")
     try:
         return subprocess.run(list(cmd), capture_output=True, text=True, timeout=timeout,
                               stdin=subprocess.DEVNULL)
