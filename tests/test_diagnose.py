@@ -171,3 +171,21 @@ def test_the_designs_cost_is_counted_before_any_run(engine, tmp_path):
     cohesion = own_jobs(settings, study, [settings.candidates["cohesion"]], engine, tmp_path)
     assert (len(base), len(cohesion)) == (270, 108)
     assert all(j.run.status()["status"] == "pending" for j in base) and not any(tmp_path.iterdir())
+
+
+@pytest.mark.engine
+def test_a_studys_own_effect_range_that_cannot_run_is_an_error_not_a_left_out_candidate(engine, tmp_path):
+    """A range of the study's own [effects.NAME] given in mm had only left the candidate out with a note
+    naming [repose] cylinder_inner_diameter, and the diagnosis went on: the section is the user's to mend."""
+    from demcal.diagnosis.loop import settings_for, simulate_all
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    text = (Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml").read_text()
+    (tmp_path / "h.toml").write_text(text.replace('"conditions.sphere_radius" = [0.0018, 0.0024]',
+                                                  '"conditions.sphere_radius" = [0.0018, 0.0032]'))
+    study = load_study(tmp_path / "h.toml")
+    settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+    with pytest.raises(DemcalError, match=r"h\.toml \[effects\.segment_thickness\]: its design cannot run: "):
+        simulate_all(settings, study, [], tmp_path / "runs", engine, None, io.StringIO())
+    assert not (tmp_path / "runs").exists()

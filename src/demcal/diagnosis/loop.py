@@ -86,6 +86,9 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
         if name in names:
             continue
         problem = design_problem(settings, study, [*current, effect])
+        if problem and effect.source == "study":
+            # The study's own section (or its override of a library effect's range): the user's to mend.
+            raise DemcalError(f"{study.path} [effects.{name}]: its design cannot run: {problem}")
         if problem:
             # The other candidates can still be judged; the search reports this one as not judged.
             print(f"diagnose: candidate {name} left out: {problem}", file=stream, flush=True)
