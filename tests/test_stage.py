@@ -408,13 +408,19 @@ def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path
         stage.load_stage(tmp_path / "typo.toml")
 
 
-def test_a_stage_factor_the_deck_does_not_use_is_refused_as_a_study_factor_is(tmp_path: Path) -> None:
-    # The mixture deck has no cohesion: a stage had accepted the factor and would have spent its whole
-    # design on it, where `demcal run` refused it.
-    mixture = (ROOT / "studies" / "calibrate-demo" / "repose-mixture.toml").read_text()
+def mixture_stage_beside_its_studies(tmp_path: Path) -> str:
+    """The demo's mixture stage file's text, with copies of its study and of the stalk stage's study (as
+    far as it is read at load) in `tmp_path`."""
     for name in ("mixture.toml", "repose.toml"):
         (tmp_path / name).write_text((ROOT / "studies" / "calibrate-demo" / name).read_text())
     (tmp_path / "repose-stalk.toml").write_text('[stage]\nstudy = "repose.toml"\n')
+    return (ROOT / "studies" / "calibrate-demo" / "repose-mixture.toml").read_text()
+
+
+def test_a_stage_factor_the_deck_does_not_use_is_refused_as_a_study_factor_is(tmp_path: Path) -> None:
+    # The mixture deck has no cohesion: a stage had accepted the factor and would have spent its whole
+    # design on it, where `demcal run` refused it.
+    mixture = mixture_stage_beside_its_studies(tmp_path)
     first = next(line for line in mixture.splitlines() if line.startswith('"contacts.'))
     (tmp_path / "s.toml").write_text(mixture.replace(first, '"physics.cohesion_energy_density" = [0.0, 5e4]'))
     with pytest.raises(DemcalError, match=r"s\.toml \[factors\] physics\.cohesion_energy_density: experiment "
@@ -425,10 +431,7 @@ def test_a_stage_factor_the_deck_does_not_use_is_refused_as_a_study_factor_is(tm
 def test_a_stage_range_whose_corner_cannot_run_is_named_at_load(tmp_path: Path) -> None:
     # A seed fraction up to 0.95 overfills the tube at its upper end: the dry run, which renders the
     # centre point only, had passed it, and the stage failed later naming the study's [mixture].
-    mixture = (ROOT / "studies" / "calibrate-demo" / "repose-mixture.toml").read_text()
-    for name in ("mixture.toml", "repose.toml"):
-        (tmp_path / name).write_text((ROOT / "studies" / "calibrate-demo" / name).read_text())
-    (tmp_path / "repose-stalk.toml").write_text('[stage]\nstudy = "repose.toml"\n')
+    mixture = mixture_stage_beside_its_studies(tmp_path)
     (tmp_path / "mixture.toml").write_text((tmp_path / "mixture.toml").read_text().replace(
         "seed_mass_fraction = 0.37", "seed_mass_fraction = 0.5"))
     wide = mixture.replace('"contacts.stalk-seed.rolling_friction" = [0.3, 0.6] # x9',
