@@ -164,7 +164,7 @@ def test_bad_arguments_are_one_line_too(capsys, argv):
 
 
 @pytest.mark.engine
-def test_execute_runs_the_binary_the_folder_was_prepared_with(engine, write_study, tmp_path, capsys):
+def test_execute_runs_the_binary_the_folder_was_prepared_with(engine, write_study, tmp_path, capsys, monkeypatch):
     """A Slurm task calls `demcal execute FOLDER` without --engine: it must run the binary `demcal run
     --engine` prepared the folder with (it had run the node's `liggghts` instead), recorded beside the
     version in engine.txt."""
@@ -180,10 +180,21 @@ def test_execute_runs_the_binary_the_folder_was_prepared_with(engine, write_stud
     assert json.loads((folder / "engine.txt").read_text())["binary"] == str(wrapper)
     assert main(["execute", str(folder)]) == 1
     assert "the wrapped build ran" in json.loads((folder / "status.json").read_text())["reason"]
-    # --engine still names another binary, and a recorded one the node does not have is passed over.
+    # A recorded binary this node does not have is passed over for the node's own ($DEMCAL_LIGGGHTS).
+    other = tmp_path / "node-liggghts"
+    other.write_text(wrapper.read_text().replace("the wrapped build ran", "the node's build ran"))
+    other.chmod(0o755)
     record = json.loads((folder / "engine.txt").read_text())
     (folder / "engine.txt").write_text(json.dumps({**record, "binary": str(tmp_path / "not-on-this-node")}))
-    assert main(["execute", str(folder), "--engine", str(wrapper)]) == 1
+    (folder / "status.json").unlink()
+    monkeypatch.setenv("DEMCAL_LIGGGHTS", str(other))
+    assert main(["execute", str(folder)]) == 1
+    assert "the node's build ran" in json.loads((folder / "status.json").read_text())["reason"]
+    # --engine is used where given, whatever engine.txt records.
+    (folder / "engine.txt").write_text(json.dumps(record))
+    (folder / "status.json").unlink()
+    assert main(["execute", str(folder), "--engine", str(other)]) == 1
+    assert "the node's build ran" in json.loads((folder / "status.json").read_text())["reason"]
     capsys.readouterr()
 
 
@@ -257,4 +268,4 @@ def test_status_counts_the_runs_of_stages_and_diagnosis_designs_beside_the_study
         (run / "status.json").write_text(json.dumps({"status": state}))
     capsys.readouterr()
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
-    assert "3 runs of stages or diagnosis designs (2 done, 1 failed)" in capsys.readouterr().out
+    assert "3 run folders outside this study's current plan (2 done, 1 failed): of stages" in capsys.readouterr().out

@@ -594,3 +594,45 @@ def test_a_slurm_conf_that_does_not_exist_is_named_at_once(monkeypatch, tmp_path
     monkeypatch.setenv("SLURM_CONF", str(tmp_path / "nonexistent.conf"))
     with pytest.raises(DemcalError, match=r"SLURM_CONF=.*nonexistent\.conf: no such file"):
         slurm.submit(tmp_path / "a.sbatch", 1)
+
+
+def test_the_collectors_edges_after_review(monkeypatch, tmp_path):
+    """A purged task beside live ones is asked of sacct; a purged array ("Invalid job id") is an empty
+    answer, not a silent Slurm; a failing sacct is an unknown state; settle leaves a folder resubmitted
+    since; an old withdrawn mark of a reused job id counts for nothing; a cancel that fails drops its mark."""
+    live = json.dumps({"jobs": [{"job_id": 18, "array_job_id": 17, "array_task_id": 0, "job_state": "RUNNING",
+                                 "exit_code": 0, "state_reason": "None"}]})
+    monkeypatch.setattr(slurm, "_NO_ACCOUNTING", set())
+    fake = FakeSlurm(lambda cmd: (0, live, "") if cmd[0] == "squeue"
+                     else (0, "17_1|TIMEOUT|0:15|00:10:00|n1\n", ""))
+    monkeypatch.setattr(slurm, "_run", fake)
+    states = slurm.queue_states({"a": {"status": "running", "job_id": "17_0"},
+                                 "b": {"status": "running", "job_id": "17_1"}})
+    assert states["a"].state == "RUNNING" and states["b"].state == "TIMEOUT"  # had been None: "no record"
+    monkeypatch.setattr(slurm, "_run", FakeSlurm(lambda cmd: (
+        (1, "", "slurm_load_jobs error: Invalid job id specified\n") if cmd[0] == "squeue"
+        else (0, "17_0|COMPLETED|0:0|00:10:00|n1\n", ""))))
+    assert slurm.poll("17", 1)[0].ok
+    monkeypatch.setattr(slurm, "_run", FakeSlurm(lambda cmd: (0, '{"jobs": []}', "") if cmd[0] == "squeue"
+                                                 else (1, "", "sacct: error: slurmdbd: connection refused\n")))
+    with pytest.raises(slurm.Unreachable, match="connection refused"):
+        slurm.poll("17", 1)
+
+    from demcal.execution.rundir import RunDir
+
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    run.write_status({"status": "queued", "job_id": "40_0", "submitted": time.time()})
+    assert slurm.settle(run, TaskState(0, "TIMEOUT"), "17_0", tmp_path)["job_id"] == "40_0"
+    assert run.status()["status"] == "queued"
+    logs = tmp_path / "slurm"
+    slurm.withdraw(logs, "17")
+    assert slurm.withdrawn(logs, "17_0") and not slurm.withdrawn(logs, "17_0", since=time.time() + 60)
+
+    backend = slurm.SlurmBackend(ClusterResources(), logs)
+    backend.arrays = {"17": 1, "18": 1}
+    monkeypatch.setattr(slurm, "_run", FakeSlurm(lambda cmd: (1, "", "scancel: error: Kill job error on job id "
+                                                              f"{cmd[1]}: Access/permission denied\n")
+                                                 if cmd[1] == "17" else (0, "", "")))
+    assert backend.cancel() == ["18"]
+    assert not (logs / "withdrawn-17").exists() and (logs / "withdrawn-18").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -98,7 +99,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "by another executor or prepared for another engine build.",
                  "demcal execute runs/demo/0123456789abcdef")
     p.add_argument("run_dir", type=Path, help="a prepared run folder, runs/<study>/<run-id>")
-    p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
+    p.add_argument("--engine", help="LIGGGHTS binary (default: the one the folder was prepared with, where this "
+                                    "machine has that build; else $DEMCAL_LIGGGHTS or liggghts on PATH)")
     p.add_argument("--wait-claim", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a folder another executor holds (a cluster task waits for "
                         "its submitter); default 0: refuse at once")
@@ -155,11 +157,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         if run.holder() is None:
             st = run.status()
             table.at[i, "reason"] = (f"its demcal (pid {st.get('owner_pid', '?')} on {st.get('host', '?')}) is gone; "
-                                     "the next `demcal run` stops its engine and runs it again")
+                                     "the next `demcal run` on that host stops its engine and runs it again")
     if queue:
         # Queued and running runs as the cluster sees them (one squeue call per array).
-        table["queue"] = [(queue[r].state if queue.get(r) else "gone") if r in queue else ""
-                          for r in table["run_id"]]
+        table["queue"] = [queue[r].state if queue.get(r) else "" for r in table["run_id"]]
     counts = {k: int(v) for k, v in table["status"].value_counts().items()}
     if args.json:
         print(json.dumps({"study": study.name, "runs_dir": str(folder), "exists": folder.is_dir(),
@@ -179,9 +180,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     others = other_runs(folder, set(table["run_id"]))
     if others:
         # Stages and diagnosis designs keep run folders here too, with tables of their own.
-        print(f"also under {folder}: {sum(others.values())} runs of stages or diagnosis designs ("
+        print(f"also under {folder}: {sum(others.values())} run folders outside this study's current plan ("
               + ", ".join(f"{v} {k}" for k, v in sorted(others.items()))
-              + "), listed in their own results.csv and simulations.csv")
+              + "): of stages or diagnosis designs (listed in their results.csv and simulations.csv), or of an "
+                "earlier version of the study")
     return 0
 
 
@@ -205,11 +207,16 @@ def cmd_execute(args: argparse.Namespace) -> int:
     case = run.case()
     if case.experiment not in EXPERIMENTS:
         raise DemcalError(f"{run.path / 'params.json'}: unknown experiment {case.experiment!r}")
-    # The binary the folder was prepared with (`demcal run --engine` on the submitting host), unless
-    # --engine names another or it is not there on this node.
+    # --engine; else the binary the folder was prepared with (`demcal run --engine` on the submitting
+    # host) where this node has it and it is that build; else this node's own ($DEMCAL_LIGGGHTS, PATH).
     prepared = recorded.get("binary")
-    usable = isinstance(prepared, str) and os.access(prepared, os.X_OK)
-    engine = find_engine(args.engine or (prepared if usable else None), recorded["mpi"])
+    engine = None
+    if args.engine is None and isinstance(prepared, str) and os.access(prepared, os.X_OK):
+        with contextlib.suppress(DemcalError):
+            engine = find_engine(prepared, recorded["mpi"])
+        if engine is not None and engine.version != recorded["version"]:
+            engine = None
+    engine = engine or find_engine(args.engine, recorded["mpi"])
     if engine.version != recorded["version"]:
         # The run id promises this build: another build's results would be filed under it.
         raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "

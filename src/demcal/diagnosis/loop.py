@@ -95,8 +95,10 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
         else:
             models.append([*current, effect])
     # The cost before any of it is spent: the designs' runs, and how many are on disk already.
-    jobs = {j.run.id: j for effects in models for j in own_jobs(settings, study, effects, engine, sims_root)}
-    done = sum(j.run.status().get("status") == "done" for j in jobs.values())
+    # A model's design includes its ancestors' runs (the parent's, as the effect's off slice).
+    jobs = {j.run.id: j for effects in models for depth in range(len(effects) + 1)
+            for j in own_jobs(settings, study, effects[:depth], engine, sims_root)}
+    done = sum(j.status().get("status") == "done" for j in jobs.values())
     print(f"diagnose: {len(jobs)} engine runs in the designs of {len(models)} model version(s), {done} done on "
           f"disk: {len(jobs) - done} to run (and a retry of each that fails)", file=stream, flush=True)
     tables = []

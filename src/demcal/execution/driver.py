@@ -264,11 +264,22 @@ def _stopped(run: RunDir, base: Mapping[str, Any]) -> None:
     and records why Slurm ended it, as it would with no demcal left to write anything. Unless the
     demcal that submitted the array withdrew it (Ctrl-C): its mark (`DEMCAL_WITHDRAWN`, written
     before its scancel) makes the run pending again."""
-    mark = os.environ.get("DEMCAL_WITHDRAWN")
-    if base.get("job_id") and not (mark and os.path.exists(mark)):
-        run.write_status({**base, "status": "running", "pid": None, "signalled": time.time()})
+    if base.get("job_id") and not _withdrawn(base):
+        # Unless a collector has already settled the task while this one was stopping.
+        if run.status().get("status") not in ("done", "failed"):
+            run.write_status({**base, "status": "running", "pid": None, "signalled": time.time()})
     else:
         (run.path / "status.json").unlink(missing_ok=True)
+
+
+def _withdrawn(base: Mapping[str, Any]) -> bool:
+    """Whether the submitting demcal withdrew this task's array since the task started (its mark,
+    `DEMCAL_WITHDRAWN`; an older mark is of an earlier array with the same id)."""
+    mark = os.environ.get("DEMCAL_WITHDRAWN")
+    try:
+        return bool(mark) and os.stat(str(mark)).st_mtime >= float(base.get("started", 0.0))
+    except OSError:
+        return False
 
 
 def _wait(proc: subprocess.Popen, timeout: float, stopper: Stopper) -> int | None:

@@ -446,8 +446,10 @@ def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
         states = parse_squeue_json(_checked(["squeue", "--json", "-t", "all", "-j", str(job_id)]), job_id)
     except Unreachable:
         raise
-    except DemcalError as err:  # squeue failed or timed out: the tasks' state is unknown, not "gone"
-        raise Unreachable(str(err)) from None
+    except DemcalError as err:
+        if "invalid job id" not in str(err).lower():  # failed or timed out: unknown, not "gone"
+            raise Unreachable(str(err)) from None
+        states = {}  # purged from the queue (a Slurm that honours -j): accounting may still know it
     complete = bool(states) and (n_tasks is None or all(t in states for t in range(n_tasks)))
     if complete:
         return states
@@ -459,7 +461,7 @@ def poll(job_id: str, n_tasks: int | None = None) -> dict[int, TaskState]:
         if "accounting storage is disabled" in proc.stderr.lower() or "not running a supported" in proc.stderr:
             _NO_ACCOUNTING.add(conf)  # asked once per cluster configuration
             return states
-        raise DemcalError(f"sacct -j {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
+        raise Unreachable(f"sacct -j {job_id} failed (exit code {proc.returncode}): {proc.stderr.strip()}")
     return {**parse_sacct(proc.stdout, str(job_id)), **states}
 
 
@@ -476,16 +478,17 @@ def cancel(job_id: str) -> None:
 
 def poll_rounds(arrays: Callable[[], Iterable[tuple[str, int | None]]], interval: float,
                 timeout: float | None = None, sleep: Callable[[float], None] = time.sleep,
-                patience: float = 0.0, note: Callable[[str], None] | None = None
+                patience: float = 0.0, note: Callable[[str], None] | None = None, answered: bool = False
                 ) -> Iterator[dict[str, dict[int, TaskState]]]:
     """The one polling loop: each round polls every array `arrays()` names (job id, tasks; one squeue
     call each) and yields their states, then sleeps `interval` seconds until the caller asks for the
     next round. The caller stops when it has what it waits for. DemcalError after `timeout` seconds.
     Once Slurm has answered, a round in which it does not (`Unreachable`: a controller restarting)
     yields nothing and is tried again, with a `note`, for up to `patience` seconds in a row; then, or
-    when it never answered (a wrong SLURM_CONF), Unreachable is raised."""
+    when it never answered (a wrong SLURM_CONF; `answered`: it has, to a submission just made),
+    Unreachable is raised."""
     started = time.monotonic()
-    answered, silent_since = False, None
+    silent_since: float | None = None
     while True:
         sizes = dict(arrays())
         try:
@@ -555,12 +558,21 @@ class SlurmBackend:
         self.arrays: dict[str, int] = {}  # job id -> tasks
         self.submitted = 0
 
-    def cancel(self) -> None:
-        """Withdraw this client's arrays (Ctrl-C): marked first, so that a task which records its
-        stop after the mark (`driver._stopped`) is read as withdrawn, pending again, not as failed."""
-        for job_id in self.arrays:
+    def cancel(self, arrays: Iterable[str] | None = None) -> list[str]:
+        """Withdraw arrays (default: all this client watches; Ctrl-C) and return those cancelled. Each is
+        marked first, so that a task which records its stop after the mark (`driver._stopped`) is read
+        as withdrawn, pending again, not as failed; an array scancel could not cancel keeps running,
+        loses its mark and is left to the next collector."""
+        done = []
+        for job_id in list(self.arrays if arrays is None else arrays):
             withdraw(self.folder, job_id)
-            cancel(job_id)
+            try:
+                cancel(job_id)
+            except DemcalError:
+                (self.folder / f"{WITHDRAWN}{job_id}").unlink(missing_ok=True)
+                continue
+            done.append(job_id)
+        return done
 
     def run(self, jobs: Sequence[Any], engine: Any, on_done: Callable[[Any, dict[str, Any]], None],
             retry_failed: bool = False, stream: Any = None,
@@ -574,7 +586,7 @@ class SlurmBackend:
             status = job.run.status()
             jid = str(status.get("job_id"))
             if status.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", jid):
-                if withdrawn(self.folder, jid):
+                if withdrawn(self.folder, jid, since=float(status.get("submitted", 0.0))):
                     (job.run.path / "status.json").unlink(missing_ok=True)
                     fresh.append(job)
                 else:
@@ -582,7 +594,8 @@ class SlurmBackend:
             else:
                 fresh.append(job)
         # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
-        for array in sorted({k.split("_")[0] for k in tasks}):
+        adopted = sorted({k.split("_")[0] for k in tasks})
+        for array in adopted:
             self.arrays[array] = 1 + max(int(k.split("_")[1]) for k in tasks if k.startswith(f"{array}_"))
         try:
             for start in range(0, len(fresh), MAX_ARRAY):
@@ -592,13 +605,15 @@ class SlurmBackend:
             self._collect(tasks, on_done, stream, on_tick)
         except Unreachable as err:
             # The tasks may well be running: their folders keep their task ids for the next call.
-            raise Unreachable(f"{err} The {len(tasks)} submitted run(s) keep their Slurm task ids; "
+            raise Unreachable(f"{err} The runs still queued or running keep their Slurm task ids; "
                               "`demcal run` or `demcal status` collects them once Slurm answers") from None
-        except BaseException:
-            # Ctrl-C (or a failed submission): cancel the arrays, leave their unfinished runs pending.
-            self.cancel()
-            for job in tasks.values():
-                if job.run.status().get("status") in ("queued", "running"):
+        except BaseException as err:
+            # Ctrl-C: cancel every array watched, leave their unfinished runs pending. A failed submission
+            # cancels what this call submitted, not the arrays an earlier demcal left running.
+            mine = None if isinstance(err, KeyboardInterrupt) else [a for a in self.arrays if a not in adopted]
+            cancelled = set(self.cancel(mine))
+            for key, job in tasks.items():
+                if key.split("_")[0] in cancelled and job.run.status().get("status") in ("queued", "running"):
                     (job.run.path / "status.json").unlink(missing_ok=True)
             raise
 
@@ -655,7 +670,8 @@ class SlurmBackend:
             if stream is not None:
                 stream.write(f"{text}\n")
 
-        for states in poll_rounds(arrays, self.interval, patience=UNREACHABLE_PATIENCE_S, note=note):
+        for states in poll_rounds(arrays, self.interval, patience=UNREACHABLE_PATIENCE_S, note=note,
+                                  answered=self.submitted > 0):
             running = []
             for key in list(left):
                 array, task = key.split("_")
@@ -676,9 +692,10 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
     """The final status of a run whose task has left the queue: what demcal wrote, or, when the task
     ended before demcal could record anything, a failure with Slurm's reason (written to the folder)."""
     status = run.status()
-    if status.get("status") in ("done", "failed"):
+    # Done or failed, or resubmitted since (another task's): not this task's to settle.
+    if status.get("status") in ("done", "failed") or str(status.get("job_id")) != job_id:
         return status
-    if withdrawn(log_dir, job_id):
+    if withdrawn(log_dir, job_id, since=float(status.get("submitted", 0.0))):
         (run.path / "status.json").unlink(missing_ok=True)
         return run.status()
     if state is None:
@@ -706,9 +723,15 @@ def withdraw(log_dir: Path, job_id: str) -> None:
     (Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}").touch()
 
 
-def withdrawn(log_dir: Path, job_id: str) -> bool:
-    """Whether the array of task or array `job_id` was withdrawn by its demcal (`withdraw`)."""
-    return (Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}").exists()
+def withdrawn(log_dir: Path, job_id: str, since: float = 0.0) -> bool:
+    """Whether the array of task or array `job_id` was withdrawn by its demcal (`withdraw`) at or after
+    `since` (its submission, s since the epoch): a mark older than that is of an earlier array with the
+    same id (job ids start again when a cluster's state is wiped)."""
+    mark = Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}"
+    try:
+        return mark.stat().st_mtime >= since
+    except FileNotFoundError:
+        return False
 
 
 def settle_gone(statuses: Mapping[str, Mapping[str, Any]], queue: Mapping[str, TaskState | None],
@@ -718,7 +741,10 @@ def settle_gone(statuses: Mapping[str, Mapping[str, Any]], queue: Mapping[str, T
     task Slurm ended while no demcal watched is recorded with Slurm's reason."""
     gone = [rid for rid, st in queue.items() if st is None or not st.alive]
     for rid in gone:
-        settle(run_dirs(rid), queue[rid], str(statuses[rid]["job_id"]), log_dir)
+        try:
+            settle(run_dirs(rid), queue[rid], str(statuses[rid]["job_id"]), log_dir)
+        except OSError as err:  # a folder one may read but not write: its status waits for its owner
+            print(f"demcal: note: {rid} not collected ({err.strerror})", file=sys.stderr)
     return gone
 
 
@@ -735,7 +761,8 @@ def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskSta
                           "Slurm tasks")
     out: dict[str, TaskState | None] = {}
     for array in sorted({v.split("_")[0] for v in keyed.values()}):
-        states = poll(array)
+        # Every task named, so that one purged from the queue beside live ones is asked of sacct.
+        states = poll(array, 1 + max(int(v.split("_")[1]) for v in keyed.values() if v.split("_")[0] == array))
         for rid, key in keyed.items():
             if key.split("_")[0] == array:
                 out[rid] = states.get(int(key.split("_")[1]))
