@@ -55,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subcommand(subparsers, "status", "list done, failed, running and pending runs of a study",
                  "Reads the study file and its run folders; prints one line per run with its status and\n"
-                 "reason, and rebuilds runs/<study>/results.csv from the folders. Runs nothing.",
+                 "reason, rebuilds runs/<study>/results.csv from the folders, and records why Slurm ended\n"
+                 "the tasks that have left its queue (a --no-wait batch). Runs nothing.",
                  "demcal status studies/demo.toml --json")
     p.add_argument("study", type=Path, help=STUDY_HELP)
     engine_arguments(p)

@@ -569,7 +569,7 @@ class SlurmBackend:
             try:
                 cancel(job_id)
             except DemcalError:
-                (self.folder / f"{WITHDRAWN}{job_id}").unlink(missing_ok=True)
+                withdrawn_mark(self.folder, job_id).unlink(missing_ok=True)
                 continue
             done.append(job_id)
         return done
@@ -716,20 +716,24 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
     return data
 
 
+def withdrawn_mark(log_dir: Path, job_id: str) -> Path:
+    """The file that marks the array of task or array `job_id` as withdrawn (the batch script exports
+    the same path as DEMCAL_WITHDRAWN)."""
+    return Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}"
+
+
 def withdraw(log_dir: Path, job_id: str) -> None:
-    """Mark array `job_id` as cancelled by the demcal that submitted it (its runs go back to pending;
-    a task reads the mark through DEMCAL_WITHDRAWN)."""
+    """Mark array `job_id` as cancelled by the demcal that submitted it (its runs go back to pending)."""
     Path(log_dir).mkdir(parents=True, exist_ok=True)
-    (Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}").touch()
+    withdrawn_mark(log_dir, job_id).touch()
 
 
 def withdrawn(log_dir: Path, job_id: str, since: float = 0.0) -> bool:
     """Whether the array of task or array `job_id` was withdrawn by its demcal (`withdraw`) at or after
     `since` (its submission, s since the epoch): a mark older than that is of an earlier array with the
     same id (job ids start again when a cluster's state is wiped)."""
-    mark = Path(log_dir) / f"{WITHDRAWN}{str(job_id).split('_')[0]}"
     try:
-        return mark.stat().st_mtime >= since
+        return withdrawn_mark(log_dir, job_id).stat().st_mtime >= since
     except FileNotFoundError:
         return False
 
@@ -802,6 +806,7 @@ __all__ = [
     "wait_array",
     "withdraw",
     "withdrawn",
+    "withdrawn_mark",
     "write_array",
     "write_task_list",
 ]
