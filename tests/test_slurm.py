@@ -230,6 +230,10 @@ def test_squeue_json_of_newer_apis():
     assert (states[1].state, states[1].signal, states[1].time_limit_s) == ("TIMEOUT", 15, 1800)
     assert slurm.failure_reason(states[1]) == "Slurm: the task hit its time limit (00:30:00)"
     assert states[2].state == "PENDING" and states[2].time_limit_s is None
+    # A task being cleaned up carries the COMPLETING flag after its base state: it is still alive.
+    cleaning = json.dumps({"jobs": [{"job_id": 9, "array_job_id": 7, "array_task_id": 4,
+                                     "job_state": ["COMPLETED", "COMPLETING"]}]})
+    assert slurm.parse_squeue_json(cleaning, "7")[4].alive
 
 
 def test_sacct_lines():

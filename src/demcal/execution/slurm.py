@@ -226,7 +226,9 @@ def _reason(value: Any) -> str:
 
 def _state_name(value: Any) -> str:
     if isinstance(value, list):  # newer APIs: a list of the base state and flags
-        value = value[0] if value else "UNKNOWN"
+        # A task being cleaned up reads [COMPLETED, COMPLETING]; the text form (22.05) says COMPLETING,
+        # a state in which the task still holds its node and may yet write its run folder.
+        value = "COMPLETING" if "COMPLETING" in value else (value[0] if value else "UNKNOWN")
     return str(value or "UNKNOWN").split()[0].upper()
 
 
