@@ -212,8 +212,9 @@ def foreign_runs(settings: Settings, study: Study, sims: pd.DataFrame, engine: E
     hashes) of a few of the base model's design runs, rendered here, must be among its `run_id`s. A
     table of another rig, other fixed parameters or another LIGGGHTS build holds none of them. Renders
     `sample` points; nothing is written or run."""
-    points = [p for _, p in data_points(settings, study, [])][:sample]
-    sub = dataclasses.replace(model_study(study, []), seeds=list(study.seeds)[:1]).with_points(points)
+    base = own_design(settings, study, [])
+    assert base is not None  # the base model's design is never empty (`base_points`)
+    sub = base.with_points(base.design_points()[:sample], seeds=base.seeds[:1])
     mine = {job.run.id for job in runner.plan(sub, engine, root)}
     if mine & set(sims["run_id"].astype(str)):
         return ""
