@@ -110,6 +110,7 @@ THREE = f'\n[factors]\n"{REST}" = [0.4, 0.6]\n"{FRIC}" = [0.6, 0.8]\n"{ROLL}" = 
 
 @pytest.mark.parametrize(("design", "argv", "rows"), [
     ('kind = "bbd"\ncenter = 2', ["bbd", "--center", "2"], 14),
+    ('kind = "bbd"', ["bbd"], 15),  # the same default centre points
     ('kind = "ccd"\nalpha = "face"', ["ccd", "--alpha", "face", "--center", "3"], 17),
     ('kind = "ccd"\nalpha = 1.5\ncenter = 1', ["ccd", "--alpha", "1.5", "--center", "1"], 15),
     ('kind = "fractional"\ngenerators = "x3=x1*x2"', ["fractional", "--generators", f"{ROLL}={REST}*{FRIC}"], 4),

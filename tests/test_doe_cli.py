@@ -42,7 +42,7 @@ def test_design_fractional_writes_csv_and_prints_aliases(tmp_path, capsys):
     ("kind", "extra", "runs"),
     [
         ("bbd", ["--center", "5"], 17),
-        ("ccd", ["--alpha", "face"], 19),
+        ("ccd", ["--alpha", "face"], 17),  # 8 + 6 + the 3 centre points a study's design has
         ("factorial", [], 8),
         ("pb", [], 4),
         ("levels", [], 5),

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from demcal.core.design import CENTER_DEFAULT
 from demcal.doe import designs, paper, plots
 from demcal.doe.effects import effects
 from demcal.doe.factors import parse_factors, parse_number
@@ -108,11 +109,11 @@ def cmd_design(args: argparse.Namespace) -> int:
         df = designs.plackett_burman(factors, center=center or 0, seed=seed)
     elif args.kind == "ccd":
         alpha: str | float = args.alpha or "rotatable"
-        df = designs.central_composite(factors, alpha=alpha, center=5 if center is None else center,
+        df = designs.central_composite(factors, alpha=alpha, center=CENTER_DEFAULT["ccd"] if center is None else center,
                                        blocks=args.blocks, seed=seed)
         note = f"alpha = {df.attrs['alpha']:.6g}"
     elif args.kind == "bbd":
-        df = designs.box_behnken(factors, center=5 if center is None else center, seed=seed)
+        df = designs.box_behnken(factors, center=CENTER_DEFAULT["bbd"] if center is None else center, seed=seed)
     else:
         df = designs.levels_series(factors, levels, seed=seed)  # type: ignore[arg-type]
     atomic_write(out, _csv(df))
@@ -263,7 +264,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("kind", choices=KINDS, help="the design")
     p.add_argument("--factors", required=True, help=fhelp)
     p.add_argument("--generators", help="fractional generators, e.g. x5=x1*x2*x3,x6=x2*x3*x4")
-    p.add_argument("--center", help="number of centre points")
+    p.add_argument("--center", help="number of centre points (default: as a study's [design], 3 for ccd and "
+                   "bbd, 0 for the others)")
     p.add_argument("--alpha", help="CCD axial distance: rotatable, face, spherical or a number")
     p.add_argument("--blocks", action="store_true", help="CCD in two blocks (factorial, axial)")
     p.add_argument("--levels", help="number of levels of a levels series (default 5)")
