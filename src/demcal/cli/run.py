@@ -78,7 +78,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subcommand(subparsers, "report", "an HTML page and a Markdown summary of a study",
                  "Reads runs/<study>/results.csv, the run folders and the measurements (the comparison is\n"
                  "recomputed, never read from comparison.csv); writes runs/<study>/report/report.html\n"
-                 "(self-contained: open it in a browser), report.md and the figures' PNGs beside them.",
+                 "(self-contained: open it in a browser), report.md and the figures' PNGs beside them.\n"
+                 "A diagnosed study (runs/<study>/diagnosis/verdict.json) also gets its diagnosis page,\n"
+                 "runs/<study>/diagnosis/report.html; without results.csv, that page alone.",
                  "demcal report studies/demo.toml")
     p.add_argument("study", type=Path, help=STUDY_HELP)
     p.add_argument("--measurements", type=Path, help="measurements CSV (default: the study's [study] "
