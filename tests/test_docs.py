@@ -26,6 +26,17 @@ def test_every_study_key_is_documented():
         assert f"[{name}]" in text
 
 
+def test_the_condition_tables_say_which_keys_take_a_series():
+    # "(a list makes a series)" on a key's row exactly where its field takes a list.
+    text = DOC.read_text()
+    for name, experiment in EXPERIMENTS.items():
+        section = text.split(f"### [{name}]", 1)[1].split("\n### ", 1)[0]
+        for key, spec in experiment.conditions.items():
+            row = re.search(rf"^\| `{key}` \|.*$", section, flags=re.M)
+            assert row, f"[{name}] {key}: no row"
+            assert ("a list makes a series" in row[0]) == spec.series, f"[{name}] {key}: {row[0]}"
+
+
 def test_the_documented_diagnosis_sections_are_valid_ones():
     # The [diagnosis] examples of the README and docs/diagnosis.md, read as the heap-size study's own.
     study = load_study(DOC.parents[1] / "studies" / "scenarios" / "heap-size.toml")
