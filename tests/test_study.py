@@ -35,6 +35,12 @@ def test_defaults_fill_numerics(write_study):
     ("restitution = 0.551", "restitution = 'high'", "restitution: must be a number"),
     ("poisson_ratio = 0.4", "poisson_ratio = 0.5", "poisson_ratio: must be < 0.5"),
     ("density = 1642.0", "densty = 1642.0", "unknown key 'densty'"),
+    # Unit slips: the unit beside the numbers, and the likely slip named.
+    ("density = 1642.0", "density = 1.642", "density: must be >= 10 kg/m3 (got 1.642 kg/m3); a density in g/cm3?"),
+    ("shear_modulus = 5.52e6", "shear_modulus = 5.52", "shear_modulus: must be >= 1000 Pa (got 5.52 Pa); a modulus "
+                                                       "in MPa?"),
+    ("cylinder_inner_diameter = 0.05", "cylinder_inner_diameter = 50",
+     "cylinder_inner_diameter: must be <= 10 m (got 50 m)"),
     ("density = 1642.0", "", "[materials.stalk]: missing value 'density'"),
     ('rolling_friction_model = "epsd2"', 'rolling_friction_model = "epsd2; run 1"',
      "rolling_friction_model: must be one of off, cdt, epsd2"),

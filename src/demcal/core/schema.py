@@ -42,7 +42,8 @@ class Field:
 
     `low`/`high` bound the value; `low_open`/`high_open` make the bound strict. `choices` restricts a
     string to known identifiers (they reach deck templates, so nothing else may). `series` allows a
-    list of values: a condition series the runner expands.
+    list of values: a condition series the runner expands. `note` follows a value out of range in its
+    error (the likely slip: a density in g/cm3).
     """
 
     kind: type = float
@@ -55,6 +56,7 @@ class Field:
     unit: str = ""
     doc: str = ""
     series: bool = False
+    note: str = ""
 
     @property
     def required(self) -> bool:
@@ -90,19 +92,25 @@ class Field:
             value = int(value)
         else:
             value = float(value)
+        # The unit beside both numbers: a length in mm or a modulus in MPa reads as what it is.
+        unit = f" {self.unit}" if self.unit and self.unit != "-" else ""
+        note = f"; {self.note}" if self.note else ""
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
-            raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g} "
-                              f"(got {value:g})")
+            raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g}{unit} "
+                              f"(got {value:g}{unit}){note}")
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
-            raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:g} "
-                              f"(got {value:g})")
+            raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:g}{unit} "
+                              f"(got {value:g}{unit}){note}")
         return value
 
 
 MATERIAL = {
-    "density": Field(low=0, low_open=True, unit="kg/m3", doc="particle or wall density"),
+    # The lower bounds lie far below any granular material and far above the same value in g/cm3 or MPa.
+    "density": Field(low=10, unit="kg/m3", doc="particle or wall density",
+                     note="a density in g/cm3? 1 g/cm3 is 1000 kg/m3"),
     "poisson_ratio": Field(low=0, high=0.5, high_open=True, doc="Poisson's ratio"),
-    "shear_modulus": Field(low=0, low_open=True, unit="Pa", doc="shear modulus G; E = 2 G (1 + nu)"),
+    "shear_modulus": Field(low=1e3, unit="Pa", doc="shear modulus G; E = 2 G (1 + nu)",
+                           note="a modulus in MPa? 1 MPa is 1e6 Pa"),
 }
 CONTACT = {
     "restitution": Field(low=0, high=1, low_open=True, doc="coefficient of restitution, in (0, 1]"),
