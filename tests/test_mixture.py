@@ -70,6 +70,16 @@ def test_seed_count_follows_the_seed_mass_or_the_mixture_fraction(write_study):
     assert MixtureGeometry(by_mass.cases()[0]).seeds == round(0.0049 / geo.seed_mass)
 
 
+def test_the_series_suggested_vary_the_seed_by_the_key_the_study_uses(write_study):
+    # A fraction study asked to measure a seed-mass series would have to be rewritten, and vice versa.
+    by_fraction = load_study(DEMO)
+    assert "seed_mass" not in by_fraction.spec.series_for(by_fraction.conditions)
+    assert "seed_mass_fraction" in by_fraction.spec.series_for(by_fraction.conditions)
+    by_mass = _load(write_study, _study_text(**{"seed_mass_fraction = 0.37": "seed_mass = [0.004, 0.0049]"}))
+    assert "seed_mass_fraction" not in by_mass.spec.series_for(by_mass.conditions)
+    assert "seed_mass" in by_mass.spec.series_for(by_mass.conditions)
+
+
 def test_paper_scale_study_has_the_papers_mixture():
     geo = MixtureGeometry(load_study(PAPER).cases()[0])
     assert geo.segments == 100 and geo.length == 0.02

@@ -19,7 +19,8 @@ import pandas as pd
 import pytest
 from tests.conftest import SHORT_BENDING
 
-from demcal.diagnosis.search import _suggest, fill_measurement_noise
+from demcal.diagnosis.loop import measured
+from demcal.diagnosis.search import _suggest, fill_measurement_noise, observations
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import design_problem
 from demcal.diagnosis.surrogate import Surrogate
@@ -63,7 +64,8 @@ def test_a_candidate_the_deck_does_not_resolve_has_a_design_problem_and_the_othe
     assert design_problem(settings, study, []) == ""
     assert design_problem(settings, study, [settings.candidates["bond_damping"]]) == ""
     why = design_problem(settings, study, [settings.candidates["wall_thickness"]])
-    assert why.startswith("model wall_thickness: ") and "does not resolve" in why
+    assert why.startswith("model wall_thickness: two runs of its design have identical inputs")
+    assert why.endswith("does not resolve that difference over the effect's range")  # not a user's study's advice
 
 
 def test_a_deterministic_surface_without_residual_freedom_has_zero_noise_not_unknown():
@@ -91,6 +93,42 @@ def test_a_speed_series_under_automatic_mass_scaling_is_inert_and_never_asked_fo
     # Measured at several speeds, the summary says why they cannot show anything in this model.
     speeds = dataclasses.replace(study, conditions={**study.conditions, "span": 0.04, "speed": [0.01, 0.02]})
     assert list(speeds.inert_varied) == ["speed"] and study.inert_varied == {}
+
+
+def _lab(tmp_path, study, rows: str):
+    path = tmp_path / "lab.csv"
+    path.write_text("experiment,span,response,mean,sd,n\n" + rows)
+    return measured(study, path)
+
+
+@pytest.mark.parametrize(("rows", "message"), [
+    # The paper's bending force is a mean alone: a deterministic deck has no seed noise to lend it,
+    # which had been said only after the whole design had run.
+    ("bending,0.03,slope_force_N,0.5,,10\nbending,0.04,slope_force_N,0.4,,10\n",
+     r"lab.csv lines 2, 3: 2 measurement\(s\) give no scatter \(slope_force_N at span = 0.03: no sd\), and the "
+     r"bending runs have no seed noise"),
+    ("bending,0.03,slope_force_N,0.5,0.02,10\nbending,0.045,slope_force_N,0.4,0.02,10\n",
+     r"lab.csv line 3: span = 0.045 is not a level of the study's series"),
+])
+def test_measurements_a_bending_diagnosis_cannot_use_are_named_with_their_lines(study, tmp_path, rows, message):
+    with pytest.raises(DemcalError, match=message):
+        observations(_lab(tmp_path, study, rows), study, ["slope_force_N"])
+
+
+@pytest.mark.parametrize(("column", "value", "message"), [
+    # A held condition in mm, and a lab speed (mm/min) the model does not respond to.
+    ("target_deflection", "0.5", r"target_deflection = 0.5 and the rest are each 1000 x a level .*give "
+                                 r"target_deflection in m"),
+    ("speed", "0.000166667", r"lab.csv lines 2, 3: speed = 0.000166667 is not simulated \(the study holds speed = "
+                             r"0.01\); the model's responses do not depend on it \(with automatic mass scaling"),
+    ("length", "0.25", r"lab.csv lines 2, 3: length = 0.25 is not simulated .*make it a condition series"),
+])
+def test_a_held_condition_measured_otherwise_is_named_with_what_to_do(study, tmp_path, column, value, message):
+    path = tmp_path / "lab.csv"
+    path.write_text(f"experiment,span,{column},response,mean,sd,n\n"
+                    f"bending,0.03,{value},slope_force_N,0.5,0.02,10\nbending,0.04,{value},slope_force_N,0.4,0.02,10\n")
+    with pytest.raises(DemcalError, match=message):
+        observations(measured(study, path), study, ["slope_force_N"])
 
 
 @pytest.mark.engine

@@ -27,7 +27,7 @@ from demcal.diagnosis.diagnose import diagnose, write_diagnosis
 from demcal.engine.binary import find_engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
-from demcal.experiments import EXPERIMENTS, load_study
+from demcal.experiments import load_study
 from demcal.files import json_ready
 from demcal.report.diagnosis_page import write_page
 
@@ -113,7 +113,7 @@ def _carried(args: argparse.Namespace) -> list[str]:
 def _compare_only(args: argparse.Namespace) -> int:
     study, base, meas, comparison = compared(args)
     conditions = measurement_conditions(meas)
-    found = diagnose(comparison, conditions, EXPERIMENTS[study.experiment].series)
+    found = diagnose(comparison, conditions, study.spec.series_for(study.conditions))
     paths = write_diagnosis(found, conditions, base / "diagnosis")
     if args.json:
         print(json.dumps({"study": study.name, **json_ready(found.misfit),

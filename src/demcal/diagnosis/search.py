@@ -26,34 +26,69 @@ from demcal.experiments import EXPERIMENTS
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
     """The measured conditions and responses the diagnosis compares: the study's varied condition
     columns, response, meas_mean, meas_se, meas_sd, meas_n. A measured condition the study holds
-    fixed must have the study's value. Errors name the file (`attrs["source"]`)."""
+    fixed must have the study's value, and a deterministic experiment's measurements must state their
+    scatter. Errors name the file (`attrs["source"]`) and its line; all of it is said before any
+    design runs."""
     source = summary.attrs.get("source", study.measurements)
     varied = study.varied_conditions
     rows = summary[summary["response"].isin(list(responses))].copy()
     for c in varied:
         if c not in rows.columns:
             raise DemcalError(f"{source}: no column {c!r}; the study varies it as a condition series")
+    inert = study.spec.inert_series(study.conditions)
     for c in [c for c in rows.columns if c in study.conditions and c not in varied]:
-        wrong = ~np.isclose(rows[c].to_numpy(dtype=float), float(study.conditions[c]))
+        held = float(study.conditions[c])
+        values = rows[c].to_numpy(dtype=float)
+        wrong = ~np.isclose(values, held)
         if wrong.any():
-            raise DemcalError(f"{source}: {c} = {rows[c][wrong].iloc[0]:g} is not simulated (the study "
-                              f"holds {c} = {study.conditions[c]:g}); make it a condition series")
+            _check_scale(values, [held], c, study.spec.conditions[c].unit, source)
+            why = (f"the model's responses do not depend on it ({inert[c]}): set the study's {c} to the measured "
+                   "one, or leave the column out" if c in inert else "make it a condition series")
+            raise DemcalError(f"{source}{_lines(rows[wrong])}: {c} = {values[wrong][0]:g} is not simulated (the "
+                              f"study holds {c} = {held:g}); {why}")
     if rows.empty:
         raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
     for c in varied:
         levels = [float(v) for v in study.conditions[c]]
         rows[c] = _snapped(rows[c].to_numpy(dtype=float), levels)
         _check_scale(rows[c].to_numpy(dtype=float), levels, c, study.spec.conditions[c].unit, source)
-        # Said before any design runs: the designs simulate the study's levels only.
-        outside = sorted({float(v) for v in rows[c] if float(v) not in levels})
-        if outside:
-            raise DemcalError(f"{source}: {c} = {', '.join(f'{v:g}' for v in outside)} is not a level of the "
-                              f"study's series (it simulates {c} = {', '.join(f'{v:g}' for v in levels)}): add "
-                              "the level to the study, or leave those rows out")
+        outside = ~rows[c].isin(levels).to_numpy()
+        if outside.any():
+            values = sorted({float(v) for v in rows[c][outside]})
+            raise DemcalError(f"{source}{_lines(rows[outside])}: {c} = {', '.join(f'{v:g}' for v in values)} is not "
+                              f"a level of the study's series (it simulates {c} = "
+                              f"{', '.join(f'{v:g}' for v in levels)}): add the level to the study, or leave those "
+                              "rows out")
+    if study.spec.deterministic:
+        se = rows["meas_se"].to_numpy(dtype=float)
+        blank = ~np.isfinite(se) | (se <= 0)
+        if blank.any():
+            raise DemcalError(no_scatter(source, rows[blank], varied, study.experiment))
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
     return out
+
+
+def _lines(rows: pd.DataFrame) -> str:
+    """' line 7' or ' lines 7, 9' of the file behind measurement rows (the summary's `lines`), '' without."""
+    if "lines" not in rows.columns:
+        return ""
+    found = sorted({int(n) for lines in rows["lines"] for n in lines})
+    shown = ", ".join(map(str, found[:5])) + (", ..." if len(found) > 5 else "")
+    return f" line{'s' if len(found) > 1 else ''} {shown}" if found else ""
+
+
+def no_scatter(source: object, rows: pd.DataFrame, conditions: Sequence[str], experiment: str) -> str:
+    """Why measurements without a scatter cannot be judged on an experiment whose runs have no seed
+    noise to lend them (`rows`: those measurements)."""
+    row = rows.iloc[0]
+    at = ", ".join(f"{c} = {row[c]:g}" for c in conditions)
+    what = "sd 0" if np.isfinite(row["meas_se"]) else "no sd"
+    return (f"{source}{_lines(rows)}: {len(rows)} measurement(s) give no scatter ({row['response']}"
+            f"{' at ' + at if at else ''}: {what}), and the {experiment} runs have no seed noise to stand in for "
+            "it; give the tests' standard deviation and number (mean, sd, n), or two or more replicates per "
+            "condition (one row each)")
 
 
 def _check_scale(values: np.ndarray, levels: Sequence[float], name: str, unit: str, source: object) -> None:
@@ -199,14 +234,8 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         lent.append(sur.noise_sd(key, row["response"]) / math.sqrt(max(1, row["meas_n"])))
     none = [i for i, v in zip(np.flatnonzero(missing), lent, strict=True) if not (np.isfinite(v) and v > 0)]
     if none:
-        row = obs.iloc[none[0]]
-        at = ", ".join(f"{c} = {row[c]:g}" for c in sur.conditions)
-        source = obs.attrs.get("source", study.measurements)
-        raise DemcalError(f"{source}: {len(none)} measurement(s) give no scatter ({row['response']}"
-                          f"{' at ' + at if at else ''}: {'sd 0' if np.isfinite(row['meas_se']) else 'no sd'}), and "
-                          f"the {study.experiment} runs have no seed noise to stand in for it; give the tests' "
-                          "standard deviation and number (mean, sd, n), or two or more replicates per condition "
-                          "(one row each)")
+        raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
+                                     sur.conditions, study.experiment))
     obs.loc[obs.index[missing], "meas_se"] = lent
     zero = int(np.sum(np.isfinite(se[missing])))
     blank = int(missing.sum()) - zero
@@ -316,15 +345,16 @@ def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
     """Condition variables to measure as a series: those where the best two candidates part most (a
     value not measured yet), else the experiment's series not yet measured at three or more levels;
-    never one the deck does not respond to (`Experiment.inert_series`)."""
+    never one the deck does not respond to (`Experiment.inert_series`), nor one the study could vary
+    only by rewriting another key (`Experiment.series_for`)."""
     inert = study.spec.inert_series(study.conditions)
     if separation:
         new = [k for k, v in separation["conditions"].items()
                if k not in inert and not np.isclose(obs[k].to_numpy(dtype=float), v).any()]
         if new:
             return new
-    return [name for name in study.spec.series
-            if name not in inert and (name not in obs.columns or obs[name].nunique() < 3)]
+    return [name for name in study.spec.series_for(study.conditions)
+            if name not in obs.columns or obs[name].nunique() < 3]
 
 
 def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataFrame:

@@ -153,6 +153,10 @@ def design_problem(settings: Settings, study: Study, effects: Sequence[Effect]) 
         own = own_design(settings, study, effects)
         if own is not None:
             runner.render(own)
+    except runner.IdenticalRuns as err:
+        # The design is demcal's, not the user's: the advice to give distinct runs does not apply.
+        return (f"model {label(effects)}: two runs of its design have identical inputs ({err.differences}): the "
+                f"{study.experiment} experiment does not resolve that difference over the effect's range")
     except DemcalError as err:
         return f"model {label(effects)}: {err}"
     return ""

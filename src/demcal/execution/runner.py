@@ -103,6 +103,17 @@ def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
             for case, inputs in render(study)]
 
 
+class IdenticalRuns(DemcalError):
+    """Two runs of a study render the same engine inputs: the experiment does not resolve what they
+    differ in (`differences`, in words)."""
+
+    def __init__(self, study: Study, differences: str) -> None:
+        self.differences = differences
+        super().__init__(f"{study.path}: two runs of the study have identical inputs ({differences}): the "
+                         f"{study.experiment} experiment does not resolve that difference; give distinct seeds, "
+                         "design points or conditions")
+
+
 def render(study: Study) -> list[tuple[Case, dict[str, str]]]:
     """Every case of the study with its input files (pure apart from reading templates).
 
@@ -119,9 +130,7 @@ def render(study: Study) -> list[tuple[Case, dict[str, str]]]:
         other = first.get(key)
         if other is not None and not (other.point_index != case.point_index and other.point == case.point
                                       and other.conditions == case.conditions):
-            raise DemcalError(f"{study.path}: two runs of the study have identical inputs "
-                              f"({differences(other, case)}): the {study.experiment} experiment does not resolve "
-                              "that difference; give distinct seeds, design points or conditions")
+            raise IdenticalRuns(study, differences(other, case))
         first.setdefault(key, case)
         out.append((case, inputs))
     return out

@@ -88,6 +88,13 @@ class Experiment:
         says so where the measurements vary it."""
         return {}
 
+    def series_for(self, conditions: Mapping[str, Any]) -> dict[str, str]:
+        """The condition series worth suggesting to a study with these conditions (name -> what it
+        varies): `series` without the inert ones (`inert_series`) and without any the study could
+        vary only by rewriting another key it sets."""
+        inert = self.inert_series(conditions)
+        return {name: what for name, what in self.series.items() if name not in inert}
+
     def inputs(self, case: Case) -> dict[str, str]:
         """Every input file of the run: relative path -> text. Must contain `in.deck`."""
         raise NotImplementedError

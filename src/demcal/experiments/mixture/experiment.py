@@ -12,6 +12,7 @@ two). See docs/mixture.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from functools import cached_property
 from pathlib import Path
 from typing import Any, ClassVar
@@ -194,6 +195,14 @@ class Mixture(CylinderLifting):
         "seed_clump_mass_kg": "mass of one seed clump, its density x the union volume of its spheres (kg)",
         "seed_clump_volume_error": "the clump's volume over the ellipsoid's (length, width, thickness), minus 1",
     }
+
+    def series_for(self, conditions: Mapping[str, Any]) -> dict[str, str]:
+        # The seeds are given by mass or by mass fraction, never both: a study of the one varies the
+        # amount of seed by it, and a series in the other would mean rewriting the study.
+        out = super().series_for(conditions)
+        by_fraction = conditions["seed_mass_fraction"]
+        out.pop("seed_mass" if isinstance(by_fraction, list) or by_fraction > 0 else "seed_mass_fraction", None)
+        return out
 
     def check(self, case: Case, where: str) -> None:
         c = case.conditions
