@@ -111,7 +111,7 @@ def test_the_effects_size_is_what_the_base_cannot_absorb():
     assert np.all(np.diff(table["power"]) > 0)
     (row,) = power.thresholds(table).to_dict("records")
     assert row["side"] == "above" and row["detectable_from"] == pytest.approx(THRESHOLD, rel=0.03)
-    assert "found with probability 80% or more" in power.describe(power.thresholds(table))[0]
+    assert "seen with probability 80% or more" in power.describe(power.thresholds(table))[0]
 
 
 def test_four_times_the_measurements_halve_the_effect_that_exact_surfaces_can_find():
@@ -181,7 +181,7 @@ def test_the_summary_asks_for_candidate_seeds_only_where_their_noise_decides():
     assert exact.endswith("more levels (`levels` in [diagnosis]) would tell")
     # Neither promises it: nothing more seeds of the candidate would change.
     (quiet,) = power.describe(pd.DataFrame([row("above", 0.4, 0.1)]))
-    assert "too few" not in quiet and "not found reliably above 0" in quiet
+    assert "too few" not in quiet and "not seen reliably above 0" in quiet
 
 
 def test_a_switch_without_degrees_of_freedom_left_cannot_be_sized():
@@ -209,13 +209,13 @@ def test_a_two_sided_effect_found_on_neither_side_reads_as_one_clause():
 
     rows = pd.DataFrame([row(s, e, k) for k in (1.0, 2.0, 4.0) for s, e in (("below", 0.0055), ("above", 0.0085))])
     (line,) = power.describe(rows)
-    assert line == ("- seed_shape: not found reliably on either side of 0.007 within the range (probability 0.02 "
+    assert line == ("- seed_shape: not seen reliably on either side of 0.007 within the range (probability 0.02 "
                     "to 0.04 at 0.0055; 0.02 to 0.04 at 0.0085); nor within the range even with 4 x the "
                     "measurements per condition")
     # Found on one side: each side keeps its own clause.
     rows.loc[rows["side"] == "above", "detectable_from_estimate"] = 0.008
     (line,) = power.describe(rows)
-    assert "either side" not in line and "not found reliably below 0.007" in line and ">= 0.008" in line
+    assert "either side" not in line and "not seen reliably below 0.007" in line and ">= 0.008" in line
 
 
 def test_a_power_that_falls_back_before_the_range_end_reads_as_a_window():

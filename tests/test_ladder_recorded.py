@@ -78,6 +78,9 @@ def test_the_base_rung_has_one_chi2_in_diagnose_and_add_effect(tmp_path: Path) -
     assert list(rungs["dof"]) == list(ladder["dof"]) and rungs["chi2"].iloc[1] == pytest.approx(ladder["chi2"].iloc[1])
     page = html.unescape(write_page(study, base, meas).read_text())
     assert "<li><strong>plate_friction</strong>: no runs of model cohesion.plate_friction" in page
+    # No candidate left to judge: said in words, not as tables of headers without rows.
+    assert "No candidate is left to judge: every candidate of\nthe study is in the model or could not be judged" in page
+    assert "No candidate is left to add." in page and 'id="asks"' not in page
     # Nor can an effect be added on top whose design was never run: its parameter would never vary.
     with pytest.raises(DemcalError, match="none of its own design runs are in the simulations"):
         add_effect(study, base, "plate_friction", None, None, measurements=meas, live=False, recorded=sims)

@@ -151,6 +151,9 @@ def plot_ladder(ladder: pd.DataFrame, before: pd.DataFrame | None, after: pd.Dat
         xs = part[cond].to_numpy(dtype=float) if cond else np.zeros(len(part))
         ax.errorbar(xs, part["meas_mean"], yerr=part["meas_se"], fmt="s", color="k", capsize=4,
                     label="measured (mean ± se)")
+        if cond:  # ticks at the measured levels only: matplotlib's own ran together on small metric spans
+            levels = sorted(set(xs))
+            ax.set_xticks(levels, [f"{v:g}" for v in levels], fontsize=8)
         ax.set_xlabel(cond or "condition")
         ax.set_ylabel(response)
         ax.set_title(f"{response}: first and last rung")

@@ -96,8 +96,8 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
             models.append([*current, effect])
     # The cost before any of it is spent: the designs' runs, and how many are on disk already.
     # A model's design includes its ancestors' runs (the parent's, as the effect's off slice).
-    jobs = {j.run.id: j for effects in models for depth in range(len(effects) + 1)
-            for j in own_jobs(settings, study, effects[:depth], engine, sims_root)}
+    versions = {label(effects[:depth]): effects[:depth] for effects in models for depth in range(len(effects) + 1)}
+    jobs = {j.run.id: j for effects in versions.values() for j in own_jobs(settings, study, effects, engine, sims_root)}
     done = sum(j.status().get("status") == "done" for j in jobs.values())
     print(f"diagnose: {len(jobs)} engine runs in the designs of {len(models)} model version(s), {done} done on "
           f"disk: {len(jobs) - done} to run (and a retry of each that fails)", file=stream, flush=True)
@@ -266,8 +266,10 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                 lines.append("")
     if detectable:
         lines += ["## What these measurements could detect", "",
-                  f"How large each candidate must be for this diagnosis to find it ({power.LEVEL:.0%} of measurement "
-                  "sets like these; docs/diagnosis.md). An effect below that is not ruled out by a fit within noise.",
+                  f"How large each candidate must be for this diagnosis's tests to see the misfit it makes (in "
+                  f"{power.LEVEL:.0%} of measurement sets like these; docs/diagnosis.md). Seeing the misfit is not yet "
+                  "naming the effect, which also needs the AICc and held-out rules and a lead over the runner-up, so "
+                  "an effect is named less often than this. An effect below it is not ruled out by a fit within noise.",
                   "", *detectable, ""]
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)

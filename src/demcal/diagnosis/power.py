@@ -379,17 +379,17 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
             if not math.isfinite(r["power_at_end"]):
                 words.append("cannot be sized: no test has degrees of freedom left (measure more conditions)")
             elif r["side"] == "switch":
-                words.append(f"switched on, found with probability {at}")
+                words.append(f"switched on, seen with probability {at}")
             elif math.isfinite(r["detectable_from"]):
-                words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
+                words.append(f"seen with probability {level:.0%} or more at {r['parameter']} "
                              f"{_span(sign, r['detectable_from'], until)} (by the estimate "
                              f"{_span(sign, r['detectable_from_estimate'], until_estimate)})")
             elif math.isfinite(r["detectable_from_estimate"]):
-                words.append(f"found with probability {level:.0%} or more at {r['parameter']} "
+                words.append(f"seen with probability {level:.0%} or more at {r['parameter']} "
                              f"{_span(sign, r['detectable_from_estimate'], until_estimate)} by the estimate, not "
                              f"surely within the range (probability {at} at {r['end']:.3g})")
             else:
-                words.append(f"not found reliably {r['side']} {r['absent_at']:.3g} within the range (probability "
+                words.append(f"not seen reliably {r['side']} {r['absent_at']:.3g} within the range (probability "
                              f"{at} at {r['end']:.3g})")
         # At face value its surfaces promise to find it, and only their seed noise says otherwise.
         noisy = part[(part["power_face_value_at_end"] >= level) & (part["power_at_end"] < level)]
@@ -418,7 +418,7 @@ def _nowhere(part: pd.DataFrame) -> str:
         return ""
     ends = "; ".join(f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f} at {r['end']:.3g}"
                      for _, r in part.sort_values("end").iterrows())
-    return (f"not found reliably on either side of {part['absent_at'].iloc[0]:.3g} within the range "
+    return (f"not seen reliably on either side of {part['absent_at'].iloc[0]:.3g} within the range "
             f"(probability {ends})")
 
 
