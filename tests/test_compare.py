@@ -245,3 +245,21 @@ def test_a_measured_condition_outside_its_limits_is_refused_with_its_line(tmp_pa
         load_study_measurements(study, path)
     path.write_text("experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,30\n")
     assert len(load_study_measurements(study, path)) == 1
+
+
+def test_a_stated_scatter_wider_than_the_mean_is_warned_of(tmp_path, write_study, capsys):
+    # A 5 % sd typed as 0.05 N beside a force of 0.01 N had read as "fits, p = 1", testing nothing.
+    from tests.conftest import small_study_text
+
+    from demcal.diagnosis.compare import load_study_measurements
+    from demcal.experiments import load_study
+
+    study = load_study(write_study(small_study_text()))
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,response,mean,sd,n\nrepose,repose_angle_deg,30,2,10\nrepose,heap_height_m,0.02,0.05,10\n")
+    assert len(load_study_measurements(study, path)) == 2
+    assert ("m.csv line 3 sd: 0.05 is 250 % of the mean 0.02 of heap_height_m: a relative sd given as an absolute "
+            "one?") in capsys.readouterr().err
+    path.write_text("experiment,response,mean,sd,n\nrepose,heap_height_m,0.02,0.002,10\n")
+    load_study_measurements(study, path)
+    assert "warning" not in capsys.readouterr().err

@@ -145,7 +145,22 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
         for line, value in table[c].items():
             field.check_scalar(int(value) if field.kind is int and float(value).is_integer() else float(value),
                                f"{path} line {line} {c}")
+    if table.attrs.get("form") == "summary":
+        _check_spread(Path(path), table, spec.response_limits)
     return table
+
+
+def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None]) -> None:
+    """Warn where a stated sd exceeds the mean of a response that cannot be negative: no repeated lab test
+    scatters that much, a relative sd typed as an absolute one does, and such a measurement tests little."""
+    wide = [(line, response, mean, sd)
+            for line, response, mean, sd in zip(table.index, table["response"], table["mean"], table["sd"], strict=True)
+            if (limits(response) or (math.nan,))[0] == 0 and mean > 0 and sd > mean]
+    if wide:
+        line, response, mean, sd = wide[0]
+        more = f" (and {len(wide) - 1} more)" if len(wide) > 1 else ""
+        _warn(f"{path} line {line} sd: {sd:g} is {100 * sd / mean:.0f} % of the mean {mean:g} of {response}{more}: "
+              "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little")
 
 
 def _check_limits(path: Path, table: pd.DataFrame, column: str,
