@@ -63,9 +63,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
          "standard error) against the condition series; below, the z-scores. Green: the best candidate."),
         ("power_figure", folder / "power.png",
          "The probability that this diagnosis's tests see the misfit each candidate makes, against the value "
-         "of its parameter: blue, with these measurements (the band from the 95% lower bound to the estimate); green, the estimate "
-         "with 2 and 4 times the measurements per condition (grey dotted line: where the effect is absent; red "
-         "dashed: the level the thresholds are read at)."),
+         "of its parameter: blue, with these measurements (the band from the 95% lower bound to the estimate); "
+         "green, the estimate with 2 and 4 times the measurements per condition (grey dotted line: where the "
+         "effect is absent; red dashed: the level the thresholds are read at)."),
         ("ladder_figure", base / "ladder.png",
          "Left: the error rung by rung in noise units (held-out RMSE and sqrt(chi2/dof)); the shaded band is "
          "the noise level. Right: measured vs simulated per condition at the first and the last rung."))}
