@@ -460,7 +460,7 @@ def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
         ax.axhline(power.LEVEL, color="tab:red", ls="--", lw=1, label=f"{power.LEVEL:.0%}")
         ax.set_ylim(0, 1.02)
         ax.set_title(name)
-        ax.set_ylabel("probability of finding it")
+        ax.set_ylabel("probability its misfit is seen")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
