@@ -189,6 +189,8 @@ def load_stage(path: str | Path) -> StageConfig:
         raise DemcalError(f"{where} response: {vals['response']!r} is not a response of experiment "
                           f"{study.experiment} (responses: {', '.join(study.spec.responses)})")
     target = vals["target"] if not math.isnan(vals["target"]) else study.targets.get(vals["response"])
+    if target is not None:
+        target = study.spec.check_response(vals["response"], target, f"{where} target")
     if target is None and any(s in names for s in ("optimise", "validate")):
         raise DemcalError(f"{where}: the steps {', '.join(s for s in names if s in ('optimise', 'validate'))} "
                           f"need a target: give target = <value> here or [targets] {vals['response']} in "

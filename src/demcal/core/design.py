@@ -65,7 +65,7 @@ def resolve_generators(spec: str | Sequence[str], names: Sequence[str]) -> list[
 
     def word(token: str) -> str:
         token = token.strip()
-        sign = token[0] if token[:1] in "+-" else ""
+        sign = token[0] if token[:1] in ("+", "-") else ""  # not `in "+-"`: the empty string is in every string
         bare = token[len(sign):].strip()
         return sign + alias.get(bare, bare)
 

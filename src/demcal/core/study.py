@@ -313,7 +313,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         if key not in experiment.responses:
             raise DemcalError(f"{f} [targets]: {key!r} is not a response of experiment {experiment.name} "
                               f"(responses: {', '.join(experiment.responses)})")
-        targets[key] = Field(doc="measured target").check(value, f"{f} [targets] {key}")
+        targets[key] = experiment.check_response(key, value, f"{f} [targets] {key}")
     measurements = (path.parent / head["measurements"]) if head["measurements"] else None
     if measurements is not None and not measurements.is_file():
         problem = "is not a file" if measurements.is_dir() else "not found"

@@ -115,7 +115,7 @@ def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Gener
     appear in any word, and each word needs at least two base factors."""
     items = [s for s in (spec.split(",") if isinstance(spec, str) else spec) if s.strip()]
     if not items:
-        raise DemcalError("--generators is empty: give e.g. x5=x1*x2*x3")
+        raise DemcalError("the generators are empty: give e.g. x5=x1*x2*x3")
     names = {f.name for f in factors}
     gens: list[Generator] = []
     for item in items:
@@ -124,6 +124,8 @@ def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Gener
             raise DemcalError(f"generator {item.strip()!r} must look like x5=x1*x2*x3")
         target, sign, rhs = m.group(1), m.group(2), m.group(3)
         word = tuple(w.strip() for w in re.split(r"[*:]", rhs))
+        if "" in word:  # 'x4=x1*x2*' or 'x4=x1**x2'
+            raise DemcalError(f"generator {item.strip()!r} must look like x5=x1*x2*x3")
         unknown = [w for w in (target, *word) if w not in names]
         if unknown:
             raise DemcalError(
@@ -135,7 +137,7 @@ def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Gener
         gens.append(Generator(target, word, -1 if sign == "-" else 1))
     generated = [g.factor for g in gens]
     if len(set(generated)) != len(generated):
-        raise DemcalError("a factor is generated more than once in --generators")
+        raise DemcalError("a factor is generated more than once in the generators")
     for g in gens:
         bad = [w for w in g.word if w in generated]
         if bad:

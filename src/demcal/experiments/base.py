@@ -81,6 +81,14 @@ class Experiment:
             return 0.0, 1.0
         return None
 
+    def check_response(self, response: str, value: Any, where: str) -> float:
+        """A target or reference value of a response, checked against its physical range
+        (`response_limits`): a target angle of 95 deg or a length typed in mm would spend a whole stage
+        on a value no run can give."""
+        low, high = self.response_limits(response) or (None, None)
+        return Field(low=low, high=high if high is None or math.isfinite(high) else None,
+                     note="check the unit its name gives").check_scalar(value, where)
+
     def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
         """The condition series (of `series`) whose levels cannot change the responses under these
         conditions (a study's resolved `[<experiment>]` values), each with the reason in words. A series
