@@ -42,8 +42,8 @@ class Field:
 
     `low`/`high` bound the value; `low_open`/`high_open` make the bound strict. `choices` restricts a
     string to known identifiers (they reach deck templates, so nothing else may). `series` allows a
-    list of values: a condition series the runner expands. `note` follows a value out of range in its
-    error (the likely slip: a density in g/cm3).
+    list of values: a condition series the runner expands. `note` follows a positive value out of
+    range in its error (the likely slip: a density in g/cm3).
     """
 
     kind: type = float
@@ -96,8 +96,9 @@ class Field:
         unit = f" {self.unit}" if self.unit and self.unit != "-" else ""
         note = f"; {self.note}" if self.note else ""
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            slip = note if value > 0 else ""  # a zero or a negative value is no unit slip
             raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g}{unit} "
-                              f"(got {value:g}{unit}){note}")
+                              f"(got {value:g}{unit}){slip}")
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
             raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:g}{unit} "
                               f"(got {value:g}{unit}){note}")
