@@ -28,6 +28,8 @@ class PolynomialEvaluator:
         self.seen: dict[str, dict[str, Any]] = {}
         self.calls: list[int] = []
         self.left_out: list[str] = []  # a law never fails
+        self.retries: list[dict[str, Any]] = []
+        self.ran = 0  # no engine runs
 
     @property
     def responses(self) -> list[str]:

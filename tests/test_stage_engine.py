@@ -182,6 +182,26 @@ def test_evaluator_retries_a_failed_run_once_with_a_new_seed(tmp_path: Path) -> 
     assert ev.evaluate_runs([{A: 0.4}], strict=False).empty and "out of memory" in ev.missing[0]
 
 
+def test_a_retry_is_said_and_listed_under_the_point_and_replicate_it_stands_in_for(tmp_path: Path) -> None:
+    # A retry had been invisible: no line said it, and results.csv listed it as point 0, replicate 1.
+    def flaky(job):
+        return "engine crashed" if job.case.seed == 2 and job.case.contacts["stalk-stalk"]["restitution"] == 0.5 \
+            else _angle(job)
+
+    ev, _ = _evaluator(tmp_path, flaky, seeds="[1, 2]")
+    ev.evaluate_runs([{A: 0.4}, {A: 0.5}])
+    retry = ev.retries[0]
+    assert (f"retry: run {retry['run_id']} (seed 2) is unusable (engine crashed): its point runs again with seed "
+            f"{2 + 2 + 10_001} as run {retry['retry_run_id']}") in ev.stream.getvalue()
+    results = pd.read_csv(tmp_path / "runs" / "ev" / "results.csv", dtype={"run_id": str}).set_index("run_id")
+    assert (results.loc[retry["retry_run_id"], ["point_index", "replicate"]] == [1, 2]).all()
+    lines = describe({"stage": "s", "study": "ev", "response": "repose_angle_deg", "calibration": {A: 0.4},
+                      "engine_runs": 5, "runs_run": 5, "retries": ev.retries})
+    assert lines[-2] == "  5 engine runs (5 run now, the rest found done on disk: earlier runs of this stage, or of " \
+                        "another stage on the same study)"
+    assert lines[-1].startswith(f"  1 unusable run(s) retried with a new seed: {retry['run_id']} (engine crashed)")
+
+
 class KilledOnce(StatusBackend):
     """A backend whose first run at restitution 0.4 with seed 1 is killed from outside (a transient
     failure, run again by the next batch); every other run gives `_angle`."""

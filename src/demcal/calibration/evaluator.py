@@ -23,6 +23,7 @@ here: a stage cannot fit a design table with a hole in it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -52,6 +53,7 @@ class Evaluator:
         self.backend, self.stream = backend, stream or sys.stderr
         self.jobs: dict[str, runner.Job] = {}  # every run seen, by id, in the order first seen
         self.retries: list[dict[str, Any]] = []
+        self.ran = 0  # runs this evaluator set running (the rest of `jobs` were found done on disk)
         self.missing: list[str] = []  # runs still failed after their retry, of the last evaluation
         self.left_out: list[str] = []  # of every evaluation: runs left out of a point that kept other seeds
 
@@ -150,6 +152,7 @@ class Evaluator:
         # As `demcal run`: pending runs, and once more a run stopped from outside (transient).
         pending = [j for j in runner.unique(jobs) if driver.wanted(j.status(), retry_failed)]
         table = self.results or runner.study_dir(self.study, self.root) / "results.csv"
+        self.ran += len(pending)
         if pending or not table.exists():
             runner.run_jobs(sub, pending, self.engine, self.root, scheduler=self.backend, stream=self.stream,
                             retry_failed=retry_failed, listed=list(self.jobs.values()), results=self.results)
@@ -207,13 +210,19 @@ class Evaluator:
         """The one retry of a run: its point with the seed + the study's largest + RETRY_SEED_GAP (the same
         whenever asked, and never another replicate's seed)."""
         seed = job.case.seed + max(self.study.seeds) + RETRY_SEED_GAP
-        return runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
+        again = runner.plan(sub.with_points([job.case.point], seeds=[seed]), self.engine, self.root)[0]
+        # It stands in for the failed run: that run's point index and replicate, not those of a one-point
+        # study (neither is part of the run's inputs, so its id stays the same).
+        return dataclasses.replace(again, case=dataclasses.replace(
+            again.case, point_index=job.case.point_index, replicate=job.case.replicate))
 
     def _record_retry(self, job: runner.Job, again: runner.Job) -> None:
         st = job.status()
-        self.retries.append({"run_id": job.run.id, "seed": job.case.seed,
-                             "reason": st.get("reason") or self._unusable(st),
+        reason = st.get("reason") or self._unusable(st)
+        self.retries.append({"run_id": job.run.id, "seed": job.case.seed, "reason": reason,
                              "retry_run_id": again.run.id, "retry_seed": again.case.seed})
+        self.stream.write(f"retry: run {job.run.id} (seed {job.case.seed}) is unusable ({reason}): its point runs "
+                          f"again with seed {again.case.seed} as run {again.run.id}\n")
 
 
 def _finite(value: Any) -> bool:

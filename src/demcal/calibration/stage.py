@@ -414,7 +414,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     out.mkdir(parents=True, exist_ok=True)
     if dry_run:
         ev.dry_run([{**fixed, **{f.name: f.center for f in cfg.factors}}])
-        return {"dry_run": True}
+        return {"dry_run": True, "plan": planned_runs(cfg, len(study.condition_series) * len(study.seeds))}
     target, response = cfg.target, cfg.response
     summary: dict[str, Any] = {"stage": cfg.name, "stage_file": str(cfg.path.resolve()), "study": study.name,
                                "response": response, "target": target,
@@ -461,6 +461,8 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
                                            "unit": [units.get(k, "-") for k in final]}))
     summary["calibration"] = final
     summary["engine_runs"] = len(ev.run_ids)
+    summary["runs_run"] = ev.ran
+    summary["retries"] = list(ev.retries)
     summary["left_out"] = list(ev.left_out)
     summary["reachable"] = summary.get("optimum", {}).get("reachable")
     ev.write_results()
@@ -488,6 +490,42 @@ def _final(cfg: StageConfig, state: State) -> dict[str, float]:
         value = point.get(f.name, state.fixed.get(f.name, f.center))
         out[f.name] = float(f"{value:.6g}")
     return out
+
+
+def planned_runs(cfg: StageConfig, per_point: int) -> list[tuple[str, int, int]]:
+    """What each step will cost, before anything runs: (step, fewest, most engine runs), `per_point` runs
+    (condition series x seeds) a design point. A later step's design depends on what the earlier ones
+    find (the factors the screening lets go on, the bracket's extensions), hence a range; each failed
+    run costs one retry more."""
+    out = []
+    n = len(cfg.factors)
+    going = range(n, n + 1)  # the factors a surface is fitted over
+    for name in cfg.steps:
+        opts = cfg.options[name]
+        if name == "screen":
+            names = [f.name for f in cfg.factors]
+            gens = resolve_generators(opts["generators"], names) if opts["kind"] == "fractional" else None
+            points = len(steps.screen_design(cfg.factors, opts["kind"], gens, opts["center"]))
+            out.append((name, points, points))
+            going = range(min(opts["min_factors"], n), min(opts["max_factors"], n) + 1)
+        elif name == "bracket":
+            most = (opts["levels"] + opts["max_extensions"] + opts["refine_levels"] * opts["max_refinements"])
+            out.append((name, opts["levels"], most))
+        elif name == "steepest":
+            out.append((name, 1, opts["steps"] + 1))
+        elif name == "response_surface":
+            sizes = [_surface_size(opts, k) for k in going if opts["kind"] == "ccd" or k >= 3]
+            out.append((name, min(sizes), max(sizes)))
+        elif name == "validate":
+            out.append((name, 1, 1))
+    return [(name, low * per_point, high * per_point) for name, low, high in out]
+
+
+def _surface_size(opts: Mapping[str, Any], k: int) -> int:
+    factors = [doe.Factor(f"x{i}", 0.0, 1.0) for i in range(1, k + 1)]
+    if opts["kind"] == "ccd":
+        return len(doe.central_composite(factors, alpha=opts["alpha"], center=opts["center"]))
+    return len(doe.box_behnken(factors, center=opts["center"]))
 
 
 def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
@@ -694,7 +732,11 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
                      + (f" ({100 * v['relative_error']:+.1f}% from the target)" if "relative_error" in v else "")
                      + _surface_words(v))
     lines.append("  calibrated: " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["calibration"].items()))
-    lines.append(f"  {summary['engine_runs']} engine runs")
+    lines.append(f"  {summary['engine_runs']} engine runs ({summary.get('runs_run', 0)} run now, the rest found done "
+                 "on disk: earlier runs of this stage, or of another stage on the same study)")
+    if summary.get("retries"):
+        lines.append(f"  {len(summary['retries'])} unusable run(s) retried with a new seed: "
+                     + "; ".join(f"{r['run_id']} ({r['reason']}) -> {r['retry_run_id']}" for r in summary["retries"]))
     if summary.get("left_out"):
         lines.append(f"  {len(summary['left_out'])} run(s) failed after a retry and were left out of their points' "
                      f"means: {'; '.join(summary['left_out'])}")

@@ -81,6 +81,12 @@ def _command(args: argparse.Namespace) -> int:
                         dry_run=args.dry_run)
     if summary.get("dry_run"):
         print(f"stage {cfg.name}: the stage file and its study are valid; steps {', '.join(cfg.steps)}")
+        plan = summary["plan"]
+        for step, low, high in plan:
+            print(f"  {step}: {low if low == high else f'{low} to {high}'} engine runs")
+        low, high = sum(p[1] for p in plan), sum(p[2] for p in plan)
+        print(f"  in all {low if low == high else f'{low} to {high}'} engine runs (those done on disk are not run "
+              "again; each failed run costs one retry more; the range: what the earlier steps find decides)")
         return 0
     print("\n".join(describe(summary)))
     print(f"  tables in {runner.study_dir(study, root) / cfg.name}")

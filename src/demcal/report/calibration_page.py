@@ -305,6 +305,10 @@ def _decisions(view: StageView) -> list[str]:
                         f"{fmt(v['surface_difference_se'])}." if "surface_difference" in v else
                         " With one run there is no standard error to weigh the runs against the surface's "
                         "prediction." if v["n"] == 1 and predicted is not None else ""))
+    if s.get("retries"):
+        lines.append(f"Retried with a new seed ({_count(len(s['retries']), 'unusable run')}; the retry takes the run's "
+                     "place in its point's mean): "
+                     + "; ".join(f"{r['run_id']} ({r['reason']}) by {r['retry_run_id']}" for r in s["retries"]) + ".")
     if s.get("left_out"):
         lines.append(f"Left out of their points' means (failed again after a retry with a new seed; each point kept "
                      f"its other seeds): {'; '.join(s['left_out'])}.")
