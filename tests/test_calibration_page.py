@@ -4,6 +4,7 @@ an evaluator double whose angle follows a known polynomial (tests/test_stage.py)
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import json
 import re
@@ -57,6 +58,12 @@ def test_the_final_table_is_every_stage_calibration_in_the_papers_form(tmp_path:
     assert table["value"].tolist() == pytest.approx(calibration["value"].tolist())
     assert set(table["between"]) == {"stalk-stalk", "stalk-steel"}
     assert table["parameter"].str.match(r"Coefficient of (restitution|static|rolling)").all()
+    assert (table["final"] == "yes").all()
+    # A parameter two stages set: the earlier row says which later stage sets it again.
+    again = dataclasses.replace(view, folder=view.folder.with_name("again"))
+    twice = parameter_rows([view, again])
+    assert set(twice["final"].iloc[:len(table)]) == {f"no: {again.title} sets it again"}
+    assert (twice["final"].iloc[len(table):] == "yes").all()
 
 
 def test_a_stage_not_run_is_named_with_its_command_and_none_run_is_an_error(tmp_path: Path) -> None:

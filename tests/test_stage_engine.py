@@ -200,6 +200,10 @@ def test_a_retry_is_said_and_listed_under_the_point_and_replicate_it_stands_in_f
     assert lines[-2] == "  5 engine runs (5 run now, the rest found done on disk: earlier runs of this stage, or of " \
                         "another stage on the same study)"
     assert lines[-1].startswith(f"  1 unusable run(s) retried with a new seed: {retry['run_id']} (engine crashed)")
+    # The values read from the stages it uses are said too (they were only in summary.json).
+    assert f"  inherited ([[uses]]): {A} = 0.45" in describe({"stage": "s", "study": "ev", "response": "r",
+                                                               "calibration": {}, "engine_runs": 0,
+                                                               "inherited": {A: 0.45}})
 
 
 class KilledOnce(StatusBackend):

@@ -718,6 +718,8 @@ def describe(summary: Mapping[str, Any]) -> list[str]:
     """The stage's result as lines of text (what `demcal stage` prints)."""
     lines = [f"stage {summary['stage']} of {summary['study']}: {summary['response']}"
              + (f", target {summary['target']:g}" if summary.get("target") is not None else "")]
+    if summary.get("inherited"):
+        lines.append("  inherited ([[uses]]): " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["inherited"].items()))
     if "screen" in summary:
         lines.append(f"  screening: going on {', '.join(summary['screen']['goes_on'])}")
     if "bracket" in summary:

@@ -138,7 +138,8 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
 
 def parameter_rows(views: list[StageView]) -> pd.DataFrame:
     """The final parameters in the paper's form: parameter, contact or material pair, value, unit, the
-    stage that set it and the parameter's path in the study file."""
+    stage that set it, the parameter's path in the study file, and `final`: "yes", or the later stage
+    (in the order given) that sets it again."""
     rows = []
     for v in views:
         if v.calibration is None:
@@ -153,7 +154,10 @@ def parameter_rows(views: list[StageView]) -> pd.DataFrame:
                          "between": parts[1] if parts[0] == "contacts" else "-",
                          "value": float(r.value), "unit": "-" if str(r.unit) in ("", "nan") else str(r.unit),
                          "stage": v.title, "path": path})
-    return pd.DataFrame(rows, columns=["parameter", "between", "value", "unit", "stage", "path"])
+    for i, row in enumerate(rows):
+        later = [r["stage"] for r in rows[i + 1:] if r["path"] == row["path"]]
+        row["final"] = f"no: {later[-1]} sets it again" if later else "yes"
+    return pd.DataFrame(rows, columns=["parameter", "between", "value", "unit", "stage", "path", "final"])
 
 
 def _table(frame: pd.DataFrame) -> Table:
@@ -266,6 +270,9 @@ def _decisions(view: StageView) -> list[str]:
     """The stage's decisions in sentences, from its summary."""
     s = view.summary or {}
     lines = []
+    if s.get("inherited"):
+        lines.append("Inherited from the stages it uses ([[uses]]): "
+                     + ", ".join(f"{k} = {fmt(v)}" for k, v in s["inherited"].items()) + ".")
     if "screen" in s:
         sc = s["screen"]
         lines.append(f"Screening: Lenth's ME {fmt(sc['lenth']['me'])}; active: {', '.join(sc['active']) or 'none'}; "
