@@ -450,9 +450,10 @@ def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
                     lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
             ax.set_xlabel(parameter)
-            # A few ticks, small values with a common power of ten: 0.0018 to 0.0024 m would run together.
+            # A few ticks, small values with a common power of ten: 0.0018 to 0.0024 m would run together. Plain
+            # text, not mathtext, whose STIX fonts a font cache built by another matplotlib may lack.
             ax.xaxis.set_major_locator(MaxNLocator(5))
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useMathText=True)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useMathText=False)
         else:
             ax.bar([0], part["power"], color="tab:blue", alpha=0.3, label="estimate")
             ax.bar([0], part["power_at_least"], color="tab:blue", label="95% lower bound")
