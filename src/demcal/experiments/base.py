@@ -83,8 +83,8 @@ class Experiment:
 
     def check_response(self, response: str, value: Any, where: str) -> float:
         """A target or reference value of a response, checked against its physical range
-        (`response_limits`): a target angle of 95 deg or a length typed in mm would spend a whole stage
-        on a value no run can give."""
+        (`response_limits`): a target angle of 95 deg or a negative force would spend a whole stage on a
+        value no run can give. (A length typed in mm stays inside [0, inf) and passes.)"""
         low, high = self.response_limits(response) or (None, None)
         return Field(low=low, high=high if high is None or math.isfinite(high) else None,
                      note="check the unit its name gives").check_scalar(value, where)
