@@ -47,7 +47,8 @@ def test_find_bracket() -> None:
     (0.02, "refine_ratio = 8\n", STAGE, "refine_ratio"),
     (0.02, "", STAGE.replace('"slope_force_N"', '"peak_force"'), "'peak_force' is not a response"),
     (0.0, "", STAGE, "a proportional path to a target > 0"),
-    (-1.0, "", STAGE, r"\[targets\] slope_force_N: must be >= 0 \(got -1\)"),  # no force is negative
+    (-1.0, "", STAGE,  # no force is negative
+     r"\[targets\] slope_force_N: slope_force_N = -1 is outside its physical range \[0, inf\)"),
     (0.02, "", STAGE.replace(f'"{KT}" = [1e8, 1.1e9]', '"conditions.damping_ratio" = [0.0, 0.5]'),
      "damping_ratio: the bracket step continues its path proportionally and needs a range above 0"),
     (0.02, "", STAGE.replace('["bracket", ', '["bracket", "steepest", '), "'steepest' needs 'screen'"),

@@ -225,8 +225,8 @@ def test_a_measurement_outside_its_physical_range_is_refused_with_its_line(tmp_p
     path.write_text(text)
     with pytest.raises(DemcalError, match=message):
         load_measurements(path, experiment, list(spec.conditions), list(spec.responses),
-                          limits=spec.response_limits)
-    # Without the limits the file reads: the check is the limits' own.
+                          check=spec.check_response)
+    # Without the check the file reads: the refusal is the check's own.
     assert len(load_measurements(path, experiment, list(spec.conditions), list(spec.responses)))
 
 

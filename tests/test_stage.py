@@ -245,7 +245,7 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
     (lambda s: s.replace("x6=x2*x3*x4", "x5=x2*x3*x4"), r"generated more than once in the generators$"),
     # A target no run can give: an angle above 90 deg, here and in the study's [targets].
     (lambda s: s.replace('response = "repose_angle_deg"', 'response = "repose_angle_deg"\ntarget = 95.0'),
-     r"target: must be <= 90 \(got 95\); check the unit"),
+     r"target: repose_angle_deg = 95 is outside its physical range \[0, 90\]: check the sign convention"),
     (lambda s: s.replace(f'"{X[0]}"', '"contacts.stalk-stalk.wobble"'), "not a parameter of experiment repose"),
     (lambda s: s.replace("[0.3, 0.7]", "[0.7, 0.3]", 1), "low must be below high"),
     (lambda s: s.replace("[0.3, 0.7]", "[0.3, 1.7]", 1), "must be <= 1"),

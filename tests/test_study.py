@@ -153,8 +153,11 @@ def test_segment_volume_limits():
 
 def test_a_target_no_run_can_give_is_refused(write_study):
     # An angle above 90 deg or a negative height would have spent a whole stage on it.
-    for target, message in (("repose_angle_deg = 95.0", r"\[targets\] repose_angle_deg: must be <= 90 \(got 95\)"),
-                            ("heap_height_m = -0.02", r"\[targets\] heap_height_m: must be >= 0 m?\s?\(got -0.02")):
+    for target, message in (
+            ("repose_angle_deg = 95.0", r"\[targets\] repose_angle_deg: repose_angle_deg = 95 is outside its physical "
+                                        r"range \[0, 90\]"),
+            ("heap_height_m = -0.02", r"\[targets\] heap_height_m: heap_height_m = -0.02 is outside its physical "
+                                      r"range \[0, inf\)")):
         with pytest.raises(DemcalError, match=message):
             load_study(write_study(small_study_text() + f"\n[targets]\n{target}\n"))
     assert load_study(write_study(small_study_text() + "\n[targets]\nrepose_angle_deg = 39.08\n")).targets == {

@@ -47,7 +47,7 @@ COLUMNS = ["response", "sim_mean", "sim_sd", "sim_se", "sim_n", "meas_mean", "me
 
 def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
                       responses: Sequence[str], series: Sequence[str] = (),
-                      limits: Callable[[str], tuple[float, float] | None] | None = None) -> pd.DataFrame:
+                      check: Callable[[str, float, str], float] | None = None) -> pd.DataFrame:
     """Read and validate a measurements CSV (either form); keep the rows of `experiment`, with a
     warning that names the experiments of the rows left out.
 
@@ -57,9 +57,10 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     not a whole number, an n that is not a whole number >= 1, an unknown response, and a measurement
     given twice (same conditions, replicate and response; in the summary form, same conditions and
     response), which would otherwise be counted twice, and a missing column of a condition the study
-    varies (`series`), without which its levels could not be told apart. `limits` gives a response's
-    physical range (`Experiment.response_limits`): a value or mean outside it (a negative force, an angle
-    of 120 deg) is refused, since a sign convention or a unit would otherwise read as a misfit.
+    varies (`series`), without which its levels could not be told apart. `check` (an experiment's
+    `Experiment.check_response`) refuses a value or mean outside its response's physical range (a
+    negative force, an angle of 120 deg), since a sign convention or a unit would otherwise read as a
+    misfit.
     """
     table = read_csv_table(Path(path), "measurements file")
     summary = "mean" in table.columns or "sd" in table.columns or "n" in table.columns
@@ -107,8 +108,10 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
             line = table.index[int(np.flatnonzero(bad)[0])]
             raise DemcalError(f"{path} line {line} {col}: not {kind} ({table.at[line, col]!r})")
         table[col] = values
-    if limits is not None:
-        _check_limits(path, table, "mean" if summary else "value", limits)
+    if check is not None:
+        column = "mean" if summary else "value"
+        for line, response, value in zip(table.index, table["response"], table[column], strict=True):
+            check(response, value, f"{path} line {line} {column}")
     key = [c for c in table.columns if c not in ("experiment", "value", "mean", "sd", "n")]
     repeated = table[table.duplicated(key, keep=False)]
     if not repeated.empty:
@@ -138,7 +141,7 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     spec = study.spec
     table = load_measurements(Path(path), study.experiment, list(spec.conditions), list(spec.responses),
-                              study.varied_conditions if every_series else (), spec.response_limits)
+                              study.varied_conditions if every_series else (), spec.check_response)
     # A condition outside its field's limits (a fraction given in percent) is an input error, not a level.
     for c in measurement_conditions(table):
         field = spec.conditions[c]
@@ -161,17 +164,6 @@ def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple
         more = f" (and {len(wide) - 1} more)" if len(wide) > 1 else ""
         _warn(f"{path} line {line} sd: {sd:g} is {100 * sd / mean:.0f} % of the mean {mean:g} of {response}{more}: "
               "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little")
-
-
-def _check_limits(path: Path, table: pd.DataFrame, column: str,
-                  limits: Callable[[str], tuple[float, float] | None]) -> None:
-    for line, response, value in zip(table.index, table["response"], table[column], strict=True):
-        bounds = limits(response)
-        if bounds is not None and not bounds[0] <= value <= bounds[1]:
-            low, high = bounds
-            where = f"[{low:g}, {high:g}]" if math.isfinite(high) else f"[{low:g}, inf)"
-            raise DemcalError(f"{path} line {line} {column}: {response} = {value:g} is outside its physical "
-                              f"range {where}: check the sign convention and the unit its name gives")
 
 
 def measurement_conditions(measurements: pd.DataFrame) -> list[str]:

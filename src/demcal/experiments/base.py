@@ -82,12 +82,18 @@ class Experiment:
         return None
 
     def check_response(self, response: str, value: Any, where: str) -> float:
-        """A target or reference value of a response, checked against its physical range
-        (`response_limits`): a target angle of 95 deg or a negative force would spend a whole stage on a
-        value no run can give. (A length typed in mm stays inside [0, inf) and passes.)"""
-        low, high = self.response_limits(response) or (None, None)
-        return Field(low=low, high=high if high is None or math.isfinite(high) else None,
-                     note="check the unit its name gives").check_scalar(value, where)
+        """A measured, target or reference value of a response (a number), checked against its
+        physical range (`response_limits`): a target angle of 95 deg or a negative force would spend a
+        whole stage on a value no run can give, and a measurement outside its range (a sign convention,
+        a unit) would read as a misfit. (A length typed in mm stays inside [0, inf) and passes.)"""
+        value = Field().check_scalar(value, where)
+        bounds = self.response_limits(response)
+        if bounds is not None and not bounds[0] <= value <= bounds[1]:
+            low, high = bounds
+            extent = f"[{low:g}, {high:g}]" if math.isfinite(high) else f"[{low:g}, inf)"
+            raise DemcalError(f"{where}: {response} = {value:g} is outside its physical range {extent}: "
+                              "check the sign convention and the unit its name gives")
+        return value
 
     def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
         """The condition series (of `series`) whose levels cannot change the responses under these
