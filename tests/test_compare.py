@@ -214,6 +214,9 @@ def test_a_repeated_design_point_is_compared_as_one_point_with_all_its_replicate
      r"line 3 value: force_at_deflection_N = -0.6 is outside its physical range \[0, inf\)"),
     ("repose", "experiment,segments,response,mean,sd,n\nrepose,160,repose_angle_deg,120,3,10\n",
      r"line 2 mean: repose_angle_deg = 120 is outside its physical range \[0, 90\]"),
+    # A heap height in mm: 21 for 0.021 m.
+    ("repose", "experiment,replicate,response,value\nrepose,1,heap_height_m,0.021\nrepose,2,heap_height_m,21\n",
+     r"line 3 value: heap_height_m = 21 is outside its physical range \[0, 10\]"),
     ("mixture", "experiment,replicate,response,value\nmixture,1,seed_mass_fraction_in_heap,45\n",
      r"seed_mass_fraction_in_heap = 45 is outside its physical range \[0, 1\]"),
 ])

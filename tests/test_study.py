@@ -157,7 +157,10 @@ def test_a_target_no_run_can_give_is_refused(write_study):
             ("repose_angle_deg = 95.0", r"\[targets\] repose_angle_deg: repose_angle_deg = 95 is outside its physical "
                                         r"range \[0, 90\]"),
             ("heap_height_m = -0.02", r"\[targets\] heap_height_m: heap_height_m = -0.02 is outside its physical "
-                                      r"range \[0, inf\)")):
+                                      r"range \[0, 10\]"),
+            # A height in mm: 21 for 0.021 m.
+            ("heap_height_m = 21.0", r"heap_height_m = 21 is outside its physical range \[0, 10\]: check the sign "
+                                     r"convention and the unit")):
         with pytest.raises(DemcalError, match=message):
             load_study(write_study(small_study_text() + f"\n[targets]\n{target}\n"))
     assert load_study(write_study(small_study_text() + "\n[targets]\nrepose_angle_deg = 39.08\n")).targets == {

@@ -69,13 +69,16 @@ class Experiment:
 
     def response_limits(self, response: str) -> tuple[float, float] | None:
         """The physical range of a response, from the unit its name ends in: an angle (`_deg`) lies in
-        [0, 90] deg; a length (`_m`), a force (`_N`), a stiffness (`_N_per_m`) or a time (`_s`) is a
-        magnitude >= 0; a fraction (a name with `fraction` in it) lies in [0, 1]. None where the name
-        says nothing. A measurement outside its range is an input error (a sign convention, a unit), not
-        a misfit."""
+        [0, 90] deg; a length (`_m`) in [0, 10] m, since no lab rig measures more and a length in mm
+        mostly lies above it; a force (`_N`), a stiffness (`_N_per_m`) or a time (`_s`) is a magnitude
+        >= 0; a fraction (a name with `fraction` in it) lies in [0, 1]. None where the name says
+        nothing. A measurement outside its range is an input error (a sign convention, a unit), not a
+        misfit."""
         if response.endswith("_deg"):
             return 0.0, 90.0
-        if response.endswith(("_m", "_N", "_N_per_m", "_s")):
+        if response.endswith("_m"):
+            return 0.0, 10.0
+        if response.endswith(("_N", "_N_per_m", "_s")):
             return 0.0, math.inf
         if "fraction" in response.split("_"):
             return 0.0, 1.0
@@ -85,7 +88,7 @@ class Experiment:
         """A measured, target or reference value of a response (a number), checked against its
         physical range (`response_limits`): a target angle of 95 deg or a negative force would spend a
         whole stage on a value no run can give, and a measurement outside its range (a sign convention,
-        a unit) would read as a misfit. (A length typed in mm stays inside [0, inf) and passes.)"""
+        a unit) would read as a misfit. (A length in mm below 10, e.g. a 5 mm heap, still passes.)"""
         value = Field().check_scalar(value, where)
         bounds = self.response_limits(response)
         if bounds is not None and not bounds[0] <= value <= bounds[1]:
