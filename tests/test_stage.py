@@ -271,6 +271,16 @@ def test_a_stage_without_a_target_says_where_to_give_one(tmp_path: Path, capsys)
     assert "need a target: give target = <value> here or [targets] repose_angle_deg" in capsys.readouterr().err
 
 
+def test_a_steepest_path_towards_no_target_is_refused_before_the_screening_runs(tmp_path: Path, capsys) -> None:
+    # It had been refused only when the path was reached, after all the screening runs.
+    text = STAGE.replace('"response_surface", "optimise", "validate"]', '"response_surface"]')
+    text = text.split("[optimise]")[0]
+    assert main(["stage", str(write(tmp_path, None, text)), "--dry-run"]) == 2
+    assert "[steepest] direction = 'target' (the default) needs a target" in capsys.readouterr().err
+    ascent = text.replace("[steepest]", '[steepest]\ndirection = "ascent"')
+    assert stage.load_stage(write(tmp_path, None, ascent)).target is None
+
+
 def test_shipped_stage_files_load() -> None:
     for path in (ROOT / "studies" / "calibrate-demo" / "repose-stalk.toml",
                  ROOT / "studies" / "paper" / "repose-stalk.toml"):

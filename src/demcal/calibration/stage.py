@@ -204,6 +204,11 @@ def load_stage(path: str | Path) -> StageConfig:
         if name in raw and name not in names:
             raise DemcalError(f"{path} [{name}]: options of a step that [stage] steps does not list")
         options[name] = check_section(raw.get(name, {}), schema, f"{path} [{name}]")
+    # Checked here, not when the path is reached: by then the screening runs are spent.
+    if target is None and "steepest" in names and options["steepest"]["direction"] == "target":
+        raise DemcalError(f"{path} [steepest] direction = 'target' (the default) needs a target: give target = "
+                          f"<value> in [stage] or [targets] {vals['response']} in {study_path}, or set "
+                          "direction = 'ascent' or 'descent'")
     factors = _factors(raw, path, study)
     uses = []
     entries = raw.get("uses", [])
@@ -602,8 +607,7 @@ def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], wri
     fit = doe.fit(state.screen_data, state.factors, cfg.response, model="linear")
     centre = float(fit.predict_coded(np.zeros((1, len(state.factors))))[0])
     if opts["direction"] == "target":
-        if cfg.target is None:
-            raise DemcalError(f"{cfg.path} [steepest] direction = 'target' needs a target")
+        assert cfg.target is not None  # load_stage refuses a target direction without a target
         ascent = centre < cfg.target
     else:
         ascent = opts["direction"] == "ascent"
