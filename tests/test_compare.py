@@ -64,6 +64,14 @@ def _meas(tmp_path, text):
     return load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
 
 
+def test_a_measurements_file_may_begin_with_blank_lines(tmp_path):
+    # pandas finds no columns above a leading blank line: the file had been refused as "not a CSV table".
+    path = tmp_path / "m.csv"
+    path.write_text("\n\nexperiment,lift_speed,replicate,response,value\nrepose,0.01,1,repose_angle_deg,x\n")
+    with pytest.raises(DemcalError, match=r"line 4 value: not a finite number"):
+        load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
+
+
 def test_design_points_are_compared_one_by_one_never_pooled(tmp_path):
     meas = _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.05,1,repose_angle_deg,39\n")
     table = comparison_table(DESIGN, meas)

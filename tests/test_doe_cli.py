@@ -246,13 +246,13 @@ BBD = (DATA / "paper_table11_bbd.csv").read_text()
     ("case", "msg"),
     [
         ("non_numeric", "non-numeric cell 'abc'"),
-        ("missing_response", "column 'angle' has a missing value in data row 7"),
+        ("missing_response", "column 'angle' has a missing value in line 12"),
         ("singular", "singular fit"),
         ("unknown_factor", "no column for factor 'x9'"),
         ("low_high", "low (0.6) must be smaller than high (0.4)"),
         ("unknown_response", "no column for response 'height'"),
         ("bad_model", "unknown factor 'x7'"),
-        ("no_file", "does not exist"),
+        ("no_file", "data file not found"),
     ],
 )
 def test_analyze_bad_input(tmp_path, capsys, case, msg):
@@ -409,7 +409,8 @@ def test_effects_names_a_centre_level_outside_a_centre_point(tmp_path, capsys):
                "angle", "--out", str(tmp_path / "eff")])
     err = capsys.readouterr().err
     assert rc == 2
-    assert ("data row 1 has factor x3 at its centre level 0.1 but is not a centre point "
+    # Named by its line in the file, below the four comment lines and the header.
+    assert ("line 6 has factor x3 at its centre level 0.1 but is not a centre point "
             "(x1 = 0.4, x2 = 0.6)") in err
     assert "not its low, high or centre level" not in err
 
@@ -419,7 +420,7 @@ def test_effects_names_a_value_off_every_level(tmp_path, capsys):
     rc = main(["doe", "effects", src, "--factors", "A,B", "--response", "y", "--out", str(tmp_path / "eff")])
     err = capsys.readouterr().err
     assert rc == 2
-    assert "factor B has value 0.5 in data row 4, which is not its low (-1), high (1) or centre (0) level" in err
+    assert "factor B has value 0.5 in line 5, which is not its low (-1), high (1) or centre (0) level" in err
 
 
 def test_analyze_of_a_results_table_takes_the_runs_that_measured_the_response(tmp_path, capsys):
@@ -436,3 +437,12 @@ def test_analyze_of_a_results_table_takes_the_runs_that_measured_the_response(tm
     ours = pd.read_csv(tmp_path / "a" / "coefficients.csv")
     theirs = pd.read_csv(tmp_path / "b" / "coefficients.csv")
     pd.testing.assert_frame_equal(ours, theirs)
+
+
+def test_a_bad_cell_is_named_by_its_line_in_the_file(tmp_path, capsys):
+    # Comment and blank lines are counted: "data row 2" had named file line 5.
+    src = _bad_table(tmp_path, "# a design\n\nA,B,y\n-1,-1,1\n\n1,-1,abc\n-1,1,3\n1,1,4\n")
+    rc = main(["doe", "analyze", src, "--factors", "A,B", "--response", "y", "--model", "linear",
+               "--out", str(tmp_path / "fit")])
+    assert rc == 2
+    assert "column 'y' has a non-numeric cell 'abc' in line 6" in capsys.readouterr().err

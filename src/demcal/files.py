@@ -50,16 +50,22 @@ def one_line(err: BaseException) -> str:
     return " ".join(str(err).split())
 
 
-def read_csv_table(path: Path, what: str) -> pd.DataFrame:
+def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFrame:
     """A CSV file with a header line, every cell as stripped text; the index is each row's line number.
 
-    Blank lines are left out but counted. Raises DemcalError (naming the file) as `read_text_file`
-    does, and when the file is empty, a row has more cells than the header, or a column name is
-    empty or repeated.
+    Blank lines (and with `comments`, lines starting with `#`) are left out but counted. Raises
+    DemcalError (naming the file) as `read_text_file` does, and when the file is empty, a row has more
+    cells than the header, or a column name is empty or repeated.
     """
     import pandas as pd
 
     text = read_text_file(path, what)
+    lines = text.splitlines()
+    if comments:
+        lines = ["" if line.lstrip().startswith("#") else line for line in lines]
+    # pandas finds no columns above a leading blank line, so those lines are counted here instead.
+    skip = next((i for i, line in enumerate(lines) if line.strip()), len(lines))
+    text = "\n".join(lines[skip:])
     if not text.strip():
         raise DemcalError(f"{path}: {what} is empty")
     try:
@@ -68,7 +74,7 @@ def read_csv_table(path: Path, what: str) -> pd.DataFrame:
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
         raise DemcalError(f"{path}: {what} is not a CSV table: {one_line(err)}") from None
     raw = raw.fillna("").apply(lambda col: col.str.strip())
-    raw.index = raw.index + 1  # line numbers, counted from 1
+    raw.index = raw.index + 1 + skip  # line numbers, counted from 1
     raw = raw[(raw != "").any(axis=1)]
     header = list(raw.iloc[0])
     for i, name in enumerate(header):

@@ -12,7 +12,7 @@ import pandas as pd
 from scipy import stats
 
 from demcal.doe.factors import Factor, check_unique
-from demcal.doe.table import validate_table
+from demcal.doe.table import row_name, validate_table
 from demcal.errors import DemcalError
 
 
@@ -94,11 +94,11 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
             others = ", ".join(f"{g.name} = {clean[g.name].to_numpy()[row]:g}" for g in factors
                                if abs(coded[row, factors.index(g)]) > 1e-9)
             raise DemcalError(
-                f"effects need a two-level design: data row {row + 1} has factor {f.name} at its centre "
+                f"effects need a two-level design: {row_name(clean, row)} has factor {f.name} at its centre "
                 f"level {value:g} but is not a centre point ({others}); centre levels are allowed only in "
                 "rows with every factor at its centre (fit a three-level design with `doe analyze`)")
         raise DemcalError(
-            f"effects need a two-level design: factor {f.name} has value {value:g} in data row {row + 1}, "
+            f"effects need a two-level design: factor {f.name} has value {value:g} in {row_name(clean, row)}, "
             f"which is not its low ({float(f.to_actual(-1.0)):g}), high ({float(f.to_actual(1.0)):g}) or "
             f"centre ({f.center:g}) level"
         )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
@@ -10,28 +9,29 @@ import pandas as pd
 
 from demcal.doe.factors import Factor
 from demcal.errors import DemcalError
-from demcal.files import one_line, read_text_file
+from demcal.files import read_csv_table
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
     """Read a CSV data table; lines starting with ``#`` are comments. Cells stay as text until
-    :func:`validate_table` checks them, so that the error can name the bad cell."""
+    :func:`validate_table` checks them, so that the error can name the bad cell by its line in the
+    file (comments and blank lines counted)."""
     p = Path(path)
-    if p.is_dir():
-        raise DemcalError(f"data file {p} is a directory, not a file")
-    if not p.is_file():
-        raise DemcalError(f"data file {p} does not exist")
-    text = read_text_file(p, "data file")
-    try:
-        df = pd.read_csv(io.StringIO(text), comment="#", dtype=str, skipinitialspace=True,
-                         keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
-        raise DemcalError(f"data file {p}: cannot read it as CSV ({one_line(err)})") from None
+    df = read_csv_table(p, "data file", comments=True)
     if df.empty:
-        raise DemcalError(f"data file {p} has no data rows")
-    df.columns = [str(c).strip() for c in df.columns]
+        raise DemcalError(f"{p}: data file has no data rows")
+    lines = [int(line) for line in df.index]
+    df = df.reset_index(drop=True)
     df.attrs["source"] = str(p)
+    df.attrs["lines"] = lines
     return df
+
+
+def row_name(table: pd.DataFrame, row: int) -> str:
+    """How an error names row `row` (0-based) of a data table: its line in the file it was read from
+    (`read_table`), else its place among the data rows."""
+    lines = table.attrs.get("lines")
+    return f"line {lines[row]}" if lines else f"data row {row + 1}"
 
 
 def _numeric_column(df: pd.DataFrame, col: str, where: str, allow_missing: bool = False) -> pd.Series:
@@ -40,24 +40,22 @@ def _numeric_column(df: pd.DataFrame, col: str, where: str, allow_missing: bool 
         values = raw.astype(float)
         bad = values.isna() if not allow_missing else pd.Series(False, index=raw.index)
         if bad.any():
-            row = int(np.flatnonzero(bad.to_numpy())[0]) + 1
-            raise DemcalError(f"{where}: column {col!r} has a missing value in data row {row}")
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise DemcalError(f"{where}: column {col!r} has a missing value in {row_name(df, row)}")
         return values
     text = raw.astype(str).str.strip()
     missing = text.isin(["", "nan", "NaN", "NA", "na", "None"])
     if missing.any() and not allow_missing:
-        row = int(np.flatnonzero(missing.to_numpy())[0]) + 1
-        raise DemcalError(f"{where}: column {col!r} has a missing value in data row {row}")
+        row = int(np.flatnonzero(missing.to_numpy())[0])
+        raise DemcalError(f"{where}: column {col!r} has a missing value in {row_name(df, row)}")
     values = pd.to_numeric(text.where(~missing, np.nan), errors="coerce")
     bad = values.isna() & ~missing
     if bad.any():
-        row = int(np.flatnonzero(bad.to_numpy())[0]) + 1
-        raise DemcalError(
-            f"{where}: column {col!r} has a non-numeric cell {text.iloc[row - 1]!r} in data row {row}"
-        )
+        row = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DemcalError(f"{where}: column {col!r} has a non-numeric cell {text.iloc[row]!r} in {row_name(df, row)}")
     if np.isinf(values).any():
-        row = int(np.flatnonzero(np.isinf(values).to_numpy())[0]) + 1
-        raise DemcalError(f"{where}: column {col!r} has an infinite value in data row {row}")
+        row = int(np.flatnonzero(np.isinf(values).to_numpy())[0])
+        raise DemcalError(f"{where}: column {col!r} has an infinite value in {row_name(df, row)}")
     return values.astype(float)
 
 
@@ -90,4 +88,6 @@ def validate_table(df: pd.DataFrame, factors: list[Factor], responses: list[str]
         if (out[blocks] == "").any():
             raise DemcalError(f"{where}: block column {blocks!r} has an empty cell")
     out.attrs["source"] = where
+    if "lines" in df.attrs:
+        out.attrs["lines"] = df.attrs["lines"]
     return out
