@@ -43,8 +43,8 @@ def prepared(write_study, tmp_path) -> Path:
 
 EXECUTE_CASES = {
     "params-missing": ("params.json", None, "params.json: not found"),
-    "params-not-json": ("params.json", "{oops", "params.json: unreadable"),
-    "params-binary": ("params.json", b"\x00\xff\xfe", "params.json: unreadable"),
+    "params-not-json": ("params.json", "{oops", "params.json: run record is not valid JSON"),
+    "params-binary": ("params.json", b"\x00\xff\xfe", "params.json: run record is not UTF-8 text"),
     "params-a-list": ("params.json", "[1, 2]", "must hold a JSON object"),
     "params-missing-keys": ("params.json", '{"study": "x"}', "not a run description"),
     "params-unknown-experiment": ("params.json", "UNKNOWN", "unknown experiment 'sintering'"),

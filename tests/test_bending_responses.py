@@ -53,5 +53,12 @@ def test_time_cap_and_lost_particles_are_failures(tmp_path: Path) -> None:
     lost = {"lost_fraction": 150 / 2750}
     assert "5.5% of the particles left the domain" in Bending().limit_failure(lost, 1.0, case.numerics)
     (run / "log.liggghts").write_text("")
-    with pytest.raises(RunFailed, match="did not start"):
+    with pytest.raises(RunFailed, match="no 'demcal: atoms at start' line"):
+        Bending().read_responses(run, case)
+    # A log that is not there, or a message line cut short, is a failed run, not a traceback of the batch.
+    (run / "log.liggghts").unlink()
+    with pytest.raises(RunFailed, match="the engine's log cannot be read"):
+        Bending().read_responses(run, case)
+    (run / "log.liggghts").write_text("demcal: atoms at start\n")
+    with pytest.raises(RunFailed, match="ends in no number"):
         Bending().read_responses(run, case)

@@ -261,7 +261,7 @@ def test_cost_counts_each_runs_mpi_ranks_and_an_unreadable_record_is_named(tmp_p
     wall = results["wall_time_s"]
     assert data.cost["cpu_hours"] == pytest.approx((wall.sum() + 3 * wall.iloc[0]) / 3600.0)
     (first / "engine.txt").write_text('{"version": "v", "mpi"')
-    with pytest.raises(DemcalError, match=r"engine\.txt: unreadable"):
+    with pytest.raises(DemcalError, match=r"engine\.txt: run record is not valid JSON"):
         gather(load_study(study), base)
 
 
@@ -328,3 +328,13 @@ def test_a_page_of_measurements_in_the_summary_form(tmp_path, write_study):
     assert data.comparison["meas_n"].tolist() == [10]
     html = write_report(load_study(study), base, summary)["html"].read_text()
     check_page(html, read_results(base), data.comparison, data.physical)
+
+
+def test_a_damaged_verdict_is_named_not_a_traceback(tmp_path, write_study):
+    from demcal.report.diagnosis_page import write_page
+
+    study = load_study(write_study())
+    (tmp_path / "diagnosis").mkdir()
+    (tmp_path / "diagnosis" / "verdict.json").write_text('{"status": "fits"')  # cut short by a full disk
+    with pytest.raises(DemcalError, match=r"verdict\.json: verdict is not valid JSON"):
+        write_page(study, tmp_path, None)

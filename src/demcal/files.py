@@ -45,6 +45,21 @@ def read_text_file(path: Path, what: str) -> str:
     return text.removeprefix("\ufeff")  # a byte-order mark, as some spreadsheets write
 
 
+def read_json_object(path: Path, what: str) -> dict[str, Any]:
+    """The JSON object a file holds; DemcalError naming the file when it is unreadable (as
+    `read_text_file`), not JSON, or not an object."""
+    import json
+
+    text = read_text_file(path, what)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise DemcalError(f"{path}: {what} is not valid JSON ({err.msg}, line {err.lineno})") from None
+    if not isinstance(data, dict):
+        raise DemcalError(f"{path}: {what} must hold a JSON object")
+    return data
+
+
 def one_line(err: BaseException) -> str:
     """An exception's message with its line breaks folded, for a one-line error."""
     return " ".join(str(err).split())

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import itertools
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from demcal.core.schema import (
     tables,
 )
 from demcal.errors import DemcalError
+from demcal.files import read_json_object
 
 
 @dataclass(frozen=True)
@@ -387,15 +387,9 @@ def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
 
 def read_record(path: Path) -> dict[str, Any]:
     """A JSON object a run folder holds (params.json, engine.txt); DemcalError naming the file."""
-    try:
-        data = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise DemcalError(f"{path}: not found; is {path.parent} a prepared run folder?") from None
-    except (OSError, ValueError) as err:
-        raise DemcalError(f"{path}: unreadable ({err})") from None
-    if not isinstance(data, dict):
-        raise DemcalError(f"{path}: must hold a JSON object")
-    return data
+    if not path.exists():
+        raise DemcalError(f"{path}: not found; is {path.parent} a prepared run folder?")
+    return read_json_object(path, "run record")
 
 
 def read_case(path: Path) -> Case:

@@ -45,7 +45,7 @@ from demcal.diagnosis.simulations import (
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
-from demcal.files import atomic_write, json_ready, read_csv_table
+from demcal.files import atomic_write, json_ready, read_csv_table, read_json_object
 
 
 def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
@@ -599,7 +599,7 @@ def _named_winner(base: Path) -> str:
     path = base / "diagnosis" / "verdict.json"
     if not path.exists():
         raise DemcalError(f"add-effect best: {path} not found; run `demcal diagnose` first")
-    verdict = json.loads(path.read_text())
+    verdict = read_json_object(path, "verdict")
     if verdict.get("status") != "effect" or not verdict.get("effect"):
         raise DemcalError(f"add-effect best: the last diagnosis named no effect ({verdict.get('status')}: "
                           f"{verdict.get('reason')}); name one")

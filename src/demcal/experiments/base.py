@@ -21,6 +21,42 @@ from demcal.errors import DemcalError
 THERMO_LINE = re.compile(rb"^[ \t]*(\d+)(?:[ \t]+[-+0-9.eEnaif]+){2,}[ \t\r]*$", re.MULTILINE)
 
 
+class RunFailed(Exception):
+    """A run finished but its output is unusable; `reason` says why, in one line."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+# A message line the decks print (`print "demcal: ..."`): the figures a run reports besides its dumps.
+LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
+
+
+def read_messages(run_dir: Path) -> list[str]:
+    """The deck's own `demcal: ...` lines of a run's log; RunFailed when there is no log to read."""
+    try:
+        return LOG_LINE.findall((run_dir / "log.liggghts").read_text(errors="replace"))
+    except OSError as err:
+        raise RunFailed(f"the engine's log cannot be read: {err.strerror or err}") from None
+
+
+def log_value(messages: list[str], key: str) -> float:
+    """The number at the end of the deck's `demcal: <key> <number>` line."""
+    for m in messages:
+        if m.startswith(key):
+            try:
+                return float(m.split()[-1])
+            except ValueError:
+                raise RunFailed(f"the log's 'demcal: {key}' line ends in no number: {m!r}") from None
+    raise RunFailed(f"the log has no 'demcal: {key}' line: the deck did not reach that point")
+
+
+def log_count(messages: list[str], key: str) -> int:
+    """`log_value` of a count."""
+    return int(log_value(messages, key))
+
+
 def last_thermo_step(log: Path, tail_bytes: int = 16384) -> int | None:
     """The step of the last thermo line in the tail of a LIGGGHTS log, or None."""
     try:
@@ -31,14 +67,6 @@ def last_thermo_step(log: Path, tail_bytes: int = 16384) -> int | None:
     except OSError:
         return None
     return int(steps[-1]) if steps else None
-
-
-class RunFailed(Exception):
-    """A run finished but its output is unusable; `reason` says why, in one line."""
-
-    def __init__(self, reason: str):
-        super().__init__(reason)
-        self.reason = reason
 
 
 class Experiment:

@@ -14,7 +14,6 @@ the stage cost.
 from __future__ import annotations
 
 import datetime
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +35,7 @@ from demcal.doe import plots
 from demcal.engine.deck import template_dir
 from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
-from demcal.files import atomic_write, read_csv_table
+from demcal.files import atomic_write, read_csv_table, read_json_object
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
@@ -115,11 +114,8 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
                      command=f"demcal stage {stage_file}" + (f" --runs-dir {root}" if elsewhere else ""))
     if not (folder / "summary.json").is_file():
         return view
-    try:
-        summary = json.loads((folder / "summary.json").read_text())
-    except json.JSONDecodeError as err:
-        raise DemcalError(f"{folder / 'summary.json'}: not valid JSON ({err.msg}, line {err.lineno})") from None
-    if not isinstance(summary, dict) or "stage_file" not in summary:
+    summary = read_json_object(folder / "summary.json", "stage summary")
+    if "stage_file" not in summary:
         # Written by an older demcal (the bending stage's own loop): its command, run again, reads the
         # runs on disk and writes the folder anew.
         return view

@@ -16,7 +16,7 @@ from demcal import __version__
 from demcal.core.study import Study
 from demcal.engine.deck import template_dir
 from demcal.errors import DemcalError
-from demcal.files import atomic_write, read_csv_table
+from demcal.files import atomic_write, read_csv_table, read_json_object
 from demcal.report.data import MISSING, frame_table
 from demcal.report.figures import Figure
 from demcal.report.html import _environment, image
@@ -39,8 +39,8 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     folder = base / "diagnosis"
     if not (folder / "verdict.json").exists():
         raise DemcalError(f"{folder / 'verdict.json'} not found: run `demcal diagnose {study.path}` first")
-    verdict = json.loads((folder / "verdict.json").read_text())
-    misfit = json.loads((folder / "misfit.json").read_text())
+    verdict = read_json_object(folder / "verdict.json", "verdict")
+    misfit = read_json_object(folder / "misfit.json", "misfit record")
     residuals = _csv(folder / "residuals.csv")
     candidates = _csv(folder / "candidates.csv").rename(columns=lambda c: c.replace("value:", ""))
     ladder = _csv(base / "ladder.csv")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar
@@ -17,17 +16,17 @@ from typing import Any, ClassVar
 import numpy as np
 
 from demcal.core.schema import Field
-from demcal.core.study import Case
+from demcal.core.study import Case, read_case
 from demcal.engine import deck
 from demcal.errors import DemcalError
-from demcal.experiments.base import Experiment, RunFailed
+from demcal.experiments.base import Experiment, RunFailed, log_count, read_messages
 from demcal.experiments.bending import force_curve
 from demcal.experiments.bending.bond_stiffness import BondStiffness
 from demcal.experiments.bending.model import CURVE_FILE, BendingModel, BendingRun, Contact, Material, Numerics
 from demcal.experiments.bending.rig import RigGeometry
 from demcal.experiments.bending.stalk import StalkGeometry
+from demcal.files import read_json_object
 
-LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
 RECORD_FILE = "bending.json"
 # A stalk of more particles is not built (the default stalk has a few thousand).
 MAX_PARTICLES = 1_000_000
@@ -181,20 +180,19 @@ class Bending(Experiment):
         return files
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
-        record = json.loads((run_dir / RECORD_FILE).read_text())
-        log = (run_dir / "log.liggghts").read_text(errors="replace")
-        messages = LOG_LINE.findall(log)
-        start = [m for m in messages if m.startswith("atoms at start")]
-        end = [m for m in messages if m.startswith("deflection")]
-        if not start:
-            raise RunFailed("the log has no 'demcal: atoms at start' line: the deck did not start")
-        n0 = int(float(start[0].split()[-1]))
+        record = read_json_object(run_dir / RECORD_FILE, "bending record")
+        messages = read_messages(run_dir)
+        n0 = log_count(messages, "atoms at start")
         capped = any(m.startswith("time cap reached") for m in messages)
+        end = [m for m in messages if m.startswith("deflection")]
         if not end:
             raise RunFailed("the log has no final 'demcal: deflection' line: the deck did not finish")
         words = end[-1].split()
-        n1 = int(float(words[words.index("atoms") + 1]))
-        sim_time = float(words[words.index("time") + 1])
+        try:
+            n1 = int(float(words[words.index("atoms") + 1]))
+            sim_time = float(words[words.index("time") + 1])
+        except (ValueError, IndexError):
+            raise RunFailed(f"the log's final line is not the deck's: {end[-1]!r}") from None
         lost = (n0 - n1) / max(n0, 1)
         try:
             _t, defl, force = force_curve.read_curve(run_dir / CURVE_FILE)
@@ -231,8 +229,7 @@ class Bending(Experiment):
             _t, defl, force = force_curve.read_curve(run_dir / CURVE_FILE)
         except force_curve.CurveError as err:
             raise RunFailed(str(err)) from None
-        case = Case(**json.loads((run_dir / "params.json").read_text()))
-        target = case.conditions["target_deflection"]
-        record = json.loads((run_dir / RECORD_FILE).read_text())
+        target = read_case(run_dir / "params.json").conditions["target_deflection"]
+        record = read_json_object(run_dir / RECORD_FILE, "bending record")
         plot_force_curve(defl, force, target, path, title=title,
                          beam_slope=record["beam_force_at_target_N"] / target)

@@ -11,7 +11,6 @@ plot. An experiment on this rig (`CylinderLifting`) says what it pours: its temp
 from __future__ import annotations
 
 import math
-import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from functools import cache, cached_property
@@ -26,7 +25,7 @@ from demcal.core.study import Case, read_case
 from demcal.engine import deck, meshes
 from demcal.engine.dump import read_dump
 from demcal.errors import DemcalError
-from demcal.experiments.base import Experiment, RunFailed, last_thermo_step
+from demcal.experiments.base import Experiment, RunFailed, last_thermo_step, log_count, log_value, read_messages
 from demcal.experiments.repose.heap import (
     DEFAULT_SECTORS,
     FlankNotMeasurable,
@@ -37,7 +36,6 @@ from demcal.experiments.repose.heap import (
 )
 from demcal.experiments.repose.plots import plot_heap_profile
 
-LOG_LINE = re.compile(r"^demcal: (.+)$", re.MULTILINE)
 # Solid fraction of the tube below the pouring slab that the poured bulk may need; a loose heap of
 # segments packs at about 0.35-0.4.
 MAX_INSERT_FRACTION = 0.3
@@ -383,11 +381,6 @@ def heap_responses(heap: ReposeResult) -> dict[str, float]:
             "sectors_used": heap.n_sectors_used, "n_particles": heap.n_particles}
 
 
-def read_messages(run_dir: Path) -> list[str]:
-    """The deck's own `demcal: ...` lines of a run's log."""
-    return LOG_LINE.findall((run_dir / "log.liggghts").read_text(errors="replace"))
-
-
 def lift_record(messages: list[str], inserted: int, timestep: float) -> dict[str, float]:
     """What every cylinder-lifting run records besides its heap: the share of spheres lost, whether
     the phases settled, the simulated time and the timestep checks. RunFailed when the tube was
@@ -403,16 +396,3 @@ def lift_record(messages: list[str], inserted: int, timestep: float) -> dict[str
         "timestep_rayleigh_fraction": log_value(messages, "timestep fraction of rayleigh time"),
         "timestep_hertz_fraction": log_value(messages, "timestep fraction of hertz time"),
     }
-
-
-def log_value(messages: list[str], key: str) -> float:
-    """The number at the end of the deck's `demcal: <key> <number>` line."""
-    for m in messages:
-        if m.startswith(key):
-            return float(m.split()[-1])
-    raise RunFailed(f"the log has no 'demcal: {key}' line: the deck did not reach that point")
-
-
-def log_count(messages: list[str], key: str) -> int:
-    """`log_value` of a count."""
-    return int(log_value(messages, key))
