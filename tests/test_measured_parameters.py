@@ -215,3 +215,19 @@ def test_a_measurement_between_the_grid_points_of_a_steep_surface_is_reached():
     assert z_grid > 10
     assert reach["closest_z"].iloc[0] == 0.0 and not reach["unreachable"].iloc[0]
     assert reach["unreachable"].iloc[1] and reach["closest_z"].iloc[1] < -100
+
+
+def test_reachability_over_many_measurements_is_holm_corrected():
+    """Six measurements each 2.1 noise units beyond the surface's reach: one alone would be flagged
+    (one-sided p 0.018), but six such are what chance gives among six (Holm p 0.11). Each had been
+    flagged on its own at |z| > 1.96, so a right model with nine measurements at the edge of its range
+    read as "unreachable" in one case of five."""
+    _, sur = _surrogates()
+    beyond = 10 + SLOPE + 2.1 * MEAS_SE
+    reach = reachability(sur, pd.DataFrame({"c": [1.0, 2.0] * 3, "response": "r", "meas_mean": beyond,
+                                            "meas_se": MEAS_SE}))
+    assert reach["closest_z"].to_numpy() == pytest.approx(-2.1, abs=0.01)
+    assert reach["p_value"].to_numpy() == pytest.approx(stats.norm.sf(2.1), abs=1e-3)
+    assert not reach["unreachable"].any() and reach["p_holm"].min() == pytest.approx(6 * stats.norm.sf(2.1), abs=5e-3)
+    one = reachability(sur, pd.DataFrame({"c": [1.0], "response": "r", "meas_mean": [beyond], "meas_se": MEAS_SE}))
+    assert one["unreachable"].iloc[0]

@@ -258,6 +258,70 @@ def test_drift_and_reachability_false_alarms_over_seeded_realisations():
     assert counts["drift_detect"] > counts["drift"], counts
 
 
+def _two_units(rng: np.random.Generator) -> pd.DataFrame:
+    """A right model of two responses in different units, 6 conditions, 4 seeds and 4 replicates: the
+    angle (deg) with seeds and lab scattering alike, the height (m) with the lab's scatter alone."""
+    rows = []
+    for c in range(6):
+        for response, sigma_sim, sigma_meas in (("repose_angle_deg", 1.0, 1.0), ("heap_height_m", 1e-4, 4e-3)):
+            sim, meas = rng.normal(0, sigma_sim, 4), rng.normal(0, sigma_meas, 4)
+            sim_se, meas_se = sim.std(ddof=1) / 2, meas.std(ddof=1) / 2
+            diff = sim.mean() - meas.mean()
+            rows.append({"point_index": 0, "lift_speed": 0.01 * (c + 1), "response": response,
+                         "sim_mean": sim.mean(), "sim_sd": sim.std(ddof=1), "sim_se": sim_se, "sim_n": 4,
+                         "meas_mean": meas.mean(), "meas_sd": meas.std(ddof=1), "meas_se": meas_se, "meas_n": 4,
+                         "difference": diff, "z_score": diff / math.hypot(sim_se, meas_se)})
+    return pd.DataFrame(rows)
+
+
+def test_noise_is_pooled_within_a_response_never_across_units():
+    """The small-sample correction pools each noise's sd over the rows of one response: pooled over an
+    angle and a height together, the height rows took the angle's ratio of the two noises (in deg^2).
+    Over 600 realisations of a right model at alpha 0.05 about 30 false alarms are expected (14 to 46
+    is 30 +- 3 binomial sd); pooled within each response there were 23, across the units 58."""
+    alarms = sum(chi_square(_two_units(np.random.default_rng(5000 + i))).p_value < 0.05 for i in range(600))
+    assert 14 <= alarms <= 46, alarms
+
+
+def test_holm_corrects_across_every_response_a_diagnosis_tests():
+    """Three responses against two condition variables, no trend: one chance in twenty of any
+    "significant" trend in all six tests, not in each response's pair (14 % when Holm ran per response).
+    Over 300 realisations about 15 expected or fewer (Holm is conservative); 30 is 15 + 4 binomial sd."""
+    from demcal.diagnosis.misfit import trends_per_response
+
+    rng = np.random.default_rng(11)
+    grid = [(x1, x2) for x1 in range(4) for x2 in range(4)]
+    hits = 0
+    for _ in range(300):
+        rows = [{"point_index": 0, "x1": x1, "x2": x2, "response": r, "sim_se": 0.5, "sim_sd": np.nan, "sim_n": 1,
+                 "meas_se": 0.5, "meas_sd": np.nan, "meas_n": 1, "difference": rng.normal()}
+                for x1, x2 in grid for r in ("a", "b", "c")]
+        found = trends_per_response(pd.DataFrame(rows), ["x1", "x2"])
+        assert len(found) == 6 and all(0 <= t["p_value"] <= t["p_holm"] <= 1 for t in found)
+        hits += any(t["significant"] for t in found)
+    assert hits <= 30, hits
+
+
+def test_a_single_seed_leaves_the_seed_scatter_out_and_a_right_model_reads_as_misfit():
+    """Why `demcal diagnose` warns of a misfit on one seed (docs/diagnosis.md): its seed scatter is
+    unknown and left out of each z. Over 100 realisations of a right model (16 conditions, seed sd
+    2 deg, 5 lab replicates of sd 1 deg) the chi-square flags nearly every one; with 5 seeds about 5."""
+    rng = np.random.default_rng(2026)
+    one = sum(chi_square(synthetic(rng, seeds=1, replicates=5, sigma_sim=2.0, via_compare=True)).p_value < 0.05
+              for _ in range(100))
+    five = sum(chi_square(synthetic(rng, seeds=5, replicates=5, sigma_sim=2.0)).p_value < 0.05 for _ in range(100))
+    assert one >= 90 and five <= 12, (one, five)
+
+
+def test_a_measurement_of_unknown_noise_is_not_judged_reachable_or_not():
+    # One replicate, no sd: 5.5 against a design maximum of 4 (se 0.3) had read as z = 5, "unreachable".
+    table = pd.DataFrame({"point_index": [0, 1, 2], "lift_speed": 0.05, "response": RESPONSE,
+                          "sim_mean": [2.0, 3.0, 4.0], "sim_se": 0.3, "meas_mean": 5.5, "meas_se": np.nan})
+    row = reachability(table).table.iloc[0]
+    assert math.isnan(row["p_value"]) and not row["unreachable"]
+    assert reachability(table.assign(meas_se=0.5)).table.iloc[0]["unreachable"]
+
+
 if __name__ == "__main__":
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
     k = int(sys.argv[2]) if len(sys.argv) > 2 else 5

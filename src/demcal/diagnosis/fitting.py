@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
+from demcal.diagnosis.misfit import holm
 from demcal.diagnosis.surrogate import Surrogate, basis
 from demcal.errors import DemcalError
 
@@ -520,15 +521,16 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
 
 def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, levels: int = 21) -> pd.DataFrame:
     """Per observation, the closest any parameter set inside the ranges comes to it (a grid scan of
-    `levels` per parameter) in units of its noise, and whether that is still outside the two-sided
-    1 - alpha band: a structural failure, since no tuning reaches the measurement. A measurement
-    between the grid's lowest and highest prediction is reached exactly (closest_z 0): the surrogate
-    is continuous on the connected parameter box, so it passes through every value between, however
-    steep it is between grid points against a small noise."""
+    `levels` per parameter) in units of its noise (closest_z), the one-sided p-value of so large a
+    distance when the truth is reachable, that p Holm-corrected across the observations (as
+    `misfit.reachability`: one chance of a false "unreachable" in all of them, not in each), and
+    whether it is unreachable (p_holm < alpha): a structural failure, since no tuning reaches the
+    measurement. A measurement between the grid's lowest and highest prediction is reached exactly
+    (closest_z 0): the surrogate is continuous on the connected parameter box, so it passes through
+    every value between, however steep it is between grid points against a small noise."""
     names = list(surrogate.parameters)
     axes = [np.linspace(*surrogate.parameters[n], levels) for n in names]
     grid = np.array(list(itertools.product(*axes))) if names else np.zeros((1, 0))
-    z_crit = float(stats.norm.ppf(1 - alpha / 2))
     rows = []
     for key, (_, row) in zip(row_keys(obs, surrogate), obs.iterrows(), strict=True):
         pred = np.array([surrogate.predict(v, key, row["response"]) for v in grid])
@@ -536,6 +538,13 @@ def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, l
         lo, hi = float(pred[:, 0].min()), float(pred[:, 0].max())
         closest = 0.0 if lo <= row["meas_mean"] <= hi else float(z[int(np.argmin(np.abs(z)))])
         rows.append({**{c: row[c] for c in surrogate.conditions}, "response": row["response"],
-                     "closest_z": closest, "sim_min": lo, "sim_max": hi,
-                     "meas_mean": float(row["meas_mean"]), "unreachable": bool(abs(closest) > z_crit)})
-    return pd.DataFrame(rows)
+                     "closest_z": closest, "sim_min": lo, "sim_max": hi, "meas_mean": float(row["meas_mean"]),
+                     "p_value": float(stats.norm.sf(abs(closest)))})
+    table = pd.DataFrame(rows)
+    if table.empty:
+        return table.assign(p_holm=[], unreachable=[])
+    p = table["p_value"].to_numpy(dtype=float)
+    known = np.isfinite(p)
+    p_holm = np.full(len(p), np.nan)
+    p_holm[known] = holm(p[known])
+    return table.assign(p_holm=p_holm, unreachable=known & (p_holm < alpha))

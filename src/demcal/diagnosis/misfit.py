@@ -205,15 +205,21 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
 
 def _noise_variance(rows: pd.DataFrame, kind: str, pooled: bool) -> np.ndarray:
     """Squared standard error of one noise ("sim" or "meas") per row: the row's own, or with `pooled`
-    the noise's variance pooled over the rows (weighted by n - 1) divided by the row's n. A row
-    without a sampled sd keeps its own standard error (e.g. a documented sd of n = 1)."""
+    the noise's variance pooled over the rows of the same response (weighted by n - 1; an angle's
+    scatter says nothing of a height's) divided by the row's n. A row without a sampled sd keeps its
+    own standard error (e.g. a documented sd of n = 1)."""
     se2 = rows[f"{kind}_se"].to_numpy(dtype=float) ** 2
     sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
     n = rows[f"{kind}_n"].to_numpy(dtype=float)
     sampled = np.isfinite(sd) & (n > 1)
-    if pooled and sampled.any():
-        pooled_var = np.sum((n[sampled] - 1) * sd[sampled] ** 2) / np.sum(n[sampled] - 1)
-        se2 = np.where(sampled, pooled_var / np.where(n > 0, n, 1.0), se2)
+    if not pooled:
+        return se2
+    responses = rows["response"].to_numpy() if "response" in rows.columns else np.zeros(len(rows))
+    for response in np.unique(responses):
+        pool = sampled & (responses == response)
+        if pool.any():
+            pooled_var = np.sum((n[pool] - 1) * sd[pool] ** 2) / np.sum(n[pool] - 1)
+            se2 = np.where(pool, pooled_var / np.where(n > 0, n, 1.0), se2)
     return se2
 
 
@@ -261,8 +267,10 @@ MIN_LEVELS = 3
 def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alpha: float = 0.05
                         ) -> list[dict[str, Any]]:
     """`residual_trends` of every response against the variables it has `MIN_LEVELS` levels of, as
-    rows (response, variable, slope, se, p_value, p_holm, significant); a response whose test cannot be
-    formed gives a row with its `error` instead. Responses with fewer finite residuals are left out."""
+    rows (response, variable, slope, se, p_value, p_holm, significant), Holm-corrected across every
+    response and variable tested (one chance of a false trend in all of them); a response whose test
+    cannot be formed gives a row with its `error` instead. Responses with fewer finite residuals are
+    left out."""
     out: list[dict[str, Any]] = []
     for response, part in comparison.groupby("response", sort=True):
         usable = [v for v in variables if part[v].nunique() >= MIN_LEVELS]
@@ -274,7 +282,11 @@ def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alph
             out.append({"response": response, "error": str(err)})
             continue
         out += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
-                 "p_value": t.p_value, "p_holm": t.p_holm, "significant": t.significant} for t in result.trends]
+                 "p_value": t.p_value} for t in result.trends]
+    tested = [row for row in out if "p_value" in row]
+    if tested:
+        for row, p in zip(tested, holm([row["p_value"] for row in tested]), strict=True):
+            row.update(p_holm=float(p), significant=bool(p < alpha))
     return out
 
 
@@ -306,8 +318,8 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     measurement, z = (distance beyond the nearer edge, negative inside) / sqrt(se_meas^2 + se_edge^2)
     and p = P(N(0, 1) > z), the largest probability of so large a distance when the truth is inside;
     Holm-corrected across measurements. An unreachable measurement is a structural failure of the
-    model over that range, not a matter of tuning inside it. A measurement whose noise is wholly
-    unknown gets no p-value and is not flagged.
+    model over that range, not a matter of tuning inside it. A measurement whose own noise is unknown
+    (a single replicate without a stated sd) gets no p-value and is not flagged.
     """
     if ranges is None:
         ranges = design_ranges(comparison)
@@ -322,8 +334,10 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     gap = np.where(below, low - m, m - high)
     edge_se = np.where(below, table.get("low_se", pd.Series(np.nan, index=table.index)),
                        table.get("high_se", pd.Series(np.nan, index=table.index))).astype(float)
-    se = np.sqrt(np.nansum([table["meas_se"].to_numpy(dtype=float) ** 2, edge_se**2], axis=0))
-    se[~(np.isfinite(table["meas_se"].to_numpy(dtype=float)) | np.isfinite(edge_se))] = np.nan
+    meas_se = table["meas_se"].to_numpy(dtype=float)
+    se = np.sqrt(np.nansum([meas_se**2, edge_se**2], axis=0))
+    # A measurement of unknown noise (one replicate, no sd) is no exact value: it cannot be judged.
+    se[~np.isfinite(meas_se)] = np.nan
     with np.errstate(divide="ignore", invalid="ignore"):
         z = gap / se
     p = stats.norm.sf(z)
