@@ -157,6 +157,18 @@ def test_a_fit_on_two_seeds_at_one_measured_level_says_how_little_it_could_see(t
     assert "`segments` (heap size)" in found.summary  # measured at one level: a series of it is the advice
 
 
+def test_a_misfit_on_a_single_seed_says_the_seed_scatter_is_left_out(tmp_path):
+    """With one seed the simulation's scatter is unknown and left out of each z: a right model then
+    reads as a misfit nearly always (tests/test_misfit.py), and the summary
+    had stated the misfit without a word on it. A deterministic deck's single seed leaves nothing out."""
+    meas = measured(tmp_path, [(s, 30.0, 1.0, 5) for s in (80, 160, 240, 320)])
+    comparison = comparison_table(results_for({80: [27.0], 160: [33.5], 240: [28.0], 320: [32.0]}), meas)
+    found = diagnose(comparison, ["segments"], SERIES)
+    assert found.misfit["groups"][0]["chi_square"]["misfit"]
+    assert "rest on a single seed" in found.summary and "Run 5 or more seeds" in found.summary
+    assert "single seed" not in diagnose(comparison, ["segments"], SERIES, deterministic=True).summary
+
+
 @pytest.mark.engine
 def test_the_designs_cost_is_counted_before_any_run(engine, tmp_path):
     """The heap-size study's designs, as docs/scenarios.md counts them: 3 rolling frictions x 3 heap sizes

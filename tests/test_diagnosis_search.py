@@ -407,3 +407,37 @@ def test_an_unexplained_verdict_says_which_test_saw_the_misfit():
     loud, _ = _misfit_base()
     assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.025" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
                                                                               None).reason
+
+
+def test_a_misfit_with_chi2_below_its_dof_never_reads_nan_percent():
+    """The focused test can see a misfit while chi2 stays below its dof: there is no excess for the
+    best candidate to explain a share of, and the verdict had said "explains nan% of the excess"."""
+    res = pd.DataFrame({"c": [1.0, 2.0, 3.0, 4.0], "response": "y", "sim_mean": 0.0, "sim_se": 0.5,
+                        "meas_mean": 0.0, "meas_se": 0.5, "meas_sd": 1.0, "meas_n": 4, "difference": 0.0,
+                        "z_score": 0.0, "z_normal": 0.0})
+    base = Calibration(values={"p": 0.3}, chi2=2.0, n=4, k=1, residuals=res, neg2_log_lik=10.0)
+    good = Calibration(values={"p": 0.3, "e": 1.0}, chi2=1.0, n=4, k=2, residuals=res, neg2_log_lik=-40.0)
+    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "z": [3, 3, 3, 3.1]})
+    current = cand.Scored("", base, held_out)
+    table = cand.candidate_table(current, [cand.Scored("eff", good, held_out.assign(z=[0.1, 0.2, 0.1, 0.3]),
+                                                       lr_drop=50.0, lr_p=0.001)], 4.0)
+    worse = dataclasses.replace(good, chi2=30.0)
+    v = cand.verdict(current, table, ["c"], 0.05, [], None, worse)
+    assert v.status == "unexplained" and "nan" not in v.reason
+    assert "lowers chi2 from 2 to 1" in v.reason
+
+
+def test_a_model_with_no_degree_of_freedom_is_refused_before_any_run():
+    from types import SimpleNamespace
+
+    from demcal.diagnosis.loop import check_freedom
+
+    obs = pd.DataFrame({"response": ["repose_angle_deg"], "meas_mean": [39.08], "meas_se": [0.5]})
+    settings = SimpleNamespace(parameters={"contacts.stalk-stalk.rolling_friction": (0.1, 0.5)}, measured={})
+    with pytest.raises(DemcalError, match=r"1 measured value\(s\) and 1 calibrated parameter\(s\) leave no degree "
+                                          "of freedom to test the fit"):
+        check_freedom(obs, settings, [])
+    check_freedom(pd.concat([obs, obs]), settings, [])
+    # A parameter measured apart is one value more.
+    check_freedom(obs, SimpleNamespace(parameters=settings.parameters, measured={
+        "contacts.stalk-stalk.rolling_friction": (0.3, 0.05)}), [])

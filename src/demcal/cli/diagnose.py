@@ -113,7 +113,8 @@ def _carried(args: argparse.Namespace) -> list[str]:
 def _compare_only(args: argparse.Namespace) -> int:
     study, base, meas, comparison = compared(args)
     conditions = measurement_conditions(meas)
-    found = diagnose(comparison, conditions, study.spec.series_for(study.conditions))
+    found = diagnose(comparison, conditions, study.spec.series_for(study.conditions),
+                     deterministic=study.spec.deterministic)
     paths = write_diagnosis(found, conditions, base / "diagnosis")
     if args.json:
         print(json.dumps({"study": study.name, **json_ready(found.misfit),

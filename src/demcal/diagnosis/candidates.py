@@ -270,10 +270,13 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
                            f"error {top['held_out_rmse_z']:.3g} (z units), chi2 {best_fit.chi2:.3g} on "
                            f"{best_fit.dof} dof with it{confirm}", details)
+        # With chi2 below its dof (the focused test saw the misfit) there is no excess to share out.
+        share = top["excess_explained"]
+        explains = (f"explains {100 * share:.0f}% of the excess misfit" if math.isfinite(share) else
+                    f"lowers chi2 from {cal.chi2:.3g} to {float(top['chi2']):.3g}")
         return Verdict("unexplained", None, str(top["effect"]), suggest,
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidate, "
-                       f"{top['effect']}, explains {100 * top['excess_explained']:.0f}% of the excess misfit "
-                       "but leaves a misfit", details)
+                       f"{top['effect']}, {explains} but leaves a misfit", details)
     top_dof = float(top.get("dof", math.nan))
     top_k = cal.n + cal.measured - int(top_dof) if math.isfinite(top_dof) else 0
     if not math.isfinite(top["aicc"]) and math.isfinite(top_dof) and cal.n - top_k - 1 <= 0:

@@ -51,11 +51,13 @@ def _group_label(model: Any, point: Any) -> str:
 
 
 def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mapping[str, str],
-             alpha: float = ALPHA) -> Diagnosis:
+             alpha: float = ALPHA, deterministic: bool = False) -> Diagnosis:
     """Misfit tests of every model version and design point of a comparison.
 
     `conditions` are the measured condition columns; `series` the experiment's condition series worth
-    measuring (name -> what it varies), suggested when the measurements cannot show a trend."""
+    measuring (name -> what it varies), suggested when the measurements cannot show a trend;
+    `deterministic`: the experiment's runs have no seed scatter (`Experiment.deterministic`), so a
+    single seed leaves no simulation noise unknown."""
     if comparison.empty:
         raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
@@ -72,7 +74,7 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
     out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
            "levels": {c: int(comparison[c].nunique()) for c in conditions}, "groups": results,
            "reachability": _reachability(comparison, alpha)}
-    return Diagnosis(comparison, out, _summary(out, conditions, few, series))
+    return Diagnosis(comparison, out, _summary(out, conditions, few, series, deterministic))
 
 
 def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str], alpha: float) -> dict[str, Any]:
@@ -110,7 +112,8 @@ def _reachability(comparison: pd.DataFrame, alpha: float) -> list[dict[str, Any]
     return out
 
 
-def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str], series: Mapping[str, str]) -> str:
+def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str], series: Mapping[str, str],
+             deterministic: bool = False) -> str:
     lines = ["# Diagnosis", ""]
     for group in found["groups"]:
         chi = group["chi_square"]
@@ -125,7 +128,12 @@ def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str
                        for t in group["trends"] if t.get("significant")]
         lines.append(f"- **{group['label']}**: {verdict}" + (f"; {'; '.join(trend_words)}." if trend_words else "."))
         seeds = group.get("fewest_seeds")
-        if not chi["misfit"] and seeds is not None and seeds < FEW_SEEDS:
+        if chi["misfit"] and seeds == 1 and not deterministic:
+            # One seed leaves the seed scatter out of every z: it then reads as misfit, and mostly does.
+            lines.append("  The simulated means rest on a single seed at some condition: their seed scatter is "
+                         "unknown there and left out of the z-scores, so the scatter alone can make this misfit. "
+                         f"Run {FEW_SEEDS} or more seeds per condition before reading it as a failure of the model.")
+        elif not chi["misfit"] and seeds is not None and seeds < FEW_SEEDS and not deterministic:
             # The z of `demcal compare` is plain; here each is judged for the few values behind it.
             lines.append(f"  The simulated means rest on as few as {seeds} seed(s): each residual is judged for so "
                          "few values (the z-scores of `demcal compare` are not), which leaves this test little "

@@ -551,6 +551,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     current = current_effects(settings, study, base)
     # The measurements are checked against the study before any engine time is spent on its designs.
     obs = observations(summary, study, settings.responses)
+    check_freedom(obs, settings, current)
     if recorded is not None:
         sims = recorded_for(recorded, settings, study, engine, base, stream)
     elif run:
@@ -573,6 +574,20 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     if not lad.same_measurements(lad.read_ladder(base), row):
         lad.write_rung(base, row)
     return found, paths
+
+
+def check_freedom(obs: pd.DataFrame, settings: Settings, effects: Sequence[Effect]) -> None:
+    """Refuse a model that calibrates as many parameters as there are measured values (plus those
+    measured apart): its chi2 would have no degree of freedom, and no test could tell a fit from a
+    misfit."""
+    paths = {*settings.parameters, *(p for e in effects for p in e.parameters)}
+    k = len(paths)
+    values = len(obs) + len(paths & set(settings.measured or {}))
+    if values - k < 1:
+        model = " + ".join(e.name for e in effects)
+        raise DemcalError(f"diagnose: {values} measured value(s) and {k} calibrated parameter(s)"
+                          f"{' (with ' + model + ')' if model else ''} leave no degree of freedom to test the fit: "
+                          "measure more conditions or responses, or calibrate fewer [diagnosis] parameters")
 
 
 def _chain_runs(sims: pd.DataFrame, model: str) -> int:
@@ -627,6 +642,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
                           f"{', '.join(settings.candidates)}; add your own in [effects.NAME])")
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)
+    check_freedom(obs, settings, new)
     if recorded is not None:
         sims = recorded_for(recorded, settings, study, engine, base, stream)
     else:
