@@ -88,6 +88,34 @@ def test_the_quadratic_surrogate_recovers_a_known_surface():
     assert sur.noise_sd((1.0,), "r") == pytest.approx(0.01, rel=0.5)
 
 
+def test_the_surfaces_lack_of_fit_is_tested_on_the_degrees_of_freedom_of_the_noise_it_uses():
+    """A cubic fitted by a quadratic, 5 levels x 3 seeds, with the seed noise pooled over more runs
+    (15 more seeds at the centre, as a candidate's design adds): the F test takes the pooled noise's
+    degrees of freedom (24), not the surface's own pure error's (10). Known answer from numpy's
+    polynomial fit and scipy's F."""
+    from scipy import stats
+
+    from demcal.diagnosis.surrogate import pooled_noise
+
+    rng = np.random.default_rng(4)
+
+    def law(x):
+        return 3 + 2 * x - 4 * x**2 + 40 * (x - 0.3) ** 3 + rng.normal(0, 0.05, len(x))
+
+    x = np.repeat(np.linspace(0.1, 0.5, 5), 3)
+    runs = pd.DataFrame({"p": x, "c": 1.0, "r": law(x)})
+    more = pd.DataFrame({"p": 0.3, "c": 1.0, "r": law(np.full(15, 0.3))})
+    noise = pooled_noise(pd.concat([runs, more]), ["p"], ["c"], ["r"])
+    fit = Surrogate().fit(runs, {"p": (0.1, 0.5)}, ["c"], ["r"], noise=noise).fits[((1.0,), "r")]
+    y = runs["r"].to_numpy()
+    resid_ss = float(((y - np.polyval(np.polyfit(x, y, 2), x)) ** 2).sum())
+    pure_ss = float(runs.groupby("p")["r"].apply(lambda v: ((v - v.mean()) ** 2).sum()).sum())
+    f_ratio = ((resid_ss - pure_ss) / 2) / fit.noise_var
+    assert fit.noise_df == pytest.approx(24)
+    assert fit.lack_of_fit_p == pytest.approx(float(stats.f.sf(f_ratio, 2, 24)), rel=1e-6)
+    assert fit.lack_of_fit_p != pytest.approx(float(stats.f.sf(f_ratio, 2, 10)), rel=1e-3)
+
+
 def test_joint_calibration_recovers_the_base_parameter_and_rarely_flags_a_correct_model(setup):
     study, settings, sims = setup
     found = [search(settings, study, measurements(study, {}, seed=r), sims, []) for r in range(20)]

@@ -228,11 +228,17 @@ def _fit_one(coded: np.ndarray, y: np.ndarray, actual: np.ndarray,
         noise_var, noise_df = 0.0, math.inf
     else:
         noise_var, noise_df = math.nan, 0.0
+    # Lack of fit against the pooled seed noise on its own degrees of freedom; without one, against
+    # this surface's pure error (the residual scatter above includes the lack of fit it is to test).
+    lof_var, lof_df = (noise_var, noise_df) if noise is not None else (
+        pure_ss / pure_df if pure_df > 0 else math.nan, float(pure_df))
     lof_p = math.nan
-    if lack_df > 0 and pure_df > 0 and noise_var > 0:
+    if lack_df > 0 and lof_df > 0 and lof_var > 0:
         from scipy import stats
 
-        lof_p = float(stats.f.sf((lack_ss / lack_df) / noise_var, lack_df, pure_df))
+        ratio = (lack_ss / lack_df) / lof_var
+        lof_p = float(stats.f.sf(ratio, lack_df, lof_df) if math.isfinite(lof_df)
+                      else stats.chi2.sf(ratio * lack_df, lack_df))
     return _Fit(coef=coef, cov_unscaled=xtx_inv, noise_var=noise_var, noise_df=noise_df, degree=degree,
                 n_runs=len(y),
                 n_points=n_points, lack_of_fit_p=lof_p)
