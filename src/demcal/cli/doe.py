@@ -1,4 +1,4 @@
-"""``demcal doe`` sub-commands: design, analyze, effects, steepest.
+"""``demcal doe`` sub-commands: design, analyze, effects, steepest, paper.
 
 Every command validates all input and builds every output in memory first; only then are the files
 written, each through a temporary file and ``os.replace``, so an error leaves nothing behind.
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from demcal.cli.options import subcommand
 from demcal.core.design import CENTER_DEFAULT
 from demcal.doe import designs, paper, plots
 from demcal.doe.effects import effects
@@ -243,13 +244,6 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-def _leaf(sub: argparse._SubParsersAction, name: str, summary: str, details: str,
-          example: str) -> argparse.ArgumentParser:
-    """A ``doe`` sub-command whose help says what it reads and writes, with an example."""
-    return sub.add_parser(name, help=summary, description=f"{summary}.\n\n{details}", epilog=f"example:\n  {example}",
-                          formatter_class=argparse.RawDescriptionHelpFormatter)
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``demcal doe ...`` to the top-level parser."""
     doe = subparsers.add_parser("doe", help="design of experiments: designs, effects, response surfaces",
@@ -257,7 +251,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = doe.add_subparsers(dest="doe_command", required=True)
     fhelp = "factors as name=low:high,... (a name without a range is already coded)"
 
-    p = _leaf(sub, "design", "write a design table as CSV",
+    p = subcommand(sub, "design", "write a design table as CSV",
               "Reads only its options; writes the design in standard order (factor columns in actual units,\n"
               "their coded twins, point type, run order) to the --out CSV file.",
               "demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv")
@@ -273,7 +267,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_design)
 
-    p = _leaf(sub, "analyze", "fit a response-surface model, write ANOVA and coefficients",
+    p = subcommand(sub, "analyze", "fit a response-surface model, write ANOVA and coefficients",
               "Reads a CSV data table (factor columns in actual units, a response column); fits the model,\n"
               "prints R2, the ANOVA and the optimum, and writes anova.csv, coefficients.csv, residuals.csv,\n"
               "summary.json, diagnostics.png (and target_solutions.csv with --target) into --out.",
@@ -293,7 +287,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="print one JSON object (fit statistics, coefficients, ANOVA, optimum) instead of text")
     p.set_defaults(func=cmd_analyze)
 
-    p = _leaf(sub, "effects", "effects of a two-level design, Lenth's PSE",
+    p = subcommand(sub, "effects", "effects of a two-level design, Lenth's PSE",
               "Reads a CSV data table of a two-level (fractional) factorial; writes effects.csv (effects,\n"
               "Lenth's PSE, ME and SME), summary.json and half_normal.png into --out.",
               "demcal doe effects screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle --out effects/")
@@ -304,7 +298,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_effects)
 
-    p = _leaf(sub, "steepest", "path of steepest ascent/descent from a first-order fit",
+    p = subcommand(sub, "steepest", "path of steepest ascent/descent from a first-order fit",
               "Reads a CSV data table of a first-order design; fits it and writes the path (coded and actual\n"
               "factor values of each step) to the --out CSV file.",
               "demcal doe steepest screening.csv --factors x1=0.3:0.7,x2=0.5:0.9 --response angle "
@@ -320,7 +314,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_steepest)
 
-    p = _leaf(sub, "paper", "the reference paper's DOE tables recomputed beside the published values",
+    p = subcommand(sub, "paper", "the reference paper's DOE tables recomputed beside the published values",
               "Reads the paper's transcribed tables (--data); writes one CSV per published table (item,\n"
               "quantity, published, recomputed, difference, status, note), all.csv and summary.md into --out.\n"
               "A value matches when it agrees within half a unit of its last printed digit\n"

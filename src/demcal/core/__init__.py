@@ -1,1 +1,1 @@
-"""The core: the study file's schema, the study and its cases, physics helpers, errors, seeds."""
+"""The core: the study file's schema, the study and its cases, physics helpers, seeds."""
