@@ -540,7 +540,7 @@ def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write
     _say(stream, f"screen: {opts['kind']} design of {len(names)} factors")
     res = steps.screen(ev, state.factors, cfg.response, kind=opts["kind"], generators=gens, center=opts["center"],
                        base=state.fixed, alpha=opts["alpha"])
-    write("screen_design.csv", _target_errors(res.design, cfg.response, cfg.target))
+    write("screen_design.csv", steps.with_target_errors(res.design, cfg.response, cfg.target))
     write("screen_effects.csv", res.effects)
     mains = res.effects.set_index("term").loc[names]
     me = res.lenth["me"]
@@ -621,7 +621,7 @@ def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], wri
                  "to the edge of the factor box")
     res = steps.steepest(ev, state.screen_data, state.factors, cfg.response, steps=opts["steps"],
                          step=edge / opts["steps"], ascent=ascent, base=state.fixed)
-    path = _target_errors(res.path, cfg.response, cfg.target)
+    path = steps.with_target_errors(res.path, cfg.response, cfg.target)
     write("steepest_path.csv", path)
     write("steepest_coefficients.csv", res.coefficients)
     score = ((path[cfg.response] - cfg.target).abs() if cfg.target is not None else
@@ -675,14 +675,6 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
                                    "r2": _num(fit.get("r2")), "lack_of_fit_p": lof}
     _say(stream, f"response surface: R2 {fit.get('r2', math.nan):.4f}"
                  + (f", lack of fit p = {lof:.3g}" if lof is not None else ""))
-
-
-def _target_errors(table: pd.DataFrame, response: str, target: float | None) -> pd.DataFrame:
-    if target is not None and "relative_error" not in table:
-        table = table.copy()
-        table["relative_error"] = (table[response] - target) / target
-        table["abs_relative_error_pct"] = 100 * table["relative_error"].abs()
-    return table
 
 
 def _writer(out: Path) -> Callable[[str, pd.DataFrame], None]:

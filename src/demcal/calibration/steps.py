@@ -41,10 +41,14 @@ def _points(design: pd.DataFrame, names: Sequence[str], base: Mapping[str, float
     return [{**(base or {}), **{n: float(row[n]) for n in names}} for _, row in design.iterrows()]
 
 
-def _with_target(table: pd.DataFrame, response: str, target: float | None) -> pd.DataFrame:
-    if target is not None:
-        table["relative_error"] = (table[response] - target) / target
-        table["abs_relative_error_pct"] = 100 * table["relative_error"].abs()
+def with_target_errors(table: pd.DataFrame, response: str, target: float | None) -> pd.DataFrame:
+    """The table with each row's relative error to the target (`relative_error`, and
+    `abs_relative_error_pct` in %) where a target is given and the table has none yet; a copy."""
+    if target is None or "relative_error" in table:
+        return table
+    table = table.copy()
+    table["relative_error"] = (table[response] - target) / target
+    table["abs_relative_error_pct"] = 100 * table["relative_error"].abs()
     return table
 
 
@@ -58,7 +62,7 @@ def measure(ev: PointEvaluator, design: pd.DataFrame, factors: Sequence[doe.Fact
     out = design.reset_index(drop=True).copy()
     for col in (response, f"{response}_se", "n", "run_ids"):
         out[col] = values[col].to_numpy()
-    return _with_target(out, response, target)
+    return with_target_errors(out, response, target)
 
 
 def find_bracket(levels: Sequence[float], errors: Sequence[float]) -> tuple[int, int] | None:
@@ -249,7 +253,7 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     table[f"{response}_se"] = (groups[response].std(ddof=1) / np.sqrt(groups[response].count())).to_numpy()
     table["n"] = groups[response].count().to_numpy()
     table["run_ids"] = groups["run_id"].agg(";".join).to_numpy()
-    table = _with_target(table, response, target)
+    table = with_target_errors(table, response, target)
     fit = doe.fit(data, list(factors), response, model="quadratic")
     # doe.fit leaves residual degrees of freedom, so the ANOVA always forms (its tests are NaN where
     # a deterministic deck's pure error is zero).
