@@ -43,7 +43,7 @@ def test_with_points_validates_and_sets_the_design(write_study) -> None:
     sub = study.with_points([{REST: 0.4}, {REST: 0.6}])
     assert [c.contacts["stalk-stalk"]["restitution"] for c in sub.cases()] == [0.4, 0.6]
     assert study.design_points() == [{}]  # the original is untouched
-    with pytest.raises(DemcalError, match="not a parameter of this study"):
+    with pytest.raises(DemcalError, match="not a parameter of experiment repose"):
         study.with_points([{"contacts.stalk-stalk.wobble": 1.0}])
     with pytest.raises(DemcalError, match="restitution: must be <= 1"):
         study.with_points([{REST: 1.5}])

@@ -279,7 +279,8 @@ def test_a_scenario_is_checked_against_its_study_and_pool(setup):
     sc.check_against(good, study, pool)
     for bad, match in [
         ({"hidden": {"physics.cohesion_energy_densty": 5e4}}, r"scenario c \(hidden / truth\).*cohesion_energy_densty"),
-        ({"truth": {"contacts.stalk-stalk.rolling_frictio": 0.25}}, "rolling_frictio: not a parameter of this study"),
+        ({"truth": {"contacts.stalk-stalk.rolling_frictio": 0.25}},
+         "rolling_frictio: not a parameter of experiment repose \\(did you mean"),
         ({"levels": {"lift_speed": [0.05]}}, "levels: lift_speed is not a condition series of heap-size.toml"),
         ({"levels": {"segments": [100.0]}},
          r"levels segments: 100 is not in the pool of c \(its levels: 40, 80, 160\)"),

@@ -56,7 +56,7 @@ from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
 from demcal.core.schema import Field, check_section, parameter_fields, quote, read_toml
-from demcal.core.study import Study, varied_range
+from demcal.core.study import Study, check_seeds, varied_range
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
@@ -178,11 +178,7 @@ def load_stage(path: str | Path) -> StageConfig:
         need = NEEDS.get(name)
         if need and need not in names[:i]:
             raise DemcalError(f"{where} steps: {name!r} needs {need!r} before it")
-    seeds = _list(sec, "seeds", where)
-    if seeds is not None:
-        seeds = [Field(int, low=0, high=10**6).check(s, f"{where} seeds") for s in seeds]
-        if len(set(seeds)) != len(seeds):
-            raise DemcalError(f"{where} seeds: every seed must differ (got {seeds})")
+    seeds = check_seeds(sec["seeds"], 1, f"{where} seeds") if sec.get("seeds") is not None else None
     study_path = path.parent / vals["study"]
     study = load_study(study_path)
     if vals["response"] not in study.spec.responses:

@@ -158,20 +158,14 @@ class Study:
         so no condition series) and other seeds. Every value is checked by its field's schema and every
         run is resolved, so a bad point raises DemcalError before anything is rendered."""
         where = f"{self.path} (design point"
-        fields = parameter_fields(self.spec)
         if not points:
             raise DemcalError(f"{self.path}: no design points given")
         checked: list[dict[str, float]] = []
         for n, point in enumerate(points, start=1):
             row = {}
             for name, value in point.items():
-                if name not in fields:
-                    raise DemcalError(f"{where} {n}) {name}: not a parameter of this study "
-                                      f"(e.g. {', '.join(list(fields)[:4])})")
-                if name.startswith("conditions.") and isinstance(self.conditions.get(name[11:]), list):
-                    raise DemcalError(f"{where} {n}) {name}: already a condition series in "
-                                      f"[{self.experiment}]")
-                row[name] = fields[name].check(value, f"{where} {n}) {name}")
+                at = f"{where} {n}) {name}"
+                row[name] = parameter_field(name, self.spec, self.conditions, at).check(value, at)
             checked.append(row)
         names = sorted({name for row in checked for name in row})
         if any(sorted(row) != names for row in checked):
@@ -183,7 +177,7 @@ class Study:
                     raise DemcalError(f"{self.path} [{self.experiment}] {key}: not a condition of this study")
                 new_conditions[key] = self.spec.conditions[key].check_scalar(
                     value, f"{self.path} [{self.experiment}] {key}")
-        new_seeds = list(self.seeds) if seeds is None else _check_seeds(list(seeds), 1, f"{self.path} seeds")
+        new_seeds = list(self.seeds) if seeds is None else check_seeds(list(seeds), 1, f"{self.path} seeds")
         factors = {name: (min(r[name] for r in checked), max(r[name] for r in checked)) for name in names}
         study = dataclasses.replace(self, factors=factors, design={"kind": "points", "file": ""},
                                     conditions=new_conditions, seeds=new_seeds,
@@ -267,7 +261,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     if "seeds" in raw["study"] and "replicates" in raw["study"]:
         raise DemcalError(f"{f} [study] seeds: give seeds or replicates, not both (replicates = N means "
                           "seeds 1..N)")
-    seeds = _check_seeds(raw["study"].get("seeds"), head["replicates"], f"{f} [study] seeds")
+    seeds = check_seeds(raw["study"].get("seeds"), head["replicates"], f"{f} [study] seeds")
 
     mats_raw = tables(raw, "materials", f)
     materials = {}
@@ -342,6 +336,12 @@ def varied_range(name: str, rng: Any, experiment: Any, conditions: Mapping[str, 
     of the experiment (the nearest paths suggested), one its deck uses (a `[physics]` key it does not
     honour would change nothing), not a condition series of the study (`conditions`), each value within
     its field's limits and low below high. `where` names the file, section and key."""
+    return check_range(parameter_field(name, experiment, conditions, where), rng, where)
+
+
+def parameter_field(name: str, experiment: Any, conditions: Mapping[str, Any], where: str) -> Field:
+    """The field of a parameter path that a design, a stage, a diagnosis or a design point sets (see
+    `varied_range`); DemcalError naming `where` when the path is none the experiment's deck uses."""
     params = parameter_fields(experiment)
     if name not in params:
         near = difflib.get_close_matches(name, list(params), n=3, cutoff=0.6)
@@ -353,7 +353,7 @@ def varied_range(name: str, rng: Any, experiment: Any, conditions: Mapping[str, 
                           "varying it would change nothing; drop it")
     if name.startswith("conditions.") and isinstance(conditions.get(name[11:]), list):
         raise DemcalError(f"{where}: already a condition series in [{experiment.name}]")
-    return check_range(params[name], rng, where)
+    return params[name]
 
 
 def _check_physics_honoured(physics: Mapping[str, Any], experiment: Any, f: str) -> None:
@@ -372,7 +372,9 @@ def _check_run_count(runs: int, what: str) -> None:
         raise DemcalError(f"{what} make {runs} runs, more than the {MAX_RUNS} a study may have; split it")
 
 
-def _check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
+def check_seeds(raw: Any, replicates: int, where: str) -> list[int]:
+    """The checked seeds of a study or a stage: distinct whole numbers in [0, 1e6], at most MAX_SEEDS;
+    1..replicates where none are given (`raw` None)."""
     if raw is None:
         return list(range(1, replicates + 1))
     if not isinstance(raw, list) or not raw:
