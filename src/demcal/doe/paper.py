@@ -140,16 +140,14 @@ def table10(data: Path) -> list[Row]:
     return rows
 
 
-def _bbd_rows(an: pd.DataFrame, pub: dict[str, tuple[str, ...]], names: dict[str, str]) -> list[Row]:
+def _bbd_rows(an: pd.DataFrame, pub: dict[str, tuple[str, ...]]) -> list[Row]:
     rows = []
-    for src, vals in pub.items():
-        key = names.get(src, src)
-        df, ms, f, p = vals
-        rows += [Row(src, "df", df, an.loc[key, "df"]), Row(src, "mean_sq", ms, an.loc[key, "mean_sq"])]
+    for src, (df, ms, f, p) in pub.items():
+        rows += [Row(src, "df", df, an.loc[src, "df"]), Row(src, "mean_sq", ms, an.loc[src, "mean_sq"])]
         if f:
-            rows.append(Row(src, "F", f, an.loc[key, "F"]))
+            rows.append(Row(src, "F", f, an.loc[src, "F"]))
         if p:
-            rows.append(Row(src, "p", p, an.loc[key, "p"]))
+            rows.append(Row(src, "p", p, an.loc[src, "p"]))
     return rows
 
 
@@ -166,7 +164,7 @@ def table12(data: Path) -> list[Row]:
            "x2^2": ("1", "0.01", "0.20", "0.6696"), "x3^2": ("1", "0.08", "1.72", "0.2308"),
            "Residual": ("7", "0.05", "", ""), "Lack of fit": ("3", "0.06", "1.79", "0.2883"),
            "Pure error": ("4", "0.04", "", "")}
-    rows = _bbd_rows(an, pub, {})
+    rows = _bbd_rows(an, pub)
     rows.append(Row("Total", "df", "16", an.loc["Total", "df"]))
     for r in rows:
         if r.item == "x3" and r.quantity == "F":
@@ -209,7 +207,7 @@ def table14(data: Path) -> list[Row]:
            "x8^2": ("1", "0.0149", "2.55", "0.1544"), "x9^2": ("1", "0.0438", "7.49", "0.0291"),
            "Residual": ("7", "0.0058", "", ""), "Lack of fit": ("3", "0.0026", "0.3150", "0.8151"),
            "Pure error": ("4", "0.0083", "", "")}
-    rows = _bbd_rows(an, pub, {})
+    rows = _bbd_rows(an, pub)
     rows.append(Row("R2", "r2", "0.9980", full.summary()["r2"]))
     cc = _coef(full, "coded")
     for t, v in {"Intercept": "43.74", "x7": "-0.7538", "x8": "1.3", "x9": "0.5488", "x7:x8": "0.0025",
