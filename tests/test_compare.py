@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -274,3 +275,12 @@ def test_a_stated_scatter_wider_than_the_mean_is_warned_of(tmp_path, write_study
     path.write_text("experiment,response,mean,sd,n\nrepose,heap_height_m,0.02,0.002,10\n")
     load_study_measurements(study, path)
     assert "warning" not in capsys.readouterr().err
+
+
+def test_z_scores_leave_out_a_noise_of_unknown_size_the_same_way_everywhere():
+    from demcal.diagnosis.compare import same_level, z_scores
+
+    z = z_scores([3.0, 3.0, 3.0, 3.0, 3.0], [4.0, math.nan, 4.0, math.nan, 0.0], [3.0, 3.0, math.nan, math.nan, 0.0])
+    assert z[:3] == pytest.approx([0.6, 1.0, 0.75]) and math.isnan(z[3]) and math.isnan(z[4])
+    # Two lift speeds a thousandth apart are two levels; the same level after float arithmetic is one.
+    assert list(same_level(np.array([0.05, 0.05005, 0.1 / 2]), 0.05)) == [True, False, True]

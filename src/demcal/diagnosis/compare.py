@@ -29,6 +29,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -166,6 +167,22 @@ def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple
               "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little")
 
 
+def same_level(values: np.ndarray, level: float) -> np.ndarray:
+    """Which of `values` are the condition level `level`: equal up to float rounding (relative 1e-9),
+    so that 0.01 and 0.011 are two levels however small."""
+    return np.isclose(values, level, rtol=1e-9, atol=0.0)
+
+
+def z_scores(difference: Any, sim_se: Any, meas_se: Any) -> np.ndarray:
+    """(sim - meas) / sqrt(se_sim^2 + se_meas^2), elementwise. A noise of unknown size (NaN) is left
+    out, the other used alone; NaN where both are unknown or the combined se is zero."""
+    sim2, meas2 = np.asarray(sim_se, dtype=float) ** 2, np.asarray(meas_se, dtype=float) ** 2
+    se = np.sqrt(np.where(np.isnan(sim2), 0.0, sim2) + np.where(np.isnan(meas2), 0.0, meas2))
+    se = np.where(np.isnan(sim2) & np.isnan(meas2), np.nan, se)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(se > 0, np.asarray(difference, dtype=float) / se, np.nan)
+
+
 def measurement_conditions(measurements: pd.DataFrame) -> list[str]:
     """The condition columns of a loaded measurements table."""
     return [c for c in measurements.columns if c not in {*FIXED, *SUMMARY}]
@@ -255,7 +272,7 @@ def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
         for labels, runs in groups:
             mask = np.ones(len(runs), dtype=bool)
             for c, v in cond_values.items():
-                mask &= np.isclose(runs[c].astype(float), float(v), rtol=1e-9, atol=0.0)
+                mask &= same_level(runs[c].to_numpy(dtype=float), float(v))
             done = (runs["status"] == "done").to_numpy()
             sim_mean, sim_sd, sim_se, sim_n = sample_stats(runs.loc[mask & done, response]) \
                 if response in runs.columns else (np.nan, np.nan, np.nan, 0)
@@ -266,14 +283,12 @@ def comparison_table(results: pd.DataFrame, measurements: pd.DataFrame,
                 if len(groups) > 1:
                     why = why.replace("no run of the study has", "no run there has")
                 missing.setdefault(why, []).append(_group_name(labels))
-            se = np.sqrt(np.nansum([sim_se**2, meas["meas_se"]**2])) \
-                if not (np.isnan(sim_se) and np.isnan(meas["meas_se"])) else float("nan")
             diff = sim_mean - meas["meas_mean"]
             rows.append({**{c: labels[c] for c in label_cols}, **cond_values, "response": response,
                          "sim_mean": sim_mean, "sim_sd": sim_sd, "sim_se": sim_se, "sim_n": sim_n,
                          "meas_mean": meas["meas_mean"], "meas_sd": meas["meas_sd"], "meas_se": meas["meas_se"],
                          "meas_n": meas["meas_n"], "difference": diff,
-                         "z_score": diff / se if se and np.isfinite(se) else float("nan")})
+                         "z_score": float(z_scores(diff, sim_se, meas["meas_se"]))})
         lines = meas["lines"]
         at = ", ".join(f"{c}={v:g}" for c, v in cond_values.items()) or "the study's conditions"
         for why, names in missing.items():

@@ -28,7 +28,13 @@ from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, power
 from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
-from demcal.diagnosis.compare import load_study_measurements, measurement_summary, sample_stats
+from demcal.diagnosis.compare import (
+    load_study_measurements,
+    measurement_summary,
+    same_level,
+    sample_stats,
+    z_scores,
+)
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
@@ -505,7 +511,7 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     for _, row in obs.iterrows():
         match = np.ones(len(runs), dtype=bool)
         for c in conditions:
-            match &= np.isclose(runs[c].to_numpy(dtype=float), float(row[c]))
+            match &= same_level(runs[c].to_numpy(dtype=float), float(row[c]))
         sim = pd.to_numeric(runs.loc[match, row["response"]], errors="coerce").dropna()
         if sim.empty:
             continue
@@ -517,9 +523,7 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     if not rows:
         return {"confirmed_chi2": math.nan, "confirmed_dof": dof, "confirmed_p": math.nan}
     table = pd.DataFrame(rows)
-    var = table["meas_se"] ** 2 + table["sim_se"].fillna(0.0) ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        table["z_score"] = (table["sim_mean"] - table["meas_mean"]) / np.sqrt(var)
+    table["z_score"] = z_scores(table["sim_mean"] - table["meas_mean"], table["sim_se"], table["meas_se"])
     chi2 = misfit.chi_square(table).statistic + prior_chi2
     p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
