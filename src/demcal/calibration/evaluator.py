@@ -32,6 +32,7 @@ from typing import Any, TextIO
 
 import pandas as pd
 
+from demcal.core.samples import sample_stats
 from demcal.core.study import Study
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
@@ -239,10 +240,7 @@ def summarise(runs: pd.DataFrame, responses: Sequence[str]) -> pd.DataFrame:
         row["n"] = len(group)
         for name in responses:
             # A value a run could not measure (a heap too flat for an angle) is left out, never averaged.
-            values = pd.to_numeric(group[name], errors="coerce").dropna()
-            row[name] = float(values.mean()) if len(values) else math.nan
-            row[f"{name}_se"] = (float(values.std(ddof=1)) / math.sqrt(len(values))
-                                 if len(values) > 1 else math.nan)
+            row[name], _, row[f"{name}_se"], _ = sample_stats(group[name])
         row["run_ids"] = ";".join(group["run_id"])
         rows.append(row)
     return pd.DataFrame(rows).drop(columns=keys)

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from demcal.core.samples import sample_stats
 from demcal.core.study import Study
 from demcal.errors import DemcalError
 from demcal.files import read_csv_table
@@ -205,16 +206,6 @@ def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
         rows.append({**row, "meas_mean": mean, "meas_sd": sd, "meas_se": se, "meas_n": int(n),
                      "lines": list(meas.index)})
     return pd.DataFrame(rows, columns=[*conds, "response", "meas_mean", "meas_sd", "meas_se", "meas_n", "lines"])
-
-
-def sample_stats(values: pd.Series) -> tuple[float, float, float, int]:
-    """Mean, sd (ddof 1), standard error and count of the finite values (sd and se NaN for one)."""
-    v = values.dropna().astype(float)
-    n = len(v)
-    # Replicates that all read the same give sd 0 exactly, not the few 1e-18 of rounding, which would
-    # pass for a measured scatter (`search.fill_measurement_noise` lends the seeds' to a 0).
-    sd = (0.0 if v.max() == v.min() else float(v.std(ddof=1))) if n > 1 else float("nan")
-    return (float(v.mean()) if n else float("nan")), sd, sd / np.sqrt(n) if n > 1 else float("nan"), n
 
 
 def _warn(message: str) -> None:

@@ -24,6 +24,7 @@ import pandas as pd
 from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
+from demcal.core.samples import sample_stats
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, power
@@ -32,7 +33,6 @@ from demcal.diagnosis.compare import (
     load_study_measurements,
     measurement_summary,
     same_level,
-    sample_stats,
     z_scores,
 )
 from demcal.diagnosis.effect_library import Effect

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
+from demcal.core.samples import sample_stats
 from demcal.core.schema import Field
 from demcal.core.study import Study
 from demcal.diagnosis.search import detection_at, search, simulation_share
@@ -194,12 +195,11 @@ def realise(pool: pd.DataFrame, conditions: Sequence[str], responses: Sequence[s
             raise DemcalError(f"pool has {len(part)} runs at {cond}, fewer than {replicates} replicates")
         pick = part.iloc[rng.choice(len(part), size=replicates, replace=False)]
         for response in responses:
-            v = pd.to_numeric(pick[response], errors="coerce").dropna().to_numpy(dtype=float)
-            if len(v) < 2:
+            mean, sd, se, n = sample_stats(pick[response])
+            if n < 2:
                 continue  # too few heaps carried this measurement: not measured here
-            sd = float(v.std(ddof=1))
-            rows.append({**cond, "response": response, "meas_mean": float(v.mean()), "meas_sd": sd,
-                         "meas_se": sd / math.sqrt(len(v)), "meas_n": len(v)})
+            rows.append({**cond, "response": response, "meas_mean": mean, "meas_sd": sd, "meas_se": se,
+                         "meas_n": n})
     return pd.DataFrame(rows)
 
 

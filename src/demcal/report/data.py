@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from demcal.core.samples import sample_stats
 from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
 from demcal.core.study import Study, read_record
 from demcal.diagnosis.compare import comparison_table, load_study_measurements
@@ -133,12 +134,9 @@ class ReportData:
         rows = []
         for g in self.groups:
             for r in self.physical:
-                v = g.done[r].dropna().astype(float) if r in g.done else pd.Series(dtype=float)
-                n = len(v)
-                sd = float(v.std(ddof=1)) if n > 1 else math.nan
-                rows.append({"condition": g.title, "response": r, "mean": float(v.mean()) if n else math.nan,
-                             "sd_over_seeds": sd, "se_of_mean": sd / math.sqrt(n) if n > 1 else math.nan,
-                             "seeds": n, "target": g.target.get(r, math.nan),
+                mean, sd, se, n = sample_stats(g.done.get(r, []))
+                rows.append({"condition": g.title, "response": r, "mean": mean, "sd_over_seeds": sd,
+                             "se_of_mean": se, "seeds": n, "target": g.target.get(r, math.nan),
                              "target_se": g.measured.get(r, {}).get("meas_se", math.nan)})
         return pd.DataFrame(rows, columns=["condition", "response", "mean", "sd_over_seeds", "se_of_mean",
                                            "seeds", "target", "target_se"])

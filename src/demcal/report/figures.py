@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from demcal.core.samples import sample_stats
 from demcal.report.data import Group, ReportData
 
 
@@ -58,7 +59,7 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
                 # Single replicates only where the file gives them; the summary form has means only.
                 obs = (_select(meas[meas["response"] == response], {c: row[c] for c in conds})["value"]
                        if meas is not None and "value" in meas.columns else pd.Series(dtype=float))
-                se_sim = float(sim.std(ddof=1) / np.sqrt(len(sim))) if len(sim) > 1 else math.nan
+                se_sim = sample_stats(sim)[2]
                 ax.scatter(np.full(len(obs), i - 0.15), obs, s=14, c="C0", alpha=0.45, lw=0)
                 ax.scatter(np.full(len(sim), i + 0.15), sim, s=14, c="C3", alpha=0.45, lw=0)
                 ax.errorbar(i - 0.15, row["meas_mean"], yerr=_err(row["meas_se"]), fmt="s", c="C0", capsize=4,

@@ -1,0 +1,21 @@
+"""Summaries of repeated values (seeds of a run, replicates of a measurement), in their own unit."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+
+def sample_stats(values: Any) -> tuple[float, float, float, int]:
+    """Mean, sd (ddof 1), standard error of the mean and count of the finite values, in the values'
+    unit (sd and se NaN for a single value, everything NaN and n 0 for none)."""
+    v = pd.to_numeric(pd.Series(values), errors="coerce").to_numpy(dtype=float)
+    v = v[np.isfinite(v)]
+    n = len(v)
+    # Replicates that all read the same give sd 0 exactly, not the few 1e-18 of rounding, which would
+    # pass for a measured scatter (`search.fill_measurement_noise` lends the seeds' to a 0).
+    sd = (0.0 if v.max() == v.min() else float(v.std(ddof=1))) if n > 1 else math.nan
+    return (float(v.mean()) if n else math.nan), sd, sd / math.sqrt(n) if n > 1 else math.nan, n
