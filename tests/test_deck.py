@@ -59,3 +59,17 @@ def test_strict_undefined_and_unsafe_values_are_rejected(tmp_path, monkeypatch):
         assert deck.render("t.j2", {"steps": 10, "missing": "x"}) == "run 10 x\n"
     finally:
         deck._environment.cache_clear()
+
+
+def test_an_installed_package_carries_every_template_and_finds_it_without_a_checkout(monkeypatch, tmp_path):
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
+    shipped = {p.name for pattern in data["share/demcal/templates"] for p in root.glob(pattern)}
+    assert shipped == {p.name for p in (root / "templates").iterdir() if p.is_file()}
+    monkeypatch.delenv("DEMCAL_TEMPLATES", raising=False)
+    monkeypatch.setattr(deck, "_SOURCE_TEMPLATES", tmp_path / "no-checkout")
+    assert deck.template_dir() == Path(sys.prefix) / "share" / "demcal" / "templates"

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import sys
 from collections.abc import Mapping
 from functools import cache
 from pathlib import Path
@@ -22,13 +23,18 @@ from demcal.errors import DemcalError
 SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no final newline
 
 
-_DEFAULT_TEMPLATES = Path(__file__).resolve().parents[3] / "templates"
+_SOURCE_TEMPLATES = Path(__file__).resolve().parents[3] / "templates"
+_INSTALLED_TEMPLATES = Path(sys.prefix) / "share" / "demcal" / "templates"
 
 
 def template_dir() -> Path:
-    """The templates folder: $DEMCAL_TEMPLATES, else `templates/` at the top of the source tree."""
+    """The templates folder: $DEMCAL_TEMPLATES, else `templates/` at the top of the source tree (a
+    checkout, installed editable), else the copy an installed package carries (pyproject.toml's
+    data-files, under <prefix>/share/demcal/templates)."""
     env = os.environ.get("DEMCAL_TEMPLATES")
-    return Path(env) if env else _DEFAULT_TEMPLATES
+    if env:
+        return Path(env)
+    return _SOURCE_TEMPLATES if _SOURCE_TEMPLATES.is_dir() else _INSTALLED_TEMPLATES
 
 
 @cache

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jinja2
 import matplotlib
 
 matplotlib.use("Agg")
@@ -32,14 +31,13 @@ from demcal import __version__, doe
 from demcal.calibration.stage import stage_header
 from demcal.core.schema import parameter_fields
 from demcal.doe import plots
-from demcal.engine.deck import template_dir
 from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
 from demcal.files import atomic_write, read_csv_table, read_json_object
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
-from demcal.report.html import _environment, image
+from demcal.report.html import image, render_page
 
 TEMPLATE = "calibration.html.j2"
 
@@ -374,10 +372,7 @@ def write_calibration_report(stage_files: list[Path], root: Path, out: Path) -> 
                           + " exists (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
     out.mkdir(parents=True, exist_ok=True)
     context = _context(views, out)
-    try:
-        page = _environment(str(template_dir())).get_template(TEMPLATE).render(**context)
-    except jinja2.TemplateNotFound:
-        raise DemcalError(f"report template {template_dir() / TEMPLATE} not found") from None
+    page = render_page(TEMPLATE, context)
     paths = {"html": out / "report.html", "markdown": out / "report.md"}
     atomic_write(paths["html"], page)
     atomic_write(paths["markdown"], _markdown(context))

@@ -9,17 +9,15 @@ import json
 from pathlib import Path
 from typing import Any
 
-import jinja2
 import pandas as pd
 
 from demcal import __version__
 from demcal.core.study import Study
-from demcal.engine.deck import template_dir
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
 from demcal.report.data import MISSING, frame_table
 from demcal.report.figures import Figure
-from demcal.report.html import _environment, image
+from demcal.report.html import image, render_page
 
 TEMPLATE = "diagnosis.html.j2"
 # The columns of candidates.csv the page's candidate table shows (the rest: below it, or in other sections).
@@ -93,10 +91,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), **figures}
-    try:
-        page = _environment(str(template_dir())).get_template(TEMPLATE).render(**context)
-    except jinja2.TemplateNotFound:
-        raise DemcalError(f"report template {template_dir() / TEMPLATE} not found") from None
+    page = render_page(TEMPLATE, context)
     path = folder / "report.html"
     atomic_write(path, page)
     return path

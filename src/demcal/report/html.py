@@ -69,9 +69,16 @@ def context(report: Report) -> dict[str, Any]:
     }
 
 
-def render(report: Report) -> str:
+def render_page(template: str, page_context: dict[str, Any]) -> str:
+    """An HTML page from a report template of the templates folder (StrictUndefined, autoescaped);
+    DemcalError naming the template when it is missing or the context lacks one of its values."""
     try:
-        template = _environment(str(template_dir())).get_template(TEMPLATE)
+        return _environment(str(template_dir())).get_template(template).render(**page_context)
     except jinja2.TemplateNotFound:
-        raise DemcalError(f"report template {template_dir() / TEMPLATE} not found") from None
-    return template.render(**context(report))
+        raise DemcalError(f"report template {template_dir() / template} not found") from None
+    except jinja2.UndefinedError as err:
+        raise DemcalError(f"report template {template}: {err.message}") from None
+
+
+def render(report: Report) -> str:
+    return render_page(TEMPLATE, context(report))
