@@ -161,3 +161,22 @@ def test_a_design_without_a_seed_is_the_same_table_every_time():
     f = [Factor("a", 0, 1), Factor("b", 0, 1), Factor("c", 0, 1)]
     pd.testing.assert_frame_equal(designs.box_behnken(f), designs.box_behnken(f))
     assert designs.box_behnken(f).equals(designs.box_behnken(f, seed=0))
+
+
+def test_every_design_kind_is_made_by_one_function_that_studies_stages_and_the_cli_name_alike():
+    from demcal.core.design import GENERATED
+    from demcal.doe.designs import KINDS, make_design
+
+    assert GENERATED == KINDS
+    factors = [Factor("x1", 0.0, 1.0), Factor("x2", 0.0, 1.0), Factor("x3", 0.0, 1.0)]
+    sizes = {kind: len(make_design(kind, factors, generators="x3=x1*x2" if kind == "fractional" else None,
+                                   center=1, levels=4))
+             for kind in KINDS}
+    # 2^3 + 1, 2^(3-1) + 1, PB of 4 runs + 1, CCD 8 + 6 + 1, BBD 12 + 1, and 4 levels.
+    assert sizes == {"factorial": 9, "fractional": 5, "pb": 5, "ccd": 15, "bbd": 13, "levels": 4}
+    with pytest.raises(DemcalError, match="a fractional design needs generators"):
+        make_design("fractional", factors)
+    with pytest.raises(DemcalError, match="only the fractional design takes generators"):
+        make_design("ccd", factors, generators="x3=x1*x2")
+    with pytest.raises(DemcalError, match="unknown design kind 'lhs'"):
+        make_design("lhs", factors)

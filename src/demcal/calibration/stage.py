@@ -524,9 +524,7 @@ def planned_runs(cfg: StageConfig, per_point: int) -> list[tuple[str, int, int]]
 
 def _surface_size(opts: Mapping[str, Any], k: int) -> int:
     factors = [doe.Factor(f"x{i}", 0.0, 1.0) for i in range(1, k + 1)]
-    if opts["kind"] == "ccd":
-        return len(doe.central_composite(factors, alpha=opts["alpha"], center=opts["center"]))
-    return len(doe.box_behnken(factors, center=opts["center"]))
+    return len(doe.make_design(opts["kind"], factors, alpha=opts["alpha"], center=opts["center"]))
 
 
 def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,

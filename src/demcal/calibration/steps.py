@@ -172,15 +172,9 @@ def screen(ev: PointEvaluator, factors: Sequence[doe.Factor], response: str, kin
 def screen_design(factors: Sequence[doe.Factor], kind: str = "fractional",
                   generators: str | Sequence[str] | None = None, center: int = 0) -> pd.DataFrame:
     """The two-level design of `screen` (standard order), before anything runs."""
-    if kind == "fractional":
-        if not generators:
-            raise DemcalError("a fractional screening design needs generators, e.g. x4=x1*x2*x3")
-        return doe.fractional_factorial(list(factors), generators, center=center)
-    if kind == "factorial":
-        return doe.full_factorial(list(factors), center=center)
-    if kind == "pb":
-        return doe.plackett_burman(list(factors), center=center)
-    raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
+    if kind not in ("fractional", "factorial", "pb"):
+        raise DemcalError(f"screening design {kind!r}: use fractional, factorial or pb")
+    return doe.make_design(kind, list(factors), generators=generators, center=center)
 
 
 def pure_error(table: pd.DataFrame, response: str) -> tuple[float, int]:
@@ -231,12 +225,9 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     """A central composite (`ccd`, axial distance `alpha`) or Box-Behnken (`bbd`) design, the quadratic
     fit of the response on every seed's run (so the seeds' replicates give the pure error that lack of
     fit is tested against) and its ANOVA. `check(design)` may reject a design before anything runs."""
-    if kind == "ccd":
-        design = doe.central_composite(list(factors), alpha=alpha, center=center)
-    elif kind == "bbd":
-        design = doe.box_behnken(list(factors), center=center)
-    else:
+    if kind not in ("ccd", "bbd"):
         raise DemcalError(f"response surface design {kind!r}: use ccd or bbd")
+    design = doe.make_design(kind, list(factors), alpha=alpha, center=center)
     if check is not None:
         check(design)
     names = [f.name for f in factors]

@@ -24,8 +24,6 @@ from demcal.doe.table import read_table
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, json_ready, write_outputs
 
-KINDS = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
-
 
 def _csv(df: pd.DataFrame) -> bytes:
     return df.to_csv(index=False, float_format="%.10g").encode()
@@ -95,28 +93,19 @@ def cmd_design(args: argparse.Namespace) -> int:
     _check_out_file(out)
     if args.generators and args.kind != "fractional":
         raise DemcalError("--generators only applies to the fractional design")
+    if args.kind == "fractional" and not args.generators:
+        raise DemcalError("a fractional design needs --generators, e.g. x5=x1*x2*x3")
+    df = designs.make_design(args.kind, factors, generators=args.generators,
+                             center=CENTER_DEFAULT.get(args.kind, 0) if center is None else center,
+                             alpha=args.alpha or "rotatable", blocks=args.blocks, levels=levels, seed=seed)
     note = ""
-    if args.kind == "factorial":
-        df = designs.full_factorial(factors, center=center or 0, seed=seed)
-    elif args.kind == "fractional":
-        if not args.generators:
-            raise DemcalError("a fractional design needs --generators, e.g. x5=x1*x2*x3")
-        df = designs.fractional_factorial(factors, args.generators, center=center or 0, seed=seed)
+    if args.kind == "fractional":
         al = df.attrs["alias"]
         note = (f"resolution {al.resolution}; defining relation I = {' = '.join(al.defining_relation)}\n"
                 + "\n".join(f"  {t} = {' = '.join(a)}" for t, a in al.aliases.items() if a and ":" not in t
                             and "*" not in t))
-    elif args.kind == "pb":
-        df = designs.plackett_burman(factors, center=center or 0, seed=seed)
     elif args.kind == "ccd":
-        alpha: str | float = args.alpha or "rotatable"
-        df = designs.central_composite(factors, alpha=alpha, center=CENTER_DEFAULT["ccd"] if center is None else center,
-                                       blocks=args.blocks, seed=seed)
         note = f"alpha = {df.attrs['alpha']:.6g}"
-    elif args.kind == "bbd":
-        df = designs.box_behnken(factors, center=CENTER_DEFAULT["bbd"] if center is None else center, seed=seed)
-    else:
-        df = designs.levels_series(factors, levels, seed=seed)  # type: ignore[arg-type]
     atomic_write(out, _csv(df))
     print(f"wrote {out} ({len(df)} runs)")
     if note:
@@ -255,7 +244,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
               "Reads only its options; writes the design in standard order (factor columns in actual units,\n"
               "their coded twins, point type, run order) to the --out CSV file.",
               "demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv")
-    p.add_argument("kind", choices=KINDS, help="the design")
+    p.add_argument("kind", choices=designs.KINDS, help="the design")
     p.add_argument("--factors", required=True, help=fhelp)
     p.add_argument("--generators", help="fractional generators, e.g. x5=x1*x2*x3,x6=x2*x3*x4")
     p.add_argument("--center", help="number of centre points (default: as a study's [design], 3 for ccd and "

@@ -24,6 +24,8 @@ from demcal.core.schema import Field, parameter_fields, quote
 from demcal.errors import DemcalError
 from demcal.files import read_csv_table
 
+# doe.designs.KINDS, spelt out so that a study without a design never imports the DOE engine (a test
+# keeps the two equal).
 GENERATED = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
 KINDS = ("baseline", "table", *GENERATED)
 CENTER_DEFAULT = {"ccd": 3, "bbd": 3}  # the quadratic of a Box-Behnken design needs a centre point
@@ -91,26 +93,17 @@ def generated_design(design: Mapping[str, Any], factors: Mapping[str, tuple[floa
         raise DemcalError(f"{where} generators: only kind = 'fractional' takes generators")
     alpha = design["alpha"]
     fs = [doe.Factor(name, low, high) for name, (low, high) in factors.items()]
+    if kind == "fractional" and not design["generators"]:
+        raise DemcalError(f"{where} generators: kind = 'fractional' needs generators, e.g. generators = "
+                          "\"x4=x1*x2*x3\"")
     try:
-        if kind == "factorial":
-            return doe.full_factorial(fs, center=center)
-        if kind == "fractional":
-            if not design["generators"]:
-                raise DemcalError("kind = 'fractional' needs generators, e.g. generators = \"x4=x1*x2*x3\"")
-            gens = resolve_generators(design["generators"], list(factors))
-            return doe.fractional_factorial(fs, gens, center=center)
-        if kind == "pb":
-            return doe.plackett_burman(fs, center=center)
-        if kind == "ccd":
-            if design["ccd_range"] == "axial":
-                from demcal.doe.designs import ccd_alpha
+        if kind == "ccd" and design["ccd_range"] == "axial":
+            from demcal.doe.designs import ccd_alpha
 
-                a = ccd_alpha(len(fs), alpha)
-                fs = [doe.Factor(f.name, f.center - f.half_range / a, f.center + f.half_range / a) for f in fs]
-            return doe.central_composite(fs, alpha=alpha, center=center)
-        if kind == "bbd":
-            return doe.box_behnken(fs, center=center)
-        return doe.levels_series(fs, design["levels"])
+            a = ccd_alpha(len(fs), alpha)
+            fs = [doe.Factor(f.name, f.center - f.half_range / a, f.center + f.half_range / a) for f in fs]
+        gens = resolve_generators(design["generators"], list(factors)) if kind == "fractional" else None
+        return doe.make_design(kind, fs, generators=gens, center=center, alpha=alpha, levels=design["levels"])
     except DemcalError as err:
         raise DemcalError(f"{where}: {err}") from None
 

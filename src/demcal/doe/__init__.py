@@ -13,6 +13,7 @@ from demcal.doe.designs import (
     full_factorial,
     identify_generators,
     levels_series,
+    make_design,
     parse_generators,
     plackett_burman,
 )
@@ -46,6 +47,7 @@ __all__ = [
     "identify_generators",
     "lenth",
     "levels_series",
+    "make_design",
     "optimize_to_target",
     "parse_factors",
     "parse_generators",

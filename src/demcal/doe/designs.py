@@ -339,6 +339,35 @@ def levels_series(factors: list[Factor], levels: int | list[float], decreasing: 
     return _frame(coded, factors, ["level"] * len(steps), seed)
 
 
+# The design kinds a study's [design], a stage's steps and `demcal doe design` name.
+KINDS = ("factorial", "fractional", "pb", "ccd", "bbd", "levels")
+
+
+def make_design(kind: str, factors: list[Factor], *, generators: str | list[str] | list[Generator] | None = None,
+                center: int = 0, alpha: str | float = "rotatable", blocks: bool = False, levels: int = 5,
+                seed: int | None = None) -> pd.DataFrame:
+    """The design of one of `KINDS` over `factors` (standard order; `seed` randomises the run order):
+    the one place that maps a kind's name and options to its design. `generators` only for
+    `fractional`, which needs them; `alpha` and `blocks` for `ccd`; `levels` for `levels`."""
+    if generators and kind != "fractional":
+        raise DemcalError(f"only the fractional design takes generators (this is {kind})")
+    if kind == "factorial":
+        return full_factorial(factors, center=center, seed=seed)
+    if kind == "fractional":
+        if not generators:
+            raise DemcalError("a fractional design needs generators, e.g. x5=x1*x2*x3")
+        return fractional_factorial(factors, generators, center=center, seed=seed)
+    if kind == "pb":
+        return plackett_burman(factors, center=center, seed=seed)
+    if kind == "ccd":
+        return central_composite(factors, alpha=alpha, center=center, blocks=blocks, seed=seed)
+    if kind == "bbd":
+        return box_behnken(factors, center=center, seed=seed)
+    if kind == "levels":
+        return levels_series(factors, levels, seed=seed)
+    raise DemcalError(f"unknown design kind {kind!r} (known: {', '.join(KINDS)})")
+
+
 def identify_generators(data: pd.DataFrame, factors: list[Factor], base: list[str]) -> list[Generator]:
     """Recover the generators of a regular two-level fraction from its table: for every factor not in
     ``base``, the product of base factors (with sign) whose coded column equals the factor's column.
