@@ -629,6 +629,15 @@ def test_the_collectors_edges_after_review(monkeypatch, tmp_path):
     run.write_status({"status": "queued", "job_id": "40_0", "submitted": time.time()})
     assert slurm.settle(run, TaskState(0, "TIMEOUT"), "17_0", tmp_path)["job_id"] == "40_0"
     assert run.status()["status"] == "queued"
+    # A task Slurm ended mid-run: its failure carries what the engine printed, not the task log's tail.
+    (run.path / "stdout.txt").write_text("LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)\nStep Atoms\n  5000 1200\n")
+    slurm.task_log(tmp_path, "40", 0).write_text("slurmstepd: error: *** JOB 40 CANCELLED DUE TO TIME LIMIT ***\n")
+    settled = slurm.settle(run, TaskState(0, "TIMEOUT"), "40_0", tmp_path)
+    assert settled["status"] == "failed" and settled["log_tail"].endswith("5000 1200")
+    # Before the engine printed anything: the task log's tail.
+    (run.path / "stdout.txt").unlink()
+    run.write_status({"status": "queued", "job_id": "40_0", "submitted": time.time()})
+    assert "TIME LIMIT" in slurm.settle(run, TaskState(0, "TIMEOUT"), "40_0", tmp_path)["log_tail"]
     logs = tmp_path / "slurm"
     slurm.withdraw(logs, "17")
     assert slurm.withdrawn(logs, "17_0") and not slurm.withdrawn(logs, "17_0", since=time.time() + 60)

@@ -7,6 +7,7 @@ reuses another build's results.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -17,6 +18,7 @@ from functools import cache
 from pathlib import Path
 
 from demcal.errors import DemcalError
+from demcal.files import atomic_write
 
 INSTALL_HINT = ("install LIGGGHTS-PUBLIC 3.8 (Debian/Ubuntu: apt-get install -y --no-install-recommends "
                 "liggghts; `make demo` and `make test` do this when run as root), or point "
@@ -69,13 +71,8 @@ def _version(binary: str) -> str:
     if isinstance(known, dict) and isinstance(known.get(key), str):
         return known[key]
     version = _ask_version(binary)
-    try:
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_name(f".{cache_file.name}.{os.getpid()}")
-        tmp.write_text(json.dumps({**(known if isinstance(known, dict) else {}), key: version}))
-        os.replace(tmp, cache_file)
-    except OSError:
-        pass  # a read-only home only costs the look-up next time
+    with contextlib.suppress(OSError):  # a read-only home only costs the look-up next time
+        atomic_write(cache_file, json.dumps({**(known if isinstance(known, dict) else {}), key: version}))
     return version
 
 

@@ -44,6 +44,9 @@ from demcal.core.cluster import (
     parse_time_limit,
 )
 from demcal.errors import DemcalError
+from demcal.execution.driver import log_tail
+from demcal.execution.rundir import RunDir
+from demcal.files import atomic_write
 
 # The mark of an array its demcal cancelled (Ctrl-C), in the log folder: <prefix><array job id>.
 WITHDRAWN = "withdrawn-"
@@ -120,11 +123,7 @@ def write_task_list(path: Path, run_dirs: Iterable[Path]) -> list[Path]:
     dirs = [Path(d).resolve() for d in run_dirs]
     for d in dirs:
         _check_path(d, "a run folder")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(f"{d}\n" for d in dirs))
-    tmp.replace(path)
+    atomic_write(Path(path), "".join(f"{d}\n" for d in dirs))
     return dirs
 
 
@@ -690,9 +689,10 @@ class SlurmBackend:
                 on_tick(running)
 
 
-def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
+def settle(run: RunDir, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
     """The final status of a run whose task has left the queue: what demcal wrote, or, when the task
-    ended before demcal could record anything, a failure with Slurm's reason (written to the folder)."""
+    ended before demcal could record anything, a failure with Slurm's reason (written to the folder)
+    and the tail of what the engine printed, else of the task's Slurm log."""
     status = run.status()
     # Done or failed, or resubmitted since (another task's): not this task's to settle.
     if status.get("status") in ("done", "failed") or str(status.get("job_id")) != job_id:
@@ -706,11 +706,7 @@ def settle(run: Any, state: TaskState | None, job_id: str, log_dir: Path) -> dic
     else:
         reason = failure_reason(state) or f"Slurm: the task ended ({state.state}) but the run has no result"
     array, task = job_id.split("_")
-    log = task_log(log_dir, array, int(task))
-    try:
-        tail = "\n".join(log.read_text(errors="replace").splitlines()[-20:])
-    except OSError:
-        tail = ""
+    tail = log_tail(run.path / "stdout.txt") or log_tail(task_log(log_dir, array, int(task)))
     data = {"status": "failed", "reason": reason, "job_id": job_id, "finished": time.time(), "responses": {},
             "log_tail": tail, "transient": state is not None and state.state in TRANSIENT_STATES,
             "attempt": int(status.get("attempt", 0)) + 1, "limit": False, "backend": "slurm"}
