@@ -201,3 +201,14 @@ def test_a_studys_own_effect_range_that_cannot_run_is_an_error_not_a_left_out_ca
     with pytest.raises(DemcalError, match=r"h\.toml \[effects\.segment_thickness\]: its design cannot run: "):
         simulate_all(settings, study, [], tmp_path / "runs", engine, None, io.StringIO())
     assert not (tmp_path / "runs").exists()
+
+
+def test_reachability_that_cannot_be_tested_says_why_instead_of_nothing(tmp_path):
+    # Two design points, neither with a simulated angle at the measured heap: no range to test against.
+    meas = measured(tmp_path, [(160, 30.0, 1.0, 5)])
+    runs = results_for({80: [27.0, 28.0]})
+    runs = pd.concat([runs, runs.assign(point_index=1, run_id=runs["run_id"] + "b")], ignore_index=True)
+    found = diagnose(comparison_table(runs, meas), ["segments"], SERIES)
+    assert found.misfit["reachability"] == [{"model_version": None, "error": "reachability: no measured condition "
+                                             "and response has a range"}]
+    assert "Reachability not tested: reachability: no measured condition and response has a range." in found.summary

@@ -96,18 +96,21 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
 
 
 def _reachability(comparison: pd.DataFrame, alpha: float) -> list[dict[str, Any]] | None:
-    """Measurements outside the range of the design's simulated means (only with several points)."""
+    """Measurements outside the range of the design's simulated means (only with several points); a
+    model version whose test cannot be formed gives a row with its `error` instead."""
     if "point_index" not in comparison or comparison["point_index"].nunique() < 2:
         return None
     out = []
     versions = comparison.groupby(MODEL_VERSION, dropna=False) if MODEL_VERSION in comparison else [(None, comparison)]
     for version, part in versions:
+        version = None if version is None or pd.isna(version) else version
         try:
             reach = misfit.reachability(part, alpha=alpha)
-        except DemcalError:
+        except DemcalError as err:
+            out.append({"model_version": version, "error": str(err)})
             continue
         for rec in reach.table.to_dict("records"):
-            out.append({"model_version": None if version is None or pd.isna(version) else version,
+            out.append({"model_version": version,
                         **{k: (_finite(v) if isinstance(v, float) else v) for k, v in rec.items()}})
     return out
 
@@ -139,7 +142,11 @@ def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str
                          "few values (the z-scores of `demcal compare` are not), which leaves this test little "
                          f"power against a gap of a few standard errors; run {FEW_SEEDS} or more seeds per "
                          "condition before reading it as a fit.")
-    reach = found["reachability"]
+    reach = [r for r in found["reachability"] or [] if "error" not in r]
+    for r in found["reachability"] or []:
+        if "error" in r:
+            lines += ["", f"Reachability{' of model ' + str(r['model_version']) if r['model_version'] else ''} "
+                      f"not tested: {r['error']}."]
     if reach:
         out = [r for r in reach if r.get("unreachable")]
         lines += ["", f"Reachability over the design: {len(out)} of {len(reach)} measurement(s) lie outside what "
