@@ -121,6 +121,9 @@ SECTIONS = {"screen": SCREEN_FIELDS, "bracket": BRACKET_FIELDS, "steepest": STEE
             "response_surface": SURFACE_FIELDS,
             "validate": VALIDATE_FIELDS, "optimise": {}}
 
+# Writes one table of a stage's folder by its file name.
+Writer = Callable[[str, pd.DataFrame], None]
+
 
 @dataclasses.dataclass
 class Uses:
@@ -527,8 +530,8 @@ def _surface_size(opts: Mapping[str, Any], k: int) -> int:
     return len(doe.make_design(opts["kind"], factors, alpha=opts["alpha"], center=opts["center"]))
 
 
-def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
-            stream: TextIO) -> None:
+def _screen(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dict[str, Any], write: Writer,
+            summary: dict[str, Any], stream: TextIO) -> None:
     names = [f.name for f in state.factors]
     gens = resolve_generators(opts["generators"], names) if opts["kind"] == "fractional" else None
     _say(stream, f"screen: {opts['kind']} design of {len(names)} factors")
@@ -571,8 +574,8 @@ def _screen(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write
                      f"noise at p < {opts['alpha']:g}: {', '.join(clear) or 'none'}")
 
 
-def _bracket(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
-             stream: TextIO) -> None:
+def _bracket(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dict[str, Any], write: Writer,
+             summary: dict[str, Any], stream: TextIO) -> None:
     assert cfg.target is not None
     _say(stream, f"bracket: {opts['levels']} levels of {', '.join(f.name for f in state.factors)} together")
     res = steps.bracket(ev, state.factors, cfg.response, cfg.target, levels=opts["levels"],
@@ -595,8 +598,8 @@ def _bracket(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
                  f"extensions, {res.refinements} refinements)")
 
 
-def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
-              stream: TextIO) -> None:
+def _steepest(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dict[str, Any], write: Writer,
+              summary: dict[str, Any], stream: TextIO) -> None:
     assert state.screen_data is not None
     fit = doe.fit(state.screen_data, state.factors, cfg.response, model="linear")
     centre = float(fit.predict_coded(np.zeros((1, len(state.factors))))[0])
@@ -628,8 +631,8 @@ def _steepest(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], wri
                  f"({cfg.response} = {float(path[cfg.response].iloc[best]):.4g})")
 
 
-def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], write: Callable, summary: dict,
-             stream: TextIO) -> None:
+def _surface(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dict[str, Any], write: Writer,
+             summary: dict[str, Any], stream: TextIO) -> None:
     ranges = {f.name: f for f in cfg.factors}
     centre = state.centre or {f.name: f.center for f in state.factors}
     factors = list(state.box or [])
@@ -671,7 +674,7 @@ def _surface(ev: Any, cfg: StageConfig, state: State, opts: dict[str, Any], writ
                  + (f", lack of fit p = {lof:.3g}" if lof is not None else ""))
 
 
-def _writer(out: Path) -> Callable[[str, pd.DataFrame], None]:
+def _writer(out: Path) -> Writer:
     def write(name: str, table: pd.DataFrame) -> None:
         atomic_write(out / name, table.to_csv(index=False))
 

@@ -94,7 +94,7 @@ class Study:
     design: dict[str, Any]
     measurements: Path | None
     targets: dict[str, float]
-    cluster: Any = None  # ClusterResources of the [cluster] section (used by --backend slurm)
+    cluster: ClusterResources = field(default_factory=ClusterResources)  # [cluster], for --backend slurm
     spec: Any = field(default=None, repr=False, compare=False)  # the experiment, from the registry
     # Design points held in memory (`with_points`) instead of the [design] section's; None: the section's.
     points: tuple[dict[str, float], ...] | None = field(default=None, repr=False)

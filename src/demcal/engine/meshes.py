@@ -19,7 +19,7 @@ from demcal.errors import DemcalError
 
 
 def tube(radius: float, height: float, z0: float = 0.0, facets: int = 64, rings: int = 8) -> meshio.Mesh:
-    """An open cylindrical tube (no caps) about the z axis from z0 to z0 + height.
+    """An open cylindrical tube (no caps) about the z axis from z0 to z0 + height (lengths in m).
 
     `rings` splits the height so no triangle is much longer than it is wide, which keeps LIGGGHTS'
     mesh neighbour lists small.
@@ -56,8 +56,8 @@ def plate(size: float, z: float = 0.0, cells: int = 8) -> meshio.Mesh:
 
 def cylinder_rod(radius: float, length: float, centre: tuple[float, float, float], axis: str = "y",
                  facets: int = 32, rings: int = 4) -> meshio.Mesh:
-    """A closed-surface-free cylinder (mantle only) of given radius and length along `axis` ('x' or 'y')
-    centred at `centre`: the supports and the indenter of the bending rig."""
+    """A closed-surface-free cylinder (mantle only) of given radius and length (m) along `axis` ('x' or
+    'y') centred at `centre` (m): the supports and the indenter of the bending rig."""
     m = tube(radius, length, z0=-length / 2.0, facets=facets, rings=rings)
     p = m.points.copy()
     if axis == "y":
@@ -82,7 +82,7 @@ def stl_text(mesh: meshio.Mesh) -> str:
 
 @cache
 def tube_stl(radius: float, height: float) -> str:
-    """ASCII STL of `tube(radius, height)`, computed once per size: a study of thousands of runs
+    """ASCII STL of `tube(radius, height)` (m), computed once per size: a study of thousands of runs
     shares a few rigs, and writing the text through meshio costs about 20 ms."""
     return stl_text(tube(radius, height))
 

@@ -91,9 +91,9 @@ class Peak:
 
 
 def peak_force(deflection: np.ndarray, force: np.ndarray, drop_fraction: float) -> Peak:
-    """Peak force, with failure defined as the force falling below (1 - drop_fraction) of the running
-    maximum. Without such a drop the largest force is returned with failed=False (the stalk did not
-    fail within the test)."""
+    """Peak force (N, at its deflection in m), with failure defined as the force falling below
+    (1 - drop_fraction) of the running maximum. Without such a drop the largest force is returned
+    with failed=False (the stalk did not fail within the test)."""
     if not 0 < drop_fraction < 1:
         raise CurveError(f"failure drop_fraction must be in (0, 1), got {drop_fraction}")
     force = np.asarray(force, dtype=float)

@@ -83,7 +83,8 @@ def union_volume(centres: tuple[float, ...], radii: tuple[float, ...], samples: 
 
 @cache
 def seed_clump(length: float, width: float, thickness: float, spheres: int) -> SeedClump:
-    """The clump of `spheres` spheres for a seed of the given size (see the module rule)."""
+    """The clump of `spheres` spheres for a seed of the given length, width and thickness (m; see the
+    module rule)."""
     if not MIN_SPHERES <= spheres <= MAX_SPHERES:
         raise DemcalError(f"seed_spheres: {spheres} spheres; a seed clump has {MIN_SPHERES} to {MAX_SPHERES}")
     if not length >= width >= thickness > 0:
