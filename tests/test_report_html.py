@@ -18,8 +18,8 @@ from demcal.diagnosis.compare import comparison_table, load_measurements
 from demcal.errors import DemcalError
 from demcal.execution.runner import read_results
 from demcal.experiments import EXPERIMENTS, load_study
-from demcal.report.build import write_report
 from demcal.report.data import MISSING, MISSING_NOTE, fmt, gather
+from demcal.report.study_page import write_report
 
 MEASURED = "experiment,replicate,response,value\nrepose,1,repose_angle_deg,39.08\nrepose,2,repose_angle_deg,38.2\n" \
            "repose,3,repose_angle_deg,40.1\n"

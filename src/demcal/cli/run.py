@@ -35,7 +35,7 @@ from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
 from demcal.files import atomic_write
-from demcal.report.build import write_report
+from demcal.report.study_page import write_report
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

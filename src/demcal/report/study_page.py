@@ -1,5 +1,5 @@
-"""A study's report before it is laid out: the tables gathered once (`data.gather`) and the figures
-drawn once (`figures`), which both formats lay out."""
+"""A study's report: the tables gathered once (`data.gather`) and the figures drawn once (`figures`),
+laid out as the self-contained HTML page (`html`) and the Markdown (`markdown`) and written."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from demcal.core.study import Study
+from demcal.files import atomic_write
+from demcal.report import html, markdown
 from demcal.report.data import Group, ReportData, gather
 from demcal.report.figures import Figure, comparison_figure, condition_figures
 
@@ -37,3 +39,14 @@ def build(study: Study, base: Path, measurements: Path | None = None) -> Report:
         figures, problems = condition_figures(data, group, out)
         sections.append(Section(group, figures, problems))
     return Report(data, sections, comparison_figure(data, out))
+
+
+def write_report(study: Study, base: Path, measurements: Path | None = None) -> dict[str, Path]:
+    """Write base/report/report.html (self-contained), report.md and their PNG figures; return the
+    paths of the two pages by format."""
+    report = build(study, base, measurements)
+    out = base / "report"
+    paths = {"html": out / "report.html", "markdown": out / "report.md"}
+    atomic_write(paths["markdown"], markdown.render(report))
+    atomic_write(paths["html"], html.render(report))
+    return paths
