@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from demcal.diagnosis import misfit
+from demcal.diagnosis import misfit, plots
 from demcal.diagnosis.compare import MODEL_VERSION
 from demcal.diagnosis.misfit import MIN_LEVELS
 from demcal.errors import DemcalError
@@ -170,40 +170,6 @@ def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str
     return "\n".join(lines) + "\n"
 
 
-def _plot(comparison: pd.DataFrame, conditions: Sequence[str], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    responses = list(dict.fromkeys(comparison["response"]))
-    x_name = next((c for c in conditions if comparison[c].nunique() > 1), None)
-    fig, axes = plt.subplots(2, len(responses), figsize=(5.5 * len(responses), 7), squeeze=False)
-    for i, response in enumerate(responses):
-        part = comparison[comparison["response"] == response]
-        x = part[x_name].to_numpy(dtype=float) if x_name else np.arange(len(part), dtype=float)
-        top, bottom = axes[0][i], axes[1][i]
-        top.errorbar(x, part["meas_mean"], yerr=part["meas_se"].fillna(0), fmt="s", color="k", capsize=4,
-                     label="measured (mean ± se over replicates)")
-        top.errorbar(x, part["sim_mean"], yerr=part["sim_se"].fillna(0), fmt="o", color="tab:blue", capsize=4,
-                     label="simulated (mean ± se over seeds)")
-        top.set_ylabel(response)
-        top.legend(fontsize=8)
-        top.set_title(f"{response}: measured and simulated")
-        bottom.axhline(0.0, color="0.5", lw=1)
-        bottom.plot(x, part["z_score"], "o", color="tab:red")
-        bottom.axhspan(-2, 2, color="0.9", zorder=0, label="|z| < 2")
-        bottom.set_ylabel("z = (sim - meas) / se")
-        bottom.set_xlabel(x_name or "measured condition")
-        bottom.legend(fontsize=8)
-        if not x_name:
-            for ax in (top, bottom):
-                ax.set_xticks(x)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def write_diagnosis(diagnosis: Diagnosis, conditions: Sequence[str], folder: Path) -> dict[str, Path]:
     """Write residuals.csv, misfit.json, summary.md and residuals.png into `folder`."""
     paths = {"residuals": folder / "residuals.csv", "misfit": folder / "misfit.json",
@@ -211,5 +177,5 @@ def write_diagnosis(diagnosis: Diagnosis, conditions: Sequence[str], folder: Pat
     atomic_write(paths["residuals"], diagnosis.residuals.to_csv(index=False))
     atomic_write(paths["misfit"], json.dumps(json_ready(diagnosis.misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary"], diagnosis.summary)
-    _plot(diagnosis.residuals, conditions, paths["plot"])
+    plots.plot_comparison(diagnosis.residuals, conditions, paths["plot"])
     return paths

@@ -27,7 +27,7 @@ from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
-from demcal.diagnosis import misfit, power
+from demcal.diagnosis import misfit, plots, power
 from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
 from demcal.diagnosis.compare import (
     load_study_measurements,
@@ -205,8 +205,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
                                                    intervals, options, units))
     after = found.scored[focus].calibration.residuals if focus else None
-    plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions, paths["residuals.png"])
-    plot_power(detect, paths["power.png"], alpha)
+    plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
+                         paths["residuals.png"])
+    plots.plot_power(detect, paths["power.png"], alpha)
     return paths
 
 
@@ -376,115 +377,6 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
 
 def _pct(value: float) -> str:
     return f"{100 * value:.0f}%" if math.isfinite(value) else "-"
-
-
-def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, best: str | None,
-                   conditions: Sequence[str], path: Path) -> None:
-    """Measured vs simulated (calibrated) against the first varied condition, per response: the
-    current model and, beside it, the best candidate; below, the z-scores of the current model."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    responses = sorted(before["response"].unique())
-    cond = next((c for c in conditions if before[c].nunique() > 1), conditions[0] if conditions else None)
-    # One condition axis for every response, so that a response measured at fewer levels is drawn
-    # where its levels lie in the series, and the side-by-side offsets are alike in every panel.
-    fig, axes = plt.subplots(2, len(responses), figsize=(5.5 * len(responses), 7), squeeze=False, sharex=True)
-    every = before[cond].to_numpy(dtype=float) if cond else np.zeros(1)
-    span = float(every.max() - every.min()) or (abs(float(every.max())) or 1.0)
-    axes[0][0].set_xlim(every.min() - 0.1 * span, every.max() + 0.1 * span)
-    for i, response in enumerate(responses):
-        top, bottom = axes[0][i], axes[1][i]
-        part = before[before["response"] == response]
-        x = part[cond].to_numpy(dtype=float) if cond else np.zeros(len(part))
-        top.errorbar(x, part["meas_mean"], yerr=part["meas_se"], fmt="s", color="k", capsize=4,
-                     label="measured (mean ± se)")
-        top.errorbar(x - 0.015 * span, part["sim_mean"], yerr=part["sim_se"], fmt="o", color="tab:blue", capsize=3,
-                     label=f"simulated, {name} (calibrated)")
-        if after is not None:
-            other = after[after["response"] == response]
-            top.errorbar(other[cond].to_numpy(dtype=float) + 0.015 * span if cond else np.zeros(len(other)),
-                         other["sim_mean"], yerr=other["sim_se"], fmt="^", color="tab:green", capsize=3,
-                         label=f"simulated, + {best} (calibrated)")
-        top.set_ylabel(response)
-        top.set_title(f"{response}: measured and simulated")
-        top.legend(fontsize=7)
-        bottom.axhspan(-2, 2, color="0.9", zorder=0, label="|z| < 2")
-        bottom.axhline(0, color="0.5", lw=1)
-        bottom.plot(x, part["z_score"], "o", color="tab:blue", label=name)
-        if after is not None:
-            bottom.plot(other[cond].to_numpy(dtype=float) if cond else np.zeros(len(other)), other["z_score"], "^",
-                        color="tab:green", label=f"+ {best}")
-        bottom.set_xlabel(cond or "condition")
-        bottom.set_ylabel("z = (sim - meas) / noise")
-        bottom.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
-    """The probability that the diagnosis finds each candidate against the value of its parameter
-    (`search.detection`), one panel per candidate, the threshold level and the absent value marked (where
-    the probability is the tests' false-alarm rate, at most `alpha`); green, the estimate with more
-    measurements per condition."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
-    factor = power.replicates_factor(detect)
-    more, detect = detect[factor > 1], detect[factor == 1]
-    groups = list(detect.groupby(["effect", "parameter"], sort=False))
-    fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(4.2 * max(1, len(groups)), 3.6), squeeze=False)
-    for ax, ((name, parameter), part) in zip(axes[0], groups, strict=False):
-        if parameter:
-            off = float(part["absent_at"].iloc[0])
-            label = "95% lower bound to estimate"
-            for x, est, low in _sides_from(part, off, ("power", "power_at_least"), alpha):
-                ax.fill_between(x, low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
-                ax.plot(x, est, "o-", color="tab:blue", ms=3)
-                label = None
-            for (k, extra), dash in zip(more[(more["effect"] == name) & (more["parameter"] == parameter)]
-                                        .groupby("replicates_factor"), ("--", "-."), strict=False):
-                lbl = f"{k:g} x the measurements (estimate)"
-                for x, est in _sides_from(extra, off, ("power",), alpha):
-                    ax.plot(x, est, dash, color="tab:green", lw=1.2, label=lbl)
-                    lbl = None
-            ax.axvline(off, color="0.5", ls=":", label="absent")
-            ax.set_xlabel(parameter)
-            # A few ticks, small values with a common power of ten: 0.0018 to 0.0024 m would run together. Plain
-            # text, not mathtext, whose STIX fonts a font cache built by another matplotlib may lack.
-            ax.xaxis.set_major_locator(MaxNLocator(5))
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useMathText=False)
-        else:
-            ax.bar([0], part["power"], color="tab:blue", alpha=0.3, label="estimate")
-            ax.bar([0], part["power_at_least"], color="tab:blue", label="95% lower bound")
-            ax.set_xticks([0], ["switched on"])
-        ax.axhline(power.LEVEL, color="tab:red", ls="--", lw=1, label=f"{power.LEVEL:.0%}")
-        ax.set_ylim(0, 1.02)
-        ax.set_title(name)
-        ax.set_ylabel("probability its misfit is seen")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str], start: float
-                ) -> list[tuple[np.ndarray, ...]]:
-    """Per side of the absent value `off` holding rows of `part`: the values from `off` outwards and each
-    of `columns` along them, each drawn from `start` (the false-alarm rate) at `off`."""
-    out = []
-    for side in (part[part["value"] < off], part[part["value"] > off]):
-        if len(side):
-            x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
-            order = np.argsort(np.abs(x - off))
-            out.append((x[order], *(np.concatenate([[start], side[c].to_numpy(dtype=float)])[order] for c in columns)))
-    return out
 
 
 def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], obs: pd.DataFrame, root: Path,
@@ -677,7 +569,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
     ladder = lad.write_rung(base, row)
     first = ladder.iloc[0]["model"]
     first_res = pd.read_csv(_rung_file(base, first)) if _rung_file(base, first).exists() else None
-    lad.plot_ladder(ladder, first_res, cal.residuals, study.varied_conditions, base / "ladder.png")
+    plots.plot_ladder(ladder, first_res, cal.residuals, study.varied_conditions, base / "ladder.png")
     text = (f"model {after.current_label}: " + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items())
             + f"; chi2 {cal.chi2:.3g} on {cal.dof} dof (was {before.current.calibration.chi2:.3g} on "
             f"{before.current.calibration.dof}), held-out RMSE {after.current.held_out_rmse:.3g} (z units; was "
