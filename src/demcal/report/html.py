@@ -18,7 +18,7 @@ from demcal.report.data import MISSING, fmt
 from demcal.report.figures import Figure
 
 if TYPE_CHECKING:
-    from demcal.report.study_page import Report
+    from demcal.report.content import Report
 
 TEMPLATE = "report.html.j2"
 

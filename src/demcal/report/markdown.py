@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 from demcal.report.data import Table, fmt
 
 if TYPE_CHECKING:
-    from demcal.report.study_page import Report
+    from demcal.report.content import Report
 
 
 def table(t: Table) -> list[str]:
