@@ -457,7 +457,7 @@ DOE_CASES = [
     doe("doe-analyze-data-not-utf8", ANALYZE, "d.csv", data=TWO.encode() + b"0,0,1\xe9\n"),
     doe("doe-analyze-data-nul", ANALYZE, "d.csv", data=TWO + "0,0,1\x00\n"),
     doe("doe-analyze-no-response", [*ANALYZE[:6], "z", *ANALYZE[7:]], "'z'"),
-    doe("doe-analyze-text-cell", ANALYZE, "'y'", "row 8", data=TWO + "0,0,high\n"),
+    doe("doe-analyze-text-cell", ANALYZE, "'y'", "line 9", data=TWO + "0,0,high\n"),
     doe("doe-analyze-inf-cell", ANALYZE, "'y'", "infinite", data=TWO + "0,0,inf\n"),
     doe("doe-analyze-reduce-two", [*ANALYZE, "--reduce", "2"], "--reduce"),
     doe("doe-analyze-reduce-nan", [*ANALYZE, "--reduce", "nan"], "--reduce"),
