@@ -223,6 +223,10 @@ def test_a_repeated_design_point_is_compared_as_one_point_with_all_its_replicate
      r"line 3 value: force_at_deflection_N = -0.6 is outside its physical range \[0, inf\)"),
     ("repose", "experiment,segments,response,mean,sd,n\nrepose,160,repose_angle_deg,120,3,10\n",
      r"line 2 mean: repose_angle_deg = 120 is outside its physical range \[0, 90\]"),
+    # A stiffness ends in _m too, yet is no length: 500 N/m passes, -5 does not.
+    ("bending", "experiment,span,replicate,response,value\nbending,0.1,1,slope_N_per_m,500\n"
+                "bending,0.1,2,slope_N_per_m,-5\n",
+     r"line 3 value: slope_N_per_m = -5 is outside its physical range \[0, inf\)"),
     # A heap height in mm: 21 for 0.021 m.
     ("repose", "experiment,replicate,response,value\nrepose,1,heap_height_m,0.021\nrepose,2,heap_height_m,21\n",
      r"line 3 value: heap_height_m = 21 is outside its physical range \[0, 10\]"),

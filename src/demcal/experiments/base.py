@@ -104,10 +104,10 @@ class Experiment:
         misfit."""
         if response.endswith("_deg"):
             return 0.0, 90.0
+        if response.endswith(("_N", "_N_per_m", "_s")):  # before `_m`, which `_N_per_m` also ends in
+            return 0.0, math.inf
         if response.endswith("_m"):
             return 0.0, 10.0
-        if response.endswith(("_N", "_N_per_m", "_s")):
-            return 0.0, math.inf
         if "fraction" in response.split("_"):
             return 0.0, 1.0
         return None
