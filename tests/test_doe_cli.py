@@ -446,3 +446,18 @@ def test_a_bad_cell_is_named_by_its_line_in_the_file(tmp_path, capsys):
                "--out", str(tmp_path / "fit")])
     assert rc == 2
     assert "column 'y' has a non-numeric cell 'abc' in line 6" in capsys.readouterr().err
+
+
+def test_a_results_table_names_the_line_of_its_own_row_and_a_comment_after_the_cells(tmp_path, capsys):
+    # The unfinished run of line 2 is left out; the bad cell stays on line 5, not the 4th kept row.
+    src = _bad_table(tmp_path, "run_id,status,x1,x2,y\na,failed,-1,-1,\nb,done,1,-1,2\nc,done,-1,1,3\n"
+                               "d,done,1,abc,4\ne,done,1,1,5  # the last corner\n")
+    rc = main(["doe", "analyze", src, "--factors", "x1,x2", "--response", "y", "--model", "linear",
+               "--out", str(tmp_path / "fit")])
+    assert rc == 2
+    assert "column 'x2' has a non-numeric cell 'abc' in line 5" in capsys.readouterr().err
+    # A row with more cells than the header, below blank lines: pandas' line, counted in the file.
+    wide = _bad_table(tmp_path, "\n\n\nx1,y\n1,2\n1,2,3\n")
+    assert main(["doe", "analyze", wide, "--factors", "x1", "--response", "y", "--model", "linear",
+                 "--out", str(tmp_path / "fit2")]) == 2
+    assert "in line 6, saw 3" in capsys.readouterr().err

@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import re
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -68,7 +69,8 @@ def one_line(err: BaseException) -> str:
 def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFrame:
     """A CSV file with a header line, every cell as stripped text; the index is each row's line number.
 
-    Blank lines (and with `comments`, lines starting with `#`) are left out but counted. Raises
+    Blank lines are left out but counted; with `comments`, so is everything from a `#` to the end of
+    its line (a whole line's comment or one after the cells). Raises
     DemcalError (naming the file) as `read_text_file` does, and when the file is empty, a row has more
     cells than the header, or a column name is empty or repeated.
     """
@@ -77,7 +79,7 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
     text = read_text_file(path, what)
     lines = text.splitlines()
     if comments:
-        lines = ["" if line.lstrip().startswith("#") else line for line in lines]
+        lines = [line.split("#", 1)[0] for line in lines]
     # pandas finds no columns above a leading blank line, so those lines are counted here instead.
     skip = next((i for i, line in enumerate(lines) if line.strip()), len(lines))
     text = "\n".join(lines[skip:])
@@ -87,7 +89,9 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
         raw = pd.read_csv(io.StringIO(text), header=None, dtype=str, keep_default_na=False,
                           skip_blank_lines=False)
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
-        raise DemcalError(f"{path}: {what} is not a CSV table: {one_line(err)}") from None
+        # pandas counts the lines of the text it was given, below the blank ones left out.
+        why = re.sub(r"\bline (\d+)", lambda m: f"line {int(m.group(1)) + skip}", one_line(err))
+        raise DemcalError(f"{path}: {what} is not a CSV table: {why}") from None
     raw = raw.fillna("").apply(lambda col: col.str.strip())
     raw.index = raw.index + 1 + skip  # line numbers, counted from 1
     raw = raw[(raw != "").any(axis=1)]

@@ -80,6 +80,8 @@ def _data(path: str, response: str) -> pd.DataFrame:
               f"{response} left out; {int(keep.sum())} rows analysed", file=sys.stderr)
     out = data[keep].reset_index(drop=True)
     out.attrs.update(data.attrs)
+    if "lines" in data.attrs:  # each kept row keeps its own line of the file
+        out.attrs["lines"] = [line for line, k in zip(data.attrs["lines"], keep, strict=True) if k]
     return out
 
 
