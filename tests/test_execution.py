@@ -206,3 +206,12 @@ def test_the_eta_counts_down_between_finished_runs(monkeypatch):
     clock[0] += 100.0
     bar.update(label="running")
     assert "ETA 0 s" in out.getvalue().splitlines()[-1]  # overdue: not negative
+
+
+def test_a_log_that_cannot_be_read_gives_an_empty_tail_not_an_error(tmp_path):
+    # A failure's record (here: a Slurm task's, settled by the collector) never waits on its log.
+    from demcal.execution.driver import log_tail
+
+    assert log_tail(tmp_path) == "" and log_tail(tmp_path / "missing.txt") == ""
+    (tmp_path / "log.txt").write_text("".join(f"line {i}\n" for i in range(50)))
+    assert log_tail(tmp_path / "log.txt", lines=2) == "line 48\nline 49"

@@ -102,12 +102,14 @@ def wanted(status: Mapping[str, Any], retry_failed: bool = False) -> bool:
 
 
 def log_tail(path: Path, lines: int = TAIL_LINES) -> str:
+    """The last `lines` lines of a log, or "" when it cannot be read (missing, a folder, no access):
+    a failure's record never waits on its log."""
     try:
         with open(path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
             fh.seek(max(0, fh.tell() - 8192))
             return "\n".join(fh.read().decode(errors="replace").splitlines()[-lines:])
-    except FileNotFoundError:
+    except OSError:
         return ""
 
 
