@@ -212,3 +212,10 @@ def test_reachability_that_cannot_be_tested_says_why_instead_of_nothing(tmp_path
     assert found.misfit["reachability"] == [{"model_version": None, "error": "reachability: no measured condition "
                                              "and response has a range"}]
     assert "Reachability not tested: reachability: no measured condition and response has a range." in found.summary
+
+
+def test_a_condition_without_runs_does_not_hide_the_single_seed_warning(tmp_path):
+    meas = measured(tmp_path, [(s, 30.0, 1.0, 5) for s in (80, 160, 240, 320, 400)])
+    comparison = comparison_table(results_for({80: [27.0], 160: [33.5], 240: [28.0], 320: [32.0]}), meas)
+    found = diagnose(comparison, ["segments"], SERIES)
+    assert found.misfit["groups"][0]["fewest_seeds"] == 1 and "rest on a single seed" in found.summary

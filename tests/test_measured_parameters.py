@@ -161,6 +161,11 @@ def test_the_live_confirmation_counts_the_measurement_as_the_calibration_does():
     both = confirmed_misfit(runs, obs, ["c"], {"p": 0.4}, {"p": (0.3, 0.05), "q": (1.0, 1.0)})
     assert both["confirmed_chi2"] == pytest.approx(2 * mapped**2 + 4.0)
     assert both["confirmed_dof"] == 2
+    # A condition run on one seed against a measurement of unknown noise has no z: it adds to neither.
+    one = pd.concat([runs, pd.DataFrame({"c": [3.0], "r": [10.8]})], ignore_index=True)
+    third = pd.concat([obs, pd.DataFrame({"c": [3.0], "response": ["r"], "meas_mean": [11.0],
+                                          "meas_se": [math.nan]})], ignore_index=True)
+    assert confirmed_misfit(one, third, ["c"], {"p": 0.4}) == plain
 
 
 def test_a_true_model_confirmed_against_few_replicates_reads_as_within_noise_on_average():

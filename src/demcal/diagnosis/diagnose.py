@@ -89,8 +89,10 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
                                "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha)}
     found["trends"] = misfit.trends_per_response(rows, varied, alpha)
+    # Over the conditions that were simulated at all: one without runs has no z to judge.
     seeds = pd.to_numeric(rows.get("sim_n", pd.Series(dtype=float)), errors="coerce")
-    found["fewest_seeds"] = int(seeds.min()) if seeds.notna().any() else None
+    seeds = seeds[seeds > 0]
+    found["fewest_seeds"] = int(seeds.min()) if len(seeds) else None
     found["mean_abs_z"] = _finite(float(np.nanmean(np.abs(z)))) if np.isfinite(z).any() else None
     return found
 

@@ -411,11 +411,12 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
         rows.append({"response": row["response"], "sim_mean": mean, "sim_sd": sd, "sim_se": se, "sim_n": n,
                      **{k: row.get(k, math.nan) for k in ("meas_mean", "meas_sd", "meas_se", "meas_n")}})
     prior_chi2, known = measured_chi2(values, measured)
-    dof = len(rows) + known - len(values)
     if not rows:
-        return {"confirmed_chi2": math.nan, "confirmed_dof": dof, "confirmed_p": math.nan}
+        return {"confirmed_chi2": math.nan, "confirmed_dof": known - len(values), "confirmed_p": math.nan}
     table = pd.DataFrame(rows)
     table["z_score"] = z_scores(table["sim_mean"] - table["meas_mean"], table["sim_se"], table["meas_se"])
+    # A row whose two noises are both unknown has no z: chi2 leaves it out, and so does its dof.
+    dof = int(np.isfinite(table["z_score"]).sum()) + known - len(values)
     chi2 = misfit.chi_square(table).statistic + prior_chi2
     p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}

@@ -18,6 +18,7 @@ is refused rather than pooled.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -283,7 +284,10 @@ def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alph
             continue
         out += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
                  "p_value": t.p_value} for t in result.trends]
-    tested = [row for row in out if "p_value" in row]
+    tested = [row for row in out if "p_value" in row and np.isfinite(row["p_value"])]
+    for row in out:
+        if "p_value" in row:
+            row.update(p_holm=math.nan, significant=False)
     if tested:
         for row, p in zip(tested, holm([row["p_value"] for row in tested]), strict=True):
             row.update(p_holm=float(p), significant=bool(p < alpha))
