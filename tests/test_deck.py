@@ -72,4 +72,6 @@ def test_an_installed_package_carries_every_template_and_finds_it_without_a_chec
     assert shipped == {p.name for p in (root / "templates").iterdir() if p.is_file()}
     monkeypatch.delenv("DEMCAL_TEMPLATES", raising=False)
     monkeypatch.setattr(deck, "_SOURCE_TEMPLATES", tmp_path / "no-checkout")
+    # This checkout is installed editable: its record lists no templates, so the prefix's share/ it is.
+    # (A wheel installed under another prefix, as --user does, is found through its record: checked by hand.)
     assert deck.template_dir() == Path(sys.prefix) / "share" / "demcal" / "templates"

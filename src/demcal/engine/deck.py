@@ -24,17 +24,32 @@ SAFE_STRING = re.compile(r"[A-Za-z0-9_./+-]*")  # matched whole (fullmatch): no 
 
 
 _SOURCE_TEMPLATES = Path(__file__).resolve().parents[3] / "templates"
-_INSTALLED_TEMPLATES = Path(sys.prefix) / "share" / "demcal" / "templates"
+INSTALLED = "share/demcal/templates"  # pyproject.toml's data-files: under the install's prefix
+
+
+@cache
+def _installed_templates() -> Path:
+    """Where the installed distribution put its templates (a system, venv or --user prefix alike), as
+    its record of files says; <sys.prefix>/share/demcal/templates when it lists none."""
+    from importlib import metadata
+
+    try:
+        files = metadata.files("demcal") or []
+    except metadata.PackageNotFoundError:
+        files = []
+    for f in files:
+        if f.as_posix().endswith(f"{INSTALLED}/{f.name}") and f.name.endswith(".j2"):
+            return Path(str(f.locate())).parent
+    return Path(sys.prefix) / INSTALLED
 
 
 def template_dir() -> Path:
     """The templates folder: $DEMCAL_TEMPLATES, else `templates/` at the top of the source tree (a
-    checkout, installed editable), else the copy an installed package carries (pyproject.toml's
-    data-files, under <prefix>/share/demcal/templates)."""
+    checkout, installed editable), else the copy an installed package carries (`INSTALLED`)."""
     env = os.environ.get("DEMCAL_TEMPLATES")
     if env:
         return Path(env)
-    return _SOURCE_TEMPLATES if _SOURCE_TEMPLATES.is_dir() else _INSTALLED_TEMPLATES
+    return _SOURCE_TEMPLATES if _SOURCE_TEMPLATES.is_dir() else _installed_templates()
 
 
 @cache
