@@ -158,7 +158,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
     cur = found.current.calibration
     v = found.verdict
-    reach = reachability(found.surrogates[found.current_label], found.observations)
+    reach = reachability(found.surrogates[found.current_label], found.observations, alpha=alpha)
     focus = found.focus
     intervals = found.intervals()
     paths = {name: folder / name for name in ("residuals.csv", "candidates.csv", "verdict.json", "bias.csv", "asks.csv",
