@@ -199,6 +199,16 @@ def test_holm_matches_the_textbook_step_down():
     assert holm(p) == pytest.approx(multipletests(p, method="holm")[1])
 
 
+def test_holm_leaves_a_missing_p_value_out_of_the_family():
+    from statsmodels.stats.multitest import multipletests
+
+    p = [0.01, np.nan, 0.03, 0.2]
+    adjusted = holm(p)
+    assert np.isnan(adjusted[1])
+    assert adjusted[[0, 2, 3]] == pytest.approx(multipletests([0.01, 0.03, 0.2], method="holm")[1])
+    assert np.isnan(holm([np.nan, np.nan])).all() and len(holm([])) == 0
+
+
 def test_reachability_flags_a_measurement_outside_every_design_point():
     rows = []
     for point, (a, b) in enumerate([(30.0, 20.0), (35.0, 24.0)]):

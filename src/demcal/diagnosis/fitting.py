@@ -543,8 +543,5 @@ def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, l
     table = pd.DataFrame(rows)
     if table.empty:
         return table.assign(p_holm=[], unreachable=[])
-    p = table["p_value"].to_numpy(dtype=float)
-    known = np.isfinite(p)
-    p_holm = np.full(len(p), np.nan)
-    p_holm[known] = holm(p[known])
-    return table.assign(p_holm=p_holm, unreachable=known & (p_holm < alpha))
+    p_holm = holm(table["p_value"].to_numpy(dtype=float))
+    return table.assign(p_holm=p_holm, unreachable=p_holm < alpha)

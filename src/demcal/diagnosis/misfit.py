@@ -18,7 +18,6 @@ is refused rather than pooled.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -194,13 +193,14 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:
-    """Holm's step-down adjusted p-values (family-wise error control without assumptions)."""
+    """Holm's step-down adjusted p-values (family-wise error control without assumptions). A NaN
+    p-value (a test that could not be formed) stays NaN and does not count in the family."""
     p = np.asarray(p_values, dtype=float)
-    order = np.argsort(p)
-    m = len(p)
-    adjusted = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * p[order]))
-    out = np.empty(m)
-    out[order] = adjusted
+    out = np.full(len(p), np.nan)
+    known = np.flatnonzero(np.isfinite(p))
+    order = known[np.argsort(p[known])]
+    m = len(order)
+    out[order] = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * p[order]))
     return out
 
 
@@ -284,13 +284,9 @@ def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alph
             continue
         out += [{"response": response, "variable": t.variable, "slope": t.slope, "se": t.se,
                  "p_value": t.p_value} for t in result.trends]
-    tested = [row for row in out if "p_value" in row and np.isfinite(row["p_value"])]
-    for row in out:
-        if "p_value" in row:
-            row.update(p_holm=math.nan, significant=False)
-    if tested:
-        for row, p in zip(tested, holm([row["p_value"] for row in tested]), strict=True):
-            row.update(p_holm=float(p), significant=bool(p < alpha))
+    tested = [row for row in out if "p_value" in row]
+    for row, p in zip(tested, holm([row["p_value"] for row in tested]), strict=True):
+        row.update(p_holm=float(p), significant=bool(p < alpha))
     return out
 
 
@@ -345,15 +341,11 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     with np.errstate(divide="ignore", invalid="ignore"):
         z = gap / se
     p = stats.norm.sf(z)
-    known = np.isfinite(p)
-    p_holm = np.full(len(p), np.nan)
-    flagged = np.zeros(len(p), dtype=bool)
-    if known.any():
-        p_holm[known] = holm(p[known])
-        flagged[known] = p_holm[known] < alpha
+    p_holm = holm(p)
+    flagged = p_holm < alpha  # NaN compares False: an unjudged measurement is never flagged
     table = table.assign(gap=gap, z=z, p_value=p, p_holm=p_holm, unreachable=flagged)
     return Reachability(table, alpha, int(flagged.sum()),
-                        float(np.nanmin(p_holm)) if known.any() else float("nan"))
+                        float(np.nanmin(p_holm)) if np.isfinite(p_holm).any() else float("nan"))
 
 
 def parameter_drift(predict: Callable[[np.ndarray], np.ndarray], measured: Sequence[float], se: Sequence[float],
