@@ -48,11 +48,13 @@ def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
     # measurements. Reading the drop from chi2 tables (half chi2_1, the effect absent at an end of its
     # range) holds for exact surfaces only: with the noisy ones the effect's fit follows its surfaces'
     # own error, and it rejected 37 % of the trials at 0.1 when this test was written (the drawn null
-    # 9 %). The standard errors are known here; estimated ones are the next test's.
+    # 9 %). The standard errors are known here; estimated ones are the next test's. Each trial seeds its
+    # own draws, so the rate is not that of one draw of the null distribution shared by every trial
+    # (measured: 19 and 27 of 300 at 0.1, exact and noisy surfaces; with seed 0 throughout, 29 and 27).
     rng = np.random.default_rng(5)
     drawn, tabled = [], []
-    for _ in range(300):
-        drop, p = likelihood_ratio_test(effect_surrogate(rng, run_sd, 3), measured(rng), {"p": 0.0})
+    for trial in range(300):
+        drop, p = likelihood_ratio_test(effect_surrogate(rng, run_sd, 3), measured(rng), {"p": 0.0}, seed=trial)
         drawn.append(p)
         tabled.append(0.5 * stats.chi2.sf(drop, 1) if drop > 0 else 1.0)
     rate = float(np.mean(np.array(drawn) < 0.1))
@@ -66,10 +68,43 @@ def test_the_test_holds_its_rate_when_the_standard_errors_come_from_four_replica
     # Each condition's standard error estimated from 4 replicates (3 degrees of freedom): a condition
     # whose replicates happen to agree looks far more certain than it is. When the likelihood took the
     # standard errors as known and the draws kept them, this rejected 17 % at 0.1 (binomial sd 1.7 %);
-    # with the Student-t likelihood and the variances redrawn in each set, 8 % (docs/diagnosis.md, item 4).
+    # with the Student-t likelihood and the variances redrawn in each set, 8 % (docs/diagnosis.md, item 4;
+    # 24 of 300 with each trial's draws seeded apart).
     rng = np.random.default_rng(5)
-    ps = [likelihood_ratio_test(effect_surrogate(rng, 0.01, 3), measured_on_replicates(rng, 4), {"p": 0.0})[1]
-          for _ in range(300)]
+    ps = [likelihood_ratio_test(effect_surrogate(rng, 0.01, 3), measured_on_replicates(rng, 4), {"p": 0.0},
+                                seed=trial)[1]
+          for trial in range(300)]
+    assert 0.05 <= float(np.mean(np.array(ps) < 0.1)) <= 0.15
+
+
+BASE_SLOPES = {1.0: 2.0, 2.0: 1.0, 3.0: 1.5, 4.0: -0.5}  # response change per unit of the base parameter t
+
+
+def base_and_effect_surrogate(rng: np.random.Generator) -> Surrogate:
+    """A model with a base parameter t in [0, 1] and the effect p in [0, 1] (absent at 0), four
+    conditions, fitted on nearly exact runs (3 seeds at each of 5 x 5 levels)."""
+    rows = [{"t": t, "p": p, "c": c, "r": 10 + BASE_SLOPES[c] * t + SLOPES.get(c, 0.8) * p + rng.normal(0, 0.01)}
+            for c in BASE_SLOPES for t in np.linspace(0, 1, 5) for p in np.repeat(np.linspace(0, 1, 5), 3)]
+    return Surrogate().fit(pd.DataFrame(rows), {"t": (0.0, 1.0), "p": (0.0, 1.0)}, ["c"], ["r"])
+
+
+def test_with_a_base_parameter_the_drop_is_never_negative_and_the_rate_is_nominal():
+    # Calibrating the effect too can only lower -2 log L, so the drop is >= 0. When the null and the
+    # alternative were calibrated on two unrelated grids (101 levels of t against 44 x 44 of t and p),
+    # the null's finer grid often found a lower minimum than the alternative could: the drop fell below
+    # 0 in 49 % of these right models (truth t = 0.37, between grid levels), by up to 0.09. On nested
+    # grids none is, and the test rejected 18 of 200 at 0.1 (the unrelated grids 20).
+    rng = np.random.default_rng(11)
+    drops, ps = [], []
+    for trial in range(200):
+        truth = {c: 10 + slope * 0.37 for c, slope in BASE_SLOPES.items()}
+        obs = pd.DataFrame({"c": list(truth), "response": "r", "meas_se": MEAS_SE,
+                            "meas_mean": np.array(list(truth.values())) + rng.normal(0, MEAS_SE, len(truth))})
+        drop, p = likelihood_ratio_test(base_and_effect_surrogate(rng), obs, {"p": 0.0}, draws=200, seed=trial)
+        drops.append(drop)
+        ps.append(p)
+    assert min(drops) >= -1e-9
+    # binomial(200, 0.1): sd 0.021.
     assert 0.05 <= float(np.mean(np.array(ps) < 0.1)) <= 0.15
 
 

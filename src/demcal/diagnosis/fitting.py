@@ -380,14 +380,24 @@ LR_GRID = 2000
 LR_BATCH, LR_EXCEED = 50, 10
 
 
-def _grid(surrogate: Surrogate, fixed: Mapping[str, float]) -> np.ndarray:
-    """Parameter values (SI) on a regular grid over the ranges, `fixed` held: m x parameters."""
+def _grids(surrogate: Surrogate, fixed: Mapping[str, float]) -> dict[str, np.ndarray]:
+    """The likelihood-ratio test's two grids of parameter values (SI; m x parameters): `alt`, regular
+    over the ranges (about `LR_GRID` points) with each fixed value among its parameter's levels, and
+    `null`, its slice at the fixed values. The null grid is a subset of the alternative's, so the drop
+    between their minima is never negative: on two unrelated grids (101 levels against 44 x 44) the
+    alternative often missed the null's best point, and a drop came out below 0 in 44 % of right
+    models, which made the test blind at the levels the verdict uses."""
+    levels = max(5, min(101, int(LR_GRID ** (1.0 / max(1, len(surrogate.parameters))))))
     axes = []
-    free = [n for n in surrogate.parameters if n not in fixed]
-    levels = max(5, min(101, int(LR_GRID ** (1.0 / max(1, len(free))))))
     for name, (low, high) in surrogate.parameters.items():
-        axes.append([fixed[name]] if name in fixed else np.linspace(low, high, levels))
-    return np.array(list(itertools.product(*axes)), dtype=float).reshape(-1, len(surrogate.parameters))
+        axis = np.linspace(low, high, levels)
+        axes.append(np.union1d(axis, [fixed[name]]) if name in fixed else axis)
+    alt = np.array(list(itertools.product(*axes)), dtype=float).reshape(-1, len(surrogate.parameters))
+    null = np.ones(len(alt), dtype=bool)
+    for i, name in enumerate(surrogate.parameters):
+        if name in fixed:
+            null &= alt[:, i] == fixed[name]
+    return {"null": alt[null], "alt": alt}
 
 
 def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mapping[str, float],
@@ -403,12 +413,13 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     effect-free fit (its measurement noise and the responses' correlation) judged by surfaces drawn
     from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)); the p-value is the share
     of draws whose drop reaches the observed one, (1 + count) / (1 + draws). Observed and drawn drops
-    are calibrated on one grid (`LR_GRID` points), so they are alike. Both likelihoods are the Student t
-    of `calibrate`, and each drawn set also redraws its measured variances from their replicates'
-    degrees of freedom, as the lab's were estimated. Seeded: the same inputs give the same p-value."""
+    are calibrated on one grid (about `LR_GRID` points, whose slice at the fixed values is the null's:
+    `_grids`), so they are alike. Both likelihoods are the Student t of `calibrate`, and each drawn set
+    also redraws its measured variances from their replicates' degrees of freedom, as the lab's were
+    estimated. Seeded: the same inputs give the same p-value."""
     fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
     terms = _Terms(surrogate, obs, priors)
-    grids = {"null": _grid(surrogate, fixed), "alt": _grid(surrogate, {})}
+    grids = _grids(surrogate, fixed)
     xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
     sim_var = {k: terms(g)[1] for k, g in grids.items()}
     prior = {k: terms.prior(g) for k, g in grids.items()}
