@@ -94,23 +94,56 @@ def test_the_single_level_design_names_the_heap_size_series(outcomes):
     assert rows["misfit"].sum() < len(rows) // 2
 
 
+@pytest.fixture(scope="module")
+def predicted(outcomes):
+    """Each hidden library effect's `predictions`, the chances Holm-adjusted over all of them."""
+    return sc.family_chances({name: sc.predictions(outcomes[name][0]) for name in EFFECTS})
+
+
 @pytest.mark.parametrize("name", EFFECTS)
-def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, outcomes):
+def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, predicted):
     """Summed over the realisations, the power analysis's probabilities at the truth predict how often the
     effect's own uncorrected test fires and (a lower bound) how often the verdict sees a misfit. A "fits"
     verdict rules out what that analysis says would have been found, so it must not promise more than the
     tests deliver: no count is so far below its prediction that the realisations' probabilities give it
     less than a 2.5 % chance (the exact law of a sum of unequal Bernoulli draws: two standard deviations
-    of a normal approximation, which is wrong where the probabilities are near 1). (Below, a prediction
-    may be low: at small effects the estimate is often nothing, and the test still fires at its somewhat
-    inflated false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per
-    tube it had promised 11.3 of 20 where the test fired twice, and with three per point on the segment
-    lengths 14.2 where it fired 4 times, both of which this fails.)"""
-    rows, _ = outcomes[name]
-    said = sc.predictions(rows)
+    of a normal approximation, which is wrong where the probabilities are near 1), Holm-adjusted over
+    the 40 counts of the 20 scenarios judged (`scenarios.family_chances`): held at 2.5 % each, a right
+    analysis would fail one of the 40 in about half of all checks. (Below, a prediction may be low: at
+    small effects the estimate is often nothing, and the test still fires at its somewhat inflated
+    false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per tube it
+    had promised 11.3 of 20 where the test fired twice, and with three per point on the segment lengths
+    14.2 where it fired 4 times, both of which this fails: 20 realisations predicted alike fail at 3 or
+    fewer of 11.3 and 6 or fewer of 14.2.)"""
+    said = predicted[name]
     assert [p["count_of"] for p in said] == ["misfit", "oracle"]
     for p in said:
-        assert p["chance_of_at_most"] >= 0.025, f"{name}: {p}"
+        assert p["chance_holm"] >= 0.025, f"{name}: {p}"
+
+
+@pytest.mark.parametrize("count_of", ["misfit", "oracle"])
+def test_over_all_hidden_effects_the_power_analysis_does_not_promise_more_than_the_tests_deliver(count_of, outcomes):
+    # One count over the 400 realisations of the 20 scenarios, against the sum of their probabilities: a
+    # power analysis that promised a little too much everywhere would pass each scenario's gate and fail
+    # here. Measured (2026-12-24): misfit 142 against 118.6 predicted, own test 204 against 182.7.
+    rows = pd.concat([outcomes[name][0] for name in EFFECTS], ignore_index=True)
+    probabilities = rows[f"predicted_{count_of}"].fillna(0.0).to_numpy(dtype=float)
+    count = int(rows[count_of].fillna(False).astype(bool).sum())
+    assert sc.chance_of_at_most(probabilities, count) >= 0.025, (count, probabilities.sum())
+
+
+def test_the_family_of_counts_is_holm_adjusted():
+    # A count of 3 where 20 realisations promised 0.565 each (11.3) has a chance of 0.017 %: among
+    # 39 counts that met their predictions, it fails the gate; a chance of 1.6 % among them passes.
+    low = {"count_of": "oracle", "count": 3, "predicted": 11.3,
+           "chance_of_at_most": sc.chance_of_at_most([0.565] * 20, 3)}
+    fine = {"count_of": "misfit", "count": 10, "predicted": 10.0, "chance_of_at_most": 0.6}
+    family = sc.family_chances({"bad": [low], **{f"s{i}": [fine] for i in range(39)}})
+    assert low["chance_of_at_most"] == pytest.approx(1.67e-4, rel=0.01)
+    assert family["bad"][0]["chance_holm"] == pytest.approx(40 * low["chance_of_at_most"])
+    assert family["bad"][0]["chance_holm"] < 0.025
+    family = sc.family_chances({"edge": [{**low, "chance_of_at_most": 0.016}], **{f"s{i}": [fine] for i in range(39)}})
+    assert family["edge"][0]["chance_holm"] == pytest.approx(0.64) and family["s0"][0]["chance_holm"] == 1.0
 
 
 def test_the_chance_of_a_count_that_low():

@@ -143,6 +143,7 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         sc.check_against(s, study, pool)
         inputs.append((s, study, settings, pool))
     all_rows, all_rates = [], []
+    predicted: dict[str, list[dict]] = {}
     for s, study, settings, pool in inputs:
         sims = read_recorded(rec / f"{study.name}-simulations.csv")
         rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates)
@@ -151,13 +152,20 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         for r in sc.rates(rows, s):
             mark = {True: "pass", False: "FAIL", None: ""}[r["passes"]]
             print(f"{s.name:22s} {r['criterion']:40s} {r['count']:3d}/{r['of']:<3d} {mark}")
-        said = {p["count_of"]: p for p in sc.predictions(rows)}
+        predicted[s.name] = sc.predictions(rows)
+        said = {p["count_of"]: p for p in predicted[s.name]}
         if said:
             m, o = said["misfit"], said["oracle"]
             print(f"{s.name:22s} {'predicted by the power analysis:':40s} misfit at least {m['predicted']:.1f} "
                   f"(a count of {m['count']} or fewer: {100 * m['chance_of_at_most']:.1f} %), its own test "
                   f"{o['predicted']:.1f} ({o['count']} or fewer: {100 * o['chance_of_at_most']:.1f} %)")
         print(f"{s.name:22s} simulation noise: {100 * rows['sim_share'].mean():.0f}% of the residuals' variance")
+    family = [(name, p) for name, ps in sc.family_chances(predicted).items() for p in ps]
+    if family:
+        name, low = min(family, key=lambda item: item[1]["chance_of_at_most"])
+        what = "misfit" if low["count_of"] == "misfit" else "its own test"
+        print(f"power analysis over {len(family)} counts: the lowest chance {100 * low['chance_of_at_most']:.1f} % "
+              f"({name}, {what}), {100 * low['chance_holm']:.1f} % Holm-adjusted over the {len(family)}")
     folder = runs_dir(args, inputs[0][1]) / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
     checked = {s.name for s in scen}

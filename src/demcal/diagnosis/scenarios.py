@@ -26,6 +26,7 @@ from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
 from demcal.core.schema import Field
 from demcal.core.study import Study
+from demcal.diagnosis.misfit import holm
 from demcal.diagnosis.search import detection_at, search, simulation_share
 from demcal.diagnosis.settings import Settings, with_measured
 from demcal.diagnosis.surrogate import Surrogate
@@ -381,6 +382,21 @@ def predictions(rows: pd.DataFrame) -> list[dict[str, Any]]:
         count = int(rows[measured].fillna(False).astype(bool).sum())
         out.append({"count_of": measured, "count": count, "predicted": float(p.sum()),
                     "chance_of_at_most": chance_of_at_most(p, count)})
+    return out
+
+
+def family_chances(said: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str, list[dict[str, Any]]]:
+    """`predictions` of several scenarios (name -> its list) with `chance_holm` added to each count: its
+    `chance_of_at_most` Holm-adjusted over every count of every scenario given. Each chance is a
+    one-sided p-value of "the power analysis promised too much" for one count; a check of 20 scenarios
+    judges 40 counts, and at 2.5 % each a right analysis would fail one of them in about half of all
+    checks (1 - 0.975^40 = 64 % for independent continuous tests; the counts' discreteness makes it
+    somewhat less). Adjusted, the chance that any of them falls below a level is at most that level."""
+    flat = [(name, p) for name, ps in said.items() for p in ps]
+    adjusted = holm([p["chance_of_at_most"] for _, p in flat])
+    out: dict[str, list[dict[str, Any]]] = {name: [] for name in said}
+    for (name, p), a in zip(flat, adjusted, strict=True):
+        out[name].append({**p, "chance_holm": float(a)})
     return out
 
 
