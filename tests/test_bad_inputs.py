@@ -105,6 +105,9 @@ STUDY_CASES = [
     study("seeds-nan", swap("seeds = [1]", "seeds = [1, nan]"), "seeds", "finite"),
     study("seeds-inf", swap("seeds = [1]", "seeds = [inf]"), "seeds", "finite"),
     study("seeds-negative", swap("seeds = [1]", "seeds = [-1]"), "seeds", ">= 0"),
+    # Ten digits: the bound 1e6 had read "must be <= 1e+06 (got 1e+06)".
+    study("seeds-one-too-many", swap("seeds = [1]", "seeds = [1000001]"), "seeds", "<= 1000000 (got 1000001)"),
+    study("series-level-twice", swap("segments = 100", "segments = [100, 100]"), "segments", "100 is listed twice"),
     study("seeds-duplicate", swap("seeds = [1]", "seeds = [1, 1]"), "seeds", "distinct"),
     study("seeds-fraction", swap("seeds = [1]", "seeds = [1.5]"), "seeds", "whole"),
     study("seeds-bool", swap("seeds = [1]", "seeds = [true]"), "seeds", "number"),

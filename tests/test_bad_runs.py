@@ -149,6 +149,7 @@ def test_bad_run_options(engine, write_study, tmp_path, capsys, option, value, m
     ["run"],
     ["status", "studies/demo.toml", "--mpi", "two"],
     ["no-such-command"],
+    [],
     ["measure", "repose"],
     ["measure", "repose", "x.dump", "--sectors", "many"],
     ["doe", "design", "ccd"],
@@ -160,7 +161,10 @@ def test_bad_arguments_are_one_line_too(capsys, argv):
         main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1, err
-    assert err[0].startswith("demcal: error: demcal") and "--help" in err[0]
+    assert err[0].startswith("demcal: error: ") and "--help" in err[0] and "demcal: demcal" not in err[0]
+    # The command the error is of, once: a bare `demcal` had read "demcal: error: demcal: ...".
+    command = f"demcal {argv[0]}" if argv and argv[0] != "no-such-command" else "demcal"
+    assert err[0].startswith(f"demcal: error: {command}" if argv[1:] else "demcal: error: "), err[0]
 
 
 @pytest.mark.engine
@@ -269,3 +273,9 @@ def test_status_counts_the_runs_of_stages_and_diagnosis_designs_beside_the_study
     capsys.readouterr()
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
     assert "3 run folders outside this study's current plan (2 done, 1 failed): of stages" in capsys.readouterr().out
+
+
+def test_an_empty_list_of_scenarios_is_refused_not_read_as_all(capsys):
+    # `--only ""` had checked every scenario of the file.
+    assert main(["scenarios", "check", "studies/scenarios/general.toml", "--only", ",", "--realisations", "1"]) == 2
+    assert "--only: name at least one scenario" in capsys.readouterr().err

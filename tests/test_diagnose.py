@@ -146,6 +146,53 @@ def test_a_recorded_table_of_another_study_is_named(engine, tmp_path):
                      tmp_path / "runs" / "x")
 
 
+def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat(tmp_path):
+    """A recorded table of rolling frictions 0.1, 0.3 and 0.5 under a study calibrating over [0.1, 0.4]
+    shared one level with the design: the surfaces were fitted on it alone (degree 0), and the
+    diagnosis calibrated to the range's end with a confident verdict and no warning."""
+    from demcal.diagnosis.loop import read_recorded, settings_for
+    from demcal.diagnosis.search import model_runs
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    text = (scen / "heap-size.toml").read_text()
+    path = "contacts.stalk-stalk.rolling_friction"
+    assert f'"{path}" = [0.1, 0.5]' in text
+    (tmp_path / "narrow.toml").write_text(text.replace(f'"{path}" = [0.1, 0.5]', f'"{path}" = [0.1, 0.4]'))
+    sims = read_recorded(scen / "recorded" / "heap-size-simulations.csv")
+    for study, refused in ((load_study(scen / "heap-size.toml"), False), (load_study(tmp_path / "narrow.toml"), True)):
+        settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+        if refused:
+            with pytest.raises(DemcalError, match=r"model base: 2 of its 3 design points have no run in the "
+                                                  r"simulations \(first: rolling_friction = 0\.25\)"):
+                model_runs(sims, settings, study, [])
+        else:
+            assert model_runs(sims, settings, study, [])[path].nunique() == 3
+
+
+@pytest.mark.parametrize(("old", "new", "message"), [
+    ("levels = 3", "levels = 3\nfoo = 1", r"unknown key 'foo' \(known: levels, alpha, min_delta_aicc, parameters, "
+                                          r"responses, candidates, candidate_seeds, measured\)"),
+    ('candidates = ["cohesion", "plate_friction", "segment_thickness", "length_spread"]', "candidates = []",
+     r"candidates: an empty list names none; leave the key out for every effect of the library"),
+    ('responses = ["repose_angle_deg", "heap_height_m", "heap_spread_m"]', "responses = []",
+     r"responses: an empty list names none; leave the key out for the measured ones"),
+])
+def test_a_bad_diagnosis_section_is_refused_with_every_key_it_knows(tmp_path, old, new, message):
+    # The list of known keys had held 3 of the 8, and an empty candidates list had meant every effect.
+    from demcal.diagnosis.loop import settings_for
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    text = (Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml").read_text()
+    assert old in text
+    (tmp_path / "bad.toml").write_text(text.replace(old, new))
+    study = load_study(tmp_path / "bad.toml")
+    with pytest.raises(DemcalError, match=message):
+        settings_for(study, pd.DataFrame({"response": ["repose_angle_deg"]}))
+
+
 def test_a_fit_on_two_seeds_at_one_measured_level_says_how_little_it_could_see(tmp_path):
     """A gap on two seeds had read "fits within noise" with no word on the seeds (a 9 deg one beside a
     compare z of -5.3), and the series advice had left out the one condition the user had measured."""

@@ -257,6 +257,8 @@ def test_a_scenario_draws_no_more_replicates_than_its_pool_holds(tmp_path, keys:
 
 @pytest.mark.parametrize(("text", "match"), [
     ("", "no scenarios"),
+    ('[study]\nname = "small"\n[repose]\nsegments = 100\n', "a study file, not a scenarios file"),
+    ("[x\nstudy = 1\n", "not valid TOML"),
     ('[x]\nstudy = "study.toml"\nexpect = "fits"\n[y]\npool = "x"\nexpect = "tie"\nlevels = { segments = 80 }\n',
      r"\[y\] levels segments: a list of numbers, e.g. segments = \[80, 160\] \(got 80\)"),
     ('[x]\nstudy = "study.toml"\nexpect = "fits"\n[y]\npool = "x"\nexpect = "tie"\nlevels = [80]\n',

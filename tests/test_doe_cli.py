@@ -308,13 +308,21 @@ def test_analyze_bad_input(tmp_path, capsys, case, msg):
 
 
 def test_design_bad_generators_writes_nothing(tmp_path, capsys):
-    out = tmp_path / "sub" / "design.csv"
+    out = tmp_path / "design.csv"
     rc = main(
         ["doe", "design", "fractional", "--factors", "a,b,c,d", "--generators", "d=a*b*q", "--out", str(out)]
     )
     assert rc == 2
     assert "unknown factor(s) q" in capsys.readouterr().err
-    assert not out.parent.exists()
+    assert not out.exists()
+
+
+def test_design_into_a_missing_folder_is_refused_not_created(tmp_path, capsys):
+    # A misspelt folder had been created, at any depth (as root, even at the filesystem's root).
+    out = tmp_path / "typo" / "sub" / "design.csv"
+    assert main(["doe", "design", "factorial", "--factors", "a=0:1,b=0:1", "--out", str(out)]) == 2
+    assert f"no folder {out.parent}; create it first" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
 
 
 def test_effects_and_steepest_bad_input_write_nothing(tmp_path, capsys):

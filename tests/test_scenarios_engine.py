@@ -97,7 +97,7 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     # The power analysis's predictions, each with the chance of a count that low under them.
     line = next(ln for ln in check.stdout.splitlines() if "predicted by the power analysis" in ln)
     assert line.count(" or fewer: ") == 2, line
-    assert "Holm-adjusted over the 2" in check.stdout
+    assert "power analysis over the 2 counts of the hidden library effects checked here" in check.stdout
 
     # A scenario added later records its pool alone, on the recorded designs.
     (tmp_path / "scen.toml").write_text(SCENARIO + CONTROL)

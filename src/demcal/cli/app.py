@@ -60,7 +60,8 @@ class Parser(argparse.ArgumentParser):
     whose --help tells more (argparse prints the whole usage block first)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"demcal: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        command = "" if self.prog == "demcal" else f"{self.prog}: "
+        self.exit(2, f"demcal: error: {command}{message} (see {self.prog} --help)\n")
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

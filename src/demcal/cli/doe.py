@@ -36,6 +36,9 @@ def _json(obj: dict) -> bytes:
 def _check_out_file(path: Path) -> None:
     if path.exists() and path.is_dir():
         raise DemcalError(f"--out {path} is a directory; give a file name such as design.csv")
+    # A misspelt folder is refused, not created (as `measure --plot` does).
+    if not path.parent.is_dir():
+        raise DemcalError(f"--out {path}: no folder {path.parent}; create it first")
 
 
 # Count options: centre points and levels are design rows (designs.MAX_RUNS bounds them), path steps

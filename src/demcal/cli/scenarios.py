@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("file", type=Path, help="scenarios file (TOML)")
     workers_argument(p, "engine processes at a time (record)")
     p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check)")
-    p.add_argument("--only", default="", help="comma-separated scenario names (default: all)")
+    p.add_argument("--only", help="comma-separated scenario names (default: all)")
     p.add_argument("--pools-only", action="store_true",
                    help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
     p.add_argument("--designs-only", action="store_true",
@@ -62,8 +62,10 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
     scen = sc.load_scenarios(args.file)
     defined = {s.name for s in scen}
-    if args.only:
-        wanted = set(args.only.split(","))
+    if args.only is not None:
+        wanted = {n.strip() for n in args.only.split(",")} - {""}
+        if not wanted:
+            raise DemcalError("--only: name at least one scenario (leave the option out for all)")
         unknown = wanted - {s.name for s in scen}
         if unknown:
             raise DemcalError(f"--only: unknown scenario {sorted(unknown)[0]!r}")
@@ -152,8 +154,9 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         for r in sc.rates(rows, s):
             mark = {True: "pass", False: "FAIL", None: ""}[r["passes"]]
             print(f"{s.name:22s} {r['criterion']:40s} {r['count']:3d}/{r['of']:<3d} {mark}")
-        predicted[s.name] = sc.predictions(rows)
-        said = {p["count_of"]: p for p in predicted[s.name]}
+        said = {p["count_of"]: p for p in sc.predictions(rows)}
+        if s.expect == "effect":
+            predicted[s.name] = list(said.values())
         if said:
             m, o = said["misfit"], said["oracle"]
             print(f"{s.name:22s} {'predicted by the power analysis:':40s} misfit at least {m['predicted']:.1f} "
@@ -164,8 +167,9 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
     if family:
         name, low = min(family, key=lambda item: item[1]["chance_of_at_most"])
         what = "misfit" if low["count_of"] == "misfit" else "its own test"
-        print(f"power analysis over {len(family)} counts: the lowest chance {100 * low['chance_of_at_most']:.1f} % "
-              f"({name}, {what}), {100 * low['chance_holm']:.1f} % Holm-adjusted over the {len(family)}")
+        print(f"power analysis over the {len(family)} counts of the hidden library effects checked here: the "
+              f"lowest chance {100 * low['chance_of_at_most']:.1f} % ({name}, {what}), "
+              f"{100 * low['chance_holm']:.1f} % Holm-adjusted over them")
     folder = runs_dir(args, inputs[0][1]) / "scenarios-check" / Path(args.file).stem
     folder.mkdir(parents=True, exist_ok=True)
     checked = {s.name for s in scen}

@@ -67,7 +67,11 @@ class Field:
         if self.series and isinstance(value, list):
             if not value:
                 raise DemcalError(f"{where}: an empty list is not a condition series")
-            return [self.check_scalar(v, where) for v in value]
+            out = [self.check_scalar(v, where) for v in value]
+            twice = next((v for i, v in enumerate(out) if v in out[:i]), None)
+            if twice is not None:
+                raise DemcalError(f"{where}: {quote(twice)} is listed twice; a condition series lists each level once")
+            return out
         return self.check_scalar(value, where)
 
     def check_scalar(self, value: Any, where: str) -> Any:
@@ -97,11 +101,12 @@ class Field:
         note = f"; {self.note}" if self.note else ""
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
             slip = note if value > 0 else ""  # a zero or a negative value is no unit slip
-            raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:g}{unit} "
-                              f"(got {value:g}{unit}){slip}")
+            raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:.10g}{unit} "
+                              f"(got {value:.10g}{unit}){slip}")
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
-            raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:g}{unit} "
-                              f"(got {value:g}{unit}){note}")
+            # Ten digits: 1000001 against a bound of 1e6 must not read "(got 1e+06)".
+            raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:.10g}{unit} "
+                              f"(got {value:.10g}{unit}){note}")
         return value
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
-from demcal.core.schema import Field
+from demcal.core.schema import Field, read_toml
 from demcal.core.study import Study
 from demcal.diagnosis.misfit import holm
 from demcal.diagnosis.search import detection_at, search, simulation_share
@@ -68,10 +67,13 @@ class Scenario:
 def load_scenarios(path: Path) -> list[Scenario]:
     """The scenarios of a file (docs/scenarios.md). A scenario with `pool` draws from the pool of one
     defined above it, or of one in the `MAIN` file beside it, at `levels` and `replicates` of its own."""
-    with Path(path).open("rb") as fh:
-        raw = tomllib.load(fh)
+    raw = read_toml(Path(path), "scenarios file")
     if not raw:
         raise DemcalError(f"{path}: no scenarios (one [NAME] table per scenario; docs/scenarios.md)")
+    if isinstance(raw.get("study"), dict) and "expect" not in raw["study"]:
+        raise DemcalError(f"{path}: a study file, not a scenarios file: `demcal scenarios` takes a file of "
+                          "[NAME] tables, each with study, expect and hidden (e.g. studies/scenarios/scenarios.toml; "
+                          "docs/scenarios.md)")
     out: dict[str, Scenario] = {}
     shipped: dict[str, Scenario] | None = None  # the MAIN file's, read once when a pool names one of them
     for name, spec in raw.items():
@@ -389,9 +391,9 @@ def family_chances(said: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str,
     """`predictions` of several scenarios (name -> its list) with `chance_holm` added to each count: its
     `chance_of_at_most` Holm-adjusted over every count of every scenario given. Each chance is a
     one-sided p-value of "the power analysis promised too much" for one count; a check of 20 scenarios
-    judges 40 counts, and at 2.5 % each a right analysis would fail one of them in about half of all
-    checks (1 - 0.975^40 = 64 % for independent continuous tests; the counts' discreteness makes it
-    somewhat less). Adjusted, the chance that any of them falls below a level is at most that level."""
+    judges 40 counts, and at 2.5 % each a right analysis would fail one of them in up to two checks of
+    three (1 - 0.975^40 = 64 % for independent continuous tests; the counts' discreteness makes it
+    less). Adjusted, the chance that any of them falls below a level is at most that level."""
     flat = [(name, p) for name, ps in said.items() for p in ps]
     adjusted = holm([p["chance_of_at_most"] for _, p in flat])
     out: dict[str, list[dict[str, Any]]] = {name: [] for name in said}

@@ -124,7 +124,7 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
     """The runs a model version's surrogate is fitted on (its own and the off slices it reuses),
     every parameter of the model a column (absent effects at their off values)."""
     names = list(model_parameters(settings, effects))
-    parts = []
+    parts, missing = [], []
     for lbl, point in data_points(settings, study, effects):
         rows = sims[sims["model"] == lbl]
         known = [k for k in point if k in rows.columns and rows[k].notna().any()]
@@ -132,6 +132,8 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
         for k in known:
             match &= np.isclose(rows[k].to_numpy(dtype=float), point[k], rtol=1e-9, atol=0.0)
         part = rows[match].copy()
+        if part.empty:
+            missing.append(point)
         for k in names:
             part[k] = point[k]
         parts.append(part)
@@ -144,6 +146,14 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
         raise DemcalError(f"model {label(effects)}: none of its own design runs are in the simulations (a recorded "
                           "table holds the designs it was recorded with); run its design with `demcal diagnose` "
                           "without --simulations or --no-run")
+    if missing:
+        # A surface fitted on the points the table happens to share with the design can be flat, and
+        # calibrate to anything with a confident verdict.
+        first = ", ".join(f"{k.rsplit('.', 1)[-1]} = {v:.6g}" for k, v in missing[0].items())
+        raise DemcalError(f"model {label(effects)}: {len(missing)} of its {len(parts)} design points have no run in "
+                          f"the simulations (first: {first}); a recorded table holds the design it was recorded "
+                          "with, so set the [diagnosis] parameters, levels and effect ranges it was recorded with, "
+                          "or run this design with `demcal diagnose` without --simulations or --no-run")
     return out
 
 

@@ -137,10 +137,15 @@ def _check_measured(raw: Any, parameters: dict[str, tuple[float, float]], candid
 
 
 def _check_lists(raw: dict[str, Any], where: str) -> dict[str, Any]:
-    for key in ("responses", "candidates"):
+    left_out = {"responses": "the measured ones", "candidates": "every effect of the library"}
+    for key, default in left_out.items():
         value = raw.get(key, [])
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise DemcalError(f"{where} {key}: must be a list of names")
-    lists = {k: raw.pop(k, []) for k in ("responses", "candidates")}
-    scalars = check_section(raw, FIELDS, where)
+        if key in raw and not value:
+            raise DemcalError(f"{where} {key}: an empty list names none; leave the key out for {default}")
+    lists = {k: raw.pop(k, []) for k in left_out}
+    # The keys read before this one are known too, for the message of a misspelt one.
+    scalars = check_section(raw, FIELDS, where, also=("parameters", "responses", "candidates", "candidate_seeds",
+                                                      "measured"))
     return {**lists, **scalars}
