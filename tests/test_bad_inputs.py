@@ -108,6 +108,8 @@ STUDY_CASES = [
     # Ten digits: the bound 1e6 had read "must be <= 1e+06 (got 1e+06)".
     study("seeds-one-too-many", swap("seeds = [1]", "seeds = [1000001]"), "seeds", "<= 1000000 (got 1000001)"),
     study("series-level-twice", swap("segments = 100", "segments = [100, 100]"), "segments", "100 is listed twice"),
+    study("lift-speed-in-mm-per-s", swap("lift_speed = 0.1", "lift_speed = 50"), "lift_speed",
+          "<= 2 m/s (got 50 m/s); a speed in mm/s?"),
     study("seeds-duplicate", swap("seeds = [1]", "seeds = [1, 1]"), "seeds", "distinct"),
     study("seeds-fraction", swap("seeds = [1]", "seeds = [1.5]"), "seeds", "whole"),
     study("seeds-bool", swap("seeds = [1]", "seeds = [true]"), "seeds", "number"),

@@ -279,3 +279,20 @@ def test_an_empty_list_of_scenarios_is_refused_not_read_as_all(capsys):
     # `--only ""` had checked every scenario of the file.
     assert main(["scenarios", "check", "studies/scenarios/general.toml", "--only", ",", "--realisations", "1"]) == 2
     assert "--only: name at least one scenario" in capsys.readouterr().err
+
+
+def test_status_writes_no_results_table_for_runs_that_are_not_on_disk(engine, write_study, tmp_path, capsys):
+    """A runs folder holding a diagnosis alone had been given a results.csv of pending plain runs by
+    `status` (and `report` then wrote an empty study report beside the diagnosis page); `status --mpi 2`
+    had rewritten the table of a 1-rank plan with pending rows of its own."""
+    study = write_study()
+    runs = tmp_path / "runs"
+    (runs / "small" / "diagnosis").mkdir(parents=True)
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    assert not (runs / "small" / "results.csv").exists()
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    table = (runs / "small" / "results.csv").read_text()
+    assert main(["status", str(study), "--runs-dir", str(runs), "--mpi", "2"]) == 0
+    assert (runs / "small" / "results.csv").read_text() == table
+    capsys.readouterr()

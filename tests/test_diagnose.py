@@ -50,6 +50,21 @@ def test_one_condition_shows_a_gap_but_not_its_cause(tmp_path):
     assert "`segments` (heap size)" in found.summary and "`lift_speed`" in found.summary
 
 
+def test_measurements_at_conditions_without_runs_say_so_not_ask_for_seeds(tmp_path):
+    # A heap size the study never ran had been told "more seeds (and measured replicates) are needed".
+    meas = measured(tmp_path, [(80, 30.0, 2.0, 10)])
+    found = diagnose(comparison_table(results_for({350: [20.1, 22.9, 18.5]}), meas), ["segments"], SERIES)
+    assert found.misfit["groups"][0]["note"].startswith("no finished run at the measured conditions")
+    assert "segments (1 level)" in found.summary
+    # One seed against one replicate: runs there are, but no noise is known.
+    path = tmp_path / "one.csv"
+    path.write_text("experiment,segments,replicate,response,value\nrepose,80,1,repose_angle_deg,30.0\n")
+    one = load_measurements(path, "repose", list(EXPERIMENTS["repose"].conditions),
+                            list(EXPERIMENTS["repose"].responses))
+    one_seed = diagnose(comparison_table(results_for({80: [20.1]}), one), ["segments"], SERIES)
+    assert one_seed.misfit["groups"][0]["note"].startswith("no residual has a standard error")
+
+
 def test_a_residual_growing_with_heap_size_is_named(tmp_path):
     rng = np.random.default_rng(7)
     sizes = [80, 160, 240, 320, 400]

@@ -469,3 +469,17 @@ def test_a_results_table_names_the_line_of_its_own_row_and_a_comment_after_the_c
     assert main(["doe", "analyze", wide, "--factors", "x1", "--response", "y", "--model", "linear",
                  "--out", str(tmp_path / "fit2")]) == 2
     assert "in line 6, saw 3" in capsys.readouterr().err
+
+
+def test_analyze_prints_its_anova_and_warns_of_data_far_outside_the_ranges(tmp_path, capsys):
+    # The help promised the ANOVA, which was never printed; data coded at +105 were analysed silently.
+    args = ["doe", "analyze", str(DATA / "paper_table11_bbd.csv"), "--response", "angle", "--model", "quadratic"]
+    assert main([*args, "--factors", STALK, "--out", str(tmp_path / "a")]) == 0
+    out, err = capsys.readouterr()
+    assert "ANOVA (type3 sums of squares):" in out and "Residual" in out
+    assert "warning" not in err
+    first, _, rest = STALK.partition(":")
+    low = float(first.split("=")[1])
+    narrow = f"{first}:{low * 1.001:g}{rest[rest.index(','):]}"
+    assert main([*args, "--factors", narrow, "--out", str(tmp_path / "b")]) == 0
+    assert "are these the ranges the design was made with?" in capsys.readouterr().err

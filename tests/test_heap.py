@@ -149,7 +149,9 @@ def test_refuses_too_few_particles() -> None:
 
 def test_refuses_a_fit_band_without_points() -> None:
     x, y, z, r = synthetic_cone(35.0, n=4000, seed=11)
-    with pytest.raises(DemcalError, match="sectors have 5 or more surface points"):
+    # Counted over the grids' sectors, not averaged: "0.25 of 8 sectors" had read as a fraction of one.
+    with pytest.raises(DemcalError, match=r"only 0 of the 32 sectors of 4 grids have 5 or more surface points .* "
+                                          r"\(at least 16 needed\)"):
         measure_repose(x, y, z, r, fit_range=(0.5, 0.505))
 
 

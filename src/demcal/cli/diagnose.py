@@ -62,7 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "Reads the study, its measurements and its design runs. Records the new model version\n"
                  "(runs/<study>/diagnosis/model.json), recalibrates it on\n"
                  "its design runs (reusing every run on disk), confirms it with live engine runs at the\n"
-                 "calibrated parameters and writes the rung into runs/<study>/ladder.csv and ladder.png.",
+                 "calibrated parameters and writes the rung into runs/<study>/ladder.csv and ladder.png.\n"
+                 "Every later diagnose continues from that version; delete model.json to go back to the\n"
+                 "base model (and ladder.csv to start a new ladder); the runs on disk stay and are reused.",
                  "demcal add-effect studies/scenarios/heap-size.toml cohesion")
     _common(q)
     q.add_argument("effect", help="effect name (the library's or the study's [effects.NAME]); 'best': the "

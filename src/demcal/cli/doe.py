@@ -11,13 +11,14 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from demcal.cli.options import subcommand
 from demcal.core.design import CENTER_DEFAULT
 from demcal.doe import designs, paper, plots
 from demcal.doe.effects import effects
-from demcal.doe.factors import parse_factors, parse_number
+from demcal.doe.factors import Factor, parse_factors, parse_number
 from demcal.doe.models import fit
 from demcal.doe.optimize import optimize_to_target, steepest_path
 from demcal.doe.table import read_table
@@ -128,6 +129,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     seed = _int(args.seed, "--seed", 0, low=0)
     out = Path(args.out)
     data = _data(args.data, args.response)
+    _warn_far_outside(data, factors)
     result = fit(data, factors, args.response, model=args.model, blocks=args.blocks, reduce=reduce)
     anova = result.anova(args.anova)
     summary = result.summary()
@@ -150,8 +152,28 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(json.dumps(_analysis_json(summary, anova, result.coefficients(), out, files), allow_nan=False))
         return 0
     print(f"wrote {len(files)} files to {out}: R2={summary['r2']:.4f} adj R2={summary['adj_r2']:.4f}")
+    print(f"ANOVA ({args.anova} sums of squares):")
+    print(anova.to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}"))
     print("\n".join(_optimum_lines(summary)))
     return 0
+
+
+# Coded values this far out are no axial point of any design here (a rotatable CCD of 6 factors reaches
+# 2.83): the ranges are not those the design was made with.
+FAR_CODED = 3.0
+
+
+def _warn_far_outside(data: pd.DataFrame, factors: list[Factor]) -> None:
+    """A warning on stderr for a factor whose data lie far outside its --factors range (in coded units)."""
+    for f in factors:
+        if f.coded_only or f.name not in data:
+            continue
+        coded = f.to_coded(pd.to_numeric(data[f.name], errors="coerce").dropna())
+        if len(coded) and float(np.max(np.abs(coded))) > FAR_CODED:
+            lo, hi = float(data[f.name].min()), float(data[f.name].max())
+            print(f"doe analyze: warning: {f.name} runs from {lo:g} to {hi:g}, coded {float(coded.min()):.3g} to "
+                  f"{float(coded.max()):.3g} against --factors {f.spec()}: are these the ranges the design was "
+                  "made with?", file=sys.stderr)
 
 
 def _records(df: pd.DataFrame) -> list[dict]:
@@ -264,7 +286,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subcommand(sub, "analyze", "fit a response-surface model, write ANOVA and coefficients",
               "Reads a CSV data table (factor columns in actual units, a response column); fits the model,\n"
               "prints R2, the ANOVA and the optimum, and writes anova.csv, coefficients.csv, residuals.csv,\n"
-              "summary.json, diagnostics.png (and target_solutions.csv with --target) into --out.",
+              "summary.json, diagnostics.png, contour_*.png (and target_solutions.csv with --target)\n"
+              "into --out.",
               "demcal doe analyze runs/s/results.csv --factors x1=0.4:0.6,x2=0.6:0.8 --response "
               "repose_angle_deg --target 39.08 --out fit/")
     p.add_argument("data", help="CSV data table")

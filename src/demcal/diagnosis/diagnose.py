@@ -81,9 +81,12 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
     found: dict[str, Any] = {"model_version": labels.get(MODEL_VERSION), "point_index": labels.get("point_index", 0),
                              "label": _group_label(labels.get(MODEL_VERSION), labels.get("point_index", 0))}
     z = rows["z_score"].to_numpy(dtype=float)
+    simulated = np.isfinite(pd.to_numeric(rows.get("sim_mean", pd.Series(dtype=float)), errors="coerce")).any()
     if not np.isfinite(z).any():
         found["chi_square"] = None
-        found["note"] = "no residual has a standard error: more seeds (and measured replicates) are needed"
+        found["note"] = ("no residual has a standard error: more seeds (and measured replicates) are needed"
+                         if simulated else "no finished run at the measured conditions: run the study "
+                         "(`demcal run STUDY`), and check that it simulates the conditions the measurements name")
     else:
         chi = misfit.chi_square(rows)
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
@@ -156,7 +159,8 @@ def _summary(found: dict[str, Any], conditions: Sequence[str], few: Sequence[str
                                                                     if out else ".")]
     lines += ["", "## What these measurements can show", ""]
     if not found["trend_variables"]:
-        measured = ", ".join(f"{c} ({found['levels'][c]} levels)" for c in conditions) or "no condition variable"
+        measured = ", ".join(f"{c} ({found['levels'][c]} level{'' if found['levels'][c] == 1 else 's'})"
+                             for c in conditions) or "no condition variable"
         lines.append(f"The measurements vary {measured}: with fewer than {MIN_LEVELS} levels of a condition, a "
                      "misfit can be seen but not traced to a cause. A gap at one condition is as consistent with "
                      "a parameter still to tune as with a missing physical effect, and the two cannot be told "

@@ -308,12 +308,13 @@ def measure_repose(
     used = [f for fits in grid_fits for f in fits if f.ok]
     needed = max(3, math.ceil(n_sectors / 2))
     if len(used) < needed * grids:
-        n_used = f"{len(used) / grids:.3g}" if grids > 1 else str(len(used))
-        raise FlankNotMeasurable(height, n, f"no heap to measure: only {n_used} of {n_sectors} sectors have "
-                          f"{min_fit_points} or more surface points between {fit_range[0]:g} and "
-                          f"{fit_range[1]:g} of the heap height {height:.4g} m (at least {needed} sectors "
-                          "needed): the flank is a steep wall (a column that did not collapse), too short, "
-                          "or the fit range is too narrow")
+        n_used = (f"{len(used)} of the {n_sectors * grids} sectors of {grids} grids" if grids > 1
+                  else f"{len(used)} of {n_sectors} sectors")
+        raise FlankNotMeasurable(height, n, f"no heap to measure: only {n_used} have {min_fit_points} or more "
+                          f"surface points between {fit_range[0]:g} and {fit_range[1]:g} of the heap height "
+                          f"{height:.4g} m (at least {needed * grids} needed): the heap is too low or too few "
+                          "particles for a flank (a spread-out layer), its flank a steep wall (a column that "
+                          "did not collapse), or the fit range is too narrow")
     angles = np.array([f.angle_deg for f in used])
     angle = float(angles.mean())
     if angle > max_angle_deg:

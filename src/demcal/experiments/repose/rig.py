@@ -46,6 +46,8 @@ MAX_SEGMENTS = 200000
 # timestep) a normal floating-point number.
 MAX_SIZE = 10.0
 MIN_SPHERE_RADIUS = 1e-5
+# Lifting tests run at mm/s to cm/s (the reference paper: 0.05 m/s); 50 is 50 mm/s typed as m/s.
+MAX_LIFT_SPEED = 2.0
 
 # The rig's conditions and its segments', with their defaults and bounds.
 RIG_CONDITIONS: dict[str, Field] = {
@@ -53,8 +55,8 @@ RIG_CONDITIONS: dict[str, Field] = {
                                      series=True, doc="inner diameter of the lifted tube"),
     "cylinder_height": Field(default=0.25, low=0, high=MAX_SIZE, low_open=True, unit="m", series=True,
                              doc="height of the tube (the fill region)"),
-    "lift_speed": Field(default=0.05, low=0, low_open=True, unit="m/s", series=True,
-                        doc="lifting speed of the tube"),
+    "lift_speed": Field(default=0.05, low=0, high=MAX_LIFT_SPEED, low_open=True, unit="m/s", series=True,
+                        doc="lifting speed of the tube", note="a speed in mm/s?"),
     "segment_length": Field(default=0.02, low=0, high=MAX_SIZE, low_open=True, unit="m", series=True,
                             doc="length of a stalk segment, end to end"),
     "spheres_per_segment": Field(int, default=9, low=1, high=50, series=True, doc="spheres per segment clump"),
@@ -218,7 +220,8 @@ class CylinderLifting(Experiment):
         sec = f"{where} [{self.name}]"
         if c["segment_length"] < 2 * c["sphere_radius"]:
             raise DemcalError(f"{sec} segment_length: {c['segment_length']:g} m is shorter than one "
-                              f"sphere diameter ({2 * c['sphere_radius']:g} m)")
+                              f"sphere diameter (2 x sphere_radius = {2 * c['sphere_radius']:g} m); is one of "
+                              "them in mm?")
         if c["spheres_per_segment"] == 1 and not math.isclose(c["segment_length"], 2 * c["sphere_radius"]):
             raise DemcalError(f"{sec}: a one-sphere segment has segment_length = 2 sphere_radius")
         if c["cylinder_inner_diameter"] <= longest:
