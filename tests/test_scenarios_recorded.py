@@ -109,7 +109,7 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
     less than a 2.5 % chance (the exact law of a sum of unequal Bernoulli draws: two standard deviations
     of a normal approximation, which is wrong where the probabilities are near 1), Holm-adjusted over
     the 40 counts of the 20 scenarios judged (`scenarios.family_chances`): held at 2.5 % each, a right
-    analysis would fail one of the 40 in about half of all checks. (Below, a prediction may be low: at
+    analysis would fail one of the 40 in up to two checks of three. (Below, a prediction may be low: at
     small effects the estimate is often nothing, and the test still fires at its somewhat inflated
     false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per tube it
     had promised 11.3 of 20 where the test fired twice, and with three per point on the segment lengths
@@ -125,11 +125,9 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
 def test_over_all_hidden_effects_the_power_analysis_does_not_promise_more_than_the_tests_deliver(count_of, outcomes):
     # One count over the 400 realisations of the 20 scenarios, against the sum of their probabilities: a
     # power analysis that promised a little too much everywhere would pass each scenario's gate and fail
-    # here. Measured (2026-12-24): misfit 142 against 118.6 predicted, own test 204 against 182.7.
-    rows = pd.concat([outcomes[name][0] for name in EFFECTS], ignore_index=True)
-    probabilities = rows[f"predicted_{count_of}"].fillna(0.0).to_numpy(dtype=float)
-    count = int(rows[count_of].fillna(False).astype(bool).sum())
-    assert sc.chance_of_at_most(probabilities, count) >= 0.025, (count, probabilities.sum())
+    # here. Measured (2026-12-24): misfit 141 against 118.6 predicted, own test 205 against 182.7.
+    said = {p["count_of"]: p for p in sc.predictions(pd.concat([outcomes[name][0] for name in EFFECTS]))}
+    assert said[count_of]["chance_of_at_most"] >= 0.025, said[count_of]
 
 
 def test_the_family_of_counts_is_holm_adjusted():

@@ -373,21 +373,25 @@ def profile_intervals(surrogate: Surrogate, obs: pd.DataFrame, values: Mapping[s
     return out
 
 
-# Draws of the likelihood-ratio test's null distribution (`likelihood_ratio_test`), and the points of
-# the grid it calibrates on (about, spread over the calibrated parameters).
+# Draws of the likelihood-ratio test's null distribution (`likelihood_ratio_test`), the points of the
+# grid it starts its calibrations on (about, spread over the calibrated parameters), and the rounds that
+# refine each grid's best point (`LR_ROUNDS` halvings of a step from one grid spacing).
 LR_DRAWS = 500
 LR_GRID = 2000
+LR_ROUNDS = 8
 LR_BATCH, LR_EXCEED = 50, 10
 
 
+def _levels(surrogate: Surrogate) -> int:
+    """Levels per parameter of the likelihood-ratio test's grid: about `LR_GRID` points in all."""
+    return max(5, min(101, int(LR_GRID ** (1.0 / max(1, len(surrogate.parameters))))))
+
+
 def _grids(surrogate: Surrogate, fixed: Mapping[str, float]) -> dict[str, np.ndarray]:
-    """The likelihood-ratio test's two grids of parameter values (SI; m x parameters): `alt`, regular
-    over the ranges (about `LR_GRID` points) with each fixed value among its parameter's levels, and
-    `null`, its slice at the fixed values. The null grid is a subset of the alternative's, so the drop
-    between their minima is never negative: on two unrelated grids (101 levels against 44 x 44) the
-    alternative often missed the null's best point, and a drop came out below 0 in 44 % of right
-    models, which made the test blind at the levels the verdict uses."""
-    levels = max(5, min(101, int(LR_GRID ** (1.0 / max(1, len(surrogate.parameters))))))
+    """The likelihood-ratio test's two starting grids of parameter values (SI; m x parameters): `alt`,
+    regular over the ranges (`_levels` per parameter) with each fixed value among its parameter's
+    levels, and `null`, its slice at the fixed values."""
+    levels = _levels(surrogate)
     axes = []
     for name, (low, high) in surrogate.parameters.items():
         axis = np.linspace(low, high, levels)
@@ -413,37 +417,82 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     effect-free fit (its measurement noise and the responses' correlation) judged by surfaces drawn
     from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)); the p-value is the share
     of draws whose drop reaches the observed one, (1 + count) / (1 + draws). Observed and drawn drops
-    are calibrated on one grid (about `LR_GRID` points, whose slice at the fixed values is the null's:
-    `_grids`), so they are alike. Both likelihoods are the Student t of `calibrate`, and each drawn set
-    also redraws its measured variances from their replicates' degrees of freedom, as the lab's were
-    estimated. Seeded: the same inputs give the same p-value."""
+    are calibrated alike, all sets at once: the best point of a grid (`_grids`; the null's is the
+    alternative's slice at the fixed values) refined by a pattern search over the free parameters
+    (`LR_ROUNDS` rounds of a 3^k stencil, the step halving from one grid spacing), the alternative
+    started from the better of its own grid's best and the null's optimum, so the drop is never
+    negative. Both likelihoods are the Student t of `calibrate`, and each drawn set also redraws its
+    measured variances from their replicates' degrees of freedom, as the lab's were estimated.
+    Seeded: the same inputs give the same p-value."""
     fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
     terms = _Terms(surrogate, obs, priors)
-    grids = _grids(surrogate, fixed)
-    xs = {k: [basis(surrogate.coded(g), f.degree)[:, : len(f.coef)] for f in terms.fits] for k, g in grids.items()}
-    sim_var = {k: terms(g)[1] for k, g in grids.items()}
-    prior = {k: terms.prior(g) for k, g in grids.items()}
+    names = list(surrogate.parameters)
+    low = np.array([surrogate.parameters[n][0] for n in names], dtype=float)
+    high = np.array([surrogate.parameters[n][1] for n in names], dtype=float)
+    step = (high - low) / (_levels(surrogate) - 1)
+    # An off value outside its range is a level of the alternative's grid too (`_grids`): the search
+    # may stay there.
+    off = np.array([fixed.get(n, np.nan) for n in names])
+    low, high = np.fmin(low, off), np.fmax(high, off)
+    free = {"null": np.array([n not in fixed for n in names]), "alt": np.ones(len(names), dtype=bool)}
 
-    def means_of(kind: str, coefs: list[np.ndarray]) -> np.ndarray:
-        """(sets, grid, rows) means of the coefficient sets `coefs` (per row: sets x terms)."""
-        return np.stack([c @ x.T for c, x in zip(coefs, xs[kind], strict=True)], axis=-1)
+    def surfaces(points: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """At points (sets or 1, m, parameters): each row's basis (.., m, terms), the simulation
+        variances (.., m, rows) and the measured parameters' terms (.., m)."""
+        flat = points.reshape(-1, len(names))
+        coded = surrogate.coded(flat)
+        xs = [basis(coded, f.degree)[:, : len(f.coef)].reshape(*points.shape[:2], -1) for f in terms.fits]
+        return xs, terms(flat)[1].reshape(*points.shape[:2], -1), np.asarray(terms.prior(points), dtype=float)
 
-    def nll(kind: str, coefs: list[np.ndarray], measured: np.ndarray, meas_var: np.ndarray) -> np.ndarray:
-        """-2 log likelihood over the grid per measurement set (sets x grid), each set with its
-        measured means and variances (sets x rows)."""
-        total = meas_var[:, None, :] + sim_var[kind][None]
-        z = (means_of(kind, coefs) - measured[:, None, :]) / np.sqrt(total)
+    def nll(at: tuple[list[np.ndarray], np.ndarray, np.ndarray], coefs: list[np.ndarray], measured: np.ndarray,
+            meas_var: np.ndarray) -> np.ndarray:
+        """-2 log likelihood per measurement set and point (sets x m) of `surfaces` `at`, each set with
+        its coefficients (per row: sets x terms), measured means and variances (sets x rows)."""
+        xs, sim_var, prior = at
+        means = np.concatenate([x @ c[:, :, None] for c, x in zip(coefs, xs, strict=True)], axis=-1)
+        total = meas_var[:, None, :] + sim_var
+        z = (means - measured[:, None, :]) / np.sqrt(total)
         dof = terms.likelihood_df(meas_var)[:, None, :]
-        return terms.deviance(z, dof) + np.sum(np.log(total), axis=-1) + prior[kind][None]
+        return terms.deviance(z, dof) + np.sum(np.log(total), axis=-1) + prior
 
-    def drop(coefs: list[np.ndarray], measured: np.ndarray, meas_var: np.ndarray) -> np.ndarray:
-        return nll("null", coefs, measured, meas_var).min(axis=1) - nll("alt", coefs, measured, meas_var).min(axis=1)
+    grids = {k: g[None] for k, g in _grids(surrogate, fixed).items()}
+    on_grid = {k: surfaces(g) for k, g in grids.items()}
+
+    def refine(kind: str, points: np.ndarray, values: np.ndarray, *data: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The pattern search from each set's `points` (sets x parameters) of -2 log L `values`."""
+        if not free[kind].any():
+            return points, values
+        stencil = np.array(list(itertools.product(*[(-1.0, 0.0, 1.0) if f else (0.0,) for f in free[kind]])))
+        h = step.copy()
+        rows = np.arange(len(points))
+        for _ in range(LR_ROUNDS):
+            moved = points[:, None, :] + stencil[None] * h
+            moved = np.where(free[kind], np.clip(moved, low, high), moved)
+            vals = nll(surfaces(moved), *data)
+            best = np.argmin(vals, axis=1)
+            points, values = moved[rows, best], vals[rows, best]
+            h = h / 2.0
+        return points, values
+
+    def optima(*data: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Each set's refined null optimum (sets x parameters) and its drop (sets)."""
+        out = {}
+        for kind in ("null", "alt"):
+            vals = nll(on_grid[kind], *data)
+            best = np.argmin(vals, axis=1)
+            start, start_val = grids[kind][0][best], vals[np.arange(len(best)), best]
+            if kind == "alt":
+                better = out["null"][1] < start_val
+                start = np.where(better[:, None], out["null"][0], start)
+                start_val = np.where(better, out["null"][1], start_val)
+            out[kind] = refine(kind, start, start_val, *data)
+        return out["null"][0], out["null"][1] - out["alt"][1]
 
     fitted = [f.coef[None] for f in terms.fits]
-    observed_var = terms.meas_var[None]
-    observed = float(drop(fitted, terms.measured[None], observed_var)[0])
-    # The effect-free truth of the draws: the fitted surfaces at the null's best grid point.
-    truth = means_of("null", fitted)[0, int(np.argmin(nll("null", fitted, terms.measured[None], observed_var)[0]))]
+    null_best, observed_drop = optima(fitted, terms.measured[None], terms.meas_var[None])
+    observed = float(observed_drop[0])
+    # The effect-free truth of the draws: the fitted surfaces at the null's optimum.
+    truth = terms(null_best[0])[0]
     rng = np.random.default_rng(seed)
     sd = np.sqrt(terms.meas_var)
     meas_root = _sqrt_psd(terms.block_matrix(lambda idx, inv: np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])))
@@ -462,7 +511,7 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         meas_var[:, finite] *= rng.chisquare(np.broadcast_to(df, (n, len(df)))) / df
         coefs = [f.coef + rng.standard_normal((n, len(f.coef))) @ root.T
                  for f, root in zip(terms.fits, coef_roots, strict=True)]
-        count += int(np.sum(drop(coefs, measured, meas_var) >= observed - 1e-9))
+        count += int(np.sum(optima(coefs, measured, meas_var)[1] >= observed - 1e-9))
         done += n
     return observed, (count / done if count >= LR_EXCEED else (1 + count) / (1 + done))
 

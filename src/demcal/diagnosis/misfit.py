@@ -18,6 +18,7 @@ is refused rather than pooled.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -193,11 +194,14 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:
-    """Holm's step-down adjusted p-values (family-wise error control without assumptions). A NaN
-    p-value (a test that could not be formed) stays NaN and does not count in the family."""
+    """Holm's step-down adjusted p-values (family-wise error control without assumptions) of a 1-D
+    sequence. A NaN p-value (a test that could not be formed) stays NaN and does not count in the
+    family."""
     p = np.asarray(p_values, dtype=float)
+    if p.ndim != 1:
+        raise ValueError(f"holm: p-values must be a 1-D sequence (got shape {p.shape})")
     out = np.full(len(p), np.nan)
-    known = np.flatnonzero(np.isfinite(p))
+    known = np.flatnonzero(~np.isnan(p))
     order = known[np.argsort(p[known])]
     m = len(order)
     out[order] = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * p[order]))
@@ -258,7 +262,7 @@ def residual_trends(comparison: pd.DataFrame, variables: Sequence[str], response
     p_holm = holm([f[3] for f in found])
     trends = tuple(Trend(name, slope, se, p, float(ph), bool(ph < alpha))
                    for (name, slope, se, p), ph in zip(found, p_holm, strict=True))
-    return Trends(trends, alpha, float(min(p_holm)))
+    return Trends(trends, alpha, float(np.nanmin(p_holm)) if np.isfinite(p_holm).any() else math.nan)
 
 
 # A trend needs this many levels of its condition (two points always lie on a line).
