@@ -108,6 +108,8 @@ STUDY_CASES = [
     # Ten digits: the bound 1e6 had read "must be <= 1e+06 (got 1e+06)".
     study("seeds-one-too-many", swap("seeds = [1]", "seeds = [1000001]"), "seeds", "<= 1000000 (got 1000001)"),
     study("series-level-twice", swap("segments = 100", "segments = [100, 100]"), "segments", "100 is listed twice"),
+    study("cohesion-density-with-cohesion-off", swap("[physics]", "[physics]\ncohesion_energy_density = 5e4"),
+          "[physics] cohesion_energy_density", "changes nothing while cohesion = \"off\""),
     study("lift-speed-in-mm-per-s", swap("lift_speed = 0.1", "lift_speed = 50"), "lift_speed",
           "<= 2 m/s (got 50 m/s); a speed in mm/s?"),
     study("seeds-duplicate", swap("seeds = [1]", "seeds = [1, 1]"), "seeds", "distinct"),
@@ -288,6 +290,10 @@ def meas(id: str, text: str | bytes | object, *expect: str):
 
 MEASUREMENT_CASES = [
     case("measurements-file-missing", {"study.toml": REPOSE}, COMPARE, "m.csv", "not found"),
+    # The study's own measurements are read before a run is spent (they had waited for `compare`).
+    case("run-with-bad-study-measurements",
+         {"study.toml": swap('experiment = "repose"', 'experiment = "repose"\nmeasurements = "m.csv"'),
+          "m.csv": MEAS + "repose,0.1,1,repose_angle_deg,abc\n"}, RUN, "m.csv", "line 2", "value"),
     meas("measurements-directory", DIR, "directory"),
     meas("measurements-empty", "", "empty"),
     meas("measurements-blank-lines-only", "\n\n\n", "empty"),

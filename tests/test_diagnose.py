@@ -265,6 +265,37 @@ def test_a_studys_own_effect_range_that_cannot_run_is_an_error_not_a_left_out_ca
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_studys_own_effect_is_an_error_on_a_recorded_table_too(tmp_path):
+    """With a recorded table the study's own [effects.NAME] that cannot run (a misspelt switch value) or
+    whose range the table was not recorded with had been left out as "not judged", exit 0."""
+    from demcal.diagnosis import scenarios as sc
+    from demcal.diagnosis.loop import read_recorded, settings_for
+    from demcal.diagnosis.search import search
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    text = (scen / "heap-size.toml").read_text()
+    sims = read_recorded(scen / "recorded" / "heap-size-simulations.csv")
+    pool = pd.read_csv(scen / "recorded" / "cohesion-heap-size-pool.csv")
+    radius = '"conditions.sphere_radius" = '
+    wider = text.replace(f"{radius}[0.0018, 0.0024]", f"{radius}[0.0018, 0.0026]")
+    misspelt = text.replace("[diagnosis]", '[effects.sticky]\nset = { "physics.cohesion" = "sjk" }\n'
+                            'parameters = { "physics.cohesion_energy_density" = [0, 40000] }\n'
+                            'off = { "physics.cohesion_energy_density" = 0 }\n\n[diagnosis]')
+    misspelt = misspelt.replace('candidates = ["cohesion",', 'candidates = ["sticky", "cohesion",')
+    for name, changed, message in (("wider", wider, r"\[effects\.segment_thickness\]: model segment_thickness: 3 "
+                                                    r"of its \d+ design points have no run"),
+                                   ("misspelt", misspelt, r"\[effects\.sticky\]: its design cannot run: .*sjk")):
+        assert changed != text, name
+        (tmp_path / f"{name}.toml").write_text(changed)
+        study = load_study(tmp_path / f"{name}.toml")
+        settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+        obs = sc.realise(pool, study.varied_conditions, settings.responses, np.random.default_rng(0))
+        with pytest.raises(DemcalError, match=message):
+            search(settings, study, obs, sims, [])
+
+
 def test_reachability_that_cannot_be_tested_says_why_instead_of_nothing(tmp_path):
     # Two design points, neither with a simulated angle at the measured heap: no range to test against.
     meas = measured(tmp_path, [(160, 30.0, 1.0, 5)])
@@ -281,3 +312,17 @@ def test_a_condition_without_runs_does_not_hide_the_single_seed_warning(tmp_path
     comparison = comparison_table(results_for({80: [27.0], 160: [33.5], 240: [28.0], 320: [32.0]}), meas)
     found = diagnose(comparison, ["segments"], SERIES)
     assert found.misfit["groups"][0]["fewest_seeds"] == 1 and "rest on a single seed" in found.summary
+
+
+@pytest.mark.parametrize(("effect", "message"), [
+    ("rolling_model", "'rolling_model' is an effect of the library, not among the candidates of "),
+    ("cohesin", "'cohesin' is no effect of the library or the study (did you mean 'cohesion'?)"),
+])
+def test_add_effect_says_why_a_name_is_not_a_candidate(tmp_path, capsys, effect, message):
+    # A library effect left out of the candidates had read "unknown effect", and a typo had no suggestion.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    rc = main(["add-effect", str(scen / "heap-size.toml"), effect, "--measurements",
+               str(scen / "recorded" / "cohesion-heap-size-measurements.csv"), "--runs-dir", str(tmp_path / "runs"),
+               "--no-confirm"])
+    assert rc == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()

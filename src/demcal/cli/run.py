@@ -126,6 +126,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     engine = find_engine(args.engine, mpi_ranks(args, study))
     for name, why in study.inert_varied.items():
         print(f"{study.path}: note: the series in {name} will give one result at every level: {why}", file=sys.stderr)
+    if study.measurements is not None:
+        # A bad measurements file is found before the runs are spent, not at `compare`.
+        load_study_measurements(study)
     with signals_as_interrupt():
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)

@@ -12,6 +12,7 @@ effect and confirm it with live engine runs. The maths is in `search`, `candidat
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import sys
@@ -35,11 +36,12 @@ from demcal.diagnosis.compare import (
     same_level,
     z_scores,
 )
-from demcal.diagnosis.effect_library import Effect
+from demcal.diagnosis.effect_library import Effect, library
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import (
+    candidate_problem,
     design_problem,
     evaluator_for,
     foreign_runs,
@@ -91,10 +93,7 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
     for name, effect in settings.candidates.items():
         if name in names:
             continue
-        problem = design_problem(settings, study, [*current, effect])
-        if problem and effect.source == "study":
-            # The study's own section (or its override of a library effect's range): the user's to mend.
-            raise DemcalError(f"{study.path} [effects.{name}]: its design cannot run: {problem}")
+        problem = candidate_problem(settings, study, current, effect)
         if problem:
             # The other candidates can still be judged; the search reports this one as not judged.
             print(f"diagnose: candidate {name} left out: {problem}", file=stream, flush=True)
@@ -503,7 +502,8 @@ def _ranked_first(base: Path) -> str:
         raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose` first")
     table = pd.read_csv(path)
     if table.empty:
-        raise DemcalError(f"add-effect top: {path} ranks no candidate")
+        raise DemcalError(f"add-effect top: {path} ranks no candidate (none could be judged: summary.md says "
+                          "why); name an effect")
     return str(table.iloc[0]["effect"])
 
 
@@ -514,7 +514,7 @@ def _named_winner(base: Path) -> str:
     verdict = read_json_object(path, "verdict")
     if verdict.get("status") != "effect" or not verdict.get("effect"):
         raise DemcalError(f"add-effect best: the last diagnosis named no effect ({verdict.get('status')}: "
-                          f"{verdict.get('reason')}); name one")
+                          f"{verdict.get('reason')}); name one, or `top` for the candidate it ranked first")
     return str(verdict["effect"])
 
 
@@ -535,8 +535,13 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
     if name in {e.name for e in current}:
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:
-        raise DemcalError(f"add-effect: unknown effect {name!r} (candidates of {study.path}: "
-                          f"{', '.join(settings.candidates)}; add your own in [effects.NAME])")
+        known = library(study.experiment, study.extra.get("effects"), str(study.path))
+        near = difflib.get_close_matches(name, list(settings.candidates), n=1, cutoff=0.6)
+        why = (f"an effect of the library, not among the candidates of {study.path}: add it to [diagnosis] "
+               "candidates" if name in known else
+               f"no effect of the library or the study{f' (did you mean {near[0]!r}?)' if near else ''}")
+        raise DemcalError(f"add-effect: {name!r} is {why} (its candidates: {', '.join(settings.candidates)}; "
+                          "add your own in [effects.NAME])")
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)
     check_freedom(obs, settings, new)

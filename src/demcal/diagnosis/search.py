@@ -17,7 +17,7 @@ from demcal.diagnosis import power
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
-from demcal.diagnosis.simulations import data_points, design_problem, label
+from demcal.diagnosis.simulations import candidate_problem, data_points, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS
@@ -310,12 +310,19 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         if not (sims["model"] == label(model)).any():
             # Left out of the simulations (`loop.simulate_all`), most often an effect the deck does not
             # resolve over its range: say why, from the design itself.
-            skipped[name] = (design_problem(settings, study, model)
+            skipped[name] = (candidate_problem(settings, study, current, effect)
                              or f"no runs of model {label(model)} in the simulations: a recorded table holds "
                                 "the designs it was recorded with, and `demcal diagnose` without --simulations "
                                 "runs this one")
             continue
-        sur = surrogate(sims, settings, study, model, noise)
+        try:
+            sur = surrogate(sims, settings, study, model, noise)
+        except DemcalError as err:
+            # A recorded table of other levels or ranges: the study's own section is the user's to mend.
+            if effect.source == "study":
+                raise DemcalError(f"{study.path} [effects.{name}]: {err}") from None
+            skipped[name] = str(err)
+            continue
         try:
             check_covered(obs, sur, label(model))
         except DemcalError as err:

@@ -162,6 +162,16 @@ def design_problem(settings: Settings, study: Study, effects: Sequence[Effect]) 
     return ""
 
 
+def candidate_problem(settings: Settings, study: Study, current: Sequence[Effect], effect: Effect) -> str:
+    """`design_problem` of the current model with `effect` added, '' when its design can run. An effect
+    of the study's own section (or its override of a library effect's range) is the user's to mend: a
+    DemcalError naming that section, whether the design is to run now or was recorded."""
+    problem = design_problem(settings, study, [*current, effect])
+    if problem and effect.source == "study":
+        raise DemcalError(f"{study.path} [effects.{effect.name}]: its design cannot run: {problem}")
+    return problem
+
+
 def own_jobs(settings: Settings, study: Study, effects: Sequence[Effect], engine: Engine,
              root: Path) -> list[runner.Job]:
     """The model version's own design runs as the evaluator plans them under `root`, with their

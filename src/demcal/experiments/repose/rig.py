@@ -230,6 +230,12 @@ class CylinderLifting(Experiment):
         if c["plate_size"] < 2 * c["cylinder_inner_diameter"]:
             raise DemcalError(f"{sec} plate_size: {c['plate_size']:g} m must be at least twice the "
                               "cylinder diameter or the heap runs off the plate")
+        # The energy density feeds the particles' cohesion model only: with the model off it is inert,
+        # and two studies (or factor levels) differing in it would run one test.
+        if case.physics["cohesion"] == "off" and case.physics["cohesion_energy_density"] > 0:
+            raise DemcalError(f"{where} [physics] cohesion_energy_density: "
+                              f"{case.physics['cohesion_energy_density']:g} J/m3 changes nothing while cohesion = "
+                              '"off"; set cohesion = "sjkr" to use it, or remove it')
         for name, material in case.materials.items():
             if not youngs_modulus(material) < math.inf:
                 raise DemcalError(f"{where} [materials.{name}] shear_modulus: {material['shear_modulus']:g} Pa "
