@@ -483,3 +483,11 @@ def test_analyze_prints_its_anova_and_warns_of_data_far_outside_the_ranges(tmp_p
     narrow = f"{first}:{low * 1.001:g}{rest[rest.index(','):]}"
     assert main([*args, "--factors", narrow, "--out", str(tmp_path / "b")]) == 0
     assert "are these the ranges the design was made with?" in capsys.readouterr().err
+
+
+def test_a_descent_starts_at_a_centre_of_zero_not_minus_zero(tmp_path):
+    out = tmp_path / "path.csv"
+    assert main(["doe", "steepest", str(DATA / "montgomery_first_order_yield.csv"), "--factors",
+                 "time=30:40,temp=150:160", "--response", "yield", "--distances", "0,0.5", "--descent",
+                 "--out", str(out)]) == 0
+    assert out.read_text().splitlines()[1] == "0,0,35,155,0,0,40.44444444"

@@ -91,8 +91,14 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as err:
         # pandas counts the lines of the text it was given, below the blank ones left out.
         why = re.sub(r"\bline (\d+)", lambda m: f"line {int(m.group(1)) + skip}", one_line(err))
+        ragged = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", why)
+        if ragged:
+            why = f"line {ragged.group(2)} has {ragged.group(3)} cells where the header has {ragged.group(1)}"
         raise DemcalError(f"{path}: {what} is not a CSV table: {why}") from None
     raw = raw.fillna("").apply(lambda col: col.str.strip())
+    if raw.shape[1] == 1 and ";" in str(raw.iloc[0, 0]):
+        raise DemcalError(f"{path} line {1 + skip}: {what} has one column holding ';': demcal reads "
+                          "comma-separated files (a spreadsheet saved with ';' as the separator?)")
     raw.index = raw.index + 1 + skip  # line numbers, counted from 1
     raw = raw[(raw != "").any(axis=1)]
     header = list(raw.iloc[0])

@@ -49,8 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "model version and of each candidate effect over the study's condition series, calibrates\n"
                  "each jointly over every measured condition on its surrogate, ranks the candidates by AICc\n"
                  "and held-out error and gives a verdict (fits / effect / unexplained / tie). Writes\n"
-                 "runs/<study>/diagnosis/ (residuals.csv, candidates.csv, verdict.json, bias.csv,\n"
-                 "misfit.json, summary.md, residuals.png) and the current rung of runs/<study>/ladder.csv.\n"
+                 "runs/<study>/diagnosis/ (residuals.csv, candidates.csv, verdict.json, bias.csv, asks.csv,\n"
+                 "surrogates.csv, reachability.csv, power.csv, misfit.json, summary.md, residuals.png,\n"
+                 "power.png, report.html) and the current rung of runs/<study>/ladder.csv.\n"
                  "Without one: compares the study's own runs (runs/<study>/results.csv) with the\n"
                  "measurements and runs the misfit tests. See docs/diagnosis.md.",
                  "demcal diagnose studies/scenarios/heap-size.toml --workers 2")

@@ -27,7 +27,9 @@ from demcal.files import atomic_write, json_ready, write_outputs
 
 
 def _csv(df: pd.DataFrame) -> bytes:
-    return df.to_csv(index=False, float_format="%.10g").encode()
+    # Adding 0.0 turns -0.0 (a coded centre reached from below) into 0.
+    numeric = df.select_dtypes("number").columns
+    return df.assign(**{c: df[c] + 0.0 for c in numeric}).to_csv(index=False, float_format="%.10g").encode()
 
 
 def _json(obj: dict) -> bytes:

@@ -173,7 +173,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                           "counts": counts, "runs": records(table)}))
         return 0
     if not folder.is_dir():
-        print(f"{study.name}: no runs folder at {folder}: nothing has run yet ({len(table)} runs planned)")
+        print(f"{study.name}: no runs folder at {folder}: nothing has run yet ({len(table)} "
+              f"run{'' if len(table) == 1 else 's'} planned)")
         return 0
     reasons = table["reason"].fillna("")
     cut = reasons.str.len() > REASON_WIDTH
@@ -182,7 +183,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     print(table.assign(reason=shown).to_string(index=False))
     if cut.any():
         print(f"\n(reasons cut at {REASON_WIDTH} characters; `demcal status --json` and results.csv give them whole)")
-    print(f"\n{len(table)} runs: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    print(f"\n{len(table)} run{'' if len(table) == 1 else 's'}: "
+          + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     others = other_runs(folder, set(table["run_id"]))
     if others:
         # Stages and diagnosis designs keep run folders here too, with tables of their own.

@@ -262,7 +262,8 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
             except Held as held:
                 stream.write(f"{held}: left as it is\n")
         write_results(study, listed, root, results)
-        stream.write(f"{study.name}: {len(jobs)} runs, {prepared} decks rendered in {base} (dry run)\n")
+        stream.write(f"{study.name}: {len(jobs)} run{'' if len(jobs) == 1 else 's'}, {prepared} "
+                     f"deck{'' if prepared == 1 else 's'} rendered in {base} (dry run)\n")
         return results_table(study, jobs)
     write_results(study, listed, root, results)
     finished = {"done": 0, "failed": 0}
