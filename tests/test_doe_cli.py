@@ -468,7 +468,7 @@ def test_a_results_table_names_the_line_of_its_own_row_and_a_comment_after_the_c
     wide = _bad_table(tmp_path, "\n\n\nx1,y\n1,2\n1,2,3\n")
     assert main(["doe", "analyze", wide, "--factors", "x1", "--response", "y", "--model", "linear",
                  "--out", str(tmp_path / "fit2")]) == 2
-    assert "in line 6, saw 3" in capsys.readouterr().err
+    assert "line 6 has 3 cells where the header has 2" in capsys.readouterr().err
 
 
 def test_analyze_prints_its_anova_and_warns_of_data_far_outside_the_ranges(tmp_path, capsys):
