@@ -161,7 +161,7 @@ def test_bad_arguments_are_one_line_too(capsys, argv):
         main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1, err
-    assert err[0].startswith("demcal: error: ") and "--help" in err[0] and "demcal: demcal" not in err[0]
+    assert err[0].startswith("demcal: error: ") and "--help" in err[0] and "error: demcal:" not in err[0]
     # The command the error is of, once: a bare `demcal` had read "demcal: error: demcal: ...".
     command = f"demcal {argv[0]}" if argv and argv[0] != "no-such-command" else "demcal"
     assert err[0].startswith(f"demcal: error: {command}" if argv[1:] else "demcal: error: "), err[0]
@@ -277,22 +277,22 @@ def test_status_counts_the_runs_of_stages_and_diagnosis_designs_beside_the_study
 
 def test_an_empty_list_of_scenarios_is_refused_not_read_as_all(capsys):
     # `--only ""` had checked every scenario of the file.
-    assert main(["scenarios", "check", "studies/scenarios/general.toml", "--only", ",", "--realisations", "1"]) == 2
-    assert "--only: name at least one scenario" in capsys.readouterr().err
+    for only in ("", ","):
+        assert main(["scenarios", "check", "studies/scenarios/general.toml", "--only", only, "--realisations",
+                     "1"]) == 2
+        assert "--only: name at least one scenario" in capsys.readouterr().err
 
 
-def test_status_writes_no_results_table_for_runs_that_are_not_on_disk(engine, write_study, tmp_path, capsys):
+def test_status_writes_no_results_table_for_a_folder_of_other_runs(engine, write_study, tmp_path, capsys):
     """A runs folder holding a diagnosis alone had been given a results.csv of pending plain runs by
-    `status` (and `report` then wrote an empty study report beside the diagnosis page); `status --mpi 2`
-    had rewritten the table of a 1-rank plan with pending rows of its own."""
+    `status` (and `report` then wrote an empty study report beside the diagnosis page)."""
     study = write_study()
     runs = tmp_path / "runs"
     (runs / "small" / "diagnosis").mkdir(parents=True)
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
     assert not (runs / "small" / "results.csv").exists()
     assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    (runs / "small" / "results.csv").unlink()
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
-    table = (runs / "small" / "results.csv").read_text()
-    assert main(["status", str(study), "--runs-dir", str(runs), "--mpi", "2"]) == 0
-    assert (runs / "small" / "results.csv").read_text() == table
+    assert (runs / "small" / "results.csv").exists()  # rebuilt from the run folders of its plan
     capsys.readouterr()

@@ -180,10 +180,15 @@ def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat
         settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
         if refused:
             with pytest.raises(DemcalError, match=r"model base: 2 of its 3 design points have no run in the "
-                                                  r"simulations \(first: rolling_friction = 0\.25\)"):
+                                                  r"simulations, which hold 180 run\(s\) at other points \(first "
+                                                  r"missing: contacts\.stalk-stalk\.rolling_friction = 0\.25\)"):
                 model_runs(sims, settings, study, [])
         else:
             assert model_runs(sims, settings, study, [])[path].nunique() == 3
+            # A point whose every run failed is a hole in a live design, fitted around, not a refusal.
+            base = sims[sims["model"] == "base"]
+            holed = sims.drop(base.index[np.isclose(base[path], 0.3)])
+            assert sorted(model_runs(holed, settings, study, [])[path].unique()) == [0.1, 0.5]
 
 
 @pytest.mark.parametrize(("old", "new", "message"), [

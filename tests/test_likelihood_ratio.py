@@ -132,6 +132,18 @@ def test_with_two_base_parameters_precise_measurements_are_calibrated_between_gr
     assert 0.35 <= float(np.mean(np.array(drops) <= 1e-9)) <= 0.75
 
 
+def test_an_off_value_outside_the_range_is_one_point_not_an_extrapolation():
+    # The effect fitted over [0.5, 1] and absent at 0: the refinement had searched between 0 and 0.5,
+    # where no surface was fitted, and found a drop of 0.46 (p = 0.04) for a truth at 0.2.
+    rng = np.random.default_rng(1)
+    rows = [{"p": p, "c": c, "r": 10 + s * p + rng.normal(0, 0.01)}
+            for c, s in SLOPES.items() for p in np.repeat(np.linspace(0.5, 1, 5), 3)]
+    sur = Surrogate().fit(pd.DataFrame(rows), {"p": (0.5, 1.0)}, ["c"], ["r"])
+    obs = pd.DataFrame({"c": list(SLOPES), "response": "r", "meas_se": MEAS_SE,
+                        "meas_mean": [10 + s * 0.2 for s in SLOPES.values()]})
+    assert likelihood_ratio_test(sur, obs, {"p": 0.0}, draws=50) == (0.0, 1.0)
+
+
 def test_a_clear_effect_gets_the_smallest_p_value_the_draws_resolve_and_the_same_one_each_time():
     rng = np.random.default_rng(2)
     sur, obs = effect_surrogate(rng, 0.01, 3), measured(rng, p=0.5)

@@ -85,6 +85,11 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
     text = "\n".join(lines[skip:])
     if not text.strip():
         raise DemcalError(f"{path}: {what} is empty")
+    if ";" in lines[skip] and "," not in lines[skip]:
+        # Spreadsheets of decimal-comma locales separate cells by ';' (and write 39,5 for 39.5).
+        raise DemcalError(f"{path} line {1 + skip}: {what} separates its header by ';': demcal reads "
+                          "comma-separated files with a decimal point (a spreadsheet saved in a decimal-comma "
+                          "locale?)")
     try:
         raw = pd.read_csv(io.StringIO(text), header=None, dtype=str, keep_default_na=False,
                           skip_blank_lines=False)
@@ -96,9 +101,6 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
             why = f"line {ragged.group(2)} has {ragged.group(3)} cells where the header has {ragged.group(1)}"
         raise DemcalError(f"{path}: {what} is not a CSV table: {why}") from None
     raw = raw.fillna("").apply(lambda col: col.str.strip())
-    if raw.shape[1] == 1 and ";" in str(raw.iloc[0, 0]):
-        raise DemcalError(f"{path} line {1 + skip}: {what} has one column holding ';': demcal reads "
-                          "comma-separated files (a spreadsheet saved with ';' as the separator?)")
     raw.index = raw.index + 1 + skip  # line numbers, counted from 1
     raw = raw[(raw != "").any(axis=1)]
     header = list(raw.iloc[0])

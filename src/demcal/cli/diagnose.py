@@ -51,7 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "and held-out error and gives a verdict (fits / effect / unexplained / tie). Writes\n"
                  "runs/<study>/diagnosis/ (residuals.csv, candidates.csv, verdict.json, bias.csv, asks.csv,\n"
                  "surrogates.csv, reachability.csv, power.csv, misfit.json, summary.md, residuals.png,\n"
-                 "power.png, report.html) and the current rung of runs/<study>/ladder.csv.\n"
+                 "power.png, report.html), the designs' runs in runs/<study>/simulations/ and their table\n"
+                 "runs/<study>/simulations.csv, and the current rung of runs/<study>/ladder.csv.\n"
                  "Without one: compares the study's own runs (runs/<study>/results.csv) with the\n"
                  "measurements and runs the misfit tests. See docs/diagnosis.md.",
                  "demcal diagnose studies/scenarios/heap-size.toml --workers 2")

@@ -170,9 +170,10 @@ def _warn_far_outside(data: pd.DataFrame, factors: list[Factor]) -> None:
     for f in factors:
         if f.coded_only or f.name not in data:
             continue
-        coded = f.to_coded(pd.to_numeric(data[f.name], errors="coerce").dropna())
+        values = pd.to_numeric(data[f.name], errors="coerce").dropna()
+        coded = f.to_coded(values)
         if len(coded) and float(np.max(np.abs(coded))) > FAR_CODED:
-            lo, hi = float(data[f.name].min()), float(data[f.name].max())
+            lo, hi = float(values.min()), float(values.max())
             print(f"doe analyze: warning: {f.name} runs from {lo:g} to {hi:g}, coded {float(coded.min()):.3g} to "
                   f"{float(coded.max()):.3g} against --factors {f.spec()}: are these the ranges the design was "
                   "made with?", file=sys.stderr)

@@ -85,8 +85,9 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
     if not np.isfinite(z).any():
         found["chi_square"] = None
         found["note"] = ("no residual has a standard error: more seeds (and measured replicates) are needed"
-                         if simulated else "no finished run at the measured conditions: run the study "
-                         "(`demcal run STUDY`), and check that it simulates the conditions the measurements name")
+                         if simulated else "no finished run at the measured conditions: `demcal status STUDY` "
+                         "lists the runs (`demcal run STUDY` runs them); check that the study simulates the "
+                         "conditions the measurements name")
     else:
         chi = misfit.chi_square(rows)
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,

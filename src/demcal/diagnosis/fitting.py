@@ -430,10 +430,6 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     low = np.array([surrogate.parameters[n][0] for n in names], dtype=float)
     high = np.array([surrogate.parameters[n][1] for n in names], dtype=float)
     step = (high - low) / (_levels(surrogate) - 1)
-    # An off value outside its range is a level of the alternative's grid too (`_grids`): the search
-    # may stay there.
-    off = np.array([fixed.get(n, np.nan) for n in names])
-    low, high = np.fmin(low, off), np.fmax(high, off)
     free = {"null": np.array([n not in fixed for n in names]), "alt": np.ones(len(names), dtype=bool)}
 
     def surfaces(points: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
@@ -467,7 +463,9 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         rows = np.arange(len(points))
         for _ in range(LR_ROUNDS):
             moved = points[:, None, :] + stencil[None] * h
-            moved = np.where(free[kind], np.clip(moved, low, high), moved)
+            # A move lands inside the ranges, where the surfaces were fitted; a coordinate at an off value
+            # outside its range (a level of the alternative's grid, `_grids`) stays there only unmoved.
+            moved = np.where(stencil[None] != 0, np.clip(moved, low, high), moved)
             vals = nll(surfaces(moved), *data)
             best = np.argmin(vals, axis=1)
             points, values = moved[rows, best], vals[rows, best]

@@ -536,12 +536,12 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Bac
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:
         known = library(study.experiment, study.extra.get("effects"), str(study.path))
-        near = difflib.get_close_matches(name, list(settings.candidates), n=1, cutoff=0.6)
+        near = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
         why = (f"an effect of the library, not among the candidates of {study.path}: add it to [diagnosis] "
                "candidates" if name in known else
-               f"no effect of the library or the study{f' (did you mean {near[0]!r}?)' if near else ''}")
-        raise DemcalError(f"add-effect: {name!r} is {why} (its candidates: {', '.join(settings.candidates)}; "
-                          "add your own in [effects.NAME])")
+               f"no effect of the library or the study{f' (did you mean {near[0]!r}?)' if near else ''}; "
+               "add your own in [effects.NAME]")
+        raise DemcalError(f"add-effect: {name!r} is {why} (its candidates: {', '.join(settings.candidates)})")
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)
     check_freedom(obs, settings, new)

@@ -125,18 +125,24 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
     every parameter of the model a column (absent effects at their off values)."""
     names = list(model_parameters(settings, effects))
     parts, missing = [], []
+    matched = {lbl: np.zeros(int((sims["model"] == lbl).sum()), dtype=bool) for lbl in sims["model"].unique()}
     for lbl, point in data_points(settings, study, effects):
         rows = sims[sims["model"] == lbl]
         known = [k for k in point if k in rows.columns and rows[k].notna().any()]
         match = np.ones(len(rows), dtype=bool)
         for k in known:
             match &= np.isclose(rows[k].to_numpy(dtype=float), point[k], rtol=1e-9, atol=0.0)
+        if lbl in matched:
+            matched[lbl] |= match
         part = rows[match].copy()
         if part.empty:
             missing.append(point)
         for k in names:
             part[k] = point[k]
         parts.append(part)
+    # Runs of the model's versions at points off its design: a table recorded with other levels or ranges.
+    foreign = sum(int((~matched[lbl]).sum()) for lbl in {lbl for lbl, _ in data_points(settings, study, effects)}
+                  if lbl in matched)
     out = pd.concat(parts, ignore_index=True).drop_duplicates("run_id")
     if out.empty:
         raise DemcalError(f"model {label(effects)}: no simulations on disk; run `demcal diagnose` to run them")
@@ -146,14 +152,16 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
         raise DemcalError(f"model {label(effects)}: none of its own design runs are in the simulations (a recorded "
                           "table holds the designs it was recorded with); run its design with `demcal diagnose` "
                           "without --simulations or --no-run")
-    if missing:
+    if missing and foreign:
         # A surface fitted on the points the table happens to share with the design can be flat, and
-        # calibrate to anything with a confident verdict.
-        first = ", ".join(f"{k.rsplit('.', 1)[-1]} = {v:.6g}" for k, v in missing[0].items())
-        raise DemcalError(f"model {label(effects)}: {len(missing)} of its {len(parts)} design points have no run in "
-                          f"the simulations (first: {first}); a recorded table holds the design it was recorded "
-                          "with, so set the [diagnosis] parameters, levels and effect ranges it was recorded with, "
-                          "or run this design with `demcal diagnose` without --simulations or --no-run")
+        # calibrate to anything with a confident verdict. (A point whose every run failed, and no run
+        # elsewhere, is a hole in the design, fitted around as before.)
+        first = ", ".join(f"{k} = {v:.6g}" for k, v in missing[0].items())
+        raise DemcalError(f"model {label(effects)}: {len(missing)} of its {len(parts)} design points "
+                          f"{'has' if len(missing) == 1 else 'have'} no run in the simulations, which hold "
+                          f"{foreign} run(s) at other points (first missing: {first}): the table was recorded "
+                          "with another design, so set the [diagnosis] parameters, levels and effect ranges it was "
+                          "recorded with, or run this design with `demcal diagnose` without --simulations")
     return out
 
 

@@ -303,12 +303,13 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
 
 def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
     """Status of every planned run (done/failed/pending/running) with reasons, without running
-    anything; results.csv is rebuilt from the run folders when any of the planned runs has one. (A
-    runs folder holding only a diagnosis's or a stage's runs, or the runs of another plan, say with
-    another number of MPI ranks, keeps the results.csv it has, or none.)"""
+    anything; results.csv is rebuilt from the run folders when it exists or any of the planned runs
+    has a folder (a runs folder holding only a diagnosis's or a stage's runs gets none; one of an
+    edited study, the table of its new plan)."""
     jobs = plan(study, engine, root)
     table = results_table(study, jobs)
-    if any(job.run.path.is_dir() for job in jobs):
+    folder = study_dir(study, root)
+    if (folder / "results.csv").exists() or any(job.run.path.is_dir() for job in jobs):
         try:
             atomic_write(study_dir(study, root) / "results.csv", table.to_csv(index=False))
         except OSError as err:

@@ -235,7 +235,7 @@ class CylinderLifting(Experiment):
         if case.physics["cohesion"] == "off" and case.physics["cohesion_energy_density"] > 0:
             raise DemcalError(f"{where} [physics] cohesion_energy_density: "
                               f"{case.physics['cohesion_energy_density']:g} J/m3 changes nothing while cohesion = "
-                              '"off"; set cohesion = "sjkr" to use it, or remove it')
+                              '"off"; set [physics] cohesion = "sjkr" to use it')
         for name, material in case.materials.items():
             if not youngs_modulus(material) < math.inf:
                 raise DemcalError(f"{where} [materials.{name}] shear_modulus: {material['shear_modulus']:g} Pa "
