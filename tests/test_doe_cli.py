@@ -491,3 +491,11 @@ def test_a_descent_starts_at_a_centre_of_zero_not_minus_zero(tmp_path):
                  "time=30:40,temp=150:160", "--response", "yield", "--distances", "0,0.5", "--descent",
                  "--out", str(out)]) == 0
     assert out.read_text().splitlines()[1] == "0,0,35,155,0,0,40.44444444"
+
+
+def test_analyze_into_a_folder_below_a_missing_one_is_refused(tmp_path, capsys):
+    out = tmp_path / "typo" / "fit"
+    assert main(["doe", "analyze", str(DATA / "paper_table11_bbd.csv"), "--factors", STALK, "--response", "angle",
+                 "--out", str(out)]) == 2
+    assert f"no folder {out.parent}; create it first" in capsys.readouterr().err
+    assert not out.parent.exists()

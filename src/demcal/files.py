@@ -139,6 +139,9 @@ def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
     """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemcalError(f"--out {out_dir} exists and is not a directory")
+    if not out_dir.parent.is_dir():
+        # The folder itself is made; a misspelt path above it is refused, not created.
+        raise DemcalError(f"--out {out_dir}: no folder {out_dir.parent}; create it first")
     for name, data in files.items():
         atomic_write(out_dir / name, data)
 

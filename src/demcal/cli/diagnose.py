@@ -143,6 +143,8 @@ def cmd_add_effect(args: argparse.Namespace) -> int:
         _, text = add_effect(study, base, args.effect, engine, backend, args.measurements, live=not args.no_confirm,
                              recorded=args.simulations)
     print(text)
+    if args.no_confirm:
+        print("not confirmed by live engine runs (--no-confirm): the rung rests on the surrogate alone")
     print(f"ladder: {base / 'ladder.csv'}, {base / 'ladder.png'}")
     if (base / "diagnosis" / "verdict.json").exists():
         print(f"page: {write_page(study, base, args.measurements)}")
