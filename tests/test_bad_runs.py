@@ -296,3 +296,12 @@ def test_status_writes_no_results_table_for_a_folder_of_other_runs(engine, write
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
     assert (runs / "small" / "results.csv").exists()  # rebuilt from the run folders of its plan
     capsys.readouterr()
+
+
+def test_the_hint_for_a_missing_results_table_names_the_runs_folder_given(write_study, tmp_path, capsys):
+    # "run `demcal run STUDY` first" had dropped the --runs-dir the user gave.
+    study = write_study()
+    (tmp_path / "m.csv").write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39\n")
+    runs = tmp_path / "elsewhere"
+    assert main(["compare", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir", str(runs)]) == 2
+    assert f"run `demcal run STUDY --runs-dir {runs}` first" in capsys.readouterr().err

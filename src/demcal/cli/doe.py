@@ -266,7 +266,11 @@ def cmd_paper(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``demcal doe ...`` to the top-level parser."""
     doe = subparsers.add_parser("doe", help="design of experiments: designs, effects, response surfaces",
-                                description="Design of experiments: designs, effects, response surfaces")
+                                description="Design of experiments: designs, effects, response surfaces. Each "
+                                            "sub-command's --help says what it reads and writes, with an example.",
+                                epilog="example:\n  demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,"
+                                       "x3=0.075:0.125 --out design.csv",
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = doe.add_subparsers(dest="doe_command", required=True)
     fhelp = "factors as name=low:high,... (a name without a range is already coded)"
 

@@ -60,7 +60,11 @@ _OPTIONS = {"sectors": "n_sectors", "fit_range": "fit_range", "bin_width": "bin_
 def register(subparsers: Any) -> None:
     """Add the `measure` command and its sub-commands to the demcal parser."""
     measure = subparsers.add_parser("measure", help="measure responses on LIGGGHTS output",
-                                    description="Measure responses on LIGGGHTS output.")
+                                    description="Measure responses on LIGGGHTS output. Each sub-command's "
+                                                "--help says what it reads and writes, with an example.",
+                                    epilog="example:\n  demcal measure repose runs/demo/RUN_ID/final.dump "
+                                           "--plot heap.png",
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     what = measure.add_subparsers(dest="measure_command", required=True)
     rep = what.add_parser(
         "repose", help="angle of repose of the heap in a dump file (a run's final.dump)",

@@ -70,11 +70,12 @@ def read_results(base: Path) -> pd.DataFrame:
     """`base/results.csv` as the runner wrote it; DemcalError naming the file when it is missing,
     truncated or not a results table (rebuild it with `demcal status`)."""
     path = base / "results.csv"
-    hint = "run `demcal status STUDY` to rebuild it from the run folders"
+    # The runs folder in the hint: one given by --runs-dir must be given again.
+    hint = f"run `demcal status STUDY --runs-dir {base.parent}` to rebuild it from the run folders"
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise DemcalError(f"{path} not found: run `demcal run STUDY` first") from None
+        raise DemcalError(f"{path} not found: run `demcal run STUDY --runs-dir {base.parent}` first") from None
     except OSError as err:
         raise DemcalError(f"{path}: unreadable ({err.strerror})") from None
     if not raw.endswith(b"\n"):
