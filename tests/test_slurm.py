@@ -121,6 +121,13 @@ def test_slurm_options_without_the_slurm_backend_are_refused_and_mpi_ranks_sets_
     err = capsys.readouterr().err
     assert code == 2 and "--no-wait, --partition are Slurm options: add --backend slurm" in err
     assert not (tmp_path / "runs").exists()
+    # --poll-interval too had been taken without a word; a negative one stopped a Slurm batch in sleep().
+    code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--poll-interval", "5"])
+    assert code == 2 and "--poll-interval is a Slurm option" in capsys.readouterr().err
+    code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--backend", "slurm", "--poll-interval",
+                 "-1"])
+    assert code == 2 and "--poll-interval must be above 0 s (got -1)" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
     parser = argparse.ArgumentParser()
     options.engine_arguments(parser)
     options.cluster_arguments(parser)

@@ -42,7 +42,7 @@ def backend_arguments(p: argparse.ArgumentParser) -> None:
                    help="where runs execute: this machine (default), or Slurm job arrays (docs/slurm.md)")
     p.add_argument("--no-wait", action="store_true",
                    help="slurm: submit and return; a later `demcal run` or `demcal status` collects")
-    p.add_argument("--poll-interval", type=float, default=10.0, metavar="SECONDS",
+    p.add_argument("--poll-interval", type=float, default=None, metavar="SECONDS",
                    help="slurm: seconds between looks at the queue (one squeue call each; default 10)")
     cluster_arguments(p)
 
@@ -56,19 +56,27 @@ def mpi_ranks(args: argparse.Namespace, study: Study) -> int:
     return int(given) if given is not None else study.cluster.mpi_ranks
 
 
+# Seconds between looks at the Slurm queue (one squeue call each).
+POLL_INTERVAL = 10.0
+
+
 def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
     """The backend a command asked for, with the study's [cluster] settings under the command line's."""
     if args.backend == "local":
-        slurm_only = [k for k in ("no_wait", *CLUSTER_FIELDS) if getattr(args, k, None) not in (None, False, [])]
+        slurm_only = [k for k in ("no_wait", "poll_interval", *CLUSTER_FIELDS)
+                      if getattr(args, k, None) not in (None, False, [])]
         if slurm_only:
             # Without --backend slurm the whole study would run here, on a login node as likely as not.
             names = ", ".join("--sbatch" if k == "extra_sbatch" else f"--{k.replace('_', '-')}" for k in slurm_only)
             raise DemcalError(f"{names} {'is a Slurm option' if len(slurm_only) == 1 else 'are Slurm options'}: "
                               "add --backend slurm (or leave them out to run on this machine)")
         return LocalBackend(args.workers)
+    interval = POLL_INTERVAL if args.poll_interval is None else args.poll_interval
+    if not interval > 0:
+        raise DemcalError(f"--poll-interval must be above 0 s (got {interval:g})")
     resources = study.cluster.with_overrides(cluster_overrides(args))
     return slurm.SlurmBackend(resources, runner.study_dir(study, root) / "slurm", wait=not args.no_wait,
-                              interval=args.poll_interval)
+                              interval=interval)
 
 
 def runs_dir_argument(p: argparse.ArgumentParser) -> None:
