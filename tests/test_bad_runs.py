@@ -305,3 +305,9 @@ def test_the_hint_for_a_missing_results_table_names_the_runs_folder_given(write_
     runs = tmp_path / "elsewhere"
     assert main(["compare", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir", str(runs)]) == 2
     assert f"run `demcal run STUDY --runs-dir {runs}` first" in capsys.readouterr().err
+
+
+def test_a_negative_wait_for_a_claim_is_refused(capsys):
+    # It had been taken as 0 without a word.
+    assert main(["execute", "runs/x", "--wait-claim", "-1"]) == 2
+    assert "--wait-claim must be 0 s or more (got -1)" in capsys.readouterr().err

@@ -208,6 +208,8 @@ def other_runs(folder: Path, listed: set[str]) -> dict[str, int]:
 
 
 def cmd_execute(args: argparse.Namespace) -> int:
+    if not args.wait_claim >= 0:
+        raise DemcalError(f"--wait-claim must be 0 s or more (got {args.wait_claim:g})")
     run = RunDir(args.run_dir)
     if not run.path.is_dir():
         raise DemcalError(f"{run.path}: not a run folder")
@@ -229,7 +231,7 @@ def cmd_execute(args: argparse.Namespace) -> int:
         # The run id promises this build: another build's results would be filed under it.
         raise DemcalError(f"{run.path}: prepared for {recorded['version']!r}, but {engine.binary} is "
                           f"{engine.version!r}; load that build or re-plan the study on this one")
-    deadline = time.time() + max(0.0, args.wait_claim)
+    deadline = time.time() + args.wait_claim
     stopper = Stopper()
     with signals_as_interrupt(stopper):
         while True:
