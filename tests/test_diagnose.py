@@ -331,3 +331,13 @@ def test_add_effect_says_why_a_name_is_not_a_candidate(tmp_path, capsys, effect,
                "--no-confirm"])
     assert rc == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_options_of_a_diagnosis_design_are_refused_for_a_study_without_one(write_study, tmp_path, capsys):
+    # A plain study's diagnose had taken --simulations and --no-run and ignored them.
+    study = write_study()
+    (tmp_path / "m.csv").write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39\n")
+    rc = main(["diagnose", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir", str(tmp_path / "r"),
+               "--no-run", "--simulations", str(tmp_path / "m.csv")])
+    assert rc == 2
+    assert "--simulations, --no-run apply to a study with a [diagnosis] section" in capsys.readouterr().err

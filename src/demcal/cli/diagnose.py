@@ -115,6 +115,13 @@ def _carried(args: argparse.Namespace) -> list[str]:
 
 
 def _compare_only(args: argparse.Namespace) -> int:
+    # Without a [diagnosis] section nothing is run or simulated: options for that are refused, not ignored.
+    given = [opt for opt, value in (("--simulations", args.simulations), ("--no-run", args.no_run or None),
+                                    ("--backend slurm", args.backend == "slurm" or None)) if value is not None]
+    if given:
+        raise DemcalError(f"{args.study}: {', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to a study "
+                          "with a [diagnosis] section (docs/diagnosis.md); without one, diagnose compares the "
+                          "study's own runs with the measurements")
     study, base, meas, comparison = compared(args)
     conditions = measurement_conditions(meas)
     found = diagnose(comparison, conditions, study.spec.series_for(study.conditions),
