@@ -311,3 +311,8 @@ def test_a_negative_wait_for_a_claim_is_refused(capsys):
     # It had been taken as 0 without a word.
     assert main(["execute", "runs/x", "--wait-claim", "-1"]) == 2
     assert "--wait-claim must be 0 s or more (got -1)" in capsys.readouterr().err
+
+
+def test_a_recording_option_given_to_a_scenarios_check_is_refused(capsys):
+    assert main(["scenarios", "check", "studies/scenarios/general.toml", "--pools-only"]) == 2
+    assert "--pools-only applies to `scenarios record`" in capsys.readouterr().err

@@ -70,6 +70,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         if unknown:
             raise DemcalError(f"--only: unknown scenario {sorted(unknown)[0]!r}")
         scen = [s for s in scen if s.name in wanted]
+    if args.action == "check" and (args.pools_only or args.designs_only):
+        raise DemcalError(f"{'--pools-only' if args.pools_only else '--designs-only'} applies to `scenarios record`; "
+                          "`check` reads what is recorded")
     if args.pools_only and args.designs_only:
         raise DemcalError("--pools-only and --designs-only exclude each other: give one, or neither to record both")
     if args.realisations < 1:
