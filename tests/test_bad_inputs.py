@@ -106,6 +106,9 @@ STUDY_CASES = [
     study("seeds-inf", swap("seeds = [1]", "seeds = [inf]"), "seeds", "finite"),
     study("seeds-negative", swap("seeds = [1]", "seeds = [-1]"), "seeds", ">= 0"),
     # Ten digits: the bound 1e6 had read "must be <= 1e+06 (got 1e+06)".
+    # A key the kind does not read had been taken without a word.
+    study("design-key-of-another-kind", REPOSE + '\n[factors]\n"contacts.stalk-stalk.restitution" = [0.4, 0.6]\n'
+          '[design]\nkind = "factorial"\nlevels = 3\n', "[design] levels", "kind = 'factorial' does not read it"),
     study("seeds-one-too-many", swap("seeds = [1]", "seeds = [1000001]"), "seeds", "<= 1000000 (got 1000001)"),
     study("series-level-twice", swap("segments = 100", "segments = [100, 100]"), "segments", "100 is listed twice"),
     study("cohesion-density-with-cohesion-off", swap("[physics]", "[physics]\ncohesion_energy_density = 5e4"),

@@ -59,6 +59,19 @@ DESIGN_FIELDS = {
 }
 
 
+# The kinds each [design] key is read by; given to another kind it would change nothing.
+APPLIES = {"file": ("table",), "generators": ("fractional",), "center": ("factorial", "fractional", "pb", "ccd", "bbd"),
+           "alpha": ("ccd",), "ccd_range": ("ccd",), "levels": ("levels",)}
+
+
+def check_design_keys(raw: Mapping[str, Any], design: Mapping[str, Any], where: str) -> None:
+    """Refuse a key of the study's [design] table (`raw`, as written) that its kind does not read."""
+    for key, kinds in APPLIES.items():
+        if key in raw and design["kind"] not in kinds:
+            raise DemcalError(f"{where} {key}: kind = {design['kind']!r} does not read it (only "
+                              f"{', '.join(kinds)}); remove it or choose that kind")
+
+
 def resolve_generators(spec: str | Sequence[str], names: Sequence[str]) -> list[str]:
     """Generators with x1, x2, ... (factors in the given order) replaced by the factor names; names
     themselves pass unchanged. E.g. "x5=x1*x2*x3" -> "c=a*b*x" for names a, b, x, d, c."""

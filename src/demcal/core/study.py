@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from demcal.core.cluster import ClusterResources
-from demcal.core.design import DESIGN_FIELDS, design_points
+from demcal.core.design import DESIGN_FIELDS, check_design_keys, design_points
 from demcal.core.schema import (
     CONTACT,
     MATERIAL,
@@ -302,6 +302,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
                for name, rng in table(raw, "factors", f).items()}
 
     design = check_section(raw.get("design", {}), DESIGN_FIELDS, f"{f} [design]")
+    check_design_keys(raw.get("design", {}), design, f"{f} [design]")
     targets = {}
     for key, value in table(raw, "targets", f).items():
         if key not in experiment.responses:
