@@ -499,3 +499,11 @@ def test_analyze_into_a_folder_below_a_missing_one_is_refused(tmp_path, capsys):
                  "--out", str(out)]) == 2
     assert f"no folder {out.parent}; create it first" in capsys.readouterr().err
     assert not out.parent.exists()
+
+
+@pytest.mark.parametrize(("option", "kind"), [(["--blocks"], "ccd"), (["--alpha", "face"], "ccd"),
+                                              (["--levels", "3"], "levels")])
+def test_a_design_option_of_another_kind_is_refused(tmp_path, capsys, option, kind):
+    # `doe design factorial --blocks` had written a factorial, the option unread.
+    rc = main(["doe", "design", "factorial", "--factors", "a=0:1,b=0:1", *option, "--out", str(tmp_path / "d.csv")])
+    assert rc == 2 and f"{option[0]} only applies to the {kind} design" in capsys.readouterr().err

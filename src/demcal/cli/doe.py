@@ -101,6 +101,10 @@ def cmd_design(args: argparse.Namespace) -> int:
     _check_out_file(out)
     if args.generators and args.kind != "fractional":
         raise DemcalError("--generators only applies to the fractional design")
+    for option, given, kind in (("--alpha", args.alpha, "ccd"), ("--blocks", args.blocks, "ccd"),
+                                ("--levels", args.levels, "levels")):
+        if given and args.kind != kind:
+            raise DemcalError(f"{option} only applies to the {kind} design")
     if args.kind == "fractional" and not args.generators:
         raise DemcalError("a fractional design needs --generators, e.g. x5=x1*x2*x3")
     df = designs.make_design(args.kind, factors, generators=args.generators,
