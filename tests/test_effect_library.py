@@ -14,7 +14,8 @@ GOOD = {"doc": "stalks stick to the walls", "parameters": {"physics.wall_cohesio
 @pytest.mark.parametrize(("name", "change", "message"), [
     ("Wall-Adhesion", {}, "lower-case letters, digits and _"),
     ("wall_adhesion", {"parameters": {"physics.wall_cohesion_energy_density": [4e4, 0.0]}}, "low < high"),
-    ("wall_adhesion", {"off": {"physics.cohesion_energy_density": 0.0}}, "is not one of its parameters"),
+    ("wall_adhesion", {"off": {"physics.cohesion_energy_density": 0.0}},
+     r"is not one of its parameters \(physics\.wall_cohesion_energy_density\): is one of the two misspelt\?"),
     ("wall_adhesion", {"off": {"physics.wall_cohesion_energy_density": "none"}}, "a number or \"study\""),
     ("wall_adhesion", {"measurable": "yes"}, "measurable: must be true or false"),
     ("wall_adhesion", {"measurabel": True}, "unknown key"),

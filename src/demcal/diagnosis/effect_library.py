@@ -90,7 +90,8 @@ def _parse(name: str, raw: Any, experiment: str, where: str, source: str) -> Eff
             raise DemcalError(f"{where} parameters {path}: must be [low, high] with low < high (got {rng!r})")
         ranges[path] = (float(rng[0]), float(rng[1]))
     if set(off) - set(ranges):
-        raise DemcalError(f"{where} off: {sorted(set(off) - set(ranges))[0]} is not one of its parameters")
+        raise DemcalError(f"{where} off: {sorted(set(off) - set(ranges))[0]} is not one of its parameters "
+                          f"({', '.join(ranges) or 'none'}): is one of the two misspelt?")
     for path, value in off.items():
         if not (value == "study" or (isinstance(value, int | float) and math.isfinite(value))):
             raise DemcalError(f"{where} off {path}: must be a number or \"study\" (got {value!r})")
