@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.cli.options import subcommand
-from demcal.core.design import CENTER_DEFAULT
+from demcal.core.design import APPLIES, CENTER_DEFAULT
 from demcal.doe import designs, paper, plots
 from demcal.doe.effects import effects
 from demcal.doe.factors import Factor, parse_factors, parse_number
@@ -99,12 +99,12 @@ def cmd_design(args: argparse.Namespace) -> int:
     levels = _int(args.levels, "--levels", 5, low=2, high=designs.MAX_RUNS)
     out = Path(args.out)
     _check_out_file(out)
-    if args.generators and args.kind != "fractional":
-        raise DemcalError("--generators only applies to the fractional design")
-    for option, given, kind in (("--alpha", args.alpha, "ccd"), ("--blocks", args.blocks, "ccd"),
-                                ("--levels", args.levels, "levels")):
-        if given and args.kind != kind:
-            raise DemcalError(f"{option} only applies to the {kind} design")
+    # The kinds that read each option, as for a study's [design] keys (a blocked CCD has no such key).
+    for option, given, kinds in (("--generators", args.generators, APPLIES["generators"]),
+                                 ("--alpha", args.alpha, APPLIES["alpha"]), ("--blocks", args.blocks, ("ccd",)),
+                                 ("--levels", args.levels, APPLIES["levels"])):
+        if given and args.kind not in kinds:
+            raise DemcalError(f"{option} only applies to the {' or '.join(kinds)} design")
     if args.kind == "fractional" and not args.generators:
         raise DemcalError("a fractional design needs --generators, e.g. x5=x1*x2*x3")
     df = designs.make_design(args.kind, factors, generators=args.generators,

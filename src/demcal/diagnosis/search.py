@@ -125,15 +125,15 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
     every parameter of the model a column (absent effects at their off values)."""
     names = list(model_parameters(settings, effects))
     parts, missing = [], []
-    matched = {lbl: np.zeros(int((sims["model"] == lbl).sum()), dtype=bool) for lbl in sims["model"].unique()}
-    for lbl, point in data_points(settings, study, effects):
+    points = data_points(settings, study, effects)
+    matched = {lbl: np.zeros(int((sims["model"] == lbl).sum()), dtype=bool) for lbl, _ in points}
+    for lbl, point in points:
         rows = sims[sims["model"] == lbl]
         known = [k for k in point if k in rows.columns and rows[k].notna().any()]
         match = np.ones(len(rows), dtype=bool)
         for k in known:
             match &= np.isclose(rows[k].to_numpy(dtype=float), point[k], rtol=1e-9, atol=0.0)
-        if lbl in matched:
-            matched[lbl] |= match
+        matched[lbl] |= match
         part = rows[match].copy()
         if part.empty:
             missing.append(point)
@@ -141,8 +141,7 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
             part[k] = point[k]
         parts.append(part)
     # Runs of the model's versions at points off its design: a table recorded with other levels or ranges.
-    foreign = sum(int((~matched[lbl]).sum()) for lbl in {lbl for lbl, _ in data_points(settings, study, effects)}
-                  if lbl in matched)
+    foreign = sum(int((~m).sum()) for m in matched.values())
     out = pd.concat(parts, ignore_index=True).drop_duplicates("run_id")
     if out.empty:
         raise DemcalError(f"model {label(effects)}: no simulations on disk; run `demcal diagnose` to run them")
