@@ -41,20 +41,26 @@ def measured_on_replicates(rng: np.random.Generator, n: int) -> pd.DataFrame:
                          "meas_se": values.std(axis=1, ddof=1) / np.sqrt(n), "meas_n": n})
 
 
-@pytest.mark.parametrize("run_sd", [0.01, 0.2])
-def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd):
+@pytest.mark.parametrize(("run_sd", "seeds"), [(0.01, 3), (0.2, 3), (1.898, 20)])
+def test_the_test_rejects_a_correct_model_at_its_nominal_rate(run_sd, seeds):
     # Measurements without the effect, surfaces nearly exact (0.01) or as noisy as two measurement
     # standard errors per run (0.2, three seeds): each trial fits new surfaces and draws new
-    # measurements. Reading the drop from chi2 tables (half chi2_1, the effect absent at an end of its
-    # range) holds for exact surfaces only: with the noisy ones the effect's fit follows its surfaces'
-    # own error, and it rejected 37 % of the trials at 0.1 when this test was written (the drawn null
-    # 9 %). The standard errors are known here; estimated ones are the next test's. Each trial seeds its
-    # own draws, so the rate is not that of one draw of the null distribution shared by every trial
-    # (measured: 19 and 27 of 300 at 0.1, exact and noisy surfaces; with seed 0 throughout, 29 and 27).
+    # measurements. The third case has surfaces four times as uncertain as the measurements at the off
+    # value, on 20 seeds: the draws about the surfaces fitted on their runs alone rejected 68 of 300
+    # there (the surfaces' error that made a drop large was handed to every draw as truth); refitted
+    # on the measurements too, 38 (docs/diagnosis.md, item 4). Reading the drop from chi2 tables (half
+    # chi2_1, the effect absent at an end of its range) holds for exact surfaces only: with the noisy
+    # ones the effect's fit follows its surfaces' own error, and it rejected 37 % of the trials at 0.1
+    # when this test was written (the drawn null 9 %). The standard errors are known here; estimated
+    # ones are the next test's. Each trial seeds its own draws, so the rate is not that of one draw of
+    # the null distribution shared by every trial (measured: 19 and 27 of 300 at 0.1, exact and noisy
+    # surfaces; with seed 0 throughout, 29 and 27; with each set's seed variance redrawn too, 20 and 26;
+    # with the draws' surfaces refitted on the measurements too, 20 and 25).
     rng = np.random.default_rng(5)
     drawn, tabled = [], []
     for trial in range(300):
-        drop, p = likelihood_ratio_test(effect_surrogate(rng, run_sd, 3), measured(rng), {"p": 0.0}, seed=trial)
+        drop, p = likelihood_ratio_test(effect_surrogate(rng, run_sd, seeds), measured(rng), {"p": 0.0},
+                                        seed=trial)
         drawn.append(p)
         tabled.append(0.5 * stats.chi2.sf(drop, 1) if drop > 0 else 1.0)
     rate = float(np.mean(np.array(drawn) < 0.1))
@@ -69,7 +75,8 @@ def test_the_test_holds_its_rate_when_the_standard_errors_come_from_four_replica
     # whose replicates happen to agree looks far more certain than it is. When the likelihood took the
     # standard errors as known and the draws kept them, this rejected 17 % at 0.1 (binomial sd 1.7 %);
     # with the Student-t likelihood and the variances redrawn in each set, 8 % (docs/diagnosis.md, item 4;
-    # 24 of 300 with each trial's draws seeded apart).
+    # 24 of 300 with each trial's draws seeded apart, 22 with the surfaces' seed variance redrawn too, 21
+    # with the draws' surfaces refitted on the measurements too).
     rng = np.random.default_rng(5)
     ps = [likelihood_ratio_test(effect_surrogate(rng, 0.01, 3), measured_on_replicates(rng, 4), {"p": 0.0},
                                 seed=trial)[1]
@@ -93,7 +100,9 @@ def test_with_a_base_parameter_the_drop_is_never_negative_and_the_rate_is_nomina
     # alternative were calibrated on two unrelated grids (101 levels of t against 44 x 44 of t and p),
     # the null's finer grid often found a lower minimum than the alternative could: the drop fell below
     # 0 in 49 % of these right models (truth t = 0.37, between grid levels), by up to 0.09. On nested
-    # grids none is, and the test rejected 18 of 200 at 0.1 (the unrelated grids 20).
+    # grids none is, and the test rejected 18 of 200 at 0.1 (the unrelated grids 20; 22 with the
+    # surfaces' seed variance redrawn in each set, and with the draws' surfaces refitted on the
+    # measurements too).
     rng = np.random.default_rng(11)
     drops, ps = [], []
     for trial in range(200):
@@ -154,6 +163,18 @@ def test_a_clear_effect_gets_the_smallest_p_value_the_draws_resolve_and_the_same
     assert likelihood_ratio_test(sur, obs, {"p": 0.0}) == (drop, p)
     # No effect at all in the data: p far from small, and the draws stop early.
     assert likelihood_ratio_test(sur, measured(rng), {"p": 0.0})[1] > 0.01
+
+
+def test_a_surface_without_a_noise_estimate_gives_no_p_value_rather_than_a_small_one():
+    # Its residual has no weight, so the drop is not a number; the draws had counted none of theirs as
+    # reaching it, a p-value of 1 / 501.
+    import copy
+
+    rng = np.random.default_rng(1)
+    sur = copy.deepcopy(effect_surrogate(rng, 0.2, 3))
+    next(iter(sur.fits.values())).noise_var = float("nan")
+    drop, p = likelihood_ratio_test(sur, measured(rng), {"p": 0.0})
+    assert np.isnan(drop) and np.isnan(p)
 
 
 def test_effects_absent_at_an_end_of_their_range_are_one_sided():

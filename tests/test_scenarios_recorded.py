@@ -29,7 +29,7 @@ REALISATIONS = 20
 SHORTFALLS = {
     "cohesion-heap-size": "misfit detected 8/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 11/20 (needs 16): misfit detected 11/20, all of them end unexplained",
+    "wall-adhesion": "ends unexplained 13/20 (needs 16): misfit detected 13/20, all of them end unexplained",
 }
 
 
@@ -59,7 +59,7 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 # The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
 # of the misfit test (docs/scenarios.md, "The focused test's null distribution").
 MISNAMED = {
-    "length-spread-rf-high": "cohesion named in 1 of 20, ahead of the spread of lengths in AICc: a "
+    "length-spread-rf-high": "cohesion named in 2 of 20, ahead of the spread of lengths in AICc: a "
                              "look-alike's chance margin that the runner-up rule does not cover",
 }
 

@@ -415,14 +415,16 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     polynomial are estimated together), more so at an end of a range (cohesion at 0) where chi2 on 1
     dof, or half of it, is no longer the law. Each draw is a measurement set drawn about the
     effect-free fit (its measurement noise and the responses' correlation) judged by surfaces drawn
-    from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)); the p-value is the share
+    from their fits' uncertainty (coefficients ~ N(fit, (X'X)^-1 sigma^2)), the fit of both being the
+    surfaces refitted at the null's optimum on their runs and the measurements; the p-value is the share
     of draws whose drop reaches the observed one, (1 + count) / (1 + draws). Observed and drawn drops
     are calibrated alike, all sets at once: the best point of a grid (`_grids`; the null's is the
     alternative's slice at the fixed values) refined by a pattern search over the free parameters
     (`LR_ROUNDS` rounds of a 3^k stencil, the step halving from one grid spacing), the alternative
     started from the better of its own grid's best and the null's optimum, so the drop is never
     negative. Both likelihoods are the Student t of `calibrate`, and each drawn set also redraws its
-    measured variances from their replicates' degrees of freedom, as the lab's were estimated.
+    measured variances from their replicates' degrees of freedom, as the lab's were estimated, and its
+    surfaces' seed variance from the seeds' degrees of freedom.
     Seeded: the same inputs give the same p-value."""
     fixed = {p: float(v) for p, v in fixed.items() if p in surrogate.parameters}
     terms = _Terms(surrogate, obs, priors)
@@ -441,12 +443,13 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         return xs, terms(flat)[1].reshape(*points.shape[:2], -1), np.asarray(terms.prior(points), dtype=float)
 
     def nll(at: tuple[list[np.ndarray], np.ndarray, np.ndarray], coefs: list[np.ndarray], measured: np.ndarray,
-            meas_var: np.ndarray) -> np.ndarray:
+            meas_var: np.ndarray, sim_scale: np.ndarray) -> np.ndarray:
         """-2 log likelihood per measurement set and point (sets x m) of `surfaces` `at`, each set with
-        its coefficients (per row: sets x terms), measured means and variances (sets x rows)."""
+        its coefficients (per row: sets x terms), measured means and variances (sets x rows), and the
+        factor on its surfaces' seed variance (sets x rows)."""
         xs, sim_var, prior = at
         means = np.concatenate([x @ c[:, :, None] for c, x in zip(coefs, xs, strict=True)], axis=-1)
-        total = meas_var[:, None, :] + sim_var
+        total = meas_var[:, None, :] + sim_var * sim_scale[:, None, :]
         z = (means - measured[:, None, :]) / np.sqrt(total)
         dof = terms.likelihood_df(meas_var)[:, None, :]
         return terms.deviance(z, dof) + np.sum(np.log(total), axis=-1) + prior
@@ -487,15 +490,31 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         return out["null"][0], out["null"][1] - out["alt"][1]
 
     fitted = [f.coef[None] for f in terms.fits]
-    null_best, observed_drop = optima(fitted, terms.measured[None], terms.meas_var[None])
+    null_best, observed_drop = optima(fitted, terms.measured[None], terms.meas_var[None],
+                                      np.ones((1, len(terms.fits))))
     observed = float(observed_drop[0])
-    # The effect-free truth of the draws: the fitted surfaces at the null's optimum.
-    truth = terms(null_best[0])[0]
-    rng = np.random.default_rng(seed)
+    if not math.isfinite(observed):
+        # A surface without a seed-noise estimate (`Surrogate.has`) weighs no residual: no test.
+        return observed, math.nan
     sd = np.sqrt(terms.meas_var)
-    meas_root = _sqrt_psd(terms.block_matrix(lambda idx, inv: np.linalg.inv(inv) * np.outer(sd[idx], sd[idx])))
-    coef_roots = [_sqrt_psd(f.cov_unscaled * f.noise_var) for f in terms.fits]
+    meas_cov = terms.block_matrix(lambda idx, inv: np.linalg.inv(inv) * np.outer(sd[idx], sd[idx]))
+    coef_covs = [f.cov_unscaled * f.noise_var for f in terms.fits]
+    # The effect-free truth of the draws: the surfaces refitted at the null's optimum on their runs and
+    # the measurements together (one generalised least-squares step), the null fit of the model the
+    # draws come from. The runs' fit alone is not: a surface's error at the off value and its error in
+    # the effect's direction correlate, so surfaces that make the observed drop large handed that error
+    # to every draw as truth, and the drawn drops came out too small (surfaces twice as uncertain as the
+    # measurements: 15.9 % of 1500 right models rejected at 0.1, refitted 10.7 %; docs/diagnosis.md).
+    x0 = [basis(surrogate.coded(null_best), f.degree)[0, : len(f.coef)] for f in terms.fits]
+    mean0, sim0 = terms(null_best[0])
+    gain = np.linalg.pinv(meas_cov + np.diag(sim0)) @ (terms.measured - mean0)
+    truth_coefs = [f.coef + cov @ x * g for f, cov, x, g in zip(terms.fits, coef_covs, x0, gain, strict=True)]
+    truth = mean0 + sim0 * gain
+    rng = np.random.default_rng(seed)
+    meas_root = _sqrt_psd(meas_cov)
+    coef_roots = [_sqrt_psd(cov) for cov in coef_covs]
     finite = np.isfinite(terms.meas_df)
+    sim_finite = np.isfinite(terms.sim_df)
     count = done = 0
     # Draws in batches until LR_EXCEED of them reach the observed drop (its p-value is then clearly
     # large; Besag & Clifford 1991, Biometrika 78:301) or all are drawn.
@@ -507,9 +526,15 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         meas_var = np.broadcast_to(terms.meas_var, (n, len(truth))).copy()
         df = terms.meas_df[finite]
         meas_var[:, finite] *= rng.chisquare(np.broadcast_to(df, (n, len(df)))) / df
-        coefs = [f.coef + rng.standard_normal((n, len(f.coef))) @ root.T
-                 for f, root in zip(terms.fits, coef_roots, strict=True)]
-        count += int(np.sum(optima(coefs, measured, meas_var)[1] >= observed - 1e-9))
+        coefs = [c + rng.standard_normal((n, len(c))) @ root.T for c, root in zip(truth_coefs, coef_roots, strict=True)]
+        # The surfaces' seed variance is an estimate too, independent of their coefficients' error (the
+        # residual and the fit of a least-squares problem): each set's likelihood takes its own, s^2 ~
+        # sigma^2 chi2_df / df, while its surfaces scatter with the fitted sigma^2. Two responses of one
+        # condition share runs, so their estimates correlate (by rho^2); drawn apart here.
+        sim_scale = np.ones((n, len(truth)))
+        sim_df = terms.sim_df[sim_finite]
+        sim_scale[:, sim_finite] = rng.chisquare(np.broadcast_to(sim_df, (n, len(sim_df)))) / sim_df
+        count += int(np.sum(optima(coefs, measured, meas_var, sim_scale)[1] >= observed - 1e-9))
         done += n
     return observed, (count / done if count >= LR_EXCEED else (1 + count) / (1 + done))
 
