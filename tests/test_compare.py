@@ -281,6 +281,21 @@ def test_a_stated_scatter_wider_than_the_mean_is_warned_of(tmp_path, write_study
     assert "warning" not in capsys.readouterr().err
 
 
+def test_angles_that_all_read_as_radians_are_warned_of(tmp_path, capsys):
+    # 0.682 rad is the paper's 39.08 deg: inside the degrees' physical range, so only its size tells.
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,lift_speed,replicate,response,value\n"
+                    "repose,0.05,1,repose_angle_deg,0.68\nrepose,0.05,2,repose_angle_deg,0.70\n")
+    load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
+    assert "every repose_angle_deg is at most 1.57: in radians?" in capsys.readouterr().err
+    # One angle in degrees among them, or a length of any size, is not warned of.
+    path.write_text("experiment,lift_speed,replicate,response,value\n"
+                    "repose,0.05,1,repose_angle_deg,0.68\nrepose,0.05,2,repose_angle_deg,39\n"
+                    "repose,0.05,1,heap_height_m,0.02\n")
+    load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg", "heap_height_m"])
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_z_scores_leave_out_a_noise_of_unknown_size_the_same_way_everywhere():
     from demcal.diagnosis.compare import same_level, z_scores
 
