@@ -122,6 +122,8 @@ def test_a_status_file_holding_a_list_is_a_pending_run(engine, write_study, tmp_
     assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
     out = capsys.readouterr().out
     assert "pending" in out and "unreadable status.json" in out
+    # A run without a wall time shows a blank, not pandas' None or NaN.
+    assert "None" not in out and "NaN" not in out
 
 
 @pytest.mark.parametrize("command", ["run", "status", "compare", "report"])

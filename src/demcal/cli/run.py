@@ -180,7 +180,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     cut = reasons.str.len() > REASON_WIDTH
     # A cut reason must not read as a whole sentence: it ends in an ellipsis, and the footer says where it is whole.
     shown = reasons.where(~cut, reasons.str.slice(0, REASON_WIDTH - 1) + "…")
-    print(table.assign(reason=shown).to_string(index=False))
+    # A run that has not finished has no wall time: a blank, not "None" or "NaN".
+    wall = pd.to_numeric(table["wall_time_s"], errors="coerce")
+    print(table.assign(reason=shown, wall_time_s=wall.map(lambda v: "" if pd.isna(v) else f"{v:.1f}"))
+          .to_string(index=False))
     if cut.any():
         print(f"\n(reasons cut at {REASON_WIDTH} characters; `demcal status --json` and results.csv give them whole)")
     print(f"\n{len(table)} run{'' if len(table) == 1 else 's'}: "
