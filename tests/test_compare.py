@@ -288,11 +288,11 @@ def test_angles_that_all_read_as_radians_are_warned_of(tmp_path, capsys):
                     "repose,0.05,1,repose_angle_deg,0.68\nrepose,0.05,2,repose_angle_deg,0.70\n")
     load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg"])
     assert "every repose_angle_deg is at most 1.57: in radians?" in capsys.readouterr().err
-    # One angle in degrees among them, or a length of any size, is not warned of.
+    # One angle in degrees among them, a length of any size, or a small spread of angles is not warned of.
     path.write_text("experiment,lift_speed,replicate,response,value\n"
                     "repose,0.05,1,repose_angle_deg,0.68\nrepose,0.05,2,repose_angle_deg,39\n"
-                    "repose,0.05,1,heap_height_m,0.02\n")
-    load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg", "heap_height_m"])
+                    "repose,0.05,1,heap_height_m,0.02\nrepose,0.05,1,repose_angle_sd_deg,0.9\n")
+    load_measurements(path, "repose", ["lift_speed"], ["repose_angle_deg", "heap_height_m", "repose_angle_sd_deg"])
     assert "warning" not in capsys.readouterr().err
 
 

@@ -62,7 +62,8 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     varies (`series`), without which its levels could not be told apart. `check` (an experiment's
     `Experiment.check_response`) refuses a value or mean outside its response's physical range (a
     negative force, an angle of 120 deg), since a sign convention or a unit would otherwise read as a
-    misfit. An angle response (`_deg`) whose every value is at most pi / 2 gets a warning: radians.
+    misfit. An angle response (`_deg`, not a spread `_sd_deg`) whose every value is at most pi / 2
+    gets a warning: radians.
     """
     table = read_csv_table(Path(path), "measurements file")
     summary = "mean" in table.columns or "sd" in table.columns or "n" in table.columns
@@ -124,10 +125,12 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         hint = "give each replicate once" if not summary else "give each condition and response once"
         raise DemcalError(f"{path} lines {' and '.join(map(str, lines))}: the same measurement twice "
                           f"({what}{first['response']}{' at ' + where if where else ''}); {hint}")
-    # An angle in radians lies inside the degrees' range, so the range check above cannot catch it.
+    # An angle in radians lies inside the degrees' range, so the range check above cannot catch it. (A
+    # spread of angles, `_sd_deg`, may well be that small.)
     column = "mean" if summary else "value"
     for response, values in table.groupby("response")[column]:
-        if str(response).endswith("_deg") and values.abs().max() <= math.pi / 2:
+        name = str(response)
+        if name.endswith("_deg") and not name.endswith("_sd_deg") and values.abs().max() <= math.pi / 2:
             _warn(f"{path}: every {response} is at most {math.pi / 2:.3g}: in radians? The column is in "
                   f"degrees (39.08 deg is 0.682 rad)")
     table.attrs["source"] = str(path)
