@@ -110,8 +110,8 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
     of a normal approximation, which is wrong where the probabilities are near 1), Holm-adjusted over
     the 40 counts of the 20 scenarios judged (`scenarios.family_chances`): held at 2.5 % each, a right
     analysis would fail one of the 40 in up to two checks of three. (Below, a prediction may be low: at
-    small effects the estimate is often nothing, and the test still fires at its somewhat inflated
-    false-alarm rate; docs/scenarios.md, "Predicted and measured". With one candidate seed per tube it
+    small effects the estimate is often nothing, and the test still fires at its false-alarm rate;
+    docs/scenarios.md, "Predicted and measured". With one candidate seed per tube it
     had promised 11.3 of 20 where the test fired twice, and with three per point on the segment lengths
     14.2 where it fired 4 times, both of which this fails: 20 realisations predicted alike fail at 3 or
     fewer of 11.3 and 6 or fewer of 14.2.)"""
@@ -125,7 +125,8 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
 def test_over_all_hidden_effects_the_power_analysis_does_not_promise_more_than_the_tests_deliver(count_of, outcomes):
     # One count over the 400 realisations of the 20 scenarios, against the sum of their probabilities: a
     # power analysis that promised a little too much everywhere would pass each scenario's gate and fail
-    # here. Measured (2026-12-24): misfit 141 against 118.6 predicted, own test 205 against 182.7.
+    # here. Measured (2026-12-24, the draws refitted on the measurements): misfit 144 against 118.6
+    # predicted, own test 201 against 182.7.
     said = {p["count_of"]: p for p in sc.predictions(pd.concat([outcomes[name][0] for name in EFFECTS]))}
     assert said[count_of]["chance_of_at_most"] >= 0.025, said[count_of]
 

@@ -530,7 +530,8 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         # The surfaces' seed variance is an estimate too, independent of their coefficients' error (the
         # residual and the fit of a least-squares problem): each set's likelihood takes its own, s^2 ~
         # sigma^2 chi2_df / df, while its surfaces scatter with the fitted sigma^2. Two responses of one
-        # condition share runs, so their estimates correlate (by rho^2); drawn apart here.
+        # condition share runs, so their estimates correlate (by rho^2); drawn apart here. The likelihood's
+        # degrees of freedom (`_Terms.likelihood_df`) still weigh the fitted seed variance, not the set's.
         sim_scale = np.ones((n, len(truth)))
         sim_df = terms.sim_df[sim_finite]
         sim_scale[:, sim_finite] = rng.chisquare(np.broadcast_to(sim_df, (n, len(sim_df)))) / sim_df
