@@ -513,8 +513,6 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
     rng = np.random.default_rng(seed)
     meas_root = _sqrt_psd(meas_cov)
     coef_roots = [_sqrt_psd(cov) for cov in coef_covs]
-    finite = np.isfinite(terms.meas_df)
-    sim_finite = np.isfinite(terms.sim_df)
     count = done = 0
     # Draws in batches until LR_EXCEED of them reach the observed drop (its p-value is then clearly
     # large; Besag & Clifford 1991, Biometrika 78:301) or all are drawn.
@@ -523,21 +521,26 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         measured = truth + rng.standard_normal((n, len(truth))) @ meas_root.T
         # Each set's variances are estimated on its replicates as the lab's were (s^2 ~ sigma^2
         # chi2_df / df), so the draws carry the noise estimate's looseness that the t likelihood allows for.
-        meas_var = np.broadcast_to(terms.meas_var, (n, len(truth))).copy()
-        df = terms.meas_df[finite]
-        meas_var[:, finite] *= rng.chisquare(np.broadcast_to(df, (n, len(df)))) / df
+        meas_var = terms.meas_var * _variance_factors(rng, terms.meas_df, n)
         coefs = [c + rng.standard_normal((n, len(c))) @ root.T for c, root in zip(truth_coefs, coef_roots, strict=True)]
         # The surfaces' seed variance is an estimate too, independent of their coefficients' error (the
         # residual and the fit of a least-squares problem): each set's likelihood takes its own, s^2 ~
         # sigma^2 chi2_df / df, while its surfaces scatter with the fitted sigma^2. Two responses of one
         # condition share runs, so their estimates correlate (by rho^2); drawn apart here. The likelihood's
         # degrees of freedom (`_Terms.likelihood_df`) still weigh the fitted seed variance, not the set's.
-        sim_scale = np.ones((n, len(truth)))
-        sim_df = terms.sim_df[sim_finite]
-        sim_scale[:, sim_finite] = rng.chisquare(np.broadcast_to(sim_df, (n, len(sim_df)))) / sim_df
+        sim_scale = _variance_factors(rng, terms.sim_df, n)
         count += int(np.sum(optima(coefs, measured, meas_var, sim_scale)[1] >= observed - 1e-9))
         done += n
     return observed, (count / done if count >= LR_EXCEED else (1 + count) / (1 + done))
+
+
+def _variance_factors(rng: np.random.Generator, df: np.ndarray, n: int) -> np.ndarray:
+    """n draws (n x rows) of s^2 / sigma^2 ~ chi2_df / df for variance estimates on `df` degrees of
+    freedom per row; 1 where a variance is known (df inf)."""
+    out = np.ones((n, len(df)))
+    finite = np.isfinite(df)
+    out[:, finite] = rng.chisquare(np.broadcast_to(df[finite], (n, int(finite.sum())))) / df[finite]
+    return out
 
 
 def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
