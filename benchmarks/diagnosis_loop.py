@@ -1,7 +1,8 @@
 """Cost of the diagnosis loop at the scale of the shipped scenarios: the engine runs and engine time
 of each model version's design (from the run folders' status.json, when the runs are on disk), and
 the wall time of the steps that need no engine (surrogates, calibration, candidates, verdict) on the
-recorded tables, per diagnosis. Prints figures; asserts nothing.
+recorded tables, per diagnosis, and of a scenario check's realisations diagnosed one at a time
+against side by side on every core. Prints figures; asserts nothing.
 
 Usage: python benchmarks/diagnosis_loop.py [RUNS_DIR]   (default: runs/)
 """
@@ -9,6 +10,7 @@ Usage: python benchmarks/diagnosis_loop.py [RUNS_DIR]   (default: runs/)
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -62,6 +64,29 @@ def offline_cost(study_file: Path, pool: Path, repeats: int = 5) -> None:
           f"{np.median(times):.2f} s per diagnosis (median of {repeats})")
 
 
+def check_cost(scenario_name: str, realisations: int = 8) -> None:
+    from demcal.diagnosis import scenarios as sc
+    from demcal.diagnosis.loop import read_recorded, settings_for
+    from demcal.experiments import load_study
+
+    scenario = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}[scenario_name]
+    study = load_study(scenario.study)
+    sims = read_recorded(SCEN / "recorded" / f"{study.name}-simulations.csv")
+    pool = pd.read_csv(SCEN / "recorded" / f"{scenario.pool_name}-pool.csv", dtype={"run_id": str})
+    settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+    cores = os.cpu_count() or 1
+    walls, rows = {}, {}
+    for workers in sorted({1, cores}):
+        t0 = time.perf_counter()
+        rows[workers] = sc.check(scenario, study, settings, sims, pool, realisations, scenario.replicates,
+                                 workers=workers)
+        walls[workers] = time.perf_counter() - t0
+    same = all(rows[1].equals(r) for r in rows.values())
+    print(f"scenarios check of {scenario_name}, {realisations} realisations: "
+          + ", ".join(f"{w} worker(s) {walls[w]:.1f} s" for w in walls)
+          + f"; ratio {walls[1] / walls[cores]:.2f}x; rows {'identical' if same else 'DIFFER'}")
+
+
 def main() -> None:
     runs = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "runs"
     for study in ("heap-size", "tube"):
@@ -72,6 +97,7 @@ def main() -> None:
             offline_cost(study_file, pool)
         else:
             print(f"{pool} not recorded yet (make scenarios)")
+    check_cost("negative-control")
 
 
 if __name__ == "__main__":

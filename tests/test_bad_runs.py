@@ -318,3 +318,9 @@ def test_a_negative_wait_for_a_claim_is_refused(capsys):
 def test_a_recording_option_given_to_a_scenarios_check_is_refused(capsys):
     assert main(["scenarios", "check", "studies/scenarios/general.toml", "--pools-only"]) == 2
     assert "--pools-only applies to `scenarios record`" in capsys.readouterr().err
+
+
+def test_a_scenarios_check_refuses_fewer_than_one_worker(capsys):
+    # --workers 0 had been taken as "one at a time" by `check`, silently.
+    assert main(["scenarios", "check", "studies/scenarios/general.toml", "--workers", "0"]) == 2
+    assert "--workers must be a whole number >= 1 (got 0)" in capsys.readouterr().err

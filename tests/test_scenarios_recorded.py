@@ -8,6 +8,7 @@ met, so the shortfall cannot be forgotten and the documentation cannot go stale.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pandas as pd
@@ -25,6 +26,7 @@ GENERAL = {s.name: s for s in sc.load_scenarios(SCEN / "general.toml")}
 ALL = {**SCENARIOS, **GENERAL}
 EFFECTS = sorted(n for n, s in ALL.items() if s.expect == "effect")
 REALISATIONS = 20
+WORKERS = os.cpu_count() or 1  # realisations diagnosed side by side; the rows do not depend on it
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
     "cohesion-heap-size": "misfit detected 8/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
@@ -33,17 +35,28 @@ SHORTFALLS = {
 }
 
 
+def inputs(scenario: sc.Scenario) -> tuple:
+    """The study, settings, recorded simulations and pool a scenario is checked on."""
+    study = load_study(scenario.study)
+    sims = read_recorded(SCEN / "recorded" / f"{study.name}-simulations.csv")
+    pool = pd.read_csv(SCEN / "recorded" / f"{scenario.pool_name}-pool.csv")
+    settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
+    return study, settings, sims, pool
+
+
 @pytest.fixture(scope="module")
 def outcomes():
     out = {}
     for name, scenario in ALL.items():
-        study = load_study(scenario.study)
-        sims = read_recorded(SCEN / "recorded" / f"{study.name}-simulations.csv")
-        pool = pd.read_csv(SCEN / "recorded" / f"{scenario.pool_name}-pool.csv")
-        settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
-        rows = sc.check(scenario, study, settings, sims, pool, REALISATIONS, scenario.replicates)
+        rows = sc.check(scenario, *inputs(scenario), REALISATIONS, scenario.replicates, workers=WORKERS)
         out[name] = (rows, sc.rates(rows, scenario))
     return out
+
+
+def test_realisations_diagnosed_one_at_a_time_give_the_rows_of_those_diagnosed_side_by_side(outcomes):
+    scenario = ALL["negative-control"]
+    alone = sc.check(scenario, *inputs(scenario), 2, scenario.replicates, workers=1)
+    pd.testing.assert_frame_equal(alone, outcomes["negative-control"][0].iloc[:2])
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

@@ -41,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
     p.add_argument("action", choices=("record", "check"), help="record the scenarios, or check the diagnosis on them")
     p.add_argument("file", type=Path, help="scenarios file (TOML)")
-    workers_argument(p, "engine processes at a time (record)")
+    workers_argument(p, "processes at a time: engine runs (record), realisations diagnosed side by side (check); "
+                     "default: number of cores")
     p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check)")
     p.add_argument("--only", help="comma-separated scenario names (default: all)")
     p.add_argument("--pools-only", action="store_true",
@@ -77,6 +78,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         raise DemcalError("--pools-only and --designs-only exclude each other: give one, or neither to record both")
     if args.realisations < 1:
         raise DemcalError("--realisations must be >= 1")
+    if args.workers < 1:
+        raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
     return _record(args, scen) if args.action == "record" else _check(args, scen, defined)
 
 
@@ -151,7 +154,7 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
     predicted: dict[str, list[dict]] = {}
     for s, study, settings, pool in inputs:
         sims = read_recorded(rec / f"{study.name}-simulations.csv")
-        rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates)
+        rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates, workers=args.workers)
         all_rows.append(rows)
         all_rates += sc.rates(rows, s)
         for r in sc.rates(rows, s):

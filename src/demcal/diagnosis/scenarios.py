@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -249,7 +250,7 @@ def scenario_settings(scenario: Scenario, settings: Settings) -> Settings:
 
 
 def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFrame, pool: pd.DataFrame,
-          realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0) -> pd.DataFrame:
+          realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0, workers: int = 1) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
     dof and p, the current model's calibrated parameters (`calibrated:<path>`), misfit found, status,
     their 68 % intervals (`low:<path>`, `high:<path>`; `Search.intervals`),
@@ -262,40 +263,67 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     shortfall of the misfit rate below it is the method's and the rest is the data's. `predicted_misfit`
     and `predicted_oracle` are the probabilities of the two that the power analysis gives for this
     realisation's measurements at the truth (`search.detection_at`): summed over the realisations they
-    predict the two counts, which checks the analysis that sizes what a fit within noise rules out."""
+    predict the two counts, which checks the analysis that sizes what a fit within noise rules out.
+
+    Realisation r is drawn with seed `first_seed` + r whatever the number of `workers` (processes
+    diagnosing realisations side by side), so the rows do not depend on it."""
     settings = scenario_settings(scenario, settings)
     check_against(scenario, study, pool)
+    inputs = (scenario, study, settings, sims, pool, replicates, first_seed)
+    if workers <= 1 or realisations <= 1:
+        return pd.DataFrame([_realisation(inputs, r) for r in range(realisations)])
+    # Each worker unpickles the inputs once (`_hold`), not once per realisation.
+    ex = ProcessPoolExecutor(min(workers, realisations), initializer=_hold, initargs=(inputs,))
+    try:
+        return pd.DataFrame(list(ex.map(_held_realisation, range(realisations))))
+    finally:
+        # On an interrupt the realisations not yet started are dropped, not diagnosed first.
+        ex.shutdown(cancel_futures=True)
+
+
+_HELD: tuple = ()
+
+
+def _hold(inputs: tuple) -> None:
+    global _HELD
+    _HELD = inputs
+
+
+def _held_realisation(r: int) -> dict[str, Any]:
+    return _realisation(_HELD, r)
+
+
+def _realisation(inputs: tuple, r: int) -> dict[str, Any]:
+    """The row of `check` for realisation r."""
+    scenario, study, settings, sims, pool, replicates, first_seed = inputs
     made = {**scenario.truth, **scenario.hidden}
-    rows = []
-    for r in range(realisations):
-        rng = np.random.default_rng(first_seed + r)
-        obs = realise(pool, study.varied_conditions, settings.responses, rng, replicates, scenario.levels)
-        found = search(dataclasses.replace(settings, measured=measured_draw(settings.measured, made, rng)),
-                       study, obs, sims, [])
-        cal = found.current.calibration
-        table = found.candidates
-        top = str(table.iloc[0]["effect"]) if len(table) else None
-        row = {"scenario": scenario.name, "realisation": r, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
-               "sim_share": simulation_share(cal.residuals),
-               # A tie at one level of every condition may fit within noise: it is a misfit only if the
-               # tests say so (`candidates.verdict` details).
-               "misfit": not found.verdict.details.get("fits", found.verdict.status == "fits"),
-               "status": found.verdict.status, "named": found.verdict.effect, "top": top,
-               "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
-               **{f"calibrated:{p}": v for p, v in cal.values.items()},
-               **{f"{end}:{p}": b[i] for p, b in found.intervals().items() for i, end in enumerate(("low", "high"))}}
-        if scenario.effect and scenario.effect in found.scored:
-            s = found.scored[scenario.effect]
-            row["true_first"] = top == scenario.effect
-            lr = table.loc[table["effect"] == scenario.effect, "lr_p"].to_numpy(dtype=float)
-            row["oracle"] = bool(len(lr) and lr[0] < settings.alpha)
-            row["after_chi2_per_dof"] = s.calibration.chi2 / s.calibration.dof if s.calibration.dof > 0 else math.nan
-            row["after_held_out_rmse_z"] = s.held_out_rmse
-            predicted = detection_at(found, settings, study, scenario.effect, hidden_values(scenario, settings),
-                                     {**found.current.calibration.values, **scenario.truth})
-            row["predicted_misfit"], row["predicted_oracle"] = predicted["power"], predicted["own_test"]
-        rows.append(row)
-    return pd.DataFrame(rows)
+    rng = np.random.default_rng(first_seed + r)
+    obs = realise(pool, study.varied_conditions, settings.responses, rng, replicates, scenario.levels)
+    found = search(dataclasses.replace(settings, measured=measured_draw(settings.measured, made, rng)),
+                   study, obs, sims, [])
+    cal = found.current.calibration
+    table = found.candidates
+    top = str(table.iloc[0]["effect"]) if len(table) else None
+    row = {"scenario": scenario.name, "realisation": r, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
+           "sim_share": simulation_share(cal.residuals),
+           # A tie at one level of every condition may fit within noise: it is a misfit only if the
+           # tests say so (`candidates.verdict` details).
+           "misfit": not found.verdict.details.get("fits", found.verdict.status == "fits"),
+           "status": found.verdict.status, "named": found.verdict.effect, "top": top,
+           "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
+           **{f"calibrated:{p}": v for p, v in cal.values.items()},
+           **{f"{end}:{p}": b[i] for p, b in found.intervals().items() for i, end in enumerate(("low", "high"))}}
+    if scenario.effect and scenario.effect in found.scored:
+        s = found.scored[scenario.effect]
+        row["true_first"] = top == scenario.effect
+        lr = table.loc[table["effect"] == scenario.effect, "lr_p"].to_numpy(dtype=float)
+        row["oracle"] = bool(len(lr) and lr[0] < settings.alpha)
+        row["after_chi2_per_dof"] = s.calibration.chi2 / s.calibration.dof if s.calibration.dof > 0 else math.nan
+        row["after_held_out_rmse_z"] = s.held_out_rmse
+        predicted = detection_at(found, settings, study, scenario.effect, hidden_values(scenario, settings),
+                                 {**found.current.calibration.values, **scenario.truth})
+        row["predicted_misfit"], row["predicted_oracle"] = predicted["power"], predicted["own_test"]
+    return row
 
 
 def check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
