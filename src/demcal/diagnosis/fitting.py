@@ -154,11 +154,11 @@ class _Terms:
             dof = np.where(den > 0, total**2 / den, np.inf)
         return np.where(dof < KNOWN_DF, dof, np.inf)
 
-    def likelihood_df(self, meas_var: np.ndarray) -> np.ndarray:
+    def likelihood_df(self, meas_var: np.ndarray, sim_scale: np.ndarray | float = 1.0) -> np.ndarray:
         """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known):
         the fewest of its rows' `welch_df`, for measurement variances `meas_var` (... x rows) and the
-        simulation noise at the ranges' centre."""
-        dof = self.welch_df(meas_var, self.centre_var)
+        simulation noise at the ranges' centre, times `sim_scale` (... x rows: a drawn set's own)."""
+        dof = self.welch_df(meas_var, self.centre_var * sim_scale)
         return np.stack([dof[..., idx].min(axis=-1) for idx, _ in self.blocks], axis=-1)
 
     @staticmethod
@@ -451,7 +451,7 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         means = np.concatenate([x @ c[:, :, None] for c, x in zip(coefs, xs, strict=True)], axis=-1)
         total = meas_var[:, None, :] + sim_var * sim_scale[:, None, :]
         z = (means - measured[:, None, :]) / np.sqrt(total)
-        dof = terms.likelihood_df(meas_var)[:, None, :]
+        dof = terms.likelihood_df(meas_var, sim_scale)[:, None, :]
         return terms.deviance(z, dof) + np.sum(np.log(total), axis=-1) + prior
 
     grids = {k: g[None] for k, g in _grids(surrogate, fixed).items()}
@@ -527,7 +527,7 @@ def likelihood_ratio_test(surrogate: Surrogate, obs: pd.DataFrame, fixed: Mappin
         # residual and the fit of a least-squares problem): each set's likelihood takes its own, s^2 ~
         # sigma^2 chi2_df / df, while its surfaces scatter with the fitted sigma^2. Two responses of one
         # condition share runs, so their estimates correlate (by rho^2); drawn apart here. The likelihood's
-        # degrees of freedom (`_Terms.likelihood_df`) still weigh the fitted seed variance, not the set's.
+        # degrees of freedom (`_Terms.likelihood_df`) weigh the set's own seed variance too.
         sim_scale = _variance_factors(rng, terms.sim_df, n)
         count += int(np.sum(optima(coefs, measured, meas_var, sim_scale)[1] >= observed - 1e-9))
         done += n
