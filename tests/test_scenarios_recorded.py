@@ -53,10 +53,10 @@ def outcomes():
     return out
 
 
-def test_realisations_diagnosed_one_at_a_time_give_the_rows_of_those_diagnosed_side_by_side(outcomes):
+def test_realisations_diagnosed_one_at_a_time_give_the_rows_of_those_diagnosed_side_by_side():
     scenario = ALL["negative-control"]
-    alone = sc.check(scenario, *inputs(scenario), 2, scenario.replicates, workers=1)
-    pd.testing.assert_frame_equal(alone, outcomes["negative-control"][0].iloc[:2])
+    alone, side_by_side = (sc.check(scenario, *inputs(scenario), 3, scenario.replicates, workers=w) for w in (1, 2))
+    pd.testing.assert_frame_equal(alone, side_by_side)
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
