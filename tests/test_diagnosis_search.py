@@ -370,6 +370,25 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
                         [], None, best).reason.startswith("cannot tell a from the base model")
 
 
+def test_two_candidates_not_told_apart_that_both_leave_a_misfit_are_no_tie():
+    # A user's heap heights raised by 0, 4 and 8 mm over three heap sizes: plate friction cleared the
+    # thresholds, the spread of lengths led it by 15 in AICc, and with either added chi2 was 35 or 14 on
+    # 6 dof. The verdict had been "tie", whose next command adds an effect that leaves the misfit.
+    base, res = _misfit_base()
+    best = Calibration({RF: 0.3}, chi2=35.3, n=3, k=2, residuals=res, neg2_log_lik=35.3)
+    table = pd.DataFrame({"effect": ["plate_friction", "length_spread"], "clears": [True, False],
+                          "aicc": [-46.2, -61.1], "delta_aicc": [-10.0, -24.9], "held_out_rmse_z": [2.07, 2.30],
+                          "excess_explained": [0.53, 0.88], "lr_p": [0.002, 0.002], "chi2": [35.3, 14.0],
+                          "dof": [6, 6], "p_value": [3.8e-6, 0.029]})
+    v = cand.verdict(base, table, ["segments"], 0.05, ["lift_speed"], None, best)
+    assert (v.status, v.effect, v.runner_up) == ("unexplained", None, "plate_friction")
+    assert v.reason.endswith("the best candidates leave a misfit once added: plate_friction (chi2 35.3 on 6 dof, "
+                             "p = 3.8e-06) and length_spread (chi2 14 on 6 dof, p = 0.029)")
+    # When the runner-up fits once added, the two are not told apart: a tie, as before.
+    fits = cand.verdict(base, table.assign(p_value=[3.8e-6, 0.2]), ["segments"], 0.05, ["lift_speed"], None, best)
+    assert (fits.status, fits.effect, fits.runner_up) == ("tie", "plate_friction", "length_spread")
+
+
 def test_an_unexplained_verdict_says_which_threshold_its_best_candidate_misses():
     base, _ = _misfit_base()
     # Low in AICc, but no better out of sample: the held-out gain is within its standard error.

@@ -17,7 +17,8 @@ with its effect switched off and on, on its own surfaces, and draws its null dis
 A winner is named only when it clears both thresholds (delta AICc <= -min_delta_aicc, held-out error
 lower by more than one standard error) and is clear of the runner-up (delta AICc of 2 or more between
 them); with the winner the model must then fit within noise, or the verdict is an
-unexplained discrepancy. Pure.
+unexplained discrepancy. Two candidates not told apart are a tie, unless neither fits once added:
+that too is an unexplained discrepancy. Pure.
 """
 
 from __future__ import annotations
@@ -288,6 +289,14 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"too few measured values to judge a candidate: {cal.n} measured condition(s) x response(s), "
                        f"and the model with {top['effect']} calibrates {top_k} parameter(s) (AICc needs at least "
                        f"{top_k + 2} values): measure {more} or more responses per test{also}", details)
+    if bool(top["clears"]) and _misfits(top, alpha) and (second is None or _misfits(second, alpha)):
+        # Not clear of the runner-up, and neither of the two fits once added: telling them apart would
+        # name an effect that leaves the misfit, so what is missing lies beyond both.
+        leaves = " and ".join(f"{r['effect']} (chi2 {float(r['chi2']):.3g} on {int(r['dof'])} dof, p = "
+                              f"{float(r['p_value']):.2g})" for r in (top, second) if r is not None)
+        return Verdict("unexplained", None, str(top["effect"]), suggest,
+                       f"unexplained discrepancy{': ' + words if words else ''}; the best candidates leave a misfit "
+                       f"once added: {leaves}", details)
     if bool(top["clears"]) or not varied or not math.isfinite(top["aicc"]):
         return Verdict("tie", str(top["effect"]), runner, suggest,
                        f"cannot tell {top['effect']} from {runner or 'the base model'} with these conditions: "
@@ -296,6 +305,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"thresholds (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g}"
                    f"{_short_words(top.get('short_of'))})", details)
+
+
+def _misfits(row: pd.Series, alpha: float) -> bool:
+    """Whether a candidate's row leaves a misfit once added (its chi2's p below `alpha`)."""
+    p = float(row.get("p_value", math.nan))
+    return math.isfinite(p) and p < alpha
 
 
 def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
