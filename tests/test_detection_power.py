@@ -212,6 +212,9 @@ def test_a_two_sided_effect_found_on_neither_side_reads_as_one_clause():
     assert line == ("- seed_shape: not seen reliably on either side of 0.007 within the range (probability 0.02 "
                     "to 0.04 at 0.0055; 0.02 to 0.04 at 0.0085); nor within the range even with 4 x the "
                     "measurements per condition")
+    # A bound and an estimate that agree read as one probability, not "0.03 to 0.03".
+    (line,) = power.describe(rows.assign(power_at_least_at_end=0.03, power_at_end=0.031))
+    assert "(probability 0.03 at 0.0055; 0.03 at 0.0085)" in line
     # Found on one side: each side keeps its own clause.
     rows.loc[rows["side"] == "above", "detectable_from_estimate"] = 0.008
     (line,) = power.describe(rows)

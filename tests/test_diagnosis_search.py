@@ -352,6 +352,11 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
         "or measure the samples: a needs conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%); "
         "if they are as stated, that leaves b")
     assert "measure the samples" not in near.reason
+    # One calibrated at the stated value (0.002151 against 0.00215) asks nothing of the samples: the clause
+    # had said "a needs conditions.sphere_radius = 0.002151 where the study states 0.00215 (+0.0%)".
+    unchanged = asks.assign(calibrated=0.002151, change=0.002151 / 0.00215 - 1)
+    stated = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best, unchanged)
+    assert stated.status == "tie" and "measure the samples" not in stated.reason
     # A lone candidate that cannot be scored (no AICc) is tied with the base model, not with "None".
     alone = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan), ["segments"], 0.05,
                          ["lift_speed"], None, best)

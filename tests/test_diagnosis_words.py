@@ -104,3 +104,69 @@ def test_an_added_effect_at_its_absent_value_that_fits_worse_is_noted():
                            "0.0502) and fits worse than the model without it (chi2 5.28 against 4.34)")
     assert absent_words(effect, {path: 0.05}, {path: 0.3}, 5.28, 4.34) == ""  # found a value of its own
     assert absent_words(effect, {path: 0.05}, {path: 0.05}, 4.0, 4.34) == ""  # fits no worse
+
+
+REC = Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "recorded"
+
+
+def _lab_table(pool: str, seeds: range, segments: list[int], responses: list[str], path: Path,
+               raised: dict[int, float] | None = None) -> Path:
+    """Measurements in the papers' form (mean, sd, n per condition) of some heaps of a recorded pool;
+    `raised`: metres added to the heap height per heap size."""
+    heaps = pd.read_csv(REC / f"{pool}-pool.csv")
+    heaps = heaps[heaps["seed"].isin(seeds) & heaps["segments"].isin(segments)]
+    heaps = heaps.assign(heap_height_m=heaps["heap_height_m"] + heaps["segments"].map(raised or {}).fillna(0.0))
+    rows = [{"experiment": "repose", "segments": s, "response": r, "mean": part[r].mean(), "sd": part[r].std(),
+             "n": int(part[r].notna().sum())}
+            for s, part in heaps.groupby("segments") for r in responses if part[r].notna().sum() >= 2]
+    pd.DataFrame(rows).to_csv(path, index=False)
+    return path
+
+
+def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_not_named(tmp_path: Path):
+    # Ten heaps per size of the negative control's pool: the base model fits, and the spread of lengths
+    # clears both thresholds; the table's "yes" beside "Verdict: fits" had read as a contradiction.
+    from demcal.diagnosis.loop import run_diagnosis
+
+    meas = _lab_table("negative-control", range(121, 131), [40, 80, 160],
+                      ["repose_angle_deg", "heap_height_m", "heap_spread_m"], tmp_path / "m.csv")
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    assert found.verdict.status == "fits" and found.candidates["clears"].any()
+    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert "The current model already fits within noise (neither misfit test rejects it), so no candidate is " \
+           "named, whatever it scores" in summary
+
+
+def test_no_held_out_error_at_two_levels_is_put_down_to_too_few_values_not_to_one_level(tmp_path: Path):
+    # The angle alone at two heap sizes: leaving one out leaves one value for two parameters.
+    from demcal.diagnosis.loop import run_diagnosis
+
+    meas = _lab_table("negative-control", range(121, 131), [80, 160], ["repose_angle_deg"], tmp_path / "m.csv")
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert "no held-out error (each level left out leaves too few measured values to calibrate the parameters " \
+           "on)" in summary
+    assert "none to leave out" not in summary
+
+
+def test_heights_raised_with_heap_size_beyond_every_candidate_end_unexplained_not_tied(tmp_path: Path):
+    # A user's heights 0, 4 and 8 mm above the negative control's: plate friction cleared the thresholds
+    # but lagged the spread of lengths by 15 in AICc, and both left chi2 of 35 and 14 on 6 dof. The
+    # verdict had been a tie whose next command added plate friction, pinned at the end of its range.
+    from demcal.diagnosis.loop import run_diagnosis
+
+    meas = _lab_table("negative-control", range(121, 131), [40, 80, 160],
+                      ["repose_angle_deg", "heap_height_m", "heap_spread_m"], tmp_path / "m.csv",
+                      raised={80: 0.004, 160: 0.008})
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    assert found.verdict.status == "unexplained"
+    assert "the best candidates leave a misfit once added: plate_friction (chi2 " in found.verdict.reason
+    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert "Next: `demcal add-effect" not in summary
+    assert "- physics.plate_friction_ratio = 0.4 (68 %: " in summary
+    assert "absent at 1); at the lower end of its range [0.4, 1.6]: the measurements pull it further" in summary
+    assert "Parameter values are in SI units: physics.cohesion_energy_density in J/m3, conditions.sphere_radius " \
+           "in m; the others are dimensionless." in summary

@@ -37,6 +37,8 @@ from demcal.diagnosis.surrogate import Surrogate
 
 # Two models whose AICc differ by less than this are not told apart (Burnham & Anderson's rule of thumb).
 TIE_AICC = 2.0
+# A measurable parameter calibrated within this relative change of its absent value is taken as unchanged.
+UNCHANGED = 1e-3
 
 
 @dataclass(frozen=True)
@@ -321,9 +323,13 @@ def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
 
 
 def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
-    """The rows of `asks` of `effect` whose parameter is a measurable property of the samples."""
+    """The rows of `asks` of `effect` whose parameter is a measurable property of the samples, calibrated
+    away from its stated value: one at it (within `UNCHANGED`) asks nothing a measurement could settle."""
     rows = asks_of(asks, effect)
-    return rows[rows["measurable"].astype(bool)].to_dict("records") if len(rows) else []
+    if not len(rows):
+        return []
+    moved = ~(rows["change"].astype(float).abs() < UNCHANGED)
+    return rows[rows["measurable"].astype(bool) & moved].to_dict("records")
 
 
 def sample_words(row: Mapping[str, Any], digits: int = 1, study: str = "the study") -> str:

@@ -88,8 +88,9 @@ def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
             simulated = "; ".join(", ".join(f"{c} = {v:.12g}" for c, v in zip(surrogate.conditions, k, strict=True))
                                   for k in surrogate.condition_keys() if surrogate.has(k, response))
             raise DemcalError(f"model {model}: no simulations of {response} at {at} (simulated at: "
-                              f"{simulated or 'none'}); measure at the study's condition series or add the "
-                              "condition to it")
+                              f"{simulated or 'none'}); measure at the simulated conditions, or run the study's "
+                              "designs at this one (a level of its condition series; a recorded simulations "
+                              "table holds only the levels it was recorded at)")
 
 
 class _Terms:

@@ -26,6 +26,7 @@ from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
+from demcal.core.schema import parameter_fields
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, plots, power
@@ -221,13 +222,17 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     v = found.verdict
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
                        for k, val in cur.values.items())
+    varied = any(cur.residuals[c].nunique() >= 2 for c in study.varied_conditions if c in cur.residuals)
     fit = (f"chi2 {cur.chi2:.3g} on {cur.dof} dof (p = {cur.p_value:.2g})" if cur.dof > 0
            else f"chi2 {cur.chi2:.3g} with no degrees of freedom left")
     lines = [f"# Diagnosis of {study.name}", "",
              f"Model version **{found.current_label}**, calibrated jointly over {cur.n} measured condition(s) x "
-             f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse)}. "
+             f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse, varied)}. "
              f"{runs} engine runs behind the surrogates.", "",
              f"**Verdict: {v.status}.** {v.reason}.", ""]
+    si = _parameter_units(study, [*cur.values, *found.asks["parameter"]])
+    if si:
+        lines += [f"Parameter values are in SI units: {si}; the others are dimensionless.", ""]
     if intervals:
         # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
         lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
@@ -259,6 +264,10 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
         lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
+        if v.status == "fits" and found.candidates["clears"].astype(bool).any():
+            lines += ["The current model already fits within noise (neither misfit test rejects it), so no "
+                      "candidate is named, whatever it scores: with several candidates tried, one that clears "
+                      "the thresholds is within what chance gives.", ""]
     if found.skipped:
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()] + [""]
     if len(found.candidates):
@@ -300,9 +309,12 @@ def _g(value: float) -> str:
     return f"{value:.3g}" if math.isfinite(value) else "none"
 
 
-def _held_out_words(rmse: float) -> str:
+def _held_out_words(rmse: float, varied: bool) -> str:
+    """The held-out error in words; `varied`: whether any condition was measured at two levels or more."""
     if not math.isfinite(rmse):
-        return "no held-out error (one level of every condition: none to leave out)"
+        why = ("each level left out leaves too few measured values to calibrate the parameters on" if varied
+               else "one level of every condition: none to leave out")
+        return f"no held-out error ({why})"
     return f"held-out RMSE {rmse:.3g} (z units, 1 = noise)"
 
 
@@ -363,15 +375,31 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
         return []
     out = [f"## What {name} asks for", ""]
     bounds = found.intervals(name) if name in found.scored else {}
+    # An end of the range other than the absent value: the measurements pull the effect further.
+    ends = {e["parameter"]: e for e in at_range_ends(dict(zip(rows["parameter"], rows["calibrated"], strict=True)),
+                                                     found.surrogates[name].parameters if name in found.surrogates
+                                                     else {})}
     for _, r in rows.iterrows():
         if r["measurable"]:
             out.append(f"- {sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
                        f"have the study's value, {name} is not the missing effect.")
         else:
             within = interval_words(bounds, r["parameter"])
+            end = ends.get(r["parameter"])
+            pulled = (f"; at the {end['end']} end of its range [{end['low']:.4g}, {end['high']:.4g}]: the "
+                      "measurements pull it further, so the range is too narrow or this effect stands in for "
+                      "another" if end and not math.isclose(r["calibrated"], r["absent_at"]) else "")
             out.append(f"- {r['parameter']} = {r['calibrated']:.4g} ({within + '; ' if within else ''}absent at "
-                       f"{r['absent_at']:.4g}).")
+                       f"{r['absent_at']:.4g}){pulled}.")
     return [*out, ""]
+
+
+def _parameter_units(study: Study, paths: Sequence[str]) -> str:
+    """"physics.cohesion_energy_density in J/m3, ...": the units of the parameters among `paths` that
+    have one (the schema's fields), in words; empty when all are dimensionless."""
+    fields = parameter_fields(study.spec)
+    units = {p: fields[p].unit for p in dict.fromkeys(paths) if p in fields and fields[p].unit not in ("", "-")}
+    return ", ".join(f"{p} in {u}" for p, u in units.items())
 
 
 def _pct(value: float) -> str:

@@ -372,7 +372,7 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
             part = part.iloc[0:0]
         for _, r in part.iterrows():
             sign = "<=" if r["side"] == "below" else ">="
-            at = f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f}"
+            at = _probability_at_end(r)
             until = (r.get("detectable_until", math.nan), r.get("detectable_again", math.nan))
             until_estimate = (r.get("detectable_until_estimate", math.nan),
                               r.get("detectable_again_estimate", math.nan))
@@ -407,6 +407,13 @@ def describe(rows: pd.DataFrame, level: float = LEVEL, deterministic: bool = Fal
     return out
 
 
+def _probability_at_end(r: pd.Series) -> str:
+    """"0.02 to 0.04": the detection probability at a range's end, its lower bound to its estimate (one
+    number where the two agree to the digits shown)."""
+    low, high = f"{r['power_at_least_at_end']:.2f}", f"{r['power_at_end']:.2f}"
+    return low if low == high else f"{low} to {high}"
+
+
 def _nowhere(part: pd.DataFrame) -> str:
     """The clause for an effect with a side below and one above its absent value, found reliably on
     neither (by the lower bound or the estimate); empty otherwise."""
@@ -416,7 +423,7 @@ def _nowhere(part: pd.DataFrame) -> str:
             & np.isfinite(part["power_at_end"].to_numpy(dtype=float)))
     if sides != {"below", "above"} or len(part) != 2 or not lost.all():
         return ""
-    ends = "; ".join(f"{r['power_at_least_at_end']:.2f} to {r['power_at_end']:.2f} at {r['end']:.3g}"
+    ends = "; ".join(f"{_probability_at_end(r)} at {r['end']:.3g}"
                      for _, r in part.sort_values("end").iterrows())
     return (f"not seen reliably on either side of {part['absent_at'].iloc[0]:.3g} within the range "
             f"(probability {ends})")

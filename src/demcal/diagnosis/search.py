@@ -79,6 +79,13 @@ def _lines(rows: pd.DataFrame) -> str:
     return f" line{'s' if len(found) > 1 else ''} {shown}" if found else ""
 
 
+def _which(rows: pd.DataFrame, conditions: Sequence[str], shown: int = 3) -> str:
+    """"heap_height_m at segments = 40, ...": the measurements `rows` in words, their file lines where known."""
+    named = "; ".join(f"{r['response']}" + (" at " + ", ".join(f"{c} = {r[c]:g}" for c in conditions) if conditions
+                                            else "") for _, r in rows.head(shown).iterrows())
+    return named + ("; ..." if len(rows) > shown else "") + (f",{_lines(rows)}" if _lines(rows) else "")
+
+
 def no_scatter(source: object, rows: pd.DataFrame, conditions: Sequence[str], experiment: str) -> str:
     """Why measurements without a scatter cannot be judged on an experiment whose runs have no seed
     noise to lend them (`rows`: those measurements)."""
@@ -254,10 +261,12 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
                                      sur.conditions, study.experiment))
     obs.loc[obs.index[missing], "meas_se"] = lent
-    zero = int(np.sum(np.isfinite(se[missing])))
-    blank = int(missing.sum()) - zero
-    said = [f"{blank} measurement(s) give no scatter (no sd)" if blank else "",
-            f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives" if zero else ""]
+    zero_rows = missing & np.isfinite(se)
+    zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
+    said = [f"{blank} measurement(s) give no scatter (no sd; {_which(obs[missing & ~zero_rows], sur.conditions)})"
+            if blank else "",
+            f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives "
+            f"({_which(obs[zero_rows], sur.conditions)})" if zero else ""]
     return obs, (" and ".join(w for w in said if w) + ": their noise is taken as the simulation's seed scatter; "
                  "give the tests' sd (or one row per replicate, and two or more replicates) to judge the fit properly")
 
