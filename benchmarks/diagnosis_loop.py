@@ -71,8 +71,12 @@ def check_cost(scenario_name: str, realisations: int = 8) -> None:
 
     scenario = {s.name: s for s in sc.load_scenarios(SCEN / "scenarios.toml")}[scenario_name]
     study = load_study(scenario.study)
-    sims = read_recorded(SCEN / "recorded" / f"{study.name}-simulations.csv")
-    pool = pd.read_csv(SCEN / "recorded" / f"{scenario.pool_name}-pool.csv", dtype={"run_id": str})
+    tables = (SCEN / "recorded" / f"{study.name}-simulations.csv", SCEN / "recorded" / f"{scenario.pool_name}-pool.csv")
+    if not all(t.exists() for t in tables):
+        print(f"{scenario_name}: not recorded yet (make scenarios): scenarios check not timed")
+        return
+    sims = read_recorded(tables[0])
+    pool = pd.read_csv(tables[1], dtype={"run_id": str})
     settings = settings_for(study, pd.DataFrame({"response": list(study.extra["diagnosis"]["responses"])}))
     cores = os.cpu_count() or 1
     walls, rows = {}, {}

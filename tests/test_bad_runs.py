@@ -324,3 +324,18 @@ def test_a_scenarios_check_refuses_fewer_than_one_worker(capsys):
     # --workers 0 had been taken as "one at a time" by `check`, silently.
     assert main(["scenarios", "check", "studies/scenarios/general.toml", "--workers", "0"]) == 2
     assert "--workers must be a whole number >= 1 (got 0)" in capsys.readouterr().err
+
+
+def test_an_interrupted_scenarios_check_says_that_nothing_of_it_is_kept(monkeypatch, capsys):
+    # It had said "finished runs are kept and the batch resumes", which a check that runs no engine
+    # and writes at the end does not do.
+    from demcal.diagnosis import scenarios as sc
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sc, "check", interrupted)
+    assert main(["scenarios", "check", "studies/scenarios/general.toml", "--realisations", "1"]) == 130
+    err = capsys.readouterr().err
+    assert "the check runs no engine and writes its tables at the end, so nothing of it is kept" in err
+    assert "resumes" not in err

@@ -110,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
                   "folder keeps the task's id, and whoever collects it next records why Slurm ended it",
                   file=sys.stderr)
         else:
-            print("demcal: interrupted; finished runs are kept and the batch resumes on the next call",
+            # A command that runs no engine says what an interrupt leaves (`args.interrupted`).
+            print(getattr(args, "interrupted", None)
+                  or "demcal: interrupted; finished runs are kept and the batch resumes on the next call",
                   file=sys.stderr)
         return 130
     except BrokenPipeError:

@@ -80,6 +80,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         raise DemcalError("--realisations must be >= 1")
     if args.workers < 1:
         raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
+    if args.action == "check":
+        args.interrupted = ("demcal: interrupted; the check runs no engine and writes its tables at the end, so "
+                            "nothing of it is kept: run it again (--only NAMES checks some scenarios)")
     return _record(args, scen) if args.action == "record" else _check(args, scen, defined)
 
 
@@ -154,7 +157,9 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
     predicted: dict[str, list[dict]] = {}
     for s, study, settings, pool in inputs:
         sims = read_recorded(rec / f"{study.name}-simulations.csv")
-        rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates, workers=args.workers)
+        # SIGTERM as Ctrl-C: the workers are shut down, not left behind.
+        with signals_as_interrupt():
+            rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates, workers=args.workers)
         all_rows.append(rows)
         all_rates += sc.rates(rows, s)
         for r in sc.rates(rows, s):
