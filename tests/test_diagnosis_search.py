@@ -354,7 +354,7 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     assert "measure the samples" not in near.reason
     # One calibrated at the stated value (0.002151 against 0.00215) asks nothing of the samples: the clause
     # had said "a needs conditions.sphere_radius = 0.002151 where the study states 0.00215 (+0.0%)".
-    unchanged = asks.assign(calibrated=0.002151, change=0.002151 / 0.00215 - 1)
+    unchanged = asks.assign(calibrated=0.002151, change=0.002151 / 0.00215 - 1, unchanged=True)
     stated = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best, unchanged)
     assert stated.status == "tie" and "measure the samples" not in stated.reason
     # A lone candidate that cannot be scored (no AICc) is tied with the base model, not with "None".
@@ -389,9 +389,12 @@ def test_two_candidates_not_told_apart_that_both_leave_a_misfit_are_no_tie():
     assert (v.status, v.effect, v.runner_up) == ("unexplained", None, "plate_friction")
     assert v.reason.endswith("the best candidates leave a misfit once added: plate_friction (chi2 35.3 on 6 dof, "
                              "p = 3.8e-06) and length_spread (chi2 14 on 6 dof, p = 0.029)")
-    # When the runner-up fits once added, the two are not told apart: a tie, as before.
+    # When the runner-up fits once added, the two are not told apart: a tie, whose effect (and next
+    # command) is the one that fits.
     fits = cand.verdict(base, table.assign(p_value=[3.8e-6, 0.2]), ["segments"], 0.05, ["lift_speed"], None, best)
-    assert (fits.status, fits.effect, fits.runner_up) == ("tie", "plate_friction", "length_spread")
+    assert (fits.status, fits.effect, fits.runner_up) == ("tie", "length_spread", "plate_friction")
+    assert fits.reason.startswith("cannot tell length_spread from plate_friction with these conditions")
+    assert "; only length_spread fits within noise once added (chi2 14 on 6 dof; plate_friction: 35.3)" in fits.reason
 
 
 def test_an_unexplained_verdict_says_which_threshold_its_best_candidate_misses():

@@ -3,6 +3,7 @@ it was given), a unit slip in the measurements, and a ladder rung that follows t
 
 from __future__ import annotations
 
+import html
 from pathlib import Path
 
 import pandas as pd
@@ -136,6 +137,11 @@ def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_n
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "The current model already fits within noise (neither misfit test rejects it), so no candidate is " \
            "named, whatever it scores" in summary
+    # The page says it too, from verdict.json.
+    from demcal.report.diagnosis_page import write_page
+
+    page = write_page(STUDY, tmp_path / "heap-size", meas).read_text()
+    assert "The current model already fits within noise (neither misfit test rejects it)" in page
 
 
 def test_no_held_out_error_at_two_levels_is_put_down_to_too_few_values_not_to_one_level(tmp_path: Path):
@@ -145,10 +151,15 @@ def test_no_held_out_error_at_two_levels_is_put_down_to_too_few_values_not_to_on
     meas = _lab_table("negative-control", range(121, 131), [80, 160], ["repose_angle_deg"], tmp_path / "m.csv")
     found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
                              recorded=REC / "heap-size-simulations.csv")
+    assert found.current.held_out.empty
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "no held-out error (each level left out leaves too few measured values to calibrate the parameters " \
            "on)" in summary
     assert "none to leave out" not in summary
+    from demcal.report.diagnosis_page import write_page
+
+    page = write_page(STUDY, tmp_path / "heap-size", meas).read_text()
+    assert "The fit has no held-out error (each level left out leaves too few measured values" in page
 
 
 def test_heights_raised_with_heap_size_beyond_every_candidate_end_unexplained_not_tied(tmp_path: Path):
@@ -167,6 +178,32 @@ def test_heights_raised_with_heap_size_beyond_every_candidate_end_unexplained_no
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "Next: `demcal add-effect" not in summary
     assert "- physics.plate_friction_ratio = 0.4 (68 %: " in summary
-    assert "absent at 1); at the lower end of its range [0.4, 1.6]: the measurements pull it further" in summary
+    assert "absent at 1); physics.plate_friction_ratio calibrates to the lower end of its range (0.4 in [0.4, " \
+           "1.6]): the measurements pull it further, so the range is too narrow or this effect stands in for " \
+           "another." in summary
     assert "Parameter values are in SI units: physics.cohesion_energy_density in J/m3, conditions.sphere_radius " \
            "in m; the others are dimensionless." in summary
+    from demcal.report.diagnosis_page import write_page
+
+    page = html.unescape(write_page(STUDY, tmp_path / "heap-size", meas).read_text())
+    assert "Parameter values are in SI units: physics.cohesion_energy_density in J/m3" in page
+    assert "<li>physics.plate_friction_ratio = 0.4 (68 %: " in page
+
+
+def test_a_tie_with_a_candidate_at_the_samples_stated_values_names_the_base_model(tmp_path: Path):
+    # Heaps of 40 segments alone: segment thickness calibrates to the stated radius, so measuring the
+    # samples cannot tell it from anything; the summary had asked for a calliper on "+0.0%".
+    from demcal.diagnosis.loop import run_diagnosis
+
+    meas = _lab_table("cohesion-heap-size", range(111, 121), [40], ["heap_height_m", "heap_spread_m"],
+                      tmp_path / "m.csv")
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    assert found.verdict.status == "tie"
+    asks = found.asks.set_index("effect")
+    assert asks.loc["segment_thickness", "unchanged"] and not asks.loc["length_spread", "unchanged"]
+    assert "segment_thickness needs" not in found.verdict.reason
+    assert found.verdict.reason.endswith("if they are as stated, that leaves the base model (segment_thickness at "
+                                         "the study's values)")
+    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert "at the 0.00215 heap-size.toml states: segment_thickness asks nothing of the samples here." in summary

@@ -227,9 +227,6 @@ def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministi
     assert filled["meas_se"].tolist() == pytest.approx([noisy.noise_sd((), "f"), noisy.noise_sd((), "f") / 2])
     assert "1 measurement(s) give no scatter (no sd; f)" in note
     assert "1 measurement(s) give a standard deviation of 0, which no repeated test gives (f)" in note
-    # Where the file's lines are known, the note names them too.
-    _, note = fill_measurement_noise(obs.assign(lines=[[2], [3]]), noisy, study)
-    assert "(no sd; f, line 2)" in note and "which no repeated test gives (f, line 3)" in note
     # A deterministic deck (bending) has no seed noise to lend: every residual would be infinite.
     exact = Surrogate().fit(runs.groupby("k", as_index=False).mean(), {"k": (1.0, 3.0)}, [], ["f"],
                             deterministic=True)

@@ -37,8 +37,6 @@ from demcal.diagnosis.surrogate import Surrogate
 
 # Two models whose AICc differ by less than this are not told apart (Burnham & Anderson's rule of thumb).
 TIE_AICC = 2.0
-# A measurable parameter calibrated within this relative change of its absent value is taken as unchanged.
-UNCHANGED = 1e-3
 
 
 @dataclass(frozen=True)
@@ -209,7 +207,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     cal = current.calibration
     details: dict[str, Any] = {"chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
                                "trends": trends(cal, variables, alpha)}
-    varied = [v for v in variables if cal.residuals[v].nunique() >= 2]
+    varied = measured_series(cal.residuals, variables)
     suggest = list(suggest)
     top = table.iloc[0] if len(table) else None
     second = table.iloc[1] if len(table) > 1 else None
@@ -300,19 +298,38 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidates leave a misfit "
                        f"once added: {leaves}", details)
     if bool(top["clears"]) or not varied or not math.isfinite(top["aicc"]):
-        return Verdict("tie", str(top["effect"]), runner, suggest,
-                       f"cannot tell {top['effect']} from {runner or 'the base model'} with these conditions: "
-                       f"{_where(separation, suggest)}{_samples_settle(asks, [str(top['effect']), runner])}", details)
+        first, other = str(top["effect"]), runner
+        fits_alone = ""
+        if second is not None and _misfits(top, alpha) and _fits(second, alpha):
+            # Only the runner-up fits once added: the tie's effect (and its next command) is that one.
+            first, other = runner, first
+            fits_alone = (f"; only {first} fits within noise once added (chi2 {float(second['chi2']):.3g} on "
+                          f"{int(second['dof'])} dof; {other}: {float(top['chi2']):.3g})")
+        return Verdict("tie", first, other, suggest,
+                       f"cannot tell {first} from {other or 'the base model'} with these conditions: "
+                       f"{_where(separation, suggest)}{fits_alone}{_samples_settle(asks, [first, other])}", details)
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"thresholds (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g}"
                    f"{_short_words(top.get('short_of'))})", details)
 
 
+def measured_series(frame: pd.DataFrame, variables: Sequence[str]) -> list[str]:
+    """The condition variables among `variables` that `frame` (measurements or residuals) holds at two
+    levels or more: those a level can be left out of, and a trend seen along."""
+    return [v for v in variables if v in frame and frame[v].nunique() >= 2]
+
+
 def _misfits(row: pd.Series, alpha: float) -> bool:
     """Whether a candidate's row leaves a misfit once added (its chi2's p below `alpha`)."""
     p = float(row.get("p_value", math.nan))
     return math.isfinite(p) and p < alpha
+
+
+def _fits(row: pd.Series, alpha: float = 0.05) -> bool:
+    """Whether a candidate's row fits within noise once added (its chi2's p at least `alpha`)."""
+    p = float(row.get("p_value", math.nan))
+    return math.isfinite(p) and p >= alpha
 
 
 def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
@@ -324,11 +341,11 @@ def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
 
 def _measurable(asks: pd.DataFrame | None, effect: str) -> list[dict[str, Any]]:
     """The rows of `asks` of `effect` whose parameter is a measurable property of the samples, calibrated
-    away from its stated value: one at it (within `UNCHANGED`) asks nothing a measurement could settle."""
+    away from its stated value: one at it (`unchanged`) asks nothing a measurement could settle."""
     rows = asks_of(asks, effect)
     if not len(rows):
         return []
-    moved = ~(rows["change"].astype(float).abs() < UNCHANGED)
+    moved = ~rows["unchanged"].astype(bool) if "unchanged" in rows else True
     return rows[rows["measurable"].astype(bool) & moved].to_dict("records")
 
 
@@ -370,10 +387,19 @@ def _samples_settle(asks: pd.DataFrame | None, tied: Sequence[str | None]) -> st
         if sample:
             values = "; ".join(sample_words(r) for r in sample)
             other = next((t for t in tied if t and t != name), None)
-            then = f"; if they are as stated, that leaves {other}" if other and not _measurable(asks, other) \
+            # The other one at the samples' stated values is the base model under another name.
+            left = (f"the base model ({other} at the study's values)" if _at_stated(asks, other) else other)
+            then = f"; if they are as stated, that leaves {left}" if other and not _measurable(asks, other) \
                 else ""
             return f"; or measure the samples: {name} needs {values}{then}"
     return ""
+
+
+def _at_stated(asks: pd.DataFrame | None, effect: str | None) -> bool:
+    """Whether `effect` is measurable and calibrates every parameter to the samples' stated values."""
+    rows = asks_of(asks, effect)
+    return bool(len(rows)) and "unchanged" in rows and bool((rows["measurable"].astype(bool)
+                                                             & rows["unchanged"].astype(bool)).all())
 
 
 def _where(separation: dict[str, Any] | None, suggest: Sequence[str]) -> str:

@@ -30,7 +30,7 @@ from demcal.core.schema import parameter_fields
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, plots, power
-from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, sample_words
+from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, measured_series, sample_words
 from demcal.diagnosis.compare import (
     load_study_measurements,
     measurement_summary,
@@ -39,7 +39,7 @@ from demcal.diagnosis.compare import (
 )
 from demcal.diagnosis.effect_library import Effect, library
 from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
-from demcal.diagnosis.search import Search, detection, observations, search
+from demcal.diagnosis.search import Search, detection, observations, range_end_note, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import (
     candidate_problem,
@@ -191,7 +191,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # how large each candidate must be to be found (`power.thresholds`)
                "detectable": limits.to_dict("records"),
                # the same in words, as summary.md says it (`power.describe`)
-               "detectable_words": [line.removeprefix("- ") for line in words]}
+               "detectable_words": [line.removeprefix("- ") for line in words],
+               # what summary.md says beyond the verdict, for the page (`summary_notes`)
+               "notes": summary_notes(found, study)}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values,
               # 68 % profile-likelihood intervals (`fitting.profile_intervals`)
@@ -203,7 +205,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
-                                                   intervals, options, units))
+                                                   intervals, options, units, min_delta_aicc))
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
                          paths["residuals.png"])
@@ -211,28 +213,46 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     return paths
 
 
+def summary_notes(found: Search, study: Study) -> dict[str, Any]:
+    """What `summary.md` and the page both say beyond the verdict (verdict.json `notes`): `held_out`,
+    the current model's held-out error in words; `units`, the SI units of the parameters that have
+    one; `not_named`, why a candidate that clears the thresholds beside a fit is not named; `asks`,
+    what the named (or best) candidate calibrates to (`_asks_lines`)."""
+    cur = found.current.calibration
+    varied = bool(measured_series(cur.residuals, study.varied_conditions))
+    si = _parameter_units(study, [*cur.values, *found.asks.get("parameter", [])])
+    clears = len(found.candidates) and found.candidates["clears"].astype(bool).any()
+    return {"held_out": _held_out_words(found.current.held_out_rmse, varied),
+            "units": f"Parameter values are in SI units: {si}; the others are dimensionless." if si else "",
+            "not_named": ("The current model already fits within noise (neither misfit test rejects it), so no "
+                          "candidate is named, whatever it scores: with several candidates tried, one that clears "
+                          "the thresholds is within what chance gives." if found.verdict.status == "fits" and clears
+                          else ""),
+            "asks": _asks_lines(found, study, str(found.focus)) if len(found.candidates) else []}
+
+
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
                  intervals: Mapping[str, tuple[float, float]] | None = None, options: Sequence[str] = (),
-                 units: str = "") -> str:
+                 units: str = "", min_delta_aicc: float = 4.0) -> str:
     """`summary.md`; `detectable`: how large each candidate must be to be found, in words (`power.describe`);
     `intervals`: the current model's parameter intervals (`Search.intervals`); `options`: the command-line
     options of this diagnosis that its suggested next command carries (its measurements, simulations
-    and runs folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`)."""
+    and runs folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`);
+    `min_delta_aicc`: the AICc a winner must gain."""
     cur = found.current.calibration
     v = found.verdict
+    notes = summary_notes(found, study)
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
                        for k, val in cur.values.items())
-    varied = any(cur.residuals[c].nunique() >= 2 for c in study.varied_conditions if c in cur.residuals)
     fit = (f"chi2 {cur.chi2:.3g} on {cur.dof} dof (p = {cur.p_value:.2g})" if cur.dof > 0
            else f"chi2 {cur.chi2:.3g} with no degrees of freedom left")
     lines = [f"# Diagnosis of {study.name}", "",
              f"Model version **{found.current_label}**, calibrated jointly over {cur.n} measured condition(s) x "
-             f"response(s): {params}; {fit}; {_held_out_words(found.current.held_out_rmse, varied)}. "
+             f"response(s): {params}; {fit}; {notes['held_out']}. "
              f"{runs} engine runs behind the surrogates.", "",
              f"**Verdict: {v.status}.** {v.reason}.", ""]
-    si = _parameter_units(study, [*cur.values, *found.asks["parameter"]])
-    if si:
-        lines += [f"Parameter values are in SI units: {si}; the others are dimensionless.", ""]
+    if notes["units"]:
+        lines += [notes["units"], ""]
     if intervals:
         # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
         lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
@@ -262,23 +282,22 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                          f"{gain} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
-        lines += ["", "A winner lowers AICc by at least 4 and the held-out error by more than its standard error, "
+        lines += ["", f"A winner lowers AICc by at least {min_delta_aicc:g} and the held-out error by more than its "
+                  "standard error, "
                   "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
-        if v.status == "fits" and found.candidates["clears"].astype(bool).any():
-            lines += ["The current model already fits within noise (neither misfit test rejects it), so no "
-                      "candidate is named, whatever it scores: with several candidates tried, one that clears "
-                      "the thresholds is within what chance gives.", ""]
+        if notes["not_named"]:
+            lines += [notes["not_named"], ""]
     if found.skipped:
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()] + [""]
-    if len(found.candidates):
-        lines += _asks_lines(found, study, str(found.focus))
-        if v.effect:
-            shift = found.bias[found.bias["effect"] == v.effect]
-            if len(shift):
-                lines += [f"## Bias of calibrating without {v.effect}", ""]
-                lines += [f"- {r['parameter']}: {r['without_effect']:.4g} without it, {r['with_effect']:.4g} with it "
-                          f"({r['shift']:+.3g})" for _, r in shift.iterrows()]
-                lines.append("")
+    if notes["asks"]:
+        lines += [f"## What {found.focus} asks for", "", *[f"- {line}" for line in notes["asks"]], ""]
+    if len(found.candidates) and v.effect:
+        shift = found.bias[found.bias["effect"] == v.effect]
+        if len(shift):
+            lines += [f"## Bias of calibrating without {v.effect}", ""]
+            lines += [f"- {r['parameter']}: {r['without_effect']:.4g} without it, {r['with_effect']:.4g} with it "
+                      f"({r['shift']:+.3g})" for _, r in shift.iterrows()]
+            lines.append("")
     if detectable:
         lines += ["## What these measurements could detect", "",
                   f"How large each candidate must be for this diagnosis's tests to see the misfit it makes (in "
@@ -368,30 +387,29 @@ def interval_words(intervals: Mapping[str, tuple[float, float]] | None, path: st
 
 
 def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
-    """What the named (or best) candidate calibrates to, against its absence; a value the study states
-    is one the user can check on the samples."""
+    """What candidate `name` calibrates to, against its absence, one line per parameter; a value the
+    study states is one the user can check on the samples."""
     rows = asks_of(found.asks, name)
-    if not len(rows):
-        return []
-    out = [f"## What {name} asks for", ""]
+    out = []
     bounds = found.intervals(name) if name in found.scored else {}
-    # An end of the range other than the absent value: the measurements pull the effect further.
-    ends = {e["parameter"]: e for e in at_range_ends(dict(zip(rows["parameter"], rows["calibrated"], strict=True)),
-                                                     found.surrogates[name].parameters if name in found.surrogates
-                                                     else {})}
+    ranges = found.surrogates[name].parameters if name in found.surrogates else {}
     for _, r in rows.iterrows():
-        if r["measurable"]:
-            out.append(f"- {sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
-                       f"have the study's value, {name} is not the missing effect.")
+        # An end of the range other than the absent value: the measurements pull the effect further.
+        span = ranges.get(r["parameter"], (r["absent_at"], r["absent_at"]))
+        pulled = "" if any(math.isclose(r["absent_at"], b) for b in span) else range_end_note(
+            {r["parameter"]: r["calibrated"]}, {r["parameter"]: span}, "this effect stands in for another")
+        pulled = f"; {pulled}" if pulled else ""
+        if r["measurable"] and bool(r.get("unchanged", False)):
+            out.append(f"{r['parameter']} = {r['calibrated']:.4g}, at the {r['absent_at']:.4g} {study.path.name} "
+                       f"states: {name} asks nothing of the samples here.")
+        elif r["measurable"]:
+            out.append(f"{sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
+                       f"have the study's value, {name} is not the missing effect{pulled}.")
         else:
             within = interval_words(bounds, r["parameter"])
-            end = ends.get(r["parameter"])
-            pulled = (f"; at the {end['end']} end of its range [{end['low']:.4g}, {end['high']:.4g}]: the "
-                      "measurements pull it further, so the range is too narrow or this effect stands in for "
-                      "another" if end and not math.isclose(r["calibrated"], r["absent_at"]) else "")
-            out.append(f"- {r['parameter']} = {r['calibrated']:.4g} ({within + '; ' if within else ''}absent at "
+            out.append(f"{r['parameter']} = {r['calibrated']:.4g} ({within + '; ' if within else ''}absent at "
                        f"{r['absent_at']:.4g}){pulled}.")
-    return [*out, ""]
+    return out
 
 
 def _parameter_units(study: Study, paths: Sequence[str]) -> str:

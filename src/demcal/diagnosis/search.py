@@ -15,7 +15,7 @@ from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
 from demcal.diagnosis.effect_library import Effect
-from demcal.diagnosis.fitting import Calibration, at_range_ends, check_covered, profile_intervals
+from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import candidate_problem, data_points, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
@@ -80,20 +80,18 @@ def _lines(rows: pd.DataFrame) -> str:
 
 
 def _which(rows: pd.DataFrame, conditions: Sequence[str], shown: int = 3) -> str:
-    """"heap_height_m at segments = 40, ...": the measurements `rows` in words, their file lines where known."""
+    """"heap_height_m at segments = 40; ...": the measurements `rows` in words."""
     named = "; ".join(f"{r['response']}" + (" at " + ", ".join(f"{c} = {r[c]:g}" for c in conditions) if conditions
                                             else "") for _, r in rows.head(shown).iterrows())
-    return named + ("; ..." if len(rows) > shown else "") + (f",{_lines(rows)}" if _lines(rows) else "")
+    return named + ("; ..." if len(rows) > shown else "")
 
 
 def no_scatter(source: object, rows: pd.DataFrame, conditions: Sequence[str], experiment: str) -> str:
     """Why measurements without a scatter cannot be judged on an experiment whose runs have no seed
     noise to lend them (`rows`: those measurements)."""
-    row = rows.iloc[0]
-    at = ", ".join(f"{c} = {row[c]:g}" for c in conditions)
-    what = "sd 0" if np.isfinite(row["meas_se"]) else "no sd"
-    return (f"{source}{_lines(rows)}: {len(rows)} measurement(s) give no scatter ({row['response']}"
-            f"{' at ' + at if at else ''}: {what}), and the {experiment} runs have no seed noise to stand in for "
+    what = "sd 0" if np.isfinite(rows["meas_se"].iloc[0]) else "no sd"
+    return (f"{source}{_lines(rows)}: {len(rows)} measurement(s) give no scatter ({_which(rows.iloc[:1], conditions)}"
+            f": {what}), and the {experiment} runs have no seed noise to stand in for "
             "it; give the tests' standard deviation and number (mean, sd, n), or two or more replicates per "
             "condition (one row each)")
 
@@ -305,7 +303,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                           "than the surface has terms); give the study two or more seeds, or more levels")
     check_covered(obs, base_sur, cur_label)
     obs, filled = fill_measurement_noise(obs, base_sur, study)
-    variables = [c for c in study.varied_conditions if obs[c].nunique() >= 2]
+    variables = cand.measured_series(obs, study.varied_conditions)
     current_scored = cand.score("", base_sur, obs, variables, priors=settings.measured)
     share = simulation_share(current_scored.calibration.residuals)
     # A deterministic deck's surfaces carry no seed noise: what stands in for it is their error between
@@ -366,13 +364,14 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
                   asks=asks, priors=dict(settings.measured or {}))
 
 
-def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]]) -> str:
+def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]],
+                   stands_in: str = "the model lacks an effect that this parameter stands in for") -> str:
     """In words, the calibrated parameters at an end of their range (`fitting.at_range_ends`); empty
-    when none is."""
+    when none is. `stands_in`: what else the pull may mean."""
     return "; ".join(
         f"{e['parameter']} calibrates to the {e['end']} end of its range ({e['value']:.4g} in "
         f"[{e['low']:.4g}, {e['high']:.4g}]): the measurements pull it further, so the range is too narrow or "
-        "the model lacks an effect that this parameter stands in for" for e in at_range_ends(values, ranges))
+        f"{stands_in}" for e in at_range_ends(values, ranges))
 
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
@@ -407,22 +406,25 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
     """The value each candidate's own parameters calibrate to, against the value at which the effect is
     absent. Where the effect is `measurable` (a segment's thickness, a seed's length) the user can
     measure it: a candidate that explains the misfit only with a shape the samples do not have is not
-    the missing effect. `change` is calibrated / absent - 1; `measured_mean` and `measured_se` give the
-    parameter's measurement where the study states one (`Settings.measured`; nan otherwise)."""
+    the missing effect. `change` is calibrated / absent - 1; `unchanged`: calibrated at its absent value
+    (within `fitting.EDGE` of its range), so that it asks nothing of the samples; `measured_mean` and
+    `measured_se` give the parameter's measurement where the study states one (`Settings.measured`; nan
+    otherwise)."""
     measured = measured or {}
     rows = []
     for name, s in scored.items():
         effect = effects[name]
         off = effect.off_values(study)
-        for path in effect.parameters:
+        for path, (low, high) in effect.parameters.items():
             value, absent = s.calibration.values.get(path, math.nan), off.get(path, math.nan)
             mean, se = measured.get(path, (math.nan, math.nan))
             rows.append({"effect": name, "parameter": path, "calibrated": value, "absent_at": absent,
                          "measurable": effect.measurable,
                          "change": value / absent - 1.0 if absent else math.nan,
+                         "unchanged": bool(abs(value - absent) <= EDGE * (high - low)),
                          "measured_mean": mean, "measured_se": se})
     return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change",
-                                       "measured_mean", "measured_se"])
+                                       "unchanged", "measured_mean", "measured_se"])
 
 
 def detection_at(found: Search, settings: Settings, study: Study, effect: str, values: Mapping[str, float],

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +48,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         # Each rung's parameters to 4 significant figures, as the page's other tables, not its raw JSON.
         ladder["parameters"] = [", ".join(f"{k} = {v:.4g}" for k, v in json.loads(text).items())
                                 for text in ladder["parameters"]]
+    notes = verdict.get("notes", {})
     fit = {"chi2": misfit["chi2"], "dof": misfit["dof"], "p": misfit["p_value"],
            "held-out RMSE (z)": misfit["held_out_rmse_z"]}
     # Each parameter with its 68 % profile-likelihood interval (a folder written before them has none).
@@ -90,8 +92,16 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "detectable_words": verdict.get("detectable_words", []),
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
         "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
+        # What summary.md says beyond the verdict (a folder written before them has none); the held-out
+        # words only where the fit table has no held-out error to show.
+        "notes": {**notes, "held_out": "" if _finite(misfit["held_out_rmse_z"]) else notes.get("held_out", "")},
+        "focus": verdict.get("effect") or (str(candidates.iloc[0]["effect"]) if len(candidates) else None),
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), **figures}
     page = render_page(TEMPLATE, context)
     path = folder / "report.html"
     atomic_write(path, page)
     return path
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
