@@ -110,16 +110,17 @@ def test_an_added_effect_at_its_absent_value_that_fits_worse_is_noted():
 REC = Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "recorded"
 
 
-def _lab_table(pool: str, seeds: range, segments: list[int], responses: list[str], path: Path,
-               raised: dict[int, float] | None = None) -> Path:
-    """Measurements in the papers' form (mean, sd, n per condition) of some heaps of a recorded pool;
-    `raised`: metres added to the heap height per heap size."""
+def _lab_table(pool: str, seeds: range | None, levels: list[float], responses: list[str], path: Path,
+               raised: dict[float, float] | None = None, series: str = "segments") -> Path:
+    """Measurements in the papers' form (mean, sd, n per condition) of some heaps (`seeds`; None: all) of
+    a recorded pool at `levels` of its condition `series`; `raised`: metres added to the heap height
+    per level."""
     heaps = pd.read_csv(REC / f"{pool}-pool.csv")
-    heaps = heaps[heaps["seed"].isin(seeds) & heaps["segments"].isin(segments)]
-    heaps = heaps.assign(heap_height_m=heaps["heap_height_m"] + heaps["segments"].map(raised or {}).fillna(0.0))
-    rows = [{"experiment": "repose", "segments": s, "response": r, "mean": part[r].mean(), "sd": part[r].std(),
+    heaps = heaps[(heaps["seed"].isin(seeds) if seeds is not None else True) & heaps[series].isin(levels)]
+    heaps = heaps.assign(heap_height_m=heaps["heap_height_m"] + heaps[series].map(raised or {}).fillna(0.0))
+    rows = [{"experiment": "repose", series: s, "response": r, "mean": part[r].mean(), "sd": part[r].std(),
              "n": int(part[r].notna().sum())}
-            for s, part in heaps.groupby("segments") for r in responses if part[r].notna().sum() >= 2]
+            for s, part in heaps.groupby(series) for r in responses if part[r].notna().sum() >= 2]
     pd.DataFrame(rows).to_csv(path, index=False)
     return path
 
@@ -206,4 +207,21 @@ def test_a_tie_with_a_candidate_at_the_samples_stated_values_names_the_base_mode
     assert found.verdict.reason.endswith("if they are as stated, that leaves the base model (segment_thickness at "
                                          "the study's values)")
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
-    assert "at the 0.00215 heap-size.toml states: segment_thickness asks nothing of the samples here." in summary
+    assert "where heap-size.toml states 0.00215, measured 0.00215 ± 3.1e-05: segment_thickness asks nothing of " \
+           "the samples that a measurement could settle here." in summary
+
+
+def test_a_candidate_at_the_far_end_of_its_range_from_its_absent_value_is_flagged(tmp_path: Path):
+    # Cohesion behind the segment lengths, 20 heaps per length: it calibrates to the top of its range,
+    # 6e4 J/m3, and the note had been left out because its absent value, 0, is the range's other end.
+    from demcal.diagnosis.loop import run_diagnosis
+
+    study = load_study(Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "length-series.toml")
+    meas = _lab_table("cohesion-length", None, [0.015, 0.02, 0.03], ["repose_angle_deg", "heap_height_m",
+                                                                      "heap_spread_m"], tmp_path / "m.csv",
+                      series="segment_length")
+    found, _ = run_diagnosis(study, tmp_path / "length-series", None, None, measurements=meas, run=False,
+                             recorded=REC / "length-series-simulations.csv")
+    summary = (tmp_path / "length-series" / "diagnosis" / "summary.md").read_text()
+    assert found.focus == "cohesion"
+    assert "physics.cohesion_energy_density calibrates to the upper end of its range (6e+04 in [0, 6e+04])" in summary

@@ -99,7 +99,7 @@ def _short_of(delta: float, gain: float, gain_se: float, min_delta_aicc: float) 
     missed = []
     if not (math.isfinite(delta) and delta <= -min_delta_aicc):
         missed.append(f"delta AICc {delta:.3g} above -{min_delta_aicc:g}" if math.isfinite(delta)
-                      else "no AICc")
+                      else "no AICc (too few measured values for the model's parameters)")
     if not (math.isfinite(gain) and gain > gain_se):
         missed.append(f"held-out gain {gain:.2g} (mean z^2) not above its standard error {gain_se:.2g}"
                       if math.isfinite(gain) else "no held-out error")
@@ -240,11 +240,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 f"{tested} candidates)"
                 if math.isfinite(focused) else "")
         return Verdict("fits", None, None, suggest if not varied else [],
-                       f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}){also}",
+                       f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}, judged at "
+                       f"{alpha / 2:g}){also}",
                        details)
     if top is None:
         return Verdict("unexplained", None, None, suggest, "misfit, and no candidate effect to try", details)
-    words = "; ".join(w for w in (_trend_words(details["trends"]), f"misfit by {details['misfit_by']}") if w)
+    words = "; ".join(w for w in (trend_words(details["trends"]), f"misfit by {details['misfit_by']}") if w)
     # Clear of the runner-up whether or not that one clears the thresholds itself: a candidate within 2
     # in AICc explains the data as well, and naming either would be a coin toss.
     clear_of_runner = second is None or not math.isfinite(second["aicc"]) or second["aicc"] - top["aicc"] >= TIE_AICC
@@ -322,14 +323,13 @@ def measured_series(frame: pd.DataFrame, variables: Sequence[str]) -> list[str]:
 
 def _misfits(row: pd.Series, alpha: float) -> bool:
     """Whether a candidate's row leaves a misfit once added (its chi2's p below `alpha`)."""
-    p = float(row.get("p_value", math.nan))
-    return math.isfinite(p) and p < alpha
+    return float(row.get("p_value", math.nan)) < alpha
 
 
-def _fits(row: pd.Series, alpha: float = 0.05) -> bool:
-    """Whether a candidate's row fits within noise once added (its chi2's p at least `alpha`)."""
-    p = float(row.get("p_value", math.nan))
-    return math.isfinite(p) and p >= alpha
+def _fits(row: pd.Series, alpha: float) -> bool:
+    """Whether a candidate's row fits within noise once added (its chi2's p at least `alpha`); neither
+    this nor `_misfits` where the row has no p-value."""
+    return float(row.get("p_value", math.nan)) >= alpha
 
 
 def asks_of(asks: pd.DataFrame | None, effect: str | None) -> pd.DataFrame:
@@ -374,7 +374,8 @@ def percent_change(change: float, digits: int = 1) -> str:
     return f" ({100 * change:+.{digits}f}%)" if math.isfinite(change) else ""
 
 
-def _trend_words(found: Sequence[Mapping[str, Any]]) -> str:
+def trend_words(found: Sequence[Mapping[str, Any]]) -> str:
+    """The significant residual trends (`misfit.trends`, as the verdict's details hold them) in words."""
     return "; ".join(f"the {t['response']} residual {'grows' if t['slope'] > 0 else 'falls'} with {t['variable']}"
                      for t in found)
 

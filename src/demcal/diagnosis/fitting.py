@@ -93,6 +93,37 @@ def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
                               "table holds only the levels it was recorded at)")
 
 
+def noise_df(obs: pd.DataFrame, fits: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The degrees of freedom of each row's noise estimates: n - 1 of its replicates (a measurement
+    whose sd is given without its n, or taken from the simulation, counts as known: inf), and the
+    seeds' pooled df of its surface (`fits`, one per row)."""
+    n = obs["meas_n"].to_numpy(dtype=float) if "meas_n" in obs else np.full(len(obs), np.inf)
+    return (np.where(np.isfinite(n) & (n > 1), n - 1, np.inf),
+            np.array([f.noise_df if f.noise_df > 0 else np.inf for f in fits], dtype=float))
+
+
+def welch_df(meas_var: np.ndarray, meas_df: np.ndarray, sim_var: np.ndarray, sim_df: np.ndarray) -> np.ndarray:
+    """The Welch-Satterthwaite degrees of freedom of a measured variance (on meas_df) plus a simulated
+    one (on sim_df); inf where the sum is as good as known (a million degrees of freedom, or a
+    vanishing noise)."""
+    total = meas_var + sim_var
+    den = meas_var**2 / meas_df + sim_var**2 / sim_df
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dof = np.where(den > 0, total**2 / den, np.inf)
+    return np.where(dof < KNOWN_DF, dof, np.inf)
+
+
+def normal_scores(z: np.ndarray, dof: np.ndarray) -> np.ndarray:
+    """Student-t z-scores on `dof` degrees of freedom (inf: normal already) mapped to the standard
+    normal quantile of the same probability."""
+    out = np.asarray(z, dtype=float).copy()
+    finite = np.isfinite(dof)
+    if finite.any():
+        p = stats.t.sf(np.abs(out[finite]), dof[finite])
+        out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
+    return out
+
+
 class _Terms:
     """The residual terms of a set of observations under one surrogate, vectorised over rows, and the
     terms of the parameters measured apart (`priors`)."""
@@ -107,11 +138,7 @@ class _Terms:
         self.fits = [surrogate.fits[(k, r)] for k, r in zip(row_keys(obs, surrogate), obs["response"], strict=True)]
         self.measured = obs["meas_mean"].to_numpy(dtype=float)
         self.meas_var = obs["meas_se"].to_numpy(dtype=float) ** 2
-        # Degrees of freedom of each noise estimate: n - 1 replicates (a measurement whose sd is given
-        # without its n, or taken from the simulation, counts as known), the seeds' pooled df.
-        n = obs["meas_n"].to_numpy(dtype=float) if "meas_n" in obs else np.full(len(obs), np.inf)
-        self.meas_df = np.where(np.isfinite(n) & (n > 1), n - 1, np.inf)
-        self.sim_df = np.array([f.noise_df if f.noise_df > 0 else np.inf for f in self.fits])
+        self.meas_df, self.sim_df = noise_df(obs, self.fits)
         # The rows of each measured condition and the inverse correlation of their responses' noise.
         keys = row_keys(obs, surrogate)
         responses = list(obs["response"])
@@ -146,14 +173,9 @@ class _Terms:
         return out if out.ndim else float(out)
 
     def welch_df(self, meas_var: np.ndarray, sim_var: np.ndarray) -> np.ndarray:
-        """The Welch-Satterthwaite degrees of freedom of each row's residual noise, the measured
-        variance `meas_var` (on meas_df) plus the simulated `sim_var` (on sim_df); inf where the sum is
-        as good as known (a million degrees of freedom, or a vanishing noise)."""
-        total = meas_var + sim_var
-        den = meas_var**2 / self.meas_df + sim_var**2 / self.sim_df
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dof = np.where(den > 0, total**2 / den, np.inf)
-        return np.where(dof < KNOWN_DF, dof, np.inf)
+        """`welch_df` of each row's residual noise: the measured variance `meas_var` plus the simulated
+        `sim_var`, on the rows' degrees of freedom."""
+        return welch_df(meas_var, self.meas_df, sim_var, self.sim_df)
 
     def likelihood_df(self, meas_var: np.ndarray, sim_scale: np.ndarray | float = 1.0) -> np.ndarray:
         """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known):
@@ -200,13 +222,7 @@ class _Terms:
         """The residual z-scores as standard normal ones: z over an estimated noise is Student-t
         distributed with the Welch-Satterthwaite degrees of freedom of the two noise estimates (a few
         replicates make heavy tails), and is mapped to the normal quantile of the same probability."""
-        dof = self.welch_df(self.meas_var, sim_var)
-        out = np.asarray(z, dtype=float).copy()
-        finite = np.isfinite(dof)
-        if finite.any():
-            p = stats.t.sf(np.abs(out[finite]), dof[finite])
-            out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
-        return out
+        return normal_scores(z, self.welch_df(self.meas_var, sim_var))
 
     def prior(self, values: np.ndarray) -> np.ndarray | float:
         """The measured parameters' share of chi2: sum of ((value - measured) / its se)^2."""
@@ -610,26 +626,35 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
 def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, levels: int = 21) -> pd.DataFrame:
     """Per observation, the closest any parameter set inside the ranges comes to it (a grid scan of
     `levels` per parameter) in units of its noise (closest_z), the one-sided p-value of so large a
-    distance when the truth is reachable, that p Holm-corrected across the observations (as
-    `misfit.reachability`: one chance of a false "unreachable" in all of them, not in each), and
-    whether it is unreachable (p_holm < alpha): a structural failure, since no tuning reaches the
-    measurement. A measurement between the grid's lowest and highest prediction is reached exactly
-    (closest_z 0): the surrogate is continuous on the connected parameter box, so it passes through
-    every value between, however steep it is between grid points against a small noise."""
+    distance when the truth is reachable (from its normal score, as the misfit tests take a
+    residual), that p Holm-corrected across the observations (as `misfit.reachability`: one chance
+    of a false "unreachable" in all of them, not in each), and whether it is unreachable (p_holm <
+    alpha): a structural failure, since no tuning reaches the measurement. A measurement between the
+    grid's lowest and highest prediction is reached exactly (closest_z 0): the surrogate is continuous
+    on the connected parameter box, so it passes through every value between, however steep it is
+    between grid points against a small noise."""
     names = list(surrogate.parameters)
     axes = [np.linspace(*surrogate.parameters[n], levels) for n in names]
     grid = np.array(list(itertools.product(*axes))) if names else np.zeros((1, 0))
-    rows = []
+    rows, sim_var = [], []
     for key, (_, row) in zip(row_keys(obs, surrogate), obs.iterrows(), strict=True):
         pred = np.array([surrogate.predict(v, key, row["response"]) for v in grid])
         z = (pred[:, 0] - row["meas_mean"]) / np.sqrt(row["meas_se"] ** 2 + pred[:, 1] ** 2)
         lo, hi = float(pred[:, 0].min()), float(pred[:, 0].max())
-        closest = 0.0 if lo <= row["meas_mean"] <= hi else float(z[int(np.argmin(np.abs(z)))])
+        at = int(np.argmin(np.abs(z)))
+        closest = 0.0 if lo <= row["meas_mean"] <= hi else float(z[at])
+        sim_var.append(float(pred[at, 1] ** 2))
         rows.append({**{c: row[c] for c in surrogate.conditions}, "response": row["response"],
-                     "closest_z": closest, "sim_min": lo, "sim_max": hi, "meas_mean": float(row["meas_mean"]),
-                     "p_value": float(stats.norm.sf(abs(closest)))})
+                     "closest_z": closest, "sim_min": lo, "sim_max": hi, "meas_mean": float(row["meas_mean"])})
     table = pd.DataFrame(rows)
     if table.empty:
-        return table.assign(p_holm=[], unreachable=[])
+        return table.assign(p_value=[], p_holm=[], unreachable=[])
+    # Judged as the misfit tests judge a residual: its normal score, the Student t of a noise estimated
+    # on a few replicates mapped to the normal quantile of the same probability (`_Terms.normal_z`).
+    meas_df, sim_df = noise_df(obs, [surrogate.fits[(k, r)] for k, r in
+                                     zip(row_keys(obs, surrogate), obs["response"], strict=True)])
+    dof = welch_df(obs["meas_se"].to_numpy(dtype=float) ** 2, meas_df, np.array(sim_var), sim_df)
+    score = normal_scores(table["closest_z"].to_numpy(dtype=float), dof)
+    table["p_value"] = stats.norm.sf(np.abs(score))
     p_holm = holm(table["p_value"].to_numpy(dtype=float))
     return table.assign(p_holm=p_holm, unreachable=p_holm < alpha)

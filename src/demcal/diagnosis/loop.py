@@ -30,7 +30,14 @@ from demcal.core.schema import parameter_fields
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, plots, power
-from demcal.diagnosis.candidates import Verdict, asks_of, measure_it, measured_series, sample_words
+from demcal.diagnosis.candidates import (
+    Verdict,
+    asks_of,
+    measure_it,
+    measured_series,
+    sample_words,
+    trend_words,
+)
 from demcal.diagnosis.compare import (
     load_study_measurements,
     measurement_summary,
@@ -193,7 +200,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # the same in words, as summary.md says it (`power.describe`)
                "detectable_words": [line.removeprefix("- ") for line in words],
                # what summary.md says beyond the verdict, for the page (`summary_notes`)
-               "notes": summary_notes(found, study)}
+               "notes": summary_notes(found, study, reach)}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values,
               # 68 % profile-likelihood intervals (`fitting.profile_intervals`)
@@ -213,22 +220,31 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     return paths
 
 
-def summary_notes(found: Search, study: Study) -> dict[str, Any]:
+def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None) -> dict[str, Any]:
     """What `summary.md` and the page both say beyond the verdict (verdict.json `notes`): `held_out`,
     the current model's held-out error in words; `units`, the SI units of the parameters that have
     one; `not_named`, why a candidate that clears the thresholds beside a fit is not named; `asks`,
-    what the named (or best) candidate calibrates to (`_asks_lines`)."""
+    what the named (or best) candidate calibrates to (`_asks_lines`); beside a fit within noise,
+    `trend`, the residual trends the Holm-corrected trend test still sees, and `unreachable_beside_fit`,
+    when `reach` (`fitting.reachability`) flags measurements."""
     cur = found.current.calibration
     varied = bool(measured_series(cur.residuals, study.varied_conditions))
     si = _parameter_units(study, [*cur.values, *found.asks.get("parameter", [])])
     clears = len(found.candidates) and found.candidates["clears"].astype(bool).any()
+    trend = trend_words(found.verdict.details.get("trends", []))
     return {"held_out": _held_out_words(found.current.held_out_rmse, varied),
             "units": f"Parameter values are in SI units: {si}; the others are dimensionless." if si else "",
             "not_named": ("The current model already fits within noise (neither misfit test rejects it), so no "
                           "candidate is named, whatever it scores: with several candidates tried, one that clears "
                           "the thresholds is within what chance gives." if found.verdict.status == "fits" and clears
                           else ""),
-            "asks": _asks_lines(found, study, str(found.focus)) if len(found.candidates) else []}
+            "asks": _asks_lines(found, study, str(found.focus)) if len(found.candidates) else [],
+            "trend": (f"The residuals trend, though the misfit tests see no misfit at their level: {trend}."
+                      if found.verdict.status == "fits" and trend else ""),
+            "unreachable_beside_fit": (
+                "The misfit tests judge all the measurements together and see none at their level; reachability "
+                "(below) judges each alone and flags some: look at those measurements before trusting the fit."
+                if found.verdict.status == "fits" and reach is not None and bool(reach["unreachable"].any()) else "")}
 
 
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
@@ -241,7 +257,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     `min_delta_aicc`: the AICc a winner must gain."""
     cur = found.current.calibration
     v = found.verdict
-    notes = summary_notes(found, study)
+    notes = summary_notes(found, study, reach)
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
                        for k, val in cur.values.items())
     fit = (f"chi2 {cur.chi2:.3g} on {cur.dof} dof (p = {cur.p_value:.2g})" if cur.dof > 0
@@ -253,6 +269,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
              f"**Verdict: {v.status}.** {v.reason}.", ""]
     if notes["units"]:
         lines += [notes["units"], ""]
+    if notes["trend"]:
+        lines += [notes["trend"], ""]
     if intervals:
         # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
         lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
@@ -271,6 +289,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
         lines += [f"Reachability: {len(out)} of {len(reach)} measurement(s) lie outside what any parameter set inside "
                   f"the ranges reaches within their noise (a structural failure, not a tuning one): "
                   f"{_unreachable_words(out, study)}.", ""]
+        if notes["unreachable_beside_fit"]:
+            lines += [notes["unreachable_beside_fit"].replace(" (below)", ""), ""]
     if len(found.candidates):
         lines += ["## Candidate effects", "", "| rank | effect | delta AICc | held-out RMSE (z) | held-out gain | "
                   "excess misfit explained | chi2 / dof | clears both thresholds |",
@@ -320,7 +340,7 @@ def next_step(v: Verdict, study: Study, options: Sequence[str] = ()) -> list[str
     command = " ".join(["demcal add-effect", str(study.path), *options, v.effect])
     caveat = "; the measurements do not single it out" if v.status == "tie" else ""
     return [f"Next: `{command}` records the new model version, recalibrates (reusing every run on disk) "
-            f"and confirms it with live engine runs{caveat}.", ""]
+            f"and confirms it with live engine runs (`--no-confirm` leaves them out){caveat}.", ""]
 
 
 def _g(value: float) -> str:
@@ -394,14 +414,18 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     bounds = found.intervals(name) if name in found.scored else {}
     ranges = found.surrogates[name].parameters if name in found.surrogates else {}
     for _, r in rows.iterrows():
-        # An end of the range other than the absent value: the measurements pull the effect further.
-        span = ranges.get(r["parameter"], (r["absent_at"], r["absent_at"]))
-        pulled = "" if any(math.isclose(r["absent_at"], b) for b in span) else range_end_note(
-            {r["parameter"]: r["calibrated"]}, {r["parameter"]: span}, "this effect stands in for another")
-        pulled = f"; {pulled}" if pulled else ""
+        # At an end of the range other than the absent value (cohesion at its largest, not at 0): the
+        # measurements pull the effect further.
+        span = {r["parameter"]: ranges[r["parameter"]]} if r["parameter"] in ranges else {}
+        far = [e for e in at_range_ends({r["parameter"]: r["calibrated"]}, span)
+               if not math.isclose(e["low"] if e["end"] == "lower" else e["high"], r["absent_at"])]
+        pulled = (f"; {range_end_note({r['parameter']: r['calibrated']}, span, 'this effect stands in for another')}"
+                  if far else "")
         if r["measurable"] and bool(r.get("unchanged", False)):
-            out.append(f"{r['parameter']} = {r['calibrated']:.4g}, at the {r['absent_at']:.4g} {study.path.name} "
-                       f"states: {name} asks nothing of the samples here.")
+            measured = (f", measured {r['measured_mean']:.4g} ± {r['measured_se']:.2g}"
+                        if math.isfinite(r.get("measured_se", math.nan)) else "")
+            out.append(f"{r['parameter']} = {r['calibrated']:.4g}, where {study.path.name} states {r['absent_at']:.4g}"
+                       f"{measured}: {name} asks nothing of the samples that a measurement could settle here.")
         elif r["measurable"]:
             out.append(f"{sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
                        f"have the study's value, {name} is not the missing effect{pulled}.")
