@@ -357,6 +357,14 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     unchanged = asks.assign(calibrated=0.002151, change=0.002151 / 0.00215 - 1, unchanged=True)
     stated = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best, unchanged)
     assert stated.status == "tie" and "measure the samples" not in stated.reason
+    # Nor does one within the standard error of the study's own measurement of it: a measurement like it
+    # cannot tell the two apart.
+    within = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best,
+                          asks.assign(measured_mean=0.00209, measured_se=3e-5))
+    assert within.status == "tie" and "measure the samples" not in within.reason
+    beyond = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best,
+                          asks.assign(measured_mean=0.00215, measured_se=3e-5))
+    assert "or measure the samples: a needs conditions.sphere_radius = 0.00207" in beyond.reason
     # A lone candidate that cannot be scored (no AICc) is tied with the base model, not with "None".
     alone = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan), ["segments"], 0.05,
                          ["lift_speed"], None, best)

@@ -384,7 +384,10 @@ def _samples_settle(asks: pd.DataFrame | None, tied: Sequence[str | None]) -> st
     """Where one of two tied candidates changes the samples (a thinner segment), a measurement of them
     tells the two apart without a new series: the clause that says so, or ""."""
     for name in (t for t in tied if t):
-        sample = _measurable(asks, name)
+        # A value within the study's own measurement error of it: measuring the samples as the study
+        # did cannot tell the two apart.
+        sample = [r for r in _measurable(asks, name)
+                  if not abs(r["calibrated"] - r.get("measured_mean", math.nan)) <= r.get("measured_se", math.nan)]
         if sample:
             values = "; ".join(sample_words(r) for r in sample)
             other = next((t for t in tied if t and t != name), None)

@@ -407,8 +407,7 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
     absent. Where the effect is `measurable` (a segment's thickness, a seed's length) the user can
     measure it: a candidate that explains the misfit only with a shape the samples do not have is not
     the missing effect. `change` is calibrated / absent - 1; `unchanged`: calibrated at its absent value
-    (within `fitting.EDGE` of its range) or within one standard error of the study's measurement of it,
-    so that it asks nothing a measurement of the samples could settle; `measured_mean` and
+    (within `fitting.EDGE` of its range), so that it asks nothing of the samples; `measured_mean` and
     `measured_se` give the parameter's measurement where the study states one (`Settings.measured`; nan
     otherwise)."""
     measured = measured or {}
@@ -422,8 +421,7 @@ def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: 
             rows.append({"effect": name, "parameter": path, "calibrated": value, "absent_at": absent,
                          "measurable": effect.measurable,
                          "change": value / absent - 1.0 if absent else math.nan,
-                         "unchanged": bool(abs(value - absent) <= EDGE * (high - low)
-                                           or abs(value - mean) <= se),
+                         "unchanged": bool(abs(value - absent) <= EDGE * (high - low)),
                          "measured_mean": mean, "measured_se": se})
     return pd.DataFrame(rows, columns=["effect", "parameter", "calibrated", "absent_at", "measurable", "change",
                                        "unchanged", "measured_mean", "measured_se"])
