@@ -64,7 +64,7 @@ def offline_cost(study_file: Path, pool: Path, repeats: int = 5) -> None:
           f"{np.median(times):.2f} s per diagnosis (median of {repeats})")
 
 
-def check_cost(scenario_name: str, realisations: int = 8) -> None:
+def check_cost(scenario_name: str, realisations: int = 20) -> None:
     from demcal.diagnosis import scenarios as sc
     from demcal.diagnosis.loop import read_recorded, settings_for
     from demcal.experiments import load_study

@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+import multiprocessing
+import os
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -40,6 +43,10 @@ EXPECT = ("fits", "effect", "unexplained", "tie")
 # The pass-criteria scenarios; another file of scenarios beside it may draw from their pools.
 MAIN = "scenarios.toml"
 KEYS = ("study", "hidden", "truth", "expect", "effect", "pool_seeds", "replicates", "criteria", "measured")
+# How `check` starts its workers: forked from a server (where the platform has one), else afresh.
+START = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+# The variables that set the thread count of the BLAS builds numpy and scipy may load.
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 KEYS_ON_POOL = ("pool", "levels", "expect", "effect", "replicates", "criteria", "measured")
 
 
@@ -272,13 +279,36 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     inputs = (scenario, study, settings, sims, pool, replicates, first_seed)
     if workers <= 1 or realisations <= 1:
         return pd.DataFrame([_realisation(inputs, r) for r in range(realisations)])
-    # Each worker unpickles the inputs once (`_hold`), not once per realisation.
-    ex = ProcessPoolExecutor(min(workers, realisations), initializer=_hold, initargs=(inputs,))
+    # Each worker unpickles the inputs once (`_hold`), not once per realisation. The workers are forked
+    # from a server started once with this module loaded and one BLAS thread: forked from this process
+    # they kept its BLAS threads, and two workers of two threads each on two cores ran at 1.08x of one
+    # (docs/performance.md).
+    with _one_blas_thread():
+        context = multiprocessing.get_context(START)
+        if START == "forkserver":
+            context.set_forkserver_preload([__name__])
+        ex = ProcessPoolExecutor(min(workers, realisations), mp_context=context, initializer=_hold,
+                                 initargs=(inputs,))
+        try:
+            return pd.DataFrame(list(ex.map(_held_realisation, range(realisations))))
+        finally:
+            # On an interrupt the realisations not yet started are dropped, not diagnosed first.
+            ex.shutdown(cancel_futures=True)
+
+
+@contextmanager
+def _one_blas_thread() -> Iterator[None]:
+    """The environment of processes started inside it asks their BLAS for one thread."""
+    before = {k: os.environ.get(k) for k in BLAS_THREADS}
+    os.environ.update(dict.fromkeys(BLAS_THREADS, "1"))
     try:
-        return pd.DataFrame(list(ex.map(_held_realisation, range(realisations))))
+        yield
     finally:
-        # On an interrupt the realisations not yet started are dropped, not diagnosed first.
-        ex.shutdown(cancel_futures=True)
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 _HELD: tuple = ()
