@@ -178,6 +178,9 @@ def test_heights_raised_with_heap_size_beyond_every_candidate_end_unexplained_no
     assert "the best candidates leave a misfit once added: plate_friction (chi2 " in found.verdict.reason
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "Next: `demcal add-effect" not in summary
+    # An unexplained misfit asks for a series to see more of it, not to tell candidates apart.
+    assert found.verdict.suggested_series and "to tell the candidates apart" not in summary
+    assert "to see more of the misfit: there the best candidates predict most differently" in summary
     assert "- physics.plate_friction_ratio = 0.4 (68 %: " in summary
     assert "absent at 1); physics.plate_friction_ratio calibrates to the lower end of its range (0.4 in [0.4, " \
            "1.6]): the measurements pull it further, so the range is too narrow or this effect stands in for " \

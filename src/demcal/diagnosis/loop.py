@@ -327,7 +327,10 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   "", *detectable, ""]
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
-        lines += [f"Measure a series of at least 3 levels in {names} to tell the candidates apart.", ""]
+        why = ("to tell the candidates apart" if v.status in ("tie", "effect") else
+               "to see more of the misfit: there the best candidates predict most differently, or the series "
+               "is not yet measured at 3 levels")
+        lines += [f"Measure a series of at least 3 levels in {names} {why}.", ""]
     lines += next_step(v, study, options)
     return "\n".join(lines)
 
