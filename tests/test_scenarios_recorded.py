@@ -139,7 +139,8 @@ def test_over_all_hidden_effects_the_power_analysis_does_not_promise_more_than_t
     # One count over the 400 realisations of the 20 scenarios, against the sum of their probabilities: a
     # power analysis that promised a little too much everywhere would pass each scenario's gate and fail
     # here. Measured (2026-12-24, the draws refitted on the measurements): misfit 144 against 118.6
-    # predicted, own test 201 against 182.7.
+    # predicted, own test 200 against 182.7 (201 before each drawn set's likelihood df took its own seed
+    # variance).
     said = {p["count_of"]: p for p in sc.predictions(pd.concat([outcomes[name][0] for name in EFFECTS]))}
     assert said[count_of]["chance_of_at_most"] >= 0.025, said[count_of]
 
