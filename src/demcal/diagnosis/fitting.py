@@ -625,7 +625,8 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
 
 def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, levels: int = 21) -> pd.DataFrame:
     """Per observation, the closest any parameter set inside the ranges comes to it (a grid scan of
-    `levels` per parameter) in units of its noise (closest_z), the one-sided p-value of so large a
+    `levels` per parameter) in units of its noise (closest_z: nearest simulated minus measured, so
+    negative for a measurement above all the model reaches), the one-sided p-value of so large a
     distance when the truth is reachable (from its normal score, as the misfit tests take a
     residual), that p Holm-corrected across the observations (as `misfit.reachability`: one chance
     of a false "unreachable" in all of them, not in each), and whether it is unreachable (p_holm <
