@@ -212,6 +212,9 @@ def test_a_tie_with_a_candidate_at_the_samples_stated_values_names_the_base_mode
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "where heap-size.toml states 0.00215, measured 0.00215 ± 3.1e-05: segment_thickness asks nothing of " \
            "the samples that a measurement could settle here." in summary
+    # The series it suggests parts the two by under one noise unit: more replicates are needed too.
+    assert found.verdict.details["separation"]["separation"] < 1
+    assert "noise units apart, so that series needs more replicates per condition than these." in summary
 
 
 def test_a_candidate_at_the_far_end_of_its_range_from_its_absent_value_is_flagged(tmp_path: Path):

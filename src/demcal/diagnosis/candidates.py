@@ -206,7 +206,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     different sample (a thinner segment) from being named as the missing effect."""
     cal = current.calibration
     details: dict[str, Any] = {"chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
-                               "trends": trends(cal, variables, alpha)}
+                               "trends": trends(cal, variables, alpha), "separation": separation}
     varied = measured_series(cal.residuals, variables)
     suggest = list(suggest)
     top = table.iloc[0] if len(table) else None

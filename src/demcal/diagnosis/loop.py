@@ -216,7 +216,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
                          paths["residuals.png"])
-    plots.plot_power(detect, paths["power.png"], alpha)
+    plots.plot_power(detect, paths["power.png"])
     return paths
 
 
@@ -330,6 +330,11 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
         why = ("to tell the candidates apart" if v.status in ("tie", "effect") else
                "to see more of the misfit: there the best candidates predict most differently, or the series "
                "is not yet measured at 3 levels")
+        apart = (v.details.get("separation") or {}).get("separation", math.inf)
+        if v.status in ("tie", "effect") and apart < SEPARATES:
+            # One measurement's noise between the two predictions does not tell them apart.
+            why += (f"; where they part most they are only {apart:.2g} noise units apart, so that series needs "
+                    "more replicates per condition than these")
         lines += [f"Measure a series of at least 3 levels in {names} {why}.", ""]
     lines += next_step(v, study, options)
     return "\n".join(lines)
@@ -360,6 +365,8 @@ def _held_out_words(rmse: float, varied: bool) -> str:
     return f"held-out RMSE {rmse:.3g} (z units, 1 = noise)"
 
 
+# Two predictions this many noise units apart (`candidates.separating_series`) or more tell candidates apart.
+SEPARATES = 2.0
 # Only a measurement this many times off what any parameter set gives (or of the other sign) is taken
 # for a unit slip: a model that misses by less is a model question.
 UNIT_FACTOR = 10.0

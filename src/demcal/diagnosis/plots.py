@@ -60,10 +60,10 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
     plt.close(fig)
 
 
-def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
+def plot_power(detect: pd.DataFrame, path: Path) -> None:
     """The probability that the diagnosis finds each candidate against the value of its parameter
     (`search.detection`), one panel per candidate, the threshold level and the absent value marked (where
-    the probability is the tests' false-alarm rate, at most `alpha`); green, the estimate with more
+    the probability is the tests' false-alarm rate, at most their alpha); green, the estimate with more
     measurements per condition."""
     import matplotlib
 
@@ -79,14 +79,14 @@ def plot_power(detect: pd.DataFrame, path: Path, alpha: float = 0.05) -> None:
         if parameter:
             off = float(part["absent_at"].iloc[0])
             label = "95% lower bound to estimate"
-            for x, est, low in _sides_from(part, off, ("power", "power_at_least"), alpha):
+            for x, est, low in _sides_from(part, off, ("power", "power_at_least")):
                 ax.fill_between(x, low, est, color="tab:blue", alpha=0.2, lw=0, label=label)
                 ax.plot(x, est, "o-", color="tab:blue", ms=3)
                 label = None
             for (k, extra), dash in zip(more[(more["effect"] == name) & (more["parameter"] == parameter)]
                                         .groupby("replicates_factor"), ("--", "-."), strict=False):
                 lbl = f"{k:g} x the measurements (estimate)"
-                for x, est in _sides_from(extra, off, ("power",), alpha):
+                for x, est in _sides_from(extra, off, ("power",)):
                     ax.plot(x, est, dash, color="tab:green", lw=1.2, label=lbl)
                     lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
@@ -196,14 +196,14 @@ def plot_comparison(comparison: pd.DataFrame, conditions: Sequence[str], path: P
     plt.close(fig)
 
 
-def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str], start: float
-                ) -> list[tuple[np.ndarray, ...]]:
+def _sides_from(part: pd.DataFrame, off: float, columns: Sequence[str]) -> list[tuple[np.ndarray, ...]]:
     """Per side of the absent value `off` holding rows of `part`: the values from `off` outwards and each
-    of `columns` along them, each drawn from `start` (the false-alarm rate) at `off`."""
+    of `columns` along them. Not drawn from a point at `off` itself: the tests' false-alarm rate there is
+    at most alpha but below it (they share alpha), and a curve started at alpha fell as the effect grew."""
     out = []
     for side in (part[part["value"] < off], part[part["value"] > off]):
         if len(side):
-            x = np.concatenate([[off], side["value"].to_numpy(dtype=float)])
+            x = side["value"].to_numpy(dtype=float)
             order = np.argsort(np.abs(x - off))
-            out.append((x[order], *(np.concatenate([[start], side[c].to_numpy(dtype=float)])[order] for c in columns)))
+            out.append((x[order], *(side[c].to_numpy(dtype=float)[order] for c in columns)))
     return out
