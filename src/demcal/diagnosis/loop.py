@@ -180,6 +180,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     surfaces = pd.concat([s.table().assign(model=name) for name, s in found.surrogates.items()], ignore_index=True)
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     units = _unit_suspects(reach, study)
+    notes = summary_notes(found, study, reach)
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
@@ -200,7 +201,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                # the same in words, as summary.md says it (`power.describe`)
                "detectable_words": [line.removeprefix("- ") for line in words],
                # what summary.md says beyond the verdict, for the page (`summary_notes`)
-               "notes": summary_notes(found, study, reach)}
+               "notes": notes}
     atomic_write(paths["verdict.json"], json.dumps(json_ready(verdict), indent=2, allow_nan=False) + "\n")
     misfit = {"model": found.current_label, "parameters": cur.values,
               # 68 % profile-likelihood intervals (`fitting.profile_intervals`)
@@ -211,7 +212,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "at_range_ends": at_range_ends(cur.values, found.surrogates[found.current_label].parameters),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
-    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words,
+    atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words, notes,
                                                    intervals, options, units, min_delta_aicc))
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
@@ -243,21 +244,21 @@ def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None
                       if found.verdict.status == "fits" and trend else ""),
             "unreachable_beside_fit": (
                 "The misfit tests judge all the measurements together and see none at their level; reachability "
-                "(below) judges each alone and flags some: look at those measurements before trusting the fit."
+                "judges each alone and flags some: look at those measurements before trusting the fit."
                 if found.verdict.status == "fits" and reach is not None and bool(reach["unreachable"].any()) else "")}
 
 
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
-                 intervals: Mapping[str, tuple[float, float]] | None = None, options: Sequence[str] = (),
-                 units: str = "", min_delta_aicc: float = 4.0) -> str:
-    """`summary.md`; `detectable`: how large each candidate must be to be found, in words (`power.describe`);
-    `intervals`: the current model's parameter intervals (`Search.intervals`); `options`: the command-line
-    options of this diagnosis that its suggested next command carries (its measurements, simulations
-    and runs folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`);
+                 notes: Mapping[str, Any], intervals: Mapping[str, tuple[float, float]] | None = None,
+                 options: Sequence[str] = (), units: str = "", min_delta_aicc: float = 4.0) -> str:
+    """`summary.md`; `detectable`: how large each candidate must be to be found, in words
+    (`power.describe`); `notes`: what it says beyond the verdict (`summary_notes`); `intervals`: the
+    current model's parameter intervals (`Search.intervals`); `options`: the command-line options of
+    this diagnosis that its suggested next command carries (its measurements, simulations and runs
+    folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`);
     `min_delta_aicc`: the AICc a winner must gain."""
     cur = found.current.calibration
     v = found.verdict
-    notes = summary_notes(found, study, reach)
     params = ", ".join(f"{k} = {val:.4g}" + (f" ({interval_words(intervals, k)})" if intervals else "")
                        for k, val in cur.values.items())
     fit = (f"chi2 {cur.chi2:.3g} on {cur.dof} dof (p = {cur.p_value:.2g})" if cur.dof > 0
@@ -290,7 +291,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   f"the ranges reaches within their noise (a structural failure, not a tuning one): "
                   f"{_unreachable_words(out, study)}.", ""]
         if notes["unreachable_beside_fit"]:
-            lines += [notes["unreachable_beside_fit"].replace(" (below)", ""), ""]
+            lines += [notes["unreachable_beside_fit"], ""]
     if len(found.candidates):
         lines += ["## Candidate effects", "", "| rank | effect | delta AICc | held-out RMSE (z) | held-out gain | "
                   "excess misfit explained | chi2 / dof | clears both thresholds |",
