@@ -425,13 +425,6 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
     bounds = found.intervals(name) if name in found.scored else {}
     ranges = found.surrogates[name].parameters if name in found.surrogates else {}
     for _, r in rows.iterrows():
-        # At an end of the range other than the absent value (cohesion at its largest, not at 0): the
-        # measurements pull the effect further.
-        span = {r["parameter"]: ranges[r["parameter"]]} if r["parameter"] in ranges else {}
-        far = [e for e in at_range_ends({r["parameter"]: r["calibrated"]}, span)
-               if not math.isclose(e["low"] if e["end"] == "lower" else e["high"], r["absent_at"])]
-        pulled = (f"; {range_end_note({r['parameter']: r['calibrated']}, span, 'this effect stands in for another')}"
-                  if far else "")
         if r["measurable"] and bool(r.get("unchanged", False)):
             measured = (f", measured {r['measured_mean']:.4g} ± {r['measured_se']:.2g}"
                         if math.isfinite(r.get("measured_se", math.nan)) else "")
@@ -439,12 +432,23 @@ def _asks_lines(found: Search, study: Study, name: str) -> list[str]:
                        f"{measured}: {name} asks nothing of the samples that a measurement could settle here.")
         elif r["measurable"]:
             out.append(f"{sample_words(r, 0, study.path.name)}: {measure_it([r])} on the samples; if they "
-                       f"have the study's value, {name} is not the missing effect{pulled}.")
+                       f"have the study's value, {name} is not the missing effect{_pulled(r, ranges)}.")
         else:
             within = interval_words(bounds, r["parameter"])
             out.append(f"{r['parameter']} = {r['calibrated']:.4g} ({within + '; ' if within else ''}absent at "
-                       f"{r['absent_at']:.4g}){pulled}.")
+                       f"{r['absent_at']:.4g}){_pulled(r, ranges)}.")
     return out
+
+
+def _pulled(row: pd.Series, ranges: Mapping[str, tuple[float, float]]) -> str:
+    """"; ... at the upper end of its range ..." when a candidate's parameter (a row of `asks.csv`) sits at
+    an end of its range other than the absent value (cohesion at its largest, not at 0): the measurements
+    pull the effect further than the range lets it go. Empty otherwise."""
+    name = row["parameter"]
+    span = {name: ranges[name]} if name in ranges else {}
+    far = [e for e in at_range_ends({name: row["calibrated"]}, span)
+           if not math.isclose(e["low"] if e["end"] == "lower" else e["high"], row["absent_at"])]
+    return f"; {range_end_note({name: row['calibrated']}, span, 'this effect stands in for another')}" if far else ""
 
 
 def _parameter_units(study: Study, paths: Sequence[str]) -> str:
