@@ -4,6 +4,7 @@ it was given), a unit slip in the measurements, and a ladder rung that follows t
 from __future__ import annotations
 
 import html
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -161,6 +162,31 @@ def test_no_held_out_error_at_two_levels_is_put_down_to_too_few_values_not_to_on
 
     page = write_page(STUDY, tmp_path / "heap-size", meas).read_text()
     assert "The fit has no held-out error (each level left out leaves too few measured values" in page
+
+
+def test_a_fit_beside_a_measurement_no_parameter_set_reaches_says_so(tmp_path: Path):
+    # Reachability judges each measurement alone and may flag one that the misfit tests, judging all
+    # together, let pass; the summary had said "fits" and left the flagged row to the table below it.
+    # Recorded data that fits, with its reachability table as written and with one row flagged.
+    from demcal.diagnosis.loop import run_diagnosis, summary_notes, summary_text
+
+    meas = _lab_table("negative-control", range(121, 131), [40, 80, 160],
+                      ["repose_angle_deg", "heap_height_m", "heap_spread_m"], tmp_path / "m.csv")
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    assert found.verdict.status == "fits"
+    reach = pd.read_csv(tmp_path / "heap-size" / "diagnosis" / "reachability.csv")
+    assert not reach["unreachable"].any()
+    note = "reachability judges each alone and flags some: look at those measurements before trusting the fit."
+    assert summary_notes(found, STUDY, reach)["unreachable_beside_fit"] == ""
+    flagged = reach.assign(unreachable=reach.index == 0)
+    notes = summary_notes(found, STUDY, flagged)
+    assert note in notes["unreachable_beside_fit"]
+    text = summary_text(found, STUDY, flagged, 0, [], notes)
+    assert f"Reachability: 1 of {len(reach)} measurement(s) lie outside" in text and note in text
+    # Beside a misfit the reachability line speaks for itself.
+    assert summary_notes(replace(found, verdict=replace(found.verdict, status="unexplained")), STUDY,
+                         flagged)["unreachable_beside_fit"] == ""
 
 
 def test_heights_raised_with_heap_size_beyond_every_candidate_end_unexplained_not_tied(tmp_path: Path):
