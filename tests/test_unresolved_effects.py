@@ -105,7 +105,7 @@ def _lab(tmp_path, study, rows: str):
     # The paper's bending force is a mean alone: a deterministic deck has no seed noise to lend it,
     # which had been said only after the whole design had run.
     ("bending,0.03,slope_force_N,0.5,,10\nbending,0.04,slope_force_N,0.4,,10\n",
-     r"lab.csv lines 2, 3: 2 measurement\(s\) give no scatter \(slope_force_N at span = 0.03: no sd\), and the "
+     r"lab.csv lines 2, 3: 2 measurement\(s\) give no scatter \(slope_force_N at span = 0.03 m: no sd\), and the "
      r"bending runs have no seed noise"),
     ("bending,0.03,slope_force_N,0.5,0.02,10\nbending,0.045,slope_force_N,0.4,0.02,10\n",
      r"lab.csv line 3: span = 0.045 is not a level of the study's series"),

@@ -408,7 +408,7 @@ def _at_stated(asks: pd.DataFrame | None, effect: str | None) -> bool:
 
 def _where(separation: dict[str, Any] | None, suggest: Sequence[str]) -> str:
     if separation:
-        cond = ", ".join(f"{k} = {v:g}" for k, v in separation["conditions"].items())
+        cond = separation["at"]
         preds = ", ".join(f"{k} predicts {v:.4g}" for k, v in separation["predictions"].items())
         return (f"add a series in {', '.join(suggest)} (at {cond} the {separation['response']}: {preds}, "
                 f"{separation['separation']:.2g} noise units apart)")

@@ -398,7 +398,7 @@ def _unreachable_words(out: pd.DataFrame, study: Study, most: int = 4) -> str:
     """The unreachable measurements (`reachability` rows) in words, the first `most` of them."""
     words = []
     for _, r in out.head(most).iterrows():
-        at = ", ".join(f"{c} = {r[c]:g}" for c in study.varied_conditions if c in r)
+        at = study.spec.condition_words({c: r[c] for c in study.varied_conditions if c in r})
         words.append(f"{r['response']}{' at ' + at if at else ''} (measured {r['meas_mean']:.3g}, reached "
                      f"{r['sim_min']:.3g} to {r['sim_max']:.3g})")
     return "; ".join(words) + (f"; and {len(out) - most} more (reachability.csv)" if len(out) > most else "")

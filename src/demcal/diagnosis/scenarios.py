@@ -182,7 +182,7 @@ def record(study: Study, scenario: Scenario, root: Path, engine: Engine, backend
             here &= np.isclose(runs[c].to_numpy(dtype=float), float(cond[c]))
         have = int(here.sum())
         if have < scenario.replicates:
-            at = ", ".join(f"{c} = {cond[c]:g}" for c in conditions) or "the study's condition"
+            at = study.spec.condition_words({c: cond[c] for c in conditions}) or "the study's condition"
             raise DemcalError(f"scenario {scenario.name}: {have} of {scenario.pool_seeds} pool runs at {at} ran, "
                               f"fewer than the {scenario.replicates} replicates a realisation draws; failed "
                               f"after a retry: {'; '.join(ev.missing[:5])}")

@@ -20,7 +20,7 @@ from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import candidate_problem, data_points, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
-from demcal.experiments import EXPERIMENTS
+from demcal.experiments import EXPERIMENTS, Experiment
 
 
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
@@ -63,7 +63,7 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
         se = rows["meas_se"].to_numpy(dtype=float)
         blank = ~np.isfinite(se) | (se <= 0)
         if blank.any():
-            raise DemcalError(no_scatter(source, rows[blank], varied, study.experiment))
+            raise DemcalError(no_scatter(source, rows[blank], varied, study.spec))
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
@@ -79,19 +79,20 @@ def _lines(rows: pd.DataFrame) -> str:
     return f" line{'s' if len(found) > 1 else ''} {shown}" if found else ""
 
 
-def _which(rows: pd.DataFrame, conditions: Sequence[str], shown: int = 3) -> str:
+def _which(rows: pd.DataFrame, spec: Experiment, conditions: Sequence[str], shown: int = 3) -> str:
     """"heap_height_m at segments = 40; ...": the measurements `rows` in words."""
-    named = "; ".join(f"{r['response']}" + (" at " + ", ".join(f"{c} = {r[c]:g}" for c in conditions) if conditions
-                                            else "") for _, r in rows.head(shown).iterrows())
+    named = "; ".join(f"{r['response']}" + (" at " + spec.condition_words({c: r[c] for c in conditions})
+                                            if conditions else "") for _, r in rows.head(shown).iterrows())
     return named + ("; ..." if len(rows) > shown else "")
 
 
-def no_scatter(source: object, rows: pd.DataFrame, conditions: Sequence[str], experiment: str) -> str:
+def no_scatter(source: object, rows: pd.DataFrame, conditions: Sequence[str], spec: Experiment) -> str:
     """Why measurements without a scatter cannot be judged on an experiment whose runs have no seed
     noise to lend them (`rows`: those measurements)."""
     what = "sd 0" if np.isfinite(rows["meas_se"].iloc[0]) else "no sd"
-    return (f"{source}{_lines(rows)}: {len(rows)} measurement(s) give no scatter ({_which(rows.iloc[:1], conditions)}"
-            f": {what}), and the {experiment} runs have no seed noise to stand in for "
+    first = _which(rows.iloc[:1], spec, conditions)
+    return (f"{source}{_lines(rows)}: {len(rows)} measurement(s) give no scatter ({first}: {what}), and the "
+            f"{spec.name} runs have no seed noise to stand in for "
             "it; give the tests' standard deviation and number (mean, sd, n), or two or more replicates per "
             "condition (one row each)")
 
@@ -257,14 +258,14 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
     none = [i for i, v in zip(np.flatnonzero(missing), lent, strict=True) if not (np.isfinite(v) and v > 0)]
     if none:
         raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
-                                     sur.conditions, study.experiment))
+                                     sur.conditions, study.spec))
     obs.loc[obs.index[missing], "meas_se"] = lent
     zero_rows = missing & np.isfinite(se)
     zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
-    said = [f"{blank} measurement(s) give no scatter (no sd; {_which(obs[missing & ~zero_rows], sur.conditions)})"
-            if blank else "",
+    said = [f"{blank} measurement(s) give no scatter (no sd; "
+            f"{_which(obs[missing & ~zero_rows], study.spec, sur.conditions)})" if blank else "",
             f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives "
-            f"({_which(obs[zero_rows], sur.conditions)})" if zero else ""]
+            f"({_which(obs[zero_rows], study.spec, sur.conditions)})" if zero else ""]
     return obs, (" and ".join(w for w in said if w) + ": their noise is taken as the simulation's seed scatter; "
                  "give the tests' sd (or one row per replicate, and two or more replicates) to judge the fit properly")
 
@@ -354,6 +355,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         a, b = (str(table.iloc[i]["effect"]) for i in (0, 1))
         separation = cand.separating_series((a, surrogates[a], scored[a].calibration),
                                             (b, surrogates[b], scored[b].calibration), obs, study.varied_conditions)
+        if separation:
+            separation["at"] = study.spec.condition_words(separation["conditions"])
     suggest = _suggest(obs, study, separation)
     asks = asks_for(scored, settings.candidates, study, settings.measured)
     verdict = cand.verdict(current_scored, table, study.varied_conditions, settings.alpha, suggest, separation,

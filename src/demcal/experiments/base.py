@@ -126,6 +126,14 @@ class Experiment:
                               "check the sign convention and the unit its name gives")
         return value
 
+    def condition_words(self, values: Mapping[str, Any]) -> str:
+        """"cylinder_inner_diameter = 0.055 m, segments = 80": condition values in words, each with the
+        unit of its field (`conditions`) where it has one."""
+        def unit(name: str) -> str:
+            u = self.conditions[name].unit if name in self.conditions else ""
+            return "" if u in ("", "-") else f" {u}"
+        return ", ".join(f"{k} = {float(v):g}{unit(k)}" for k, v in values.items())
+
     def inert_series(self, conditions: Mapping[str, Any]) -> dict[str, str]:
         """The condition series (of `series`) whose levels cannot change the responses under these
         conditions (a study's resolved `[<experiment>]` values), each with the reason in words. A series

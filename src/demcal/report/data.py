@@ -267,11 +267,9 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
 
 def condition_title(study: Study, values: dict[str, Any], factors: dict[str, Any] | None = None) -> str:
     """What sets a condition apart, with units: `lift_speed = 0.05 m/s`, or "the study's values"."""
-    fields = EXPERIMENTS[study.experiment].conditions
     parts = [f"{k} = {v:g}" for k, v in (factors or {}).items()]
-    for k in study.varied_conditions:
-        unit = fields[k].unit if k in fields else ""
-        parts.append(f"{k} = {values[k]:g}{' ' + unit if unit else ''}")
+    if study.varied_conditions:
+        parts.append(study.spec.condition_words({k: values[k] for k in study.varied_conditions}))
     return ", ".join(parts) or "the study's values"
 
 
