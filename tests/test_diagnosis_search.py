@@ -326,7 +326,7 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     def table(second_aicc: float) -> pd.DataFrame:
         return pd.DataFrame({"effect": ["a", "b"], "clears": [True, False], "aicc": [10.0, second_aicc],
                              "delta_aicc": [-17.0, second_aicc - 27.0], "held_out_rmse_z": [1.0, 1.5],
-                             "excess_explained": [1.0, 0.9], "lr_p": [1e-6, 1e-5]})
+                             "excess_explained": [1.0, 0.9], "lr_p": [1e-6, 1e-5], "k": [2, 2]})
 
     far = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (far.status, far.effect) == ("effect", "a")
@@ -366,20 +366,25 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
                           asks.assign(measured_mean=0.00215, measured_se=3e-5))
     assert "or measure the samples: a needs conditions.sphere_radius = 0.00207" in beyond.reason
     # A lone candidate that cannot be scored (no AICc) is tied with the base model, not with "None".
-    alone = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan), ["segments"], 0.05,
+    alone = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan, k=1), ["segments"], 0.05,
                          ["lift_speed"], None, best)
     assert (alone.status, alone.runner_up) == ("tie", None)
     assert alone.reason.startswith("cannot tell a from the base model with these conditions")
     # Three measured values and a candidate of two parameters (one dof left): AICc has no sample-size
     # correction to give, so the verdict asks for more values, not for a new series alone.
-    few = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.inf, dof=1), ["segments"], 0.05,
-                       [], None, best)
-    assert few.status == "tie"
-    assert few.reason == ("too few measured values to judge a candidate: 3 measured condition(s) x response(s), "
-                          "and the model with a calibrates 2 parameter(s) (AICc needs at least 4 values): measure "
-                          "more levels of segments or more responses per test")
-    # With two dof left it is scored as usual (the plain tie above).
-    assert cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan, dof=2), ["segments"], 0.05,
+    reason = ("too few measured values to judge a candidate: 3 measured condition(s) x response(s), and the model "
+              "with a calibrates 2 parameter(s) (AICc needs at least 4 values): measure more levels of segments or "
+              "more responses per test")
+    few = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.inf, dof=1), ["segments"],
+                       0.05, [], None, best)
+    assert (few.status, few.reason) == ("tie", reason)
+    # So too where one of the two is measured apart: its term adds a dof but no residual to AICc's sample
+    # (the count had been taken from the dof, one parameter short, and the advice left out).
+    measured = cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.inf, dof=2, k=2), ["segments"],
+                            0.05, [], None, best)
+    assert measured.reason == reason
+    # With one parameter it is scored as usual (the plain tie above).
+    assert cand.verdict(base, table(11.0).iloc[:1].assign(clears=False, aicc=math.nan, dof=2, k=1), ["segments"], 0.05,
                         [], None, best).reason.startswith("cannot tell a from the base model")
 
 

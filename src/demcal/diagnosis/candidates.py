@@ -111,7 +111,7 @@ def _short_words(short: Any) -> str:
 
 
 # The columns of `candidate_table` before the calibrated values (`value:<path>`) and after `rank`.
-CANDIDATE_COLUMNS = ["effect", "chi2", "dof", "p_value", "aicc", "delta_aicc", "lr_p", "held_out_rmse_z",
+CANDIDATE_COLUMNS = ["effect", "chi2", "dof", "k", "p_value", "aicc", "delta_aicc", "lr_p", "held_out_rmse_z",
                      "held_out_gain", "held_out_gain_se", "excess_explained", "clears", "short_of"]
 
 
@@ -129,8 +129,8 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
         share = (base.chi2 - cal.chi2) / excess if excess > 0 else math.nan
         short = _short_of(delta, gain, gain_se, min_delta_aicc)
         clears = not short
-        rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value, "aicc": cal.aicc,
-                     "delta_aicc": delta, "lr_p": s.lr_p,
+        rows.append({"effect": s.name, "chi2": cal.chi2, "dof": cal.dof, "k": cal.k, "p_value": cal.p_value,
+                     "aicc": cal.aicc, "delta_aicc": delta, "lr_p": s.lr_p,
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
                      "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
@@ -279,9 +279,8 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
         return Verdict("unexplained", None, str(top["effect"]), suggest,
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidate, "
                        f"{top['effect']}, {explains} but leaves a misfit", details)
-    top_dof = float(top.get("dof", math.nan))
-    top_k = cal.n + cal.measured - int(top_dof) if math.isfinite(top_dof) else 0
-    if not math.isfinite(top["aicc"]) and math.isfinite(top_dof) and cal.n - top_k - 1 <= 0:
+    top_k = int(top["k"]) if not math.isfinite(top["aicc"]) else 0
+    if top_k and cal.n - top_k - 1 <= 0:
         # AICc's small-sample term needs n > k + 1: with fewer measured values no candidate can be scored,
         # whatever the series, so the advice is more values (levels or responses), not a new series alone.
         more = f"more levels of {', '.join(varied)}" if varied else "more conditions"
