@@ -271,6 +271,12 @@ def test_a_stage_without_a_target_says_where_to_give_one(tmp_path: Path, capsys)
     assert "need a target: give target = <value> here or [targets] repose_angle_deg" in capsys.readouterr().err
 
 
+def test_a_target_of_zero_is_refused_before_any_run(tmp_path: Path, capsys) -> None:
+    # It had been accepted, and the validation divided by it after all the stage's runs.
+    assert main(["stage", str(write(tmp_path, 0.0)), "--dry-run"]) == 2
+    assert "target: repose_angle_deg = 0 has no relative error" in capsys.readouterr().err
+
+
 def test_a_steepest_path_towards_no_target_is_refused_before_the_screening_runs(tmp_path: Path, capsys) -> None:
     # It had been refused only when the path was reached, after all the screening runs.
     text = STAGE.replace('"response_surface", "optimise", "validate"]', '"response_surface"]')

@@ -190,6 +190,10 @@ def load_stage(path: str | Path) -> StageConfig:
     target = vals["target"] if not math.isnan(vals["target"]) else study.targets.get(vals["response"])
     if target is not None:
         target = study.spec.check_response(vals["response"], target, f"{where} target")
+        if target == 0:
+            # Each step judges a point by its error relative to the target.
+            raise DemcalError(f"{where} target: {vals['response']} = 0 has no relative error to judge a point by; "
+                              "give the measured value it stands for")
     if target is None and any(s in names for s in ("optimise", "validate")):
         raise DemcalError(f"{where}: the steps {', '.join(s for s in names if s in ('optimise', 'validate'))} "
                           f"need a target: give target = <value> here or [targets] {vals['response']} in "
