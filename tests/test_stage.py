@@ -475,9 +475,10 @@ def test_the_dry_run_states_each_steps_engine_runs(tmp_path: Path) -> None:
     from demcal.calibration.stage import planned_runs
 
     cfg = stage.load_stage(write(tmp_path))
-    # 2^(6-2) screening; a path of 4 steps (stopping early at the box's edge); a BBD of the 3 factors
-    # that go on, with 3 centre points; the validation point; each x 2 seeds.
-    assert planned_runs(cfg, 2) == [("screen", 32, 32), ("steepest", 2, 10), ("response_surface", 30, 30),
+    # 2^(6-2) screening; a path of the centre and 4 steps to the box's edge (it had been said to stop
+    # early there, which it never does); a BBD of the 3 factors that go on, with 3 centre points; the
+    # validation point; each x 2 seeds.
+    assert planned_runs(cfg, 2) == [("screen", 32, 32), ("steepest", 10, 10), ("response_surface", 30, 30),
                                     ("validate", 2, 2)]
     loose = stage.load_stage(write(tmp_path, text=STAGE.replace("min_factors = 3\nmax_factors = 3", "min_factors = 3")))
     assert planned_runs(loose, 1)[2] == ("response_surface", 15, 6 * 5 * 2 + 3)  # BBD of 3 to 6 factors

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
@@ -14,7 +15,7 @@ from tests.stage_doubles import PolynomialEvaluator, StatusBackend
 from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
-from demcal.calibration.stage import describe
+from demcal.calibration.stage import describe, planned_runs
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.experiments import load_study
@@ -52,6 +53,19 @@ def test_bracket_extends_towards_the_target_whichever_way_the_response_runs(law,
     assert res.box is not None and res.extensions <= 2
     lo, hi = law(res.box[0].low), law(res.box[0].high)
     assert min(lo, hi) <= target <= max(lo, hi)
+
+
+def test_a_bracket_runs_no_more_points_than_the_dry_run_states() -> None:
+    # Extended twice and refined to the last ladder: the dry run had counted every refining ladder's
+    # ends, which are levels already run.
+    fx = doe.Factor("x", 1.0, 2.0)
+    opts = {"levels": 3, "max_extensions": 4, "refine_levels": 4, "max_refinements": 3}
+    res = steps.bracket(PolynomialEvaluator({"y": lambda p: 3 * p["x"]}), [fx], "y", target=20.0,
+                        refine_ratio=1.0001, **opts)
+    assert res.extensions >= 1 and res.refinements == 3
+    assert len(res.table) == 3 + res.extensions + (4 - 2) * 3
+    cfg = SimpleNamespace(factors=[fx], steps=["bracket"], options={"bracket": opts})
+    assert planned_runs(cfg, 1) == [("bracket", 3, 3 + 4 + 2 * 3)]
 
 
 def test_screen_finds_the_active_effects_with_lenths_me() -> None:

@@ -503,7 +503,8 @@ def _final(cfg: StageConfig, state: State) -> dict[str, float]:
 def planned_runs(cfg: StageConfig, per_point: int) -> list[tuple[str, int, int]]:
     """What each step will cost, before anything runs: (step, fewest, most engine runs), `per_point` runs
     (condition series x seeds) a design point. A later step's design depends on what the earlier ones
-    find (the factors the screening lets go on, the bracket's extensions), hence a range; each failed
+    find (the factors the screening lets go on, the bracket's extensions and refinements), hence a
+    range; a point already run by an earlier step (the steepest path's centre) counts again; each failed
     run costs one retry more."""
     out = []
     n = len(cfg.factors)
@@ -517,10 +518,11 @@ def planned_runs(cfg: StageConfig, per_point: int) -> list[tuple[str, int, int]]
             out.append((name, points, points))
             going = range(min(opts["min_factors"], n), min(opts["max_factors"], n) + 1)
         elif name == "bracket":
-            most = (opts["levels"] + opts["max_extensions"] + opts["refine_levels"] * opts["max_refinements"])
+            # Each refinement runs the levels between the two that straddle the target.
+            most = opts["levels"] + opts["max_extensions"] + (opts["refine_levels"] - 2) * opts["max_refinements"]
             out.append((name, opts["levels"], most))
         elif name == "steepest":
-            out.append((name, 1, opts["steps"] + 1))
+            out.append((name, opts["steps"] + 1, opts["steps"] + 1))  # the centre and each step to the edge
         elif name == "response_surface":
             sizes = [_surface_size(opts, k) for k in going if opts["kind"] == "ccd" or k >= 3]
             out.append((name, min(sizes), max(sizes)))
