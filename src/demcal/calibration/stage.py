@@ -462,7 +462,6 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
             _say(stream, f"validate: {response} = {y:.4g} at the calibrated point"
                          + (f" ({100 * (y - target) / target:+.1f}% from the target {target:g})" if target else "")
                          + _surface_words(summary["validation"]))
-        summary["engine_runs"] = len(ev.run_ids)
     final = _final(cfg, state)
     units = _units(study)
     write("calibration.csv", pd.DataFrame({"name": list(final), "value": list(final.values()),

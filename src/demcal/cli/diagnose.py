@@ -144,8 +144,14 @@ def cmd_add_effect(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
     base = runner.study_dir(study, root)
-    engine = find_engine(args.engine, mpi_ranks(args, study))
-    backend = make_backend(args, study, root)
+    # On a recorded table without the live confirmation nothing runs: the engine only renders a few run
+    # ids to check that the table is this study's, where there is one.
+    offline = args.no_confirm and args.simulations is not None
+    engine = None if offline else find_engine(args.engine, mpi_ranks(args, study))
+    if offline:
+        with contextlib.suppress(DemcalError):
+            engine = find_engine(args.engine, mpi_ranks(args, study))
+    backend = None if offline else make_backend(args, study, root)
     with signals_as_interrupt():
         _, text = add_effect(study, base, args.effect, engine, backend, args.measurements, live=not args.no_confirm,
                              recorded=args.simulations)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -140,7 +139,7 @@ def run_repose(args: argparse.Namespace) -> int:
             return f"{o}: one median sphere diameter"
         return o
 
-    sd = result.angle_sd_deg if math.isfinite(result.angle_sd_deg) else float("nan")
+    sd = result.angle_sd_deg
     lo, hi = result.fit_range
     lines = [
         f"angle of repose  {result.angle_deg:.2f} deg  (sd over {result.n_sectors_used} of "

@@ -128,7 +128,7 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,
                                               np.random.default_rng(0), s.replicates)
                 atomic_write(out / f"{s.name}-measurements.csv", table.to_csv(index=False))
-                snr = sc.signal_to_noise(pool, surrogate(sims, settings, study, [], {}), s.truth, settings.responses,
+                snr = sc.signal_to_noise(pool, surrogate(sims, settings, study, [], None), s.truth, settings.responses,
                                          s.replicates)
                 atomic_write(out / f"{s.name}-snr.csv", snr.to_csv(index=False))
                 print(f"{s.name}: {len(pool)} runs; largest signal-to-noise "
@@ -161,8 +161,9 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         with signals_as_interrupt():
             rows = sc.check(s, study, settings, sims, pool, args.realisations, s.replicates, workers=args.workers)
         all_rows.append(rows)
-        all_rates += sc.rates(rows, s)
-        for r in sc.rates(rows, s):
+        rates = sc.rates(rows, s)
+        all_rates += rates
+        for r in rates:
             mark = {True: "pass", False: "FAIL", None: ""}[r["passes"]]
             print(f"{s.name:22s} {r['criterion']:40s} {r['count']:3d}/{r['of']:<3d} {mark}")
         said = {p["count_of"]: p for p in sc.predictions(rows)}
@@ -204,4 +205,4 @@ def _pool(path: Path) -> pd.DataFrame:
 
 def _responses(study: Study) -> list[str]:
     """The responses a scenario study diagnoses: its [diagnosis] responses (else the first two)."""
-    return list(study.extra["diagnosis"].get("responses") or list(study.spec.responses)[:2])
+    return list(study.extra.get("diagnosis", {}).get("responses") or list(study.spec.responses)[:2])

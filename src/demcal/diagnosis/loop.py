@@ -603,13 +603,16 @@ def _named_winner(base: Path) -> str:
     return str(verdict["effect"])
 
 
-def add_effect(study: Study, base: Path, name: str, engine: Engine, backend: Backend | None,
+def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backend: Backend | None,
                measurements: Path | None = None, live: bool = True, stream: TextIO | None = None,
                recorded: Path | None = None) -> tuple[pd.DataFrame, str]:
     """Add an effect to the study's model: record the new version (model.json), recalibrate it on its
     surrogate (its design runs, reusing every run on disk), confirm it with live engine runs at the
     calibrated parameters, and put the rung into ladder.csv and ladder.png. Returns the ladder and a
-    short text."""
+    short text. `engine` may be None only on a `recorded` table without the live confirmation."""
+    if engine is None and (live or recorded is None):
+        raise DemcalError("add-effect: without the engine, give a recorded simulations table and no live "
+                          "confirmation (--simulations FILE --no-confirm)")
     summary = measured(study, measurements)
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
