@@ -86,10 +86,8 @@ def test_the_misfit_test_looks_along_the_effects_free_direction():
     # Measured at 0 +- 0.02 (the effect absent): the measured fit can barely move, but the data lie
     # 10 noise units from the current model, and the misfit test must still see it.
     scored = cand.score("p", sur, obs, ["c"], one_sided=True, priors={"p": (0.0, 0.02)}, added=["p"], off={"p": 0.0})
-    assert scored.free is not None
-    assert scored.calibration.values["p"] < 0.2 < scored.free.values["p"]
+    assert scored.calibration.values["p"] < 0.2
     current = cand.score("", base, obs, ["c"], priors={"p": (0.0, 0.02)})
-    assert current.free is None
     table = cand.candidate_table(current, [scored], min_delta_aicc=4.0)
     # Tested free of the measurement (switched off, then calibrated without it): the smallest p-value
     # its draws resolve.
@@ -97,8 +95,6 @@ def test_the_misfit_test_looks_along_the_effects_free_direction():
     assert scored.lr_drop > 0
     # The ranking scores the measured fit: its chi2 carries the measurement's term.
     assert table.loc[0, "chi2"] == pytest.approx(scored.calibration.chi2)
-    # Without a measurement of its own parameter there is no second fit.
-    assert cand.score("p", sur, obs, ["c"], priors={}, added=["p"]).free is None
 
 
 @pytest.mark.parametrize("measured, match", [

@@ -47,14 +47,13 @@ class Scored:
     calibration: Calibration
     held_out: pd.DataFrame       # variable, level, response, z
     one_sided: bool = False      # its one parameter is absent at an end of its range (`Effect.absent_at_bound`)
-    # Calibrated without the measurements of the effect's own parameters (None: none are measured). A
-    # measured parameter makes a candidate less able to explain the data, not the data fit better: whether
-    # the current model misfits is tested along the effect's free direction (`lr_p`).
-    free: Calibration | None = None
     # The likelihood-ratio test of the effect switched off against on, both on this model's surrogate
     # (`fitting.likelihood_ratio_test`; the current model's own surrogate is fitted apart, on fewer
     # runs, so against it the drop would carry the two fits' difference as well as the effect): the
-    # drop of -2 log likelihood and its p-value (nan: no parameter to switch off, not nested).
+    # drop of -2 log likelihood and its p-value (nan: no parameter to switch off, not nested). It is
+    # taken without the measurements of the effect's own parameters: a measured parameter makes a
+    # candidate less able to explain the data, not the data fit better, so whether the current model
+    # misfits is tested along the effect's free direction.
     lr_drop: float = math.nan
     lr_p: float = math.nan
 
@@ -76,11 +75,10 @@ def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequenc
     where the effect is absent (SI)."""
     priors = dict(priors or {})
     free_priors = {p: v for p, v in priors.items() if p not in added}
-    measured_own = any(p in surrogate.parameters for p in priors if p in added)
     off = {p: v for p, v in (off or {}).items() if p in added and p in surrogate.parameters}
     drop, p_value = likelihood_ratio_test(surrogate, obs, off, free_priors) if off else (math.nan, math.nan)
     return Scored(name, calibrate(surrogate, obs, priors), held_out(surrogate, obs, variables, priors), one_sided,
-                  calibrate(surrogate, obs, free_priors) if measured_own else None, drop, p_value)
+                  drop, p_value)
 
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
