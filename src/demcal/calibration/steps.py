@@ -27,7 +27,6 @@ import numpy as np
 import pandas as pd
 
 from demcal import doe
-from demcal.doe.designs import coded_name
 from demcal.errors import DemcalError
 
 
@@ -305,7 +304,6 @@ __all__ = [
     "Surface",
     "Validation",
     "bracket",
-    "coded_name",
     "find_bracket",
     "measure",
     "optimise",
