@@ -3,8 +3,8 @@ them and say what the measurements allow (docs/diagnosis.md, "Candidates and the
 
 Each candidate is the current model with one more effect, calibrated on the same measurements. It is
 scored by
-- AICc (chi2 + 2k + 2k(k+1)/(n-k-1)) against the current model's: the misfit it removes, paid for
-  by its extra parameters;
+- AICc (-2 log L + 2k + 2k(k+1)/(n-k-1), L the Student-t likelihood of the residuals) against the
+  current model's: the misfit it removes, paid for by its extra parameters;
 - held-out error: every whole level of every measured condition variable left out in turn, the
   model calibrated on the rest predicts it; the mean squared held-out z against the current model's,
   with the standard error of that difference;
@@ -372,7 +372,7 @@ def percent_change(change: float, digits: int = 1) -> str:
 
 
 def trend_words(found: Sequence[Mapping[str, Any]]) -> str:
-    """The significant residual trends (`misfit.trends`, as the verdict's details hold them) in words."""
+    """The significant residual trends (`trends`, as the verdict's details hold them) in words."""
     return "; ".join(f"the {t['response']} residual {'grows' if t['slope'] > 0 else 'falls'} with {t['variable']}"
                      for t in found)
 

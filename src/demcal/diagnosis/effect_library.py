@@ -120,8 +120,8 @@ def library(experiment: str, extra: Mapping[str, Any] | None = None, where: str 
 
 
 def apply(study: Study, effect: Effect) -> Study:
-    """The study with `effect` switched on (its parameters at their off values, or the middle of their
-    range when they have none), every value checked by the study's schema."""
+    """The study with `effect`'s `[physics]` switches set (its parameters stay at the study's values,
+    for a design to vary), every value checked by the study's schema."""
     fields = parameter_fields(study.spec)
     for path in effect.parameters:
         if path not in fields:

@@ -45,7 +45,7 @@ from demcal.diagnosis.compare import (
     z_scores,
 )
 from demcal.diagnosis.effect_library import Effect, library
-from demcal.diagnosis.fitting import PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
+from demcal.diagnosis.fitting import EDGE, PROFILE_LEVEL, at_range_ends, measured_chi2, reachability
 from demcal.diagnosis.search import Search, detection, observations, range_end_note, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import (
@@ -679,11 +679,11 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
 
 def absent_words(effect: Effect, off: Mapping[str, float], values: Mapping[str, float], chi2: float,
                  chi2_without: float) -> str:
-    """A note where an added effect calibrates to where it is absent (within 1 % of its range) and fits
+    """A note where an added effect calibrates to where it is absent (within `fitting.EDGE` of its range) and fits
     worse than the model without it: at its off value the model is the one below, so the worse fit is
     its surrogate's (fitted where its own runs measured less), not the physics'; '' otherwise."""
     at_off = [p for p, (low, high) in effect.parameters.items()
-              if p in off and p in values and abs(values[p] - off[p]) <= 0.01 * (high - low)]
+              if p in off and p in values and abs(values[p] - off[p]) <= EDGE * (high - low)]
     if not at_off or not chi2 > chi2_without:
         return ""
     return (f"{effect.name} calibrates to where it is absent ({', '.join(f'{p} = {values[p]:.4g}' for p in at_off)}) "

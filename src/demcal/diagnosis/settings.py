@@ -77,7 +77,7 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
         at = f"{where} parameters {path}"
         low, high = varied_range(path, rng, study.spec, study.conditions, at)
         if not (math.isfinite(low) and math.isfinite(high)):
-            raise DemcalError(f"{at}: low must be below high (got [{low:g}, {high:g}])")
+            raise DemcalError(f"{at}: both ends must be finite numbers (got [{low:g}, {high:g}])")
         parameters[path] = (float(low), float(high))
     known = library(study.experiment, study.extra.get("effects"), str(study.path))
     names = values["candidates"] or list(known)
