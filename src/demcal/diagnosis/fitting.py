@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.misfit import holm
+from demcal.diagnosis.misfit import holm, normal_scores, sample_df, welch_df
 from demcal.diagnosis.surrogate import Surrogate, basis
 from demcal.errors import DemcalError
 
@@ -40,8 +40,6 @@ MEAS = ("meas_mean", "meas_se")
 Priors = Mapping[str, tuple[float, float]]
 # Points per parameter of the starting grid of a calibration, for 1, 2, 3 or more parameters.
 GRID = (41, 21, 11, 7)
-# Degrees of freedom from which a noise estimate counts as known.
-KNOWN_DF = 1e6
 
 
 @dataclass(frozen=True)
@@ -98,30 +96,8 @@ def noise_df(obs: pd.DataFrame, fits: Sequence[Any]) -> tuple[np.ndarray, np.nda
     whose sd is given without its n, or taken from the simulation, counts as known: inf), and the
     seeds' pooled df of its surface (`fits`, one per row)."""
     n = obs["meas_n"].to_numpy(dtype=float) if "meas_n" in obs else np.full(len(obs), np.inf)
-    return (np.where(np.isfinite(n) & (n > 1), n - 1, np.inf),
+    return (sample_df(n),
             np.array([f.noise_df if f.noise_df > 0 else np.inf for f in fits], dtype=float))
-
-
-def welch_df(meas_var: np.ndarray, meas_df: np.ndarray, sim_var: np.ndarray, sim_df: np.ndarray) -> np.ndarray:
-    """The Welch-Satterthwaite degrees of freedom of a measured variance (on meas_df) plus a simulated
-    one (on sim_df); inf where the sum is as good as known (a million degrees of freedom, or a
-    vanishing noise)."""
-    total = meas_var + sim_var
-    den = meas_var**2 / meas_df + sim_var**2 / sim_df
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dof = np.where(den > 0, total**2 / den, np.inf)
-    return np.where(dof < KNOWN_DF, dof, np.inf)
-
-
-def normal_scores(z: np.ndarray, dof: np.ndarray) -> np.ndarray:
-    """Student-t z-scores on `dof` degrees of freedom (inf: normal already) mapped to the standard
-    normal quantile of the same probability."""
-    out = np.asarray(z, dtype=float).copy()
-    finite = np.isfinite(dof)
-    if finite.any():
-        p = stats.t.sf(np.abs(out[finite]), dof[finite])
-        out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
-    return out
 
 
 class _Terms:

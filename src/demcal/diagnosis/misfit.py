@@ -135,6 +135,37 @@ def _welch_dof(comparison: pd.DataFrame) -> np.ndarray:
         return np.where(den > 0, num**2 / den, np.inf)
 
 
+# Degrees of freedom from which a noise estimate counts as known.
+KNOWN_DF = 1e6
+
+
+def welch_df(meas_var: np.ndarray, meas_df: np.ndarray, sim_var: np.ndarray, sim_df: np.ndarray) -> np.ndarray:
+    """The Welch-Satterthwaite degrees of freedom of a measured variance (on meas_df) plus a simulated
+    one (on sim_df); inf where the sum is as good as known (a million degrees of freedom, or a
+    vanishing noise)."""
+    total = meas_var + sim_var
+    den = meas_var**2 / meas_df + sim_var**2 / sim_df
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dof = np.where(den > 0, total**2 / den, np.inf)
+    return np.where(dof < KNOWN_DF, dof, np.inf)
+
+
+def normal_scores(z: np.ndarray, dof: np.ndarray) -> np.ndarray:
+    """Student-t z-scores on `dof` degrees of freedom (inf: normal already) mapped to the standard
+    normal quantile of the same probability."""
+    out = np.asarray(z, dtype=float).copy()
+    finite = np.isfinite(dof)
+    if finite.any():
+        p = stats.t.sf(np.abs(out[finite]), dof[finite])
+        out[finite] = np.sign(out[finite]) * stats.norm.isf(np.clip(p, 1e-300, 0.5))
+    return out
+
+
+def sample_df(n: np.ndarray) -> np.ndarray:
+    """n - 1 of a standard error estimated from n values; inf (known) where n is unknown or 1."""
+    return np.where(np.isfinite(n) & (n > 1), n - 1, np.inf)
+
+
 def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bool = True) -> ChiSquare:
     """Global test of the residuals z = (sim - meas) / sqrt(se_sim^2 + se_meas^2): sum z^2 against a
     chi-square with (rows with a finite z) - n_parameters degrees of freedom, where n_parameters is
@@ -150,10 +181,7 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
     ok = np.isfinite(z)
     z = z[ok]
     if small_sample:
-        nu = _welch_dof(comparison)[ok]
-        finite = np.isfinite(nu)
-        z = z.copy()
-        z[finite] = np.sign(z[finite]) * stats.norm.isf(stats.t.sf(np.abs(z[finite]), nu[finite]))
+        z = normal_scores(z, _welch_dof(comparison)[ok])
     dof = int(ok.sum()) - n_parameters
     if dof < 1:
         raise DemcalError(f"chi-square: {int(ok.sum())} residual(s) with a z-score and {n_parameters} fitted "
@@ -296,7 +324,8 @@ def trends_per_response(comparison: pd.DataFrame, variables: Sequence[str], alph
 
 def design_ranges(comparison: pd.DataFrame) -> pd.DataFrame:
     """Per condition and response, the range of the simulated means over the design points of one
-    model version: low, high and the standard errors of the points that give them (low_se, high_se)."""
+    model version: low, high, the standard errors of the points that give them (low_se, high_se) and
+    the seeds behind those (low_n, high_n)."""
     _one_model(comparison, "design ranges", points=False)
     keys = [*_condition_columns(comparison), "response"]
     rows = []
@@ -304,8 +333,10 @@ def design_ranges(comparison: pd.DataFrame) -> pd.DataFrame:
         lo, hi = group["sim_mean"].idxmin(), group["sim_mean"].idxmax()
         rows.append({**dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True)),
                      "low": group.at[lo, "sim_mean"], "high": group.at[hi, "sim_mean"],
-                     "low_se": group.at[lo, "sim_se"], "high_se": group.at[hi, "sim_se"]})
-    return pd.DataFrame(rows, columns=[*keys, "low", "high", "low_se", "high_se"])
+                     "low_se": group.at[lo, "sim_se"], "high_se": group.at[hi, "sim_se"],
+                     "low_n": group.get("sim_n", {}).get(lo, math.nan),
+                     "high_n": group.get("sim_n", {}).get(hi, math.nan)})
+    return pd.DataFrame(rows, columns=[*keys, "low", "high", "low_se", "high_se", "low_n", "high_n"])
 
 
 def _condition_columns(comparison: pd.DataFrame) -> list[str]:
@@ -320,7 +351,10 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     standard errors `low_se`, `high_se` of those edges): the min/max of the simulated means over a
     calibration design (`design_ranges`, the default) or a surrogate's predicted range. For each
     measurement, z = (distance beyond the nearer edge, negative inside) / sqrt(se_meas^2 + se_edge^2)
-    and p = P(N(0, 1) > z), the largest probability of so large a distance when the truth is inside;
+    and p = P(N(0, 1) > z'), z' the normal score of z as a Student t on the Welch degrees of freedom of
+    the two noises (`normal_scores`, as `chi_square` takes a residual; `low_n`, `high_n` give the
+    seeds behind an edge, else its noise counts as known): the largest probability of so large a
+    distance when the truth is inside;
     Holm-corrected across measurements. An unreachable measurement is a structural failure of the
     model over that range, not a matter of tuning inside it. A measurement whose own noise is unknown
     (a single replicate without a stated sd) gets no p-value and is not flagged.
@@ -328,7 +362,8 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     if ranges is None:
         ranges = design_ranges(comparison)
     keys = [*_condition_columns(comparison), "response"]
-    meas = comparison[[*keys, "meas_mean", "meas_se"]].drop_duplicates(subset=keys)
+    meas = comparison[[*keys, "meas_mean", "meas_se", *(["meas_n"] if "meas_n" in comparison else [])]
+                      ].drop_duplicates(subset=keys)
     table = meas.merge(ranges, on=keys, how="inner", validate="one_to_one")
     if table.empty:
         raise DemcalError("reachability: no measured condition and response has a range")
@@ -344,7 +379,11 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
     se[~np.isfinite(meas_se)] = np.nan
     with np.errstate(divide="ignore", invalid="ignore"):
         z = gap / se
-    p = stats.norm.sf(z)
+    edge_n = np.where(below, table.get("low_n", pd.Series(np.nan, index=table.index)),
+                      table.get("high_n", pd.Series(np.nan, index=table.index))).astype(float)
+    meas_n = table["meas_n"].to_numpy(dtype=float) if "meas_n" in table else np.full(len(table), np.nan)
+    dof = welch_df(meas_se**2, sample_df(meas_n), np.nan_to_num(edge_se, nan=0.0)**2, sample_df(edge_n))
+    p = stats.norm.sf(normal_scores(z, dof))
     p_holm = holm(p)
     flagged = p_holm < alpha  # NaN compares False: an unjudged measurement is never flagged
     table = table.assign(gap=gap, z=z, p_value=p, p_holm=p_holm, unreachable=flagged)
