@@ -143,7 +143,8 @@ scenarios: $(STAMP) engine
 	$(DEMCAL) scenarios record studies/scenarios/general.toml
 
 # The diagnosis on the recorded scenarios over 20 noise realisations each, against the pass criteria
-# (general.toml: other magnitudes and effects, counts reported only).
+# (general.toml: other magnitudes and effects, counts reported only). It exits non-zero while a
+# scenario falls short of a criterion (docs/scenarios.md, "Measured").
 scenarios-check: $(STAMP)
 	$(DEMCAL) scenarios check studies/scenarios/general.toml --realisations 20
 	$(DEMCAL) scenarios check studies/scenarios/scenarios.toml --realisations 20

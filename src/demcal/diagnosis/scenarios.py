@@ -386,7 +386,8 @@ CRITERIA = {
                ("held-out RMSE <= 1.3 x noise with it", "after_rmse_ok", None)],
     "fits": [("misfit flagged (at most 2/20)", "misfit", -2)],
     "unexplained": [("misfit detected", "misfit", None), ("ends unexplained", "unexplained", 16)],
-    "tie": [("reports a tie", "tie", None), ("names a series to add", "suggests", None)],
+    # The single-level design: held to the other outcomes' 16/20, since the issue gives it no count.
+    "tie": [("reports a tie", "tie", 16), ("names a series to add", "suggests", 16)],
 }
 
 
