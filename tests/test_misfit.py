@@ -182,7 +182,7 @@ def test_trend_recovers_an_exact_slope_and_holm_corrects():
     x = np.linspace(0.0, 1.0, 8)
     noise = np.random.default_rng(3).normal(0, 1e-3, 8)
     t = table(np.zeros(8), lift_speed=x, segments=np.tile([1.0, 2.0], 4), difference=1.0 + 2.0 * x + noise,
-              sim_se=np.full(8, 0.5), meas_se=np.full(8, 0.5))
+              sim_se=np.full(8, 1e-3), meas_se=np.full(8, 1e-3))
     result = residual_trends(t, ["lift_speed", "segments"])
     speed, segments = result.trends
     assert speed.slope == pytest.approx(2.0, abs=0.01) and speed.p_value < 1e-6 and speed.significant
@@ -190,6 +190,48 @@ def test_trend_recovers_an_exact_slope_and_holm_corrects():
                                             if segments.p_value < speed.p_value
                                             else max(segments.p_value, 2 * speed.p_value))
     assert result.significant[0] == "lift_speed"
+    # Residuals that scatter about the line by less than their stated noise do not shrink the slope's
+    # standard error below what that noise gives (variance 0.5 a residual here).
+    stated = residual_trends(t.assign(sim_se=0.5, meas_se=0.5), ["lift_speed"]).trends[0]
+    assert stated.se == pytest.approx(math.sqrt(0.5 / np.sum((x - x.mean()) ** 2)))
+    assert stated.p_value == pytest.approx(2 * stats.norm.sf(stated.slope / stated.se))
+
+
+def test_three_residuals_near_a_line_make_no_trend_beyond_their_noise():
+    # Heights untouched beside an angle misfit: z -0.27, -0.02, 0.38 over 40, 80, 160 segments. The
+    # scale estimated on one degree of freedom (0.0007) had made the slope 68 of its standard errors
+    # and "the heap_height_m residual grows with segments"; on the noise the slope is 0.46 of its se.
+    t = table(np.zeros(3), segments=[40.0, 80.0, 160.0], difference=[-0.27, -0.02, 0.38],
+              sim_se=np.full(3, 0.5**0.5), meas_se=np.full(3, 0.5**0.5))
+    calm = residual_trends(t, ["segments"]).trends[0]
+    assert calm.slope / calm.se == pytest.approx(0.46, abs=0.01) and not calm.significant
+    # A trend of 6 noise sd across the three levels is still seen.
+    steep = residual_trends(t.assign(difference=[-2.0, -0.4, 4.0]), ["segments"]).trends[0]
+    assert steep.significant
+
+
+def three_level_rates(realisations: int, seed: int = 2026, alpha: float = 0.05) -> dict[str, int]:
+    """The trend test on three levels (40, 80, 160) with unit residual noise: false alarms of a right
+    model, and detections of a trend of 3 noise sd across the levels."""
+    rng = np.random.default_rng(seed)
+    x = np.array([40.0, 80.0, 160.0])
+    counts = {"realisations": realisations, "false_alarms": 0, "detections": 0}
+    for key, size in (("false_alarms", 0.0), ("detections", 3.0)):
+        for _ in range(realisations):
+            d = size * (x - x[0]) / (x[-1] - x[0]) + rng.standard_normal(3)
+            t = table(np.zeros(3), segments=x, difference=d, sim_se=np.full(3, 0.5**0.5),
+                      meas_se=np.full(3, 0.5**0.5))
+            counts[key] += bool(residual_trends(t, ["segments"], alpha=alpha).significant)
+    return counts
+
+
+def test_on_three_levels_the_trend_test_keeps_its_level_and_sees_a_steep_trend_often():
+    """Over 400 realisations: at most the nominal 20 false alarms (the scale's floor makes the test
+    conservative: 117 of 4000 measured), and a trend of 3 noise sd found in about 39 % (1553 of 4000;
+    with the scale estimated on one degree of freedom it had been 545)."""
+    counts = three_level_rates(400)
+    assert counts["false_alarms"] <= 31, counts
+    assert counts["detections"] >= 120, counts
 
 
 def test_holm_matches_the_textbook_step_down():
@@ -250,12 +292,13 @@ def test_parameter_drift_linear_model_known_answer():
 
 def test_error_rates_over_seeded_realisations():
     """Over 400 seeded realisations at alpha = 0.05: about 20 false alarms expected when the model is
-    right (9 to 31 is 20 +- 2.5 binomial sd); the uncorrected chi-square is far above; a linear trend
-    of 3 noise sd across lift_speed is found nearly always."""
+    right (9 to 31 is 20 +- 2.5 binomial sd); the uncorrected chi-square is far above; the trend test,
+    whose scale has a floor, at most at its level (3.2 % of 2000 measured); a linear trend of 3 noise
+    sd across lift_speed is found nearly always."""
     counts = rates(400)
     assert 9 <= counts["chi2"] <= 31, counts
     assert counts["chi2_uncorrected"] > 60, counts
-    assert 9 <= counts["trend_any"] <= 31, counts
+    assert counts["trend_any"] <= 31, counts
     assert counts["trend_detect"] >= 0.9 * 400, counts
 
 
@@ -337,6 +380,7 @@ if __name__ == "__main__":
     k = int(sys.argv[2]) if len(sys.argv) > 2 else 5
     print(rates(n, seeds=k, replicates=k))
     print(drift_and_reach_rates(n))
+    print(three_level_rates(2 * n))
 
 
 def test_a_parameter_calibrated_to_an_end_of_its_range_is_said_to_be_there():

@@ -265,10 +265,13 @@ def _residual_variance(rows: pd.DataFrame, pooled: bool) -> np.ndarray:
 def residual_trends(comparison: pd.DataFrame, variables: Sequence[str], response: str | None = None,
                     alpha: float = 0.05, pooled: bool = True) -> Trends:
     """Slope of the residual d = sim - meas of one response against each condition variable, by
-    weighted least squares (d ~ 1 + x, weights 1 / variance of d, see `_residual_variance`; the scale
-    is estimated, so a common under- or overstatement of the noise does not make a trend). Two-sided
-    t p-values, Holm-corrected across the variables. Each variable is tested on its own (one
-    regressor at a time)."""
+    weighted least squares (d ~ 1 + x, weights 1 / variance of d, see `_residual_variance`). The scale
+    is estimated where the residuals scatter about the line by more than their noise (so a noise
+    understated by a common factor does not by itself make a trend; two-sided t p-values on n - 2
+    degrees of freedom), and is the noise's own where they scatter less (normal p-values): on three
+    levels the estimate rests on one degree of freedom, and three residuals that happen to lie on a
+    line had made a slope of half its standard error "significant". Holm-corrected across the
+    variables. Each variable is tested on its own (one regressor at a time)."""
     from statsmodels.regression.linear_model import WLS
 
     _one_model(comparison, "residual trends")
@@ -285,7 +288,10 @@ def residual_trends(comparison: pd.DataFrame, variables: Sequence[str], response
         x = rows[name].to_numpy(dtype=float)[ok]
         if len(np.unique(x)) < 2 or ok.sum() < 3:
             raise DemcalError(f"residual trends: {name} needs at least two values and three residuals")
-        fit = WLS(d[ok], np.column_stack([np.ones(len(x)), x]), weights=1.0 / var[ok]).fit()
+        model = WLS(d[ok], np.column_stack([np.ones(len(x)), x]), weights=1.0 / var[ok])
+        fit = model.fit()
+        if not fit.scale > 1.0:
+            fit = model.fit(cov_type="fixed scale")  # scale 1: the noise's own, normal p-values
         found.append((name, float(fit.params[1]), float(fit.bse[1]), float(fit.pvalues[1])))
     p_holm = holm([f[3] for f in found])
     trends = tuple(Trend(name, slope, se, p, float(ph), bool(ph < alpha))
