@@ -52,6 +52,32 @@ def test_measurements_an_order_of_magnitude_or_a_sign_off_are_taken_for_a_unit_s
     assert _unit_suspects(_reach("repose_angle_deg", [0.4, 24.0], 16.9, 29.7), STUDY) == ""
 
 
+def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: Path):
+    # Angles in radians: the summary had ranked candidates, said "unexplained" and asked for a new
+    # series, with the unit slip a line among the notes.
+    import json
+
+    from demcal.diagnosis.loop import run_diagnosis
+    from demcal.report.diagnosis_page import write_page
+
+    path = _lab_table("negative-control", range(121, 131), [40, 80, 160], ["repose_angle_deg", "heap_height_m"],
+                      tmp_path / "m.csv")
+    lab = pd.read_csv(path)
+    angle = lab["response"] == "repose_angle_deg"
+    lab.loc[angle, ["mean", "sd"]] = lab.loc[angle, ["mean", "sd"]] * (3.141592653589793 / 180)
+    lab.to_csv(path, index=False)
+    run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=path, run=False,
+                  recorded=REC / "heap-size-simulations.csv")
+    folder = tmp_path / "heap-size" / "diagnosis"
+    summary = (folder / "summary.md").read_text()
+    verdict = json.loads((folder / "verdict.json").read_text())
+    assert verdict["check_units"] and verdict["suggested_series"] == []
+    assert summary.index("**Check the units first:** every measured repose_angle_deg") < summary.index("**Verdict:")
+    assert "Measure a series" not in summary and "Next: `demcal add-effect" not in summary
+    page = html.unescape(write_page(STUDY, tmp_path / "heap-size", path).read_text())
+    assert page.index("Check the units first:") < page.index('<p class="verdict') and "Series to measure" not in page
+
+
 def test_a_rung_diagnosed_again_on_other_measurements_is_replaced(tmp_path: Path):
     row = {"rung": 0, "model": "base", "effects": "", "parameters": '{"a": 0.3}', "chi2": 13.69, "dof": 7,
            "confirmed_chi2": 5.0, "confirmed_dof": 7, "measurements": "1f2e3d4c5b6a"}

@@ -181,7 +181,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
-    verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up, "suggested_series": v.suggested_series,
+    # A unit slip first: no series is worth measuring on measurements in the wrong units.
+    verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up,
+               "suggested_series": [] if units else v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
                "check_units": units,
@@ -266,8 +268,12 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     lines = [f"# Diagnosis of {study.name}", "",
              f"Model version **{found.current_label}**, calibrated jointly over {cur.n} measured condition(s) x "
              f"response(s): {params}; {fit}; {notes['held_out']}. "
-             f"{runs} engine runs behind the surrogates.", "",
-             f"**Verdict: {v.status}.** {v.reason}.", ""]
+             f"{runs} engine runs behind the surrogates.", ""]
+    if units:
+        lines += [f"**Check the units first:** {units}. The verdict below reads the measurements as given: until "
+                  "their units are right it is no verdict on the model, and no series or effect is worth adding "
+                  "on it.", ""]
+    lines += [f"**Verdict: {v.status}.** {v.reason}.", ""]
     if notes["units"]:
         lines += [notes["units"], ""]
     if notes["trend"]:
@@ -279,8 +285,6 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   f"it in {RECORDED_COVERAGE}: the surrogates' errors shared by every calibration of one design "
                   "are in them only in part (docs/scenarios.md). Read them as a lower bound on the "
                   "uncertainty.", ""]
-    if units:
-        lines += [f"Check the units: {units}.", ""]
     if found.noise_note:
         lines += [f"Note: {found.noise_note}.", ""]
     for name, why in study.inert_varied.items():
@@ -326,6 +330,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   "naming the effect, which also needs the AICc and held-out rules and a lead over the runner-up, so "
                   "an effect is named less often than this. An effect below it is not ruled out by a fit within noise.",
                   "", *detectable, ""]
+    if units:
+        return "\n".join(lines)
     if v.suggested_series:
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         why = ("to tell the candidates apart" if v.status in ("tie", "effect") else
