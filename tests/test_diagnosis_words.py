@@ -7,6 +7,7 @@ import html
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -76,6 +77,22 @@ def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: P
     assert "Measure a series" not in summary and "Next: `demcal add-effect" not in summary
     page = html.unescape(write_page(STUDY, tmp_path / "heap-size", path).read_text())
     assert page.index("Check the units first:") < page.index('<p class="verdict') and "Series to measure" not in page
+
+
+def test_a_fit_on_too_few_values_to_score_any_candidate_says_so(tmp_path: Path):
+    # Angles alone at three heap sizes (the 40-segment one left out for its few angles): every candidate
+    # had "no AICc", yet the summary ranked them and said what the first one asks of the samples.
+    from demcal.diagnosis.loop import run_diagnosis
+
+    meas = tmp_path / "m.csv"
+    meas.write_text("experiment,segments,response,mean,sd,n\nrepose,40,repose_angle_deg,16.566,3.191,2\n"
+                    "repose,80,repose_angle_deg,24.191,4.049,6\nrepose,160,repose_angle_deg,24.443,5.518,10\n")
+    found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                             recorded=REC / "heap-size-simulations.csv")
+    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert found.verdict.status == "fits" and not np.isfinite(found.candidates["aicc"].to_numpy(dtype=float)).any()
+    assert "No candidate can be scored: each adds parameters that leave too few measured values" in summary
+    assert "asks for" not in summary
 
 
 def test_a_rung_diagnosed_again_on_other_measurements_is_replaced(tmp_path: Path):

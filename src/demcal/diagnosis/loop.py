@@ -229,19 +229,27 @@ def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None
     one; `not_named`, why a candidate that clears the thresholds beside a fit is not named; `asks`,
     what the named (or best) candidate calibrates to (`_asks_lines`); beside a fit within noise,
     `trend`, the residual trends the Holm-corrected trend test still sees, and `unreachable_beside_fit`,
-    when `reach` (`fitting.reachability`) flags measurements."""
+    when `reach` (`fitting.reachability`) flags measurements; `none_scored`, when no candidate has an
+    AICc (too few measured values beside its parameters): beside a fit `asks` is then empty, as no
+    candidate stands out to ask for (a tie still says what measuring the samples would settle)."""
     cur = found.current.calibration
     varied = bool(measured_series(cur.residuals, study.varied_conditions))
     si = _parameter_units(study, [*cur.values, *found.asks.get("parameter", [])])
     clears = len(found.candidates) and found.candidates["clears"].astype(bool).any()
     trend = trend_words(found.verdict.details.get("trends", []))
+    none_scored = bool(len(found.candidates)) and not np.isfinite(found.candidates["aicc"].to_numpy(dtype=float)).any()
     return {"held_out": _held_out_words(found.current.held_out_rmse, varied),
             "units": f"Parameter values are in SI units: {si}; the others are dimensionless." if si else "",
             "not_named": ("The current model already fits within noise (neither misfit test rejects it), so no "
                           "candidate is named, whatever it scores: with several candidates tried, one that clears "
                           "the thresholds is within what chance gives." if found.verdict.status == "fits" and clears
                           else ""),
-            "asks": _asks_lines(found, study, str(found.focus)) if len(found.candidates) else [],
+            "asks": (_asks_lines(found, study, str(found.focus))
+                     if len(found.candidates) and not (none_scored and found.verdict.status == "fits") else []),
+            "none_scored": ("No candidate can be scored: each adds parameters that leave too few measured values "
+                            "for AICc (it needs more than the parameters + 1), so the ranking is by chi2 alone and "
+                            "says little; measure more levels of a series or more responses per test."
+                            if none_scored else ""),
             "trend": (f"The residuals trend, though the misfit tests see no misfit at their level: {trend}."
                       if found.verdict.status == "fits" and trend else ""),
             "unreachable_beside_fit": (
@@ -307,11 +315,12 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                          f"{gain} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
-        lines += ["", f"A winner lowers AICc by at least {min_delta_aicc:g} and the held-out error by more than its "
-                  "standard error, "
-                  "is clear of the runner-up by 2 in AICc, and fits within noise once added.", ""]
-        if notes["not_named"]:
-            lines += [notes["not_named"], ""]
+        lines += ["", f"A winner is named only where a misfit test rejects the current model; it lowers AICc by at "
+                  f"least {min_delta_aicc:g} and the held-out error by more than its standard error, is clear of "
+                  "the runner-up by 2 in AICc, and fits within noise once added.", ""]
+        for key in ("not_named", "none_scored"):
+            if notes[key]:
+                lines += [notes[key], ""]
     if found.skipped:
         lines += [f"- not judged: {name} ({why})" for name, why in found.skipped.items()] + [""]
     if notes["asks"]:
