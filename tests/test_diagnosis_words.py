@@ -79,6 +79,26 @@ def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: P
     assert page.index("Check the units first:") < page.index('<p class="verdict') and "Series to measure" not in page
 
 
+def test_what_reading_the_measurements_warned_of_is_said_again_in_the_summary(tmp_path: Path):
+    # A height's sd in mm beside its mean in m: the warning had gone to the console alone, and the
+    # summary said "fits" with no word of it.
+    import json
+
+    from demcal.diagnosis.loop import run_diagnosis
+
+    path = _lab_table("negative-control", range(121, 131), [40, 80, 160], ["heap_height_m", "heap_spread_m"],
+                      tmp_path / "m.csv")
+    lab = pd.read_csv(path)
+    lab.loc[0, "sd"] *= 1000
+    lab.to_csv(path, index=False)
+    run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=path, run=False,
+                  recorded=REC / "heap-size-simulations.csv")
+    folder = tmp_path / "heap-size" / "diagnosis"
+    said = "the measurements warned: " + str(path) + " line 2 sd: "
+    assert said in (folder / "summary.md").read_text()
+    assert said in json.loads((folder / "verdict.json").read_text())["noise_note"]
+
+
 def test_a_fit_on_too_few_values_to_score_any_candidate_says_so(tmp_path: Path):
     # Angles alone at three heap sizes (the 40-segment one left out for its few angles): every candidate
     # had "no AICc", yet the summary ranked them and said what the first one asks of the samples.

@@ -132,7 +132,7 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         name = str(response)
         if name.endswith("_deg") and not name.endswith("_sd_deg") and values.abs().max() <= math.pi / 2:
             _warn(f"{path}: every {response} is at most {math.pi / 2:.3g}: in radians? The column is in "
-                  f"degrees (39.08 deg is 0.682 rad)")
+                  f"degrees (39.08 deg is 0.682 rad)", table)
     table.attrs["source"] = str(path)
     table.attrs["form"] = "summary" if summary else "replicates"
     # Said once the file has passed its checks, so that a bad file gives its one error line alone.
@@ -174,7 +174,8 @@ def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple
         line, response, mean, sd = wide[0]
         more = f" (and {len(wide) - 1} more)" if len(wide) > 1 else ""
         _warn(f"{path} line {line} sd: {sd:g} is {100 * sd / mean:.0f} % of the mean {mean:g} of {response}{more}: "
-              "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little")
+              "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little",
+              table)
 
 
 def same_level(values: np.ndarray, level: float) -> np.ndarray:
@@ -217,8 +218,12 @@ def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=[*conds, "response", "meas_mean", "meas_sd", "meas_se", "meas_n", "lines"])
 
 
-def _warn(message: str) -> None:
+def _warn(message: str, table: pd.DataFrame | None = None) -> None:
+    """Say `message` on stderr; kept in `table.attrs["warnings"]` too, for the files that report on
+    the measurements (the diagnosis's summary) to say it again."""
     print(f"demcal: warning: {message}", file=sys.stderr)
+    if table is not None:
+        table.attrs.setdefault("warnings", []).append(message)
 
 
 def model_groups(results: pd.DataFrame) -> list[tuple[dict[str, object], pd.DataFrame]]:

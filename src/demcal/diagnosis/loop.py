@@ -69,6 +69,7 @@ def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
     meas = load_study_measurements(study, path, every_series=True)
     summary = measurement_summary(meas)
     summary.attrs["source"] = meas.attrs["source"]
+    summary.attrs["warnings"] = list(meas.attrs.get("warnings", []))
     return summary
 
 

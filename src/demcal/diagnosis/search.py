@@ -67,6 +67,7 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
     out = rows[[*varied, "response", "meas_mean", "meas_se", "meas_sd", "meas_n"]].reset_index(drop=True)
     out.attrs["source"] = source
     out.attrs["not_compared"] = sorted(set(summary["response"]) - set(responses))
+    out.attrs["warnings"] = list(summary.attrs.get("warnings", []))
     return out
 
 
@@ -289,6 +290,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     skipped_responses = obs.attrs.get("not_compared", [])
     ignored = (f"the measurements of {', '.join(skipped_responses)} are not compared: the study's [diagnosis] "
                f"responses are {', '.join(settings.responses)}" if skipped_responses else "")
+    # What reading the measurements warned of, said again beside the verdict it may undermine.
+    warned = "; ".join(f"the measurements warned: {w}" for w in obs.attrs.get("warnings", []))
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
     if current and (sims["model"] == "base").any():
@@ -314,8 +317,8 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
              if study.spec.deterministic else
              (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
               "design point would let the tests see smaller effects")) if share > SIMULATION_SHARE_NOTE else ""
-    note = "; ".join(n for n in (ignored, left_out, filled, noisy, range_end_note(current_scored.calibration.values,
-                                                                       base_sur.parameters)) if n)
+    at_ends = range_end_note(current_scored.calibration.values, base_sur.parameters)
+    note = "; ".join(n for n in (warned, ignored, left_out, filled, noisy, at_ends) if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
     for name, effect in settings.candidates.items():
