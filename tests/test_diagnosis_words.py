@@ -154,6 +154,11 @@ def test_a_condition_series_measured_in_millimetres_is_named_as_such():
     with pytest.raises(DemcalError, match=r"^lab\.csv: segment_length = 0\.04 is not a level of the study's series "
                                           r"\(it simulates segment_length = 0\.015, 0\.02, 0\.03\): add the level"):
         observations(summary.assign(segment_length=[0.015, 0.02, 0.04]), study, ["repose_angle_deg"])
+    # A spreadsheet's 0.01500001 had been shown as "0.015 is not a level (it simulates 0.015, ...)".
+    with pytest.raises(DemcalError, match=r"segment_length = 0\.01500001 is not a level of the study's series \(it "
+                                          r"simulates segment_length = 0\.015, 0\.02, 0\.03\): round 0\.01500001 to "
+                                          r"the level 0\.015 in the file"):
+        observations(summary.assign(segment_length=[0.01500001, 0.02, 0.03]), study, ["repose_angle_deg"])
 
 
 def test_an_added_effect_at_its_absent_value_that_fits_worse_is_noted():

@@ -14,6 +14,7 @@ import pandas as pd
 from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
+from demcal.diagnosis.compare import same_level
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
@@ -39,13 +40,13 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
     for c in [c for c in rows.columns if c in study.conditions and c not in varied]:
         held = float(study.conditions[c])
         values = rows[c].to_numpy(dtype=float)
-        wrong = ~np.isclose(values, held)
+        wrong = ~same_level(values, held)
         if wrong.any():
             _check_scale(values, [held], c, study.spec.conditions[c].unit, source)
             why = (f"the model's responses do not depend on it ({inert[c]}): set the study's {c} to the measured "
                    "one, or leave the column out" if c in inert else "make it a condition series")
-            raise DemcalError(f"{source}{_lines(rows[wrong])}: {c} = {values[wrong][0]:g} is not simulated (the "
-                              f"study holds {c} = {held:g}); {why}")
+            raise DemcalError(f"{source}{_lines(rows[wrong])}: {c} = {values[wrong][0]:.10g} is not simulated (the "
+                              f"study holds {c} = {held:.10g}); {_rounding([values[wrong][0]], [held]) or why}")
     if rows.empty:
         raise DemcalError(f"{source}: no measurement of {', '.join(responses)}")
     for c in varied:
@@ -55,10 +56,10 @@ def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) 
         outside = ~rows[c].isin(levels).to_numpy()
         if outside.any():
             values = sorted({float(v) for v in rows[c][outside]})
-            raise DemcalError(f"{source}{_lines(rows[outside])}: {c} = {', '.join(f'{v:g}' for v in values)} is not "
-                              f"a level of the study's series (it simulates {c} = "
-                              f"{', '.join(f'{v:g}' for v in levels)}): add the level to the study, or leave those "
-                              "rows out")
+            raise DemcalError(f"{source}{_lines(rows[outside])}: {c} = {', '.join(f'{v:.10g}' for v in values)} is "
+                              f"not a level of the study's series (it simulates {c} = "
+                              f"{', '.join(f'{v:.10g}' for v in levels)}): "
+                              f"{_rounding(values, levels) or 'add the level to the study, or leave those rows out'}")
     if study.spec.deterministic:
         se = rows["meas_se"].to_numpy(dtype=float)
         blank = ~np.isfinite(se) | (se <= 0)
@@ -112,12 +113,24 @@ def _check_scale(values: np.ndarray, levels: Sequence[float], name: str, unit: s
 
 
 def _snapped(values: np.ndarray, levels: Sequence[float]) -> np.ndarray:
-    """Measured condition values as the study's levels where they are one to rounding (0.37000000001 is
-    the level 0.37, as `compare` matches them); any other value stays, to be reported as not simulated."""
+    """Measured condition values as the study's levels where they are one to float rounding
+    (0.37000000001 is the level 0.37, as `compare.same_level` matches them); any other value stays, to
+    be reported as not simulated."""
     out = values.copy()
     for level in levels:
-        out[np.isclose(values, level, rtol=1e-9, atol=0.0)] = level
+        out[same_level(values, level)] = level
     return out
+
+
+def _rounding(values: Sequence[float], levels: Sequence[float]) -> str:
+    """"round 0.03500001 to the level 0.035 ..." where a value lies within 1e-4 of a level without being
+    it (a spreadsheet's export), else empty."""
+    for v in values:
+        near = [lv for lv in levels if math.isclose(v, lv, rel_tol=1e-4)]
+        if near:
+            return (f"round {v:.10g} to the level {near[0]:.10g} in the file (it lies within 1e-4 of it, a "
+                    "spreadsheet's export?)")
+    return ""
 
 
 def model_parameters(settings: Settings, effects: Sequence[Effect]) -> dict[str, tuple[float, float]]:
