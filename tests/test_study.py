@@ -40,7 +40,7 @@ def test_defaults_fill_numerics(write_study):
     ("shear_modulus = 5.52e6", "shear_modulus = 5.52", "shear_modulus: must be >= 1000 Pa (got 5.52 Pa); a modulus "
                                                        "in MPa?"),
     ("cylinder_inner_diameter = 0.05", "cylinder_inner_diameter = 50",
-     "cylinder_inner_diameter: must be <= 10 m (got 50 m)"),
+     "cylinder_inner_diameter: must be <= 10 m (got 50 m); a length in mm? It is in m (0.05 m)"),
     ("density = 1642.0", "", "[materials.stalk]: missing value 'density'"),
     ('rolling_friction_model = "epsd2"', 'rolling_friction_model = "epsd2; run 1"',
      "rolling_friction_model: must be one of off, cdt, epsd2"),

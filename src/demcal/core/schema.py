@@ -104,6 +104,9 @@ class Field:
             raise DemcalError(f"{where}: must be {'>' if self.low_open else '>='} {self.low:.10g}{unit} "
                               f"(got {value:.10g}{unit}){slip}")
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
+            if not note and self.unit == "m" and (self.low is None or value / 1000 >= self.low) \
+                    and value / 1000 <= self.high:
+                note = f"; a length in mm? It is in m ({value / 1000:.10g} m)"
             # Ten digits: 1000001 against a bound of 1e6 must not read "(got 1e+06)".
             raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:.10g}{unit} "
                               f"(got {value:.10g}{unit}){note}")
