@@ -312,6 +312,15 @@ def test_reachability_that_cannot_be_tested_says_why_instead_of_nothing(tmp_path
     assert "Reachability not tested: reachability: no measured condition and response has a range." in found.summary
 
 
+def test_a_comparison_of_one_unlabelled_model_is_diagnosed_as_the_study(tmp_path):
+    # A table without point_index or model_version (one built by hand) had stopped on a zip of one key
+    # against no labels.
+    meas = measured(tmp_path, [(s, 30.0, 1.0, 5) for s in (80, 160, 240)])
+    comparison = comparison_table(results_for({80: [27.0, 28.0], 160: [30.5, 31.0], 240: [29.0, 30.0]}), meas)
+    found = diagnose(comparison.drop(columns="point_index"), ["segments"], SERIES)
+    assert [g["label"] for g in found.misfit["groups"]] == ["the study"]
+
+
 def test_a_condition_without_runs_does_not_hide_the_single_seed_warning(tmp_path):
     meas = measured(tmp_path, [(s, 30.0, 1.0, 5) for s in (80, 160, 240, 320, 400)])
     comparison = comparison_table(results_for({80: [27.0], 160: [33.5], 240: [28.0], 320: [32.0]}), meas)

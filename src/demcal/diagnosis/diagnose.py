@@ -61,7 +61,7 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
     if comparison.empty:
         raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
-    groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((0,), comparison)]
+    groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((), comparison)]
     varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
     few = [c for c in conditions if comparison[c].nunique() < MIN_LEVELS]
     results = []

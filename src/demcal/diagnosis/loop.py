@@ -49,6 +49,7 @@ from demcal.diagnosis.fitting import EDGE, PROFILE_LEVEL, at_range_ends, measure
 from demcal.diagnosis.search import Search, detection, observations, range_end_note, search
 from demcal.diagnosis.settings import Settings, read_settings
 from demcal.diagnosis.simulations import (
+    BASE,
     candidate_problem,
     design_problem,
     evaluator_for,
@@ -588,8 +589,9 @@ def check_freedom(obs: pd.DataFrame, settings: Settings, effects: Sequence[Effec
 
 
 def _chain_runs(sims: pd.DataFrame, model: str) -> int:
-    parts = model.split(".") if model != "base" else []
-    labels = {"base"} | {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
+    """The runs of model version `model` and of the versions below it (its labels' prefixes)."""
+    parts = model.split(".") if model != BASE else []
+    labels = {BASE} | {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
     return int(sims[sims["model"].isin(labels)]["run_id"].nunique())
 
 

@@ -18,7 +18,7 @@ from demcal.diagnosis.compare import same_level
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
-from demcal.diagnosis.simulations import candidate_problem, data_points, label
+from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, label
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS, Experiment
@@ -307,7 +307,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     warned = "; ".join(f"the measurements warned: {w}" for w in obs.attrs.get("warnings", []))
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
-    if current and (sims["model"] == "base").any():
+    if current and (sims["model"] == BASE).any():
         # Each rung of the ladder is judged on the measurements the rungs below it were: one that only
         # the added effect's runs carry (a 40-segment angle that cohesion lets a few heaps hold) is left
         # out here too, so that chi2 and dof compare rung by rung. (A model on a switch reuses none of
