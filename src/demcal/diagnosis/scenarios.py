@@ -257,7 +257,7 @@ def scenario_settings(scenario: Scenario, settings: Settings) -> Settings:
 
 
 def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFrame, pool: pd.DataFrame,
-          realisations: int = 20, replicates: int = REPLICATES, first_seed: int = 0, workers: int = 1) -> pd.DataFrame:
+          realisations: int = 20, replicates: int | None = None, first_seed: int = 0, workers: int = 1) -> pd.DataFrame:
     """Diagnose `realisations` noise realisations of the scenario. One row per realisation: base chi2,
     dof and p, the current model's calibrated parameters (`calibrated:<path>`), misfit found, status,
     their 68 % intervals (`low:<path>`, `high:<path>`; `Search.intervals`),
@@ -273,7 +273,9 @@ def check(scenario: Scenario, study: Study, settings: Settings, sims: pd.DataFra
     predict the two counts, which checks the analysis that sizes what a fit within noise rules out.
 
     Realisation r is drawn with seed `first_seed` + r whatever the number of `workers` (processes
-    diagnosing realisations side by side), so the rows do not depend on it."""
+    diagnosing realisations side by side), so the rows do not depend on it. `replicates`: measured heaps
+    per condition (None: the scenario's own)."""
+    replicates = scenario.replicates if replicates is None else replicates
     settings = scenario_settings(scenario, settings)
     check_against(scenario, study, pool)
     inputs = (scenario, study, settings, sims, pool, replicates, first_seed)
