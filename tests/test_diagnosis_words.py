@@ -325,3 +325,11 @@ def test_a_candidate_at_the_far_end_of_its_range_from_its_absent_value_is_flagge
     summary = (tmp_path / "length-series" / "diagnosis" / "summary.md").read_text()
     assert found.focus == "cohesion"
     assert "physics.cohesion_energy_density calibrates to the upper end of its range (6e+04 in [0, 6e+04])" in summary
+    # Added, the console says so too (it had printed "cohesion_energy_density = 6e+04" alone), and where
+    # the range is set.
+    from demcal.diagnosis.loop import add_effect
+
+    _, text = add_effect(study, tmp_path / "length-series", "cohesion", None, None, meas, live=False,
+                         recorded=REC / "length-series-simulations.csv")
+    assert "note: physics.cohesion_energy_density calibrates to the upper end of its range" in text
+    assert "[effects.cohesion] parameters of length-series.toml" in text

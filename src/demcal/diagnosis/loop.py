@@ -688,10 +688,19 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
             f"{before.current.held_out_rmse:.3g})")
     if confirmed:
         text += f"; live engine runs at these values: {confirmation_words(confirmed, settings.alpha)}"
-    absent = absent_words(settings.candidates[name], settings.candidates[name].off_values(study), cal.values,
-                          cal.chi2, before.current.calibration.chi2)
+    effect = settings.candidates[name]
+    off = effect.off_values(study)
+    absent = absent_words(effect, off, cal.values, cal.chi2, before.current.calibration.chi2)
     if absent:
         text += f"\nnote: {absent}"
+    # A parameter pinned at an end of its range, other than the added effect's at its absent value.
+    ranges = after.surrogates[after.current_label].parameters
+    pinned = {k: v for k, v in cal.values.items()
+              if not (k in off and k in ranges and abs(v - off[k]) <= EDGE * (ranges[k][1] - ranges[k][0]))}
+    ends = range_end_note(pinned, ranges)
+    if ends:
+        text += (f"\nnote: {ends} (a range is set in [diagnosis] parameters, an effect's in "
+                 f"[effects.{name}] parameters of {study.path.name})")
     return ladder, text
 
 
