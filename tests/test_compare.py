@@ -39,7 +39,8 @@ def test_comparison_per_condition_uses_done_runs_only(tmp_path, capsys):
 
 @pytest.mark.parametrize(("text", "message"), [
     ("experiment,replicate,value\nrepose,1,3\n", "missing column 'response'"),
-    ("experiment,speed,replicate,response,value\nrepose,1,1,repose_angle_deg,3\n", "'speed' is not a condition"),
+    ("experiment,speed,replicate,response,value\nrepose,1,1,repose_angle_deg,3\n",
+     "'speed' is not a condition .*: remove it, or rename it to one of them"),
     ("experiment,replicate,response,value\nrepose,1,angle,3\n", "unknown response 'angle'"),
     ("experiment,replicate,response,value\nrepose,1,repose_angle_deg,abc\n", "line 2 value: not a finite number"),
     ("experiment,replicate,response,value\nbending,1,repose_angle_deg,3\n", "no rows for experiment"),
@@ -133,6 +134,10 @@ SUMMARY_HEAD = "experiment,lift_speed,response,mean,sd,n\n"
     (SUMMARY_HEAD + "\nrepose,0.1,repose_angle_deg,39,1,3\nrepose,0.1,repose_angle_deg,38,1,3\n",
      r"lines 3 and 4: the same measurement twice \(repose_angle_deg at lift_speed=0.1\)"),
     ("experiment,response,mean,n\nrepose,repose_angle_deg,39,3\n", "missing column 'sd'"),
+    # Papers give a standard error, or the sd under another name: said what to give.
+    ("experiment,response,mean,se,n\nrepose,repose_angle_deg,39,1,3\n",
+     r"is 'se' a standard error\? give the standard deviation, sd = se x sqrt\(n\)"),
+    ("experiment,response,mean,std,n\nrepose,repose_angle_deg,39,1,3\n", "is 'std' the standard deviation"),
     ("experiment,replicate,response,value,mean,sd,n\nrepose,1,repose_angle_deg,3,3,1,1\n", "not columns of both"),
 ])
 def test_bad_summary_files(tmp_path, text, message):

@@ -72,13 +72,15 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
                           f"summary form ({', '.join(SUMMARY)}), not columns of both")
     need = SUMMARY if summary else FIXED
     missing = [c for c in need if c not in table.columns]
+    as_se = _sd_hint(missing, table.columns)
     if missing:
         raise DemcalError(f"{path}: missing column {missing[0]!r} (need {', '.join(need)}, or the "
-                          f"{'replicate' if summary else 'summary'} form {', '.join(FIXED if summary else SUMMARY)})")
+                          f"{'replicate' if summary else 'summary'} form {', '.join(FIXED if summary else SUMMARY)})"
+                          f"{as_se}")
     extra = [c for c in table.columns if c not in need and c not in conditions]
     if extra:
         raise DemcalError(f"{path}: column {extra[0]!r} is not a condition of experiment {experiment} "
-                          f"(conditions: {', '.join(conditions)})")
+                          f"(conditions: {', '.join(conditions)}): remove it, or rename it to one of them")
     absent = [c for c in series if c not in table.columns]
     if absent:
         raise DemcalError(f"{path}: missing column {absent[0]!r}: the study varies it as a condition series, so "
@@ -216,6 +218,20 @@ def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
         rows.append({**row, "meas_mean": mean, "meas_sd": sd, "meas_se": se, "meas_n": int(n),
                      "lines": list(meas.index)})
     return pd.DataFrame(rows, columns=[*conds, "response", "meas_mean", "meas_sd", "meas_se", "meas_n", "lines"])
+
+
+def _sd_hint(missing: Sequence[str], columns: Sequence[str]) -> str:
+    """Where the sd column is missing beside one that papers use instead (a standard error, or the sd
+    under another name), what to give."""
+    if missing[:1] != ["sd"]:
+        return ""
+    named = [c for c in columns if str(c).lower() in ("std", "stdev", "stddev", "sd_deg", "standard_deviation")]
+    if named:
+        return f" (is {named[0]!r} the standard deviation? name the column sd)"
+    errors = [c for c in columns if str(c).lower() in ("se", "sem", "std_error", "standard_error")]
+    if errors:
+        return f" (is {errors[0]!r} a standard error? give the standard deviation, sd = se x sqrt(n))"
+    return ""
 
 
 def _warn(message: str, table: pd.DataFrame | None = None) -> None:
