@@ -46,7 +46,7 @@ def test_find_bracket() -> None:
     (0.02, "wobble = 1\n", STAGE, "unknown key 'wobble'"),
     (0.02, "refine_ratio = 8\n", STAGE, "refine_ratio"),
     (0.02, "", STAGE.replace('"slope_force_N"', '"peak_force"'), "'peak_force' is not a response"),
-    (0.0, "", STAGE, "a proportional path to a target > 0"),
+    (0.0, "", STAGE, "slope_force_N = 0 has no relative error to judge a point by"),
     (-1.0, "", STAGE,  # no force is negative
      r"\[targets\] slope_force_N: slope_force_N = -1 is outside its physical range \[0, inf\)"),
     (0.02, "", STAGE.replace(f'"{KT}" = [1e8, 1.1e9]', '"conditions.damping_ratio" = [0.0, 0.5]'),

@@ -512,3 +512,14 @@ def test_a_model_with_no_degree_of_freedom_is_refused_before_any_run():
     # A parameter measured apart is one value more.
     check_freedom(obs, SimpleNamespace(parameters=settings.parameters, measured={
         "contacts.stalk-stalk.rolling_friction": (0.3, 0.05)}), [])
+
+
+def test_a_pool_of_one_condition_is_drawn_as_a_lab_and_a_realisation_alike():
+    # A study without condition series: the measurements file's draw had stopped on a groupby of no keys.
+    pool = pd.DataFrame({"seed": range(101, 107), "repose_angle_deg": [20.0, 22.0, 24.0, 21.0, 23.0, 25.0]})
+    table = sc.measurements_table(pool, "repose", [], ["repose_angle_deg"], np.random.default_rng(0), 4)
+    assert list(table["replicate"]) == [1, 2, 3, 4] and set(table["value"]) <= set(pool["repose_angle_deg"])
+    obs = sc.realise(pool, [], ["repose_angle_deg"], np.random.default_rng(0), 4)
+    assert obs.loc[0, "meas_mean"] == pytest.approx(table["value"].mean()) and obs.loc[0, "meas_n"] == 4
+    with pytest.raises(DemcalError, match=r"pool has 6 runs at \{\}, fewer than 8 replicates"):
+        sc.measurements_table(pool, "repose", [], ["repose_angle_deg"], np.random.default_rng(0), 8)

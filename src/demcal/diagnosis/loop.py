@@ -55,6 +55,7 @@ from demcal.diagnosis.simulations import (
     evaluator_for,
     foreign_runs,
     label,
+    model_parameters,
     model_study,
     own_jobs,
     simulate,
@@ -578,7 +579,7 @@ def check_freedom(obs: pd.DataFrame, settings: Settings, effects: Sequence[Effec
     """Refuse a model that calibrates as many parameters as there are measured values (plus those
     measured apart): its chi2 would have no degree of freedom, and no test could tell a fit from a
     misfit."""
-    paths = {*settings.parameters, *(p for e in effects for p in e.parameters)}
+    paths = set(model_parameters(settings, effects))
     k = len(paths)
     values = len(obs) + len(paths & set(settings.measured or {}))
     if values - k < 1:

@@ -48,12 +48,15 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
         top.legend(fontsize=7)
         bottom.axhspan(-2, 2, color="0.9", zorder=0, label="|z| < 2")
         bottom.axhline(0, color="0.5", lw=1)
-        bottom.plot(x, part["z_score"], "o", color="tab:blue", label=name)
+        # The normal score the tests judge (a Student t of few seeds and replicates mapped to the normal),
+        # so that the |z| < 2 band means what it says.
+        z = "z_normal" if "z_normal" in part else "z_score"
+        bottom.plot(x, part[z], "o", color="tab:blue", label=name)
         if after is not None:
-            bottom.plot(other[cond].to_numpy(dtype=float) if cond else np.zeros(len(other)), other["z_score"], "^",
+            bottom.plot(other[cond].to_numpy(dtype=float) if cond else np.zeros(len(other)), other[z], "^",
                         color="tab:green", label=f"+ {best}")
         bottom.set_xlabel(cond or "condition")
-        bottom.set_ylabel("z = (sim - meas) / noise")
+        bottom.set_ylabel("z (normal score of (sim - meas) / noise)" if z == "z_normal" else "z = (sim - meas) / noise")
         bottom.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -196,15 +196,7 @@ def realise(pool: pd.DataFrame, conditions: Sequence[str], responses: Sequence[s
     without replacement from the pool, summarised as a lab would (mean, sd, se and n of each response,
     left-out values such as unmeasurable angles not counted)."""
     rows = []
-    keyed = pool.groupby(list(conditions), sort=True) if conditions else [((), pool)]
-    for key, part in keyed:
-        key = key if isinstance(key, tuple) else (key,)
-        cond = dict(zip(conditions, (float(k) for k in key), strict=True))
-        if levels and not all(any(math.isclose(cond[k], v) for v in vals) for k, vals in levels.items()):
-            continue
-        if len(part) < replicates:
-            raise DemcalError(f"pool has {len(part)} runs at {cond}, fewer than {replicates} replicates")
-        pick = part.iloc[rng.choice(len(part), size=replicates, replace=False)]
+    for cond, pick in _draws(pool, conditions, rng, replicates, levels):
         for response in responses:
             mean, sd, se, n = sample_stats(pick[response])
             if n < 2:
@@ -219,15 +211,28 @@ def measurements_table(pool: pd.DataFrame, experiment: str, conditions: Sequence
     """One realisation as a measurements CSV in the replicate form (`experiment, <conditions>,
     replicate, response, value`): what a lab would hand over. Unmeasured values are left out."""
     rows = []
-    for key, part in pool.groupby(list(conditions), sort=True):
-        key = key if isinstance(key, tuple) else (key,)
-        pick = part.iloc[rng.choice(len(part), size=replicates, replace=False)]
+    for cond, pick in _draws(pool, conditions, rng, replicates):
         for i, (_, run) in enumerate(pick.iterrows(), start=1):
             for response in responses:
                 if pd.notna(run[response]):
-                    rows.append({"experiment": experiment, **dict(zip(conditions, key, strict=True)), "replicate": i,
-                                 "response": response, "value": float(run[response])})
+                    rows.append({"experiment": experiment, **cond, "replicate": i, "response": response,
+                                 "value": float(run[response])})
     return pd.DataFrame(rows)
+
+
+def _draws(pool: pd.DataFrame, conditions: Sequence[str], rng: np.random.Generator, replicates: int,
+           levels: Mapping[str, Sequence[float]] | None = None) -> Iterator[tuple[dict[str, float], pd.DataFrame]]:
+    """At every condition of the pool (of `levels`, if given), in sorted order: the condition and
+    `replicates` of its runs drawn without replacement."""
+    keyed = pool.groupby(list(conditions), sort=True) if conditions else [((), pool)]
+    for key, part in keyed:
+        key = key if isinstance(key, tuple) else (key,)
+        cond = dict(zip(conditions, (float(k) for k in key), strict=True))
+        if levels and not all(any(math.isclose(cond[k], v) for v in vals) for k, vals in levels.items()):
+            continue
+        if len(part) < replicates:
+            raise DemcalError(f"pool has {len(part)} runs at {cond}, fewer than {replicates} replicates")
+        yield cond, part.iloc[rng.choice(len(part), size=replicates, replace=False)]
 
 
 def measured_draw(measured: Mapping[str, tuple[float, float]], made: Mapping[str, Any],
@@ -472,7 +477,8 @@ def signal_to_noise(pool: pd.DataFrame, base: Surrogate, truth: Mapping[str, flo
     rows = []
     conditions = base.conditions
     values = [truth[name] for name in base.parameters]
-    for key, part in pool.groupby(list(conditions), sort=True):
+    keyed = pool.groupby(list(conditions), sort=True) if conditions else [((), pool)]
+    for key, part in keyed:
         key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
         for response in responses:
             a = pd.to_numeric(part[response], errors="coerce").dropna()

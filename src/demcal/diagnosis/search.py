@@ -18,7 +18,7 @@ from demcal.diagnosis.compare import same_level
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals
 from demcal.diagnosis.settings import Settings
-from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, label
+from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, label, model_parameters
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS, Experiment
@@ -131,13 +131,6 @@ def _rounding(values: Sequence[float], levels: Sequence[float]) -> str:
             return (f"round {v:.10g} to the level {near[0]:.10g} in the file (it lies within 1e-4 of it, a "
                     "spreadsheet's export?)")
     return ""
-
-
-def model_parameters(settings: Settings, effects: Sequence[Effect]) -> dict[str, tuple[float, float]]:
-    out = dict(settings.parameters)
-    for e in effects:
-        out.update(e.parameters)
-    return out
 
 
 def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Sequence[Effect]) -> pd.DataFrame:

@@ -124,7 +124,7 @@ def simulate(settings: Settings, study: Study, effects: Sequence[Effect], evalua
         depth = 0 if lbl == BASE else len(lbl.split("."))
         sub = dataclasses.replace(model_study(study, effects[:depth]),
                                   seeds=seeds_for(settings, study, effects[:depth]))
-        own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects[:depth])} for p in points]
+        own = [{k: v for k, v in p.items() if k in model_parameters(settings, effects[:depth])} for p in points]
         runs = evaluate(sub, own)
         full = pd.DataFrame(points)
         runs = runs.drop(columns=[c for c in full.columns if c in runs.columns])
@@ -184,7 +184,7 @@ def own_design(settings: Settings, study: Study, effects: Sequence[Effect]) -> S
     """The model version's study with its own design points (its ancestors' runs are theirs), or None
     when it has none; DemcalError when a point cannot be resolved."""
     own_label = label(effects)
-    own = [{k: v for k, v in p.items() if k in _own_keys(settings, effects)}
+    own = [{k: v for k, v in p.items() if k in model_parameters(settings, effects)}
            for m, p in data_points(settings, study, effects) if m == own_label]
     if not own:
         return None
@@ -192,11 +192,13 @@ def own_design(settings: Settings, study: Study, effects: Sequence[Effect]) -> S
     return sub.with_points(own)
 
 
-def _own_keys(settings: Settings, effects: Sequence[Effect]) -> set[str]:
-    keys = set(settings.parameters)
+def model_parameters(settings: Settings, effects: Sequence[Effect]) -> dict[str, tuple[float, float]]:
+    """The parameters a model version calibrates, path -> (low, high) in SI: the study's [diagnosis]
+    parameters and those of its effects (an effect's range over the study's for the same path)."""
+    out = dict(settings.parameters)
     for e in effects:
-        keys |= set(e.parameters)
-    return keys
+        out.update(e.parameters)
+    return out
 
 
 def evaluator_for(engine: Engine, root: Path, backend: Backend | None = None, stream: TextIO | None = None
