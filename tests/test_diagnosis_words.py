@@ -94,7 +94,7 @@ def test_what_reading_the_measurements_warned_of_is_said_again_in_the_summary(tm
     run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=path, run=False,
                   recorded=REC / "heap-size-simulations.csv")
     folder = tmp_path / "heap-size" / "diagnosis"
-    said = "the measurements warned: " + str(path) + " line 2 sd: "
+    said = "the measurements warned: m.csv line 2 sd: "
     assert said in (folder / "summary.md").read_text()
     assert said in json.loads((folder / "verdict.json").read_text())["noise_note"]
 

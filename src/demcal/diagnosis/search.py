@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -297,7 +298,10 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     ignored = (f"the measurements of {', '.join(skipped_responses)} are not compared: the study's [diagnosis] "
                f"responses are {', '.join(settings.responses)}" if skipped_responses else "")
     # What reading the measurements warned of, said again beside the verdict it may undermine.
-    warned = "; ".join(f"the measurements warned: {w}" for w in obs.attrs.get("warnings", []))
+    # (Its file by name, as the page and summary name the measurements.)
+    source = str(obs.attrs.get("source", ""))
+    warned = "; ".join(f"the measurements warned: {w.replace(source, Path(source).name) if source else w}"
+                       for w in obs.attrs.get("warnings", []))
     base_sur = surrogate(sims, settings, study, current, noise)
     obs, left_out = drop_unsimulated(obs, base_sur)
     if current and (sims["model"] == BASE).any():
