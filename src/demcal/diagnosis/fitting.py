@@ -80,6 +80,8 @@ def row_keys(obs: pd.DataFrame, surrogate: Surrogate) -> list[tuple[float, ...]]
 
 
 def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
+    """Refuse measurements at a condition and response the surrogate of `model` has no surface for,
+    naming them and what the simulations hold."""
     for key, response in zip(row_keys(obs, surrogate), obs["response"], strict=True):
         if not surrogate.has(key, response):
             at = ", ".join(f"{c} = {v:.12g}" for c, v in zip(surrogate.conditions, key, strict=True)) or "the study"

@@ -30,6 +30,7 @@ LADDER_COLUMNS = ["rung", "model", "effects", "parameters", "chi2", "dof", "chi2
 
 
 def model_file(base: Path) -> Path:
+    """Where a study's current model version is recorded (`base`: its runs folder)."""
     return base / "diagnosis" / "model.json"
 
 
@@ -49,6 +50,7 @@ def read_model(base: Path) -> list[str]:
 
 
 def write_model(base: Path, effects: Sequence[str]) -> Path:
+    """Record the current model version's effects, in the order added; returns the file."""
     path = model_file(base)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, json.dumps({"effects": list(effects)}, indent=2) + "\n")
@@ -56,6 +58,7 @@ def write_model(base: Path, effects: Sequence[str]) -> Path:
 
 
 def read_ladder(base: Path) -> pd.DataFrame:
+    """The study's ladder.csv, one row per rung (empty when none is written yet)."""
     path = base / "ladder.csv"
     if not path.exists():
         return pd.DataFrame(columns=LADDER_COLUMNS)
@@ -64,6 +67,8 @@ def read_ladder(base: Path) -> pd.DataFrame:
 
 def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, held_out_rmse: float,
              engine_runs: int, confirmed: Mapping[str, Any] | None = None, measurements: str = "") -> dict[str, Any]:
+    """One ladder.csv row: the rung's model, effects, parameters (SI), chi2, dof, held-out RMSE (z units),
+    engine runs, the live confirmation's figures where there is one, and the measurements' fingerprint."""
     row = {"rung": rung, "model": model, "effects": ";".join(effects),
            "parameters": json.dumps({k: round(v, 10) for k, v in cal.values.items()}, sort_keys=True),
            "chi2": cal.chi2, "dof": cal.dof, "chi2_per_dof": cal.chi2 / cal.dof if cal.dof > 0 else math.nan,

@@ -76,10 +76,12 @@ def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
 
 
 def settings_for(study: Study, summary: pd.DataFrame) -> Settings:
+    """The study's [diagnosis] settings for the responses its measurements (`summary`) hold."""
     return read_settings(study, sorted(summary["response"].unique()))
 
 
 def current_effects(settings: Settings, study: Study, base: Path) -> list[Effect]:
+    """The effects of the study's current model version (model.json), each a candidate of its settings."""
     names = lad.read_model(base)
     known = settings.candidates
     missing = [n for n in names if n not in known]
@@ -153,6 +155,7 @@ def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | 
 
 
 def read_simulations(root: Path) -> pd.DataFrame:
+    """The simulations.csv of a study's runs folder `root`: every design run, one row each."""
     path = root / "simulations.csv"
     if not path.exists():
         raise DemcalError(f"{path} not found: run `demcal diagnose STUDY` (without --no-run) first")

@@ -57,7 +57,7 @@ class Trend:
     """Weighted least-squares slope of the residual (sim - meas) against one condition variable."""
 
     variable: str
-    slope: float
+    slope: float   # in the response's unit per the condition's unit
     se: float
     p_value: float
     p_holm: float

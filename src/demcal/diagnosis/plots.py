@@ -166,6 +166,9 @@ def plot_ladder(ladder: pd.DataFrame, before: pd.DataFrame | None, after: pd.Dat
 
 
 def plot_comparison(comparison: pd.DataFrame, conditions: Sequence[str], path: Path) -> None:
+    """Measured and simulated means with their standard errors per response, against the first measured
+    condition, and below them the z-scores: the plot of `demcal diagnose` on a study without a
+    [diagnosis] section."""
     import matplotlib
 
     matplotlib.use("Agg")

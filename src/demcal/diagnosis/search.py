@@ -180,6 +180,8 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
 
 def surrogate(sims: pd.DataFrame, settings: Settings, study: Study, effects: Sequence[Effect],
               noise: SeedNoise | None) -> Surrogate:
+    """The quadratic surrogate of a model version (the study's parameters and `effects`') fitted on its
+    runs in `sims`, with the seed noise `noise` (None: pooled from these runs)."""
     runs = model_runs(sims, settings, study, effects)
     return Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
                            noise=noise, deterministic=EXPERIMENTS[study.experiment].deterministic)

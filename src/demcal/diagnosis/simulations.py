@@ -43,6 +43,7 @@ def label(effects: Sequence[Effect]) -> str:
 
 
 def grid(low: float, high: float, n: int) -> list[float]:
+    """`n` equally spaced levels from `low` to `high` (both included), as plain floats."""
     return [float(v) for v in np.linspace(low, high, n)]
 
 

@@ -56,6 +56,7 @@ class Surrogate:
     correlation: dict[tuple[float, ...], np.ndarray] = field(default_factory=dict)
 
     def coded(self, values: np.ndarray) -> np.ndarray:
+        """Parameter values (SI, ... x parameters) in coded units: -1 at each range's low end, +1 at its high."""
         lo = np.array([r[0] for r in self.parameters.values()])
         hi = np.array([r[1] for r in self.parameters.values()])
         return (np.atleast_2d(values) - (lo + hi) / 2.0) / ((hi - lo) / 2.0)
@@ -87,6 +88,7 @@ class Surrogate:
         return self
 
     def condition_keys(self) -> list[tuple[float, ...]]:
+        """The conditions (values of `conditions`, in order) the surrogate has a surface at, sorted."""
         return sorted({k for k, _ in self.fits})
 
     def has(self, condition: tuple[float, ...], response: str) -> bool:
