@@ -17,7 +17,7 @@ from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
 from demcal.diagnosis.compare import same_level
 from demcal.diagnosis.effect_library import Effect
-from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals
+from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals, row_keys
 from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, label, model_parameters
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
@@ -224,7 +224,7 @@ def drop_unsimulated(obs: pd.DataFrame, sur: Surrogate) -> tuple[pd.DataFrame, s
     """Measurements of a response at a simulated condition where too few of the model's runs carried
     that response (a heap of 40 segments that rarely holds an angle) are left out, and the note says
     which; a condition the simulations never ran stays an error (`check_covered`)."""
-    keys = [tuple(float(row[c]) for c in sur.conditions) for _, row in obs.iterrows()]
+    keys = row_keys(obs, sur)
     simulated = set(sur.condition_keys())
     drop = np.array([k in simulated and not sur.has(k, r) for k, r in zip(keys, obs["response"], strict=True)],
                     dtype=bool)
@@ -260,11 +260,9 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
     missing = ~np.isfinite(se) | (se <= 0)
     if not missing.any():
         return obs, ""
-    lent = []
-    for i in np.flatnonzero(missing):
-        row = obs.iloc[i]
-        key = tuple(float(row[c]) for c in sur.conditions)
-        lent.append(sur.noise_sd(key, row["response"]) / math.sqrt(max(1, row["meas_n"])))
+    keys = row_keys(obs, sur)
+    lent = [sur.noise_sd(keys[i], obs["response"].iloc[i]) / math.sqrt(max(1, obs["meas_n"].iloc[i]))
+            for i in np.flatnonzero(missing)]
     none = [i for i, v in zip(np.flatnonzero(missing), lent, strict=True) if not (np.isfinite(v) and v > 0)]
     if none:
         raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
