@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from demcal import doe
+from demcal.core.samples import sample_stats
 from demcal.errors import DemcalError
 
 
@@ -236,12 +237,12 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     data[response] = runs[response].to_numpy(dtype=float)
     data["seed"] = runs["seed"].to_numpy()
     data["run_id"] = runs["run_id"].to_numpy()
-    # The design table from the same runs (no second evaluation): mean, se and n over seeds per row.
+    # The design table from the same runs (no second evaluation): mean, se and n over seeds per row, as
+    # `sample_stats` gives them (a deterministic deck's identical seeds have se 0, not 1e-17).
     groups = data.groupby(runs["point"].to_numpy(), sort=True)
+    stats = np.array([sample_stats(part[response]) for _, part in groups], dtype=float).reshape(-1, 4)
     table = design.copy()
-    table[response] = groups[response].mean().to_numpy()
-    table[f"{response}_se"] = (groups[response].std(ddof=1) / np.sqrt(groups[response].count())).to_numpy()
-    table["n"] = groups[response].count().to_numpy()
+    table[response], table[f"{response}_se"], table["n"] = stats[:, 0], stats[:, 2], stats[:, 3].astype(int)
     table["run_ids"] = groups["run_id"].agg(";".join).to_numpy()
     table = with_target_errors(table, response, target)
     fit = doe.fit(data, list(factors), response, model="quadratic")
