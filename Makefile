@@ -4,7 +4,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 DEMCAL := $(VENV)/bin/demcal
 STAMP  := $(VENV)/.demcal-installed
-PYTEST_ARGS ?=
+# The slowest tests named at the end of each run, so that a suite grown slower shows where.
+PYTEST_ARGS ?= --durations=15
 # what `make test` and `make test-latest` run: the fast and the engine tests, not the slow ones
 TEST_SELECTION := -m "not slow and not slurm"
 # The lock: every package of the venv that `make test` was verified with, pinned with ==.
