@@ -333,3 +333,34 @@ def test_a_candidate_at_the_far_end_of_its_range_from_its_absent_value_is_flagge
                          recorded=REC / "length-series-simulations.csv")
     assert "note: physics.cohesion_energy_density calibrates to the upper end of its range" in text
     assert "[effects.cohesion] parameters of length-series.toml" in text
+
+
+def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
+    # The page had shown the old verdict under a fresh date after add-effect, claimed a live confirmation
+    # that --no-confirm left out, lacked the next command that summary.md gave, and ladder.png had been
+    # redrawn by add-effect alone.
+    from demcal.diagnosis.loop import add_effect, run_diagnosis
+    from demcal.report.diagnosis_page import write_page
+
+    # Every heap of the cohesion pool: cohesion is named, and the next command adds it.
+    base, meas = tmp_path / "heap-size", _lab_table("cohesion-heap-size", None, [40, 80, 160],
+                                                    ["repose_angle_deg", "heap_height_m", "heap_spread_m"],
+                                                    tmp_path / "all.csv")
+    run_diagnosis(STUDY, base, None, None, measurements=meas, run=False, recorded=REC / "heap-size-simulations.csv")
+    summary = (base / "diagnosis" / "summary.md").read_text()
+    page = html.unescape(write_page(STUDY, base, meas).read_text())
+    assert "Next: `demcal add-effect" in summary and "Next: <code>demcal add-effect" in page
+    assert "This diagnosis is of model version" not in page and (base / "ladder.png").exists()
+    add_effect(STUDY, base, "cohesion", None, None, meas, live=False, recorded=REC / "heap-size-simulations.csv")
+    page = html.unescape(write_page(STUDY, base, meas).read_text())
+    assert "This diagnosis is of model version base</b>; the study's\nmodel is now cohesion" in page
+    assert "The last is not confirmed by live engine runs" in page
+    drawn = (base / "ladder.png").stat().st_mtime_ns
+    # Diagnosed again on other measurements, the rung is calibrated anew and its figure with it.
+    other = _lab_table("cohesion-heap-size", range(111, 121), [40, 80, 160],
+                       ["repose_angle_deg", "heap_height_m", "heap_spread_m"], tmp_path / "m.csv")
+    run_diagnosis(STUDY, base, None, None, measurements=other, run=False, recorded=REC / "heap-size-simulations.csv")
+    assert (base / "ladder.png").stat().st_mtime_ns > drawn
+    page = html.unescape(write_page(STUDY, base, other).read_text())
+    assert "This diagnosis is of model version" not in page
+    assert "The rungs were calibrated on different measurements" in page

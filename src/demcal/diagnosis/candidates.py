@@ -242,7 +242,8 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{alpha / 2:g}){also}",
                        details)
     if top is None:
-        return Verdict("unexplained", None, None, suggest, "misfit, and no candidate effect to try", details)
+        return Verdict("unexplained", None, None, suggest,
+                       f"misfit by {details['misfit_by']}, and no candidate effect could be judged", details)
     words = "; ".join(w for w in (trend_words(details["trends"]), f"misfit by {details['misfit_by']}") if w)
     # Clear of the runner-up whether or not that one clears the thresholds itself: a candidate within 2
     # in AICc explains the data as well, and naming either would be a coin toss.

@@ -187,6 +187,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
+    # The command to run next, on the page as in summary.md; none on measurements in the wrong units.
+    notes["next"] = "" if units else " ".join(next_step(v, study, options)).strip()
     # A unit slip first: no series is worth measuring on measurements in the wrong units.
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up,
                "suggested_series": [] if units else v.suggested_series,
@@ -221,7 +223,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words, notes,
-                                                   intervals, options, units, min_delta_aicc))
+                                                   intervals, units, min_delta_aicc))
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
                          paths["residuals.png"])
@@ -266,12 +268,11 @@ def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None
 
 def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, detectable: list[str],
                  notes: Mapping[str, Any], intervals: Mapping[str, tuple[float, float]] | None = None,
-                 options: Sequence[str] = (), units: str = "", min_delta_aicc: float = 4.0) -> str:
+                 units: str = "", min_delta_aicc: float = 4.0) -> str:
     """`summary.md`; `detectable`: how large each candidate must be to be found, in words
-    (`power.describe`); `notes`: what it says beyond the verdict (`summary_notes`); `intervals`: the
-    current model's parameter intervals (`Search.intervals`); `options`: the command-line options of
-    this diagnosis that its suggested next command carries (its measurements, simulations and runs
-    folder); `units`: the responses that look like a unit slip, in words (`_unit_suspects`);
+    (`power.describe`); `notes`: what it says beyond the verdict (`summary_notes`, with `next`, the
+    command to run next); `intervals`: the current model's parameter intervals (`Search.intervals`);
+    `units`: the responses that look like a unit slip, in words (`_unit_suspects`);
     `min_delta_aicc`: the AICc a winner must gain."""
     cur = found.current.calibration
     v = found.verdict
@@ -351,14 +352,16 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         why = ("to tell the candidates apart" if v.status in ("tie", "effect") else
                "to see more of the misfit: there the best candidates predict most differently, or the series "
-               "is not yet measured at 3 levels")
+               "is not yet measured at 3 levels" if len(found.candidates) else
+               "to see more of the misfit: the series is not yet measured at 3 levels")
         apart = (v.details.get("separation") or {}).get("separation", math.inf)
         if v.status in ("tie", "effect") and apart < SEPARATES:
             # One measurement's noise between the two predictions does not tell them apart.
             why += (f"; where they part most they are only {apart:.2g} noise units apart, so that series needs "
                     "more replicates per condition than these")
         lines += [f"Measure a series of at least 3 levels in {names} {why}.", ""]
-    lines += next_step(v, study, options)
+    if notes.get("next"):
+        lines += [notes["next"], ""]
     return "\n".join(lines)
 
 
@@ -574,8 +577,15 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     # A rung already on the ladder from these measurements keeps its row, and so the live runs that
     # confirmed it; other measurements calibrate it anew, and it is replaced.
     if not lad.same_measurements(lad.read_ladder(base), row):
-        lad.write_rung(base, row)
+        _draw_ladder(base, lad.write_rung(base, row), cur.residuals, study)
     return found, paths
+
+
+def _draw_ladder(base: Path, ladder: pd.DataFrame, last: pd.DataFrame, study: Study) -> None:
+    """ladder.png anew from the ladder and the last rung's residuals (`last`), beside the first rung's."""
+    first = _rung_file(base, ladder.iloc[0]["model"])
+    plots.plot_ladder(ladder, pd.read_csv(first) if first.exists() else None, last, study.varied_conditions,
+                      base / "ladder.png")
 
 
 def check_freedom(obs: pd.DataFrame, settings: Settings, effects: Sequence[Effect]) -> None:
@@ -683,9 +693,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
                        _chain_runs(sims, after.current_label) + (confirmed or {}).get("confirmed_runs", 0), confirmed,
                        measurements)
     ladder = lad.write_rung(base, row)
-    first = ladder.iloc[0]["model"]
-    first_res = pd.read_csv(_rung_file(base, first)) if _rung_file(base, first).exists() else None
-    plots.plot_ladder(ladder, first_res, cal.residuals, study.varied_conditions, base / "ladder.png")
+    _draw_ladder(base, ladder, cal.residuals, study)
     text = (f"model {after.current_label}: " + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items())
             + f"; chi2 {cal.chi2:.3g} on {cal.dof} dof (was {before.current.calibration.chi2:.3g} on "
             f"{before.current.calibration.dof}), held-out RMSE {after.current.held_out_rmse:.3g} (z units; was "

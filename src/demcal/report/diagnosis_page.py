@@ -14,6 +14,8 @@ import pandas as pd
 
 from demcal import __version__
 from demcal.core.study import Study
+from demcal.diagnosis.ladder import read_model
+from demcal.diagnosis.simulations import BASE
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
 from demcal.report.data import MISSING, frame_table
@@ -60,7 +62,8 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     figures = {name: image(Figure(path, caption)) if path.exists() else None for name, path, caption in (
         ("residuals_figure", folder / "residuals.png",
          "Measured (mean ± standard error over replicates) and simulated (calibrated model, ± the surrogate's "
-         "standard error) against the condition series; below, the z-scores. Green: the best candidate."),
+         "standard error) against the condition series; below, the z-scores"
+         + (". Green: the best candidate." if len(candidates) else ".")),
         ("power_figure", folder / "power.png",
          "The probability that this diagnosis's tests see the misfit each candidate makes, against the value "
          "of its parameter: blue, with these measurements (the band from the 95% lower bound to the estimate); "
@@ -73,7 +76,11 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "study": {"name": study.name, "experiment": study.experiment, "description": study.description,
                   "file": study.path.name},
         "measurements": (measurements or study.measurements or Path("-")).name,
-        "model": verdict.get("model"), "runs": misfit.get("engine_runs"), "verdict": verdict,
+        "model": verdict.get("model"), "current_model": ".".join(read_model(base)) or BASE,
+        "last_confirmed": bool(len(ladder)) and _finite(ladder.iloc[-1].get("confirmed_chi2", math.nan)),
+        "mixed_measurements": bool(len(ladder)) and "measurements" in ladder
+                              and ladder["measurements"].dropna().astype(str).nunique() > 1,
+        "runs": misfit.get("engine_runs"), "verdict": verdict,
         "calibrated": frame_table(calibrated), "fit": frame_table(fit_table),
         "residuals": frame_table(residuals, [*study.varied_conditions, "response", "meas_mean", "meas_se", "meas_n",
                                        "sim_mean", "sim_se", "difference", "z_score"]),
