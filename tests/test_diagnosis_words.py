@@ -204,6 +204,14 @@ def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_n
     found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
                              recorded=REC / "heap-size-simulations.csv")
     assert found.verdict.status == "fits" and found.candidates["clears"].any()
+    # No trend is significant, and misfit.json still holds those tested (it had held only the significant).
+    import json
+
+    record = json.loads((tmp_path / "heap-size" / "diagnosis" / "misfit.json").read_text())
+    # (The angle, left out at 40 segments, has two levels: no trend to test.)
+    assert record["trends"] == [] and {t["response"] for t in record["trends_tested"]} == {
+        "heap_height_m", "heap_spread_m"}
+    assert all(t["p_holm"] >= 0.05 and "se" in t for t in record["trends_tested"])
     summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert "The current model already fits within noise (neither misfit test rejects it), so no candidate is " \
            "named, whatever it scores" in summary

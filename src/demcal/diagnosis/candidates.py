@@ -155,10 +155,15 @@ def focused_p(table: pd.DataFrame) -> tuple[float, int]:
 
 
 def trends(cal: Calibration, variables: Sequence[str], alpha: float) -> list[dict[str, Any]]:
-    """Significant residual trends of the calibrated model against each measured condition variable."""
-    rows = cal.residuals.assign(sim_sd=math.nan, sim_n=1)
-    return [{k: t[k] for k in ("response", "variable", "slope", "p_holm")}
-            for t in misfit.trends_per_response(rows, variables, alpha) if t.get("significant")]
+    """The residual trends of the calibrated model tested against each measured condition variable
+    (`misfit.trends_per_response`: response, variable, slope in the response's unit per the
+    condition's, se, p_value, p_holm, significant; or the reason one could not be tested)."""
+    return misfit.trends_per_response(cal.residuals.assign(sim_sd=math.nan, sim_n=1), variables, alpha)
+
+
+def significant(tested: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The significant ones of `tested` trends (`trends`), as the verdict names them."""
+    return [{k: t[k] for k in ("response", "variable", "slope", "p_holm")} for t in tested if t.get("significant")]
 
 
 def separating_series(a: tuple[str, Surrogate, Calibration], b: tuple[str, Surrogate, Calibration],
@@ -204,7 +209,8 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     different sample (a thinner segment) from being named as the missing effect."""
     cal = current.calibration
     details: dict[str, Any] = {"chi2": cal.chi2, "dof": cal.dof, "p_value": cal.p_value,
-                               "trends": trends(cal, variables, alpha), "separation": separation}
+                               "trends_tested": trends(cal, variables, alpha), "separation": separation}
+    details["trends"] = significant(details["trends_tested"])
     varied = measured_series(cal.residuals, variables)
     suggest = list(suggest)
     top = table.iloc[0] if len(table) else None

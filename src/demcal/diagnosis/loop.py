@@ -218,7 +218,9 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
               "intervals": {k: list(b) for k, b in intervals.items()}, "interval_level": PROFILE_LEVEL,
               "chi2": cur.chi2, "dof": cur.dof,
               "p_value": cur.p_value, "aicc": cur.aicc, "held_out_rmse_z": found.current.held_out_rmse,
-              "trends": v.details["trends"], "reachability": reach.to_dict("records"),
+              # the significant trends, and every one tested with its slope, se and p
+              "trends": v.details["trends"], "trends_tested": v.details.get("trends_tested", []),
+              "reachability": reach.to_dict("records"),
               "at_range_ends": at_range_ends(cur.values, found.surrogates[found.current_label].parameters),
               "engine_runs": int(sims["run_id"].nunique())}
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
