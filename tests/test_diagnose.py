@@ -363,3 +363,15 @@ def test_options_of_a_diagnosis_design_are_refused_for_a_study_without_one(write
                "--no-run", "--simulations", str(tmp_path / "m.csv")])
     assert rc == 2
     assert "--simulations, --no-run apply to a study with a [diagnosis] section" in capsys.readouterr().err
+
+
+def test_add_effect_of_a_design_that_cannot_run_says_why(tmp_path, capsys):
+    # The spread of lengths on the length series: its longest segments cannot turn in the 45 mm tube. The
+    # refusal had said its runs were missing from the recorded table and to run its design, which cannot.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    rc = main(["add-effect", str(scen / "length-series.toml"), "length_spread", "--measurements",
+               str(scen / "recorded" / "cohesion-length-measurements.csv"), "--simulations",
+               str(scen / "recorded" / "length-series-simulations.csv"), "--runs-dir", str(tmp_path / "runs"),
+               "--no-confirm"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "is narrower than a segment" in err and "none of its own design runs" not in err

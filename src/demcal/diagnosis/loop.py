@@ -667,6 +667,11 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)
     check_freedom(obs, settings, new)
+    # A design that cannot run (a segment that cannot turn in the tube) is said as such, before any
+    # search for its runs reports them missing.
+    problem = candidate_problem(settings, study, current, settings.candidates[name])
+    if problem:
+        raise DemcalError(f"add-effect: {problem}")
     if recorded is not None:
         sims = recorded_for(recorded, settings, study, engine, base, stream)
     else:
