@@ -165,3 +165,12 @@ def test_a_target_no_run_can_give_is_refused(write_study):
             load_study(write_study(small_study_text() + f"\n[targets]\n{target}\n"))
     assert load_study(write_study(small_study_text() + "\n[targets]\nrepose_angle_deg = 39.08\n")).targets == {
         "repose_angle_deg": 39.08}
+
+
+def test_a_fraction_given_in_percent_is_named_as_such():
+    from demcal.core.schema import Field
+
+    with pytest.raises(DemcalError, match=r"must be < 1 \(got 20\); a fraction in percent\? It is a fraction \(0\.2\)"):
+        Field(low=0, high=1, high_open=True).check_scalar(20, "x")
+    with pytest.raises(DemcalError, match=r"\(got 250\)$"):  # no fraction in percent either
+        Field(low=0, high=1, high_open=True).check_scalar(250, "x")
