@@ -372,3 +372,20 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     page = html.unescape(write_page(STUDY, base, other).read_text())
     assert "This diagnosis is of model version" not in page
     assert "The rungs were calibrated on different measurements" in page
+
+
+def test_a_diagnosis_folder_written_before_a_note_existed_still_renders(tmp_path: Path):
+    # verdict.json of an earlier demcal without `notes.next`: the page had stopped on the missing key.
+    import json
+
+    from demcal.diagnosis.loop import run_diagnosis
+    from demcal.report.diagnosis_page import write_page
+
+    meas = REC / "negative-control-measurements.csv"
+    run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                  recorded=REC / "heap-size-simulations.csv")
+    path = tmp_path / "heap-size" / "diagnosis" / "verdict.json"
+    verdict = json.loads(path.read_text())
+    verdict["notes"] = {k: v for k, v in verdict["notes"].items() if k not in ("next", "none_scored")}
+    path.write_text(json.dumps(verdict))
+    assert "<h1>Diagnosis of heap-size" in write_page(STUDY, tmp_path / "heap-size", meas).read_text()

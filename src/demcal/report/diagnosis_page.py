@@ -24,6 +24,8 @@ from demcal.report.html import image, render_page
 
 TEMPLATE = "diagnosis.html.j2"
 # The columns of candidates.csv the page's candidate table shows (the rest: below it, or in other sections).
+# The notes of verdict.json the page shows (`loop.summary_notes`, and `next`).
+NOTES = ("held_out", "units", "not_named", "none_scored", "trend", "unreachable_beside_fit", "next")
 CANDIDATE_SCORES = ["rank", "effect", "delta_aicc", "held_out_rmse_z", "held_out_gain", "held_out_gain_se",
                     "excess_explained", "chi2", "dof", "p_value", "clears"]
 
@@ -50,7 +52,8 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         # Each rung's parameters to 4 significant figures, as the page's other tables, not its raw JSON.
         ladder["parameters"] = [", ".join(f"{k} = {v:.4g}" for k, v in json.loads(text).items())
                                 for text in ladder["parameters"]]
-    notes = verdict.get("notes", {})
+    # A folder written before a note existed lacks it: the page goes without.
+    notes = {**dict.fromkeys(NOTES, ""), "asks": [], **verdict.get("notes", {})}
     fit = {"chi2": misfit["chi2"], "dof": misfit["dof"], "p": misfit["p_value"],
            "held-out RMSE (z)": misfit["held_out_rmse_z"]}
     # Each parameter with its 68 % profile-likelihood interval (a folder written before them has none).
