@@ -222,11 +222,22 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
     with pytest.raises(DemcalError, match=r"run `demcal stage .*stage.toml --runs-dir .*elsewhere` first"):
         stage.run_stage(stage.load_stage(second), None, tmp_path / "elsewhere", None, stream=io.StringIO(),
                         evaluator=lambda study: None)
-    one, _, _ = run(first, tmp_path)
+    # A dry run checks the later stage all the same (it had demanded the first stage's result), and says
+    # what will make the missing one.
+    plan = stage.run_stage(stage.load_stage(second), None, tmp_path, None, stream=io.StringIO(), dry_run=True,
+                           evaluator=lambda study: PolynomialEvaluator({"repose_angle_deg": angle}))
+    assert plan["dry_run"] and "stage.toml --runs-dir" in plan["inherited_missing"][0]
+    one, _, first_out = run(first, tmp_path)
     two, ev, out = run(second, tmp_path)
     assert two["inherited"] == {k: v for k, v in one["calibration"].items() if k in X[:4]}
     assert all(row[X[0]] == pytest.approx(one["calibration"][X[0]]) for row in ev.seen.values())
     assert (out / "steepest_path.csv").is_file() and not (out / "optimum.csv").exists()
+    # A damaged calibration table of the first stage is named with its line, not a traceback.
+    table = first_out / "calibration.csv"
+    table.write_text(table.read_text().replace(str(one["calibration"][X[0]]), "abc", 1))
+    with pytest.raises(DemcalError, match=r"calibration.csv line 2 value: not a number \('abc'\); run .*stage.toml "
+                                          r"again"):
+        run(second, tmp_path)
 
 
 @pytest.mark.parametrize(("edit", "match"), [

@@ -354,13 +354,16 @@ def _units(study: Study) -> dict[str, str]:
     return {name: f.unit or "-" for name, f in parameter_fields(study.spec).items()}
 
 
-def inherited(cfg: StageConfig, study: Study, root: Path) -> tuple[dict[str, float], list[str]]:
+def inherited(cfg: StageConfig, study: Study, root: Path,
+              missing_ok: bool = False) -> tuple[dict[str, float], list[str], list[str]]:
     """The values of earlier stages' calibration.csv that are parameters of this study and not factors
-    of this stage, and the names skipped (parameters of another experiment)."""
+    of this stage, the names skipped (parameters of another experiment), and, with `missing_ok` (a dry
+    run), what to run for each earlier result not there yet; without it a missing one is an error."""
     fields = parameter_fields(study.spec)
     mine = {f.name for f in cfg.factors}
     values: dict[str, float] = {}
     skipped: list[str] = []
+    missing: list[str] = []
     for use in cfg.uses:
         if not use.stage.is_file():
             raise DemcalError(f"{cfg.path} [[uses]] stage: {use.stage} not found")
@@ -371,15 +374,26 @@ def inherited(cfg: StageConfig, study: Study, root: Path) -> tuple[dict[str, flo
             how = f"`demcal stage {use.stage}{'' if own else f' --runs-dir {root}'}`"
             if use.make and own:
                 how = f"`make {use.make}` ({how})"
+            if missing_ok:
+                missing.append(f"{file} (the result of {use.stage}; {how} makes it)")
+                continue
             raise DemcalError(f"stage {cfg.name} needs {file} (the result of {use.stage}); run {how} first")
         table = read_csv_table(file, "calibration table")
-        for _, row in table.iterrows():
-            name = str(row["name"])
+        if not {"name", "value"} <= set(table.columns):
+            raise DemcalError(f"{file}: a calibration table has columns name, value, unit (got "
+                              f"{', '.join(map(str, table.columns))}); run {use.stage} again to write it")
+        for line, row in zip(range(2, len(table) + 2), table.itertuples(index=False), strict=True):
+            name = str(row.name)
             if name in fields and name not in mine:
-                values[name] = fields[name].check(float(row["value"]), f"{file} {name}")
+                try:
+                    value = float(row.value)
+                except (TypeError, ValueError):
+                    raise DemcalError(f"{file} line {line} value: not a number ({row.value!r}); run {use.stage} "
+                                      "again to write it") from None
+                values[name] = fields[name].check(value, f"{file} line {line} {name}")
             else:
                 skipped.append(name)
-    return values, skipped
+    return values, skipped, missing
 
 
 @dataclasses.dataclass
@@ -417,12 +431,13 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     ev = (evaluator(study) if evaluator  # type: ignore[arg-type]
           else Evaluator(study, engine, root, backend, stream, require=[cfg.response],
                          results=out / "results.csv"))
-    fixed, skipped = inherited(cfg, study, root)
+    fixed, skipped, missing = inherited(cfg, study, root, missing_ok=dry_run)
     _check_owner(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     if dry_run:
         ev.dry_run([{**fixed, **{f.name: f.center for f in cfg.factors}}])
-        return {"dry_run": True, "plan": planned_runs(cfg, len(study.condition_series) * len(study.seeds))}
+        return {"dry_run": True, "plan": planned_runs(cfg, len(study.condition_series) * len(study.seeds)),
+                "inherited_missing": missing}
     target, response = cfg.target, cfg.response
     summary: dict[str, Any] = {"stage": cfg.name, "stage_file": str(cfg.path.resolve()), "study": study.name,
                                "response": response, "target": target,

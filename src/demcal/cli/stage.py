@@ -81,6 +81,9 @@ def _command(args: argparse.Namespace) -> int:
                         dry_run=args.dry_run)
     if summary.get("dry_run"):
         print(f"stage {cfg.name}: the stage file and its study are valid; steps {', '.join(cfg.steps)}")
+        for what in summary.get("inherited_missing", []):
+            # Checked all the same: the decks rendered with the study's own values in its place.
+            print(f"  not there yet: {what}; the centre's decks rendered with the study's values instead")
         plan = summary["plan"]
         for step, low, high in plan:
             print(f"  {step}: {low if low == high else f'{low} to {high}'} engine runs")
