@@ -147,6 +147,14 @@ def test_results_file_problems_are_named(tmp_path):
         (base / "results.csv").write_text(text)
         with pytest.raises(DemcalError, match=message):
             runner.read_results(base)
+    # A finished run's response that is no number: report had stopped on it and compare left the run out.
+    head = "run_id,status,point_index,replicate,seed,repose_angle_deg\n"
+    (base / "results.csv").write_text(head + "a,done,0,1,1,20.5\nb,done,0,2,2,abc\nc,failed,0,3,3,\n")
+    with pytest.raises(DemcalError, match=r"line 3: repose_angle_deg 'abc' is not a number; run `demcal status"):
+        runner.read_results(base, ["repose_angle_deg"])
+    # An empty value (an angle the heap could not hold) is no damage.
+    (base / "results.csv").write_text(head + "a,done,0,1,1,20.5\nb,done,0,2,2,\n")
+    assert runner.read_results(base, ["repose_angle_deg"])["repose_angle_deg"].isna().sum() == 1
 
 
 def test_status_json_is_written_whole(tmp_path):

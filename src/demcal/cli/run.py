@@ -256,7 +256,8 @@ def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.Da
     study = load_study(args.study)
     base = runner.study_dir(study, runs_dir(args, study))
     meas = load_study_measurements(study, args.measurements)
-    return study, base, meas, comparison_table(runner.read_results(base), meas, varied=study.varied_conditions)
+    return study, base, meas, comparison_table(runner.read_results(base, list(study.spec.responses)), meas,
+                                                  varied=study.varied_conditions)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

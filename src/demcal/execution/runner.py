@@ -66,9 +66,10 @@ def default_runs_dir(study_path: Path) -> Path:
     return folder / "runs"
 
 
-def read_results(base: Path) -> pd.DataFrame:
+def read_results(base: Path, responses: Sequence[str] = ()) -> pd.DataFrame:
     """`base/results.csv` as the runner wrote it; DemcalError naming the file when it is missing,
-    truncated or not a results table (rebuild it with `demcal status`)."""
+    truncated or not a results table (rebuild it with `demcal status`), or when a finished run's
+    value of one of `responses` is no number (an empty one is a value the run could not measure)."""
     path = base / "results.csv"
     # The runs folder in the hint: one given by --runs-dir must be given again.
     hint = f"run `demcal status STUDY --runs-dir {base.parent}` to rebuild it from the run folders"
@@ -94,6 +95,14 @@ def read_results(base: Path) -> pd.DataFrame:
     if bad.any():
         raise DemcalError(f"{path} line {int(bad.to_numpy().argmax()) + 2}: status "
                           f"{table['status'][bad].iloc[0]!r} is not one of {', '.join(STATES)}; {hint}")
+    done = (table["status"] == "done").to_numpy()
+    for name in (r for r in responses if r in table.columns):
+        given = table[name].notna().to_numpy() & done
+        bad = given & pd.to_numeric(table[name], errors="coerce").isna().to_numpy()
+        if bad.any():
+            line = int(bad.argmax())
+            raise DemcalError(f"{path} line {line + 2}: {name} {table[name].iloc[line]!r} is not a number; {hint}")
+        table[name] = pd.to_numeric(table[name], errors="coerce")
     return table
 
 

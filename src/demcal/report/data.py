@@ -243,7 +243,7 @@ def _with_note(table: Table) -> Table:
 
 def gather(study: Study, base: Path, measurements: Path | None = None) -> ReportData:
     """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
-    results = read_results(base)
+    results = read_results(base, list(study.spec.responses))
     experiment = EXPERIMENTS[study.experiment]
     physical = [r for r in PHYSICAL.get(study.experiment, tuple(experiment.responses)) if r in results]
     spread = SPREAD.get(study.experiment)
