@@ -507,3 +507,13 @@ def test_a_design_option_of_another_kind_is_refused(tmp_path, capsys, option, ki
     # `doe design factorial --blocks` had written a factorial, the option unread.
     rc = main(["doe", "design", "factorial", "--factors", "a=0:1,b=0:1", *option, "--out", str(tmp_path / "d.csv")])
     assert rc == 2 and f"{option[0]} only applies to the {kind} design" in capsys.readouterr().err
+
+
+def test_a_factor_named_as_the_response_is_refused():
+    # It had fitted x1 on itself: R2 = 1, F 2.6e29 and negative sums of squares.
+    from demcal.doe import Factor, fit
+    from demcal.errors import DemcalError
+
+    data = pd.DataFrame({"x1": [0.4, 0.6, 0.4, 0.6], "x2": [0.6, 0.6, 0.8, 0.8], "y": [1.0, 2.0, 3.0, 4.0]})
+    with pytest.raises(DemcalError, match="'x1' is both a factor and the response"):
+        fit(data, [Factor("x1", 0.4, 0.6), Factor("x2", 0.6, 0.8)], "x1", model="linear")

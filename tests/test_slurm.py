@@ -124,6 +124,9 @@ def test_slurm_options_without_the_slurm_backend_are_refused_and_mpi_ranks_sets_
     # --poll-interval too had been taken without a word; a negative one stopped a Slurm batch in sleep().
     code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--poll-interval", "5"])
     assert code == 2 and "--poll-interval is a Slurm option" in capsys.readouterr().err
+    # A 0 is given too (it had passed, as 0 == False).
+    code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--poll-interval", "0"])
+    assert code == 2 and "--poll-interval is a Slurm option" in capsys.readouterr().err
     code = main(["run", str(study), "--runs-dir", str(tmp_path / "runs"), "--backend", "slurm", "--poll-interval",
                  "-1"])
     assert code == 2 and "--poll-interval must be above 0 s (got -1)" in capsys.readouterr().err

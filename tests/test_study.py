@@ -167,6 +167,14 @@ def test_a_target_no_run_can_give_is_refused(write_study):
         "repose_angle_deg": 39.08}
 
 
+def test_a_key_outside_any_section_is_named_as_such(tmp_path):
+    # It had been "unknown section [foo]".
+    path = tmp_path / "s.toml"
+    path.write_text("foo = 1\n" + small_study_text(name="s"))
+    with pytest.raises(DemcalError, match=r"s\.toml: foo = \.\.\. stands outside any section"):
+        load_study(path)
+
+
 def test_a_fraction_given_in_percent_is_named_as_such():
     from demcal.core.schema import Field
 

@@ -275,7 +275,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                 epilog="example:\n  demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,"
                                        "x3=0.075:0.125 --out design.csv",
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = doe.add_subparsers(dest="doe_command", required=True)
+    sub = doe.add_subparsers(dest="doe_command", required=True, metavar="{design,analyze,effects,steepest,paper}")
     fhelp = "factors as name=low:high,... (a name without a range is already coded)"
 
     p = subcommand(sub, "design", "write a design table as CSV",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,14 @@ example:
 _OPTIONS = {"sectors": "n_sectors", "fit_range": "fit_range", "bin_width": "bin_width", "floor_z": "floor_z"}
 
 
+def finite(text: str) -> float:
+    """A finite number for an option (argparse names the option when it is not one)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
 def register(subparsers: Any) -> None:
     """Add the `measure` command and its sub-commands to the demcal parser."""
     measure = subparsers.add_parser("measure", help="measure responses on LIGGGHTS output",
@@ -64,7 +73,7 @@ def register(subparsers: Any) -> None:
                                     epilog="example:\n  demcal measure repose runs/demo/RUN_ID/final.dump "
                                            "--plot heap.png",
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    what = measure.add_subparsers(dest="measure_command", required=True)
+    what = measure.add_subparsers(dest="measure_command", required=True, metavar="{repose}")
     rep = what.add_parser(
         "repose", help="angle of repose of the heap in a dump file (a run's final.dump)",
         description=REPOSE_DESCRIPTION, epilog=REPOSE_EPILOG,
@@ -78,9 +87,9 @@ def register(subparsers: Any) -> None:
     rep.add_argument("--fit-range", type=parse_fit_range, metavar="LOW:HIGH",
                      help="fractions of the heap height between which the flank is fitted "
                           f"(default {DEFAULT_FIT_RANGE[0]:g}:{DEFAULT_FIT_RANGE[1]:g})")
-    rep.add_argument("--bin-width", type=float, metavar="M",
+    rep.add_argument("--bin-width", type=finite, metavar="M",
                      help="radial bin width in m (default one median sphere diameter)")
-    rep.add_argument("--floor-z", type=float, metavar="Z", help="height of the floor in m (default 0)")
+    rep.add_argument("--floor-z", type=finite, metavar="Z", help="height of the floor in m (default 0)")
     rep.set_defaults(func=run_repose)
 
 

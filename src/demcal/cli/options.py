@@ -63,8 +63,9 @@ POLL_INTERVAL = 10.0
 def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
     """The backend a command asked for, with the study's [cluster] settings under the command line's."""
     if args.backend == "local":
+        # Given at all, whatever the value: a 0 (== False) is given too.
         slurm_only = [k for k in ("no_wait", "poll_interval", *CLUSTER_FIELDS)
-                      if getattr(args, k, None) not in (None, False, [])]
+                      if (v := getattr(args, k, None)) is not None and v is not False and v != []]
         if slurm_only:
             # Without --backend slurm the whole study would run here, on a login node as likely as not.
             names = ", ".join("--sbatch" if k == "extra_sbatch" else f"--{k.replace('_', '-')}" for k in slurm_only)

@@ -244,6 +244,9 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         raise DemcalError(f"{f}: a stage file (it has [stage]), not a study: run it with `demcal stage {f}`")
     unknown = [k for k in raw if k not in known]
     if unknown:
+        if not isinstance(raw[unknown[0]], dict):
+            raise DemcalError(f"{f}: {unknown[0]} = ... stands outside any section: every key belongs to one "
+                              f"(sections: {', '.join(sorted(known))})")
         raise DemcalError(f"{f}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
     if "study" not in raw:
         raise DemcalError(f"{f}: missing section [study]")

@@ -94,7 +94,8 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     responses = values["responses"] or list(measured_responses)
     for r in responses:
         if r not in study.spec.responses:
-            raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment}")
+            raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment} "
+                              f"(its responses: {', '.join(study.spec.responses)})")
     return Settings(parameters=parameters, responses=list(responses), candidates=candidates,
                     levels=values["levels"], candidate_seeds=candidate_seeds, alpha=values["alpha"],
                     min_delta_aicc=values["min_delta_aicc"],

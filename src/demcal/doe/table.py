@@ -68,6 +68,10 @@ def validate_table(df: pd.DataFrame, factors: list[Factor], responses: list[str]
     """
     where = df.attrs.get("source", "data table")
     resp = [responses] if isinstance(responses, str) else list(responses)
+    both = [r for r in resp if r in {f.name for f in factors}]
+    if both:
+        raise DemcalError(f"{where}: {both[0]!r} is both a factor and the response: a factor cannot be fitted "
+                          "on itself; name the measured column as the response")
     needed = [f.name for f in factors] + resp + ([blocks] if blocks else [])
     absent = [c for c in needed if c not in df.columns]
     if absent:
