@@ -342,17 +342,22 @@ def test_add_effect_says_why_a_name_is_not_a_candidate(tmp_path, capsys, effect,
     assert not (tmp_path / "runs").exists()
 
 
-def test_add_effect_on_a_recorded_design_without_live_runs_needs_no_engine(tmp_path, capsys):
+def test_add_effect_on_a_recorded_design_without_live_runs_needs_no_engine(tmp_path, capsys, monkeypatch):
     # It had looked for LIGGGHTS first and stopped on a machine without it, where nothing was to run.
     scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    monkeypatch.setenv("DEMCAL_LIGGGHTS", str(tmp_path / "no-liggghts"))
     args = ["add-effect", str(scen / "heap-size.toml"), "cohesion", "--measurements",
             str(scen / "recorded" / "cohesion-heap-size-measurements.csv"), "--simulations",
-            str(scen / "recorded" / "heap-size-simulations.csv"), "--runs-dir", str(tmp_path / "runs"),
-            "--engine", str(tmp_path / "no-liggghts")]
+            str(scen / "recorded" / "heap-size-simulations.csv"), "--runs-dir", str(tmp_path / "runs")]
     assert main([*args, "--no-confirm"]) == 0
     assert "not confirmed by live engine runs (--no-confirm)" in capsys.readouterr().out
-    # The live confirmation does need it, and says so.
+    # The live confirmation does need it, and says so; so does an engine named on the command line, and
+    # options that would direct runs that never happen are refused, not ignored.
     assert main(args) == 2 and "no-liggghts" in capsys.readouterr().err
+    assert main([*args, "--no-confirm", "--engine", str(tmp_path / "named")]) == 2
+    assert "named" in capsys.readouterr().err
+    assert main([*args, "--no-confirm", "--partition", "short"]) == 2
+    assert "--partition: nothing runs here" in capsys.readouterr().err
 
 
 def test_options_of_a_diagnosis_design_are_refused_for_a_study_without_one(write_study, tmp_path, capsys):

@@ -18,15 +18,18 @@ from demcal.cli.options import (
     mpi_ranks,
     runs_dir,
     signals_as_interrupt,
+    slurm_options,
     subcommand,
     workers_argument,
 )
 from demcal.cli.run import compared
+from demcal.core.study import Study
 from demcal.diagnosis.compare import measurement_conditions
 from demcal.diagnosis.diagnose import diagnose, write_diagnosis
-from demcal.engine.binary import find_engine
+from demcal.engine.binary import Engine, find_engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
+from demcal.execution.backends import Backend
 from demcal.experiments import load_study
 from demcal.files import json_ready
 from demcal.report.diagnosis_page import write_page
@@ -83,13 +86,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
     root = runs_dir(args, study)
     base = runner.study_dir(study, root)
-    offline = args.no_run or args.simulations is not None
-    engine = None if offline else find_engine(args.engine, mpi_ranks(args, study))
-    if args.simulations is not None:
-        # Only to render a few run ids and check that the recorded table is this study's.
-        with contextlib.suppress(DemcalError):
-            engine = find_engine(args.engine, mpi_ranks(args, study))
-    backend = None if offline else make_backend(args, study, root)
+    engine, backend = _engine_and_backend(args, study, root, offline=args.no_run or args.simulations is not None)
     with signals_as_interrupt():
         found, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,
                                      recorded=args.simulations, options=_carried(args))
@@ -138,20 +135,35 @@ def _compare_only(args: argparse.Namespace) -> int:
     return 0
 
 
+def _engine_and_backend(args: argparse.Namespace, study: Study, root: Path,
+                        offline: bool) -> tuple[Engine | None, Backend | None]:
+    """The engine and backend of a diagnosis. `offline`, nothing runs (a recorded table, or no runs asked
+    for): options that would direct runs are refused rather than ignored, and the engine, where there is
+    one, only renders a few run ids to check that a recorded table is this study's; one named by
+    --engine must be there."""
+    if not offline:
+        return find_engine(args.engine, mpi_ranks(args, study)), make_backend(args, study, root)
+    unused = [*(["--backend slurm"] if args.backend != "local" else []), *slurm_options(args)]
+    if unused:
+        raise DemcalError(f"{', '.join(unused)}: nothing runs here (a recorded table, or no runs asked for), so "
+                          f"{'it' if len(unused) == 1 else 'they'} would go unused; leave "
+                          f"{'it' if len(unused) == 1 else 'them'} out")
+    if args.workers < 1:
+        raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
+    if args.engine is not None:
+        return find_engine(args.engine, mpi_ranks(args, study)), None
+    with contextlib.suppress(DemcalError):
+        return find_engine(args.engine, mpi_ranks(args, study)), None
+    return None, None
+
+
 def cmd_add_effect(args: argparse.Namespace) -> int:
     from demcal.diagnosis.loop import add_effect
 
     study = load_study(args.study)
     root = runs_dir(args, study)
     base = runner.study_dir(study, root)
-    # On a recorded table without the live confirmation nothing runs: the engine only renders a few run
-    # ids to check that the table is this study's, where there is one.
-    offline = args.no_confirm and args.simulations is not None
-    engine = None if offline else find_engine(args.engine, mpi_ranks(args, study))
-    if offline:
-        with contextlib.suppress(DemcalError):
-            engine = find_engine(args.engine, mpi_ranks(args, study))
-    backend = None if offline else make_backend(args, study, root)
+    engine, backend = _engine_and_backend(args, study, root, offline=args.no_confirm and args.simulations is not None)
     with signals_as_interrupt():
         _, text = add_effect(study, base, args.effect, engine, backend, args.measurements, live=not args.no_confirm,
                              recorded=args.simulations)

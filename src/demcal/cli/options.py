@@ -60,17 +60,23 @@ def mpi_ranks(args: argparse.Namespace, study: Study) -> int:
 POLL_INTERVAL = 10.0
 
 
+def slurm_options(args: argparse.Namespace) -> list[str]:
+    """The Slurm options given on the command line (--no-wait, --poll-interval, the resources), as
+    typed; given at all, whatever the value (a 0, == False, is given too)."""
+    given = [k for k in ("no_wait", "poll_interval", *CLUSTER_FIELDS)
+             if (v := getattr(args, k, None)) is not None and v is not False and v != []]
+    return ["--sbatch" if k == "extra_sbatch" else f"--{k.replace('_', '-')}" for k in given]
+
+
 def make_backend(args: argparse.Namespace, study: Study, root: Path) -> Backend:
     """The backend a command asked for, with the study's [cluster] settings under the command line's."""
     if args.backend == "local":
-        # Given at all, whatever the value: a 0 (== False) is given too.
-        slurm_only = [k for k in ("no_wait", "poll_interval", *CLUSTER_FIELDS)
-                      if (v := getattr(args, k, None)) is not None and v is not False and v != []]
+        slurm_only = slurm_options(args)
         if slurm_only:
             # Without --backend slurm the whole study would run here, on a login node as likely as not.
-            names = ", ".join("--sbatch" if k == "extra_sbatch" else f"--{k.replace('_', '-')}" for k in slurm_only)
-            raise DemcalError(f"{names} {'is a Slurm option' if len(slurm_only) == 1 else 'are Slurm options'}: "
-                              "add --backend slurm (or leave them out to run on this machine)")
+            what = "is a Slurm option" if len(slurm_only) == 1 else "are Slurm options"
+            raise DemcalError(f"{', '.join(slurm_only)} {what}: add --backend slurm (or leave them out to run on "
+                              "this machine)")
         return LocalBackend(args.workers)
     interval = POLL_INTERVAL if args.poll_interval is None else args.poll_interval
     if not interval > 0:
