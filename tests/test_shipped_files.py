@@ -43,8 +43,8 @@ def test_every_shipped_stage_plans_its_runs(path, tmp_path):
     stage = tomllib.loads(path.read_text())
     out = subprocess.run([sys.executable, "-m", "demcal.cli", "stage", str(path), "--dry-run",
                           "--runs-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
     if stage.get("uses"):
-        # Its earlier stage has not run in this empty runs folder: the error says what produces it.
-        assert out.returncode != 0 and "calibration.csv" in out.stderr and "first" in out.stderr, out.stderr
-    else:
-        assert out.returncode == 0, out.stderr[-2000:]
+        # Its earlier stage has not run in this empty runs folder: checked all the same, and the plan
+        # says what produces the earlier result.
+        assert "not there yet:" in out.stdout and "calibration.csv" in out.stdout, out.stdout
