@@ -223,3 +223,12 @@ def test_a_log_that_cannot_be_read_gives_an_empty_tail_not_an_error(tmp_path):
     assert log_tail(tmp_path) == "" and log_tail(tmp_path / "missing.txt") == ""
     (tmp_path / "log.txt").write_text("".join(f"line {i}\n" for i in range(50)))
     assert log_tail(tmp_path / "log.txt", lines=2) == "line 48\nline 49"
+
+
+def test_a_runs_folder_that_does_not_exist_is_named_as_such(tmp_path):
+    # A mistyped --runs-dir had been told to run the whole study.
+    with pytest.raises(DemcalError, match=r"the runs folder .*never does not exist \(a --runs-dir mistyped\?\)"):
+        runner.read_results(tmp_path / "never" / "study")
+    (tmp_path / "there" / "study").mkdir(parents=True)
+    with pytest.raises(DemcalError, match=r"not found: run `demcal run STUDY --runs-dir .*there` first"):
+        runner.read_results(tmp_path / "there" / "study")

@@ -31,8 +31,8 @@ def workers_argument(p: argparse.ArgumentParser, help: str = "engine processes a
 def engine_arguments(p: argparse.ArgumentParser) -> None:
     """--engine, --mpi and --runs-dir."""
     p.add_argument("--engine", help="LIGGGHTS binary (default: $DEMCAL_LIGGGHTS or liggghts on PATH)")
-    p.add_argument("--mpi", type=int, default=None, help="MPI ranks per run (default 1, or [cluster] "
-                   "mpi_ranks with --backend slurm; multisphere decks get slower with MPI on LIGGGHTS 3.8)")
+    p.add_argument("--mpi", type=int, default=None, help="MPI ranks per run (default: the study's [cluster] "
+                   "mpi_ranks, else 1; multisphere decks get slower with MPI on LIGGGHTS 3.8)")
     runs_dir_argument(p)
 
 

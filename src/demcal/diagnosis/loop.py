@@ -158,7 +158,8 @@ def read_simulations(root: Path) -> pd.DataFrame:
     """The simulations.csv of a study's runs folder `root`: every design run, one row each."""
     path = root / "simulations.csv"
     if not path.exists():
-        raise DemcalError(f"{path} not found: run `demcal diagnose STUDY` (without --no-run) first")
+        raise DemcalError(f"{path} not found: run `demcal diagnose STUDY --runs-dir {root.parent}` (without "
+                          "--no-run) first")
     return pd.read_csv(path, dtype={"run_id": str})
 
 
@@ -618,7 +619,8 @@ TOP = "top"    # add-effect's name for the candidate the last diagnosis ranked f
 def _ranked_first(base: Path) -> str:
     path = base / "diagnosis" / "candidates.csv"
     if not path.exists():
-        raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose` first")
+        raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose STUDY --runs-dir {base.parent}` "
+                          "first")
     table = pd.read_csv(path)
     if table.empty:
         raise DemcalError(f"add-effect top: {path} ranks no candidate (none could be judged: summary.md says "
@@ -629,7 +631,8 @@ def _ranked_first(base: Path) -> str:
 def _named_winner(base: Path) -> str:
     path = base / "diagnosis" / "verdict.json"
     if not path.exists():
-        raise DemcalError(f"add-effect best: {path} not found; run `demcal diagnose` first")
+        raise DemcalError(f"add-effect best: {path} not found; run `demcal diagnose STUDY --runs-dir "
+                          f"{base.parent}` first")
     verdict = read_json_object(path, "verdict")
     if verdict.get("status") != "effect" or not verdict.get("effect"):
         raise DemcalError(f"add-effect best: the last diagnosis named no effect ({verdict.get('status')}: "

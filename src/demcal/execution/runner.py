@@ -76,6 +76,9 @@ def read_results(base: Path, responses: Sequence[str] = ()) -> pd.DataFrame:
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
+        if not base.parent.exists():
+            raise DemcalError(f"{path} not found: the runs folder {base.parent} does not exist (a --runs-dir "
+                              "mistyped?)") from None
         raise DemcalError(f"{path} not found: run `demcal run STUDY --runs-dir {base.parent}` first") from None
     except OSError as err:
         raise DemcalError(f"{path}: unreadable ({err.strerror})") from None
