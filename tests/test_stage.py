@@ -242,6 +242,9 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
 
 @pytest.mark.parametrize(("edit", "match"), [
     (lambda s: s.replace('steps = ["screen", ', 'steps = ["wobble", "screen", '), "unknown step 'wobble'"),
+    # A section's spelling suggested, and a section without keys said as such ("known: " had been empty).
+    (lambda s: s.replace("[optimise]", "[optimize]"), r"unknown section \[optimize\] \(did you mean \[optimise\]\?"),
+    (lambda s: s.replace("[optimise]", "[optimise]\nfoo = 1"), r"unknown key 'foo' \(this section takes no keys\)"),
     (lambda s: s.replace('"optimise", "validate"]', '"validate"]'), "'validate' needs 'optimise' before it"),
     (lambda s: s.replace('"screen", "steepest"', '"steepest"'), "'steepest' needs 'screen'"),
     (lambda s: s.replace("min_factors = 3\nmax_factors = 3", "min_factors = 2\nmax_factors = 2"),

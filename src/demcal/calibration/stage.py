@@ -40,6 +40,7 @@ The stage file format is described in docs/calibration.md.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import itertools
 import json
 import math
@@ -167,7 +168,9 @@ def load_stage(path: str | Path) -> StageConfig:
     known = {"stage", "factors", "uses", *SECTIONS}
     unknown = [k for k in raw if k not in known]
     if unknown:
-        raise DemcalError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(sorted(known))})")
+        near = difflib.get_close_matches(str(unknown[0]), sorted(known), n=1, cutoff=0.6)
+        hint = f"did you mean [{near[0]}]? " if near else ""
+        raise DemcalError(f"{path}: unknown section [{unknown[0]}] ({hint}known: {', '.join(sorted(known))})")
     where = f"{path} [stage]"
     vals = check_section({k: v for k, v in sec.items() if k not in ("steps", "seeds")}, STAGE_FIELDS, where)
     names = _list(sec, "steps", where)

@@ -177,6 +177,8 @@ def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Seque
     if unknown:
         near = difflib.get_close_matches(str(unknown[0]), known, n=1, cutoff=0.6)
         hint = f"did you mean {near[0]!r}? " if near else ""
+        if not known:
+            raise DemcalError(f"{where}: unknown key {unknown[0]!r} (this section takes no keys)")
         raise DemcalError(f"{where}: unknown key {unknown[0]!r} ({hint}known: {', '.join(known)})")
     out = {}
     for key, spec in schema.items():
