@@ -358,10 +358,10 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     summary = (base / "diagnosis" / "summary.md").read_text()
     page = html.unescape(write_page(STUDY, base, meas).read_text())
     assert "Next: `demcal add-effect" in summary and "Next: <code>demcal add-effect" in page
-    assert "This diagnosis is of model version" not in page and (base / "ladder.png").exists()
+    assert "This page diagnoses model version" not in page and (base / "ladder.png").exists()
     add_effect(STUDY, base, "cohesion", None, None, meas, live=False, recorded=REC / "heap-size-simulations.csv")
     page = html.unescape(write_page(STUDY, base, meas).read_text())
-    assert "This diagnosis is of model version base</b>; the study's\nmodel is now cohesion" in page
+    assert "This page diagnoses model version base</b>; the study's\nmodel is now cohesion, an effect added" in page
     assert "The last is not confirmed by live engine runs" in page
     drawn = (base / "ladder.png").stat().st_mtime_ns
     # Diagnosed again on other measurements, the rung is calibrated anew and its figure with it.
@@ -370,7 +370,7 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     run_diagnosis(STUDY, base, None, None, measurements=other, run=False, recorded=REC / "heap-size-simulations.csv")
     assert (base / "ladder.png").stat().st_mtime_ns > drawn
     page = html.unescape(write_page(STUDY, base, other).read_text())
-    assert "This diagnosis is of model version" not in page
+    assert "This page diagnoses model version" not in page
     assert "The rungs were calibrated on different measurements" in page
 
 
