@@ -305,8 +305,12 @@ def test_the_hint_for_a_missing_results_table_names_the_runs_folder_given(write_
     study = write_study()
     (tmp_path / "m.csv").write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39\n")
     runs = tmp_path / "elsewhere"
-    assert main(["compare", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir", str(runs)]) == 2
-    assert f"run `demcal run STUDY --runs-dir {runs}` first" in capsys.readouterr().err
+    args = ["compare", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir", str(runs)]
+    # A folder that does not exist is named as such (a --runs-dir mistyped); one that does, with no
+    # results in it, gets the command to run.
+    assert main(args) == 2 and f"the runs folder {runs} does not exist" in capsys.readouterr().err
+    runs.mkdir()
+    assert main(args) == 2 and f"run `demcal run STUDY --runs-dir {runs}` first" in capsys.readouterr().err
 
 
 def test_a_negative_wait_for_a_claim_is_refused(capsys):
