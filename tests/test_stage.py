@@ -438,6 +438,13 @@ def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path
 
     with pytest.raises(DemcalError, match=r"a stage file \(it has \[stage\]\), not a study: run it with `demcal stage"):
         load_study(path)
+    scenarios = Path(__file__).parents[1] / "studies" / "scenarios"
+    for name in ("scenarios.toml", "general.toml"):
+        hint = rf"a scenario file .*: check it with `demcal scenarios check {scenarios / name}`"
+        with pytest.raises(DemcalError, match=hint):
+            load_study(scenarios / name)
+        with pytest.raises(DemcalError, match=hint):
+            stage.load_stage(scenarios / name)
     (tmp_path / "self.toml").write_text(STAGE + '\n[[uses]]\nstage = "self.toml"\n')
     with pytest.raises(DemcalError, match=r"\[\[uses\]\] 1 stage: names this stage itself"):
         stage.load_stage(tmp_path / "self.toml")

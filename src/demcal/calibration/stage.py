@@ -57,7 +57,7 @@ from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
 from demcal.core.schema import Field, check_section, parameter_fields, quote, read_toml
-from demcal.core.study import Study, check_seeds, varied_range
+from demcal.core.study import Study, check_seeds, not_scenarios, varied_range
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
@@ -164,6 +164,7 @@ def load_stage(path: str | Path) -> StageConfig:
         if isinstance(raw.get("study"), dict):
             raise DemcalError(f"{path}: a study file (it has [study]), not a stage: run it with `demcal run {path}`, "
                               "or name it in a stage file's [stage] study")
+        not_scenarios(raw, str(path))
         raise DemcalError(f"{path}: missing section [stage] (study, response, steps)")
     known = {"stage", "factors", "uses", *SECTIONS}
     unknown = [k for k in raw if k not in known]

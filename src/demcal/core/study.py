@@ -227,6 +227,16 @@ def _set_path(values: dict[str, Any], dotted: str, value: float) -> None:
     values[section][rest] = value
 
 
+def not_scenarios(raw: Mapping[str, Any], f: str) -> None:
+    """Refuse a scenario file (docs/scenarios.md) given where a study or stage file belongs: every section
+    of one says what its diagnosis should `expect`."""
+    if "study" in raw or not raw:
+        return
+    if all(isinstance(v, dict) and "expect" in v for v in raw.values()):
+        raise DemcalError(f"{f}: a scenario file (each section says what its diagnosis should expect), not a study or stage file: "
+                          f"check it with `demcal scenarios check {f}`, or give one of its studies")
+
+
 def load_study(path: str | Path, experiments: Mapping[str, Any]) -> Study:
     """Read and validate a study TOML file against the experiments of a registry (by name); raise
     DemcalError (exit code 2) on the first problem. `demcal.experiments.load_study` passes the
@@ -242,6 +252,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
              *EXTRA_SECTIONS, *experiments}
     if "stage" in raw and "study" not in raw:
         raise DemcalError(f"{f}: a stage file (it has [stage]), not a study: run it with `demcal stage {f}`")
+    not_scenarios(raw, f)
     unknown = [k for k in raw if k not in known]
     if unknown:
         if not isinstance(raw[unknown[0]], dict):
