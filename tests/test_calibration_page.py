@@ -72,8 +72,14 @@ def test_a_stage_not_run_is_named_with_its_command_and_none_run_is_an_error(tmp_
     later.write_text(STAGE.replace('seeds = [1, 2]', 'seeds = [1, 2]\nname = "later"'))
     paths = write_calibration_report([first, later], tmp_path / "runs", tmp_path / "page")
     page = paths["html"].read_text()
-    assert "Not run yet" in page and f"demcal stage {later}" in page
-    with pytest.raises(DemcalError, match="no stage has run yet"):
+    assert "Not run yet: <code>" in page and f"demcal stage {later}" in page
+    with pytest.raises(DemcalError, match=r"no stage has finished: .*later/summary.json: not run yet"):
+        write_calibration_report([later], tmp_path / "runs", tmp_path / "page2")
+    # A summary.json that is no stage's (an older demcal's, or emptied) is said to be that, not absent.
+    summary = read_stage(later, tmp_path / "runs").folder / "summary.json"
+    summary.parent.mkdir(parents=True, exist_ok=True)
+    summary.write_text("{}\n")
+    with pytest.raises(DemcalError, match=r"later/summary.json: summary written by an older demcal"):
         write_calibration_report([later], tmp_path / "runs", tmp_path / "page2")
 
 

@@ -74,6 +74,7 @@ class StageView:
     tables: list[tuple[str, str, pd.DataFrame]] = field(default_factory=list)  # file, title, table
     cost: dict[str, Any] = field(default_factory=dict)
     command: str = ""  # what runs the stage
+    state: str = "not run yet"  # why there is no summary, while there is none
 
     @property
     def name(self) -> str:
@@ -116,6 +117,7 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
     if "stage_file" not in summary:
         # Written by an older demcal (the bending stage's own loop): its command, run again, reads the
         # runs on disk and writes the folder anew.
+        view.state = "summary written by an older demcal (it names no stage_file)"
         return view
     view.summary = summary
     if (folder / "calibration.csv").is_file():
@@ -328,7 +330,7 @@ def _context(views: list[StageView], out: Path) -> dict[str, Any]:
     for v in views:
         if v.summary is None:
             stages.append({"name": v.title, "slug": v.slug, "file": v.file.name, "done": False,
-                           "how": v.command})
+                           "how": v.command, "state": v.state})
             continue
         figures = [f for f in (effects_figure(v, out), path_figure(v, out)) if f is not None]
         figures += contour_figures(v, out)
@@ -350,7 +352,7 @@ def _markdown(context: dict[str, Any]) -> str:
     for s in context["stages"]:
         lines += [f"## Stage {s['name']} ({s['file']})", ""]
         if not s["done"]:
-            lines += [f"Not run yet: `{s['how']}`.", ""]
+            lines += [f"{s['state'][:1].upper()}{s['state'][1:]}: `{s['how']}` runs it.", ""]
             continue
         lines += [f"- {d}" for d in s["decisions"]]
         c = s["cost"]
@@ -368,8 +370,8 @@ def write_calibration_report(stage_files: list[Path], root: Path, out: Path) -> 
     has run."""
     views = [read_stage(Path(f), root) for f in stage_files]
     if not any(v.summary for v in views):
-        raise DemcalError("no stage has run yet: none of " + ", ".join(str(v.folder / "summary.json") for v in views)
-                          + " exists (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
+        raise DemcalError("no stage has finished: " + "; ".join(f"{v.folder / 'summary.json'}: {v.state}" for v in views)
+                          + " (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
     out.mkdir(parents=True, exist_ok=True)
     context = _context(views, out)
     page = render_page(TEMPLATE, context)
