@@ -42,3 +42,14 @@ def test_committed_meshes_match_the_generator():
         committed = ROOT / "meshes" / name
         assert committed.is_file(), f"meshes/{name} is missing: run `make meshes`"
         assert committed.read_text() == text, f"meshes/{name} is out of date: run `make meshes`"
+
+
+def test_meshes_out_on_a_file_says_a_folder_is_wanted(tmp_path, capsys):
+    from demcal.cli.app import main
+
+    demo = ROOT / "studies" / "demo.toml"
+    (tmp_path / "afile").write_text("")
+    assert main(["meshes", str(demo), "--out", str(tmp_path / "afile")]) == 2
+    assert "a file stands where a folder is wanted" in capsys.readouterr().err
+    assert main(["meshes", str(demo), "--out", str(tmp_path / "afile" / "sub")]) == 2
+    assert "a part of the path is a file, not a folder" in capsys.readouterr().err

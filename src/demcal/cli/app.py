@@ -7,6 +7,7 @@ function, so this file only dispatches and turns DemcalError into a one-line mes
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -123,5 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         # A file demcal must write or read cannot be (a read-only runs folder, a full disk): one line.
         where = err.filename or "a file"
-        print(f"demcal: error: cannot use {where}: {err.strerror or err}", file=sys.stderr)
+        why = err.strerror or str(err)
+        # The two a user meets when a folder is asked for where a file stands (--out FILE).
+        if err.errno == errno.EEXIST and os.path.isfile(where):
+            why = "a file stands where a folder is wanted"
+        elif err.errno == errno.ENOTDIR:
+            why = "a part of the path is a file, not a folder"
+        print(f"demcal: error: cannot use {where}: {why}", file=sys.stderr)
         return 2

@@ -233,8 +233,9 @@ def not_scenarios(raw: Mapping[str, Any], f: str) -> None:
     if "study" in raw or not raw:
         return
     if all(isinstance(v, dict) and "expect" in v for v in raw.values()):
-        raise DemcalError(f"{f}: a scenario file (each section says what its diagnosis should expect), not a study or stage file: "
-                          f"check it with `demcal scenarios check {f}`, or give one of its studies")
+        raise DemcalError(f"{f}: a scenario file (each section says what its diagnosis should expect), not a "
+                          f"study or stage file: check it with `demcal scenarios check {f}`, or give one of"
+                          " its studies")
 
 
 def load_study(path: str | Path, experiments: Mapping[str, Any]) -> Study:

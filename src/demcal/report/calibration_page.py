@@ -370,7 +370,8 @@ def write_calibration_report(stage_files: list[Path], root: Path, out: Path) -> 
     has run."""
     views = [read_stage(Path(f), root) for f in stage_files]
     if not any(v.summary for v in views):
-        raise DemcalError("no stage has finished: " + "; ".join(f"{v.folder / 'summary.json'}: {v.state}" for v in views)
+        states = "; ".join(f"{v.folder / 'summary.json'}: {v.state}" for v in views)
+        raise DemcalError(f"no stage has finished: {states}"
                           + " (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
     out.mkdir(parents=True, exist_ok=True)
     context = _context(views, out)
