@@ -445,6 +445,9 @@ def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path
             load_study(scenarios / name)
         with pytest.raises(DemcalError, match=hint):
             stage.load_stage(scenarios / name)
+    (tmp_path / "lost.toml").write_text(STAGE.replace('study = "study.toml"', 'study = "lost-study.toml"'))
+    with pytest.raises(DemcalError, match=r"lost.toml \[stage\] study: .*lost-study.toml not found"):
+        stage.load_stage(tmp_path / "lost.toml")
     (tmp_path / "self.toml").write_text(STAGE + '\n[[uses]]\nstage = "self.toml"\n')
     with pytest.raises(DemcalError, match=r"\[\[uses\]\] 1 stage: names this stage itself"):
         stage.load_stage(tmp_path / "self.toml")

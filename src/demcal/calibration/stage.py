@@ -187,7 +187,7 @@ def load_stage(path: str | Path) -> StageConfig:
             raise DemcalError(f"{where} steps: {name!r} needs {need!r} before it")
     seeds = check_seeds(sec["seeds"], 1, f"{where} seeds") if sec.get("seeds") is not None else None
     study_path = path.parent / vals["study"]
-    study = load_study(study_path)
+    study = _stage_study(study_path, where)
     if vals["response"] not in study.spec.responses:
         raise DemcalError(f"{where} response: {vals['response']!r} is not a response of experiment "
                           f"{study.experiment} (responses: {', '.join(study.spec.responses)})")
@@ -345,7 +345,15 @@ def stage_header(stage_path: Path) -> tuple[Study, str]:
     sec = raw.get("stage")
     if not isinstance(sec, dict) or not isinstance(sec.get("study"), str):
         raise DemcalError(f"{stage_path}: not a stage file (no [stage] study)")
-    return load_study(stage_path.parent / sec["study"]), str(sec.get("name") or stage_path.stem)
+    study = _stage_study(stage_path.parent / sec["study"], f"{stage_path} [stage]")
+    return study, str(sec.get("name") or stage_path.stem)
+
+
+def _stage_study(path: Path, where: str) -> Study:
+    """The study a stage names, a missing one traced to the stage's key."""
+    if not path.is_file():
+        raise DemcalError(f"{where} study: {path} not found (the path is read from the stage file's folder)")
+    return load_study(path)
 
 
 def stage_dir(stage_path: Path, root: Path) -> Path:
