@@ -445,6 +445,13 @@ def test_analyze_of_a_results_table_takes_the_runs_that_measured_the_response(tm
     ours = pd.read_csv(tmp_path / "a" / "coefficients.csv")
     theirs = pd.read_csv(tmp_path / "b" / "coefficients.csv")
     pd.testing.assert_frame_equal(ours, theirs)
+    # Nothing finished yet: said so, for analyze and effects alike (they had blamed the model or the design).
+    pending = runs.assign(status="pending", angle=float("nan"))
+    pending.to_csv(tmp_path / "pending.csv", index=False)
+    for command in ("analyze", "effects"):
+        rest = [*args[2:6], *(args[6:] if command == "analyze" else [])]
+        assert main(["doe", command, str(tmp_path / "pending.csv"), *rest, "--out", str(tmp_path / "c")]) == 2
+        assert f"no finished run measured angle ({len(runs)} not done, 0 done without it)" in capsys.readouterr().err
 
 
 def test_a_bad_cell_is_named_by_its_line_in_the_file(tmp_path, capsys):

@@ -81,6 +81,10 @@ def _data(path: str, response: str) -> pd.DataFrame:
     done = data["status"].astype(str) == "done"
     measured = pd.to_numeric(data[response], errors="coerce").notna()
     keep = done & measured
+    if not keep.any():
+        raise DemcalError(f"{path}: no finished run measured {response} ({int((~done).sum())} not done, "
+                          f"{int((done & ~measured).sum())} done without it): run the study first "
+                          "(`demcal status STUDY` lists its runs and why any failed)")
     if not keep.all():
         print(f"{path}: {int((~done).sum())} run(s) not done and {int((done & ~measured).sum())} done without "
               f"{response} left out; {int(keep.sum())} rows analysed", file=sys.stderr)
