@@ -194,8 +194,18 @@ def test_dump_outside_a_run_says_it_uses_the_defaults(tmp_path: Path,
 
 
 def test_unreadable_params_json_is_an_error(run_folder: Path) -> None:
+    record = json.loads((run_folder / "params.json").read_text())
     (run_folder / "params.json").write_text("{not json")
     with pytest.raises(DemcalError, match=r"params\.json: cannot read the run.s settings"):
+        _run(["measure", "repose", str(run_folder / "final.dump")])
+    # Incomplete records name what they lack, not the constructor's arguments.
+    (run_folder / "params.json").write_text('{"experiment": "repose", "study": "s", "extra": 1}')
+    with pytest.raises(DemcalError, match=r"not a run description \(missing materials, .*replicate; unknown "
+                                          r"key\(s\) extra\); the runner writes it"):
+        _run(["measure", "repose", str(run_folder / "final.dump")])
+    del record["conditions"]["cylinder_inner_diameter"]
+    (run_folder / "params.json").write_text(json.dumps(record))
+    with pytest.raises(DemcalError, match=r"cannot read the run.s settings \(it has no 'cylinder_inner_diameter'\)"):
         _run(["measure", "repose", str(run_folder / "final.dump")])
 
 

@@ -109,7 +109,9 @@ def repose_settings(dump: Path) -> tuple[dict[str, Any], str, Path | None]:
 
     try:
         settings, segments = run_heap_settings(dump.parent)
-    except (TypeError, KeyError, ValueError) as err:
+    except KeyError as err:
+        raise DemcalError(f"{params}: cannot read the run's settings (it has no {err.args[0]!r})") from None
+    except (TypeError, ValueError) as err:
         raise DemcalError(f"{params}: cannot read the run's settings ({err})") from None
     return settings, f"run ({segments} segments, {params})", params
 

@@ -413,7 +413,13 @@ def read_record(path: Path) -> dict[str, Any]:
 def read_case(path: Path) -> Case:
     """The resolved case a run recorded (its params.json); DemcalError naming the file if unusable."""
     data = read_record(path)
-    try:
-        return Case(**data)
-    except TypeError as err:
-        raise DemcalError(f"{path}: not a run description ({err})") from None
+    names = [f.name for f in dataclasses.fields(Case)]
+    required = [f.name for f in dataclasses.fields(Case)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [k for k in required if k not in data]
+    unknown = [k for k in data if k not in names]
+    if missing or unknown:
+        why = "; ".join(([f"missing {', '.join(missing)}"] if missing else [])
+                        + ([f"unknown key(s) {', '.join(unknown)}"] if unknown else []))
+        raise DemcalError(f"{path}: not a run description ({why}); the runner writes it when it prepares a run")
+    return Case(**data)
