@@ -291,10 +291,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--generators", help="fractional generators, e.g. x5=x1*x2*x3,x6=x2*x3*x4")
     p.add_argument("--center", help="number of centre points (default: as a study's [design], 3 for ccd and "
                    "bbd, 0 for the others)")
-    p.add_argument("--alpha", help="CCD axial distance: rotatable, face, spherical or a number")
+    p.add_argument("--alpha", help="CCD axial distance: rotatable, face, spherical or a number (default rotatable)")
     p.add_argument("--blocks", action="store_true", help="CCD in two blocks (factorial, axial)")
     p.add_argument("--levels", help="number of levels of a levels series (default 5)")
-    p.add_argument("--seed", help="seed of the randomised run order")
+    p.add_argument("--seed", help="seed of a randomised run order (default: none, the standard order)")
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_design)
 
@@ -308,12 +308,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("data", help="CSV data table")
     p.add_argument("--factors", required=True, help=fhelp)
     p.add_argument("--response", required=True, help="column of the response")
-    p.add_argument("--model", default="quadratic", help="linear, interaction, quadratic or a term list")
-    p.add_argument("--reduce", help="backward elimination at this p-value, keeping hierarchy")
+    p.add_argument("--model", default="quadratic",
+                   help="linear, interaction, quadratic or a term list (default quadratic)")
+    p.add_argument("--reduce", help="backward elimination at this p-value, keeping hierarchy (default: none)")
     p.add_argument("--blocks", help="column with block labels")
-    p.add_argument("--anova", choices=("type3", "sequential"), default="type3", help="ANOVA sums of squares")
+    p.add_argument("--anova", choices=("type3", "sequential"), default="type3",
+                   help="ANOVA sums of squares (default type3)")
     p.add_argument("--target", help="find factor settings that give this response")
-    p.add_argument("--seed", help="seed of the target-contour search")
+    p.add_argument("--seed", help="seed of the target-contour search (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (fit statistics, coefficients, ANOVA, optimum) instead of text")
@@ -338,10 +340,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("data", help="CSV data table")
     p.add_argument("--factors", required=True, help=fhelp)
     p.add_argument("--response", required=True, help="column of the response")
-    p.add_argument("--distances", help="coded distances from the centre, e.g. 0,0.5,1,1.5")
+    p.add_argument("--distances", help="coded distances from the centre, e.g. 0,0.5,1,1.5 (default: 0, 1, ... "
+                                       "--steps)")
     p.add_argument("--base", help="base factor for fixed steps")
     p.add_argument("--step", help="step of the base factor in actual units")
-    p.add_argument("--steps", help="number of steps (default 5)")
+    p.add_argument("--steps", help="number of steps after the centre (default 5)")
     p.add_argument("--descent", action="store_true", help="steepest descent instead of ascent")
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_steepest)

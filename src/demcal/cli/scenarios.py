@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("file", type=Path, help="scenarios file (TOML)")
     workers_argument(p, "processes at a time: engine runs (record), realisations diagnosed side by side (check); "
                      "default: number of cores")
-    p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check)")
+    p.add_argument("--realisations", type=int, default=20, help="noise realisations per scenario (check; default 20)")
     p.add_argument("--only", help="comma-separated scenario names (default: all)")
     p.add_argument("--pools-only", action="store_true",
                    help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
