@@ -29,7 +29,13 @@ def test_the_next_command_carries_the_data_it_was_diagnosed_on():
     # A tie that misfits may still want the best candidate tried, said as such; one that fits (one level of
     # every condition, within noise) singles out nothing to add.
     (tie, _) = next_step(Verdict("tie", "plate_friction", "cohesion", [], "", {"fits": False}), STUDY)
-    assert "do not single it out" in tie
+    assert "do not single out one effect" in tie
+    assert f"`demcal add-effect {STUDY.path} plate_friction` or `demcal add-effect {STUDY.path} cohesion`" in tie
+    assert "would tell them apart" not in tie
+    (tie, _) = next_step(Verdict("tie", "plate_friction", "cohesion", ["segments"], "", {"fits": False}), STUDY)
+    assert tie.endswith("(`--no-confirm` leaves them out); measuring a series in segments would tell them apart.")
+    (alone, _) = next_step(Verdict("tie", "plate_friction", None, [], "", {"fits": False}), STUDY)
+    assert "do not single it out" in alone
     assert next_step(Verdict("tie", "plate_friction", "cohesion", [], "", {"fits": True}), STUDY) == []
     assert next_step(Verdict("fits", None, None, [], "", {"fits": True}), STUDY) == []
 

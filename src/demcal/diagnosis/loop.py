@@ -373,10 +373,19 @@ def next_step(v: Verdict, study: Study, options: Sequence[str] = ()) -> list[str
     a named effect, and for a tie that misfits (a tie that fits within noise singles out no effect)."""
     if not v.effect or not (v.status == "effect" or (v.status == "tie" and not v.details.get("fits", False))):
         return []
-    command = " ".join(["demcal add-effect", str(study.path), *options, v.effect])
+    def command(effect: str) -> str:
+        return " ".join(["demcal add-effect", str(study.path), *options, effect])
+
+    does = ("records the new model version, recalibrates (reusing every run on disk) and confirms it with "
+            "live engine runs (`--no-confirm` leaves them out)")
+    if v.status == "tie" and v.runner_up:
+        # Neither is singled out: both are offered, the one scored first by AICc first.
+        series = (f"; measuring a series in {' or '.join(v.suggested_series)} would tell them apart"
+                  if v.suggested_series else "")
+        return [f"Next: the measurements do not single out one effect; `{command(v.effect)}` or "
+                f"`{command(v.runner_up)}` {does}{series}.", ""]
     caveat = "; the measurements do not single it out" if v.status == "tie" else ""
-    return [f"Next: `{command}` records the new model version, recalibrates (reusing every run on disk) "
-            f"and confirms it with live engine runs (`--no-confirm` leaves them out){caveat}.", ""]
+    return [f"Next: `{command(v.effect)}` {does}{caveat}.", ""]
 
 
 def _g(value: float) -> str:
