@@ -495,7 +495,30 @@ def test_a_misfit_with_chi2_below_its_dof_never_reads_nan_percent():
     worse = dataclasses.replace(good, chi2=30.0)
     v = cand.verdict(current, table, ["c"], 0.05, [], None, worse)
     assert v.status == "unexplained" and "nan" not in v.reason
-    assert "lowers chi2 from 2 to 1" in v.reason
+    assert "lowers chi2 (from 2 to 1)" in v.reason
+
+
+def test_the_share_of_the_excess_explained_is_capped_at_all_of_it_but_not_at_none():
+    # A candidate whose chi2 rises had read "0%" of the excess explained, as one that changes nothing.
+    res = pd.DataFrame({"c": [1.0, 2.0, 3.0, 4.0], "response": "y", "sim_mean": 0.0, "sim_se": 0.5,
+                        "meas_mean": 0.0, "meas_se": 0.5, "meas_sd": 1.0, "meas_n": 4, "difference": 0.0,
+                        "z_score": 0.0, "z_normal": 0.0})
+    base = Calibration(values={"p": 0.3}, chi2=12.0, n=4, k=1, residuals=res, neg2_log_lik=30.0)
+    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "z": 2.0})
+    current = cand.Scored("", base, held_out)
+    scored = [cand.Scored(name, dataclasses.replace(base, values={"p": 0.3, "e": 1.0}, k=2, chi2=chi2), held_out)
+              for name, chi2 in (("worse", 15.0), ("half", 7.5), ("all", 1.0))]
+    table = cand.candidate_table(current, scored, 4.0).set_index("effect")
+    # The excess is chi2 - dof = 12 - 3 = 9.
+    assert table.loc["worse", "excess_explained"] == pytest.approx(-3 / 9)
+    assert table.loc["half", "excess_explained"] == pytest.approx(0.5)
+    assert table.loc["all", "excess_explained"] == 1.0
+    # One that clears the thresholds on the likelihood (Student t) while its chi2 (normal scores) rises.
+    better = cand.Scored("t", dataclasses.replace(scored[0].calibration, neg2_log_lik=0.0),
+                         held_out.assign(z=0.5), lr_drop=30.0, lr_p=1e-6)
+    v = cand.verdict(current, cand.candidate_table(current, [better], 4.0), ["c"], 0.05, [], None,
+                     better.calibration)
+    assert v.status == "unexplained" and "t, does not lower chi2 (from 12 to 15) and leaves a misfit" in v.reason
 
 
 def test_a_model_with_no_degree_of_freedom_is_refused_before_any_run():

@@ -131,7 +131,9 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
                      "aicc": cal.aicc, "delta_aicc": delta, "lr_p": s.lr_p,
                      "held_out_rmse_z": s.held_out_rmse, "held_out_gain": gain,
                      "held_out_gain_se": gain_se,
-                     "excess_explained": float(np.clip(share, 0.0, 1.0)) if math.isfinite(share) else math.nan,
+                     # Capped at all of it (below chi2 = dof the rest is noise), not at none: a candidate
+                     # whose chi2 rises (its surfaces are fitted apart) shows a negative share.
+                     "excess_explained": min(share, 1.0) if math.isfinite(share) else math.nan,
                      "clears": clears, "short_of": short, **{f"value:{k}": v for k, v in cal.values.items()}})
     table = pd.DataFrame(rows)
     if table.empty:
@@ -279,11 +281,13 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                            f"{best_fit.dof} dof with it{confirm}", details)
         # With chi2 below its dof (the focused test saw the misfit) there is no excess to share out.
         share = top["excess_explained"]
-        explains = (f"explains {100 * share:.0f}% of the excess misfit" if math.isfinite(share) else
-                    f"lowers chi2 from {cal.chi2:.3g} to {float(top['chi2']):.3g}")
+        lowers = float(top["chi2"]) < cal.chi2
+        explains = (f"explains {100 * share:.0f}% of the excess misfit" if math.isfinite(share) and share > 0
+                    else f"{'lowers' if lowers else 'does not lower'} chi2 "
+                         f"(from {cal.chi2:.3g} to {float(top['chi2']):.3g})")
         return Verdict("unexplained", None, str(top["effect"]), suggest,
                        f"unexplained discrepancy{': ' + words if words else ''}; the best candidate, "
-                       f"{top['effect']}, {explains} but leaves a misfit", details)
+                       f"{top['effect']}, {explains} {'but' if lowers else 'and'} leaves a misfit", details)
     top_k = int(top["k"]) if not math.isfinite(top["aicc"]) else 0
     if top_k and cal.n - top_k - 1 <= 0:
         # AICc's small-sample term needs n > k + 1: with fewer measured values no candidate can be scored,
