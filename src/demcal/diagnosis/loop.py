@@ -349,9 +349,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                   "naming the effect, which also needs the AICc and held-out rules and a lead over the runner-up, so "
                   "an effect is named less often than this. An effect below it is not ruled out by a fit within noise.",
                   "", *detectable, ""]
-    if units:
-        return "\n".join(lines)
-    if v.suggested_series:
+    if v.suggested_series and not units:  # measurements in the wrong units ask for no series (nor `next`)
         names = ", ".join(f"`{s}` ({study.spec.series.get(s, s)})" for s in v.suggested_series)
         why = ("to tell the candidates apart" if v.status in ("tie", "effect") else
                "to see more of the misfit: there the best candidates predict most differently, or the series "
