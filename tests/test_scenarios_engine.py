@@ -94,6 +94,11 @@ def test_a_scenario_is_recorded_on_the_engine_and_checked(tmp_path, engine):
     assert list(rows["realisation"]) == [0, 1, 2]
     assert set(rows["status"]) <= {"fits", "effect", "unexplained", "tie"}
     assert rows["calibrated:contacts.stalk-stalk.rolling_friction"].between(0.1, 0.5).all()
+    # The two tests' p-values: the focused one is the smallest candidate's, Bonferroni-corrected.
+    own = rows[[c for c in rows.columns if c.startswith("lr_p:")]]
+    assert len(own.columns) >= 1 and rows["p_value"].between(0, 1).all()
+    corrected = (own.min(axis=1) * own.notna().sum(axis=1)).clip(upper=1.0)
+    assert rows["focused_p"].to_numpy() == pytest.approx(corrected.to_numpy(), nan_ok=True)
     # The power analysis's predictions, each with the chance of a count that low under them.
     line = next(ln for ln in check.stdout.splitlines() if "predicted by the power analysis" in ln)
     assert line.count(" or fewer: ") == 2, line

@@ -56,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subcommand(subparsers, "status", "list done, failed, running and pending runs of a study",
                  "Reads the study file and its run folders; prints one line per run with its status and\n"
                  "reason, rebuilds runs/<study>/results.csv from the folders, and records why Slurm ended\n"
-                 "the tasks that have left its queue (a --no-wait batch). Runs nothing.",
+                 "the tasks that have left its queue (a --no-wait batch). Runs nothing, but asks the engine\n"
+                 "its version, which is part of every run folder's name (docs/runner.md): LIGGGHTS must be found.",
                  "demcal status studies/demo.toml --json")
     p.add_argument("study", type=Path, help=STUDY_HELP)
     engine_arguments(p)

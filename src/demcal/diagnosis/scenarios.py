@@ -348,6 +348,9 @@ def _realisation(inputs: tuple, r: int) -> dict[str, Any]:
            "misfit": not found.verdict.details.get("fits", found.verdict.status == "fits"),
            "status": found.verdict.status, "named": found.verdict.effect, "top": top,
            "runner_up": found.verdict.runner_up, "suggested": ";".join(found.verdict.suggested_series),
+           # The two tests' own p-values, so that their share of alpha can be weighed on the rows.
+           "focused_p": found.verdict.details.get("focused_p", math.nan),
+           **{f"lr_p:{e}": p for e, p in zip(table.get("effect", []), table.get("lr_p", []), strict=True)},
            **{f"calibrated:{p}": v for p, v in cal.values.items()},
            **{f"{end}:{p}": b[i] for p, b in found.intervals().items() for i, end in enumerate(("low", "high"))}}
     if scenario.effect and scenario.effect in found.scored:
