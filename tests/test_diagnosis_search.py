@@ -337,12 +337,26 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     near = cand.verdict(base, table(11.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (near.status, near.effect, near.runner_up) == ("tie", "a", "b")
     assert "cannot tell a from b" in near.reason
+    # A close candidate that fails the thresholds ranks below one that clears them far behind: the rule
+    # is held against the close one (a hidden cohesion had been lost behind plate friction so).
+    three = pd.DataFrame({"effect": ["a", "c", "b"], "clears": [True, True, False], "aicc": [10.0, 13.0, 11.0],
+                          "delta_aicc": [-17.0, -14.0, -16.0], "held_out_rmse_z": [1.0, 1.2, 1.5],
+                          "excess_explained": [1.0, 0.9, 0.9], "lr_p": [1e-6, 1e-5, 1e-5], "k": [2, 2, 2]})
+    assert cand.rival(three)["effect"] == "b"
+    hidden = cand.verdict(base, three, ["segments"], 0.05, ["lift_speed"], None, best)
+    assert (hidden.status, hidden.effect, hidden.runner_up) == ("tie", "a", "b")
     # The same winner, when its parameter is a property of the samples (a thinner segment): not named.
     asks = pd.DataFrame({"effect": ["a"], "parameter": ["conditions.sphere_radius"], "calibrated": [0.00207],
                          "absent_at": [0.00215], "measurable": [True], "change": [0.00207 / 0.00215 - 1]})
     sample = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best, asks)
     assert (sample.status, sample.effect, sample.runner_up) == ("unexplained", None, "a")
     assert "conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%)" in sample.reason
+    assert sample.reason.endswith("if they are as the study states, the missing effect is not in the library")
+    # Another candidate that clears the thresholds is named as next in line instead.
+    both = table(13.0).assign(clears=True)
+    beside = cand.verdict(base, both, ["segments"], 0.05, ["lift_speed"], None, best, asks)
+    assert beside.reason.endswith("if they are as the study states, the best of the other candidates is b (delta "
+                                  "AICc -14, clearing the thresholds too)")
     assert sample.details["explained_if"][0]["parameter"] == "conditions.sphere_radius"
     assert cand.verdict(base, table(13.0), ["segments"], 0.05, [], None, best,
                         asks.assign(measurable=False)).status == "effect"

@@ -216,7 +216,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     varied = measured_series(cal.residuals, variables)
     suggest = list(suggest)
     top = table.iloc[0] if len(table) else None
-    second = table.iloc[1] if len(table) > 1 else None
+    second = rival(table)
     runner = str(second["effect"]) if second is not None else None
     # Two tests share alpha (Bonferroni): the global chi2, which sees any misfit but with little power
     # against one missing effect, and the focused test of the candidates, which sees an effect that
@@ -264,13 +264,19 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 # the data cannot; were the samples as stated, what is missing lies outside the library.
                 details["explained_if"] = sample
                 values = "; ".join(sample_words(r) for r in sample)
+                # Were the samples as stated, another candidate that clears the thresholds is next in line;
+                # only where none does is the missing effect outside the library.
+                others = table[(table["effect"] != top["effect"]) & table["clears"].astype(bool)]
+                others = others[[not _measurable(asks, str(e)) for e in others["effect"]]]
+                then = (f"the best of the other candidates is {others.iloc[0]['effect']} (delta AICc "
+                        f"{others.iloc[0]['delta_aicc']:.3g}, clearing the thresholds too)" if len(others) else
+                        "the missing effect is not in the library")
                 return Verdict("unexplained", None, str(top["effect"]), suggest,
                                f"unexplained discrepancy unless the samples differ from the study: "
                                f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
                                f"{best_fit.chi2:.3g} on {best_fit.dof} dof with it) only with {values}; "
-                               f"{measure_it(sample)} on the samples: if they are as the study states, the "
-                               "missing effect is "
-                               "not in the library", details)
+                               f"{measure_it(sample)} on the samples: if they are as the study states, {then}",
+                               details)
             # A look-alike can lead by a few in AICc by chance (docs/scenarios.md): say where the
             # runner-up would part from the winner, so that one more series can confirm the naming.
             confirm = (f"; to confirm it against the runner-up, {runner} ({second['aicc'] - top['aicc']:.3g} "
@@ -321,6 +327,18 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"thresholds (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g}"
                    f"{_short_words(top.get('short_of'))})", details)
+
+
+def rival(table: pd.DataFrame) -> pd.Series | None:
+    """The runner-up of the table's first candidate: of the others, the one nearest in AICc (the lowest),
+    whether or not it clears the thresholds, so that a candidate which explains the data as well is
+    never hidden behind those that clear them; the second row where no other has a finite AICc."""
+    if len(table) < 2:
+        return None
+    rest = table.iloc[1:]
+    aicc = rest["aicc"].to_numpy(dtype=float)
+    return rest.iloc[int(np.nanargmin(np.where(np.isfinite(aicc), aicc, np.nan)))] if np.isfinite(aicc).any() \
+        else rest.iloc[0]
 
 
 def measured_series(frame: pd.DataFrame, variables: Sequence[str]) -> list[str]:

@@ -365,7 +365,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     top = scored[table.iloc[0]["effect"]] if len(table) else None
     separation = None
     if len(table) > 1:
-        a, b = (str(table.iloc[i]["effect"]) for i in (0, 1))
+        a, b = str(table.iloc[0]["effect"]), str(cand.rival(table)["effect"])
         separation = cand.separating_series((a, surrogates[a], scored[a].calibration),
                                             (b, surrogates[b], scored[b].calibration), obs, study.varied_conditions)
         if separation:
