@@ -485,12 +485,14 @@ def test_an_unexplained_verdict_says_which_test_saw_the_misfit():
                           "lr_p": [0.004, 0.5], "short_of": ["", ""]})
     v = cand.verdict(calm, table, ["segments"], 0.05, [], None, None)
     assert v.status == "unexplained"
+    # Bonferroni over the three tests (the global chi2 and two candidates): the focused p at 2 x 0.05 / 3.
     assert ("misfit by a candidate improves the fit beyond chance: likelihood ratio p = 0.008 (corrected for 2 "
-            "candidates) < 0.025, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
+            "candidates) < 0.033, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
+    assert v.details["levels"] == pytest.approx({"global": 0.05 / 3, "focused": 0.1 / 3})
     assert v.details["focused_p"] == pytest.approx(0.008)
     # Where the global test rejects, the reason says so.
     loud, _ = _misfit_base()
-    assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.025" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
+    assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.017" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
                                                                               None).reason
 
 

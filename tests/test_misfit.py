@@ -395,3 +395,13 @@ def test_a_parameter_calibrated_to_an_end_of_its_range_is_said_to_be_there():
     assert range_end_note({"c": 1.5}, ranges) == ""
     assert range_end_note({"a": 0.5}, ranges).startswith(
         "a calibrates to the upper end of its range (0.5 in [0.1, 0.5]): the measurements pull it further")
+
+
+def test_the_misfit_tests_share_alpha_one_part_per_test():
+    from demcal.diagnosis import misfit
+
+    # The global chi2 is one test, each nested candidate's likelihood ratio one more.
+    assert misfit.test_levels(0.05, 0) == (0.05, 0.0)
+    assert misfit.test_levels(0.05, 1) == pytest.approx((0.025, 0.025))
+    assert misfit.test_levels(0.05, 4) == pytest.approx((0.01, 0.04))
+    assert sum(misfit.test_levels(0.05, 7)) == pytest.approx(0.05)

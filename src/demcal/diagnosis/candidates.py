@@ -223,14 +223,16 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     # the base parameters absorbed in part.
     focused, tested = focused_p(table)
     details["focused_p"] = focused
-    global_fits = math.isfinite(cal.p_value) and cal.p_value >= alpha / 2
-    fits = global_fits and not (math.isfinite(focused) and focused < alpha / 2)
+    at_global, at_focused = misfit.test_levels(alpha, tested)
+    details["levels"] = {"global": at_global, "focused": at_focused}
+    global_fits = math.isfinite(cal.p_value) and cal.p_value >= at_global
+    fits = global_fits and not (math.isfinite(focused) and focused < at_focused)
     details["fits"] = fits
     # Which of the two tests saw the misfit, in words, so that a verdict beside a chi2 within noise says why.
     details["misfit_by"] = "" if fits else (
-        f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {alpha / 2:g}" if not global_fits else
+        f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {at_global:.2g}" if not global_fits else
         f"a candidate improves the fit beyond chance: likelihood ratio p = {focused:.2g} (corrected for {tested} "
-        f"candidates) < {alpha / 2:g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
+        f"candidates) < {at_focused:.2g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
         f"(p = {cal.p_value:.2g})")
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
@@ -247,7 +249,7 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 if math.isfinite(focused) else "")
         return Verdict("fits", None, None, suggest if not varied else [],
                        f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}, judged at "
-                       f"{alpha / 2:g}){also}",
+                       f"{at_global:.2g}){also}",
                        details)
     if top is None:
         return Verdict("unexplained", None, None, suggest,

@@ -11,6 +11,7 @@ over replicates or as a paper reports them) stay apart: each test says which it 
   `trends_per_response` runs it on every response with enough levels.
 * `reachability`: which measurements lie outside what any parameter set of a design reaches?
 * `parameter_drift`: do the best parameters differ between groups of conditions?
+* `test_levels`: the levels at which the verdict's global and focused tests share alpha.
 
 The first three judge one model version at one design point (select it first); a table with several
 is refused rather than pooled.
@@ -219,6 +220,15 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
     w = 1.0 / (1.0 + n[used] * sim_se[used] ** 2 / s2)
     f_stat = float(np.sum(w * n[used] * d[used] ** 2) / df_lack / s2)
     return LackOfFit(f_stat, df_lack, df_pure, float(np.sqrt(s2)), float(stats.f.sf(f_stat, df_lack, df_pure)))
+
+
+def test_levels(alpha: float, candidates: int) -> tuple[float, float]:
+    """The levels of the verdict's two misfit tests, Bonferroni over every test they make: the global chi2
+    is one test and the focused test one per nested candidate, so the global chi2 is judged at
+    alpha / (1 + m) and the focused p-value (the smallest candidate's, already multiplied by the m
+    candidates) at alpha m / (1 + m). Together they reject a right model at most alpha of the time."""
+    m = max(int(candidates), 0)
+    return alpha / (1 + m), alpha * m / (1 + m)
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:

@@ -19,10 +19,11 @@ the estimate's length). One design's estimate of lambda is itself uncertain: d' 
 2 tr(QSQS) + 4 d' QSQ d, and `power_at_least` is the power at the one-sided 95% lower bound of lambda,
 from which the "detectable from" thresholds are read: a fit within noise rules an effect out only
 where even that bound finds it. The verdict's two tests then reject with probability
-- focused (the effect's likelihood-ratio test at alpha / 2, Bonferroni over the nested candidates):
+- focused (the effect's likelihood-ratio test at alpha / (1 + m), Bonferroni over every test:
+  `misfit.test_levels`, m nested candidates):
   P(chi2_1(lambda_f) > c), or Phi(sqrt(lambda_f) - sqrt(c)) where the effect is absent at an end of its
   range and its p-value is one-sided;
-- global (chi2 at alpha / 2 on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
+- global (chi2 at alpha / (1 + m) on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
 and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
 test only. Measured standard errors come from a few replicates: M then weighs each measured variance
 df / (df - 2) times larger (an estimate of 1 / sigma^2 without the bias that agreeing replicates give
@@ -45,6 +46,7 @@ import pandas as pd
 from scipy import optimize, stats
 
 from demcal.diagnosis.fitting import misfit_weights, pooled_noise_df, predictor, row_keys
+from demcal.diagnosis.misfit import test_levels
 from demcal.diagnosis.surrogate import Surrogate, basis
 
 # The detection probability a "detectable from" threshold is read at.
@@ -171,13 +173,14 @@ def detection_power(lam_focused: float, lam: float, alpha: float, tests: int, do
     are F (t one-sided) rather than chi2 (normal) distributed: the same non-centrality is found less
     often, as the tests, which allow for the estimate's looseness, find it."""
     focused = math.nan
+    at_global, at_focused = test_levels(alpha, tests)
     if nested and tests > 0:
-        level = alpha / 2 / tests
+        level = at_focused / tests
         if one_sided:
             focused = _one_sided_sf(level, math.sqrt(lam_focused), noise_df)
         else:
             focused = _noncentral_sf(level, 1, lam_focused, noise_df)
-    glob = _noncentral_sf(alpha / 2, dof, lam, noise_df) if dof > 0 else math.nan
+    glob = _noncentral_sf(at_global, dof, lam, noise_df) if dof > 0 else math.nan
     return focused, glob
 
 
