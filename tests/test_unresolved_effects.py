@@ -225,6 +225,9 @@ def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministi
     obs.attrs["source"] = "lab.csv"
     filled, note = fill_measurement_noise(obs, noisy, study)
     assert filled["meas_se"].tolist() == pytest.approx([noisy.noise_sd((), "f"), noisy.noise_sd((), "f") / 2])
+    # The lent scatter is their sd as well: an sd of 0 left beside it would count, where sds are
+    # pooled (the residual trend test), as a measured scatter of none.
+    assert filled["meas_sd"].tolist() == pytest.approx([noisy.noise_sd((), "f")] * 2)
     assert "1 measurement(s) give no scatter (no sd; f)" in note
     assert "1 measurement(s) give a standard deviation of 0, which no repeated test gives (f)" in note
     # A deterministic deck (bending) has no seed noise to lend: every residual would be infinite.

@@ -268,6 +268,11 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
                                      sur.conditions, study.spec))
     obs.loc[obs.index[missing], "meas_se"] = lent
+    if "meas_sd" in obs:
+        # The lent scatter is the rows' sd too: the trend test pools sds, and an sd of 0 left in place
+        # would count as a measured scatter of none, and the residuals would show false trends.
+        n = np.maximum(obs.loc[obs.index[missing], "meas_n"].to_numpy(dtype=float), 1.0)
+        obs.loc[obs.index[missing], "meas_sd"] = np.asarray(lent) * np.sqrt(n)
     zero_rows = missing & np.isfinite(se)
     zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
     said = [f"{blank} measurement(s) give no scatter (no sd; "
