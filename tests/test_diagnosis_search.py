@@ -562,3 +562,18 @@ def test_a_pool_of_one_condition_is_drawn_as_a_lab_and_a_realisation_alike():
     assert obs.loc[0, "meas_mean"] == pytest.approx(table["value"].mean()) and obs.loc[0, "meas_n"] == 4
     with pytest.raises(DemcalError, match=r"pool has 6 runs at \{\}, fewer than 8 replicates"):
         sc.measurements_table(pool, "repose", [], ["repose_angle_deg"], np.random.default_rng(0), 8)
+
+
+def test_a_candidate_without_a_held_out_error_is_a_tie_not_an_unexplained_discrepancy():
+    # Two levels of a series: each left out leaves too few values, so no candidate has a held-out error;
+    # one that lowers AICc by 49 had been reported as an unexplained discrepancy.
+    base, res = _misfit_base()
+    table = pd.DataFrame({"effect": ["cohesion", "plate_friction"], "clears": [False, False],
+                          "aicc": [-22.5, -10.0], "delta_aicc": [-49.5, -37.0],
+                          "held_out_rmse_z": [np.nan, np.nan], "excess_explained": [0.9, 0.5],
+                          "lr_p": [1e-6, 1e-4], "k": [2, 2], "short_of": ["no held-out error"] * 2})
+    v = cand.verdict(base, table, ["segments"], 0.05, ["lift_speed"], None, None)
+    assert (v.status, v.effect, v.runner_up) == ("tie", "cohesion", "plate_friction")
+    assert ("cohesion lowers AICc by 49.5, but no held-out error can be had: each level of segments left out "
+            "leaves too few measured values to calibrate on; measure more levels of it, or a series in lift_speed "
+            "to judge it") in v.reason

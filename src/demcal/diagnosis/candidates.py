@@ -325,6 +325,15 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
         return Verdict("tie", first, other, suggest,
                        f"cannot tell {first} from {other or 'the base model'} with these conditions: "
                        f"{_where(separation, suggest)}{fits_alone}{_samples_settle(asks, [first, other])}", details)
+    if top.get("short_of") == "no held-out error":
+        # It clears AICc, and no level can be left out (two levels of a series, say: each left out leaves
+        # too few values to calibrate on): the measurements cannot judge it, which is not the same as its failing.
+        also = f", or a series in {', '.join(s for s in suggest if s not in varied)}" if set(suggest) - set(varied) \
+            else ""
+        return Verdict("tie", str(top["effect"]), runner, suggest,
+                       f"{words}; {top['effect']} lowers AICc by {-float(top['delta_aicc']):.3g}, but no held-out "
+                       f"error can be had: each level of {', '.join(varied)} left out leaves too few measured values "
+                       f"to calibrate on; measure more levels of it{also} to judge it", details)
     return Verdict("unexplained", None, str(top["effect"]), suggest,
                    f"unexplained discrepancy{': ' + words if words else ''}; no candidate effect clears the "
                    f"thresholds (best: {top['effect']}, delta AICc {top['delta_aicc']:.3g}"
