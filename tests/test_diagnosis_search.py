@@ -567,7 +567,7 @@ def test_a_pool_of_one_condition_is_drawn_as_a_lab_and_a_realisation_alike():
 def test_a_candidate_without_a_held_out_error_is_a_tie_not_an_unexplained_discrepancy():
     # Two levels of a series: each left out leaves too few values, so no candidate has a held-out error;
     # one that lowers AICc by 49 had been reported as an unexplained discrepancy.
-    base, res = _misfit_base()
+    base, _ = _misfit_base()
     table = pd.DataFrame({"effect": ["cohesion", "plate_friction"], "clears": [False, False],
                           "aicc": [-22.5, -10.0], "delta_aicc": [-49.5, -37.0],
                           "held_out_rmse_z": [np.nan, np.nan], "excess_explained": [0.9, 0.5],

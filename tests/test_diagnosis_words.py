@@ -201,15 +201,24 @@ def _lab_table(pool: str, seeds: range | None, levels: list[float], responses: l
 
 
 def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_not_named(tmp_path: Path):
-    # Ten heaps per size of the negative control's pool: the base model fits, and the spread of lengths
-    # clears both thresholds; the table's "yes" beside "Verdict: fits" had read as a contradiction.
-    from demcal.diagnosis.loop import run_diagnosis
+    # Ten heaps per size of the negative control's pool: the base model fits; where a candidate clears
+    # both thresholds beside it (the spread of lengths did on these heaps, before the Welch weights were
+    # pooled), the table's "yes" beside "Verdict: fits" had read as a contradiction.
+    import dataclasses
+
+    from demcal.diagnosis.loop import run_diagnosis, summary_notes
 
     meas = _lab_table("negative-control", range(121, 131), [40, 80, 160],
                       ["repose_angle_deg", "heap_height_m", "heap_spread_m"], tmp_path / "m.csv")
     found, _ = run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
                              recorded=REC / "heap-size-simulations.csv")
-    assert found.verdict.status == "fits" and found.candidates["clears"].any()
+    assert found.verdict.status == "fits"
+    cleared = dataclasses.replace(found, candidates=found.candidates.assign(clears=[True] + [False] * (
+        len(found.candidates) - 1)))
+    assert summary_notes(cleared, STUDY)["not_named"].startswith(
+        "The current model already fits within noise (neither misfit test rejects it), so no candidate is named, "
+        "whatever it scores")
+    assert summary_notes(found, STUDY)["not_named"] == ""
     # No trend is significant, and misfit.json still holds those tested (it had held only the significant).
     import json
 
@@ -218,14 +227,6 @@ def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_n
     assert record["trends"] == [] and {t["response"] for t in record["trends_tested"]} == {
         "heap_height_m", "heap_spread_m"}
     assert all(t["p_holm"] >= 0.05 and "se" in t for t in record["trends_tested"])
-    summary = (tmp_path / "heap-size" / "diagnosis" / "summary.md").read_text()
-    assert "The current model already fits within noise (neither misfit test rejects it), so no candidate is " \
-           "named, whatever it scores" in summary
-    # The page says it too, from verdict.json.
-    from demcal.report.diagnosis_page import write_page
-
-    page = write_page(STUDY, tmp_path / "heap-size", meas).read_text()
-    assert "The current model already fits within noise (neither misfit test rejects it)" in page
 
 
 def test_no_held_out_error_at_two_levels_is_put_down_to_too_few_values_not_to_one_level(tmp_path: Path):
