@@ -380,3 +380,38 @@ def test_add_effect_of_a_design_that_cannot_run_says_why(tmp_path, capsys):
                "--no-confirm"])
     err = capsys.readouterr().err
     assert rc == 2 and "is narrower than a segment" in err and "none of its own design runs" not in err
+
+
+def test_add_effect_best_and_top_act_only_on_the_measurements_the_diagnosis_judged(tmp_path, capsys):
+    # They had added the last diagnosis's winner to other measurements, and the page then showed one
+    # set's verdict beside another's ladder.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    rec = scen / "recorded"
+    common = [str(scen / "heap-size.toml"), "--simulations", str(rec / "heap-size-simulations.csv"),
+              "--runs-dir", str(tmp_path / "runs")]
+    judged = ["--measurements", str(rec / "cohesion-strong-measurements.csv")]
+    other = ["--measurements", str(rec / "negative-control-measurements.csv")]
+    assert main(["diagnose", *common, *judged, "--no-run"]) == 0
+    capsys.readouterr()
+    for which in ("best", "top"):
+        assert main(["add-effect", *common, *other, which, "--no-confirm"]) == 2
+        assert (f"add-effect {which}: the last diagnosis ({tmp_path / 'runs' / 'heap-size' / 'diagnosis'}"
+                f"/verdict.json) judged other measurements than {rec / 'negative-control-measurements.csv'}") in \
+            capsys.readouterr().err
+    # An effect named on other measurements is added; the page then says its verdict is not of them.
+    page = tmp_path / "runs" / "heap-size" / "diagnosis" / "report.html"
+    assert "The verdict and the tables of this page are of other measurements" not in page.read_text()
+    assert main(["add-effect", *common, *other, "cohesion", "--no-confirm"]) == 0
+    assert ("The verdict and the tables of this page are of other measurements\nthan "
+            "negative-control-measurements.csv") in page.read_text()
+    # Measurements whose units the diagnosis found suspect: neither picks an effect for them.
+    table = pd.read_csv(rec / "cohesion-strong-measurements.csv")
+    angle = table["response"] == "repose_angle_deg"
+    table.loc[angle, "value"] = np.radians(table.loc[angle, "value"])
+    table.to_csv(tmp_path / "radians.csv", index=False)
+    slip = ["--measurements", str(tmp_path / "radians.csv")]
+    assert main(["diagnose", *common, *slip, "--no-run"]) == 0
+    capsys.readouterr()
+    assert main(["add-effect", *common, *slip, "top", "--no-confirm"]) == 2
+    assert "the last diagnosis found the measurements' units suspect (every measured repose_angle_deg" in \
+        capsys.readouterr().err

@@ -164,9 +164,11 @@ def read_simulations(root: Path) -> pd.DataFrame:
 
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
-                 detect: pd.DataFrame, options: Sequence[str] = (), alpha: float = 0.05) -> dict[str, Path]:
+                 detect: pd.DataFrame, options: Sequence[str] = (), alpha: float = 0.05,
+                 measurements: str = "") -> dict[str, Path]:
     """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`, `options`
-    those of `summary_text`, `alpha` the misfit tests' level."""
+    those of `summary_text`, `alpha` the misfit tests' level, `measurements` the fingerprint of the
+    measurements judged (`ladder.fingerprint`)."""
     folder.mkdir(parents=True, exist_ok=True)
     limits = power.thresholds(detect)
     words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
@@ -194,6 +196,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     verdict = {"status": v.status, "effect": v.effect, "runner_up": v.runner_up,
                "suggested_series": [] if units else v.suggested_series,
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
+               # which measurements were judged (`ladder.fingerprint`): add-effect best/top acts on them only
+               "measurements": measurements,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
                "check_units": units,
                # candidates left out, and why (`Search.skipped`)
@@ -578,7 +582,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     found = search(settings, study, obs, sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
                          detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,
-                         settings.alpha)
+                         settings.alpha, lad.fingerprint(summary))
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,
@@ -623,7 +627,28 @@ BEST = "best"  # add-effect's name for the effect the last diagnosis named
 TOP = "top"    # add-effect's name for the candidate the last diagnosis ranked first, winner or not
 
 
-def _ranked_first(base: Path) -> str:
+def _last_verdict(base: Path, summary: pd.DataFrame, which: str) -> dict[str, Any]:
+    """verdict.json of the last diagnosis, for add-effect's `which` (best or top) to act on: refused where
+    it judged other measurements than `summary` (its fingerprint; a verdict written before it had one is
+    taken as it is) or found them in the wrong units."""
+    path = base / "diagnosis" / "verdict.json"
+    if not path.exists():
+        raise DemcalError(f"add-effect {which}: {path} not found; run `demcal diagnose STUDY --runs-dir "
+                          f"{base.parent}` first")
+    verdict = read_json_object(path, "verdict")
+    judged = verdict.get("measurements")
+    if judged and judged != lad.fingerprint(summary):
+        raise DemcalError(f"add-effect {which}: the last diagnosis ({path}) judged other measurements than "
+                          f"{summary.attrs.get('source', 'these')}: diagnose these first (`demcal diagnose` with the "
+                          "same --measurements), or name the effect to add")
+    if verdict.get("check_units"):
+        raise DemcalError(f"add-effect {which}: the last diagnosis found the measurements' units suspect "
+                          f"({verdict['check_units']}): check the units first")
+    return verdict
+
+
+def _ranked_first(base: Path, summary: pd.DataFrame) -> str:
+    _last_verdict(base, summary, TOP)
     path = base / "diagnosis" / "candidates.csv"
     if not path.exists():
         raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose STUDY --runs-dir {base.parent}` "
@@ -635,12 +660,8 @@ def _ranked_first(base: Path) -> str:
     return str(table.iloc[0]["effect"])
 
 
-def _named_winner(base: Path) -> str:
-    path = base / "diagnosis" / "verdict.json"
-    if not path.exists():
-        raise DemcalError(f"add-effect best: {path} not found; run `demcal diagnose STUDY --runs-dir "
-                          f"{base.parent}` first")
-    verdict = read_json_object(path, "verdict")
+def _named_winner(base: Path, summary: pd.DataFrame) -> str:
+    verdict = _last_verdict(base, summary, BEST)
     if verdict.get("status") != "effect" or not verdict.get("effect"):
         raise DemcalError(f"add-effect best: the last diagnosis named no effect ({verdict.get('status')}: "
                           f"{verdict.get('reason')}); name one, or `top` for the candidate it ranked first")
@@ -661,9 +682,9 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
     if name == BEST:
-        name = _named_winner(base)
+        name = _named_winner(base, summary)
     elif name == TOP:
-        name = _ranked_first(base)
+        name = _ranked_first(base, summary)
     if name in {e.name for e in current}:
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:

@@ -14,7 +14,8 @@ import pandas as pd
 
 from demcal import __version__
 from demcal.core.study import Study
-from demcal.diagnosis.ladder import read_model
+from demcal.diagnosis.ladder import fingerprint, read_model
+from demcal.diagnosis.loop import measured
 from demcal.diagnosis.simulations import BASE
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
@@ -79,6 +80,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "study": {"name": study.name, "experiment": study.experiment, "description": study.description,
                   "file": study.path.name},
         "measurements": (measurements or study.measurements or Path("-")).name,
+        # The verdict is of the last diagnosis's measurements, which an add-effect on others does not redo.
+        "other_measurements": bool(verdict.get("measurements"))
+                              and verdict["measurements"] != fingerprint(measured(study, measurements)),
         "model": verdict.get("model"), "current_model": ".".join(read_model(base)) or BASE,
         "last_confirmed": bool(len(ladder)) and _finite(ladder.iloc[-1].get("confirmed_chi2", math.nan)),
         "mixed_measurements": bool(len(ladder)) and "measurements" in ladder
