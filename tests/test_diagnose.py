@@ -415,3 +415,26 @@ def test_add_effect_best_and_top_act_only_on_the_measurements_the_diagnosis_judg
     assert main(["add-effect", *common, *slip, "top", "--no-confirm"]) == 2
     assert "the last diagnosis found the measurements' units suspect (every measured repose_angle_deg" in \
         capsys.readouterr().err
+
+
+def test_a_recorded_table_of_another_rig_or_unchecked_is_said_on_the_summary_and_the_page(tmp_path, capsys,
+                                                                                         monkeypatch):
+    # A 60 mm tube diagnosed on the 45 mm tube's recorded runs had read "fits" with one console line at
+    # most, and with nothing at all where no engine could render the run ids.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    rec = scen / "recorded"
+    wide = tmp_path / "heap-size.toml"
+    wide.write_text((scen / "heap-size.toml").read_text().replace("cylinder_inner_diameter = 0.045",
+                                                                  "cylinder_inner_diameter = 0.060"))
+    args = ["--measurements", str(rec / "cohesion-heap-size-measurements.csv"), "--simulations",
+            str(rec / "heap-size-simulations.csv"), "--no-run"]
+    base = tmp_path / "runs" / "heap-size" / "diagnosis"
+    assert main(["diagnose", str(wide), *args, "--runs-dir", str(tmp_path / "runs")]) == 0
+    summary = (base / "summary.md").read_text()
+    assert "**Simulations:** warning: the recorded simulations table" in summary
+    assert "it was made for another rig, other fixed values or another LIGGGHTS build" in summary
+    assert "Warning: the recorded simulations table" in (base / "report.html").read_text()
+    monkeypatch.setenv("DEMCAL_LIGGGHTS", str(tmp_path / "no-liggghts"))
+    assert main(["diagnose", str(wide), *args, "--runs-dir", str(tmp_path / "runs")]) == 0
+    assert "was not checked against this study (no LIGGGHTS here to render its run ids)" in \
+        (base / "summary.md").read_text()

@@ -148,9 +148,16 @@ def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | 
     design runs is in it (`simulations.foreign_runs`). Without an engine the run ids cannot be rendered,
     and the table is taken on trust."""
     sims = read_recorded(path, study)
-    foreign = foreign_runs(settings, study, sims, engine, base.parent) if engine is not None else ""
+    if engine is None:
+        # Said on the summary and the page too (`write_search`, notes "recorded").
+        sims.attrs["recorded_note"] = (f"the recorded simulations table {path} was not checked against this study "
+                                       "(no LIGGGHTS here to render its run ids): its surrogates are taken to be "
+                                       "this rig's")
+        return sims
+    foreign = foreign_runs(settings, study, sims, engine, base.parent)
     if foreign:
         print(f"diagnose: warning: {path}: {foreign}", file=stream or sys.stderr)
+        sims.attrs["recorded_note"] = f"warning: the recorded simulations table {path}: {foreign}"
     return sims
 
 
@@ -190,6 +197,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
+    notes["recorded"] = sims.attrs.get("recorded_note", "")
     # The command to run next, on the page as in summary.md; none on measurements in the wrong units.
     notes["next"] = "" if units else " ".join(next_step(v, study, options)).strip()
     # A unit slip first: no series is worth measuring on measurements in the wrong units.
@@ -291,6 +299,9 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
              f"Model version **{found.current_label}**, calibrated jointly over {cur.n} measured condition(s) x "
              f"response(s): {params}; {fit}; {notes['held_out']}. "
              f"{runs} engine runs behind the surrogates.", ""]
+    if notes.get("recorded"):
+        lines += [f"{'**Simulations:** ' if notes['recorded'].startswith('warning') else 'Note: '}"
+                  f"{notes['recorded']}.", ""]
     if units:
         lines += [f"**Check the units first:** {units}. The verdict below reads the measurements as given: until "
                   "their units are right it is no verdict on the model, and no series or effect is worth adding "
