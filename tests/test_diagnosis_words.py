@@ -34,6 +34,11 @@ def test_the_next_command_carries_the_data_it_was_diagnosed_on():
     assert "would tell them apart" not in tie
     (tie, _) = next_step(Verdict("tie", "plate_friction", "cohesion", ["segments"], "", {"fits": False}), STUDY)
     assert tie.endswith("(`--no-confirm` leaves them out); measuring a series in segments would tell them apart.")
+    # After a diagnosis that ran nothing, the command runs nothing either, and says what it leaves out.
+    (quiet, _) = next_step(Verdict("effect", "cohesion", None, [], "", {"fits": False}), STUDY, ["--no-confirm"])
+    assert f"`demcal add-effect {STUDY.path} --no-confirm cohesion` records the new model version and recalibrates " \
+           "(reusing every run on disk); without `--no-confirm` it would also confirm it with live engine " \
+           "runs." in quiet
     (alone, _) = next_step(Verdict("tie", "plate_friction", None, [], "", {"fits": False}), STUDY)
     assert "do not single it out" in alone
     assert next_step(Verdict("tie", "plate_friction", "cohesion", [], "", {"fits": True}), STUDY) == []

@@ -105,10 +105,12 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 def _carried(args: argparse.Namespace) -> list[str]:
     """The options of this diagnosis that a following `add-effect` needs to see the same data: its
-    measurements, recorded simulations and runs folder (quoted for a shell)."""
+    measurements, recorded simulations and runs folder (quoted for a shell); after a diagnosis that ran
+    nothing (--no-run), --no-confirm too, so that the command as printed runs nothing either."""
     pairs = [("--measurements", args.measurements), ("--simulations", args.simulations),
              ("--runs-dir", getattr(args, "runs_dir", None))]
-    return [f"{flag} {shlex.quote(str(value))}" for flag, value in pairs if value is not None]
+    return ([f"{flag} {shlex.quote(str(value))}" for flag, value in pairs if value is not None]
+            + (["--no-confirm"] if getattr(args, "no_run", False) else []))
 
 
 def _compare_only(args: argparse.Namespace) -> int:

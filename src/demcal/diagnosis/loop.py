@@ -166,7 +166,7 @@ def read_simulations(root: Path) -> pd.DataFrame:
     path = root / "simulations.csv"
     if not path.exists():
         raise DemcalError(f"{path} not found: run `demcal diagnose STUDY --runs-dir {root.parent}` (without "
-                          "--no-run) first")
+                          "--no-run) first, which runs the designs, or give a recorded table with --simulations FILE")
     return pd.read_csv(path, dtype={"run_id": str})
 
 
@@ -389,7 +389,9 @@ def next_step(v: Verdict, study: Study, options: Sequence[str] = ()) -> list[str
     def command(effect: str) -> str:
         return " ".join(["demcal add-effect", str(study.path), *options, effect])
 
-    does = ("records the new model version, recalibrates (reusing every run on disk) and confirms it with "
+    does = ("records the new model version and recalibrates (reusing every run on disk); without `--no-confirm` "
+            "it would also confirm it with live engine runs" if "--no-confirm" in options else
+            "records the new model version, recalibrates (reusing every run on disk) and confirms it with "
             "live engine runs (`--no-confirm` leaves them out)")
     if v.status == "tie" and v.runner_up:
         # Neither is singled out: both are offered, the one scored first by AICc first.
