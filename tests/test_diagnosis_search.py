@@ -577,3 +577,19 @@ def test_a_candidate_without_a_held_out_error_is_a_tie_not_an_unexplained_discre
     assert ("cohesion lowers AICc by 49.5, but no held-out error can be had: each level of segments left out "
             "leaves too few measured values to calibrate on; measure more levels of it, or a series in lift_speed "
             "to judge it") in v.reason
+
+
+def test_a_fit_beside_candidates_none_could_score_claims_nothing_of_their_test():
+    # Two values and two parameters per candidate: "no candidate improves it beyond chance (p = 1)" had
+    # been said of tests that could not be made.
+    _, res = _misfit_base()
+    calm = cand.Scored("", Calibration({RF: 0.3}, chi2=1.0, n=3, k=1, residuals=res, neg2_log_lik=1.0),
+                       pd.DataFrame(columns=["variable", "level", "response", "z"]))
+    table = pd.DataFrame({"effect": ["a", "b"], "clears": [False, False], "aicc": [np.inf, np.inf],
+                          "delta_aicc": [np.nan, np.nan], "held_out_rmse_z": [np.nan, np.nan],
+                          "excess_explained": [np.nan, np.nan], "lr_p": [1.0, 1.0], "k": [2, 2]})
+    v = cand.verdict(calm, table, ["segments"], 0.05, [], None, None)
+    assert v.status == "fits" and "beyond chance" not in v.reason
+    scored = cand.verdict(calm, table.assign(aicc=[5.0, 6.0]), ["segments"], 0.05, [], None, None)
+    assert "no candidate improves it beyond chance (likelihood ratio p = 1, corrected for 2 candidates)" in \
+        scored.reason

@@ -244,9 +244,11 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}"
                        f"{_samples_settle(asks, [str(top['effect']), runner])}", details)
     if fits:
+        # Where no candidate could be scored (too few values beside its parameters) its test said nothing.
+        scored = len(table) and bool(np.isfinite(table["aicc"].to_numpy(dtype=float)).any())
         also = (f"; no candidate improves it beyond chance (likelihood ratio p = {focused:.2g}, corrected for "
                 f"{tested} candidates)"
-                if math.isfinite(focused) else "")
+                if math.isfinite(focused) and scored else "")
         return Verdict("fits", None, None, suggest if not varied else [],
                        f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}, judged at "
                        f"{at_global:.2g}){also}",
