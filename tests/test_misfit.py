@@ -395,6 +395,14 @@ def test_a_parameter_calibrated_to_an_end_of_its_range_is_said_to_be_there():
     assert range_end_note({"c": 1.5}, ranges) == ""
     assert range_end_note({"a": 0.5}, ranges).startswith(
         "a calibrates to the upper end of its range (0.5 in [0.1, 0.5]): the measurements pull it further")
+    # Unless they do not bound it at all: its interval spans the range (it had read as a pull beside it).
+    assert range_end_note({"a": 0.5}, ranges, intervals={"a": (0.3, 0.5)}).endswith("pull it further, so the "
+                                                                                   "range is too narrow or the model "
+                                                                                   "lacks an effect that this "
+                                                                                   "parameter stands in for")
+    assert range_end_note({"a": 0.5}, ranges, intervals={"a": (0.1, 0.5)}) == (
+        "a calibrates to the upper end of its range (0.5 in [0.1, 0.5]), but its 68 % interval spans the whole "
+        "range: the measurements do not bound it, and where it ends says nothing")
 
 
 def test_the_misfit_tests_share_alpha_one_part_per_test():

@@ -332,7 +332,11 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
              if study.spec.deterministic else
              (f"the simulations' own seed noise is {100 * share:.0f}% of the residuals' variance: more seeds per "
               "design point would let the tests see smaller effects")) if share > SIMULATION_SHARE_NOTE else ""
-    at_ends = range_end_note(current_scored.calibration.values, base_sur.parameters)
+    values = current_scored.calibration.values
+    # A parameter at an end is asked whether the measurements bound it at all (its profile interval).
+    bounds = (profile_intervals(base_sur, obs, values, settings.measured)
+              if at_range_ends(values, base_sur.parameters) else {})
+    at_ends = range_end_note(values, base_sur.parameters, intervals=bounds)
     note = "; ".join(n for n in (warned, ignored, left_out, filled, noisy, at_ends) if n)
     surrogates = {cur_label: base_sur}
     scored, skipped = {}, {}
@@ -386,13 +390,23 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
 
 
 def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]],
-                   stands_in: str = "the model lacks an effect that this parameter stands in for") -> str:
+                   stands_in: str = "the model lacks an effect that this parameter stands in for",
+                   intervals: Mapping[str, tuple[float, float]] | None = None) -> str:
     """In words, the calibrated parameters at an end of their range (`fitting.at_range_ends`); empty
-    when none is. `stands_in`: what else the pull may mean."""
-    return "; ".join(
-        f"{e['parameter']} calibrates to the {e['end']} end of its range ({e['value']:.4g} in "
-        f"[{e['low']:.4g}, {e['high']:.4g}]): the measurements pull it further, so the range is too narrow or "
-        f"{stands_in}" for e in at_range_ends(values, ranges))
+    when none is. `stands_in`: what else the pull may mean; `intervals`: their profile intervals, where
+    one that spans the whole range says the measurements do not bound the parameter, so its end is no pull."""
+    words = []
+    for e in at_range_ends(values, ranges):
+        where = f"{e['parameter']} calibrates to the {e['end']} end of its range ({e['value']:.4g} in " \
+                f"[{e['low']:.4g}, {e['high']:.4g}])"
+        lo, hi = (intervals or {}).get(e["parameter"], (math.nan, math.nan))
+        slack = EDGE * (e["high"] - e["low"])
+        if lo <= e["low"] + slack and hi >= e["high"] - slack:
+            words.append(f"{where}, but its 68 % interval spans the whole range: the measurements do not bound it, "
+                         "and where it ends says nothing")
+        else:
+            words.append(f"{where}: the measurements pull it further, so the range is too narrow or {stands_in}")
+    return "; ".join(words)
 
 
 def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[str]:
