@@ -29,7 +29,7 @@ REALISATIONS = 20
 WORKERS = os.cpu_count() or 1  # realisations diagnosed side by side; the rows do not depend on it
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 8/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
+    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
     "wall-adhesion": "ends unexplained 13/20 (needs 16): misfit detected 13/20, all of them end unexplained",
 }
@@ -93,7 +93,8 @@ def test_no_realisation_of_a_hidden_library_effect_names_another_one(name, outco
 def test_a_negative_control_on_another_series_flags_no_more_than_the_criteria_allow(name, outcomes):
     # The tube series' negative control: 1 of 20 flagged (5 when the focused test read chi2 tables, 2
     # with the Gaussian likelihood); the heap sizes' at a true rolling friction of 0.15: none; with 5
-    # heaps per condition, none on either series (2 and 3 with the Gaussian likelihood).
+    # heaps per condition, 1 and 2 of 20 (heap sizes, tubes) since alpha is shared by every test (none
+    # and none before; 2 and 3 with the Gaussian likelihood).
     rows, _ = outcomes[name]
     assert int(rows["misfit"].sum()) <= 2 * REALISATIONS // 20
 
