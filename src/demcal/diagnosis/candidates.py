@@ -11,7 +11,8 @@ scored by
 - the share of the current model's excess misfit (chi2 - dof) it explains.
 
 The current model misfits when the global chi2 rejects it, or when the best candidate's likelihood-
-ratio test does (Bonferroni over the candidates), each at alpha / 2. That test compares the candidate
+ratio test does, Bonferroni over every test (`misfit.test_levels`: each at alpha / (1 + m) for m
+candidates). That test compares the candidate
 with its effect switched off and on, on its own surfaces, and draws its null distribution
 (`fitting.likelihood_ratio_test`): noisy surfaces make chi2 tables reject a correct model too often.
 A winner is named only when it clears both thresholds (delta AICc <= -min_delta_aicc, held-out error
