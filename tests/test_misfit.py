@@ -413,3 +413,23 @@ def test_the_misfit_tests_share_alpha_one_part_per_test():
     assert misfit.test_levels(0.05, 1) == pytest.approx((0.025, 0.025))
     assert misfit.test_levels(0.05, 4) == pytest.approx((0.01, 0.04))
     assert sum(misfit.test_levels(0.05, 7)) == pytest.approx(0.05)
+
+
+def test_correlated_responses_of_one_condition_are_weighed_together():
+    # One heap's angle, height and spread move together: their z^2 summed had rejected a right model in
+    # 12 % of sets at 0.05 (measured with three responses correlated at 0.85).
+    from demcal.diagnosis import misfit
+
+    rows = pd.DataFrame({"response": ["a", "h"], "z_score": [2.0, 2.0], "sim_sd": np.nan, "sim_n": 1,
+                         "meas_sd": np.nan, "meas_n": 1, "sim_se": 1.0, "meas_se": 1.0})
+    corr = np.array([[1.0, 0.8], [0.8, 1.0]])
+    plain = misfit.chi_square(rows)
+    assert plain.statistic == pytest.approx(8.0)
+    # Known noises: z' R^-1 z, which for two equal z is 2 z^2 / (1 + r).
+    joint = misfit.chi_square(rows, blocks=[(np.array([0, 1]), corr)])
+    assert joint.statistic == pytest.approx(8.0 / 1.8) and joint.dof == plain.dof
+    # Estimated on a few values each, the block is Hotelling's T^2 mapped to the chi-square of its tail:
+    # a smaller score than the known noises give.
+    sampled = rows.assign(sim_sd=1.0 * np.sqrt(5), sim_n=5, meas_sd=1.0 * np.sqrt(5), meas_n=5)
+    loose = misfit.chi_square(sampled, blocks=[(np.array([0, 1]), corr)])
+    assert 0 < loose.statistic < joint.statistic

@@ -532,8 +532,9 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     conditions and the responses) against the measurements `obs`, judged as the misfit tests judge
     residuals: each measured condition and response's z with the measurement's noise and these runs'
     seed noise, mapped to the normal score of its Student t for the few replicates and seeds behind
-    it (`misfit.chi_square`), plus the terms of the parameters measured apart (`Settings.measured`);
-    `values` are the calibrated parameters."""
+    it (`misfit.chi_square`), the responses of one condition weighed together by their noise's
+    correlation (`response_blocks`), plus the terms of the parameters measured apart
+    (`Settings.measured`); `values` are the calibrated parameters."""
     rows = []
     for _, row in obs.iterrows():
         match = np.ones(len(runs), dtype=bool)
@@ -543,7 +544,8 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
         if sim.empty:
             continue
         mean, sd, se, n = sample_stats(sim)
-        rows.append({"response": row["response"], "sim_mean": mean, "sim_sd": sd, "sim_se": se, "sim_n": n,
+        rows.append({**{c: float(row[c]) for c in conditions}, "response": row["response"], "sim_mean": mean,
+                     "sim_sd": sd, "sim_se": se, "sim_n": n,
                      **{k: row.get(k, math.nan) for k in ("meas_mean", "meas_sd", "meas_se", "meas_n")}})
     prior_chi2, known = measured_chi2(values, measured)
     if not rows:
@@ -552,9 +554,32 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     table["z_score"] = z_scores(table["sim_mean"] - table["meas_mean"], table["sim_se"], table["meas_se"])
     # A row whose two noises are both unknown has no z: chi2 leaves it out, and so does its dof.
     dof = int(np.isfinite(table["z_score"]).sum()) + known - len(values)
-    chi2 = misfit.chi_square(table).statistic + prior_chi2
+    chi2 = misfit.chi_square(table, blocks=response_blocks(runs, table, conditions)).statistic + prior_chi2
     p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
+
+
+def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
+        tuple[np.ndarray, np.ndarray]]:
+    """`misfit.chi_square`'s blocks for the rows of `table` (one per condition and response): each
+    condition's rows with the correlation of their responses' seed noise, pooled within conditions over
+    the live `runs` (the calibration weighs them alike, by the surrogates' pooled correlation)."""
+    responses = list(dict.fromkeys(table["response"]))
+    if len(responses) < 2:
+        return []
+    values = runs[responses].apply(pd.to_numeric, errors="coerce")
+    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
+                       else values.mean())
+    corr = spread.corr(min_periods=3).reindex(index=responses, columns=responses).to_numpy(dtype=float)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    keys = table[list(conditions)].apply(tuple, axis=1) if conditions else pd.Series([()] * len(table))
+    blocks = []
+    for key in dict.fromkeys(keys):
+        rows = np.flatnonzero((keys == key).to_numpy())
+        idx = [responses.index(r) for r in table["response"].iloc[rows]]
+        blocks.append((rows, corr[np.ix_(idx, idx)]))
+    return blocks
 
 
 def confirmation_words(confirmed: Mapping[str, Any], alpha: float) -> str:

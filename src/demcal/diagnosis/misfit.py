@@ -167,10 +167,14 @@ def sample_df(n: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(n) & (n > 1), n - 1, np.inf)
 
 
-def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bool = True) -> ChiSquare:
+def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bool = True,
+               blocks: Sequence[tuple[np.ndarray, np.ndarray]] = ()) -> ChiSquare:
     """Global test of the residuals z = (sim - meas) / sqrt(se_sim^2 + se_meas^2): sum z^2 against a
     chi-square with (rows with a finite z) - n_parameters degrees of freedom, where n_parameters is
-    the number of parameters fitted to these measurements (0 when none was).
+    the number of parameters fitted to these measurements (0 when none was). `blocks`: groups of rows
+    whose noise correlates (the responses of one condition: one heap gives its angle, height and
+    spread), each (row positions, their correlation matrix); such a group adds z' R^-1 z instead of
+    the sum of its z^2, which for correlated z has a heavier tail than its chi-square.
 
     The standard errors are estimated from a few seeds and replicates, so each z is closer to a
     Student t than to a normal variate and sum z^2 overshoots the chi-square (docs/diagnosis.md
@@ -180,14 +184,34 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
     _one_model(comparison, "chi-square")
     z = comparison["z_score"].to_numpy(dtype=float)
     ok = np.isfinite(z)
-    z = z[ok]
-    if small_sample:
-        z = normal_scores(z, _welch_dof(comparison)[ok])
+    welch = _welch_dof(comparison) if small_sample else np.full(len(z), np.inf)
     dof = int(ok.sum()) - n_parameters
     if dof < 1:
         raise DemcalError(f"chi-square: {int(ok.sum())} residual(s) with a z-score and {n_parameters} fitted "
                           "parameter(s) leave no degree of freedom")
-    statistic = float(np.sum(z**2))
+    alone = ok.copy()
+    statistic = 0.0
+    for rows, corr in blocks:
+        rows = np.asarray(rows, dtype=int)
+        keep = ok[rows]
+        alone[rows] = False
+        zb = z[rows][keep]
+        if not len(zb):
+            continue
+        q = float(zb @ np.linalg.solve(np.asarray(corr, dtype=float)[np.ix_(keep, keep)], zb))
+        # Over a noise estimated on nu degrees of freedom the block's q is Hotelling's T^2, nu p / (nu - p + 1)
+        # F(p, nu - p + 1), mapped to the chi-square score of the same tail. (As p F(p, nu), the
+        # multivariate t, a right model with three responses correlated at 0.85, 10 seeds and 10 replicates
+        # a condition, was rejected in 9.3 % of 2000 sets at 0.05; as Hotelling's, 5.2 %, and as
+        # independent normal scores, 12.4 %. It errs on the safe side elsewhere: 3.7 % uncorrelated,
+        # 1.2 % with 4 seeds and replicates.)
+        nu, size = float(np.min(welch[rows][keep])), len(zb)
+        if np.isfinite(nu):
+            den = max(nu - size + 1.0, 1.0)
+            q = float(stats.chi2.isf(stats.f.sf(q * den / (max(nu, den) * size), size, den), size))
+        statistic += q
+    zs = z[alone]
+    statistic += float(np.sum((normal_scores(zs, welch[alone]) if small_sample else zs) ** 2))
     return ChiSquare(statistic, dof, int(ok.sum()), float(stats.chi2.sf(statistic, dof)))
 
 
