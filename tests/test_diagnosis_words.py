@@ -401,3 +401,26 @@ def test_a_diagnosis_folder_written_before_a_note_existed_still_renders(tmp_path
     verdict["notes"] = {k: v for k, v in verdict["notes"].items() if k not in ("next", "none_scored")}
     path.write_text(json.dumps(verdict))
     assert "<h1>Diagnosis of heap-size" in write_page(STUDY, tmp_path / "heap-size", meas).read_text()
+
+
+def test_measurements_left_with_no_degree_of_freedom_once_some_are_left_out_are_refused(tmp_path: Path):
+    # The angle alone at 40 and 80 segments: the 40-segment angle, which too few simulated heaps hold, is
+    # left out, and one value is left for one parameter. Counted before, the set had passed, and the power
+    # analysis stopped on a rounding (a noise of -1e-16).
+    from demcal.diagnosis.loop import run_diagnosis
+    from demcal.errors import DemcalError
+
+    meas = _lab_table("cohesion-heap-size", None, [40, 80], ["repose_angle_deg"], tmp_path / "m.csv")
+    with pytest.raises(DemcalError, match=r"model base: 1 measured value\(s\) left to compare and 1 calibrated "
+                                          r"parameter\(s\) leave no degree of freedom to test the fit \(1 "
+                                          r"measurement\(s\) left out"):
+        run_diagnosis(STUDY, tmp_path / "heap-size", None, None, measurements=meas, run=False,
+                      recorded=REC / "heap-size-simulations.csv")
+
+
+def test_an_effect_of_no_size_has_no_negative_noncentrality():
+    from demcal.diagnosis import power
+
+    size = power.Size(shift_chi2=1e-12, noise=0.0, spread=1e-16)
+    out = power.powers(size, 0.05, 4, 1, one_sided=True, nested=True)
+    assert 0.0 <= out["power"] <= 0.05

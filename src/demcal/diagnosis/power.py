@@ -103,7 +103,9 @@ def noncentrality(base: Surrogate, candidate: Surrogate, obs: pd.DataFrame, thet
     # var(d' Q d) = 2 tr(QSQS) + 4 d' QSQ d for d ~ N(true, S); the second from the estimate, less its bias.
     trace2 = float(np.trace(qs @ qs))
     spread = math.sqrt(max(0.0, 2 * trace2 + 4 * max(0.0, float(qd @ cov @ qd) - trace2)))
-    return Size(size, float(np.trace(qs)), spread, pooled_noise_df(base, obs, shift * qd))
+    # tr(QS) >= 0 for the positive semi-definite Q and S: a rounding below 0 (Q of no degree of freedom)
+    # is 0, or lambda^2 / (lambda + noise) would turn negative.
+    return Size(size, max(float(np.trace(qs)), 0.0), spread, pooled_noise_df(base, obs, shift * qd))
 
 
 def _absorb(base: Surrogate, base_at: Callable, target: np.ndarray, m: np.ndarray) -> tuple[float, list[float]]:
@@ -241,7 +243,7 @@ def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nest
     for key, lam, noise in (("power", size.noncentrality, size.noise),
                             ("power_at_least", size.noncentrality_at_least, size.noise),
                             ("power_face_value", size.shift_chi2, 0.0)):
-        lam_f = lam**2 / (lam + noise) if lam > 0 else 0.0
+        lam_f = lam**2 / (lam + max(noise, 0.0)) if lam > 0 else 0.0
         focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested, size.noise_df)
         if key == "power":
             out.update(focused_power=focused, global_power=glob)

@@ -320,6 +320,13 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         raise DemcalError(f"model {cur_label}: no measurement can be compared: the simulations' seed noise is "
                           "unknown at every measured condition (one seed per design point and no more levels "
                           "than the surface has terms); give the study two or more seeds, or more levels")
+    paths = set(model_parameters(settings, current))
+    values = len(obs) + len(paths & set(settings.measured or {}))
+    if left_out and values - len(paths) < 1:
+        # Counted before any was left out, the measurements had passed `loop.check_freedom`.
+        raise DemcalError(f"model {cur_label}: {values} measured value(s) left to compare and {len(paths)} calibrated "
+                          f"parameter(s) leave no degree of freedom to test the fit ({left_out}): measure more "
+                          "conditions or responses")
     check_covered(obs, base_sur, cur_label)
     obs, filled = fill_measurement_noise(obs, base_sur, study)
     variables = cand.measured_series(obs, study.varied_conditions)
