@@ -151,7 +151,7 @@ def test_a_replicate_given_twice_names_both_lines(tmp_path):
                         "repose,0.1,1,repose_angle_deg,3\n")
     # Two values under one number are two tests numbered twice (a numbering that restarted).
     with pytest.raises(DemcalError, match=r"lines 2 and 3: replicate 1 of repose_angle_deg at lift_speed=0.1 is "
-                                          r"numbered twice, with different values; number the replicates"):
+                                          r"numbered more than once, with different values; number the replicates"):
         _meas(tmp_path, "experiment,lift_speed,replicate,response,value\nrepose,0.1,1,repose_angle_deg,3\n"
                         "repose,0.1,1,repose_angle_deg,4\n")
 

@@ -487,12 +487,12 @@ def test_an_unexplained_verdict_says_which_test_saw_the_misfit():
     assert v.status == "unexplained"
     # Bonferroni over the three tests (the global chi2 and two candidates): the focused p at 2 x 0.05 / 3.
     assert ("misfit by a candidate improves the fit beyond chance: likelihood ratio p = 0.008 (corrected for 2 "
-            "candidates) < 0.033, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
+            "candidates) < 0.0333, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
     assert v.details["levels"] == pytest.approx({"global": 0.05 / 3, "focused": 0.1 / 3})
     assert v.details["focused_p"] == pytest.approx(0.008)
     # Where the global test rejects, the reason says so.
     loud, _ = _misfit_base()
-    assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.017" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
+    assert "misfit by chi2 27 on 2 dof, p = 1.4e-06 < 0.0167" in cand.verdict(loud, table, ["segments"], 0.05, [], None,
                                                                               None).reason
 
 
@@ -590,6 +590,9 @@ def test_a_fit_beside_candidates_none_could_score_claims_nothing_of_their_test()
                           "excess_explained": [np.nan, np.nan], "lr_p": [1.0, 1.0], "k": [2, 2]})
     v = cand.verdict(calm, table, ["segments"], 0.05, [], None, None)
     assert v.status == "fits" and "beyond chance" not in v.reason
+    # They make no test, so the global chi2 has all of alpha.
+    assert cand.focused_p(table) == (pytest.approx(np.nan, nan_ok=True), 0)
+    assert v.details["levels"] == {"global": 0.05, "focused": 0.0} and "judged at 0.05)" in v.reason
     scored = cand.verdict(calm, table.assign(aicc=[5.0, 6.0]), ["segments"], 0.05, [], None, None)
     assert "no candidate improves it beyond chance (likelihood ratio p = 1, corrected for 2 candidates)" in \
         scored.reason

@@ -224,6 +224,13 @@ def test_a_fit_within_noise_says_why_a_candidate_that_clears_the_thresholds_is_n
         "The current model already fits within noise (neither misfit test rejects it), so no candidate is named, "
         "whatever it scores")
     assert summary_notes(found, STUDY)["not_named"] == ""
+    # And the summary says it, beside the table's "yes".
+    from demcal.diagnosis.loop import summary_text
+
+    notes = {**summary_notes(cleared, STUDY), "next": ""}
+    text = summary_text(cleared, STUDY, pd.DataFrame({"unreachable": pd.Series([], dtype=bool)}), 0, [], notes)
+    assert "**Verdict: fits.**" in text and "| yes |" in text
+    assert "The current model already fits within noise (neither misfit test rejects it)" in text
     # No trend is significant, and misfit.json still holds those tested (it had held only the significant).
     import json
 
@@ -421,6 +428,7 @@ def test_measurements_left_with_no_degree_of_freedom_once_some_are_left_out_are_
 def test_an_effect_of_no_size_has_no_negative_noncentrality():
     from demcal.diagnosis import power
 
-    size = power.Size(shift_chi2=1e-12, noise=0.0, spread=1e-16)
+    # A noise rounded below 0 (Q of no degree of freedom) had made lambda + noise 0, or negative.
+    size = power.Size(shift_chi2=0.0, noise=-1e-16, spread=1e-16)
     out = power.powers(size, 0.05, 4, 1, one_sided=True, nested=True)
     assert 0.0 <= out["power"] <= 0.05

@@ -432,4 +432,8 @@ def test_correlated_responses_of_one_condition_are_weighed_together():
     # a smaller score than the known noises give.
     sampled = rows.assign(sim_sd=1.0 * np.sqrt(5), sim_n=5, meas_sd=1.0 * np.sqrt(5), meas_n=5)
     loose = misfit.chi_square(sampled, blocks=[(np.array([0, 1]), corr)])
-    assert 0 < loose.statistic < joint.statistic
+    # Welch: nu = (1 + 1)^2 / (1/4 + 1/4) = 8 for p = 2 responses: T^2 = nu p / (nu - p + 1) F(p, nu - p + 1).
+    from scipy import stats
+
+    expected = stats.chi2.isf(stats.f.sf((8.0 / 1.8) * 7 / 16, 2, 7), 2)
+    assert loose.statistic == pytest.approx(expected) and loose.statistic < joint.statistic

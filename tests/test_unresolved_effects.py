@@ -228,6 +228,11 @@ def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministi
     # The lent scatter is their sd as well: an sd of 0 left beside it would count, where sds are
     # pooled (the residual trend test), as a measured scatter of none.
     assert filled["meas_sd"].tolist() == pytest.approx([noisy.noise_sd((), "f")] * 2)
+    # Estimated on the seeds, not on the row's replicates: known, for the likelihood's degrees of freedom.
+    from demcal.diagnosis.fitting import noise_df
+
+    assert noise_df(filled, [noisy.fits[((), "f")]] * 2)[0].tolist() == [np.inf, np.inf]
+    assert noise_df(filled.drop(columns="noise_lent"), [noisy.fits[((), "f")]] * 2)[0].tolist() == [np.inf, 3.0]
     assert "1 measurement(s) give no scatter (no sd; f)" in note
     assert "1 measurement(s) give a standard deviation of 0, which no repeated test gives (f)" in note
     # A deterministic deck (bending) has no seed noise to lend: every residual would be infinite.

@@ -149,10 +149,13 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
 
 def focused_p(table: pd.DataFrame) -> tuple[float, int]:
     """The smallest likelihood-ratio p-value over the candidates, Bonferroni-corrected for their number,
-    and that number: whether any candidate improves the fit beyond chance (nan, 0 when none is nested)."""
+    and that number: whether any candidate improves the fit beyond chance (nan, 0 when none is nested).
+    A candidate none could score (no AICc: too few values beside its parameters) makes no test."""
     if "lr_p" not in table:
         return math.nan, 0
     p = table["lr_p"].to_numpy(dtype=float)
+    if "aicc" in table:
+        p = np.where(np.isfinite(table["aicc"].to_numpy(dtype=float)), p, np.nan)
     p = p[np.isfinite(p)]
     return (float(min(1.0, p.min() * len(p))) if len(p) else math.nan), len(p)
 
@@ -231,9 +234,9 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     details["fits"] = fits
     # Which of the two tests saw the misfit, in words, so that a verdict beside a chi2 within noise says why.
     details["misfit_by"] = "" if fits else (
-        f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {at_global:.2g}" if not global_fits else
+        f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {at_global:.3g}" if not global_fits else
         f"a candidate improves the fit beyond chance: likelihood ratio p = {focused:.2g} (corrected for {tested} "
-        f"candidates) < {at_focused:.2g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
+        f"candidates) < {at_focused:.3g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
         f"(p = {cal.p_value:.2g})")
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
@@ -245,14 +248,12 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                        f"{top['effect']} from {runner or 'the base model'}: {_where(separation, suggest)}"
                        f"{_samples_settle(asks, [str(top['effect']), runner])}", details)
     if fits:
-        # Where no candidate could be scored (too few values beside its parameters) its test said nothing.
-        scored = len(table) and bool(np.isfinite(table["aicc"].to_numpy(dtype=float)).any())
         also = (f"; no candidate improves it beyond chance (likelihood ratio p = {focused:.2g}, corrected for "
                 f"{tested} candidates)"
-                if math.isfinite(focused) and scored else "")
+                if math.isfinite(focused) else "")
         return Verdict("fits", None, None, suggest if not varied else [],
                        f"fits within noise: chi2 {cal.chi2:.3g} on {cal.dof} dof (p = {cal.p_value:.2g}, judged at "
-                       f"{at_global:.2g}){also}",
+                       f"{at_global:.3g}){also}",
                        details)
     if top is None:
         return Verdict("unexplained", None, None, suggest,

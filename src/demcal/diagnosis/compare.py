@@ -125,12 +125,11 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         where = ", ".join(f"{c}={first[c]:g}" for c in key if c not in ("replicate", "response"))
         what = f"replicate {first['replicate']:g} of " if not summary else ""
         hint = "give each replicate once" if not summary else "give each condition and response once"
-        column = "mean" if summary else "value"
-        if not summary and table.loc[lines, column].nunique() > 1:
+        if not summary and table.loc[lines, "value"].nunique() > 1:
             # Two tests under one number (the numbering restarted), not one test given twice.
             raise DemcalError(f"{path} lines {' and '.join(map(str, lines))}: replicate {first['replicate']:g} of "
-                              f"{first['response']}{' at ' + where if where else ''} is numbered twice, with "
-                              "different values; number the replicates of each condition 1, 2, 3, ... once each")
+                              f"{first['response']}{' at ' + where if where else ''} is numbered more than once, "
+                              "with different values; number the replicates of each condition 1, 2, 3, ... once each")
         raise DemcalError(f"{path} lines {' and '.join(map(str, lines))}: the same measurement twice "
                           f"({what}{first['response']}{' at ' + where if where else ''}); {hint}")
     # An angle in radians lies inside the degrees' range, so the range check above cannot catch it. (A

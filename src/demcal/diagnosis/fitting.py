@@ -95,10 +95,11 @@ def check_covered(obs: pd.DataFrame, surrogate: Surrogate, model: str) -> None:
 
 def noise_df(obs: pd.DataFrame, fits: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
     """The degrees of freedom of each row's noise estimates: n - 1 of its replicates (a measurement
-    whose sd is given without its n, or taken from the simulation, counts as known: inf), and the
+    whose sd is given without its n, or lent by the simulation, `noise_lent`, counts as known: inf), and the
     seeds' pooled df of its surface (`fits`, one per row)."""
     n = obs["meas_n"].to_numpy(dtype=float) if "meas_n" in obs else np.full(len(obs), np.inf)
-    return (sample_df(n),
+    lent = obs["noise_lent"].to_numpy(dtype=bool) if "noise_lent" in obs else np.zeros(len(obs), dtype=bool)
+    return (np.where(lent, np.inf, sample_df(n)),
             np.array([f.noise_df if f.noise_df > 0 else np.inf for f in fits], dtype=float))
 
 

@@ -54,8 +54,8 @@ from demcal.diagnosis.simulations import (
     design_problem,
     evaluator_for,
     foreign_runs,
+    freedom,
     label,
-    model_parameters,
     model_study,
     own_jobs,
     simulate,
@@ -559,24 +559,38 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
 
 
+# Within-condition degrees of freedom below which the live runs' response correlation is too loose to
+# weigh by: the responses are then summed as independent. Measured on a right model (three responses,
+# 3 conditions, 1500 synthetic sets each), rejected at 0.05 with the blocks against summed as independent:
+# correlated at 0.85 with 10 seeds and 10 replicates 5.3 % (11.5 %), with 30 seeds 3.5 % (11.1 %), with
+# 4 and 4 1.6 % (9.4 %); uncorrelated with 10 and 10 3.6 % (5.6 %); with 3 seeds at 4 conditions,
+# where each block falls back to its rows' own t, 6.7 % (10.7 %).
+MIN_CORRELATION_DF = 8
+
+
 def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
         tuple[np.ndarray, np.ndarray]]:
     """`misfit.chi_square`'s blocks for the rows of `table` (one per condition and response): each
     condition's rows with the correlation of their responses' seed noise, pooled within conditions over
-    the live `runs` (the calibration weighs them alike, by the surrogates' pooled correlation)."""
+    the live `runs` (unshrunk, as Hotelling's T^2 takes it: `misfit.chi_square`); none where fewer than
+    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it."""
     responses = list(dict.fromkeys(table["response"]))
     if len(responses) < 2:
         return []
     values = runs[responses].apply(pd.to_numeric, errors="coerce")
-    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
-                       else values.mean())
-    corr = spread.corr(min_periods=3).reindex(index=responses, columns=responses).to_numpy(dtype=float)
+    groups = [runs[c] for c in conditions]
+    spread = values - (values.groupby(groups).transform("mean") if conditions else values.mean())
+    within = len(values.dropna()) - (values.dropna().groupby([g[values.dropna().index] for g in groups]).ngroups
+                                     if conditions else 1)
+    if within < MIN_CORRELATION_DF:
+        return []
+    corr = spread.corr().reindex(index=responses, columns=responses).to_numpy(dtype=float)
     corr = np.where(np.isfinite(corr), corr, 0.0)
     np.fill_diagonal(corr, 1.0)
-    keys = table[list(conditions)].apply(tuple, axis=1) if conditions else pd.Series([()] * len(table))
+    keys = [tuple(float(r[c]) for c in conditions) for _, r in table.iterrows()]
     blocks = []
     for key in dict.fromkeys(keys):
-        rows = np.flatnonzero((keys == key).to_numpy())
+        rows = np.array([i for i, k in enumerate(keys) if k == key])
         idx = [responses.index(r) for r in table["response"].iloc[rows]]
         blocks.append((rows, corr[np.ix_(idx, idx)]))
     return blocks
@@ -644,9 +658,7 @@ def check_freedom(obs: pd.DataFrame, settings: Settings, effects: Sequence[Effec
     """Refuse a model that calibrates as many parameters as there are measured values (plus those
     measured apart): its chi2 would have no degree of freedom, and no test could tell a fit from a
     misfit."""
-    paths = set(model_parameters(settings, effects))
-    k = len(paths)
-    values = len(obs) + len(paths & set(settings.measured or {}))
+    values, k = freedom(len(obs), settings, effects)
     if values - k < 1:
         model = " + ".join(e.name for e in effects)
         raise DemcalError(f"diagnose: {values} measured value(s) and {k} calibrated parameter(s)"
@@ -785,7 +797,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     ranges = after.surrogates[after.current_label].parameters
     pinned = {k: v for k, v in cal.values.items()
               if not (k in off and k in ranges and abs(v - off[k]) <= EDGE * (ranges[k][1] - ranges[k][0]))}
-    ends = range_end_note(pinned, ranges)
+    ends = range_end_note(pinned, ranges, intervals=after.intervals() if at_range_ends(pinned, ranges) else None)
     if ends:
         text += (f"\nnote: {ends} (a range is set in [diagnosis] parameters, an effect's in "
                  f"[effects.{name}] parameters of {study.path.name})")

@@ -200,15 +200,16 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
             continue
         q = float(zb @ np.linalg.solve(np.asarray(corr, dtype=float)[np.ix_(keep, keep)], zb))
         # Over a noise estimated on nu degrees of freedom the block's q is Hotelling's T^2, nu p / (nu - p + 1)
-        # F(p, nu - p + 1), mapped to the chi-square score of the same tail. (As p F(p, nu), the
-        # multivariate t, a right model with three responses correlated at 0.85, 10 seeds and 10 replicates
-        # a condition, was rejected in 9.3 % of 2000 sets at 0.05; as Hotelling's, 5.2 %, and as
-        # independent normal scores, 12.4 %. It errs on the safe side elsewhere: 3.7 % uncorrelated,
-        # 1.2 % with 4 seeds and replicates.)
+        # F(p, nu - p + 1), mapped to the chi-square score of the same tail (`loop.response_blocks` measures
+        # the rates of a right model; summed as independent normal scores, three responses correlated at
+        # 0.85 had been rejected at 0.05 in 11.5 % of 1500 synthetic sets).
         nu, size = float(np.min(welch[rows][keep])), len(zb)
+        if np.isfinite(nu) and nu - size + 1.0 < 2.0:
+            # Too few degrees of freedom for the joint law: each z by its own Student t, as alone.
+            statistic += float(np.sum(normal_scores(zb, welch[rows][keep]) ** 2))
+            continue
         if np.isfinite(nu):
-            den = max(nu - size + 1.0, 1.0)
-            q = float(stats.chi2.isf(stats.f.sf(q * den / (max(nu, den) * size), size, den), size))
+            q = float(stats.chi2.isf(stats.f.sf(q * (nu - size + 1.0) / (nu * size), size, nu - size + 1.0), size))
         statistic += q
     zs = z[alone]
     statistic += float(np.sum((normal_scores(zs, welch[alone]) if small_sample else zs) ** 2))

@@ -19,7 +19,7 @@ from demcal.diagnosis.compare import same_level
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals, row_keys
 from demcal.diagnosis.settings import Settings
-from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, label, model_parameters
+from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, freedom, label, model_parameters
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
 from demcal.experiments import EXPERIMENTS, Experiment
@@ -273,6 +273,9 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         # would count as a measured scatter of none, and the residuals would show false trends.
         n = np.maximum(obs.loc[obs.index[missing], "meas_n"].to_numpy(dtype=float), 1.0)
         obs.loc[obs.index[missing], "meas_sd"] = np.asarray(lent) * np.sqrt(n)
+    # The seeds' scatter is estimated on many runs: known, for the degrees of freedom (`fitting.noise_df`),
+    # and no measured scatter to pool with the others (`fitting.pooled_meas_var`).
+    obs["noise_lent"] = missing
     zero_rows = missing & np.isfinite(se)
     zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
     said = [f"{blank} measurement(s) give no scatter (no sd; "
@@ -320,11 +323,10 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
         raise DemcalError(f"model {cur_label}: no measurement can be compared: the simulations' seed noise is "
                           "unknown at every measured condition (one seed per design point and no more levels "
                           "than the surface has terms); give the study two or more seeds, or more levels")
-    paths = set(model_parameters(settings, current))
-    values = len(obs) + len(paths & set(settings.measured or {}))
-    if left_out and values - len(paths) < 1:
+    n_values, k = freedom(len(obs), settings, current)
+    if left_out and n_values - k < 1:
         # Counted before any was left out, the measurements had passed `loop.check_freedom`.
-        raise DemcalError(f"model {cur_label}: {values} measured value(s) left to compare and {len(paths)} calibrated "
+        raise DemcalError(f"model {cur_label}: {n_values} measured value(s) left to compare and {k} calibrated "
                           f"parameter(s) leave no degree of freedom to test the fit ({left_out}): measure more "
                           "conditions or responses")
     check_covered(obs, base_sur, cur_label)

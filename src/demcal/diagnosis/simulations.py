@@ -202,6 +202,13 @@ def model_parameters(settings: Settings, effects: Sequence[Effect]) -> dict[str,
     return out
 
 
+def freedom(measured_values: int, settings: Settings, effects: Sequence[Effect]) -> tuple[int, int]:
+    """The values a model version is calibrated on (the measured ones and its parameters measured apart)
+    and the parameters it calibrates: their difference is the degrees of freedom left to test its fit."""
+    paths = set(model_parameters(settings, effects))
+    return measured_values + len(paths & set(settings.measured or {})), len(paths)
+
+
 def evaluator_for(engine: Engine, root: Path, backend: Backend | None = None, stream: TextIO | None = None
                   ) -> Evaluate:
     """An `Evaluate` that runs through `calibration.evaluator.Evaluator` (the runner and its backend)
