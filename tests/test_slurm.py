@@ -617,6 +617,8 @@ def test_the_collectors_edges_after_review(monkeypatch, tmp_path):
     live = json.dumps({"jobs": [{"job_id": 18, "array_job_id": 17, "array_task_id": 0, "job_state": "RUNNING",
                                  "exit_code": 0, "state_reason": "None"}]})
     monkeypatch.setattr(slurm, "_NO_ACCOUNTING", set())
+    # The replies are faked, so Slurm need not be installed (a fresh machine has no squeue on its PATH).
+    monkeypatch.setattr(slurm.shutil, "which", lambda name: f"/usr/bin/{name}")
     fake = FakeSlurm(lambda cmd: (0, live, "") if cmd[0] == "squeue"
                      else (0, "17_1|TIMEOUT|0:15|00:10:00|n1\n", ""))
     monkeypatch.setattr(slurm, "_run", fake)
