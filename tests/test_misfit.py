@@ -437,3 +437,21 @@ def test_correlated_responses_of_one_condition_are_weighed_together():
 
     expected = stats.chi2.isf(stats.f.sf((8.0 / 1.8) * 7 / 16, 2, 7), 2)
     assert loose.statistic == pytest.approx(expected) and loose.statistic < joint.statistic
+
+
+def test_the_live_runs_weigh_their_responses_together_only_where_enough_runs_estimate_their_correlation():
+    from demcal.diagnosis.loop import MIN_CORRELATION_DF, response_blocks
+
+    rng = np.random.default_rng(0)
+    table = pd.DataFrame({"segments": np.repeat([40.0, 80.0, 160.0], 2), "response": ["a", "h"] * 3})
+
+    def runs(seeds: int) -> pd.DataFrame:
+        a = rng.normal(size=3 * seeds)
+        return pd.DataFrame({"segments": np.repeat([40.0, 80.0, 160.0], seeds), "a": a,
+                             "h": a + 0.3 * rng.normal(size=3 * seeds)})
+
+    # 3 seeds at 3 conditions: 6 within-condition degrees of freedom, too few to weigh by.
+    assert MIN_CORRELATION_DF > 3 * 3 - 3 and response_blocks(runs(3), table, ["segments"]) == []
+    blocks = response_blocks(runs(10), table, ["segments"])
+    assert [list(rows) for rows, _ in blocks] == [[0, 1], [2, 3], [4, 5]]
+    assert all(corr.shape == (2, 2) and corr[0, 1] > 0.8 for _, corr in blocks)

@@ -578,10 +578,11 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     if len(responses) < 2:
         return []
     values = runs[responses].apply(pd.to_numeric, errors="coerce")
-    groups = [runs[c] for c in conditions]
-    spread = values - (values.groupby(groups).transform("mean") if conditions else values.mean())
-    within = len(values.dropna()) - (values.dropna().groupby([g[values.dropna().index] for g in groups]).ngroups
-                                     if conditions else 1)
+    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
+                       else values.mean())
+    # The runs that carry every response, less one mean per condition among them.
+    complete = runs.loc[values.notna().all(axis=1)]
+    within = len(complete) - (complete.groupby(list(conditions)).ngroups if conditions else 1)
     if within < MIN_CORRELATION_DF:
         return []
     corr = spread.corr().reindex(index=responses, columns=responses).to_numpy(dtype=float)
