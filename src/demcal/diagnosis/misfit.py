@@ -194,20 +194,18 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
     for rows, corr in blocks:
         rows = np.asarray(rows, dtype=int)
         keep = ok[rows]
-        alone[rows] = False
         zb = z[rows][keep]
         if not len(zb):
             continue
+        nu, size = float(np.min(welch[rows][keep])), len(zb)
+        if np.isfinite(nu) and nu - size + 1.0 < 2.0:
+            continue  # too few degrees of freedom for the joint law: its rows are judged alone, below
+        alone[rows] = False
         q = float(zb @ np.linalg.solve(np.asarray(corr, dtype=float)[np.ix_(keep, keep)], zb))
         # Over a noise estimated on nu degrees of freedom the block's q is Hotelling's T^2, nu p / (nu - p + 1)
         # F(p, nu - p + 1), mapped to the chi-square score of the same tail (`loop.response_blocks` measures
         # the rates of a right model; summed as independent normal scores, three responses correlated at
         # 0.85 had been rejected at 0.05 in 11.5 % of 1500 synthetic sets).
-        nu, size = float(np.min(welch[rows][keep])), len(zb)
-        if np.isfinite(nu) and nu - size + 1.0 < 2.0:
-            # Too few degrees of freedom for the joint law: each z by its own Student t, as alone.
-            statistic += float(np.sum(normal_scores(zb, welch[rows][keep]) ** 2))
-            continue
         if np.isfinite(nu):
             q = float(stats.chi2.isf(stats.f.sf(q * (nu - size + 1.0) / (nu * size), size, nu - size + 1.0), size))
         statistic += q
