@@ -88,6 +88,39 @@ def test_a_model_within_noise_fits(tmp_path):
     assert "fits within noise" in found.summary and "misfit:" not in found.summary
 
 
+def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """A right model on four heap sizes: each heap, simulated or in the lab, gives an angle (deg) and a
+    height (m, here in units of its noise) whose noise correlates at 0.9, as one heap's do."""
+    cov = np.array([[1.0, 0.45], [0.45, 0.25]])
+    runs, rows = [], []
+    for segments in (80, 160, 320, 640):
+        truth = np.array([30.0 + segments / 100, 0.02 * segments])
+        sim, lab = (truth + rng.multivariate_normal([0.0, 0.0], cov, n) for n in (seeds, replicates))
+        runs += [{"run_id": f"{segments}-{k}", "status": "done", "point_index": 0, "replicate": k + 1, "seed": k + 1,
+                  "segments": segments, "repose_angle_deg": a, "heap_height_m": h} for k, (a, h) in enumerate(sim)]
+        rows += [{"experiment": "repose", "segments": segments, "replicate": k + 1, "response": r, "value": v}
+                 for k, heap in enumerate(lab) for r, v in zip(("repose_angle_deg", "heap_height_m"), heap, strict=True)]
+    return pd.DataFrame(runs), pd.DataFrame(rows)
+
+
+def test_the_responses_of_one_heap_are_weighed_together_not_summed_as_independent():
+    """Without a [diagnosis] section too, one heap's correlated responses are one piece of evidence
+    (`misfit.response_blocks`). A right model, 4 heap sizes, 5 seeds and 5 lab heaps each, rejected at
+    0.05 in 1000 sets: 3.3 % weighed together, 9.4 % summed (10 and 10: 4.9 %, 8.5 %). Over 300 sets
+    15 are expected; 27 is 15 + 3 binomial sd (here 8 weighed, 30 summed)."""
+    rng = np.random.default_rng(1)
+    alarms = {"weighed": 0, "summed": 0}
+    for _ in range(300):
+        runs, lab = _one_heap_two_responses(rng, seeds=5, replicates=5)
+        comparison = comparison_table(runs, lab, warn=lambda _: None)
+        weighed = diagnose(comparison, ["segments"], SERIES, runs=runs).misfit["groups"][0]["chi_square"]
+        summed = diagnose(comparison, ["segments"], SERIES).misfit["groups"][0]["chi_square"]
+        assert weighed["joint_conditions"] == 4 and summed["joint_conditions"] == 0
+        alarms["weighed"] += weighed["misfit"]
+        alarms["summed"] += summed["misfit"]
+    assert alarms["weighed"] <= 27 < alarms["summed"], alarms
+
+
 def test_diagnose_command_writes_its_folder_and_json(write_study, tmp_path, capsys):
     study = write_study(small_study_text(seeds="[1, 2, 3]"))
     base = tmp_path / "runs" / "small"

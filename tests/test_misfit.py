@@ -336,6 +336,23 @@ def test_noise_is_pooled_within_a_response_never_across_units():
     assert 14 <= alarms <= 46, alarms
 
 
+def test_the_pooled_variance_of_a_mean_weighs_each_sampled_row_by_its_degrees_of_freedom():
+    """One pooling serves the misfit tests and the calibration's Welch degrees of freedom: rows of one
+    response pool s^2 weighted by n - 1 and divide by their own n; a known noise (df inf), a row of one
+    replicate (df 0) and another response keep theirs; a leading axis of drawn sets is kept apart."""
+    from demcal.diagnosis.misfit import pooled_variance_of_mean
+
+    n = np.array([3.0, 5.0, 4.0, 1.0, 4.0])
+    s2 = np.array([4.0, 1.0, 9.0, 7.0, 2.0])
+    df = np.array([2.0, 4.0, np.inf, 0.0, 3.0])
+    groups = ["angle", "angle", "angle", "angle", "height"]
+    out = pooled_variance_of_mean(s2 / n, df, groups)
+    pooled = (2 * 4.0 + 4 * 1.0) / 6
+    assert out == pytest.approx([pooled / 3, pooled / 5, 9.0 / 4, 7.0, 2.0 / 4])
+    both = pooled_variance_of_mean(np.stack([s2 / n, 2 * s2 / n]), df, groups)
+    assert both == pytest.approx(np.stack([out, 2 * out]))
+
+
 def test_holm_corrects_across_every_response_a_diagnosis_tests():
     """Three responses against two condition variables, no trend: one chance in twenty of any
     "significant" trend in all six tests, not in each response's pair (14 % when Holm ran per response).
@@ -440,7 +457,7 @@ def test_correlated_responses_of_one_condition_are_weighed_together():
 
 
 def test_the_live_runs_weigh_their_responses_together_only_where_enough_runs_estimate_their_correlation():
-    from demcal.diagnosis.loop import MIN_CORRELATION_DF, response_blocks
+    from demcal.diagnosis.misfit import MIN_CORRELATION_DF, response_blocks
 
     rng = np.random.default_rng(0)
     table = pd.DataFrame({"segments": np.repeat([40.0, 80.0, 160.0], 2), "response": ["a", "h"] * 3})

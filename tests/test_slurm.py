@@ -661,3 +661,25 @@ def test_the_collectors_edges_after_review(monkeypatch, tmp_path):
                                                  if cmd[1] == "17" else (0, "", "")))
     assert backend.cancel() == ["18"]
     assert not (logs / "withdrawn-17").exists() and (logs / "withdrawn-18").exists()
+
+
+def test_a_run_whose_node_failed_twice_is_a_failure_not_resubmitted_for_ever(monkeypatch, write_study, tmp_path):
+    """Submitting prepares the folder, which clears its status: the queued record carries the attempts
+    so far, so a second transient end (NODE_FAIL) makes a plain failure. The count had restarted at 1
+    with every submission, and such a run was resubmitted by every `demcal run`."""
+    from demcal.engine.binary import Engine
+    from demcal.execution import driver, runner
+
+    # plan() and prepare() need only the engine's name and version; nothing is run here.
+    engine = Engine(binary="liggghts", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
+    job = runner.plan(load_study(write_study()), engine, tmp_path / "runs")[0]
+    job.prepare(engine)
+    monkeypatch.setattr(slurm, "submit", lambda script, tasks, throttle: "55")
+    backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm")
+    for attempt in (1, 2):
+        key, = backend._submit([job], engine, None)
+        assert job.run.status() == {**job.run.status(), "status": "queued", "attempt": attempt - 1}
+        assert driver.attempts_made(job.run.status()) + 1 == attempt  # what the task records when it runs
+        settled = slurm.settle(job.run, TaskState(0, "NODE_FAIL"), key, tmp_path / "slurm")
+        assert settled["transient"] and settled["attempt"] == attempt
+        assert driver.wanted(settled) == (attempt < driver.TRANSIENT_ATTEMPTS)

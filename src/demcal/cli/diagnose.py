@@ -121,10 +121,10 @@ def _compare_only(args: argparse.Namespace) -> int:
         raise DemcalError(f"{args.study}: {', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to a study "
                           "with a [diagnosis] section (docs/diagnosis.md); without one, diagnose compares the "
                           "study's own runs with the measurements")
-    study, base, meas, comparison = compared(args)
+    study, base, meas, results, comparison = compared(args)
     conditions = measurement_conditions(meas)
     found = diagnose(comparison, conditions, study.spec.series_for(study.conditions),
-                     deterministic=study.spec.deterministic)
+                     deterministic=study.spec.deterministic, runs=results)
     paths = write_diagnosis(found, conditions, base / "diagnosis")
     if args.json:
         print(json.dumps({"study": study.name, **json_ready(found.misfit),

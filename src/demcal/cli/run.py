@@ -251,18 +251,18 @@ def cmd_execute(args: argparse.Namespace) -> int:
     return 0 if status["status"] == "done" else 1
 
 
-def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.DataFrame]:
-    """A command's study, its runs folder, its measurements (--measurements, else the study's) and
-    their comparison with the study's results, for compare and diagnose."""
+def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """A command's study, its runs folder, its measurements (--measurements, else the study's), the
+    study's results and their comparison, for compare and diagnose."""
     study = load_study(args.study)
     base = runner.study_dir(study, runs_dir(args, study))
     meas = load_study_measurements(study, args.measurements)
-    return study, base, meas, comparison_table(runner.read_results(base, list(study.spec.responses)), meas,
-                                                  varied=study.varied_conditions)
+    results = runner.read_results(base, list(study.spec.responses))
+    return study, base, meas, results, comparison_table(results, meas, varied=study.varied_conditions)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    study, base, _, table = compared(args)
+    study, base, _, _, table = compared(args)
     atomic_write(base / "comparison.csv", table.to_csv(index=False))
     if args.json:
         print(json.dumps({"study": study.name, "written": str(base / "comparison.csv"),

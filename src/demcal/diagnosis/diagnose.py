@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.diagnosis import misfit, plots
-from demcal.diagnosis.compare import MODEL_VERSION
+from demcal.diagnosis.compare import MODEL_VERSION, model_groups
 from demcal.diagnosis.misfit import MIN_LEVELS
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, json_ready
@@ -46,29 +46,37 @@ def _finite(value: float) -> float | None:
 
 
 def _group_label(model: Any, point: Any) -> str:
-    parts = [] if model in (None, "") or (isinstance(model, float) and math.isnan(model)) else [f"model {model}"]
+    parts = [f"model {model}"] if _label_text(model) else []
     return ", ".join([*parts, f"design point {int(point)}"])
 
 
 def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mapping[str, str],
-             alpha: float = ALPHA, deterministic: bool = False) -> Diagnosis:
+             alpha: float = ALPHA, deterministic: bool = False, runs: pd.DataFrame | None = None) -> Diagnosis:
     """Misfit tests of every model version and design point of a comparison.
 
     `conditions` are the measured condition columns; `series` the experiment's condition series worth
     measuring (name -> what it varies), suggested when the measurements cannot show a trend;
     `deterministic`: the experiment's runs have no seed scatter (`Experiment.deterministic`), so a
-    single seed leaves no simulation noise unknown."""
+    single seed leaves no simulation noise unknown; `runs`, the study's results the comparison was
+    made of: the responses of one heap are then weighed together by their seed noise's correlation
+    (`misfit.response_blocks`), not summed as independent."""
     if comparison.empty:
         raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
     groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((), comparison)]
     varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
     few = [c for c in conditions if comparison[c].nunique() < MIN_LEVELS]
+    # Each group's finished runs, by the labels the comparison gives it (`compare.model_groups`).
+    done = {} if runs is None else {
+        (str(labels.get(MODEL_VERSION, "")), labels["point_index"]): group[group["status"] == "done"]
+        for labels, group in model_groups(runs)}
     results = []
     for key, rows in groups:
         key = key if isinstance(key, tuple) else (key,)
         labels = dict(zip(keys, key, strict=True))
-        results.append(_one_group(rows, labels, varied, alpha))
+        own = done.get((_label_text(labels.get(MODEL_VERSION)), int(labels.get("point_index", 0))))
+        blocks = [] if own is None else misfit.response_blocks(own, rows.reset_index(drop=True), conditions)
+        results.append(_one_group(rows, labels, varied, alpha, blocks))
     if len(results) == 1 and not results[0]["label"].startswith("model"):
         results[0]["label"] = "the study"  # one model at its own values: no point to name
     out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
@@ -77,7 +85,12 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
     return Diagnosis(comparison, out, _summary(out, conditions, few, series, deterministic))
 
 
-def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str], alpha: float) -> dict[str, Any]:
+def _label_text(model: Any) -> str:
+    return "" if model is None or (isinstance(model, float) and math.isnan(model)) else str(model)
+
+
+def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str], alpha: float,
+               blocks: Sequence[tuple[np.ndarray, np.ndarray]] = ()) -> dict[str, Any]:
     found: dict[str, Any] = {"model_version": labels.get(MODEL_VERSION), "point_index": labels.get("point_index", 0),
                              "label": _group_label(labels.get(MODEL_VERSION), labels.get("point_index", 0))}
     z = rows["z_score"].to_numpy(dtype=float)
@@ -89,9 +102,11 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
                          "lists the runs (`demcal run STUDY` runs them); check that the study simulates the "
                          "conditions the measurements name")
     else:
-        chi = misfit.chi_square(rows)
+        chi = misfit.chi_square(rows, blocks=blocks)
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
-                               "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha)}
+                               "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha),
+                               # conditions whose responses were weighed together (`misfit.response_blocks`)
+                               "joint_conditions": len(blocks)}
     found["trends"] = misfit.trends_per_response(rows, varied, alpha)
     # Over the conditions that were simulated at all: one without runs has no z to judge.
     seeds = pd.to_numeric(rows.get("sim_n", pd.Series(dtype=float)), errors="coerce")

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.misfit import holm, normal_scores, sample_df, welch_df
+from demcal.diagnosis.misfit import holm, normal_scores, pooled_variance_of_mean, sample_df, welch_df
 from demcal.diagnosis.surrogate import Surrogate, basis
 from demcal.errors import DemcalError
 
@@ -103,28 +103,6 @@ def noise_df(obs: pd.DataFrame, fits: Sequence[Any]) -> tuple[np.ndarray, np.nda
             np.array([f.noise_df if f.noise_df > 0 else np.inf for f in fits], dtype=float))
 
 
-def pooled_meas_var(meas_var: np.ndarray, meas_df: np.ndarray, responses: Sequence[str]) -> np.ndarray:
-    """Each row's measured variance of the mean (... x rows) as the Welch degrees of freedom should weigh
-    it: the sd pooled over the rows of its response that were sampled (finite `meas_df`, n - 1), over
-    that row's n; rows of a known noise keep theirs. A row's own sd, where its few replicates happen to
-    agree, makes the measurement's share of the noise small and the degrees of freedom large exactly
-    where they should be smallest. Measured on a right model (4 levels x 2 responses, 300 measurement
-    sets each), the calibrated chi2 rejected at 0.025 in 21.0 % of sets with 2 replicates a condition
-    and 7.3 % with 3 when each row's own sd weighed its degrees of freedom; 1.0 % and 3.3 % pooled."""
-    meas_var = np.asarray(meas_var, dtype=float)
-    out = meas_var.copy()
-    df = np.asarray(meas_df, dtype=float)
-    names = np.asarray(list(responses))
-    for response in dict.fromkeys(names):
-        rows = (names == response) & np.isfinite(df) & (df > 0)
-        if not rows.any():
-            continue
-        sd2 = meas_var[..., rows] * (df[rows] + 1.0)  # s^2 = se^2 n
-        pooled = (sd2 * df[rows]).sum(axis=-1, keepdims=True) / df[rows].sum()
-        out[..., rows] = pooled / (df[rows] + 1.0)
-    return out
-
-
 class _Terms:
     """The residual terms of a set of observations under one surrogate, vectorised over rows, and the
     terms of the parameters measured apart (`priors`)."""
@@ -177,7 +155,8 @@ class _Terms:
     def welch_df(self, meas_var: np.ndarray, sim_var: np.ndarray) -> np.ndarray:
         """`welch_df` of each row's residual noise: the measured variance `meas_var` plus the simulated
         `sim_var`, on the rows' degrees of freedom."""
-        return welch_df(pooled_meas_var(meas_var, self.meas_df, self.responses), self.meas_df, sim_var, self.sim_df)
+        pooled = pooled_variance_of_mean(meas_var, self.meas_df, self.responses)
+        return welch_df(pooled, self.meas_df, sim_var, self.sim_df)
 
     def likelihood_df(self, meas_var: np.ndarray, sim_scale: np.ndarray | float = 1.0) -> np.ndarray:
         """The degrees of freedom of each condition's noise estimate (... x conditions; inf: known):
@@ -656,7 +635,7 @@ def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, l
     # on a few replicates mapped to the normal quantile of the same probability (`_Terms.normal_z`).
     meas_df, sim_df = noise_df(obs, [surrogate.fits[(k, r)] for k, r in
                                      zip(row_keys(obs, surrogate), obs["response"], strict=True)])
-    dof = welch_df(pooled_meas_var(obs["meas_se"].to_numpy(dtype=float) ** 2, meas_df, list(obs["response"])),
+    dof = welch_df(pooled_variance_of_mean(obs["meas_se"].to_numpy(dtype=float) ** 2, meas_df, list(obs["response"])),
                    meas_df, np.array(sim_var), sim_df)
     score = normal_scores(table["closest_z"].to_numpy(dtype=float), dof)
     table["p_value"] = stats.norm.sf(np.abs(score))

@@ -533,7 +533,7 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     residuals: each measured condition and response's z with the measurement's noise and these runs'
     seed noise, mapped to the normal score of its Student t for the few replicates and seeds behind
     it (`misfit.chi_square`), the responses of one condition weighed together by their noise's
-    correlation (`response_blocks`), plus the terms of the parameters measured apart
+    correlation (`misfit.response_blocks`), plus the terms of the parameters measured apart
     (`Settings.measured`); `values` are the calibrated parameters."""
     rows = []
     for _, row in obs.iterrows():
@@ -554,47 +554,9 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     table["z_score"] = z_scores(table["sim_mean"] - table["meas_mean"], table["sim_se"], table["meas_se"])
     # A row whose two noises are both unknown has no z: chi2 leaves it out, and so does its dof.
     dof = int(np.isfinite(table["z_score"]).sum()) + known - len(values)
-    chi2 = misfit.chi_square(table, blocks=response_blocks(runs, table, conditions)).statistic + prior_chi2
+    chi2 = misfit.chi_square(table, blocks=misfit.response_blocks(runs, table, conditions)).statistic + prior_chi2
     p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
-
-
-# Within-condition degrees of freedom below which the live runs' response correlation is too loose to
-# weigh by: the responses are then summed as independent. Measured on a right model (three responses,
-# 3 conditions, 1500 synthetic sets each), rejected at 0.05 with the blocks against summed as independent:
-# correlated at 0.85 with 10 seeds and 10 replicates 5.3 % (11.5 %), with 30 seeds 3.5 % (11.1 %), with
-# 4 and 4 1.6 % (9.4 %); uncorrelated with 10 and 10 3.6 % (5.6 %); with 3 seeds at 4 conditions,
-# where each block falls back to its rows' own t, 6.7 % (10.7 %).
-MIN_CORRELATION_DF = 8
-
-
-def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
-        tuple[np.ndarray, np.ndarray]]:
-    """`misfit.chi_square`'s blocks for the rows of `table` (one per condition and response): each
-    condition's rows with the correlation of their responses' seed noise, pooled within conditions over
-    the live `runs` (unshrunk, as Hotelling's T^2 takes it: `misfit.chi_square`); none where fewer than
-    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it."""
-    responses = list(dict.fromkeys(table["response"]))
-    if len(responses) < 2:
-        return []
-    values = runs[responses].apply(pd.to_numeric, errors="coerce")
-    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
-                       else values.mean())
-    # The runs that carry every response, less one mean per condition among them.
-    complete = runs.loc[values.notna().all(axis=1)]
-    within = len(complete) - (complete.groupby(list(conditions)).ngroups if conditions else 1)
-    if within < MIN_CORRELATION_DF:
-        return []
-    corr = spread.corr().reindex(index=responses, columns=responses).to_numpy(dtype=float)
-    corr = np.where(np.isfinite(corr), corr, 0.0)
-    np.fill_diagonal(corr, 1.0)
-    keys = [tuple(float(r[c]) for c in conditions) for _, r in table.iterrows()]
-    blocks = []
-    for key in dict.fromkeys(keys):
-        rows = np.array([i for i, k in enumerate(keys) if k == key])
-        idx = [responses.index(r) for r in table["response"].iloc[rows]]
-        blocks.append((rows, corr[np.ix_(idx, idx)]))
-    return blocks
 
 
 def confirmation_words(confirmed: Mapping[str, Any], alpha: float) -> str:

@@ -203,7 +203,7 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
         alone[rows] = False
         q = float(zb @ np.linalg.solve(np.asarray(corr, dtype=float)[np.ix_(keep, keep)], zb))
         # Over a noise estimated on nu degrees of freedom the block's q is Hotelling's T^2, nu p / (nu - p + 1)
-        # F(p, nu - p + 1), mapped to the chi-square score of the same tail (`loop.response_blocks` measures
+        # F(p, nu - p + 1), mapped to the chi-square score of the same tail (`response_blocks` measures
         # the rates of a right model; summed as independent normal scores, three responses correlated at
         # 0.85 had been rejected at 0.05 in 11.5 % of 1500 synthetic sets).
         if np.isfinite(nu):
@@ -212,6 +212,46 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
     zs = z[alone]
     statistic += float(np.sum((normal_scores(zs, welch[alone]) if small_sample else zs) ** 2))
     return ChiSquare(statistic, dof, int(ok.sum()), float(stats.chi2.sf(statistic, dof)))
+
+
+# Within-condition degrees of freedom below which the live runs' response correlation is too loose to
+# weigh by: the responses are then summed as independent. Measured on a right model (three responses,
+# 3 conditions, 1500 synthetic sets each), rejected at 0.05 with the blocks against summed as independent:
+# correlated at 0.85 with 10 seeds and 10 replicates 5.3 % (11.5 %), with 30 seeds 3.5 % (11.1 %), with
+# 4 and 4 1.6 % (9.4 %); uncorrelated with 10 and 10 3.6 % (5.6 %); with 3 seeds at 4 conditions,
+# where each block falls back to its rows' own t, 6.7 % (10.7 %).
+MIN_CORRELATION_DF = 8
+
+
+def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
+        tuple[np.ndarray, np.ndarray]]:
+    """`chi_square`'s blocks for the rows of `table` (one per condition and response): each
+    condition's rows with the correlation of their responses' seed noise, pooled within conditions over
+    the live `runs` (unshrunk, as Hotelling's T^2 takes it: `chi_square`); none where fewer than
+    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it."""
+    responses = [r for r in dict.fromkeys(table["response"]) if r in runs.columns]
+    if len(responses) < 2:
+        return []
+    values = runs[responses].apply(pd.to_numeric, errors="coerce")
+    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
+                       else values.mean())
+    # The runs that carry every response, less one mean per condition among them.
+    complete = runs.loc[values.notna().all(axis=1)]
+    within = len(complete) - (complete.groupby(list(conditions)).ngroups if conditions else 1)
+    if within < MIN_CORRELATION_DF:
+        return []
+    corr = spread.corr().reindex(index=responses, columns=responses).to_numpy(dtype=float)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    # A response no run gives (a measured one the deck does not write) is left to the rows judged alone.
+    keys = [tuple(float(r[c]) for c in conditions) if r["response"] in responses else None
+            for _, r in table.iterrows()]
+    blocks = []
+    for key in dict.fromkeys(k for k in keys if k is not None):
+        rows = np.array([i for i, k in enumerate(keys) if k == key])
+        idx = [responses.index(r) for r in table["response"].iloc[rows]]
+        blocks.append((rows, corr[np.ix_(idx, idx)]))
+    return blocks
 
 
 def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_parameters: int = 0) -> LackOfFit:
@@ -269,24 +309,40 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
     return out
 
 
+def pooled_variance_of_mean(se2: np.ndarray, df: np.ndarray, groups: Sequence[Any]) -> np.ndarray:
+    """Each row's squared standard error (... x rows, in the response's unit squared) with the variance
+    of one replicate pooled over the sampled rows of its group (finite `df` = n - 1 > 0, weighted by
+    it), over the row's n. Rows of a known noise (`df` inf) or none keep their own. A row's own sd,
+    where its few replicates happen to agree, makes its noise small exactly where its estimate is
+    poorest; pooled over one response (an angle's scatter says nothing of a height's) it is steadier.
+    Measured on a right model (4 levels x 2 responses, 300 measurement sets each), the calibrated chi2
+    rejected at 0.025 in 21.0 % of sets with 2 replicates a condition and 7.3 % with 3 when each row's
+    own sd weighed its Welch degrees of freedom; 1.0 % and 3.3 % pooled."""
+    se2 = np.asarray(se2, dtype=float)
+    out = se2.copy()
+    df = np.asarray(df, dtype=float)
+    names = np.asarray(list(groups))
+    for group in dict.fromkeys(names.tolist()):
+        rows = (names == group) & np.isfinite(df) & (df > 0)
+        if rows.any():
+            var = se2[..., rows] * (df[rows] + 1.0)  # s^2 = se^2 n
+            pooled = (var * df[rows]).sum(axis=-1, keepdims=True) / df[rows].sum()
+            out[..., rows] = pooled / (df[rows] + 1.0)
+    return out
+
+
 def _noise_variance(rows: pd.DataFrame, kind: str, pooled: bool) -> np.ndarray:
     """Squared standard error of one noise ("sim" or "meas") per row: the row's own, or with `pooled`
-    the noise's variance pooled over the rows of the same response (weighted by n - 1; an angle's
-    scatter says nothing of a height's) divided by the row's n. A row without a sampled sd keeps its
+    `pooled_variance_of_mean` over the rows of the same response. A row without a sampled sd keeps its
     own standard error (e.g. a documented sd of n = 1)."""
     se2 = rows[f"{kind}_se"].to_numpy(dtype=float) ** 2
-    sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
-    n = rows[f"{kind}_n"].to_numpy(dtype=float)
-    sampled = np.isfinite(sd) & (n > 1)
     if not pooled:
         return se2
+    sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
+    n = rows[f"{kind}_n"].to_numpy(dtype=float)
+    df = np.where(np.isfinite(sd) & (n > 1), n - 1.0, np.inf)
     responses = rows["response"].to_numpy() if "response" in rows.columns else np.zeros(len(rows))
-    for response in np.unique(responses):
-        pool = sampled & (responses == response)
-        if pool.any():
-            pooled_var = np.sum((n[pool] - 1) * sd[pool] ** 2) / np.sum(n[pool] - 1)
-            se2 = np.where(pool, pooled_var / np.where(n > 0, n, 1.0), se2)
-    return se2
+    return pooled_variance_of_mean(se2, df, responses)
 
 
 def _residual_variance(rows: pd.DataFrame, pooled: bool) -> np.ndarray:
@@ -500,8 +556,10 @@ __all__ = [
     "holm",
     "lack_of_fit",
     "parameter_drift",
+    "pooled_variance_of_mean",
     "reachability",
     "residual_trends",
+    "response_blocks",
     "select",
     "trends_per_response",
 ]

@@ -203,13 +203,17 @@ class Search:
     skipped: dict[str, str] = field(default_factory=dict)  # candidates not judged, and why
     asks: pd.DataFrame = field(default_factory=pd.DataFrame)  # what each candidate calibrates to (`asks_for`)
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)  # parameters measured apart
+    # intervals already profiled, by model (None: the current one): each costs a calibration per end
+    profiled: dict[str | None, dict[str, tuple[float, float]]] = field(default_factory=dict, repr=False)
 
     def intervals(self, name: str | None = None) -> dict[str, tuple[float, float]]:
         """The 68 % profile-likelihood intervals (`fitting.profile_intervals`) of the current model's
         parameters, or (`name`) of a candidate's: path -> (low, high), SI."""
-        cal = self.current.calibration if name is None else self.scored[name].calibration
-        sur = self.surrogates[self.current_label if name is None else name]
-        return profile_intervals(sur, self.observations, cal.values, self.priors)
+        if name not in self.profiled:
+            cal = self.current.calibration if name is None else self.scored[name].calibration
+            sur = self.surrogates[self.current_label if name is None else name]
+            self.profiled[name] = profile_intervals(sur, self.observations, cal.values, self.priors)
+        return self.profiled[name]
 
     @property
     def focus(self) -> str | None:
@@ -274,7 +278,7 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
         n = np.maximum(obs.loc[obs.index[missing], "meas_n"].to_numpy(dtype=float), 1.0)
         obs.loc[obs.index[missing], "meas_sd"] = np.asarray(lent) * np.sqrt(n)
     # The seeds' scatter is estimated on many runs: known, for the degrees of freedom (`fitting.noise_df`),
-    # and no measured scatter to pool with the others (`fitting.pooled_meas_var`).
+    # and no measured scatter to pool with the others (`misfit.pooled_variance_of_mean`).
     obs["noise_lent"] = missing
     zero_rows = missing & np.isfinite(se)
     zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
@@ -395,7 +399,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
                   bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
-                  asks=asks, priors=dict(settings.measured or {}))
+                  asks=asks, priors=dict(settings.measured or {}), profiled={None: bounds} if bounds else {})
 
 
 def range_end_note(values: Mapping[str, float], ranges: Mapping[str, tuple[float, float]],

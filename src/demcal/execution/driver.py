@@ -89,6 +89,12 @@ def _signal_group(pid: int, sig: int) -> None:
         os.killpg(pid, sig)
 
 
+def attempts_made(status: Mapping[str, Any]) -> int:
+    """How many times a run has been tried by the time it has this status: a failure's count, which a
+    run queued again on a cluster carries (`slurm.SlurmBackend`); any other status starts afresh."""
+    return int(status.get("attempt", 0)) if status.get("status") in ("failed", "queued") else 0
+
+
 def wanted(status: Mapping[str, Any], retry_failed: bool = False) -> bool:
     """Whether a run with this status should be (re)run: pending or stale runs always, failed runs
     with `retry_failed`, and once more after a failure from outside (an engine killed by the OS)."""
@@ -193,7 +199,7 @@ def execute(run: RunDir, engine: Engine, *, prepare: Callable[[], None] | None =
         if not wanted(before, retry_failed):
             return before
         stop_stale(run, before, engine.command())
-        attempt = int(before.get("attempt", 0)) + 1 if before.get("status") == "failed" else 1
+        attempt = attempts_made(before) + 1
         if prepare is not None:
             prepare()
         return _run_engine(run, engine, stopper, attempt, job_id or os.environ.get("DEMCAL_JOB_ID"))

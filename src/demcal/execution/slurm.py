@@ -44,8 +44,9 @@ from demcal.core.cluster import (
     parse_time_limit,
 )
 from demcal.errors import DemcalError
+from demcal.execution import driver
 from demcal.execution.driver import log_tail
-from demcal.execution.rundir import RunDir
+from demcal.execution.rundir import Held, RunDir
 from demcal.files import atomic_write
 
 # The mark of an array its demcal cancelled (Ctrl-C), in the log folder: <prefix><array job id>.
@@ -621,9 +622,6 @@ class SlurmBackend:
     def _submit(self, jobs: Sequence[Any], engine: Any, stream: Any) -> dict[str, Any]:
         """Prepare and submit one array; returns its tasks. The folders stay claimed until every task's
         job id is recorded, so nothing else runs them in between (a task waits for the claim)."""
-        from demcal.execution import driver
-        from demcal.execution.rundir import Held
-
         if not jobs:
             return {}
         _raise_fd_limit(len(jobs) + 64)
@@ -636,11 +634,14 @@ class SlurmBackend:
                     if stream is not None:
                         stream.write(f"{held}: left to it\n")
                     continue
+                # The attempts so far go with the run into the queue: preparing clears its status, and a
+                # run whose node failed twice is then a plain failure, not resubmitted for ever.
+                made = driver.attempts_made(job.run.status())
                 job.prepare(engine)
-                mine.append(job)
+                mine.append((job, made))
             if not mine:
                 return {}
-            script, listed = write_array(self.folder, self.resources, [j.run.path for j in mine],
+            script, listed = write_array(self.folder, self.resources, [j.run.path for j, _ in mine],
                                          self.demcal_command)
             try:
                 job_id = submit(script, len(mine), self.resources.throttle)
@@ -651,13 +652,13 @@ class SlurmBackend:
                 raise
             self.arrays[job_id] = len(mine)
             now = time.time()
-            for task, job in enumerate(mine):
+            for task, (job, made) in enumerate(mine):
                 job.run.write_status({"status": "queued", "job_id": f"{job_id}_{task}", "backend": self.name,
-                                      "submitted": now, "host": socket.gethostname()})
+                                      "submitted": now, "host": socket.gethostname(), "attempt": made})
         self.submitted += len(mine)
         if stream is not None:
             stream.write(f"submitted {len(mine)} run(s) as Slurm array {job_id} (script {script})\n")
-        return {f"{job_id}_{t}": j for t, j in enumerate(mine)}
+        return {f"{job_id}_{t}": j for t, (j, _) in enumerate(mine)}
 
     def _collect(self, tasks: dict[str, Any], on_done: Callable[[Any, dict[str, Any]], None], stream: Any,
                  on_tick: Callable[[Sequence[Any]], None] | None) -> None:
