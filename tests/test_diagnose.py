@@ -98,8 +98,9 @@ def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: in
         sim, lab = (truth + rng.multivariate_normal([0.0, 0.0], cov, n) for n in (seeds, replicates))
         runs += [{"run_id": f"{segments}-{k}", "status": "done", "point_index": 0, "replicate": k + 1, "seed": k + 1,
                   "segments": segments, "repose_angle_deg": a, "heap_height_m": h} for k, (a, h) in enumerate(sim)]
+        names = ("repose_angle_deg", "heap_height_m")
         rows += [{"experiment": "repose", "segments": segments, "replicate": k + 1, "response": r, "value": v}
-                 for k, heap in enumerate(lab) for r, v in zip(("repose_angle_deg", "heap_height_m"), heap, strict=True)]
+                 for k, heap in enumerate(lab) for r, v in zip(names, heap, strict=True)]
     return pd.DataFrame(runs), pd.DataFrame(rows)
 
 

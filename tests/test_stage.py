@@ -506,3 +506,27 @@ def test_the_dry_run_states_each_steps_engine_runs(tmp_path: Path) -> None:
                                     ("validate", 2, 2)]
     loose = stage.load_stage(write(tmp_path, text=STAGE.replace("min_factors = 3\nmax_factors = 3", "min_factors = 3")))
     assert planned_runs(loose, 1)[2] == ("response_surface", 15, 6 * 5 * 2 + 3)  # BBD of 3 to 6 factors
+
+
+def test_the_pure_error_counts_the_runs_that_measured_the_response_not_every_run():
+    """A heap too flat for an angle gives none: the point's standard error comes from the angles its
+    other runs gave, and so must the count the pure error multiplies it back by. Counting every run had
+    inflated the pooled sd (here by sqrt(3/2) at the point with one angle missing)."""
+    from demcal.calibration.evaluator import summarise
+    from demcal.calibration.steps import measure, pure_error
+
+    runs = pd.DataFrame({"point": [0, 0, 0, 1, 1, 1], "condition": 0, "seed": [1, 2, 3] * 2,
+                         "run_id": list("abcdef"), "replicate": [1, 2, 3] * 2, "retry": 0,
+                         "angle": [10.0, 12.0, math.nan, 20.0, 22.0, 24.0]})
+    table = summarise(runs, ["angle"])
+    assert list(table["n"]) == [3, 3] and list(table["angle_n"]) == [2, 3]
+
+    class Recorded:  # the two points' runs, as the evaluator summarises them
+        def evaluate(self, points, conditions=None):
+            return table
+
+    data = measure(Recorded(), pd.DataFrame({"x": [0.0, 1.0]}), [doe.Factor("x", 0.0, 1.0)], "angle")
+    assert list(data["n"]) == [2, 3]
+    sd, dof = pure_error(data, "angle")
+    # Point 0: s^2 = 2 on 1 dof; point 1: s^2 = 4 on 2 dof.
+    assert dof == 3 and sd == pytest.approx(math.sqrt((2.0 + 2 * 4.0) / 3))

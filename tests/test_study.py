@@ -180,5 +180,6 @@ def test_a_fraction_given_in_percent_is_named_as_such():
 
     with pytest.raises(DemcalError, match=r"must be < 1 \(got 20\); a fraction in percent\? It is a fraction \(0\.2\)"):
         Field(low=0, high=1, high_open=True).check_scalar(20, "x")
-    with pytest.raises(DemcalError, match=r"\(got 250\)$"):  # no fraction in percent either
-        Field(low=0, high=1, high_open=True).check_scalar(250, "x")
+    for beyond in (250, 1.2):  # no fraction in percent either: 1.2 is a slip past 1, not 1.2 %
+        with pytest.raises(DemcalError, match=rf"\(got {beyond}\)$"):
+            Field(low=0, high=1, high_open=True).check_scalar(beyond, "x")

@@ -231,7 +231,9 @@ def _finite(value: Any) -> bool:
 
 
 def summarise(runs: pd.DataFrame, responses: Sequence[str]) -> pd.DataFrame:
-    """The table of `Evaluator.evaluate` from that of `evaluate_runs`: one row per point x condition."""
+    """The table of `Evaluator.evaluate` from that of `evaluate_runs`: one row per point x condition,
+    with `n` its runs and, per response, the mean, `<response>_se` and `<response>_n` of the values
+    its runs measured."""
     keys = ["point", "condition"]
     per_run = {*responses, "seed", "run_id", "replicate", "retry"}
     rows = []
@@ -240,7 +242,7 @@ def summarise(runs: pd.DataFrame, responses: Sequence[str]) -> pd.DataFrame:
         row["n"] = len(group)
         for name in responses:
             # A value a run could not measure (a heap too flat for an angle) is left out, never averaged.
-            row[name], _, row[f"{name}_se"], _ = sample_stats(group[name])
+            row[name], _, row[f"{name}_se"], row[f"{name}_n"] = sample_stats(group[name])
         row["run_ids"] = ";".join(group["run_id"])
         rows.append(row)
     return pd.DataFrame(rows).drop(columns=keys)

@@ -56,12 +56,15 @@ def measure(ev: PointEvaluator, design: pd.DataFrame, factors: Sequence[doe.Fact
             target: float | None = None, base: Mapping[str, float] | None = None,
             conditions: Any = None) -> pd.DataFrame:
     """The design table (one row per point, factor columns by name) with `response`, `<response>_se`,
-    `n`, `run_ids` and, given a target, `relative_error` and `abs_relative_error_pct`."""
+    `n` (the runs that measured `response`: its standard error's count), `run_ids` and, given a
+    target, `relative_error` and `abs_relative_error_pct`."""
     names = [f.name for f in factors]
     values = ev.evaluate(_points(design, names, base), conditions)
     out = design.reset_index(drop=True).copy()
-    for col in (response, f"{response}_se", "n", "run_ids"):
+    for col in (response, f"{response}_se", "run_ids"):
         out[col] = values[col].to_numpy()
+    # Not the point's runs: one that could not measure this response (a flat heap) adds nothing to it.
+    out["n"] = values[f"{response}_n"].to_numpy()
     return with_target_errors(out, response, target)
 
 

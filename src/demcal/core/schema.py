@@ -107,7 +107,8 @@ class Field:
             if not note and self.unit == "m" and (self.low is None or value / 1000 >= self.low) \
                     and value / 1000 <= self.high:
                 note = f"; a length in mm? It is in m ({value / 1000:.10g} m)"
-            elif not note and self.high == 1 and value <= 100 and (self.low is None or value / 100 >= self.low):
+            # A value just past 1 (a restitution of 1.2) is a slip past the bound, not 1.2 %.
+            elif not note and self.high == 1 and 2 <= value <= 100 and (self.low is None or value / 100 >= self.low):
                 note = f"; a fraction in percent? It is a fraction ({value / 100:.10g})"
             # Ten digits: 1000001 against a bound of 1e6 must not read "(got 1e+06)".
             raise DemcalError(f"{where}: must be {'<' if self.high_open else '<='} {self.high:.10g}{unit} "

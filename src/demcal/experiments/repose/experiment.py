@@ -85,8 +85,8 @@ class ReposeGeometry(TubeGeometry):
         ss, sw = case.contact("stalk", "stalk"), case.contact("stalk", "steel")
         e_stalk, e_steel = youngs_modulus(stalk), youngs_modulus(steel)
         phys = case.physics
-        # The plate gets a steel type of its own only when its friction differs from the cylinder's, so
-        # a deck without the switch is the two-type deck it always was.
+        # The cylinder gets a steel type of its own (3) only when the plate's friction differs from it,
+        # so a deck without the switch is the two-type deck it always was.
         plate_ratio = phys["plate_friction_ratio"]
         n_types = 2 if plate_ratio == 1.0 else 3
 
