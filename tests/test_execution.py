@@ -52,6 +52,27 @@ def test_a_claimed_folder_is_held_for_every_other_executor(tmp_path):
     assert run.holder() is None
 
 
+def test_a_status_file_the_system_cannot_read_stops_rather_than_reruns_the_run(tmp_path, monkeypatch):
+    """An I/O error or a missing permission had read as pending: the run was run again and its result
+    deleted. (The tests run as root, which reads any file, so the error is raised for it.)"""
+    import errno
+    from pathlib import Path
+
+    run = RunDir(tmp_path / "r")
+    run.path.mkdir()
+    run.write_status({"status": "done", "responses": {}})
+    read = Path.read_bytes
+
+    def failing(path):
+        if path.name == "status.json":
+            raise OSError(errno.EIO, "Input/output error")
+        return read(path)
+
+    monkeypatch.setattr(Path, "read_bytes", failing)
+    with pytest.raises(DemcalError, match=r"status\.json: cannot be read \(Input/output error\)"):
+        run.status()
+
+
 @pytest.mark.parametrize("text", ['["done"]', '{"status": "exploded"}', "{not json", "", '"done"', "\x00\xff"])
 def test_a_status_file_that_is_not_a_status_counts_as_pending(tmp_path, text):
     run = RunDir(tmp_path / "r")

@@ -135,6 +135,15 @@ def atomic_write(path: Path, data: str | bytes) -> None:
         raise
 
 
+def write_figure(fig: Any, path: Path, **savefig: Any) -> Path:
+    """A matplotlib figure as a PNG at `path`, written as `atomic_write` writes (a crash mid-render
+    leaves the old image, never half of one); `savefig` are the options of `Figure.savefig`."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", **savefig)
+    atomic_write(path, buffer.getvalue())
+    return path
+
+
 def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
     """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
     if out_dir.exists() and not out_dir.is_dir():

@@ -195,6 +195,11 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["power.csv"], detect.to_csv(index=False))
     surfaces = pd.concat([s.table().assign(model=name) for name, s in found.surrogates.items()], ignore_index=True)
     atomic_write(paths["surrogates.csv"], surfaces.to_csv(index=False))
+    # The figures before verdict.json and misfit.json: those mark the folder complete for the page.
+    after = found.scored[focus].calibration.residuals if focus else None
+    plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
+                         paths["residuals.png"])
+    plots.plot_power(detect, paths["power.png"])
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
     notes["recorded"] = sims.attrs.get("recorded_note", "")
@@ -239,10 +244,6 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["misfit.json"], json.dumps(json_ready(misfit), indent=2, allow_nan=False) + "\n")
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words, notes,
                                                    intervals, units, min_delta_aicc))
-    after = found.scored[focus].calibration.residuals if focus else None
-    plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
-                         paths["residuals.png"])
-    plots.plot_power(detect, paths["power.png"])
     return paths
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.diagnosis import power
+from demcal.files import write_figure
 
 
 def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, best: str | None,
@@ -59,7 +60,7 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
         bottom.set_ylabel("z (normal score of (sim - meas) / noise)" if z == "z_normal" else "z = (sim - meas) / noise")
         bottom.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -108,7 +109,7 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
         ax.set_ylabel("probability its misfit is seen")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -161,7 +162,7 @@ def plot_ladder(ladder: pd.DataFrame, before: pd.DataFrame | None, after: pd.Dat
         ax.set_title(f"{response}: first and last rung")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -198,7 +199,7 @@ def plot_comparison(comparison: pd.DataFrame, conditions: Sequence[str], path: P
             for ax in (top, bottom):
                 ax.set_xticks(x)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -86,13 +86,18 @@ class RunDir:
 
     def status(self) -> dict[str, Any]:
         """Contents of status.json; {'status': 'pending'} for a prepared or unknown run, and for a
-        status file that is not a status (then with a reason): such a run is simply run again."""
+        status file that is not a status (then with a reason): such a run is simply run again. A file
+        the system cannot read (no permission, an I/O error) is a DemcalError: a finished run behind it
+        must not be run again, and its result deleted."""
         try:
             data = json.loads((self.path / "status.json").read_bytes())
         except (FileNotFoundError, NotADirectoryError):
             return {"status": "pending"}
-        except (ValueError, OSError):
+        except ValueError:
             return {"status": "pending", "reason": "unreadable status.json"}
+        except OSError as err:
+            raise DemcalError(f"{self.path / 'status.json'}: cannot be read ({err.strerror or err}); "
+                              "fix its permissions or the file system and run again") from None
         if not isinstance(data, dict) or data.get("status") not in STATES:
             return {"status": "pending", "reason": "unreadable status.json"}
         return data

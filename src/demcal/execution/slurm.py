@@ -156,9 +156,9 @@ def write_array(folder: Path, resources: ClusterResources, run_dirs: Sequence[Pa
     list_file = folder / f"{name}.runs"
     write_task_list(list_file, run_dirs)
     script = folder / f"{name}.sbatch"
-    script.write_text(array_script(resources, list_file, len(run_dirs),
-                                   demcal_command or default_demcal_command(), job_name=job_name,
-                                   log_dir=folder))
+    atomic_write(script, array_script(resources, list_file, len(run_dirs),
+                                      demcal_command or default_demcal_command(), job_name=job_name,
+                                      log_dir=folder))
     return script, list_file
 
 

@@ -33,7 +33,7 @@ from demcal.core.schema import parameter_fields
 from demcal.doe import plots
 from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
-from demcal.files import atomic_write, read_csv_table, read_json_object
+from demcal.files import atomic_write, read_csv_table, read_json_object, write_figure
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
@@ -162,8 +162,7 @@ def _table(frame: pd.DataFrame) -> Table:
 
 def _save(fig: MplFigure, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    return write_figure(fig, path, dpi=110)
 
 
 def path_figure(view: StageView, out: Path) -> Figure | None:

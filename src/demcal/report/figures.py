@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.core.samples import sample_stats
+from demcal.files import write_figure
 from demcal.report.data import Group, ReportData
 
 
@@ -76,7 +77,7 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
         fig.tight_layout()
         path = out / "measured-vs-simulated.png"
         out.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, format="png")
+        write_figure(fig, path)
     finally:
         plt.close(fig)
     return Figure(path, "Measured and simulated means per condition with their standard errors (over the "

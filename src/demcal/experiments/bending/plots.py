@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from demcal.experiments.bending.force_curve import CurveError, linear_fit
+from demcal.files import write_figure
 
 
 def plot_force_curve(deflection: np.ndarray, force: np.ndarray, target: float, path: str | Path, *,
@@ -37,7 +38,7 @@ def plot_force_curve(deflection: np.ndarray, force: np.ndarray, target: float, p
         ax.set_title(title, fontsize=9)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(out)
+        write_figure(fig, out)
     finally:
         plt.close(fig)
     return out

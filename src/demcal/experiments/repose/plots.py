@@ -14,6 +14,7 @@ import numpy as np
 
 from demcal.errors import DemcalError
 from demcal.experiments.repose.heap import ReposeResult
+from demcal.files import write_figure
 
 if TYPE_CHECKING:  # matplotlib loads only when a figure is drawn (`_pyplot`)
     from matplotlib.axes import Axes
@@ -34,7 +35,7 @@ def _pyplot():
 def _save(fig: Figure, out: Path) -> Path:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, format="png")
+        write_figure(fig, out)
     except OSError as err:
         raise DemcalError(f"cannot write plot {out}: {err.strerror or err}") from err
     return out
