@@ -238,6 +238,11 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
     with pytest.raises(DemcalError, match=r"calibration.csv line 2 value: not a number \('abc'\); run .*stage.toml "
                                           r"again"):
         run(second, tmp_path)
+    # The line is the file's own, blank lines counted (a count of rows had said line 2 here).
+    lines = table.read_text().splitlines()
+    table.write_text("\n".join([lines[0], "", *lines[1:]]) + "\n")
+    with pytest.raises(DemcalError, match=r"calibration.csv line 3 value: not a number"):
+        run(second, tmp_path)
 
 
 @pytest.mark.parametrize(("edit", "match"), [

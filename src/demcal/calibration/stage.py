@@ -369,7 +369,8 @@ def _units(study: Study) -> dict[str, str]:
 def inherited(cfg: StageConfig, study: Study, root: Path,
               missing_ok: bool = False) -> tuple[dict[str, float], list[str], list[str]]:
     """The values of earlier stages' calibration.csv that are parameters of this study and not factors
-    of this stage, the names skipped (parameters of another experiment), and, with `missing_ok` (a dry
+    of this stage, the names skipped (parameters of another experiment, and this stage's own factors,
+    which it calibrates afresh), and, with `missing_ok` (a dry
     run), what to run for each earlier result not there yet; without it a missing one is an error."""
     fields = parameter_fields(study.spec)
     mine = {f.name for f in cfg.factors}
@@ -394,7 +395,7 @@ def inherited(cfg: StageConfig, study: Study, root: Path,
         if not {"name", "value"} <= set(table.columns):
             raise DemcalError(f"{file}: a calibration table has columns name, value, unit (got "
                               f"{', '.join(map(str, table.columns))}); run {use.stage} again to write it")
-        for line, row in zip(range(2, len(table) + 2), table.itertuples(index=False), strict=True):
+        for line, row in zip(table.index, table.itertuples(index=False), strict=True):  # the file's lines
             name = str(row.name)
             if name in fields and name not in mine:
                 try:

@@ -119,21 +119,18 @@ def _one_response(comparison: pd.DataFrame, response: str | None, what: str) -> 
 
 
 def _welch_dof(comparison: pd.DataFrame) -> np.ndarray:
-    """Welch-Satterthwaite degrees of freedom of each row's combined standard error (inf when no
-    standard error is estimated from a sample). The ratio of the two noises is taken from their sd
-    pooled over the rows (as in `_residual_variance`), since the Welch formula on one row's own sd
+    """Welch-Satterthwaite degrees of freedom (`welch_df`) of each row's combined standard error (inf
+    when no standard error is estimated from a sample). The ratio of the two noises is taken from their
+    sd pooled over the rows (as in `_residual_variance`), since the Welch formula on one row's own sd
     understates the degrees of freedom and so overcorrects."""
-    num = np.zeros(len(comparison))
-    den = np.zeros(len(comparison))
+    var, df = {}, {}
     for kind in ("sim", "meas"):
         v = _noise_variance(comparison, kind, pooled=True)
         n = comparison[f"{kind}_n"].to_numpy(dtype=float)
-        num += np.where(np.isfinite(v), v, 0.0)
         sd = comparison[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in comparison else np.full(len(n), np.nan)
-        sampled = np.isfinite(v) & np.isfinite(sd) & (n > 1)
-        den += np.where(sampled, v**2 / np.where(n > 1, n - 1, 1.0), 0.0)  # else the se is taken as known
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(den > 0, num**2 / den, np.inf)
+        var[kind] = np.where(np.isfinite(v), v, 0.0)
+        df[kind] = np.where(np.isfinite(v) & np.isfinite(sd) & (n > 1), n - 1.0, np.inf)  # else taken as known
+    return welch_df(var["meas"], df["meas"], var["sim"], df["sim"])
 
 
 # Degrees of freedom from which a noise estimate counts as known.

@@ -27,7 +27,7 @@ from demcal.experiments.repose.rig import (
     TubeGeometry,
     final_snapshot,
     heap_settings,
-    measure_snapshot,
+    measure_final_snapshot,
     segment_volume,
     sphere_centres,
 )
@@ -241,4 +241,4 @@ def run_heap_settings(run_dir: Path) -> tuple[dict[str, Any], int]:
 def measure_final_heap(run_dir: Path) -> ReposeResult:
     """The repose measurement of a run's final heap with the run's own settings; FlankNotMeasurable when
     the heap stands but carries no angle, RunFailed when there is no heap to measure."""
-    return measure_snapshot(final_snapshot(run_dir), run_heap_settings(run_dir)[0])
+    return measure_final_snapshot(final_snapshot(run_dir), run_heap_settings(run_dir)[0])

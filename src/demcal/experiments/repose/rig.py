@@ -23,7 +23,7 @@ from demcal.core.physics import youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.study import Case, read_case
 from demcal.engine import deck, meshes
-from demcal.engine.dump import read_dump
+from demcal.engine.dump import Snapshot, read_dump
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed, last_thermo_step, log_count, log_value, read_messages
 from demcal.experiments.repose.heap import (
@@ -32,7 +32,7 @@ from demcal.experiments.repose.heap import (
     ReposeResult,
     default_settings,
     heap_moments,
-    measure_repose,
+    measure_snapshot,
 )
 from demcal.experiments.repose.plots import plot_heap_profile
 
@@ -331,7 +331,7 @@ class CylinderLifting(Experiment):
     def plot(self, run_dir: Path, path: Path, title: str) -> None:
         segments = self.geometry(read_case(Path(run_dir) / "params.json")).segments
         try:
-            heap = measure_snapshot(final_snapshot(run_dir), heap_settings(segments))
+            heap = measure_final_snapshot(final_snapshot(run_dir), heap_settings(segments))
         except FlankNotMeasurable:
             raise RunFailed("no heap profile to plot: the heap is too small or flat to carry an angle") from None
         plot_heap_profile(heap, path, title=title)
@@ -350,18 +350,19 @@ def heap_settings(segments: int) -> dict[str, Any]:
     return {**default_settings(), "n_sectors": heap_sectors(segments)}
 
 
-def measure_snapshot(snap: Any, settings: dict[str, Any]) -> ReposeResult:
-    """The repose measurement of a read dump snapshot (x, y, z, radius in m) with the heap settings of
-    its size; FlankNotMeasurable for a heap without an angle, RunFailed when there is no heap."""
+def measure_final_snapshot(snap: Snapshot, settings: dict[str, Any]) -> ReposeResult:
+    """The repose measurement of a run's final snapshot (x, y, z, radius in m) with the heap settings
+    of its size, its timestep and source kept; FlankNotMeasurable for a heap without an angle,
+    RunFailed when there is no heap."""
     try:
-        return measure_repose(snap["x"], snap["y"], snap["z"], snap["radius"], **settings)
+        return measure_snapshot(snap, **settings)
     except FlankNotMeasurable as flat:
         raise flat from None
     except DemcalError as err:
         raise RunFailed(f"no measurable heap: {err}") from None
 
 
-def final_snapshot(run_dir: Path) -> Any:
+def final_snapshot(run_dir: Path) -> Snapshot:
     """The final heap of a run (its final.dump); RunFailed when there is none to read."""
     try:
         return read_dump(Path(run_dir) / "final.dump")
@@ -369,13 +370,13 @@ def final_snapshot(run_dir: Path) -> Any:
         raise RunFailed(f"no measurable heap: {err}") from None
 
 
-def measured_heap(snap: Any, settings: dict[str, Any]) -> tuple[ReposeResult | None, dict[str, float]]:
+def measured_heap(snap: Snapshot, settings: dict[str, Any]) -> tuple[ReposeResult | None, dict[str, float]]:
     """The measurement of a final heap and its responses (`heap_responses`, `angle_measured` 1). A heap
     too small or flat to carry an angle is a measurement failure of the angle, not a run failure: the
     measurement is None, the angle and base radius NaN (left out, never averaged in), the height counts
     and `angle_measured` is 0. RunFailed when there is no heap at all."""
     try:
-        heap = measure_snapshot(snap, settings)
+        heap = measure_final_snapshot(snap, settings)
     except FlankNotMeasurable as flat:
         return None, {"repose_angle_deg": math.nan, "repose_angle_sd_deg": math.nan, "heap_height_m": flat.height_m,
                       "base_radius_m": math.nan, "fit_r2": math.nan, "sectors_used": 0,
