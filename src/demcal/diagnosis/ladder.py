@@ -21,7 +21,7 @@ import pandas as pd
 
 from demcal.diagnosis.fitting import Calibration
 from demcal.errors import DemcalError
-from demcal.files import atomic_write, read_text_file
+from demcal.files import atomic_write, read_csv_table, read_text_file
 
 LADDER_COLUMNS = ["rung", "model", "effects", "parameters", "chi2", "dof", "chi2_per_dof", "p_value",
                   "held_out_rmse_z", "noise_z", "engine_runs", "confirmed_chi2", "confirmed_dof", "confirmed_p",
@@ -58,11 +58,14 @@ def write_model(base: Path, effects: Sequence[str]) -> Path:
 
 
 def read_ladder(base: Path) -> pd.DataFrame:
-    """The study's ladder.csv, one row per rung (empty when none is written yet)."""
+    """The study's ladder.csv, one row per rung (empty when none is written yet); DemcalError naming a
+    damaged file. A model, its effects and the measurements' fingerprint stay text (an effect or a
+    fingerprint of digits only is not a number)."""
     path = base / "ladder.csv"
     if not path.exists():
         return pd.DataFrame(columns=LADDER_COLUMNS)
-    return pd.read_csv(path, keep_default_na=True)
+    read_csv_table(path, "ladder")
+    return pd.read_csv(path, dtype={"model": str, "effects": str, "measurements": str})
 
 
 def rung_row(rung: int, model: str, effects: Sequence[str], cal: Calibration, held_out_rmse: float,

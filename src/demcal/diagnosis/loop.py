@@ -167,7 +167,7 @@ def read_simulations(root: Path) -> pd.DataFrame:
     if not path.exists():
         raise DemcalError(f"{path} not found: run `demcal diagnose STUDY --runs-dir {root.parent}` (without "
                           "--no-run) first, which runs the designs, or give a recorded table with --simulations FILE")
-    return pd.read_csv(path, dtype={"run_id": str})
+    return read_recorded(path)
 
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,

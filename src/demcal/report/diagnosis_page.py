@@ -14,7 +14,7 @@ import pandas as pd
 
 from demcal import __version__
 from demcal.core.study import Study
-from demcal.diagnosis.ladder import fingerprint, read_model
+from demcal.diagnosis.ladder import fingerprint, read_ladder, read_model
 from demcal.diagnosis.loop import measured
 from demcal.diagnosis.simulations import BASE
 from demcal.errors import DemcalError
@@ -47,7 +47,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     misfit = read_json_object(folder / "misfit.json", "misfit record")
     residuals = _csv(folder / "residuals.csv")
     candidates = _csv(folder / "candidates.csv").rename(columns=lambda c: c.replace("value:", ""))
-    ladder = _csv(base / "ladder.csv")
+    ladder = read_ladder(base)
     if len(ladder):
         ladder["effects"] = ladder["effects"].fillna("none")
         # Each rung's parameters to 4 significant figures, as the page's other tables, not its raw JSON.

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -65,8 +66,9 @@ def ring_chord(radius: float, count: int) -> float:
     return 2.0 * radius * math.sin(math.pi / count)
 
 
-def diagonal_spring(stiffness: BondStiffness, ring_spacing: float, chord: float) -> float:
-    """Spring constant (N/m) of one diagonal so that the X of two carries k_t A_b of shear."""
+def diagonal_spring(stiffness: BondStiffness, ring_spacing: float, chord: Any) -> Any:
+    """Spring constant (N/m) of one diagonal so that the X of two carries k_t A_b of shear; `chord`
+    (m) a number or an array of one per diagonal."""
     d2 = ring_spacing**2 + chord**2
     return stiffness.tangential * stiffness.area * d2 / (2.0 * chord**2)
 
@@ -78,8 +80,7 @@ def spring_constants(stalk: Stalk, stiffness: BondStiffness) -> np.ndarray:
     if len(diag):
         lay = stalk.layer[stalk.bonds[diag, 0]]
         chords = np.array([ring_chord(*stalk.layers[i]) for i in range(len(stalk.layers))])
-        d2 = stalk.ring_spacing**2 + chords[lay] ** 2
-        k[diag] = stiffness.tangential * stiffness.area * d2 / (2.0 * chords[lay] ** 2)
+        k[diag] = diagonal_spring(stiffness, stalk.ring_spacing, chords[lay])
     return k
 
 

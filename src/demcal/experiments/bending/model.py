@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from demcal.core.physics import rayleigh_time, youngs_modulus
 from demcal.errors import DemcalError
 from demcal.experiments.bending.beam import EquivalentBeam, equivalent_beam
 from demcal.experiments.bending.bond_stiffness import BondStiffness, BondType, bond_types, spring_constants
@@ -64,7 +65,8 @@ class Material:
 
     @property
     def youngs_modulus(self) -> float:
-        return 2.0 * self.shear_modulus * (1.0 + self.poisson)
+        """Young's modulus (Pa) from G and nu (`core.physics.youngs_modulus`)."""
+        return youngs_modulus({"shear_modulus": self.shear_modulus, "poisson_ratio": self.poisson})
 
 
 @dataclass(frozen=True)
@@ -137,12 +139,6 @@ def hertz_overlap(force: float, radius: float, e_star: float) -> float:
     return (9.0 * force**2 / (16.0 * radius * e_star**2)) ** (1.0 / 3.0)
 
 
-def rayleigh_time(radius: float, density: float, material: Material) -> float:
-    """Rayleigh time (s) of a particle: pi r sqrt(rho / G) / (0.1631 nu + 0.8766)."""
-    nu = material.poisson
-    return math.pi * radius * math.sqrt(density / material.shear_modulus) / (0.1631 * nu + 0.8766)
-
-
 class BendingRun:
     """The derived set-up of one run; see the module docstring for the choices."""
 
@@ -187,7 +183,7 @@ class BendingRun:
         self.k_contact = 1.5 * f_stop / overlap
         omega_max = math.sqrt(2.0 * (float(k_sum.max()) + self.k_contact) / self.particle_mass)
         self.dt_bound = 2.0 / omega_max
-        self.dt_rayleigh = rayleigh_time(r, self.density, m.stalk_material)
+        self.dt_rayleigh = rayleigh_time(r, self.density, m.stalk_material.shear_modulus, m.stalk_material.poisson)
         self.timestep = nm.timestep_fraction * self.dt_bound
         self.gamma = 2.0 * nm.damping_ratio * (2.0 * math.pi * self.f1) * self.particle_mass
 
