@@ -223,6 +223,13 @@ def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat
             base = sims[sims["model"] == "base"]
             holed = sims.drop(base.index[np.isclose(base[path], 0.3)])
             assert sorted(model_runs(holed, settings, study, [])[path].unique()) == [0.1, 0.5]
+            # ... and said: its surfaces lose a degree, which had changed the calibration without a word.
+            from demcal.diagnosis.search import holes_note, surrogate
+
+            assert holes_note({"base": surrogate(sims, settings, study, [], None)}) == ""
+            note = holes_note({"base": surrogate(holed, settings, study, [], None)})
+            assert ("fitted around design points the simulations hold no run at" in note
+                    and "model base: 1 design point(s) without a run (first: " + path + " = 0.3)" in note)
 
 
 @pytest.mark.parametrize(("old", "new", "message"), [

@@ -235,9 +235,9 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
     # Which of the two tests saw the misfit, in words, so that a verdict beside a chi2 within noise says why.
     details["misfit_by"] = "" if fits else (
         f"chi2 {cal.chi2:.3g} on {cal.dof} dof, p = {cal.p_value:.2g} < {at_global:.3g}" if not global_fits else
-        f"a candidate improves the fit beyond chance: likelihood ratio p = {focused:.2g} (corrected for {tested} "
-        f"candidates) < {at_focused:.3g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone is within noise "
-        f"(p = {cal.p_value:.2g})")
+        f"the candidates' focused test, one improving the fit beyond chance: likelihood ratio p = {focused:.2g} "
+        f"(corrected for {tested} candidates) < {at_focused:.3g}, where chi2 {cal.chi2:.3g} on {cal.dof} dof alone "
+        f"is within noise (p = {cal.p_value:.2g})")
     if not varied and top is not None:
         # One level of every condition: any candidate fits as well as the base model does, so whether an
         # effect is missing cannot be told from a parameter still to tune.
@@ -287,7 +287,9 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
             # runner-up would part from the winner, so that one more series can confirm the naming.
             confirm = (f"; to confirm it against the runner-up, {runner} ({second['aicc'] - top['aicc']:.3g} "
                        f"behind in AICc): {_where(separation, suggest)}" if runner and (separation or suggest) else "")
+            # Which test rejected the current model goes first: beside a chi2 within noise, the focused one.
             return Verdict("effect", str(top["effect"]), runner, suggest if confirm else [],
+                           f"misfit by {details['misfit_by']}; "
                            f"the missing effect is {top['effect']}: delta AICc {top['delta_aicc']:.3g}, held-out "
                            f"error {top['held_out_rmse_z']:.3g} (z units), chi2 {best_fit.chi2:.3g} on "
                            f"{best_fit.dof} dof with it{confirm}", details)

@@ -175,6 +175,7 @@ def model_runs(sims: pd.DataFrame, settings: Settings, study: Study, effects: Se
                           f"{foreign} run(s) at other points (first missing: {first}): the table was recorded "
                           "with another design, so set the [diagnosis] parameters, levels and effect ranges it was "
                           "recorded with, or run this design with `demcal diagnose` without --simulations")
+    out.attrs["holes"] = missing
     return out
 
 
@@ -183,8 +184,22 @@ def surrogate(sims: pd.DataFrame, settings: Settings, study: Study, effects: Seq
     """The quadratic surrogate of a model version (the study's parameters and `effects`') fitted on its
     runs in `sims`, with the seed noise `noise` (None: pooled from these runs)."""
     runs = model_runs(sims, settings, study, effects)
-    return Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
-                           noise=noise, deterministic=EXPERIMENTS[study.experiment].deterministic)
+    sur = Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
+                          noise=noise, deterministic=EXPERIMENTS[study.experiment].deterministic)
+    sur.holes = list(runs.attrs.get("holes", []))
+    return sur
+
+
+def holes_note(surrogates: Mapping[str, Surrogate]) -> str:
+    """Which model versions' surfaces were fitted around design points without a run, in words ("" when
+    none was): a point whose every run failed, or a recorded table made with fewer levels."""
+    words = [f"model {name}: {len(sur.holes)} design point(s) without a run (first: "
+             + ", ".join(f"{k} = {v:.6g}" for k, v in sur.holes[0].items()) + ")"
+             for name, sur in surrogates.items() if sur.holes]
+    return ("the surfaces are fitted around design points the simulations hold no run at, "
+            "which lowers the degree they can take (" + "; ".join(words) + "): rerun the design "
+            "(`demcal diagnose` without --no-run), or set the [diagnosis] levels a recorded table was made with"
+            if words else "")
 
 
 @dataclass
@@ -396,6 +411,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     asks = asks_for(scored, settings.candidates, study, settings.measured)
     verdict = cand.verdict(current_scored, table, study.varied_conditions, settings.alpha, suggest, separation,
                            top.calibration if top else None, asks)
+    note = "; ".join(n for n in (note, holes_note(surrogates)) if n)
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
                   bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,

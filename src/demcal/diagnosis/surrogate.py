@@ -54,6 +54,8 @@ class Surrogate:
     fits: dict[tuple[tuple[float, ...], str], _Fit] = field(default_factory=dict)
     # condition -> correlation of the responses' seed noise (order of `responses`)
     correlation: dict[tuple[float, ...], np.ndarray] = field(default_factory=dict)
+    # the design points (parameter path -> value, SI) with no run to fit on: the surfaces go around them
+    holes: list[dict[str, float]] = field(default_factory=list)
 
     def coded(self, values: np.ndarray) -> np.ndarray:
         """Parameter values (SI, ... x parameters) in coded units: -1 at each range's low end, +1 at its high."""
