@@ -479,3 +479,8 @@ def test_a_recorded_table_of_another_rig_or_unchecked_is_said_on_the_summary_and
     assert main(["diagnose", str(wide), *args, "--runs-dir", str(tmp_path / "runs")]) == 0
     assert "was not checked against this study (no LIGGGHTS here to render its run ids)" in \
         (base / "summary.md").read_text()
+    # The page rendered again without --measurements still names the file the verdict judged (it had
+    # read "measurements -").
+    capsys.readouterr()
+    assert main(["report", str(wide), "--runs-dir", str(tmp_path / "runs")]) == 0
+    assert "measurements cohesion-heap-size-measurements.csv;" in (base / "report.html").read_text()

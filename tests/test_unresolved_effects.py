@@ -235,6 +235,10 @@ def test_measurements_without_a_scatter_borrow_the_seed_noise_and_a_deterministi
     assert noise_df(filled.drop(columns="noise_lent"), [noisy.fits[((), "f")]] * 2)[0].tolist() == [np.inf, 3.0]
     assert "1 measurement(s) give no scatter (no sd; f)" in note
     assert "1 measurement(s) give a standard deviation of 0, which no repeated test gives (f)" in note
+    # Each asks for its own mend (the replicates that agree had been asked for replicates).
+    assert note.endswith("to judge the fit properly, give the tests' sd (or one row per replicate, and two or "
+                         "more replicates) and check that those replicates are the tests' own values, not one "
+                         "value copied")
     # A deterministic deck (bending) has no seed noise to lend: every residual would be infinite.
     exact = Surrogate().fit(runs.groupby("k", as_index=False).mean(), {"k": (1.0, 3.0)}, [], ["f"],
                             deterministic=True)

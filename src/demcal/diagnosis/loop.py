@@ -211,6 +211,8 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
                "reason": v.reason, "model": found.current_label, "noise_note": found.noise_note,
                # which measurements were judged (`ladder.fingerprint`): add-effect best/top acts on them only
                "measurements": measurements,
+               # and the file they were read from, by name, for a page rendered without --measurements
+               "measurements_file": Path(str(found.observations.attrs.get("source", ""))).name,
                # responses whose every measurement is 10x or a sign off the simulated ones (`_unit_suspects`)
                "check_units": units,
                # candidates left out, and why (`Search.skipped`)

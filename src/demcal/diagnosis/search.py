@@ -301,8 +301,12 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
             f"{_which(obs[missing & ~zero_rows], study.spec, sur.conditions)})" if blank else "",
             f"{zero} measurement(s) give a standard deviation of 0, which no repeated test gives "
             f"({_which(obs[zero_rows], study.spec, sur.conditions)})" if zero else ""]
+    # What to mend differs: a missing sd is given; replicates that agree to every digit are checked (one
+    # value copied down a column, more often than a scatter of none).
+    advice = [("give the tests' sd (or one row per replicate, and two or more replicates)" if blank else ""),
+              ("check that those replicates are the tests' own values, not one value copied" if zero else "")]
     return obs, (" and ".join(w for w in said if w) + ": their noise is taken as the simulation's seed scatter; "
-                 "give the tests' sd (or one row per replicate, and two or more replicates) to judge the fit properly")
+                 "to judge the fit properly, " + " and ".join(a for a in advice if a))
 
 
 def all_noise(sims: pd.DataFrame, study: Study, settings: Settings, effects: Sequence[Effect]) -> SeedNoise:

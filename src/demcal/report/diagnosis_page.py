@@ -79,7 +79,8 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     context: dict[str, Any] = {
         "study": {"name": study.name, "experiment": study.experiment, "description": study.description,
                   "file": study.path.name},
-        "measurements": (measurements or study.measurements or Path("-")).name,
+        # Named as given, else as the study names them, else as the diagnosis read them.
+        "measurements": (measurements or study.measurements or Path(verdict.get("measurements_file") or "-")).name,
         # The verdict is of the last diagnosis's measurements, which an add-effect on others does not redo.
         "other_measurements": bool(verdict.get("measurements")) and bool(measurements or study.measurements)
                               and verdict["measurements"] != fingerprint(measured(study, measurements)),
