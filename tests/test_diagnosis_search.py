@@ -487,7 +487,8 @@ def test_an_unexplained_verdict_says_which_test_saw_the_misfit():
     assert v.status == "unexplained"
     # Bonferroni over the three tests (the global chi2 and two candidates): the focused p at 2 x 0.05 / 3.
     assert ("misfit by the candidates' focused test, one improving the fit beyond chance: likelihood ratio "
-            "p = 0.008 (corrected for 2 candidates) < 0.0333, where chi2 4 on 2 dof alone is within noise (p = 0.14)") in v.reason
+            "p = 0.008 (corrected for 2 candidates) < 0.0333, where chi2 4 on 2 dof alone is within noise "
+            "(p = 0.14)") in v.reason
     assert v.details["levels"] == pytest.approx({"global": 0.05 / 3, "focused": 0.1 / 3})
     assert v.details["focused_p"] == pytest.approx(0.008)
     # Where the global test rejects, the reason says so.
