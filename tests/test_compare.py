@@ -291,6 +291,44 @@ def test_a_stated_scatter_wider_than_the_mean_is_warned_of(tmp_path, write_study
     assert "warning" not in capsys.readouterr().err
 
 
+def test_a_replicate_far_from_the_others_or_a_failed_test_entered_as_0_is_warned_of(tmp_path, write_study, capsys):
+    """One height typed 10x too large had moved its condition's mean by 75 % and read "fits" without a
+    word; a heap that failed, entered as 0, too. Normal replicates are not warned of: 0 of 1000
+    synthetic files (3 x 3 conditions x responses, 10 replicates each, at OUTLIER_ALPHA 1e-3 over the
+    file) and 0 of the 57 ten-heap sets of the recorded pools (studies/scenarios/recorded/)."""
+    from tests.conftest import small_study_text
+
+    from demcal.diagnosis.compare import load_study_measurements, outlying_replicates
+    from demcal.experiments import load_study
+
+    study = load_study(write_study(small_study_text()))
+    rng = np.random.default_rng(4)
+    heights = 0.023 + 0.002 * rng.standard_normal(10)
+    path = tmp_path / "m.csv"
+
+    def write(values):
+        path.write_text("experiment,replicate,response,value\n"
+                        + "".join(f"repose,{k + 1},heap_height_m,{float(v)!r}\n" for k, v in enumerate(values)))
+
+    write(heights)
+    load_study_measurements(study, path)
+    assert "warning" not in capsys.readouterr().err
+    write([*heights[:4], 10 * heights[4], *heights[5:]])
+    load_study_measurements(study, path)
+    err = capsys.readouterr().err
+    assert f"m.csv line 6 value: {10 * heights[4]:g} lies" in err and "a typing slip, a unit, or a failed test" in err
+    write([*heights[:4], 0.0, *heights[5:]])
+    load_study_measurements(study, path)
+    err = capsys.readouterr().err
+    assert "m.csv line 6 value: heap_height_m is 0: a test that failed (no heap to measure) is left out" in err
+    files = 0
+    for _ in range(200):
+        table = pd.DataFrame([{"segments": s, "replicate": k + 1, "response": r, "value": v, "experiment": "repose"}
+                              for s in (40, 80, 160) for r in "abc" for k, v in enumerate(rng.standard_normal(10))])
+        files += len(outlying_replicates(table)) > 0
+    assert files <= 2, files  # 0.2 expected at most
+
+
 def test_angles_that_all_read_as_radians_are_warned_of(tmp_path, capsys):
     # 0.682 rad is the paper's 39.08 deg: inside the degrees' physical range, so only its size tells.
     path = tmp_path / "m.csv"

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from demcal.core.samples import sample_stats
 from demcal.core.study import Study
@@ -168,7 +169,63 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
                                f"{path} line {line} {c}")
     if table.attrs.get("form") == "summary":
         _check_spread(Path(path), table, spec.response_limits)
+    else:
+        _check_outliers(Path(path), table, spec.response_limits)
     return table
+
+
+# Level of the test of each replicate against the others of its condition, Bonferroni over the file's
+# replicates: a file of normal replicates is warned of once in a thousand.
+OUTLIER_ALPHA = 1e-3
+
+
+def outlying_replicates(table: pd.DataFrame, alpha: float = OUTLIER_ALPHA) -> pd.DataFrame:
+    """The replicates (one row per replicate, `value`) that lie beyond the others of their condition and
+    response: each against the mean and sd of the other n - 1 (n >= 4), t = (x - m) / (s sqrt(1 + 1 /
+    (n - 1))) on n - 2 degrees of freedom, two-sided, at `alpha` over every replicate tested. Their
+    lines (the index), response, value, the others' mean and sd, and t."""
+    conds = measurement_conditions(table)
+    found, tested = [], 0
+    for _, group in table.groupby([*conds, "response"], sort=False):
+        values = group["value"].to_numpy(dtype=float)
+        n = len(values)
+        if n < 4:
+            continue
+        tested += n
+        for i, line in enumerate(group.index):
+            others = np.delete(values, i)
+            sd = float(others.std(ddof=1))
+            mean = float(others.mean())
+            if sd > 0:
+                found.append({"line": line, "response": group.at[line, "response"], "value": values[i],
+                              "others_mean": mean, "others_sd": sd, "n": n,
+                              "t": (values[i] - mean) / (sd * math.sqrt(1.0 + 1.0 / (n - 1)))})
+    out = pd.DataFrame(found, columns=["line", "response", "value", "others_mean", "others_sd", "n", "t"])
+    if out.empty:
+        return out
+    p = 2.0 * stats.t.sf(out["t"].abs().to_numpy(), out["n"].to_numpy() - 2)
+    return out[p < alpha / max(tested, 1)].set_index("line")
+
+
+def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None]) -> None:
+    """Warn of replicates far outside the others of their condition (`outlying_replicates`), and of
+    zeros of a response that cannot be negative: a value typed in the wrong unit, or a failed heap
+    entered as 0, enters the mean and sd unnoticed otherwise."""
+    zeros = [(line, response) for line, response, value in zip(table.index, table["response"], table["value"],
+                                                                strict=True)
+             if value == 0 and (limits(response) or (math.nan,))[0] == 0]
+    if zeros:
+        more = f" (and {len(zeros) - 1} more)" if len(zeros) > 1 else ""
+        _warn(f"{path} line {zeros[0][0]} value: {zeros[0][1]} is 0{more}: a test that failed (no heap to measure) "
+              "is left out of the file, not entered as 0; it is taken as given", table)
+    far = outlying_replicates(table)
+    if len(far):
+        line, row = next(iter(far.iterrows()))
+        more = f" (and {len(far) - 1} more)" if len(far) > 1 else ""
+        _warn(f"{path} line {line} value: {row['value']:g} lies {abs(row['t']):.0f} standard deviations from the "
+              f"mean {row['others_mean']:.4g} of the other {int(row['n']) - 1} replicates of {row['response']} "
+              f"there{more}: a typing slip, a unit, or a failed test entered as a value? It is taken as given",
+              table)
 
 
 def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None]) -> None:
