@@ -203,6 +203,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
     notes["recorded"] = sims.attrs.get("recorded_note", "")
+    notes["rules"] = rules_words(min_delta_aicc)  # for the page, as summary.md words them
     # The command to run next, on the page as in summary.md; none on measurements in the wrong units.
     notes["next"] = "" if units else " ".join(next_step(v, study, options)).strip()
     # A unit slip first: no series is worth measuring on measurements in the wrong units.
@@ -247,6 +248,18 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     atomic_write(paths["summary.md"], summary_text(found, study, reach, int(sims["run_id"].nunique()), words, notes,
                                                    intervals, units, min_delta_aicc))
     return paths
+
+
+def rules_words(min_delta_aicc: float) -> str:
+    """How the candidates are ranked and when a winner is named, in words (summary.md and the page)."""
+    return (f"A winner is named only where a misfit test rejects the current model; it lowers AICc by at least "
+            f"{min_delta_aicc:g} and the held-out error (each level of a condition left out in turn) by more than "
+            "its standard error, is clear of the runner-up by 2 in AICc, and fits within noise once added. "
+            "Candidates that clear both thresholds rank first, then by AICc. AICc is of the likelihood the "
+            "calibration maximises (a Student t for the replicates behind each noise, the surfaces' own error "
+            "counted), the chi2 of the normal scores the misfit tests sum: the two can rank candidates apart, "
+            "most where the measurements lie outside what the simulations span, and a candidate's surfaces, "
+            "fitted apart, can leave its chi2 above the current model's.")
 
 
 def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None) -> dict[str, Any]:
@@ -343,9 +356,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
                          f"{gain} | "
                          f"{_pct(r['excess_explained'])} | {r['chi2']:.3g} / {r['dof']} | "
                          f"{'yes' if r['clears'] else 'no: ' + str(r['short_of'])} |")
-        lines += ["", f"A winner is named only where a misfit test rejects the current model; it lowers AICc by at "
-                  f"least {min_delta_aicc:g} and the held-out error by more than its standard error, is clear of "
-                  "the runner-up by 2 in AICc, and fits within noise once added.", ""]
+        lines += ["", rules_words(min_delta_aicc), ""]
         for key in ("not_named", "none_scored"):
             if notes[key]:
                 lines += [notes[key], ""]

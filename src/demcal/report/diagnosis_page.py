@@ -26,7 +26,8 @@ from demcal.report.html import image, render_page
 TEMPLATE = "diagnosis.html.j2"
 # The columns of candidates.csv the page's candidate table shows (the rest: below it, or in other sections).
 # The notes of verdict.json the page shows (`loop.summary_notes`, and `next`).
-NOTES = ("held_out", "units", "not_named", "none_scored", "trend", "unreachable_beside_fit", "next", "recorded")
+NOTES = ("held_out", "units", "not_named", "none_scored", "trend", "unreachable_beside_fit", "next", "recorded",
+         "rules")
 CANDIDATE_SCORES = ["rank", "effect", "delta_aicc", "held_out_rmse_z", "held_out_gain", "held_out_gain_se",
                     "excess_explained", "chi2", "dof", "p_value", "clears"]
 
@@ -106,7 +107,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "detectable": frame_table(pd.DataFrame(verdict.get("detectable") or [])) if verdict.get("detectable") else None,
         "detectable_words": verdict.get("detectable_words", []),
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
-        "min_delta": verdict.get("min_delta_aicc"), "missing": MISSING, "version": __version__,
+        "missing": MISSING, "version": __version__,
         # What summary.md says beyond the verdict (a folder written before them has none); the held-out
         # words only where the fit table has no held-out error to show.
         "notes": {**notes, "held_out": "" if _finite(misfit["held_out_rmse_z"]) else notes.get("held_out", "")},
