@@ -123,6 +123,10 @@ def test_joint_calibration_recovers_the_base_parameter_and_rarely_flags_a_correc
     assert float(np.median(values)) == pytest.approx(0.25, abs=0.02)
     # The misfit test at alpha 0.05 on a model that is right: binomial(20, 0.05) exceeds 3 in 1.6% of runs.
     assert sum(f.verdict.status != "fits" for f in found) <= 3
+    # Cohesion calibrated to 0 (absent) makes no bias of its shift: the bias table says which are so.
+    absent = [bool(f.bias.loc[f.bias["effect"] == "cohesion", "effect_absent"].iloc[0]) for f in found]
+    unchanged = [bool(f.asks.loc[f.asks["effect"] == "cohesion", "unchanged"].all()) for f in found]
+    assert absent == unchanged and any(absent)
 
 
 def test_hidden_cohesion_is_found_and_ranked_first(setup):
@@ -136,7 +140,7 @@ def test_hidden_cohesion_is_found_and_ranked_first(setup):
     assert best.values[RF] == pytest.approx(0.25, abs=0.03)
     # Calibrating without cohesion pushed rolling friction up to make up the heap.
     shift = found.bias[(found.bias["effect"] == "cohesion")]["shift"].iloc[0]
-    assert shift < -0.02
+    assert shift < -0.02 and not found.bias.loc[found.bias["effect"] == "cohesion", "effect_absent"].any()
 
 
 def test_measured_responses_the_study_does_not_compare_are_named_in_the_note(setup):

@@ -370,6 +370,9 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
             lines += [f"## Bias of calibrating without {v.effect}", ""]
             lines += [f"- {r['parameter']}: {r['without_effect']:.4g} without it, {r['with_effect']:.4g} with it "
                       f"({r['shift']:+.3g})" for _, r in shift.iterrows()]
+            if bool(shift["effect_absent"].any()):
+                lines.append(f"- {v.effect} calibrates to its absent value here: these shifts are its model's "
+                             "surfaces differing from the current model's (each fitted on its own runs), not a bias")
             lines.append("")
     if detectable:
         lines += ["## What these measurements could detect", "",

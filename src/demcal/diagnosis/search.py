@@ -418,7 +418,7 @@ def search(settings: Settings, study: Study, obs: pd.DataFrame, sims: pd.DataFra
     note = "; ".join(n for n in (note, holes_note(surrogates)) if n)
     return Search(observations=obs, current=current_scored, current_label=cur_label, candidates=table,
                   scored=scored, surrogates=surrogates, verdict=verdict,
-                  bias=bias_table(current_scored.calibration, scored), noise_note=note, skipped=skipped,
+                  bias=bias_table(current_scored.calibration, scored, asks), noise_note=note, skipped=skipped,
                   asks=asks, priors=dict(settings.measured or {}), profiled={None: bounds} if bounds else {})
 
 
@@ -457,16 +457,21 @@ def _suggest(obs: pd.DataFrame, study: Study, separation: dict | None) -> list[s
             if name not in obs.columns or obs[name].nunique() < 3]
 
 
-def bias_table(current: Calibration, scored: dict[str, cand.Scored]) -> pd.DataFrame:
+def bias_table(current: Calibration, scored: dict[str, cand.Scored], asks: pd.DataFrame | None = None) -> pd.DataFrame:
     """How each calibrated parameter of the current model moves when an effect is added: the bias of
-    calibrating without the effect, if the effect is real."""
+    calibrating without the effect, if the effect is real. `effect_absent`: the effect's own parameters
+    calibrate to their absent values (`asks_for` `unchanged`), so the shift is the two models' surfaces
+    differing (each fitted on its own runs), not a bias."""
+    absent = ({} if asks is None or asks.empty else
+              {name: bool(part["unchanged"].astype(bool).all()) for name, part in asks.groupby("effect")})
     rows = []
     for name, s in scored.items():
         for path, value in current.values.items():
             other = s.calibration.values.get(path, math.nan)
             rows.append({"effect": name, "parameter": path, "without_effect": value, "with_effect": other,
-                         "shift": other - value})
-    return pd.DataFrame(rows, columns=["effect", "parameter", "without_effect", "with_effect", "shift"])
+                         "shift": other - value, "effect_absent": absent.get(name, False)})
+    return pd.DataFrame(rows, columns=["effect", "parameter", "without_effect", "with_effect", "shift",
+                                       "effect_absent"])
 
 
 def asks_for(scored: dict[str, cand.Scored], effects: dict[str, Effect], study: Study,
