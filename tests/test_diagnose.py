@@ -484,3 +484,20 @@ def test_a_recorded_table_of_another_rig_or_unchecked_is_said_on_the_summary_and
     capsys.readouterr()
     assert main(["report", str(wide), "--runs-dir", str(tmp_path / "runs")]) == 0
     assert "measurements cohesion-heap-size-measurements.csv;" in (base / "report.html").read_text()
+
+
+def test_a_warning_of_the_measurements_is_said_once_on_the_console_and_again_in_the_summary(tmp_path, capsys):
+    # The page read the measurements again for their fingerprint, and said every warning a second time.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    lines = (scen / "recorded" / "cohesion-heap-size-measurements.csv").read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if ",heap_height_m," in line)
+    cells = lines[first].split(",")
+    lines[first] = ",".join([*cells[:-1], repr(10 * float(cells[-1]))])  # one height typed 10x too large
+    path = tmp_path / "lab.csv"
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["diagnose", str(scen / "heap-size.toml"), "--measurements", str(path), "--simulations",
+                 str(scen / "recorded" / "heap-size-simulations.csv"), "--no-run", "--runs-dir",
+                 str(tmp_path / "runs")]) == 0
+    assert capsys.readouterr().err.count(f"lab.csv line {first + 1} value:") == 1
+    summary = (tmp_path / "runs" / "heap-size" / "diagnosis" / "summary.md").read_text()
+    assert f"lab.csv line {first + 1} value:" in summary

@@ -50,7 +50,7 @@ COLUMNS = ["response", "sim_mean", "sim_sd", "sim_se", "sim_n", "meas_mean", "me
 
 def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
                       responses: Sequence[str], series: Sequence[str] = (),
-                      check: Callable[[str, float, str], float] | None = None) -> pd.DataFrame:
+                      check: Callable[[str, float, str], float] | None = None, quiet: bool = False) -> pd.DataFrame:
     """Read and validate a measurements CSV (either form); keep the rows of `experiment`, with a
     warning that names the experiments of the rows left out.
 
@@ -140,17 +140,18 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         name = str(response)
         if name.endswith("_deg") and not name.endswith("_sd_deg") and values.abs().max() <= math.pi / 2:
             _warn(f"{path}: every {response} is at most {math.pi / 2:.3g}: in radians? The column is in "
-                  f"degrees (39.08 deg is 0.682 rad)", table)
+                  f"degrees (39.08 deg is 0.682 rad)", table, quiet)
     table.attrs["source"] = str(path)
     table.attrs["form"] = "summary" if summary else "replicates"
     # Said once the file has passed its checks, so that a bad file gives its one error line alone.
     if len(others):
         _warn(f"{path}: {len(others)} row(s) of experiment {', '.join(repr(e) for e in dict.fromkeys(others))} "
-              f"are left out: this study is experiment {experiment!r} (first: line {others.index[0]})")
+              f"are left out: this study is experiment {experiment!r} (first: line {others.index[0]})", table, quiet)
     return table
 
 
-def load_study_measurements(study: Study, path: Path | None = None, every_series: bool = False) -> pd.DataFrame:
+def load_study_measurements(study: Study, path: Path | None = None, every_series: bool = False,
+                            quiet: bool = False) -> pd.DataFrame:
     """The measurements of a study (`path`, else its `[study] measurements`), read by
     `load_measurements` with its experiment's conditions, responses and physical ranges; with
     `every_series`, a column for each condition the study varies is required (the diagnosis
@@ -160,7 +161,7 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
         raise DemcalError(f"{study.path}: no measurements; set [study] measurements or --measurements")
     spec = study.spec
     table = load_measurements(Path(path), study.experiment, list(spec.conditions), list(spec.responses),
-                              study.varied_conditions if every_series else (), spec.check_response)
+                              study.varied_conditions if every_series else (), spec.check_response, quiet)
     # A condition outside its field's limits (a fraction given in percent) is an input error, not a level.
     for c in measurement_conditions(table):
         field = spec.conditions[c]
@@ -168,9 +169,9 @@ def load_study_measurements(study: Study, path: Path | None = None, every_series
             field.check_scalar(int(value) if field.kind is int and float(value).is_integer() else float(value),
                                f"{path} line {line} {c}")
     if table.attrs.get("form") == "summary":
-        _check_spread(Path(path), table, spec.response_limits)
+        _check_spread(Path(path), table, spec.response_limits, quiet)
     else:
-        _check_outliers(Path(path), table, spec.response_limits)
+        _check_outliers(Path(path), table, spec.response_limits, quiet)
     return table
 
 
@@ -207,7 +208,8 @@ def outlying_replicates(table: pd.DataFrame, alpha: float = OUTLIER_ALPHA) -> pd
     return out[p < alpha / max(tested, 1)].set_index("line")
 
 
-def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None]) -> None:
+def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None],
+                    quiet: bool = False) -> None:
     """Warn of replicates far outside the others of their condition (`outlying_replicates`), and of
     zeros of a response that cannot be negative: a value typed in the wrong unit, or a failed heap
     entered as 0, enters the mean and sd unnoticed otherwise."""
@@ -217,7 +219,7 @@ def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tup
     if zeros:
         more = f" (and {len(zeros) - 1} more)" if len(zeros) > 1 else ""
         _warn(f"{path} line {zeros[0][0]} value: {zeros[0][1]} is 0{more}: a test that failed (no heap to measure) "
-              "is left out of the file, not entered as 0; it is taken as given", table)
+              "is left out of the file, not entered as 0; it is taken as given", table, quiet)
     far = outlying_replicates(table)
     if len(far):
         line, row = next(iter(far.iterrows()))
@@ -225,10 +227,11 @@ def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tup
         _warn(f"{path} line {line} value: {row['value']:g} lies {abs(row['t']):.0f} standard deviations from the "
               f"mean {row['others_mean']:.4g} of the other {int(row['n']) - 1} replicates of {row['response']} "
               f"there{more}: a typing slip, a unit, or a failed test entered as a value? It is taken as given",
-              table)
+              table, quiet)
 
 
-def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None]) -> None:
+def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None],
+                  quiet: bool = False) -> None:
     """Warn where a stated sd exceeds the mean of a response that cannot be negative: no repeated lab test
     scatters that much, a relative sd typed as an absolute one does, and such a measurement tests little."""
     wide = [(line, response, mean, sd)
@@ -239,7 +242,7 @@ def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple
         more = f" (and {len(wide) - 1} more)" if len(wide) > 1 else ""
         _warn(f"{path} line {line} sd: {sd:g} is {100 * sd / mean:.0f} % of the mean {mean:g} of {response}{more}: "
               "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little",
-              table)
+              table, quiet)
 
 
 def same_level(values: np.ndarray, level: float) -> np.ndarray:
@@ -296,10 +299,12 @@ def _sd_hint(missing: Sequence[str], columns: Sequence[str]) -> str:
     return ""
 
 
-def _warn(message: str, table: pd.DataFrame | None = None) -> None:
-    """Say `message` on stderr; kept in `table.attrs["warnings"]` too, for the files that report on
-    the measurements (the diagnosis's summary) to say it again."""
-    print(f"demcal: warning: {message}", file=sys.stderr)
+def _warn(message: str, table: pd.DataFrame | None = None, quiet: bool = False) -> None:
+    """Say `message` on stderr (unless `quiet`: a file read again, its warnings said already); kept in
+    `table.attrs["warnings"]` too, for the files that report on the measurements (the diagnosis's
+    summary) to say it again."""
+    if not quiet:
+        print(f"demcal: warning: {message}", file=sys.stderr)
     if table is not None:
         table.attrs.setdefault("warnings", []).append(message)
 

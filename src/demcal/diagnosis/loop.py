@@ -66,9 +66,10 @@ from demcal.execution.backends import Backend
 from demcal.files import atomic_write, json_ready, read_csv_table, read_json_object
 
 
-def measured(study: Study, path: Path | None = None) -> pd.DataFrame:
-    """The study's measurements (or `path`), summarised per condition and response."""
-    meas = load_study_measurements(study, path, every_series=True)
+def measured(study: Study, path: Path | None = None, quiet: bool = False) -> pd.DataFrame:
+    """The study's measurements (or `path`), summarised per condition and response; `quiet`: their
+    warnings kept (attrs) but not said again on stderr."""
+    meas = load_study_measurements(study, path, every_series=True, quiet=quiet)
     summary = measurement_summary(meas)
     summary.attrs["source"] = meas.attrs["source"]
     summary.attrs["warnings"] = list(meas.attrs.get("warnings", []))

@@ -84,7 +84,7 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         "measurements": (measurements or study.measurements or Path(verdict.get("measurements_file") or "-")).name,
         # The verdict is of the last diagnosis's measurements, which an add-effect on others does not redo.
         "other_measurements": bool(verdict.get("measurements")) and bool(measurements or study.measurements)
-                              and verdict["measurements"] != fingerprint(measured(study, measurements)),
+                              and verdict["measurements"] != fingerprint(measured(study, measurements, quiet=True)),
         "model": verdict.get("model"), "current_model": ".".join(read_model(base)) or BASE,
         "last_confirmed": bool(len(ladder)) and _finite(ladder.iloc[-1].get("confirmed_chi2", math.nan)),
         "mixed_measurements": bool(len(ladder)) and "measurements" in ladder
