@@ -4,6 +4,7 @@ it was given), a unit slip in the measurements, and a ladder rung that follows t
 from __future__ import annotations
 
 import html
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -432,3 +433,15 @@ def test_an_effect_of_no_size_has_no_negative_noncentrality():
     size = power.Size(shift_chi2=0.0, noise=-1e-16, spread=1e-16)
     out = power.powers(size, 0.05, 4, 1, one_sided=True, nested=True)
     assert 0.0 <= out["power"] <= 0.05
+
+
+def test_a_fit_closer_than_its_noise_allows_is_said():
+    """A perfect copy of the simulations had read "fits within noise" at chi2 1.6e-27 on 7 dof. The note
+    is for the lower 0.1 % tail of chi2's law: of the 600 realisations of the recorded scenarios
+    (`make scenarios-check`) none lies there, and 6 below 1 % (6 expected)."""
+    from demcal.diagnosis.loop import _too_good_words
+
+    assert _too_good_words(7.0, 7) == "" and _too_good_words(0.9, 7) == ""  # 0.4 %: chance
+    words = _too_good_words(1.6e-27, 7)
+    assert words.startswith("The fit is closer than the noise allows: chi2 1.6e-27 on 7 dof") and "simulated" in words
+    assert _too_good_words(math.nan, 7) == "" and _too_good_words(0.0, 0) == ""

@@ -251,6 +251,20 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     return paths
 
 
+# Lower-tail probability of chi2 below which a fit is closer than the noise allows.
+TOO_GOOD_P = 1e-3
+
+
+def _too_good_words(chi2: float, dof: int) -> str:
+    """A fit closer than its noise allows, in words ("" otherwise): chi2 in the lower TOO_GOOD_P tail of
+    its law, as measurements copied from the simulations, or standard deviations overstated, give."""
+    if not (dof > 0 and math.isfinite(chi2)) or stats.chi2.cdf(chi2, dof) >= TOO_GOOD_P:
+        return ""
+    return (f"The fit is closer than the noise allows: chi2 {chi2:.3g} on {dof} dof would come by chance in "
+            f"{100 * stats.chi2.cdf(chi2, dof):.2g} % of measurement sets. Are the measurements simulated values, "
+            "or their standard deviations overstated (a relative sd read as absolute)?")
+
+
 def rules_words(min_delta_aicc: float) -> str:
     """How the candidates are ranked and when a winner is named, in words (summary.md and the page)."""
     return (f"A winner is named only where a misfit test rejects the current model; it lowers AICc by at least "
@@ -292,6 +306,7 @@ def summary_notes(found: Search, study: Study, reach: pd.DataFrame | None = None
                             if none_scored else ""),
             "trend": (f"The residuals trend, though the misfit tests see no misfit at their level: {trend}."
                       if found.verdict.status == "fits" and trend else ""),
+            "too_good": _too_good_words(cur.chi2, cur.dof),
             "unreachable_beside_fit": (
                 "The misfit tests judge all the measurements together and see none at their level; reachability "
                 "judges each alone and flags some: look at those measurements before trusting the fit."
@@ -326,8 +341,9 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     lines += [f"**Verdict: {v.status}.** {v.reason}.", ""]
     if notes["units"]:
         lines += [notes["units"], ""]
-    if notes["trend"]:
-        lines += [notes["trend"], ""]
+    for key in ("trend", "too_good"):
+        if notes.get(key):
+            lines += [notes[key], ""]
     if intervals:
         # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
         lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
@@ -763,10 +779,12 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
                        measurements)
     ladder = lad.write_rung(base, row)
     _draw_ladder(base, ladder, cal.residuals, study)
+    held_out = (f"held-out RMSE {after.current.held_out_rmse:.3g} (z units; was {before.current.held_out_rmse:.3g})"
+                if math.isfinite(after.current.held_out_rmse) else
+                "no held-out error (no level of a condition can be left out)")
     text = (f"model {after.current_label}: " + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items())
             + f"; chi2 {cal.chi2:.3g} on {cal.dof} dof (was {before.current.calibration.chi2:.3g} on "
-            f"{before.current.calibration.dof}), held-out RMSE {after.current.held_out_rmse:.3g} (z units; was "
-            f"{before.current.held_out_rmse:.3g})")
+            f"{before.current.calibration.dof}), {held_out}")
     if confirmed:
         text += f"; live engine runs at these values: {confirmation_words(confirmed, settings.alpha)}"
     effect = settings.candidates[name]
