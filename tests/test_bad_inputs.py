@@ -308,6 +308,9 @@ MEASUREMENT_CASES = [
          "line 2 has 6 cells where the header has 5"),
     meas("measurements-semicolons", MEAS.replace(",", ";") + "repose;0,1;1;repose_angle_deg;39,5\n",
          "line 1", "separates its header by ';'", "decimal-comma locale"),
+    # It had read "missing column 'experiment'".
+    meas("measurements-tabs", MEAS.replace(",", "\t") + "repose\t0.1\t1\trepose_angle_deg\t39\n",
+         "line 1", "separates its header by tabs"),
     meas("measurements-missing-column", "experiment,replicate,value\nrepose,1,3\n", "'response'"),
     meas("measurements-unknown-column", "experiment,speed,replicate,response,value\nrepose,1,1,repose_angle_deg,3\n",
          "'speed'"),

@@ -85,6 +85,9 @@ def read_csv_table(path: Path, what: str, comments: bool = False) -> pd.DataFram
     text = "\n".join(lines[skip:])
     if not text.strip():
         raise DemcalError(f"{path}: {what} is empty")
+    if "\t" in lines[skip] and "," not in lines[skip]:
+        raise DemcalError(f"{path} line {1 + skip}: {what} separates its header by tabs: demcal reads "
+                          "comma-separated files (save it as CSV, comma-delimited)")
     if ";" in lines[skip] and "," not in lines[skip]:
         # Spreadsheets of decimal-comma locales separate cells by ';' (and write 39,5 for 39.5).
         raise DemcalError(f"{path} line {1 + skip}: {what} separates its header by ';': demcal reads "
