@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from functools import cached_property
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -81,35 +80,20 @@ class MixtureGeometry(TubeGeometry):
         return self.segments * self.segment_mass, self.seeds * self.seed_mass
 
     @property
+    def particles(self) -> int:
+        return self.segments + self.seeds
+
+    @property
     def solid_volume(self) -> float:
         return self.segments * self.segment_volume + self.seeds * self.seed_volume
 
-    @cached_property
-    def pour(self) -> tuple[int, float]:
-        """Particles per pouring wave (each filling `pour_fraction` of the slab with particles of the
-        mixture's mean volume) and the interval between waves (s)."""
-        r, z0, z1 = self.fill_region
-        mean_volume = self.solid_volume / (self.segments + self.seeds)
-        per_wave = self.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / mean_volume
-        return max(1, math.floor(per_wave)), self.wave_interval
+    @property
+    def mean_particle_volume(self) -> float:
+        return self.solid_volume / (self.segments + self.seeds)
 
     @property
-    def waves(self) -> int:
-        """Pouring waves: each kind is spread evenly over them."""
-        return math.ceil((self.segments + self.seeds) / self.pour[0])
-
-    @property
-    def pour_time(self) -> float:
-        return self.waves * self.pour[1]
-
-    @property
-    def insert_fraction(self) -> float:
-        return self.solid_volume / (math.pi * self.cyl_radius**2 * self.fill_region[1])
-
-    @property
-    def ke_threshold(self) -> float:
-        v = self.numerics["settle_velocity"]  # v * v: a huge v gives inf for check(), where v ** 2 raises
-        return 0.5 * sum(self.mixture_mass) * (v * v)
+    def bulk_mass(self) -> float:
+        return sum(self.mixture_mass)
 
     def context(self) -> dict[str, Any]:
         case = self.case

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from functools import cached_property
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -57,27 +56,21 @@ class ReposeGeometry(TubeGeometry):
         # The slab holds two nominal lengths: what it always held, spread or not.
         self.longest = self.length
 
-    @cached_property
-    def pour(self) -> tuple[int, float]:
-        """Segments per pouring wave and the interval between waves (s): each wave fills the
-        `pour_fraction` of the slab (low enough for random insertion to succeed)."""
-        r, z0, z1 = self.fill_region
-        per_wave = self.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / self.volume
-        return max(1, math.floor(per_wave)), self.wave_interval
+    @property
+    def particles(self) -> int:
+        return self.segments
 
     @property
-    def pour_time(self) -> float:
-        per_wave, interval = self.pour
-        return math.ceil(self.segments / per_wave) * interval
+    def mean_particle_volume(self) -> float:
+        return self.volume
 
     @property
-    def insert_fraction(self) -> float:
-        return self.segments * self.volume / (math.pi * self.cyl_radius**2 * self.fill_region[1])
+    def solid_volume(self) -> float:
+        return self.segments * self.volume
 
     @property
-    def ke_threshold(self) -> float:
-        v = self.numerics["settle_velocity"]  # v * v: a huge v gives inf for check(), where v ** 2 raises
-        return 0.5 * self.segments * self.segment_mass * (v * v)
+    def bulk_mass(self) -> float:
+        return self.segments * self.segment_mass
 
     def context(self) -> dict[str, Any]:
         case = self.case

@@ -123,18 +123,52 @@ class TubeGeometry(ABC):
 
     @property
     @abstractmethod
+    def particles(self) -> int:
+        """Particles (clumps) of the bulk."""
+
+    @property
+    @abstractmethod
+    def mean_particle_volume(self) -> float:
+        """Mean solid volume (m3) of one particle of the bulk."""
+
+    @property
+    @abstractmethod
+    def solid_volume(self) -> float:
+        """Solid volume (m3) of the whole bulk."""
+
+    @property
+    @abstractmethod
+    def bulk_mass(self) -> float:
+        """Mass (kg) of the whole bulk."""
+
+    @cached_property
+    def pour(self) -> tuple[int, float]:
+        """Particles per pouring wave (each filling `pour_fraction` of the slab with particles of the
+        bulk's mean volume, low enough for random insertion to succeed) and the interval between waves (s)."""
+        r, z0, z1 = self.fill_region
+        per_wave = self.numerics["pour_fraction"] * math.pi * r**2 * (z1 - z0) / self.mean_particle_volume
+        return max(1, math.floor(per_wave)), self.wave_interval
+
+    @property
+    def waves(self) -> int:
+        """Pouring waves: each kind of particle is spread evenly over them."""
+        return math.ceil(self.particles / self.pour[0])
+
+    @property
     def pour_time(self) -> float:
         """Simulated time (s) the pouring takes."""
+        return self.waves * self.pour[1]
 
     @property
-    @abstractmethod
-    def ke_threshold(self) -> float:
-        """Kinetic energy (J) of the bulk below which it is at rest."""
-
-    @property
-    @abstractmethod
     def insert_fraction(self) -> float:
         """Solid volume of the bulk over the tube's volume below the pouring slab."""
+        return self.solid_volume / (math.pi * self.cyl_radius**2 * self.fill_region[1])
+
+    @property
+    def ke_threshold(self) -> float:
+        """Kinetic energy (J) of the bulk below which it is at rest."""
+        v = self.numerics["settle_velocity"]  # v * v: a huge v gives inf for check(), where v ** 2 raises
+        return 0.5 * self.bulk_mass * (v * v)
 
     @abstractmethod
     def context(self) -> dict[str, Any]:
