@@ -281,8 +281,9 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
     write_results(study, listed, root, results)
     finished = {"done": 0, "failed": 0}
     distinct = unique(jobs)
+    wanted = {job.run.id for job in todo}  # by id: comparing jobs compares their decks, for every pair
     for job in distinct:
-        if job not in todo:
+        if job.run.id not in wanted:
             finished[job.status()["status"]] += 1
     progress = Progress(len(distinct), finished["done"], finished["failed"], stream)
     progress.update()

@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from demcal.core.cluster import (
     CONTROL_CHARS,
@@ -43,8 +43,10 @@ from demcal.core.cluster import (
     format_time_limit,
     parse_time_limit,
 )
+from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution import driver
+from demcal.execution.backends import OnDone, OnTick, PlannedRun
 from demcal.execution.driver import log_tail
 from demcal.execution.rundir import Held, RunDir
 from demcal.files import atomic_write
@@ -576,9 +578,11 @@ class SlurmBackend:
             done.append(job_id)
         return done
 
-    def run(self, jobs: Sequence[Any], engine: Any, on_done: Callable[[Any, dict[str, Any]], None],
-            retry_failed: bool = False, stream: Any = None,
-            on_tick: Callable[[Sequence[Any]], None] | None = None) -> None:
+    def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
+            stream: TextIO | None = None, on_tick: OnTick | None = None) -> None:
+        """Submit the runs not already queued as arrays and (with `wait`) collect them as they finish.
+        `retry_failed` needs nothing here: the runner hands over only the runs it wants run, a failed
+        one among them when it is to run again, and a submitted run is queued afresh."""
         if engine.mpi != self.resources.mpi_ranks:
             raise DemcalError(f"[cluster] mpi_ranks = {self.resources.mpi_ranks} but the runs use --mpi "
                               f"{engine.mpi}: give the same number (the run id includes it)")
