@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -19,3 +20,13 @@ def sample_stats(values: Any) -> tuple[float, float, float, int]:
     # pass for a measured scatter (`search.fill_measurement_noise` lends the seeds' to a 0).
     sd = (0.0 if v.max() == v.min() else float(v.std(ddof=1))) if n > 1 else math.nan
     return (float(v.mean()) if n else math.nan), sd, sd / math.sqrt(n) if n > 1 else math.nan, n
+
+
+def by_condition(frame: pd.DataFrame, conditions: Sequence[str]) -> Iterator[tuple[tuple[float, ...], pd.DataFrame]]:
+    """The rows of `frame` at each condition, in sorted order: (the values of `conditions` as floats,
+    those rows); with no conditions, one group of every row under the empty key."""
+    if not conditions:
+        yield (), frame
+        return
+    for key, part in frame.groupby(list(conditions), sort=True):
+        yield tuple(float(k) for k in (key if isinstance(key, tuple) else (key,))), part

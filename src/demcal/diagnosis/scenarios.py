@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.calibration.evaluator import Evaluator
-from demcal.core.samples import sample_stats
+from demcal.core.samples import by_condition, sample_stats
 from demcal.core.schema import Field, read_toml
 from demcal.core.study import Study
 from demcal.diagnosis.misfit import holm
@@ -224,10 +224,8 @@ def _draws(pool: pd.DataFrame, conditions: Sequence[str], rng: np.random.Generat
            levels: Mapping[str, Sequence[float]] | None = None) -> Iterator[tuple[dict[str, float], pd.DataFrame]]:
     """At every condition of the pool (of `levels`, if given), in sorted order: the condition and
     `replicates` of its runs drawn without replacement."""
-    keyed = pool.groupby(list(conditions), sort=True) if conditions else [((), pool)]
-    for key, part in keyed:
-        key = key if isinstance(key, tuple) else (key,)
-        cond = dict(zip(conditions, (float(k) for k in key), strict=True))
+    for key, part in by_condition(pool, conditions):
+        cond = dict(zip(conditions, key, strict=True))
         if levels and not all(any(math.isclose(cond[k], v) for v in vals) for k, vals in levels.items()):
             continue
         if len(part) < replicates:
@@ -480,9 +478,7 @@ def signal_to_noise(pool: pd.DataFrame, base: Surrogate, truth: Mapping[str, flo
     rows = []
     conditions = base.conditions
     values = [truth[name] for name in base.parameters]
-    keyed = pool.groupby(list(conditions), sort=True) if conditions else [((), pool)]
-    for key, part in keyed:
-        key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
+    for key, part in by_condition(pool, conditions):
         for response in responses:
             a = pd.to_numeric(part[response], errors="coerce").dropna()
             if len(a) < 2 or not base.has(key, response):

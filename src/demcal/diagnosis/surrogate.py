@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from demcal.core.samples import by_condition
 from demcal.errors import DemcalError
 
 
@@ -75,9 +76,7 @@ class Surrogate:
         names = list(parameters)
         noise = noise or pooled_noise(runs, names, self.conditions, self.responses)
         self.correlation = dict(noise.correlation)
-        groups = runs.groupby(self.conditions, sort=True) if self.conditions else [((), runs)]
-        for key, part in groups:
-            key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
+        for key, part in by_condition(runs, self.conditions):
             for response in self.responses:
                 y = pd.to_numeric(part[response], errors="coerce").to_numpy(dtype=float)
                 ok = np.isfinite(y)
@@ -161,9 +160,7 @@ def pooled_noise(runs: pd.DataFrame, point_columns: Sequence[str], conditions: S
     their noise is correlated; the correlation is the pooled within-point one, shrunk by
     `CORRELATION_SHRINKAGE` towards zero."""
     variance, correlation = {}, {}
-    groups = runs.groupby(list(conditions), sort=True) if conditions else [((), runs)]
-    for key, part in groups:
-        key = tuple(float(k) for k in (key if isinstance(key, tuple) else (key,)))
+    for key, part in by_condition(runs, conditions):
         # Each run's deviation from its point's mean, per response (nan where not measured).
         y = part.reindex(columns=list(responses)).apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
         dev = np.full_like(y, np.nan)
