@@ -88,14 +88,19 @@ def test_a_model_within_noise_fits(tmp_path):
     assert "fits within noise" in found.summary and "misfit:" not in found.summary
 
 
-def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """A right model on four heap sizes: each heap, simulated or in the lab, gives an angle (deg) and a
-    height (m, here in units of its noise) whose noise correlates at 0.9, as one heap's do."""
-    cov = np.array([[1.0, 0.45], [0.45, 0.25]])
+def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int,
+                            lab_correlation: float = 0.9) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """A right model on four heap sizes: each simulated heap gives an angle (deg) and a height (m, here
+    in units of its noise) whose noise correlates at 0.9, as one heap's do; the lab's correlate at
+    `lab_correlation` (0: the two responses measured on different heaps)."""
+    def cov(rho: float) -> np.ndarray:
+        return np.array([[1.0, 0.5 * rho], [0.5 * rho, 0.25]])
+
     runs, rows = [], []
     for segments in (80, 160, 320, 640):
         truth = np.array([30.0 + segments / 100, 0.02 * segments])
-        sim, lab = (truth + rng.multivariate_normal([0.0, 0.0], cov, n) for n in (seeds, replicates))
+        sim = truth + rng.multivariate_normal([0.0, 0.0], cov(0.9), seeds)
+        lab = truth + rng.multivariate_normal([0.0, 0.0], cov(lab_correlation), replicates)
         runs += [{"run_id": f"{segments}-{k}", "status": "done", "point_index": 0, "replicate": k + 1, "seed": k + 1,
                   "segments": segments, "repose_angle_deg": a, "heap_height_m": h} for k, (a, h) in enumerate(sim)]
         names = ("repose_angle_deg", "heap_height_m")
@@ -104,22 +109,27 @@ def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: in
     return pd.DataFrame(runs), pd.DataFrame(rows)
 
 
-def test_the_responses_of_one_heap_are_weighed_together_not_summed_as_independent():
+@pytest.mark.parametrize("lab_correlation", [0.9, 0.0])
+def test_the_responses_of_one_heap_are_weighed_together_not_summed_as_independent(lab_correlation):
     """Without a [diagnosis] section too, one heap's correlated responses are one piece of evidence
-    (`misfit.response_blocks`). A right model, 4 heap sizes, 5 seeds and 5 lab heaps each, rejected at
-    0.05 in 1000 sets: 3.3 % weighed together, 9.4 % summed (10 and 10: 4.9 %, 8.5 %). Over 300 sets
-    15 are expected; 27 is 15 + 3 binomial sd (here 8 weighed, 30 summed)."""
+    (`misfit.response_blocks`), the seeds' noise correlated as the runs show and the lab's taken as
+    uncorrelated (a summary cannot show its correlation). A right model, 4 heap sizes, 5 seeds and 5
+    lab heaps each, rejected at 0.05 in 1000 sets, weighed together against summed as independent: lab
+    correlated like the seeds 0.8 % against 9.4 % (10 and 10: 1.3 %, 8.5 %); lab uncorrelated 2.0 %
+    against 6.0 % (10 and 10: 3.7 %, 6.4 %). Taking the seeds' correlation for the lab's too had
+    rejected the uncorrelated lab in 51 % of sets (10 and 10: 62 %). Over 300 sets 15 are expected;
+    27 is 15 + 3 binomial sd."""
     rng = np.random.default_rng(1)
     alarms = {"weighed": 0, "summed": 0}
     for _ in range(300):
-        runs, lab = _one_heap_two_responses(rng, seeds=5, replicates=5)
+        runs, lab = _one_heap_two_responses(rng, seeds=5, replicates=5, lab_correlation=lab_correlation)
         comparison = comparison_table(runs, lab, warn=lambda _: None)
         weighed = diagnose(comparison, ["segments"], SERIES, runs=runs).misfit["groups"][0]["chi_square"]
         summed = diagnose(comparison, ["segments"], SERIES).misfit["groups"][0]["chi_square"]
         assert weighed["joint_conditions"] == 4 and summed["joint_conditions"] == 0
         alarms["weighed"] += weighed["misfit"]
         alarms["summed"] += summed["misfit"]
-    assert alarms["weighed"] <= 27 < alarms["summed"], alarms
+    assert alarms["weighed"] <= 27 and alarms["weighed"] < alarms["summed"], alarms
 
 
 def test_diagnose_command_writes_its_folder_and_json(write_study, tmp_path, capsys):

@@ -106,7 +106,7 @@ def _one_group(rows: pd.DataFrame, labels: dict[str, Any], varied: Sequence[str]
         found["chi_square"] = {"statistic": chi.statistic, "dof": chi.dof, "n_residuals": chi.n_residuals,
                                "p_value": chi.p_value, "misfit": bool(chi.p_value < alpha),
                                # conditions whose responses were weighed together (`misfit.response_blocks`)
-                               "joint_conditions": len(blocks)}
+                               "joint_conditions": chi.joint}
     found["trends"] = misfit.trends_per_response(rows, varied, alpha)
     # Over the conditions that were simulated at all: one without runs has no z to judge.
     seeds = pd.to_numeric(rows.get("sim_n", pd.Series(dtype=float)), errors="coerce")

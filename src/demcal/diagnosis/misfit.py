@@ -40,6 +40,7 @@ class ChiSquare:
     dof: int
     n_residuals: int
     p_value: float
+    joint: int = 0  # conditions whose responses were weighed together (`blocks`), not judged alone
 
 
 @dataclass(frozen=True)
@@ -187,7 +188,7 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
         raise DemcalError(f"chi-square: {int(ok.sum())} residual(s) with a z-score and {n_parameters} fitted "
                           "parameter(s) leave no degree of freedom")
     alone = ok.copy()
-    statistic = 0.0
+    statistic, joint = 0.0, 0
     for rows, corr in blocks:
         rows = np.asarray(rows, dtype=int)
         keep = ok[rows]
@@ -198,6 +199,7 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
         if np.isfinite(nu) and nu - size + 1.0 < 2.0:
             continue  # too few degrees of freedom for the joint law: its rows are judged alone, below
         alone[rows] = False
+        joint += size > 1
         q = float(zb @ np.linalg.solve(np.asarray(corr, dtype=float)[np.ix_(keep, keep)], zb))
         # Over a noise estimated on nu degrees of freedom the block's q is Hotelling's T^2, nu p / (nu - p + 1)
         # F(p, nu - p + 1), mapped to the chi-square score of the same tail (`response_blocks` measures
@@ -208,24 +210,26 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
         statistic += q
     zs = z[alone]
     statistic += float(np.sum((normal_scores(zs, welch[alone]) if small_sample else zs) ** 2))
-    return ChiSquare(statistic, dof, int(ok.sum()), float(stats.chi2.sf(statistic, dof)))
+    return ChiSquare(statistic, dof, int(ok.sum()), float(stats.chi2.sf(statistic, dof)), joint)
 
 
 # Within-condition degrees of freedom below which the live runs' response correlation is too loose to
-# weigh by: the responses are then summed as independent. Measured on a right model (three responses,
-# 3 conditions, 1500 synthetic sets each), rejected at 0.05 with the blocks against summed as independent:
-# correlated at 0.85 with 10 seeds and 10 replicates 5.3 % (11.5 %), with 30 seeds 3.5 % (11.1 %), with
-# 4 and 4 1.6 % (9.4 %); uncorrelated with 10 and 10 3.6 % (5.6 %); with 3 seeds at 4 conditions,
-# where each block falls back to its rows' own t, 6.7 % (10.7 %).
+# weigh by: the responses are then summed as independent. Measured by `loop.confirmed_misfit` on a
+# right model (three responses, 3 conditions, 10 seeds and 10 lab heaps, 1500 synthetic sets each),
+# rejected at 0.05: seeds and lab correlated at 0.85, 1.1 % (with the seeds' correlation taken for the
+# lab's too, 4.8 %; summed as independent 11.5 %); lab uncorrelated 1.6 % (57.6 %); nothing correlated
+# 2.0 % (3.6 %); with 3 seeds at 4 conditions, where each block falls back to its rows' own t, 5.1 %.
 MIN_CORRELATION_DF = 8
 
 
 def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
         tuple[np.ndarray, np.ndarray]]:
-    """`chi_square`'s blocks for the rows of `table` (one per condition and response): each
-    condition's rows with the correlation of their responses' seed noise, pooled within conditions over
-    the live `runs` (unshrunk, as Hotelling's T^2 takes it: `chi_square`); none where fewer than
-    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it."""
+    """`chi_square`'s blocks for the rows of `table` (one per condition and response, with `sim_se` and
+    `meas_se`): each condition's rows with the correlation of their residuals, the responses' seed
+    noise correlated as pooled within conditions over the finished `runs` (unshrunk, as Hotelling's
+    T^2 takes it: `chi_square`) and the lab's taken as uncorrelated; none where fewer than
+    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it. A condition of one response
+    makes no block."""
     responses = [r for r in dict.fromkeys(table["response"]) if r in runs.columns]
     if len(responses) < 2:
         return []
@@ -243,11 +247,24 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     # A response no run gives (a measured one the deck does not write) is left to the rows judged alone.
     keys = [tuple(float(r[c]) for c in conditions) if r["response"] in responses else None
             for _, r in table.iterrows()]
+    # Each residual's noise is the seeds' (correlated as measured) plus the lab's, whose correlation a
+    # summary of each response cannot give: taken as none, which errs towards fewer alarms where the
+    # lab's heaps correlate too, where taking the seeds' for it had rejected a right model with
+    # uncorrelated lab noise in about half of the sets at 0.05 (docs/diagnosis.md).
+    sim = (table["sim_se"].to_numpy(dtype=float) if "sim_se" in table else np.ones(len(table))) ** 2
+    lab = (table["meas_se"].to_numpy(dtype=float) if "meas_se" in table else np.zeros(len(table))) ** 2
+    sim, lab = np.nan_to_num(sim, nan=0.0), np.nan_to_num(lab, nan=0.0)
     blocks = []
     for key in dict.fromkeys(k for k in keys if k is not None):
         rows = np.array([i for i, k in enumerate(keys) if k == key])
         idx = [responses.index(r) for r in table["response"].iloc[rows]]
-        blocks.append((rows, corr[np.ix_(idx, idx)]))
+        total = sim[rows] + lab[rows]
+        if len(rows) < 2 or not (total > 0).all():
+            continue  # one response, or a residual without noise (no z): judged alone
+        share = np.sqrt(sim[rows] / total)  # the seeds' share of each residual's sd
+        block = corr[np.ix_(idx, idx)] * np.outer(share, share)
+        np.fill_diagonal(block, 1.0)
+        blocks.append((rows, block))
     return blocks
 
 
