@@ -317,6 +317,9 @@ def test_a_replicate_far_from_the_others_or_a_failed_test_entered_as_0_is_warned
     load_study_measurements(study, path)
     err = capsys.readouterr().err
     assert f"m.csv line 6 value: {10 * heights[4]:g} lies" in err and "a typing slip, a unit, or a failed test" in err
+    write([0.023] * 4 + [0.23] + [0.023] * 5)  # the others all alike: no scatter to measure it against
+    load_study_measurements(study, path)
+    assert "m.csv line 6 value: 0.23 differs from the other 9 replicates" in capsys.readouterr().err
     write([*heights[:4], 0.0, *heights[5:]])
     load_study_measurements(study, path)
     err = capsys.readouterr().err

@@ -264,6 +264,15 @@ def test_a_bad_diagnosis_section_is_refused_with_every_key_it_knows(tmp_path, ol
         settings_for(study, pd.DataFrame({"response": ["repose_angle_deg"]}))
 
 
+def test_a_bad_diagnosis_section_stops_a_dry_run_before_the_studys_runs(tmp_path, capsys):
+    # `run --dry-run`, the documented check of a study, had passed it: only `diagnose` read the section.
+    text = (Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml").read_text()
+    (tmp_path / "bad.toml").write_text(text.replace("levels = 3", "levels = 2"))
+    assert main(["run", str(tmp_path / "bad.toml"), "--dry-run", "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert "bad.toml [diagnosis] levels: must be >= 3 (got 2)" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_fit_on_two_seeds_at_one_measured_level_says_how_little_it_could_see(tmp_path):
     """A gap on two seeds had read "fits within noise" with no word on the seeds (a 9 deg one beside a
     compare z of -5.3), and the series advice had left out the one condition the user had measured."""

@@ -663,10 +663,13 @@ def test_the_collectors_edges_after_review(monkeypatch, tmp_path):
     assert not (logs / "withdrawn-17").exists() and (logs / "withdrawn-18").exists()
 
 
-def test_a_run_whose_node_failed_twice_is_a_failure_not_resubmitted_for_ever(monkeypatch, write_study, tmp_path):
+@pytest.mark.parametrize("started", [False, True])
+def test_a_run_whose_node_failed_twice_is_a_failure_not_resubmitted_for_ever(monkeypatch, write_study, tmp_path,
+                                                                             started):
     """Submitting prepares the folder, which clears its status: the queued record carries the attempts
-    so far, so a second transient end (NODE_FAIL) makes a plain failure. The count had restarted at 1
-    with every submission, and such a run was resubmitted by every `demcal run`."""
+    so far, so a second transient end (NODE_FAIL) makes a plain failure, whether the node failed
+    before the task started or while its engine ran (the running status counts its own attempt). The
+    count had restarted at 1 with every submission, and such a run was resubmitted by every `demcal run`."""
     from demcal.engine.binary import Engine
     from demcal.execution import driver, runner
 
@@ -680,6 +683,8 @@ def test_a_run_whose_node_failed_twice_is_a_failure_not_resubmitted_for_ever(mon
         key, = backend._submit([job], engine, None)
         assert job.run.status() == {**job.run.status(), "status": "queued", "attempt": attempt - 1}
         assert driver.attempts_made(job.run.status()) + 1 == attempt  # what the task records when it runs
+        if started:  # as `driver._run_engine` records it
+            job.run.write_status({**job.run.status(), "status": "running", "attempt": attempt})
         settled = slurm.settle(job.run, TaskState(0, "NODE_FAIL"), key, tmp_path / "slurm")
         assert settled["transient"] and settled["attempt"] == attempt
         assert driver.wanted(settled) == (attempt < driver.TRANSIENT_ATTEMPTS)

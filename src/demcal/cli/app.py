@@ -39,9 +39,13 @@ examples:
   demcal measure repose runs/demo/RUN_ID/final.dump --plot heap.png
   demcal stage studies/calibrate-demo/repose-stalk.toml --workers 2
   demcal diagnose studies/scenarios/heap-size.toml \\
-      --measurements studies/scenarios/recorded/cohesion-heap-size-measurements.csv
+      --measurements studies/scenarios/recorded/cohesion-heap-size-measurements.csv \\
+      --simulations studies/scenarios/recorded/heap-size-simulations.csv
+                                              on the recorded designs (without --simulations
+                                              it runs them: 701 runs, about an hour on 2 cores)
   demcal add-effect studies/scenarios/heap-size.toml top --measurements \\
-      studies/scenarios/recorded/cohesion-heap-size-measurements.csv    add its first-ranked effect
+      studies/scenarios/recorded/cohesion-heap-size-measurements.csv \\
+      --simulations studies/scenarios/recorded/heap-size-simulations.csv    add its first-ranked effect
   demcal doe design bbd --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 --out design.csv
   demcal doe analyze data.csv --factors x1=0.4:0.6,x2=0.6:0.8,x3=0.075:0.125 \\
       --response angle --target 39.08 --out fit/

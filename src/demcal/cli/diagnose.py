@@ -58,7 +58,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "runs/<study>/simulations.csv, and the current rung of runs/<study>/ladder.csv.\n"
                  "Without one: compares the study's own runs (runs/<study>/results.csv) with the\n"
                  "measurements and runs the misfit tests. See docs/diagnosis.md.",
-                 "demcal diagnose studies/scenarios/heap-size.toml --workers 2")
+                 "demcal diagnose studies/scenarios/heap-size.toml --measurements \\\n"
+                 "    studies/scenarios/recorded/cohesion-heap-size-measurements.csv \\\n"
+                 "    --simulations studies/scenarios/recorded/heap-size-simulations.csv\n"
+                 "(without --simulations the designs run: 701 engine runs for this study, about an hour\n"
+                 "on 2 cores; the count is printed before the first starts)")
     _common(p)
     p.add_argument("--no-run", action="store_true", help="use only the simulations on disk (simulations.csv)")
     json_argument(p)
@@ -70,11 +74,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "calibrated parameters and writes the rung into runs/<study>/ladder.csv and ladder.png.\n"
                  "Every later diagnose continues from that version; delete model.json to go back to the\n"
                  "base model (and ladder.csv to start a new ladder); the runs on disk stay and are reused.",
-                 "demcal add-effect studies/scenarios/heap-size.toml cohesion")
+                 "demcal add-effect studies/scenarios/heap-size.toml cohesion --simulations \\\n"
+                 "    studies/scenarios/recorded/heap-size-simulations.csv --measurements ...")
     _common(q)
     q.add_argument("effect", help="effect name (the library's or the study's [effects.NAME]); 'best': the "
                                   "effect the last diagnosis named; 'top': its first-ranked candidate")
-    q.add_argument("--no-confirm", action="store_true", help="skip the live confirmation runs")
+    q.add_argument("--no-confirm", action="store_true",
+                   help="skip the live confirmation runs (design runs missing from disk still run, unless "
+                        "--simulations gives a recorded table)")
     q.set_defaults(func=cmd_add_effect)
 
 

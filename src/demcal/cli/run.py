@@ -130,6 +130,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if study.measurements is not None:
         # A bad measurements file is found before the runs are spent, not at `compare`.
         load_study_measurements(study)
+    if study.extra.get("diagnosis"):
+        # And a bad [diagnosis] section, which only `demcal diagnose` reads, before the study's own runs.
+        from demcal.diagnosis.settings import read_settings
+
+        read_settings(study, list(study.spec.responses))
     with signals_as_interrupt():
         table = runner.run_study(study, engine, root, backend, dry_run=args.dry_run,
                                  retry_failed=args.retry_failed)

@@ -453,7 +453,7 @@ def _where(separation: dict[str, Any] | None, suggest: Sequence[str]) -> str:
     if separation:
         cond = separation["at"]
         preds = ", ".join(f"{k} predicts {v:.4g}" for k, v in separation["predictions"].items())
-        # The condition is one the study simulates (`separating_series`): measuring there needs no new run.
-        return (f"add a series in {', '.join(suggest)} (at {cond}, which the study simulates already, the "
+        # The condition is one the simulations hold (`separating_series`): measuring there needs no new run.
+        return (f"add a series in {', '.join(suggest)} (at {cond}, which the simulations hold already, the "
                 f"{separation['response']}: {preds}, {separation['separation']:.2g} noise units apart)")
     return f"add a series in one of {', '.join(suggest)}" if suggest else "add measurements at other conditions"

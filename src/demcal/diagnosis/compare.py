@@ -184,7 +184,8 @@ def outlying_replicates(table: pd.DataFrame, alpha: float = OUTLIER_ALPHA) -> pd
     """The replicates (one row per replicate, `value`) that lie beyond the others of their condition and
     response: each against the mean and sd of the other n - 1 (n >= 4), t = (x - m) / (s sqrt(1 + 1 /
     (n - 1))) on n - 2 degrees of freedom, two-sided, at `alpha` over every replicate tested. Their
-    lines (the index), response, value, the others' mean and sd, and t."""
+    lines (the index), response, value, the others' mean and sd, and t. Two slips in one condition
+    can hide each other (each widens the others' sd): the test finds a single slip, not every one."""
     conds = measurement_conditions(table)
     found, tested = [], 0
     for _, group in table.groupby([*conds, "response"], sort=False):
@@ -197,10 +198,10 @@ def outlying_replicates(table: pd.DataFrame, alpha: float = OUTLIER_ALPHA) -> pd
             others = np.delete(values, i)
             sd = float(others.std(ddof=1))
             mean = float(others.mean())
-            if sd > 0:
+            if sd > 0 or values[i] != mean:  # others all alike: any other value stands out
+                t = (values[i] - mean) / (sd * math.sqrt(1.0 + 1.0 / (n - 1))) if sd > 0 else math.inf
                 found.append({"line": line, "response": group.at[line, "response"], "value": values[i],
-                              "others_mean": mean, "others_sd": sd, "n": n,
-                              "t": (values[i] - mean) / (sd * math.sqrt(1.0 + 1.0 / (n - 1)))})
+                              "others_mean": mean, "others_sd": sd, "n": n, "t": t})
     out = pd.DataFrame(found, columns=["line", "response", "value", "others_mean", "others_sd", "n", "t"])
     if out.empty:
         return out
@@ -224,10 +225,10 @@ def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tup
     if len(far):
         line, row = next(iter(far.iterrows()))
         more = f" (and {len(far) - 1} more)" if len(far) > 1 else ""
-        _warn(f"{path} line {line} value: {row['value']:g} lies {abs(row['t']):.0f} standard deviations from the "
-              f"mean {row['others_mean']:.4g} of the other {int(row['n']) - 1} replicates of {row['response']} "
-              f"there{more}: a typing slip, a unit, or a failed test entered as a value? It is taken as given",
-              table, quiet)
+        far_words = (f"lies {abs(row['t']):.0f} times the scatter of" if math.isfinite(row["t"]) else "differs from")
+        _warn(f"{path} line {line} value: {row['value']:g} {far_words} the other {int(row['n']) - 1} replicates of "
+              f"{row['response']} there (their mean {row['others_mean']:.4g}){more}: a typing slip, a unit, or a "
+              "failed test entered as a value? It is taken as given", table, quiet)
 
 
 def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None],

@@ -779,9 +779,9 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
                        measurements)
     ladder = lad.write_rung(base, row)
     _draw_ladder(base, ladder, cal.residuals, study)
-    held_out = (f"held-out RMSE {after.current.held_out_rmse:.3g} (z units; was {before.current.held_out_rmse:.3g})"
-                if math.isfinite(after.current.held_out_rmse) else
-                "no held-out error (no level of a condition can be left out)")
+    varied = bool(measured_series(cal.residuals, study.varied_conditions))
+    held_out = _held_out_words(after.current.held_out_rmse, varied) + (
+        f"; was {before.current.held_out_rmse:.3g}" if math.isfinite(before.current.held_out_rmse) else "")
     text = (f"model {after.current_label}: " + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items())
             + f"; chi2 {cal.chi2:.3g} on {cal.dof} dof (was {before.current.calibration.chi2:.3g} on "
             f"{before.current.calibration.dof}), {held_out}")

@@ -197,7 +197,7 @@ def holes_note(surrogates: Mapping[str, Surrogate]) -> str:
              + ", ".join(f"{k} = {v:.6g}" for k, v in sur.holes[0].items()) + ")"
              for name, sur in surrogates.items() if sur.holes]
     return ("the surfaces are fitted around design points the simulations hold no run at, "
-            "which lowers the degree they can take (" + "; ".join(words) + "): rerun the design "
+            "which can lower the degree they take (" + "; ".join(words) + "): rerun the design "
             "(`demcal diagnose` without --no-run), or set the [diagnosis] levels a recorded table was made with"
             if words else "")
 

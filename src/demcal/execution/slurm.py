@@ -714,7 +714,9 @@ def settle(run: RunDir, state: TaskState | None, job_id: str, log_dir: Path) -> 
     tail = log_tail(run.path / "stdout.txt") or log_tail(task_log(log_dir, array, int(task)))
     data = {"status": "failed", "reason": reason, "job_id": job_id, "finished": time.time(), "responses": {},
             "log_tail": tail, "transient": state is not None and state.state in TRANSIENT_STATES,
-            "attempt": int(status.get("attempt", 0)) + 1, "limit": False, "backend": "slurm"}
+            # A running task's status counts its own attempt already; a queued one's counts those before it.
+            "attempt": int(status.get("attempt", 0)) + (status.get("status") == "queued"), "limit": False,
+            "backend": "slurm"}
     run.write_status(data)
     return data
 

@@ -15,7 +15,7 @@ import pandas as pd
 from demcal import __version__
 from demcal.core.study import Study
 from demcal.diagnosis.ladder import fingerprint, read_ladder, read_model
-from demcal.diagnosis.loop import measured
+from demcal.diagnosis.loop import measured, rules_words
 from demcal.diagnosis.simulations import BASE
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
@@ -56,6 +56,8 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
                                 for text in ladder["parameters"]]
     # A folder written before a note existed lacks it: the page goes without.
     notes = {**dict.fromkeys(NOTES, ""), "asks": [], **verdict.get("notes", {})}
+    if not notes["rules"] and verdict.get("min_delta_aicc") is not None:
+        notes["rules"] = rules_words(float(verdict["min_delta_aicc"]))  # a folder from before the note
     fit = {"chi2": misfit["chi2"], "dof": misfit["dof"], "p": misfit["p_value"],
            "held-out RMSE (z)": misfit["held_out_rmse_z"]}
     # Each parameter with its 68 % profile-likelihood interval (a folder written before them has none).
