@@ -264,6 +264,20 @@ def test_a_bad_diagnosis_section_is_refused_with_every_key_it_knows(tmp_path, ol
         settings_for(study, pd.DataFrame({"response": ["repose_angle_deg"]}))
 
 
+def test_a_studys_own_effect_no_candidate_names_is_refused_with_the_name_it_likely_meant(tmp_path):
+    # A misspelt [effects.cohesoin] had been defined for nothing: the library's range was used.
+    from demcal.diagnosis.loop import settings_for
+    from demcal.errors import DemcalError
+    from demcal.experiments import load_study
+
+    text = (Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml").read_text()
+    (tmp_path / "bad.toml").write_text(text + '\n[effects.cohesoin]\nparameters = { '
+                                       '"physics.cohesion_energy_density" = [0, 3e4] }\n')
+    with pytest.raises(DemcalError, match=r"bad\.toml \[effects\.cohesoin\]: not among the \[diagnosis\] candidates "
+                                          r"\(.*\); did you mean \[effects\.cohesion\]\?"):
+        settings_for(load_study(tmp_path / "bad.toml"), pd.DataFrame({"response": ["repose_angle_deg"]}))
+
+
 def test_a_bad_diagnosis_section_stops_a_dry_run_before_the_studys_runs(tmp_path, capsys):
     # `run --dry-run`, the documented check of a study, had passed it: only `diagnose` read the section.
     text = (Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "heap-size.toml").read_text()

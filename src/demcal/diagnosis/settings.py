@@ -20,6 +20,7 @@ parameter counts it as one observation more, (value - mean)^2 / se^2 in chi2 (do
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -83,8 +84,19 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     names = values["candidates"] or list(known)
     for name in names:
         if name not in known:
-            raise DemcalError(f"{where} candidates: unknown effect {name!r} (known: {', '.join(known)}; "
+            near = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
+            raise DemcalError(f"{where} candidates: unknown effect {name!r}"
+                              f"{f' (did you mean {near[0]!r}?)' if near else ''} (known: {', '.join(known)}; "
                               "add your own in [effects.NAME])")
+    # A study's own [effects.NAME] that no candidate names would be defined for nothing (a misspelt
+    # library effect's name among them, whose range the study meant to set).
+    unused = [n for n in (study.extra.get("effects") or {}) if n not in names]
+    if unused:
+        near = difflib.get_close_matches(unused[0], [k for k in known if k != unused[0]], n=1, cutoff=0.6)
+        hint = (f"did you mean [effects.{near[0]}]?" if near
+                else f"add {unused[0]!r} to candidates, or remove the section")
+        raise DemcalError(f"{study.path} [effects.{unused[0]}]: not among the [diagnosis] candidates "
+                          f"({', '.join(names)}); {hint}")
     candidates = {name: known[name] for name in names}
     for effect in candidates.values():
         clash = set(effect.parameters) & set(parameters)
