@@ -249,6 +249,10 @@ def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat
      r"candidates: an empty list names none; leave the key out for every effect of the library"),
     ('responses = ["repose_angle_deg", "heap_height_m", "heap_spread_m"]', "responses = []",
      r"responses: an empty list names none; leave the key out for the measured ones"),
+    ('"heap_height_m", "heap_spread_m"]', '"heap_heigth_m", "heap_spread_m"]',
+     r"responses: 'heap_heigth_m' is not a response of experiment repose \(did you mean 'heap_height_m'\?\)"),
+    ('candidates = ["cohesion",', 'candidates = ["cohesoin",',
+     r"candidates: unknown effect 'cohesoin' \(did you mean 'cohesion'\?\)"),
 ])
 def test_a_bad_diagnosis_section_is_refused_with_every_key_it_knows(tmp_path, old, new, message):
     # The list of known keys had held 3 of the 8, and an empty candidates list had meant every effect.

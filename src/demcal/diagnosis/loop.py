@@ -162,11 +162,11 @@ def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | 
     return sims
 
 
-def read_simulations(root: Path) -> pd.DataFrame:
-    """The simulations.csv of a study's runs folder `root`: every design run, one row each."""
+def read_simulations(root: Path, study: Study) -> pd.DataFrame:
+    """The simulations.csv of `study`'s runs folder `root`: every design run, one row each."""
     path = root / "simulations.csv"
     if not path.exists():
-        raise DemcalError(f"{path} not found: run `demcal diagnose STUDY --runs-dir {root.parent}` (without "
+        raise DemcalError(f"{path} not found: run `demcal diagnose {study.path} --runs-dir {root.parent}` (without "
                           "--no-run) first, which runs the designs, or give a recorded table with --simulations FILE")
     return read_recorded(path)
 
@@ -627,7 +627,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
             raise DemcalError("diagnose: running the simulation designs needs the engine")
         sims = simulate_all(settings, study, current, base, engine, backend, stream)
     else:
-        sims = read_simulations(base)
+        sims = read_simulations(base, study)
     found = search(settings, study, obs, sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
                          detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,
@@ -757,7 +757,7 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
         sims = pd.concat([simulate(settings, study, effects, evaluate) for effects in (current, new)],
                          ignore_index=True).drop_duplicates("run_id")
         if (base / "simulations.csv").exists():
-            sims = pd.concat([read_simulations(base), sims], ignore_index=True).drop_duplicates("run_id")
+            sims = pd.concat([read_simulations(base, study), sims], ignore_index=True).drop_duplicates("run_id")
         atomic_write(base / "simulations.csv", sims.to_csv(index=False))
     before = search(settings, study, obs, sims, current, only=[name])
     # The new rung on the measurements the old one was judged on: rungs compare like with like.

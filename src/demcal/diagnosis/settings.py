@@ -106,7 +106,9 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     responses = values["responses"] or list(measured_responses)
     for r in responses:
         if r not in study.spec.responses:
-            raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment} "
+            near = difflib.get_close_matches(str(r), list(study.spec.responses), n=1, cutoff=0.6)
+            raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment}"
+                              f"{f' (did you mean {near[0]!r}?)' if near else ''} "
                               f"(its responses: {', '.join(study.spec.responses)})")
     return Settings(parameters=parameters, responses=list(responses), candidates=candidates,
                     levels=values["levels"], candidate_seeds=candidate_seeds, alpha=values["alpha"],
