@@ -157,7 +157,10 @@ def plot_ladder(ladder: pd.DataFrame, before: pd.DataFrame | None, after: pd.Dat
         if cond:  # ticks at the measured levels only: matplotlib's own ran together on small metric spans
             levels = sorted(set(xs))
             ax.set_xticks(levels, [f"{v:g}" for v in levels], fontsize=8)
-        ax.set_xlabel(cond or "condition")
+        else:  # one measured condition: no axis to read, only the two rungs beside the measurement
+            ax.set_xticks([])
+            ax.set_xlim(-0.05, 0.05)
+        ax.set_xlabel(cond or "the one measured condition")
         ax.set_ylabel(response)
         ax.set_title(f"{response}: first and last rung")
         ax.legend(fontsize=7)
