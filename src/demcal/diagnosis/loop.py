@@ -674,13 +674,13 @@ BEST = "best"  # add-effect's name for the effect the last diagnosis named
 TOP = "top"    # add-effect's name for the candidate the last diagnosis ranked first, winner or not
 
 
-def _last_verdict(base: Path, summary: pd.DataFrame, which: str) -> dict[str, Any]:
+def _last_verdict(study: Study, base: Path, summary: pd.DataFrame, which: str) -> dict[str, Any]:
     """verdict.json of the last diagnosis, for add-effect's `which` (best or top) to act on: refused where
     it judged other measurements than `summary` (its fingerprint; a verdict written before it had one is
     taken as it is) or found them in the wrong units."""
     path = base / "diagnosis" / "verdict.json"
     if not path.exists():
-        raise DemcalError(f"add-effect {which}: {path} not found; run `demcal diagnose STUDY --runs-dir "
+        raise DemcalError(f"add-effect {which}: {path} not found; run `demcal diagnose {study.path} --runs-dir "
                           f"{base.parent}` first")
     verdict = read_json_object(path, "verdict")
     judged = verdict.get("measurements")
@@ -694,12 +694,12 @@ def _last_verdict(base: Path, summary: pd.DataFrame, which: str) -> dict[str, An
     return verdict
 
 
-def _ranked_first(base: Path, summary: pd.DataFrame) -> str:
-    _last_verdict(base, summary, TOP)
+def _ranked_first(study: Study, base: Path, summary: pd.DataFrame) -> str:
+    _last_verdict(study, base, summary, TOP)
     path = base / "diagnosis" / "candidates.csv"
     if not path.exists():
-        raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose STUDY --runs-dir {base.parent}` "
-                          "first")
+        raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose {study.path} --runs-dir "
+                          f"{base.parent}` first")
     table = pd.read_csv(path)
     if table.empty:
         raise DemcalError(f"add-effect top: {path} ranks no candidate (none could be judged: summary.md says "
@@ -707,8 +707,8 @@ def _ranked_first(base: Path, summary: pd.DataFrame) -> str:
     return str(table.iloc[0]["effect"])
 
 
-def _named_winner(base: Path, summary: pd.DataFrame) -> str:
-    verdict = _last_verdict(base, summary, BEST)
+def _named_winner(study: Study, base: Path, summary: pd.DataFrame) -> str:
+    verdict = _last_verdict(study, base, summary, BEST)
     if verdict.get("status") != "effect" or not verdict.get("effect"):
         raise DemcalError(f"add-effect best: the last diagnosis named no effect ({verdict.get('status')}: "
                           f"{verdict.get('reason')}); name one, or `top` for the candidate it ranked first")
@@ -729,9 +729,9 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
     if name == BEST:
-        name = _named_winner(base, summary)
+        name = _named_winner(study, base, summary)
     elif name == TOP:
-        name = _ranked_first(base, summary)
+        name = _ranked_first(study, base, summary)
     if name in {e.name for e in current}:
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:
