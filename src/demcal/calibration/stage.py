@@ -40,7 +40,6 @@ The stage file format is described in docs/calibration.md.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import itertools
 import json
 import math
@@ -56,7 +55,7 @@ from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
-from demcal.core.schema import Field, check_section, parameter_fields, quote, read_toml
+from demcal.core.schema import Field, check_section, nearest, parameter_fields, quote, read_toml
 from demcal.core.study import Study, check_seeds, not_scenarios, varied_range
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
@@ -169,8 +168,8 @@ def load_stage(path: str | Path) -> StageConfig:
     known = {"stage", "factors", "uses", *SECTIONS}
     unknown = [k for k in raw if k not in known]
     if unknown:
-        near = difflib.get_close_matches(str(unknown[0]), sorted(known), n=1, cutoff=0.6)
-        hint = f"did you mean [{near[0]}]? " if near else ""
+        near = nearest(unknown[0], sorted(known))
+        hint = f"did you mean [{near}]? " if near else ""
         raise DemcalError(f"{path}: unknown section [{unknown[0]}] ({hint}known: {', '.join(sorted(known))})")
     where = f"{path} [stage]"
     vals = check_section({k: v for k, v in sec.items() if k not in ("steps", "seeds")}, STAGE_FIELDS, where)

@@ -12,7 +12,7 @@ import math
 import re
 import reprlib
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -168,6 +168,18 @@ STUDY = {
 }
 
 
+def nearest(name: Any, known: Iterable[str]) -> str | None:
+    """The known name a misspelt `name` most likely meant (difflib's ratio 0.6 or more), else None."""
+    near = difflib.get_close_matches(str(name), [k for k in known if k != name], n=1, cutoff=0.6)
+    return near[0] if near else None
+
+
+def did_you_mean(name: Any, known: Iterable[str]) -> str:
+    """" (did you mean 'x'?)" for the known name `name` most likely meant, "" where none is near."""
+    near = nearest(name, known)
+    return f" (did you mean {near!r}?)" if near else ""
+
+
 def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Sequence[str] = ()) -> dict[str, Any]:
     """Validate one TOML table against a schema: unknown keys (the nearest known one suggested),
     missing values, ranges; defaults filled. `also`: keys the caller checks itself, known all the same."""
@@ -176,8 +188,8 @@ def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Seque
     known = [*schema, *also]
     unknown = [k for k in raw if k not in known]
     if unknown:
-        near = difflib.get_close_matches(str(unknown[0]), known, n=1, cutoff=0.6)
-        hint = f"did you mean {near[0]!r}? " if near else ""
+        near = nearest(unknown[0], known)
+        hint = f"did you mean {near!r}? " if near else ""
         if not known:
             raise DemcalError(f"{where}: unknown key {unknown[0]!r} (this section takes no keys)")
         raise DemcalError(f"{where}: unknown key {unknown[0]!r} ({hint}known: {', '.join(known)})")

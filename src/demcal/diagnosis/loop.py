@@ -12,7 +12,6 @@ effect and confirm it with live engine runs. The maths is in `search`, `candidat
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import sys
@@ -26,7 +25,7 @@ from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
-from demcal.core.schema import parameter_fields
+from demcal.core.schema import did_you_mean, parameter_fields
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, plots, power
@@ -736,11 +735,9 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:
         known = library(study.experiment, study.extra.get("effects"), str(study.path))
-        near = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
         why = (f"an effect of the library, not among the candidates of {study.path}: add it to [diagnosis] "
                "candidates" if name in known else
-               f"no effect of the library or the study{f' (did you mean {near[0]!r}?)' if near else ''}; "
-               "add your own in [effects.NAME]")
+               f"no effect of the library or the study{did_you_mean(name, known)}; add your own in [effects.NAME]")
         raise DemcalError(f"add-effect: {name!r} is {why} (its candidates: {', '.join(settings.candidates)})")
     new = [*current, settings.candidates[name]]
     obs = observations(summary, study, settings.responses)

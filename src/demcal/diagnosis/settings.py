@@ -20,12 +20,11 @@ parameter counts it as one observation more, (value - mean)^2 / se^2 in chi2 (do
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from demcal.core.schema import Field, check_section
+from demcal.core.schema import Field, check_section, did_you_mean, nearest
 from demcal.core.study import Study, varied_range
 from demcal.diagnosis.effect_library import Effect, library
 from demcal.errors import DemcalError
@@ -84,16 +83,14 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     names = values["candidates"] or list(known)
     for name in names:
         if name not in known:
-            near = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
-            raise DemcalError(f"{where} candidates: unknown effect {name!r}"
-                              f"{f' (did you mean {near[0]!r}?)' if near else ''} (known: {', '.join(known)}; "
-                              "add your own in [effects.NAME])")
+            raise DemcalError(f"{where} candidates: unknown effect {name!r}{did_you_mean(name, known)} "
+                              f"(known: {', '.join(known)}; add your own in [effects.NAME])")
     # A study's own [effects.NAME] that no candidate names would be defined for nothing (a misspelt
     # library effect's name among them, whose range the study meant to set).
     unused = [n for n in (study.extra.get("effects") or {}) if n not in names]
     if unused:
-        near = difflib.get_close_matches(unused[0], [k for k in known if k != unused[0]], n=1, cutoff=0.6)
-        hint = (f"did you mean [effects.{near[0]}]?" if near
+        near = nearest(unused[0], known)
+        hint = (f"did you mean [effects.{near}]?" if near
                 else f"add {unused[0]!r} to candidates, or remove the section")
         raise DemcalError(f"{study.path} [effects.{unused[0]}]: not among the [diagnosis] candidates "
                           f"({', '.join(names)}); {hint}")
@@ -106,9 +103,8 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
     responses = values["responses"] or list(measured_responses)
     for r in responses:
         if r not in study.spec.responses:
-            near = difflib.get_close_matches(str(r), list(study.spec.responses), n=1, cutoff=0.6)
             raise DemcalError(f"{where} responses: {r!r} is not a response of experiment {study.experiment}"
-                              f"{f' (did you mean {near[0]!r}?)' if near else ''} "
+                              f"{did_you_mean(r, study.spec.responses)} "
                               f"(its responses: {', '.join(study.spec.responses)})")
     return Settings(parameters=parameters, responses=list(responses), candidates=candidates,
                     levels=values["levels"], candidate_seeds=candidate_seeds, alpha=values["alpha"],
