@@ -353,6 +353,19 @@ def test_the_pooled_variance_of_a_mean_weighs_each_sampled_row_by_its_degrees_of
     assert both == pytest.approx(np.stack([out, 2 * out]))
 
 
+def test_one_pooled_variance_serves_lack_of_fit_stage_pure_error_and_the_mean_pooling():
+    """`core.samples.pooled_variance` weighs by n - 1 and leaves out groups without a degree of freedom
+    (n = 1, an sd not measured: dof 0 or nan); with none left it says nan on 0 dof, not 0."""
+    from demcal.core.samples import pooled_variance
+
+    var, dof = pooled_variance([4.0, 1.0, np.nan, 7.0], [2.0, 4.0, 0.0, np.nan])
+    assert (var, dof) == (pytest.approx((2 * 4.0 + 4 * 1.0) / 6), 6)
+    none, zero = pooled_variance([np.nan], [0.0])
+    assert math.isnan(none) and zero == 0
+    drawn, _ = pooled_variance(np.array([[4.0, 1.0], [8.0, 2.0]]), [2.0, 4.0])
+    assert drawn == pytest.approx([2.0, 4.0])
+
+
 def test_holm_corrects_across_every_response_a_diagnosis_tests():
     """Three responses against two condition variables, no trend: one chance in twenty of any
     "significant" trend in all six tests, not in each response's pair (14 % when Holm ran per response).

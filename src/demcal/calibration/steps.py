@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from demcal import doe
-from demcal.core.samples import sample_stats
+from demcal.core.samples import pooled_variance, sample_stats
 from demcal.errors import DemcalError
 
 
@@ -186,11 +186,8 @@ def pure_error(table: pd.DataFrame, response: str) -> tuple[float, int]:
     the sum of n - 1; (nan, 0) without replicates."""
     n = table["n"].to_numpy(dtype=float)
     se = table[f"{response}_se"].to_numpy(dtype=float)
-    rep = (n > 1) & np.isfinite(se)
-    dof = int((n[rep] - 1).sum())
-    if dof == 0:
-        return float("nan"), 0
-    return float(np.sqrt((n[rep] * se[rep] ** 2 * (n[rep] - 1)).sum() / dof)), dof
+    var, dof = pooled_variance(n * se**2, np.where(np.isfinite(se), n - 1, 0.0))  # s^2 = n se^2
+    return float(np.sqrt(var)), dof
 
 
 @dataclass

@@ -22,6 +22,21 @@ def sample_stats(values: Any) -> tuple[float, float, float, int]:
     return (float(v.mean()) if n else math.nan), sd, sd / math.sqrt(n) if n > 1 else math.nan, n
 
 
+def pooled_variance(var: Any, dof: Any) -> tuple[np.ndarray | float, int]:
+    """The variance of one value pooled over groups, in the values' unit squared: each group's sample
+    variance `var` (... x groups) weighted by its degrees of freedom `dof` (groups; n - 1), over the
+    groups with finite dof > 0; and the sum of those dof (counts: a whole number). NaN and 0 where no
+    group has any. Leading axes of `var` are pooled apart (e.g. one per drawn data set)."""
+    var = np.asarray(var, dtype=float)
+    dof = np.asarray(dof, dtype=float)
+    used = np.isfinite(dof) & (dof > 0)
+    total = float(dof[used].sum())
+    if total == 0:
+        return (np.full(var.shape[:-1], math.nan) if var.ndim > 1 else math.nan), 0
+    pooled = (var[..., used] * dof[used]).sum(axis=-1) / total
+    return (pooled if pooled.ndim else float(pooled)), round(total)
+
+
 def by_condition(frame: pd.DataFrame, conditions: Sequence[str]) -> Iterator[tuple[tuple[float, ...], pd.DataFrame]]:
     """The rows of `frame` at each condition, in sorted order: (the values of `conditions` as floats,
     those rows); with no conditions, one group of every row under the empty key."""

@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
+from demcal.core.samples import pooled_variance
 from demcal.diagnosis.compare import COLUMNS, FACTOR_PREFIXES, MODEL_VERSION
 from demcal.errors import DemcalError
 
@@ -281,12 +282,10 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
     rows = _one_response(comparison, response, "lack of fit")
     n = rows["meas_n"].to_numpy(dtype=float)
     sd = rows["meas_sd"].to_numpy(dtype=float)
-    pure = np.isfinite(sd) & (n > 1)
-    df_pure = int(np.sum(n[pure] - 1))
+    s2, df_pure = pooled_variance(sd**2, np.where(np.isfinite(sd), n - 1, 0.0))
     if df_pure < 1:
         raise DemcalError("lack of fit: no condition has replicated measurements (pure error needs n >= 2 "
                           "and a standard deviation)")
-    s2 = float(np.sum((n[pure] - 1) * sd[pure] ** 2) / df_pure)
     d = rows["difference"].to_numpy(dtype=float)
     sim_se = np.nan_to_num(rows["sim_se"].to_numpy(dtype=float), nan=0.0)
     used = np.isfinite(d)
@@ -339,9 +338,8 @@ def pooled_variance_of_mean(se2: np.ndarray, df: np.ndarray, groups: Sequence[An
     for group in dict.fromkeys(names.tolist()):
         rows = (names == group) & np.isfinite(df) & (df > 0)
         if rows.any():
-            var = se2[..., rows] * (df[rows] + 1.0)  # s^2 = se^2 n
-            pooled = (var * df[rows]).sum(axis=-1, keepdims=True) / df[rows].sum()
-            out[..., rows] = pooled / (df[rows] + 1.0)
+            pooled, _ = pooled_variance(se2[..., rows] * (df[rows] + 1.0), df[rows])  # s^2 = se^2 n
+            out[..., rows] = np.asarray(pooled)[..., None] / (df[rows] + 1.0)
     return out
 
 
