@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Sequence, Sized
 from pathlib import Path
 from typing import Any
 
@@ -209,6 +209,16 @@ def outlying_replicates(table: pd.DataFrame, alpha: float = OUTLIER_ALPHA) -> pd
     return out[p < alpha / max(tested, 1)].set_index("line")
 
 
+def _non_negative(limits: Callable[[str], tuple[float, float] | None], response: str) -> bool:
+    """Whether `response` cannot be negative: its documented range starts at 0."""
+    return (limits(response) or (math.nan,))[0] == 0
+
+
+def _more(found: Sized) -> str:
+    """The words " (and k more)" after the first of `found`, for a warning that quotes one case of several."""
+    return f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+
+
 def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple[float, float] | None],
                     quiet: bool = False) -> None:
     """Warn of replicates far outside the others of their condition (`outlying_replicates`), and of
@@ -216,15 +226,15 @@ def _check_outliers(path: Path, table: pd.DataFrame, limits: Callable[[str], tup
     entered as 0, enters the mean and sd unnoticed otherwise."""
     zeros = [(line, response) for line, response, value in zip(table.index, table["response"], table["value"],
                                                                 strict=True)
-             if value == 0 and (limits(response) or (math.nan,))[0] == 0]
+             if value == 0 and _non_negative(limits, response)]
     if zeros:
-        more = f" (and {len(zeros) - 1} more)" if len(zeros) > 1 else ""
+        more = _more(zeros)
         _warn(f"{path} line {zeros[0][0]} value: {zeros[0][1]} is 0{more}: a test that failed (no heap to measure) "
               "is left out of the file, not entered as 0; it is taken as given", table, quiet)
     far = outlying_replicates(table)
     if len(far):
         line, row = next(iter(far.iterrows()))
-        more = f" (and {len(far) - 1} more)" if len(far) > 1 else ""
+        more = _more(far)
         far_words = (f"lies {abs(row['t']):.0f} times the scatter of" if math.isfinite(row["t"]) else "differs from")
         _warn(f"{path} line {line} value: {row['value']:g} {far_words} the other {int(row['n']) - 1} replicates of "
               f"{row['response']} there (their mean {row['others_mean']:.4g}){more}: a typing slip, a unit, or a "
@@ -237,10 +247,10 @@ def _check_spread(path: Path, table: pd.DataFrame, limits: Callable[[str], tuple
     scatters that much, a relative sd typed as an absolute one does, and such a measurement tests little."""
     wide = [(line, response, mean, sd)
             for line, response, mean, sd in zip(table.index, table["response"], table["mean"], table["sd"], strict=True)
-            if (limits(response) or (math.nan,))[0] == 0 and mean > 0 and sd > mean]
+            if _non_negative(limits, response) and mean > 0 and sd > mean]
     if wide:
         line, response, mean, sd = wide[0]
-        more = f" (and {len(wide) - 1} more)" if len(wide) > 1 else ""
+        more = _more(wide)
         _warn(f"{path} line {line} sd: {sd:g} is {100 * sd / mean:.0f} % of the mean {mean:g} of {response}{more}: "
               "a relative sd given as an absolute one? It is taken as given, and so wide a scatter tests little",
               table, quiet)
