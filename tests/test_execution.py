@@ -144,6 +144,107 @@ def test_dry_run_prepares_folders_under_a_claim(write_study, tmp_path):
     assert table["status"].tolist() == ["pending", "pending"]
 
 
+def test_a_dry_run_leaves_every_record_of_an_earlier_attempt(write_study, tmp_path):
+    """Preparing clears a folder's outputs: a dry run had deleted a failure's reason and log tail, a
+    queued Slurm task's id (so the next run submitted it twice) and the `running` status a killed
+    demcal leaves (so its engine went unstopped). It now renders only the runs that never started."""
+    study = load_study(write_study(seeds="[1, 2, 3]"))
+    jobs = runner.plan(study, ENGINE, tmp_path / "runs")
+    records = [{"status": "failed", "reason": "LIGGGHTS exited with code 1", "log_tail": "ERROR: x", "attempt": 1},
+               {"status": "queued", "job_id": "42_1", "submitted": 1.0, "backend": "slurm"}]
+    for job, record in zip(jobs, records, strict=False):
+        job.prepare(ENGINE)
+        job.run.write_status(record)
+    out = io.StringIO()
+    runner.run_study(study, ENGINE, tmp_path / "runs", dry_run=True, retry_failed=True, stream=out)
+    assert [j.run.status() for j in jobs[:2]] == records
+    assert (jobs[2].run.path / "in.deck").exists()
+    assert "1 deck rendered" in out.getvalue() and out.getvalue().count("left as it is") == 2
+
+
+def test_a_run_finished_by_another_batch_meanwhile_is_reported_not_prepared_again(write_study, tmp_path,
+                                                                                   monkeypatch):
+    """Between a batch's first look at the statuses and its claim of a folder another batch may finish
+    the run (or a --retry-failed batch start it again). The Slurm submission had prepared such a
+    folder anyway, deleting the result, and the count of the skipped runs raised KeyError 'running'."""
+    from demcal.execution import slurm
+    from demcal.execution.slurm import ClusterResources
+
+    study = load_study(write_study(seeds="[1, 2]"))
+    jobs = runner.plan(study, ENGINE, tmp_path / "runs")
+    finished = {"status": "done", "reason": "", "responses": {"repose_angle_deg": 30.0}, "wall_time_s": 1.0}
+    real = runner.write_results
+
+    def meanwhile(*args, **kwargs):
+        if not jobs[0].run.status().get("job_id"):
+            jobs[0].run.path.mkdir(parents=True, exist_ok=True)
+            (jobs[0].run.path / "final.dump").write_text("the other batch's heap\n")
+            jobs[0].run.write_status(finished)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "write_results", meanwhile)
+    monkeypatch.setattr(slurm, "submit", lambda script, tasks, throttle: "42")
+    backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm", wait=False)
+    runner.run_jobs(study, jobs, ENGINE, tmp_path / "runs", backend, stream=io.StringIO())
+    assert jobs[0].run.status() == finished and (jobs[0].run.path / "final.dump").exists()
+    assert jobs[1].run.status()["job_id"] == "42_0"
+    # A failed run restarted by another batch while this one looks: counted by what this one read.
+    for job in jobs:
+        job.run.write_status({"status": "failed", "reason": "LIGGGHTS exited with code 1", "attempt": 1})
+
+    def restarted(*args, **kwargs):
+        jobs[0].run.write_status({"status": "running", "pid": 1, "host": "h", "attempt": 2})
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "write_results", restarted)
+    table = runner.run_jobs(study, jobs, ENGINE, tmp_path / "runs", stream=io.StringIO())
+    assert len(table) == 2
+
+
+def test_a_retry_of_a_run_failed_only_by_a_tightened_limit_runs_it(write_study, tmp_path):
+    """The batch wanted the run by its status judged against the limits now (failed), but the worker
+    re-read the folder's raw one (done) and ran nothing, reporting it done."""
+    study = load_study(write_study(seeds="[1]"))
+    job, = runner.plan(study, ENGINE, tmp_path / "runs")
+    job.prepare(ENGINE)
+    job.run.write_status({"status": "done", "reason": "", "wall_time_s": 1.0, "attempt": 1,
+                          "responses": {"repose_angle_deg": 30.0, "lost_fraction": 0.5}})
+    assert job.status()["status"] == "failed"
+    seen = driver.execute(job.run, ENGINE, retry_failed=True, status=job.status)
+    assert seen["attempt"] == 2  # the engine ran (here /bin/true, which leaves no dump: a failure)
+
+
+def test_a_look_at_the_holder_does_not_make_a_claim_fail(tmp_path):
+    """`holder()` takes the lock for a moment; a claim in that moment read the free folder as held
+    (269 of 5951 claims beside a process calling holder() in a loop) and a Slurm submission left the
+    run out. A claim now tries a few times."""
+    run = RunDir(tmp_path / "r")
+    run.path.mkdir()
+    with run.claim({"pid": 1}):
+        pass
+    ctx = multiprocessing.get_context("fork")
+    stop = ctx.Event()
+    looker = ctx.Process(target=_look, args=(str(run.path), stop))
+    looker.start()
+    held = 0
+    try:
+        for _ in range(2000):
+            try:
+                with run.claim({"pid": 2}):
+                    pass
+            except Held:
+                held += 1
+    finally:
+        stop.set()
+        looker.join(30)
+    assert held == 0
+
+
+def _look(path: str, stop) -> None:
+    while not stop.is_set():
+        RunDir(path).holder()
+
+
 def test_default_runs_folder_belongs_to_the_study_project(tmp_path):
     project = tmp_path / "project"
     (project / "studies" / "sub").mkdir(parents=True)

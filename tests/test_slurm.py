@@ -688,3 +688,69 @@ def test_a_run_whose_node_failed_twice_is_a_failure_not_resubmitted_for_ever(mon
         settled = slurm.settle(job.run, TaskState(0, "NODE_FAIL"), key, tmp_path / "slurm")
         assert settled["transient"] and settled["attempt"] == attempt
         assert driver.wanted(settled) == (attempt < driver.TRANSIENT_ATTEMPTS)
+
+
+def test_an_engine_slurm_killed_at_its_memory_limit_is_a_failure_of_the_limit_not_transient(tmp_path):
+    """The task saw its engine killed by SIGKILL and recorded a transient failure (tried once more by
+    the next plain run); Slurm's OUT_OF_MEMORY says why: the collector replaces the record with it, so
+    only --retry-failed reruns it, as for a task Slurm killed outright. A node failure stays transient."""
+    from demcal.execution import driver
+
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    killed = {"status": "failed", "reason": "LIGGGHTS was killed by SIGKILL from outside demcal", "transient": True,
+              "attempt": 1, "job_id": "40_0", "started": time.time(), "log_tail": "Step Atoms\n  5000 1200"}
+    run.write_status(killed)
+    settled = slurm.settle(run, TaskState(0, "OUT_OF_MEMORY"), "40_0", tmp_path)
+    assert "out of memory" in settled["reason"] and not settled["transient"] and settled["attempt"] == 1
+    assert settled["log_tail"].endswith("5000 1200") and not driver.wanted(run.status())
+    run.write_status(killed)
+    assert slurm.settle(run, TaskState(0, "NODE_FAIL"), "40_0", tmp_path) == killed
+    # Another task's record is never settled by this one.
+    run.write_status({**killed, "job_id": "41_0"})
+    assert slurm.settle(run, TaskState(0, "OUT_OF_MEMORY"), "40_0", tmp_path)["job_id"] == "41_0"
+
+
+def test_an_old_withdrawn_mark_does_not_count_against_a_running_task(tmp_path):
+    """A running task's status (which the task wrote) has no `submitted`: the mark of an earlier array
+    with the same id (ids restart when a cluster's state is wiped) had counted, and a task that hit its
+    time limit was made pending instead of failed."""
+    logs = tmp_path / "slurm"
+    slurm.withdraw(logs, "7")
+    os.utime(slurm.withdrawn_mark(logs, "7"), (time.time() - 3600,) * 2)
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    run.write_status({"status": "running", "job_id": "7_0", "started": time.time(), "attempt": 1, "pid": None})
+    settled = slurm.settle(run, TaskState(0, "TIMEOUT"), "7_0", logs)
+    assert settled["status"] == "failed" and "time limit" in settled["reason"]
+
+
+def test_a_lost_login_session_leaves_the_arrays_running(monkeypatch, write_study, tmp_path):
+    """SIGHUP (a lost login session) was a KeyboardInterrupt, and the watching demcal cancelled every
+    array it watched, those adopted from an earlier --no-wait too (docs/slurm.md: the tasks go on)."""
+    from demcal.engine.binary import Engine
+    from demcal.execution import driver, runner
+
+    engine = Engine(binary="liggghts", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
+    jobs = runner.plan(load_study(write_study(seeds="[1, 2]")), engine, tmp_path / "runs")
+    monkeypatch.setattr(slurm, "submit", lambda script, tasks, throttle: "42")
+    cancelled = []
+    monkeypatch.setattr(slurm, "cancel", cancelled.append)
+
+    def hangup(*args, **kwargs):
+        raise driver.Hangup
+
+    backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm")
+    monkeypatch.setattr(backend, "_collect", hangup)
+    with pytest.raises(driver.Hangup):
+        backend.run(jobs, engine, lambda run, status: None)
+    assert cancelled == [] and [j.run.status()["job_id"] for j in jobs] == ["42_0", "42_1"]
+    monkeypatch.setattr(backend, "_collect", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):
+        backend.run(jobs, engine, lambda run, status: None)
+    assert cancelled == ["42"] and [j.run.status() for j in jobs] == [{"status": "pending"}] * 2
+    import signal
+
+    with pytest.raises(driver.Hangup), options.signals_as_interrupt():
+        os.kill(os.getpid(), signal.SIGHUP)
+        time.sleep(5)

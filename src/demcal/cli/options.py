@@ -17,7 +17,7 @@ from demcal.core.study import Study
 from demcal.errors import DemcalError
 from demcal.execution import runner, slurm
 from demcal.execution.backends import Backend, LocalBackend
-from demcal.execution.driver import Stopper
+from demcal.execution.driver import Hangup, Stopper
 
 STUDY_HELP = "study file (TOML; see docs/study-file.md), e.g. studies/demo.toml"
 
@@ -139,11 +139,12 @@ def cluster_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def signals_as_interrupt(stopper: Stopper | None = None) -> Iterator[None]:
     """SIGTERM and SIGHUP stop a batch like Ctrl-C: its engines are stopped and their runs stay
     pending (the engines run in sessions of their own, so only demcal sees the signal). With a
-    stopper, it is marked stopping first, so an engine that ends at that moment is not judged."""
+    stopper, it is marked stopping first, so an engine that ends at that moment is not judged.
+    SIGHUP (a lost login session) is `Hangup`: a cluster's tasks are left running, not cancelled."""
     def handler(signum: int, frame: Any) -> None:
         if stopper is not None:
             stopper.stop()
-        raise KeyboardInterrupt
+        raise Hangup if signum == signal.SIGHUP else KeyboardInterrupt
 
     before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:

@@ -47,7 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "demcal run studies/demo.toml --workers 2")
     p.add_argument("study", type=Path, help=STUDY_HELP)
     workers_argument(p)
-    p.add_argument("--dry-run", action="store_true", help="prepare the run folders (decks, meshes) only")
+    p.add_argument("--dry-run", action="store_true",
+                   help="prepare the run folders (decks, meshes) of runs never started, and run nothing")
     p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     engine_arguments(p)
     backend_arguments(p)

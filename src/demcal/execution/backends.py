@@ -35,6 +35,9 @@ class PlannedRun(Protocol):
     def prepare(self, engine: Engine) -> None:
         """Write the run's input files into its folder (called holding the folder's claim)."""
 
+    def status(self) -> dict[str, Any]:
+        """The run's status judged by the limits in force now (`driver.classify`)."""
+
 
 class Backend(Protocol):
     def run(self, jobs: Sequence[PlannedRun], engine: Engine, on_done: OnDone, retry_failed: bool = False,
@@ -76,10 +79,11 @@ class LocalBackend:
         while held and not self.stopper.stopped:
             free = [j for j in held if j.run.holder() is None]
             held = [j for j in held if j not in free]
+            found = {j.run.id: j.status() for j in free}
             for job in free:
-                if not driver.wanted(job.run.status(), retry_failed):
-                    on_done(job.run, job.run.status())
-            held += self._pool([j for j in free if driver.wanted(j.run.status(), retry_failed)], engine,
+                if not driver.wanted(found[job.run.id], retry_failed):
+                    on_done(job.run, found[job.run.id])
+            held += self._pool([j for j in free if driver.wanted(found[j.run.id], retry_failed)], engine,
                                on_done, retry_failed)
             if held:
                 self.stopper.wait(HELD_POLL)
@@ -93,7 +97,7 @@ class LocalBackend:
             self.active[job.run.id] = job.run
             try:
                 return driver.execute(job.run, engine, prepare=lambda: job.prepare(engine),
-                                      retry_failed=retry_failed, stopper=self.stopper)
+                                      retry_failed=retry_failed, stopper=self.stopper, status=job.status)
             except Held:
                 held.append(job)
                 return None

@@ -37,12 +37,17 @@ STOP_GRACE = 10.0
 # LIGGGHTS prints this when it caught SIGINT/SIGTERM, then exits 0 or 1 on its own.
 CAUGHT_SIGNAL = "SIGINT/SIGTERM caught"
 
-__all__ = ["Held", "Interrupted", "Stopper", "execute", "wanted"]
+__all__ = ["Hangup", "Held", "Interrupted", "Stopper", "execute", "wanted"]
 
 
 class Interrupted(KeyboardInterrupt):
     """This batch stopped the engine (Ctrl-C, SIGTERM, cancel): the run stays pending. A kind of
     KeyboardInterrupt, so a command that meets it ends as interrupted (exit code 130)."""
+
+
+class Hangup(KeyboardInterrupt):
+    """The terminal of the command went away (SIGHUP, a lost login session). Local engines stop as after
+    Ctrl-C; a cluster's tasks go on, and the next `demcal run` or `demcal status` collects them."""
 
 
 class Stopper:
@@ -185,17 +190,18 @@ def _engines_in(folder: Path, tail: list[str]) -> list[int]:
 
 def execute(run: RunDir, engine: Engine, *, prepare: Callable[[], None] | None = None,
             retry_failed: bool = False, stopper: Stopper | None = None,
-            job_id: str | None = None) -> dict[str, Any]:
+            job_id: str | None = None, status: Callable[[], dict[str, Any]] | None = None) -> dict[str, Any]:
     """Claim `run`, prepare it (when `prepare` is given), run the engine and write status.json.
 
     Returns the final status. When the status found after claiming says the run is not wanted (a
-    concurrent batch finished it meanwhile) that status is returned without running. Raises `Held`
-    if another executor holds the folder and `Interrupted` if `stopper` stopped the batch."""
+    concurrent batch finished it meanwhile) that status is returned without running; `status` reads
+    it (default: the folder's own; a planned run's judges it by the limits in force now, `classify`).
+    Raises `Held` if another executor holds the folder and `Interrupted` if `stopper` stopped the batch."""
     stopper = stopper or Stopper()
     if stopper.stopped:
         raise Interrupted("the batch is stopping")
     with run.claim(owner_record(job_id)):
-        before = run.status()
+        before = (status or run.status)()
         if not wanted(before, retry_failed):
             return before
         stop_stale(run, before, engine.command())

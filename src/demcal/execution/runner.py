@@ -264,27 +264,22 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
     except OSError as err:
         raise DemcalError(f"cannot create the runs folder {base}: {err.strerror}") from None
     atomic_write(base / "study.toml", study.path.read_text())
-    todo = [j for j in unique(jobs) if driver.wanted(j.status(), retry_failed)]
+    distinct = unique(jobs)
+    # Each status read once: a run another batch moves on meanwhile is that batch's to count.
+    found = {job.run.id: job.status() for job in distinct}
+    todo = [j for j in distinct if driver.wanted(found[j.run.id], retry_failed)]
     if dry_run:
-        prepared = 0
-        for job in todo:
-            try:
-                with job.run.claim(driver.owner_record()):
-                    job.prepare(engine)
-                    prepared += 1
-            except Held as held:
-                stream.write(f"{held}: left as it is\n")
+        prepared = _render_only(todo, engine, stream)
         write_results(study, listed, root, results)
         stream.write(f"{study.name}: {len(jobs)} run{'' if len(jobs) == 1 else 's'}, {prepared} "
                      f"deck{'' if prepared == 1 else 's'} rendered in {base} (dry run)\n")
         return results_table(study, jobs)
     write_results(study, listed, root, results)
-    finished = {"done": 0, "failed": 0}
-    distinct = unique(jobs)
     wanted = {job.run.id for job in todo}  # by id: comparing jobs compares their decks, for every pair
-    for job in distinct:
-        if job.run.id not in wanted:
-            finished[job.status()["status"]] += 1
+    finished = {"done": 0, "failed": 0}
+    for rid, status in found.items():
+        if rid not in wanted:
+            finished[status["status"]] = finished.get(status["status"], 0) + 1
     progress = Progress(len(distinct), finished["done"], finished["failed"], stream)
     progress.update()
     last_write = time.time()
@@ -313,6 +308,25 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
         progress.close()
         write_results(study, listed, root, results)
     return results_table(study, jobs)
+
+
+def _render_only(jobs: Sequence[Job], engine: Engine, stream: TextIO) -> int:
+    """A dry run's work: the input files of the runs that have never started, written under their
+    claims; how many. A folder with a record (a failure's reason, a queued task's id, the status of a
+    run whose demcal was killed, the output of an attempt) is left as it is: preparing clears it."""
+    prepared = 0
+    for job in jobs:
+        try:
+            with job.run.claim(driver.owner_record()):
+                if (job.run.path / "status.json").exists() or (job.run.path / "stdout.txt").exists():
+                    state = job.run.status().get("status", "pending")
+                    stream.write(f"run {job.run.id} ({state}, with a record of an earlier attempt): left as it is\n")
+                    continue
+                job.prepare(engine)
+                prepared += 1
+        except Held as held:
+            stream.write(f"{held}: left as it is\n")
+    return prepared
 
 
 def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:

@@ -535,6 +535,9 @@ def wait_array(job_id: str, n_tasks: int, interval: float = 10.0, timeout: float
 MAX_ARRAY = 1000
 # Final states after which a run is worth one more try (the node or the queue failed, not the run).
 TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
+# Tasks Slurm ended at a limit of their resources (or an administrator's scancel): not tried again
+# without --retry-failed, whatever the engine's end looked like from inside the task.
+LIMIT_STATES = frozenset({"OUT_OF_MEMORY", "TIMEOUT", "DEADLINE", "CANCELLED"})
 # Seconds a watching client rides out a Slurm that stopped answering (a controller restart).
 UNREACHABLE_PATIENCE_S = 600.0
 # Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
@@ -592,7 +595,7 @@ class SlurmBackend:
             status = job.run.status()
             jid = str(status.get("job_id"))
             if status.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", jid):
-                if withdrawn(self.folder, jid, since=float(status.get("submitted", 0.0))):
+                if withdrawn(self.folder, jid, since=_since(status)):
                     (job.run.path / "status.json").unlink(missing_ok=True)
                     fresh.append(job)
                 else:
@@ -605,7 +608,7 @@ class SlurmBackend:
             self.arrays[array] = 1 + max(int(k.split("_")[1]) for k in tasks if k.startswith(f"{array}_"))
         try:
             for start in range(0, len(fresh), MAX_ARRAY):
-                tasks.update(self._submit(fresh[start:start + MAX_ARRAY], engine, stream))
+                tasks.update(self._submit(fresh[start:start + MAX_ARRAY], engine, stream, retry_failed, on_done))
             if not self.wait:
                 return
             self._collect(tasks, on_done, stream, on_tick)
@@ -613,19 +616,27 @@ class SlurmBackend:
             # The tasks may well be running: their folders keep their task ids for the next call.
             raise Unreachable(f"{err} The runs still queued or running keep their Slurm task ids; "
                               "`demcal run` or `demcal status` collects them once Slurm answers") from None
+        except driver.Hangup:
+            # A lost login session: the tasks go on, their folders keep their ids for the next collector.
+            raise
         except BaseException as err:
             # Ctrl-C: cancel every array watched, leave their unfinished runs pending. A failed submission
             # cancels what this call submitted, not the arrays an earlier demcal left running.
             mine = None if isinstance(err, KeyboardInterrupt) else [a for a in self.arrays if a not in adopted]
             cancelled = set(self.cancel(mine))
             for key, job in tasks.items():
-                if key.split("_")[0] in cancelled and job.run.status().get("status") in ("queued", "running"):
+                status = job.run.status()
+                # Only this task's record: the folder may be another batch's since (a local run of it).
+                if (key.split("_")[0] in cancelled and status.get("status") in ("queued", "running")
+                        and str(status.get("job_id")) == key):
                     (job.run.path / "status.json").unlink(missing_ok=True)
             raise
 
-    def _submit(self, jobs: Sequence[Any], engine: Any, stream: Any) -> dict[str, Any]:
+    def _submit(self, jobs: Sequence[Any], engine: Any, stream: Any, retry_failed: bool = False,
+                on_done: OnDone | None = None) -> dict[str, Any]:
         """Prepare and submit one array; returns its tasks. The folders stay claimed until every task's
-        job id is recorded, so nothing else runs them in between (a task waits for the claim)."""
+        job id is recorded, so nothing else runs them in between (a task waits for the claim). A run
+        that another batch finished before its claim here is reported to `on_done`, not submitted."""
         if not jobs:
             return {}
         _raise_fd_limit(len(jobs) + 64)
@@ -638,9 +649,15 @@ class SlurmBackend:
                     if stream is not None:
                         stream.write(f"{held}: left to it\n")
                     continue
+                status = job.status()
+                if not driver.wanted(status, retry_failed):
+                    # Finished meanwhile (as `driver.execute` checks): preparing would delete its result.
+                    if on_done is not None:
+                        on_done(job.run, status)
+                    continue
                 # The attempts so far go with the run into the queue: preparing clears its status, and a
                 # run whose node failed twice is then a plain failure, not resubmitted for ever.
-                made = driver.attempts_made(job.run.status())
+                made = driver.attempts_made(status)
                 job.prepare(engine)
                 mine.append((job, made))
             if not mine:
@@ -699,10 +716,15 @@ def settle(run: RunDir, state: TaskState | None, job_id: str, log_dir: Path) -> 
     ended before demcal could record anything, a failure with Slurm's reason (written to the folder)
     and the tail of what the engine printed, else of the task's Slurm log."""
     status = run.status()
-    # Done or failed, or resubmitted since (another task's): not this task's to settle.
-    if status.get("status") in ("done", "failed") or str(status.get("job_id")) != job_id:
+    # Done or failed, or resubmitted since (another task's): not this task's to settle. Except an engine
+    # the task saw killed from outside (transient, to be tried again) where Slurm names why: its memory
+    # or time limit, which a rerun with the same resources meets again.
+    ours = str(status.get("job_id")) == job_id
+    outside = (status.get("status") == "failed" and status.get("transient") and state is not None
+               and state.state in LIMIT_STATES)
+    if not ours or (status.get("status") in ("done", "failed") and not outside):
         return status
-    if withdrawn(log_dir, job_id, since=float(status.get("submitted", 0.0))):
+    if withdrawn(log_dir, job_id, since=_since(status)):
         (run.path / "status.json").unlink(missing_ok=True)
         return run.status()
     if state is None:
@@ -711,14 +733,22 @@ def settle(run: RunDir, state: TaskState | None, job_id: str, log_dir: Path) -> 
     else:
         reason = failure_reason(state) or f"Slurm: the task ended ({state.state}) but the run has no result"
     array, task = job_id.split("_")
-    tail = log_tail(run.path / "stdout.txt") or log_tail(task_log(log_dir, array, int(task)))
+    tail = (status.get("log_tail") or log_tail(run.path / "stdout.txt")
+            or log_tail(task_log(log_dir, array, int(task))))
     data = {"status": "failed", "reason": reason, "job_id": job_id, "finished": time.time(), "responses": {},
             "log_tail": tail, "transient": state is not None and state.state in TRANSIENT_STATES,
-            # A running task's status counts its own attempt already; a queued one's counts those before it.
+            # A running task's status (and a failure it wrote) counts its own attempt already; a queued
+            # one's counts those before it.
             "attempt": int(status.get("attempt", 0)) + (status.get("status") == "queued"), "limit": False,
             "backend": "slurm"}
     run.write_status(data)
     return data
+
+
+def _since(status: Mapping[str, Any]) -> float:
+    """When the folder's task began, for `withdrawn`: its submission, or (a running task's status,
+    which the task wrote) its start."""
+    return float(status.get("submitted", status.get("started", 0.0)) or 0.0)
 
 
 def withdrawn_mark(log_dir: Path, job_id: str) -> Path:
