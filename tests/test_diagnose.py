@@ -88,6 +88,26 @@ def test_a_model_within_noise_fits(tmp_path):
     assert "fits within noise" in found.summary and "misfit:" not in found.summary
 
 
+def test_a_measurement_without_a_scatter_of_its_own_is_not_judged_exact():
+    """One replicate a condition (no sd) had its z made of the simulations' noise alone: a right model
+    (3 heap sizes, 10 seeds, lab and seed sd 1) read as a misfit in 173 of 200 sets at 0.05. The runs'
+    seed scatter is lent to it, on their n - 1 degrees of freedom, and the summary says so: 57 of
+    1000 (42 of 1000 with 3 seeds), against 51 of 1000 with 5 measured replicates. Over 300 sets 15
+    are expected; 27 is 15 + 3 binomial sd."""
+    rng = np.random.default_rng(7)
+    alarms = 0
+    for _ in range(300):
+        runs = results_for({s: list(rng.normal(30.0, 1.0, 10)) for s in (40, 80, 160)})
+        lab = pd.DataFrame([{"experiment": "repose", "segments": s, "replicate": 1, "response": "repose_angle_deg",
+                             "value": rng.normal(30.0, 1.0)} for s in (40, 80, 160)])
+        found = diagnose(comparison_table(runs, lab, warn=lambda _: None), ["segments"], SERIES, runs=runs)
+        alarms += found.misfit["groups"][0]["chi_square"]["misfit"]
+    assert alarms <= 27, alarms
+    assert found.residuals["noise_lent"].all() and (found.residuals["meas_df"] == 9).all()
+    assert found.misfit["noise_lent"] == {"no_sd": 3, "zero_sd": 0}
+    assert "3 measurement(s) give no scatter (one replicate, or a mean without its sd)" in found.summary
+
+
 def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int,
                             lab_correlation: float = 0.9) -> tuple[pd.DataFrame, pd.DataFrame]:
     """A right model on four heap sizes: each simulated heap gives an angle (deg) and a height (m, here
@@ -203,6 +223,17 @@ def test_a_recorded_table_of_another_study_is_named(engine, tmp_path):
         same = load_study(tmp_path / "same.toml")
         recorded_for(scen / "recorded" / "length-series-simulations.csv", read_settings(same), same, None,
                      tmp_path / "runs" / "x")
+
+
+def test_a_recorded_table_without_a_compared_response_is_refused_by_name(tmp_path, capsys):
+    """A table made before a response was added to [diagnosis] responses had ended in a KeyError."""
+    root = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    sims = pd.read_csv(root / "recorded" / "heap-size-simulations.csv", nrows=50)
+    sims.drop(columns="heap_spread_m").to_csv(tmp_path / "sims.csv", index=False)
+    assert main(["diagnose", str(root / "heap-size.toml"), "--measurements",
+                 str(root / "recorded" / "cohesion-heap-size-measurements.csv"), "--simulations",
+                 str(tmp_path / "sims.csv"), "--no-run", "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert "no column 'heap_spread_m', a response that the [diagnosis] section" in capsys.readouterr().err
 
 
 def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat(tmp_path):

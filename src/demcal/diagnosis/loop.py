@@ -128,9 +128,10 @@ def simulate_all(settings: Settings, study: Study, current: Sequence[Effect], ro
     return sims
 
 
-def read_recorded(path: Path, study: Study | None = None) -> pd.DataFrame:
+def read_recorded(path: Path, study: Study | None = None, responses: Sequence[str] = ()) -> pd.DataFrame:
     """A recorded simulations table (the simulations.csv of another runs folder); with `study`, one
-    that varies the study's condition series."""
+    that varies the study's condition series, and has a column for each of `responses` (those the
+    diagnosis compares)."""
     columns = read_csv_table(Path(path), "simulations table").columns  # checks the file is a CSV table
     missing = [c for c in ("model", "run_id") if c not in columns]
     if missing:
@@ -139,6 +140,12 @@ def read_recorded(path: Path, study: Study | None = None) -> pd.DataFrame:
     if absent:
         raise DemcalError(f"{path}: no column {absent[0]!r}, which {study.path} varies as a condition series: "
                           "the table was recorded for a study of another series")
+    unmeasured = [r for r in responses if r not in columns]
+    if unmeasured:
+        raise DemcalError(f"{path}: no column {unmeasured[0]!r}, a response that the [diagnosis] section of "
+                          f"{study.path if study is not None else 'the study'} compares: the table was made "
+                          "without it; make it again (`demcal diagnose` without --no-run and --simulations runs "
+                          "the designs), or leave it out of [diagnosis] responses")
     return pd.read_csv(path, dtype={"run_id": str, "model": str})
 
 
@@ -147,7 +154,7 @@ def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | 
     """A recorded simulations table for the study, with a warning where none of the study's own base
     design runs is in it (`simulations.foreign_runs`). Without an engine the run ids cannot be rendered,
     and the table is taken on trust."""
-    sims = read_recorded(path, study)
+    sims = read_recorded(path, study, settings.responses)
     if engine is None:
         # Said on the summary and the page too (`write_search`, notes "recorded").
         sims.attrs["recorded_note"] = (f"the recorded simulations table {path} was not checked against this study "
@@ -161,13 +168,14 @@ def recorded_for(path: Path, settings: Settings, study: Study, engine: Engine | 
     return sims
 
 
-def read_simulations(root: Path, study: Study) -> pd.DataFrame:
-    """The simulations.csv of `study`'s runs folder `root`: every design run, one row each."""
+def read_simulations(root: Path, study: Study, responses: Sequence[str] = ()) -> pd.DataFrame:
+    """The simulations.csv of `study`'s runs folder `root`: every design run, one row each, with a
+    column for each of `responses`."""
     path = root / "simulations.csv"
     if not path.exists():
         raise DemcalError(f"{path} not found: run `demcal diagnose {study.path} --runs-dir {root.parent}` (without "
                           "--no-run) first, which runs the designs, or give a recorded table with --simulations FILE")
-    return read_recorded(path)
+    return read_recorded(path, study, responses)
 
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
@@ -579,7 +587,8 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
         mean, sd, se, n = sample_stats(sim)
         rows.append({**{c: float(row[c]) for c in conditions}, "response": row["response"], "sim_mean": mean,
                      "sim_sd": sd, "sim_se": se, "sim_n": n,
-                     **{k: row.get(k, math.nan) for k in ("meas_mean", "meas_sd", "meas_se", "meas_n")}})
+                     **{k: row.get(k, math.nan) for k in ("meas_mean", "meas_sd", "meas_se", "meas_n")},
+                     "noise_lent": bool(row.get("noise_lent", False))})
     prior_chi2, known = measured_chi2(values, measured)
     if not rows:
         return {"confirmed_chi2": math.nan, "confirmed_dof": known - len(values), "confirmed_p": math.nan}
@@ -626,7 +635,7 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
             raise DemcalError("diagnose: running the simulation designs needs the engine")
         sims = simulate_all(settings, study, current, base, engine, backend, stream)
     else:
-        sims = read_simulations(base, study)
+        sims = read_simulations(base, study, settings.responses)
     found = search(settings, study, obs, sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
                          detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,

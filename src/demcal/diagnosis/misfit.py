@@ -128,11 +128,28 @@ def _welch_dof(comparison: pd.DataFrame) -> np.ndarray:
     var, df = {}, {}
     for kind in ("sim", "meas"):
         v = _noise_variance(comparison, kind, pooled=True)
-        n = comparison[f"{kind}_n"].to_numpy(dtype=float)
-        sd = comparison[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in comparison else np.full(len(n), np.nan)
         var[kind] = np.where(np.isfinite(v), v, 0.0)
-        df[kind] = np.where(np.isfinite(v) & np.isfinite(sd) & (n > 1), n - 1.0, np.inf)  # else taken as known
-    return welch_df(var["meas"], df["meas"], var["sim"], df["sim"])
+        df[kind] = np.where(np.isfinite(v), _sampled_df(comparison, kind), np.inf)  # else taken as known
+    dof = welch_df(var["meas"], df["meas"], var["sim"], df["sim"])
+    if "meas_df" in comparison.columns:
+        # A measurement's scatter lent from the row's own runs (`diagnose.lend_seed_scatter`): both noises
+        # are then one estimate, and the residual's z a Student t on its n - 1 (Welch's formula, taking
+        # them as two, gave a right model a misfit in 11.9 % of 1000 sets at 0.05 with 3 seeds). One
+        # lent from many runs (the [diagnosis] surfaces') has no `meas_df`: known.
+        own = pd.to_numeric(comparison["meas_df"], errors="coerce").to_numpy(dtype=float)
+        dof = np.where(np.isfinite(own) & (own > 0), own, dof)
+    return dof
+
+
+def _sampled_df(rows: pd.DataFrame, kind: str) -> np.ndarray:
+    """n - 1 of each row's sd of one noise ("sim" or "meas") where it was sampled, inf (known) where
+    not: no sd, a single value, or a measurement's noise lent by the simulations' seed scatter
+    (`noise_lent`), which many runs estimate and which has no measured scatter to pool with."""
+    n = rows[f"{kind}_n"].to_numpy(dtype=float)
+    sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
+    lent = (rows["noise_lent"].fillna(False).to_numpy(dtype=bool) if kind == "meas" and "noise_lent" in rows.columns
+            else np.zeros(len(rows), dtype=bool))
+    return np.where(np.isfinite(sd) & (n > 1) & ~lent, n - 1.0, np.inf)
 
 
 # Degrees of freedom from which a noise estimate counts as known.
@@ -235,8 +252,9 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     if len(responses) < 2:
         return []
     values = runs[responses].apply(pd.to_numeric, errors="coerce")
-    spread = values - (values.groupby([runs[c] for c in conditions]).transform("mean") if conditions
-                       else values.mean())
+    groups = values.groupby([runs[c] for c in conditions]) if conditions else values.groupby(np.zeros(len(values)))
+    # A value alone at its condition deviates from its own mean by 0 exactly: no evidence of a correlation.
+    spread = (values - groups.transform("mean")).where(groups.transform("count") > 1)
     # The runs that carry every response, less one mean per condition among them.
     complete = runs.loc[values.notna().all(axis=1)]
     within = len(complete) - (complete.groupby(list(conditions)).ngroups if conditions else 1)
@@ -350,11 +368,8 @@ def _noise_variance(rows: pd.DataFrame, kind: str, pooled: bool) -> np.ndarray:
     se2 = rows[f"{kind}_se"].to_numpy(dtype=float) ** 2
     if not pooled:
         return se2
-    sd = rows[f"{kind}_sd"].to_numpy(dtype=float) if f"{kind}_sd" in rows.columns else np.full(len(rows), np.nan)
-    n = rows[f"{kind}_n"].to_numpy(dtype=float)
-    df = np.where(np.isfinite(sd) & (n > 1), n - 1.0, np.inf)
     responses = rows["response"].to_numpy() if "response" in rows.columns else np.zeros(len(rows))
-    return pooled_variance_of_mean(se2, df, responses)
+    return pooled_variance_of_mean(se2, _sampled_df(rows, kind), responses)
 
 
 def _residual_variance(rows: pd.DataFrame, pooled: bool) -> np.ndarray:
