@@ -147,17 +147,27 @@ def candidate_table(current: Scored, scored: Sequence[Scored], min_delta_aicc: f
     return table
 
 
-def focused_p(table: pd.DataFrame) -> tuple[float, int]:
-    """The smallest likelihood-ratio p-value over the candidates, Bonferroni-corrected for their number,
-    and that number: whether any candidate improves the fit beyond chance (nan, 0 when none is nested).
-    A candidate none could score (no AICc: too few values beside its parameters) makes no test."""
+def tested(table: pd.DataFrame) -> list[str]:
+    """The candidates of a ranking (`rank_table`) whose likelihood-ratio test the verdict makes: those
+    with a p-value and an AICc (a candidate none could score, too few values beside its parameters,
+    makes no test)."""
     if "lr_p" not in table:
-        return math.nan, 0
-    p = table["lr_p"].to_numpy(dtype=float)
+        return []
+    ok = np.isfinite(table["lr_p"].to_numpy(dtype=float))
     if "aicc" in table:
-        p = np.where(np.isfinite(table["aicc"].to_numpy(dtype=float)), p, np.nan)
-    p = p[np.isfinite(p)]
-    return (float(min(1.0, p.min() * len(p))) if len(p) else math.nan), len(p)
+        ok &= np.isfinite(table["aicc"].to_numpy(dtype=float))
+    return [str(e) for e in table["effect"][ok]]
+
+
+def focused_p(table: pd.DataFrame) -> tuple[float, int]:
+    """The smallest likelihood-ratio p-value over the `tested` candidates, Bonferroni-corrected for
+    their number, and that number: whether any candidate improves the fit beyond chance (nan, 0 when
+    none is tested)."""
+    names = tested(table)
+    if not names:
+        return math.nan, 0
+    p = table.set_index("effect").loc[names, "lr_p"].to_numpy(dtype=float)
+    return float(min(1.0, p.min() * len(p))), len(p)
 
 
 def trends(cal: Calibration, variables: Sequence[str], alpha: float) -> list[dict[str, Any]]:

@@ -38,7 +38,7 @@ measured k times as often (`REPLICATES_FACTORS`; `search.detection`): what more 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,11 +206,15 @@ def _one_sided_sf(level: float, shift: float, noise_df: float) -> float:
 
 def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mapping[str, float], bool]],
                 obs: pd.DataFrame, theta: Mapping[str, float], alpha: float, dof: int,
-                steps: int = STEPS) -> pd.DataFrame:
+                steps: int = STEPS, tested: Collection[str] | None = None) -> pd.DataFrame:
     """Detection power over each candidate's range (`COLUMNS`, one row per value tried). `candidates`:
     name -> (its surrogate, its parameters' absent values, one-sided); a candidate whose surrogate adds
-    no parameter is a switch, tried once. Each parameter is varied alone, the others absent."""
-    tests = nested_count(base, [sur for sur, _, _ in candidates.values()])
+    no parameter is a switch, tried once. Each parameter is varied alone, the others absent. `tested`:
+    the candidates whose likelihood-ratio test the verdict makes (`candidates.tested`; default every
+    one that adds a parameter): the focused test's Bonferroni count, and no focused power for the others."""
+    names = [n for n, (sur, _, _) in candidates.items() if len(sur.parameters) > len(base.parameters)]
+    focus = set(names if tested is None else tested)
+    tests = len(focus)
     rows = []
     for name, (sur, absent, one_sided) in candidates.items():
         added = [p for p in sur.parameters if p not in base.parameters]
@@ -221,13 +225,8 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
             rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
-                         **powers(size, alpha, tests, dof, one_sided, bool(added))})
+                         **powers(size, alpha, tests, dof, one_sided, bool(added) and name in focus)})
     return pd.DataFrame(rows, columns=COLUMNS)
-
-
-def nested_count(base: Surrogate, candidates: Sequence[Surrogate]) -> int:
-    """How many candidates add a parameter to the base: the focused test's Bonferroni count."""
-    return sum(1 for sur in candidates if len(sur.parameters) > len(base.parameters))
 
 
 def replicates_factor(frame: pd.DataFrame) -> pd.Series:

@@ -508,12 +508,14 @@ def detection_at(found: Search, settings: Settings, study: Study, effect: str, v
     `power.powers`, and `own_test`, that the effect's own likelihood-ratio test rejects the base model at
     alpha uncorrected (the scenarios' oracle)."""
     sur, base = found.surrogates[effect], found.surrogates[found.current_label]
+    # The verdict's tests (`candidates.tested`): a candidate it could not score makes no focused test,
+    # and the others' Bonferroni count leaves it out; its own test (the oracle) can still be asked for.
+    focus = cand.tested(found.candidates)
     nested = len(sur.parameters) > len(base.parameters)
-    tests = power.nested_count(base, [found.surrogates[name] for name in found.scored])
     size = power.noncentrality(base, sur, more_replicates(found.observations, replicates), theta, values,
                                settings.candidates[effect].off_values(study))
     one_sided, dof = found.scored[effect].one_sided, found.current.calibration.dof
-    verdict = power.powers(size, settings.alpha, tests, dof, one_sided, nested)
+    verdict = power.powers(size, settings.alpha, len(focus), dof, one_sided, nested and effect in focus)
     # detection_power splits alpha between two tests and over `tests`: alpha x 2 on one test is alpha.
     own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested)["focused_power"]
     return {**verdict, "own_test": own}
@@ -530,7 +532,8 @@ def detection(found: Search, settings: Settings, study: Study, theta: Mapping[st
     cal = found.current.calibration
     return pd.concat([power.power_table(found.surrogates[found.current_label], cands,
                                         more_replicates(found.observations, k), dict(theta or cal.values),
-                                        settings.alpha, cal.dof).assign(replicates_factor=float(k))
+                                        settings.alpha, cal.dof, tested=cand.tested(found.candidates))
+                      .assign(replicates_factor=float(k))
                       for k in factors], ignore_index=True)
 
 
