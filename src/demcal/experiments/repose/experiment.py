@@ -162,7 +162,8 @@ class Repose(CylinderLifting):
         "settled": "1 if the heap met the settle criterion, 0 if the time cap ended it",
         "simulated_time_s": "simulated time (s)",
         "timestep_rayleigh_fraction": "timestep over the Rayleigh time, as LIGGGHTS checks it",
-        "timestep_hertz_fraction": "timestep over the Hertz contact time, as LIGGGHTS checks it",
+        "timestep_hertz_fraction": ("timestep over the Hertz contact time at LIGGGHTS' last check (the settled "
+                                    "heap; about twice that at the pour's impacts)"),
     }
 
     def check(self, case: Case, where: str) -> None:
