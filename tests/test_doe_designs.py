@@ -140,6 +140,10 @@ def test_levels_series_reproduces_paper_table_10_design():
 @pytest.mark.parametrize(("spec", "msg"), [
     ("x5=x1*x9", "unknown factor"), ("x5=x1", "two or more"),
     ("x5 x1*x2", "must look like"), ("x4=x5*x1,x5=x1*x2", "generated"),
+    # One word twice (any order or sign): x4 and x5 aliased with each other, a screen that had spent its
+    # runs before it failed (or, the same word, ended in pyDOE3's traceback).
+    ("x4=x1*x2*x3,x5=x3*x2*x1", "resolution II"), ("x4=x1*x2*x3,x5=-x1*x2*x3", "resolution II"),
+    ("x4=x1*x2*x3,x5=x1*x2*x3", "resolution II"),
 ])
 def test_bad_generators(spec, msg):
     f = parse_factors("x1,x2,x3,x4,x5")

@@ -20,6 +20,7 @@ from demcal.cli import main
 from demcal.core.design import resolve_generators
 from demcal.doe.table import read_table
 from demcal.errors import DemcalError
+from demcal.report.calibration_page import read_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 SS, ST = "contacts.stalk-stalk.", "contacts.stalk-steel."
@@ -243,6 +244,30 @@ def test_a_stage_reruns_nothing_and_a_later_stage_uses_its_calibration(tmp_path:
     table.write_text("\n".join([lines[0], "", *lines[1:]]) + "\n")
     with pytest.raises(DemcalError, match=r"calibration.csv line 3 value: not a number"):
         run(second, tmp_path)
+
+
+def test_a_rerun_that_stops_midway_leaves_no_calibration_of_the_run_before(tmp_path: Path) -> None:
+    """The tables were overwritten step by step and calibration.csv only at the end: a rerun that failed
+    in its response surface (the deck changed since) left the old optimum, validation and calibration,
+    and the next stage took them. A stage now clears its tables when it starts."""
+    first = write(tmp_path, 30.0)
+    one, _, out = run(first, tmp_path)
+    assert (out / "calibration.csv").is_file() and one["complete"]
+
+    calls = []
+
+    def failing(p: dict[str, float]) -> float:
+        calls.append(p)  # past the screen's runs, every run of a point fails
+        if len(calls) > 40:
+            raise DemcalError("every run of a point failed")
+        return angle(p) + 3.0
+
+    with pytest.raises(DemcalError):
+        run(first, tmp_path, law=failing)
+    assert not (out / "calibration.csv").exists() and not (out / "optimum.csv").exists()
+    assert json.loads((out / "summary.json").read_text())["complete"] is False
+    views = read_stage(first, tmp_path / "runs")
+    assert views.summary is None and views.state.startswith("not finished")
 
 
 @pytest.mark.parametrize(("edit", "match"), [

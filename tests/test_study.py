@@ -115,6 +115,11 @@ def test_table_design_sets_factor_values(write_study, tmp_path):
     (tmp_path / "design.csv").write_text("contacts.stalk-stalk.restitution\n0.4\n0.9\n")
     with pytest.raises(DemcalError, match="outside the factor range"):
         load_study(write_study(text))
+    # A rotatable CCD of `demcal doe design` on the same ranges: its axial points say how to get past them.
+    (tmp_path / "design.csv").write_text("point_type,contacts.stalk-stalk.restitution\ncenter,0.5\naxial,0.358579\n")
+    with pytest.raises(DemcalError, match=r"line \d+ .*outside the factor range \[0.4, 0.6\] \(a CCD's axial points "
+                                          r"lie outside .*--alpha face"):
+        load_study(write_study(text))
 
 
 def test_cli_exits_2_and_runs_nothing_on_a_bad_study(write_study, tmp_path, capsys):

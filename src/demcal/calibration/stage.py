@@ -450,6 +450,13 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
         ev.dry_run([{**fixed, **{f.name: f.center for f in cfg.factors}}])
         return {"dry_run": True, "plan": planned_runs(cfg, len(study.condition_series) * len(study.seeds)),
                 "inherited_missing": missing}
+    # What an earlier run of the stage left is not this run's: a rerun that fails (or is stopped) midway
+    # must leave no calibration.csv for the next stage to take, and no step table of another run beside
+    # its own. The runs stay on disk, so the steps done before cost nothing again.
+    for table in STAGE_TABLES:
+        (out / table).unlink(missing_ok=True)
+    atomic_write(out / "summary.json", json.dumps({"stage": cfg.name, "stage_file": str(cfg.path.resolve()),
+                                                   "complete": False}) + "\n")
     target, response = cfg.target, cfg.response
     summary: dict[str, Any] = {"stage": cfg.name, "stage_file": str(cfg.path.resolve()), "study": study.name,
                                "response": response, "target": target,
@@ -499,6 +506,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     summary["retries"] = list(ev.retries)
     summary["left_out"] = list(ev.left_out)
     summary["reachable"] = summary.get("optimum", {}).get("reachable")
+    summary["complete"] = True
     ev.write_results()
     atomic_write(out / "summary.json", json.dumps(json_ready(summary), indent=2, sort_keys=True) + "\n")
     return summary
@@ -706,8 +714,15 @@ def _surface(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dic
                  + (f", lack of fit p = {lof:.3g}" if lof is not None else ""))
 
 
+# Every table a stage writes into its folder (`_writer`); its results.csv is the evaluator's.
+STAGE_TABLES = ("screen_design.csv", "screen_effects.csv", "screen_factors.csv", "bracket.csv",
+                "steepest_coefficients.csv", "steepest_path.csv", "surface_design.csv", "surface_runs.csv",
+                "surface_coefficients.csv", "surface_anova.csv", "optimum.csv", "validation.csv", "calibration.csv")
+
+
 def _writer(out: Path) -> Writer:
     def write(name: str, table: pd.DataFrame) -> None:
+        assert name in STAGE_TABLES, name  # a new table is cleared with the others at a stage's start
         atomic_write(out / name, table.to_csv(index=False))
 
     return write

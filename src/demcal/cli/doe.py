@@ -294,7 +294,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--alpha", help="CCD axial distance: rotatable, face, spherical or a number (default rotatable)")
     p.add_argument("--blocks", action="store_true", help="CCD in two blocks (factorial, axial)")
     p.add_argument("--levels", help="number of levels of a levels series (default 5)")
-    p.add_argument("--seed", help="seed of a randomised run order (default: none, the standard order)")
+    p.add_argument("--seed", help="seed of the random run order in `run_order` (default 0: the same table "
+                   "every time; the rows stay in standard order)")
     p.add_argument("--out", required=True, help="output CSV file")
     p.set_defaults(func=cmd_design)
 

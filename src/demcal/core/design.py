@@ -184,7 +184,11 @@ def _table_points(design: Mapping[str, Any], factors: Mapping[str, tuple[float, 
             # The factor's own schema: finite, a whole number for a count such as segments.
             value = fields[name].check(number, at)
             if not low <= value <= high:
-                raise DemcalError(f"{at}: {value:g} is outside the factor range [{low:g}, {high:g}]")
+                # A rotatable CCD designed on these ranges puts its axial points beyond them.
+                axial = (" (a CCD's axial points lie outside the cube its ranges span: design it with `--alpha "
+                         "face`, or give the study the axial extent as the range)"
+                         if "point_type" in table.columns and str(row["point_type"]) == "axial" else "")
+                raise DemcalError(f"{at}: {value:g} is outside the factor range [{low:g}, {high:g}]{axial}")
             point[name] = value
         points.append(point)
     if not points:

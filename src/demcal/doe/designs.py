@@ -142,6 +142,16 @@ def parse_generators(spec: str | list[str], factors: list[Factor]) -> list[Gener
         bad = [w for w in g.word if w in generated]
         if bad:
             raise DemcalError(f"generator {g}: word uses generated factor(s) {', '.join(bad)}")
+    # Two generators of one word (in any order, of either sign) alias their factors with each other: the
+    # design's resolution is II and no main effect of theirs can be told apart. (Every other product of
+    # generator words keeps three or more letters.)
+    seen: dict[frozenset[str], Generator] = {}
+    for g in gens:
+        other = seen.setdefault(frozenset(g.word), g)
+        if other is not g:
+            raise DemcalError(f"generators {other} and {g} use one word: {other.factor} and {g.factor} would be "
+                              "aliased with each other (resolution II, no main effect of theirs to tell apart); "
+                              "give each generated factor a word of its own")
     return gens
 
 

@@ -119,6 +119,9 @@ def read_stage(stage_file: Path, root: Path) -> StageView:
         # runs on disk and writes the folder anew.
         view.state = "summary written by an older demcal (it names no stage_file)"
         return view
+    if summary.get("complete") is False:
+        view.state = "not finished: its last run stopped before the end; run it again (the runs done are kept)"
+        return view
     view.summary = summary
     if (folder / "calibration.csv").is_file():
         view.calibration = read_csv_table(folder / "calibration.csv", "calibration table")

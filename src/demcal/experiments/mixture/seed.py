@@ -10,8 +10,9 @@ Rule (docs/mixture.md):
   middle sphere of an odd clump has radius R0 (clump width = thickness = 2 R0 = sqrt(W T));
 - the two end spheres have radius a - x_e, so the clump spans the length exactly;
 - x_e is chosen so that the union of the spheres has the ellipsoid's volume 4/3 pi a b c (bisection;
-  the union volume grows as x_e falls). If no x_e in [a - R0, x_e0] reaches it, x_e0 is kept: the end
-  spheres then also follow the spheroid (x_e0 + R0 sqrt(1 - x_e0^2/a^2) = a).
+  the union volume grows as x_e falls), starting from x_e0, where the end spheres also follow the
+  spheroid (x_e0 + R0 sqrt(1 - x_e0^2/a^2) = a): x_e0 is kept when its union already reaches the
+  volume, and a - R0 (end spheres of radius R0, the largest union) when no x_e in [a - R0, x_e0] does.
 
 All lengths in m.
 """
