@@ -35,6 +35,16 @@ def _files(tmp: Path, target: float, bracket: str = "", stage_text: str = STAGE)
     return path
 
 
+def test_seeds_for_a_deck_without_a_random_element_are_refused_for_what_they_are(tmp_path: Path) -> None:
+    """Two seeds of the bending deck render one run; the runner's words had been "identical inputs (seed 1
+    vs 2): give distinct seeds", which they were."""
+    path = _files(tmp_path, 0.02)
+    path.write_text(path.read_text().replace('study = "short.toml"\n', 'study = "short.toml"\nseeds = [1, 2]\n'))
+    with pytest.raises(DemcalError, match=r"\[stage\] seeds: the bending deck has no random element"):
+        stage.run_stage(stage.load_stage(path), None, tmp_path / "runs", None, stream=io.StringIO(), dry_run=True,
+                        evaluator=lambda study: PolynomialEvaluator({"slope_force_N": lambda p: 0.02}))
+
+
 def test_find_bracket() -> None:
     assert find_bracket([1, 2, 3, 4], [-0.5, -0.1, 0.2, 0.4]) == (1, 2)
     assert find_bracket([1, 2, 3], [0.3, 0.1, -0.2]) == (1, 2)

@@ -120,6 +120,9 @@ def test_first_order_fit_and_steepest_ascent():
     assert_rounds_to(path["temp_coded"].iloc[1], "0.42")
     assert path["time"].tolist() == [35, 40, 45, 50, 55, 60]
     assert np.round(path["temp"]).tolist() == [155, 157, 159, 161, 163, 165]
+    # A step's sign had been dropped without a word (the same path as +5): the direction is the slope's.
+    with pytest.raises(DemcalError, match=r"step is a size, > 0 \(got -5\).*--descent"):
+        steepest_path(r, base="time", base_step=-5, steps=5)
 
 
 def test_oxygen_purity_design_expert_output():

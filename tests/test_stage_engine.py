@@ -131,6 +131,18 @@ def test_response_surface_recovers_a_quadratic_and_tests_lack_of_fit(kind: str) 
     assert anova.loc["Lack of fit", "p"] > 0.01
 
 
+def test_a_deterministic_decks_replicated_centre_is_one_run_in_the_fit() -> None:
+    """Its five centre points are one engine run (the seed does not enter the deck): fitted five times,
+    the centre had weighed five-fold and the ANOVA had shown a pure error of 0 on 4 degrees of freedom.
+    The fit takes each run once: 9 runs of a 2-factor CCD, 3 residual degrees of freedom, no pure error."""
+    ev = PolynomialEvaluator({"y": quadratic}, seeds=(1,))
+    surf = steps.response_surface(ev, [FA, FB], "y", kind="ccd", alpha="rotatable", center=5)
+    assert len(surf.design) == 13 and surf.runs["run_id"].nunique() == 9
+    assert surf.fit.df_resid == 3
+    anova = surf.anova.set_index(surf.anova.columns[0])
+    assert "Pure error" not in anova.index or anova.loc["Pure error", "df"] == 0
+
+
 def test_optimise_meets_a_reachable_target_and_says_plainly_when_not() -> None:
     ev = PolynomialEvaluator({"y": quadratic})
     surf = steps.response_surface(ev, [FA, FB], "y", kind="ccd", alpha="rotatable", center=3)

@@ -435,6 +435,10 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     replaces the engine's evaluator (tests)."""
     stream = stream or sys.stderr
     study = load_study(cfg.study_path)
+    if cfg.seeds is not None and study.spec.deterministic and len(cfg.seeds) > 1:
+        # Said here: the runner's "identical inputs, give distinct seeds" does not apply to distinct seeds.
+        raise DemcalError(f"{cfg.path} [stage] seeds: the {study.experiment} deck has no random element, so "
+                          f"its {len(cfg.seeds)} seeds would be one run; give one seed (or leave seeds out)")
     if cfg.seeds is not None:
         study = study.with_points([{}], seeds=cfg.seeds)
     elif study.spec.deterministic and len(study.seeds) > 1:

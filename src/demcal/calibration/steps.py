@@ -245,7 +245,10 @@ def response_surface(ev: PointEvaluator, factors: Sequence[doe.Factor], response
     table[response], table[f"{response}_se"], table["n"] = stats[:, 0], stats[:, 2], stats[:, 3].astype(int)
     table["run_ids"] = groups["run_id"].agg(";".join).to_numpy()
     table = with_target_errors(table, response, target)
-    fit = doe.fit(data, list(factors), response, model="quadratic")
+    # One engine run is one observation: a deterministic deck renders the replicated centre points as one
+    # run (seeds do not enter it), and fitted five times it had weighed the centre five-fold and reported
+    # zero pure error on four degrees of freedom it does not have. Seeded replicates are runs of their own.
+    fit = doe.fit(data.drop_duplicates("run_id"), list(factors), response, model="quadratic")
     # doe.fit leaves residual degrees of freedom, so the ANOVA always forms (its tests are NaN where
     # a deterministic deck's pure error is zero).
     return Surface(table, fit, fit.coefficients(), fit.anova(), data)

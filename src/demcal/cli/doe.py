@@ -344,7 +344,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--distances", help="coded distances from the centre, e.g. 0,0.5,1,1.5 (default: 0, 1, ... "
                                        "--steps)")
     p.add_argument("--base", help="base factor for fixed steps")
-    p.add_argument("--step", help="step of the base factor in actual units")
+    p.add_argument("--step", help="step of the base factor in actual units (a size, > 0; --descent turns the path)")
     p.add_argument("--steps", help="number of steps after the centre (default 5)")
     p.add_argument("--descent", action="store_true", help="steepest descent instead of ascent")
     p.add_argument("--out", required=True, help="output CSV file")

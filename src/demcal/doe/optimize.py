@@ -261,6 +261,10 @@ def steepest_path(fit: FitResult, distances: list[float] | None = None, base: st
             raise DemcalError(f"base factor {base!r} is not one of {', '.join(fit.names)}")
         if base_step is None or base_step == 0 or not np.isfinite(base_step):
             raise DemcalError("a base factor needs a non-zero step")
+        if base_step < 0:
+            # A sign here had been dropped without a word: the path's direction is the slope's.
+            raise DemcalError(f"the base factor's step is a size, > 0 (got {base_step:g}): the path climbs the "
+                              "slope, or descends it with descent (--descent)")
         if steps < 1:
             raise DemcalError("steps must be >= 1")
         j = fit.names.index(base)
