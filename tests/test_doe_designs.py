@@ -184,3 +184,18 @@ def test_every_design_kind_is_made_by_one_function_that_studies_stages_and_the_c
         make_design("ccd", factors, generators="x3=x1*x2")
     with pytest.raises(DemcalError, match="unknown design kind 'lhs'"):
         make_design("lhs", factors)
+
+
+def test_effects_of_a_plackett_burman_design_are_its_main_effects():
+    """Its interactions are partly aliased, not effects: taken as effects (1023 of them for 12 runs and
+    11 factors) they had set Lenth's PSE to 2.35, and a main effect of 4 went unmarked."""
+    from demcal.doe.effects import effects
+
+    f = parse_factors(",".join(f"x{i}" for i in range(1, 12)))
+    d = designs.plackett_burman(f)
+    rng = np.random.default_rng(3)
+    d["y"] = 10 + 2.0 * d["x2"] + rng.normal(0.0, 0.2, len(d))  # an effect (high - low) of 4
+    res = effects(d, f, "y")
+    assert len(res.table) == 11
+    top = res.table.loc[res.table["effect"].abs().idxmax()]
+    assert top["term"] == "x2" and abs(top["effect"]) > res.lenth_me

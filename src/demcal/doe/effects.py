@@ -69,7 +69,9 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     Factor values must code to -1/+1; rows with every factor at 0 are centre points and are left out
     of the effect estimates (they still count in ``n_center``). Every interaction word up to
     ``max_order`` (default: all) is formed; words with identical or sign-reversed columns are
-    aliases and share one row, named by the first word in standard order. ``contribution_pct`` is
+    aliases and share one row, named by the first word in standard order. By default a design with more
+    distinct columns than its runs less one (interactions partly aliased, as in a Plackett-Burman
+    design) gives its main effects only. ``contribution_pct`` is
     each sum of squares as a percentage of the corrected total sum of squares of the factorial runs.
 
     ``se`` gives each row's standard error (a row that is the mean of replicate runs: the pure error
@@ -109,21 +111,13 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
         raise DemcalError("effects need at least two factorial runs")
     names = [f.name for f in factors]
     k = len(factors)
-    top = k if max_order is None else min(max_order, k)
-    seen: dict[tuple, dict] = {}
-    for order in range(1, top + 1):
-        for idx in itertools.combinations(range(k), order):
-            col = np.prod(X[:, list(idx)], axis=1)
-            if np.all(col == col[0]):
-                continue  # a word of the defining relation
-            key = tuple(col.astype(int))
-            neg = tuple((-col).astype(int))
-            if key in seen:
-                seen[key]["aliases"].append(_word(idx, names))
-            elif neg in seen:
-                seen[neg]["aliases"].append("-" + _word(idx, names))
-            else:
-                seen[key] = {"term": _word(idx, names), "col": col, "aliases": []}
+    seen = _effect_columns(X, names, k if max_order is None else min(max_order, k))
+    if max_order is None and len(seen) > n - 1:
+        # More distinct columns than a two-level design of n runs holds: not a regular fraction, whose
+        # interactions are each one alias of another column, but one whose interactions are partly aliased
+        # (a Plackett-Burman): they are no effects, and Lenth's PSE taken over them is meaningless
+        # (a 12-run, 11-factor design had given 1023 "effects"). Main effects only.
+        seen = _effect_columns(X, names, 1)
     rows = []
     sst = float(((yf - yf.mean()) ** 2).sum())
     for entry in seen.values():
@@ -149,6 +143,27 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     pse, me, sme = lenth(table["effect"].to_numpy(), alpha) if len(table) >= 2 else (float("nan"),) * 3
     return EffectsResult(table=table, lenth_pse=pse, lenth_me=me, lenth_sme=sme, n_runs=len(y),
                          n_center=int(center.sum()), total_ss=sst)
+
+
+def _effect_columns(X: np.ndarray, names: list[str], top: int) -> dict[tuple, dict]:
+    """The distinct contrast columns of every word up to order `top` of the +-1 matrix X (runs x
+    factors): words with identical or sign-reversed columns are aliases and share one entry, named by
+    the first in standard order; a constant column (a word of the defining relation) is none."""
+    seen: dict[tuple, dict] = {}
+    for order in range(1, top + 1):
+        for idx in itertools.combinations(range(len(names)), order):
+            col = np.prod(X[:, list(idx)], axis=1)
+            if np.all(col == col[0]):
+                continue  # a word of the defining relation
+            key = tuple(col.astype(int))
+            neg = tuple((-col).astype(int))
+            if key in seen:
+                seen[key]["aliases"].append(_word(idx, names))
+            elif neg in seen:
+                seen[neg]["aliases"].append("-" + _word(idx, names))
+            else:
+                seen[key] = {"term": _word(idx, names), "col": col, "aliases": []}
+    return seen
 
 
 def _row_se(se: np.ndarray, n_rows: int) -> np.ndarray:
