@@ -248,3 +248,15 @@ def test_a_power_that_falls_back_before_the_range_end_reads_as_a_window():
     rising = table.assign(power=np.linspace(0.2, 0.95, 8))
     (row,) = power.thresholds(rising).to_dict("records")
     assert math.isnan(row["detectable_until_estimate"]) and ">= " in power.describe(power.thresholds(rising))[0]
+
+
+def test_the_power_counts_only_the_tests_the_verdict_makes():
+    """A candidate the verdict cannot score (no AICc: too few values beside its parameters) makes no
+    focused test, and the global chi2 then takes the whole alpha; the power analysis had credited the
+    focused test that never ran and judged the global one at alpha / 2."""
+    base, both, obs = closed_form()
+    cands = {"cohesion": (both, {CED: 0.0}, True)}
+    tested = power.power_table(base, cands, obs, {RF: 0.3}, 0.05, 2)
+    untested = power.power_table(base, cands, obs, {RF: 0.3}, 0.05, 2, tested=[])
+    assert tested["focused_power"].notna().all() and untested["focused_power"].isna().all()
+    assert (untested["global_power"] > tested["global_power"]).all()
