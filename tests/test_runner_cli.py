@@ -57,6 +57,24 @@ def test_status_json_is_one_object_and_the_same_from_any_directory(engine, tmp_p
     assert "no runs folder at" in text and "nothing has run yet" in text
 
 
+def test_status_without_liggghts_plans_with_the_build_the_folders_record(engine, write_study, tmp_path, capsys,
+                                                                        monkeypatch):
+    """A cluster's login node need not have LIGGGHTS: `demcal status` had stopped there, though run ids
+    need only the build's version, which every prepared folder records."""
+    study, runs = write_study(seeds="[1, 2]"), tmp_path / "runs"
+    assert main(["run", str(study), "--runs-dir", str(runs), "--dry-run"]) == 0
+    capsys.readouterr()
+    assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+    here = json.loads(capsys.readouterr().out)
+    monkeypatch.setenv("DEMCAL_LIGGGHTS", "no-liggghts-on-this-node")
+    assert main(["status", str(study), "--runs-dir", str(runs), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["runs"] == here["runs"] and "planned with the build" in captured.err
+    # Where no folder records a build there is nothing to plan with: the engine's own error.
+    assert main(["status", str(study), "--runs-dir", str(tmp_path / "elsewhere")]) == 2
+    assert "no-liggghts-on-this-node" in capsys.readouterr().err
+
+
 def test_compare_json(write_study, tmp_path, capsys):
     study = write_study()
     base = tmp_path / "runs" / "small"

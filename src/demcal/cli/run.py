@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "Reads the study file and its run folders; prints one line per run with its status and\n"
                  "reason, rebuilds runs/<study>/results.csv from the folders, and records why Slurm ended\n"
                  "the tasks that have left its queue (a --no-wait batch). Runs nothing, but asks the engine\n"
-                 "its version, which is part of every run folder's name (docs/runner.md): LIGGGHTS must be found.",
+                 "its version, which is part of every run folder's name (docs/runner.md); where LIGGGHTS is\n"
+                 "not installed (a cluster's login node) it takes the build the run folders record.",
                  "demcal status studies/demo.toml --json")
     p.add_argument("study", type=Path, help=STUDY_HELP)
     engine_arguments(p)
@@ -150,7 +151,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     root = runs_dir(args, study)
-    engine = find_engine(args.engine, mpi_ranks(args, study))
+    try:
+        engine = find_engine(args.engine, mpi_ranks(args, study))
+    except DemcalError as missing:
+        # Planning needs only the build's version: the folders name it.
+        engine = None if args.engine else runner.recorded_engine(study, root, mpi_ranks(args, study))
+        if engine is None:
+            raise
+        print(f"demcal: note: {str(missing).split(':')[0]} here; the run ids are planned with the build the "
+              f"run folders record ({engine.version})", file=sys.stderr)
     table = runner.study_status(study, engine, root)
     folder = runner.study_dir(study, root)
     statuses = {r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()}

@@ -329,6 +329,25 @@ def _render_only(jobs: Sequence[Job], engine: Engine, stream: TextIO) -> int:
     return prepared
 
 
+def recorded_engine(study: Study, root: Path, mpi: int = 1) -> Engine | None:
+    """The engine build the study's run folders were prepared with (their engine.txt), for planning run
+    ids where LIGGGHTS is not installed (a cluster's login node): None when no folder records one with
+    `mpi` ranks, or when they record several builds (which of them the study means is not known)."""
+    found = set()
+    for record in study_dir(study, root).glob("*/engine.txt"):
+        try:
+            data = RunDir(record.parent).engine()
+        except DemcalError:
+            continue  # a damaged record is the folder's own problem, named when it is run
+        if data["mpi"] == mpi:
+            found.add((data.get("binary") or "liggghts", data["version"]))
+    versions = {version for _, version in found}
+    if len(versions) != 1:
+        return None
+    binary = sorted(b for b, v in found)[0]
+    return Engine(binary=binary, version=versions.pop(), mpi=mpi)
+
+
 def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
     """Status of every planned run (done/failed/pending/running) with reasons, without running
     anything; results.csv is rebuilt from the run folders when it exists or any of the planned runs
