@@ -188,3 +188,11 @@ def test_a_fraction_given_in_percent_is_named_as_such():
     for beyond in (250, 1.2):  # no fraction in percent either: 1.2 is a slip past 1, not 1.2 %
         with pytest.raises(DemcalError, match=rf"\(got {beyond}\)$"):
             Field(low=0, high=1, high_open=True).check_scalar(beyond, "x")
+
+
+def test_a_tube_is_checked_against_the_segment_end_to_end(write_study):
+    """segment_length is end to end (the spheres' caps included); the check had added a sphere diameter
+    to it and refused a 22 mm tube for 20 mm segments as too narrow for a 24.3 mm one."""
+    load_study(write_study(small_study_text(diameter=0.022, segments=10, height=0.5)))
+    with pytest.raises(DemcalError, match=r"0.02 m is narrower than a segment \(0.02 m long\) can turn in"):
+        load_study(write_study(small_study_text(diameter=0.02, segments=10, height=0.5)))

@@ -196,7 +196,7 @@ class Mixture(CylinderLifting):
         if not c["seed_length"] >= c["seed_width"] >= c["seed_thickness"]:
             raise DemcalError(f"{sec} seed_width: seed_length >= seed_width >= seed_thickness is needed (got "
                               f"{c['seed_length']:g}, {c['seed_width']:g}, {c['seed_thickness']:g} m)")
-        self.check_rig(case, where, max(c["segment_length"] + 2 * c["sphere_radius"], c["seed_length"]),
+        self.check_rig(case, where, max(c["segment_length"], c["seed_length"]),
                        "a segment or a seed")
         geo = MixtureGeometry(case)
         for name, mass in (("stalk", geo.segment_mass), ("seed", geo.seed_mass)):

@@ -177,7 +177,7 @@ class Repose(CylinderLifting):
                               f"({c['segment_length'] * (1 - spread):g} m) shorter than one sphere diameter")
         if spread > 0 and c["spheres_per_segment"] == 1:
             raise DemcalError(f"{where} [physics] segment_length_spread: one-sphere segments have one length")
-        self.check_rig(case, where, c["segment_length"] * (1 + spread) + 2 * c["sphere_radius"])
+        self.check_rig(case, where, c["segment_length"] * (1 + spread))  # end to end already
         geo = ReposeGeometry(case)
         if not 0 < geo.segment_mass < math.inf:
             raise DemcalError(f"{where} [materials.stalk] density: a segment of density "
