@@ -12,7 +12,7 @@ import pytest
 from tests.conftest import small_study_text
 
 from demcal.cli import main
-from demcal.diagnosis.compare import comparison_table, load_measurements
+from demcal.diagnosis.compare import comparison_table, load_measurements, replicate_table
 from demcal.diagnosis.diagnose import diagnose
 from demcal.experiments import EXPERIMENTS
 
@@ -106,13 +106,22 @@ def test_a_measurement_without_a_scatter_of_its_own_is_not_judged_exact():
     assert found.residuals["noise_lent"].all() and (found.residuals["meas_df"] == 9).all()
     assert found.misfit["noise_lent"] == {"no_sd": 3, "zero_sd": 0}
     assert "3 measurement(s) give no scatter (one replicate, or a mean without its sd)" in found.summary
+    # Reachability judges a measurement by its own noise: with none it is not judged (the lent one had
+    # flagged all three below of two design points on 9 degrees of freedom where the seeds give 2).
+    rows = [{"point_index": p, "segments": s, "response": "repose_angle_deg", "sim_mean": mu, "sim_sd": 1.0,
+             "sim_se": 3**-0.5, "sim_n": 3, "meas_mean": 28.0, "meas_sd": np.nan, "meas_se": np.nan, "meas_n": 10,
+             "difference": mu - 28.0, "z_score": np.nan} for p, mu in ((0, 31.0), (1, 33.0)) for s in (40, 80, 160)]
+    reach = diagnose(pd.DataFrame(rows), ["segments"], SERIES).misfit["reachability"]
+    assert len(reach) == 3 and not any(r["unreachable"] for r in reach)
 
 
 def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int,
-                            lab_correlation: float = 0.9) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """A right model on four heap sizes: each simulated heap gives an angle (deg) and a height (m, here
-    in units of its noise) whose noise correlates at 0.9, as one heap's do; the lab's correlate at
-    `lab_correlation` (0: the two responses measured on different heaps)."""
+                            lab_correlation: float = 0.9, shift: float = 0.0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """A right model on four heap sizes (with `shift`, the lab's angle that many sd higher and its height
+    half as many lower at the smallest: a misfit against the responses' correlation): each simulated
+    heap gives an angle (deg) and a height (m, here in units of its noise) whose noise correlates at
+    0.9, as one heap's do; the lab's correlate at `lab_correlation` (0: the two responses measured on
+    different heaps)."""
     def cov(rho: float) -> np.ndarray:
         return np.array([[1.0, 0.5 * rho], [0.5 * rho, 0.25]])
 
@@ -120,7 +129,8 @@ def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: in
     for segments in (80, 160, 320, 640):
         truth = np.array([30.0 + segments / 100, 0.02 * segments])
         sim = truth + rng.multivariate_normal([0.0, 0.0], cov(0.9), seeds)
-        lab = truth + rng.multivariate_normal([0.0, 0.0], cov(lab_correlation), replicates)
+        lab = (truth + np.array([shift, -0.5 * shift]) * (segments == 80)
+               + rng.multivariate_normal([0.0, 0.0], cov(lab_correlation), replicates))
         runs += [{"run_id": f"{segments}-{k}", "status": "done", "point_index": 0, "replicate": k + 1, "seed": k + 1,
                   "segments": segments, "repose_angle_deg": a, "heap_height_m": h} for k, (a, h) in enumerate(sim)]
         names = ("repose_angle_deg", "heap_height_m")
@@ -137,19 +147,38 @@ def test_the_responses_of_one_heap_are_weighed_together_not_summed_as_independen
     lab heaps each, rejected at 0.05 in 1000 sets, weighed together against summed as independent: lab
     correlated like the seeds 0.8 % against 9.4 % (10 and 10: 1.3 %, 8.5 %); lab uncorrelated 2.0 %
     against 6.0 % (10 and 10: 3.7 %, 6.4 %). Taking the seeds' correlation for the lab's too had
-    rejected the uncorrelated lab in 51 % of sets (10 and 10: 62 %). Over 300 sets 15 are expected;
-    27 is 15 + 3 binomial sd."""
+    rejected the uncorrelated lab in 51 % of sets (10 and 10: 62 %). With the lab's correlation from its
+    replicates (400 sets): correlated like the seeds 2.0 % (10 and 10: 4.0 %), uncorrelated 3.0 % (4.3
+    %). Over 300 sets 15 are expected; 27 is 15 + 3 binomial sd."""
     rng = np.random.default_rng(1)
-    alarms = {"weighed": 0, "summed": 0}
+    alarms = {"weighed": 0, "summed": 0, "lab": 0}
     for _ in range(300):
         runs, lab = _one_heap_two_responses(rng, seeds=5, replicates=5, lab_correlation=lab_correlation)
         comparison = comparison_table(runs, lab, warn=lambda _: None)
         weighed = diagnose(comparison, ["segments"], SERIES, runs=runs).misfit["groups"][0]["chi_square"]
         summed = diagnose(comparison, ["segments"], SERIES).misfit["groups"][0]["chi_square"]
+        own = diagnose(comparison, ["segments"], SERIES, runs=runs, lab=replicate_table(lab))
         assert weighed["joint_conditions"] == 4 and summed["joint_conditions"] == 0
         alarms["weighed"] += weighed["misfit"]
         alarms["summed"] += summed["misfit"]
-    assert alarms["weighed"] <= 27 and alarms["weighed"] < alarms["summed"], alarms
+        alarms["lab"] += own.misfit["groups"][0]["chi_square"]["misfit"]
+    assert alarms["weighed"] <= 27 and alarms["weighed"] < alarms["summed"] and alarms["lab"] <= 27, alarms
+
+
+def test_the_labs_own_correlation_sees_a_misfit_against_the_responses_correlation():
+    """The lab's angle 1 sd higher and its height 0.5 sd lower at one heap size, lab heaps correlated
+    like the simulated ones: with the lab taken as uncorrelated the joint weighing had found it in 11 %
+    of 400 sets (5 seeds and 5 lab heaps), with the lab's correlation from its replicates in 75 %. Over
+    60 sets 45 and 7 are expected."""
+    rng = np.random.default_rng(2)
+    found = {"lab": 0, "uncorrelated": 0}
+    for _ in range(60):
+        runs, lab = _one_heap_two_responses(rng, seeds=5, replicates=5, lab_correlation=0.9, shift=1.0)
+        comparison = comparison_table(runs, lab, warn=lambda _: None)
+        for key, given in (("lab", replicate_table(lab)), ("uncorrelated", None)):
+            found[key] += diagnose(comparison, ["segments"], SERIES, runs=runs,
+                                   lab=given).misfit["groups"][0]["chi_square"]["misfit"]
+    assert found["lab"] >= 30 and found["uncorrelated"] <= 20, found
 
 
 def test_diagnose_command_writes_its_folder_and_json(write_study, tmp_path, capsys):

@@ -196,6 +196,14 @@ def test_effects_of_a_plackett_burman_design_are_its_main_effects():
     rng = np.random.default_rng(3)
     d["y"] = 10 + 2.0 * d["x2"] + rng.normal(0.0, 0.2, len(d))  # an effect (high - low) of 4
     res = effects(d, f, "y")
-    assert len(res.table) == 11
+    assert len(res.table) == 11 and "main effects only" in res.note
     top = res.table.loc[res.table["effect"].abs().idxmax()]
     assert top["term"] == "x2" and abs(top["effect"]) > res.lenth_me
+    # A full factorial short of a run is said the same way, and its interactions are there when asked for.
+    g = parse_factors("a,b,c,d")
+    full = designs.full_factorial(g)
+    full["y"] = 10 + 2.0 * full["a"] + 3.0 * full["a"] * full["b"]
+    assert len(effects(full, g, "y").table) == 15 and not effects(full, g, "y").note
+    short = effects(full.iloc[1:], g, "y")
+    assert len(short.table) == 4 and "a factorial short of a run" in short.note
+    assert "a:b" in set(effects(full.iloc[1:], g, "y", max_order=4).table["term"])

@@ -754,3 +754,67 @@ def test_a_lost_login_session_leaves_the_arrays_running(monkeypatch, write_study
     with pytest.raises(driver.Hangup), options.signals_as_interrupt():
         os.kill(os.getpid(), signal.SIGHUP)
         time.sleep(5)
+
+
+def test_a_memory_kill_no_collector_saw_is_settled_before_a_rerun_submits_it(monkeypatch, write_study, tmp_path):
+    """After --no-wait or a lost session no collector settles a task that recorded its engine killed
+    (transient): the next plain `demcal run` had resubmitted it with the same resources. It now asks the
+    queue first, and Slurm's OUT_OF_MEMORY makes it a failure of the limit; a NODE_FAIL is run again."""
+    from demcal.engine.binary import Engine
+    from demcal.execution import runner
+
+    engine = Engine(binary="liggghts", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
+    job, = runner.plan(load_study(write_study()), engine, tmp_path / "runs")
+    job.prepare(engine)
+    killed = {"status": "failed", "reason": "LIGGGHTS was killed by SIGKILL from outside demcal", "transient": True,
+              "attempt": 1, "job_id": "40_0", "started": time.time()}
+    submitted, reported = [], []
+    monkeypatch.setattr(slurm, "submit", lambda script, tasks, throttle: submitted.append(tasks) or "41")
+    for state, resubmitted in (("OUT_OF_MEMORY", False), ("NODE_FAIL", True)):
+        job.run.write_status(killed)
+        monkeypatch.setattr(slurm, "queue_states", lambda statuses, s=state: {rid: TaskState(0, s) for rid in statuses})
+        slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm", wait=False).run(
+            [job], engine, lambda run, status: reported.append(status))
+        assert bool(submitted) == resubmitted
+    assert "out of memory" in reported[0]["reason"] and not reported[0]["transient"]
+
+
+def test_an_ignored_hangup_stays_ignored():
+    """Under `nohup` SIGHUP is ignored, and a batch must outlive the session: the handler had been
+    installed all the same, and a logout stopped the batch."""
+    import signal
+
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        with options.signals_as_interrupt():
+            assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGHUP)
+            time.sleep(0.2)
+    finally:
+        signal.signal(signal.SIGHUP, before)
+
+
+def test_a_signal_while_a_submission_is_recorded_waits_until_every_folder_names_its_task(monkeypatch, write_study,
+                                                                                         tmp_path):
+    """Ctrl-C (or a lost session) after sbatch returned but before each folder recorded its task had left
+    an array no folder names, submitted again by the next run and not withdrawn by this one."""
+    import signal
+
+    from demcal.engine.binary import Engine
+    from demcal.execution import runner
+
+    engine = Engine(binary="liggghts", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)")
+    jobs = runner.plan(load_study(write_study(seeds="[1, 2]")), engine, tmp_path / "runs")
+    monkeypatch.setattr(slurm, "submit", lambda script, tasks, throttle: "42")
+    real = RunDir.write_status
+
+    def interrupted(self, data):
+        if data.get("status") == "queued":
+            os.kill(os.getpid(), signal.SIGINT)
+        real(self, data)
+
+    monkeypatch.setattr(RunDir, "write_status", interrupted)
+    backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm")
+    with pytest.raises(KeyboardInterrupt):
+        backend._submit(jobs, engine, None)
+    assert backend.arrays == {"42": 2} and [j.run.status()["job_id"] for j in jobs] == ["42_0", "42_1"]

@@ -502,8 +502,6 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
                          + _surface_words(summary["validation"]))
     final = _final(cfg, state)
     units = _units(study)
-    write("calibration.csv", pd.DataFrame({"name": list(final), "value": list(final.values()),
-                                           "unit": [units.get(k, "-") for k in final]}))
     summary["calibration"] = final
     summary["engine_runs"] = len(ev.run_ids)
     summary["runs_run"] = ev.ran
@@ -512,6 +510,9 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
     summary["reachable"] = summary.get("optimum", {}).get("reachable")
     summary["complete"] = True
     ev.write_results()
+    # The result the next stage takes, last: a stop before it leaves none (and the summary unfinished).
+    write("calibration.csv", pd.DataFrame({"name": list(final), "value": list(final.values()),
+                                           "unit": [units.get(k, "-") for k in final]}))
     atomic_write(out / "summary.json", json.dumps(json_ready(summary), indent=2, sort_keys=True) + "\n")
     return summary
 

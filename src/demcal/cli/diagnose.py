@@ -24,7 +24,7 @@ from demcal.cli.options import (
 )
 from demcal.cli.run import compared
 from demcal.core.study import Study
-from demcal.diagnosis.compare import measurement_conditions
+from demcal.diagnosis.compare import measurement_conditions, replicate_table
 from demcal.diagnosis.diagnose import diagnose, write_diagnosis
 from demcal.engine.binary import Engine, find_engine
 from demcal.errors import DemcalError
@@ -131,7 +131,7 @@ def _compare_only(args: argparse.Namespace) -> int:
     study, base, meas, results, comparison = compared(args)
     conditions = measurement_conditions(meas)
     found = diagnose(comparison, conditions, study.spec.series_for(study.conditions),
-                     deterministic=study.spec.deterministic, runs=results)
+                     deterministic=study.spec.deterministic, runs=results, lab=replicate_table(meas))
     paths = write_diagnosis(found, conditions, base / "diagnosis")
     if args.json:
         print(json.dumps({"study": study.name, **json_ready(found.misfit),

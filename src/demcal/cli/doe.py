@@ -233,6 +233,8 @@ def cmd_effects(args: argparse.Namespace) -> int:
     files = {"effects.csv": _csv(res.table), "summary.json": _json(json_ready(res.summary())),
              "half_normal.png": plots.half_normal_plot(res)}
     write_outputs(out, files)
+    if res.note:
+        print(f"demcal doe effects: {res.note} (--max-order)", file=sys.stderr)
     print(f"wrote {len(files)} files to {out}: Lenth PSE={res.lenth_pse:.4g} ME={res.lenth_me:.4g}")
     return 0
 

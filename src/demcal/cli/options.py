@@ -146,7 +146,9 @@ def signals_as_interrupt(stopper: Stopper | None = None) -> Iterator[None]:
             stopper.stop()
         raise Hangup if signum == signal.SIGHUP else KeyboardInterrupt
 
-    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    # A signal the caller ignores stays ignored: `nohup demcal run ...` must outlive its login session.
+    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)
+              if signal.getsignal(sig) != signal.SIG_IGN}
     try:
         yield
     finally:

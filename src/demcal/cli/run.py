@@ -162,7 +162,9 @@ def cmd_status(args: argparse.Namespace) -> int:
               f"run folders record ({engine.version})", file=sys.stderr)
     table = runner.study_status(study, engine, root)
     folder = runner.study_dir(study, root)
-    statuses = {r.run_id: {"status": r.status, "job_id": r.job_id} for r in table.itertuples()}
+    # A failure's own record (a Slurm task's engine killed from outside is settled by the queue's reason).
+    statuses = {r.run_id: (RunDir(folder / r.run_id).status() if r.status == "failed" and r.job_id else
+                           {"status": r.status, "job_id": r.job_id}) for r in table.itertuples()}
     try:
         queue = slurm.queue_states(statuses)
     except slurm.Unreachable as err:

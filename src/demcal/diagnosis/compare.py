@@ -277,6 +277,19 @@ def measurement_conditions(measurements: pd.DataFrame) -> list[str]:
     return [c for c in measurements.columns if c not in {*FIXED, *SUMMARY}]
 
 
+def replicate_table(measurements: pd.DataFrame) -> pd.DataFrame | None:
+    """One row per tested heap (its conditions and replicate number), a column per response, from a
+    measurements table of the replicate form: the responses of one test side by side, whose correlation
+    `misfit.response_blocks` weighs. None for the summary form, which cannot show it."""
+    if measurements.attrs.get("form") == "summary" or "replicate" not in measurements.columns:
+        return None
+    conds = measurement_conditions(measurements)
+    wide = measurements.pivot_table(index=[*conds, "replicate"], columns="response", values="value",
+                                    aggfunc="first")
+    wide.columns.name = None
+    return wide.reset_index()
+
+
 def measurement_summary(measurements: pd.DataFrame) -> pd.DataFrame:
     """One row per measured condition and response: meas_mean, meas_sd, meas_se, meas_n (measurement
     noise only) and `lines`, the line numbers in the file. A replicate table is summarised (sd with

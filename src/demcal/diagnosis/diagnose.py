@@ -51,18 +51,20 @@ def _group_label(model: Any, point: Any) -> str:
 
 
 def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mapping[str, str],
-             alpha: float = ALPHA, deterministic: bool = False, runs: pd.DataFrame | None = None) -> Diagnosis:
+             alpha: float = ALPHA, deterministic: bool = False, runs: pd.DataFrame | None = None,
+             lab: pd.DataFrame | None = None) -> Diagnosis:
     """Misfit tests of every model version and design point of a comparison.
 
     `conditions` are the measured condition columns; `series` the experiment's condition series worth
     measuring (name -> what it varies), suggested when the measurements cannot show a trend;
     `deterministic`: the experiment's runs have no seed scatter (`Experiment.deterministic`), so a
     single seed leaves no simulation noise unknown; `runs`, the study's results the comparison was
-    made of: the responses of one heap are then weighed together by their seed noise's correlation
-    (`misfit.response_blocks`), not summed as independent."""
+    made of: the responses of one heap are then weighed together by their noise's correlation
+    (`misfit.response_blocks`: the seeds' as the runs show, the lab's as its replicates `lab` show,
+    `compare.replicate_table`), not summed as independent."""
     if comparison.empty:
         raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
-    comparison, lent = lend_seed_scatter(comparison)
+    measured, (comparison, lent) = comparison, lend_seed_scatter(comparison)
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
     groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((), comparison)]
     varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
@@ -76,13 +78,14 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
         key = key if isinstance(key, tuple) else (key,)
         labels = dict(zip(keys, key, strict=True))
         own = done.get((_label_text(labels.get(MODEL_VERSION)), int(labels.get("point_index", 0))))
-        blocks = [] if own is None else misfit.response_blocks(own, rows.reset_index(drop=True), conditions)
+        blocks = [] if own is None else misfit.response_blocks(own, rows.reset_index(drop=True), conditions, lab)
         results.append(_one_group(rows, labels, varied, alpha, blocks))
     if len(results) == 1 and not results[0]["label"].startswith("model"):
         results[0]["label"] = "the study"  # one model at its own values: no point to name
     out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
            "levels": {c: int(comparison[c].nunique()) for c in conditions}, "groups": results,
-           "reachability": _reachability(comparison, alpha), "noise_lent": lent}
+           # Reachability judges a measurement by its own noise only (none lent: `misfit.reachability`).
+           "reachability": _reachability(measured, alpha), "noise_lent": lent}
     return Diagnosis(comparison, out, _summary(out, conditions, few, series, deterministic))
 
 

@@ -40,6 +40,7 @@ from demcal.diagnosis.candidates import (
 from demcal.diagnosis.compare import (
     load_study_measurements,
     measurement_summary,
+    replicate_table,
     same_level,
     z_scores,
 )
@@ -557,25 +558,27 @@ def _pct(value: float) -> str:
 
 def confirm(study: Study, effects: Sequence[Effect], values: dict[str, float], obs: pd.DataFrame, root: Path,
             engine: Engine, backend: Backend | None, stream: TextIO | None = None,
-            measured: Mapping[str, tuple[float, float]] | None = None) -> dict[str, Any]:
+            measured: Mapping[str, tuple[float, float]] | None = None,
+            lab: pd.DataFrame | None = None) -> dict[str, Any]:
     """Live engine runs of the model version at its calibrated parameters, every condition x the
-    study's seeds, judged against the measurements by `confirmed_misfit`."""
+    study's seeds, judged against the measurements by `confirmed_misfit` (`lab`: their replicates)."""
     sub = model_study(study, effects)
     ev = Evaluator(sub.with_points([values]), engine, root / "simulations", backend=backend, stream=stream)
     runs = ev.evaluate_runs([values])
-    return {**confirmed_misfit(runs, obs, study.varied_conditions, values, measured),
+    return {**confirmed_misfit(runs, obs, study.varied_conditions, values, measured, lab),
             "confirmed_runs": len(ev.run_ids)}
 
 
 def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence[str], values: Mapping[str, float],
-                     measured: Mapping[str, tuple[float, float]] | None = None) -> dict[str, float]:
+                     measured: Mapping[str, tuple[float, float]] | None = None,
+                     lab: pd.DataFrame | None = None) -> dict[str, float]:
     """chi2, its degrees of freedom and p-value of live runs (`runs`: one row per run, the varied
     conditions and the responses) against the measurements `obs`, judged as the misfit tests judge
     residuals: each measured condition and response's z with the measurement's noise and these runs'
     seed noise, mapped to the normal score of its Student t for the few replicates and seeds behind
     it (`misfit.chi_square`), the responses of one condition weighed together by their noise's
-    correlation (`misfit.response_blocks`), plus the terms of the parameters measured apart
-    (`Settings.measured`); `values` are the calibrated parameters."""
+    correlation (`misfit.response_blocks`; the lab's as its replicates `lab` show, where given), plus the
+    terms of the parameters measured apart (`Settings.measured`); `values` are the calibrated parameters."""
     rows = []
     for _, row in obs.iterrows():
         match = np.ones(len(runs), dtype=bool)
@@ -596,7 +599,7 @@ def confirmed_misfit(runs: pd.DataFrame, obs: pd.DataFrame, conditions: Sequence
     table["z_score"] = z_scores(table["sim_mean"] - table["meas_mean"], table["sim_se"], table["meas_se"])
     # A row whose two noises are both unknown has no z: chi2 leaves it out, and so does its dof.
     dof = int(np.isfinite(table["z_score"]).sum()) + known - len(values)
-    chi2 = misfit.chi_square(table, blocks=misfit.response_blocks(runs, table, conditions)).statistic + prior_chi2
+    chi2 = misfit.chi_square(table, blocks=misfit.response_blocks(runs, table, conditions, lab)).statistic + prior_chi2
     p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else math.nan
     return {"confirmed_chi2": chi2, "confirmed_dof": dof, "confirmed_p": p}
 
@@ -769,7 +772,10 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     # The new rung on the measurements the old one was judged on: rungs compare like with like.
     after = search(settings, study, before.observations, sims, new, only=[])
     cal = after.current.calibration
-    confirmed = (confirm(study, new, cal.values, after.observations, base, engine, backend, stream, settings.measured)
+    # The tests side by side (the file read again, quietly), for the joint weighing of one heap's responses.
+    lab = replicate_table(load_study_measurements(study, measurements, every_series=True, quiet=True)) if live else None
+    confirmed = (confirm(study, new, cal.values, after.observations, base, engine, backend, stream, settings.measured,
+                         lab)
                  if live else None)
     lad.write_model(base, [e.name for e in new])
     measurements = lad.fingerprint(summary)

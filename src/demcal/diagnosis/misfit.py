@@ -237,51 +237,68 @@ def chi_square(comparison: pd.DataFrame, n_parameters: int = 0, small_sample: bo
 # rejected at 0.05: seeds and lab correlated at 0.85, 1.1 % (with the seeds' correlation taken for the
 # lab's too, 4.8 %; summed as independent 11.5 %); lab uncorrelated 1.6 % (57.6 %); nothing correlated
 # 2.0 % (3.6 %); with 3 seeds at 4 conditions, where each block falls back to its rows' own t, 5.1 %.
+# With the lab's correlation from its replicates (`response_blocks`' `lab`, 500 sets): seeds and lab at
+# 0.85, 2.8 % (1.4 % taken as uncorrelated); lab uncorrelated 2.2 % (1.2 %); nothing correlated 2.8 %.
 MIN_CORRELATION_DF = 8
 
 
-def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str]) -> list[
-        tuple[np.ndarray, np.ndarray]]:
+def within_correlation(frame: pd.DataFrame, conditions: Sequence[str],
+                       responses: Sequence[str]) -> np.ndarray | None:
+    """The responses' correlation pooled within conditions over the rows of `frame` (runs of one model,
+    or one lab's replicates: one row per heap, a column per response), unshrunk; None where fewer than
+    `MIN_CORRELATION_DF` within-condition degrees of freedom (rows carrying every response, less one
+    mean per condition) estimate it. A pair no row carries together is taken as uncorrelated."""
+    conditions = [c for c in conditions if c in frame.columns]
+    values = frame.reindex(columns=list(responses)).apply(pd.to_numeric, errors="coerce")
+    groups = values.groupby([frame[c] for c in conditions]) if conditions else values.groupby(np.zeros(len(values)))
+    # A value alone at its condition deviates from its own mean by 0 exactly: no evidence of a correlation.
+    spread = (values - groups.transform("mean")).where(groups.transform("count") > 1)
+    complete = frame.loc[values.notna().all(axis=1)]
+    within = len(complete) - (complete.groupby(conditions).ngroups if conditions else min(1, len(complete)))
+    if within < MIN_CORRELATION_DF:
+        return None
+    corr = spread.corr().reindex(index=list(responses), columns=list(responses)).to_numpy(dtype=float)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    return corr
+
+
+def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequence[str],
+                    lab: pd.DataFrame | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """`chi_square`'s blocks for the rows of `table` (one per condition and response, with `sim_se` and
-    `meas_se`): each condition's rows with the correlation of their residuals, the responses' seed
-    noise correlated as pooled within conditions over the finished `runs` (unshrunk, as Hotelling's
-    T^2 takes it: `chi_square`) and the lab's taken as uncorrelated; none where fewer than
-    `MIN_CORRELATION_DF` within-condition degrees of freedom estimate it. A condition of one response
-    makes no block."""
+    `meas_se`): each condition's rows with the correlation of their residuals. Each residual's noise is
+    the seeds' (correlated as `within_correlation` pools them over the finished `runs`: unshrunk, as
+    Hotelling's T^2 takes it, `chi_square`) plus the lab's: correlated as the lab's own replicates show
+    where `lab` gives them (`compare.replicate_table`: one row per tested heap), else taken as
+    uncorrelated (a summary of each response cannot show it). None where too few runs estimate the
+    seeds' correlation; a condition of one response makes no block."""
     responses = [r for r in dict.fromkeys(table["response"]) if r in runs.columns]
     if len(responses) < 2:
         return []
-    values = runs[responses].apply(pd.to_numeric, errors="coerce")
-    groups = values.groupby([runs[c] for c in conditions]) if conditions else values.groupby(np.zeros(len(values)))
-    # A value alone at its condition deviates from its own mean by 0 exactly: no evidence of a correlation.
-    spread = (values - groups.transform("mean")).where(groups.transform("count") > 1)
-    # The runs that carry every response, less one mean per condition among them.
-    complete = runs.loc[values.notna().all(axis=1)]
-    within = len(complete) - (complete.groupby(list(conditions)).ngroups if conditions else 1)
-    if within < MIN_CORRELATION_DF:
+    corr = within_correlation(runs, conditions, responses)
+    if corr is None:
         return []
-    corr = spread.corr().reindex(index=responses, columns=responses).to_numpy(dtype=float)
-    corr = np.where(np.isfinite(corr), corr, 0.0)
-    np.fill_diagonal(corr, 1.0)
+    own = within_correlation(lab, conditions, responses) if lab is not None else None
+    lab_corr = np.eye(len(responses)) if own is None else own
     # A response no run gives (a measured one the deck does not write) is left to the rows judged alone.
     keys = [tuple(float(r[c]) for c in conditions) if r["response"] in responses else None
             for _, r in table.iterrows()]
-    # Each residual's noise is the seeds' (correlated as measured) plus the lab's, whose correlation a
-    # summary of each response cannot give: taken as none, which errs towards fewer alarms where the
-    # lab's heaps correlate too, where taking the seeds' for it had rejected a right model with
+    # Without the lab's replicates its correlation is taken as none: that errs towards fewer alarms where
+    # the lab's heaps correlate too, where taking the seeds' for it had rejected a right model with
     # uncorrelated lab noise in about half of the sets at 0.05 (docs/diagnosis.md).
     sim = (table["sim_se"].to_numpy(dtype=float) if "sim_se" in table else np.ones(len(table))) ** 2
-    lab = (table["meas_se"].to_numpy(dtype=float) if "meas_se" in table else np.zeros(len(table))) ** 2
-    sim, lab = np.nan_to_num(sim, nan=0.0), np.nan_to_num(lab, nan=0.0)
+    lab_var = (table["meas_se"].to_numpy(dtype=float) if "meas_se" in table else np.zeros(len(table))) ** 2
+    sim, lab_var = np.nan_to_num(sim, nan=0.0), np.nan_to_num(lab_var, nan=0.0)
     blocks = []
     for key in dict.fromkeys(k for k in keys if k is not None):
         rows = np.array([i for i, k in enumerate(keys) if k == key])
         idx = [responses.index(r) for r in table["response"].iloc[rows]]
-        total = sim[rows] + lab[rows]
+        total = sim[rows] + lab_var[rows]
         if len(rows) < 2 or not (total > 0).all():
             continue  # one response, or a residual without noise (no z): judged alone
-        share = np.sqrt(sim[rows] / total)  # the seeds' share of each residual's sd
-        block = corr[np.ix_(idx, idx)] * np.outer(share, share)
+        seeds, tests = np.sqrt(sim[rows] / total), np.sqrt(lab_var[rows] / total)  # each noise's share of the sd
+        block = (corr[np.ix_(idx, idx)] * np.outer(seeds, seeds)
+                 + lab_corr[np.ix_(idx, idx)] * np.outer(tests, tests))
         np.fill_diagonal(block, 1.0)
         blocks.append((rows, block))
     return blocks
@@ -589,4 +606,5 @@ __all__ = [
     "response_blocks",
     "select",
     "trends_per_response",
+    "within_correlation",
 ]

@@ -28,6 +28,7 @@ class EffectsResult:
     n_runs: int
     n_center: int
     total_ss: float
+    note: str = ""  # what was left out, and why
 
     def summary(self) -> dict:
         """JSON-ready summary."""
@@ -35,7 +36,7 @@ class EffectsResult:
             return float(v) if np.isfinite(v) else None
         return {"lenth_pse": clean(self.lenth_pse), "lenth_me": clean(self.lenth_me),
                 "lenth_sme": clean(self.lenth_sme), "n_runs": self.n_runs, "n_center": self.n_center,
-                "total_ss": clean(self.total_ss), "n_effects": len(self.table)}
+                "total_ss": clean(self.total_ss), "n_effects": len(self.table), "note": self.note}
 
 
 def lenth(effects_: np.ndarray | list[float], alpha: float = 0.05) -> tuple[float, float, float]:
@@ -71,7 +72,7 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     ``max_order`` (default: all) is formed; words with identical or sign-reversed columns are
     aliases and share one row, named by the first word in standard order. By default a design with more
     distinct columns than its runs less one (interactions partly aliased, as in a Plackett-Burman
-    design) gives its main effects only. ``contribution_pct`` is
+    design or a factorial short of a run) gives its main effects only, and says so in ``note``. ``contribution_pct`` is
     each sum of squares as a percentage of the corrected total sum of squares of the factorial runs.
 
     ``se`` gives each row's standard error (a row that is the mean of replicate runs: the pure error
@@ -112,11 +113,15 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     names = [f.name for f in factors]
     k = len(factors)
     seen = _effect_columns(X, names, k if max_order is None else min(max_order, k))
+    note = ""
     if max_order is None and len(seen) > n - 1:
-        # More distinct columns than a two-level design of n runs holds: not a regular fraction, whose
+        # More distinct columns than n runs hold as independent contrasts: not a regular fraction, whose
         # interactions are each one alias of another column, but one whose interactions are partly aliased
-        # (a Plackett-Burman): they are no effects, and Lenth's PSE taken over them is meaningless
-        # (a 12-run, 11-factor design had given 1023 "effects"). Main effects only.
+        # (a Plackett-Burman design, or a factorial short of a run): they are no separate effects, and
+        # Lenth's PSE over them is meaningless (a 12-run, 11-factor design had given 1023 "effects").
+        note = (f"{len(seen)} effect columns in {n} factorial runs, more than their {n - 1} independent "
+                "contrasts (interactions partly aliased: a Plackett-Burman design, or a factorial short of a "
+                "run): main effects only; give max_order to form interactions all the same")
         seen = _effect_columns(X, names, 1)
     rows = []
     sst = float(((yf - yf.mean()) ** 2).sum())
@@ -142,7 +147,7 @@ def effects(data: pd.DataFrame, factors: list[Factor], response: str, max_order:
     table = pd.DataFrame(rows, columns=columns)
     pse, me, sme = lenth(table["effect"].to_numpy(), alpha) if len(table) >= 2 else (float("nan"),) * 3
     return EffectsResult(table=table, lenth_pse=pse, lenth_me=me, lenth_sme=sme, n_runs=len(y),
-                         n_center=int(center.sum()), total_ss=sst)
+                         n_center=int(center.sum()), total_ss=sst, note=note)
 
 
 def _effect_columns(X: np.ndarray, names: list[str], top: int) -> dict[tuple, dict]:

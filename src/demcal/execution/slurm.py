@@ -30,6 +30,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -602,6 +603,16 @@ class SlurmBackend:
                     tasks[jid] = job
             else:
                 fresh.append(job)
+        # A run whose task saw its engine killed and that no collector settled (after --no-wait, a lost
+        # session): the queue says whether Slurm killed it at a limit, which the same resources meet again.
+        killed = {job.run.id: job.run.status() for job in fresh if _killed_in_task(job.run.status())}
+        if killed:
+            states = queue_states(killed)
+            for job in [j for j in fresh if j.run.id in killed]:
+                state = states.get(job.run.id)
+                if state is not None and state.state in LIMIT_STATES:
+                    fresh.remove(job)
+                    on_done(job.run, settle(job.run, state, str(killed[job.run.id]["job_id"]), self.folder))
         # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
         adopted = sorted({k.split("_")[0] for k in tasks})
         for array in adopted:
@@ -671,11 +682,14 @@ class SlurmBackend:
                 script.unlink(missing_ok=True)
                 listed.unlink(missing_ok=True)
                 raise
-            self.arrays[job_id] = len(mine)
-            now = time.time()
-            for task, (job, made) in enumerate(mine):
-                job.run.write_status({"status": "queued", "job_id": f"{job_id}_{task}", "backend": self.name,
-                                      "submitted": now, "host": socket.gethostname(), "attempt": made})
+            # Until every folder names its task, a signal (Ctrl-C, a lost session) waits: an array that no
+            # folder records would be submitted again by the next run (and not be cancelled by Ctrl-C).
+            with _signals_deferred():
+                self.arrays[job_id] = len(mine)
+                now = time.time()
+                for task, (job, made) in enumerate(mine):
+                    job.run.write_status({"status": "queued", "job_id": f"{job_id}_{task}", "backend": self.name,
+                                          "submitted": now, "host": socket.gethostname(), "attempt": made})
         self.submitted += len(mine)
         if stream is not None:
             stream.write(f"submitted {len(mine)} run(s) as Slurm array {job_id} (script {script})\n")
@@ -787,12 +801,20 @@ def settle_gone(statuses: Mapping[str, Mapping[str, Any]], queue: Mapping[str, T
     return gone
 
 
+def _killed_in_task(status: Mapping[str, Any]) -> bool:
+    """A failure a Slurm task recorded as an engine killed from outside (transient), which the queue
+    may explain as a limit of the task's resources (`settle`)."""
+    return (status.get("status") == "failed" and bool(status.get("transient"))
+            and re.fullmatch(r"\d+_\d+", str(status.get("job_id"))) is not None)
+
+
 def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskState | None]:
-    """The queue's view of runs whose status names a Slurm task (run id -> its task state, None when
-    Slurm no longer knows it), with one squeue call per array. Unreachable when Slurm cannot be asked
-    (not installed here, or not answering)."""
+    """The queue's view of runs whose status names a Slurm task (queued, running, or `_killed_in_task`:
+    run id -> its task state, None when Slurm no longer knows it), with one squeue call per array.
+    Unreachable when Slurm cannot be asked (not installed here, or not answering)."""
     keyed = {rid: str(st["job_id"]) for rid, st in statuses.items()
-             if st.get("status") in ("queued", "running") and re.fullmatch(r"\d+_\d+", str(st.get("job_id")))}
+             if (st.get("status") in ("queued", "running") or _killed_in_task(st))
+             and re.fullmatch(r"\d+_\d+", str(st.get("job_id")))}
     if not keyed:
         return {}
     if shutil.which("squeue") is None:
@@ -806,6 +828,27 @@ def queue_states(statuses: Mapping[str, Mapping[str, Any]]) -> dict[str, TaskSta
             if key.split("_")[0] == array:
                 out[rid] = states.get(int(key.split("_")[1]))
     return out
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP held back until the block ends, then raised again for the handlers in
+    force. By handler, not by signal mask: a mask of the main thread leaves the signal to the native
+    threads of numerical libraries, whose C handler then interrupts the main thread all the same.
+    Outside the main thread (no handlers there) nothing is held."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    held = [s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) if signal.getsignal(s) != signal.SIG_IGN]
+    before = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum)) for sig in held}
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(caught):
+            signal.raise_signal(sig)
 
 
 def _raise_fd_limit(needed: int) -> None:
