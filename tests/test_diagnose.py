@@ -113,6 +113,10 @@ def test_a_measurement_without_a_scatter_of_its_own_is_not_judged_exact():
              "difference": mu - 28.0, "z_score": np.nan} for p, mu in ((0, 31.0), (1, 33.0)) for s in (40, 80, 160)]
     reach = diagnose(pd.DataFrame(rows), ["segments"], SERIES).misfit["reachability"]
     assert len(reach) == 3 and not any(r["unreachable"] for r in reach)
+    # An sd of 0 (replicates that all agree) counts as none given: not an exact value either.
+    zero = [{**r, "meas_sd": 0.0, "meas_se": 0.0} for r in rows]
+    reach = diagnose(pd.DataFrame(zero), ["segments"], SERIES).misfit["reachability"]
+    assert len(reach) == 3 and not any(r["unreachable"] for r in reach)
 
 
 def _one_heap_two_responses(rng: np.random.Generator, seeds: int, replicates: int,

@@ -485,3 +485,30 @@ def test_the_live_runs_weigh_their_responses_together_only_where_enough_runs_est
     blocks = response_blocks(runs(10), table, ["segments"])
     assert [list(rows) for rows, _ in blocks] == [[0, 1], [2, 3], [4, 5]]
     assert all(corr.shape == (2, 2) and corr[0, 1] > 0.8 for _, corr in blocks)
+
+
+def test_the_responses_correlation_is_a_correlation_and_the_labs_serves_a_deck_without_seed_noise():
+    """Each pair from its own rows (replicates missing a response) had made a matrix with a negative
+    eigenvalue, and a block's quadratic form below 0 hid a misfit; and a deterministic deck's runs
+    estimate no correlation, so the lab's, given by its replicates, had been dropped with them."""
+    from demcal.diagnosis.misfit import response_blocks, within_correlation
+
+    rng = np.random.default_rng(1)
+    rows = []
+    for segments in (1.0, 2.0, 3.0, 4.0):
+        for rep in range(1, 13):
+            x = rng.standard_normal()
+            pair = ({"a": x, "b": x} if rep <= 3 else {"b": x, "c": x} if rep <= 6 else {"a": x, "c": -x}
+                    if rep <= 9 else dict(zip("abc", rng.standard_normal(3), strict=True)))
+            rows.append({"segments": segments, "replicate": rep, **pair})
+    corr = within_correlation(pd.DataFrame(rows), ["segments"], ["a", "b", "c"])
+    assert corr is not None and np.linalg.eigvalsh(corr).min() > -1e-12
+    # One run per span (no seed noise), ten specimens each whose two forces correlate at about 0.95.
+    spans = [0.1, 0.2, 0.3, 0.4]
+    runs = pd.DataFrame([{"span": s, "f": 1.0 + s, "p": 2.0 + s} for s in spans])
+    noise = rng.standard_normal((len(spans), 10, 2))
+    lab = pd.DataFrame([{"span": s, "replicate": k, "f": 1 + s + e[0], "p": 2 + s + 0.95 * e[0] + 0.3 * e[1]}
+                        for s, block in zip(spans, noise, strict=True) for k, e in enumerate(block)])
+    table = pd.DataFrame([{"span": s, "response": r, "sim_se": np.nan, "meas_se": 0.3} for s in spans for r in "fp"])
+    blocks = response_blocks(runs, table, ["span"], lab)
+    assert len(blocks) == 4 and all(block[0, 1] > 0.9 for _, block in blocks)

@@ -4,6 +4,7 @@ real job arrays on a single-node test cluster (marked `slurm`; `make test-slurm`
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import shutil
@@ -777,6 +778,26 @@ def test_a_memory_kill_no_collector_saw_is_settled_before_a_rerun_submits_it(mon
             [job], engine, lambda run, status: reported.append(status))
         assert bool(submitted) == resubmitted
     assert "out of memory" in reported[0]["reason"] and not reported[0]["transient"]
+    # --retry-failed (after more memory was given) runs it again all the same, its record settled first.
+    submitted.clear()
+    job.run.write_status(killed)
+    monkeypatch.setattr(slurm, "queue_states",
+                        lambda statuses: {rid: TaskState(0, "OUT_OF_MEMORY") for rid in statuses})
+    slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm", wait=False).run(
+        [job], engine, lambda run, status: None, retry_failed=True)
+    assert submitted == [1]
+    # A queue that cannot be asked holds nothing back: the run is tried once more, as before, with a note.
+    submitted.clear()
+    job.run.write_status(killed)
+
+    def unreachable(statuses):
+        raise slurm.Unreachable("sacct: error: slurmdbd: connection refused")
+
+    monkeypatch.setattr(slurm, "queue_states", unreachable)
+    out = io.StringIO()
+    slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm", wait=False).run(
+        [job], engine, lambda run, status: None, stream=out)
+    assert submitted == [1] and "connection refused" in out.getvalue()
 
 
 def test_an_ignored_hangup_stays_ignored():

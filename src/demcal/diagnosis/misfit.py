@@ -245,9 +245,11 @@ MIN_CORRELATION_DF = 8
 def within_correlation(frame: pd.DataFrame, conditions: Sequence[str],
                        responses: Sequence[str]) -> np.ndarray | None:
     """The responses' correlation pooled within conditions over the rows of `frame` (runs of one model,
-    or one lab's replicates: one row per heap, a column per response), unshrunk; None where fewer than
-    `MIN_CORRELATION_DF` within-condition degrees of freedom (rows carrying every response, less one
-    mean per condition) estimate it. A pair no row carries together is taken as uncorrelated."""
+    or one lab's replicates: one row per heap, a column per response), unshrunk, from the rows that carry
+    every response (each pair from its own rows can make a matrix that is no correlation: a negative
+    eigenvalue, and a misfit's quadratic form below 0); None where fewer than `MIN_CORRELATION_DF`
+    within-condition degrees of freedom (those rows, less one mean per condition) estimate it. A
+    response that does not vary is taken as uncorrelated with the others."""
     conditions = [c for c in conditions if c in frame.columns]
     values = frame.reindex(columns=list(responses)).apply(pd.to_numeric, errors="coerce")
     groups = values.groupby([frame[c] for c in conditions]) if conditions else values.groupby(np.zeros(len(values)))
@@ -257,7 +259,7 @@ def within_correlation(frame: pd.DataFrame, conditions: Sequence[str],
     within = len(complete) - (complete.groupby(conditions).ngroups if conditions else min(1, len(complete)))
     if within < MIN_CORRELATION_DF:
         return None
-    corr = spread.corr().reindex(index=list(responses), columns=list(responses)).to_numpy(dtype=float)
+    corr = spread.dropna().corr().reindex(index=list(responses), columns=list(responses)).to_numpy(dtype=float)
     corr = np.where(np.isfinite(corr), corr, 0.0)
     np.fill_diagonal(corr, 1.0)
     return corr
@@ -275,10 +277,13 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     responses = [r for r in dict.fromkeys(table["response"]) if r in runs.columns]
     if len(responses) < 2:
         return []
-    corr = within_correlation(runs, conditions, responses)
-    if corr is None:
-        return []
+    seeds_corr = within_correlation(runs, conditions, responses)
     own = within_correlation(lab, conditions, responses) if lab is not None else None
+    if seeds_corr is None and own is None:
+        return []
+    # Either noise whose correlation cannot be estimated is taken as uncorrelated (a deterministic deck's
+    # runs have none to estimate, and the lab's is then the whole of it).
+    corr = np.eye(len(responses)) if seeds_corr is None else seeds_corr
     lab_corr = np.eye(len(responses)) if own is None else own
     # A response no run gives (a measured one the deck does not write) is left to the rows judged alone.
     keys = [tuple(float(r[c]) for c in conditions) if r["response"] in responses else None
@@ -514,8 +519,9 @@ def reachability(comparison: pd.DataFrame, ranges: pd.DataFrame | None = None, a
                        table.get("high_se", pd.Series(np.nan, index=table.index))).astype(float)
     meas_se = table["meas_se"].to_numpy(dtype=float)
     se = np.sqrt(np.nansum([meas_se**2, edge_se**2], axis=0))
-    # A measurement of unknown noise (one replicate, no sd) is no exact value: it cannot be judged.
-    se[~np.isfinite(meas_se)] = np.nan
+    # A measurement of unknown noise (one replicate, no sd; or an sd of 0, which no repeated test gives
+    # and which counts as none given) is no exact value: it cannot be judged.
+    se[~(np.isfinite(meas_se) & (meas_se > 0))] = np.nan
     with np.errstate(divide="ignore", invalid="ignore"):
         z = gap / se
     edge_n = np.where(below, table.get("low_n", pd.Series(np.nan, index=table.index)),

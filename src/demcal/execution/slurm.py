@@ -605,14 +605,22 @@ class SlurmBackend:
                 fresh.append(job)
         # A run whose task saw its engine killed and that no collector settled (after --no-wait, a lost
         # session): the queue says whether Slurm killed it at a limit, which the same resources meet again.
+        # With --retry-failed it is run again all the same (after more resources, say), its record settled.
         killed = {job.run.id: job.run.status() for job in fresh if _killed_in_task(job.run.status())}
-        if killed:
+        try:
             states = queue_states(killed)
-            for job in [j for j in fresh if j.run.id in killed]:
-                state = states.get(job.run.id)
-                if state is not None and state.state in LIMIT_STATES:
+        except Unreachable as err:
+            # Not knowing why, the run is tried once more, as before this check: nothing else waits on it.
+            states = {}
+            if stream is not None:
+                stream.write(f"note: {err}; the runs whose task saw its engine killed are submitted again\n")
+        for job in [j for j in fresh if j.run.id in killed]:
+            state = states.get(job.run.id)
+            if state is not None and state.state in LIMIT_STATES:
+                settled = settle(job.run, state, str(killed[job.run.id]["job_id"]), self.folder)
+                if not retry_failed:
                     fresh.remove(job)
-                    on_done(job.run, settle(job.run, state, str(killed[job.run.id]["job_id"]), self.folder))
+                    on_done(job.run, settled)
         # Tasks of earlier arrays (a killed or --no-wait demcal): never submitted twice.
         adopted = sorted({k.split("_")[0] for k in tasks})
         for array in adopted:
