@@ -752,9 +752,14 @@ def test_a_lost_login_session_leaves_the_arrays_running(monkeypatch, write_study
     assert cancelled == ["42"] and [j.run.status() for j in jobs] == [{"status": "pending"}] * 2
     import signal
 
-    with pytest.raises(driver.Hangup), options.signals_as_interrupt():
-        os.kill(os.getpid(), signal.SIGHUP)
-        time.sleep(5)
+    # The default disposition, whatever the test runner inherited (under nohup SIGHUP is ignored).
+    before = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        with pytest.raises(driver.Hangup), options.signals_as_interrupt():
+            os.kill(os.getpid(), signal.SIGHUP)
+            time.sleep(5)
+    finally:
+        signal.signal(signal.SIGHUP, before)
 
 
 def test_a_memory_kill_no_collector_saw_is_settled_before_a_rerun_submits_it(monkeypatch, write_study, tmp_path):
@@ -836,6 +841,11 @@ def test_a_signal_while_a_submission_is_recorded_waits_until_every_folder_names_
 
     monkeypatch.setattr(RunDir, "write_status", interrupted)
     backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm")
-    with pytest.raises(KeyboardInterrupt):
-        backend._submit(jobs, engine, None)
+    # Python's own Ctrl-C handler, whatever the test runner inherited (a background job ignores SIGINT).
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            backend._submit(jobs, engine, None)
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert backend.arrays == {"42": 2} and [j.run.status()["job_id"] for j in jobs] == ["42_0", "42_1"]
