@@ -277,6 +277,26 @@ def measurement_conditions(measurements: pd.DataFrame) -> list[str]:
     return [c for c in measurements.columns if c not in {*FIXED, *SUMMARY}]
 
 
+def without_scatter(table: pd.DataFrame) -> np.ndarray:
+    """Which rows' measurement gives no scatter of its own: no standard error (one replicate and no sd),
+    or one of 0 (replicates that all agree, which no repeated physical test does)."""
+    se = table["meas_se"].to_numpy(dtype=float)
+    return ~(np.isfinite(se) & (se > 0))
+
+
+def lend_scatter(table: pd.DataFrame, rows: np.ndarray, sd: np.ndarray) -> pd.DataFrame:
+    """A copy of `table` whose `rows` (a mask) take `sd` (per row: the seed scatter of one run) as their
+    measurement's sd, with se = sd / sqrt(n), marked `noise_lent`. The sd is the rows' too: the trend
+    test pools sds, and an sd of 0 left in place would count as a measured scatter of none."""
+    out = table.copy()
+    n = np.maximum(pd.to_numeric(out["meas_n"], errors="coerce").fillna(1.0).to_numpy(dtype=float), 1.0)
+    out.loc[rows, "meas_se"] = sd[rows] / np.sqrt(n[rows])
+    if "meas_sd" in out:
+        out.loc[rows, "meas_sd"] = sd[rows]
+    out["noise_lent"] = rows
+    return out
+
+
 def replicate_table(measurements: pd.DataFrame) -> pd.DataFrame | None:
     """One row per tested heap (its conditions and replicate number), a column per response, from a
     measurements table of the replicate form: the responses of one test side by side, whose correlation

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from demcal.diagnosis import misfit, plots
-from demcal.diagnosis.compare import MODEL_VERSION, model_groups, z_scores
+from demcal.diagnosis.compare import MODEL_VERSION, lend_scatter, model_groups, without_scatter, z_scores
 from demcal.diagnosis.misfit import MIN_LEVELS
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, json_ready
@@ -64,7 +64,8 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
     `compare.replicate_table`), not summed as independent."""
     if comparison.empty:
         raise DemcalError("diagnose: the comparison has no rows (no measured condition matches the study)")
-    measured, (comparison, lent) = comparison, lend_seed_scatter(comparison)
+    measured = comparison  # reachability judges a measurement by its own noise only (none lent)
+    comparison, lent = lend_seed_scatter(comparison)
     keys = [c for c in (MODEL_VERSION, "point_index") if c in comparison.columns]
     groups = comparison.groupby(keys, dropna=False, sort=True) if keys else [((), comparison)]
     varied = [c for c in conditions if comparison[c].nunique() >= MIN_LEVELS]
@@ -84,7 +85,6 @@ def diagnose(comparison: pd.DataFrame, conditions: Sequence[str], series: Mappin
         results[0]["label"] = "the study"  # one model at its own values: no point to name
     out = {"alpha": alpha, "conditions": list(conditions), "trend_variables": varied,
            "levels": {c: int(comparison[c].nunique()) for c in conditions}, "groups": results,
-           # Reachability judges a measurement by its own noise only (none lent: `misfit.reachability`).
            "reachability": _reachability(measured, alpha), "noise_lent": lent}
     return Diagnosis(comparison, out, _summary(out, conditions, few, series, deterministic))
 
@@ -102,15 +102,11 @@ def lend_seed_scatter(comparison: pd.DataFrame) -> tuple[pd.DataFrame, dict[str,
     se = comparison["meas_se"].to_numpy(dtype=float)
     mean = comparison["meas_mean"].to_numpy(dtype=float)
     sim_sd = comparison["sim_sd"].to_numpy(dtype=float) if "sim_sd" in comparison else np.full(len(se), np.nan)
-    missing = np.isfinite(mean) & ~(np.isfinite(se) & (se > 0)) & np.isfinite(sim_sd) & (sim_sd > 0)
+    missing = np.isfinite(mean) & without_scatter(comparison) & np.isfinite(sim_sd) & (sim_sd > 0)
     counts = {"no_sd": int((missing & ~np.isfinite(se)).sum()), "zero_sd": int((missing & np.isfinite(se)).sum())}
     if not missing.any():
         return comparison, counts
-    out = comparison.copy()
-    n = np.maximum(pd.to_numeric(out["meas_n"], errors="coerce").fillna(1.0).to_numpy(dtype=float), 1.0)
-    out.loc[missing, "meas_sd"] = sim_sd[missing]
-    out.loc[missing, "meas_se"] = sim_sd[missing] / np.sqrt(n[missing])
-    out["noise_lent"] = missing
+    out = lend_scatter(comparison, missing, sim_sd)
     out["meas_df"] = np.where(missing, pd.to_numeric(out["sim_n"], errors="coerce") - 1.0, np.nan)
     out["z_score"] = z_scores(out["difference"], out["sim_se"], out["meas_se"])
     return out, counts

@@ -69,7 +69,11 @@ from demcal.files import atomic_write, json_ready, read_csv_table, read_json_obj
 def measured(study: Study, path: Path | None = None, quiet: bool = False) -> pd.DataFrame:
     """The study's measurements (or `path`), summarised per condition and response; `quiet`: their
     warnings kept (attrs) but not said again on stderr."""
-    meas = load_study_measurements(study, path, every_series=True, quiet=quiet)
+    return summarised(load_study_measurements(study, path, every_series=True, quiet=quiet))
+
+
+def summarised(meas: pd.DataFrame) -> pd.DataFrame:
+    """`measured`'s summary of a loaded measurements table (`compare.load_study_measurements`)."""
     summary = measurement_summary(meas)
     summary.attrs["source"] = meas.attrs["source"]
     summary.attrs["warnings"] = list(meas.attrs.get("warnings", []))
@@ -736,7 +740,8 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     if engine is None and (live or recorded is None):
         raise DemcalError("add-effect: without the engine, give a recorded simulations table and no live "
                           "confirmation (--simulations FILE --no-confirm)")
-    summary = measured(study, measurements)
+    meas = load_study_measurements(study, measurements, every_series=True)
+    summary = summarised(meas)
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
     if name == BEST:
@@ -772,10 +777,9 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     # The new rung on the measurements the old one was judged on: rungs compare like with like.
     after = search(settings, study, before.observations, sims, new, only=[])
     cal = after.current.calibration
-    # The tests side by side (the file read again, quietly), for the joint weighing of one heap's responses.
-    lab = replicate_table(load_study_measurements(study, measurements, every_series=True, quiet=True)) if live else None
+    # The tests side by side, for the joint weighing of one heap's responses.
     confirmed = (confirm(study, new, cal.values, after.observations, base, engine, backend, stream, settings.measured,
-                         lab)
+                         replicate_table(meas))
                  if live else None)
     lad.write_model(base, [e.name for e in new])
     measurements = lad.fingerprint(summary)

@@ -272,8 +272,8 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     the seeds' (correlated as `within_correlation` pools them over the finished `runs`: unshrunk, as
     Hotelling's T^2 takes it, `chi_square`) plus the lab's: correlated as the lab's own replicates show
     where `lab` gives them (`compare.replicate_table`: one row per tested heap), else taken as
-    uncorrelated (a summary of each response cannot show it). None where too few runs estimate the
-    seeds' correlation; a condition of one response makes no block."""
+    uncorrelated (a summary of each response cannot show it). None where neither the runs nor the
+    lab's replicates estimate a correlation; a condition of one response makes no block."""
     responses = [r for r in dict.fromkeys(table["response"]) if r in runs.columns]
     if len(responses) < 2:
         return []
@@ -288,8 +288,8 @@ def response_blocks(runs: pd.DataFrame, table: pd.DataFrame, conditions: Sequenc
     # A response no run gives (a measured one the deck does not write) is left to the rows judged alone.
     keys = [tuple(float(r[c]) for c in conditions) if r["response"] in responses else None
             for _, r in table.iterrows()]
-    # Without the lab's replicates its correlation is taken as none: that errs towards fewer alarms where
-    # the lab's heaps correlate too, where taking the seeds' for it had rejected a right model with
+    # Without the lab's replicates its correlation is taken as none, not as the seeds': that errs towards
+    # fewer alarms where the lab's heaps correlate too, where the seeds' had rejected a right model with
     # uncorrelated lab noise in about half of the sets at 0.05 (docs/diagnosis.md).
     sim = (table["sim_se"].to_numpy(dtype=float) if "sim_se" in table else np.ones(len(table))) ** 2
     lab_var = (table["meas_se"].to_numpy(dtype=float) if "meas_se" in table else np.zeros(len(table))) ** 2

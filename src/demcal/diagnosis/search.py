@@ -15,7 +15,7 @@ import pandas as pd
 from demcal.core.study import Study
 from demcal.diagnosis import candidates as cand
 from demcal.diagnosis import power
-from demcal.diagnosis.compare import same_level
+from demcal.diagnosis.compare import lend_scatter, same_level, without_scatter
 from demcal.diagnosis.effect_library import Effect
 from demcal.diagnosis.fitting import EDGE, Calibration, at_range_ends, check_covered, profile_intervals, row_keys
 from demcal.diagnosis.settings import Settings
@@ -274,27 +274,21 @@ def fill_measurement_noise(obs: pd.DataFrame, sur: Surrogate, study: Study) -> t
     physical test gives) take the simulation's seed scatter of one run as theirs, divided by sqrt(n);
     the note says where. A deterministic deck has no seed scatter to lend, so there the measured one
     is required: without it every residual would be infinitely many standard errors."""
-    obs = obs.copy()
-    se = obs["meas_se"].to_numpy(dtype=float, copy=True)
-    missing = ~np.isfinite(se) | (se <= 0)
+    se = obs["meas_se"].to_numpy(dtype=float)
+    missing = without_scatter(obs)
     if not missing.any():
-        return obs, ""
+        return obs.copy(), ""
     keys = row_keys(obs, sur)
-    lent = [sur.noise_sd(keys[i], obs["response"].iloc[i]) / math.sqrt(max(1, obs["meas_n"].iloc[i]))
-            for i in np.flatnonzero(missing)]
-    none = [i for i, v in zip(np.flatnonzero(missing), lent, strict=True) if not (np.isfinite(v) and v > 0)]
-    if none:
+    sd = np.full(len(obs), np.nan)
+    for i in np.flatnonzero(missing):
+        sd[i] = sur.noise_sd(keys[i], obs["response"].iloc[i])
+    none = np.flatnonzero(missing & ~(np.isfinite(sd) & (sd > 0)))
+    if len(none):
         raise DemcalError(no_scatter(obs.attrs.get("source", study.measurements), obs.iloc[none],
                                      sur.conditions, study.spec))
-    obs.loc[obs.index[missing], "meas_se"] = lent
-    if "meas_sd" in obs:
-        # The lent scatter is the rows' sd too: the trend test pools sds, and an sd of 0 left in place
-        # would count as a measured scatter of none, and the residuals would show false trends.
-        n = np.maximum(obs.loc[obs.index[missing], "meas_n"].to_numpy(dtype=float), 1.0)
-        obs.loc[obs.index[missing], "meas_sd"] = np.asarray(lent) * np.sqrt(n)
     # The seeds' scatter is estimated on many runs: known, for the degrees of freedom (`fitting.noise_df`),
     # and no measured scatter to pool with the others (`misfit.pooled_variance_of_mean`).
-    obs["noise_lent"] = missing
+    obs = lend_scatter(obs, missing, sd)
     zero_rows = missing & np.isfinite(se)
     zero, blank = int(zero_rows.sum()), int((missing & ~zero_rows).sum())
     said = [f"{blank} measurement(s) give no scatter (no sd; "

@@ -592,6 +592,9 @@ class SlurmBackend:
                               f"{engine.mpi}: give the same number (the run id includes it)")
         tasks: dict[str, Any] = {}  # '<array>_<task>' -> planned run
         fresh = []
+        # A run whose task saw its engine killed and that no collector settled (after --no-wait, a lost
+        # session): the queue says whether Slurm killed it at a limit, which the same resources meet again.
+        killed: dict[str, dict[str, Any]] = {}
         for job in jobs:
             status = job.run.status()
             jid = str(status.get("job_id"))
@@ -603,10 +606,10 @@ class SlurmBackend:
                     tasks[jid] = job
             else:
                 fresh.append(job)
-        # A run whose task saw its engine killed and that no collector settled (after --no-wait, a lost
-        # session): the queue says whether Slurm killed it at a limit, which the same resources meet again.
-        # With --retry-failed it is run again all the same (after more resources, say), its record settled.
-        killed = {job.run.id: job.run.status() for job in fresh if _killed_in_task(job.run.status())}
+                if _killed_in_task(status):
+                    killed[job.run.id] = status
+        # With --retry-failed such a run is run again all the same (after more resources, say), its record
+        # settled.
         try:
             states = queue_states(killed)
         except Unreachable as err:
