@@ -81,6 +81,18 @@ def test_screen_finds_the_active_effects_with_lenths_me() -> None:
     assert pb.effects.set_index("term").loc[A, "effect"] == pytest.approx(6, abs=0.1)
 
 
+def test_screen_of_a_deck_without_noise_marks_every_effect_that_is_not_zero() -> None:
+    # Exact levels and a law without noise: 5 of the 7 effect columns are exactly 0, so Lenth's s0 is 0.
+    # The PSE had been nan, and nan marked no effect active.
+    fa, fb, fc, fd = (doe.Factor(n, -1.0, 1.0) for n in "abcd")
+    ev = PolynomialEvaluator({"y": lambda p: 10 + 3 * p["a"] - 2 * p["b"]})
+    res = steps.screen(ev, [fa, fb, fc, fd], "y", kind="fractional", generators="d=a*b*c")
+    assert res.lenth == {"pse": 0.0, "me": 0.0, "sme": 0.0}
+    active = res.effects.set_index("term")["active"]
+    assert active.to_dict() == {"a": True, "b": True, "c": False, "d": False, "a:b": False, "a:c": False,
+                                "a:d": False}
+
+
 def test_screen_gives_each_effect_its_standard_error_from_the_seed_replicates() -> None:
     law = lambda p: 10 + 3 * coded(FA, p)  # noqa: E731
     res = steps.screen(PolynomialEvaluator({"y": law}, seeds=[1, 2, 3, 4], noise=1.0), [FA, FB, FC, FD], "y",

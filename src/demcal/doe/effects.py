@@ -43,7 +43,9 @@ def lenth(effects_: np.ndarray | list[float], alpha: float = 0.05) -> tuple[floa
     """Lenth's (1989) pseudo standard error, margin of error and simultaneous margin of error.
 
     s0 = 1.5 median|c|; PSE = 1.5 median{|c| : |c| < 2.5 s0}; ME = t(1-alpha/2, m/3) PSE;
-    SME = t(gamma, m/3) PSE with gamma = (1 + (1-alpha)^(1/m)) / 2.
+    SME = t(gamma, m/3) PSE with gamma = (1 + (1-alpha)^(1/m)) / 2. With more than half the effects
+    exactly 0 (a deck without random elements) s0 is 0 and so are PSE, ME and SME: every effect that is
+    not 0 stands beyond the (absent) noise.
     """
     c = np.abs(np.asarray(effects_, dtype=float))
     m = c.size
@@ -51,7 +53,7 @@ def lenth(effects_: np.ndarray | list[float], alpha: float = 0.05) -> tuple[floa
         return float("nan"), float("nan"), float("nan")
     s0 = 1.5 * np.median(c)
     trimmed = c[c < 2.5 * s0]
-    pse = 1.5 * float(np.median(trimmed)) if trimmed.size else float("nan")
+    pse = 1.5 * float(np.median(trimmed)) if trimmed.size else 0.0  # empty only when s0 = 0
     d = m / 3.0
     me = float(stats.t.ppf(1 - alpha / 2, d)) * pse
     gamma = (1 + (1 - alpha) ** (1 / m)) / 2
