@@ -14,6 +14,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from tests.conftest import small_study_text
@@ -849,3 +850,26 @@ def test_a_signal_while_a_submission_is_recorded_waits_until_every_folder_names_
     finally:
         signal.signal(signal.SIGINT, before)
     assert backend.arrays == {"42": 2} and [j.run.status()["job_id"] for j in jobs] == ["42_0", "42_1"]
+
+
+def test_a_task_held_in_the_queue_is_named_once_with_what_lets_it_run(monkeypatch, tmp_path):
+    """A task Slurm keeps pending for a hold (or a limit it exceeds) waits on a person: the watcher had
+    waited in silence, for ever. It now names the reason once; routine reasons stay quiet."""
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    run.write_status({"status": "done", "job_id": "17_0", "responses": {}})
+    rounds = iter([{0: TaskState(0, "PENDING", reason="Priority"), 1: TaskState(1, "PENDING", reason="JobHeldUser")},
+                   {0: TaskState(0, "PENDING", reason="JobHeldUser"), 1: TaskState(1, "PENDING", reason="JobHeldUser")},
+                   {0: TaskState(0, "COMPLETED", exit_code=0), 1: TaskState(1, "COMPLETED", exit_code=0)}])
+    monkeypatch.setattr(slurm, "poll", lambda job_id, n_tasks=None: next(rounds))
+    backend = slurm.SlurmBackend(ClusterResources(), tmp_path / "slurm", interval=1e-3)
+    backend.arrays = {"17": 2}
+    job = SimpleNamespace(run=run)
+    out = io.StringIO()
+    done = []
+    backend._collect({"17_0": job, "17_1": job}, lambda r, status: done.append(status["status"]), out, None)
+    assert done == ["done", "done"]
+    lines = out.getvalue().splitlines()
+    assert lines == ["Slurm array 17: 1 task(s) pending for reason JobHeldUser, which waits on someone: "
+                     "`scontrol release 17` lets them run; demcal keeps waiting"]
+    assert "scancel 17" in slurm.pending_note("17", "PartitionTimeLimit", 3)

@@ -539,6 +539,9 @@ TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
 # Tasks Slurm ended at a limit of their resources (or an administrator's scancel): not tried again
 # without --retry-failed, whatever the engine's end looked like from inside the task.
 LIMIT_STATES = frozenset({"OUT_OF_MEMORY", "TIMEOUT", "DEADLINE", "CANCELLED"})
+# Pending reasons of a queue at work. Any other (a hold, a limit the task exceeds, a partition down)
+# waits on a person, for ever if no one acts: the watcher names it once instead of waiting in silence.
+ROUTINE_PENDING = frozenset({"", "None", "Priority", "Resources", "JobArrayTaskLimit", "BeginTime"})
 # Seconds a watching client rides out a Slurm that stopped answering (a controller restart).
 UNREACHABLE_PATIENCE_S = 600.0
 # Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
@@ -718,22 +721,42 @@ class SlurmBackend:
             if stream is not None:
                 stream.write(f"{text}\n")
 
+        told: set[tuple[str, str]] = set()
         for states in poll_rounds(arrays, self.interval, patience=UNREACHABLE_PATIENCE_S, note=note,
                                   answered=self.submitted > 0):
             running = []
+            stuck: dict[tuple[str, str], int] = {}
             for key in list(left):
                 array, task = key.split("_")
                 st = states[array].get(int(task))
                 if st is not None and st.alive:
                     if st.state == "RUNNING":
                         running.append(left[key].run)
+                    elif st.state == "PENDING" and st.reason not in ROUTINE_PENDING:
+                        stuck[array, st.reason] = stuck.get((array, st.reason), 0) + 1
                     continue
                 job = left.pop(key)
                 on_done(job.run, settle(job.run, st, key, self.folder))
+            for (array, reason), n in stuck.items():
+                if (array, reason) not in told:
+                    told.add((array, reason))
+                    note(pending_note(array, reason, n))
             if not left:
                 return
             if on_tick is not None:
                 on_tick(running)
+
+
+def pending_note(job_id: str, reason: str, n_tasks: int) -> str:
+    """The watcher's one line on `n_tasks` tasks of array `job_id` that Slurm keeps pending for a
+    `reason` outside ROUTINE_PENDING, with what lets them run."""
+    if reason.startswith("JobHeld"):
+        act = f"`scontrol release {job_id}` lets them run"
+    else:
+        act = ("`scontrol show job " + job_id + "` says more; if no one can lift it, cancel with `scancel "
+               + job_id + "` (or Ctrl-C here) and change the [slurm] resources")
+    return (f"Slurm array {job_id}: {n_tasks} task(s) pending for reason {reason}, which waits on someone: "
+            f"{act}; demcal keeps waiting")
 
 
 def settle(run: RunDir, state: TaskState | None, job_id: str, log_dir: Path) -> dict[str, Any]:
