@@ -177,13 +177,18 @@ def test_an_unreachable_target_is_said_plainly_with_the_closest_point(tmp_path: 
     summary, _, out = run(write(tmp_path, 39.08), tmp_path, law=lambda p: angle(p) - 15)
     opt = summary["optimum"]
     assert not opt["reachable"] and summary["reachable"] is False
-    assert "cannot be reached inside the design box" in opt["message"]
+    assert "cannot be reached inside the design region" in opt["message"]
     assert "closest point is" in opt["message"] and f"predicts {opt['predicted']:.6g}" in opt["message"]
     # The steepest path ran to the box edge; the response surface sits in the corner of the ranges.
     assert summary["steepest"]["best_step"] == 4
     calib = pd.read_csv(out / "calibration.csv").set_index("name")["value"]
     assert calib[X[2]] == pytest.approx(opt["point"][X[2]], rel=1e-5)
     assert summary["validation"]["measured"] < 39.08
+    # No farther from the box's centre than the BBD's points (sqrt 2 coded): its cube's corners, at sqrt 3,
+    # hold no point.
+    box = summary["response_surface"]["box"]
+    coded = [(opt["point"][n] - (lo + hi) / 2) / ((hi - lo) / 2) for n, (lo, hi) in box.items()]
+    assert math.hypot(*coded) == pytest.approx(2**0.5, abs=1e-6)
     # The surface's standard error there, and how far the live runs fall from its prediction.
     assert opt["predicted_se"] > 0 and f"+- {opt['predicted_se']:.3g} (the surface's standard error)" in opt["message"]
     v = summary["validation"]

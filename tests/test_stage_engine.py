@@ -168,8 +168,26 @@ def test_optimise_meets_a_reachable_target_and_says_plainly_when_not() -> None:
     assert live["y"].iloc[0] == pytest.approx(29.0, abs=1e-3)
     far = steps.optimise(surf.fit, 100.0)
     assert not far.reachable
-    assert "cannot be reached inside the design box" in far.message and "closest point is" in far.message
+    assert "cannot be reached inside the design region" in far.message and "closest point is" in far.message
     assert f"predicts {far.predicted:.6g}" in far.message
+
+
+def test_an_unreachable_target_is_met_no_farther_out_than_the_designs_points() -> None:
+    # A rising plane: its highest point in the +-alpha box of a rotatable CCD is the corner (alpha, alpha),
+    # 2 coded units out, where the design has no point (its points lie within sqrt 2) and the quadratic
+    # had been extrapolated. Within the design's radius the closest point lies on the diagonal at sqrt 2.
+    ev = PolynomialEvaluator({"y": lambda p: 10 + coded(FA, p) + coded(FB, p)})
+    surf = steps.response_surface(ev, [FA, FB], "y", kind="ccd", alpha="rotatable", center=3)
+    a = 2**0.5
+    box = [(-a, a), (-a, a)]
+    corner = steps.optimise(surf.fit, 20.0, bounds=box)
+    assert corner.predicted == pytest.approx(10 + 2 * a, abs=1e-6)
+    inside = steps.optimise(surf.fit, 20.0, bounds=box, radius=a)
+    assert not inside.reachable and inside.predicted == pytest.approx(10 + 2, abs=1e-6)
+    assert [coded(FA, inside.point), coded(FB, inside.point)] == pytest.approx([1.0, 1.0], abs=1e-4)
+    met = steps.optimise(surf.fit, 11.5, bounds=box, radius=a)
+    assert met.reachable and met.predicted == pytest.approx(11.5, abs=1e-4)
+    assert (met.solutions[[f"{A}_coded", f"{B}_coded"]].pow(2).sum(axis=1) <= 2 + 1e-6).all()
 
 
 def _evaluator(tmp_path: Path, outcome, seeds: str = "[1]", require: tuple[str, ...] = ()

@@ -419,6 +419,7 @@ class State:
     screen_data: pd.DataFrame | None = None
     surface: steps.Surface | None = None
     bounds: list[tuple[float, float]] | None = None
+    radius: float | None = None  # coded distance of the response surface's farthest design point
     point: dict[str, float] | None = None
     fields: dict[str, Any] = dataclasses.field(default_factory=dict)  # the study's parameter schemas
     folder: Path = Path()  # where the stage writes its tables
@@ -480,7 +481,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
             _surface(ev, cfg, state, opts, write, summary, stream)
         elif name == "optimise":
             assert state.surface is not None and target is not None
-            opt = steps.optimise(state.surface.fit, target, bounds=state.bounds)
+            opt = steps.optimise(state.surface.fit, target, bounds=state.bounds, radius=state.radius)
             write("optimum.csv", opt.solutions)
             state.point = opt.point
             summary["optimum"] = {"reachable": opt.reachable, "message": opt.message, "point": opt.point,
@@ -706,10 +707,15 @@ def _surface(ev: steps.PointEvaluator, cfg: StageConfig, state: State, opts: dic
     a = float(doe.designs.ccd_alpha(len(factors), opts["alpha"])) if kind == "ccd" else 1.0
     # The optimum is sought where the design has points (+-alpha of a CCD) and, unless a bracket set the
     # box beyond them on purpose, inside the stage's [factors] ranges, so that calibration.csv never
-    # holds a value the stage file ruled out (a rotatable CCD's corner lies outside both).
+    # holds a value the stage file ruled out (a rotatable CCD's corner lies outside both). Within that box,
+    # only as far from the centre as the farthest design point: the box's corners beyond it (a CCD's
+    # +-alpha corners at alpha sqrt(k), a BBD's cube corners at sqrt(k) against its sqrt(2)) hold no point
+    # and the quadratic extrapolates there.
     state.bounds = [(-a, a) if state.box else
                     (max(-a, float(f.to_coded(ranges[f.name].low))), min(a, float(f.to_coded(ranges[f.name].high))))
                     for f in factors]
+    coded = np.column_stack([f.to_coded(surf.design[f.name].to_numpy(dtype=float)) for f in factors])
+    state.radius = float(np.linalg.norm(coded, axis=1).max())
     fit = surf.fit.summary()
     table = surf.anova.set_index(surf.anova.columns[0])
     lof = _num(table.loc["Lack of fit", "p"]) if "Lack of fit" in table.index else None

@@ -267,11 +267,13 @@ class Optimum:
     predicted_se: float = math.nan
 
 
-def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, float]] | None = None) -> Optimum:
+def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, float]] | None = None,
+             radius: float | None = None) -> Optimum:
     """`doe.optimize_to_target`: the point on the target contour nearest the design centre, inside the
-    coded `bounds` (default -1..+1). When the model cannot reach the target inside them, the message
-    says so and names the closest point and the response the model predicts there."""
-    sol = doe.optimize_to_target(fit, target, bounds=list(bounds) if bounds is not None else None)
+    coded `bounds` (default -1..+1) and within `radius` coded units of the centre (None: anywhere in
+    them). When the model cannot reach the target there, the message says so and names the closest
+    point and the response the model predicts there."""
+    sol = doe.optimize_to_target(fit, target, bounds=list(bounds) if bounds is not None else None, radius=radius)
     point = {k: float(v) for k, v in sol.best["factors"].items()}
     predicted = float(sol.best["predicted"])
     predicted_se = float(fit.predict(pd.DataFrame([point]), interval=True)["se_mean"].iloc[0])
@@ -279,7 +281,7 @@ def optimise(fit: doe.FitResult, target: float, bounds: Sequence[tuple[float, fl
     if not sol.reachable:
         where = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
         se = f" +- {predicted_se:.3g} (the surface's standard error)" if predicted_se > 0 else ""
-        message = (f"the target {target:g} cannot be reached inside the design box (the model spans "
+        message = (f"the target {target:g} cannot be reached inside the design region (the model spans "
                    f"[{sol.model_min:.6g}, {sol.model_max:.6g}]); the closest point is {where}, where the "
                    f"model predicts {predicted:.6g}{se}")
     return Optimum(sol.solutions, point, predicted, sol.reachable, message, predicted_se)

@@ -25,30 +25,53 @@ def _box(fit: FitResult, bounds: list[tuple[float, float]] | None) -> np.ndarray
     return b
 
 
-def _starts(box: np.ndarray, n_random: int, rng: np.random.Generator) -> np.ndarray:
+def _ball(radius: float | None) -> list[dict]:
+    """SLSQP's constraint of the ball |x| <= radius about the design centre (coded units); none for None."""
+    if radius is None:
+        return []
+    if not radius > 0:
+        raise DemcalError(f"radius must be > 0 coded units (got {radius!r})")
+    return [{"type": "ineq", "fun": lambda x: radius**2 - float(x @ x), "jac": lambda x: -2 * x}]
+
+
+def _inside(x: np.ndarray, box: np.ndarray, radius: float | None) -> np.ndarray:
+    """Points (rows) moved into the box and, given a radius, onto the ball where they lie beyond it."""
+    x = np.clip(x, box[:, 0], box[:, 1])
+    if radius is not None:
+        norm = np.linalg.norm(x, axis=-1, keepdims=True)
+        x = np.where(norm > radius, x * radius / np.maximum(norm, 1e-300), x)
+    return x
+
+
+def _starts(box: np.ndarray, n_random: int, rng: np.random.Generator, radius: float | None = None) -> np.ndarray:
     k = box.shape[0]
     levels = [np.array([lo, (lo + hi) / 2, hi]) for lo, hi in box]
     grid = np.array(list(itertools.product(*levels))) if 3**k <= 729 else np.empty((0, k))
     rand = box[:, 0] + rng.random((n_random, k)) * (box[:, 1] - box[:, 0])
-    return np.vstack([grid, rand])
+    return _inside(np.vstack([grid, rand]), box, radius)
 
 
 def response_range(fit: FitResult, bounds: list[tuple[float, float]] | None = None,
-                   seed: int = 0) -> dict:
-    """Smallest and largest prediction of ``fit`` inside the coded box, with their locations."""
+                   seed: int = 0, radius: float | None = None) -> dict:
+    """Smallest and largest prediction of ``fit`` inside the coded box (and, given a ``radius``, the
+    ball of that radius about the centre), with their locations."""
     box = _box(fit, bounds)
     rng = np.random.default_rng(seed)
-    starts = _starts(box, 20, rng)
+    starts = _starts(box, 20, rng, radius)
+    cons = _ball(radius)
     out = {}
     for sense, sgn in (("min", 1.0), ("max", -1.0)):
         vals = sgn * fit.predict_coded(starts)
         best_x, best_v = None, np.inf
         for x0 in starts[np.argsort(vals)[:8]]:
             r = sopt.minimize(lambda x, s=sgn: s * fit.predict_coded(x[None, :])[0], x0,
-                              jac=lambda x, s=sgn: s * fit.gradient_coded(x), bounds=box, method="L-BFGS-B")
-            if r.fun < best_v:
-                best_x, best_v = r.x, float(r.fun)
-        out[sense] = (sgn * best_v, np.clip(best_x, box[:, 0], box[:, 1]))
+                              jac=lambda x, s=sgn: s * fit.gradient_coded(x), bounds=box, constraints=cons,
+                              method="SLSQP" if cons else "L-BFGS-B")
+            x = _inside(r.x, box, radius)
+            v = sgn * float(fit.predict_coded(x[None, :])[0])
+            if v < best_v:
+                best_x, best_v = x, v
+        out[sense] = (sgn * best_v, best_x)
     return out
 
 
@@ -90,21 +113,24 @@ def _row(p: dict, cols: list[str], fit: FitResult) -> dict:
 
 
 def _project(fit: FitResult, target: float, anchor: np.ndarray, x0: np.ndarray, box: np.ndarray,
-             tol: float) -> np.ndarray | None:
+             tol: float, radius: float | None = None) -> np.ndarray | None:
     cons = {"type": "eq", "fun": lambda x: fit.predict_coded(x[None, :])[0] - target,
             "jac": lambda x: fit.gradient_coded(x)}
     r = sopt.minimize(lambda x: float(((x - anchor) ** 2).sum()), x0, jac=lambda x: 2 * (x - anchor),
-                      constraints=[cons], bounds=box, method="SLSQP", options={"maxiter": 200, "ftol": 1e-12})
-    x = np.clip(r.x, box[:, 0], box[:, 1])
+                      constraints=[cons, *_ball(radius)], bounds=box, method="SLSQP",
+                      options={"maxiter": 200, "ftol": 1e-12})
+    x = _inside(r.x, box, radius)
     if abs(fit.predict_coded(x[None, :])[0] - target) <= tol:
         return x
     return None
 
 
 def optimize_to_target(fit: FitResult, target: float, bounds: list[tuple[float, float]] | None = None,
-                       n_solutions: int = 10, seed: int = 0, tol: float | None = None) -> TargetResult:
-    """Factor settings (inside the coded box, default -1..+1 = low..high) whose predicted response
-    equals ``target``.
+                       n_solutions: int = 10, seed: int = 0, tol: float | None = None,
+                       radius: float | None = None) -> TargetResult:
+    """Factor settings (inside the coded box, default -1..+1 = low..high, and given a ``radius`` inside
+    the ball of that radius about the design centre, where a design's points lie) whose predicted
+    response equals ``target``.
 
     The target is usually met on a whole surface; the reported ``best`` solution is the one closest
     to the design centre, and ``solutions`` holds up to ``n_solutions`` well-spread points of the
@@ -115,7 +141,7 @@ def optimize_to_target(fit: FitResult, target: float, bounds: list[tuple[float, 
         raise DemcalError("target must be a finite number")
     box = _box(fit, bounds)
     rng = np.random.default_rng(seed)
-    rr = response_range(fit, bounds, seed)
+    rr = response_range(fit, bounds, seed, radius)
     lo, x_lo = rr["min"]
     hi, x_hi = rr["max"]
     scale = max(abs(hi - lo), abs(target), 1.0)
@@ -125,24 +151,26 @@ def optimize_to_target(fit: FitResult, target: float, bounds: list[tuple[float, 
         x = x_lo if target < lo else x_hi
         best = _point(fit, x)
         sol = pd.DataFrame([_row(best, cols, fit)])
-        msg = (f"target {target:g} is outside what the model reaches in the factor box "
-               f"[{lo:.6g}, {hi:.6g}]; reporting the box point nearest to it")
+        where = "factor box" if radius is None else f"factor box within {radius:.4g} coded units of the centre"
+        msg = (f"target {target:g} is outside what the model reaches in the {where} "
+               f"[{lo:.6g}, {hi:.6g}]; reporting the point there nearest to it")
         return TargetResult(target, False, best, sol, lo, hi, msg)
-    starts = _starts(box, 40, rng)
+    starts = _starts(box, 40, rng, radius)
     found: list[np.ndarray] = []
     centre = np.zeros(len(fit.factors))
     best_x, best_d = None, np.inf
     for x0 in starts[np.argsort(np.abs(fit.predict_coded(starts) - target))[:12]]:
-        x = _project(fit, target, centre, x0, box, tol * 10)
+        x = _project(fit, target, centre, x0, box, tol * 10, radius)
         if x is not None and np.linalg.norm(x) < best_d:
             best_x, best_d = x, float(np.linalg.norm(x))
     if best_x is None:  # fall back: the segment between the min and max points crosses the target
         t = sopt.brentq(lambda s: fit.predict_coded(((1 - s) * x_lo + s * x_hi)[None, :])[0] - target, 0, 1)
         best_x = (1 - t) * x_lo + t * x_hi
     found.append(best_x)
-    anchors = box[:, 0] + rng.random((2 * n_solutions + 10, len(box))) * (box[:, 1] - box[:, 0])
+    anchors = _inside(box[:, 0] + rng.random((2 * n_solutions + 10, len(box))) * (box[:, 1] - box[:, 0]),
+                      box, radius)
     for a in anchors:
-        x = _project(fit, target, a, a, box, tol * 10)
+        x = _project(fit, target, a, a, box, tol * 10, radius)
         if x is not None:
             found.append(x)
     pts = np.array(found)

@@ -318,7 +318,7 @@ def _decisions(view: StageView) -> list[str]:
         lines.append(f"Left out of their points' means (failed again after a retry with a new seed; each point kept "
                      f"its other seeds): {'; '.join(s['left_out'])}.")
     if s.get("reachable") is False:
-        lines.append("The target cannot be reached inside the design box: the calibrated point is the closest one.")
+        lines.append("The target cannot be reached inside the design region: the calibrated point is the closest one.")
     return lines
 
 
