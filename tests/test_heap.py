@@ -239,3 +239,28 @@ def test_heap_moments_of_a_solid_cone_are_its_centroid_height_and_gyration_radiu
 def test_heap_moments_need_particles_above_the_floor() -> None:
     with pytest.raises(DemcalError, match="no heap to measure"):
         heap_moments(np.zeros(3), np.zeros(3), np.full(3, -1.0))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_stalks_lying_on_the_floor_around_a_heap_of_seeds_are_the_floor_layer(seed: int) -> None:
+    # A mixture's heap: most spheres are seeds (r 1.4 mm), so the median diameter is a seed's, and a stalk
+    # segment lying flat on the plate (spheres of r 2.15 mm, tops at 4.3 mm) stands above 1.5 of those
+    # (4.2 mm). Judged by the median, 16 such strays had been fitted as flank and widened the bins: a
+    # 25 deg heap read 5-7 deg. Each sphere's own diameter keeps them in the floor layer.
+    r_seed, r_stalk = 0.0014, 0.00215
+    x, y, z, r = synthetic_cone(25.0, base_radius=0.045, n=1200, sphere_radius=r_seed, seed=seed)
+    rng = np.random.default_rng(seed)
+    sx, sy = [], []
+    for _ in range(16):
+        rho, phi, turn = rng.uniform(0.05, 0.09), rng.uniform(0, 2 * np.pi), rng.uniform(0, np.pi)
+        t = np.linspace(-0.00785, 0.00785, 9)
+        sx.append(rho * np.cos(phi) + t * np.cos(turn))
+        sy.append(rho * np.sin(phi) + t * np.sin(turn))
+    n_stray = 16 * 9
+    x, y = np.concatenate([x, *sx]), np.concatenate([y, *sy])
+    z = np.concatenate([z, np.full(n_stray, r_stalk)])
+    r = np.concatenate([r, np.full(n_stray, r_stalk)])
+    assert 1.5 * 2 * np.median(r) < 2 * r_stalk  # the strays' tops clear the median-based floor layer
+    res = measure_repose(x, y, z, r)
+    assert abs(res.angle_deg - 25.0) < 2.5
+    assert res.base_radius_m < 0.06

@@ -6,7 +6,8 @@ Method (docs/repose-measurement.md gives the reasoning and the measured accuracy
    centroid (x, y) of the highest 10 % of the particles, unless `centre` is given.
 2. Around the axis the plane is cut into `n_sectors` equal azimuthal sectors and each sector into radial
    bins of equal area (bin edges at rho^2 = k * 2 * r_ref * bin_width, so a bin is `bin_width` wide at
-   r_ref = half the radius holding 95 % of the stacked particles, those with tops above 1.5 diameters).
+   r_ref = half the radius holding 95 % of the stacked particles, those with tops above 1.5 of their
+   own diameters).
    Equal areas give every bin about the same number of candidate particles, so the surface estimate is
    equally biased everywhere; a fixed width would put few particles in the bins near the axis and
    flatten the fitted slope.
@@ -16,10 +17,10 @@ Method (docs/repose-measurement.md gives the reasoning and the measured accuracy
    removes the dependence on bin width. A surface point keeps its own radius and height.
 4. Heap height H = median over sectors of the highest surface point. Per sector, the surface points on
    the flank (outside the sector's peak) with heights between `fit_range` fractions of H (and never
-   below 1.5 diameters, the floor layer) are fitted with a straight line, height = a + b * rho; points
-   further than max(3 robust SD, d/4) from the line are dropped and the line refitted. The sector angle
-   is atan(-b); the reported angle is the mean over the sectors, the spread their standard deviation,
-   the base radius the mean of the lines' floor crossings.
+   below 1.5 of the sphere's own diameters, the floor layer) are fitted with a straight line,
+   height = a + b * rho; points further than max(3 robust SD, d/4) from the line are dropped and the
+   line refitted. The sector angle is atan(-b); the reported angle is the mean over the sectors, the
+   spread their standard deviation, the base radius the mean of the lines' floor crossings.
 5. Steps 2 to 4 are made on `grids` sector x ring grids, each shifted by a fraction of a sector and of a
    ring, and the sector fits of all of them are pooled: where the bin edges fall is arbitrary, and on the
    rough surface of a real heap it moved the angle of one grid by about a degree.
@@ -67,8 +68,10 @@ DEFAULT_MAX_ASPECT = 2.0
 DEFAULT_MIN_HEIGHT_DIAMETERS = 3.0
 #: Mean flank angles above this are a standing (partly collapsed) column, not a repose angle.
 DEFAULT_MAX_ANGLE_DEG = 70.0
-#: Tops below this many median diameters above the floor belong to the floor layer (one sphere deep):
-#: they are never fitted and do not count towards the heap's extent.
+#: Tops below this many of the sphere's own diameters above the floor belong to the floor layer (one
+#: sphere deep): they are never fitted and do not count towards the heap's extent. Each sphere's own, not
+#: the median: in a mixture the median is a seed's, and a stalk lying on the floor stands above 1.5 of
+#: those (4.3 mm against 4.2), where 16 such strays had halved a 25 deg heap's angle.
 FLOOR_LAYER_DIAMETERS = 1.5
 #: Detrended re-selections of the surface points after the first fit (see step 3 of the method).
 DEFAULT_REFINE = 1
@@ -251,7 +254,8 @@ def measure_repose(
     phase = np.mod(np.arctan2(y - cy, x - cx), 2 * np.pi) / (2 * np.pi) * n_sectors
     # Extent of the heap: spheres lying one deep on the floor (top about one diameter; strays that rolled
     # away) are left out, or a few far-off strays would coarsen the bins and hide a standing column.
-    stacked = top > FLOOR_LAYER_DIAMETERS * diameter
+    floor_layer = FLOOR_LAYER_DIAMETERS * 2.0 * radius
+    stacked = top > floor_layer
     r_ext = float(np.quantile(rho[stacked] if stacked.sum() >= 10 else rho, 0.95))
     r_ref = max(0.5 * r_ext, width)
     ring_pos = rho**2 / (2.0 * r_ref * width)
@@ -282,7 +286,7 @@ def measure_repose(
 
     # Never fit the floor layer: a band reaching down to one diameter would take spheres lying on the
     # floor around a low heap as flank points.
-    lo = max(fit_range[0] * height, FLOOR_LAYER_DIAMETERS * diameter)
+    lo = np.maximum(fit_range[0] * height, floor_layer)  # per sphere
     hi = fit_range[1] * height
     grid_fits: list[list[SectorFit]] = []
     grid_points: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -299,7 +303,7 @@ def measure_repose(
                 # Detrend by the sector's current slope so that the least-buried particle of a bin wins.
                 pts = _surface_points(key, top - slopes[sector] * rho)
                 p_sector, p_rho, p_top = sector[pts], rho[pts], top[pts]
-            fits, in_fit = _fit_sectors(p_sector, p_rho, p_top, peak_rho, n_sectors, lo, hi, diameter,
+            fits, in_fit = _fit_sectors(p_sector, p_rho, p_top, peak_rho, n_sectors, lo[pts], hi, diameter,
                                         min_fit_points)
             slopes = np.array([f.slope if f.ok else 0.0 for f in fits])
         grid_fits.append(fits)
@@ -505,7 +509,7 @@ def _line_fit(xv: np.ndarray, yv: np.ndarray) -> tuple[float, float, float, floa
 
 
 def _fit_sectors(p_sector: np.ndarray, p_rho: np.ndarray, p_top: np.ndarray, peak_rho: np.ndarray,
-                 n_sectors: int, lo: float, hi: float, diameter: float,
+                 n_sectors: int, lo: np.ndarray, hi: float, diameter: float,
                  min_points: int) -> tuple[list[SectorFit], np.ndarray]:
     band = (p_top >= lo) & (p_top <= hi) & (p_rho >= peak_rho[p_sector])
     in_fit = np.zeros(len(p_top), dtype=bool)
