@@ -53,6 +53,18 @@ def test_seed_clump_spans_the_seed_and_has_the_ellipsoids_volume(n):
     assert outside + uncovered < {3: 0.30, 4: 0.20, 5: 0.12}[n]
 
 
+@pytest.mark.parametrize("length", [0.0055, 0.006, 0.0065, 0.0085])
+@pytest.mark.parametrize("n", [3, 4, 5])
+def test_a_short_seeds_clump_keeps_the_ellipsoids_volume_too(length: float, n: int):
+    # The seed_shape effect's lengths (5.5-8.5 mm) at the paper's width and thickness: a short seed of 4
+    # or 5 spheres has a union above the ellipsoid's already with its end spheres on the spheroid, which
+    # had been kept (+4.2 % and +6.0 % at 5.5 mm), so the effect changed the seeds' mass as well as
+    # their shape. Its end spheres now shrink until the volume matches.
+    clump = seed_clump(length, WHEAT[1], WHEAT[2], n)
+    assert abs(clump.volume_error) < 1e-6
+    assert clump.span == pytest.approx(length, rel=1e-9) and min(clump.radii) > 0
+
+
 def test_clump_volume_is_the_union_not_the_sum_of_spheres():
     clump = seed_clump(*WHEAT, 5)
     spheres = sum(4 / 3 * math.pi * r**3 for r in clump.radii)

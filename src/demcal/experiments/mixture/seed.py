@@ -11,8 +11,9 @@ Rule (docs/mixture.md):
 - the two end spheres have radius a - x_e, so the clump spans the length exactly;
 - x_e is chosen so that the union of the spheres has the ellipsoid's volume 4/3 pi a b c (bisection;
   the union volume grows as x_e falls), starting from x_e0, where the end spheres also follow the
-  spheroid (x_e0 + R0 sqrt(1 - x_e0^2/a^2) = a): x_e0 is kept when its union already reaches the
-  volume, and a - R0 (end spheres of radius R0, the largest union) when no x_e in [a - R0, x_e0] does.
+  spheroid (x_e0 + R0 sqrt(1 - x_e0^2/a^2) = a): above x_e0 when its union exceeds the volume (a
+  short seed of 4 or 5 spheres), below it down to a - R0 (end spheres of radius R0, the largest union),
+  which is kept when no x_e in [a - R0, x_e0] reaches the volume.
 
 All lengths in m.
 """
@@ -111,19 +112,21 @@ def seed_clump(length: float, width: float, thickness: float, spheres: int) -> S
         else:
             hi = mid
     xe0 = 0.5 * (lo + hi)
-    best = xe0
-    if union_volume(*make(xe0)) < target:
-        lo, hi = a - r0, xe0  # volume is largest at lo (end spheres of radius r0)
-        if union_volume(*make(lo)) <= target:
-            best = lo
-        else:
-            for _ in range(60):
-                mid = 0.5 * (lo + hi)
-                if union_volume(*make(mid)) > target:
-                    lo = mid
-                else:
-                    hi = mid
-            best = 0.5 * (lo + hi)
+    # The union volume falls as x_e grows: above the target at x_e0 (a short seed of many spheres, whose
+    # end spheres overlap their neighbours deeply), x_e grows towards a; below it, x_e falls to a - r0.
+    lo, hi = (xe0, a * (1.0 - 1e-6)) if union_volume(*make(xe0)) > target else (a - r0, xe0)
+    if union_volume(*make(lo)) <= target:
+        best = lo
+    elif union_volume(*make(hi)) >= target:
+        best = hi
+    else:
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if union_volume(*make(mid)) > target:
+                lo = mid
+            else:
+                hi = mid
+        best = 0.5 * (lo + hi)
     centres, radii = make(best)
     return SeedClump(length, width, thickness, centres, radii)
 
