@@ -196,3 +196,12 @@ def test_a_tube_is_checked_against_the_segment_end_to_end(write_study):
     load_study(write_study(small_study_text(diameter=0.022, segments=10, height=0.5)))
     with pytest.raises(DemcalError, match=r"0.02 m is narrower than a segment \(0.02 m long\) can turn in"):
         load_study(write_study(small_study_text(diameter=0.02, segments=10, height=0.5)))
+
+
+def test_a_segment_whose_spheres_do_not_touch_is_refused(write_study):
+    # 9 spheres of 2.15 mm over 50 mm sit 5.7 mm apart: 1.4 mm gaps, a chain of beads.
+    text = small_study_text(diameter=0.08).replace("[repose]\n", "[repose]\nsegment_length = 0.05\n", 1)
+    with pytest.raises(DemcalError, match=r"spheres_per_segment: 9 spheres of radius 0.00215 m leave gaps of "
+                                          r"0.00141 m .* use at least 12"):
+        load_study(write_study(text))
+    load_study(write_study(text.replace("[repose]\n", "[repose]\nspheres_per_segment = 12\n", 1)))

@@ -88,6 +88,11 @@ def axial_union_volume(centres: np.ndarray, radii: np.ndarray, lo: float, hi: fl
     return float(np.pi * np.trapezoid(rho2, x))
 
 
+def spacing(length: float, radius: float, spheres: int) -> float:
+    """Distance (m) between neighbouring sphere centres of a segment (`sphere_centres`); 0 for one sphere."""
+    return (length - 2.0 * radius) / (spheres - 1) if spheres > 1 else 0.0
+
+
 def sphere_centres(length: float, radius: float, spheres: int) -> np.ndarray:
     """Centres (m) of the spheres of a segment along x, symmetric about the origin."""
     if spheres == 1:
@@ -258,6 +263,12 @@ class CylinderLifting(Experiment):
                               "them in mm?")
         if c["spheres_per_segment"] == 1 and not math.isclose(c["segment_length"], 2 * c["sphere_radius"]):
             raise DemcalError(f"{sec}: a one-sphere segment has segment_length = 2 sphere_radius")
+        gap = spacing(c["segment_length"], c["sphere_radius"], c["spheres_per_segment"]) - 2 * c["sphere_radius"]
+        if gap > 1e-12:
+            need = math.ceil((c["segment_length"] - 2 * c["sphere_radius"]) / (2 * c["sphere_radius"])) + 1
+            raise DemcalError(f"{sec} spheres_per_segment: {c['spheres_per_segment']} spheres of radius "
+                              f"{c['sphere_radius']:g} m leave gaps of {gap:.3g} m between neighbours along a "
+                              f"{c['segment_length']:g} m segment, a chain of beads, not a stalk; use at least {need}")
         if c["cylinder_inner_diameter"] <= longest:
             raise DemcalError(f"{sec} cylinder_inner_diameter: {c['cylinder_inner_diameter']:g} m is "
                               f"narrower than {particle} ({longest:g} m long) can turn in")
