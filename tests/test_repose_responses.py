@@ -48,6 +48,15 @@ def test_lost_particles_are_judged_against_the_limit_in_force(case):
                                                              {**numerics, "timeout": 5.0})
 
 
+def test_a_heap_still_moving_at_a_phase_cap_is_a_failure_not_a_replicate(case):
+    # `settled` 0: the fill or the settle phase reached its time cap. Such a heap had been measured
+    # mid-slump and averaged in like any other.
+    numerics = case.numerics
+    reason = Repose().limit_failure({"lost_fraction": 0.0, "settled": 0.0}, 10.0, numerics)
+    assert reason is not None and "max_fill_time or max_settle_time" in reason
+    assert Repose().limit_failure({"lost_fraction": 0.0, "settled": 1.0}, 10.0, numerics) is None
+
+
 def test_no_dump_means_no_heap(case, tmp_path):
     with pytest.raises(RunFailed, match="no measurable heap"):
         Repose().read_responses(_log(tmp_path, DONE), case)

@@ -158,9 +158,13 @@ class Experiment:
 
     def limit_failure(self, responses: Mapping[str, float], wall_time_s: float | None,
                       numerics: Mapping[str, float]) -> str | None:
-        """Why a run breaks the limits of `numerics` (max_lost_fraction, timeout), from its recorded
-        figures, or None. Applied when a run finishes and again whenever results are read, since
-        limits are not part of the run's hash."""
+        """Why a run breaks the limits of `numerics` (max_lost_fraction, timeout, and the phases' time
+        caps where a run records `settled`), from its recorded figures, or None. Applied when a run
+        finishes and again whenever results are read, since limits are not part of the run's hash."""
+        if responses.get("settled") == 0:
+            # Measured mid-slump, or lifted while the pour still fell: not the test, though it reads like one.
+            return ("the particles had not come to rest when a phase reached its time cap: raise "
+                    "max_fill_time or max_settle_time in [numerics]")
         lost = responses.get("lost_fraction")
         if lost is not None and lost > numerics["max_lost_fraction"]:
             return (f"{100 * lost:.1f}% of the particles left the domain (limit "
