@@ -338,3 +338,24 @@ def test_a_damaged_verdict_is_named_not_a_traceback(tmp_path, write_study):
     (tmp_path / "diagnosis" / "verdict.json").write_text('{"status": "fits"')  # cut short by a full disk
     with pytest.raises(DemcalError, match=r"verdict\.json: verdict is not valid JSON"):
         write_page(study, tmp_path, None)
+
+
+def test_a_target_is_not_shown_as_a_measured_mean_and_a_measured_response_is_physical(tmp_path, write_study):
+    """A [targets] value sat in the column headed "measured mean" beside the measured responses, and a
+    measured response outside the experiment's default list (heap_spread_m) went to the run-quality
+    table, with no mean over seeds beside its measurement."""
+    study, base = synthetic(tmp_path, write_study)
+    (tmp_path / "meas.csv").write_text(MEASURED + "repose,1,heap_spread_m,0.031\nrepose,2,heap_spread_m,0.029\n")
+    study.write_text(study.read_text() + "\n[targets]\nheap_height_m = 0.05\n")
+    data = gather(load_study(study), base)
+    assert "heap_spread_m" in data.physical and "heap_spread_m" not in data.quality
+    group = next(g for g in data.groups if g.measured)
+    table = data.summary_table(group)
+    cols = {h: i for i, h in enumerate(table.headers)}
+    assert {"measured mean", "measured standard error", "target [targets]"} <= set(cols)
+    rows = {row[0].split(" (")[0]: row for row in table.rows}
+    height = next(v for k, v in rows.items() if k.startswith("heap height") or "heap_height" in k)
+    angle = next(v for k, v in rows.items() if "angle" in k)
+    assert height[cols["measured mean"]] == MISSING and height[cols["target [targets]"]] == "0.05"
+    assert angle[cols["measured mean"]] == fmt(np.mean([39.08, 38.2, 40.1]))
+    assert angle[cols["target [targets]"]] == MISSING

@@ -158,15 +158,18 @@ class ReportData:
     def summary_table(self, group: Group) -> Table:
         s = self.summary()
         s = s[s["condition"] == group.title]
-        has_target = s["target"].notna().any()
-        measured = bool(group.measured)
+        # A measured mean and a [targets] value apart: one column had headed both "measured mean".
+        is_measured = s["response"].isin(list(group.measured)).to_numpy()
+        has_measured = bool(is_measured.any())
+        has_target = bool((s["target"].notna().to_numpy() & ~is_measured).any())
         headers = ["response", "meaning", "mean over seeds", "sd over seeds", "standard error of the mean",
-                   "seeds", *([("measured mean" if measured else "target [targets]")] if has_target else []),
-                   *(["measured standard error"] if has_target and measured else [])]
+                   "seeds", *(["measured mean", "measured standard error"] if has_measured else []),
+                   *(["target [targets]"] if has_target else [])]
         rows = [[self.header(r.response), self.response_doc(r.response), fmt(r.mean), fmt(r.sd_over_seeds),
-                 fmt(r.se_of_mean), fmt(r.seeds), *([fmt(r.target)] if has_target else []),
-                 *([fmt(r.target_se)] if has_target and measured else [])]
-                for r in s.itertuples()]
+                 fmt(r.se_of_mean), fmt(r.seeds),
+                 *([fmt(r.target), fmt(r.target_se)] if m else [MISSING, MISSING] if has_measured else []),
+                 *([MISSING if m else fmt(r.target)] if has_target else [])]
+                for r, m in zip(s.itertuples(), is_measured, strict=True)]
         return _with_note(Table(headers, rows))
 
     def seeds_table(self, group: Group) -> Table:
@@ -245,12 +248,6 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
     results = read_results(base, list(study.spec.responses))
     experiment = EXPERIMENTS[study.experiment]
-    physical = [r for r in PHYSICAL.get(study.experiment, tuple(experiment.responses)) if r in results]
-    spread = SPREAD.get(study.experiment)
-    if spread and spread[0] not in results:
-        spread = None
-    quality = [r for r in experiment.responses
-               if r in results and r not in physical and (not spread or r != spread[0])]
     notes: list[str] = []
     comparison = meas = None
     path = measurements or study.measurements
@@ -258,6 +255,15 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
         meas = load_study_measurements(study, path)
         comparison = comparison_table(results, meas, warn=notes.append)
         notes = [n.replace(str(path), Path(path).name) for n in notes]
+    # A measured response is one the reader asks for, whatever the experiment's default list.
+    asked = [*PHYSICAL.get(study.experiment, tuple(experiment.responses)),
+             *([] if comparison is None else comparison["response"].unique())]
+    physical = [r for r in dict.fromkeys(asked) if r in results]
+    spread = SPREAD.get(study.experiment)
+    if spread and spread[0] not in results:
+        spread = None
+    quality = [r for r in experiment.responses
+               if r in results and r not in physical and (not spread or r != spread[0])]
     groups = _groups(study, results, comparison)
     return ReportData(study=study, base=base, results=results, groups=groups, physical=physical,
                       quality=quality, spread=spread, comparison=comparison, comparison_notes=notes,
