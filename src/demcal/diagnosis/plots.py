@@ -185,8 +185,10 @@ def plot_comparison(comparison: pd.DataFrame, conditions: Sequence[str], path: P
         part = comparison[comparison["response"] == response]
         x = part[x_name].to_numpy(dtype=float) if x_name else np.arange(len(part), dtype=float)
         top, bottom = axes[0][i], axes[1][i]
+        # Where a measurement has no scatter of its own, its se is the seeds' lent to it (`noise_lent`).
+        lent = bool(part["noise_lent"].astype(bool).any()) if "noise_lent" in part else False
         top.errorbar(x, part["meas_mean"], yerr=part["meas_se"].fillna(0), fmt="s", color="k", capsize=4,
-                     label="measured (mean ± se over replicates)")
+                     label="measured (mean ± se" + (", the runs' seed scatter lent)" if lent else " over replicates)"))
         top.errorbar(x, part["sim_mean"], yerr=part["sim_se"].fillna(0), fmt="o", color="tab:blue", capsize=4,
                      label="simulated (mean ± se over seeds)")
         top.set_ylabel(response)
@@ -196,11 +198,11 @@ def plot_comparison(comparison: pd.DataFrame, conditions: Sequence[str], path: P
         bottom.plot(x, part["z_score"], "o", color="tab:red")
         bottom.axhspan(-2, 2, color="0.9", zorder=0, label="|z| < 2")
         bottom.set_ylabel("z = (sim - meas) / se")
-        bottom.set_xlabel(x_name or "measured condition")
+        bottom.set_xlabel(x_name or ("the one measured condition" if len(part) == 1 else "measured condition"))
         bottom.legend(fontsize=8)
         if not x_name:
             for ax in (top, bottom):
-                ax.set_xticks(x)
+                ax.set_xticks(x if len(part) > 1 else [])
     fig.tight_layout()
     write_figure(fig, path, dpi=110)
     plt.close(fig)
