@@ -379,6 +379,10 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     page = html.unescape(write_page(STUDY, base, meas).read_text())
     assert "Next: `demcal add-effect" in summary and "Next: <code>demcal add-effect" in page
     assert "This page diagnoses model version" not in page and (base / "ladder.png").exists()
+    # One rung, the base: it had read "The last is not confirmed ... it rests on the surrogate alone".
+    assert "There is only the base model so far" in page and "The last is not confirmed" not in page
+    # The intervals' measured coverage, which summary.md gave and the page had left out.
+    assert "Read them as a lower bound on the uncertainty" in summary and "Read them as a lower bound" in page
     add_effect(STUDY, base, "cohesion", None, None, meas, live=False, recorded=REC / "heap-size-simulations.csv")
     page = html.unescape(write_page(STUDY, base, meas).read_text())
     assert "This page diagnoses model version base</b>; the study's\nmodel is now cohesion, an effect added" in page
@@ -392,6 +396,14 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     page = html.unescape(write_page(STUDY, base, other).read_text())
     assert "This page diagnoses model version" not in page
     assert "The rungs were calibrated on different measurements" in page
+    # Asked for all.csv, the page is of m.csv, which the last diagnose judged: it had named all.csv.
+    page = html.unescape(write_page(STUDY, base, meas).read_text())
+    assert "measurements m.csv;" in page and "other measurements\nthan all.csv</b>: of m.csv" in page
+    # A table missing from the folder is named, not read as "nothing to show".
+    (base / "diagnosis" / "candidates.csv").unlink()
+    page = html.unescape(write_page(STUDY, base, other).read_text())
+    assert "Missing from the diagnosis folder:</b> candidates.csv" in page
+    assert "No candidate is left to judge" not in page
 
 
 def test_a_diagnosis_folder_written_before_a_note_existed_still_renders(tmp_path: Path):

@@ -357,12 +357,7 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
         if notes.get(key):
             lines += [notes[key], ""]
     if intervals:
-        # Measured, not assumed: the label is the likelihood's level, the coverage what it delivered.
-        lines += [f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth "
-                  f"as often as labelled on synthetic data, but on the recorded negative controls they covered "
-                  f"it in {RECORDED_COVERAGE}: the surrogates' errors shared by every calibration of one design "
-                  "are in them only in part (docs/scenarios.md). Read them as a lower bound on the "
-                  "uncertainty.", ""]
+        lines += [coverage_words(), ""]
     if found.noise_note:
         lines += [f"Note: {found.noise_note}.", ""]
     for name, why in study.inert_varied.items():
@@ -499,6 +494,15 @@ def _unreachable_words(out: pd.DataFrame, study: Study, most: int = 4) -> str:
         words.append(f"{r['response']}{' at ' + at if at else ''} (measured {r['meas_mean']:.3g}, reached "
                      f"{r['sim_min']:.3g} to {r['sim_max']:.3g})")
     return "; ".join(words) + (f"; and {len(out) - most} more (reachability.csv)" if len(out) > most else "")
+
+
+def coverage_words() -> str:
+    """What the parameters' intervals deliver, for summary.md and the page. Measured, not assumed: the
+    label is the likelihood's level, the coverage what it gave on recorded data."""
+    return (f"The intervals are {100 * PROFILE_LEVEL:.0f} % profile-likelihood intervals. They cover the truth as "
+            f"often as labelled on synthetic data, but on the recorded negative controls they covered it in "
+            f"{RECORDED_COVERAGE}: the surrogates' errors shared by every calibration of one design are in them "
+            "only in part (docs/scenarios.md). Read them as a lower bound on the uncertainty.")
 
 
 # The coverage of the 68 % intervals measured on the recorded negative controls (docs/scenarios.md,

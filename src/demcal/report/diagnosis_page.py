@@ -15,7 +15,7 @@ import pandas as pd
 from demcal import __version__
 from demcal.core.study import Study
 from demcal.diagnosis.ladder import fingerprint, read_ladder, read_model
-from demcal.diagnosis.loop import measured, rules_words
+from demcal.diagnosis.loop import coverage_words, measured, rules_words
 from demcal.diagnosis.simulations import BASE
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
@@ -32,8 +32,12 @@ CANDIDATE_SCORES = ["rank", "effect", "delta_aicc", "held_out_rmse_z", "held_out
                     "excess_explained", "chi2", "dof", "p_value", "clears"]
 
 
-def _csv(path: Path) -> pd.DataFrame:
+def _csv(path: Path, missing: list[str] | None = None) -> pd.DataFrame:
+    """A table of the diagnosis folder; a file that is not there is an empty table, named in `missing`
+    (the page says so instead of reading its absence as "none")."""
     if not path.exists():
+        if missing is not None:
+            missing.append(path.name)
         return pd.DataFrame()
     read_csv_table(path, "diagnosis table")  # a clear error for a damaged file
     return pd.read_csv(path, dtype={"run_id": str, "effects": str, "model": str})
@@ -46,8 +50,9 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         raise DemcalError(f"{folder / 'verdict.json'} not found: run `demcal diagnose {study.path}` first")
     verdict = read_json_object(folder / "verdict.json", "verdict")
     misfit = read_json_object(folder / "misfit.json", "misfit record")
-    residuals = _csv(folder / "residuals.csv")
-    candidates = _csv(folder / "candidates.csv").rename(columns=lambda c: c.replace("value:", ""))
+    absent: list[str] = []
+    residuals = _csv(folder / "residuals.csv", absent)
+    candidates = _csv(folder / "candidates.csv", absent).rename(columns=lambda c: c.replace("value:", ""))
     ladder = read_ladder(base)
     if len(ladder):
         ladder["effects"] = ladder["effects"].fillna("none")
@@ -82,8 +87,10 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
     context: dict[str, Any] = {
         "study": {"name": study.name, "experiment": study.experiment, "description": study.description,
                   "file": study.path.name},
-        # Named as given, else as the study names them, else as the diagnosis read them.
-        "measurements": (measurements or study.measurements or Path(verdict.get("measurements_file") or "-")).name,
+        # The file the diagnosis judged (verdict.json), else as given, else as the study names them; the
+        # file asked for beside it, where its measurements differ.
+        "measurements": Path(verdict.get("measurements_file") or measurements or study.measurements or "-").name,
+        "asked_measurements": Path(measurements or study.measurements or "-").name,
         # The verdict is of the last diagnosis's measurements, which an add-effect on others does not redo.
         "other_measurements": bool(verdict.get("measurements")) and bool(measurements or study.measurements)
                               and verdict["measurements"] != fingerprint(measured(study, measurements, quiet=True)),
@@ -103,13 +110,14 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
         # The measurements' fingerprint tells rungs apart for the code, not for a reader.
         "ladder": (frame_table(ladder.drop(columns=["noise_z", "measurements"], errors="ignore"))
                    if len(ladder) else None),
-        "bias": frame_table(_csv(folder / "bias.csv")),
+        "bias": frame_table(_csv(folder / "bias.csv", absent)),
         "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
         "reach": frame_table(_csv(folder / "reachability.csv")),
         "detectable": frame_table(pd.DataFrame(verdict.get("detectable") or [])) if verdict.get("detectable") else None,
         "detectable_words": verdict.get("detectable_words", []),
         "surrogates": frame_table(_csv(folder / "surrogates.csv")),
-        "missing": MISSING, "version": __version__,
+        "missing": MISSING, "version": __version__, "absent": absent, "rungs": len(ladder),
+        "coverage": coverage_words() if bounds else "",
         # What summary.md says beyond the verdict (a folder written before them has none); the held-out
         # words only where the fit table has no held-out error to show.
         "notes": {**notes, "held_out": "" if _finite(misfit["held_out_rmse_z"]) else notes.get("held_out", "")},
