@@ -354,3 +354,46 @@ def test_z_scores_leave_out_a_noise_of_unknown_size_the_same_way_everywhere():
     assert z[:3] == pytest.approx([0.6, 1.0, 0.75]) and math.isnan(z[3]) and math.isnan(z[4])
     # Two lift speeds a thousandth apart are two levels; the same level after float arithmetic is one.
     assert list(same_level(np.array([0.05, 0.05005, 0.1 / 2]), 0.05)) == [True, False, True]
+
+
+def test_compare_and_report_read_only_the_runs_of_the_study_as_it_now_stands(tmp_path, capsys):
+    """A study edited under the same name keeps its runs folder, whose results.csv lists the earlier
+    version's runs until the next run: `compare` and `report` had compared those as the study's."""
+    import io
+
+    from tests.conftest import small_study_text
+    from tests.stage_doubles import StatusBackend
+
+    from demcal.cli import main
+    from demcal.engine.binary import Engine
+    from demcal.execution import runner
+    from demcal.experiments import load_study
+
+    path = tmp_path / "study.toml"
+    (tmp_path / "m.csv").write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,39\n"
+                                    "repose,2,repose_angle_deg,38\n")
+    path.write_text(small_study_text(name="edit", seeds="[1, 2]").replace(
+        'seeds = [1, 2]', 'seeds = [1, 2]\nmeasurements = "m.csv"'))
+    law = lambda job: {"repose_angle_deg": 20.0 + job.case.seed, "lost_fraction": 0.0}  # noqa: E731
+    root = tmp_path / "runs"
+    runner.run_study(load_study(path), Engine(binary="liggghts", version="test"), root,
+                     scheduler=StatusBackend(law), stream=io.StringIO())
+    base = root / "edit"
+    assert len(runner.current_results(load_study(path), base)) == 2
+    # Seed 2 gone, seed 3 new (not run yet): seed 2's row is left out, and said so.
+    path.write_text(path.read_text().replace("seeds = [1, 2]", "seeds = [1, 3]"))
+    notes: list[str] = []
+    table = runner.current_results(load_study(path), base, warn=notes.append)
+    assert list(table["seed"]) == [1] and "1 of the 2 rows" in notes[0]
+    from demcal.report.study_page import write_report
+
+    pages = write_report(load_study(path), base)
+    assert "runs of an earlier version of study.toml" in pages["html"].read_text()
+    assert "runs of an earlier version of study.toml" in pages["markdown"].read_text()
+    # Another contact: none of the rows is the study's.
+    path.write_text(path.read_text().replace("static_friction = 0.797", "static_friction = 0.3", 1))
+    assert "static_friction = 0.3" in path.read_text()
+    with pytest.raises(DemcalError, match=r"lists only runs of an earlier version of study\.toml"):
+        runner.current_results(load_study(path), base)
+    assert main(["compare", str(path), "--runs-dir", str(root)]) == 2
+    assert "earlier version" in capsys.readouterr().err

@@ -249,10 +249,15 @@ def test_cost_is_the_sum_of_wall_times(tmp_path, write_study):
     assert data.cost["done"] == 4 and data.cost["failed"] == 2 and data.cost["planned"] == 6
 
 
-def test_cost_counts_each_runs_mpi_ranks_and_an_unreadable_record_is_named(tmp_path, write_study):
+def test_cost_counts_each_runs_mpi_ranks_and_an_unreadable_record_is_named(tmp_path, write_study, monkeypatch):
     """CPU hours are wall time x the MPI ranks of the run's engine.txt; a record that cannot be read is
     an error naming it, not a run counted as one rank."""
+    import demcal.report.data
+
     study, base = synthetic(tmp_path, write_study)
+    # The made-up run ids are no study's plan: every row is taken as listed.
+    monkeypatch.setattr(demcal.report.data, "current_results",
+                        lambda study, base, responses=(), warn=None: read_results(base, responses))
     results = read_results(base)
     first = base / results["run_id"].iloc[0]
     first.mkdir()

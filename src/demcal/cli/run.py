@@ -274,7 +274,8 @@ def compared(args: argparse.Namespace) -> tuple[Study, Path, pd.DataFrame, pd.Da
     study = load_study(args.study)
     base = runner.study_dir(study, runs_dir(args, study))
     meas = load_study_measurements(study, args.measurements)
-    results = runner.read_results(base, list(study.spec.responses))
+    results = runner.current_results(study, base, list(study.spec.responses),
+                                     warn=lambda m: print(f"demcal: note: {m}", file=sys.stderr))
     return study, base, meas, results, comparison_table(results, meas, varied=study.varied_conditions)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -107,6 +107,36 @@ def read_results(base: Path, responses: Sequence[str] = ()) -> pd.DataFrame:
             raise DemcalError(f"{path} line {line + 2}: {name} {table[name].iloc[line]!r} is not a number; {hint}")
         table[name] = pd.to_numeric(table[name], errors="coerce")
     return table
+
+
+def current_results(study: Study, base: Path, responses: Sequence[str] = (),
+                    warn: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """`read_results` of the rows that are runs of the study as it now stands: a study edited under the
+    same name keeps its runs folder, whose results.csv lists the earlier version's runs until the next
+    `demcal run` or `demcal status`. Their ids are planned with the builds the listed folders record;
+    rows of other ids are left out (`warn` says how many), and DemcalError when no row is left. Rows
+    whose folder records no build are kept: nothing tells whose they are."""
+    table = read_results(base, responses)
+    builds = set()
+    for rid in table["run_id"]:
+        try:
+            data = RunDir(base / str(rid)).engine()
+        except DemcalError:
+            continue
+        builds.add((data["version"], data["mpi"]))
+    if not builds:
+        return table
+    planned = {run_id(inputs, version, mpi) for _, inputs in render(study) for version, mpi in builds}
+    known = table["run_id"].map(lambda rid: (base / str(rid) / "engine.txt").exists())
+    stale = known & ~table["run_id"].isin(planned)
+    if stale.all():
+        raise DemcalError(f"{base / 'results.csv'} lists only runs of an earlier version of {study.path.name} "
+                          f"(none of its {len(table)} rows is a run the study now plans): run `demcal run "
+                          f"{study.path}` (or `demcal status` to rebuild the table)")
+    if stale.any() and warn is not None:
+        warn(f"{int(stale.sum())} of the {len(table)} rows of {base / 'results.csv'} are runs of an earlier "
+             f"version of {study.path.name} and are left out (`demcal status` rebuilds the table)")
+    return table[~stale].reset_index(drop=True)
 
 
 def plan(study: Study, engine: Engine, root: Path) -> list[Job]:

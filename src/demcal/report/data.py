@@ -20,7 +20,7 @@ from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
 from demcal.core.study import Study, read_record
 from demcal.diagnosis.compare import comparison_table, load_study_measurements
 from demcal.execution.rundir import RunDir
-from demcal.execution.runner import read_results
+from demcal.execution.runner import current_results
 from demcal.experiments import EXPERIMENTS
 from demcal.experiments.base import Experiment
 
@@ -114,6 +114,7 @@ class ReportData:
     measurements: pd.DataFrame | None
     parameters: pd.DataFrame
     cost: dict[str, Any]
+    results_notes: list[str] = field(default_factory=list)  # rows of results.csv left out, and why
 
     @property
     def experiment(self) -> Experiment:
@@ -246,7 +247,8 @@ def _with_note(table: Table) -> Table:
 
 def gather(study: Study, base: Path, measurements: Path | None = None) -> ReportData:
     """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
-    results = read_results(base, list(study.spec.responses))
+    results_notes: list[str] = []
+    results = current_results(study, base, list(study.spec.responses), warn=results_notes.append)
     experiment = EXPERIMENTS[study.experiment]
     notes: list[str] = []
     comparison = meas = None
@@ -267,6 +269,7 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     groups = _groups(study, results, comparison)
     return ReportData(study=study, base=base, results=results, groups=groups, physical=physical,
                       quality=quality, spread=spread, comparison=comparison, comparison_notes=notes,
+                      results_notes=results_notes,
                       measurements=meas, parameters=_parameters(study, base, results),
                       cost=run_cost(base, results))
 

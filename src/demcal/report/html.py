@@ -58,6 +58,7 @@ def context(report: Report) -> dict[str, Any]:
                   "file": study.path.name, "seeds": ", ".join(map(str, study.seeds)),
                   "measurements": study.measurements.name if study.measurements else None},
         "cost": cost,
+        "results_notes": data.results_notes,
         "sections": sections,
         "comparison": data.comparison_cells(),
         "comparison_figure": image(report.comparison_figure) if report.comparison_figure else None,

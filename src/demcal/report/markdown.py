@@ -27,6 +27,7 @@ def render(report: Report) -> str:
     lines = [f"# Study {study.name}: {study.experiment}", ""]
     if study.description:
         lines += [study.description, ""]
+    lines += [f"**Note:** {note}.  " for note in data.results_notes] + ([""] if data.results_notes else [])
     lines += [f"{cost['done']} of {cost['planned']} runs done, {cost['failed']} failed, {cost['pending']} "
               f"pending; {cost['ran']} engine runs cost {fmt(cost['cpu_hours'])} CPU hours "
               f"(sum of their wall times times MPI ranks).", ""]
