@@ -465,6 +465,15 @@ def test_two_stages_of_one_name_on_one_study_do_not_overwrite_each_other(tmp_pat
         run(other, tmp_path)
 
 
+@pytest.mark.parametrize("name", ["../../../escaped", "a b/c", "diagnosis", "slurm", "4b720e38ab963fa2"])
+def test_a_stage_name_that_is_no_folder_of_the_studys_runs_is_refused(tmp_path: Path, name: str) -> None:
+    # "../../../escaped" had written its results.csv outside the runs folder, even in a dry run;
+    # "diagnosis" had taken the study's diagnosis folder.
+    path = write(tmp_path, 30.0, STAGE.replace('[stage]\n', f'[stage]\nname = "{name}"\n', 1))
+    with pytest.raises(DemcalError, match=r"\[stage\] name: .* is no name for the stage's folder"):
+        stage.load_stage(path)
+
+
 def test_a_file_given_to_the_wrong_command_says_which_command_it_is_for(tmp_path: Path) -> None:
     path = write(tmp_path, 30.0)
     with pytest.raises(DemcalError, match=r"a study file \(it has \[study\]\), not a stage: run it with `demcal run"):

@@ -55,7 +55,18 @@ from demcal import doe
 from demcal.calibration import steps
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
-from demcal.core.schema import Field, check_section, nearest, parameter_fields, quote, read_toml
+from demcal.core.schema import (
+    MAX_NAME_LENGTH,
+    RUN_ID_RE,
+    STUDY_FOLDERS,
+    STUDY_NAME_RE,
+    Field,
+    check_section,
+    nearest,
+    parameter_fields,
+    quote,
+    read_toml,
+)
 from demcal.core.study import Study, check_seeds, not_scenarios, varied_range
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
@@ -225,7 +236,16 @@ def load_stage(path: str | Path) -> StageConfig:
         if (path.parent / u["stage"]).resolve() == path.resolve():
             raise DemcalError(f"{path} [[uses]] {i} stage: names this stage itself; a stage uses earlier ones")
         uses.append(Uses(path.parent / u["stage"], u["make"]))
-    cfg = StageConfig(path=path, name=vals["name"] or path.stem, study_path=study_path, response=vals["response"],
+    name = vals["name"] or path.stem
+    # The stage's folder is runs/<study>/<name>/: one folder of that runs folder, none of demcal's own.
+    if not STUDY_NAME_RE.fullmatch(name) or len(name) > MAX_NAME_LENGTH or name in STUDY_FOLDERS \
+            or RUN_ID_RE.fullmatch(name):
+        raise DemcalError(f"{path} [stage] name: {quote(name)} is no name for the stage's folder "
+                          f"runs/{study.name}/<name>/: use letters, digits, '_', '-', '.' (starting with a letter or "
+                          f"digit, at most {MAX_NAME_LENGTH}), not one of demcal's own folders there "
+                          f"({', '.join(sorted(STUDY_FOLDERS))}) nor 16 hex digits (a run folder's name)"
+                          + ("" if vals["name"] else "; it is the stage file's stem unless [stage] name gives one"))
+    cfg = StageConfig(path=path, name=name, study_path=study_path, response=vals["response"],
                       target=target, factors=factors, steps=list(names), seeds=seeds, options=options, uses=uses)
     _check_plan(cfg, study)
     _check_corners(cfg, study)
