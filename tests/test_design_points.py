@@ -140,3 +140,20 @@ def test_a_ccd_over_the_axial_range_stays_inside_it(write_study) -> None:
     assert cube[1] == pytest.approx(0.5 - 0.1 / 8 ** 0.25)  # the cube at 1/alpha of the range
     # Cases: every point x seeds; the repeated centre points get seeds of their own.
     assert len({c.seed for c in study.cases()}) == 3
+
+
+def test_a_table_column_the_factors_do_not_list_is_refused(tmp_path: Path) -> None:
+    # The column had gone unused: without [factors] the study ran its baseline once per row.
+    (tmp_path / "design.csv").write_text(f"{REST},{FRIC}\n0.4,0.6\n0.5,0.7\n0.6,0.8\n")
+    study = tmp_path / "study.toml"
+    study.write_text(small_study_text(name="t") + f'\n[factors]\n"{REST}" = [0.4, 0.6]\n'
+                     '[design]\nkind = "table"\nfile = "design.csv"\n')
+    with pytest.raises(DemcalError, match=rf"column '{FRIC}' is a parameter the study's \[factors\] does not list"):
+        load_study(study)
+    (tmp_path / "design.csv").write_text(f"{REST}\n0.4\n0.5\n")
+    study.write_text(small_study_text(name="t") + '\n[design]\nkind = "table"\nfile = "design.csv"\n')
+    with pytest.raises(DemcalError, match=r"column .* is a parameter the study's \[factors\] does not list"):
+        load_study(study)
+    (tmp_path / "design.csv").write_text("note\nx\ny\n")
+    with pytest.raises(DemcalError, match=r"kind = 'table' needs \[factors\]"):
+        load_study(study)

@@ -171,6 +171,15 @@ def _table_points(design: Mapping[str, Any], factors: Mapping[str, tuple[float, 
     if missing:
         raise DemcalError(f"{path}: no column for factor {missing[0]!r}")
     fields = parameter_fields(experiment)
+    # A column of a parameter that [factors] does not list would be read as nothing: every row the
+    # study's own value, one baseline run per row.
+    unlisted = [c for c in table.columns if c in fields and c not in factors]
+    if unlisted:
+        raise DemcalError(f"{path}: column {unlisted[0]!r} is a parameter the study's [factors] does not list, "
+                          "so its values would go unused: give it a range in [factors] (or drop the column)")
+    if not factors:
+        raise DemcalError(f"{where}: kind = 'table' needs [factors]: the parameters the table's columns vary, "
+                          "each with its range")
     points = []
     for line, row in table.iterrows():
         point = {}
