@@ -205,3 +205,11 @@ def test_a_segment_whose_spheres_do_not_touch_is_refused(write_study):
                                           r"0.00141 m .* use at least 12"):
         load_study(write_study(text))
     load_study(write_study(text.replace("[repose]\n", "[repose]\nspheres_per_segment = 12\n", 1)))
+
+
+def test_an_empty_diagnosis_section_or_effects_without_one_are_refused(write_study):
+    # Both had been passed over: diagnose ran a plain comparison and advised adding a [diagnosis] section.
+    with pytest.raises(DemcalError, match=r"\[diagnosis\]: an empty section"):
+        load_study(write_study(small_study_text() + "\n[diagnosis]\n"))
+    with pytest.raises(DemcalError, match=r"\[effects\.sticky\]: effects serve a \[diagnosis\] section"):
+        load_study(write_study(small_study_text() + '\n[effects.sticky]\ndoc = "x"\n'))

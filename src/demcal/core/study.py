@@ -324,6 +324,14 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
             raise DemcalError(f"{f} [targets]: {key!r} is not a response of experiment {experiment.name} "
                               f"(responses: {', '.join(experiment.responses)})")
         targets[key] = experiment.check_response(key, value, f"{f} [targets] {key}")
+    # Sections that are there are read: an empty [diagnosis], or [effects.*] without one, had been
+    # passed over in silence (a plain comparison ran instead).
+    if "diagnosis" in raw and not table(raw, "diagnosis", f):
+        raise DemcalError(f"{f} [diagnosis]: an empty section; give at least parameters = {{ \"path\" = [low, high] }} "
+                          "(docs/diagnosis.md), or drop it for a plain comparison")
+    if "effects" in raw and "diagnosis" not in raw:
+        raise DemcalError(f"{f} [effects.{next(iter(tables(raw, 'effects', f)), '')}]: effects serve a [diagnosis] "
+                          "section, which the file has not; add one (docs/diagnosis.md) or drop them")
     measurements = (path.parent / head["measurements"]) if head["measurements"] else None
     if measurements is not None and not measurements.is_file():
         problem = "is not a file" if measurements.is_dir() else "not found"
