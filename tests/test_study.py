@@ -213,3 +213,11 @@ def test_an_empty_diagnosis_section_or_effects_without_one_are_refused(write_stu
         load_study(write_study(small_study_text() + "\n[diagnosis]\n"))
     with pytest.raises(DemcalError, match=r"\[effects\.sticky\]: effects serve a \[diagnosis\] section"):
         load_study(write_study(small_study_text() + '\n[effects.sticky]\ndoc = "x"\n'))
+
+
+def test_a_heap_too_small_to_measure_is_refused_before_it_runs(write_study):
+    # One segment is 9 spheres, fewer than the 30 the heap measurement needs: every run would have failed
+    # after its engine time was spent.
+    with pytest.raises(DemcalError, match=r"1 segments are 9 spheres, fewer than the 30 a heap needs"):
+        load_study(write_study(small_study_text(segments=1)))
+    load_study(write_study(small_study_text(segments=4)))

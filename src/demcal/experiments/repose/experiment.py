@@ -61,6 +61,10 @@ class ReposeGeometry(TubeGeometry):
         return self.segments
 
     @property
+    def total_spheres(self) -> int:
+        return self.segments * self.spheres
+
+    @property
     def mean_particle_volume(self) -> float:
         return self.volume
 
@@ -190,7 +194,7 @@ class Repose(CylinderLifting):
 
     def read_responses(self, run_dir: Path, case: Case) -> dict[str, float]:
         geo = ReposeGeometry(case)
-        return self.read_heap(run_dir, geo, geo.segments * geo.spheres,
+        return self.read_heap(run_dir, geo, geo.total_spheres,
                               lambda n: f"only {n // geo.spheres} of {geo.segments} segments")[2]
 
     def condition_figures(self, runs: Sequence[tuple[int, str, Path]], out: Path, slug: str, title: str,

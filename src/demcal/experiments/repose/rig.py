@@ -27,6 +27,7 @@ from demcal.engine.dump import Snapshot, read_dump
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed, last_thermo_step, log_count, log_value, read_messages
 from demcal.experiments.repose.heap import (
+    DEFAULT_MIN_PARTICLES,
     DEFAULT_SECTORS,
     FlankNotMeasurable,
     ReposeResult,
@@ -130,6 +131,9 @@ class TubeGeometry(ABC):
     @abstractmethod
     def particles(self) -> int:
         """Particles (clumps) of the bulk."""
+
+    #: Spheres of the bulk, every clump's.
+    total_spheres: int
 
     @property
     @abstractmethod
@@ -291,6 +295,9 @@ class CylinderLifting(Experiment):
         step count the deck derives are numbers LIGGGHTS can hold."""
         c, n = case.conditions, case.numerics
         sec, num = f"{where} [{self.name}]", f"{where} [numerics]"
+        if geo.total_spheres < DEFAULT_MIN_PARTICLES:
+            raise DemcalError(f"{sec}: {bulk} are {geo.total_spheres} spheres, fewer than the "
+                              f"{DEFAULT_MIN_PARTICLES} a heap needs to be measured: every run would fail")
         if geo.fill_region[1] <= 0:
             raise DemcalError(f"{sec} cylinder_height: {c['cylinder_height']:g} m leaves no room below the "
                               f"pouring slab ({geo.fill_region[2] - geo.fill_region[1]:g} m deep): raise it")
