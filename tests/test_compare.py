@@ -397,3 +397,14 @@ def test_compare_and_report_read_only_the_runs_of_the_study_as_it_now_stands(tmp
         runner.current_results(load_study(path), base)
     assert main(["compare", str(path), "--runs-dir", str(root)]) == 2
     assert "earlier version" in capsys.readouterr().err
+
+
+def test_a_count_too_large_for_a_float_is_refused_without_a_numpy_warning(tmp_path):
+    import warnings
+
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,response,mean,sd,n\nrepose,repose_angle_deg,39,,1e400\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning of inf % 1 had reached the user's terminal
+        with pytest.raises(DemcalError, match=r"line 2 n: not a whole number >= 1 \('1e400'\)"):
+            load_measurements(path, "repose", [], ["repose_angle_deg"])

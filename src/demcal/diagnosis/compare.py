@@ -99,16 +99,17 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     for col in [*numeric, *[c for c in table.columns if c in conditions]]:
         values = pd.to_numeric(table[col], errors="coerce").to_numpy(dtype=float)
         bad = ~np.isfinite(values)
+        whole = np.where(bad, 0.0, values) % 1 == 0  # inf % 1 warns (and is nan): judged bad already
         kind = "a finite number"
         if col == "sd":
             bad &= (table[col] != "").to_numpy()
             bad |= values < 0
             kind = "a finite number >= 0 (or empty: unknown)"
         elif col == "replicate":
-            bad |= values % 1 != 0
+            bad |= ~whole
             kind = "a whole number"
         elif col == "n":
-            bad |= (values % 1 != 0) | (values < 1)
+            bad |= ~whole | (values < 1)
             kind = "a whole number >= 1"
         if bad.any():
             line = table.index[int(np.flatnonzero(bad)[0])]
