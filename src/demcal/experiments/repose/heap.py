@@ -254,7 +254,7 @@ def measure_repose(
     phase = np.mod(np.arctan2(y - cy, x - cx), 2 * np.pi) / (2 * np.pi) * n_sectors
     # Extent of the heap: spheres lying one deep on the floor (top about one diameter; strays that rolled
     # away) are left out, or a few far-off strays would coarsen the bins and hide a standing column.
-    floor_layer = FLOOR_LAYER_DIAMETERS * 2.0 * radius
+    floor_layer = floor_layer_tops(radius)
     stacked = top > floor_layer
     r_ext = float(np.quantile(rho[stacked] if stacked.sum() >= 10 else rho, 0.95))
     r_ref = max(0.5 * r_ext, width)
@@ -353,6 +353,11 @@ def measure_repose(
         sectors=tuple(fits),
         profile=HeapProfile(sector=p_sector, radius_m=p_rho, height_m=p_top, in_fit=in_fit),
     )
+
+
+def floor_layer_tops(radius: np.ndarray) -> np.ndarray:
+    """The top (m above the floor) below which each sphere belongs to the floor layer (`FLOOR_LAYER_DIAMETERS`)."""
+    return FLOOR_LAYER_DIAMETERS * 2.0 * radius
 
 
 def heap_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, floor_z: float = 0.0) -> dict[str, float]:
