@@ -295,6 +295,21 @@ def test_a_scenario_is_checked_against_its_study_and_pool(setup):
             sc.check_against(dataclasses.replace(good, **bad), study, pool)
 
 
+def test_a_pool_recorded_at_other_hidden_or_true_values_is_refused(engine):
+    # scenarios.toml's cohesion at 6e4 J/m3 instead of the 5e4 its pool was recorded at, or another true
+    # rolling friction: the check had drawn from the old pool and predicted the power of the new values.
+    from pathlib import Path
+
+    shipped = {s.name: s for s in sc.load_scenarios(Path("studies/scenarios/scenarios.toml"))}
+    good = shipped["cohesion-heap-size"]
+    study = load_study(good.study)
+    pool = pd.read_csv("studies/scenarios/recorded/cohesion-heap-size-pool.csv", dtype={"run_id": str})
+    sc.check_pool_runs(good, study, pool, engine)
+    for bad in ({"hidden": {**good.hidden, "physics.cohesion_energy_density": 6e4}}, {"truth": {RF: 0.3}}):
+        with pytest.raises(DemcalError, match=r"120 of the 120 runs of the pool of cohesion-heap-size are not runs"):
+            sc.check_pool_runs(dataclasses.replace(good, **bad), study, pool, engine)
+
+
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):
     study, settings, _ = setup
     tried = sc.Scenario("c", study=study.path, hidden={}, truth={}, expect="effect", effect="cohesion")
@@ -601,3 +616,11 @@ def test_a_fit_beside_candidates_none_could_score_claims_nothing_of_their_test()
     scored = cand.verdict(calm, table.assign(aicc=[5.0, 6.0]), ["segments"], 0.05, [], None, None)
     assert "no candidate improves it beyond chance (likelihood ratio p = 1, corrected for 2 candidates)" in \
         scored.reason
+
+
+def test_scenarios_check_refuses_the_options_of_runs_it_never_makes(capsys):
+    from demcal.cli import main
+
+    assert main(["scenarios", "check", "studies/scenarios/scenarios.toml", "--only", "negative-control",
+                 "--backend", "slurm", "--partition", "nope"]) == 2
+    assert "--backend slurm, --partition: `scenarios check` runs no engine" in capsys.readouterr().err

@@ -17,9 +17,11 @@ from demcal.cli.options import (
     mpi_ranks,
     runs_dir,
     signals_as_interrupt,
+    slurm_options,
     subcommand,
     workers_argument,
 )
+from demcal.engine.binary import find_engine
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table
 
@@ -81,6 +83,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
     if args.action == "check":
+        unused = [*(["--backend slurm"] if args.backend != "local" else []), *slurm_options(args)]
+        if unused:
+            raise DemcalError(f"{', '.join(unused)}: `scenarios check` runs no engine, so "
+                              f"{'it' if len(unused) == 1 else 'they'} would go unused; leave "
+                              f"{'it' if len(unused) == 1 else 'them'} out")
         args.interrupted = ("demcal: interrupted; the check runs no engine and writes its tables at the end, so "
                             "nothing of it is kept: run it again (--only NAMES checks some scenarios)")
     return _record(args, scen) if args.action == "record" else _check(args, scen, defined)
@@ -90,7 +97,6 @@ def _record(args: argparse.Namespace, scen: list) -> int:
     from demcal.diagnosis import scenarios as sc
     from demcal.diagnosis.loop import read_recorded, settings_for, simulate_all
     from demcal.diagnosis.search import surrogate
-    from demcal.engine.binary import find_engine
     from demcal.execution import runner
     from demcal.experiments import load_study
 
@@ -143,6 +149,16 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
     from demcal.experiments import load_study
 
     rec = recorded_dir(args.file)
+    # The engine only renders the pools' run ids (its version line is part of each): is each pool the
+    # scenario's as the file now defines it? Without LIGGGHTS the pools are taken on trust, and said so.
+    try:
+        engine = find_engine(args.engine, args.mpi or 1)
+    except DemcalError:
+        if args.engine is not None:
+            raise
+        engine = None
+        print("demcal: note: LIGGGHTS not found, so the pools are not checked against the scenarios' hidden and "
+              "truth values (its version line is part of every run id)", file=sys.stderr)
     # Every scenario checked against its study and pool before any is drawn: a bad one late in the file
     # would otherwise cost the realisations of all before it.
     inputs = []
@@ -152,6 +168,8 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
         sc.scenario_settings(s, settings)
         sc.check_against(s, study, pool)
+        if engine is not None:
+            sc.check_pool_runs(s, study, pool, engine)
         inputs.append((s, study, settings, pool))
     all_rows, all_rates = [], []
     predicted: dict[str, list[dict]] = {}

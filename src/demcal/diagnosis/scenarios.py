@@ -36,6 +36,8 @@ from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
+from demcal.execution.rundir import run_id
+from demcal.execution.runner import render
 
 POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (below 101); `pool_seeds` sets how many
 REPLICATES = 4                       # measured heaps per condition in one realisation
@@ -382,6 +384,24 @@ def check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
         if missing:
             raise DemcalError(f"scenario {scenario.name} levels {name}: {missing[0]:g} is not in the pool of "
                               f"{scenario.pool_name} (its levels: {', '.join(f'{h:g}' for h in have)})")
+
+
+def check_pool_runs(scenario: Scenario, study: Study, pool: pd.DataFrame, engine: Engine) -> None:
+    """Refuse a pool that is not the scenario's as its file now defines it: its runs' ids, planned with
+    `engine`'s version line (part of every id), must be runs of `record` at the scenario's hidden and
+    true values. A `hidden` or `truth` edited after recording had been checked on the old pool, its
+    power predicted for the new values. Rows of retry seeds (a run that failed once) are not judged."""
+    sub, point = hidden_study(study, scenario)
+    seeds = list(range(POOL_SEEDS[0], POOL_SEEDS[0] + scenario.pool_seeds))
+    planned = {run_id(inputs, engine.version, engine.mpi)
+               for _, inputs in render(sub.with_points([point], seeds=seeds))}
+    ours = pool[pool["seed"].isin(seeds)]
+    stray = ~ours["run_id"].astype(str).isin(planned)
+    if stray.any():
+        raise DemcalError(f"scenario {scenario.name}: {int(stray.sum())} of the {len(ours)} runs of the pool of "
+                          f"{scenario.pool_name} are not runs of the scenario as its file now gives hidden and truth "
+                          f"(or were made by another LIGGGHTS build than {engine.version!r}): record the pool again "
+                          "(`make scenarios`), or restore the values it was recorded with")
 
 
 # The pass criteria of each expected outcome: (what is counted, the count needed out of 20, scaled).
