@@ -510,6 +510,12 @@ def test_options_of_a_diagnosis_design_are_refused_for_a_study_without_one(write
                "--no-run", "--simulations", str(tmp_path / "m.csv")])
     assert rc == 2
     assert "--simulations, --no-run apply to a study with a [diagnosis] section" in capsys.readouterr().err
+    # The engine's and the cluster's options too: nothing runs.
+    for extra, said in ((["--partition", "x"], "--partition applies"), (["--mpi", "4"], "--mpi applies"),
+                        (["--engine", "/nonexist"], "--engine applies"), (["--workers", "0"], "--workers must be")):
+        assert main(["diagnose", str(study), "--measurements", str(tmp_path / "m.csv"), "--runs-dir",
+                     str(tmp_path / "r"), *extra]) == 2
+        assert said in capsys.readouterr().err
 
 
 def test_add_effect_of_a_design_that_cannot_run_says_why(tmp_path, capsys):

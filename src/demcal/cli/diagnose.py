@@ -123,7 +123,10 @@ def _carried(args: argparse.Namespace) -> list[str]:
 def _compare_only(args: argparse.Namespace) -> int:
     # Without a [diagnosis] section nothing is run or simulated: options for that are refused, not ignored.
     given = [opt for opt, value in (("--simulations", args.simulations), ("--no-run", args.no_run or None),
-                                    ("--backend slurm", args.backend == "slurm" or None)) if value is not None]
+                                    ("--backend slurm", args.backend == "slurm" or None), ("--engine", args.engine),
+                                    ("--mpi", args.mpi)) if value is not None] + slurm_options(args)
+    if args.workers < 1:
+        raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
     if given:
         raise DemcalError(f"{args.study}: {', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to a study "
                           "with a [diagnosis] section (docs/diagnosis.md); without one, diagnose compares the "
