@@ -587,3 +587,14 @@ def test_a_design_table_gives_whole_numbers_to_counts_and_skips_blank_lines(tmp_
     cases = load_study(tmp_path / "study.toml").cases()
     assert [c.conditions["segments"] for c in cases] == [50, 100]
     assert all(type(c.conditions["segments"]) is int for c in cases)
+
+
+def test_an_out_folder_under_a_missing_folder_is_refused_by_every_command(tmp_path, capsys):
+    # meshes and calibration-report had made the whole missing tree (a misspelt path), where the doe
+    # commands refuse it.
+    from demcal.cli import main
+
+    assert main(["meshes", "studies/demo.toml", "--out", str(tmp_path / "no" / "such")]) == 2
+    assert "no folder" in capsys.readouterr().err and not (tmp_path / "no").exists()
+    assert main(["meshes", "studies/demo.toml", "--out", str(tmp_path / "made")]) == 0
+    assert any((tmp_path / "made").iterdir())

@@ -147,13 +147,18 @@ def write_figure(fig: Any, path: Path, **savefig: Any) -> Path:
     return path
 
 
-def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
-    """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
+def check_out_dir(out_dir: Path) -> None:
+    """An output folder a command may make: one that is no file, inside a folder that exists (a
+    misspelt path above it is refused, not created)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemcalError(f"--out {out_dir} exists and is not a directory")
     if not out_dir.parent.is_dir():
-        # The folder itself is made; a misspelt path above it is refused, not created.
         raise DemcalError(f"--out {out_dir}: no folder {out_dir.parent}; create it first")
+
+
+def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
+    """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
+    check_out_dir(out_dir)
     for name, data in files.items():
         atomic_write(out_dir / name, data)
 

@@ -34,7 +34,7 @@ from demcal.execution import runner, slurm
 from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
-from demcal.files import atomic_write
+from demcal.files import atomic_write, check_out_dir
 from demcal.report.study_page import write_report
 
 
@@ -320,6 +320,7 @@ def study_meshes(study_paths: list[Path]) -> dict[str, str]:
 
 
 def cmd_meshes(args: argparse.Namespace) -> int:
+    check_out_dir(args.out)
     for name, text in sorted(study_meshes(args.studies).items()):
         atomic_write(args.out / name, text)
         print(args.out / name)

@@ -33,7 +33,7 @@ from demcal.core.schema import parameter_fields
 from demcal.doe import plots
 from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
-from demcal.files import atomic_write, read_csv_table, read_json_object, write_figure
+from demcal.files import atomic_write, check_out_dir, read_csv_table, read_json_object, write_figure
 from demcal.report import markdown
 from demcal.report.data import MISSING, Table, fmt, frame_table, header, run_cost
 from demcal.report.figures import Figure
@@ -375,7 +375,8 @@ def write_calibration_report(stage_files: list[Path], root: Path, out: Path) -> 
         states = "; ".join(f"{v.folder / 'summary.json'}: {v.state}" for v in views)
         raise DemcalError(f"no stage has finished: {states}"
                           + " (run each with `demcal stage STAGE`, in order, with the same --runs-dir)")
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
+    out.mkdir(exist_ok=True)
     context = _context(views, out)
     page = render_page(TEMPLATE, context)
     paths = {"html": out / "report.html", "markdown": out / "report.md"}
