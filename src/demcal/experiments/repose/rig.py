@@ -318,7 +318,9 @@ class CylinderLifting(Experiment):
                                   f"(at most {MAX_COUNT})")
 
         bound(n["check_interval"] / dt, f"{num} check_interval: {n['check_interval']:g} s is too many "
-              f"timesteps of {dt:.3g} s between settle checks")
+              f"timesteps of {dt:.3g} s between settle checks (the timestep is timestep_fraction "
+              f"{n['timestep_fraction']:g} of the Rayleigh time of the smallest sphere, from [materials] density "
+              "and shear_modulus: is one of them off by orders of magnitude?)")
         chunk = geo.chunk
         bound(n["min_phase_time"] / chunk, f"{num} min_phase_time: {n['min_phase_time']:g} s is too many "
               "settle checks")
