@@ -364,3 +364,24 @@ def test_a_target_is_not_shown_as_a_measured_mean_and_a_measured_response_is_phy
     assert height[cols["measured mean"]] == MISSING and height[cols["target [targets]"]] == "0.05"
     assert angle[cols["measured mean"]] == fmt(np.mean([39.08, 38.2, 40.1]))
     assert angle[cols["target [targets]"]] == MISSING
+
+
+def test_the_comparison_figure_labels_the_simulated_points_when_the_first_condition_has_none(
+        tmp_path, write_study, monkeypatch):
+    # The "simulated" legend entry had been given to the first condition's point only: where that
+    # condition had no finished run, the figure's red points went unlabelled.
+    import demcal.report.figures as figures
+
+    study, base = synthetic(tmp_path, write_study)
+    (tmp_path / "meas.csv").write_text("experiment,lift_speed,replicate,response,value\n"
+                                       "repose,0.1,1,repose_angle_deg,39\nrepose,0.1,2,repose_angle_deg,38\n"
+                                       "repose,0.2,1,repose_angle_deg,30\nrepose,0.2,2,repose_angle_deg,31\n")
+    table = pd.read_csv(base / "results.csv", dtype={"run_id": str, "job_id": str})
+    table.loc[table["lift_speed"] == 0.1, "status"] = "failed"
+    table.to_csv(base / "results.csv", index=False)
+    drawn = []
+    monkeypatch.setattr(figures, "write_figure", lambda fig, path, **kw: drawn.append(fig))
+    data = gather(load_study(study), base)
+    assert figures.comparison_figure(data, tmp_path / "out") is not None
+    labels = drawn[0].axes[0].get_legend_handles_labels()[1]
+    assert labels == ["measured: mean ± SE over replicates", "simulated: mean ± SE over seeds"]

@@ -54,6 +54,14 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
     try:
         for ax, response in zip(axes.ravel(), responses, strict=True):
             shown = [g for g in groups if response in g.measured]
+            labelled: set[str] = set()  # each legend entry on the first point drawn, whichever condition it is
+
+            def label(kind: str, text: str, seen: set[str] = labelled) -> str | None:
+                if kind in seen:
+                    return None
+                seen.add(kind)
+                return text
+
             for i, g in enumerate(shown):
                 row = g.measured[response]
                 sim = g.done[response].dropna().astype(float)
@@ -64,10 +72,10 @@ def comparison_figure(data: ReportData, out: Path) -> Figure | None:
                 ax.scatter(np.full(len(obs), i - 0.15), obs, s=14, c="C0", alpha=0.45, lw=0)
                 ax.scatter(np.full(len(sim), i + 0.15), sim, s=14, c="C3", alpha=0.45, lw=0)
                 ax.errorbar(i - 0.15, row["meas_mean"], yerr=_err(row["meas_se"]), fmt="s", c="C0", capsize=4,
-                            label="measured: mean ± SE over replicates" if i == 0 else None)
+                            label=label("measured", "measured: mean ± SE over replicates"))
                 if len(sim):
                     ax.errorbar(i + 0.15, float(sim.mean()), yerr=_err(se_sim), fmt="o", c="C3", capsize=4,
-                                label="simulated: mean ± SE over seeds" if i == 0 else None)
+                                label=label("simulated", "simulated: mean ± SE over seeds"))
             ax.set_xticks(range(len(shown)), [g.title for g in shown], fontsize=8,
                           rotation=25 if many else 0, ha="right" if many else "center")
             ax.set_xlim(-0.6, len(shown) - 0.4)
