@@ -281,6 +281,8 @@ def test_page_renders_from_synthetic_results(tmp_path, write_study):
     check_page(html, read_results(base), data.comparison, data.physical)
     assert "point_index" not in html and "nan" not in re.sub(r"<[^>]+>", " ", html).split()
     assert "Not drawn" in html and "only 10 of 100 segments" in html
+    # Without run folders the parameters are the study's, and the page says so (it had said params.json).
+    assert "as the study file gives them" in html and "as the runs recorded them" not in html
     md = paths["markdown"].read_text()
     assert "## lift_speed = 0.1 m/s" in md and "## Run quality" in md and "Simulation vs measurement" in md
     mean = read_results(base).query("status == 'done' and lift_speed == 0.1")["repose_angle_deg"].mean()

@@ -321,8 +321,9 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
     (their params.json), else the study's. A value that differs between runs (a design factor, a
     condition series) shows its range."""
     records = [r for r in _run_records(base, results, "params.json") if r]
+    source = "runs"
     if not records:
-        records = [case.record() for case in study.cases()]
+        records, source = [case.record() for case in study.cases()], "study"
     rows = []
     sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS),
                 ("conditions", EXPERIMENTS[study.experiment].conditions)]
@@ -338,7 +339,9 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
                 title = study.experiment if section == "conditions" else section  # the study file's [repose]
                 rows.append({"section": f"{section}.{name}" if nested else title, "name": key,
                              "value": _value_text(values), "unit": unit or "-"})
-    return pd.DataFrame(rows, columns=["section", "name", "value", "unit"])
+    table = pd.DataFrame(rows, columns=["section", "name", "value", "unit"])
+    table.attrs["source"] = source  # the runs' params.json, or the study file where no run folder is there
+    return table
 
 
 def _value_text(values: list[Any]) -> str:

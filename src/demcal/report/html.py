@@ -64,6 +64,7 @@ def context(report: Report) -> dict[str, Any]:
         "comparison_figure": image(report.comparison_figure) if report.comparison_figure else None,
         "quality": data.quality_table(),
         "parameters": data.parameters_table(),
+        "parameters_source": data.parameters.attrs.get("source", "runs"),
         "missing": MISSING,
         "generated": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "version": __version__,
