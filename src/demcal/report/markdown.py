@@ -28,8 +28,11 @@ def render(report: Report) -> str:
     if study.description:
         lines += [study.description, ""]
     lines += [f"**Note:** {note}.  " for note in data.results_notes] + ([""] if data.results_notes else [])
+    lines += [f"Study file {study.path.name}; seeds {', '.join(map(str, study.seeds))}"
+              + (f"; measurements {study.measurements.name}" if study.measurements else "") + ".", ""]
     lines += [f"{cost['done']} of {cost['planned']} runs done, {cost['failed']} failed, {cost['pending']} "
-              f"pending; {cost['ran']} engine runs cost {fmt(cost['cpu_hours'])} CPU hours "
+              f"pending; {cost['ran']} engine runs of {fmt(cost['mean_wall_s'])} s wall time on average "
+              f"({fmt(cost['wall_hours'])} h in all) cost {fmt(cost['cpu_hours'])} CPU hours "
               f"(sum of their wall times times MPI ranks).", ""]
     if data.comparison is not None:
         lines += ["## Simulation vs measurement", "",
