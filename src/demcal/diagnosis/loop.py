@@ -212,7 +212,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
                          paths["residuals.png"])
-    plots.plot_power(detect, paths["power.png"])
+    plots.plot_power(detect, paths["power.png"], {p: f.unit for p, f in parameter_fields(study.spec).items()})
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
     notes["recorded"] = sims.attrs.get("recorded_note", "")

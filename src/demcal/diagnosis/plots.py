@@ -4,7 +4,7 @@ the tests against each candidate's size (`power.png`) and the model ladder (`lad
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -64,11 +64,11 @@ def plot_residuals(before: pd.DataFrame, after: pd.DataFrame | None, name: str, 
     plt.close(fig)
 
 
-def plot_power(detect: pd.DataFrame, path: Path) -> None:
+def plot_power(detect: pd.DataFrame, path: Path, units: Mapping[str, str] | None = None) -> None:
     """The probability that the diagnosis finds each candidate against the value of its parameter
     (`search.detection`), one panel per candidate, the threshold level and the absent value marked (where
     the probability is the tests' false-alarm rate, at most their alpha); green, the estimate with more
-    measurements per condition."""
+    measurements per condition. `units`: each parameter path's SI unit, for its axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -94,7 +94,8 @@ def plot_power(detect: pd.DataFrame, path: Path) -> None:
                     ax.plot(x, est, dash, color="tab:green", lw=1.2, label=lbl)
                     lbl = None
             ax.axvline(off, color="0.5", ls=":", label="absent")
-            ax.set_xlabel(parameter)
+            unit = (units or {}).get(parameter, "")
+            ax.set_xlabel(f"{parameter} ({unit})" if unit and unit != "-" else parameter)
             # A few ticks, small values with a common power of ten: 0.0018 to 0.0024 m would run together. Plain
             # text, not mathtext, whose STIX fonts a font cache built by another matplotlib may lack.
             ax.xaxis.set_major_locator(MaxNLocator(5))
