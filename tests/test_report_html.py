@@ -387,3 +387,15 @@ def test_the_comparison_figure_labels_the_simulated_points_when_the_first_condit
     assert figures.comparison_figure(data, tmp_path / "out") is not None
     labels = drawn[0].axes[0].get_legend_handles_labels()[1]
     assert labels == ["measured: mean ± SE over replicates", "simulated: mean ± SE over seeds"]
+
+
+def test_headers_carry_the_units_of_standard_errors_and_of_parameter_paths():
+    # slope_force_N_se and conditions.bond_normal_stiffness had been headed without a unit.
+    from demcal.report.data import header
+
+    assert header("slope_force_N_se") == "slope_force_N_se (N)"
+    assert header("repose_angle_deg_se") == "repose_angle_deg_se (deg)"
+    assert header("conditions.bond_normal_stiffness", {"conditions.bond_normal_stiffness": "N/m3"}) == \
+        "conditions.bond_normal_stiffness (N/m3)"
+    assert header("contacts.stalk-stalk.restitution", {"contacts.stalk-stalk.restitution": "-"}) == \
+        "contacts.stalk-stalk.restitution"

@@ -159,8 +159,13 @@ def parameter_rows(views: list[StageView]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["parameter", "between", "value", "unit", "stage", "path", "final"])
 
 
-def _table(frame: pd.DataFrame) -> Table:
-    return frame_table(frame, [c for c in frame.columns if c not in HIDDEN])
+def _table(frame: pd.DataFrame, units: dict[str, str] | None = None) -> Table:
+    """A stage's table; `units`: the parameter paths' SI units (`_units`), which their names do not carry."""
+    return frame_table(frame, [c for c in frame.columns if c not in HIDDEN], units)
+
+
+def _units(view: StageView) -> dict[str, str]:
+    return {path: f.unit for path, f in parameter_fields(view.study.spec).items()}
 
 
 def _save(fig: MplFigure, path: Path) -> Path:
@@ -191,7 +196,7 @@ def path_figure(view: StageView, out: Path) -> Figure | None:
         if ladder[lead].max() > 10 * ladder[lead].min() > 0:
             ax.set_xscale("log")
         others = [c for c in (view.summary or {}).get("bracket", {}).get("box", {}) if c != lead]
-        ax.set_xlabel(header(lead) + (" (the other factors step with it)" if others else ""))
+        ax.set_xlabel(header(lead, _units(view)) + (" (the other factors step with it)" if others else ""))
         caption = ("Ladder towards the target: the response at each level (every factor stepping together), "
                    "its extensions and refinements")
     if view.target is not None:
@@ -342,7 +347,8 @@ def _context(views: list[StageView], out: Path) -> dict[str, Any]:
                        "response": header(v.response), "target": fmt(v.target), "decisions": _decisions(v),
                        "figures": [image(f) for f in figures], "cost": cost,
                        "engine_runs": v.summary.get("engine_runs"),
-                       "tables": [{"title": title, "file": name, "table": _table(t)} for name, title, t in v.tables],
+                       "tables": [{"title": title, "file": name, "table": _table(t, _units(v))}
+                                  for name, title, t in v.tables],
                        "folder": str(v.folder)})
     final = parameter_rows(views)
     return {"stages": stages, "parameters": _table(final), "missing": MISSING, "version": __version__,

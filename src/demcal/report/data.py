@@ -8,6 +8,7 @@ measurements file; the comparison with the measurements is recomputed here, so a
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,17 +43,20 @@ UNITS = {"deg": "deg", "m": "m", "N": "N", "N_per_m": "N/m", "s": "s"}
 
 
 def unit_of(name: str) -> str:
-    """The unit a column name carries (`heap_height_m` -> m, `slope_N_per_m` -> N/m), or ''."""
+    """The unit a column name carries (`heap_height_m` -> m, `slope_N_per_m` -> N/m; a standard error
+    or deviation of one, `slope_force_N_se`, its response's), or ''."""
+    name = name.removesuffix("_se").removesuffix("_sd")
     for suffix in sorted(UNITS, key=len, reverse=True):
         if name.endswith("_" + suffix):
             return UNITS[suffix]
     return ""
 
 
-def header(name: str) -> str:
-    """A column name with its unit in the docs' style: `heap_height_m (m)`."""
-    unit = unit_of(name)
-    return f"{name} ({unit})" if unit else name
+def header(name: str, units: Mapping[str, str] | None = None) -> str:
+    """A column name with its unit in the docs' style: `heap_height_m (m)`; `units` gives those the name
+    does not carry (a parameter path's, from the schema)."""
+    unit = (units or {}).get(name) or unit_of(name)
+    return f"{name} ({unit})" if unit and unit != "-" else name
 
 
 def fmt(value: Any, digits: int = 4) -> str:
@@ -232,10 +236,12 @@ class ReportData:
         return self.experiment.responses.get(name, "")
 
 
-def frame_table(frame: pd.DataFrame, columns: list[str] | None = None) -> Table:
-    """A DataFrame as a Table: its `columns` that exist (default all), headers with units, cells by `fmt`."""
+def frame_table(frame: pd.DataFrame, columns: list[str] | None = None, units: Mapping[str, str] | None = None
+                ) -> Table:
+    """A DataFrame as a Table: its `columns` that exist (default all), headers with units (`header`),
+    cells by `fmt`."""
     frame = frame[[c for c in (columns or frame.columns) if c in frame.columns]]
-    return _with_note(Table(headers=[header(c) for c in frame.columns],
+    return _with_note(Table(headers=[header(c, units) for c in frame.columns],
                             rows=[[fmt(v) for v in row] for row in frame.itertuples(index=False)]))
 
 
