@@ -138,6 +138,8 @@ def check_page(html: str, results: pd.DataFrame, comparison: pd.DataFrame | None
         return page
     shown = frame(by_class["comparison"][0])
     assert len(shown) == len(comparison)
+    # A study of one design point shows no column of its index 0.
+    assert ("design point" in shown.columns) == (comparison["point_index"].nunique() > 1)
     for (_, row), (_, expect) in zip(shown.iterrows(), comparison.iterrows(), strict=True):
         assert row["response"].split(" (")[0] == expect["response"]
         for col, name in [("simulated mean", "sim_mean"), ("simulated standard error (seeds)", "sim_se"),

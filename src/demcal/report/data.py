@@ -203,6 +203,8 @@ class ReportData:
         if self.comparison is None:
             return None
         t = self.comparison
+        # One design point (a study without a design): its index 0 tells nothing apart.
+        t = t.drop(columns=[c for c in ("point_index", "model_version") if c in t and t[c].nunique() <= 1])
         names = {"point_index": "design point", "model_version": "model version", "sim_mean": "simulated mean",
                  "sim_sd": "simulated sd (seeds)", "sim_se": "simulated standard error (seeds)", "sim_n": "seeds",
                  "meas_mean": "measured mean", "meas_sd": "measured sd", "meas_se": "measured standard error",
