@@ -50,6 +50,6 @@ def test_meshes_out_on_a_file_says_a_folder_is_wanted(tmp_path, capsys):
     demo = ROOT / "studies" / "demo.toml"
     (tmp_path / "afile").write_text("")
     assert main(["meshes", str(demo), "--out", str(tmp_path / "afile")]) == 2
-    assert "a file stands where a folder is wanted" in capsys.readouterr().err
+    assert "exists and is not a directory" in capsys.readouterr().err
     assert main(["meshes", str(demo), "--out", str(tmp_path / "afile" / "sub")]) == 2
-    assert "a part of the path is a file, not a folder" in capsys.readouterr().err
+    assert "afile is a file, not a folder" in capsys.readouterr().err

@@ -152,6 +152,8 @@ def check_out_dir(out_dir: Path) -> None:
     misspelt path above it is refused, not created)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemcalError(f"--out {out_dir} exists and is not a directory")
+    if out_dir.parent.exists() and not out_dir.parent.is_dir():
+        raise DemcalError(f"--out {out_dir}: {out_dir.parent} is a file, not a folder")
     if not out_dir.parent.is_dir():
         raise DemcalError(f"--out {out_dir}: no folder {out_dir.parent}; create it first")
 
