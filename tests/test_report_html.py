@@ -401,3 +401,13 @@ def test_headers_carry_the_units_of_standard_errors_and_of_parameter_paths():
         "conditions.bond_normal_stiffness (N/m3)"
     assert header("contacts.stalk-stalk.restitution", {"contacts.stalk-stalk.restitution": "-"}) == \
         "contacts.stalk-stalk.restitution"
+
+
+def test_a_condition_without_a_finished_run_says_so(tmp_path, write_study):
+    # Its section had had no figure and no word on why.
+    study, base = synthetic(tmp_path, write_study)
+    table = pd.read_csv(base / "results.csv", dtype={"run_id": str, "job_id": str})
+    table.loc[table["lift_speed"] == 0.1, "status"] = "failed"
+    table.to_csv(base / "results.csv", index=False)
+    html = write_report(load_study(study), base)["html"].read_text()
+    assert "Not drawn: no run of this condition has finished (3 failed)" in html

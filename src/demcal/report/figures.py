@@ -26,6 +26,10 @@ def condition_figures(data: ReportData, group: Group, out: Path) -> tuple[list[F
     """The experiment's figures of one condition (`Experiment.condition_figures`) and a line for each
     run that could not be drawn."""
     runs = [(row.seed, row.run_id, data.base / row.run_id) for row in group.done.itertuples()]
+    if not runs:
+        # Said, not left blank: a section without figures would read as a condition with nothing to show.
+        states = group.runs["status"].value_counts()
+        return [], [f"no run of this condition has finished ({', '.join(f'{n} {s}' for s, n in states.items())})"]
     figures, problems = data.experiment.condition_figures(runs, out, group.slug, group.title, group.target)
     return [Figure(path, caption) for path, caption in figures], problems
 
