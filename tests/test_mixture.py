@@ -65,6 +65,16 @@ def test_a_short_seeds_clump_keeps_the_ellipsoids_volume_too(length: float, n: i
     assert clump.span == pytest.approx(length, rel=1e-9) and min(clump.radii) > 0
 
 
+@pytest.mark.parametrize("length", [0.0045, 0.005])
+def test_a_seed_too_short_for_its_spheres_keeps_end_spheres_of_half_its_radius(length: float):
+    # Shrinking the end spheres towards nothing had matched the volume with spheres of 2.5e-9 m, and a
+    # deck timestep of 7e-11 s. They stop at R0 / 2; the volume left over is reported.
+    clump = seed_clump(length, WHEAT[1], WHEAT[2], 5)
+    r0 = math.sqrt(WHEAT[1] * WHEAT[2]) / 2
+    assert min(clump.radii) == pytest.approx(r0 / 2, rel=1e-6)
+    assert 0 < clump.volume_error < 0.25 and clump.span == pytest.approx(length, rel=1e-9)
+
+
 def test_clump_volume_is_the_union_not_the_sum_of_spheres():
     clump = seed_clump(*WHEAT, 5)
     spheres = sum(4 / 3 * math.pi * r**3 for r in clump.radii)

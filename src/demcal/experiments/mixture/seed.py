@@ -12,8 +12,10 @@ Rule (docs/mixture.md):
 - x_e is chosen so that the union of the spheres has the ellipsoid's volume 4/3 pi a b c (bisection;
   the union volume grows as x_e falls), starting from x_e0, where the end spheres also follow the
   spheroid (x_e0 + R0 sqrt(1 - x_e0^2/a^2) = a): above x_e0 when its union exceeds the volume (a
-  short seed of 4 or 5 spheres), below it down to a - R0 (end spheres of radius R0, the largest union),
-  which is kept when no x_e in [a - R0, x_e0] reaches the volume.
+  short seed of 4 or 5 spheres), up to end spheres of radius R0 / 2, which are kept when even they
+  leave the union too large (a seed shorter than about 5 mm of 5 spheres: `volume_error` says by how
+  much); below it down to a - R0 (end spheres of radius R0, the largest union), which is kept when no
+  x_e in [a - R0, x_e0] reaches the volume.
 
 All lengths in m.
 """
@@ -113,8 +115,11 @@ def seed_clump(length: float, width: float, thickness: float, spheres: int) -> S
             hi = mid
     xe0 = 0.5 * (lo + hi)
     # The union volume falls as x_e grows: above the target at x_e0 (a short seed of many spheres, whose
-    # end spheres overlap their neighbours deeply), x_e grows towards a; below it, x_e falls to a - r0.
-    lo, hi = (xe0, a * (1.0 - 1e-6)) if union_volume(*make(xe0)) > target else (a - r0, xe0)
+    # end spheres overlap their neighbours deeply), x_e grows, but no further than end spheres of radius
+    # r0 / 2 (smaller ones would set a timestep orders of magnitude shorter; the volume error that is
+    # left is reported); below it, x_e falls to a - r0.
+    above = union_volume(*make(xe0)) > target
+    lo, hi = (xe0, max(xe0, a - r0 / 2)) if above else (a - r0, xe0)
     if union_volume(*make(lo)) <= target:
         best = lo
     elif union_volume(*make(hi)) >= target:
