@@ -295,19 +295,36 @@ def test_a_scenario_is_checked_against_its_study_and_pool(setup):
             sc.check_against(dataclasses.replace(good, **bad), study, pool)
 
 
-def test_a_pool_recorded_at_other_hidden_or_true_values_is_refused(engine):
+def test_a_pool_recorded_at_other_hidden_or_true_values_is_refused(tmp_path, capsys):
     # scenarios.toml's cohesion at 6e4 J/m3 instead of the 5e4 its pool was recorded at, or another true
     # rolling friction: the check had drawn from the old pool and predicted the power of the new values.
+    # The pool's ids are planned with the build it names (no LIGGGHTS needed).
+    import json
+    import shutil
     from pathlib import Path
 
+    from demcal.cli import main
+
+    rec = Path("studies/scenarios/recorded")
     shipped = {s.name: s for s in sc.load_scenarios(Path("studies/scenarios/scenarios.toml"))}
     good = shipped["cohesion-heap-size"]
     study = load_study(good.study)
-    pool = pd.read_csv("studies/scenarios/recorded/cohesion-heap-size-pool.csv", dtype={"run_id": str})
-    sc.check_pool_runs(good, study, pool, engine)
+    pool = pd.read_csv(rec / "cohesion-heap-size-pool.csv", dtype={"run_id": str})
+    build = json.loads(sc.pool_build_path(rec, "cohesion-heap-size").read_text())
+    sc.check_pool_runs(good, study, pool, build)
     for bad in ({"hidden": {**good.hidden, "physics.cohesion_energy_density": 6e4}}, {"truth": {RF: 0.3}}):
         with pytest.raises(DemcalError, match=r"120 of the 120 runs of the pool of cohesion-heap-size are not runs"):
-            sc.check_pool_runs(dataclasses.replace(good, **bad), study, pool, engine)
+            sc.check_pool_runs(dataclasses.replace(good, **bad), study, pool, build)
+    # Through the command, on a copy of the file with the value edited.
+    for name in ("scenarios.toml", "heap-size.toml"):
+        shutil.copy(Path("studies/scenarios") / name, tmp_path / name)
+    shutil.copytree(rec, tmp_path / "recorded")
+    edited = tmp_path / "scenarios.toml"
+    edited.write_text(edited.read_text().replace('"physics.cohesion_energy_density" = 50000.0 }',
+                                                 '"physics.cohesion_energy_density" = 60000.0 }', 1))
+    assert main(["scenarios", "check", str(edited), "--only", "cohesion-heap-size", "--realisations", "1",
+                 "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert "are not runs of the scenario as its file now gives hidden and truth" in capsys.readouterr().err
 
 
 def test_a_scenario_whose_effect_the_study_never_tries_is_refused_before_it_is_recorded(setup):

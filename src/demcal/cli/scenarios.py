@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,7 +24,7 @@ from demcal.cli.options import (
 )
 from demcal.engine.binary import find_engine
 from demcal.errors import DemcalError
-from demcal.files import atomic_write, read_csv_table
+from demcal.files import atomic_write, read_csv_table, read_json_object
 
 if TYPE_CHECKING:  # the study module loads with the command that needs it
     from demcal.core.study import Study
@@ -130,6 +131,8 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                     print(f"{s.name}: {len(failed)} pool run(s) failed again after a retry and are left out, as a "
                           f"lab repeats such a test: {'; '.join(failed)}", file=sys.stderr)
                 atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
+                atomic_write(sc.pool_build_path(out, s.name),
+                             json.dumps({"engine_version": engine.version, "mpi": engine.mpi}, indent=1) + "\n")
                 # One realisation as a lab would report it (the demo diagnoses the cohesion one).
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,
                                               np.random.default_rng(0), s.replicates)
@@ -149,16 +152,6 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
     from demcal.experiments import load_study
 
     rec = recorded_dir(args.file)
-    # The engine only renders the pools' run ids (its version line is part of each): is each pool the
-    # scenario's as the file now defines it? Without LIGGGHTS the pools are taken on trust, and said so.
-    try:
-        engine = find_engine(args.engine, args.mpi or 1)
-    except DemcalError:
-        if args.engine is not None:
-            raise
-        engine = None
-        print("demcal: note: LIGGGHTS not found, so the pools are not checked against the scenarios' hidden and "
-              "truth values (its version line is part of every run id)", file=sys.stderr)
     # Every scenario checked against its study and pool before any is drawn: a bad one late in the file
     # would otherwise cost the realisations of all before it.
     inputs = []
@@ -168,8 +161,14 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
         settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
         sc.scenario_settings(s, settings)
         sc.check_against(s, study, pool)
-        if engine is not None:
-            sc.check_pool_runs(s, study, pool, engine)
+        # Is the pool the scenario's as the file now defines it? Its run ids, planned with the build it was
+        # recorded with, tell; a pool recorded before pools named their build is taken on trust, and said so.
+        build = sc.pool_build_path(rec, s.pool_name)
+        if build.exists():
+            sc.check_pool_runs(s, study, pool, read_json_object(build, "pool build record"))
+        else:
+            print(f"demcal: note: {build} not found: the pool of {s.pool_name} is not checked against the scenario's "
+                  "hidden and truth values", file=sys.stderr)
         inputs.append((s, study, settings, pool))
     all_rows, all_rates = [], []
     predicted: dict[str, list[dict]] = {}

@@ -36,8 +36,7 @@ from demcal.diagnosis.surrogate import Surrogate
 from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution.backends import Backend
-from demcal.execution.rundir import run_id
-from demcal.execution.runner import render
+from demcal.execution.runner import plan
 
 POOL_SEEDS = list(range(101, 107))  # clear of the designs' seeds (below 101); `pool_seeds` sets how many
 REPLICATES = 4                       # measured heaps per condition in one realisation
@@ -386,22 +385,28 @@ def check_against(scenario: Scenario, study: Study, pool: pd.DataFrame) -> None:
                               f"{scenario.pool_name} (its levels: {', '.join(f'{h:g}' for h in have)})")
 
 
-def check_pool_runs(scenario: Scenario, study: Study, pool: pd.DataFrame, engine: Engine) -> None:
+def pool_build_path(recorded: Path, pool_name: str) -> Path:
+    """Where `scenarios record` keeps the build a pool was made with (`<pool>-pool.json`: the engine's
+    version line and MPI ranks, both part of every run id)."""
+    return recorded / f"{pool_name}-pool.json"
+
+
+def check_pool_runs(scenario: Scenario, study: Study, pool: pd.DataFrame, build: Mapping[str, Any]) -> None:
     """Refuse a pool that is not the scenario's as its file now defines it: its runs' ids, planned with
-    `engine`'s version line (part of every id), must be runs of `record` at the scenario's hidden and
-    true values. A `hidden` or `truth` edited after recording had been checked on the old pool, its
-    power predicted for the new values. Rows of retry seeds (a run that failed once) are not judged."""
+    the `build` the pool was recorded with (`pool_build_path`), must be runs of `record` at the scenario's
+    hidden and true values. A `hidden` or `truth` edited after recording had been checked on the old pool,
+    its power predicted for the new values. Rows of retry seeds (a run that failed once) are not judged."""
     sub, point = hidden_study(study, scenario)
     seeds = list(range(POOL_SEEDS[0], POOL_SEEDS[0] + scenario.pool_seeds))
-    planned = {run_id(inputs, engine.version, engine.mpi)
-               for _, inputs in render(sub.with_points([point], seeds=seeds))}
+    engine = Engine(binary="liggghts", version=str(build["engine_version"]), mpi=int(build["mpi"]))
+    planned = {job.run.id for job in plan(sub.with_points([point], seeds=seeds), engine, Path("."))}
     ours = pool[pool["seed"].isin(seeds)]
     stray = ~ours["run_id"].astype(str).isin(planned)
     if stray.any():
         raise DemcalError(f"scenario {scenario.name}: {int(stray.sum())} of the {len(ours)} runs of the pool of "
                           f"{scenario.pool_name} are not runs of the scenario as its file now gives hidden and truth "
-                          f"(or were made by another LIGGGHTS build than {engine.version!r}): record the pool again "
-                          "(`make scenarios`), or restore the values it was recorded with")
+                          "(or of the decks of this demcal): record the pool again (`make scenarios`), or restore "
+                          "the values it was recorded with")
 
 
 # The pass criteria of each expected outcome: (what is counted, the count needed out of 20, scaled).
