@@ -384,19 +384,21 @@ def test_compare_and_report_read_only_the_runs_of_the_study_as_it_now_stands(tmp
     path.write_text(path.read_text().replace("seeds = [1, 2]", "seeds = [1, 3]"))
     notes: list[str] = []
     table = runner.current_results(load_study(path), base, warn=notes.append)
-    assert list(table["seed"]) == [1] and "1 of the 2 rows" in notes[0]
+    assert list(table["seed"]) == [1, 3] and list(table["status"]) == ["done", "pending"]
+    assert "1 finished run(s)" in notes[0] and "now plans" in notes[0]
     from demcal.report.study_page import write_report
 
     pages = write_report(load_study(path), base)
-    assert "runs of an earlier version of study.toml" in pages["html"].read_text()
-    assert "runs of an earlier version of study.toml" in pages["markdown"].read_text()
+    assert "are not runs study.toml now plans" in pages["html"].read_text()
+    assert "are not runs study.toml now plans" in pages["markdown"].read_text()
+    assert "1 of 2 runs done" in pages["markdown"].read_text()  # the plan's runs, the new seed pending
     # Another contact: none of the rows is the study's.
     path.write_text(path.read_text().replace("static_friction = 0.797", "static_friction = 0.3", 1))
     assert "static_friction = 0.3" in path.read_text()
-    with pytest.raises(DemcalError, match=r"lists only runs of an earlier version of study\.toml"):
+    with pytest.raises(DemcalError, match=r"lists only runs that study\.toml no longer plans"):
         runner.current_results(load_study(path), base)
     assert main(["compare", str(path), "--runs-dir", str(root)]) == 2
-    assert "earlier version" in capsys.readouterr().err
+    assert "no longer plans" in capsys.readouterr().err
 
 
 def test_a_count_too_large_for_a_float_is_refused_without_a_numpy_warning(tmp_path):

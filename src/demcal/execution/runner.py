@@ -111,32 +111,38 @@ def read_results(base: Path, responses: Sequence[str] = ()) -> pd.DataFrame:
 
 def current_results(study: Study, base: Path, responses: Sequence[str] = (),
                     warn: Callable[[str], None] | None = None) -> pd.DataFrame:
-    """`read_results` of the rows that are runs of the study as it now stands: a study edited under the
-    same name keeps its runs folder, whose results.csv lists the earlier version's runs until the next
-    `demcal run` or `demcal status`. Their ids are planned with the builds the listed folders record;
-    rows of other ids are left out (`warn` says how many), and DemcalError when no row is left. Rows
-    whose folder records no build are kept: nothing tells whose they are."""
-    table = read_results(base, responses)
+    """The results table of the study as it now stands, read from its run folders (nothing written):
+    a study edited under the same name, or rendered differently by another demcal, keeps its runs
+    folder, whose results.csv lists the runs of before until the next `demcal run` or `demcal status`.
+    Its runs are planned with the build the listed folders record (`warn` names the rows that are not
+    runs of that plan), and DemcalError when none of the plan's runs has finished but the listed ones had.
+    Where the folders record no build, or several, results.csv is taken as it is."""
+    listed = read_results(base, responses)
     builds = set()
-    for rid in table["run_id"]:
+    for rid in listed["run_id"]:
         try:
             data = RunDir(base / str(rid)).engine()
         except DemcalError:
             continue
-        builds.add((data["version"], data["mpi"]))
-    if not builds:
-        return table
-    planned = {run_id(inputs, version, mpi) for _, inputs in render(study) for version, mpi in builds}
-    known = table["run_id"].map(lambda rid: (base / str(rid) / "engine.txt").exists())
-    stale = known & ~table["run_id"].isin(planned)
-    if stale.all():
-        raise DemcalError(f"{base / 'results.csv'} lists only runs of an earlier version of {study.path.name} "
-                          f"(none of its {len(table)} rows is a run the study now plans): run `demcal run "
-                          f"{study.path}` (or `demcal status` to rebuild the table)")
-    if stale.any() and warn is not None:
-        warn(f"{int(stale.sum())} of the {len(table)} rows of {base / 'results.csv'} are runs of an earlier "
-             f"version of {study.path.name} and are left out (`demcal status` rebuilds the table)")
-    return table[~stale].reset_index(drop=True)
+        builds.add((data.get("binary") or "liggghts", data["version"], data["mpi"]))
+    if len(builds) != 1:
+        if len(builds) > 1 and warn is not None:
+            warn(f"the runs of {base / 'results.csv'} were made with {len(builds)} LIGGGHTS builds or MPI counts: "
+                 "they are taken as listed, not checked against the study's plan")
+        return listed
+    binary, version, mpi = builds.pop()
+    table = results_table(study, plan(study, Engine(binary=binary, version=version, mpi=mpi), base.parent))
+    for name in (r for r in responses if r in table.columns):
+        table[name] = pd.to_numeric(table[name], errors="coerce")
+    stale = listed[~listed["run_id"].isin(set(table["run_id"])) & (listed["status"] == "done")]
+    if len(stale) and not (table["status"] == "done").any():
+        raise DemcalError(f"{base / 'results.csv'} lists only runs that {study.path.name} no longer plans (none of "
+                          f"its {len(table)} planned runs has finished; its file or demcal's decks changed): run "
+                          f"`demcal run {study.path}`")
+    if len(stale) and warn is not None:
+        warn(f"{len(stale)} finished run(s) of {base / 'results.csv'} are not runs {study.path.name} now plans "
+             "(its file or demcal's decks changed) and are left out")
+    return table
 
 
 def plan(study: Study, engine: Engine, root: Path) -> list[Job]:
