@@ -7,6 +7,7 @@ import io
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pandas as pd
 import pytest
 from tests.conftest import small_study_text
@@ -87,10 +88,22 @@ def test_screen_of_a_deck_without_noise_marks_every_effect_that_is_not_zero() ->
     fa, fb, fc, fd = (doe.Factor(n, -1.0, 1.0) for n in "abcd")
     ev = PolynomialEvaluator({"y": lambda p: 10 + 3 * p["a"] - 2 * p["b"]})
     res = steps.screen(ev, [fa, fb, fc, fd], "y", kind="fractional", generators="d=a*b*c")
-    assert res.lenth == {"pse": 0.0, "me": 0.0, "sme": 0.0}
+    assert res.lenth["pse"] == pytest.approx(1e-9 * 6) and res.lenth["me"] < 1e-7
     active = res.effects.set_index("term")["active"]
     assert active.to_dict() == {"a": True, "b": True, "c": False, "d": False, "a:b": False, "a:c": False,
                                 "a:d": False}
+
+
+def test_effects_at_the_level_of_rounding_are_not_active_on_a_deck_without_noise() -> None:
+    # Coefficients that are no whole numbers leave inert effects of 1e-16 where exact ones give 0: against
+    # a PSE of 0 they had been marked active, and went on as factors.
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        ca, cb = rng.uniform(-5, 5, 2)
+        ev = PolynomialEvaluator({"y": lambda p, ca=ca, cb=cb: 10.3 + ca * coded(FA, p) + cb * coded(FB, p)})
+        res = steps.screen(ev, [FA, FB, FC, FD], "y", kind="fractional", generators=f"{D}={A}*{B}*{C}")
+        active = res.effects.set_index("term")["active"]
+        assert active[[A, B]].all() and not active.drop([A, B]).any()
 
 
 def test_screen_gives_each_effect_its_standard_error_from_the_seed_replicates() -> None:

@@ -39,13 +39,17 @@ class EffectsResult:
                 "total_ss": clean(self.total_ss), "n_effects": len(self.table), "note": self.note}
 
 
+#: Effects this small against the largest are rounding (a noise-free deck's inert factors give 1e-16).
+ROUNDING = 1e-9
+
+
 def lenth(effects_: np.ndarray | list[float], alpha: float = 0.05) -> tuple[float, float, float]:
     """Lenth's (1989) pseudo standard error, margin of error and simultaneous margin of error.
 
     s0 = 1.5 median|c|; PSE = 1.5 median{|c| : |c| < 2.5 s0}; ME = t(1-alpha/2, m/3) PSE;
     SME = t(gamma, m/3) PSE with gamma = (1 + (1-alpha)^(1/m)) / 2. With more than half the effects
-    exactly 0 (a deck without random elements) s0 is 0 and so are PSE, ME and SME: every effect that is
-    not 0 stands beyond the (absent) noise.
+    0 to rounding (a deck without random elements) the PSE is that rounding, ROUNDING times the
+    largest effect: every effect above it stands beyond the (absent) noise, one of 1e-16 does not.
     """
     c = np.abs(np.asarray(effects_, dtype=float))
     m = c.size
@@ -54,6 +58,7 @@ def lenth(effects_: np.ndarray | list[float], alpha: float = 0.05) -> tuple[floa
     s0 = 1.5 * np.median(c)
     trimmed = c[c < 2.5 * s0]
     pse = 1.5 * float(np.median(trimmed)) if trimmed.size else 0.0  # empty only when s0 = 0
+    pse = max(pse, ROUNDING * float(c.max()))
     d = m / 3.0
     me = float(stats.t.ppf(1 - alpha / 2, d)) * pse
     gamma = (1 + (1 - alpha) ** (1 / m)) / 2
