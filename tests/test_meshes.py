@@ -53,3 +53,5 @@ def test_meshes_out_on_a_file_says_a_folder_is_wanted(tmp_path, capsys):
     assert "exists and is not a directory" in capsys.readouterr().err
     assert main(["meshes", str(demo), "--out", str(tmp_path / "afile" / "sub")]) == 2
     assert "afile is a file, not a folder" in capsys.readouterr().err
+    assert main(["meshes", str(demo), "--out", str(tmp_path / "afile" / "sub" / "deeper")]) == 2
+    assert "afile is a file, not a folder" in capsys.readouterr().err

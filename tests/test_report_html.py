@@ -354,10 +354,14 @@ def test_a_target_is_not_shown_as_a_measured_mean_and_a_measured_response_is_phy
     measured response outside the experiment's default list (heap_spread_m) went to the run-quality
     table, with no mean over seeds beside its measurement."""
     study, base = synthetic(tmp_path, write_study)
-    (tmp_path / "meas.csv").write_text(MEASURED + "repose,1,heap_spread_m,0.031\nrepose,2,heap_spread_m,0.029\n")
+    (tmp_path / "meas.csv").write_text(MEASURED + "repose,1,heap_spread_m,0.031\nrepose,2,heap_spread_m,0.029\n"
+                                       "repose,1,repose_angle_sd_deg,9\nrepose,2,repose_angle_sd_deg,8\n")
     study.write_text(study.read_text() + "\n[targets]\nheap_height_m = 0.05\n")
     data = gather(load_study(study), base)
     assert "heap_spread_m" in data.physical and "heap_spread_m" not in data.quality
+    # A measured spread stays with the seeds' table, once.
+    assert "repose_angle_sd_deg" not in data.physical
+    assert list(data.seeds(data.groups[0]).columns).count("repose_angle_sd_deg") == 1
     group = next(g for g in data.groups if g.measured)
     table = data.summary_table(group)
     cols = {h: i for i, h in enumerate(table.headers)}

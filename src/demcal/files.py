@@ -152,9 +152,10 @@ def check_out_dir(out_dir: Path) -> None:
     misspelt path above it is refused, not created)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemcalError(f"--out {out_dir} exists and is not a directory")
-    if out_dir.parent.exists() and not out_dir.parent.is_dir():
-        raise DemcalError(f"--out {out_dir}: {out_dir.parent} is a file, not a folder")
     if not out_dir.parent.is_dir():
+        there = next((p for p in out_dir.parents if p.exists()), None)
+        if there is not None and not there.is_dir():
+            raise DemcalError(f"--out {out_dir}: {there} is a file, not a folder")
         raise DemcalError(f"--out {out_dir}: no folder {out_dir.parent}; create it first")
 
 

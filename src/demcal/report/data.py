@@ -203,8 +203,10 @@ class ReportData:
         if self.comparison is None:
             return None
         t = self.comparison
-        # One design point (a study without a design): its index 0 tells nothing apart.
-        t = t.drop(columns=[c for c in ("point_index", "model_version") if c in t and t[c].nunique() <= 1])
+        # One design point (a study without a design): its index 0 tells nothing apart. Judged on the
+        # study's runs, not the comparison, which may hold one point of several.
+        t = t.drop(columns=[c for c in ("point_index", "model_version")
+                            if c in t and (self.results[c] if c in self.results else t[c]).nunique() <= 1])
         names = {"point_index": "design point", "model_version": "model version", "sim_mean": "simulated mean",
                  "sim_sd": "simulated sd (seeds)", "sim_se": "simulated standard error (seeds)", "sim_n": "seeds",
                  "meas_mean": "measured mean", "meas_sd": "measured sd", "meas_se": "measured standard error",
@@ -268,10 +270,11 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     # A measured response is one the reader asks for, whatever the experiment's default list.
     asked = [*PHYSICAL.get(study.experiment, tuple(experiment.responses)),
              *([] if comparison is None else comparison["response"].unique())]
-    physical = [r for r in dict.fromkeys(asked) if r in results]
     spread = SPREAD.get(study.experiment)
     if spread and spread[0] not in results:
         spread = None
+    # The spread goes with the seeds' table, measured or not: not a second time among the responses.
+    physical = [r for r in dict.fromkeys(asked) if r in results and (not spread or r != spread[0])]
     quality = [r for r in experiment.responses
                if r in results and r not in physical and (not spread or r != spread[0])]
     groups = _groups(study, results, comparison)
