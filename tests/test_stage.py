@@ -465,7 +465,7 @@ def test_two_stages_of_one_name_on_one_study_do_not_overwrite_each_other(tmp_pat
         run(other, tmp_path)
 
 
-@pytest.mark.parametrize("name", ["../../../escaped", "a b/c", "diagnosis", "slurm", "4b720e38ab963fa2"])
+@pytest.mark.parametrize("name", ["../../../escaped", "a b/c", "diagnosis", "slurm", "results.csv", "4b720e38ab963fa2"])
 def test_a_stage_name_that_is_no_folder_of_the_studys_runs_is_refused(tmp_path: Path, name: str) -> None:
     # "../../../escaped" had written its results.csv outside the runs folder, even in a dry run;
     # "diagnosis" had taken the study's diagnosis folder.

@@ -43,6 +43,7 @@ import dataclasses
 import itertools
 import json
 import math
+import re
 import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -57,8 +58,6 @@ from demcal.calibration.evaluator import Evaluator
 from demcal.core.design import resolve_generators
 from demcal.core.schema import (
     MAX_NAME_LENGTH,
-    RUN_ID_RE,
-    STUDY_FOLDERS,
     STUDY_NAME_RE,
     Field,
     check_section,
@@ -72,8 +71,15 @@ from demcal.engine.binary import Engine
 from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.execution.backends import Backend
+from demcal.execution.rundir import ID_LENGTH
 from demcal.experiments import load_study
 from demcal.files import atomic_write, json_ready, read_csv_table
+
+# What demcal itself keeps in runs/<study>/ beside the run folders (named by ID_LENGTH hex digits), which a
+# stage's folder runs/<study>/<stage>/ must not take.
+STUDY_ENTRIES = frozenset({"diagnosis", "simulations", "slurm", "report", "scenarios", "results.csv",
+                           "comparison.csv", "simulations.csv", "ladder.csv", "ladder.png", "study.toml", "README.md"})
+RUN_ID_RE = re.compile(f"[0-9a-f]{{{ID_LENGTH}}}")
 
 STEPS = ("screen", "bracket", "steepest", "response_surface", "optimise", "validate")
 NEEDS = {"steepest": "screen", "optimise": "response_surface", "validate": "optimise"}
@@ -238,12 +244,12 @@ def load_stage(path: str | Path) -> StageConfig:
         uses.append(Uses(path.parent / u["stage"], u["make"]))
     name = vals["name"] or path.stem
     # The stage's folder is runs/<study>/<name>/: one folder of that runs folder, none of demcal's own.
-    if not STUDY_NAME_RE.fullmatch(name) or len(name) > MAX_NAME_LENGTH or name in STUDY_FOLDERS \
+    if not STUDY_NAME_RE.fullmatch(name) or len(name) > MAX_NAME_LENGTH or name in STUDY_ENTRIES \
             or RUN_ID_RE.fullmatch(name):
         raise DemcalError(f"{path} [stage] name: {quote(name)} is no name for the stage's folder "
                           f"runs/{study.name}/<name>/: use letters, digits, '_', '-', '.' (starting with a letter or "
-                          f"digit, at most {MAX_NAME_LENGTH}), not one of demcal's own folders there "
-                          f"({', '.join(sorted(STUDY_FOLDERS))}) nor 16 hex digits (a run folder's name)"
+                          f"digit, at most {MAX_NAME_LENGTH}), not one of demcal's own entries there "
+                          f"({', '.join(sorted(STUDY_ENTRIES))}) nor {ID_LENGTH} hex digits (a run folder's name)"
                           + ("" if vals["name"] else "; it is the stage file's stem unless [stage] name gives one"))
     cfg = StageConfig(path=path, name=name, study_path=study_path, response=vals["response"],
                       target=target, factors=factors, steps=list(names), seeds=seeds, options=options, uses=uses)

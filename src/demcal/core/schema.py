@@ -24,10 +24,6 @@ from demcal.files import read_text_file
 # alone would let a final newline through) and keep it well below the file-system limit of 255 bytes.
 STUDY_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 MAX_NAME_LENGTH = 100
-# The folders demcal itself keeps beside the run folders in runs/<study>/, which a stage's folder
-# (runs/<study>/<stage>/) must not take; a run folder's name is 16 hex digits.
-STUDY_FOLDERS = frozenset({"diagnosis", "simulations", "slurm", "report", "scenarios", "rungs"})
-RUN_ID_RE = re.compile(r"[0-9a-f]{16}")
 MAX_SEEDS = 1000
 # Runs of one study at most: design points x condition series x seeds, checked before they are expanded.
 MAX_RUNS = 100_000
