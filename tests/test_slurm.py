@@ -873,3 +873,9 @@ def test_a_task_held_in_the_queue_is_named_once_with_what_lets_it_run(monkeypatc
     assert lines == ["Slurm array 17: 1 task(s) pending for reason JobHeldUser, which waits on someone: "
                      "`scontrol release 17` lets them run; demcal keeps waiting"]
     assert "scancel 17" in slurm.pending_note("17", "PartitionTimeLimit", 3)
+    assert "an administrator must release" in slurm.pending_note("17", "JobHeldAdmin", 1)
+    # Limits on what others run clear as they finish; one the task exceeds itself does not.
+    for reason in ("QOSMaxJobsPerUserLimit", "AssocGrpCpuLimit", "QOSGrpCpuLimit", "Dependency", "Reservation"):
+        assert slurm.routine_pending(reason), reason
+    for reason in ("JobHeldUser", "PartitionTimeLimit", "QOSMaxWallDurationPerJobLimit", "BadConstraints"):
+        assert not slurm.routine_pending(reason), reason

@@ -539,9 +539,17 @@ TRANSIENT_STATES = frozenset({"NODE_FAIL", "BOOT_FAIL", "PREEMPTED", "REVOKED"})
 # Tasks Slurm ended at a limit of their resources (or an administrator's scancel): not tried again
 # without --retry-failed, whatever the engine's end looked like from inside the task.
 LIMIT_STATES = frozenset({"OUT_OF_MEMORY", "TIMEOUT", "DEADLINE", "CANCELLED"})
-# Pending reasons of a queue at work. Any other (a hold, a limit the task exceeds, a partition down)
-# waits on a person, for ever if no one acts: the watcher names it once instead of waiting in silence.
-ROUTINE_PENDING = frozenset({"", "None", "Priority", "Resources", "JobArrayTaskLimit", "BeginTime"})
+# Pending reasons of a queue at work: the task runs once others finish (a user's or a group's limit on
+# running jobs or CPUs, a dependency, a reservation, nodes down for a while). Any other (a hold, a limit
+# the task itself exceeds, per job; a partition down) waits on a person, for ever if no one acts: the
+# watcher names it once instead of waiting in silence.
+ROUTINE_PENDING = frozenset({"", "None", "Priority", "Resources", "JobArrayTaskLimit", "BeginTime", "Dependency",
+                             "Reservation", "ReqNodeNotAvail", "NodeDown"})
+
+
+def routine_pending(reason: str) -> bool:
+    """Whether a pending task's Slurm reason (`ROUTINE_PENDING`) clears as other jobs finish."""
+    return reason in ROUTINE_PENDING or "PerUser" in reason or "Grp" in reason or reason.startswith("Priority")
 # Seconds a watching client rides out a Slurm that stopped answering (a controller restart).
 UNREACHABLE_PATIENCE_S = 600.0
 # Seconds a task waits for the folder's claim, which the submitter holds until the job ids are recorded.
@@ -732,7 +740,7 @@ class SlurmBackend:
                 if st is not None and st.alive:
                     if st.state == "RUNNING":
                         running.append(left[key].run)
-                    elif st.state == "PENDING" and st.reason not in ROUTINE_PENDING:
+                    elif st.state == "PENDING" and not routine_pending(st.reason):
                         stuck[array, st.reason] = stuck.get((array, st.reason), 0) + 1
                     continue
                 job = left.pop(key)
@@ -750,7 +758,9 @@ class SlurmBackend:
 def pending_note(job_id: str, reason: str, n_tasks: int) -> str:
     """The watcher's one line on `n_tasks` tasks of array `job_id` that Slurm keeps pending for a
     `reason` outside ROUTINE_PENDING, with what lets them run."""
-    if reason.startswith("JobHeld"):
+    if reason == "JobHeldAdmin":
+        act = f"an administrator must release them (`scontrol release {job_id}`), or cancel with `scancel {job_id}`"
+    elif reason.startswith("JobHeld"):
         act = f"`scontrol release {job_id}` lets them run"
     else:
         act = ("`scontrol show job " + job_id + "` says more; if no one can lift it, cancel with `scancel "
