@@ -14,7 +14,7 @@ import pytest
 from scipy import stats
 
 from demcal.diagnosis import power
-from demcal.diagnosis.fitting import likelihood_ratio_test
+from demcal.diagnosis.fitting import calibrate, likelihood_ratio_test
 from demcal.diagnosis.search import all_noise, surrogate
 from demcal.diagnosis.settings import read_settings
 from demcal.diagnosis.simulations import data_points, label, seeds_for
@@ -46,7 +46,7 @@ def world():
     return study, settings, settings.candidates["cohesion"]
 
 
-def design(world, rng: np.random.Generator, scale: float = 1.0) -> pd.DataFrame:
+def design(world, rng: np.random.Generator, scale: float = 1.0, law=law) -> pd.DataFrame:
     study, settings, effect = world
     rows, run = [], 0
     for lbl, point in data_points(settings, study, [effect]):
@@ -260,3 +260,34 @@ def test_the_power_counts_only_the_tests_the_verdict_makes():
     untested = power.power_table(base, cands, obs, {RF: 0.3}, 0.05, 2, tested=[])
     assert tested["focused_power"].notna().all() and untested["focused_power"].isna().all()
     assert (untested["global_power"] > tested["global_power"]).all()
+
+
+def uniform_law(params: dict, segments: float, response: str) -> float:
+    """Cohesion raising every heap alike, as rolling friction does: the base model absorbs it wholly
+    while the rolling friction stays inside its range."""
+    rf, ced = params.get(RF, 0.3), params.get(CED, 0.0) / 6e4
+    if response == "repose_angle_deg":
+        return 20 + 20 * rf + 1.6 * ced
+    return 0.02 + 0.01 * rf + 0.0008 * ced
+
+
+def test_an_effect_the_base_model_absorbed_is_not_promised_to_be_seen(world):
+    """Measurements made with cohesion 6e4 (rolling friction 0.42) that the base model fits exactly, at
+    a rolling friction of 0.495. Sized on top of that calibration, cohesion 6e4 had needed 0.575, beyond
+    the range, and the analysis promised to see it with probability 0.72 (0.67 by the lower bound): a fit
+    within noise read as ruling out the effect that was there. Sized where the candidate calibrated with
+    it puts the rolling friction, it cannot be seen at all."""
+    study, settings, _ = world
+    world3 = (study, dataclasses.replace(settings, candidate_seeds=[1, 2, 3]), world[2])
+    base, cand = surrogates(world3, design(world3, np.random.default_rng(1), scale=0.3, law=uniform_law))
+    rows = [{"segments": float(seg), "response": r, "meas_mean": uniform_law({RF: 0.42, CED: 6e4}, seg, r),
+             "meas_sd": sd, "meas_se": sd / math.sqrt(10), "meas_n": 10}
+            for seg in study.conditions["segments"] for r, sd in NOISE.items()]
+    obs = pd.DataFrame(rows)
+    cal = calibrate(base, obs)
+    assert cal.values[RF] > 0.48 and cal.chi2 < 1
+    cands = {"cohesion": (cand, {CED: 0.0}, True)}
+    on_top = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof).set_index("value")
+    profiled = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof, refit=(obs, None)).set_index("value")
+    assert on_top.loc[6e4, "power_at_least"] > 0.5
+    assert profiled["power"].max() < 0.05

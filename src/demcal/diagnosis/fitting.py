@@ -264,16 +264,19 @@ def pooled_noise_df(surrogate: Surrogate, obs: pd.DataFrame, share: np.ndarray) 
     return float(weight.sum() ** 2 / np.sum(weight[finite] ** 2 / terms.block_df[finite]))
 
 
-def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None) -> Calibration:
+def calibrate(surrogate: Surrogate, obs: pd.DataFrame, priors: Priors | None = None,
+              fixed: Mapping[str, float] | None = None) -> Calibration:
     """The parameters inside their ranges that maximise the likelihood of the observations `obs`
     (rows: the surrogate's condition columns, response, meas_mean, meas_se, optionally meas_n): the
     Student-t deviance of the residuals (module text) plus the log of each residual's variance, which
     keeps a model from buying a small chi2 with an uncertain surrogate.
     `priors`: parameters measured apart (path -> mean, standard error; SI), each one observation more
-    of its parameter: a term of chi2 and a degree of freedom."""
+    of its parameter: a term of chi2 and a degree of freedom. `fixed`: parameters held at a value
+    (the others fitted around it; they still count in `k`)."""
     names = list(surrogate.parameters)
-    lo = np.array([surrogate.parameters[n][0] for n in names])
-    hi = np.array([surrogate.parameters[n][1] for n in names])
+    held = dict(fixed or {})
+    lo = np.array([held.get(n, surrogate.parameters[n][0]) for n in names], dtype=float)
+    hi = np.array([held.get(n, surrogate.parameters[n][1]) for n in names], dtype=float)
     terms = _Terms(surrogate, obs, priors)
 
     def objective(u: np.ndarray) -> float:

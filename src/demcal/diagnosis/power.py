@@ -45,7 +45,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from demcal.diagnosis.fitting import misfit_weights, pooled_noise_df, predictor, row_keys
+from demcal.diagnosis.fitting import Priors, calibrate, misfit_weights, pooled_noise_df, predictor, row_keys
 from demcal.diagnosis.misfit import test_levels
 from demcal.diagnosis.surrogate import Surrogate, basis
 
@@ -206,12 +206,20 @@ def _one_sided_sf(level: float, shift: float, noise_df: float) -> float:
 
 def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mapping[str, float], bool]],
                 obs: pd.DataFrame, theta: Mapping[str, float], alpha: float, dof: int,
-                steps: int = STEPS, tested: Collection[str] | None = None) -> pd.DataFrame:
+                steps: int = STEPS, tested: Collection[str] | None = None,
+                refit: tuple[pd.DataFrame, Priors | None] | None = None) -> pd.DataFrame:
     """Detection power over each candidate's range (`COLUMNS`, one row per value tried). `candidates`:
     name -> (its surrogate, its parameters' absent values, one-sided); a candidate whose surrogate adds
     no parameter is a switch, tried once. Each parameter is varied alone, the others absent. `tested`:
     the candidates whose likelihood-ratio test the verdict makes (`candidates.tested`; default every
-    one that adds a parameter): the focused test's Bonferroni count, and no focused power for the others."""
+    one that adds a parameter): the focused test's Bonferroni count, and no focused power for the others.
+
+    The base parameters of the world an effect is sized in: `theta` (the truth, where it is known), or,
+    given `refit` (the observations and priors), at each value tried those of the candidate calibrated
+    to the observations with its effect held there. Taking the base model's own calibration instead
+    sizes the effect in a world the measurements rule out: where the effect is present, that calibration
+    has absorbed it (a rolling friction pushed towards its range end), the effect on top of it cannot be
+    absorbed again, and a fit within noise read as ruling out the very effect that was there."""
     names = [n for n, (sur, _, _) in candidates.items() if len(sur.parameters) > len(base.parameters)]
     focus = set(names if tested is None else tested)
     tests = len(focus)
@@ -221,7 +229,12 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
         trials = [(None, math.nan, math.nan)] if not added else [
             (p, float(v), absent[p]) for p in added for v in _values(sur.parameters[p], absent[p], steps)]
         for path, value, off in trials:
-            size = noncentrality(base, sur, obs, theta, {path: value} if path else {}, absent)
+            here = dict(theta)
+            if refit is not None:
+                held = {**{p: absent[p] for p in added}, **({path: value} if path else {})}
+                fitted = calibrate(sur, refit[0], refit[1], fixed=held).values
+                here.update({p: fitted[p] for p in base.parameters})
+            size = noncentrality(base, sur, obs, here, {path: value} if path else {}, absent)
             rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,

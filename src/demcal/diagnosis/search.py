@@ -518,15 +518,17 @@ def detection_at(found: Search, settings: Settings, study: Study, effect: str, v
 def detection(found: Search, settings: Settings, study: Study, theta: Mapping[str, float] | None = None,
               factors: Sequence[float] = (1.0,)) -> pd.DataFrame:
     """How likely these measurements were to show each judged candidate, over its range
-    (`power.power_table`), with the truth taken at the current calibration (or at `theta`); once per
-    factor of `factors`, as if each condition had been measured that many times as often
+    (`power.power_table`), with the truth's base parameters at `theta` where it is known (a scenario),
+    else, at each effect size, where the candidate calibrated to these measurements with that effect puts
+    them; once per factor of `factors`, as if each condition had been measured that many times as often
     (`more_replicates`), in the column `replicates_factor`."""
     cands = {name: (found.surrogates[name], settings.candidates[name].off_values(study), s.one_sided)
              for name, s in found.scored.items()}
     cal = found.current.calibration
+    refit = None if theta is not None else (found.observations, found.priors or None)
     return pd.concat([power.power_table(found.surrogates[found.current_label], cands,
                                         more_replicates(found.observations, k), dict(theta or cal.values),
-                                        settings.alpha, cal.dof, tested=cand.tested(found.candidates))
+                                        settings.alpha, cal.dof, tested=cand.tested(found.candidates), refit=refit)
                       .assign(replicates_factor=float(k))
                       for k in factors], ignore_index=True)
 
