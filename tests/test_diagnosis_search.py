@@ -362,7 +362,8 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     def table(second_aicc: float) -> pd.DataFrame:
         return pd.DataFrame({"effect": ["a", "b"], "clears": [True, False], "aicc": [10.0, second_aicc],
                              "delta_aicc": [-17.0, second_aicc - 27.0], "held_out_rmse_z": [1.0, 1.5],
-                             "excess_explained": [1.0, 0.9], "lr_p": [1e-6, 1e-5], "k": [2, 2]})
+                             "excess_explained": [1.0, 0.9], "lr_p": [1e-6, 1e-5], "k": [2, 2],
+                             "chi2": [3.0, 5.0], "dof": [6, 6], "p_value": [0.8, 0.54]})
 
     far = cand.verdict(base, table(13.0), ["segments"], 0.05, ["lift_speed"], None, best)
     assert (far.status, far.effect) == ("effect", "a")
@@ -389,10 +390,15 @@ def test_a_winner_must_be_clear_of_a_close_runner_up_even_one_that_fails_the_thr
     assert "conditions.sphere_radius = 0.00207 where the study states 0.00215 (-3.7%)" in sample.reason
     assert sample.reason.endswith("if they are as the study states, the missing effect is not in the library")
     # Another candidate that clears the thresholds is named as next in line instead.
-    both = table(13.0).assign(clears=True)
+    both = table(13.0).assign(clears=True, chi2=[3.0, 4.0], dof=[6, 6], p_value=[0.8, 0.68])
     beside = cand.verdict(base, both, ["segments"], 0.05, ["lift_speed"], None, best, asks)
     assert beside.reason.endswith("if they are as the study states, the best of the other candidates is b (delta "
-                                  "AICc -14, clearing the thresholds too)")
+                                  "AICc -14, clearing the thresholds and fitting within noise)")
+    # Only if it fits within noise itself: one that still misfits had been named next in line.
+    misfits = both.assign(chi2=[3.0, 32.8], p_value=[0.8, 1e-5])
+    beyond = cand.verdict(base, misfits, ["segments"], 0.05, ["lift_speed"], None, best, asks)
+    assert beyond.reason.endswith("no other candidate fits within noise (the best, b, leaves chi2 32.8 on 6 dof): "
+                                  "the missing effect is not in the library")
     assert sample.details["explained_if"][0]["parameter"] == "conditions.sphere_radius"
     assert cand.verdict(base, table(13.0), ["segments"], 0.05, [], None, best,
                         asks.assign(measurable=False)).status == "effect"

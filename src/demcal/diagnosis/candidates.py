@@ -283,10 +283,19 @@ def verdict(current: Scored, table: pd.DataFrame, variables: Sequence[str], alph
                 # Were the samples as stated, another candidate that clears the thresholds is next in line;
                 # only where none does is the missing effect outside the library.
                 others = table[(table["effect"] != top["effect"]) & table["clears"].astype(bool)]
-                others = others[[not _measurable(asks, str(e)) for e in others["effect"]]]
-                then = (f"the best of the other candidates is {others.iloc[0]['effect']} (delta AICc "
-                        f"{others.iloc[0]['delta_aicc']:.3g}, clearing the thresholds too)" if len(others) else
-                        "the missing effect is not in the library")
+                # A boolean array, not a list: an empty list would select no columns instead of no rows.
+                others = others[np.array([not _measurable(asks, str(e)) for e in others["effect"]], dtype=bool)]
+                # Next in line only if it fits within noise itself: one that still misfits explains nothing.
+                fitting = others[others["p_value"].astype(float) >= alpha]
+                if len(fitting):
+                    then = (f"the best of the other candidates is {fitting.iloc[0]['effect']} (delta AICc "
+                            f"{fitting.iloc[0]['delta_aicc']:.3g}, clearing the thresholds and fitting within noise)")
+                elif len(others):
+                    o = others.iloc[0]
+                    then = (f"no other candidate fits within noise (the best, {o['effect']}, leaves chi2 "
+                            f"{float(o['chi2']):.3g} on {int(o['dof'])} dof): the missing effect is not in the library")
+                else:
+                    then = "the missing effect is not in the library"
                 return Verdict("unexplained", None, str(top["effect"]), suggest,
                                f"unexplained discrepancy unless the samples differ from the study: "
                                f"{top['effect']} removes it (delta AICc {top['delta_aicc']:.3g}, chi2 "
