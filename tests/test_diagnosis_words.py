@@ -396,6 +396,10 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     page = html.unescape(write_page(STUDY, base, other).read_text())
     assert "This page diagnoses model version" not in page
     assert "The rungs were calibrated on different measurements" in page
+    # The model version's effect was chosen on the first measurements: said in the summary and on the page.
+    summary = (base / "diagnosis" / "summary.md").read_text()
+    assert "**Model version:** cohesion was added on other measurements" in summary
+    assert "<b>Model version:</b> cohesion was added on other measurements" in page
     # Asked for all.csv, the page is of m.csv, which the last diagnose judged: it had named all.csv.
     page = html.unescape(write_page(STUDY, base, meas).read_text())
     assert "measurements m.csv;" in page and "other measurements\nthan all.csv</b>: of m.csv" in page

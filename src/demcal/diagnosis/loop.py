@@ -185,10 +185,11 @@ def read_simulations(root: Path, study: Study, responses: Sequence[str] = ()) ->
 
 def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, min_delta_aicc: float,
                  detect: pd.DataFrame, options: Sequence[str] = (), alpha: float = 0.05,
-                 measurements: str = "") -> dict[str, Path]:
+                 measurements: str = "", inherited: str = "") -> dict[str, Path]:
     """The diagnosis folder's files (module text) and its plot; `detect` is `search.detection`, `options`
     those of `summary_text`, `alpha` the misfit tests' level, `measurements` the fingerprint of the
-    measurements judged (`ladder.fingerprint`)."""
+    measurements judged (`ladder.fingerprint`), `inherited` a note that the model version's effects
+    were added on other measurements (`inherited_words`)."""
     folder.mkdir(parents=True, exist_ok=True)
     limits = power.thresholds(detect)
     words = power.describe(limits, deterministic=study.spec.deterministic) if len(limits) else []
@@ -216,6 +217,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
     notes["recorded"] = sims.attrs.get("recorded_note", "")
+    notes["inherited"] = inherited
     notes["rules"] = rules_words(min_delta_aicc)  # for the page, as summary.md words them
     # The command to run next, on the page as in summary.md; none on measurements in the wrong units.
     notes["next"] = "" if units else " ".join(next_step(v, study, options)).strip()
@@ -346,6 +348,8 @@ def summary_text(found: Search, study: Study, reach: pd.DataFrame, runs: int, de
     if notes.get("recorded"):
         lines += [f"{'**Simulations:** ' if notes['recorded'].startswith('warning') else 'Note: '}"
                   f"{notes['recorded']}.", ""]
+    if notes.get("inherited"):
+        lines += [f"**Model version:** {notes['inherited']}.", ""]
     if units:
         lines += [f"**Check the units first:** {units}. The verdict below reads the measurements as given: until "
                   "their units are right it is no verdict on the model, and no series or effect is worth adding "
@@ -650,7 +654,8 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     found = search(settings, study, obs, sims, current)
     paths = write_search(found, study, sims, base / "diagnosis", settings.min_delta_aicc,
                          detection(found, settings, study, factors=power.REPLICATES_FACTORS), options,
-                         settings.alpha, lad.fingerprint(summary))
+                         settings.alpha, lad.fingerprint(summary),
+                         inherited_words(lad.read_ladder(base), found.current_label, lad.fingerprint(summary)))
     cur = found.current.calibration
     atomic_write(_rung_file(base, found.current_label), cur.residuals.to_csv(index=False))
     row = lad.rung_row(len(current), found.current_label, [e.name for e in current], cur,
@@ -661,6 +666,20 @@ def run_diagnosis(study: Study, base: Path, engine: Engine | None, backend: Back
     if not lad.same_measurements(lad.read_ladder(base), row):
         _draw_ladder(base, lad.write_rung(base, row), cur.residuals, study)
     return found, paths
+
+
+def inherited_words(ladder: pd.DataFrame, model: str, measurements: str) -> str:
+    """Where the model version's effects were added on other measurements (the fingerprints of its rungs
+    below it in `ladder`), the note that says so; else ''."""
+    if model == BASE or not len(ladder) or "measurements" not in ladder:
+        return ""
+    below = ladder[(ladder["model"] != model) & ladder["measurements"].notna()]
+    other = below[below["measurements"].astype(str) != measurements]
+    if not len(other):
+        return ""
+    return (f"{model} was added on other measurements (the ladder's rung(s) {', '.join(map(str, other['model']))} "
+            "have another fingerprint): its effects were chosen on those, and these are judged with them in the "
+            "model; to judge these from the base model, remove diagnosis/model.json from the runs folder")
 
 
 def _draw_ladder(base: Path, ladder: pd.DataFrame, last: pd.DataFrame, study: Study) -> None:

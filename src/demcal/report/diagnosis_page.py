@@ -27,7 +27,7 @@ TEMPLATE = "diagnosis.html.j2"
 # The columns of candidates.csv the page's candidate table shows (the rest: below it, or in other sections).
 # The notes of verdict.json the page shows (`loop.summary_notes`, and `next`).
 NOTES = ("held_out", "units", "not_named", "none_scored", "trend", "too_good", "unreachable_beside_fit", "next",
-         "recorded", "rules")
+         "recorded", "inherited", "rules")
 CANDIDATE_SCORES = ["rank", "effect", "delta_aicc", "held_out_rmse_z", "held_out_gain", "held_out_gain_se",
                     "excess_explained", "chi2", "dof", "p_value", "clears"]
 
