@@ -608,3 +608,15 @@ def test_a_warning_of_the_measurements_is_said_once_on_the_console_and_again_in_
     assert capsys.readouterr().err.count(f"lab.csv line {first + 1} value:") == 1
     summary = (tmp_path / "runs" / "heap-size" / "diagnosis" / "summary.md").read_text()
     assert f"lab.csv line {first + 1} value:" in summary
+
+
+def test_add_effect_top_beside_a_fit_within_noise_says_so(tmp_path, capsys):
+    # It had added the first-ranked candidate to a negative control without a word.
+    scen = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+    rec = scen / "recorded"
+    common = [str(scen / "heap-size.toml"), "--simulations", str(rec / "heap-size-simulations.csv"),
+              "--runs-dir", str(tmp_path / "runs"), "--measurements", str(rec / "negative-control-measurements.csv")]
+    assert main(["diagnose", *common, "--no-run"]) == 0
+    assert "**Verdict: fits.**" in capsys.readouterr().out
+    assert main(["add-effect", *common, "top", "--no-confirm"]) == 0
+    assert "note: the last diagnosis found no misfit (fits within noise):" in capsys.readouterr().out

@@ -732,8 +732,9 @@ def _last_verdict(study: Study, base: Path, summary: pd.DataFrame, which: str) -
     return verdict
 
 
-def _ranked_first(study: Study, base: Path, summary: pd.DataFrame) -> str:
-    _last_verdict(study, base, summary, TOP)
+def _ranked_first(study: Study, base: Path, summary: pd.DataFrame) -> tuple[str, dict[str, Any]]:
+    """The candidate the last diagnosis ranked first, and that diagnosis's verdict."""
+    verdict = _last_verdict(study, base, summary, TOP)
     path = base / "diagnosis" / "candidates.csv"
     if not path.exists():
         raise DemcalError(f"add-effect top: {path} not found; run `demcal diagnose {study.path} --runs-dir "
@@ -742,7 +743,7 @@ def _ranked_first(study: Study, base: Path, summary: pd.DataFrame) -> str:
     if table.empty:
         raise DemcalError(f"add-effect top: {path} ranks no candidate (none could be judged: summary.md says "
                           "why); name an effect")
-    return str(table.iloc[0]["effect"])
+    return str(table.iloc[0]["effect"]), verdict
 
 
 def _named_winner(study: Study, base: Path, summary: pd.DataFrame) -> str:
@@ -767,10 +768,15 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
     summary = summarised(meas)
     settings = settings_for(study, summary)
     current = current_effects(settings, study, base)
+    # Adding the first-ranked candidate beside a fit within noise is the user's call, said as such.
+    unasked = ""
     if name == BEST:
         name = _named_winner(study, base, summary)
     elif name == TOP:
-        name = _ranked_first(study, base, summary)
+        name, verdict = _ranked_first(study, base, summary)
+        if verdict.get("status") == "fits":
+            unasked = (f"the last diagnosis found no misfit (fits within noise): {name}, ranked first, is added all "
+                       "the same, and what it buys is within what chance gives")
     if name in {e.name for e in current}:
         raise DemcalError(f"add-effect: {name} is already in the model ({label(current)})")
     if name not in settings.candidates:
@@ -826,6 +832,8 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
             f"{before.current.calibration.dof}), {held_out}")
     if confirmed:
         text += f"; live engine runs at these values: {confirmation_words(confirmed, settings.alpha)}"
+    if unasked:
+        text += f"\nnote: {unasked}"
     effect = settings.candidates[name]
     off = effect.off_values(study)
     absent = absent_words(effect, off, cal.values, cal.chi2, before.current.calibration.chi2)
