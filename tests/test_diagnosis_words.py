@@ -184,7 +184,10 @@ def test_an_added_effect_at_its_absent_value_that_fits_worse_is_noted():
     note = absent_words(effect, {path: 0.05}, {path: 0.0502}, 5.28, 4.34)
     assert note.startswith("seed_rolling calibrates to where it is absent (contacts.seed-seed.rolling_friction = "
                            "0.0502) and fits worse than the model without it (chi2 5.28 against 4.34)")
-    assert absent_words(effect, {path: 0.05}, {path: 0.3}, 5.28, 4.34) == ""  # found a value of its own
+    # A value of its own and a worse fit all the same (cohesion at 923 J/m3, 1.5 % of its range, had
+    # raised chi2 from 2.79 to 2.95 without a word): said too, without the absent-value clause.
+    assert absent_words(effect, {path: 0.05}, {path: 0.3}, 5.28, 4.34).startswith(
+        "seed_rolling fits worse than the model without it (chi2 5.28 against 4.34)")
     assert absent_words(effect, {path: 0.05}, {path: 0.05}, 4.0, 4.34) == ""  # fits no worse
 
 

@@ -852,14 +852,19 @@ def add_effect(study: Study, base: Path, name: str, engine: Engine | None, backe
 
 def absent_words(effect: Effect, off: Mapping[str, float], values: Mapping[str, float], chi2: float,
                  chi2_without: float) -> str:
-    """A note where an added effect calibrates to where it is absent (within `fitting.EDGE` of its range) and fits
-    worse than the model without it: at its off value the model is the one below, so the worse fit is
-    its surrogate's (fitted where its own runs measured less), not the physics'; '' otherwise."""
+    """A note where an added effect fits worse than the model without it (a larger chi2), saying so where
+    it calibrates to where it is absent (within `fitting.EDGE` of its range): at its off value the model
+    is the one below, so the worse fit is its surrogate's (fitted where its own runs measured less), not
+    the physics'; '' otherwise."""
+    if not chi2 > chi2_without:
+        return ""
     at_off = [p for p, (low, high) in effect.parameters.items()
               if p in off and p in values and abs(values[p] - off[p]) <= EDGE * (high - low)]
-    if not at_off or not chi2 > chi2_without:
-        return ""
-    return (f"{effect.name} calibrates to where it is absent ({', '.join(f'{p} = {values[p]:.4g}' for p in at_off)}) "
-            f"and fits worse than the model without it (chi2 {chi2:.3g} against {chi2_without:.3g}): the "
-            "difference is its surrogate's, which rests on its own runs where they measured less (see "
-            "surrogates.csv), not the physics'; the effect adds nothing these measurements can see")
+    where = (f"calibrates to where it is absent ({', '.join(f'{p} = {values[p]:.4g}' for p in at_off)}) and "
+             if at_off else "")
+    # The likelihood weighs each residual's variance too, so an added effect can buy a likelier fit with
+    # a larger chi2: its surfaces are its own runs' fits, noisier where they measured less.
+    return (f"{effect.name} {where}fits worse than the model without it (chi2 {chi2:.3g} against "
+            f"{chi2_without:.3g}): the difference is its surrogate's, which rests on its own runs where they "
+            "measured less (see surrogates.csv), not the physics'; the effect adds nothing these measurements "
+            "can see")
