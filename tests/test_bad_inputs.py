@@ -320,7 +320,7 @@ MEASUREMENT_CASES = [
     meas("measurements-value-inf", MEAS + "repose,0.1,1,repose_angle_deg,inf\n", "line 2", "value"),
     meas("measurements-value-minus-inf", MEAS + "repose,0.1,1,repose_angle_deg,-inf\n", "line 2", "value"),
     meas("measurements-value-nan", MEAS + "repose,0.1,1,repose_angle_deg,nan\n", "line 2", "value"),
-    meas("measurements-value-empty", MEAS + "repose,0.1,1,repose_angle_deg,\n", "line 2", "value"),
+    meas("measurements-value-empty", MEAS + "repose,0.1,1,repose_angle_deg,\n", "is blank", "value"),
     meas("measurements-value-text-on-line-4",
          MEAS + "bending,0.1,1,repose_angle_deg,1\n\nrepose,0.1,1,repose_angle_deg,steep\n", "line 4", "value"),
     meas("measurements-condition-text", MEAS + "repose,fast,1,repose_angle_deg,39\n", "line 2", "lift_speed"),

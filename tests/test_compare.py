@@ -410,3 +410,16 @@ def test_a_count_too_large_for_a_float_is_refused_without_a_numpy_warning(tmp_pa
         warnings.simplefilter("error")  # a RuntimeWarning of inf % 1 had reached the user's terminal
         with pytest.raises(DemcalError, match=r"line 2 n: not a whole number >= 1 \('1e400'\)"):
             load_measurements(path, "repose", [], ["repose_angle_deg"])
+
+
+def test_a_blank_replicate_value_is_a_test_that_measured_nothing(tmp_path, capsys):
+    # The pools leave an angle blank where a heap had none; a lab file written so had been refused.
+    path = tmp_path / "m.csv"
+    path.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,38\nrepose,2,repose_angle_deg,\n"
+                    "repose,3,repose_angle_deg,40\n")
+    table = load_measurements(path, "repose", [], ["repose_angle_deg"])
+    assert list(table["value"]) == [38.0, 40.0]
+    assert "1 replicate row(s) without a value are left out" in capsys.readouterr().err
+    path.write_text("experiment,replicate,response,value\nrepose,1,repose_angle_deg,\n")
+    with pytest.raises(DemcalError, match="every value of experiment 'repose' is blank"):
+        load_measurements(path, "repose", [], ["repose_angle_deg"])

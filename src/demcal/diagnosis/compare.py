@@ -95,6 +95,12 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
         if response not in responses:
             raise DemcalError(f"{path} line {line} response: unknown response {response!r} "
                               f"(known: {', '.join(responses)})")
+    # A replicate left blank is a test that measured nothing there (a heap without a flank for an angle),
+    # as the scenario pools leave it: no value, and no row, rather than a refused file.
+    blank = (table["value"].astype(str).str.strip() == "") if not summary else pd.Series(False, index=table.index)
+    if blank.all():
+        raise DemcalError(f"{path}: every value of experiment {experiment!r} is blank")
+    table = table[~blank].copy()
     numeric = ["mean", "sd", "n"] if summary else ["value", "replicate"]
     for col in [*numeric, *[c for c in table.columns if c in conditions]]:
         values = pd.to_numeric(table[col], errors="coerce").to_numpy(dtype=float)
@@ -145,6 +151,9 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     table.attrs["source"] = str(path)
     table.attrs["form"] = "summary" if summary else "replicates"
     # Said once the file has passed its checks, so that a bad file gives its one error line alone.
+    if blank.any():
+        _warn(f"{path}: {int(blank.sum())} replicate row(s) without a value are left out, as tests that measured "
+              f"nothing there (first: line {blank.index[blank.to_numpy()][0]})", table, quiet)
     if len(others):
         _warn(f"{path}: {len(others)} row(s) of experiment {', '.join(repr(e) for e in dict.fromkeys(others))} "
               f"are left out: this study is experiment {experiment!r} (first: line {others.index[0]})", table, quiet)
