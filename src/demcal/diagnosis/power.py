@@ -3,12 +3,14 @@ effect with these measurements, as a function of the effect's size (docs/diagnos
 measurements could detect").
 
 For a value phi of a candidate's parameter, the effect's shift d over the measured rows is the
-candidate's surrogate at the current calibration theta and phi less the same where the effect is
-absent. Of it the base parameters absorb what they can: refitted to the shifted predictions, what is
-left has the size r' M r, with M the misfit metric of the measurements (`fitting.misfit_weights`:
-their noise and the base surrogate's); linearised, that is d' Q d, Q = M - M J (J' M J)^-1 J' M, J
-the base predictions' derivatives in its parameters. With exact surfaces it is the non-centrality
-lambda of the tests.
+candidate's surrogate at base parameters theta and phi less the same where the effect is absent;
+theta is the truth where it is known (a scenario), else where the candidate calibrated to the
+measurements with phi held puts the base parameters (`power_table`'s `refit`), a world with the
+effect that the measurements allow. Of it the base parameters absorb what they can: refitted to the
+shifted predictions, what is left has the size r' M r, with M the misfit metric of the measurements
+(`fitting.misfit_weights`: their noise and the base surrogate's); linearised, that is d' Q d,
+Q = M - M J (J' M J)^-1 J' M, J the base predictions' derivatives in its parameters. With exact
+surfaces it is the non-centrality lambda of the tests.
 
 The candidate's surfaces are fitted on a few runs, and their seed noise (covariance S of the shift's
 estimate) makes the shift look larger, and less like what the base absorbs, than it is: E[d' Q d] =
