@@ -144,9 +144,11 @@ def test_ctrl_c_cancels_the_array_and_leaves_its_runs_pending(cluster, engine, w
     os.killpg(proc.pid, signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     wait_for(lambda: all(st.finished for st in slurm.poll(job, 2).values()), limit=60)
-    wait_for(lambda: all(s.get("status") not in ("queued", "running") for s in statuses(runs / "stop").values()),
-             limit=30)
-    assert all(s.get("status") != "failed" for s in statuses(runs / "stop").values())
+    # A task that stopped its engine records itself pending. One that Slurm killed outright before it could
+    # (its KillWait passed, on a loaded machine) still says "running": whoever looks next settles it by the
+    # array's withdrawn mark, here `demcal status`. (Waiting 30 s for the folders alone had failed once so.)
+    assert main(["status", str(study), "--runs-dir", str(runs)]) == 0
+    assert all(s.get("status") not in ("queued", "running", "failed") for s in statuses(runs / "stop").values())
     assert main(slurm_run(study, runs)) == 0
     assert pd.read_csv(runs / "stop" / "results.csv")["status"].tolist() == ["done", "done"]
 
