@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -118,19 +118,14 @@ def current_results(study: Study, base: Path, responses: Sequence[str] = (),
     runs of that plan), and DemcalError when none of the plan's runs has finished but the listed ones had.
     Where the folders record no build, or several, results.csv is taken as it is."""
     listed = read_results(base, responses)
-    builds = set()
-    for rid in listed["run_id"]:
-        try:
-            data = RunDir(base / str(rid)).engine()
-        except DemcalError:
-            continue
-        builds.add((data.get("binary") or "liggghts", data["version"], data["mpi"]))
+    found = _builds(base / str(rid) for rid in listed["run_id"])
+    builds = {(version, mpi) for _, version, mpi in found}
     if len(builds) != 1:
         if len(builds) > 1 and warn is not None:
             warn(f"the runs of {base / 'results.csv'} were made with {len(builds)} LIGGGHTS builds or MPI counts: "
                  "they are taken as listed, not checked against the study's plan")
         return listed
-    binary, version, mpi = builds.pop()
+    (version, mpi), binary = builds.pop(), min(b for b, _, _ in found)
     table = results_table(study, plan(study, Engine(binary=binary, version=version, mpi=mpi), base.parent))
     for name in (r for r in responses if r in table.columns):
         table[name] = pd.to_numeric(table[name], errors="coerce")
@@ -369,19 +364,25 @@ def recorded_engine(study: Study, root: Path, mpi: int = 1) -> Engine | None:
     """The engine build the study's run folders were prepared with (their engine.txt), for planning run
     ids where LIGGGHTS is not installed (a cluster's login node): None when no folder records one with
     `mpi` ranks, or when they record several builds (which of them the study means is not known)."""
-    found = set()
-    for record in study_dir(study, root).glob("*/engine.txt"):
-        try:
-            data = RunDir(record.parent).engine()
-        except DemcalError:
-            continue  # a damaged record is the folder's own problem, named when it is run
-        if data["mpi"] == mpi:
-            found.add((data.get("binary") or "liggghts", data["version"]))
+    found = {(b, v) for b, v, m in _builds(p.parent for p in study_dir(study, root).glob("*/engine.txt")) if m == mpi}
     versions = {version for _, version in found}
     if len(versions) != 1:
         return None
     binary = sorted(b for b, v in found)[0]
     return Engine(binary=binary, version=versions.pop(), mpi=mpi)
+
+
+def _builds(folders: Iterable[Path]) -> set[tuple[str, str, int]]:
+    """The (binary, version line, MPI ranks) the run `folders` record in their engine.txt; a folder
+    without one, or with a damaged one (the folder's own problem, named when it is run), records none."""
+    out = set()
+    for folder in folders:
+        try:
+            data = RunDir(folder).engine()
+        except DemcalError:
+            continue
+        out.add((data.get("binary") or "liggghts", data["version"], data["mpi"]))
+    return out
 
 
 def study_status(study: Study, engine: Engine, root: Path) -> pd.DataFrame:
