@@ -63,6 +63,7 @@ from demcal.core.schema import (
     check_section,
     nearest,
     parameter_fields,
+    parameter_units,
     quote,
     read_toml,
 )
@@ -387,10 +388,6 @@ def stage_dir(stage_path: Path, root: Path) -> Path:
     return runner.study_dir(study, root) / name
 
 
-def _units(study: Study) -> dict[str, str]:
-    return {name: f.unit or "-" for name, f in parameter_fields(study.spec).items()}
-
-
 def inherited(cfg: StageConfig, study: Study, root: Path,
               missing_ok: bool = False) -> tuple[dict[str, float], list[str], list[str]]:
     """The values of earlier stages' calibration.csv that are parameters of this study and not factors
@@ -528,7 +525,7 @@ def run_stage(cfg: StageConfig, engine: Engine | None, root: Path, backend: Back
                          + (f" ({100 * (y - target) / target:+.1f}% from the target {target:g})" if target else "")
                          + _surface_words(summary["validation"]))
     final = _final(cfg, state)
-    units = _units(study)
+    units = parameter_units(study.spec)
     summary["calibration"] = final
     summary["engine_runs"] = len(ev.run_ids)
     summary["runs_run"] = ev.ran

@@ -251,3 +251,9 @@ def parameter_fields(experiment: Any) -> dict[str, Field]:
     out.update({f"physics.{k}": f for k, f in PHYSICS.items() if f.kind is not str})
     out.update({f"conditions.{k}": f for k, f in experiment.conditions.items() if f.kind is not str})
     return out
+
+
+def parameter_units(experiment: Any) -> dict[str, str]:
+    """The SI unit of every parameter path of `parameter_fields` ("-" where it has none), for the
+    tables, axes and files that name a parameter by its path."""
+    return {path: f.unit or "-" for path, f in parameter_fields(experiment).items()}

@@ -25,7 +25,7 @@ from scipy import stats
 
 from demcal.calibration.evaluator import Evaluator
 from demcal.core.samples import sample_stats
-from demcal.core.schema import did_you_mean, parameter_fields
+from demcal.core.schema import did_you_mean, parameter_fields, parameter_units
 from demcal.core.study import Study
 from demcal.diagnosis import ladder as lad
 from demcal.diagnosis import misfit, plots, power
@@ -213,7 +213,7 @@ def write_search(found: Search, study: Study, sims: pd.DataFrame, folder: Path, 
     after = found.scored[focus].calibration.residuals if focus else None
     plots.plot_residuals(cur.residuals, after, found.current_label, focus, study.varied_conditions,
                          paths["residuals.png"])
-    plots.plot_power(detect, paths["power.png"], {p: f.unit for p, f in parameter_fields(study.spec).items()})
+    plots.plot_power(detect, paths["power.png"], parameter_units(study.spec))
     units = _unit_suspects(reach, study)
     notes = summary_notes(found, study, reach)
     notes["recorded"] = sims.attrs.get("recorded_note", "")

@@ -29,7 +29,7 @@ from matplotlib.figure import Figure as MplFigure
 
 from demcal import __version__, doe
 from demcal.calibration.stage import stage_header
-from demcal.core.schema import parameter_fields
+from demcal.core.schema import parameter_fields, parameter_units
 from demcal.doe import plots
 from demcal.errors import DemcalError
 from demcal.execution.runner import default_runs_dir, read_results, study_dir
@@ -160,12 +160,9 @@ def parameter_rows(views: list[StageView]) -> pd.DataFrame:
 
 
 def _table(frame: pd.DataFrame, units: dict[str, str] | None = None) -> Table:
-    """A stage's table; `units`: the parameter paths' SI units (`_units`), which their names do not carry."""
+    """A stage's table; `units`: the parameter paths' SI units (`parameter_units`), which their names do
+    not carry."""
     return frame_table(frame, [c for c in frame.columns if c not in HIDDEN], units)
-
-
-def _units(view: StageView) -> dict[str, str]:
-    return {path: f.unit for path, f in parameter_fields(view.study.spec).items()}
 
 
 def _save(fig: MplFigure, path: Path) -> Path:
@@ -196,7 +193,8 @@ def path_figure(view: StageView, out: Path) -> Figure | None:
         if ladder[lead].max() > 10 * ladder[lead].min() > 0:
             ax.set_xscale("log")
         others = [c for c in (view.summary or {}).get("bracket", {}).get("box", {}) if c != lead]
-        ax.set_xlabel(header(lead, _units(view)) + (" (the other factors step with it)" if others else ""))
+        ax.set_xlabel(header(lead, parameter_units(view.study.spec))
+                      + (" (the other factors step with it)" if others else ""))
         caption = ("Ladder towards the target: the response at each level (every factor stepping together), "
                    "its extensions and refinements")
     if view.target is not None:
@@ -342,12 +340,13 @@ def _context(views: list[StageView], out: Path) -> dict[str, Any]:
         figures = [f for f in (effects_figure(v, out), path_figure(v, out)) if f is not None]
         figures += contour_figures(v, out)
         cost = {k: fmt(c) for k, c in v.cost.items()}
+        units = parameter_units(v.study.spec)
         stages.append({"name": v.title, "slug": v.slug, "file": v.file.name, "done": True,
                        "study": v.study.name,
                        "response": header(v.response), "target": fmt(v.target), "decisions": _decisions(v),
                        "figures": [image(f) for f in figures], "cost": cost,
                        "engine_runs": v.summary.get("engine_runs"),
-                       "tables": [{"title": title, "file": name, "table": _table(t, _units(v))}
+                       "tables": [{"title": title, "file": name, "table": _table(t, units)}
                                   for name, title, t in v.tables],
                        "folder": str(v.folder)})
     final = parameter_rows(views)
