@@ -288,6 +288,6 @@ def test_an_effect_the_base_model_absorbed_is_not_promised_to_be_seen(world):
     assert cal.values[RF] > 0.48 and cal.chi2 < 1
     cands = {"cohesion": (cand, {CED: 0.0}, True)}
     on_top = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof).set_index("value")
-    profiled = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof, refit=(obs, None)).set_index("value")
+    profiled = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof, refit=power.Refit(obs)).set_index("value")
     assert on_top.loc[6e4, "power_at_least"] > 0.5
     assert profiled["power"].max() < 0.05

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -206,10 +206,29 @@ def _one_sided_sf(level: float, shift: float, noise_df: float) -> float:
     return float(stats.nct.sf(stats.t.isf(level, noise_df), noise_df, shift))
 
 
+@dataclass
+class Refit:
+    """The world an effect is sized in where the truth is not known (`power_table`): the base parameters
+    of a candidate calibrated to the observations `obs` (and `priors`) with its effect held at a value.
+    Each calibration is kept, so the tables of several replicates factors, whose means are the same,
+    calibrate once."""
+
+    obs: pd.DataFrame
+    priors: Priors | None = None
+    kept: dict[tuple[str, tuple[tuple[str, float], ...]], dict[str, float]] = field(default_factory=dict)
+
+    def base_at(self, name: str, candidate: Surrogate, held: Mapping[str, float],
+                base: Surrogate) -> dict[str, float]:
+        key = (name, tuple(sorted(held.items())))
+        if key not in self.kept:
+            self.kept[key] = calibrate(candidate, self.obs, self.priors, fixed=held).values
+        return {p: self.kept[key][p] for p in base.parameters}
+
+
 def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mapping[str, float], bool]],
                 obs: pd.DataFrame, theta: Mapping[str, float], alpha: float, dof: int,
                 steps: int = STEPS, tested: Collection[str] | None = None,
-                refit: tuple[pd.DataFrame, Priors | None] | None = None) -> pd.DataFrame:
+                refit: Refit | None = None) -> pd.DataFrame:
     """Detection power over each candidate's range (`COLUMNS`, one row per value tried). `candidates`:
     name -> (its surrogate, its parameters' absent values, one-sided); a candidate whose surrogate adds
     no parameter is a switch, tried once. Each parameter is varied alone, the others absent. `tested`:
@@ -217,8 +236,8 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
     one that adds a parameter): the focused test's Bonferroni count, and no focused power for the others.
 
     The base parameters of the world an effect is sized in: `theta` (the truth, where it is known), or,
-    given `refit` (the observations and priors), at each value tried those of the candidate calibrated
-    to the observations with its effect held there. Taking the base model's own calibration instead
+    given `refit` (`Refit`), at each value tried those of the candidate calibrated to the observations
+    with its effect held there. Taking the base model's own calibration instead
     sizes the effect in a world the measurements rule out: where the effect is present, that calibration
     has absorbed it (a rolling friction pushed towards its range end), the effect on top of it cannot be
     absorbed again, and a fit within noise read as ruling out the very effect that was there."""
@@ -234,8 +253,7 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
             here = dict(theta)
             if refit is not None:
                 held = {**{p: absent[p] for p in added}, **({path: value} if path else {})}
-                fitted = calibrate(sur, refit[0], refit[1], fixed=held).values
-                here.update({p: fitted[p] for p in base.parameters})
+                here.update(refit.base_at(name, sur, held, base))
             size = noncentrality(base, sur, obs, here, {path: value} if path else {}, absent)
             rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,

@@ -525,7 +525,7 @@ def detection(found: Search, settings: Settings, study: Study, theta: Mapping[st
     cands = {name: (found.surrogates[name], settings.candidates[name].off_values(study), s.one_sided)
              for name, s in found.scored.items()}
     cal = found.current.calibration
-    refit = None if theta is not None else (found.observations, found.priors or None)
+    refit = None if theta is not None else power.Refit(found.observations, found.priors or None)
     return pd.concat([power.power_table(found.surrogates[found.current_label], cands,
                                         more_replicates(found.observations, k), dict(theta or cal.values),
                                         settings.alpha, cal.dof, tested=cand.tested(found.candidates), refit=refit)
