@@ -16,6 +16,7 @@ from demcal.cli.options import (
     json_argument,
     make_backend,
     mpi_ranks,
+    refuse_run_options,
     runs_dir,
     signals_as_interrupt,
     slurm_options,
@@ -155,11 +156,7 @@ def _engine_and_backend(args: argparse.Namespace, study: Study, root: Path,
     --engine must be there."""
     if not offline:
         return find_engine(args.engine, mpi_ranks(args, study)), make_backend(args, study, root)
-    unused = [*(["--backend slurm"] if args.backend != "local" else []), *slurm_options(args)]
-    if unused:
-        raise DemcalError(f"{', '.join(unused)}: nothing runs here (a recorded table, or no runs asked for), so "
-                          f"{'it' if len(unused) == 1 else 'they'} would go unused; leave "
-                          f"{'it' if len(unused) == 1 else 'them'} out")
+    refuse_run_options(args, "nothing runs here (a recorded table, or no runs asked for)")
     if args.workers < 1:
         raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
     if args.engine is not None:

@@ -60,6 +60,16 @@ def mpi_ranks(args: argparse.Namespace, study: Study) -> int:
 POLL_INTERVAL = 10.0
 
 
+def refuse_run_options(args: argparse.Namespace, why: str) -> None:
+    """DemcalError where options that direct runs (--backend slurm, the Slurm options) are given to a
+    command that runs none (`why`, in words): refused, not ignored."""
+    unused = [*(["--backend slurm"] if args.backend != "local" else []), *slurm_options(args)]
+    if unused:
+        one = len(unused) == 1
+        raise DemcalError(f"{', '.join(unused)}: {why}, so {'it' if one else 'they'} would go unused; leave "
+                          f"{'it' if one else 'them'} out")
+
+
 def slurm_options(args: argparse.Namespace) -> list[str]:
     """The Slurm options given on the command line (--no-wait, --poll-interval, the resources), as
     typed; given at all, whatever the value (a 0, == False, is given too)."""

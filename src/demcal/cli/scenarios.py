@@ -16,9 +16,9 @@ from demcal.cli.options import (
     engine_arguments,
     make_backend,
     mpi_ranks,
+    refuse_run_options,
     runs_dir,
     signals_as_interrupt,
-    slurm_options,
     subcommand,
     workers_argument,
 )
@@ -84,11 +84,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
     if args.action == "check":
-        unused = [*(["--backend slurm"] if args.backend != "local" else []), *slurm_options(args)]
-        if unused:
-            raise DemcalError(f"{', '.join(unused)}: `scenarios check` runs no engine, so "
-                              f"{'it' if len(unused) == 1 else 'they'} would go unused; leave "
-                              f"{'it' if len(unused) == 1 else 'them'} out")
+        refuse_run_options(args, "`scenarios check` runs no engine")
         args.interrupted = ("demcal: interrupted; the check runs no engine and writes its tables at the end, so "
                             "nothing of it is kept: run it again (--only NAMES checks some scenarios)")
     return _record(args, scen) if args.action == "record" else _check(args, scen, defined)
