@@ -311,7 +311,7 @@ def study_meshes(study_paths: list[Path]) -> dict[str, str]:
     out: dict[str, str] = {}
     for path in study_paths:
         study = load_study(path)
-        experiment = EXPERIMENTS[study.experiment]
+        experiment = study.spec
         for case in study.cases():
             for name, text in experiment.inputs(case).items():
                 if name.startswith("meshes/"):

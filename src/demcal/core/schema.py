@@ -7,6 +7,7 @@ experiment's section, a stage file, a cluster section) needs only these. All val
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import re
@@ -165,6 +166,8 @@ STUDY = {
     "description": Field(str, default=""),
     "replicates": Field(int, default=1, low=1, high=1000, doc="replicate seeds 1..N if seeds is not given"),
     "measurements": Field(str, default="", doc="measurements CSV, relative to the study file"),
+    "template": Field(str, default="", doc="the study's own deck template, relative to the study file "
+                                           "(default: the experiment's shipped one)"),
 }
 
 
@@ -241,6 +244,53 @@ def check_range(field: Field, rng: Any, where: str) -> tuple[Any, Any]:
     return low, high
 
 
+# A study's own switch reaches its deck template as `switches.NAME`: a plain identifier.
+SWITCH_NAME_RE = re.compile(r"[a-z][a-z0-9_]*")
+SWITCH = {
+    "unit": Field(str, "", doc="the value's SI unit, for tables and axes"),
+    "low": Field(default=math.nan, doc="lowest value the deck accepts"),
+    "high": Field(default=math.nan, doc="highest value the deck accepts"),
+    "doc": Field(str, "", doc="what the switch does in the deck"),
+}
+
+
+def switch_field(name: str, raw: Any, where: str) -> Field:
+    """The field of a `[switches.NAME]` section: a `[physics]` key that the study's own deck template
+    reads (as `switches.NAME`) beyond demcal's. `default` is the value at which the template renders
+    the plain deck: a number (with optional `low`, `high` and `unit`), or a string with its
+    `choices`."""
+    if not SWITCH_NAME_RE.fullmatch(name):
+        raise DemcalError(f"{where}: a switch's name is lower-case letters, digits and '_', starting with a "
+                          f"letter (got {quote(name)}); the template reads it as switches.NAME")
+    if name in PHYSICS:
+        raise DemcalError(f"{where}: {name} is one of demcal's own [physics] keys (docs/study-file.md); "
+                          "give your switch another name")
+    if not isinstance(raw, dict) or "default" not in raw:
+        raise DemcalError(f"{where}: give default = the value at which the template renders the plain deck")
+    default = raw["default"]
+    if isinstance(default, str):
+        choices = raw.get("choices")
+        if not (isinstance(choices, list) and choices and all(isinstance(c, str) for c in choices)):
+            raise DemcalError(f"{where}: a string switch needs choices = [\"...\", ...], the values its "
+                              "template knows")
+        spec = check_section({k: v for k, v in raw.items() if k not in ("default", "choices")},
+                             {"doc": SWITCH["doc"]}, where)
+        field = Field(str, default, choices=tuple(choices), doc=spec["doc"])
+    else:
+        spec = check_section({k: v for k, v in raw.items() if k != "default"}, SWITCH, where)
+        low, high = (None if math.isnan(spec[k]) else spec[k] for k in ("low", "high"))
+        if low is not None and high is not None and not low < high:
+            raise DemcalError(f"{where}: low must be below high (got {low:g}, {high:g})")
+        field = Field(low=low, high=high, unit=spec["unit"], doc=spec["doc"])
+    return dataclasses.replace(field, default=field.check(default, f"{where} default"))
+
+
+def physics_fields(experiment: Any) -> dict[str, Field]:
+    """The `[physics]` schema of a study of `experiment`: demcal's keys and the study's own switches
+    (`Experiment.switches`, from its `[switches]` sections)."""
+    return {**PHYSICS, **getattr(experiment, "switches", {})}
+
+
 def parameter_fields(experiment: Any) -> dict[str, Field]:
     """Schema of every value a factor may vary, by dotted path (e.g. contacts.stalk-stalk.restitution)."""
     out: dict[str, Field] = {}
@@ -248,7 +298,7 @@ def parameter_fields(experiment: Any) -> dict[str, Field]:
         out.update({f"materials.{mat}.{k}": f for k, f in MATERIAL.items()})
     for pair in experiment.contact_pairs:
         out.update({f"contacts.{pair}.{k}": f for k, f in CONTACT.items()})
-    out.update({f"physics.{k}": f for k, f in PHYSICS.items() if f.kind is not str})
+    out.update({f"physics.{k}": f for k, f in physics_fields(experiment).items() if f.kind is not str})
     out.update({f"conditions.{k}": f for k, f in experiment.conditions.items() if f.kind is not str})
     return out
 

@@ -34,8 +34,10 @@ from demcal.core.schema import (
     check_range,
     check_section,
     parameter_fields,
+    physics_fields,
     quote,
     read_toml,
+    switch_field,
     table,
     tables,
 )
@@ -189,7 +191,7 @@ class Study:
         """This study with other [physics] values (a model with an effect switched on), checked by the
         [physics] schema and against what the experiment honours; every run is resolved."""
         where = f"{self.path} [physics]"
-        checked = check_section(dict(physics), PHYSICS, where)
+        checked = check_section(dict(physics), physics_fields(self.spec), where)
         _check_physics_honoured(checked, self.spec, str(self.path))
         study = dataclasses.replace(self, physics=checked)
         study.cases()
@@ -249,7 +251,8 @@ def load_study(path: str | Path, experiments: Mapping[str, Any]) -> Study:
 def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any]) -> Study:
     """Validate the parsed TOML of a study (see load_study)."""
     f = str(path)
-    known = {"study", "materials", "contacts", "physics", "numerics", "factors", "design", "targets", "cluster",
+    known = {"study", "materials", "contacts", "physics", "switches", "numerics", "factors", "design", "targets",
+             "cluster",
              *EXTRA_SECTIONS, *experiments}
     if "stage" in raw and "study" not in raw:
         raise DemcalError(f"{f}: a stage file (it has [stage]), not a study: run it with `demcal stage {f}`")
@@ -304,7 +307,12 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
         raise DemcalError(f"{f}: unknown contact pair [contacts.{extra_pairs[0]}] "
                           f"(known: {', '.join(experiment.contact_pairs)})")
 
-    physics = check_section(raw.get("physics", {}), PHYSICS, f"{f} [physics]")
+    switches = {name: switch_field(name, section, f"{f} [switches.{name}]")
+                for name, section in tables(raw, "switches", f).items()}
+    template = _beside(path, head, "template")
+    if template is not None or switches:
+        experiment = experiment.for_study(template, switches, f)
+    physics = check_section(raw.get("physics", {}), physics_fields(experiment), f"{f} [physics]")
     _check_physics_honoured(physics, experiment, f)
     numerics = check_section(raw.get("numerics", {}), NUMERICS, f"{f} [numerics]")
     conditions = check_section(raw.get(experiment.name, {}), experiment.conditions,
@@ -332,10 +340,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     if "effects" in raw and "diagnosis" not in raw:
         raise DemcalError(f"{f} [effects.{next(iter(tables(raw, 'effects', f)), '')}]: effects serve a [diagnosis] "
                           "section, which the file has not; add one (docs/diagnosis.md) or drop them")
-    measurements = (path.parent / head["measurements"]) if head["measurements"] else None
-    if measurements is not None and not measurements.is_file():
-        problem = "is not a file" if measurements.is_dir() else "not found"
-        raise DemcalError(f"{f} [study] measurements: {measurements} {problem}")
+    measurements = _beside(path, head, "measurements")
 
     study = Study(path=path, name=head["name"], experiment=experiment.name,
                   description=head["description"], materials=materials, contacts=contacts,
@@ -353,6 +358,16 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
                      f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
     study.cases()
     return study
+
+
+def _beside(path: Path, head: Mapping[str, Any], key: str) -> Path | None:
+    """The file a `[study]` key names, relative to the study file `path`; None where the key is empty."""
+    if not head[key]:
+        return None
+    named = path.parent / head[key]
+    if not named.is_file():
+        raise DemcalError(f"{path} [study] {key}: {named} {'is not a file' if named.is_dir() else 'not found'}")
+    return named
 
 
 def varied_range(name: str, rng: Any, experiment: Any, conditions: Mapping[str, Any], where: str) -> tuple[Any, Any]:
@@ -385,7 +400,7 @@ def _check_physics_honoured(physics: Mapping[str, Any], experiment: Any, f: str)
     silently change nothing."""
     honoured = getattr(experiment, "physics", ())
     for key, value in physics.items():
-        if key not in honoured and value != PHYSICS[key].default:
+        if key not in honoured and value != PHYSICS[key].default:  # a study's own switches are honoured
             uses = f"uses only {', '.join(honoured)}" if honoured else "uses no [physics] key"
             raise DemcalError(f"{f} [physics] {key}: experiment {experiment.name} does not use this switch "
                               f"({uses}), so {quote(value)} would change nothing; remove the key")

@@ -22,7 +22,7 @@ from demcal.diagnosis.settings import Settings
 from demcal.diagnosis.simulations import BASE, candidate_problem, data_points, freedom, label, model_parameters
 from demcal.diagnosis.surrogate import SeedNoise, Surrogate, pooled_noise
 from demcal.errors import DemcalError
-from demcal.experiments import EXPERIMENTS, Experiment
+from demcal.experiments import Experiment
 
 
 def observations(summary: pd.DataFrame, study: Study, responses: Sequence[str]) -> pd.DataFrame:
@@ -185,7 +185,7 @@ def surrogate(sims: pd.DataFrame, settings: Settings, study: Study, effects: Seq
     runs in `sims`, with the seed noise `noise` (None: pooled from these runs)."""
     runs = model_runs(sims, settings, study, effects)
     sur = Surrogate().fit(runs, model_parameters(settings, effects), study.varied_conditions, settings.responses,
-                          noise=noise, deterministic=EXPERIMENTS[study.experiment].deterministic)
+                          noise=noise, deterministic=study.spec.deterministic)
     sur.holes = list(runs.attrs.get("holes", []))
     return sur
 

@@ -80,12 +80,24 @@ def check_context(value: Any, where: str = "context") -> None:
         raise DemcalError(f"deck value {where} has unsupported type {type(value).__name__}")
 
 
-def render(template: str, context: Mapping[str, Any]) -> str:
-    """Render `template` (a file name in the templates folder) with a checked context."""
-    check_context(context)
+def template_source(template: str, folder: Path | None = None) -> str:
+    """The text of `template`, a file name in `folder` (default: the templates folder, `template_dir`)."""
+    where = folder or template_dir()
+    env = _environment(str(where))
     try:
-        return _environment(str(template_dir())).get_template(template).render(**context)
-    except jinja2.UndefinedError as err:
-        raise DemcalError(f"template {template}: {err.message}") from None
+        return env.loader.get_source(env, template)[0]
     except jinja2.TemplateNotFound:
-        raise DemcalError(f"template {template} not found in {template_dir()}") from None
+        raise DemcalError(f"template {template} not found in {where}") from None
+
+
+def render(template: str, context: Mapping[str, Any], folder: Path | None = None) -> str:
+    """Render `template`, a file name in `folder` (default: the templates folder, `template_dir`), with
+    a checked context."""
+    check_context(context)
+    where = folder or template_dir()
+    try:
+        return _environment(str(where)).get_template(template).render(**context)
+    except jinja2.UndefinedError as err:
+        raise DemcalError(f"template {where / template}: {err.message}") from None
+    except jinja2.TemplateNotFound:
+        raise DemcalError(f"template {template} not found in {where}") from None

@@ -165,7 +165,7 @@ def render(study: Study) -> list[tuple[Case, dict[str, str]]]:
     deck has no random element the repetition renders the same inputs as the first, and the two
     cases share that one run (it is listed once per case in the results). Any other pair of cases
     with identical inputs is an error naming what they differ in: the experiment does not resolve it."""
-    experiment = EXPERIMENTS[study.experiment]
+    experiment = study.spec
     out = []
     first: dict[str, Case] = {}
     for case in study.cases():
@@ -202,7 +202,7 @@ def unique(jobs: Sequence[Job]) -> list[Job]:
 
 def results_table(study: Study, jobs: Sequence[Job]) -> pd.DataFrame:
     """One row per planned run: id, status, design point, conditions, factors, responses, wall time."""
-    experiment = EXPERIMENTS[study.experiment]
+    experiment = study.spec
     rows = []
     for job in jobs:
         st = job.status()
@@ -328,7 +328,7 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
     cases = {j.run.id: j.case for j in todo}
 
     def on_tick(running: Sequence[RunDir]) -> None:
-        experiment = EXPERIMENTS[study.experiment]
+        experiment = study.spec
         progress.tick("; ".join(f"{r.id[:8]}: {experiment.progress(r.path, cases[r.id])}"
                                 for r in running if r.id in cases))
 

@@ -7,6 +7,7 @@ directory, runs the engine there and then calls `read_responses`.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -15,6 +16,7 @@ from typing import Any, ClassVar
 
 from demcal.core.schema import Field
 from demcal.core.study import Case
+from demcal.engine import deck
 from demcal.errors import DemcalError
 
 # A thermo line of LIGGGHTS: the step count first, then numbers (decks print `thermo_style custom step ...`).
@@ -77,13 +79,18 @@ class Experiment:
     """
 
     name: ClassVar[str]
+    template: str  # the deck template, a file of the templates folder (engine.deck.template_dir)
     materials: ClassVar[tuple[str, ...]]
     contact_pairs: ClassVar[tuple[str, ...]]
     conditions: ClassVar[dict[str, Field]]
     responses: ClassVar[dict[str, str]]  # response name -> unit and meaning, for CSV docs
     # The [physics] keys the experiment's inputs use; a study may set no other key to a value other
     # than its default, since the switch would change nothing.
-    physics: ClassVar[tuple[str, ...]] = ()
+    physics: tuple[str, ...] = ()
+    # A study's own [physics] switches ([switches.NAME] sections) and their fields: its template reads
+    # them as `switches.NAME`. Empty on the registry's experiments; `with_switches` makes a study's copy.
+    switches: Mapping[str, Field] = {}
+    template_folder: Path | None = None  # a study's own template's folder (`for_study`); None: demcal's
     # Responses a run may leave unmeasured (None) without failing, with a flag response saying so.
     optional_responses: ClassVar[tuple[str, ...]] = ()
     # Condition series worth measuring to trace a misfit to its cause: name -> what it varies.
@@ -147,6 +154,36 @@ class Experiment:
         vary only by rewriting another key it sets."""
         inert = self.inert_series(conditions)
         return {name: what for name, what in self.series.items() if name not in inert}
+
+    def for_study(self, template: Path | None, switches: Mapping[str, Field], where: str) -> Experiment:
+        """This experiment for a study that brings its own deck template (`template`, a copy of the
+        shipped one) or declares its own `[physics]` switches (`core.schema.switch_field`): these are
+        honoured like demcal's own, and handed to the template as `switches.NAME`. DemcalError where
+        the template never reads one (a misspelt or forgotten switch would change nothing) or a
+        string choice could not reach a deck. `where` names the study file."""
+        study_spec = copy.copy(self)
+        if template is not None:
+            study_spec.template, study_spec.template_folder = template.name, template.parent
+        source = deck.template_source(study_spec.template, study_spec.template_folder)
+        for name, spec in switches.items():
+            if not re.search(rf"\bswitches\s*(\.\s*{name}\b|\[\s*['\"]{name}['\"]\s*\])", source):
+                own = ("" if template is not None else
+                       "; copy it beside the study, add the switch there and name the copy in [study] template")
+                raise DemcalError(f"{where} [switches.{name}]: the template "
+                                  f"{(study_spec.template_folder or deck.template_dir()) / study_spec.template} "
+                                  f"never reads switches.{name}, so the switch would change nothing{own} "
+                                  "(docs/effects.md)")
+            for choice in spec.choices:
+                deck.check_context(choice, f"{where} [switches.{name}] choice")
+        study_spec.switches = dict(switches)
+        study_spec.physics = (*self.physics, *switches)
+        return study_spec
+
+    def render_deck(self, case: Case, context: Mapping[str, Any]) -> str:
+        """The run's `in.deck`: the template rendered with `context` and the study's own switches
+        (`switches`, their values in `case.physics`)."""
+        return deck.render(self.template, {**context, "switches": {k: case.physics[k] for k in self.switches}},
+                           self.template_folder)
 
     def inputs(self, case: Case) -> dict[str, str]:
         """Every input file of the run: relative path -> text. Must contain `in.deck`."""

@@ -17,12 +17,11 @@ import numpy as np
 import pandas as pd
 
 from demcal.core.samples import sample_stats
-from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, PHYSICS
+from demcal.core.schema import CONTACT, MATERIAL, NUMERICS, physics_fields
 from demcal.core.study import Study, read_record
 from demcal.diagnosis.compare import comparison_table, load_study_measurements
 from demcal.execution.rundir import RunDir
 from demcal.execution.runner import current_results
-from demcal.experiments import EXPERIMENTS
 from demcal.experiments.base import Experiment
 
 #: The responses a reader of each experiment's report asks for, in that order; every other response
@@ -122,7 +121,7 @@ class ReportData:
 
     @property
     def experiment(self) -> Experiment:
-        return EXPERIMENTS[self.study.experiment]
+        return self.study.spec
 
     @property
     def condition_columns(self) -> list[str]:
@@ -259,7 +258,7 @@ def gather(study: Study, base: Path, measurements: Path | None = None) -> Report
     """Everything a report of `study` shows, from the runs in `base` (its runs folder)."""
     results_notes: list[str] = []
     results = current_results(study, base, list(study.spec.responses), warn=results_notes.append)
-    experiment = EXPERIMENTS[study.experiment]
+    experiment = study.spec
     notes: list[str] = []
     comparison = meas = None
     path = measurements or study.measurements
@@ -336,8 +335,8 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
     if not records:
         records, source = [case.record() for case in study.cases()], "study"
     rows = []
-    sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", PHYSICS), ("numerics", NUMERICS),
-                ("conditions", EXPERIMENTS[study.experiment].conditions)]
+    sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", physics_fields(study.spec)),
+                ("numerics", NUMERICS), ("conditions", study.spec.conditions)]
     for section, schema in sections:
         first = records[0].get(section, {})
         nested = section in ("materials", "contacts")

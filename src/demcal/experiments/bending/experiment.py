@@ -17,7 +17,6 @@ import numpy as np
 
 from demcal.core.schema import Field
 from demcal.core.study import Case, read_case
-from demcal.engine import deck
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed, log_count, read_messages
 from demcal.experiments.bending import force_curve
@@ -36,9 +35,10 @@ MAX_COUNT = 2**31 - 1
 
 class Bending(Experiment):
     name = "bending"
+    template = "bending.lmp.j2"
     materials = ("stalk", "steel")
     contact_pairs = ("stalk-steel",)
-    physics: ClassVar[tuple[str, ...]] = ()  # the bonded stalk on its supports uses no [physics] switch
+    physics: tuple[str, ...] = ()  # the bonded stalk on its supports uses no [physics] switch
     series: ClassVar[dict[str, str]] = {"span": "support span", "speed": "loading speed"}
     deterministic: ClassVar[bool] = True  # the stalk, the supports and the loading hold no random element
     conditions: ClassVar[dict[str, Field]] = {
@@ -175,7 +175,7 @@ class Bending(Experiment):
     def inputs(self, case: Case) -> dict[str, str]:
         run = self.setup(case)
         files = run.files()
-        files["in.deck"] = deck.render("bending.lmp.j2", run.context())
+        files["in.deck"] = self.render_deck(case, run.context())
         files[RECORD_FILE] = json.dumps(run.record(), indent=2, sort_keys=True) + "\n"
         return files
 

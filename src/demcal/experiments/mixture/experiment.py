@@ -146,7 +146,7 @@ class Mixture(CylinderLifting):
     geometry = MixtureGeometry
     materials = ("stalk", "seed", "steel")
     contact_pairs = ("stalk-stalk", "stalk-seed", "seed-seed", "stalk-steel", "seed-steel")
-    physics: ClassVar[tuple[str, ...]] = ("rolling_friction_model",)
+    physics: tuple[str, ...] = ("rolling_friction_model",)
     optional_responses: ClassVar[tuple[str, ...]] = (*Repose.optional_responses, *KINDS)
     series: ClassVar[dict[str, str]] = {
         "seed_mass_fraction": "mixture fraction", "seed_mass": "seed mass", "segments": "number of segments",

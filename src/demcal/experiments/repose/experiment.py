@@ -136,7 +136,7 @@ class Repose(CylinderLifting):
     geometry = ReposeGeometry
     materials = ("stalk", "steel")
     contact_pairs = ("stalk-stalk", "stalk-steel")
-    physics: ClassVar[tuple[str, ...]] = ("rolling_friction_model", "cohesion", "cohesion_energy_density",
+    physics: tuple[str, ...] = ("rolling_friction_model", "cohesion", "cohesion_energy_density",
                                           "wall_cohesion_energy_density", "plate_friction_ratio",
                                           "segment_length_spread")
     optional_responses: ClassVar[tuple[str, ...]] = ("repose_angle_deg", "repose_angle_sd_deg", "base_radius_m",

@@ -22,7 +22,7 @@ import numpy as np
 from demcal.core.physics import youngs_modulus
 from demcal.core.schema import Field
 from demcal.core.study import Case, read_case
-from demcal.engine import deck, meshes
+from demcal.engine import meshes
 from demcal.engine.dump import Snapshot, read_dump
 from demcal.errors import DemcalError
 from demcal.experiments.base import Experiment, RunFailed, last_thermo_step, log_count, log_value, read_messages
@@ -253,7 +253,7 @@ class CylinderLifting(Experiment):
     """An experiment on the cylinder-lifting rig. A subclass names its deck template and its geometry,
     checks what it pours (`check`, calling `check_rig` and `check_fill`) and reads its responses."""
 
-    template: ClassVar[str]
+    template: str
     geometry: ClassVar[type[TubeGeometry]]
 
     def check_rig(self, case: Case, where: str, longest: float, particle: str = "a segment") -> None:
@@ -342,7 +342,7 @@ class CylinderLifting(Experiment):
     def inputs(self, case: Case) -> dict[str, str]:
         geo = self.geometry(case)
         return {
-            "in.deck": deck.render(self.template, geo.context()),
+            "in.deck": self.render_deck(case, geo.context()),
             geo.plate_mesh: meshes.plate_stl(geo.plate_size),
             geo.cylinder_mesh: meshes.tube_stl(geo.cyl_radius, geo.cyl_height),
         }

@@ -1,0 +1,144 @@
+"""A study's own effect without Python: a copy of the deck template with a `{% if %}` block reading
+`switches.NAME`, the study's `[study] template` naming it and a `[switches.NAME]` section declaring the
+key (docs/effects.md, "Adding your own effect")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from tests.conftest import SHORT_BENDING, small_study_text
+
+from demcal.core.schema import parameter_fields
+from demcal.diagnosis.effect_library import apply, library
+from demcal.engine.deck import template_dir
+from demcal.errors import DemcalError
+from demcal.execution.rundir import run_id
+from demcal.execution.runner import render
+from demcal.experiments import EXPERIMENTS, load_study
+
+DRAG_BLOCK = ("{% if switches.air_drag > 0 %}\n# Air drag on the stalks.\n"
+              "fix drag all viscous {{ switches.air_drag }}\n{% endif %}\n")
+DECLARE = '\n[switches.air_drag]\ndefault = 0.0\nlow = 0.0\nhigh = 0.01\nunit = "kg/s"\ndoc = "air drag per sphere"\n'
+
+
+def own_template(folder: Path, name: str = "repose-drag.lmp.j2", shipped: str = "repose.lmp.j2",
+                 anchor: str = "fix gravi all gravity", block: str = DRAG_BLOCK) -> Path:
+    """A copy of a shipped deck template with `block` before the line that starts with `anchor`."""
+    text = (template_dir() / shipped).read_text()
+    at = text.index(anchor)
+    path = folder / name
+    path.write_text(text[:at] + block + text[at:])
+    return path
+
+
+def with_physics(text: str, lines: str) -> str:
+    """The small study's text with `lines` added to its [physics] section."""
+    return text.replace("[physics]\n", f"[physics]\n{lines}", 1)
+
+
+def study_with(tmp_path: Path, extra: str = DECLARE, template: str | None = "repose-drag.lmp.j2",
+               physics: str = "") -> Path:
+    own_template(tmp_path)
+    line = f'\ntemplate = "{template}"' if template else ""
+    text = small_study_text(name="drag", segments=60).replace("seeds = [1]", f"seeds = [1]{line}", 1)
+    path = tmp_path / "study.toml"
+    path.write_text(with_physics(text, physics) + extra)
+    return path
+
+
+def deck(study) -> str:
+    return render(study)[0][1]["in.deck"]
+
+
+def test_at_its_default_the_own_template_renders_the_shipped_deck(tmp_path):
+    """The same deck, so the same run id: runs made before the switch was declared are reused."""
+    own = load_study(study_with(tmp_path))
+    shipped = load_study(study_with(tmp_path, extra="", template=None))
+    assert deck(own) == deck(shipped)
+    assert run_id(render(own)[0][1], "v") == run_id(render(shipped)[0][1], "v")
+    on = own.with_physics({**own.physics, "air_drag": 2e-5})
+    assert "fix drag all viscous 2e-05" in deck(on)
+    assert "fix drag" not in deck(shipped)
+
+
+def test_the_switch_is_a_parameter_like_demcals_own(tmp_path):
+    study = load_study(study_with(tmp_path, extra=DECLARE + '\n[factors]\n"physics.air_drag" = [0.0, 4e-5]\n'
+                                                '\n[design]\nkind = "levels"\nlevels = 3\n'))
+    assert parameter_fields(study.spec)["physics.air_drag"].unit == "kg/s"
+    decks = [d["in.deck"] for _, d in render(study)]
+    assert [("fix drag" in d) for d in decks] == [False, True, True]
+    # The registry's experiment is untouched: another study knows no such key.
+    assert "air_drag" not in EXPERIMENTS["repose"].physics and not EXPERIMENTS["repose"].switches
+
+
+def test_a_study_effect_on_its_own_switch(tmp_path):
+    path = study_with(tmp_path, extra=DECLARE + """
+[diagnosis]
+parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
+candidates = ["air_drag"]
+
+[effects.air_drag]
+doc = "air drag slows the falling stalks"
+parameters = { "physics.air_drag" = [0.0, 4e-5] }
+off = { "physics.air_drag" = 0.0 }
+""")
+    study = load_study(path)
+    effect = library("repose", study.extra["effects"], str(path))["air_drag"]
+    assert effect.parameters == {"physics.air_drag": (0.0, 4e-5)} and effect.off == {"physics.air_drag": 0.0}
+    assert apply(study, effect).physics["air_drag"] == 0.0
+
+
+def test_a_string_switch_takes_its_choices(tmp_path):
+    block = '{% if switches.plate == "rough" %}\n# A rough plate.\n{% endif %}\n'
+    own_template(tmp_path, block=block)
+    text = small_study_text(name="plate").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    path = tmp_path / "plate.toml"
+    declare = '\n[switches.plate]\ndefault = "smooth"\nchoices = ["smooth", "rough"]\n'
+    path.write_text(with_physics(text, 'plate = "rough"\n') + declare)
+    assert "# A rough plate." in deck(load_study(path))
+    path.write_text(with_physics(text, 'plate = "polished"\n') + declare)
+    with pytest.raises(DemcalError, match=r"\[physics\] plate: must be one of smooth, rough"):
+        load_study(path)
+
+
+def test_the_bending_deck_takes_an_own_switch(tmp_path):
+    own_template(tmp_path, name="bending-own.lmp.j2", shipped="bending.lmp.j2", anchor="fix damp all viscous",
+                 block="{% if switches.extra_damping > 0 %}\nfix extra all viscous {{ switches.extra_damping }}\n"
+                       "{% endif %}\n")
+    text = SHORT_BENDING.replace('experiment = "bending"', 'experiment = "bending"\ntemplate = "bending-own.lmp.j2"')
+    assert text != SHORT_BENDING
+    path = tmp_path / "bend.toml"
+    path.write_text(text + "\n[switches.extra_damping]\ndefault = 0.0\nlow = 0.0\n\n[physics]\nextra_damping = 0.5\n")
+    assert "fix extra all viscous 0.5" in deck(load_study(path))
+
+
+@pytest.mark.parametrize(("extra", "template", "message"), [
+    (DECLARE, None, "the template .*repose.lmp.j2 never reads switches.air_drag, so the switch would change "
+                    r"nothing; copy it beside the study, add the switch there and name the copy in \[study\] template"),
+    (DECLARE.replace("air_drag", "air_dragg"), "repose-drag.lmp.j2",
+     r"\[switches.air_dragg\]: the template .*repose-drag.lmp.j2 never reads switches.air_dragg"),
+    (DECLARE, "missing.lmp.j2", r"\[study\] template: .*missing.lmp.j2 not found"),
+    ("\n[switches.Air]\ndefault = 0.0\n", "repose-drag.lmp.j2", "a switch's name is lower-case letters"),
+    ("\n[switches.cohesion]\ndefault = 0.0\n", "repose-drag.lmp.j2", "one of demcal's own"),
+    ("\n[switches.air_drag]\nlow = 0.0\n", "repose-drag.lmp.j2", "give default = the value at which"),
+    ('\n[switches.air_drag]\ndefault = "on"\n', "repose-drag.lmp.j2", "a string switch needs choices"),
+    ('\n[switches.air_drag]\ndefault = "a b"\nchoices = ["a b"]\n', "repose-drag.lmp.j2",
+     "is not a plain identifier"),
+    ("\n[switches.air_drag]\ndefault = -1.0\nlow = 0.0\n", "repose-drag.lmp.j2", r"default: must be >= 0"),
+    ("\n[switches.air_drag]\ndefault = 0.0\nlow = 1.0\nhigh = 0.5\n", "repose-drag.lmp.j2",
+     "low must be below high"),
+    ("\n[switches.air_drag]\ndefault = 0.0\nlimit = 1.0\n", "repose-drag.lmp.j2", "unknown key 'limit'"),
+])
+def test_a_bad_own_switch_is_refused_at_load(tmp_path, extra, template, message):
+    with pytest.raises(DemcalError, match=message):
+        load_study(study_with(tmp_path, extra=extra, template=template))
+
+
+@pytest.mark.parametrize(("extra", "physics", "message"), [
+    (DECLARE, "air_drag = 0.5\n", r"\[physics\] air_drag: must be <= 0.01 kg/s"),
+    ("", "air_drag = 1e-5\n", r"\[physics\]: unknown key 'air_drag'"),  # not declared: not a key
+])
+def test_a_bad_value_of_an_own_switch_is_refused_at_load(tmp_path, extra, physics, message):
+    with pytest.raises(DemcalError, match=message):
+        load_study(study_with(tmp_path, extra=extra, physics=physics))
