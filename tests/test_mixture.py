@@ -184,6 +184,15 @@ def test_registered_with_its_materials_and_pairs():
     ({"plate_size = 0.3": "plate_size = 0.05"}, r"\[mixture\] plate_size: 0.05 m must be at least twice"),
     ({"[mixture]": "[mixture]\nseed_length = 0.05\nseed_width = 0.004"},
      r"\[mixture\] cylinder_inner_diameter: 0.045 m is narrower than a segment or a seed \(0.05 m long\)"),
+    # A clump that misses its seed's volume (its mass) by more than 2 %, or reaches past its ends.
+    ({"seed_spheres = 3": "seed_spheres = 5\nseed_length = 0.0045"},
+     r"\[mixture\] seed_spheres: 5 spheres make the 4.5 x 3.27 x 2.98 mm seed 4.7 % heavier than its ellipsoid "
+     r"\(.*\): use 3 or 4 spheres"),
+    ({"seed_spheres = 3": "seed_spheres = 5\nseed_length = 0.0036"},
+     r"seed 17.5 % heavier than its ellipsoid and 11.5 % longer .*: use 3 spheres"),
+    ({"seed_spheres = 3": "seed_spheres = 3\nseed_length = 0.012"}, r"seed 22.0 % lighter .*: use 4 or 5 spheres"),
+    ({"seed_spheres = 3": "seed_spheres = 3\nseed_length = 0.02"},
+     r"no clump of 3 to 5 spheres comes closer; change the seed's size"),
 ])
 def test_bad_inputs_are_one_line_errors_naming_the_field(write_study, changes, message):
     with pytest.raises(DemcalError, match=message) as err:

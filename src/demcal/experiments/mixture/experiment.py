@@ -23,7 +23,14 @@ from demcal.core.schema import Field
 from demcal.core.seeds import prime_seeds
 from demcal.core.study import Case
 from demcal.errors import DemcalError
-from demcal.experiments.mixture.seed import MAX_SPHERES, MIN_SPHERES, SeedClump, seed_clump
+from demcal.experiments.mixture.seed import (
+    MAX_SPHERES,
+    MAX_VOLUME_ERROR,
+    MIN_SPHERES,
+    SeedClump,
+    clump_misfit,
+    seed_clump,
+)
 from demcal.experiments.repose.experiment import Repose
 from demcal.experiments.repose.heap import ReposeResult
 from demcal.experiments.repose.rig import (
@@ -199,6 +206,15 @@ class Mixture(CylinderLifting):
         self.check_rig(case, where, max(c["segment_length"], c["seed_length"]),
                        "a segment or a seed")
         geo = MixtureGeometry(case)
+        misfit = clump_misfit(geo.seed)
+        if misfit:
+            size = (c["seed_length"], c["seed_width"], c["seed_thickness"])
+            fits = [n for n in range(MIN_SPHERES, MAX_SPHERES + 1) if not clump_misfit(seed_clump(*size, n))]
+            use = (f"use {' or '.join(map(str, fits))} spheres" if fits else
+                   f"no clump of {MIN_SPHERES} to {MAX_SPHERES} spheres comes closer; change the seed's size")
+            raise DemcalError(f"{sec} seed_spheres: {c['seed_spheres']} spheres make the "
+                              f"{' x '.join(f'{1e3 * v:g}' for v in size)} mm seed {misfit} (the clump's volume "
+                              f"sets its mass; at most {100 * MAX_VOLUME_ERROR:g} % off is run): {use}")
         for name, mass in (("stalk", geo.segment_mass), ("seed", geo.seed_mass)):
             if not 0 < mass < math.inf:
                 raise DemcalError(f"{where} [materials.{name}] density: {case.materials[name]['density']:g} "

@@ -15,7 +15,9 @@ Rule (docs/mixture.md):
   short seed of 4 or 5 spheres), up to end spheres of radius R0 / 2, which are kept when even they
   leave the union too large (a seed shorter than about 5 mm of 5 spheres: `volume_error` says by how
   much); below it down to a - R0 (end spheres of radius R0, the largest union), which is kept when no
-  x_e in [a - R0, x_e0] reaches the volume.
+  x_e in [a - R0, x_e0] reaches the volume (a long, slender seed of 3 spheres).
+- a clump whose volume is left more than MAX_VOLUME_ERROR off, or whose inner spheres reach past the
+  seed's ends, is not run (`clump_misfit`): the study is refused with the sphere counts that fit.
 
 All lengths in m.
 """
@@ -33,6 +35,8 @@ from demcal.experiments.repose.rig import axial_union_volume
 
 MIN_SPHERES = 3
 MAX_SPHERES = 5
+# The largest relative error of a clump's volume (its mass) against the ellipsoid's that a study may run.
+MAX_VOLUME_ERROR = 0.02
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,18 @@ class SeedClump:
     def spheres(self) -> list[list[float]]:
         """x y z r of each sphere, rounded for the deck."""
         return [[round(x, 12), 0.0, 0.0, round(r, 12)] for x, r in zip(self.centres, self.radii, strict=True)]
+
+
+def clump_misfit(clump: SeedClump) -> str | None:
+    """How the clump misses its seed, in words, where its volume is more than MAX_VOLUME_ERROR off the
+    ellipsoid's or a sphere reaches past the seed's ends (an inner sphere of a short seed); else None."""
+    out = []
+    if abs(clump.volume_error) > MAX_VOLUME_ERROR:
+        out.append(f"{100 * abs(clump.volume_error):.1f} % {'heavier' if clump.volume_error > 0 else 'lighter'} "
+                   "than its ellipsoid")
+    if clump.span > clump.length * (1.0 + 1e-9):
+        out.append(f"{100 * (clump.span / clump.length - 1):.1f} % longer")
+    return " and ".join(out) or None
 
 
 def union_volume(centres: tuple[float, ...], radii: tuple[float, ...], samples: int = 8001) -> float:
