@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from tests.conftest import SHORT_BENDING, small_study_text
 
+from demcal.cli.app import main
 from demcal.core.schema import parameter_fields
 from demcal.diagnosis.effect_library import apply, library
 from demcal.engine.deck import template_dir
@@ -142,3 +143,15 @@ def test_a_bad_own_switch_is_refused_at_load(tmp_path, extra, template, message)
 def test_a_bad_value_of_an_own_switch_is_refused_at_load(tmp_path, extra, physics, message):
     with pytest.raises(DemcalError, match=message):
         load_study(study_with(tmp_path, extra=extra, physics=physics))
+
+
+def test_demcal_template_writes_the_shipped_template_and_never_overwrites(tmp_path, capsys):
+    out = tmp_path / "mine.lmp.j2"
+    assert main(["template", "mixture", "--out", str(out)]) == 0
+    assert out.read_text() == (template_dir() / "mixture.lmp.j2").read_text()
+    out.write_text("my edits")
+    assert main(["template", "mixture", "--out", str(out)]) == 2
+    assert out.read_text() == "my edits"
+    assert "exists: give a new file name" in capsys.readouterr().err
+    assert main(["template", "repose", "--out", str(tmp_path / "no" / "t.j2")]) == 2
+    assert not (tmp_path / "no").exists()

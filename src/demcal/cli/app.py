@@ -55,7 +55,7 @@ examples:
 # Modules that contribute sub-commands, in the order they appear in `demcal --help`, with the
 # commands each registers: a command imports only its own module, which keeps start-up short.
 COMMAND_MODULES = {
-    "demcal.cli.run": ("run", "status", "compare", "report", "meshes", "execute"),
+    "demcal.cli.run": ("run", "status", "compare", "report", "meshes", "template", "execute"),
     "demcal.cli.diagnose": ("diagnose", "add-effect"),
     "demcal.cli.scenarios": ("scenarios",),
     "demcal.cli.measure": ("measure",),

@@ -1,4 +1,4 @@
-"""Sub-commands that run studies: run, status, compare, report, meshes, execute."""
+"""Sub-commands that run studies: run, status, compare, report, meshes, template, execute."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from demcal.cli.options import (
 from demcal.core.study import Study
 from demcal.diagnosis.compare import comparison_table, load_study_measurements
 from demcal.engine.binary import find_engine
+from demcal.engine.deck import template_source
 from demcal.errors import DemcalError
 from demcal.execution import runner, slurm
 from demcal.execution.driver import Stopper, execute
@@ -98,6 +99,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("studies", type=Path, nargs="+", help="study files")
     p.add_argument("--out", type=Path, default=Path("meshes"), help="folder for the STL files (meshes/)")
     p.set_defaults(func=cmd_meshes)
+
+    p = subcommand(subparsers, "template", "write an experiment's deck template, to add switches of your own",
+                 "Writes the deck template the experiment's runs are rendered from to --out, a new file.\n"
+                 "Add an {% if switches.NAME ... %} block to the copy, name it in the study's [study]\n"
+                 "template and declare [switches.NAME]: an effect of your own (docs/effects.md).",
+                 "demcal template repose --out studies/repose-drag.lmp.j2")
+    p.add_argument("experiment", choices=sorted(EXPERIMENTS), help="the experiment whose template to copy")
+    p.add_argument("--out", type=Path, required=True, help="the new template file (never overwritten)")
+    p.set_defaults(func=cmd_template)
 
     p = subcommand(subparsers, "execute", "run one prepared run folder (what a cluster job calls)",
                  "Reads RUN_DIR (params.json, engine.txt, the deck) prepared by `demcal run` or a\n"
@@ -226,6 +236,16 @@ def other_runs(folder: Path, listed: set[str]) -> dict[str, int]:
         state = RunDir(path.parent).status().get("status", "pending")
         counts[state] = counts.get(state, 0) + 1
     return counts
+
+
+def cmd_template(args: argparse.Namespace) -> int:
+    if args.out.exists():
+        raise DemcalError(f"--out {args.out} exists: give a new file name (a template of yours is never overwritten)")
+    if not args.out.parent.is_dir():
+        raise DemcalError(f"--out {args.out}: no folder {args.out.parent}; create it first")
+    atomic_write(args.out, template_source(EXPERIMENTS[args.experiment].template))
+    print(args.out)
+    return 0
 
 
 def cmd_execute(args: argparse.Namespace) -> int:
