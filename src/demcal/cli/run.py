@@ -101,9 +101,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_meshes)
 
     p = subcommand(subparsers, "template", "write an experiment's deck template, to add switches of your own",
-                 "Writes the deck template the experiment's runs are rendered from to --out, a new file.\n"
-                 "Add an {% if switches.NAME ... %} block to the copy, name it in the study's [study]\n"
-                 "template and declare [switches.NAME]: an effect of your own (docs/effects.md).",
+                 "Reads the deck template the experiment's runs are rendered from and writes it to --out,\na new file. "
+                 "Add an {% if switches.NAME ... %} block to the copy, name it in the study's\n"
+                 "[study] template and declare [switches.NAME]: an effect of your own (docs/effects.md).",
                  "demcal template repose --out studies/repose-drag.lmp.j2")
     p.add_argument("experiment", choices=sorted(EXPERIMENTS), help="the experiment whose template to copy")
     p.add_argument("--out", type=Path, required=True, help="the new template file (never overwritten)")
