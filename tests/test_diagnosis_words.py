@@ -407,9 +407,11 @@ def test_the_page_follows_the_loop_a_user_runs(tmp_path: Path):
     page = html.unescape(write_page(STUDY, base, meas).read_text())
     assert "measurements m.csv;" in page and "other measurements\nthan all.csv</b>: of m.csv" in page
     # A table missing from the folder is named, not read as "nothing to show".
-    (base / "diagnosis" / "candidates.csv").unlink()
+    for name in ("candidates.csv", "reachability.csv", "surrogates.csv"):
+        (base / "diagnosis" / name).unlink()
     page = html.unescape(write_page(STUDY, base, other).read_text())
-    assert "Missing from the diagnosis folder:</b> candidates.csv" in page
+    assert "Missing from the diagnosis folder:</b> candidates.csv, reachability.csv, surrogates.csv" in page
+    assert "reachability.csv is missing (above)" in page and "surrogates.csv is missing (above)" in page
     assert "No candidate is left to judge" not in page
 
 

@@ -112,10 +112,10 @@ def write_page(study: Study, base: Path, measurements: Path | None) -> Path:
                    if len(ladder) else None),
         "bias": frame_table(_csv(folder / "bias.csv", absent)),
         "asks": frame_table(_csv(folder / "asks.csv")) if (folder / "asks.csv").exists() else None,
-        "reach": frame_table(_csv(folder / "reachability.csv")),
+        "reach": frame_table(_csv(folder / "reachability.csv", absent)),
         "detectable": frame_table(pd.DataFrame(verdict.get("detectable") or [])) if verdict.get("detectable") else None,
         "detectable_words": verdict.get("detectable_words", []),
-        "surrogates": frame_table(_csv(folder / "surrogates.csv")),
+        "surrogates": frame_table(_csv(folder / "surrogates.csv", absent)),
         "missing": MISSING, "version": __version__, "absent": absent, "rungs": len(ladder),
         "coverage": coverage_words() if bounds else "",
         # What summary.md says beyond the verdict (a folder written before them has none); the held-out
