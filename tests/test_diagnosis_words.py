@@ -65,7 +65,7 @@ def test_measurements_an_order_of_magnitude_or_a_sign_off_are_taken_for_a_unit_s
     assert _unit_suspects(_reach("repose_angle_deg", [0.4, 24.0], 16.9, 29.7), STUDY) == ""
 
 
-def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: Path):
+def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: Path, capsys):
     # Angles in radians: the summary had ranked candidates, said "unexplained" and asked for a new
     # series, with the unit slip a line among the notes.
     import json
@@ -89,6 +89,14 @@ def test_a_unit_slip_comes_before_the_verdict_and_asks_for_no_series(tmp_path: P
     assert "Measure a series" not in summary and "Next: `demcal add-effect" not in summary
     page = html.unescape(write_page(STUDY, tmp_path / "heap-size", path).read_text())
     assert page.index("Check the units first:") < page.index('<p class="verdict') and "Series to measure" not in page
+    # --json says it as verdict.json does: it had printed the series to measure, and no word of the units.
+    from demcal.cli.app import main
+
+    assert main(["diagnose", str(STUDY.path), "--measurements", str(path), "--simulations",
+                 str(REC / "heap-size-simulations.csv"), "--no-run", "--runs-dir", str(tmp_path / "cli"),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["check_units"] == verdict["check_units"] and out["suggested_series"] == []
 
 
 def test_what_reading_the_measurements_warned_of_is_said_again_in_the_summary(tmp_path: Path):

@@ -32,7 +32,7 @@ from demcal.errors import DemcalError
 from demcal.execution import runner
 from demcal.execution.backends import Backend
 from demcal.experiments import load_study
-from demcal.files import json_ready
+from demcal.files import json_ready, read_json_object
 from demcal.report.diagnosis_page import write_page
 
 
@@ -96,15 +96,15 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     base = runner.study_dir(study, root)
     engine, backend = _engine_and_backend(args, study, root, offline=args.no_run or args.simulations is not None)
     with signals_as_interrupt():
-        found, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,
+        _, paths = run_diagnosis(study, base, engine, backend, args.measurements, run=not args.no_run,
                                      recorded=args.simulations, options=_carried(args))
     paths["report"] = write_page(study, base, args.measurements)
     if args.json:
-        v = found.verdict
-        print(json.dumps(json_ready({"study": study.name, "status": v.status, "effect": v.effect,
-                                "runner_up": v.runner_up, "suggested_series": v.suggested_series,
-                                "reason": v.reason, "written": {k: str(p) for k, p in paths.items()}}),
-                         allow_nan=False))
+        # As verdict.json has it: on measurements whose units look wrong it suggests no series, and says so.
+        v = read_json_object(paths["verdict.json"], "verdict")
+        keys = ("status", "effect", "runner_up", "suggested_series", "reason", "check_units")
+        print(json.dumps(json_ready({"study": study.name, **{k: v.get(k) for k in keys},
+                                     "written": {k: str(p) for k, p in paths.items()}}), allow_nan=False))
         return 0
     print((base / "diagnosis" / "summary.md").read_text(), end="")
     print(f"\nwritten to {base / 'diagnosis'} (the page: {paths['report']})")
