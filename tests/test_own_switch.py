@@ -115,10 +115,18 @@ def test_the_bending_deck_takes_an_own_switch(tmp_path):
 
 
 @pytest.mark.parametrize(("extra", "template", "message"), [
-    (DECLARE, None, "the template .*repose.lmp.j2 never reads switches.air_drag, so the switch would change "
-                    r"nothing; copy it beside the study, add the switch there and name the copy in \[study\] template"),
+    (DECLARE, None, r"the template .*repose.lmp.j2 never reads switches.air_drag \(in the file itself, outside "
+                    r"comments\), so the switch would change nothing; copy it beside the study, add the switch "
+                    r"there and name the copy in \[study\] template"),
+    # A misspelt declaration: the template reads a switch the study does not declare.
     (DECLARE.replace("air_drag", "air_dragg"), "repose-drag.lmp.j2",
-     r"\[switches.air_dragg\]: the template .*repose-drag.lmp.j2 never reads switches.air_dragg"),
+     r"the template .*repose-drag.lmp.j2 reads switches.air_drag, which the study does not declare: add a "
+     r"\[switches.air_drag\] section"),
+    ("", "repose-drag.lmp.j2", r"reads switches.air_drag, which the study does not declare"),
+    ("\n[switches.values]\ndefault = 0.0\n", "repose-drag.lmp.j2", "is a method of the mapping"),
+    ("\n[switches.air_drag]\ndefault = 1.5\ninteger = true\n", "repose-drag.lmp.j2",
+     "default: must be a whole number"),
+    ("\n[switches.air_drag]\ndefault = 0\ninteger = 1\n", "repose-drag.lmp.j2", "integer: true or false"),
     (DECLARE, "missing.lmp.j2", r"\[study\] template: .*missing.lmp.j2 not found"),
     ("\n[switches.Air]\ndefault = 0.0\n", "repose-drag.lmp.j2", "a switch's name is lower-case letters"),
     ("\n[switches.cohesion]\ndefault = 0.0\n", "repose-drag.lmp.j2", "one of demcal's own"),
@@ -138,11 +146,60 @@ def test_a_bad_own_switch_is_refused_at_load(tmp_path, extra, template, message)
 
 @pytest.mark.parametrize(("extra", "physics", "message"), [
     (DECLARE, "air_drag = 0.5\n", r"\[physics\] air_drag: must be <= 0.01 kg/s"),
-    ("", "air_drag = 1e-5\n", r"\[physics\]: unknown key 'air_drag'"),  # not declared: not a key
 ])
 def test_a_bad_value_of_an_own_switch_is_refused_at_load(tmp_path, extra, physics, message):
     with pytest.raises(DemcalError, match=message):
         load_study(study_with(tmp_path, extra=extra, physics=physics))
+
+
+def test_an_undeclared_key_says_where_a_switch_is_declared(tmp_path):
+    with pytest.raises(DemcalError, match=r"\[physics\]: unknown key 'air_drag' .*; a switch of a study's own "
+                                          r"template is declared in \[switches.NAME\]"):
+        load_study(study_with(tmp_path, extra="", template=None, physics="air_drag = 1e-5\n"))
+
+
+def test_a_broken_own_template_is_refused_at_load_naming_its_line(tmp_path):
+    path = study_with(tmp_path)
+    own = tmp_path / "repose-drag.lmp.j2"
+    own.write_text(own.read_text().replace("{% endif %}", "{% endiff %}", 1))
+    with pytest.raises(DemcalError, match=r"template .*repose-drag.lmp.j2 line \d+: .*endiff"):
+        load_study(path)
+    own.write_bytes(b"\xff\xfe not text")
+    with pytest.raises(DemcalError, match="not UTF-8 text"):
+        load_study(path)
+
+
+def test_a_switch_named_in_a_comment_only_reads_nothing(tmp_path):
+    own_template(tmp_path, block="{# TODO: switches.air_drag #}\n")
+    text = small_study_text(name="c").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "c.toml").write_text(text + DECLARE)
+    with pytest.raises(DemcalError, match=r"never reads switches\.air_drag"):
+        load_study(tmp_path / "c.toml")
+
+
+def test_an_integer_switch_renders_a_whole_number(tmp_path):
+    block = "{% if switches.every > 0 %}\n# every {{ switches.every }} steps\n{% endif %}\n"
+    own_template(tmp_path, block=block)
+    text = small_study_text(name="i").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "i.toml").write_text(with_physics(text, "every = 3\n")
+                                     + "\n[switches.every]\ndefault = 0\ninteger = true\nlow = 0\n")
+    assert "# every 3 steps" in deck(load_study(tmp_path / "i.toml"))
+
+
+def test_an_own_template_that_changes_the_plain_deck_is_noted_once(tmp_path, capsys):
+    """The base model's runs are reused only where the switch leaves the deck as it was when off."""
+    own_template(tmp_path, block="{% if switches.air_drag >= 0 %}\nfix drag all viscous {{ switches.air_drag }}\n"
+                                 "{% endif %}\n")
+    text = small_study_text(name="n").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "n.toml").write_text(text + DECLARE)
+    load_study(tmp_path / "n.toml")
+    load_study(tmp_path / "n.toml")
+    err = capsys.readouterr().err
+    assert err.count("demcal: note:") == 1
+    assert "with its switches at their defaults repose-drag.lmp.j2 renders another deck than demcal's " \
+           "repose.lmp.j2 (line" in err and "fix drag all viscous 0.0" in err
+    load_study(study_with(tmp_path))  # the drag block as documented: the plain deck, no note
+    assert "demcal: note:" not in capsys.readouterr().err
 
 
 def test_demcal_template_writes_the_shipped_template_and_never_overwrites(tmp_path, capsys):
@@ -155,3 +212,24 @@ def test_demcal_template_writes_the_shipped_template_and_never_overwrites(tmp_pa
     assert "exists: give a new file name" in capsys.readouterr().err
     assert main(["template", "repose", "--out", str(tmp_path / "no" / "t.j2")]) == 2
     assert not (tmp_path / "no").exists()
+
+
+def test_the_report_lists_an_own_switch_that_only_later_runs_record(tmp_path):
+    """A run made before the switch was declared has no such key in its params.json; the parameter table
+    had taken its keys from the first run alone."""
+    import json
+
+    from demcal.report.data import gather
+
+    study = load_study(study_with(tmp_path, extra=DECLARE + '\n[factors]\n"physics.air_drag" = [0.0, 4e-5]\n'
+                                                '\n[design]\nkind = "levels"\nlevels = 3\n'))
+    runs = tmp_path / "runs"
+    assert main(["run", str(study.path), "--runs-dir", str(runs), "--dry-run"]) == 0
+    base = runs / study.name
+    first = next(p for p in base.glob("*/params.json") if json.loads(p.read_text())["point_index"] == 0)
+    record = json.loads(first.read_text())
+    del record["physics"]["air_drag"]
+    first.write_text(json.dumps(record))
+    table = gather(study, base).parameters
+    row = table[table["name"] == "air_drag"]
+    assert list(row["unit"]) == ["kg/s"] and "4e-05" in row["value"].iloc[0]

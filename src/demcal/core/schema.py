@@ -183,19 +183,22 @@ def did_you_mean(name: Any, known: Iterable[str]) -> str:
     return f" (did you mean {near!r}?)" if near else ""
 
 
-def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Sequence[str] = ()) -> dict[str, Any]:
+def check_section(raw: Any, schema: Mapping[str, Field], where: str, also: Sequence[str] = (),
+                  hint: str = "") -> dict[str, Any]:
     """Validate one TOML table against a schema: unknown keys (the nearest known one suggested),
-    missing values, ranges; defaults filled. `also`: keys the caller checks itself, known all the same."""
+    missing values, ranges; defaults filled. `also`: keys the caller checks itself, known all the same;
+    `hint`: said after an unknown key's error."""
     if not isinstance(raw, dict):
         raise DemcalError(f"{where}: must be a table of key = value")
     known = [*schema, *also]
     unknown = [k for k in raw if k not in known]
     if unknown:
         near = nearest(unknown[0], known)
-        hint = f"did you mean {near!r}? " if near else ""
+        near_hint = f"did you mean {near!r}? " if near else ""
         if not known:
             raise DemcalError(f"{where}: unknown key {unknown[0]!r} (this section takes no keys)")
-        raise DemcalError(f"{where}: unknown key {unknown[0]!r} ({hint}known: {', '.join(known)})")
+        raise DemcalError(f"{where}: unknown key {unknown[0]!r} ({near_hint}known: {', '.join(known)})"
+                          + (f"; {hint}" if hint else ""))
     out = {}
     for key, spec in schema.items():
         if key in raw:
@@ -257,14 +260,18 @@ SWITCH = {
 def switch_field(name: str, raw: Any, where: str) -> Field:
     """The field of a `[switches.NAME]` section: a `[physics]` key that the study's own deck template
     reads (as `switches.NAME`) beyond demcal's. `default` is the value at which the template renders
-    the plain deck: a number (with optional `low`, `high` and `unit`), or a string with its
-    `choices`."""
+    the plain deck: a number (with optional `low`, `high`, `unit`, and `integer = true` for a whole
+    number), or a string with its `choices`."""
     if not SWITCH_NAME_RE.fullmatch(name):
         raise DemcalError(f"{where}: a switch's name is lower-case letters, digits and '_', starting with a "
                           f"letter (got {quote(name)}); the template reads it as switches.NAME")
     if name in PHYSICS:
         raise DemcalError(f"{where}: {name} is one of demcal's own [physics] keys (docs/study-file.md); "
                           "give your switch another name")
+    if name in dir(dict):
+        # Jinja reads an attribute before a key: switches.values would be the dict's method, not the value.
+        raise DemcalError(f"{where}: {name} is a method of the mapping the template reads switches from, so "
+                          f"switches.{name} would not be the value; give your switch another name")
     if not isinstance(raw, dict) or "default" not in raw:
         raise DemcalError(f"{where}: give default = the value at which the template renders the plain deck")
     default = raw["default"]
@@ -277,11 +284,15 @@ def switch_field(name: str, raw: Any, where: str) -> Field:
                              {"doc": SWITCH["doc"]}, where)
         field = Field(str, default, choices=tuple(choices), doc=spec["doc"])
     else:
-        spec = check_section({k: v for k, v in raw.items() if k != "default"}, SWITCH, where)
+        integer = raw.get("integer", False)
+        if not isinstance(integer, bool):
+            raise DemcalError(f"{where} integer: true or false (got {quote(integer)})")
+        spec = check_section({k: v for k, v in raw.items() if k not in ("default", "integer")}, SWITCH, where)
         low, high = (None if math.isnan(spec[k]) else spec[k] for k in ("low", "high"))
         if low is not None and high is not None and not low < high:
             raise DemcalError(f"{where}: low must be below high (got {low:g}, {high:g})")
-        field = Field(low=low, high=high, unit=spec["unit"], doc=spec["doc"])
+        # A whole number only where asked for: `default = 0` is also how a float switch is written.
+        field = Field(int if integer else float, low=low, high=high, unit=spec["unit"], doc=spec["doc"])
     return dataclasses.replace(field, default=field.check(default, f"{where} default"))
 
 

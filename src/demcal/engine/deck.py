@@ -85,9 +85,15 @@ def template_source(template: str, folder: Path | None = None) -> str:
     where = folder or template_dir()
     env = _environment(str(where))
     try:
-        return env.loader.get_source(env, template)[0]
+        source = env.loader.get_source(env, template)[0]
+        env.parse(source)  # a syntax error is the template's, named at load rather than at the first run
     except jinja2.TemplateNotFound:
         raise DemcalError(f"template {template} not found in {where}") from None
+    except jinja2.TemplateSyntaxError as err:
+        raise DemcalError(f"template {where / template} line {err.lineno}: {err.message}") from None
+    except UnicodeDecodeError:
+        raise DemcalError(f"template {where / template}: not UTF-8 text") from None
+    return source
 
 
 def render(template: str, context: Mapping[str, Any], folder: Path | None = None) -> str:
@@ -99,5 +105,7 @@ def render(template: str, context: Mapping[str, Any], folder: Path | None = None
         return _environment(str(where)).get_template(template).render(**context)
     except jinja2.UndefinedError as err:
         raise DemcalError(f"template {where / template}: {err.message}") from None
+    except jinja2.TemplateSyntaxError as err:
+        raise DemcalError(f"template {where / template} line {err.lineno}: {err.message}") from None
     except jinja2.TemplateNotFound:
         raise DemcalError(f"template {template} not found in {where}") from None

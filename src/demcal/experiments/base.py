@@ -164,15 +164,23 @@ class Experiment:
         study_spec = copy.copy(self)
         if template is not None:
             study_spec.template, study_spec.template_folder = template.name, template.parent
-        source = deck.template_source(study_spec.template, study_spec.template_folder)
+        path = (study_spec.template_folder or deck.template_dir()) / study_spec.template
+        # What the template reads, its comments left out (a switch named only in a comment reads nothing).
+        source = re.sub(r"\{#.*?#\}", "", deck.template_source(study_spec.template, study_spec.template_folder),
+                        flags=re.DOTALL)
+        pattern = r"\bswitches\s*(?:\.\s*get\s*\(\s*['\"](\w+)['\"]|\.\s*(\w+)|\[\s*['\"](\w+)['\"]\s*\])"
+        read = {next(g for g in found if g) for found in re.findall(pattern, source)}
+        undeclared = sorted(read - set(switches))
+        if undeclared:
+            raise DemcalError(f"{where}: the template {path} reads switches.{undeclared[0]}, which the study does "
+                              f"not declare: add a [switches.{undeclared[0]}] section (docs/study-file.md)")
         for name, spec in switches.items():
-            if not re.search(rf"\bswitches\s*(\.\s*{name}\b|\[\s*['\"]{name}['\"]\s*\])", source):
+            if name not in read:
                 own = ("" if template is not None else
                        "; copy it beside the study, add the switch there and name the copy in [study] template")
-                raise DemcalError(f"{where} [switches.{name}]: the template "
-                                  f"{(study_spec.template_folder or deck.template_dir()) / study_spec.template} "
-                                  f"never reads switches.{name}, so the switch would change nothing{own} "
-                                  "(docs/effects.md)")
+                raise DemcalError(f"{where} [switches.{name}]: the template {path} never reads switches.{name} "
+                                  f"(in the file itself, outside comments), so the switch would change "
+                                  f"nothing{own} (docs/effects.md)")
             for choice in spec.choices:
                 deck.check_context(choice, f"{where} [switches.{name}] choice")
         study_spec.switches = dict(switches)

@@ -338,11 +338,12 @@ def _parameters(study: Study, base: Path, results: pd.DataFrame) -> pd.DataFrame
     sections = [("materials", MATERIAL), ("contacts", CONTACT), ("physics", physics_fields(study.spec)),
                 ("numerics", NUMERICS), ("conditions", study.spec.conditions)]
     for section, schema in sections:
-        first = records[0].get(section, {})
+        # Every key any run has: a run from before a study declared its own switch has not that one.
+        names = list(dict.fromkeys(name for r in records for name in r.get(section, {})))
         nested = section in ("materials", "contacts")
-        for name in first:
-            subs = first[name] if nested else {name: first[name]}
-            for key in subs:
+        for name in names:
+            keys = dict.fromkeys(k for r in records for k in r.get(section, {}).get(name, {})) if nested else [name]
+            for key in keys:
                 values = [(r.get(section, {}).get(name, {}) if nested else r.get(section, {})).get(key)
                           for r in records]
                 unit = schema[key].unit if key in schema else ""
