@@ -233,3 +233,18 @@ def test_the_report_lists_an_own_switch_that_only_later_runs_record(tmp_path):
     table = gather(study, base).parameters
     row = table[table["name"] == "air_drag"]
     assert list(row["unit"]) == ["kg/s"] and "4e-05" in row["value"].iloc[0]
+
+
+def test_an_effects_set_value_out_of_range_names_the_effect(tmp_path):
+    path = study_with(tmp_path, extra=DECLARE + """
+[diagnosis]
+parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
+candidates = ["air_drag"]
+
+[effects.air_drag]
+set = { "physics.air_drag" = 0.5 }
+""")
+    study = load_study(path)
+    effect = library("repose", study.extra["effects"], str(path))["air_drag"]
+    with pytest.raises(DemcalError, match=r"^effect air_drag set: .*\[physics\] air_drag: must be <= 0.01 kg/s"):
+        apply(study, effect)

@@ -133,4 +133,7 @@ def apply(study: Study, effect: Effect) -> Study:
             raise DemcalError(f"effect {effect.name} set {path}: only [physics] switches can be set "
                               f"(known: {', '.join('physics.' + k for k in physics)})")
         physics[key] = value
-    return study.with_physics(physics)
+    try:
+        return study.with_physics(physics)
+    except DemcalError as err:  # a value of the effect's, not of the study's [physics]
+        raise DemcalError(f"effect {effect.name} set: {err}") from None
