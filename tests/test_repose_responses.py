@@ -79,3 +79,24 @@ def test_progress_within_a_run_reads_the_phase_and_simulated_time(case, tmp_path
     (tmp_path / "log.liggghts").write_text(thermo + "demcal: phase fill ended\ndemcal: phase lift done\n"
                                            "    4000 900 0.3 0.1\n")
     assert repose.progress(tmp_path, case).startswith("settle ")
+
+
+def test_a_heap_that_spread_into_a_flat_layer_keeps_its_height_and_has_no_angle(case, tmp_path):
+    """Lower than three sphere diameters: a lab reads its height and no angle. Such a run had failed (and
+    been retried with a new seed), so only the heaps that stood were averaged: the mean height of a
+    slippery or low-friction rig came out too high."""
+    import math
+
+    import numpy as np
+
+    rng = np.random.default_rng(5)
+    n = 900
+    x, y = rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n)
+    z = 0.00215 + 0.0043 * (rng.random(n) < 0.3)  # one layer, a third of it two deep
+    rows = [f"{i + 1} 1 {a:.5f} {b:.5f} {c:.5f} 0.00215" for i, (a, b, c) in enumerate(zip(x, y, z, strict=True))]
+    (tmp_path / "final.dump").write_text(
+        f"ITEM: TIMESTEP\n1\nITEM: NUMBER OF ATOMS\n{n}\nITEM: BOX BOUNDS ff ff ff\n-1 1\n-1 1\n0 1\n"
+        "ITEM: ATOMS id type x y z radius\n" + "\n".join(rows) + "\n")
+    out = Repose().read_responses(_log(tmp_path, DONE), case)
+    assert out["angle_measured"] == 0.0 and math.isnan(out["repose_angle_deg"]) and math.isnan(out["base_radius_m"])
+    assert 0.004 < out["heap_height_m"] < 0.0129

@@ -276,7 +276,8 @@ def measure_repose(
     height = float(np.nanmedian(np.concatenate([lay[3] for lay in layouts])))
 
     if height < min_height_diameters * diameter:
-        raise DemcalError(f"no heap to measure: the surface is only {height:.4g} m above the floor, "
+        # A heap that spread out still has a height a lab would read; only the angle is not there.
+        raise FlankNotMeasurable(height, n, f"no heap to measure: the surface is only {height:.4g} m above the floor, "
                           f"{height / diameter:.1f} particle diameters (flat layer; at least "
                           f"{min_height_diameters:g} needed)")
     if r_ext <= 0 or height / r_ext > max_aspect:
