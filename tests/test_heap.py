@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from demcal.errors import DemcalError
-from demcal.experiments.repose.heap import DEFAULT_SECTORS, heap_moments, measure_repose, synthetic_cone
+from demcal.experiments.repose.heap import (
+    DEFAULT_SECTORS,
+    FlankNotMeasurable,
+    heap_moments,
+    measure_repose,
+    synthetic_cone,
+)
 
 R_SPHERE = 0.00215  # sphere radius of the stalk clumps (m)
 
@@ -129,13 +135,15 @@ def test_refuses_a_short_column_with_a_vertical_wall() -> None:
 
 @pytest.mark.parametrize("height", [0.008, 0.025])
 def test_refuses_a_flat_layer(height: float) -> None:
-    with pytest.raises(DemcalError, match="no heap to measure"):
+    with pytest.raises(DemcalError, match=r"no (heap|angle) to measure"):
         measure_repose(*_cylinder(0.12, height, 4000))
 
 
-def test_flat_layer_message_names_the_height() -> None:
-    with pytest.raises(DemcalError, match=r"flat layer"):
+def test_a_flat_layer_has_a_height_and_no_angle() -> None:
+    # Its height is a measurement (a run keeps it); the angle is not.
+    with pytest.raises(FlankNotMeasurable, match=r"no angle to measure: the surface is only .* \(flat layer") as err:
         measure_repose(*_cylinder(0.12, 0.008, 4000))
+    assert 0.006 < err.value.height_m < 0.0086
 
 
 def test_refuses_too_few_particles() -> None:

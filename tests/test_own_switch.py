@@ -115,8 +115,8 @@ def test_the_bending_deck_takes_an_own_switch(tmp_path):
 
 
 @pytest.mark.parametrize(("extra", "template", "message"), [
-    (DECLARE, None, r"the template .*repose.lmp.j2 never reads switches.air_drag \(in the file itself, outside "
-                    r"comments\), so the switch would change nothing; copy it beside the study, add the switch "
+    (DECLARE, None, r"the template .*repose.lmp.j2 never reads switches.air_drag \(in a Jinja expression of the "
+                    r"file itself\), so the switch would change nothing; copy it beside the study, add the switch "
                     r"there and name the copy in \[study\] template"),
     # A misspelt declaration: the template reads a switch the study does not declare.
     (DECLARE.replace("air_drag", "air_dragg"), "repose-drag.lmp.j2",
@@ -169,12 +169,22 @@ def test_a_broken_own_template_is_refused_at_load_naming_its_line(tmp_path):
         load_study(path)
 
 
-def test_a_switch_named_in_a_comment_only_reads_nothing(tmp_path):
-    own_template(tmp_path, block="{# TODO: switches.air_drag #}\n")
+@pytest.mark.parametrize("block", ["{# TODO: switches.air_drag #}\n", "# set switches.air_drag here\n"])
+def test_a_switch_named_in_a_comment_or_deck_text_only_reads_nothing(tmp_path, block):
+    own_template(tmp_path, block=block)
     text = small_study_text(name="c").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
     (tmp_path / "c.toml").write_text(text + DECLARE)
     with pytest.raises(DemcalError, match=r"never reads switches\.air_drag"):
         load_study(tmp_path / "c.toml")
+
+
+def test_a_switch_read_by_get_or_by_key_counts_as_read(tmp_path):
+    for block in ("{% if switches.get('air_drag', 0) > 0 %}\n# drag\n{% endif %}\n",
+                  "{% if switches['air_drag'] > 0 %}\n# drag\n{% endif %}\n"):
+        own_template(tmp_path, block=block)
+        text = small_study_text(name="g").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+        (tmp_path / "g.toml").write_text(with_physics(text, "air_drag = 1e-5\n") + DECLARE)
+        assert "# drag" in deck(load_study(tmp_path / "g.toml"))
 
 
 def test_an_integer_switch_renders_a_whole_number(tmp_path):
@@ -200,6 +210,11 @@ def test_an_own_template_that_changes_the_plain_deck_is_noted_once(tmp_path, cap
            "repose.lmp.j2 (line" in err and "fix drag all viscous 0.0" in err
     load_study(study_with(tmp_path))  # the drag block as documented: the plain deck, no note
     assert "demcal: note:" not in capsys.readouterr().err
+    # A copy that differs only by a final blank line: said, not a traceback.
+    own = tmp_path / "repose-drag.lmp.j2"
+    own.write_text(own.read_text() + "\n")
+    load_study(tmp_path / "study.toml")
+    assert "against the end of the file" in capsys.readouterr().err
 
 
 def test_demcal_template_writes_the_shipped_template_and_never_overwrites(tmp_path, capsys):

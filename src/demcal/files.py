@@ -159,6 +159,15 @@ def check_out_dir(out_dir: Path) -> None:
         raise DemcalError(f"--out {out_dir}: no folder {out_dir.parent}; create it first")
 
 
+def check_out_file(path: Path) -> None:
+    """An output file a command may write: not a folder, in a folder that exists (a misspelt folder is
+    refused, not created)."""
+    if path.is_dir():
+        raise DemcalError(f"--out {path} is a directory; give a file name")
+    if not path.parent.is_dir():
+        raise DemcalError(f"--out {path}: no folder {path.parent}; create it first")
+
+
 def write_outputs(out_dir: Path, files: Mapping[str, str | bytes]) -> None:
     """Write several prepared files into `out_dir` (DemcalError if it is not a folder)."""
     check_out_dir(out_dir)

@@ -23,7 +23,7 @@ from demcal.doe.models import fit
 from demcal.doe.optimize import optimize_to_target, steepest_path
 from demcal.doe.table import read_table
 from demcal.errors import DemcalError
-from demcal.files import atomic_write, json_ready, write_outputs
+from demcal.files import atomic_write, check_out_file, json_ready, write_outputs
 
 
 def _csv(df: pd.DataFrame) -> bytes:
@@ -34,14 +34,6 @@ def _csv(df: pd.DataFrame) -> bytes:
 
 def _json(obj: dict) -> bytes:
     return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
-
-
-def _check_out_file(path: Path) -> None:
-    if path.exists() and path.is_dir():
-        raise DemcalError(f"--out {path} is a directory; give a file name such as design.csv")
-    # A misspelt folder is refused, not created (as `measure --plot` does).
-    if not path.parent.is_dir():
-        raise DemcalError(f"--out {path}: no folder {path.parent}; create it first")
 
 
 # Count options: centre points and levels are design rows (designs.MAX_RUNS bounds them), path steps
@@ -102,7 +94,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     center = _int(args.center, "--center", low=0, high=designs.MAX_RUNS)
     levels = _int(args.levels, "--levels", 5, low=2, high=designs.MAX_RUNS)
     out = Path(args.out)
-    _check_out_file(out)
+    check_out_file(out)
     # The kinds that read each option, as for a study's [design] keys (a blocked CCD has no such key).
     for option, given, kinds in (("--generators", args.generators, APPLIES["generators"]),
                                  ("--alpha", args.alpha, APPLIES["alpha"]), ("--blocks", args.blocks, ("ccd",)),
@@ -243,7 +235,7 @@ def cmd_steepest(args: argparse.Namespace) -> int:
     """Path of steepest ascent/descent from a first-order fit."""
     factors = parse_factors(args.factors)
     out = Path(args.out)
-    _check_out_file(out)
+    check_out_file(out)
     distances = None
     if args.distances is not None:
         distances = [_float(s.strip(), "--distances entry") for s in args.distances.split(",")]

@@ -35,7 +35,7 @@ from demcal.execution import runner, slurm
 from demcal.execution.driver import Stopper, execute
 from demcal.execution.rundir import Held, RunDir
 from demcal.experiments import EXPERIMENTS, load_study
-from demcal.files import atomic_write, check_out_dir
+from demcal.files import atomic_write, check_out_dir, check_out_file
 from demcal.report.study_page import write_report
 
 
@@ -239,11 +239,14 @@ def other_runs(folder: Path, listed: set[str]) -> dict[str, int]:
 
 
 def cmd_template(args: argparse.Namespace) -> int:
-    if args.out.exists():
-        raise DemcalError(f"--out {args.out} exists: give a new file name (a template of yours is never overwritten)")
-    if not args.out.parent.is_dir():
-        raise DemcalError(f"--out {args.out}: no folder {args.out.parent}; create it first")
-    atomic_write(args.out, template_source(EXPERIMENTS[args.experiment].template))
+    check_out_file(args.out)
+    text = template_source(EXPERIMENTS[args.experiment].template)
+    try:
+        with open(args.out, "x", encoding="utf-8") as fh:  # "x": a template of the user's is never overwritten
+            fh.write(text)
+    except FileExistsError:
+        raise DemcalError(f"--out {args.out} exists: give a new file name (a template of yours is never "
+                          "overwritten)") from None
     print(args.out)
     return 0
 

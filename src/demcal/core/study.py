@@ -13,7 +13,6 @@ import dataclasses
 import difflib
 import itertools
 import math
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,7 +97,8 @@ class Study:
     measurements: Path | None
     targets: dict[str, float]
     cluster: ClusterResources = field(default_factory=ClusterResources)  # [cluster], for --backend slurm
-    spec: Any = field(default=None, repr=False, compare=False)  # the experiment, from the registry
+    # The experiment, from the registry, or its copy for a study's own template or switches (`for_study`).
+    spec: Any = field(default=None, repr=False, compare=False)
     # Design points held in memory (`with_points`) instead of the [design] section's; None: the section's.
     points: tuple[dict[str, float], ...] | None = field(default=None, repr=False)
     # Sections a later layer reads and validates (the diagnosis: [diagnosis], [effects.NAME]), as parsed.
@@ -192,7 +192,7 @@ class Study:
         """This study with other [physics] values (a model with an effect switched on), checked by the
         [physics] schema and against what the experiment honours; every run is resolved."""
         where = f"{self.path} [physics]"
-        checked = check_section(dict(physics), physics_fields(self.spec), where)
+        checked = check_section(dict(physics), physics_fields(self.spec), where, hint=OWN_SWITCH_HINT)
         _check_physics_honoured(checked, self.spec, str(self.path))
         study = dataclasses.replace(self, physics=checked)
         study.cases()
@@ -214,6 +214,8 @@ class Study:
         return case
 
 
+# Said after an unknown [physics] key: where a key of the study's own template comes from.
+OWN_SWITCH_HINT = "a switch of a study's own template is declared in [switches.NAME] (docs/study-file.md)"
 # Sections a study may carry for later layers; they validate them (core does not know their schema).
 EXTRA_SECTIONS = ("diagnosis", "effects")
 
@@ -314,8 +316,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     if template is not None or switches:
         experiment = experiment.for_study(template, switches, f)
     physics = check_section(raw.get("physics", {}), physics_fields(experiment), f"{f} [physics]",
-                            hint="a switch of a study's own template is declared in [switches.NAME] "
-                                 "(docs/study-file.md)")
+                            hint=OWN_SWITCH_HINT)
     _check_physics_honoured(physics, experiment, f)
     numerics = check_section(raw.get("numerics", {}), NUMERICS, f"{f} [numerics]")
     conditions = check_section(raw.get(experiment.name, {}), experiment.conditions,
@@ -359,33 +360,8 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     points = len(study.design_points())
     _check_run_count(points * series * len(seeds),
                      f"{f}: {points} design point(s) x {series} condition(s) x {len(seeds)} seed(s)")
-    cases = study.cases()
-    if template is not None:
-        _note_plain_deck(study, cases[0], experiments[head["experiment"]])
+    study.cases()
     return study
-
-
-# The own templates already compared with the shipped one (`_note_plain_deck`), so a note is said once.
-_COMPARED: set[tuple[str, str]] = set()
-
-
-def _note_plain_deck(study: Study, case: Case, shipped: Any) -> None:
-    """Say on stderr, once per template and deck, where the study's own template renders another deck
-    than the shipped one with its switches at their defaults: its runs are then its own, and none made
-    from the shipped template is reused (a run id is the hash of the inputs)."""
-    plain = dataclasses.replace(case, physics={**case.physics,
-                                               **{k: f.default for k, f in study.spec.switches.items()}})
-    own, ref = study.spec.inputs(plain)["in.deck"], shipped.inputs(plain)["in.deck"]
-    key = (str(study.spec.template_folder / study.spec.template), ref)
-    if own == ref or key in _COMPARED:
-        return
-    _COMPARED.add(key)
-    lines = itertools.zip_longest(own.splitlines(), ref.splitlines(), fillvalue="")
-    line, (mine, theirs) = next((n, pair) for n, pair in enumerate(lines, start=1) if pair[0] != pair[1])
-    print(f"demcal: note: {study.path} [study] template: with its switches at their defaults "
-          f"{study.spec.template} renders another deck than demcal's {shipped.template} (line {line}: "
-          f"{quote(mine)} against {quote(theirs)}), so no run of the shipped template is reused; a switch "
-          "that is off should leave the deck as it was (docs/effects.md)", file=sys.stderr)
 
 
 def _beside(path: Path, head: Mapping[str, Any], key: str) -> Path | None:

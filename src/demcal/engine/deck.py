@@ -11,12 +11,14 @@ import math
 import os
 import re
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 import jinja2
+from jinja2 import nodes
 
 from demcal.errors import DemcalError
 
@@ -80,20 +82,50 @@ def check_context(value: Any, where: str = "context") -> None:
         raise DemcalError(f"deck value {where} has unsupported type {type(value).__name__}")
 
 
-def template_source(template: str, folder: Path | None = None) -> str:
-    """The text of `template`, a file name in `folder` (default: the templates folder, `template_dir`)."""
-    where = folder or template_dir()
-    env = _environment(str(where))
+@contextmanager
+def _template_errors(template: str, where: Path) -> Iterator[None]:
+    """A template's problems as one DemcalError naming its file (and line, for a syntax error)."""
     try:
-        source = env.loader.get_source(env, template)[0]
-        env.parse(source)  # a syntax error is the template's, named at load rather than at the first run
+        yield
     except jinja2.TemplateNotFound:
         raise DemcalError(f"template {template} not found in {where}") from None
     except jinja2.TemplateSyntaxError as err:
         raise DemcalError(f"template {where / template} line {err.lineno}: {err.message}") from None
+    except jinja2.UndefinedError as err:
+        raise DemcalError(f"template {where / template}: {err.message}") from None
     except UnicodeDecodeError:
         raise DemcalError(f"template {where / template}: not UTF-8 text") from None
-    return source
+
+
+def template_source(template: str, folder: Path | None = None) -> str:
+    """The text of `template`, a file name in `folder` (default: the templates folder, `template_dir`)."""
+    where = folder or template_dir()
+    env = _environment(str(where))
+    with _template_errors(template, where):
+        return env.loader.get_source(env, template)[0]
+
+
+def keys_read(template: str, variable: str, folder: Path | None = None) -> set[str]:
+    """The keys the template reads of the mapping `variable` (`variable.KEY`, `variable["KEY"]`,
+    `variable.get("KEY")`), from its syntax tree: comments and plain deck text read nothing. `folder`:
+    as for `render`. DemcalError where the template does not parse."""
+    where = folder or template_dir()
+    source = template_source(template, folder)
+    with _template_errors(template, where):
+        tree = _environment(str(where)).parse(source)
+    out: set[str] = set()
+    for node in tree.find_all((nodes.Getattr, nodes.Getitem, nodes.Call)):
+        if isinstance(node, nodes.Call):
+            call = node.node
+            if (isinstance(call, nodes.Getattr) and call.attr == "get" and isinstance(call.node, nodes.Name)
+                    and call.node.name == variable and node.args and isinstance(node.args[0], nodes.Const)):
+                out.add(str(node.args[0].value))
+        elif isinstance(node.node, nodes.Name) and node.node.name == variable:
+            if isinstance(node, nodes.Getattr) and node.attr != "get":
+                out.add(node.attr)
+            elif isinstance(node, nodes.Getitem) and isinstance(node.arg, nodes.Const):
+                out.add(str(node.arg.value))
+    return out
 
 
 def render(template: str, context: Mapping[str, Any], folder: Path | None = None) -> str:
@@ -101,11 +133,5 @@ def render(template: str, context: Mapping[str, Any], folder: Path | None = None
     a checked context."""
     check_context(context)
     where = folder or template_dir()
-    try:
+    with _template_errors(template, where):
         return _environment(str(where)).get_template(template).render(**context)
-    except jinja2.UndefinedError as err:
-        raise DemcalError(f"template {where / template}: {err.message}") from None
-    except jinja2.TemplateSyntaxError as err:
-        raise DemcalError(f"template {where / template} line {err.lineno}: {err.message}") from None
-    except jinja2.TemplateNotFound:
-        raise DemcalError(f"template {template} not found in {where}") from None

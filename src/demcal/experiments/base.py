@@ -8,13 +8,16 @@ directory, runs the engine there and then calls `read_responses`.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import itertools
 import math
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, ClassVar
 
-from demcal.core.schema import Field
+from demcal.core.schema import Field, quote
 from demcal.core.study import Case
 from demcal.engine import deck
 from demcal.errors import DemcalError
@@ -79,7 +82,7 @@ class Experiment:
     """
 
     name: ClassVar[str]
-    template: str  # the deck template, a file of the templates folder (engine.deck.template_dir)
+    template: str  # the deck template: a file of the templates folder, or of `template_folder` (a study's own)
     materials: ClassVar[tuple[str, ...]]
     contact_pairs: ClassVar[tuple[str, ...]]
     conditions: ClassVar[dict[str, Field]]
@@ -88,8 +91,8 @@ class Experiment:
     # than its default, since the switch would change nothing.
     physics: tuple[str, ...] = ()
     # A study's own [physics] switches ([switches.NAME] sections) and their fields: its template reads
-    # them as `switches.NAME`. Empty on the registry's experiments; `with_switches` makes a study's copy.
-    switches: Mapping[str, Field] = {}
+    # them as `switches.NAME`. Empty on the registry's experiments; `for_study` makes a study's copy.
+    switches: Mapping[str, Field] = MappingProxyType({})
     template_folder: Path | None = None  # a study's own template's folder (`for_study`); None: demcal's
     # Responses a run may leave unmeasured (None) without failing, with a flag response saying so.
     optional_responses: ClassVar[tuple[str, ...]] = ()
@@ -165,11 +168,7 @@ class Experiment:
         if template is not None:
             study_spec.template, study_spec.template_folder = template.name, template.parent
         path = (study_spec.template_folder or deck.template_dir()) / study_spec.template
-        # What the template reads, its comments left out (a switch named only in a comment reads nothing).
-        source = re.sub(r"\{#.*?#\}", "", deck.template_source(study_spec.template, study_spec.template_folder),
-                        flags=re.DOTALL)
-        pattern = r"\bswitches\s*(?:\.\s*get\s*\(\s*['\"](\w+)['\"]|\.\s*(\w+)|\[\s*['\"](\w+)['\"]\s*\])"
-        read = {next(g for g in found if g) for found in re.findall(pattern, source)}
+        read = deck.keys_read(study_spec.template, "switches", study_spec.template_folder)
         undeclared = sorted(read - set(switches))
         if undeclared:
             raise DemcalError(f"{where}: the template {path} reads switches.{undeclared[0]}, which the study does "
@@ -179,13 +178,26 @@ class Experiment:
                 own = ("" if template is not None else
                        "; copy it beside the study, add the switch there and name the copy in [study] template")
                 raise DemcalError(f"{where} [switches.{name}]: the template {path} never reads switches.{name} "
-                                  f"(in the file itself, outside comments), so the switch would change "
+                                  f"(in a Jinja expression of the file itself), so the switch would change "
                                   f"nothing{own} (docs/effects.md)")
             for choice in spec.choices:
                 deck.check_context(choice, f"{where} [switches.{name}] choice")
         study_spec.switches = dict(switches)
         study_spec.physics = (*self.physics, *switches)
         return study_spec
+
+    def plain_deck_difference(self, case: Case, shipped: Experiment) -> str | None:
+        """Where this experiment's own template, with the study's switches at their defaults, renders
+        another deck for `case` than the shipped template (`shipped`, the registry's experiment):
+        "line N: '...' against '...'"; None where the two decks are the same text."""
+        plain = dataclasses.replace(case, physics={**case.physics, **{k: f.default for k, f in self.switches.items()}})
+        own, ref = self.inputs(plain)["in.deck"], shipped.inputs(plain)["in.deck"]
+        if own == ref:
+            return None
+        pairs = itertools.zip_longest(own.split("\n"), ref.split("\n"))
+        line, (mine, theirs) = next((n, p) for n, p in enumerate(pairs, start=1) if p[0] != p[1])
+        mine, theirs = ("the end of the file" if text is None else quote(text) for text in (mine, theirs))
+        return f"line {line}: {mine} against {theirs}"
 
     def render_deck(self, case: Case, context: Mapping[str, Any]) -> str:
         """The run's `in.deck`: the template rendered with `context` and the study's own switches

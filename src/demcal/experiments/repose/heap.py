@@ -110,8 +110,9 @@ class HeapProfile:
 
 
 class FlankNotMeasurable(DemcalError):
-    """A heap stands (its height is known) but too few sectors carry a flank to fit: the heap is too
-    small or too flat for an angle. The height is a measurement; the angle is not."""
+    """A heap whose height is known but that carries no angle: too few sectors have a flank to fit (too
+    small a heap, a short wall), or it spread into a layer lower than `min_height_diameters`. The height
+    is a measurement; the angle is not."""
 
     def __init__(self, height_m: float, n_particles: int, message: str):
         super().__init__(message)
@@ -215,8 +216,10 @@ def measure_repose(
             is the mean over the sectors of all of them (1 = one grid whose first sector starts at +x).
 
     Raises:
-        DemcalError: invalid input, or no heap to measure (too few particles, a flat layer, a column
-            that did not collapse, a flank with too few surface points).
+        FlankNotMeasurable: a heap without an angle, whose height is known (a flat layer, a flank with
+            too few surface points).
+        DemcalError: invalid input, or no heap to measure (too few particles, a column that did not
+            collapse).
     """
     x, y, z, radius = (_as_1d(name, v) for name, v in (("x", x), ("y", y), ("z", z), ("radius", radius)))
     if not (len(x) == len(y) == len(z) == len(radius)):
@@ -277,7 +280,7 @@ def measure_repose(
 
     if height < min_height_diameters * diameter:
         # A heap that spread out still has a height a lab would read; only the angle is not there.
-        raise FlankNotMeasurable(height, n, f"no heap to measure: the surface is only {height:.4g} m above the floor, "
+        raise FlankNotMeasurable(height, n, f"no angle to measure: the surface is only {height:.4g} m above the floor, "
                           f"{height / diameter:.1f} particle diameters (flat layer; at least "
                           f"{min_height_diameters:g} needed)")
     if r_ext <= 0 or height / r_ext > max_aspect:
