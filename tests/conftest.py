@@ -6,6 +6,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -101,6 +102,12 @@ def small_study_text(name: str = "small", seeds: str = "[1]", segments: int = 10
     """A study of about 100 segments that LIGGGHTS runs in well under a minute."""
     return SMALL_STUDY.format(materials=MATERIALS, name=name, seeds=seeds, segments=segments, diameter=diameter,
                               height=height, numerics=numerics, extra=extra)
+
+
+def demcal_cli(*args: str, cwd: Path | None = None, timeout: float = 1800) -> subprocess.CompletedProcess:
+    """`demcal ARGS...` in a process of its own (as a user runs it), its output captured."""
+    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
 
 
 @pytest.fixture

@@ -5,12 +5,10 @@ the ladder."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pandas as pd
 import pytest
-from tests.conftest import small_study_text
+from tests.conftest import demcal_cli, small_study_text
 
 pytestmark = pytest.mark.engine
 
@@ -24,10 +22,6 @@ levels = 5
 """
 
 
-def demcal(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1200)
-
-
 def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
     text = small_study_text(name="tiny-diag", segments=[40, 60], diameter=0.045, height=0.12).replace(
         'seeds = [1]', 'seeds = [1]\nmeasurements = "meas.csv"') + DIAGNOSIS
@@ -38,7 +32,7 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
                   "mean": [0.021, 0.024], "sd": [0.001, 0.001], "n": [4, 4]}).to_csv(tmp_path / "meas.csv",
                                                                                    index=False)
     runs = tmp_path / "runs"
-    first = demcal("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2", "--json")
+    first = demcal_cli("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2", "--json")
     assert first.returncode == 0, first.stderr
     out = json.loads(first.stdout)
     assert out["status"] in ("fits", "effect", "unexplained", "tie")
@@ -57,16 +51,16 @@ def test_diagnose_then_add_effect_on_the_engine(tmp_path, engine):
     # base: 5 levels x 2 heap sizes x 1 seed; rolling_model: the same points with cdt.
     assert sorted(sims.groupby("model")["run_id"].nunique().items()) == [("base", 10), ("rolling_model", 10)]
     folders = {p.name for p in (runs / "tiny-diag" / "simulations").rglob("status.json")}
-    again = demcal("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2")
+    again = demcal_cli("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2")
     assert again.returncode == 0, again.stderr
     assert "0 left" not in again.stderr or "done" in again.stderr
     assert {p.name for p in (runs / "tiny-diag" / "simulations").rglob("status.json")} == folders
-    added = demcal("add-effect", str(study), "rolling_model", "--runs-dir", str(runs), "--workers", "2")
+    added = demcal_cli("add-effect", str(study), "rolling_model", "--runs-dir", str(runs), "--workers", "2")
     assert added.returncode == 0, added.stderr
     ladder = pd.read_csv(runs / "tiny-diag" / "ladder.csv")
     assert list(ladder["model"]) == ["base", "rolling_model"]
     assert ladder["confirmed_runs"].iloc[-1] == 2  # the calibrated point at both heap sizes, one seed
     assert (runs / "tiny-diag" / "ladder.png").is_file()
     assert json.loads((folder / "model.json").read_text()) == {"effects": ["rolling_model"]}
-    twice = demcal("add-effect", str(study), "rolling_model", "--runs-dir", str(runs))
+    twice = demcal_cli("add-effect", str(study), "rolling_model", "--runs-dir", str(runs))
     assert twice.returncode == 2 and "already in the model" in twice.stderr

@@ -21,6 +21,18 @@ from demcal.experiments import EXPERIMENTS, load_study
 DRAG_BLOCK = ("{% if switches.air_drag > 0 %}\n# Air drag on the stalks.\n"
               "fix drag all viscous {{ switches.air_drag }}\n{% endif %}\n")
 DECLARE = '\n[switches.air_drag]\ndefault = 0.0\nlow = 0.0\nhigh = 0.01\nunit = "kg/s"\ndoc = "air drag per sphere"\n'
+# A diagnosis that tries the own switch's effect (its [diagnosis] keys can be added after it).
+DIAGNOSIS = """
+[diagnosis]
+parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
+candidates = ["air_drag"]
+"""
+EFFECT = """
+[effects.air_drag]
+doc = "air drag slows the falling stalks"
+parameters = { "physics.air_drag" = [0.0, 4e-5] }
+off = { "physics.air_drag" = 0.0 }
+"""
 
 
 def own_template(folder: Path, name: str = "repose-drag.lmp.j2", shipped: str = "repose.lmp.j2",
@@ -74,16 +86,7 @@ def test_the_switch_is_a_parameter_like_demcals_own(tmp_path):
 
 
 def test_a_study_effect_on_its_own_switch(tmp_path):
-    path = study_with(tmp_path, extra=DECLARE + """
-[diagnosis]
-parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
-candidates = ["air_drag"]
-
-[effects.air_drag]
-doc = "air drag slows the falling stalks"
-parameters = { "physics.air_drag" = [0.0, 4e-5] }
-off = { "physics.air_drag" = 0.0 }
-""")
+    path = study_with(tmp_path, extra=DECLARE + DIAGNOSIS + EFFECT)
     study = load_study(path)
     effect = library("repose", study.extra["effects"], str(path))["air_drag"]
     assert effect.parameters == {"physics.air_drag": (0.0, 4e-5)} and effect.off == {"physics.air_drag": 0.0}
@@ -251,14 +254,7 @@ def test_the_report_lists_an_own_switch_that_only_later_runs_record(tmp_path):
 
 
 def test_an_effects_set_value_out_of_range_names_the_effect(tmp_path):
-    path = study_with(tmp_path, extra=DECLARE + """
-[diagnosis]
-parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
-candidates = ["air_drag"]
-
-[effects.air_drag]
-set = { "physics.air_drag" = 0.5 }
-""")
+    path = study_with(tmp_path, extra=f'{DECLARE}{DIAGNOSIS}\n[effects.air_drag]\nset = {{ "physics.air_drag" = 0.5 }}\n')
     study = load_study(path)
     effect = library("repose", study.extra["effects"], str(path))["air_drag"]
     with pytest.raises(DemcalError, match=r"^effect air_drag set: .*\[physics\] air_drag: must be <= 0.01 kg/s"):

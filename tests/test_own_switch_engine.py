@@ -5,33 +5,19 @@ adding it puts a confirmed rung with its calibrated value on the ladder."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from tests.conftest import small_study_text
-from tests.test_own_switch import DECLARE, own_template
+from tests.conftest import demcal_cli, small_study_text
+from tests.test_own_switch import DECLARE, EFFECT, own_template
+from tests.test_own_switch import DIAGNOSIS as OWN_DIAGNOSIS
 
 pytestmark = pytest.mark.engine  # about two minutes on 2 cores: the proof that an own effect runs end to end
 
-DIAGNOSIS = """
-[diagnosis]
-parameters = { "contacts.stalk-stalk.rolling_friction" = [0.1, 0.5] }
-responses = ["heap_height_m"]
-candidates = ["air_drag"]
-levels = 5
-
-[effects.air_drag]
-doc = "air drag slows the falling stalks"
-parameters = { "physics.air_drag" = [0.0, 4e-5] }
-off = { "physics.air_drag" = 0.0 }
-"""
-
-
-def demcal(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1200)
+# The fast tests' diagnosis of the drag, on heap height, with five levels of one seed: the quadratic
+# surfaces then have residuals to estimate the seed noise from.
+DIAGNOSIS = OWN_DIAGNOSIS + 'responses = ["heap_height_m"]\nlevels = 5\n' + EFFECT
 
 
 def decks(folder: Path, run_ids: pd.Series) -> list[str]:
@@ -49,7 +35,7 @@ def test_an_own_effect_is_diagnosed_and_added_on_the_engine(tmp_path, engine):
                   "mean": [0.022, 0.0235, 0.025], "sd": 0.001, "n": 4}).to_csv(tmp_path / "meas.csv",
                                                                                    index=False)
     runs = tmp_path / "runs"
-    first = demcal("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2", "--json")
+    first = demcal_cli("diagnose", str(study), "--runs-dir", str(runs), "--workers", "2", "--json")
     assert first.returncode == 0, first.stderr
     folder = runs / "tiny-drag"
     judged = pd.read_csv(folder / "diagnosis" / "candidates.csv")
@@ -62,7 +48,7 @@ def test_an_own_effect_is_diagnosed_and_added_on_the_engine(tmp_path, engine):
     on = drag[drag["physics.air_drag"] > 0]
     assert all("fix drag all viscous" in d for d in decks(folder, on["run_id"]))
     assert not any("fix drag" in d for d in decks(folder, base["run_id"]))
-    added = demcal("add-effect", str(study), "air_drag", "--runs-dir", str(runs), "--workers", "2")
+    added = demcal_cli("add-effect", str(study), "air_drag", "--runs-dir", str(runs), "--workers", "2")
     assert added.returncode == 0, added.stderr
     ladder = pd.read_csv(folder / "ladder.csv")
     assert list(ladder["model"]) == ["base", "air_drag"]

@@ -6,11 +6,10 @@ realisations of that pool and writes the rates."""
 from __future__ import annotations
 
 import subprocess
-import sys
 
 import pandas as pd
 import pytest
-from tests.conftest import small_study_text
+from tests.conftest import demcal_cli, small_study_text
 
 # About a minute on two cores; not marked slow, so that `make test` runs the live recording path.
 pytestmark = pytest.mark.engine
@@ -39,8 +38,7 @@ replicates = 2
 
 
 def demcal(cwd, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1800,
-                          cwd=cwd)
+    return demcal_cli(*args, cwd=cwd)
 
 
 CONTROL = """

@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
-from tests.conftest import SHORT_BENDING
+from tests.conftest import SHORT_BENDING, demcal_cli
 
 from demcal.diagnosis.loop import measured
 from demcal.diagnosis.search import _suggest, fill_measurement_noise, observations
@@ -146,10 +144,6 @@ def test_two_loading_speeds_give_one_force_under_automatic_mass_scaling_and_two_
     assert abs(fixed[1] / fixed[0] - 1) > 0.01
 
 
-def demcal(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "demcal.cli", *args], capture_output=True, text=True, timeout=1200)
-
-
 @pytest.mark.engine
 def test_a_bending_diagnosis_on_the_engine_calibrates_and_leaves_the_unresolved_effect_out(study, tmp_path,
                                                                                             engine):
@@ -160,7 +154,7 @@ def test_a_bending_diagnosis_on_the_engine_calibrates_and_leaves_the_unresolved_
     offsets = np.array([1.005, 0.99, 1.005])
     pd.DataFrame({"experiment": "bending", "span": SPANS, "response": "slope_force_N",
                   "mean": force * offsets, "sd": 0.03 * force, "n": 5}).to_csv(tmp_path / "meas.csv", index=False)
-    out = demcal("diagnose", str(study.path), "--measurements", str(tmp_path / "meas.csv"),
+    out = demcal_cli("diagnose", str(study.path), "--measurements", str(tmp_path / "meas.csv"),
                  "--runs-dir", str(tmp_path / "runs"), "--workers", "2")
     assert out.returncode == 0, out.stderr[-2000:]
     assert "diagnose: candidate wall_thickness left out" in out.stderr
@@ -195,7 +189,7 @@ def test_hidden_damping_behind_a_span_series_is_named_and_adding_it_brings_the_e
     path.write_text(STUDY.replace('responses = ["slope_force_N"]',
                                   'responses = ["force_at_deflection_N", "slope_force_N"]'))
     args = ["--measurements", str(tmp_path / "meas.csv"), "--runs-dir", str(tmp_path / "runs"), "--workers", "2"]
-    out = demcal("diagnose", str(path), *args)
+    out = demcal_cli("diagnose", str(path), *args)
     assert out.returncode == 0, out.stderr[-2000:]
     folder = tmp_path / "runs" / study.name / "diagnosis"
     verdict = json.loads((folder / "verdict.json").read_text())
@@ -203,7 +197,7 @@ def test_hidden_damping_behind_a_span_series_is_named_and_adding_it_brings_the_e
     assert "speed" not in verdict["suggested_series"] and verdict["inert_series"] == {}
     asks = pd.read_csv(folder / "asks.csv").set_index("effect")
     assert asks.loc["bond_damping", "calibrated"] == pytest.approx(0.8, abs=0.1)
-    out = demcal("add-effect", str(path), "bond_damping", *args)
+    out = demcal_cli("add-effect", str(path), "bond_damping", *args)
     assert out.returncode == 0, out.stderr[-2000:]
     ladder = pd.read_csv(tmp_path / "runs" / study.name / "ladder.csv")
     assert ladder["model"].tolist() == ["base", "bond_damping"]
