@@ -254,7 +254,8 @@ def test_the_report_lists_an_own_switch_that_only_later_runs_record(tmp_path):
 
 
 def test_an_effects_set_value_out_of_range_names_the_effect(tmp_path):
-    path = study_with(tmp_path, extra=f'{DECLARE}{DIAGNOSIS}\n[effects.air_drag]\nset = {{ "physics.air_drag" = 0.5 }}\n')
+    setting = '\n[effects.air_drag]\nset = { "physics.air_drag" = 0.5 }\n'
+    path = study_with(tmp_path, extra=DECLARE + DIAGNOSIS + setting)
     study = load_study(path)
     effect = library("repose", study.extra["effects"], str(path))["air_drag"]
     with pytest.raises(DemcalError, match=r"^effect air_drag set: .*\[physics\] air_drag: must be <= 0.01 kg/s"):
