@@ -255,8 +255,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     """Validate the parsed TOML of a study (see load_study)."""
     f = str(path)
     known = {"study", "materials", "contacts", "physics", "switches", "numerics", "factors", "design", "targets",
-             "cluster",
-             *EXTRA_SECTIONS, *experiments}
+             "cluster", *EXTRA_SECTIONS, *experiments}
     if "stage" in raw and "study" not in raw:
         raise DemcalError(f"{f}: a stage file (it has [stage]), not a study: run it with `demcal stage {f}`")
     not_scenarios(raw, f)
