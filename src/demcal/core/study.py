@@ -191,10 +191,7 @@ class Study:
     def with_physics(self, physics: Mapping[str, Any]) -> Study:
         """This study with other [physics] values (a model with an effect switched on), checked by the
         [physics] schema and against what the experiment honours; every run is resolved."""
-        where = f"{self.path} [physics]"
-        checked = check_section(dict(physics), physics_fields(self.spec), where, hint=OWN_SWITCH_HINT)
-        _check_physics_honoured(checked, self.spec, str(self.path))
-        study = dataclasses.replace(self, physics=checked)
+        study = dataclasses.replace(self, physics=check_physics(dict(physics), self.spec, str(self.path)))
         study.cases()
         return study
 
@@ -214,8 +211,6 @@ class Study:
         return case
 
 
-# Said after an unknown [physics] key: where a key of the study's own template comes from.
-OWN_SWITCH_HINT = "a switch of a study's own template is declared in [switches.NAME] (docs/study-file.md)"
 # Sections a study may carry for later layers; they validate them (core does not know their schema).
 EXTRA_SECTIONS = ("diagnosis", "effects")
 
@@ -314,9 +309,7 @@ def parse_study(raw: dict[str, Any], path: Path, experiments: Mapping[str, Any])
     template = _beside(path, head, "template")
     if template is not None or switches:
         experiment = experiment.for_study(template, switches, f)
-    physics = check_section(raw.get("physics", {}), physics_fields(experiment), f"{f} [physics]",
-                            hint=OWN_SWITCH_HINT)
-    _check_physics_honoured(physics, experiment, f)
+    physics = check_physics(raw.get("physics", {}), experiment, f)
     numerics = check_section(raw.get("numerics", {}), NUMERICS, f"{f} [numerics]")
     conditions = check_section(raw.get(experiment.name, {}), experiment.conditions,
                                 f"{f} [{experiment.name}]")
@@ -398,15 +391,21 @@ def parameter_field(name: str, experiment: Any, conditions: Mapping[str, Any], w
     return params[name]
 
 
-def _check_physics_honoured(physics: Mapping[str, Any], experiment: Any, f: str) -> None:
-    """Refuse a [physics] switch the experiment does not use, set to other than its default: it would
-    silently change nothing."""
+def check_physics(raw: Any, experiment: Any, f: str) -> dict[str, Any]:
+    """The checked [physics] table of a study file `f` (or of a model with an effect switched on): every
+    key by its field (demcal's and the study's own switches, `physics_fields`), defaults filled, and no
+    switch the experiment does not use set to other than its default, since it would silently change
+    nothing."""
+    physics = check_section(raw, physics_fields(experiment), f"{f} [physics]",
+                            hint="a switch of a study's own template is declared in [switches.NAME] "
+                                 "(docs/study-file.md)")
     honoured = getattr(experiment, "physics", ())
     for key, value in physics.items():
         if key not in honoured and value != PHYSICS[key].default:  # a study's own switches are honoured
             uses = f"uses only {', '.join(honoured)}" if honoured else "uses no [physics] key"
             raise DemcalError(f"{f} [physics] {key}: experiment {experiment.name} does not use this switch "
                               f"({uses}), so {quote(value)} would change nothing; remove the key")
+    return physics
 
 
 def _check_run_count(runs: int, what: str) -> None:
