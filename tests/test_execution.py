@@ -7,6 +7,7 @@ import io
 import json
 import multiprocessing
 import os
+import sys
 
 import pytest
 
@@ -298,7 +299,9 @@ def test_an_engine_started_but_not_yet_recorded_is_stopped_by_the_next_claim(tmp
 
     command = ["liggghts", "-in", "in.deck", "-log", "log.liggghts"]
     (tmp_path / "stdout.txt").write_text("")  # opened by the executor just before it started the engine
-    orphan = subprocess.Popen(["bash", "-c", "sleep 60; true", "bash", *command[1:]], cwd=tmp_path,
+    # A fake engine that starts no child: a shell would fork its sleep, and the fork wears the shell's
+    # command line until it execs, so for a moment two processes match.
+    orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", *command[1:]], cwd=tmp_path,
                               start_new_session=True)
     bystander = subprocess.Popen(["sleep", "60"], cwd=tmp_path)
     try:
