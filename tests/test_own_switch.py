@@ -4,6 +4,7 @@ key (docs/effects.md, "Adding your own effect")."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import pytest
@@ -12,10 +13,11 @@ from tests.conftest import SHORT_BENDING, small_study_text
 from demcal.cli.app import main
 from demcal.core.schema import parameter_fields
 from demcal.diagnosis.effect_library import apply, library
+from demcal.engine.binary import Engine
 from demcal.engine.deck import template_dir
 from demcal.errors import DemcalError
 from demcal.execution.rundir import run_id
-from demcal.execution.runner import render
+from demcal.execution.runner import render, run_study
 from demcal.experiments import EXPERIMENTS, load_study
 
 DRAG_BLOCK = ("{% if switches.air_drag > 0 %}\n# Air drag on the stalks.\n"
@@ -119,8 +121,8 @@ def test_the_bending_deck_takes_an_own_switch(tmp_path):
 
 @pytest.mark.parametrize(("extra", "template", "message"), [
     (DECLARE, None, r"the template .*repose.lmp.j2 never reads switches.air_drag \(in a Jinja expression of the "
-                    r"file itself\), so the switch would change nothing; copy it beside the study, add the switch "
-                    r"there and name the copy in \[study\] template"),
+                    r"file or of one it includes\), so the switch would change nothing; copy it beside the study, "
+                    r"add the switch there and name the copy in \[study\] template"),
     # A misspelt declaration: the template reads a switch the study does not declare.
     (DECLARE.replace("air_drag", "air_dragg"), "repose-drag.lmp.j2",
      r"the template .*repose-drag.lmp.j2 reads switches.air_drag, which the study does not declare: add a "
@@ -188,6 +190,36 @@ def test_a_switch_read_by_get_or_by_key_counts_as_read(tmp_path):
         text = small_study_text(name="g").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
         (tmp_path / "g.toml").write_text(with_physics(text, "air_drag = 1e-5\n") + DECLARE)
         assert "# drag" in deck(load_study(tmp_path / "g.toml"))
+
+
+def test_a_switch_read_in_an_included_file_counts_as_read(tmp_path):
+    """A copy may keep its own lines in a file of their own: a switch read there is honoured, a file
+    that includes itself is read once, and a missing one is named."""
+    own_template(tmp_path, block='{% include "drag.j2" %}\n')
+    (tmp_path / "drag.j2").write_text('{% if false %}{% include "drag.j2" %}{% endif %}\n'
+                                      "{% if switches.air_drag > 0 %}\n# drag {{ switches.air_drag }}\n{% endif %}\n")
+    text = small_study_text(name="inc").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "inc.toml").write_text(with_physics(text, "air_drag = 1e-5\n") + DECLARE)
+    assert "# drag 1e-05" in deck(load_study(tmp_path / "inc.toml"))
+    (tmp_path / "drag.j2").unlink()
+    with pytest.raises(DemcalError, match=r"template drag.j2 not found"):
+        load_study(tmp_path / "inc.toml")
+
+
+def test_the_runs_folder_keeps_the_own_template_and_what_it_includes(tmp_path):
+    own_template(tmp_path, block='{% include "parts/drag.j2" %}\n')
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "drag.j2").write_text("{% if switches.air_drag > 0 %}\n# drag\n{% endif %}\n")
+    text = small_study_text(name="kept").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "kept.toml").write_text(text + DECLARE)
+    study = load_study(tmp_path / "kept.toml")
+    run_study(study, Engine(binary="/bin/true", version="LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0)"),
+              tmp_path / "runs", dry_run=True, stream=io.StringIO())
+    kept = tmp_path / "runs" / "kept"
+    assert (kept / "study.toml").read_text() == (tmp_path / "kept.toml").read_text()
+    assert sorted(p.relative_to(kept / "template").as_posix() for p in (kept / "template").rglob("*.j2")) == \
+        ["parts/drag.j2", "repose-drag.lmp.j2"]
+    assert (kept / "template" / "parts" / "drag.j2").read_text() == (tmp_path / "parts" / "drag.j2").read_text()
 
 
 def test_an_integer_switch_renders_a_whole_number(tmp_path):

@@ -79,7 +79,8 @@ from demcal.files import atomic_write, json_ready, read_csv_table
 # What demcal itself keeps in runs/<study>/ beside the run folders (named by ID_LENGTH hex digits), which a
 # stage's folder runs/<study>/<stage>/ must not take.
 STUDY_ENTRIES = frozenset({"diagnosis", "simulations", "slurm", "report", "scenarios", "results.csv",
-                           "comparison.csv", "simulations.csv", "ladder.csv", "ladder.png", "study.toml", "README.md"})
+                           "comparison.csv", "simulations.csv", "ladder.csv", "ladder.png", "study.toml", "template",
+                           "README.md"})
 RUN_ID_RE = re.compile(f"[0-9a-f]{{{ID_LENGTH}}}")
 
 STEPS = ("screen", "bracket", "steepest", "response_surface", "optimise", "validate")

@@ -105,14 +105,41 @@ def template_source(template: str, folder: Path | None = None) -> str:
         return env.loader.get_source(env, template)[0]
 
 
+def _trees(template: str, folder: Path | None) -> Iterator[tuple[str, nodes.Template]]:
+    """The template's syntax tree, then those of the files it includes, imports or extends by a
+    literal name (each once, whatever the cycles): (file name, tree)."""
+    where = folder or template_dir()
+    todo, seen = [template], set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        source = template_source(name, folder)
+        with _template_errors(name, where):
+            tree = _environment(str(where)).parse(source)
+        yield name, tree
+        todo += [str(node.template.value) for node in tree.find_all((nodes.Include, nodes.Import, nodes.FromImport,
+                                                                    nodes.Extends))
+                 if isinstance(node.template, nodes.Const)]
+
+
+def template_files(template: str, folder: Path | None = None) -> list[str]:
+    """The file names a deck is rendered from: `template` and every file it includes, imports or
+    extends by a literal name, in `folder` (as for `render`)."""
+    return [name for name, _ in _trees(template, folder)]
+
+
 def keys_read(template: str, variable: str, folder: Path | None = None) -> set[str]:
     """The keys the template reads of the mapping `variable` (`variable.KEY`, `variable["KEY"]`,
-    `variable.get("KEY")`), from its syntax tree: comments and plain deck text read nothing. `folder`:
-    as for `render`. DemcalError where the template does not parse."""
-    where = folder or template_dir()
-    source = template_source(template, folder)
-    with _template_errors(template, where):
-        tree = _environment(str(where)).parse(source)
+    `variable.get("KEY")`), from its syntax tree and those of the files it includes, imports or
+    extends by a literal name: comments and plain deck text read nothing. `folder`: as for `render`.
+    DemcalError where one of them does not parse."""
+    return set().union(*(_keys_in(tree, variable) for _, tree in _trees(template, folder)))
+
+
+def _keys_in(tree: nodes.Template, variable: str) -> set[str]:
+    """The keys one syntax tree reads of the mapping `variable` (see `keys_read`)."""
     out: set[str] = set()
     for node in tree.find_all((nodes.Getattr, nodes.Getitem, nodes.Call)):
         if isinstance(node, nodes.Call):

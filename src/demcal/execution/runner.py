@@ -20,6 +20,7 @@ import pandas as pd
 
 from demcal.core.study import Case, Study
 from demcal.engine.binary import Engine
+from demcal.engine.deck import template_files
 from demcal.errors import DemcalError
 from demcal.execution import driver
 from demcal.execution.backends import Backend, LocalBackend
@@ -273,6 +274,19 @@ class Progress:
             self.stream.write("\n")
 
 
+def _copy_study_files(study: Study, base: Path) -> None:
+    """The study file into its runs folder, and its own deck template with the files that includes
+    into `template/` there, so the folder says what made its runs (the decks themselves are in every
+    run folder)."""
+    atomic_write(base / "study.toml", study.path.read_text())
+    folder = study.spec.template_folder
+    if folder is not None:
+        for name in template_files(study.spec.template, folder):
+            target = base / "template" / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(target, (folder / name).read_text())
+
+
 def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | None = None,
               dry_run: bool = False, stream: TextIO | None = None,
               retry_failed: bool = False) -> pd.DataFrame:
@@ -294,7 +308,7 @@ def run_jobs(study: Study, jobs: Sequence[Job], engine: Engine, root: Path, sche
         base.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise DemcalError(f"cannot create the runs folder {base}: {err.strerror}") from None
-    atomic_write(base / "study.toml", study.path.read_text())
+    _copy_study_files(study, base)
     distinct = unique(jobs)
     # Each status read once: a run another batch moves on meanwhile is that batch's to count.
     found = {job.run.id: job.status() for job in distinct}

@@ -178,8 +178,8 @@ class Experiment:
                 own = ("" if template is not None else
                        "; copy it beside the study, add the switch there and name the copy in [study] template")
                 raise DemcalError(f"{where} [switches.{name}]: the template {path} never reads switches.{name} "
-                                  f"(in a Jinja expression of the file itself), so the switch would change "
-                                  f"nothing{own} (docs/effects.md)")
+                                  f"(in a Jinja expression of the file or of one it includes), so the switch "
+                                  f"would change nothing{own} (docs/effects.md)")
             for choice in spec.choices:
                 deck.check_context(choice, f"{where} [switches.{name}] choice")
         study_spec.switches = dict(switches)
