@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from demcal.core import study as _study
+from demcal.engine import deck
 from demcal.experiments.base import Experiment
 from demcal.experiments.bending.experiment import Bending
 from demcal.experiments.mixture.experiment import Mixture
@@ -37,8 +38,9 @@ def _note_plain_deck(study: _study.Study, warn: Callable[[str], None]) -> None:
     """Say where the study's own template, with its switches at their defaults, renders another deck
     than the shipped one at any of its conditions: no run of the shipped template is then reused (a run
     id is the hash of the inputs)."""
-    own = study.spec.template_folder / study.spec.template
-    key = (str(own), own.stat().st_mtime_ns, str(study.path))
+    folder = study.spec.template_folder
+    files = deck.template_files(study.spec.template, folder)
+    key = (str(folder / study.spec.template), tuple((folder / f).stat().st_mtime_ns for f in files), str(study.path))
     if key in _COMPARED:
         return
     _COMPARED.add(key)
