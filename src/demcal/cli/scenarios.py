@@ -38,7 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                  "file (recorded/); resumable, nothing finished is run again. With --pools-only the designs\n"
                  "come from the recorded simulations table instead, and only the pools run (a scenario added\n"
                  "to a recorded study); with --designs-only the designs run again and the recorded pools stay\n"
-                 "(a design given more seeds or levels).\n"
+                 "(a design given more seeds or levels); with --tables-only no engine runs: the measurement\n"
+                 "and signal-to-noise tables are written again from the recorded pools and designs (a study\n"
+                 "given other [diagnosis] responses).\n"
                  "check: diagnoses many noise realisations of every scenario on those tables (no engine) and\n"
                  "prints the rates against the pass criteria; writes runs/scenarios-check/FILE-STEM/.",
                  "demcal scenarios check studies/scenarios/scenarios.toml --realisations 20")
@@ -52,6 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="record: run only the pools, reading the designs from recorded/STUDY-simulations.csv")
     p.add_argument("--designs-only", action="store_true",
                    help="record: run only the designs and rewrite recorded/STUDY-simulations.csv; the pools stay")
+    p.add_argument("--tables-only", action="store_true",
+                   help="record: run nothing; write the measurement and signal-to-noise tables again from the "
+                        "recorded pools and designs")
     engine_arguments(p)
     backend_arguments(p)
     p.set_defaults(func=cmd_scenarios)
@@ -74,11 +79,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         if unknown:
             raise DemcalError(f"--only: unknown scenario {sorted(unknown)[0]!r}")
         scen = [s for s in scen if s.name in wanted]
-    if args.action == "check" and (args.pools_only or args.designs_only):
-        raise DemcalError(f"{'--pools-only' if args.pools_only else '--designs-only'} applies to `scenarios record`; "
-                          "`check` reads what is recorded")
-    if args.pools_only and args.designs_only:
-        raise DemcalError("--pools-only and --designs-only exclude each other: give one, or neither to record both")
+    modes = [f"--{m.replace('_', '-')}" for m in ("pools_only", "designs_only", "tables_only") if getattr(args, m)]
+    if args.action == "check" and modes:
+        raise DemcalError(f"{modes[0]} applies to `scenarios record`; `check` reads what is recorded")
+    if len(modes) > 1:
+        raise DemcalError(f"{' and '.join(modes)} exclude each other: give one, or none to record designs and pools")
     if args.realisations < 1:
         raise DemcalError("--realisations must be >= 1")
     if args.workers < 1:
@@ -106,12 +111,12 @@ def _record(args: argparse.Namespace, scen: list) -> int:
         for path, study in studies.items():
             root = runs_dir(args, study)
             base = runner.study_dir(study, root)
-            engine = find_engine(args.engine, mpi_ranks(args, study))
+            engine = None if args.tables_only else find_engine(args.engine, mpi_ranks(args, study))
             settings = settings_for(study, pd.DataFrame({"response": _responses(study)}))
             for s in scen:
                 if s.study == path:
                     sc.scenario_settings(s, settings)
-            if args.pools_only:
+            if args.pools_only or args.tables_only:
                 sims = read_recorded(out / f"{study.name}-simulations.csv")
             else:
                 sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
@@ -122,13 +127,20 @@ def _record(args: argparse.Namespace, scen: list) -> int:
             for s in scen:
                 if s.pool or s.study != path:
                     continue
-                pool, failed = sc.record(study, s, base / "scenarios", engine, make_backend(args, study, root))
-                if failed:
-                    print(f"{s.name}: {len(failed)} pool run(s) failed again after a retry and are left out, as a "
-                          f"lab repeats such a test: {'; '.join(failed)}", file=sys.stderr)
-                atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
-                atomic_write(sc.pool_build_path(out, s.name),
-                             json.dumps({"engine_version": engine.version, "mpi": engine.mpi}, indent=1) + "\n")
+                if args.tables_only:
+                    pool = _pool(out / f"{s.name}-pool.csv")
+                    lacking = [r for r in settings.responses if r not in pool.columns]
+                    if lacking:
+                        raise DemcalError(f"{out / f'{s.name}-pool.csv'} has no column {lacking[0]}: the pool was "
+                                          "recorded without that response; record it again (without --tables-only)")
+                else:
+                    pool, failed = sc.record(study, s, base / "scenarios", engine, make_backend(args, study, root))
+                    if failed:
+                        print(f"{s.name}: {len(failed)} pool run(s) failed again after a retry and are left out, as "
+                              f"a lab repeats such a test: {'; '.join(failed)}", file=sys.stderr)
+                    atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
+                    atomic_write(sc.pool_build_path(out, s.name),
+                                 json.dumps({"engine_version": engine.version, "mpi": engine.mpi}, indent=1) + "\n")
                 # One realisation as a lab would report it (the demo diagnoses the cohesion one).
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,
                                               np.random.default_rng(0), s.replicates)

@@ -212,7 +212,8 @@ def measurements_table(pool: pd.DataFrame, experiment: str, conditions: Sequence
     """One realisation as a measurements CSV in the replicate form (`experiment, <conditions>,
     replicate, response, value`): what a lab would hand over. Unmeasured values are left out."""
     rows = []
-    for cond, pick in _draws(pool, conditions, rng, replicates):
+    for _, pick in _draws(pool, conditions, rng, replicates):
+        cond = {c: pick[c].iloc[0] for c in conditions}  # as the pool holds them: 40 segments, not 40.0
         for i, (_, run) in enumerate(pick.iterrows(), start=1):
             for response in responses:
                 if pd.notna(run[response]):

@@ -1,0 +1,53 @@
+"""`demcal scenarios record --tables-only`: the measurement and signal-to-noise tables written again
+from the recorded pools and designs, with no engine (docs/scenarios.md, "What is recorded")."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from tests.conftest import demcal_cli
+
+SCEN = Path(__file__).resolve().parents[1] / "studies" / "scenarios"
+
+
+@pytest.fixture
+def copy(tmp_path: Path) -> Path:
+    shutil.copytree(SCEN, tmp_path / "scenarios")
+    return tmp_path / "scenarios"
+
+
+def test_the_tables_written_again_are_the_recorded_ones(copy, tmp_path):
+    """The committed measurements and signal-to-noise of a scenario are what its pool gives: written again
+    from it they come out byte for byte (a lab's realisation is drawn with a fixed seed)."""
+    for table in ("measurements", "snr"):
+        (copy / "recorded" / f"cohesion-heap-size-{table}.csv").unlink()
+    done = demcal_cli("scenarios", "record", str(copy / "scenarios.toml"), "--tables-only", "--only",
+                      "cohesion-heap-size", "--runs-dir", str(tmp_path / "runs"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    for table in ("measurements", "snr"):
+        name = f"cohesion-heap-size-{table}.csv"
+        assert (copy / "recorded" / name).read_text() == (SCEN / "recorded" / name).read_text(), name
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("in.deck"))
+
+
+def test_a_response_the_pool_lacks_is_named(copy, tmp_path):
+    study = copy / "heap-size.toml"
+    study.write_text(study.read_text().replace('"heap_spread_m"]', '"heap_spread_m", "repose_angle_sd_deg"]', 1))
+    pool = copy / "recorded" / "cohesion-heap-size-pool.csv"
+    lines = pool.read_text().splitlines()
+    at = lines[0].split(",").index("repose_angle_sd_deg")
+    pool.write_text("\n".join(",".join(c for i, c in enumerate(line.split(",")) if i != at) for line in lines) + "\n")
+    done = demcal_cli("scenarios", "record", str(copy / "scenarios.toml"), "--tables-only", "--only",
+                      "cohesion-heap-size", "--runs-dir", str(tmp_path / "runs"))
+    assert done.returncode != 0
+    assert "cohesion-heap-size-pool.csv has no column repose_angle_sd_deg" in done.stderr, done.stderr[-2000:]
+
+
+def test_the_record_modes_exclude_each_other(tmp_path):
+    done = demcal_cli("scenarios", "record", str(SCEN / "scenarios.toml"), "--tables-only", "--pools-only")
+    assert done.returncode != 0
+    assert "--pools-only and --tables-only exclude each other" in done.stderr, done.stderr[-2000:]
+    done = demcal_cli("scenarios", "check", str(SCEN / "scenarios.toml"), "--tables-only")
+    assert done.returncode != 0 and "--tables-only applies to `scenarios record`" in done.stderr
