@@ -29,9 +29,8 @@ REALISATIONS = 20
 WORKERS = os.cpu_count() or 1  # realisations diagnosed side by side; the rows do not depend on it
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 10/20 (needs 16)",
+    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 14/20 (needs 16)",
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
-    "wall-adhesion": "ends unexplained 13/20 (needs 16): misfit detected 13/20, all of them end unexplained",
 }
 
 
@@ -70,11 +69,9 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 
 # Scenarios in which a realisation names a wrong library effect (docs/scenarios.md): scenario -> what.
 # The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
-# of the misfit test (docs/scenarios.md, "The focused test's null distribution").
-MISNAMED = {
-    "length-spread-rf-high": "cohesion named in 2 of 20, ahead of the spread of lengths in AICc: a "
-                             "look-alike's chance margin that the runner-up rule does not cover",
-}
+# of the misfit test (docs/scenarios.md, "The focused test's null distribution"); cohesion named for
+# the spread of lengths at rolling friction 0.4 (2 of 20) with the heap's mean height as a response.
+MISNAMED: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", EFFECTS)

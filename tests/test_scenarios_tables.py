@@ -34,7 +34,9 @@ def test_the_tables_written_again_are_the_recorded_ones(copy, tmp_path):
 
 def test_a_response_the_pool_lacks_is_named(copy, tmp_path):
     study = copy / "heap-size.toml"
-    study.write_text(study.read_text().replace('"heap_spread_m"]', '"heap_spread_m", "repose_angle_sd_deg"]', 1))
+    text = study.read_text()
+    study.write_text(text.replace("\nresponses = [", '\nresponses = ["repose_angle_sd_deg", ', 1))
+    assert study.read_text() != text
     pool = copy / "recorded" / "cohesion-heap-size-pool.csv"
     lines = pool.read_text().splitlines()
     at = lines[0].split(",").index("repose_angle_sd_deg")
