@@ -53,3 +53,9 @@ def test_the_record_modes_exclude_each_other(tmp_path):
     assert "--pools-only and --tables-only exclude each other" in done.stderr, done.stderr[-2000:]
     done = demcal_cli("scenarios", "check", str(SCEN / "scenarios.toml"), "--tables-only")
     assert done.returncode != 0 and "--tables-only applies to `scenarios record`" in done.stderr
+
+
+def test_run_options_are_refused_where_nothing_runs():
+    done = demcal_cli("scenarios", "record", str(SCEN / "scenarios.toml"), "--tables-only", "--backend", "slurm")
+    assert done.returncode != 0
+    assert "--backend slurm: `scenarios record --tables-only` runs no engine" in done.stderr, done.stderr[-2000:]

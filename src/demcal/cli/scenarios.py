@@ -88,6 +88,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         raise DemcalError("--realisations must be >= 1")
     if args.workers < 1:
         raise DemcalError(f"--workers must be a whole number >= 1 (got {args.workers})")
+    if args.tables_only:
+        refuse_run_options(args, "`scenarios record --tables-only` runs no engine")
     if args.action == "check":
         refuse_run_options(args, "`scenarios check` runs no engine")
         args.interrupted = ("demcal: interrupted; the check runs no engine and writes its tables at the end, so "
