@@ -68,7 +68,7 @@ engine:
 # not, and confirmed by live engine runs at its calibrated parameters: the ladder then shows whether
 # the error fell (docs/scenarios.md).
 LOOP_STUDY := studies/scenarios/heap-size.toml
-LOOP_MEAS  := studies/scenarios/recorded/cohesion-heap-size-measurements.csv
+LOOP_MEAS  := studies/scenarios/recorded/cohesion-strong-measurements.csv
 LOOP_SIMS  := studies/scenarios/recorded/heap-size-simulations.csv
 
 demo: $(STAMP) engine

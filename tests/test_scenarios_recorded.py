@@ -119,8 +119,8 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
     tests deliver: no count is so far below its prediction that the realisations' probabilities give it
     less than a 2.5 % chance (the exact law of a sum of unequal Bernoulli draws: two standard deviations
     of a normal approximation, which is wrong where the probabilities are near 1), Holm-adjusted over
-    the 40 counts of the 20 scenarios judged (`scenarios.family_chances`): held at 2.5 % each, a right
-    analysis would fail one of the 40 in up to two checks of three. (Below, a prediction may be low: at
+    the 42 counts of the 21 scenarios judged (`scenarios.family_chances`): held at 2.5 % each, a right
+    analysis would fail one of the 42 in up to two checks of three. (Below, a prediction may be low: at
     small effects the estimate is often nothing, and the test still fires at its false-alarm rate;
     docs/scenarios.md, "Predicted and measured". With one candidate seed per tube it
     had promised 11.3 of 20 where the test fired twice, and with three per point on the segment lengths
@@ -134,11 +134,11 @@ def test_the_power_analysis_does_not_promise_more_than_the_tests_deliver(name, p
 
 @pytest.mark.parametrize("count_of", ["misfit", "oracle"])
 def test_over_all_hidden_effects_the_power_analysis_does_not_promise_more_than_the_tests_deliver(count_of, outcomes):
-    # One count over the 400 realisations of the 20 scenarios, against the sum of their probabilities: a
+    # One count over the 420 realisations of the 21 scenarios, against the sum of their probabilities: a
     # power analysis that promised a little too much everywhere would pass each scenario's gate and fail
-    # here. Measured (2026-12-24, the draws refitted on the measurements): misfit 144 against 118.6
-    # predicted, own test 200 against 182.7 (201 before each drawn set's likelihood df took its own seed
-    # variance).
+    # here. Measured (2026-12-25, the heap's mean height a response on the heap sizes): misfit 188 against
+    # 167.3 predicted, own test 229 against 216.6 (2026-12-24, 400 realisations: 163 against 123.4, 198
+    # against 181.1).
     said = {p["count_of"]: p for p in sc.predictions(pd.concat([outcomes[name][0] for name in EFFECTS]))}
     assert said[count_of]["chance_of_at_most"] >= 0.025, said[count_of]
 
