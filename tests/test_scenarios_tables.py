@@ -37,14 +37,28 @@ def test_a_response_the_pool_lacks_is_named(copy, tmp_path):
     text = study.read_text()
     study.write_text(text.replace("\nresponses = [", '\nresponses = ["repose_angle_sd_deg", ', 1))
     assert study.read_text() != text
-    pool = copy / "recorded" / "cohesion-heap-size-pool.csv"
-    lines = pool.read_text().splitlines()
-    at = lines[0].split(",").index("repose_angle_sd_deg")
-    pool.write_text("\n".join(",".join(c for i, c in enumerate(line.split(",")) if i != at) for line in lines) + "\n")
+    drop_column(copy / "recorded" / "cohesion-heap-size-pool.csv", "repose_angle_sd_deg")
     done = demcal_cli("scenarios", "record", str(copy / "scenarios.toml"), "--tables-only", "--only",
                       "cohesion-heap-size", "--runs-dir", str(tmp_path / "runs"))
     assert done.returncode != 0
     assert "cohesion-heap-size-pool.csv has no column repose_angle_sd_deg" in done.stderr, done.stderr[-2000:]
+
+
+def drop_column(path: Path, column: str) -> None:
+    lines = path.read_text().splitlines()
+    at = lines[0].split(",").index(column)
+    path.write_text("\n".join(",".join(c for i, c in enumerate(line.split(",")) if i != at) for line in lines) + "\n")
+
+
+def test_a_response_the_designs_lack_is_named_and_nothing_is_written(copy, tmp_path):
+    drop_column(copy / "recorded" / "heap-size-simulations.csv", "heap_mean_height_m")
+    before = (copy / "recorded" / "cohesion-heap-size-measurements.csv").read_text()
+    done = demcal_cli("scenarios", "record", str(copy / "scenarios.toml"), "--tables-only", "--only",
+                      "cohesion-heap-size", "--runs-dir", str(tmp_path / "runs"))
+    assert done.returncode != 0
+    assert "heap-size-simulations.csv: no column 'heap_mean_height_m'" in done.stderr, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    assert (copy / "recorded" / "cohesion-heap-size-measurements.csv").read_text() == before
 
 
 def test_the_record_modes_exclude_each_other(tmp_path):

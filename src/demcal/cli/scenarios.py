@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -119,22 +120,20 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                 if s.study == path:
                     sc.scenario_settings(s, settings)
             if args.pools_only or args.tables_only:
-                sims = read_recorded(out / f"{study.name}-simulations.csv")
+                sims = read_recorded(out / f"{study.name}-simulations.csv", study, settings.responses)
             else:
                 sims = simulate_all(settings, study, [], base, engine, make_backend(args, study, root))
                 atomic_write(out / f"{study.name}-simulations.csv", sims.to_csv(index=False))
             print(f"{path}: {sims['run_id'].nunique()} design runs", file=sys.stderr)
             if args.designs_only:
                 continue
-            for s in scen:
-                if s.pool or s.study != path:
-                    continue
+            own = [s for s in scen if not s.pool and s.study == path]
+            # Every recorded pool read and checked before any table is written again.
+            recorded = {s.name: _pool_with(out / f"{s.name}-pool.csv", settings.responses)
+                        for s in own} if args.tables_only else {}
+            for s in own:
                 if args.tables_only:
-                    pool = _pool(out / f"{s.name}-pool.csv")
-                    lacking = [r for r in settings.responses if r not in pool.columns]
-                    if lacking:
-                        raise DemcalError(f"{out / f'{s.name}-pool.csv'} has no column {lacking[0]}: the pool was "
-                                          "recorded without that response; record it again (without --tables-only)")
+                    pool = recorded[s.name]
                 else:
                     pool, failed = sc.record(study, s, base / "scenarios", engine, make_backend(args, study, root))
                     if failed:
@@ -143,12 +142,12 @@ def _record(args: argparse.Namespace, scen: list) -> int:
                     atomic_write(out / f"{s.name}-pool.csv", pool.to_csv(index=False))
                     atomic_write(sc.pool_build_path(out, s.name),
                                  json.dumps({"engine_version": engine.version, "mpi": engine.mpi}, indent=1) + "\n")
-                # One realisation as a lab would report it (the demo diagnoses the cohesion one).
+                # One realisation as a lab would report it (the demo diagnoses a cohesion one).
                 table = sc.measurements_table(pool, study.experiment, study.varied_conditions, settings.responses,
                                               np.random.default_rng(0), s.replicates)
-                atomic_write(out / f"{s.name}-measurements.csv", table.to_csv(index=False))
                 snr = sc.signal_to_noise(pool, surrogate(sims, settings, study, [], None), s.truth, settings.responses,
                                          s.replicates)
+                atomic_write(out / f"{s.name}-measurements.csv", table.to_csv(index=False))
                 atomic_write(out / f"{s.name}-snr.csv", snr.to_csv(index=False))
                 print(f"{s.name}: {len(pool)} runs; largest signal-to-noise "
                       f"{snr['snr'].max():.2g} ({snr.loc[snr['snr'].idxmax(), 'response']})", file=sys.stderr)
@@ -228,6 +227,16 @@ def _check(args: argparse.Namespace, scen: list, defined: set[str]) -> int:
 def _pool(path: Path) -> pd.DataFrame:
     read_csv_table(path, "recorded pool")  # a clear error when it is missing or not a table
     return pd.read_csv(path, dtype={"run_id": str})
+
+
+def _pool_with(path: Path, responses: Sequence[str]) -> pd.DataFrame:
+    """A recorded pool that holds every one of `responses`: DemcalError naming the first it lacks."""
+    pool = _pool(path)
+    lacking = [r for r in responses if r not in pool.columns]
+    if lacking:
+        raise DemcalError(f"{path} has no column {lacking[0]}: the pool was recorded without that response; "
+                          "record it again (without --tables-only)")
+    return pool
 
 
 def _responses(study: Study) -> list[str]:
