@@ -202,8 +202,17 @@ def test_a_switch_read_in_an_included_file_counts_as_read(tmp_path):
     (tmp_path / "inc.toml").write_text(with_physics(text, "air_drag = 1e-5\n") + DECLARE)
     assert "# drag 1e-05" in deck(load_study(tmp_path / "inc.toml"))
     (tmp_path / "drag.j2").unlink()
-    with pytest.raises(DemcalError, match=r"template drag.j2 not found"):
+    with pytest.raises(DemcalError, match=r"template drag.j2 not found in .* \(included by repose-drag.lmp.j2\)"):
         load_study(tmp_path / "inc.toml")
+
+
+def test_an_optional_include_that_is_absent_reads_nothing(tmp_path):
+    """`{% include ... ignore missing %}` renders nothing where the file is absent, so it is no error."""
+    own_template(tmp_path, block='{% include "extra.j2" ignore missing %}\n'
+                                 "{% if switches.air_drag > 0 %}\n# drag\n{% endif %}\n")
+    text = small_study_text(name="opt").replace("seeds = [1]", 'seeds = [1]\ntemplate = "repose-drag.lmp.j2"', 1)
+    (tmp_path / "opt.toml").write_text(with_physics(text, "air_drag = 1e-5\n") + DECLARE)
+    assert "# drag" in deck(load_study(tmp_path / "opt.toml"))
 
 
 def test_the_runs_folder_keeps_the_own_template_and_what_it_includes(tmp_path):
@@ -220,6 +229,11 @@ def test_the_runs_folder_keeps_the_own_template_and_what_it_includes(tmp_path):
     assert sorted(p.relative_to(kept / "template").as_posix() for p in (kept / "template").rglob("*.j2")) == \
         ["parts/drag.j2", "repose-drag.lmp.j2"]
     assert (kept / "template" / "parts" / "drag.j2").read_text() == (tmp_path / "parts" / "drag.j2").read_text()
+    # The copy no longer includes the part: the runs folder no longer keeps it.
+    own_template(tmp_path, block="{% if switches.air_drag > 0 %}\n# drag\n{% endif %}\n")
+    run_study(load_study(tmp_path / "kept.toml"), Engine(binary="/bin/true", version="LIGGGHTS (Version "
+              "LIGGGHTS-PUBLIC 3.8.0)"), tmp_path / "runs", dry_run=True, stream=io.StringIO())
+    assert [p.name for p in (kept / "template").rglob("*") if p.is_file()] == ["repose-drag.lmp.j2"]
 
 
 def test_an_integer_switch_renders_a_whole_number(tmp_path):

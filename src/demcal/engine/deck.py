@@ -107,20 +107,29 @@ def template_source(template: str, folder: Path | None = None) -> str:
 
 def _trees(template: str, folder: Path | None) -> Iterator[tuple[str, nodes.Template]]:
     """The template's syntax tree, then those of the files it includes, imports or extends by a
-    literal name (each once, whatever the cycles): (file name, tree)."""
+    literal name (each once, whatever the cycles; an `ignore missing` include that is absent is
+    skipped, as rendering skips it): (file name, tree)."""
     where = folder or template_dir()
-    todo, seen = [template], set()
+    env = _environment(str(where))
+    todo: list[tuple[str, str | None, bool]] = [(template, None, False)]  # name, included by, may be absent
+    seen = set()
     while todo:
-        name = todo.pop()
+        name, parent, optional = todo.pop()
         if name in seen:
             continue
-        seen.add(name)
-        source = template_source(name, folder)
         with _template_errors(name, where):
-            tree = _environment(str(where)).parse(source)
+            try:
+                source = env.loader.get_source(env, name)[0]
+            except jinja2.TemplateNotFound:
+                if optional:
+                    continue
+                raise DemcalError(f"template {name} not found in {where}"
+                                  + (f" (included by {parent})" if parent else "")) from None
+            tree = env.parse(source)
+        seen.add(name)
         yield name, tree
-        todo += [str(node.template.value) for node in tree.find_all((nodes.Include, nodes.Import, nodes.FromImport,
-                                                                    nodes.Extends))
+        todo += [(str(node.template.value), name, isinstance(node, nodes.Include) and node.ignore_missing)
+                 for node in tree.find_all((nodes.Include, nodes.Import, nodes.FromImport, nodes.Extends))
                  if isinstance(node.template, nodes.Const)]
 
 

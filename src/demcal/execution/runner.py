@@ -278,13 +278,15 @@ def _copy_study_files(study: Study, base: Path) -> None:
     """The study file into its runs folder, and its own deck template with the files that includes
     into `template/` there, so the folder says what made its runs (the decks themselves are in every
     run folder)."""
-    atomic_write(base / "study.toml", study.path.read_text())
-    folder = study.spec.template_folder
-    if folder is not None:
-        for name in template_files(study.spec.template, folder):
-            target = base / "template" / name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write(target, (folder / name).read_text())
+    atomic_write(base / "study.toml", study.path.read_bytes())
+    folder, kept = study.spec.template_folder, base / "template"
+    names = set(template_files(study.spec.template, folder)) if folder is not None else set()
+    if kept.is_dir():  # a file the template no longer includes is no longer what made the runs
+        for old in kept.rglob("*"):
+            if old.is_file() and old.relative_to(kept).as_posix() not in names:
+                old.unlink()
+    for name in names:
+        atomic_write(kept / name, (folder / name).read_bytes())
 
 
 def run_study(study: Study, engine: Engine, root: Path, scheduler: Backend | None = None,
