@@ -70,7 +70,8 @@ def test_each_scenario_meets_its_pass_criteria(name, outcomes, request):
 # Scenarios in which a realisation names a wrong library effect (docs/scenarios.md): scenario -> what.
 # The one there was on the tubes' cohesion (plate friction, once) went with the drawn null distribution
 # of the misfit test (docs/scenarios.md, "The focused test's null distribution"); cohesion named for
-# the spread of lengths at rolling friction 0.4 (2 of 20) with the heap's mean height as a response.
+# the spread of lengths at rolling friction 0.4 (2 of 20) went when the heap's mean height became a
+# response (docs/scenarios.md, "The heap's mean height").
 MISNAMED: dict[str, str] = {}
 
 
