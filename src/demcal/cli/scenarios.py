@@ -128,7 +128,7 @@ def _record(args: argparse.Namespace, scen: list) -> int:
             if args.designs_only:
                 continue
             own = [s for s in scen if not s.pool and s.study == path]
-            # Every recorded pool read and checked before any table is written again.
+            # Every recorded pool of this study read and checked before any of its tables is written again.
             recorded = {s.name: _pool_with(out / f"{s.name}-pool.csv", settings.responses)
                         for s in own} if args.tables_only else {}
             for s in own:
