@@ -218,6 +218,18 @@ def test_rates_count_against_the_criteria():
     assert sc.rates(rows, dataclasses.replace(scenario, criteria=False))[0]["passes"] is None  # reported only
 
 
+def test_the_fit_with_the_true_effect_added_is_held_to_16_of_20():
+    scenario = sc.Scenario("s", study=None, hidden={}, truth={}, expect="effect", effect="cohesion")
+    rows = pd.DataFrame({"misfit": [True] * 20, "status": ["effect"] * 20, "named": ["cohesion"] * 20,
+                         "suggested": [""] * 20, "true_first": [True] * 20,
+                         "after_chi2_per_dof": [1.0] * 16 + [2.0] * 4,
+                         "after_held_out_rmse_z": [1.0] * 15 + [np.nan] + [2.0] * 4})
+    passes = {r["criterion"]: r["passes"] for r in sc.rates(rows, scenario)}
+    assert passes["chi2/dof <= 1.5 with it"] is True
+    # A realisation whose held-out error could not be computed does not count as within it.
+    assert passes["held-out RMSE <= 1.3 x noise with it"] is False
+
+
 def test_calibration_stays_inside_the_ranges(setup):
     study, settings, sims = setup
     from demcal.diagnosis.search import surrogate

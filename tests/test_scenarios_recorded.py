@@ -29,7 +29,8 @@ REALISATIONS = 20
 WORKERS = os.cpu_count() or 1  # realisations diagnosed side by side; the rows do not depend on it
 # Criteria the recorded scale does not meet (docs/scenarios.md): scenario -> the measured shortfall.
 SHORTFALLS = {
-    "cohesion-heap-size": "misfit detected 9/20 (needs 18), cohesion ranked first 14/20 (needs 16)",
+    "cohesion-heap-size": ("misfit detected 9/20 (needs 18), cohesion ranked first 14/20 (needs 16), held-out "
+                           "RMSE <= 1.3 x noise with it 8/20 (needs 16)"),
     "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
 }
 

@@ -416,11 +416,13 @@ CRITERIA = {
                ("detectable: its own LR test, uncorrected", "oracle", None),
                ("true effect ranked first", "true_first", 16),
                ("named as the effect", "named_true", None),
-               ("chi2/dof <= 1.5 with it", "after_chi2_ok", None),
-               ("held-out RMSE <= 1.3 x noise with it", "after_rmse_ok", None)],
+               # The fit with the true effect added: held to the other outcomes' 16/20, since the
+               # issue gives these two no count.
+               ("chi2/dof <= 1.5 with it", "after_chi2_ok", 16),
+               ("held-out RMSE <= 1.3 x noise with it", "after_rmse_ok", 16)],
     "fits": [("misfit flagged (at most 2/20)", "misfit", -2)],
     "unexplained": [("misfit detected", "misfit", None), ("ends unexplained", "unexplained", 16)],
-    # The single-level design: held to the other outcomes' 16/20, since the issue gives it no count.
+    # The single-level design: held to the other outcomes' 16/20 too.
     "tie": [("reports a tie", "tie", 16), ("names a series to add", "suggests", 16)],
 }
 
