@@ -559,7 +559,8 @@ def test_a_misfit_with_chi2_below_its_dof_never_reads_nan_percent():
                         "z_score": 0.0, "z_normal": 0.0})
     base = Calibration(values={"p": 0.3}, chi2=2.0, n=4, k=1, residuals=res, neg2_log_lik=10.0)
     good = Calibration(values={"p": 0.3, "e": 1.0}, chi2=1.0, n=4, k=2, residuals=res, neg2_log_lik=-40.0)
-    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "z": [3, 3, 3, 3.1]})
+    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "observation": range(4),
+                             "z": [3, 3, 3, 3.1]})
     current = cand.Scored("", base, held_out)
     table = cand.candidate_table(current, [cand.Scored("eff", good, held_out.assign(z=[0.1, 0.2, 0.1, 0.3]),
                                                        lr_drop=50.0, lr_p=0.001)], 4.0)
@@ -569,13 +570,29 @@ def test_a_misfit_with_chi2_below_its_dof_never_reads_nan_percent():
     assert "lowers chi2 (from 2 to 1)" in v.reason
 
 
+def test_an_observation_held_out_under_two_variables_counts_once_in_the_held_out_gain():
+    # Four observations on a 2 x 2 grid of (a, b), each held out once per variable: eight rows, four
+    # samples. Counted as eight, the standard error came out sqrt(8/4 * 7/3) = 2.2 times too small here.
+    grid = pd.DataFrame({"variable": ["a"] * 4 + ["b"] * 4, "level": [1.0, 1.0, 2.0, 2.0, 1.0, 2.0, 1.0, 2.0],
+                         "response": "y", "observation": [0, 1, 2, 3, 0, 2, 1, 3]})
+    res = pd.DataFrame({"response": ["y"], "z_score": [0.0]})
+    cal = Calibration(values={"p": 0.3}, chi2=1.0, n=4, k=1, residuals=res, neg2_log_lik=1.0)
+    z_current = np.array([2.0, 3.0, 1.0, 2.5])
+    current = cand.Scored("", cal, grid.assign(z=z_current[grid["observation"]]))
+    other = cand.Scored("e", cal, grid.assign(z=0.0))
+    gain, se = cand.held_out_gain(current, other)
+    assert gain == pytest.approx(np.mean(z_current**2))
+    assert se == pytest.approx(np.std(z_current**2, ddof=1) / 2)
+
+
 def test_the_share_of_the_excess_explained_is_capped_at_all_of_it_but_not_at_none():
     # A candidate whose chi2 rises had read "0%" of the excess explained, as one that changes nothing.
     res = pd.DataFrame({"c": [1.0, 2.0, 3.0, 4.0], "response": "y", "sim_mean": 0.0, "sim_se": 0.5,
                         "meas_mean": 0.0, "meas_se": 0.5, "meas_sd": 1.0, "meas_n": 4, "difference": 0.0,
                         "z_score": 0.0, "z_normal": 0.0})
     base = Calibration(values={"p": 0.3}, chi2=12.0, n=4, k=1, residuals=res, neg2_log_lik=30.0)
-    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "z": 2.0})
+    held_out = pd.DataFrame({"variable": "c", "level": [1.0, 2.0, 3.0, 4.0], "response": "y", "observation": range(4),
+                             "z": 2.0})
     current = cand.Scored("", base, held_out)
     scored = [cand.Scored(name, dataclasses.replace(base, values={"p": 0.3, "e": 1.0}, k=2, chi2=chi2), held_out)
               for name, chi2 in (("worse", 15.0), ("half", 7.5), ("all", 1.0))]

@@ -84,12 +84,14 @@ def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequenc
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
     """Mean over held-out observations of z_current^2 - z_other^2 (positive: `other` predicts better)
-    and its standard error."""
-    keys = ["variable", "level", "response"]
+    and its standard error. An observation held out under several varied variables counts once, with
+    the mean of its differences: its folds share the measurement, so they are no independent samples
+    (counted apart they shrank the error by about 1.4 with two variables)."""
+    keys = ["variable", "level", "response", "observation"]
     both = current.held_out.merge(other.held_out, on=keys, suffixes=("_a", "_b"))
-    if len(both) < 2:
+    d = (both["z_a"] ** 2 - both["z_b"] ** 2).groupby(both["observation"]).mean().to_numpy(dtype=float)
+    if len(d) < 2:
         return math.nan, math.nan
-    d = both["z_a"].to_numpy(dtype=float) ** 2 - both["z_b"].to_numpy(dtype=float) ** 2
     return float(d.mean()), float(d.std(ddof=1) / math.sqrt(len(d)))
 
 

@@ -586,9 +586,11 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
              priors: Priors | None = None) -> pd.DataFrame:
     """Leave-one-level-out predictions: for every level of every variable in `variables`, calibrate on
     the other levels (and the measured parameters, `priors`) and predict this one. One row per
-    held-out observation: variable, level, response, z (prediction error over its noise). Empty when
-    no variable has two levels."""
+    held-out observation and variable: variable, level, response, observation (its row number in
+    `obs`: with two varied variables each observation is held out twice), z (prediction error over
+    its noise). Empty when no variable has two levels."""
     rows = []
+    obs = obs.reset_index(drop=True)
     measured = sum(p in surrogate.parameters for p in (priors or {}))
     for var in variables:
         levels = sorted(obs[var].unique())
@@ -602,9 +604,9 @@ def held_out(surrogate: Surrogate, obs: pd.DataFrame, variables: Sequence[str],
             terms = _Terms(surrogate, test)
             mean, v = terms(np.array(list(cal.values.values())))
             z = terms.normal_z((mean - terms.measured) / np.sqrt(terms.meas_var + v), v)
-            rows += [{"variable": var, "level": level, "response": r, "z": float(zi)}
-                     for r, zi in zip(test["response"], z, strict=True)]
-    return pd.DataFrame(rows, columns=["variable", "level", "response", "z"])
+            rows += [{"variable": var, "level": level, "response": r, "observation": int(i), "z": float(zi)}
+                     for i, r, zi in zip(test.index, test["response"], z, strict=True)]
+    return pd.DataFrame(rows, columns=["variable", "level", "response", "observation", "z"])
 
 
 def reachability(surrogate: Surrogate, obs: pd.DataFrame, alpha: float = 0.05, levels: int = 21) -> pd.DataFrame:
