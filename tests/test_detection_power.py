@@ -291,3 +291,16 @@ def test_an_effect_the_base_model_absorbed_is_not_promised_to_be_seen(world):
     profiled = power.power_table(base, cands, obs, cal.values, 0.05, cal.dof, refit=power.Refit(obs)).set_index("value")
     assert on_top.loc[6e4, "power_at_least"] > 0.5
     assert profiled["power"].max() < 0.05
+
+
+def test_an_effect_of_two_parameters_is_sized_by_a_test_on_two_degrees_of_freedom():
+    # Its own test switches both off together: at lambda 10 and level 0.025, chi2 on 1 dof would find
+    # it with probability 0.82, on 2 dof with 0.73.
+    one, _ = power.detection_power(10.0, 10.0, 0.05, 1, 5, False, True)
+    two, _ = power.detection_power(10.0, 10.0, 0.05, 1, 5, False, True, added=2)
+    level = power.test_levels(0.05, 1)[1]  # the focused test's share of alpha (one candidate)
+    assert one == pytest.approx(stats.ncx2.sf(stats.chi2.isf(level, 1), 1, 10.0))
+    assert two == pytest.approx(stats.ncx2.sf(stats.chi2.isf(level, 2), 2, 10.0))
+    assert two < one
+    # One-sided applies to one parameter only.
+    assert power.detection_power(10.0, 10.0, 0.05, 1, 5, True, True, added=2)[0] == pytest.approx(two)

@@ -170,20 +170,22 @@ def _absorbed_metric(base: Surrogate, base_at: Callable, point: list[float], m: 
 
 
 def detection_power(lam_focused: float, lam: float, alpha: float, tests: int, dof: int, one_sided: bool,
-                    nested: bool, noise_df: float = math.inf) -> tuple[float, float]:
+                    nested: bool, noise_df: float = math.inf, added: int = 1) -> tuple[float, float]:
     """(focused, global) rejection probabilities at non-centralities `lam_focused` and `lam` (module
     text); `tests` is the number of nested candidates the focused p-value is corrected for, `dof` the
-    current model's. With the noise estimated on `noise_df` degrees of freedom the tests' statistics
-    are F (t one-sided) rather than chi2 (normal) distributed: the same non-centrality is found less
-    often, as the tests, which allow for the estimate's looseness, find it."""
+    current model's, `added` the number of parameters the effect adds, which its own test switches off
+    together (its degrees of freedom; one-sided only for one parameter). With the noise estimated on
+    `noise_df` degrees of freedom the tests' statistics are F (t one-sided) rather than chi2 (normal)
+    distributed: the same non-centrality is found less often, as the tests, which allow for the
+    estimate's looseness, find it."""
     focused = math.nan
     at_global, at_focused = test_levels(alpha, tests)
     if nested and tests > 0:
         level = at_focused / tests
-        if one_sided:
+        if one_sided and added == 1:
             focused = _one_sided_sf(level, math.sqrt(lam_focused), noise_df)
         else:
-            focused = _noncentral_sf(level, 1, lam_focused, noise_df)
+            focused = _noncentral_sf(level, added, lam_focused, noise_df)
     glob = _noncentral_sf(at_global, dof, lam, noise_df) if dof > 0 else math.nan
     return focused, glob
 
@@ -258,7 +260,8 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
             rows.append({"effect": name, "parameter": path or "", "value": value, "absent_at": off,
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
-                         **powers(size, alpha, tests, dof, one_sided, bool(added) and name in focus)})
+                         **powers(size, alpha, tests, dof, one_sided, bool(added) and name in focus,
+                                  max(len(added), 1))})
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
@@ -267,7 +270,8 @@ def replicates_factor(frame: pd.DataFrame) -> pd.Series:
     return frame["replicates_factor"] if "replicates_factor" in frame else pd.Series(1.0, index=frame.index)
 
 
-def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nested: bool) -> dict[str, float]:
+def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nested: bool,
+           added: int = 1) -> dict[str, float]:
     """The detection probabilities of an effect of `size` (`detection_power`'s arguments): the focused and
     global tests' and the larger of the two (`power`) by the estimate, and that larger one at the lower
     bound of the size (`power_at_least`) and with the surfaces taken as exact (`power_face_value`)."""
@@ -276,7 +280,7 @@ def powers(size: Size, alpha: float, tests: int, dof: int, one_sided: bool, nest
                             ("power_at_least", size.noncentrality_at_least, size.noise),
                             ("power_face_value", size.shift_chi2, 0.0)):
         lam_f = lam**2 / (lam + max(noise, 0.0)) if lam > 0 else 0.0
-        focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested, size.noise_df)
+        focused, glob = detection_power(lam_f, lam, alpha, tests, dof, one_sided, nested, size.noise_df, added)
         if key == "power":
             out.update(focused_power=focused, global_power=glob)
         out[key] = float(np.nanmax([focused, glob])) if np.isfinite([focused, glob]).any() else math.nan

@@ -505,13 +505,15 @@ def detection_at(found: Search, settings: Settings, study: Study, effect: str, v
     # The verdict's tests (`candidates.tested`): a candidate it could not score makes no focused test,
     # and the others' Bonferroni count leaves it out; its own test (the oracle) can still be asked for.
     focus = cand.tested(found.candidates)
-    nested = len(sur.parameters) > len(base.parameters)
+    added = len(sur.parameters) - len(base.parameters)
+    nested = added > 0
     size = power.noncentrality(base, sur, more_replicates(found.observations, replicates), theta, values,
                                settings.candidates[effect].off_values(study))
     one_sided, dof = found.scored[effect].one_sided, found.current.calibration.dof
-    verdict = power.powers(size, settings.alpha, len(focus), dof, one_sided, nested and effect in focus)
+    verdict = power.powers(size, settings.alpha, len(focus), dof, one_sided, nested and effect in focus,
+                           max(added, 1))
     # detection_power splits alpha between two tests and over `tests`: alpha x 2 on one test is alpha.
-    own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested)["focused_power"]
+    own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested, max(added, 1))["focused_power"]
     return {**verdict, "own_test": own}
 
 
