@@ -178,6 +178,13 @@ def test_lack_of_fit_needs_replicates():
         lack_of_fit(table([1.0, 2.0]))
 
 
+def test_lack_of_fit_leaves_out_a_mean_given_without_its_number_of_tests():
+    rows = table([0.0] * 4, meas_sd=[1.0, 1.0, 1.0, 1.0], meas_n=[4, 4, 4, np.nan], difference=[0.5, -0.5, 1.0, 9.0])
+    result = lack_of_fit(rows, n_parameters=1)
+    assert (result.df_lack, result.df_pure) == (2, 9)
+    assert result.f_statistic == pytest.approx(4 * (0.25 + 0.25 + 1.0) / 2)
+
+
 def test_trend_recovers_an_exact_slope_and_holm_corrects():
     x = np.linspace(0.0, 1.0, 8)
     noise = np.random.default_rng(3).normal(0, 1e-3, 8)

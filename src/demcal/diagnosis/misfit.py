@@ -322,13 +322,13 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
     rows = _one_response(comparison, response, "lack of fit")
     n = rows["meas_n"].to_numpy(dtype=float)
     sd = rows["meas_sd"].to_numpy(dtype=float)
-    s2, df_pure = pooled_variance(sd**2, np.where(np.isfinite(sd), n - 1, 0.0))
+    s2, df_pure = pooled_variance(sd**2, np.where(np.isfinite(sd) & np.isfinite(n), n - 1, 0.0))
     if df_pure < 1:
         raise DemcalError("lack of fit: no condition has replicated measurements (pure error needs n >= 2 "
                           "and a standard deviation)")
     d = rows["difference"].to_numpy(dtype=float)
     sim_se = np.nan_to_num(rows["sim_se"].to_numpy(dtype=float), nan=0.0)
-    used = np.isfinite(d)
+    used = np.isfinite(d) & np.isfinite(n) & (n >= 1)  # a mean given without its number of tests weighs nothing
     df_lack = int(used.sum()) - n_parameters
     if df_lack < 1:
         raise DemcalError(f"lack of fit: {int(used.sum())} condition(s) and {n_parameters} fitted parameter(s) "
