@@ -206,3 +206,18 @@ def test_the_draws_root_is_the_unique_symmetric_one_whatever_basis_the_eigensolv
     w, v = np.linalg.eigh(cov)
     flipped = v * np.array([1.0, -1.0, -1.0, 1.0])
     assert np.allclose((flipped * np.sqrt(w)) @ flipped.T, root)
+
+
+@pytest.mark.parametrize("dof", [3.0, 12.0])
+def test_the_student_t_deviance_is_a_density_whatever_its_degrees_of_freedom(dof):
+    # Two model versions' surfaces give two dof, so AICc compares their deviances only if each is a
+    # normalised -2 log density (here of one response on a unit scale, up to log 2 pi as for a normal).
+    from scipy import integrate
+
+    from demcal.diagnosis.fitting import _Terms
+
+    def density(z: float) -> float:
+        return float(np.exp(-0.5 * _Terms.t_deviance(np.array(z * z), np.array(dof), np.array(1))) / np.sqrt(2 * np.pi))
+
+    assert integrate.quad(density, -np.inf, np.inf)[0] == pytest.approx(1.0, rel=1e-6)
+    assert density(0.7) == pytest.approx(stats.t.pdf(0.7, dof))

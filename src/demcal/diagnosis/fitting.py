@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import optimize, stats
+from scipy import optimize, special, stats
 
 from demcal.diagnosis.misfit import holm, normal_scores, pooled_variance_of_mean, sample_df, welch_df
 from demcal.diagnosis.surrogate import Surrogate, basis
@@ -167,14 +167,18 @@ class _Terms:
 
     @staticmethod
     def t_deviance(q: np.ndarray, dof: np.ndarray, size: np.ndarray) -> np.ndarray:
-        """-2 log likelihood (up to the scale's log determinant and a constant) of conditions whose
+        """-2 log likelihood (up to the scale's log determinant and size log 2 pi) of conditions whose
         quadratic forms are `q`, their noise estimated on `dof` degrees of freedom over `size` responses:
-        the multivariate Student t, (dof + size) log(1 + q / dof), which is q for a known noise. A few
-        replicates estimate a noise so loosely that one condition whose heaps happen to agree would
-        otherwise carry a fit, or a naming, alone."""
+        the multivariate Student t, (dof + size) log(1 + q / dof) and its normalising constant, which is
+        q for a known noise. A few replicates estimate a noise so loosely that one condition whose heaps
+        happen to agree would otherwise carry a fit, or a naming, alone. The constant depends on dof,
+        and two model versions' surfaces give two dof: without it their AICc would differ by up to
+        about 0.4 per condition of four responses at a few dof (dof 3 against 12)."""
         finite = np.isfinite(dof)
         safe = np.where(finite, dof, 1.0)
-        return np.where(finite, (safe + size) * np.log1p(q / safe), q)
+        log_norm = special.gammaln((safe + size) / 2) - special.gammaln(safe / 2) - size / 2 * np.log(safe * np.pi)
+        const = -2.0 * log_norm - size * np.log(2 * np.pi)
+        return np.where(finite, (safe + size) * np.log1p(q / safe) + const, q)
 
     def deviance(self, z: np.ndarray, dof: np.ndarray | None = None) -> np.ndarray:
         """The Student-t -2 log likelihood of residuals z (... x rows) summed over conditions, less the
