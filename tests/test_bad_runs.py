@@ -285,6 +285,13 @@ def test_an_empty_list_of_scenarios_is_refused_not_read_as_all(capsys):
         assert "--only: name at least one scenario" in capsys.readouterr().err
 
 
+def test_a_misspelt_scenario_gets_the_name_it_likely_meant(capsys):
+    assert main(["scenarios", "check", "studies/scenarios/scenarios.toml", "--only", "negative-contrl"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown scenario 'negative-contrl' (did you mean 'negative-control'?)" in err
+    assert "(its scenarios: cohesion-heap-size, plate-friction-tube, negative-control," in err
+
+
 def test_status_writes_no_results_table_for_a_folder_of_other_runs(engine, write_study, tmp_path, capsys):
     """A runs folder holding a diagnosis alone had been given a results.csv of pending plain runs by
     `status` (and `report` then wrote an empty study report beside the diagnosis page)."""
@@ -310,7 +317,8 @@ def test_the_hint_for_a_missing_results_table_names_the_runs_folder_given(write_
     # results in it, gets the command to run.
     assert main(args) == 2 and f"the runs folder {runs} does not exist" in capsys.readouterr().err
     runs.mkdir()
-    assert main(args) == 2 and f"run `demcal run STUDY --runs-dir {runs}` first" in capsys.readouterr().err
+    # The command is whole, with the study file given (it had read "demcal run STUDY").
+    assert main(args) == 2 and f"run `demcal run {study} --runs-dir {runs}` first" in capsys.readouterr().err
 
 
 def test_a_negative_wait_for_a_claim_is_refused(capsys):

@@ -44,6 +44,8 @@ def test_comparison_per_condition_uses_done_runs_only(tmp_path, capsys):
     ("experiment,replicate,response,value\nrepose,1,angle,3\n", "unknown response 'angle'"),
     ("experiment,replicate,response,value\nrepose,1,repose_angle_deg,abc\n", "line 2 value: not a finite number"),
     ("experiment,replicate,response,value\nbending,1,repose_angle_deg,3\n", "no rows for experiment"),
+    # A header alone had read "no rows for experiment 'repose' (the file's experiments: )".
+    ("experiment,replicate,response,value\n", "a header and no rows of measurements"),
     ("experiment,replicate,response,value\nRepose,1,repose_angle_deg,3\n", "the file's experiments: 'Repose'"),
 ])
 def test_bad_measurement_files(tmp_path, text, message):

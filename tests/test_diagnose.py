@@ -317,6 +317,9 @@ def test_a_recorded_table_of_other_calibration_levels_is_refused_not_fitted_flat
      r"responses: 'heap_heigth_m' is not a response of experiment repose \(did you mean 'heap_height_m'\?\)"),
     ('candidates = ["cohesion",', 'candidates = ["cohesoin",',
      r"candidates: unknown effect 'cohesoin' \(did you mean 'cohesion'\?\)"),
+    # A repeated candidate had been taken, and counted twice in the focused test's correction.
+    ('candidates = ["cohesion", "plate_friction",', 'candidates = ["cohesion", "cohesion",',
+     r"candidates: 'cohesion' is listed twice; list each effect once"),
 ])
 def test_a_bad_diagnosis_section_is_refused_with_every_key_it_knows(tmp_path, old, new, message):
     # The list of known keys had held 3 of the 8, and an empty candidates list had meant every effect.

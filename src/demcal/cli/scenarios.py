@@ -23,6 +23,7 @@ from demcal.cli.options import (
     subcommand,
     workers_argument,
 )
+from demcal.core.schema import did_you_mean
 from demcal.engine.binary import find_engine
 from demcal.errors import DemcalError
 from demcal.files import atomic_write, read_csv_table, read_json_object
@@ -76,9 +77,11 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         wanted = {n.strip() for n in args.only.split(",")} - {""}
         if not wanted:
             raise DemcalError("--only: name at least one scenario (leave the option out for all)")
-        unknown = wanted - {s.name for s in scen}
+        unknown = wanted - defined
         if unknown:
-            raise DemcalError(f"--only: unknown scenario {sorted(unknown)[0]!r}")
+            name = sorted(unknown)[0]
+            raise DemcalError(f"--only: unknown scenario {name!r}{did_you_mean(name, defined)} in {args.file} "
+                              f"(its scenarios: {', '.join(s.name for s in scen)})")
         scen = [s for s in scen if s.name in wanted]
     modes = [f"--{m.replace('_', '-')}" for m in ("pools_only", "designs_only", "tables_only") if getattr(args, m)]
     if args.action == "check" and modes:

@@ -86,6 +86,8 @@ def load_measurements(path: Path, experiment: str, conditions: Sequence[str],
     if absent:
         raise DemcalError(f"{path}: missing column {absent[0]!r}: the study varies it as a condition series, so "
                           "every row must say at which of its levels it was measured")
+    if table.empty:
+        raise DemcalError(f"{path}: a header and no rows of measurements")
     others = table.loc[table["experiment"] != experiment, "experiment"].fillna("(blank)")
     table = table[table["experiment"] == experiment].copy()
     if table.empty:

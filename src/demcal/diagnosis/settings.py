@@ -81,6 +81,10 @@ def read_settings(study: Study, measured_responses: list[str]) -> Settings:
         parameters[path] = (float(low), float(high))
     known = library(study.experiment, study.extra.get("effects"), str(study.path))
     names = values["candidates"] or list(known)
+    twice = [n for i, n in enumerate(names) if n in names[:i]]
+    if twice:
+        # Counted twice it would also be counted twice in the focused test's correction.
+        raise DemcalError(f"{where} candidates: {twice[0]!r} is listed twice; list each effect once")
     for name in names:
         if name not in known:
             raise DemcalError(f"{where} candidates: unknown effect {name!r}{did_you_mean(name, known)} "

@@ -67,20 +67,21 @@ def default_runs_dir(study_path: Path) -> Path:
     return folder / "runs"
 
 
-def read_results(base: Path, responses: Sequence[str] = ()) -> pd.DataFrame:
+def read_results(base: Path, responses: Sequence[str] = (), study: str = "STUDY") -> pd.DataFrame:
     """`base/results.csv` as the runner wrote it; DemcalError naming the file when it is missing,
     truncated or not a results table (rebuild it with `demcal status`), or when a finished run's
-    value of one of `responses` is no number (an empty one is a value the run could not measure)."""
+    value of one of `responses` is no number (an empty one is a value the run could not measure).
+    `study`: the study file, as the hints' commands name it."""
     path = base / "results.csv"
     # The runs folder in the hint: one given by --runs-dir must be given again.
-    hint = f"run `demcal status STUDY --runs-dir {base.parent}` to rebuild it from the run folders"
+    hint = f"run `demcal status {study} --runs-dir {base.parent}` to rebuild it from the run folders"
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
         if not base.parent.exists():
             raise DemcalError(f"{path} not found: the runs folder {base.parent} does not exist (a --runs-dir "
                               "mistyped?)") from None
-        raise DemcalError(f"{path} not found: run `demcal run STUDY --runs-dir {base.parent}` first") from None
+        raise DemcalError(f"{path} not found: run `demcal run {study} --runs-dir {base.parent}` first") from None
     except OSError as err:
         raise DemcalError(f"{path}: unreadable ({err.strerror})") from None
     if not raw.endswith(b"\n"):
@@ -118,7 +119,7 @@ def current_results(study: Study, base: Path, responses: Sequence[str] = (),
     Its runs are planned with the build the listed folders record (`warn` names the rows that are not
     runs of that plan), and DemcalError when none of the plan's runs has finished but the listed ones had.
     Where the folders record no build, or several, results.csv is taken as it is."""
-    listed = read_results(base, responses)
+    listed = read_results(base, responses, str(study.path))
     found = _builds(base / str(rid) for rid in listed["run_id"])
     builds = {(version, mpi) for _, version, mpi in found}
     if len(builds) != 1:
