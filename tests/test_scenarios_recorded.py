@@ -31,7 +31,7 @@ WORKERS = os.cpu_count() or 1  # realisations diagnosed side by side; the rows d
 SHORTFALLS = {
     "cohesion-heap-size": ("misfit detected 9/20 (needs 18), cohesion ranked first 14/20 (needs 16), held-out "
                            "RMSE <= 1.3 x noise with it 8/20 (needs 16)"),
-    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 11/20 (needs 16)",
+    "plate-friction-tube": "misfit detected 0/20 (needs 18), plate friction ranked first 12/20 (needs 16)",
 }
 
 
