@@ -2,7 +2,8 @@
 
 `runs/<study>/diagnosis/model.json` holds the effects of the current model version (added by
 `demcal add-effect`, in order); `runs/<study>/ladder.csv` one row per rung: version, effects,
-calibrated parameters, chi2, dof, held-out RMSE (z units, where 1 is the noise), the RMSE of each
+calibrated parameters, chi2, dof, held-out RMSE (z units: 1 is the measurement and surrogate noise,
+without the refitted parameters' uncertainty), the RMSE of each
 response against its measurement noise (response units), the engine runs behind it, and the chi2 of
 the live engine runs that confirm it.
 """
