@@ -572,7 +572,8 @@ def test_a_misfit_with_chi2_below_its_dof_never_reads_nan_percent():
 
 def test_an_observation_held_out_under_two_variables_counts_once_in_the_held_out_gain():
     # Four observations on a 2 x 2 grid of (a, b), each held out once per variable: eight rows, four
-    # samples. Counted as eight, the standard error came out sqrt(8/4 * 7/3) = 2.2 times too small here.
+    # samples. Paired by variable, level and response alone, the two observations of each level were
+    # crossed (16 rows), and the standard error came out 2.2 times too small here.
     grid = pd.DataFrame({"variable": ["a"] * 4 + ["b"] * 4, "level": [1.0, 1.0, 2.0, 2.0, 1.0, 2.0, 1.0, 2.0],
                          "response": "y", "observation": [0, 1, 2, 3, 0, 2, 1, 3]})
     res = pd.DataFrame({"response": ["y"], "z_score": [0.0]})

@@ -46,7 +46,7 @@ class Scored:
 
     name: str                    # the effect it adds ("" for the current model)
     calibration: Calibration
-    held_out: pd.DataFrame       # variable, level, response, z
+    held_out: pd.DataFrame       # variable, level, response, observation, z (`fitting.held_out`)
     one_sided: bool = False      # its one parameter is absent at an end of its range (`Effect.absent_at_bound`)
     # The likelihood-ratio test of the effect switched off against on, both on this model's surrogate
     # (`fitting.likelihood_ratio_test`; the current model's own surrogate is fitted apart, on fewer
@@ -84,9 +84,11 @@ def score(name: str, surrogate: Surrogate, obs: pd.DataFrame, variables: Sequenc
 
 def held_out_gain(current: Scored, other: Scored) -> tuple[float, float]:
     """Mean over held-out observations of z_current^2 - z_other^2 (positive: `other` predicts better)
-    and its standard error. An observation held out under several varied variables counts once, with
-    the mean of its differences: its folds share the measurement, so they are no independent samples
-    (counted apart they shrank the error by about 1.4 with two variables)."""
+    and its standard error. Rows are paired by the observation they predict, and an observation held
+    out under several varied variables counts once, with the mean of its differences: its folds share
+    the measurement, so they are no independent samples. (Paired by variable, level and response
+    alone, with two varied variables the observations of one level were crossed, and the error came
+    out too small.)"""
     keys = ["variable", "level", "response", "observation"]
     both = current.held_out.merge(other.held_out, on=keys, suffixes=("_a", "_b"))
     d = (both["z_a"] ** 2 - both["z_b"] ** 2).groupby(both["observation"]).mean().to_numpy(dtype=float)

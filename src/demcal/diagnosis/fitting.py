@@ -13,9 +13,9 @@ measured apart (mean mu, standard error s; `Priors`) adds ((theta - mu) / s)^2. 
 maximises the likelihood inside the parameter ranges (grid, then bounded quasi-Newton). A measured
 standard error comes from a few replicates, so each condition's term of the likelihood is the
 multivariate Student t of its noise estimate's degrees of freedom, (df + size) log(1 + q_c / df) for
-q_c = z_c' R_c^-1 z_c, which is q_c for a known noise: one condition whose replicates happen to agree
-cannot carry a fit or a naming alone. `held_out` calibrates without one whole level of a condition
-variable and predicts that level. Pure.
+q_c = z_c' R_c^-1 z_c and its normalising constant, which is q_c for a known noise: one condition
+whose replicates happen to agree cannot carry a fit or a naming alone. `held_out` calibrates
+without one whole level of a condition variable and predicts that level. Pure.
 """
 
 from __future__ import annotations
@@ -172,8 +172,8 @@ class _Terms:
         the multivariate Student t, (dof + size) log(1 + q / dof) and its normalising constant, which is
         q for a known noise. A few replicates estimate a noise so loosely that one condition whose heaps
         happen to agree would otherwise carry a fit, or a naming, alone. The constant depends on dof,
-        and two model versions' surfaces give two dof: without it their AICc would differ by up to
-        about 0.4 per condition of four responses at a few dof (dof 3 against 12)."""
+        and two model versions' surfaces give two dof: without it their -2 log likelihoods, and so
+        their AICc, were off by 0.71 from each other per condition of four responses at dof 3 against 12."""
         finite = np.isfinite(dof)
         safe = np.where(finite, dof, 1.0)
         log_norm = special.gammaln((safe + size) / 2) - special.gammaln(safe / 2) - size / 2 * np.log(safe * np.pi)

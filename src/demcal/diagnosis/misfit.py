@@ -314,7 +314,7 @@ def lack_of_fit(comparison: pd.DataFrame, response: str | None = None, n_paramet
 
     Pure error: s_p^2 = sum (n_i - 1) sd_i^2 / sum (n_i - 1) over the conditions measured with two or
     more replicates (or a given sd and n >= 2). Lack of fit: sum w_i n_i d_i^2 / (m - n_parameters)
-    over the m conditions with a difference d_i, where w_i = 1 / (1 + n_i se_sim,i^2 / s_p^2)
+    over the m conditions with a difference d_i and a number of tests n_i, where w_i = 1 / (1 + n_i se_sim,i^2 / s_p^2)
     discounts the simulation noise of the simulated mean (w_i = 1 without it: the textbook F test;
     with it the F distribution is an approximation). F = lack / pure against F(m - p, sum (n_i - 1)).
     """

@@ -23,8 +23,9 @@ from which the "detectable from" thresholds are read: a fit within noise rules a
 where even that bound finds it. The verdict's two tests then reject with probability
 - focused (the effect's likelihood-ratio test at alpha / (1 + m), Bonferroni over every test:
   `misfit.test_levels`, m nested candidates):
-  P(chi2_1(lambda_f) > c), or Phi(sqrt(lambda_f) - sqrt(c)) where the effect is absent at an end of its
-  range and its p-value is one-sided;
+  P(chi2_k(lambda_f) > c) for an effect that adds k parameters (its test switches them off together),
+  or Phi(sqrt(lambda_f) - sqrt(c)) where its one parameter is absent at an end of its range and its
+  p-value is one-sided;
 - global (chi2 at alpha / (1 + m) on the current model's dof, against the base surfaces only): P(chi2_dof(lambda) > c);
 and a misfit is seen with at least the larger of the two. A switch without a parameter has the global
 test only. Measured standard errors come from a few replicates: M then weighs each measured variance
