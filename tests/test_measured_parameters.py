@@ -232,3 +232,19 @@ def test_reachability_over_many_measurements_is_holm_corrected():
     assert not reach["unreachable"].any() and reach["p_holm"].min() == pytest.approx(6 * stats.norm.sf(2.1), abs=5e-3)
     one = reachability(sur, pd.DataFrame({"c": [1.0], "response": "r", "meas_mean": [beyond], "meas_se": MEAS_SE}))
     assert one["unreachable"].iloc[0]
+
+
+def test_with_two_varied_variables_each_observation_is_held_out_once_per_variable():
+    rng = np.random.default_rng(1)
+    rows = [{"p": p, "c": c, "w": w, "r": 10 + SLOPE * p + c + 2 * w + rng.normal(0, 1e-4)}
+            for c in (1.0, 2.0) for w in (1.0, 2.0) for p in np.repeat(np.linspace(0, 1, 5), 3)]
+    sur = Surrogate().fit(pd.DataFrame(rows), {"p": (0.0, 1.0)}, ["c", "w"], ["r"])
+    grid = [(c, w) for c in (1.0, 2.0) for w in (1.0, 2.0)]
+    obs = pd.DataFrame({"c": [c for c, _ in grid], "w": [w for _, w in grid], "response": "r",
+                        "meas_mean": [10 + SLOPE * 0.5 + c + 2 * w + 0.1 * k for k, (c, w) in enumerate(grid)],
+                        "meas_se": MEAS_SE})
+    rows = held_out(sur, obs, ["c", "w"])
+    assert len(rows) == 8 and (rows.groupby("observation").size() == 2).all()
+    # Each row predicts the observation it names: at its variable's level.
+    for _, row in rows.iterrows():
+        assert obs.iloc[int(row["observation"])][row["variable"]] == row["level"]
