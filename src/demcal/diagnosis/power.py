@@ -262,7 +262,7 @@ def power_table(base: Surrogate, candidates: Mapping[str, tuple[Surrogate, Mappi
                          "shift_chi2": size.shift_chi2, "surrogate_noise": size.noise, "spread": size.spread,
                          "noncentrality": size.noncentrality, "noncentrality_at_least": size.noncentrality_at_least,
                          **powers(size, alpha, tests, dof, one_sided, bool(added) and name in focus,
-                                  max(len(added), 1))})
+                                  len(added))})
     return pd.DataFrame(rows, columns=COLUMNS)
 
 

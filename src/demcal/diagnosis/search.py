@@ -510,10 +510,9 @@ def detection_at(found: Search, settings: Settings, study: Study, effect: str, v
     size = power.noncentrality(base, sur, more_replicates(found.observations, replicates), theta, values,
                                settings.candidates[effect].off_values(study))
     one_sided, dof = found.scored[effect].one_sided, found.current.calibration.dof
-    verdict = power.powers(size, settings.alpha, len(focus), dof, one_sided, nested and effect in focus,
-                           max(added, 1))
+    verdict = power.powers(size, settings.alpha, len(focus), dof, one_sided, nested and effect in focus, added)
     # detection_power splits alpha between two tests and over `tests`: alpha x 2 on one test is alpha.
-    own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested, max(added, 1))["focused_power"]
+    own = power.powers(size, 2 * settings.alpha, 1, dof, one_sided, nested, added)["focused_power"]
     return {**verdict, "own_test": own}
 
 
